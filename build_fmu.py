@@ -1,0 +1,14 @@
+#!/usr/bin/env python3
+"""Build the four EPS FMUs and validate them with fmpy.
+
+    python build_fmu.py [--out DIR]      (default DIR: dist/)
+
+Same as ``eps-cosim build``.  Exits non-zero with a message on any problem.
+"""
+
+import sys
+
+from cosim.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["build", *sys.argv[1:]]))

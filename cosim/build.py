@@ -1,0 +1,201 @@
+"""Build the four FMUs from ``fmu_src/`` and the cores, and validate them.
+
+Each FMU ships its adapter and the cores under module names that carry a
+hash of their sources (see ``fmu_src/eps_fmu.py``).  :func:`ensure_fmus`
+keeps built FMUs in a cache keyed by that hash, so a master gets FMUs that
+match the checkout without rebuilding them on every run.
+"""
+
+import hashlib
+import os
+import re
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+__all__ = [
+    "FMU_MODELS",
+    "BuildError",
+    "sources_hash",
+    "build_fmu",
+    "build_all",
+    "validate",
+    "ensure_fmus",
+    "cache_dir",
+]
+
+#: Model name of the FMU for each default instance name.
+FMU_MODELS = {
+    "plant": "EpsPlant",
+    "controller": "EpsController",
+    "tire": "TireLoad",
+    "driver": "Driver",
+}
+
+_PACKAGE = Path(__file__).resolve().parent
+_CORE_DIR = _PACKAGE / "core"
+_FMU_SRC = _PACKAGE.parent / "fmu_src"
+_ADAPTER = "eps_fmu"
+
+# pythonfmu FMUs report their state as JSON-compatible dicts, which CoreSlave
+# fills with the complete core state, so both capabilities hold.
+_CAPABILITIES = {"canGetAndSetFMUstate": True, "canSerializeFMUstate": True}
+
+
+class BuildError(RuntimeError):
+    """An FMU could not be built, or it failed validation."""
+
+
+def _source_files():
+    if not _FMU_SRC.is_dir():
+        raise BuildError(f"the FMU sources are not at {_FMU_SRC}: build from a checkout of eps-cosim")
+    files = sorted(_CORE_DIR.glob("*.py")) + sorted(_FMU_SRC.glob("*.py"))
+    return files
+
+
+def sources_hash():
+    """A short hash of every source that goes into the FMUs, and of pythonfmu's version."""
+    import pythonfmu
+
+    digest = hashlib.sha256(pythonfmu.__version__.encode())
+    for path in _source_files():
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
+def _rewrite_imports(text, core_module, adapter_module, origin):
+    """Point the imports of ``cosim.core`` and ``eps_fmu`` at the shipped names."""
+    text, n_core = re.subn(r"^(\s*from\s+)cosim\.core\b", rf"\g<1>{core_module}", text, flags=re.M)
+    text, n_adapter = re.subn(rf"^(\s*from\s+){_ADAPTER}(\s+import)", rf"\g<1>{adapter_module}\g<2>",
+                              text, flags=re.M)
+    if n_core == 0:
+        raise BuildError(f"{origin} does not import from cosim.core")
+    return text, n_adapter
+
+
+def _stage(model, stage_dir, digest):
+    core_module = f"eps_core_{digest}"
+    adapter_module = f"{_ADAPTER}_{digest}"
+    script = _FMU_SRC / f"{model}.py"
+    if not script.is_file():
+        raise BuildError(f"no adapter {script}")
+    text, n_adapter = _rewrite_imports(script.read_text(), core_module, adapter_module, script)
+    if n_adapter == 0:
+        raise BuildError(f"{script} does not import CoreSlave from {_ADAPTER}")
+    staged_script = stage_dir / f"{model}_{digest}.py"
+    staged_script.write_text(text)
+
+    adapter_text, _ = _rewrite_imports((_FMU_SRC / f"{_ADAPTER}.py").read_text(), core_module,
+                                       adapter_module, _FMU_SRC / f"{_ADAPTER}.py")
+    staged_adapter = stage_dir / f"{adapter_module}.py"
+    staged_adapter.write_text(adapter_text)
+
+    staged_core = stage_dir / core_module
+    staged_core.mkdir()
+    for path in sorted(_CORE_DIR.glob("*.py")):
+        shutil.copy2(path, staged_core / path.name)
+    return staged_script, [staged_adapter, staged_core], [staged_script.stem, adapter_module, core_module]
+
+
+def build_fmu(model, out_dir):
+    """Build one FMU into ``out_dir`` and return its path.
+
+    Parameters
+    ----------
+    model : str
+        One of the values of :data:`FMU_MODELS`, e.g. ``"EpsPlant"``.
+    out_dir : path-like
+    """
+    from pythonfmu.builder import FmuBuilder
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    digest = sources_hash()
+    with tempfile.TemporaryDirectory(prefix="eps_fmu_stage_") as tmp:
+        stage_dir = Path(tmp)
+        script, project_files, modules = _stage(model, stage_dir, digest)
+        saved_path = list(sys.path)
+        try:
+            path = FmuBuilder.build_FMU(script, dest=out_dir / f"{model}.fmu",
+                                        project_files=project_files, **_CAPABILITIES)
+        except BuildError:
+            raise
+        except Exception as error:
+            raise BuildError(f"building {model} failed: {error}") from error
+        finally:
+            # pythonfmu imports the staged modules into this process; forget them.
+            sys.path[:] = saved_path
+            for name in list(sys.modules):
+                if name.split(".")[0] in modules:
+                    del sys.modules[name]
+    return Path(path)
+
+
+def validate(path):
+    """fmpy's validation problems of one FMU, as a list of strings (empty when valid)."""
+    from fmpy.validation import validate_fmu
+
+    return list(validate_fmu(str(path)))
+
+
+def build_all(out_dir="dist", check=True):
+    """Build the four FMUs into ``out_dir``; with ``check``, validate each.
+
+    Returns
+    -------
+    dict
+        Path of each FMU by instance name (``"plant"``, ...).
+
+    Raises
+    ------
+    BuildError
+        Naming the FMU and every validation problem.
+    """
+    built = {}
+    for instance, model in FMU_MODELS.items():
+        path = build_fmu(model, out_dir)
+        if check:
+            problems = validate(path)
+            if problems:
+                raise BuildError(f"{path} failed validation:\n  " + "\n  ".join(problems))
+        built[instance] = path
+    return built
+
+
+def cache_dir():
+    """Where :func:`ensure_fmus` keeps built FMUs (``$EPS_COSIM_CACHE`` overrides)."""
+    base = os.environ.get("EPS_COSIM_CACHE")
+    if base:
+        return Path(base)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "eps-cosim"
+
+
+def ensure_fmus():
+    """FMUs built from the current sources, from the cache or built now.
+
+    A build goes to a temporary folder that is renamed into place, so that
+    processes starting together never see a half-written FMU.
+
+    Returns
+    -------
+    dict
+        Path of each FMU by instance name.
+    """
+    target = cache_dir() / sources_hash()
+    paths = {instance: target / f"{model}.fmu" for instance, model in FMU_MODELS.items()}
+    if all(path.is_file() for path in paths.values()):
+        return paths
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="building_", dir=target.parent) as tmp:
+        build_all(tmp, check=True)
+        try:
+            os.rename(tmp, target)
+        except OSError:
+            if not all(path.is_file() for path in paths.values()):
+                raise
+        else:
+            os.mkdir(tmp)  # TemporaryDirectory wants something to remove
+    return paths

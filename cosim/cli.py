@@ -1,0 +1,79 @@
+"""The ``eps-cosim`` command line.
+
+Each subcommand lives in its own module under :mod:`cosim.commands` with
+``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.  Heavy imports
+(scipy, control, fmpy) happen inside ``run``, so ``eps-cosim --help`` is quick.
+
+Exit status: 0 success, 2 usage error (one line, no traceback), 1 any other
+failure (one line; set ``EPS_COSIM_DEBUG=1`` for the traceback).
+"""
+
+import argparse
+import importlib
+import importlib.util
+import os
+import sys
+
+from .cliargs import UsageError
+
+__all__ = ["main", "COMMANDS"]
+
+#: Subcommand -> module under cosim.commands, in the order --help lists them.
+COMMANDS = {
+    "reproduce": "reproduce",
+    "run": "run",
+    "analyze": "analyze",
+    "design": "design",
+    "identify": "identify",
+    "sweep": "sweep",
+    "export-ssp": "export_ssp",
+    "bench": "bench",
+    "build": "build",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _parser():
+    parser = _Parser(prog="eps-cosim", description="Design and co-simulate the controller of a column EPS.")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"eps-cosim {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, module_name in COMMANDS.items():
+        if importlib.util.find_spec(f"cosim.commands.{module_name}") is None:
+            continue
+        module = importlib.import_module(f"cosim.commands.{module_name}")
+        sub = subparsers.add_parser(name, help=module.HELP, description=module.__doc__)
+        module.add_arguments(sub)
+        sub.set_defaults(handler=module.run)
+    return parser
+
+
+def main(argv=None):
+    """Run ``eps-cosim`` with ``argv`` (default ``sys.argv[1:]``); return the exit status."""
+    try:
+        parser = _parser()
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        return int(args.handler(args) or 0)
+    except UsageError as error:
+        print(f"eps-cosim: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("eps-cosim: interrupted", file=sys.stderr)
+        return 130
+    except Exception as error:  # the last line of defence: one line, no traceback
+        if os.environ.get("EPS_COSIM_DEBUG"):
+            raise
+        print(f"eps-cosim: error: {type(error).__name__}: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Parsing and checking of the command-line values shared by the subcommands.
+
+Every problem raises :class:`UsageError` with one line that names the bad
+value and what would be valid; ``eps-cosim`` turns it into exit status 2.
+"""
+
+import math
+
+from .core import SPECS
+from .paper import TABLE_IV
+
+__all__ = [
+    "UsageError",
+    "parse_section",
+    "parse_param",
+    "parse_params",
+    "add_cascade_arguments",
+    "cascades_from_args",
+]
+
+
+class UsageError(Exception):
+    """A command-line value is malformed or out of range (exit status 2)."""
+
+
+def _positive_number(text, what):
+    try:
+        value = float(text)
+    except ValueError:
+        raise UsageError(f"{what} {text!r} is not a number") from None
+    if not math.isfinite(value) or value <= 0.0:
+        raise UsageError(f"{what} {text!r} must be a finite number > 0 (rad/s)")
+    return value
+
+
+def parse_section(text):
+    """``"P:Z"`` -> ``(p, z)`` in rad/s, both finite and > 0."""
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise UsageError(f"--section {text!r} is not P:Z (pole:zero in rad/s, e.g. 1000:55.3)")
+    return (_positive_number(parts[0], f"--section {text!r}: pole"),
+            _positive_number(parts[1], f"--section {text!r}: zero"))
+
+
+def parse_param(text, specs=SPECS):
+    """``"INSTANCE.NAME=VALUE"`` -> ``(instance, name, value)``, checked against the declarations.
+
+    The value is converted to the variable's type; only parameters and inputs
+    (start values) may be set.
+    """
+    if "=" not in text:
+        raise UsageError(f"--param {text!r} is not INSTANCE.NAME=VALUE")
+    target, value_text = text.split("=", 1)
+    if "." not in target:
+        raise UsageError(f"--param {text!r}: {target!r} is not INSTANCE.NAME; instances: {', '.join(specs)}")
+    instance, name = target.split(".", 1)
+    if instance not in specs:
+        raise UsageError(f"--param {text!r}: unknown instance {instance!r}; instances: {', '.join(specs)}")
+    spec = specs[instance]
+    settable = [v.name for v in spec.variables if v.causality != "output"]
+    if name not in settable:
+        raise UsageError(f"--param {text!r}: {instance} has no parameter or input {name!r}; "
+                         f"it has: {', '.join(settable)}")
+    var = spec[name]
+    try:
+        value = var.convert(value_text)
+    except ValueError:
+        raise UsageError(f"--param {text!r}: {value_text!r} is not a valid {var.type} for {instance}.{name}") from None
+    problem = var.range_problem(value)
+    if problem:
+        raise UsageError(f"--param {text!r}: {instance}.{problem}")
+    return instance, name, value
+
+
+def parse_params(texts, specs=SPECS):
+    """Many ``--param`` values -> ``{instance: {name: value}}``."""
+    found = {}
+    for text in texts or ():
+        instance, name, value = parse_param(text, specs)
+        found.setdefault(instance, {})[name] = value
+    return found
+
+
+def add_cascade_arguments(parser, many_controllers=False):
+    """Add ``--controller N`` (Table IV) and repeatable ``--section P:Z``."""
+    parser.add_argument(
+        "--controller", type=int, choices=sorted(TABLE_IV), action="append" if many_controllers else "store",
+        help="a compensator of the paper's Table IV" + (" (repeatable)" if many_controllers else ""))
+    parser.add_argument(
+        "--section", action="append", metavar="P:Z", default=[],
+        help="a lead-lag section (s/Z + 1)/(s/P + 1), pole and zero in rad/s; repeat for a cascade")
+
+
+def cascades_from_args(args, default=None):
+    """The cascades selected by ``--controller``/``--section``.
+
+    Returns
+    -------
+    list of (label, sections)
+        ``label`` is the Table IV number or ``"custom"``; ``sections`` a tuple
+        of ``(p, z)``.  With neither option, ``default`` (a list of Table IV
+        numbers) is used.
+    """
+    chosen = args.controller
+    if chosen is None:
+        chosen = []
+    elif isinstance(chosen, int):
+        chosen = [chosen]
+    found = [(number, TABLE_IV[number]) for number in chosen]
+    if args.section:
+        found.append(("custom", tuple(parse_section(text) for text in args.section)))
+    if not found:
+        found = [(number, TABLE_IV[number]) for number in (default or [])]
+    return found

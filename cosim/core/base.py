@@ -1,0 +1,115 @@
+"""The life cycle shared by every time-domain core.
+
+A core holds each declared variable as a plain attribute (a Python float,
+int or str), so that ``step`` reads and writes attributes without any
+indirection.  Its life cycle mirrors FMI co-simulation, without FMI:
+
+1. construct, optionally with parameter overrides;
+2. set parameters and inputs as attributes (or with :meth:`Core.set`);
+3. :meth:`Core.initialize` checks the parameters and computes the outputs;
+4. :meth:`Core.step` ``(t, h)`` advances from ``t`` to ``t + h`` with the
+   inputs as they are set, holding them constant over the step.
+
+:meth:`Core.get_state` / :meth:`Core.set_state` save and restore everything,
+internal memories included, as plain JSON-compatible data.
+"""
+
+import math
+
+from .variables import ParameterError
+
+__all__ = ["Core"]
+
+
+class Core:
+    """Base class of the plant, controller, tire and driver cores.
+
+    Subclasses set ``SPEC`` and implement ``_setup`` (derived constants and
+    internal state from the parameters, then the initial outputs) and
+    ``step``.  They may extend ``_extra_problems`` with checks that span
+    several parameters.
+    """
+
+    SPEC = None
+
+    def __init__(self, **values):
+        for var in self.SPEC.variables:
+            setattr(self, var.name, var.start)
+        self.initialized = False
+        for name, value in values.items():
+            self.set(name, value)
+
+    def set(self, name, value):
+        """Set a declared variable by name, converting to its declared type.
+
+        Raises
+        ------
+        KeyError
+            If ``name`` is not declared; the message lists what is.
+        ValueError
+            If ``value`` cannot be converted to the variable's type.
+        """
+        var = self.SPEC[name]
+        setattr(self, name, var.convert(value))
+
+    def get(self, name):
+        """Return the value of a declared variable."""
+        self.SPEC[name]
+        return getattr(self, name)
+
+    def problems(self):
+        """Every parameter problem, as a list of messages (empty when valid)."""
+        found = []
+        for var in self.SPEC.parameters:
+            message = var.range_problem(getattr(self, var.name))
+            if message:
+                found.append(message)
+        if not found:
+            found.extend(self._extra_problems())
+        return found
+
+    def _extra_problems(self):
+        return []
+
+    def initialize(self, start_time=0.0):
+        """Check the parameters, set up internal state and compute the outputs.
+
+        Raises
+        ------
+        ParameterError
+            Naming each invalid parameter and its allowed range.
+        """
+        found = self.problems()
+        if found:
+            raise ParameterError(f"{self.SPEC.model_name}: " + "; ".join(found))
+        self.start_time = float(start_time)
+        self._setup()
+        self.initialized = True
+
+    def _setup(self):
+        raise NotImplementedError
+
+    def step(self, t, h):
+        """Advance from ``t`` to ``t + h`` with the inputs held constant."""
+        raise NotImplementedError
+
+    def nonfinite_input(self):
+        """Name and value of the first non-finite input, or ``None``."""
+        for var in self.SPEC.inputs:
+            if var.type == "Real":
+                value = getattr(self, var.name)
+                if not math.isfinite(value):
+                    return var.name, value
+        return None
+
+    def get_state(self):
+        """A deep, JSON-compatible copy of the complete state."""
+        return {
+            key: (list(value) if isinstance(value, (list, tuple)) else value)
+            for key, value in self.__dict__.items()
+        }
+
+    def set_state(self, state):
+        """Restore a state taken with :meth:`get_state` (possibly via JSON)."""
+        for key, value in state.items():
+            setattr(self, key, list(value) if isinstance(value, (list, tuple)) else value)
