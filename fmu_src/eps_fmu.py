@@ -12,6 +12,7 @@ FMUs of different builds, and a host that has ``cosim`` installed, never pick
 up each other's modules from ``sys.modules``.
 """
 
+import sys
 from xml.etree.ElementTree import Element, SubElement
 
 from pythonfmu import Fmi2Slave
@@ -59,6 +60,15 @@ class _String(_Attributes, String):
 
 _CLASSES = {"Real": _Real, "Integer": _Integer, "String": _String}
 
+# pythonfmu 0.7.0's C++ findClass (PySlaveInstance.cpp) re-executes the script
+# module's source on every fmi2Instantiate and then Py_DECREFs the module's
+# borrowed __dict__.  A script whose module-level code defines no function
+# (like ours) loses a reference per instance, and the dict is freed under the
+# module: the second instance in one process crashes.  Each execution of the
+# script creates its slave class again, so __init_subclass__ pins the dict
+# once per execution, ahead of the DECREF that follows it.
+_PINNED_MODULE_DICTS = []
+
 
 def _fmi_variable(var, core):
     """The pythonfmu variable for declaration ``var``, bound to ``core``."""
@@ -102,6 +112,12 @@ class CoreSlave(Fmi2Slave):
     author = "eps-cosim"
     license = "MIT"
     default_experiment = DefaultExperiment(start_time=0.0, stop_time=4.0, step_size=1e-4)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        module = sys.modules.get(cls.__module__)
+        if module is not None:
+            _PINNED_MODULE_DICTS.append(vars(module))
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)

@@ -1,0 +1,87 @@
+"""Run a co-simulation scenario of the EPS loop.
+
+Scenarios: parking (paper Sec. IV-B, Figs. 11-14) and driving.  The
+controller and the plant run as FMUs built from this checkout; the tire and
+the driver as plain-Python cores (``--fmu-all``: as FMUs too).  Writes
+DIR/result.csv (fmpy CSV, written as the run goes), DIR/tau_s.png and
+DIR/summary.json.  Exit status 0 for a completed or diverged run.
+"""
+
+import json
+import sys
+
+from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
+
+HELP = "run a co-simulation scenario (parking, driving)"
+
+
+def add_arguments(parser):
+    from ..scenarios import SCENARIOS
+
+    parser.add_argument("scenario", choices=sorted(SCENARIOS), help="the scenario")
+    add_cascade_arguments(parser)
+    parser.add_argument("--param", action="append", default=[], metavar="INSTANCE.NAME=VALUE",
+                        help="override a parameter or input start value, e.g. plant.J1=0.05 (repeatable)")
+    parser.add_argument("--stop-time", type=float, help="stop time, s (default: the scenario's)")
+    parser.add_argument("--step", type=float, help="communication step, s (default: the scenario's, 1e-4)")
+    parser.add_argument("--output-interval", type=float, help="recording interval, s (default: every step)")
+    parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
+                        help="coupling: gauss-seidel (default; driver, tire, controller, then plant) or jacobi")
+    parser.add_argument("--fmu-all", action="store_true", help="run the tire and the driver as FMUs too")
+    parser.add_argument("--cores", action="store_true",
+                        help="run every component as a plain-Python core (no FMI), for comparison")
+    parser.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args):
+    from ..master import ConfigurationError
+    from ..scenarios import run_scenario
+
+    if args.controller is not None and args.section:
+        raise UsageError("give --controller or --section, not both")
+    if args.fmu_all and args.cores:
+        raise UsageError("give --fmu-all or --cores, not both")
+    for option in ("stop_time", "step", "output_interval"):
+        value = getattr(args, option)
+        if value is not None and not (value > 0 and value < float("inf")):
+            raise UsageError(f"--{option.replace('_', '-')} {value!r} must be a finite number > 0")
+    sections = None
+    if args.section:
+        ((_, sections),) = cascades_from_args(args)
+    params = parse_params(args.param)
+    fmus = ("plant", "controller", "tire", "driver") if args.fmu_all else () if args.cores else ("plant", "controller")
+    try:
+        result = run_scenario(args.scenario, sections=sections, controller=args.controller, params=params,
+                              stop_time=args.stop_time, step=args.step, algorithm=args.algorithm, fmus=fmus,
+                              out_dir=args.out, output_interval=args.output_interval, quiet=args.quiet)
+    except ConfigurationError as error:
+        raise UsageError(str(error)) from None
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(_text(summary))
+    if result.run.status == "interrupted":
+        return 130
+    if result.run.status == "failed":
+        print(f"eps-cosim: error: {result.run.reason} (results so far in {summary['result_csv']})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _text(summary):
+    lines = [f"scenario {summary['scenario']}, controller {summary['controller']}, "
+             f"sections {summary['sections']}"]
+    if summary["diverged"]:
+        lines.append(f"  DIVERGED at t = {summary['diverged_at']:.4f} s: {summary['reason']}")
+    elif summary["status"] != "completed":
+        lines.append(f"  {summary['status'].upper()}: {summary['reason']}")
+    else:
+        lines.append(f"  vibration index {summary['vibration_index']:.4f} N.m (RMS of tau_s, 15-100 Hz, "
+                     f"t >= {summary['stop_time'] / 3:.3g} s)")
+    lines.append(f"  max |tau_s| {summary['max_abs_tau_s']:.3f} N.m; {summary['steps']} steps of "
+                 f"{summary['step']:g} s ({summary['algorithm']}) in {summary['wall_time_s']:.2f} s")
+    lines.append(f"  results: {summary['result_csv']}" + (f", {summary['plot']}" if summary["plot"] else ""))
+    return "\n".join(lines)

@@ -1,0 +1,298 @@
+"""Co-simulation components behind one interface: FMUs (via fmpy) and cores.
+
+The master (:mod:`cosim.master`) sees every component as a
+:class:`Component`: named variables with a causality and a type, values set
+before initialisation, then ``step(t, h)``.  For the hot loop each component
+compiles two closures once, :meth:`Component.output_reader` and
+:meth:`Component.input_writer`, that move values between the component and
+the master's flat list of signal values without per-step allocation.
+
+:class:`FmuComponent` calls the FMI 2.0 functions of the FMU's shared
+library directly, with value-reference arrays prepared once: fmpy's
+convenience wrappers cost microseconds per call.
+"""
+
+import ctypes
+import operator
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["VariableInfo", "Component", "CoreComponent", "FmuComponent", "ComponentError", "extract_fmu"]
+
+_STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
+
+
+class ComponentError(RuntimeError):
+    """A component failed: an FMU call returned an error, or a core raised."""
+
+
+@dataclass(frozen=True)
+class VariableInfo:
+    """What the master needs to know of one variable."""
+
+    name: str
+    causality: str  # parameter, input, output (FMUs may also report local, ...)
+    type: str  # Real, Integer, Boolean, String
+    unit: str = ""
+    description: str = ""
+    value_reference: int = -1
+
+
+class Component:
+    """Interface of a co-simulation component (see the module docstring)."""
+
+    name = ""
+    kind = ""
+    variables = {}
+
+    def set(self, name, value):
+        """Set a parameter or an input's start value, before :meth:`initialize`."""
+        raise NotImplementedError
+
+    def initialize(self, start_time, stop_time):
+        raise NotImplementedError
+
+    def output_reader(self, names, values, offset):
+        """A closure that copies outputs ``names`` into ``values[offset:offset+len(names)]``."""
+        raise NotImplementedError
+
+    def input_writer(self, names, values, slots):
+        """A closure that sets inputs ``names`` from ``values[slot]``, slot by slot."""
+        raise NotImplementedError
+
+    def step(self, t, h):
+        raise NotImplementedError
+
+    def terminate(self):
+        pass
+
+    def describe_variables(self, causality=None):
+        """Names of the variables of one causality (all when None), for messages."""
+        return [v.name for v in self.variables.values() if causality is None or v.causality == causality]
+
+
+class CoreComponent(Component):
+    """A plain-Python core (``cosim.core``) as a component, without FMI."""
+
+    kind = "core"
+
+    def __init__(self, name, core_class):
+        self.name = name
+        self.core = core_class()
+        self.variables = {
+            v.name: VariableInfo(v.name, v.causality, v.type, v.unit, v.description)
+            for v in core_class.SPEC.variables
+        }
+
+    def set(self, name, value):
+        self.core.set(name, value)
+
+    def initialize(self, start_time, stop_time):
+        self.core.initialize(start_time)
+
+    def output_reader(self, names, values, offset):
+        core = self.core
+        end = offset + len(names)
+        if len(names) == 1:
+            (name,) = names
+
+            def read():
+                values[offset] = getattr(core, name)
+        else:
+            getter = operator.attrgetter(*names)
+
+            def read():
+                values[offset:end] = getter(core)
+        return read
+
+    def input_writer(self, names, values, slots):
+        core = self.core
+        pairs = tuple(zip(names, slots))
+
+        def write():
+            for name, slot in pairs:
+                setattr(core, name, values[slot])
+        return write
+
+    def step(self, t, h):
+        self.core.step(t, h)
+
+    def bind_step(self):
+        """The core's bound ``step``, for the master's loop."""
+        return self.core.step
+
+
+_extracted = {}
+
+
+def extract_fmu(path):
+    """Unzip an FMU once per process (keyed by path and modification time)."""
+    import fmpy
+
+    path = Path(path).resolve()
+    key = (str(path), path.stat().st_mtime_ns)
+    folder = _extracted.get(key)
+    if folder is None or not Path(folder).is_dir():
+        folder = fmpy.extract(str(path), unzipdir=tempfile.mkdtemp(prefix=f"eps_{path.stem}_"))
+        _extracted[key] = folder
+    return folder
+
+
+class FmuComponent(Component):
+    """An FMI 2.0 co-simulation FMU as a component, driven through fmpy."""
+
+    kind = "fmu"
+
+    def __init__(self, name, path):
+        from fmpy import read_model_description
+        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, \
+            fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+        from fmpy import calloc, free
+
+        self.name = name
+        self.path = Path(path)
+        try:
+            description = read_model_description(str(self.path), validate=False)
+        except Exception as error:
+            raise ComponentError(f"{name}: {self.path} is not a readable FMU: {error}") from None
+        if description.coSimulation is None:
+            raise ComponentError(f"{name}: {self.path} has no co-simulation interface")
+        self.description = description
+        self.model_name = description.modelName
+        self.variables = {
+            v.name: VariableInfo(v.name, v.causality, v.type, v.unit or "", v.description or "",
+                                 v.valueReference)
+            for v in description.modelVariables
+        }
+        self.log = []
+
+        def logger(env, instance, status, category, message):
+            self.log.append((status, message.decode("utf-8", "replace")))
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        self._callbacks = callbacks  # the FMU keeps the pointer: keep the object alive
+
+        folder = extract_fmu(self.path)
+        self.fmu = FMU2Slave(guid=description.guid, unzipDirectory=folder,
+                             modelIdentifier=description.coSimulation.modelIdentifier,
+                             instanceName=name)
+        try:
+            self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
+        except Exception as error:
+            raise ComponentError(f"{name}: could not instantiate {self.path}: {error}{self._log_text()}") from None
+        self._pending = []
+        self._do_step = self.fmu.dll.fmi2DoStep
+        self._component = self.fmu.component
+        self._initialized = False
+        self._freed = False
+
+    def _log_text(self):
+        messages = [message for status, message in self.log if status >= 2]
+        return ("; FMU log: " + " | ".join(messages[-3:])) if messages else ""
+
+    def _call(self, what, function, *args):
+        try:
+            return function(*args)
+        except Exception as error:
+            raise ComponentError(f"{self.name}: {what} failed ({error}){self._log_text()}") from None
+
+    def set(self, name, value):
+        var = self.variables[name]
+        setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger,
+                  "Boolean": self.fmu.setBoolean, "String": self.fmu.setString}[var.type]
+        if var.type == "Real":
+            value = float(value)
+        elif var.type == "Integer":
+            value = int(value)
+        elif var.type == "String":
+            value = str(value).encode("utf-8")
+        if self._initialized:
+            self._call(f"setting {name}", setter, [var.value_reference], [value])
+        else:
+            self._pending.append((name, setter, var.value_reference, value))
+
+    def initialize(self, start_time, stop_time):
+        fmu = self.fmu
+        self._call("fmi2SetupExperiment", fmu.setupExperiment, None, start_time, stop_time)
+        self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+        for name, setter, vr, value in self._pending:
+            self._call(f"setting {name} = {value!r}", setter, [vr], [value])
+        self._pending = []
+        self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
+        self._initialized = True
+
+    def _references(self, names):
+        for name in names:
+            if self.variables[name].type != "Real":
+                raise ComponentError(f"{self.name}.{name} is {self.variables[name].type}: "
+                                     "only Real variables can be connected or recorded")
+        n = len(names)
+        return (ctypes.c_uint * n)(*[self.variables[name].value_reference for name in names]), n
+
+    def output_reader(self, names, values, offset):
+        refs, n = self._references(names)
+        buffer = (ctypes.c_double * n)()
+        get_real = self.fmu.dll.fmi2GetReal
+        component = self._component
+        end = offset + n
+
+        def read():
+            if get_real(component, refs, n, buffer) > 1:
+                raise ComponentError(f"{self.name}: fmi2GetReal failed{self._log_text()}")
+            values[offset:end] = buffer
+        return read
+
+    def input_writer(self, names, values, slots):
+        refs, n = self._references(names)
+        buffer = (ctypes.c_double * n)()
+        set_real = self.fmu.dll.fmi2SetReal
+        component = self._component
+        pairs = tuple(enumerate(slots))
+
+        def write():
+            for i, slot in pairs:
+                buffer[i] = values[slot]
+            if set_real(component, refs, n, buffer) > 1:
+                raise ComponentError(f"{self.name}: fmi2SetReal failed{self._log_text()}")
+        return write
+
+    def step(self, t, h):
+        status = self._do_step(self._component, t, h, 1)
+        if status > 1:
+            raise ComponentError(self.step_failure(status, t, h))
+
+    def step_failure(self, status, t, h):
+        """The message for a failed fmi2DoStep."""
+        label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
+        return f"{self.name}: fmi2DoStep(t={t:.6g}, h={h:.6g}) returned fmi2{label}{self._log_text()}"
+
+    def bind_step(self):
+        """A ``step(t, h)`` that returns the FMI status instead of raising, for the master's loop."""
+        do_step = self._do_step
+        component = self._component
+
+        def step(t, h):
+            return do_step(component, t, h, 1)
+        return step
+
+    def terminate(self):
+        if self._freed:
+            return
+        self._freed = True
+        try:
+            if self._initialized:
+                self.fmu.terminate()
+        except Exception:
+            pass
+        try:
+            # Free the instance but never unload the library: pythonfmu's shared
+            # library cannot be dlclose'd and loaded again in one process (it
+            # crashes), and other instances may still use it.
+            self.fmu.fmi2FreeInstance(self._component)
+        except Exception:
+            pass
+

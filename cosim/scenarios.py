@@ -1,0 +1,336 @@
+"""Named co-simulation scenarios of the EPS loop, and running them.
+
+A scenario fixes the stop time, the communication step, the parameters that
+differ from the component defaults, and the inputs held constant (the
+vehicle speed).  :func:`run_scenario` wires the four instances ``plant``,
+``controller``, ``tire`` and ``driver`` (spec section 6), runs them with
+:class:`cosim.master.Master`, and computes the metrics.
+
+By default the controller and the plant run as FMUs built from this
+checkout (cached, rebuilt when their sources change) and the tire and the
+driver as plain-Python cores.
+"""
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .components import CoreComponent, FmuComponent
+from .core import CORES, SPECS
+from .core.controller import MAX_SECTIONS
+from .master import ConfigurationError, Master
+from .metrics import vibration_index
+from .paper import TABLE_IV
+
+__all__ = [
+    "Scenario",
+    "SCENARIOS",
+    "EPS_CONNECTIONS",
+    "GAUSS_SEIDEL_ORDER",
+    "DEFAULT_RECORD",
+    "DIVERGENCE_LIMIT",
+    "ScenarioResult",
+    "controller_parameters",
+    "resolve_parameters",
+    "build_master",
+    "run_scenario",
+]
+
+#: The EPS loop: the plant's outputs feed driver, tire and controller, theirs feed the plant.
+EPS_CONNECTIONS = (
+    "plant.theta_1 -> driver.theta_1",
+    "plant.omega_1 -> driver.omega_1",
+    "plant.theta_2 -> tire.theta_2",
+    "plant.tau_s -> controller.tau_s",
+    "driver.tau_h -> plant.tau_h",
+    "tire.tau_l -> plant.tau_l",
+    "controller.tau_a_ref -> plant.tau_a_ref",
+)
+
+#: Driver, tire and controller read the plant at t and step first; then the plant steps.
+GAUSS_SEIDEL_ORDER = ("driver", "tire", "controller", "plant")
+
+DEFAULT_RECORD = (
+    "plant.tau_s", "plant.theta_1", "plant.theta_2", "plant.omega_2", "plant.tau_a",
+    "controller.tau_a_ref", "controller.tau_a_map", "tire.tau_l", "driver.tau_h", "driver.theta_ref",
+)
+
+#: |tau_s| above this (N.m) counts as divergence (spec section 6).
+DIVERGENCE_LIMIT = 50.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named preset: timing, parameters differing from defaults, constant inputs."""
+
+    name: str
+    description: str
+    stop_time: float
+    step: float
+    v_car: float
+    parameters: dict = field(default_factory=dict)
+
+
+SCENARIOS = {
+    "parking": Scenario(
+        name="parking",
+        description=("Paper Sec. IV-B: vehicle at rest (v = 0, K_v = 35), parking tire load with "
+                     "hysteresis, steering-wheel command 120 deg * sin(2 pi 0.5 t), 4 s at 1e-4 s."),
+        stop_time=4.0,
+        step=1e-4,
+        v_car=0.0,
+        parameters={
+            "tire": {"mode": 1},
+            "driver": {"amplitude": math.radians(120.0), "frequency": 0.5},
+        },
+    ),
+    "driving": Scenario(
+        name="driving",
+        description=("Driving at 60 km/h (16.67 m/s; K_v = 8 from the speed table), linear "
+                     "self-aligning tire load, slalom-like command 60 deg * sin(2 pi 0.4 t), 5 s at 1e-4 s."),
+        stop_time=5.0,
+        step=1e-4,
+        v_car=16.6667,
+        parameters={
+            "tire": {"mode": 2},
+            "driver": {"amplitude": math.radians(60.0), "frequency": 0.4},
+        },
+    ),
+}
+
+
+def controller_parameters(sections):
+    """Controller parameters for a cascade ``[(p, z), ...]`` (rad/s)."""
+    sections = [(float(p), float(z)) for p, z in sections]
+    if len(sections) > MAX_SECTIONS:
+        raise ConfigurationError(f"{len(sections)} sections given; the controller has at most {MAX_SECTIONS}")
+    for i, (p, z) in enumerate(sections, 1):
+        if not (p > 0 and z > 0 and math.isfinite(p) and math.isfinite(z)):
+            raise ConfigurationError(f"section {i} = {p!r}:{z!r}: pole and zero must be finite and > 0 rad/s")
+    found = {"n_sections": len(sections)}
+    for i, (p, z) in enumerate(sections, 1):
+        found[f"p_{i}"] = p
+        found[f"z_{i}"] = z
+    return found
+
+
+def resolve_parameters(scenario, sections=None, params=None):
+    """The parameters of every instance for a run: scenario, then cascade, then overrides."""
+    merged = {instance: dict(values) for instance, values in scenario.parameters.items()}
+    if sections is not None:
+        merged.setdefault("controller", {}).update(controller_parameters(sections))
+    for instance, values in (params or {}).items():
+        if instance not in SPECS:
+            raise ConfigurationError(f"unknown instance {instance!r}; instances: {', '.join(SPECS)}")
+        merged.setdefault(instance, {}).update(values)
+    return merged
+
+
+def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=None, algorithm="gauss-seidel",
+                 inputs=None):
+    """The :class:`~cosim.master.Master` of the EPS loop for one run.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    parameters : dict
+        ``{instance: {name: value}}`` as from :func:`resolve_parameters`.
+    fmus : iterable of str
+        Instances that run as FMUs; the others run as cores.
+    fmu_paths : dict, optional
+        FMU path by instance; default: built from this checkout.
+    inputs : dict, optional
+        Constant inputs; default: the scenario's speed on ``controller.v_car`` and ``tire.v_car``.
+    """
+    fmus = set(fmus)
+    unknown = fmus - set(CORES)
+    if unknown:
+        raise ConfigurationError(f"unknown FMU instance(s) {', '.join(sorted(unknown))}; instances: {', '.join(CORES)}")
+    if fmus and fmu_paths is None:
+        from .build import ensure_fmus
+
+        fmu_paths = ensure_fmus()
+    components = {}
+    try:
+        for instance in GAUSS_SEIDEL_ORDER:
+            if instance in fmus:
+                components[instance] = FmuComponent(instance, fmu_paths[instance])
+            else:
+                components[instance] = CoreComponent(instance, CORES[instance])
+        if inputs is None:
+            inputs = {"controller.v_car": scenario.v_car, "tire.v_car": scenario.v_car}
+        return Master(components, EPS_CONNECTIONS, inputs=inputs, parameters=parameters,
+                      order=GAUSS_SEIDEL_ORDER, algorithm=algorithm)
+    except Exception:
+        for component in components.values():
+            component.terminate()
+        raise
+
+
+@dataclass
+class ScenarioResult:
+    """A scenario run: the master's :class:`~cosim.master.RunResult` and the metrics."""
+
+    scenario: str
+    controller: object
+    sections: list
+    run: object
+    vibration_index: float | None
+    max_abs_tau_s: float
+    files: dict = field(default_factory=dict)
+
+    @property
+    def diverged(self):
+        return self.run.diverged
+
+    @property
+    def data(self):
+        return self.run.data
+
+    def summary(self):
+        """The JSON-ready summary of the run."""
+        run = self.run
+        return {
+            "scenario": self.scenario,
+            "controller": self.controller,
+            "sections": [list(s) for s in self.sections],
+            "status": run.status,
+            "diverged": run.diverged,
+            "diverged_at": run.diverged_at,
+            "reason": run.reason,
+            "vibration_index": self.vibration_index,
+            "max_abs_tau_s": self.max_abs_tau_s,
+            "stop_time": run.stop_time,
+            "step": run.step,
+            "steps": run.steps,
+            "algorithm": run.algorithm,
+            "wall_time_s": run.wall_time_s,
+            "result_csv": str(self.files["csv"]) if "csv" in self.files else None,
+            "plot": str(self.files["plot"]) if "plot" in self.files else None,
+        }
+
+
+def _sections_of(parameters):
+    controller = {**SPECS["controller"].defaults(), **parameters.get("controller", {})}
+    return [(controller[f"p_{i}"], controller[f"z_{i}"]) for i in range(1, int(controller["n_sections"]) + 1)]
+
+
+def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
+                 algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
+                 output_interval=None, quiet=True, progress=None):
+    """Run a named scenario of the EPS loop.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`SCENARIOS`.
+    sections : list of (p, z), optional
+        The lead-lag cascade (rad/s).  Exclusive with ``controller``.
+    controller : int, optional
+        A Table IV controller (1-4).  With neither, the controller's defaults
+        (Table IV controller 4) are used.
+    params : dict, optional
+        ``{instance: {name: value}}`` overrides, applied last.
+    stop_time, step : float, optional
+        Override the scenario's.
+    algorithm : {"gauss-seidel", "jacobi"}
+    fmus : iterable of str
+        Instances that run as FMUs (default plant and controller).
+    out_dir : path-like, optional
+        If given: ``result.csv`` (written as the run goes), ``tau_s.png``
+        and ``summary.json`` go there; earlier results there are replaced.
+    output_interval : float, optional
+        Recording interval (default: every step).
+    quiet : bool
+        No progress bar.
+    progress : callable, optional
+        ``progress(fraction)``, overrides the default progress bar.
+
+    Returns
+    -------
+    ScenarioResult
+    """
+    if name not in SCENARIOS:
+        raise ConfigurationError(f"unknown scenario {name!r}; scenarios: {', '.join(SCENARIOS)}")
+    if sections is not None and controller is not None:
+        raise ConfigurationError("give a Table IV controller or sections, not both")
+    scenario = SCENARIOS[name]
+    if controller is not None:
+        if controller not in TABLE_IV:
+            raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
+        sections = TABLE_IV[controller]
+    label = controller if controller is not None else ("custom" if sections is not None else "default")
+    parameters = resolve_parameters(scenario, sections, params)
+    stop_time = scenario.stop_time if stop_time is None else float(stop_time)
+    step = scenario.step if step is None else float(step)
+
+    files = {}
+    csv_path = None
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        files = {"csv": out / "result.csv", "plot": out / "tau_s.png", "summary": out / "summary.json"}
+        for path in files.values():
+            if path.exists():
+                path.unlink()
+        csv_path = files["csv"]
+
+    if progress is None and not quiet:
+        progress = _ProgressBar(f"{name} {label}")
+    master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
+    run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
+                     limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
+    times, tau_s = run.traces["plant.tau_s"]
+    finite_tau = tau_s[[math.isfinite(v) for v in tau_s]]
+    max_abs = float(abs(finite_tau).max()) if len(finite_tau) else float("nan")
+    index = None
+    if run.completed:
+        index = vibration_index(times, tau_s, stop_time)
+    result = ScenarioResult(scenario=name, controller=label, sections=_sections_of(parameters), run=run,
+                            vibration_index=index, max_abs_tau_s=max_abs, files=files)
+    if out_dir is not None:
+        from .plots import plot_run
+
+        if run.status == "completed":
+            state = f" - vibration index {index:.3f} N.m"
+        elif run.diverged:
+            state = f" - diverged at {run.diverged_at:.3f} s"
+        else:
+            state = f" - {run.status}"
+        if len(run.data) > 1:
+            plot_run(run.data, files["plot"], f"{name}, controller {label}{state}")
+        else:
+            del files["plot"]
+        files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
+    return result
+
+
+class _ProgressBar:
+    """A one-line progress bar on stderr, shown only on a terminal and for runs over ~2 s."""
+
+    def __init__(self, label):
+        import sys
+
+        self.stream = sys.stderr
+        self.enabled = self.stream.isatty()
+        self.label = label
+        self.start = time.perf_counter()
+        self.shown = False
+
+    def __call__(self, fraction):
+        if not self.enabled:
+            return
+        elapsed = time.perf_counter() - self.start
+        if not self.shown and (elapsed < 2.0 and fraction < 1.0):
+            if fraction <= 0 or elapsed / fraction < 3.0:
+                return
+        self.shown = True
+        width = 30
+        filled = int(width * fraction)
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {100 * fraction:5.1f}% "
+                          f"{elapsed:5.1f} s")
+        if fraction >= 1.0:
+            self.stream.write("\n")
+        self.stream.flush()
