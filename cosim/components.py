@@ -21,6 +21,7 @@ from pathlib import Path
 __all__ = ["VariableInfo", "Component", "CoreComponent", "FmuComponent", "ComponentError", "extract_fmu"]
 
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
+_FATAL = 4
 
 
 class ComponentError(RuntimeError):
@@ -189,6 +190,7 @@ class FmuComponent(Component):
         self._component = self.fmu.component
         self._initialized = False
         self._freed = False
+        self._fatal = False
 
     def _log_text(self):
         messages = [message for status, message in self.log if status >= 2]
@@ -198,6 +200,8 @@ class FmuComponent(Component):
         try:
             return function(*args)
         except Exception as error:
+            if getattr(error, "status", None) == _FATAL:
+                self._fatal = True
             raise ComponentError(f"{self.name}: {what} failed ({error}){self._log_text()}") from None
 
     def set(self, name, value):
@@ -266,7 +270,9 @@ class FmuComponent(Component):
             raise ComponentError(self.step_failure(status, t, h))
 
     def step_failure(self, status, t, h):
-        """The message for a failed fmi2DoStep."""
+        """The message for a failed fmi2DoStep (and, after fmi2Fatal, no more calls)."""
+        if status == _FATAL:
+            self._fatal = True
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
         return f"{self.name}: fmi2DoStep(t={t:.6g}, h={h:.6g}) returned fmi2{label}{self._log_text()}"
 
@@ -283,6 +289,10 @@ class FmuComponent(Component):
         if self._freed:
             return
         self._freed = True
+        if self._fatal:
+            # FMI 2.0 allows no call after fmi2Fatal; pythonfmu has already
+            # destroyed the Python side, and fmi2FreeInstance would free it twice.
+            return
         try:
             if self._initialized:
                 self.fmu.terminate()

@@ -31,9 +31,11 @@ __all__ = [
     "GAUSS_SEIDEL_ORDER",
     "DEFAULT_RECORD",
     "DIVERGENCE_LIMIT",
+    "VIBRATION_THRESHOLD",
     "ScenarioResult",
     "controller_parameters",
     "resolve_parameters",
+    "check_parameters",
     "build_master",
     "run_scenario",
 ]
@@ -59,6 +61,12 @@ DEFAULT_RECORD = (
 
 #: |tau_s| above this (N.m) counts as divergence (spec section 6).
 DIVERGENCE_LIMIT = 50.0
+
+#: A completed run whose vibration index reaches this (N.m) is reported as vibrating.
+#: With the defaults it separates the paper's controllers 2 and 3 (which vibrate in its
+#: Figs. 12-13) from controller 4 (which does not, Fig. 14); the index of a run without
+#: sustained vibration comes from the torque reversals of the hysteretic tire load.
+VIBRATION_THRESHOLD = 0.05
 
 
 @dataclass(frozen=True)
@@ -126,6 +134,32 @@ def resolve_parameters(scenario, sections=None, params=None):
             raise ConfigurationError(f"unknown instance {instance!r}; instances: {', '.join(SPECS)}")
         merged.setdefault(instance, {}).update(values)
     return merged
+
+
+def check_parameters(parameters):
+    """Check ``{instance: {name: value}}`` against the declarations and the cores' own rules.
+
+    Done before any FMU is loaded, so that a bad value is a clear error and
+    not an FMU's fatal status.
+
+    Raises
+    ------
+    ConfigurationError
+        Naming every problem.
+    """
+    problems = []
+    for instance, values in parameters.items():
+        if instance not in CORES:
+            problems.append(f"unknown instance {instance!r}; instances: {', '.join(CORES)}")
+            continue
+        try:
+            core = CORES[instance](**values)
+        except (KeyError, ValueError) as error:
+            problems.append(f"{instance}: {error.args[0] if error.args else error}")
+            continue
+        problems.extend(f"{instance}.{problem}" for problem in core.problems())
+    if problems:
+        raise ConfigurationError("; ".join(problems))
 
 
 def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=None, algorithm="gauss-seidel",
@@ -201,6 +235,7 @@ class ScenarioResult:
             "diverged_at": run.diverged_at,
             "reason": run.reason,
             "vibration_index": self.vibration_index,
+            "vibrates": None if self.vibration_index is None else self.vibration_index >= VIBRATION_THRESHOLD,
             "max_abs_tau_s": self.max_abs_tau_s,
             "stop_time": run.stop_time,
             "step": run.step,
@@ -263,6 +298,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         sections = TABLE_IV[controller]
     label = controller if controller is not None else ("custom" if sections is not None else "default")
     parameters = resolve_parameters(scenario, sections, params)
+    check_parameters(parameters)
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
     step = scenario.step if step is None else float(step)
 

@@ -1,0 +1,170 @@
+"""The co-simulation master: wiring checks, coupling algorithms, recording, divergence."""
+
+import math
+
+import numpy as np
+import pytest
+from fmpy.util import read_csv
+
+from cosim.components import CoreComponent
+from cosim.core import CORES, ControllerCore, DriverCore, PlantCore, TireCore
+from cosim.master import ConfigurationError, Master, parse_connection
+from cosim.scenarios import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, build_master, SCENARIOS, resolve_parameters
+
+
+def core_components():
+    return {name: CoreComponent(name, CORES[name]) for name in GAUSS_SEIDEL_ORDER}
+
+
+SPEED = {"controller.v_car": 0.0, "tire.v_car": 0.0}
+
+
+def test_connection_syntax():
+    c = parse_connection(" plant.tau_s ->controller.tau_s ")
+    assert (c.source, c.output, c.target, c.input) == ("plant", "tau_s", "controller", "tau_s")
+    for bad in ("plant.tau_s controller.tau_s", "plant -> controller.tau_s", "a.b -> c.d -> e.f"):
+        with pytest.raises(ConfigurationError):
+            parse_connection(bad)
+
+
+@pytest.mark.parametrize("connection, expected", [
+    ("plant.tau_z -> controller.tau_s", "plant has no variable 'tau_z'; its output variables: theta_1"),
+    ("plnt.tau_s -> controller.tau_s", "unknown instance 'plnt'; instances: driver, tire, controller, plant"),
+    ("plant.tau_h -> controller.tau_s", "plant has 'tau_h' as input, not as output"),
+    ("plant.tau_s -> controller.tau_a_ref", "controller has 'tau_a_ref' as output, not as input"),
+])
+def test_bad_connections_name_what_exists(connection, expected):
+    connections = [c for c in EPS_CONNECTIONS if not c.endswith("controller.tau_s")] + [connection]
+    with pytest.raises(ConfigurationError) as error:
+        Master(core_components(), connections, inputs=SPEED)
+    assert expected in str(error.value)
+
+
+def test_unconnected_and_doubly_connected_inputs_are_errors():
+    connections = [c for c in EPS_CONNECTIONS if not c.endswith("plant.tau_l")]
+    with pytest.raises(ConfigurationError, match="input plant.tau_l is not connected and has no value"):
+        Master(core_components(), connections, inputs=SPEED)
+    with pytest.raises(ConfigurationError, match="tire.v_car is not connected and has no value"):
+        Master(core_components(), EPS_CONNECTIONS, inputs={"controller.v_car": 0.0})
+    with pytest.raises(ConfigurationError, match="connected twice"):
+        Master(core_components(), list(EPS_CONNECTIONS) + ["driver.tau_h -> plant.tau_l"], inputs=SPEED)
+    with pytest.raises(ConfigurationError, match="both connected and given a value"):
+        Master(core_components(), EPS_CONNECTIONS, inputs={**SPEED, "plant.tau_h": 1.0})
+
+
+def test_bad_parameters_and_records_name_the_problem():
+    with pytest.raises(ConfigurationError, match="plant has no variable 'J7'"):
+        Master(core_components(), EPS_CONNECTIONS, inputs=SPEED, parameters={"plant": {"J7": 1.0}})
+    master = Master(core_components(), EPS_CONNECTIONS, inputs=SPEED, order=GAUSS_SEIDEL_ORDER)
+    with pytest.raises(ConfigurationError, match="recorded variable 'plant.tau_x'"):
+        master.run(0.01, 1e-4, record=["plant.tau_x"])
+    bad = Master(core_components(), EPS_CONNECTIONS, inputs=SPEED, order=GAUSS_SEIDEL_ORDER,
+                 parameters={"plant": {"J1": -1.0}})
+    with pytest.raises(ConfigurationError, match="J1 = -1.0 is out of range: must be > 0"):
+        bad.run(0.01, 1e-4)
+
+
+def hand_loop(n_steps, h, jacobi):
+    """The parking loop written out by hand: the expectation for the master's coupling."""
+    scenario = SCENARIOS["parking"]
+    p = resolve_parameters(scenario)
+    plant, controller, tire, driver = PlantCore(), ControllerCore(), TireCore(**p["tire"]), DriverCore(**p["driver"])
+    for core in (plant, controller, tire, driver):
+        core.initialize(0.0)
+    trace = [plant.tau_s]
+    for i in range(n_steps):
+        t = i * h
+        if jacobi:
+            # everybody's inputs from the outputs at t, then everybody steps
+            driver.theta_1, driver.omega_1 = plant.theta_1, plant.omega_1
+            tire.theta_2 = plant.theta_2
+            controller.tau_s = plant.tau_s
+            plant.tau_h, plant.tau_l, plant.tau_a_ref = driver.tau_h, tire.tau_l, controller.tau_a_ref
+            for core in (driver, tire, controller, plant):
+                core.step(t, h)
+        else:
+            driver.theta_1, driver.omega_1 = plant.theta_1, plant.omega_1
+            driver.step(t, h)
+            tire.theta_2 = plant.theta_2
+            tire.step(t, h)
+            controller.tau_s = plant.tau_s
+            controller.step(t, h)
+            plant.tau_h, plant.tau_l, plant.tau_a_ref = driver.tau_h, tire.tau_l, controller.tau_a_ref
+            plant.step(t, h)
+        trace.append(plant.tau_s)
+    return np.array(trace)
+
+
+@pytest.mark.parametrize("algorithm", ["gauss-seidel", "jacobi"])
+def test_coupling_algorithms_match_a_hand_written_loop(algorithm):
+    n, h = 3000, 1e-4
+    scenario = SCENARIOS["parking"]
+    master = build_master(scenario, resolve_parameters(scenario), fmus=(), algorithm=algorithm)
+    result = master.run(n * h, h, record=["plant.tau_s"], limits={"plant.tau_s": 50.0})
+    expected = hand_loop(n, h, jacobi=algorithm == "jacobi")
+    assert result.completed
+    np.testing.assert_array_equal(result.traces["plant.tau_s"][1], expected)
+    np.testing.assert_array_equal(result.data["plant.tau_s"], expected)
+
+
+def test_jacobi_adds_one_step_of_delay_in_the_torque_loop():
+    gauss = hand_loop(2000, 1e-4, jacobi=False)
+    jacobi = hand_loop(2000, 1e-4, jacobi=True)
+    assert np.max(np.abs(gauss - jacobi)) > 1e-3
+
+
+def test_recording_interval_and_csv(tmp_path):
+    scenario = SCENARIOS["parking"]
+    master = build_master(scenario, resolve_parameters(scenario), fmus=())
+    csv = tmp_path / "r.csv"
+    result = master.run(0.1, 1e-4, record=["plant.tau_s", "plant.theta_1"], output_interval=1e-3, csv_path=csv)
+    data = result.data
+    assert data.dtype.names == ("time", "plant.tau_s", "plant.theta_1")
+    np.testing.assert_allclose(data["time"], np.arange(101) * 1e-3, atol=1e-12)
+    assert result.steps == 1000
+    back = read_csv(str(csv))
+    assert back.dtype.names == data.dtype.names
+    for name in data.dtype.names:
+        np.testing.assert_array_equal(back[name], data[name])
+
+
+def test_last_step_lands_on_the_stop_time():
+    scenario = SCENARIOS["parking"]
+    master = build_master(scenario, resolve_parameters(scenario), fmus=())
+    result = master.run(0.00105, 1e-4, record=["plant.tau_s"])
+    assert result.steps == 11
+    assert result.data["time"][-1] == pytest.approx(0.00105, abs=1e-15)
+
+
+def test_divergence_stops_at_once_and_keeps_the_record(tmp_path):
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario, sections=[(150.0, 100.0)])
+    master = build_master(scenario, parameters, fmus=())
+    csv = tmp_path / "r.csv"
+    result = master.run(4.0, 1e-4, record=["plant.tau_s"], limits={"plant.tau_s": 50.0}, csv_path=csv,
+                        output_interval=1e-3)
+    assert result.diverged and result.status == "diverged"
+    assert 0.1 < result.diverged_at < 2.0
+    assert result.steps == round(result.diverged_at / 1e-4)
+    # the last recorded row is the step that crossed the limit
+    assert abs(result.data["plant.tau_s"][-1]) > 50.0
+    assert result.data["time"][-1] == pytest.approx(result.diverged_at)
+    assert np.all(np.abs(result.data["plant.tau_s"][:-1]) <= 50.0)
+    back = read_csv(str(csv))
+    assert len(back) == len(result.data)
+
+
+def test_nonfinite_signal_is_divergence():
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario)
+    master = build_master(scenario, parameters, fmus=())
+    driver = master.components["driver"].core
+
+    def step_to_nan(t, h):  # a driver whose torque turns non-finite from t = 5e-4 on
+        driver.tau_h = math.nan if t >= 4.5e-4 else 0.0
+
+    driver.step = step_to_nan
+    result = master.run(0.01, 1e-4, record=["plant.tau_s"])
+    assert result.diverged
+    assert "driver.tau_h" in result.reason and "not finite" in result.reason
+    assert result.steps == 6  # the step from t = 5e-4 is the sixth
