@@ -1,0 +1,27 @@
+"""The committed documentation matches what the code declares."""
+
+from pathlib import Path
+
+from cosim.docs import interface_markdown
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_fmu_interface_reference_is_current():
+    committed = (ROOT / "docs" / "fmu-interface.md").read_text()
+    assert committed == interface_markdown(), "run: python -m cosim.docs > docs/fmu-interface.md"
+
+
+def test_readme_names_every_contract_variable():
+    readme = (ROOT / "README.md").read_text()
+    contract = {
+        "EpsPlant": ["tau_h", "tau_a_ref", "tau_l", "theta_1", "omega_1", "theta_2", "omega_2", "tau_s", "tau_a",
+                     "J1", "C1", "J2", "C2", "K", "omega_m", "F_c", "omega_eps", "theta_1_start", "theta_2_start"],
+        "EpsController": ["tau_s", "v_car", "tau_a_ref", "tau_s0", "n_sections", "Ts", "tau_a_max"],
+        "TireLoad": ["theta_2", "v_car", "tau_l", "mode", "K_tire_park", "theta_max", "K_tire_drive"],
+        "Driver": ["theta_1", "omega_1", "tau_h", "Kp", "Kd", "amplitude", "frequency"],
+    }
+    for model, names in contract.items():
+        row = next(line for line in readme.splitlines() if line.startswith(f"| {model} "))
+        for name in names:
+            assert f"`{name}`" in row, (model, name)
