@@ -12,6 +12,7 @@ FMUs of different builds, and a host that has ``cosim`` installed, never pick
 up each other's modules from ``sys.modules``.
 """
 
+import operator
 import sys
 from xml.etree.ElementTree import Element, SubElement
 
@@ -127,6 +128,13 @@ class CoreSlave(Fmi2Slave):
         self._start_time = 0.0
         for var in spec.variables:
             self.register_variable(_fmi_variable(var, self.core))
+        # Value reference = declaration index.  get_real/set_real run on every
+        # communication step: they look names up here instead of going through
+        # pythonfmu's per-variable isinstance checks and closures.
+        self._real_names = [v.name if v.type == "Real" else None for v in spec.variables]
+        self._settable_real_names = [v.name if v.type == "Real" and v.causality != "output" else None
+                                     for v in spec.variables]
+        self._real_getters = {}
 
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._start_time = float(start_time)
@@ -154,6 +162,43 @@ class CoreSlave(Fmi2Slave):
         core.step(current_time, step_size)
         return True
 
+    def get_real(self, vrs):
+        key = tuple(vrs)
+        getter = self._real_getters.get(key)
+        if getter is None:
+            getter = self._real_getter(key)
+        return getter()
+
+    def _real_getter(self, key):
+        names = []
+        for vr in key:
+            name = self._real_names[vr] if 0 <= vr < len(self._real_names) else None
+            if name is None:
+                raise TypeError(f"Variable with valueReference={vr} is not of type Real!")
+            names.append(name)
+        core = self.core
+        if len(names) == 1:
+            (name,) = names
+
+            def getter():
+                return [getattr(core, name)]
+        else:
+            many = operator.attrgetter(*names)
+
+            def getter():
+                return list(many(core))
+        self._real_getters[key] = getter
+        return getter
+
+    def set_real(self, vrs, values):
+        core = self.core
+        names = self._settable_real_names
+        for vr, value in zip(vrs, values):
+            name = names[vr] if 0 <= vr < len(names) else None
+            if name is None:
+                raise TypeError(f"Variable with valueReference={vr} is not a settable Real")
+            setattr(core, name, value)
+
     def _get_fmu_state(self):
         return {"core": self.core.get_state(), "start_time": self._start_time}
 
@@ -168,8 +213,9 @@ class CoreSlave(Fmi2Slave):
         units = Element("UnitDefinitions")
         for name in used:
             unit = SubElement(units, "Unit", {"name": name})
-            if UNITS[name]:
-                SubElement(unit, "BaseUnit", {key: str(value) for key, value in UNITS[name].items()})
+            # Always a BaseUnit: an empty one declares "1" dimensionless; without it
+            # the unit would have no SI definition at all.
+            SubElement(unit, "BaseUnit", {key: str(value) for key, value in UNITS[name].items()})
         position = list(root).index(root.find("CoSimulation")) + 1
         root.insert(position, units)
 

@@ -14,8 +14,6 @@ indirection.  Its life cycle mirrors FMI co-simulation, without FMI:
 internal memories included, as plain JSON-compatible data.
 """
 
-import math
-
 from .variables import ParameterError
 
 __all__ = ["Core"]
@@ -31,6 +29,12 @@ class Core:
     """
 
     SPEC = None
+    _REAL_INPUTS = ()
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if cls.SPEC is not None:
+            cls._REAL_INPUTS = tuple(v.name for v in cls.SPEC.inputs if v.type == "Real")
 
     def __init__(self, **values):
         for var in self.SPEC.variables:
@@ -95,11 +99,10 @@ class Core:
 
     def nonfinite_input(self):
         """Name and value of the first non-finite input, or ``None``."""
-        for var in self.SPEC.inputs:
-            if var.type == "Real":
-                value = getattr(self, var.name)
-                if not math.isfinite(value):
-                    return var.name, value
+        for name in self._REAL_INPUTS:
+            value = getattr(self, name)
+            if value - value != 0.0:  # NaN or +-inf; cheaper than math.isfinite per input
+                return name, value
         return None
 
     def get_state(self):

@@ -1,0 +1,206 @@
+"""Benchmark of the parking co-simulation (issue 9): where a step's time goes.
+
+Every figure is measured in the same process, one after another, and
+reported as the median of several repetitions:
+
+* ``cosim``: the parking scenario through :func:`cosim.scenarios.run_scenario`
+  (plant and controller FMUs, tire and driver cores, recording, metrics);
+* ``master_no_recording``: the same master with nothing recorded or watched;
+* ``direct_fmi``: the same FMU calls (fmi2SetReal, fmi2DoStep, fmi2GetReal
+  for plant and controller, the same core steps for tire and driver) in a
+  hand-written loop: the cost of the FMU calls themselves;
+* ``monolithic``: the four cores in one loop, no FMI: the floor for this
+  Python model;
+* ``libcosim``: the exported SSP run by libcosim, when libcosimpy and
+  :mod:`cosim.ssp` are available.
+
+From these: recording = cosim - master_no_recording, master bookkeeping =
+master_no_recording - direct_fmi, FMU calls = direct_fmi - (core steps of
+tire and driver).
+"""
+
+import ctypes
+import statistics
+import time
+
+__all__ = ["measure", "report"]
+
+
+def _median_time(function, repeat):
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _direct_fmi_loop(fmu_paths, stop_time, step):
+    """The parking loop with the FMU calls made by hand: the floor for FMU-based runs."""
+    from .components import CoreComponent, FmuComponent
+    from .core import DriverCore, TireCore
+    from .scenarios import SCENARIOS, resolve_parameters
+
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario)
+    plant = FmuComponent("plant", fmu_paths["plant"])
+    controller = FmuComponent("controller", fmu_paths["controller"])
+    tire = CoreComponent("tire", TireCore)
+    driver = CoreComponent("driver", DriverCore)
+    for component in (plant, controller, tire, driver):
+        for name, value in parameters.get(component.name, {}).items():
+            component.set(name, value)
+    controller.set("v_car", 0.0)
+    tire.set("v_car", 0.0)
+    for component in (plant, controller, tire, driver):
+        component.initialize(0.0, stop_time)
+    p_vars, c_vars = plant.variables, controller.variables
+    p_out = (ctypes.c_uint * 4)(*[p_vars[n].value_reference for n in ("theta_1", "omega_1", "theta_2", "tau_s")])
+    p_in = (ctypes.c_uint * 3)(*[p_vars[n].value_reference for n in ("tau_h", "tau_l", "tau_a_ref")])
+    c_in = (ctypes.c_uint * 1)(c_vars["tau_s"].value_reference)
+    c_out = (ctypes.c_uint * 1)(c_vars["tau_a_ref"].value_reference)
+    p_values = (ctypes.c_double * 4)()
+    p_inputs = (ctypes.c_double * 3)()
+    c_value = (ctypes.c_double * 1)()
+    p_c, c_c = plant.fmu.component, controller.fmu.component
+    get_p, set_p, step_p = plant.fmu.dll.fmi2GetReal, plant.fmu.dll.fmi2SetReal, plant.fmu.dll.fmi2DoStep
+    get_c, set_c, step_c = (controller.fmu.dll.fmi2GetReal, controller.fmu.dll.fmi2SetReal,
+                            controller.fmu.dll.fmi2DoStep)
+    d, t_core = driver.core, tire.core
+    n = round(stop_time / step)
+    start = time.perf_counter()
+    get_p(p_c, p_out, 4, p_values)
+    for i in range(n):
+        t = i * step
+        d.theta_1 = p_values[0]
+        d.omega_1 = p_values[1]
+        d.step(t, step)
+        t_core.theta_2 = p_values[2]
+        t_core.step(t, step)
+        c_value[0] = p_values[3]
+        set_c(c_c, c_in, 1, c_value)
+        step_c(c_c, t, step, 1)
+        get_c(c_c, c_out, 1, c_value)
+        p_inputs[0] = d.tau_h
+        p_inputs[1] = t_core.tau_l
+        p_inputs[2] = c_value[0]
+        set_p(p_c, p_in, 3, p_inputs)
+        step_p(p_c, t, step, 1)
+        get_p(p_c, p_out, 4, p_values)
+    elapsed = time.perf_counter() - start
+    plant.terminate()
+    controller.terminate()
+    return elapsed
+
+
+def _core_steps_only(stop_time, step):
+    """Just the tire and driver core steps of the loop, to subtract from the direct FMI loop."""
+    from .core import DriverCore, TireCore
+    from .scenarios import SCENARIOS, resolve_parameters
+
+    parameters = resolve_parameters(SCENARIOS["parking"])
+    tire, driver = TireCore(**parameters["tire"]), DriverCore(**parameters["driver"])
+    tire.initialize(0.0)
+    driver.initialize(0.0)
+    n = round(stop_time / step)
+    start = time.perf_counter()
+    for i in range(n):
+        t = i * step
+        driver.theta_1 = 0.1
+        driver.omega_1 = 0.0
+        driver.step(t, step)
+        tire.theta_2 = 0.1
+        tire.step(t, step)
+    return time.perf_counter() - start
+
+
+def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
+    """Run every measurement; return a dict of medians (s) and derived figures."""
+    from .build import ensure_fmus
+    from .master import Master  # noqa: F401  (import cost outside the timings)
+    from .monolithic import simulate_monolithic
+    from .scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
+
+    fmu_paths = ensure_fmus()
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario)
+    run_scenario("parking", stop_time=0.05, fmu_paths=fmu_paths)  # warm: extraction, imports
+
+    results = {"stop_time": stop_time, "step": step, "steps": round(stop_time / step), "repeat": repeat}
+    results["cosim"] = _median_time(
+        lambda: run_scenario("parking", controller=4, stop_time=stop_time, step=step, fmu_paths=fmu_paths),
+        repeat)
+
+    def bare_master():
+        master = build_master(scenario, parameters, fmu_paths=fmu_paths)
+        master.run(stop_time, step)
+
+    results["master_no_recording"] = _median_time(bare_master, repeat)
+    results["direct_fmi"] = statistics.median(_direct_fmi_loop(fmu_paths, stop_time, step) for _ in range(repeat))
+    results["core_steps_tire_driver"] = statistics.median(_core_steps_only(stop_time, step) for _ in range(repeat))
+    results["monolithic"] = _median_time(lambda: simulate_monolithic("parking", stop_time=stop_time, step=step),
+                                         repeat)
+    results["libcosim"] = None
+    if libcosim:
+        results["libcosim"] = _libcosim_time(fmu_paths, stop_time, step, max(1, repeat // 2))
+    return results
+
+
+def _libcosim_time(fmu_paths, stop_time, step, repeat):
+    try:
+        from . import ssp
+    except ImportError:
+        return None
+    run = getattr(ssp, "run_ssp_with_libcosim", None)
+    export = getattr(ssp, "export_ssp", None)
+    if run is None or export is None:
+        return None
+    import tempfile
+    from pathlib import Path
+
+    folder = Path(tempfile.mkdtemp(prefix="eps_bench_"))
+    path = folder / "parking.ssp"
+    try:
+        export(path, scenario="parking", controller=4)
+        return _median_time(lambda: run(path, step=step, stop_time=stop_time, record=["plant.tau_s"]), repeat)
+    except Exception as error:  # a missing libcosimpy is a gap in the report, not a crash
+        return f"unavailable: {type(error).__name__}: {error}"
+
+
+def report(results):
+    """The benchmark figures as text."""
+    steps = results["steps"]
+    simulated = results["stop_time"]
+
+    def line(label, seconds, note=""):
+        if seconds is None:
+            return f"  {label:<34} not measured{note}"
+        if isinstance(seconds, str):
+            return f"  {label:<34} {seconds}"
+        return (f"  {label:<34} {seconds:8.3f} s  {1e6 * seconds / steps:7.2f} us/step  "
+                f"real-time factor {simulated / seconds:5.2f}{note}")
+
+    cosim, bare, direct = results["cosim"], results["master_no_recording"], results["direct_fmi"]
+    mono, cores = results["monolithic"], results["core_steps_tire_driver"]
+    lines = [f"parking, controller 4: {simulated:g} s simulated, {steps} steps of {results['step']:g} s; "
+             f"medians of {results['repeat']} runs",
+             line("co-simulation (eps-cosim run)", cosim),
+             line("master, nothing recorded", bare),
+             line("direct FMI calls, hand loop", direct),
+             line("monolithic loop of the cores", mono),
+             line("libcosim on the exported SSP", results["libcosim"])]
+    lines += ["", "per step:",
+              f"  FMU calls (2 FMUs, set/step/get)   {1e6 * (direct - cores) / steps:7.2f} us",
+              f"  tire + driver core steps           {1e6 * cores / steps:7.2f} us",
+              f"  master bookkeeping                 {1e6 * (bare - direct) / steps:7.2f} us",
+              f"  recording, tracing, metrics, files {1e6 * (cosim - bare) / steps:7.2f} us",
+              "", "targets:",
+              f"  wall time <= 1 s for 4 s simulated  {'met' if cosim <= simulated / 4 else 'NOT met'} "
+              f"({cosim:.3f} s)",
+              f"  <= 3x the monolithic loop           {'met' if cosim <= 3 * mono else 'NOT met'} "
+              f"({cosim / mono:.2f}x)"]
+    libcosim = results["libcosim"]
+    if isinstance(libcosim, float):
+        lines.append(f"  >= 2x faster than libcosim          {'met' if 2 * cosim <= libcosim else 'NOT met'} "
+                     f"({libcosim / cosim:.2f}x)")
+    return "\n".join(lines)

@@ -1,0 +1,28 @@
+"""Benchmark the parking co-simulation: wall time, real-time factor and the cost per step.
+
+Medians of several runs, all measured in this process one after another:
+the co-simulation, the bare master, a hand loop of the same FMU calls, the
+monolithic loop of the cores, and libcosim on the exported SSP.
+"""
+
+import json
+
+HELP = "benchmark the parking co-simulation"
+
+
+def add_arguments(parser):
+    parser.add_argument("--repeat", type=int, default=5, help="runs per figure (default 5; medians)")
+    parser.add_argument("--stop-time", type=float, default=4.0, help="simulated time, s (default 4)")
+    parser.add_argument("--no-libcosim", action="store_true", help="skip the libcosim comparison")
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+
+
+def run(args):
+    from ..bench import measure, report
+    from ..cliargs import UsageError
+
+    if args.repeat < 1 or not args.stop_time > 0:
+        raise UsageError("--repeat must be >= 1 and --stop-time > 0")
+    results = measure(repeat=args.repeat, stop_time=args.stop_time, libcosim=not args.no_libcosim)
+    print(json.dumps(results) if args.json else report(results))
+    return 0
