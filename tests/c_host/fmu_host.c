@@ -1,0 +1,232 @@
+/*
+ * A minimal FMI 2.0 co-simulation host in C, the way C/C++ vehicle tools load FMUs.
+ *
+ * It unzips nothing: it is given the FMU's shared library (binaries/linux64/<id>.so
+ * of an unzipped FMU) and the resource URI (file:///.../resources), dlopens the
+ * library, resolves the FMI functions it needs, instantiates one co-simulation
+ * slave, sets Real parameters in initialization mode, then for each input value
+ * sets the input, takes one step and prints the output, one line per step:
+ *
+ *     <time after the step> <output>        (both %.17g: a double prints exactly)
+ *
+ * Usage:
+ *     fmu_host [--libpython LIB] [--real VR=VALUE]... LIBRARY RESOURCE_URI GUID
+ *              VR_IN VR_OUT STEP IN_1 [IN_2 ...]
+ *
+ * --libpython LIB   dlopen LIB with RTLD_GLOBAL before the FMU: pythonfmu's
+ *                   library needs the Python C API but does not link libpython
+ *                   (the alternative is LD_PRELOAD=LIB).
+ * --real VR=VALUE   fmi2SetReal(VR, VALUE) in initialization mode (parameters and
+ *                   constant inputs, e.g. the controller's v_car).
+ *
+ * Exit status 0 on success; otherwise a message on stderr naming the failed call.
+ *
+ * The FMI 2.0 types and function signatures are written out here (from the FMI
+ * 2.0 standard, fmi2TypesPlatform.h / fmi2FunctionTypes.h): no headers needed.
+ */
+
+#define _POSIX_C_SOURCE 200809L /* dlopen, dlsym */
+
+#include <dlfcn.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* ---- FMI 2.0 types -------------------------------------------------------------- */
+
+typedef void *fmi2Component;
+typedef void *fmi2ComponentEnvironment;
+typedef unsigned int fmi2ValueReference;
+typedef double fmi2Real;
+typedef int fmi2Boolean;
+typedef const char *fmi2String;
+
+#define fmi2True 1
+#define fmi2False 0
+
+typedef enum { fmi2OK, fmi2Warning, fmi2Discard, fmi2Error, fmi2Fatal, fmi2Pending } fmi2Status;
+typedef enum { fmi2ModelExchange, fmi2CoSimulation } fmi2Type;
+
+typedef void (*fmi2CallbackLogger)(fmi2ComponentEnvironment, fmi2String instanceName,
+                                   fmi2Status, fmi2String category, fmi2String message, ...);
+typedef void *(*fmi2CallbackAllocateMemory)(size_t, size_t);
+typedef void (*fmi2CallbackFreeMemory)(void *);
+typedef void (*fmi2StepFinished)(fmi2ComponentEnvironment, fmi2Status);
+
+typedef struct {
+    fmi2CallbackLogger logger;
+    fmi2CallbackAllocateMemory allocateMemory;
+    fmi2CallbackFreeMemory freeMemory;
+    fmi2StepFinished stepFinished;
+    fmi2ComponentEnvironment componentEnvironment;
+} fmi2CallbackFunctions;
+
+typedef fmi2Component (*fmi2InstantiateTYPE)(fmi2String instanceName, fmi2Type fmuType,
+                                             fmi2String fmuGUID, fmi2String fmuResourceLocation,
+                                             const fmi2CallbackFunctions *functions,
+                                             fmi2Boolean visible, fmi2Boolean loggingOn);
+typedef fmi2Status (*fmi2SetupExperimentTYPE)(fmi2Component, fmi2Boolean toleranceDefined,
+                                              fmi2Real tolerance, fmi2Real startTime,
+                                              fmi2Boolean stopTimeDefined, fmi2Real stopTime);
+typedef fmi2Status (*fmi2EnterInitializationModeTYPE)(fmi2Component);
+typedef fmi2Status (*fmi2ExitInitializationModeTYPE)(fmi2Component);
+typedef fmi2Status (*fmi2SetRealTYPE)(fmi2Component, const fmi2ValueReference vr[], size_t nvr,
+                                      const fmi2Real value[]);
+typedef fmi2Status (*fmi2GetRealTYPE)(fmi2Component, const fmi2ValueReference vr[], size_t nvr,
+                                      fmi2Real value[]);
+typedef fmi2Status (*fmi2DoStepTYPE)(fmi2Component, fmi2Real currentCommunicationPoint,
+                                     fmi2Real communicationStepSize,
+                                     fmi2Boolean noSetFMUStatePriorToCurrentPoint);
+typedef fmi2Status (*fmi2TerminateTYPE)(fmi2Component);
+typedef void (*fmi2FreeInstanceTYPE)(fmi2Component);
+
+/* ---- host --------------------------------------------------------------------- */
+
+static void logger(fmi2ComponentEnvironment env, fmi2String instanceName, fmi2Status status,
+                   fmi2String category, fmi2String message, ...)
+{
+    (void)env;
+    /* pythonfmu passes the finished text as `message`: print it, do not format it. */
+    fprintf(stderr, "[%s] status %d %s: %s\n", instanceName ? instanceName : "?", (int)status,
+            category ? category : "", message ? message : "");
+}
+
+static void *resolve(void *library, const char *name)
+{
+    void *symbol = dlsym(library, name);
+    if (symbol == NULL) {
+        fprintf(stderr, "fmu_host: %s not found: %s\n", name, dlerror());
+        exit(3);
+    }
+    return symbol;
+}
+
+static void check(fmi2Status status, const char *call)
+{
+    if (status != fmi2OK) {
+        fprintf(stderr, "fmu_host: %s returned status %d\n", call, (int)status);
+        exit(4);
+    }
+}
+
+static int parse_vr(const char *text, fmi2ValueReference *vr)
+{
+    char *end;
+    unsigned long value = strtoul(text, &end, 10);
+    if (end == text || *end != '\0')
+        return 0;
+    *vr = (fmi2ValueReference)value;
+    return 1;
+}
+
+static int parse_real(const char *text, fmi2Real *value)
+{
+    char *end;
+    *value = strtod(text, &end);
+    return end != text && *end == '\0';
+}
+
+#define MAX_PARAMS 64
+
+int main(int argc, char **argv)
+{
+    fmi2ValueReference param_vr[MAX_PARAMS];
+    fmi2Real param_value[MAX_PARAMS];
+    size_t n_params = 0;
+    int i = 1;
+
+    for (; i < argc && strncmp(argv[i], "--", 2) == 0; i++) {
+        if (strcmp(argv[i], "--libpython") == 0 && i + 1 < argc) {
+            /* RTLD_GLOBAL: the Python C API symbols must be visible to the FMU's library. */
+            if (dlopen(argv[++i], RTLD_NOW | RTLD_GLOBAL) == NULL) {
+                fprintf(stderr, "fmu_host: cannot load %s: %s\n", argv[i], dlerror());
+                return 2;
+            }
+        } else if (strcmp(argv[i], "--real") == 0 && i + 1 < argc && n_params < MAX_PARAMS) {
+            char *assignment = argv[++i];
+            char *equals = strchr(assignment, '=');
+            if (equals == NULL) {
+                fprintf(stderr, "fmu_host: --real wants VR=VALUE, not %s\n", assignment);
+                return 1;
+            }
+            *equals = '\0';
+            if (!parse_vr(assignment, &param_vr[n_params]) ||
+                !parse_real(equals + 1, &param_value[n_params])) {
+                fprintf(stderr, "fmu_host: bad --real %s=%s\n", assignment, equals + 1);
+                return 1;
+            }
+            n_params++;
+        } else {
+            fprintf(stderr, "fmu_host: unknown option %s\n", argv[i]);
+            return 1;
+        }
+    }
+    if (argc - i < 7) {
+        fprintf(stderr,
+                "usage: fmu_host [--libpython LIB] [--real VR=VALUE]... LIBRARY RESOURCE_URI GUID "
+                "VR_IN VR_OUT STEP IN_1 [IN_2 ...]\n");
+        return 1;
+    }
+    const char *library_path = argv[i];
+    const char *resource_uri = argv[i + 1];
+    const char *guid = argv[i + 2];
+    fmi2ValueReference vr_in, vr_out;
+    fmi2Real step;
+    if (!parse_vr(argv[i + 3], &vr_in) || !parse_vr(argv[i + 4], &vr_out) ||
+        !parse_real(argv[i + 5], &step) || !(step > 0.0)) {
+        fprintf(stderr, "fmu_host: bad VR_IN, VR_OUT or STEP\n");
+        return 1;
+    }
+    int first_input = i + 6;
+
+    void *library = dlopen(library_path, RTLD_NOW | RTLD_LOCAL);
+    if (library == NULL) {
+        fprintf(stderr, "fmu_host: cannot load %s: %s\n", library_path, dlerror());
+        return 2;
+    }
+    fmi2InstantiateTYPE instantiate = (fmi2InstantiateTYPE)resolve(library, "fmi2Instantiate");
+    fmi2SetupExperimentTYPE setup_experiment =
+        (fmi2SetupExperimentTYPE)resolve(library, "fmi2SetupExperiment");
+    fmi2EnterInitializationModeTYPE enter_initialization =
+        (fmi2EnterInitializationModeTYPE)resolve(library, "fmi2EnterInitializationMode");
+    fmi2ExitInitializationModeTYPE exit_initialization =
+        (fmi2ExitInitializationModeTYPE)resolve(library, "fmi2ExitInitializationMode");
+    fmi2SetRealTYPE set_real = (fmi2SetRealTYPE)resolve(library, "fmi2SetReal");
+    fmi2GetRealTYPE get_real = (fmi2GetRealTYPE)resolve(library, "fmi2GetReal");
+    fmi2DoStepTYPE do_step = (fmi2DoStepTYPE)resolve(library, "fmi2DoStep");
+    fmi2TerminateTYPE terminate = (fmi2TerminateTYPE)resolve(library, "fmi2Terminate");
+    fmi2FreeInstanceTYPE free_instance = (fmi2FreeInstanceTYPE)resolve(library, "fmi2FreeInstance");
+
+    fmi2CallbackFunctions callbacks = {logger, calloc, free, NULL, NULL};
+    fmi2Component c = instantiate("c_host", fmi2CoSimulation, guid, resource_uri, &callbacks,
+                                  fmi2False, fmi2True);
+    if (c == NULL) {
+        fprintf(stderr, "fmu_host: fmi2Instantiate failed\n");
+        return 4;
+    }
+    check(setup_experiment(c, fmi2False, 0.0, 0.0, fmi2False, 0.0), "fmi2SetupExperiment");
+    check(enter_initialization(c), "fmi2EnterInitializationMode");
+    if (n_params > 0)
+        check(set_real(c, param_vr, n_params, param_value), "fmi2SetReal (parameters)");
+    check(exit_initialization(c), "fmi2ExitInitializationMode");
+
+    for (int k = 0; first_input + k < argc; k++) {
+        fmi2Real input, output;
+        if (!parse_real(argv[first_input + k], &input)) {
+            fprintf(stderr, "fmu_host: bad input %s\n", argv[first_input + k]);
+            return 1;
+        }
+        fmi2Real t = k * step;
+        check(set_real(c, &vr_in, 1, &input), "fmi2SetReal");
+        check(do_step(c, t, step, fmi2True), "fmi2DoStep");
+        check(get_real(c, &vr_out, 1, &output), "fmi2GetReal");
+        printf("%.17g %.17g\n", t + step, output);
+    }
+
+    check(terminate(c), "fmi2Terminate");
+    free_instance(c);
+    fflush(stdout);
+    dlclose(library);
+    return 0;
+}
