@@ -35,7 +35,10 @@ FMU_MODELS = {
 
 _PACKAGE = Path(__file__).resolve().parent
 _CORE_DIR = _PACKAGE / "core"
+# A checkout has the adapters at its top; an installed wheel carries them as cosim/_fmu_src.
 _FMU_SRC = _PACKAGE.parent / "fmu_src"
+if not _FMU_SRC.is_dir():
+    _FMU_SRC = _PACKAGE / "_fmu_src"
 _ADAPTER = "eps_fmu"
 
 # pythonfmu FMUs report their state as JSON-compatible dicts, which CoreSlave
@@ -49,7 +52,7 @@ class BuildError(RuntimeError):
 
 def _source_files():
     if not _FMU_SRC.is_dir():
-        raise BuildError(f"the FMU sources are not at {_FMU_SRC}: build from a checkout of eps-cosim")
+        raise BuildError(f"the FMU adapters are not at {_FMU_SRC}: reinstall eps-cosim or build from a checkout")
     files = sorted(_CORE_DIR.glob("*.py")) + sorted(_FMU_SRC.glob("*.py"))
     return files
 
