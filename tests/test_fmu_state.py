@@ -27,7 +27,6 @@ and restores every attribute.
 import copy
 import json
 import math
-import gc
 import tracemalloc
 from ctypes import byref
 
@@ -223,13 +222,11 @@ def test_serialized_state_is_complete_json(extracted, instance):
 def _memory_growth(action, n):
     """Bytes still allocated by Python after ``n`` calls of ``action``."""
     action()  # warm up caches
-    gc.collect()
     tracemalloc.start()
     try:
         before = tracemalloc.get_traced_memory()[0]
         for _ in range(n):
             action()
-        gc.collect()
         return tracemalloc.get_traced_memory()[0] - before
     finally:
         tracemalloc.stop()
