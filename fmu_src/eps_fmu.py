@@ -61,6 +61,11 @@ class _String(_Attributes, String):
 
 _CLASSES = {"Real": _Real, "Integer": _Integer, "String": _String}
 
+#: A doStep that would need more internal steps than this (plant RK4
+#: sub-steps of h_max, controller samples of Ts) is refused instead of
+#: running for hours: 1000 s of simulated time at the default 1e-4 s.
+MAX_INTERNAL_STEPS = 10_000_000
+
 # pythonfmu 0.7.0's C++ findClass (PySlaveInstance.cpp) re-executes the script
 # module's source on every fmi2Instantiate and then Py_DECREFs the module's
 # borrowed __dict__.  A script whose module-level code defines no function
@@ -93,7 +98,10 @@ def _fmi_variable(var, core):
         kwargs["variability"] = (Fmi2Variability.continuous if var.type == "Real"
                                  else Fmi2Variability.discrete)
     if var.causality == "output":
-        kwargs["initial"] = Fmi2Initial.exact
+        # Calculated, not exact: after initialisation an output depends on the
+        # parameters and start inputs (theta_1 = theta_1_start, K_v = K_v(v_car)),
+        # so a start value in the XML would be a promise the FMU cannot keep.
+        kwargs["initial"] = Fmi2Initial.calculated
     else:
         convert = var.convert
         kwargs["setter"] = lambda value: setattr(core, name, convert(value))
@@ -105,8 +113,35 @@ class CoreSlave(Fmi2Slave):
 
     Subclasses set ``core_class``; everything else comes from its ``SPEC``.
     Instantiation never fails for a healthy host: parameter problems are
-    reported at exitInitializationMode, where pythonfmu turns the exception
-    into fmi2Fatal with the message in the FMI log.
+    reported at exitInitializationMode.
+
+    **Statuses.**  pythonfmu 0.7.0 (``src/pythonfmu/fmi2.cpp``,
+    ``PySlaveInstance.cpp``) lets Python code produce only three statuses:
+
+    * ``do_step`` returning a true value gives fmi2OK, a false value
+      fmi2Discard (and pythonfmu then answers fmi2GetBooleanStatus(
+      fmi2Terminated) with fmi2True, for the rest of the instance's life);
+    * a Python exception in *any* callback gives fmi2Fatal, and pythonfmu
+      has then already released the Python instance (``cleanPyObject``), so
+      no FMI call may follow: fmi2FreeInstance would release it again;
+    * fmi2Error comes only from a C++ exception other than pythonfmu's
+      ``fatal_error``, which Python code cannot raise; the return value of
+      every callback but ``do_step`` is ignored.
+
+    So a step that cannot be taken (non-finite input, non-finite time, a
+    step size that is not finite and > 0 or that would need more than
+    :data:`MAX_INTERNAL_STEPS` internal steps, doStep before
+    exitInitializationMode, an exception inside the core, a Ctrl-C) returns
+    **fmi2Discard** with an error-level message in the FMI log, and the
+    instance stays usable: for the checks made before the step, its state
+    is unchanged, so a master may retry, or restore a saved state
+    (fmi2SetFMUstate) and retry.  Invalid parameters (or a non-finite start
+    time) make exitInitializationMode raise, i.e. **fmi2Fatal**, after an
+    error-level message naming each parameter and its allowed range: there
+    is no way to refuse initialisation without that.  pythonfmu passes
+    messages to the logger callback only when the FMU was instantiated with
+    loggingOn = fmi2True (and, after fmi2SetDebugLogging with categories,
+    only those; ours use ``logStatusError``); nothing is printed.
     """
 
     core_class = None
@@ -140,27 +175,81 @@ class CoreSlave(Fmi2Slave):
         self._start_time = float(start_time)
 
     def exit_initialization_mode(self):
+        start = self._start_time
+        if start - start != 0.0:
+            self.log(f"start time {start!r} (fmi2SetupExperiment) is not finite", Fmi2Status.error)
+            raise ValueError(f"start time {start!r} is not finite")
+        core = self.core
         try:
-            self.core.initialize(self._start_time)
-        except ParameterError as error:
-            self.log(str(error), Fmi2Status.error)
+            core.initialize(start)
+        except Exception as error:
+            # The message must be logged here: pythonfmu's own fatal message
+            # loses the exception's text when the log queue is not empty.
+            text = str(error) if isinstance(error, ParameterError) else f"{type(error).__name__}: {error}"
+            self.log(text, Fmi2Status.error)
             raise
+        self._set_limits()
+
+    # Set from the parameters at exitInitializationMode (or at the first step
+    # of an instance that was given a state instead).
+    _span_limit = None
+    _sampled = False
+
+    def _set_limits(self):
+        core = self.core
+        resolution = getattr(core, "h_max", None) or getattr(core, "Ts", None)
+        self._span_limit = MAX_INTERNAL_STEPS * resolution if resolution else sys.float_info.max
+        self._sampled = hasattr(core, "_next_sample")
 
     def do_step(self, current_time, step_size):
         core = self.core
-        if not core.initialized:
-            self.log("doStep called before exitInitializationMode", Fmi2Status.error)
+        try:
+            if not core.initialized:
+                self.log("doStep called before exitInitializationMode: call fmi2SetupExperiment, "
+                         "fmi2EnterInitializationMode and fmi2ExitInitializationMode first", Fmi2Status.error)
+                return False
+            if self._span_limit is None:
+                self._set_limits()
+            if not 0.0 < step_size <= self._span_limit or current_time - current_time != 0.0 \
+                    or (self._sampled and current_time + step_size - core._next_sample > self._span_limit):
+                self.log(self._step_problem(current_time, step_size), Fmi2Status.error)
+                return False
+            bad = core.nonfinite_input()
+            if bad is not None:
+                self.log(f"input {bad[0]} = {bad[1]!r} at t = {current_time!r} is not finite; "
+                         "the step was not taken and the state is unchanged", Fmi2Status.error)
+                return False
+            core.step(current_time, step_size)
+            return True
+        except KeyboardInterrupt:
+            # A Ctrl-C that lands in the FMU's Python code (a Python host shares
+            # its interpreter): pythonfmu would make it fmi2Fatal and release
+            # the instance.  Report a Discard instead; the message starts with
+            # "KeyboardInterrupt" so that a Python master can stop as interrupted.
+            self.log(f"KeyboardInterrupt (Ctrl-C) during doStep(t = {current_time!r}, h = {step_size!r}): "
+                     "the step was not completed", Fmi2Status.error)
             return False
-        if not step_size > 0.0:
-            self.log(f"doStep with step size {step_size!r}: it must be > 0", Fmi2Status.error)
+        except Exception as error:
+            self.log(f"doStep(t = {current_time!r}, h = {step_size!r}) failed: {type(error).__name__}: {error}; "
+                     "the state may be partly updated: restore a saved FMU state before retrying",
+                     Fmi2Status.error)
             return False
-        bad = core.nonfinite_input()
-        if bad is not None:
-            self.log(f"input {bad[0]} = {bad[1]!r} at t = {current_time!r} is not finite; "
-                     "the step was not taken and the state is unchanged", Fmi2Status.error)
-            return False
-        core.step(current_time, step_size)
-        return True
+
+    def _step_problem(self, t, h):
+        """Why doStep(t, h) is refused (called only when it is)."""
+        if not (h > 0.0 and h - h == 0.0):
+            return f"doStep(t = {t!r}, h = {h!r}): the step size must be finite and > 0 s"
+        if t - t != 0.0:
+            return f"doStep(t = {t!r}, h = {h!r}): the current time must be finite"
+        core = self.core
+        resolution = getattr(core, "h_max", None) or getattr(core, "Ts", None)
+        if self._sampled and h <= self._span_limit:
+            return (f"doStep(t = {t!r}, h = {h!r}): the next sample is due at t = {core._next_sample!r}, "
+                    f"so this step would take {(t + h - core._next_sample) / resolution:.3g} samples of "
+                    f"{resolution:g} s, more than {MAX_INTERNAL_STEPS}; the current time must continue "
+                    "from the previous step (or from a restored state)")
+        return (f"doStep(t = {t!r}, h = {h!r}): the step would take {h / resolution:.3g} internal steps of "
+                f"{resolution:g} s, more than {MAX_INTERNAL_STEPS}; take shorter communication steps")
 
     def get_real(self, vrs):
         key = tuple(vrs)
@@ -220,8 +309,14 @@ class CoreSlave(Fmi2Slave):
         root.insert(position, units)
 
         index = {var.name: i + 1 for i, var in enumerate(spec.variables)}
-        outputs = root.find("ModelStructure/Outputs")
+        structure = root.find("ModelStructure")
+        outputs = structure.find("Outputs")
         for unknown in outputs:
             var = spec.variables[int(unknown.get("index")) - 1]
             unknown.set("dependencies", " ".join(str(index[name]) for name in var.depends_on))
+        # Every calculated output is an initial unknown; without a dependencies
+        # attribute it may depend on every parameter and start input, which is true.
+        initial = SubElement(structure, "InitialUnknowns")
+        for unknown in outputs:
+            SubElement(initial, "Unknown", {"index": unknown.get("index")})
         return root
