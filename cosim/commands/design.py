@@ -1,0 +1,169 @@
+"""Design the lead-lag compensator by optimisation (paper eqs. 29-30, spec section 3).
+
+Maximises J = a*GM_dB + b*PM_deg of L = P_eq H G_m subject to T_zw stable and
+||T_zw|| <= --hinf-max (Condition 2 with a safety margin), GM > 0 dB and
+PM > 0 deg (Condition 1), and p_min <= p_lag < z_lag < z_lead < p_lead <= p_max.
+Global search: scipy differential evolution (seeded, deterministic), then an
+SLSQP polish; the result is re-analysed independently.  --verify also runs the
+parking co-simulation with the design and with Table IV controller 4 and
+compares their vibration indices (exit status 1 if the design vibrates more
+or diverges).
+"""
+
+HELP = "optimise the lead-lag cascade (max a*GM + b*PM s.t. ||T_zw|| < 1); --verify co-simulates it"
+
+
+def add_arguments(parser):
+    from ..design import A_WEIGHT, B_WEIGHT, DEFAULT_MAXITER, DEFAULT_POPSIZE, HINF_MAX, P_MAX, P_MIN
+
+    parser.add_argument("--kv", metavar="KV", help="torque-map gain to design for (default: K_v at standstill, 35)")
+    parser.add_argument("--structure", default="lag,lead,lead", metavar="TYPES",
+                        help="section types in cascade order, comma-separated lag/lead (default: lag,lead,lead)")
+    parser.add_argument("--a", metavar="A", default=str(A_WEIGHT), help=f"weight of GM in dB (default {A_WEIGHT:g})")
+    parser.add_argument("--b", metavar="B", default=str(B_WEIGHT),
+                        help=f"weight of PM in degrees (default {B_WEIGHT:g})")
+    parser.add_argument("--p-min", metavar="P", default=str(P_MIN),
+                        help=f"lowest pole/zero, rad/s (default {P_MIN:g})")
+    parser.add_argument("--p-max", metavar="P", default=str(P_MAX),
+                        help=f"highest pole/zero, rad/s (default {P_MAX:g})")
+    parser.add_argument("--hinf-max", metavar="G", default=str(HINF_MAX),
+                        help=f"bound imposed on ||T_zw||, below 1 for a safety margin (default {HINF_MAX:g})")
+    parser.add_argument("--seed", metavar="S", default="0", help="seed of the global search (default 0)")
+    parser.add_argument("--maxiter", metavar="N", default=str(DEFAULT_MAXITER),
+                        help=f"generations of the global search (default {DEFAULT_MAXITER})")
+    parser.add_argument("--popsize", metavar="N", default=str(DEFAULT_POPSIZE),
+                        help=f"population per search dimension (default {DEFAULT_POPSIZE})")
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    parser.add_argument("--verify", action="store_true",
+                        help="also run the parking co-simulation with the design and with controller 4")
+
+
+def _number(text, option, positive=False, nonnegative=False):
+    import math
+
+    from ..cliargs import UsageError
+
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{option} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise UsageError(f"{option} {text!r} must be finite")
+    if positive and value <= 0.0:
+        raise UsageError(f"{option} {text!r} must be > 0")
+    if nonnegative and value < 0.0:
+        raise UsageError(f"{option} {text!r} must be >= 0")
+    return value
+
+
+def _integer(text, option, minimum):
+    from ..cliargs import UsageError
+
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise UsageError(f"{option} {text!r} is not an integer") from None
+    if value < minimum:
+        raise UsageError(f"{option} {text!r} must be >= {minimum}")
+    return value
+
+
+def settings_from_args(args):
+    """The keyword arguments of :func:`cosim.design.design` from the options, checked."""
+    from ..cliargs import UsageError
+    from ..design import parse_structure
+
+    try:
+        structure = parse_structure(args.structure)
+    except ValueError as error:
+        raise UsageError(f"--structure {args.structure!r}: {error}") from None
+    settings = {
+        "kv": None if args.kv is None else _number(args.kv, "--kv", positive=True),
+        "structure": structure,
+        "a": _number(args.a, "--a", nonnegative=True),
+        "b": _number(args.b, "--b", nonnegative=True),
+        "p_min": _number(args.p_min, "--p-min", positive=True),
+        "p_max": _number(args.p_max, "--p-max", positive=True),
+        "hinf_max": _number(args.hinf_max, "--hinf-max", positive=True),
+        "seed": _integer(args.seed, "--seed", 0),
+        "maxiter": _integer(args.maxiter, "--maxiter", 1),
+        "popsize": _integer(args.popsize, "--popsize", 1),
+    }
+    if settings["a"] == 0.0 and settings["b"] == 0.0:
+        raise UsageError("--a and --b are both 0: nothing to maximise")
+    if not settings["p_max"] > settings["p_min"]:
+        raise UsageError(f"--p-max {args.p_max} must be above --p-min {args.p_min}")
+    if settings["hinf_max"] > 1.0:
+        raise UsageError(f"--hinf-max {args.hinf_max} must be <= 1 (Condition 2 is ||T_zw|| < 1)")
+    return settings
+
+
+def verify(sections, kv=None):
+    """Parking co-simulation with ``sections`` and with Table IV controller 4.
+
+    Returns
+    -------
+    dict
+        ``designed`` and ``controller_4``: ``vibration_index``, ``diverged``,
+        ``max_abs_tau_s``; ``passed``: the design completed and its vibration
+        index is not above controller 4's.
+    """
+    from ..paper import TABLE_IV
+    from ..scenarios import run_scenario
+
+    params = None if kv is None else {"controller": {"kv_gain_1": kv}}
+    found = {}
+    for name, cascade in (("designed", sections), ("controller_4", TABLE_IV[4])):
+        result = run_scenario("parking", sections=[tuple(s) for s in cascade], params=params, quiet=True)
+        found[name] = {"sections": [list(s) for s in cascade], "vibration_index": result.vibration_index,
+                       "diverged": bool(result.diverged), "max_abs_tau_s": result.max_abs_tau_s}
+    mine, theirs = found["designed"], found["controller_4"]
+    found["passed"] = bool(
+        not mine["diverged"] and mine["vibration_index"] is not None
+        and (theirs["vibration_index"] is None or mine["vibration_index"] <= theirs["vibration_index"]))
+    return found
+
+
+def run(args):
+    import json
+
+    from ..cliargs import UsageError
+    from ..design import design
+
+    settings = settings_from_args(args)
+    try:
+        result = design(**settings)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    out = result.to_dict()
+    if args.verify:
+        out["verify"] = verify(result.sections, settings["kv"])
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        kinds = ", ".join(result.structure)
+        print(f"Designed cascade ({kinds}), K_v = {out['kv']:g}, a = {out['a']:g}, b = {out['b']:g}, "
+              f"poles/zeros in [{out['p_min']:g}, {out['p_max']:g}] rad/s, ||T_zw|| <= {out['hinf_max']:g}:")
+        for (p, z), kind in zip(result.sections, result.structure):
+            print(f"  {kind:4s}  p = {p:10.4f}  z = {z:10.4f} rad/s")
+        print("  --section " + " --section ".join(f"{p:.12g}:{z:.12g}" for p, z in result.sections))
+        print(f"J = {result.cost:.3f}   PM = {result.pm_deg:.2f} deg   GM = {result.gm_db:.2f} dB   "
+              f"||T_zw|| = {result.hinf_tzw:.6f} ({result.hinf_tzw_with_hold:.6f} with the ECU's "
+              "sample-and-hold as a Ts/2 delay)")
+        print(f"Condition 1: {'yes' if result.condition_1 else 'no'}   "
+              f"Condition 2: {'yes' if result.condition_2 else 'no'}   "
+              f"({result.evaluations} evaluations, {result.wall_time_s:.2f} s, seed {out['seed']})")
+        if args.verify:
+            v = out["verify"]
+            for name in ("designed", "controller_4"):
+                row = v[name]
+                index = row["vibration_index"]
+                text = "diverged" if row["diverged"] else f"vibration index {index:.4f} N.m"
+                print(f"parking, {name.replace('_', ' ')}: {text} (max |tau_s| {row['max_abs_tau_s']:.2f} N.m)")
+            print("verify: " + ("passed, the design does not vibrate more than controller 4" if v["passed"]
+                                else "FAILED, the design vibrates more than controller 4 or diverged"))
+    if not result.feasible:
+        raise RuntimeError("the re-analysed optimum violates a constraint: " + json.dumps(out))
+    if args.verify and not out["verify"]["passed"]:
+        return 1
+    return 0

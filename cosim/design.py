@@ -1,0 +1,673 @@
+"""Lead-lag compensator design by optimisation (spec section 3; paper eqs. 29-30).
+
+Maximise ``J = a * GM_dB + b * PM_deg`` of the open loop ``L = P_eq H G_m`` over
+the poles and zeros of a cascade of lag and lead sections, subject to
+
+* Condition 2 with a safety margin: ``T_zw`` stable and ``||T_zw|| <= hinf_max``,
+  default :data:`HINF_MAX` = 0.998, 0.2 % below the small-gain limit 1.  The
+  norm itself is exact to 2e-10, so the margin is not for numerics: it is
+  for the ECU.  The controller samples at Ts = 1e-4 s and holds its output,
+  which acts like a delay of Ts/2 in the loop and raises ||T_zw|| of the
+  optimum by about 0.09 % (:func:`cosim.analysis.hinf_tzw_with_delay`,
+  reported as ``hinf_tzw_with_hold``); 0.2 % covers that, and even a full extra
+  sample of delay.  The cost pays for it: the optimum J falls steeply with the
+  bound (J = 73.4 at 1.0, 72.1 at 0.998, 70.0 at 0.995, 66.1 at 0.99);
+* Condition 1: ``GM > 0 dB`` and ``PM > 0 deg``;
+* the ordering of spec section 3, ``p_min <= p_lag < z_lag < z_lead,i < p_lead,i
+  <= p_max``, with every strict ``<`` meaning "at least a factor ``1 + SEPARATION``
+  apart" so that no section degenerates into the identity.
+
+The ordering is built into the search variables: a point of the unit cube maps
+onto an ordered set of log-frequencies (:func:`decode`), so every candidate
+respects it and the optimiser handles only the nonlinear constraints.  The
+global search is :func:`scipy.optimize.differential_evolution` (seeded,
+``workers=1``, hence deterministic), the local polish SLSQP from the best point
+with the exact norm as an inequality constraint.  The result is re-analysed
+with :func:`cosim.analysis.analyze` before it is returned.
+"""
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .analysis import (_loop_state_space, _plant_polynomials, analyze, check_sections, default_kv,
+                       hinf_tzw_with_delay, linf_norm, plant_parameters)
+from .core import CONTROLLER
+from .core.controller import MAX_SECTIONS
+
+__all__ = [
+    "A_WEIGHT",
+    "B_WEIGHT",
+    "P_MIN",
+    "P_MAX",
+    "HINF_MAX",
+    "SEPARATION",
+    "DEFAULT_MAXITER",
+    "DEFAULT_POPSIZE",
+    "DEFAULT_STRUCTURE",
+    "parse_structure",
+    "check_structure",
+    "ordering_problems",
+    "decode",
+    "decode_batch",
+    "encode",
+    "cost",
+    "Evaluator",
+    "DesignResult",
+    "design",
+]
+
+#: Cost weights of eq. 29 (paper Table III).
+A_WEIGHT = 0.1
+B_WEIGHT = 1.0
+#: Bounds of the poles and zeros in rad/s (paper Table III).
+P_MIN = 6.0
+P_MAX = 1000.0
+#: Safety margin of Condition 2: the design requires ||T_zw|| <= HINF_MAX.
+HINF_MAX = 0.998
+#: Strict ordering means at least this relative gap between ordered poles/zeros.
+SEPARATION = 1e-3
+#: Default budget of the global search (generations; population per dimension).
+DEFAULT_MAXITER = 100
+DEFAULT_POPSIZE = 15
+#: One lag and two leads, as in the paper.
+DEFAULT_STRUCTURE = ("lag", "lead", "lead")
+
+
+def parse_structure(text):
+    """``"lag,lead,lead"`` -> ``("lag", "lead", "lead")``.
+
+    Raises
+    ------
+    ValueError
+        For a token other than ``lag``/``lead``, or no or more than
+        :data:`cosim.core.controller.MAX_SECTIONS` sections.
+    """
+    tokens = tuple(t.strip().lower() for t in str(text).split(",") if t.strip())
+    return check_structure(tokens)
+
+
+def check_structure(structure):
+    """Validate a structure (a sequence of ``"lag"``/``"lead"``) and return it as a tuple."""
+    structure = tuple(structure)
+    bad = [t for t in structure if t not in ("lag", "lead")]
+    if bad:
+        raise ValueError(f"structure: unknown section type {bad[0]!r}; use lag and lead, e.g. lag,lead,lead")
+    if not 1 <= len(structure) <= MAX_SECTIONS:
+        raise ValueError(f"structure: {len(structure)} sections; the controller takes 1 to {MAX_SECTIONS}")
+    return structure
+
+
+def ordering_problems(sections, structure, p_min=P_MIN, p_max=P_MAX, separation=0.0):
+    """Every violation of the ordering constraints, as messages (empty when satisfied).
+
+    ``p_min <= p_lag < z_lag < z_lead < p_lead <= p_max`` for every lag and
+    lead; each ``<`` requires a ratio of at least ``1 + separation``.
+    """
+    sections = check_sections(sections)
+    structure = check_structure(structure)
+    if len(sections) != len(structure):
+        return [f"{len(sections)} sections for a structure of {len(structure)}"]
+    ratio = 1.0 + separation
+    tiny = 1e-12
+    found = []
+    for i, ((p, z), kind) in enumerate(zip(sections, structure), 1):
+        if p < p_min * (1 - tiny) or z < p_min * (1 - tiny):
+            found.append(f"section {i}: below p_min = {p_min:g}")
+        if p > p_max * (1 + tiny) or z > p_max * (1 + tiny):
+            found.append(f"section {i}: above p_max = {p_max:g}")
+        if kind == "lag" and not z >= p * ratio * (1 - tiny):
+            found.append(f"section {i} (lag): needs p < z, has p = {p:g}, z = {z:g}")
+        if kind == "lead" and not p >= z * ratio * (1 - tiny):
+            found.append(f"section {i} (lead): needs z < p, has z = {z:g}, p = {p:g}")
+    lag_zeros = [z for (p, z), kind in zip(sections, structure) if kind == "lag"]
+    lead_zeros = [z for (p, z), kind in zip(sections, structure) if kind == "lead"]
+    if lag_zeros and lead_zeros and not min(lead_zeros) >= max(lag_zeros) * ratio * (1 - tiny):
+        found.append(f"every lag zero must be below every lead zero: "
+                     f"max lag zero {max(lag_zeros):g}, min lead zero {min(lead_zeros):g}")
+    return found
+
+
+# --------------------------------------------------------------------------- search variables
+
+def decode_batch(u, structure, p_min=P_MIN, p_max=P_MAX, separation=SEPARATION):
+    """Map points of the unit cube, shape (m, 2n), onto ordered cascades.
+
+    Returns
+    -------
+    poles, zeros : ndarray, shape (m, n)
+        In the order of ``structure``; see :func:`decode`.
+    """
+    structure = check_structure(structure)
+    u = np.clip(np.atleast_2d(np.asarray(u, dtype=float)), 0.0, 1.0)
+    if u.shape[1] != 2 * len(structure):
+        raise ValueError(f"{u.shape[1]} coordinates for {len(structure)} sections (need {2 * len(structure)})")
+    lo, hi = math.log(p_min), math.log(p_max)
+    d = math.log1p(separation)
+    lags = [i for i, kind in enumerate(structure) if kind == "lag"]
+    leads = [i for i, kind in enumerate(structure) if kind == "lead"]
+    m, n = u.shape[0], len(structure)
+    p_log = np.zeros((m, n))
+    z_log = np.zeros((m, n))
+    k = 0
+    if lags:
+        top = hi - 2 * d if leads else hi
+        b_log = (lo + d) + (top - lo - d) * u[:, k]
+        k += 1
+        for count, i in enumerate(lags):
+            p_log[:, i] = lo + (b_log - d - lo) * u[:, k]
+            k += 1
+            if count == 0:
+                z_log[:, i] = b_log
+            else:
+                z_log[:, i] = (p_log[:, i] + d) + (b_log - p_log[:, i] - d) * u[:, k]
+                k += 1
+        floor = b_log + d
+    else:
+        floor = np.full(m, lo)
+    for i in leads:
+        z_log[:, i] = floor + (hi - d - floor) * u[:, k]
+        p_log[:, i] = (z_log[:, i] + d) + (hi - z_log[:, i] - d) * u[:, k + 1]
+        k += 2
+    poles, zeros = np.exp(p_log), np.exp(z_log)
+    for values in (poles, zeros):  # exp(log(x)) may miss a bound by an ulp
+        values[np.abs(values - p_min) <= 1e-12 * p_min] = p_min
+        values[np.abs(values - p_max) <= 1e-12 * p_max] = p_max
+    return poles, zeros
+
+
+def decode(u, structure, p_min=P_MIN, p_max=P_MAX, separation=SEPARATION):
+    """Map a point of the unit cube ``[0, 1]^(2n)`` onto an ordered cascade.
+
+    Log-frequencies are built in order: ``B``, the largest lag zero (the first
+    lag's zero), then each lag pole below it and further lag zeros between
+    their pole and ``B``, then each lead zero above ``B`` and its pole above
+    that.  Every point of the cube gives a cascade satisfying
+    :func:`ordering_problems` with ``separation``, and every ordered cascade
+    is reached (:func:`encode`), up to the order of several lags among
+    themselves (the first lag holds the largest lag zero), which does not
+    change ``H``.
+
+    Returns
+    -------
+    tuple of (p, z)
+        In the order of ``structure``.
+    """
+    poles, zeros = decode_batch(np.asarray(u, dtype=float)[None, :], structure, p_min, p_max, separation)
+    return tuple((float(p), float(z)) for p, z in zip(poles[0], zeros[0]))
+
+
+def encode(sections, structure, p_min=P_MIN, p_max=P_MAX, separation=SEPARATION):
+    """Inverse of :func:`decode` for a cascade that satisfies the ordering.
+
+    Raises
+    ------
+    ValueError
+        If there are several lags and the first has not the largest zero
+        (reorder them: that leaves ``H`` unchanged).
+    """
+    structure = check_structure(structure)
+    sections = check_sections(sections)
+    lag_zeros = [z for (_, z), kind in zip(sections, structure) if kind == "lag"]
+    if lag_zeros and lag_zeros[0] < max(lag_zeros):
+        raise ValueError("the first lag must hold the largest lag zero; reorder the lags")
+    lo, hi = math.log(p_min), math.log(p_max)
+    d = math.log1p(separation)
+    lags = [i for i, kind in enumerate(structure) if kind == "lag"]
+    leads = [i for i, kind in enumerate(structure) if kind == "lead"]
+
+    def frac(x, a, b):
+        return 0.0 if b <= a else min(1.0, max(0.0, (x - a) / (b - a)))
+
+    u = []
+    if lags:
+        top = hi - 2 * d if leads else hi
+        b_log = max(math.log(sections[i][1]) for i in lags)
+        u.append(frac(b_log, lo + d, top))
+        b_log = (lo + d) + (top - lo - d) * u[-1]
+        for n, i in enumerate(lags):
+            p_log = math.log(sections[i][0])
+            u.append(frac(p_log, lo, b_log - d))
+            p_log = lo + (b_log - d - lo) * u[-1]
+            if n > 0:
+                u.append(frac(math.log(sections[i][1]), p_log + d, b_log))
+        floor = b_log + d
+    else:
+        floor = lo
+    for i in leads:
+        z_log = math.log(sections[i][1])
+        u.append(frac(z_log, floor, hi - d))
+        z_log = floor + (hi - d - floor) * u[-1]
+        u.append(frac(math.log(sections[i][0]), z_log + d, hi))
+    return np.array(u)
+
+
+# --------------------------------------------------------------------------- the cost
+
+def cost(gm_db, pm_deg, a=A_WEIGHT, b=B_WEIGHT):
+    """``J = a * GM_dB + b * PM_deg`` (paper eq. 29)."""
+    return a * gm_db + b * pm_deg
+
+
+class Evaluator:
+    """Fast, vectorised evaluation of J and of the constraints for many cascades.
+
+    The plant and motor responses ``K_v P_eq G_m`` are computed once on a fixed
+    log grid (``points_per_decade`` from ``w_lo`` to ``w_hi`` rad/s); per cascade
+    only the sections are multiplied in, for a whole population at once.
+    Crossings are bracketed on the grid and refined by the Illinois method on
+    the exact response (relative frequency error ~1e-12).  Condition 2 is
+    decided exactly: the grid gives a lower bound of ``||T_zw||`` (enough to
+    reject), and one Hamiltonian eigenvalue test at the level ``hinf_max``
+    confirms ``||T_zw|| < hinf_max`` (no imaginary-axis eigenvalue) or not.
+
+    Parameters
+    ----------
+    kv : float, optional
+        Torque-map gain; default :func:`cosim.analysis.default_kv`.
+    plant : dict, optional
+        Plant parameter overrides.
+    hinf_max : float
+        Bound on ``||T_zw||``.
+    a, b : float
+        Cost weights.
+    w_lo, w_hi : float
+        Grid range in rad/s; it must hold every crossing (the default does for
+        poles and zeros in [0.1, 1e4] rad/s).
+    points_per_decade : int
+    """
+
+    def __init__(self, kv=None, plant=None, hinf_max=HINF_MAX, a=A_WEIGHT, b=B_WEIGHT,
+                 w_lo=1e-2, w_hi=1e5, points_per_decade=60):
+        self.kv = default_kv() if kv is None else float(kv)
+        if not math.isfinite(self.kv) or self.kv <= 0.0:
+            raise ValueError(f"K_v {kv!r} must be a finite number > 0")
+        self.plant = plant_parameters(plant)
+        self.hinf_max = float(hinf_max)
+        self.a = float(a)
+        self.b = float(b)
+        n = int(round(points_per_decade * math.log10(w_hi / w_lo))) + 1
+        self.w = np.logspace(math.log10(w_lo), math.log10(w_hi), n)
+        self.logw = np.log(self.w)
+        self.s = 1j * self.w
+        self._num, _, self._den = _plant_polynomials(self.plant)
+        self.base = self._base(self.w)
+        self.calls = 0
+
+    def _base(self, w):
+        s = 1j * w
+        wm = self.plant["omega_m"]
+        return self.kv * np.polyval(self._num, s) / np.polyval(self._den, s) * wm / (s + wm)
+
+    def response(self, poles, zeros, w):
+        """``L(jw)`` for cascades ``poles``/``zeros`` of shape (m, n) at ``w`` of shape (m,) or (m, k)."""
+        w = np.asarray(w, dtype=float)
+        expand = w.ndim == 2
+        resp = self._base(w)
+        s = 1j * w
+        for i in range(poles.shape[1]):
+            p = poles[:, i:i + 1] if expand else poles[:, i]
+            z = zeros[:, i:i + 1] if expand else zeros[:, i]
+            resp = resp * (s / z + 1.0) / (s / p + 1.0)
+        return resp
+
+    def _refine(self, poles, zeros, rows, xa, xb, fa, fb, fun, iterations=30):
+        """Illinois (modified regula falsi) on log-frequency brackets, vectorised."""
+        p, z = poles[rows], zeros[rows]
+        for _ in range(iterations):
+            denom = fb - fa
+            ok = denom != 0.0
+            xc = np.where(ok, xb - fb * (xb - xa) / np.where(ok, denom, 1.0), 0.5 * (xa + xb))
+            step = np.abs(xc - xb)
+            fc = fun(self.response(p, z, np.exp(xc)))
+            flip = np.signbit(fc) != np.signbit(fb)
+            xa = np.where(flip, xb, xa)
+            fa = np.where(flip, fb, 0.5 * fa)
+            xb, fb = xc, fc
+            if np.all(step < 1e-13):
+                break
+        return self.response(p, z, np.exp(xb))
+
+    def margins(self, poles, zeros):
+        """Critical margins ``(gm_db, pm_deg)`` (smallest magnitude) and ``L`` on the grid.
+
+        Parameters
+        ----------
+        poles, zeros : ndarray, shape (m, n)
+
+        Returns
+        -------
+        gm_db, pm_deg : ndarray, shape (m,)
+            ``inf`` where there is no crossing.
+        resp : ndarray, shape (m, len(w))
+        """
+        m = poles.shape[0]
+        s = self.s[None, :]
+        resp = self.base[None, :] * ((s + zeros[:, 0:1]) / (s + poles[:, 0:1]) * (poles[:, 0:1] / zeros[:, 0:1]))
+        for i in range(1, poles.shape[1]):
+            resp *= (s + zeros[:, i:i + 1]) / (s + poles[:, i:i + 1]) * (poles[:, i:i + 1] / zeros[:, i:i + 1])
+        logw = self.logw
+
+        def pick(rows, values):
+            best = np.full(m, np.inf)
+            np.minimum.at(best, rows, np.abs(values))
+            out = np.full(m, np.inf)
+            hit = np.abs(values) == best[rows]
+            out[rows[hit]] = values[hit]
+            return out
+
+        above = (resp.real ** 2 + resp.imag ** 2) > 1.0
+        rows, cols = np.nonzero(above[:, :-1] != above[:, 1:])
+        pm = np.full(m, np.inf)
+        if rows.size:
+            fa = np.log(np.abs(resp[rows, cols]))
+            fb = np.log(np.abs(resp[rows, cols + 1]))
+            v = self._refine(poles, zeros, rows, logw[cols], logw[cols + 1], fa, fb, lambda r: np.log(np.abs(r)))
+            pm = pick(rows, np.degrees(np.angle(v)) % 360.0 - 180.0)
+        negative = np.signbit(resp.imag)
+        rows, cols = np.nonzero(negative[:, :-1] != negative[:, 1:])
+        gm = np.full(m, np.inf)
+        if rows.size:
+            ra, rb = resp[rows, cols], resp[rows, cols + 1]
+            v = self._refine(poles, zeros, rows, logw[cols], logw[cols + 1], ra.imag / np.abs(ra),
+                             rb.imag / np.abs(rb), lambda r: r.imag / np.abs(r))
+            left = v.real < 0.0
+            if np.any(left):
+                gm = pick(rows[left], -20.0 * np.log10(np.abs(v[left])))
+        return gm, pm, resp
+
+    def evaluate(self, poles, zeros):
+        """Cost and constraint status of many cascades.
+
+        Parameters
+        ----------
+        poles, zeros : ndarray, shape (m, n)
+
+        Returns
+        -------
+        dict of ndarray, shape (m,)
+            ``cost`` (J), ``gm_db``, ``pm_deg``, ``feasible`` (bool) and
+            ``violation`` (>= 0, 0 when feasible).
+        """
+        poles = np.atleast_2d(np.asarray(poles, dtype=float))
+        zeros = np.atleast_2d(np.asarray(zeros, dtype=float))
+        m = poles.shape[0]
+        self.calls += m
+        gm, pm, resp = self.margins(poles, zeros)
+        finite = np.isfinite(gm) & np.isfinite(pm)
+        violation = np.where(finite, 0.0, 10.0)
+        violation += np.where(finite & (pm <= 0.0), 1.0 - pm / 180.0, 0.0)
+        violation += np.where(finite & (gm <= 0.0), 1.0 - gm / 20.0, 0.0)
+        half = 0.5 * resp
+        peak = np.max(np.abs(half / (1.0 + half)), axis=1)
+        violation += np.where(peak >= self.hinf_max, 1.0 + (peak - self.hinf_max), 0.0)
+        todo = np.nonzero(violation == 0.0)[0]
+        if todo.size:
+            a, b, c = _tzw_state_space_batch(self.plant, poles[todo], zeros[todo], self.kv)
+            unstable = np.any(np.linalg.eigvals(a).real >= 0.0, axis=1)
+            violation[todo[unstable]] += 1.0
+            keep = ~unstable
+            if np.any(keep):
+                idx, a, b, c = todo[keep], a[keep], b[keep], c[keep]
+                g = self.hinf_max
+                bb = b[:, :, None] * b[:, None, :] / g ** 2
+                cc = c[:, :, None] * c[:, None, :]
+                ham = np.block([[a, bb], [-cc, -np.transpose(a, (0, 2, 1))]])
+                eig = np.linalg.eigvals(ham)
+                size = np.maximum(1.0, np.max(np.abs(eig), axis=1))
+                # an imaginary-axis eigenvalue: |T_zw(jw)| = hinf_max at some w, so the norm is >= it
+                crossing = np.any(np.abs(eig.real) <= 1e-7 * size[:, None], axis=1)
+                violation[idx[crossing]] += 1.0
+        return {"cost": cost(gm, pm, self.a, self.b), "gm_db": gm, "pm_deg": pm,
+                "feasible": violation == 0.0, "violation": violation}
+
+    def penalised(self, poles, zeros):
+        """``-J`` where feasible, else ``100 + violation`` (above any feasible value)."""
+        r = self.evaluate(poles, zeros)
+        return np.where(r["feasible"], -r["cost"], 100.0 + r["violation"])
+
+
+def _tzw_state_space_batch(pp, poles, zeros, kv):
+    """``(A, B, C)`` of T_zw = (L/2)/(1 + L/2) for many cascades, shape (m, N, N), (m, N), (m, N).
+
+    States: the sections, the motor torque, then theta_1 - theta_2, omega_1,
+    omega_2, as :func:`cosim.analysis.Loop.state_space`.
+    """
+    m, n = poles.shape
+    size = n + 4
+    j1, c1, j2, c2, k, wm = (pp[name] for name in ("J1", "C1", "J2", "C2", "K", "omega_m"))
+    a = np.zeros((m, size, size))
+    bvec = np.zeros((m, size))
+    row = np.zeros((m, size))  # input of the next block as row @ x + gain * e
+    gain = np.full(m, float(kv))
+    for i in range(n):
+        p, z = poles[:, i], zeros[:, i]
+        a[:, i, :] = p[:, None] * row
+        a[:, i, i] -= p
+        bvec[:, i] = p * gain
+        d = p / z
+        row = d[:, None] * row
+        row[:, i] += (z - p) / z
+        gain = d * gain
+    mot, dl, w1, w2 = n, n + 1, n + 2, n + 3
+    a[:, mot, :] = wm * row
+    a[:, mot, mot] -= wm
+    bvec[:, mot] = wm * gain
+    a[:, dl, w1] = 1.0
+    a[:, dl, w2] = -1.0
+    a[:, w1, dl] = -k / j1
+    a[:, w1, w1] = -c1 / j1
+    a[:, w2, mot] = 1.0 / j2
+    a[:, w2, dl] = k / j2
+    a[:, w2, w2] = -c2 / j2
+    cvec = np.zeros((m, size))
+    cvec[:, dl] = -0.5 * k  # output of L/2
+    a = a - bvec[:, :, None] * cvec[:, None, :]
+    return a, bvec, cvec
+
+
+# --------------------------------------------------------------------------- the design
+
+@dataclass(frozen=True)
+class DesignResult:
+    """An optimised cascade, re-analysed independently.
+
+    Attributes
+    ----------
+    sections : tuple of (p, z)
+        Cascade order, as the structure.
+    structure : tuple of str
+    cost : float
+        ``J = a GM + b PM`` from the re-analysis.
+    pm_deg, gm_db, hinf_tzw : float
+        From :func:`cosim.analysis.analyze`.
+    hinf_tzw_with_hold : float
+        ``||T_zw||`` with the controller's sample-and-hold as a delay of Ts/2
+        (Ts, the controller's default sample time).
+    condition_1, condition_2 : bool
+    feasible : bool
+        Both conditions, ``T_zw`` stable, ``||T_zw|| <= hinf_max`` and the ordering.
+    wall_time_s : float
+    evaluations : int
+    settings : dict
+        ``kv, a, b, p_min, p_max, hinf_max, seed, maxiter, popsize``.
+    """
+
+    sections: tuple
+    structure: tuple
+    cost: float
+    pm_deg: float
+    gm_db: float
+    hinf_tzw: float
+    hinf_tzw_with_hold: float
+    condition_1: bool
+    condition_2: bool
+    feasible: bool
+    wall_time_s: float
+    evaluations: int
+    settings: dict
+
+    def to_dict(self):
+        """JSON-ready dict."""
+        return {
+            "sections": [[p, z] for p, z in self.sections],
+            "structure": list(self.structure),
+            "pm_deg": self.pm_deg,
+            "gm_db": self.gm_db,
+            "hinf_tzw": self.hinf_tzw,
+            "hinf_tzw_with_hold": self.hinf_tzw_with_hold,
+            "cost": self.cost,
+            "condition_1": self.condition_1,
+            "condition_2": self.condition_2,
+            "feasible": self.feasible,
+            "wall_time_s": self.wall_time_s,
+            "evaluations": self.evaluations,
+            **self.settings,
+        }
+
+
+def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN, p_max=P_MAX,
+           seed=0, hinf_max=HINF_MAX, plant=None, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
+           polish=True):
+    """Maximise ``J = a GM_dB + b PM_deg`` under Conditions 1 and 2 and the ordering.
+
+    Parameters
+    ----------
+    kv : float, optional
+        Torque-map gain the design is for; default ``K_v`` at standstill (35).
+    structure : sequence of {"lag", "lead"}
+        Section types in cascade order.
+    a, b : float
+        Cost weights (paper Table III: 0.1 and 1).
+    p_min, p_max : float
+        Bounds of every pole and zero, rad/s (Table III: 6 and 1000).
+    seed : int
+        Seed of the global search; equal seeds give equal results.
+    hinf_max : float
+        Upper bound imposed on ``||T_zw||`` (< 1 for a safety margin).
+    plant : dict, optional
+        Plant parameter overrides.
+    maxiter, popsize : int
+        Budget of :func:`scipy.optimize.differential_evolution` (generations, and
+        population per dimension).
+    polish : bool
+        Run the SLSQP polish after the global search.
+
+    Returns
+    -------
+    DesignResult
+
+    Raises
+    ------
+    ValueError
+        For inconsistent settings (``p_min >= p_max``, ``hinf_max`` not in (0, 1], ...).
+    RuntimeError
+        If no feasible cascade is found.
+    """
+    from scipy.optimize import differential_evolution
+
+    start = time.perf_counter()
+    structure = check_structure(structure)
+    a, b, p_min, p_max, hinf_max = (float(x) for x in (a, b, p_min, p_max, hinf_max))
+    for name, value in (("a", a), ("b", b)):
+        if not math.isfinite(value) or value < 0.0:
+            raise ValueError(f"{name} = {value!r} must be a finite number >= 0")
+    if a == 0.0 and b == 0.0:
+        raise ValueError("a and b are both 0: nothing to maximise")
+    if not (math.isfinite(p_min) and math.isfinite(p_max) and 0.0 < p_min):
+        raise ValueError(f"p_min = {p_min!r} and p_max = {p_max!r} must be finite and > 0")
+    if not p_max > p_min * (1.0 + SEPARATION) ** (2 * len(structure) + 1):
+        raise ValueError(f"p_max = {p_max!r} must be above p_min = {p_min!r} "
+                         f"with room for {len(structure)} ordered sections")
+    if not 0.0 < hinf_max <= 1.0:
+        raise ValueError(f"hinf_max = {hinf_max!r} must be in (0, 1]")
+    if int(maxiter) < 1 or int(popsize) < 1:
+        raise ValueError("maxiter and popsize must be >= 1")
+    evaluator = Evaluator(kv=kv, plant=plant, hinf_max=hinf_max, a=a, b=b,
+                          w_lo=min(1e-2, p_min / 100.0), w_hi=max(1e6, p_max * 1e3))
+
+    def objective(u):
+        # scipy passes (dim, S) when vectorised
+        poles, zeros = decode_batch(np.asarray(u).T, structure, p_min, p_max)
+        return evaluator.penalised(poles, zeros)
+
+    dim = 2 * len(structure)
+    result = differential_evolution(
+        objective, [(0.0, 1.0)] * dim, rng=int(seed), maxiter=int(maxiter), popsize=int(popsize), tol=1e-8,
+        mutation=(0.5, 1.0), recombination=0.9, init="latinhypercube", polish=False, workers=1,
+        updating="deferred", vectorized=True)
+    best_u = np.clip(np.array(result.x), 0.0, 1.0)
+    best = float(objective(best_u[:, None])[0])
+    if best >= 100.0:
+        raise RuntimeError("no cascade satisfies Conditions 1 and 2 within the bounds "
+                           f"(closest: {decode(best_u, structure, p_min, p_max)}); "
+                           "try other bounds, another structure or a larger budget")
+    if polish:
+        best_u, best = _polish(evaluator, objective, structure, p_min, p_max, best_u, best)
+    sections = decode(best_u, structure, p_min, p_max)
+    check = analyze(sections, kv=evaluator.kv, plant=plant)
+    feasible = bool(check.condition_1 and check.condition_2 and check.tzw_stable
+                    and check.hinf_tzw <= hinf_max
+                    and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
+    return DesignResult(
+        sections=sections,
+        structure=structure,
+        cost=cost(check.gm_db, check.pm_deg, a, b),
+        pm_deg=check.pm_deg,
+        gm_db=check.gm_db,
+        hinf_tzw=float(check.hinf_tzw),
+        hinf_tzw_with_hold=hinf_tzw_with_delay(0.5 * CONTROLLER["Ts"].start, sections, evaluator.kv, plant)[0],
+        condition_1=check.condition_1,
+        condition_2=check.condition_2,
+        feasible=feasible,
+        wall_time_s=time.perf_counter() - start,
+        evaluations=evaluator.calls,
+        settings={"kv": evaluator.kv, "a": a, "b": b, "p_min": p_min, "p_max": p_max,
+                  "hinf_max": hinf_max, "seed": int(seed), "maxiter": int(maxiter), "popsize": int(popsize)},
+    )
+
+
+def _polish(evaluator, objective, structure, p_min, p_max, u0, f0):
+    """SLSQP from ``u0`` with ``||T_zw|| <= hinf_max`` as a smooth constraint; kept only if better."""
+    from scipy.optimize import minimize
+
+    cache = {}
+
+    def analyse(u):
+        key = tuple(np.asarray(u, dtype=float))
+        if key not in cache:
+            poles, zeros = decode_batch(np.asarray(u)[None, :], structure, p_min, p_max)
+            gm, pm, _ = evaluator.margins(poles, zeros)
+            sections = tuple(zip(poles[0], zeros[0]))
+            a, b, c, _ = _loop_state_space(evaluator.plant, sections, evaluator.kv)
+            acl = a - 0.5 * np.outer(b, c)
+            norm, _ = linf_norm(acl, b, 0.5 * c, rtol=1e-10)
+            value = cost(gm[0], pm[0], evaluator.a, evaluator.b)
+            cache[key] = (value if math.isfinite(value) else -1e3, norm)
+        return cache[key]
+
+    limit = evaluator.hinf_max * (1.0 - 1e-9)
+    try:
+        res = minimize(lambda u: -analyse(u)[0], u0, method="SLSQP", bounds=[(0.0, 1.0)] * len(u0),
+                       constraints=[{"type": "ineq", "fun": lambda u: limit - analyse(u)[1]}],
+                       options={"maxiter": 100, "ftol": 1e-10, "eps": 1e-8})
+        u1 = np.clip(res.x, 0.0, 1.0)
+    except (ValueError, np.linalg.LinAlgError, ArithmeticError):
+        return u0, f0
+    f1 = float(objective(u1[:, None])[0])
+    if f1 >= 100.0:
+        # SLSQP may end a hair outside the constraint: back off towards u0 to the feasible boundary
+        lo, hi = 0.0, 1.0
+        for _ in range(30):
+            t = 0.5 * (lo + hi)
+            if float(objective((u0 + t * (u1 - u0))[:, None])[0]) < 100.0:
+                lo = t
+            else:
+                hi = t
+        u1 = u0 + lo * (u1 - u0)
+        f1 = float(objective(u1[:, None])[0])
+    if f1 < f0:
+        return u1, f1
+    return u0, f0
