@@ -213,7 +213,7 @@ class FmuComponent(Component):
         elif var.type == "Integer":
             value = int(value)
         elif var.type == "String":
-            value = str(value).encode("utf-8")
+            value = str(value)  # fmpy's setString encodes to UTF-8 itself
         if self._initialized:
             self._call(f"setting {name}", setter, [var.value_reference], [value])
         else:

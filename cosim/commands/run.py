@@ -5,6 +5,11 @@ controller and the plant run as FMUs built from this checkout; the tire and
 the driver as plain-Python cores (``--fmu-all``: as FMUs too).  Writes
 DIR/result.csv (fmpy CSV, written as the run goes), DIR/tau_s.png and
 DIR/summary.json.  Exit status 0 for a completed or diverged run.
+
+``--ssp FILE`` runs an SSP file (from ``eps-cosim export-ssp``, or edited)
+instead of a scenario: every component as an FMU from the file, with its
+parameter bindings and its DefaultExperiment's stop time and step, which
+--param, --stop-time and --step override.
 """
 
 import json
@@ -12,13 +17,16 @@ import sys
 
 from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
 
-HELP = "run a co-simulation scenario (parking, driving)"
+HELP = "run a co-simulation scenario (parking, driving), or an SSP file (--ssp)"
 
 
 def add_arguments(parser):
     from ..scenarios import SCENARIOS
 
-    parser.add_argument("scenario", choices=sorted(SCENARIOS), help="the scenario")
+    parser.add_argument("scenario", nargs="?", choices=sorted(SCENARIOS), help="the scenario (or give --ssp)")
+    parser.add_argument("--ssp", metavar="FILE",
+                        help="run this SSP file (export-ssp's, or edited) instead of a scenario, "
+                             "all components as FMUs")
     add_cascade_arguments(parser)
     parser.add_argument("--param", action="append", default=[], metavar="INSTANCE.NAME=VALUE",
                         help="override a parameter or input start value, e.g. plant.J1=0.05 (repeatable)")
@@ -37,10 +45,20 @@ def add_arguments(parser):
 
 def run(args):
     from ..master import ConfigurationError
-    from ..scenarios import run_scenario
+    from ..scenarios import SCENARIOS, run_scenario
 
     if args.controller is not None and args.section:
         raise UsageError("give --controller or --section, not both")
+    if args.ssp is not None and args.scenario is not None:
+        raise UsageError("give a scenario or --ssp FILE, not both")
+    if args.ssp is None and args.scenario is None:
+        raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + ") or --ssp FILE")
+    if args.ssp is not None:
+        for given, option in ((args.controller is not None or args.section, "--controller/--section"),
+                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
+            if given:
+                raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
+                                 "(override parameters with --param)")
     if args.fmu_all and args.cores:
         raise UsageError("give --fmu-all or --cores, not both")
     for option in ("stop_time", "step", "output_interval"):
@@ -53,9 +71,16 @@ def run(args):
     params = parse_params(args.param)
     fmus = ("plant", "controller", "tire", "driver") if args.fmu_all else () if args.cores else ("plant", "controller")
     try:
-        result = run_scenario(args.scenario, sections=sections, controller=args.controller, params=params,
-                              stop_time=args.stop_time, step=args.step, algorithm=args.algorithm, fmus=fmus,
-                              out_dir=args.out, output_interval=args.output_interval, quiet=args.quiet)
+        if args.ssp is not None:
+            from ..ssp import run_ssp
+
+            result = run_ssp(args.ssp, algorithm=args.algorithm, params=params, stop_time=args.stop_time,
+                             step=args.step, out_dir=args.out, output_interval=args.output_interval,
+                             quiet=args.quiet)
+        else:
+            result = run_scenario(args.scenario, sections=sections, controller=args.controller, params=params,
+                                  stop_time=args.stop_time, step=args.step, algorithm=args.algorithm, fmus=fmus,
+                                  out_dir=args.out, output_interval=args.output_interval, quiet=args.quiet)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     summary = result.summary()

@@ -1,0 +1,53 @@
+"""Export a scenario of the EPS loop as an SSP 1.0 file, for other co-simulation tools.
+
+The file (a zip archive) holds the four FMUs under resources/ and
+SystemStructure.ssd: the instances plant, controller, tire and driver with
+their inputs and outputs, the connections of the EPS loop, the run's
+parameter values and the constant vehicle speed as parameter bindings, and
+a DefaultExperiment with the stop time and, as the Open Simulation
+Platform annotation libcosim reads, the communication step.  Run it with
+'eps-cosim run --ssp FILE', or with libcosim (see the README).
+"""
+
+from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
+
+HELP = "export a scenario as an SSP 1.0 file (FMUs, connections, parameters)"
+
+
+def add_arguments(parser):
+    from ..scenarios import SCENARIOS
+
+    parser.add_argument("out", metavar="OUT.ssp", help="the SSP file to write (replaced if it exists)")
+    parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="parking",
+                        help="the scenario (default: parking)")
+    add_cascade_arguments(parser)
+    parser.add_argument("--param", action="append", default=[], metavar="INSTANCE.NAME=VALUE",
+                        help="override a parameter or input value, e.g. plant.J1=0.05 (repeatable)")
+    parser.add_argument("--stop-time", type=float,
+                        help="stop time of the DefaultExperiment, s (default: the scenario's)")
+    parser.add_argument("--step", type=float, help="communication step, s (default: the scenario's, 1e-4)")
+
+
+def run(args):
+    from ..master import ConfigurationError
+    from ..ssp import export_ssp
+
+    if args.controller is not None and args.section:
+        raise UsageError("give --controller or --section, not both")
+    for option in ("stop_time", "step"):
+        value = getattr(args, option)
+        if value is not None and not (value > 0 and value < float("inf")):
+            raise UsageError(f"--{option.replace('_', '-')} {value!r} must be a finite number > 0")
+    if not args.out.lower().endswith(".ssp"):
+        raise UsageError(f"{args.out!r}: the output file must end in .ssp (libcosim tells archives by it)")
+    sections = None
+    if args.section:
+        ((_, sections),) = cascades_from_args(args)
+    params = parse_params(args.param)
+    try:
+        path = export_ssp(args.out, scenario=args.scenario, sections=sections, controller=args.controller,
+                          params=params, stop_time=args.stop_time, step=args.step)
+    except ConfigurationError as error:
+        raise UsageError(str(error)) from None
+    print(f"{path}: SSP 1.0 of scenario {args.scenario} (plant, controller, tire, driver)")
+    return 0
