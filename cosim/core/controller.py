@@ -4,8 +4,9 @@ Torque map (spec section 2, paper eq. 15 made odd-symmetric)::
 
     tau_a* = sign(tau_s) * K_v(v_car) * max(|tau_s| - tau_s0, 0)
 
-``K_v`` is interpolated linearly in a speed table (held constant beyond its
-ends).  The map output passes through up to :data:`MAX_SECTIONS` first-order
+``K_v`` is interpolated linearly in a speed table at ``|v_car|`` (reversing
+counts as speed, as in the tire's automatic mode), held constant beyond its
+ends.  The map output passes through up to :data:`MAX_SECTIONS` first-order
 sections ``G_i(s) = (s/z_i + 1)/(s/p_i + 1)``, each discretised with the
 Tustin rule at the sample time ``Ts``, and is limited to ``+-tau_a_max``.
 
@@ -132,7 +133,7 @@ class ControllerCore(Core):
         self._sample_count = 0
         self._next_sample = self.start_time
         self._tolerance = 1e-6 * ts
-        self.K_v = self._gain_at(self.v_car)
+        self.K_v = self._gain_at(abs(self.v_car))
         self.tau_a_map = 0.0
         self.tau_a_ref = 0.0
 
@@ -155,7 +156,7 @@ class ControllerCore(Core):
         if self._next_sample > end:
             return
         tau_s = self.tau_s
-        kv = self._gain_at(self.v_car)
+        kv = self._gain_at(abs(self.v_car))
         excess = abs(tau_s) - self.tau_s0
         if excess > 0.0:
             u = kv * excess if tau_s > 0.0 else -kv * excess
