@@ -96,7 +96,7 @@ def plant_parameters(plant=None):
     ------
     ValueError
         For an unknown name, a parameter that does not enter the linear model,
-        or a value outside its declared range.
+        a value outside its declared range, or ``C1 = C2 = 0``.
     """
     values = {name: float(PLANT.defaults()[name]) for name in LINEAR_PLANT_PARAMETERS}
     for name, value in (plant or {}).items():
@@ -112,6 +112,9 @@ def plant_parameters(plant=None):
         if problem:
             raise ValueError(f"plant.{problem}")
         values[name] = float(value)
+    if values["C1"] + values["C2"] <= 0.0:
+        raise ValueError("plant.C1 + plant.C2 must be > 0 for the linear analysis: without any damping the "
+                         "free rotation of the column is an undamped pole at s = 0")
     return values
 
 
@@ -760,7 +763,10 @@ def bode_data(sections=None, kv=None, plant=None, w=None):
     """
     loop = Loop(sections, kv, plant)
     if w is None:
-        w = np.logspace(0, 4, 2000)
+        # from a decade below the lowest corner to a decade above the highest (at least 1 to 1e4 rad/s)
+        lo, hi = loop.frequency_range()
+        lo, hi = min(1.0, 10 ** math.floor(math.log10(lo * 10.0))), max(1e4, 10 ** math.ceil(math.log10(hi / 10.0)))
+        w = np.logspace(math.log10(lo), math.log10(hi), int(500 * math.log10(hi / lo)) + 1)
         norm, w_peak = hinf_tzw(loop=loop)
         w = np.union1d(w, [w_peak])
     return {"w": w, "L": loop.L(w), "T_zw": loop.T_zw(w)}

@@ -140,6 +140,9 @@ def test_bad_inputs_raise_value_error():
         analysis.analyze(plant={"J3": 1.0})
     with pytest.raises(ValueError, match="out of range"):
         analysis.analyze(plant={"J1": -1.0})
+    with pytest.raises(ValueError, match="C1 \\+ plant.C2 must be > 0"):
+        analysis.analyze(plant={"C1": 0.0, "C2": 0.0})
+    assert analysis.analyze(plant={"C1": 0.0}).condition_1  # one damper is enough
 
 
 # ----------------------------------------------------------------------------- the transfer functions
