@@ -68,6 +68,10 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("eps-cosim: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (e.g. `eps-cosim analyze | head`): nothing to report.
+        sys.stderr.close()
+        return 0
     except Exception as error:  # the last line of defence: one line, no traceback
         if os.environ.get("EPS_COSIM_DEBUG"):
             raise

@@ -92,6 +92,7 @@ __all__ = [
     "SineRecord",
     "sine_command",
     "CoreSineRunner",
+    "MasterSineRunner",
     "FmuSineRunner",
     "synthetic_plant_parameters",
     "fit_sine",
@@ -377,6 +378,51 @@ class CoreSineRunner:
             tau_s.append(plant.tau_s)
             tau_a.append(plant.tau_a)
         return time, np.asarray(tau_a) / self.K_m, np.asarray(theta_2), np.asarray(tau_s)
+
+
+class MasterSineRunner:
+    """``run_sine`` as a co-simulation of the master: the ``sysid`` scenario.
+
+    Two instances: ``rig``, a signal source whose ``tau_a_ref`` is
+    :func:`sine_command`, and ``plant`` (the EpsPlant FMU, or the plant core),
+    connected ``rig.tau_a_ref -> plant.tau_a_ref``, with ``plant.tau_h`` and
+    ``plant.tau_l`` held at 0 (free handle, lifted car).  Every sine is a run
+    of :class:`cosim.master.Master` from rest, recording ``theta_2``,
+    ``tau_s`` and ``tau_a`` at every step.
+
+    Parameters
+    ----------
+    fmu_path : path-like or None
+        The EpsPlant FMU; None runs the plant core instead.
+    params, K_m
+        As for :class:`CoreSineRunner`.
+    """
+
+    def __init__(self, fmu_path=None, params=None, K_m=K_M):
+        self.fmu_path = fmu_path
+        self.parameters = synthetic_plant_parameters(params)
+        self.K_m = float(K_m)
+        _check_plant(self.parameters)
+
+    def __call__(self, frequency_hz, amplitude_nm, duration_s, step_s):
+        """Run one sine test from rest; return ``(time, i_q, theta_2, tau_s)`` arrays."""
+        from .components import CoreComponent, FmuComponent, SignalComponent
+        from .master import Master
+
+        omega = 2.0 * math.pi * frequency_hz
+        amplitude = float(amplitude_nm)
+        rig = SignalComponent("rig", {"tau_a_ref": lambda t: amplitude * math.sin(omega * t)})
+        plant = (FmuComponent("plant", self.fmu_path) if self.fmu_path is not None
+                 else CoreComponent("plant", PlantCore))
+        master = Master({"rig": rig, "plant": plant}, ["rig.tau_a_ref -> plant.tau_a_ref"],
+                        inputs={"plant.tau_h": 0.0, "plant.tau_l": 0.0},
+                        parameters={"plant": self.parameters}, order=["rig", "plant"])
+        n = int(math.ceil(duration_s / step_s - 1e-9))
+        result = master.run(n * step_s, step_s, record=["plant.tau_a", "plant.theta_2", "plant.tau_s"])
+        if not result.completed:
+            raise RuntimeError(f"sine test at {frequency_hz:g} Hz stopped: {result.reason}")
+        data = result.data
+        return data["time"], data["plant.tau_a"] / self.K_m, data["plant.theta_2"], data["plant.tau_s"]
 
 
 class FmuSineRunner:

@@ -386,3 +386,26 @@ def test_usage_error_is_what_readers_raise(tmp_path):
     path = write_csv(tmp_path / "bad.csv", ("freq_hz",), [(1.0,)])
     with pytest.raises(UsageError):
         sysid.read_frf_csv(path)
+
+
+def test_the_master_sysid_scenario_equals_the_core_runner(fmu_paths):
+    """The sysid experiment as a co-simulation (signal source 'rig' -> plant FMU) gives the core's series."""
+    from cosim.sysid import CoreSineRunner, MasterSineRunner
+
+    reference = CoreSineRunner()(4.0, 7.0, 1.0, 2e-4)
+    for runner in (MasterSineRunner(), MasterSineRunner(fmu_paths["plant"])):
+        series = runner(4.0, 7.0, 1.0, 2e-4)
+        for expected, found in zip(reference, series):
+            assert len(found) == len(expected) == 5001
+            np.testing.assert_allclose(found, expected, rtol=1e-12, atol=1e-14)
+
+
+def test_identify_cli_runs_the_master_scenario(fmu_paths, capsys):
+    from cosim.cli import main
+
+    assert main(["identify", "--synthetic", "--master", "--fmu", "--count", "6", "--amplitudes", "7",
+                 "--noise", "0", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["input"]["runner"] == "master+fmu"
+    for name, truth in (("J1", 0.044), ("C1", 0.25), ("J2", 0.11), ("C2", 1.35)):
+        assert abs(result[name] / truth - 1) < 0.01

@@ -48,6 +48,9 @@ def add_arguments(parser):
     synthetic.add_argument("--seed", type=str, default="0", help="seed of the noise (default 0)")
     synthetic.add_argument("--fmu", action="store_true",
                            help="run it on the EpsPlant FMU through fmpy (default: the plant core, faster)")
+    synthetic.add_argument("--master", action="store_true",
+                           help="run it as the co-simulation master's sysid scenario: a signal-source "
+                                "instance 'rig' drives plant.tau_a_ref (with --fmu: the plant FMU)")
     synthetic.add_argument("--count", type=str, default="51",
                            help="number of frequencies (default 51, Table II: 1 Hz * 1.0615^(i-1)); another "
                                 "count spans the same 1-19.8 Hz geometrically")
@@ -131,7 +134,17 @@ def _synthetic(args, options):
     keep = bool(args.write_timeseries)
     progress = _progress if sys.stderr.isatty() else None
     started = time.perf_counter()
-    if args.fmu:
+    if args.master:
+        path = None
+        if args.fmu:
+            from ..build import ensure_fmus
+
+            path = ensure_fmus()["plant"]
+        runner = sysid.MasterSineRunner(path, options["plant"], options["K_m"])
+        outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
+                                       options["noise"], options["seed"], keep_records=keep,
+                                       progress=progress)
+    elif args.fmu:
         from ..build import ensure_fmus
 
         path = ensure_fmus()["plant"]
@@ -151,7 +164,7 @@ def _synthetic(args, options):
     truth = sysid.synthetic_plant_parameters(options["plant"])
     info = {
         "source": "synthetic",
-        "runner": "fmu" if args.fmu else "core",
+        "runner": ("master+" if args.master else "") + ("fmu" if args.fmu else "core"),
         "frequencies": len(frequencies),
         "amplitudes_nm": options["amplitudes"],
         "noise": options["noise"],
