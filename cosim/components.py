@@ -140,25 +140,51 @@ def extract_fmu(path):
     return folder
 
 
+def _read_description(name, path):
+    """fmpy's model description of ``path``, or a ComponentError naming the file and the problem."""
+    import zipfile
+
+    from fmpy import read_model_description
+
+    if not path.exists():
+        raise ComponentError(f"{name}: FMU file {path} does not exist")
+    if path.is_dir():
+        raise ComponentError(f"{name}: {path} is a folder; give the .fmu file")
+    if not zipfile.is_zipfile(path):
+        raise ComponentError(f"{name}: {path} is not an FMU: not a zip archive")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            archive.getinfo("modelDescription.xml")
+    except KeyError:
+        raise ComponentError(f"{name}: {path} is not an FMU: the archive has no modelDescription.xml") from None
+    except Exception as error:
+        raise ComponentError(f"{name}: {path} is not a readable zip archive: {error}") from None
+    try:
+        return read_model_description(str(path), validate=False)
+    except Exception as error:
+        text = " ".join(str(error).split())
+        raise ComponentError(f"{name}: {path} has an unreadable modelDescription.xml: {text}") from None
+
+
 class FmuComponent(Component):
     """An FMI 2.0 co-simulation FMU as a component, driven through fmpy."""
 
     kind = "fmu"
 
     def __init__(self, name, path):
-        from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, \
             fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
         from fmpy import calloc, free
 
         self.name = name
         self.path = Path(path)
-        try:
-            description = read_model_description(str(self.path), validate=False)
-        except Exception as error:
-            raise ComponentError(f"{name}: {self.path} is not a readable FMU: {error}") from None
+        description = _read_description(name, self.path)
+        if description.fmiVersion != "2.0":
+            raise ComponentError(f"{name}: {self.path} is an FMI {description.fmiVersion} FMU; "
+                                 "only FMI 2.0 co-simulation FMUs are supported")
         if description.coSimulation is None:
-            raise ComponentError(f"{name}: {self.path} has no co-simulation interface")
+            raise ComponentError(f"{name}: {self.path} has no co-simulation interface "
+                                 "(model exchange only); an FMI 2.0 co-simulation FMU is needed")
         self.description = description
         self.model_name = description.modelName
         self.variables = {
@@ -177,10 +203,14 @@ class FmuComponent(Component):
         callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         self._callbacks = callbacks  # the FMU keeps the pointer: keep the object alive
 
-        folder = extract_fmu(self.path)
-        self.fmu = FMU2Slave(guid=description.guid, unzipDirectory=folder,
-                             modelIdentifier=description.coSimulation.modelIdentifier,
-                             instanceName=name)
+        try:
+            folder = extract_fmu(self.path)
+            self.fmu = FMU2Slave(guid=description.guid, unzipDirectory=folder,
+                                 modelIdentifier=description.coSimulation.modelIdentifier,
+                                 instanceName=name)
+        except Exception as error:
+            raise ComponentError(f"{name}: could not load {self.path} (a corrupt archive, or no binary "
+                                 f"for this platform?): {error}") from None
         try:
             self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
         except Exception as error:
@@ -193,7 +223,8 @@ class FmuComponent(Component):
         self._fatal = False
 
     def _log_text(self):
-        messages = [message for status, message in self.log if status >= 2]
+        # One line: pythonfmu's fatal messages contain newlines.
+        messages = [" ".join(message.split()) for status, message in self.log if status >= 2]
         return ("; FMU log: " + " | ".join(messages[-3:])) if messages else ""
 
     def _call(self, what, function, *args):
@@ -245,7 +276,9 @@ class FmuComponent(Component):
         end = offset + n
 
         def read():
-            if get_real(component, refs, n, buffer) > 1:
+            status = get_real(component, refs, n, buffer)
+            if status > 1:
+                self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
                 raise ComponentError(f"{self.name}: fmi2GetReal failed{self._log_text()}")
             values[offset:end] = buffer
         return read
@@ -260,7 +293,9 @@ class FmuComponent(Component):
         def write():
             for i, slot in pairs:
                 buffer[i] = values[slot]
-            if set_real(component, refs, n, buffer) > 1:
+            status = set_real(component, refs, n, buffer)
+            if status > 1:
+                self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
                 raise ComponentError(f"{self.name}: fmi2SetReal failed{self._log_text()}")
         return write
 
@@ -273,6 +308,10 @@ class FmuComponent(Component):
         """The message for a failed fmi2DoStep (and, after fmi2Fatal, no more calls)."""
         if status == _FATAL:
             self._fatal = True
+        if status == 2 and self.log and self.log[-1][1].startswith("KeyboardInterrupt"):
+            # Ctrl-C landed in the FMU's Python code (eps-cosim FMUs then discard the step):
+            # the run was interrupted, it did not fail.
+            raise KeyboardInterrupt
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
         return f"{self.name}: fmi2DoStep(t={t:.6g}, h={h:.6g}) returned fmi2{label}{self._log_text()}"
 
@@ -306,3 +345,51 @@ class FmuComponent(Component):
         except Exception:
             pass
 
+
+
+class SignalComponent(Component):
+    """A source of signals given as functions of time, e.g. a test rig's excitation.
+
+    Parameters
+    ----------
+    name : str
+    signals : dict
+        ``{output name: function of t}``.  Like the other components, the
+        value is evaluated at ``t`` in ``step(t, h)`` and holds over the step.
+    """
+
+    kind = "signal"
+
+    def __init__(self, name, signals):
+        self.name = name
+        self.signals = dict(signals)
+        self.values = {key: 0.0 for key in self.signals}
+        self.variables = {key: VariableInfo(key, "output", "Real", description="signal source")
+                          for key in self.signals}
+
+    def set(self, name, value):
+        raise KeyError(f"{self.name} has no parameters; it has the outputs {', '.join(self.signals)}")
+
+    def initialize(self, start_time, stop_time):
+        for key, function in self.signals.items():
+            self.values[key] = float(function(start_time))
+
+    def output_reader(self, names, values, offset):
+        current = self.values
+        pairs = tuple((offset + i, name) for i, name in enumerate(names))
+
+        def read():
+            for slot, name in pairs:
+                values[slot] = current[name]
+        return read
+
+    def input_writer(self, names, values, slots):
+        raise KeyError(f"{self.name} has no inputs")
+
+    def step(self, t, h):
+        current = self.values
+        for key, function in self.signals.items():
+            current[key] = function(t)
+
+    def bind_step(self):
+        return self.step
