@@ -37,11 +37,13 @@ FMU reuse
     reuses them for every co-simulation it runs: after a run it calls
     ``fmi2Terminate`` and ``fmi2Reset`` (pythonfmu then re-creates the Python
     slave, so no state leaks from one car to the next) and sets the next car's
-    parameters.  Measured on the 2-core development machine this saves about
-    25 ms per sample against fresh instances (``fmi2Instantiate`` reads the
-    model description and imports the slave), with bit-identical results.  The
-    FMUs' shared libraries stay loaded for the life of the process: a pythonfmu
-    library must never be unloaded and loaded again in one process.
+    parameters.  Measured on the 2-core development machine (interleaved pairs,
+    same car fresh and reused), this saves a fixed ~24 ms per sample against
+    fresh instances (reading the model description and ``fmi2Instantiate``
+    for two FMUs): half of a 0.01 s run, ~15% of a 0.1 s run, lost in the
+    noise from 1 s on; the results are bit-identical.  The FMUs' shared
+    libraries stay loaded for the life of the process: a pythonfmu library
+    must never be unloaded and loaded again in one process.
 
 Files in the output folder
     ``sweep.json``
@@ -167,10 +169,12 @@ class Spread:
 
     @property
     def low(self):
+        """Lower end of the range, ``nominal (1 - fraction)``."""
         return self.nominal * (1.0 - self.fraction)
 
     @property
     def high(self):
+        """Upper end of the range, ``nominal (1 + fraction)``."""
         return self.nominal * (1.0 + self.fraction)
 
     @property
@@ -456,10 +460,10 @@ _FINGERPRINT = None
 
 
 def code_fingerprint():
-    """A short hash of the eps-cosim sources that compute a sample, as loaded in this process.
+    """A short hash of the eps-cosim source files that compute a sample, read once per process.
 
     The client and every worker must agree on it, or a sweep would mix results
-    of different code.
+    of different code; ``sweep.json`` records it.
     """
     global _FINGERPRINT
     if _FINGERPRINT is None:
@@ -492,6 +496,7 @@ class FmuBundle:
 
     @classmethod
     def from_paths(cls, paths, instances=("plant", "controller")):
+        """Read the FMUs of ``instances`` from ``{instance: path}`` (e.g. :func:`cosim.build.ensure_fmus`)."""
         files = {}
         for instance in instances:
             data = Path(paths[instance]).read_bytes()

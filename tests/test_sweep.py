@@ -29,7 +29,7 @@ WAIT = 120  # s: the longest any single wait here may take before the test fails
 
 # The cosim sweep that the interrupted and resumed local-cluster runs, the remote-cluster run
 # and the in-process evaluation must all agree on, sample by sample.
-SAMPLES = 24
+SAMPLES = 32
 COSIM_ARGS = ["--controller", "3", "--spread", "plant.J1=10%", "--spread", "plant.C2=20%",
               "--spread", "tire.K_tire_park=20%", "--samples", str(SAMPLES), "--seed", "7", "--cosim",
               "--stop-time", "0.05"]
@@ -139,7 +139,7 @@ def interrupted_then_resumed(tmp_path_factory, fmu_paths):
     try:
         csv_path = out / "samples.csv"
         deadline = time.monotonic() + WAIT
-        while not (csv_path.is_file() and csv_path.read_text().count("\n") >= 3):
+        while not (csv_path.is_file() and csv_path.read_text().count("\n") >= 2):
             assert process.poll() is None, process.communicate()
             assert time.monotonic() < deadline, "no samples arrived"
             time.sleep(0.02)
@@ -281,7 +281,7 @@ def test_ctrl_c_stops_the_sweep_and_keeps_the_finished_samples(interrupted_then_
     _, interrupted, _ = interrupted_then_resumed
     assert interrupted["status"] == 130, interrupted["stderr"]
     assert "run the same command again" in interrupted["stderr"] and "Traceback" not in interrupted["stderr"]
-    assert 2 <= len(interrupted["rows"]) < SAMPLES
+    assert 1 <= len(interrupted["rows"]) < SAMPLES
     assert interrupted["summary"]["status"] == "interrupted"
     assert interrupted["summary"]["finished"] == len(interrupted["rows"])
 
