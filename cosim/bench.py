@@ -117,7 +117,6 @@ def _core_steps_only(stop_time, step):
 def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
     """Run every measurement; return a dict of medians (s) and derived figures."""
     from .build import ensure_fmus
-    from .master import Master  # noqa: F401  (import cost outside the timings)
     from .monolithic import simulate_monolithic
     from .scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
 

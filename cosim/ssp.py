@@ -878,11 +878,9 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         For a malformed SSP, missing FMU, unknown connector, bad binding, or
         no stop time or step (in the file or given).
     """
-    import json
-
-    from .metrics import vibration_index
     from .paper import TABLE_IV
-    from .scenarios import DEFAULT_RECORD, DIVERGENCE_LIMIT, ScenarioResult, _ProgressBar
+    from .scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, ScenarioResult, _ProgressBar, prepare_output,
+                            tau_s_metrics, write_outputs)
 
     system = path if isinstance(path, SspSystem) else read_ssp(path)
     try:
@@ -901,15 +899,8 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         record = [name for name in DEFAULT_RECORD if name in outputs]
         limits = {"plant.tau_s": DIVERGENCE_LIMIT} if "plant.tau_s" in outputs else {}
 
-        files, csv_path = {}, None
-        if out_dir is not None:
-            out = Path(out_dir)
-            out.mkdir(parents=True, exist_ok=True)
-            files = {"csv": out / "result.csv", "plot": out / "tau_s.png", "summary": out / "summary.json"}
-            for file in files.values():
-                if file.exists():
-                    file.unlink()
-            csv_path = files["csv"]
+        files = prepare_output(out_dir)
+        csv_path = files.get("csv")
         if progress is None and not quiet:
             progress = _ProgressBar(f"{system.name} (SSP)")
         master = build_ssp_master(system, algorithm=algorithm, params=params)
@@ -917,30 +908,11 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
                          output_interval=output_interval, limits=limits, csv_path=csv_path, progress=progress)
     finally:
         system.close()
-    index, max_abs = None, float("nan")
-    if "plant.tau_s" in run.traces:
-        times, tau_s = run.traces["plant.tau_s"]
-        finite = tau_s[np.isfinite(tau_s)]
-        max_abs = float(np.abs(finite).max()) if len(finite) else float("nan")
-        if run.completed:
-            index = vibration_index(times - system.start_time, tau_s, stop_time - system.start_time)
+    index, max_abs = tau_s_metrics(run, stop_time, system.start_time)
     result = SspResult(ssp=Path(system.path), result=ScenarioResult(
         scenario=system.name, controller=label, sections=sections, run=run, vibration_index=index,
         max_abs_tau_s=max_abs, files=files))
-    if out_dir is not None:
-        from .plots import plot_run
-
-        if run.completed:
-            state = f" - vibration index {index:.3f} N.m" if index is not None else ""
-        elif run.diverged:
-            state = f" - diverged at {run.diverged_at:.3f} s"
-        else:
-            state = f" - {run.status}"
-        if len(run.data) > 1 and "plant.tau_s" in record:
-            plot_run(run.data, files["plot"], f"{system.name} (SSP), controller {label}{state}")
-        else:
-            files.pop("plot", None)
-        files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
+    write_outputs(result, f"{system.name} (SSP), controller {label}")
     return result
 
 

@@ -168,3 +168,14 @@ def test_nonfinite_signal_is_divergence():
     assert result.diverged
     assert "driver.tau_h" in result.reason and "not finite" in result.reason
     assert result.steps == 6  # the step from t = 5e-4 is the sixth
+
+
+def test_a_given_speed_replaces_the_scenarios_constant_input():
+    from cosim.scenarios import run_scenario
+
+    result = run_scenario("parking", params={"controller": {"v_car": 16.6667}}, fmus=(), stop_time=0.3)
+    data = result.data
+    active = np.abs(data["plant.tau_s"][:-1]) > 2.5
+    # row k+1 holds the map output of the sample taken with row k's tau_s
+    gain = np.abs(data["controller.tau_a_map"][1:][active]) / (np.abs(data["plant.tau_s"][:-1][active]) - 2.0)
+    np.testing.assert_allclose(gain, 8.0, rtol=1e-4)  # K_v at 60 km/h from the speed table
