@@ -38,6 +38,9 @@ def add_arguments(parser):
     parser.add_argument("--fmu-all", action="store_true", help="run the tire and the driver as FMUs too")
     parser.add_argument("--cores", action="store_true",
                         help="run every component as a plain-Python core (no FMI), for comparison")
+    parser.add_argument("--fmu", action="append", default=[], metavar="INSTANCE=PATH",
+                        help="run INSTANCE (plant, controller, tire, driver) as the FMU file PATH instead of "
+                             "the one built from this checkout; it must have the same interface (repeatable)")
     parser.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -61,6 +64,10 @@ def run(args):
                                  "(override parameters with --param)")
     if args.fmu_all and args.cores:
         raise UsageError("give --fmu-all or --cores, not both")
+    fmu_paths = _parse_fmu_options(args.fmu)
+    if fmu_paths and (args.ssp is not None or args.cores):
+        raise UsageError("--fmu does not apply to " + ("--ssp (the SSP names its FMUs)" if args.ssp is not None
+                                                       else "--cores (every component a core)"))
     for option in ("stop_time", "step", "output_interval"):
         value = getattr(args, option)
         if value is not None and not (value > 0 and value < float("inf")):
@@ -70,6 +77,7 @@ def run(args):
         ((_, sections),) = cascades_from_args(args)
     params = parse_params(args.param)
     fmus = ("plant", "controller", "tire", "driver") if args.fmu_all else () if args.cores else ("plant", "controller")
+    fmus = fmus + tuple(instance for instance in fmu_paths if instance not in fmus)
     try:
         if args.ssp is not None:
             from ..ssp import run_ssp
@@ -80,7 +88,8 @@ def run(args):
         else:
             result = run_scenario(args.scenario, sections=sections, controller=args.controller, params=params,
                                   stop_time=args.stop_time, step=args.step, algorithm=args.algorithm, fmus=fmus,
-                                  out_dir=args.out, output_interval=args.output_interval, quiet=args.quiet)
+                                  fmu_paths=fmu_paths or None, out_dir=args.out,
+                                  output_interval=args.output_interval, quiet=args.quiet)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     summary = result.summary()
@@ -94,6 +103,24 @@ def run(args):
         print(f"eps-cosim: error: {result.run.reason} (results so far in {summary['result_csv']})", file=sys.stderr)
         return 1
     return 0
+
+
+def _parse_fmu_options(texts):
+    """``--fmu INSTANCE=PATH`` values -> ``{instance: path}``."""
+    from ..core import SPECS
+
+    found = {}
+    for text in texts:
+        instance, sep, path = text.partition("=")
+        instance = instance.strip()
+        if not sep or not path.strip():
+            raise UsageError(f"--fmu {text!r} is not INSTANCE=PATH; instances: {', '.join(SPECS)}")
+        if instance not in SPECS:
+            raise UsageError(f"--fmu {text!r}: unknown instance {instance!r}; instances: {', '.join(SPECS)}")
+        if instance in found:
+            raise UsageError(f"--fmu given twice for {instance}")
+        found[instance] = path.strip()
+    return found
 
 
 def _text(summary):

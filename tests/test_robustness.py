@@ -1,0 +1,693 @@
+"""Bad input, faults and limits: clear errors, no crash, nothing lost (issue 8).
+
+1. The FMUs, through raw FMI 2.0 calls (fmpy's ``FMU2Slave`` and its
+   ctypes functions, so that every status is seen, not raised): non-finite
+   inputs, bad step sizes and times, steps far longer than the internal
+   step, exceptions inside a core, invalid parameters and calls out of
+   order.  pythonfmu 0.7.0 cannot return fmi2Error from Python (see
+   ``fmu_src/eps_fmu.py``): a refused step is fmi2Discard with the state
+   unchanged, invalid parameters are fmi2Fatal at exitInitializationMode.
+   The cases that end in fmi2Fatal, or that might crash, run in a
+   subprocess.
+2. The CLI, end to end through ``cosim.cli.main``: every bad name, value or
+   FMU file is exit status 2 with one line that names the problem and what
+   would be valid, never a traceback.
+3. Results are never lost: a run that fails or is interrupted mid-way keeps
+   its CSV and says so in summary.json; a rerun into the same folder leaves
+   no file of the earlier run.
+"""
+
+import ctypes
+import json
+import math
+import subprocess
+import sys
+import textwrap
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+from fmpy.util import read_csv
+
+import cosim.scenarios
+from cosim.cli import main
+from cosim.core import DriverCore
+from cosim.master import ConfigurationError
+from cosim.scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
+
+OK, DISCARD, ERROR, FATAL = 0, 2, 3, 4
+H = 1e-3
+INSTANCES = ["plant", "controller", "tire", "driver"]
+
+
+def inputs_at(instance, k):
+    """Finite, deterministic inputs for step ``k``."""
+    t = k * H
+    if instance == "plant":
+        return {"tau_h": 3.0 * math.sin(20 * t), "tau_a_ref": 15.0 * math.sin(50 * t + 0.3),
+                "tau_l": -4.0 * math.cos(30 * t)}
+    if instance == "controller":
+        return {"tau_s": 5.0 * math.sin(40 * t), "v_car": 3.0 + 2.0 * math.sin(10 * t)}
+    if instance == "tire":
+        return {"theta_2": 0.9 * math.sin(25 * t), "v_car": 0.0}
+    return {"theta_1": 0.4 * math.sin(15 * t), "omega_1": 6.0 * math.cos(15 * t)}
+
+
+class Extracted:
+    """One FMU file, extracted once, and its variables."""
+
+    def __init__(self, path, folder):
+        self.path = Path(path)
+        self.md = read_model_description(str(path))
+        self.dir = extract(str(path), unzipdir=str(folder))
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self.types = {v.name: v.type for v in self.md.modelVariables}
+        self.reals = [v.name for v in self.md.modelVariables if v.type == "Real"]
+        self.inputs = [v.name for v in self.md.modelVariables if v.causality == "input"]
+
+
+class Raw:
+    """One FMU instance driven by raw FMI calls; statuses are returned, not raised.
+
+    The FMI log goes to ``self.log`` as ``(status, message)``, like
+    ``cosim.components.FmuComponent`` collects it.
+    """
+
+    def __init__(self, extracted, name="raw", logging_on=True):
+        self.x = extracted
+        self.log = []
+
+        def logger(env, instance, status, category, message):
+            self.log.append((status, message.decode("utf-8", "replace")))
+
+        from fmpy import calloc, free
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        self._callbacks = callbacks
+        md = extracted.md
+        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=extracted.dir,
+                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+        self.fmu.instantiate(callbacks=callbacks, loggingOn=logging_on)
+        self.c = self.fmu.component
+        self.dll = self.fmu.dll
+
+    def init(self, params=None, start=0.0):
+        dll, c = self.dll, self.c
+        assert dll.fmi2SetupExperiment(c, 0, 0.0, start, 0, 0.0) == OK
+        assert dll.fmi2EnterInitializationMode(c) == OK
+        for name, value in (params or {}).items():
+            vr = [self.x.vr[name]]
+            {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger,
+             "String": self.fmu.setString}[self.x.types[name]](vr, [value])
+        return dll.fmi2ExitInitializationMode(c)
+
+    def set_real(self, values):
+        n = len(values)
+        vrs = (ctypes.c_uint * n)(*[self.x.vr[name] for name in values])
+        data = (ctypes.c_double * n)(*values.values())
+        return self.dll.fmi2SetReal(self.c, vrs, n, data)
+
+    def reals(self):
+        return np.array(self.fmu.getReal([self.x.vr[name] for name in self.x.reals]))
+
+    def step(self, t, h):
+        return self.dll.fmi2DoStep(self.c, t, h, 1)
+
+    def drive(self, k0, k1):
+        """Steps k0 .. k1-1 with :func:`inputs_at`; every Real after each step."""
+        rows = []
+        for k in range(k0, k1):
+            assert self.set_real(inputs_at(self.instance, k)) == OK
+            assert self.step(k * H, H) == OK, self.log
+            rows.append(self.reals())
+        return np.array(rows)
+
+    def state_json(self):
+        state = self.fmu.getFMUstate()
+        data = json.loads(self.fmu.serializeFMUstate(state))
+        self.fmu.freeFMUstate(state)
+        return data
+
+    def errors(self):
+        return [message for status, message in self.log if status >= ERROR]
+
+    def free(self):
+        # Never fmpy's freeInstance: it unloads pythonfmu's library, which cannot be loaded again.
+        self.dll.fmi2Terminate(self.c)
+        self.dll.fmi2FreeInstance(self.c)
+
+
+@pytest.fixture(scope="module")
+def fmus(fmu_paths, tmp_path_factory):
+    return {name: Extracted(path, tmp_path_factory.mktemp(name)) for name, path in fmu_paths.items()}
+
+
+def make(fmus, instance, name="raw", **kwargs):
+    raw = Raw(fmus[instance], name, **kwargs)
+    raw.instance = instance
+    return raw
+
+
+# --- 1. The FMUs ----------------------------------------------------------------------------
+
+NONFINITE_CASES = [(instance, name, value)
+                   for instance, names in (("plant", ["tau_h", "tau_a_ref", "tau_l"]),
+                                           ("controller", ["tau_s", "v_car"]),
+                                           ("tire", ["theta_2", "v_car"]),
+                                           ("driver", ["theta_1", "omega_1"]))
+                   for name in names for value in (math.nan, math.inf, -math.inf)]
+
+
+@pytest.mark.parametrize("instance, name, bad", NONFINITE_CASES)
+def test_nonfinite_input_discards_the_step_and_keeps_the_state(fmus, instance, name, bad):
+    reference = make(fmus, instance, "reference")
+    fmu = make(fmus, instance, "faulty")
+    assert reference.init() == OK and fmu.init() == OK
+    reference.drive(0, 20)
+    fmu.drive(0, 20)
+    expected = reference.drive(20, 30)  # the run the refused step must not disturb
+    saved = fmu.fmu.getFMUstate()
+    reals_before, state_before = fmu.reals(), fmu.state_json()
+
+    assert fmu.set_real({name: bad}) == OK
+    status = fmu.step(20 * H, H)
+    assert status == DISCARD
+    (message,) = fmu.errors()
+    assert f"input {name} = {bad!r}" in message and "not finite" in message
+    # Nothing moved but the bad input itself.
+    index = fmus[instance].reals.index(name)
+    after = fmu.reals()
+    assert math.isnan(after[index]) if math.isnan(bad) else after[index] == bad
+    keep = [i for i in range(len(after)) if i != index]
+    assert after[keep].tobytes() == reals_before[keep].tobytes()
+    state_after = fmu.state_json()
+    state_after["core"][name] = state_before["core"][name]
+    assert state_after == state_before
+
+    # A retry with a finite input goes on exactly as if the refused step had never been asked for.
+    np.testing.assert_array_equal(fmu.drive(20, 30), expected)
+    # So does a restore of the state saved before it.
+    assert fmu.fmu.fmi2SetFMUstate(fmu.c, saved) == OK
+    np.testing.assert_array_equal(fmu.drive(20, 30), expected)
+    fmu.fmu.freeFMUstate(saved)
+    assert not fmu.errors()[1:]
+    reference.free()
+    fmu.free()
+
+
+def test_discard_is_all_pythonfmu_can_report(fmus):
+    """What a master sees after the Discard: pythonfmu 0.7.0's fixed answers (documented in the README)."""
+    fmu = make(fmus, "plant")
+    assert fmu.init() == OK
+    fmu.drive(0, 5)
+    assert fmu.set_real({"tau_h": math.nan}) == OK
+    assert fmu.step(5 * H, H) == DISCARD
+    last = ctypes.c_double()
+    assert fmu.dll.fmi2GetRealStatus(fmu.c, 2, ctypes.byref(last)) == OK  # fmi2LastSuccessfulTime
+    assert last.value == 5 * H
+    terminated = ctypes.c_int()
+    assert fmu.dll.fmi2GetBooleanStatus(fmu.c, 3, ctypes.byref(terminated)) == OK  # fmi2Terminated
+    assert terminated.value == 1  # pythonfmu sets it on every Discard and never clears it ...
+    fmu.drive(5, 8)  # ... although the FMU steps on normally
+    assert fmu.dll.fmi2GetBooleanStatus(fmu.c, 3, ctypes.byref(terminated)) == OK and terminated.value == 1
+    fmu.free()
+
+
+BAD_STEPS = [
+    (0.0, 0.0, "the step size must be finite and > 0 s"),
+    (0.0, -1e-3, "the step size must be finite and > 0 s"),
+    (0.0, math.nan, "the step size must be finite and > 0 s"),
+    (0.0, math.inf, "the step size must be finite and > 0 s"),
+    (math.nan, 1e-3, "the current time must be finite"),
+    (math.inf, 1e-3, "the current time must be finite"),
+]
+
+
+@pytest.mark.parametrize("instance", INSTANCES)
+def test_bad_step_size_or_time_is_refused(fmus, instance):
+    fmu = make(fmus, instance)
+    assert fmu.init() == OK
+    fmu.drive(0, 5)
+    before = fmu.state_json()
+    for t, h, problem in BAD_STEPS:
+        fmu.log.clear()
+        assert fmu.step(t, h) == DISCARD, (t, h)
+        (message,) = fmu.errors()
+        assert problem in message and f"h = {h!r}" in message
+        assert fmu.state_json() == before
+    fmu.drive(5, 8)  # and it goes on
+    fmu.free()
+
+
+def test_long_step_is_substepped_and_stays_finite(fmus):
+    """A plant step of 0.5 s = 5000 internal RK4 steps: the same as 5000 steps of 1e-4 s."""
+    inputs = {"tau_h": 2.0, "tau_a_ref": 10.0, "tau_l": -3.0}
+    long_, short = make(fmus, "plant", "long"), make(fmus, "plant", "short")
+    for fmu in (long_, short):
+        assert fmu.init() == OK and fmu.set_real(inputs) == OK
+    assert long_.step(0.0, 0.5) == OK
+    for k in range(5000):
+        assert short.step(k * 1e-4, 1e-4) == OK
+    result = long_.reals()
+    assert np.all(np.isfinite(result))
+    np.testing.assert_allclose(result, short.reals(), rtol=1e-9, atol=1e-12)
+    # The column has turned: the loads do not balance.
+    assert abs(result[fmus["plant"].reals.index("theta_2")]) > 0.1
+    long_.free()
+    short.free()
+
+
+def test_controller_long_step_takes_every_sample(fmus):
+    long_, short = make(fmus, "controller", "long"), make(fmus, "controller", "short")
+    for fmu in (long_, short):
+        assert fmu.init({"Ts": 2e-4}) == OK and fmu.set_real({"tau_s": 4.0, "v_car": 0.0}) == OK
+    assert long_.step(0.0, 0.5) == OK
+    for k in range(2500):
+        assert short.step(k * 2e-4, 2e-4) == OK
+    np.testing.assert_allclose(long_.reals(), short.reals(), rtol=1e-12)
+    long_.free()
+    short.free()
+
+
+def test_step_needing_too_many_internal_steps_is_refused(fmus):
+    plant = make(fmus, "plant")
+    assert plant.init() == OK
+    before = plant.state_json()
+    assert plant.step(0.0, 5000.0) == DISCARD  # 5e7 RK4 steps of 1e-4 s
+    (message,) = plant.errors()
+    assert "5e+07 internal steps of 0.0001 s" in message and "shorter communication steps" in message
+    assert plant.state_json() == before
+    plant.drive(0, 3)
+    plant.free()
+
+    controller = make(fmus, "controller")
+    assert controller.init() == OK
+    controller.drive(0, 3)
+    # A time far ahead of the controller's clock would take 1e10 samples of Ts to catch up.
+    assert controller.step(1e6, H) == DISCARD
+    (message,) = controller.errors()
+    assert "next sample is due at t = 0.003" in message and "continue from the previous step" in message
+    controller.drive(3, 6)
+    controller.free()
+
+
+def test_exception_inside_the_core_is_a_discard_not_fatal(fmus):
+    """J1 = 0 set after initialisation (fixed parameters must not change then): the core raises."""
+    plant = make(fmus, "plant")
+    assert plant.init() == OK
+    plant.drive(0, 5)
+    saved = plant.fmu.getFMUstate()
+    assert plant.set_real({"J1": 0.0}) == OK
+    assert plant.step(5 * H, H) == DISCARD
+    (message,) = plant.errors()
+    assert "ZeroDivisionError" in message and "restore a saved FMU state" in message
+    # The instance is alive: restore, go on, free.
+    assert plant.fmu.fmi2SetFMUstate(plant.c, saved) == OK
+    rows = plant.drive(5, 10)
+    assert np.all(np.isfinite(rows))
+    plant.fmu.freeFMUstate(saved)
+    plant.free()
+
+
+# Cases that end in fmi2Fatal (pythonfmu then releases the Python instance, so nothing may be
+# called after it) or that might crash: in a fresh interpreter, which must print nothing.
+_SUBPROCESS = textwrap.dedent(r'''
+    import ctypes, json, sys
+    from fmpy import extract, read_model_description, calloc, free
+    from fmpy.fmi2 import (FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE,
+                           fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE)
+
+    results = []
+    for case in json.loads(sys.argv[1]):
+        md = read_model_description(case["fmu"])
+        vr = {v.name: v.valueReference for v in md.modelVariables}
+        types = {v.name: v.type for v in md.modelVariables}
+        log = []
+        def logger(env, instance, status, category, message, log=log):
+            log.append([status, message.decode("utf-8", "replace")])
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(case["fmu"]),
+                        modelIdentifier=md.coSimulation.modelIdentifier, instanceName="sub")
+        fmu.instantiate(callbacks=cb, loggingOn=case.get("logging", True))
+        c, dll = fmu.component, fmu.dll
+        status = None
+        if case["what"] == "step_first":
+            status = dll.fmi2DoStep(c, 0.0, 1e-3, 1)
+        else:
+            dll.fmi2SetupExperiment(c, 0, 0.0, case.get("start", 0.0), 0, 0.0)
+            dll.fmi2EnterInitializationMode(c)
+            for name, value in case.get("params", {}).items():
+                {"Real": fmu.setReal, "Integer": fmu.setInteger, "String": fmu.setString}[types[name]](
+                    [vr[name]], [value])
+            status = dll.fmi2ExitInitializationMode(c)
+            if case["what"] == "nan_input" and status == 0:
+                fmu.setReal([vr[case["input"]]], [float("nan")])
+                status = dll.fmi2DoStep(c, 0.0, 1e-3, 1)
+        if status != 4:  # after fmi2Fatal, no FMI call at all
+            dll.fmi2Terminate(c)
+            dll.fmi2FreeInstance(c)
+        results.append({"status": status, "log": log})
+    print(json.dumps(results))
+''')
+
+BAD_PARAMETERS = [
+    ("plant", {"J1": 0.0}, ["J1 = 0.0 is out of range: must be > 0"]),
+    ("plant", {"J2": -0.1}, ["J2 = -0.1 is out of range: must be > 0"]),
+    ("plant", {"K": 0.0}, ["K = 0.0 is out of range: must be > 0"]),
+    ("plant", {"omega_m": -1.0}, ["omega_m = -1.0 is out of range: must be > 0"]),
+    ("plant", {"h_max": 0.0}, ["h_max = 0.0 is out of range: must be > 0"]),
+    ("plant", {"C1": -0.5}, ["C1 = -0.5 is out of range: must be >= 0"]),
+    ("plant", {"J1": 0.0, "K": -1.0}, ["J1 = 0.0 is out of range", "K = -1.0 is out of range"]),
+    ("controller", {"Ts": 0.0}, ["Ts = 0.0 is out of range: must be > 0"]),
+    ("controller", {"p_1": 0.0}, ["p_1 = 0.0 is out of range: must be > 0"]),
+    ("controller", {"z_2": -5.0}, ["z_2 = -5.0 is out of range: must be > 0"]),
+    ("controller", {"n_sections": 5}, ["n_sections = 5 is out of range: must be >= 0 and <= 4"]),
+    ("controller", {"n_sections": -1}, ["n_sections = -1 is out of range: must be >= 0 and <= 4"]),
+    ("controller", {"kv_speed_3": 1.0}, ["kv_speed_3 = 1.0 must be > kv_speed_2 = 2.7778",
+                                         "must increase strictly"]),
+    ("controller", {"kv_points": 0}, ["kv_points = 0 is out of range: must be >= 1 and <= 6"]),
+    ("tire", {"theta_max": 0.0}, ["theta_max = 0.0 is out of range: must be > 0"]),
+    ("tire", {"mode": 3}, ["mode = 3 is out of range: must be >= 0 and <= 2"]),
+    ("driver", {"angle_table": "0,0; 1"}, ["angle_table entry 2 '1' is not 'time,angle'"]),
+    ("driver", {"angle_table": "0,0; 2,1; 1,0"}, ["angle_table times must increase"]),
+]
+
+
+@pytest.fixture(scope="module")
+def subprocess_results(fmu_paths):
+    cases = [{"fmu": str(fmu_paths[instance]), "what": "init", "params": params}
+             for instance, params, _ in BAD_PARAMETERS]
+    cases += [{"fmu": str(fmu_paths[instance]), "what": "step_first"} for instance in INSTANCES]
+    cases.append({"fmu": str(fmu_paths["plant"]), "what": "init", "start": float("nan")})
+    cases.append({"fmu": str(fmu_paths["plant"]), "what": "nan_input", "input": "tau_h", "logging": False})
+    done = subprocess.run([sys.executable, "-c", _SUBPROCESS, json.dumps(cases)], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return {"stdout": done.stdout, "stderr": done.stderr, "results": json.loads(done.stdout)}
+
+
+@pytest.mark.parametrize("index", range(len(BAD_PARAMETERS)),
+                         ids=[f"{i}-{'-'.join(p)}" for i, p, _ in BAD_PARAMETERS])
+def test_invalid_parameter_is_rejected_at_exit_initialization_mode(subprocess_results, index):
+    instance, params, expected = BAD_PARAMETERS[index]
+    result = subprocess_results["results"][index]
+    # fmi2Fatal: pythonfmu turns the exception into Fatal; it has no way to say fmi2Error.
+    assert result["status"] == FATAL
+    errors = [message for status, message in result["log"] if status == ERROR]
+    assert len(errors) == 1, result["log"]
+    for text in expected:
+        assert text in errors[0]
+
+
+def test_do_step_before_initialization_is_an_error_not_a_crash(subprocess_results):
+    first = len(BAD_PARAMETERS)
+    for result in subprocess_results["results"][first:first + len(INSTANCES)]:
+        assert result["status"] == DISCARD
+        assert [m for s, m in result["log"] if s == ERROR] == [
+            "doStep called before exitInitializationMode: call fmi2SetupExperiment, "
+            "fmi2EnterInitializationMode and fmi2ExitInitializationMode first"]
+
+
+def test_nonfinite_start_time_is_rejected(subprocess_results):
+    result = subprocess_results["results"][len(BAD_PARAMETERS) + len(INSTANCES)]
+    assert result["status"] == FATAL
+    assert "start time nan (fmi2SetupExperiment) is not finite" in result["log"][0][1]
+
+
+def test_messages_go_only_through_the_fmi_logger(subprocess_results):
+    # Nothing printed by the FMUs in all the cases above; stdout is the one JSON line.
+    assert subprocess_results["stderr"] == ""
+    assert subprocess_results["stdout"].count("\n") == 1
+    # pythonfmu passes messages on only with loggingOn = fmi2True: with False, the Discard is silent.
+    result = subprocess_results["results"][-1]
+    assert result["status"] == DISCARD and result["log"] == []
+
+
+def test_fatal_at_initialization_in_the_master_is_a_configuration_error(fmu_paths):
+    """Parameters that bypass the master's own checks reach the FMU: its log message is reported."""
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario, params={"plant": {"J1": -1.0}})
+    master = build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=fmu_paths)
+    with pytest.raises(ConfigurationError) as error:
+        master.run(0.01, 1e-4)
+    text = str(error.value)
+    assert "plant" in text and "J1 = -1.0 is out of range: must be > 0" in text and "\n" not in text
+    assert master.components["plant"]._fatal  # so no FMI call followed the Fatal
+    # The process is intact: the next run, with new instances, works.
+    again = build_master(scenario, resolve_parameters(scenario), fmu_paths=fmu_paths)
+    assert again.run(0.01, 1e-4).completed
+
+
+# --- 2. The CLI -------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def bad_files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bad_fmus")
+    (folder / "text.fmu").write_text("not an FMU")
+    with zipfile.ZipFile(folder / "empty.fmu", "w") as archive:
+        archive.writestr("resources/readme.txt", "no modelDescription.xml here")
+    with zipfile.ZipFile(folder / "badxml.fmu", "w") as archive:
+        archive.writestr("modelDescription.xml", "<fmiModelDescription fmiVersion='2.0'")
+    (folder / "truncated.fmu").write_bytes(b"PK\x03\x04" + b"\x00" * 40)
+    return folder
+
+
+def built(fmu_paths, *instances, but=None):
+    """``--fmu`` options for the session's FMUs, so that the CLI does not rebuild while others edit sources."""
+    return [option for instance in instances if instance != but
+            for option in ("--fmu", f"{instance}={fmu_paths[instance]}")]
+
+
+def _usage_error(capsys, argv):
+    """Run the CLI; assert exit 2 and one line; return that line."""
+    status = main(argv)
+    out, err = capsys.readouterr()
+    assert status == 2, (argv, out, err)
+    assert "Traceback" not in out + err
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("eps-cosim: error: ")
+    return lines[0]
+
+
+CLI_USAGE_ERRORS = [
+    (["--param", "plnt.J1=0.05"], ["unknown instance 'plnt'", "instances: plant, controller, tire, driver"]),
+    (["--param", "plant.J7=0.05"], ["plant has no parameter or input 'J7'", "it has: J1, C1"]),
+    (["--param", "plant.theta_1=0.1"], ["plant has no parameter or input 'theta_1'", "tau_h"]),
+    (["--param", "plant.J1=abc"], ["'abc' is not a valid Real for plant.J1"]),
+    (["--param", "plant.J1"], ["'plant.J1' is not INSTANCE.NAME=VALUE"]),
+    (["--param", "plant.J1=-1"], ["plant.J1 = -1.0 is out of range: must be > 0"]),
+    (["--param", "plant.J1=nan"], ["plant.J1 = nan is not finite"]),
+    (["--param", "controller.n_sections=2.5"], ["'2.5' is not a valid Integer for controller.n_sections"]),
+    (["--param", "controller.n_sections=7"], ["n_sections = 7 is out of range: must be >= 0 and <= 4"]),
+    (["--param", "controller.kv_speed_3=1"], ["kv_speed_3 = 1.0 must be > kv_speed_2", "increase strictly"]),
+    (["--param", "driver.angle_table=0,0;x"], ["angle_table entry 2 'x' is not 'time,angle'"]),
+    (["--step", "abc"], ["argument --step: invalid float value: 'abc'"]),
+    (["--step", "0"], ["--step 0.0 must be a finite number > 0"]),
+    (["--stop-time", "nan"], ["--stop-time nan must be a finite number > 0"]),
+    (["--section", "100"], ["--section '100' is not P:Z"]),
+    (["--section", "a:5"], ["pole 'a' is not a number"]),
+    (["--controller", "9"], ["argument --controller: invalid choice: 9"]),
+    (["--algorithm", "newton"], ["argument --algorithm: invalid choice", "newton", "gauss-seidel", "jacobi"]),
+    (["--fmu", "plnt=x.fmu"], ["unknown instance 'plnt'", "instances: plant, controller, tire, driver"]),
+    (["--fmu", "plant"], ["--fmu 'plant' is not INSTANCE=PATH"]),
+    (["--fmu", "plant=a.fmu", "--fmu", "plant=b.fmu"], ["--fmu given twice for plant"]),
+    (["--fmu", "plant=a.fmu", "--cores"], ["--fmu does not apply to --cores"]),
+]
+
+
+@pytest.mark.parametrize("argv, expected", CLI_USAGE_ERRORS, ids=[" ".join(a) for a, _ in CLI_USAGE_ERRORS])
+def test_cli_bad_value_is_exit_2_and_one_line(capsys, tmp_path, argv, expected):
+    line = _usage_error(capsys, ["run", "parking", "--stop-time", "0.01", "--out", str(tmp_path / "o"),
+                                 "--quiet"] + argv)
+    for text in expected:
+        assert text in line
+
+
+def test_cli_unknown_scenario_and_command(capsys):
+    line = _usage_error(capsys, ["run", "parkin"])
+    assert "invalid choice" in line and "parkin" in line and "parking" in line and "driving" in line
+    line = _usage_error(capsys, ["rn", "parking"])
+    assert "invalid choice" in line and "rn" in line and "run" in line
+
+
+BAD_FMUS = [
+    ("plant", "missing.fmu", ["plant: FMU file", "missing.fmu does not exist"]),
+    ("plant", "text.fmu", ["text.fmu is not an FMU: not a zip archive"]),
+    ("controller", "empty.fmu", ["empty.fmu is not an FMU: the archive has no modelDescription.xml"]),
+    ("plant", "badxml.fmu", ["badxml.fmu has an unreadable modelDescription.xml"]),
+    ("tire", "truncated.fmu", ["truncated.fmu is not an FMU"]),
+    ("plant", ".", ["is a folder; give the .fmu file"]),
+]
+
+
+@pytest.mark.parametrize("instance, name, expected", BAD_FMUS, ids=[f"{i}={n}" for i, n, _ in BAD_FMUS])
+def test_cli_missing_or_corrupt_fmu_is_exit_2(capsys, tmp_path, bad_files, fmu_paths, instance, name, expected):
+    path = bad_files / name
+    line = _usage_error(capsys, ["run", "parking", "--stop-time", "0.01", "--out", str(tmp_path / "o"),
+                                 "--quiet", "--fmu", f"{instance}={path}"] + built(fmu_paths, "plant", "controller",
+                                                                                  but=instance))
+    for text in expected:
+        assert text in line
+
+
+def test_cli_fmu_with_another_interface_is_exit_2(capsys, tmp_path, fmu_paths):
+    """The Driver FMU where the plant belongs: every mismatch named, and what the plant needs."""
+    line = _usage_error(capsys, ["run", "parking", "--stop-time", "0.01", "--out", str(tmp_path / "o"),
+                                 "--quiet", "--fmu", f"plant={fmu_paths['driver']}"] + built(fmu_paths, "controller"))
+    assert f"plant: {fmu_paths['driver']} (model Driver) does not have the interface of EpsPlant" in line
+    for text in ("tau_h is output, not input", "no input tau_a_ref", "theta_1 is input, not output",
+                 "no output tau_s",
+                 "EpsPlant has inputs tau_h, tau_a_ref, tau_l; outputs theta_1, omega_1, theta_2, omega_2, tau_s"):
+        assert text in line
+    # A parameter the run sets must exist too: the tire's mode on a Driver FMU.
+    line = _usage_error(capsys, ["run", "parking", "--stop-time", "0.01", "--out", str(tmp_path / "o"), "--quiet",
+                                 "--fmu", f"tire={fmu_paths['driver']}", *built(fmu_paths, "plant", "controller")])
+    assert "no input theta_2" in line and "no parameter mode" in line
+
+
+def test_cli_fmu_option_runs_the_given_file(capsys, tmp_path, fmu_paths):
+    copy = tmp_path / "my plant.fmu"
+    copy.write_bytes(Path(fmu_paths["plant"]).read_bytes())
+    out = tmp_path / "o"
+    status = main(["run", "parking", "--stop-time", "0.02", "--out", str(out), "--quiet", "--json",
+                   "--fmu", f"plant={copy}", "--fmu", f"tire={fmu_paths['tire']}"] + built(fmu_paths, "controller"))
+    printed, err = capsys.readouterr()
+    assert status == 0, err
+    summary = json.loads(printed)
+    assert summary["status"] == "completed" and summary["steps"] == 200
+    # The same run with the built FMUs and the tire as a core gives the same result.
+    reference = run_scenario("parking", stop_time=0.02, fmu_paths=fmu_paths)
+    data = read_csv(str(out / "result.csv"))
+    np.testing.assert_array_equal(data["plant.tau_s"], reference.data["plant.tau_s"])
+
+
+# --- 3. Results are never lost ----------------------------------------------------------------
+
+def _nan_driver_from(monkeypatch, t_bad):
+    """The driver core's torque turns NaN from ``t_bad`` on: the plant FMU then refuses the step."""
+    original = DriverCore.step
+
+    def step(self, t, h):
+        original(self, t, h)
+        if t >= t_bad - 1e-12:
+            self.tau_h = math.nan
+
+    monkeypatch.setattr(DriverCore, "step", step)
+
+
+def _check_files(out, status, rows):
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == status
+    data = np.atleast_1d(read_csv(str(out / "result.csv")))
+    assert len(data) == rows
+    return summary, data
+
+
+def test_fmu_failure_mid_run_keeps_the_csv(capsys, tmp_path, monkeypatch, fmu_paths):
+    _nan_driver_from(monkeypatch, 0.25)
+    out = tmp_path / "o"
+    status = main(["run", "parking", "--stop-time", "0.4", "--out", str(out), "--quiet"]
+                  + built(fmu_paths, "plant", "controller"))
+    printed, err = capsys.readouterr()
+    assert status == 1
+    assert "FAILED" in printed and "Traceback" not in printed + err
+    (line,) = err.strip().splitlines()
+    assert "plant: fmi2DoStep(t=0.25, h=0.0001) returned fmi2Discard" in line
+    assert "input tau_h = nan at t = 0.25" in line and f"results so far in {out / 'result.csv'}" in line
+    # Rows for t = 0 .. 0.25 (the 2500 steps done): everything recorded, written as the run went.
+    summary, data = _check_files(out, "failed", 2501)
+    assert data["time"][-1] == pytest.approx(0.25)
+    assert np.all(np.isfinite(data["plant.tau_s"]))
+    assert "fmi2Discard" in summary["reason"] and (out / "tau_s.png").is_file()
+
+
+def _fmu_core_module(fmu_paths, instance):
+    """The FMU's core module in this process (pythonfmu runs the FMU in the host's interpreter)."""
+    name = f"eps_core_{Path(fmu_paths[instance]).parent.name}.{instance}"
+    assert name in sys.modules, f"{name} is not loaded: the FMU did not run in this interpreter"
+    return sys.modules[name]
+
+
+def _break_fmu_core(monkeypatch, fmu_paths, instance, core_name, t_bad, error):
+    """Make the core inside an FMU raise ``error`` at ``t_bad``."""
+    run_scenario("parking", stop_time=0.01, fmu_paths=fmu_paths)  # load the FMUs' modules
+    core_class = getattr(_fmu_core_module(fmu_paths, instance), core_name)
+    original = core_class.step
+
+    def step(self, t, h):
+        if t >= t_bad - 1e-12:
+            raise error
+        original(self, t, h)
+
+    monkeypatch.setattr(core_class, "step", step)
+
+
+def test_exception_inside_an_fmu_core_mid_run_fails_the_run_cleanly(tmp_path, monkeypatch, fmu_paths):
+    _break_fmu_core(monkeypatch, fmu_paths, "controller", "ControllerCore", 0.3, RuntimeError("broken"))
+    result = run_scenario("parking", stop_time=0.5, fmu_paths=fmu_paths, out_dir=tmp_path)
+    assert result.run.status == "failed"
+    assert "controller: fmi2DoStep(t=0.3, h=0.0001) returned fmi2Discard" in result.run.reason
+    assert "RuntimeError: broken" in result.run.reason
+    _check_files(tmp_path, "failed", 3001)
+    # The FMU was not left Fatal: it was terminated and freed normally.
+    monkeypatch.undo()
+    assert run_scenario("parking", stop_time=0.01, fmu_paths=fmu_paths).run.completed
+
+
+def test_ctrl_c_inside_an_fmu_step_is_an_interruption(tmp_path, monkeypatch, fmu_paths):
+    _break_fmu_core(monkeypatch, fmu_paths, "plant", "PlantCore", 0.2, KeyboardInterrupt())
+    result = run_scenario("parking", stop_time=0.5, fmu_paths=fmu_paths, out_dir=tmp_path)
+    assert result.run.status == "interrupted"
+    _check_files(tmp_path, "interrupted", 2001)
+
+
+def test_ctrl_c_keeps_the_csv_and_says_interrupted(capsys, tmp_path, monkeypatch, fmu_paths):
+    class Interrupting:
+        """A progress bar whose first update is hit by Ctrl-C."""
+
+        hits = 0
+
+        def __init__(self, label):
+            pass
+
+        def __call__(self, fraction):
+            if Interrupting.hits == 0:
+                Interrupting.hits += 1
+                raise KeyboardInterrupt
+
+    monkeypatch.setattr(cosim.scenarios, "_ProgressBar", Interrupting)
+    out = tmp_path / "o"
+    status = main(["run", "parking", "--stop-time", "0.5", "--out", str(out)] + built(fmu_paths, "plant", "controller"))
+    printed, err = capsys.readouterr()
+    assert status == 130 and "INTERRUPTED: interrupted at t = 0.2 s" in printed
+    # The progress update comes every 2000 steps, after the rows so far were written.
+    summary, data = _check_files(out, "interrupted", 2001)
+    assert data["time"][-1] == pytest.approx(0.2) and summary["steps"] == 2000
+
+
+def test_rerun_into_the_same_folder_leaves_nothing_of_the_earlier_run(tmp_path, monkeypatch, fmu_paths):
+    first = run_scenario("parking", stop_time=0.05, fmu_paths=fmu_paths, out_dir=tmp_path)
+    assert first.run.completed
+    for name in ("result.csv", "tau_s.png", "summary.json"):
+        assert (tmp_path / name).is_file()
+    # A rerun that fails at its first step records only t = 0 and makes no plot:
+    # the earlier plot must not stay behind as if it were this run's.
+    _nan_driver_from(monkeypatch, 0.0)
+    second = run_scenario("parking", stop_time=0.05, fmu_paths=fmu_paths, out_dir=tmp_path)
+    assert second.run.status == "failed"
+    assert not (tmp_path / "tau_s.png").exists()
+    summary, data = _check_files(tmp_path, "failed", 1)
+    assert summary["plot"] is None and summary["steps"] == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "summary.json"]
