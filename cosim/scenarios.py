@@ -17,6 +17,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from .components import ComponentError, CoreComponent, FmuComponent
 from .core import CORES, SPECS
 from .core.controller import MAX_SECTIONS
@@ -36,6 +38,9 @@ __all__ = [
     "controller_parameters",
     "resolve_parameters",
     "check_parameters",
+    "prepare_output",
+    "tau_s_metrics",
+    "write_outputs",
     "build_master",
     "run_scenario",
 ]
@@ -197,6 +202,14 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
                 components[instance] = CoreComponent(instance, CORES[instance])
         if inputs is None:
             inputs = {"controller.v_car": scenario.v_car, "tire.v_car": scenario.v_car}
+        # A value given for a constant input (--param controller.v_car=...) replaces
+        # the scenario's: the master would otherwise set it and then overwrite it.
+        inputs = dict(inputs)
+        parameters = {instance: dict(values) for instance, values in (parameters or {}).items()}
+        for text in list(inputs):
+            instance, name = text.split(".", 1)
+            if name in parameters.get(instance, {}):
+                inputs[text] = parameters[instance].pop(name)
         return Master(components, EPS_CONNECTIONS, inputs=inputs, parameters=parameters,
                       order=GAUSS_SEIDEL_ORDER, algorithm=algorithm)
     except ComponentError as error:
@@ -335,45 +348,69 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
     step = scenario.step if step is None else float(step)
 
-    files = {}
-    csv_path = None
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        files = {"csv": out / "result.csv", "plot": out / "tau_s.png", "summary": out / "summary.json"}
-        for path in files.values():
-            if path.exists():
-                path.unlink()
-        csv_path = files["csv"]
+    files = prepare_output(out_dir)
+    csv_path = files.get("csv")
 
     if progress is None and not quiet:
         progress = _ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
     run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
                      limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
-    times, tau_s = run.traces["plant.tau_s"]
-    finite_tau = tau_s[[math.isfinite(v) for v in tau_s]]
-    max_abs = float(abs(finite_tau).max()) if len(finite_tau) else float("nan")
-    index = None
-    if run.completed:
-        index = vibration_index(times, tau_s, stop_time)
+    index, max_abs = tau_s_metrics(run, stop_time)
     result = ScenarioResult(scenario=name, controller=label, sections=_sections_of(parameters), run=run,
                             vibration_index=index, max_abs_tau_s=max_abs, files=files)
-    if out_dir is not None:
-        from .plots import plot_run
-
-        if run.status == "completed":
-            state = f" - vibration index {index:.3f} N.m"
-        elif run.diverged:
-            state = f" - diverged at {run.diverged_at:.3f} s"
-        else:
-            state = f" - {run.status}"
-        if len(run.data) > 1:
-            plot_run(run.data, files["plot"], f"{name}, controller {label}{state}")
-        else:
-            del files["plot"]
-        files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
+    write_outputs(result, f"{name}, controller {label}")
     return result
+
+
+def prepare_output(out_dir):
+    """The result files of a run in ``out_dir`` (created), with earlier ones removed.
+
+    Returns ``{}`` when ``out_dir`` is None, else ``{"csv", "plot", "summary"}``
+    paths: a rerun into the same folder never mixes old and new files.
+    """
+    if out_dir is None:
+        return {}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {"csv": out / "result.csv", "plot": out / "tau_s.png", "summary": out / "summary.json"}
+    for path in files.values():
+        if path.exists():
+            path.unlink()
+    return files
+
+
+def tau_s_metrics(run, stop_time, start_time=0.0):
+    """``(vibration index or None, max |tau_s|)`` of a run from its full-rate ``plant.tau_s`` trace."""
+    if "plant.tau_s" not in run.traces:
+        return None, float("nan")
+    times, tau_s = run.traces["plant.tau_s"]
+    finite = tau_s[np.isfinite(tau_s)]
+    max_abs = float(np.abs(finite).max()) if len(finite) else float("nan")
+    index = None
+    if run.completed:
+        index = vibration_index(times - start_time, tau_s, stop_time - start_time)
+    return index, max_abs
+
+
+def write_outputs(result, title):
+    """The plot and the summary of a finished run into ``result.files`` (if any)."""
+    files, run = result.files, result.run
+    if not files:
+        return
+    from .plots import plot_run
+
+    if run.completed:
+        state = f" - vibration index {result.vibration_index:.3f} N.m" if result.vibration_index is not None else ""
+    elif run.diverged:
+        state = f" - diverged at {run.diverged_at:.3f} s"
+    else:
+        state = f" - {run.status}"
+    if len(run.data) > 1 and "plant.tau_s" in run.data.dtype.names:
+        plot_run(run.data, files["plot"], title + state)
+    else:
+        files.pop("plot", None)
+    files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
 
 
 class _ProgressBar:
