@@ -319,13 +319,17 @@ def test_exception_inside_the_core_is_a_discard_not_fatal(fmus):
 # Cases that end in fmi2Fatal (pythonfmu then releases the Python instance, so nothing may be
 # called after it) or that might crash: in a fresh interpreter, which must print nothing.
 _SUBPROCESS = textwrap.dedent(r'''
-    import ctypes, json, sys
+    import ctypes, json, sys, tempfile
     from fmpy import extract, read_model_description, calloc, free
     from fmpy.fmi2 import (FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE,
                            fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE)
 
     results = []
+    scratch = tempfile.TemporaryDirectory(prefix="eps_robustness_")
+    folders = {}
     for case in json.loads(sys.argv[1]):
+        if case["fmu"] not in folders:
+            folders[case["fmu"]] = extract(case["fmu"], unzipdir=f"{scratch.name}/{len(folders)}")
         md = read_model_description(case["fmu"])
         vr = {v.name: v.valueReference for v in md.modelVariables}
         types = {v.name: v.type for v in md.modelVariables}
@@ -336,7 +340,7 @@ _SUBPROCESS = textwrap.dedent(r'''
         cb.logger = fmi2CallbackLoggerTYPE(logger)
         cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(case["fmu"]),
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=folders[case["fmu"]],
                         modelIdentifier=md.coSimulation.modelIdentifier, instanceName="sub")
         fmu.instantiate(callbacks=cb, loggingOn=case.get("logging", True))
         c, dll = fmu.component, fmu.dll
@@ -358,6 +362,7 @@ _SUBPROCESS = textwrap.dedent(r'''
             dll.fmi2FreeInstance(c)
         results.append({"status": status, "log": log})
     print(json.dumps(results))
+    scratch.cleanup()
 ''')
 
 BAD_PARAMETERS = [
