@@ -23,6 +23,7 @@ to the CSV file as the run goes.
 import math
 import operator
 import time
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -131,9 +132,12 @@ class _CsvWriter:
         self.file.write(",".join(f'"{name}"' for name in names) + "\n")
         self.written = 0
 
-    def append(self, rows, upto):
+    def append(self, rows, width):
+        """Write the rows of the flat buffer ``rows`` not yet written."""
+        upto = len(rows) // width
         if upto > self.written:
-            np.savetxt(self.file, rows[self.written:upto], fmt="%.17g", delimiter=",")
+            block = np.array(rows[self.written * width:upto * width]).reshape(-1, width)
+            np.savetxt(self.file, block, fmt="%.17g", delimiter=",")
             self.file.flush()
             self.written = upto
 
@@ -325,66 +329,79 @@ class Master:
             reader()
 
         step_functions = [self.components[instance].bind_step() for instance in self.order]
-        nothing = _nothing
-        writers = [write.get(instance, nothing) for instance in self.order]
-        readers_in_order = [read.get(instance, nothing) for instance in self.order]
-        stages = list(zip(writers, step_functions, readers_in_order, self.order))
+        stages = [(write.get(instance), step_function, read.get(instance), instance)
+                  for instance, step_function in zip(self.order, step_functions)]
 
+        # Rows and traces grow in flat array('d') buffers: appending a tuple of
+        # floats is one C call, where a numpy row assignment costs microseconds.
         names = ["time"] + record
-        capacity = n_steps // every + 2
-        table = np.empty((capacity, len(names)))
+        width = len(names)
+        rows = array("d")
         record_get = operator.itemgetter(*[slots[text] for text in record]) if record else None
         single = len(record) == 1
         watched = [(text, slots[text], float(limit)) for text, limit in limits.items()]
-        trace = np.empty((n_steps + 1, len(watched)))
+        traced = array("d")
         trace_get = operator.itemgetter(*[slot for _, slot, _ in watched]) if watched else None
+        single_watch = len(watched) == 1
 
-        def store_row(row, t):
-            table[row, 0] = t
+        def store_row(t):
+            rows.append(t)
             if record_get is not None:
-                table[row, 1:] = (record_get(values),) if single else record_get(values)
+                if single:
+                    rows.append(record_get(values))
+                else:
+                    rows.extend(record_get(values))
+
+        def store_trace():
+            if single_watch:
+                traced.append(trace_get(values))
+            elif watched:
+                traced.extend(trace_get(values))
 
         writer = _CsvWriter(csv_path, names) if csv_path is not None else None
-        row = 0
-        store_row(row, start_time)
-        row = 1
-        if watched:
-            trace[0] = trace_get(values)
+        store_row(start_time)
+        store_trace()
         status, reason, diverged_at = "completed", None, None
         taken = 0
         chunk = 2000
         gauss_seidel = self.algorithm == "gauss-seidel"
         isfinite = math.isfinite
+        # Ctrl-C sets a flag that the loop reads between steps: a KeyboardInterrupt
+        # raised inside an FMU's Python code would make pythonfmu report fmi2Fatal.
+        interrupted = []
+        previous_handler = _catch_sigint(interrupted)
         try:
             for i in range(n_steps):
                 t = start_time + i * step
                 h = step if i < n_steps - 1 else stop_time - t
                 if gauss_seidel:
                     for write_inputs, step_function, read_outputs, instance in stages:
-                        write_inputs()
+                        if write_inputs is not None:
+                            write_inputs()
                         code = step_function(t, h)
                         if code and code > 1:
                             raise ComponentError(self.components[instance].step_failure(code, t, h))
-                        read_outputs()
+                        if read_outputs is not None:
+                            read_outputs()
                 else:
                     for write_inputs, _, _, _ in stages:
-                        write_inputs()
+                        if write_inputs is not None:
+                            write_inputs()
                     for _, step_function, _, instance in stages:
                         code = step_function(t, h)
                         if code and code > 1:
                             raise ComponentError(self.components[instance].step_failure(code, t, h))
                     for _, _, read_outputs, _ in stages:
-                        read_outputs()
+                        if read_outputs is not None:
+                            read_outputs()
                 taken = i + 1
+                store_trace()
                 total = sum(values)
-                if watched:
-                    trace[taken] = trace_get(values)
-                if total - total != 0.0:
+                if total - total != 0.0:  # NaN or inf somewhere; cheaper than isfinite per value
                     bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
                     status, diverged_at = "diverged", t + h
                     reason = f"{', '.join(bad)} not finite at t = {t + h:.6g} s"
-                    store_row(row, t + h)
-                    row += 1
+                    store_row(t + h)
                     break
                 for text, slot, limit in watched:
                     if abs(values[slot]) > limit:
@@ -392,35 +409,41 @@ class Master:
                         reason = f"|{text}| = {abs(values[slot]):.4g} exceeds {limit:g} at t = {t + h:.6g} s"
                         break
                 if status == "diverged":
-                    store_row(row, t + h)
-                    row += 1
+                    store_row(t + h)
                     break
                 if taken % every == 0 or taken == n_steps:
-                    store_row(row, t + h)
-                    row += 1
+                    store_row(t + h)
+                if taken % 64 == 0 and interrupted:
+                    raise KeyboardInterrupt
                 if taken % chunk == 0:
                     if writer is not None:
-                        writer.append(table, row)
+                        writer.append(rows, width)
                     if progress is not None:
                         progress(taken / n_steps)
         except ComponentError as error:
             status, reason = "failed", str(error)
         except KeyboardInterrupt:
             status, reason = "interrupted", f"interrupted at t = {start_time + taken * step:.6g} s"
+        except Exception as error:  # a core or a callback raised: the run failed, its results stay
+            status, reason = "failed", (f"{type(error).__name__} at t = {start_time + taken * step:.6g} s: "
+                                        f"{error}")
         finally:
+            _restore_sigint(previous_handler)
             if writer is not None:
-                writer.append(table, row)
+                writer.append(rows, width)
                 writer.close()
             for instance in self.order:
                 self.components[instance].terminate()
         if progress is not None:
             progress(1.0 if status == "completed" else taken / n_steps)
 
-        data = np.empty(row, dtype=[(name, "f8") for name in names])
+        table = np.array(rows).reshape(-1, width)
+        data = np.empty(len(table), dtype=[(name, "f8") for name in names])
         for j, name in enumerate(names):
-            data[name] = table[:row, j]
+            data[name] = table[:, j]
         times = start_time + np.arange(taken + 1) * step
         times[-1] = min(times[-1], stop_time)
+        trace = np.array(traced).reshape(-1, max(1, len(watched)))
         traces = {text: (times, trace[:taken + 1, j].copy()) for j, (text, _, _) in enumerate(watched)}
         return RunResult(data=data, status=status, stop_time=stop_time, step=step, steps=taken,
                          wall_time_s=time.perf_counter() - wall_start, algorithm=self.algorithm,
@@ -428,5 +451,28 @@ class Master:
                          csv_path=Path(csv_path) if csv_path is not None else None)
 
 
-def _nothing():
-    return None
+def _catch_sigint(flag):
+    """Make SIGINT append to ``flag`` instead of raising; return the previous handler (or None)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is not signal.default_int_handler:
+        return None  # somebody else handles Ctrl-C: leave it alone
+
+    def handler(signum, frame):
+        if flag:  # a second Ctrl-C: stop now
+            raise KeyboardInterrupt
+        flag.append(True)
+
+    signal.signal(signal.SIGINT, handler)
+    return previous
+
+
+def _restore_sigint(previous):
+    if previous is not None:
+        import signal
+
+        signal.signal(signal.SIGINT, previous)

@@ -348,12 +348,17 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
     step = scenario.step if step is None else float(step)
 
-    files = prepare_output(out_dir)
-    csv_path = files.get("csv")
-
     if progress is None and not quiet:
         progress = _ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
+    # Only now, with the system wired and checked, are earlier results replaced.
+    try:
+        files = prepare_output(out_dir)
+    except Exception:
+        for component in master.components.values():
+            component.terminate()
+        raise
+    csv_path = files.get("csv")
     run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
                      limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
     index, max_abs = tau_s_metrics(run, stop_time)
@@ -372,6 +377,8 @@ def prepare_output(out_dir):
     if out_dir is None:
         return {}
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigurationError(f"output folder {out} is a file; give a folder")
     out.mkdir(parents=True, exist_ok=True)
     files = {"csv": out / "result.csv", "plot": out / "tau_s.png", "summary": out / "summary.json"}
     for path in files.values():

@@ -179,3 +179,56 @@ def test_a_given_speed_replaces_the_scenarios_constant_input():
     # row k+1 holds the map output of the sample taken with row k's tau_s
     gain = np.abs(data["controller.tau_a_map"][1:][active]) / (np.abs(data["plant.tau_s"][:-1][active]) - 2.0)
     np.testing.assert_allclose(gain, 8.0, rtol=1e-4)  # K_v at 60 km/h from the speed table
+
+
+def test_a_core_that_raises_fails_the_run_and_keeps_its_record(tmp_path):
+    scenario = SCENARIOS["parking"]
+    master = build_master(scenario, resolve_parameters(scenario), fmus=())
+    tire = master.components["tire"].core
+
+    def broken(t, h):
+        if t >= 0.01:
+            raise ZeroDivisionError("boom")
+
+    tire.step = broken
+    csv = tmp_path / "r.csv"
+    result = master.run(0.1, 1e-4, record=["plant.tau_s"], csv_path=csv)
+    assert result.status == "failed" and "ZeroDivisionError" in result.reason and "boom" in result.reason
+    assert result.steps == 100 and len(read_csv(str(csv))) == 101
+
+
+def test_ctrl_c_between_steps_interrupts_cleanly(tmp_path):
+    import os
+    import signal
+
+    scenario = SCENARIOS["parking"]
+    master = build_master(scenario, resolve_parameters(scenario), fmus=())
+    driver = master.components["driver"].core
+    original = driver.step
+
+    def step_and_signal(t, h):
+        original(t, h)
+        if abs(t - 0.005) < 1e-9:
+            os.kill(os.getpid(), signal.SIGINT)  # as a user's Ctrl-C, in the middle of the loop
+
+    driver.step = step_and_signal
+    result = master.run(0.1, 1e-4, record=["plant.tau_s"], csv_path=tmp_path / "r.csv")
+    assert result.status == "interrupted"
+    assert 50 <= result.steps <= 50 + 64
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_configuration_error_leaves_earlier_results_alone(tmp_path, capsys):
+    from cosim.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "parking", "--cores", "--stop-time", "0.05", "--out", str(out), "--quiet"]) == 0
+    before = (out / "result.csv").read_bytes()
+    assert main(["run", "parking", "--fmu", "plant=/nonexistent/EpsPlant.fmu", "--stop-time", "0.05",
+                 "--out", str(out), "--quiet"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert (out / "result.csv").read_bytes() == before
+    file = tmp_path / "a_file"
+    file.write_text("x")
+    assert main(["run", "parking", "--cores", "--stop-time", "0.05", "--out", str(file), "--quiet"]) == 2
+    assert "is a file" in capsys.readouterr().err
