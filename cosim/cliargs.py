@@ -11,6 +11,7 @@ from .paper import TABLE_IV
 
 __all__ = [
     "UsageError",
+    "positive_number",
     "parse_section",
     "parse_param",
     "parse_params",
@@ -23,13 +24,14 @@ class UsageError(Exception):
     """A command-line value is malformed or out of range (exit status 2)."""
 
 
-def _positive_number(text, what):
+def positive_number(text, what, unit=""):
+    """``text`` as a finite float > 0, or :class:`UsageError` naming ``what``."""
     try:
         value = float(text)
     except ValueError:
         raise UsageError(f"{what} {text!r} is not a number") from None
     if not math.isfinite(value) or value <= 0.0:
-        raise UsageError(f"{what} {text!r} must be a finite number > 0 (rad/s)")
+        raise UsageError(f"{what} {text!r} must be a finite number > 0" + (f" ({unit})" if unit else ""))
     return value
 
 
@@ -38,8 +40,8 @@ def parse_section(text):
     parts = text.split(":")
     if len(parts) != 2:
         raise UsageError(f"--section {text!r} is not P:Z (pole:zero in rad/s, e.g. 1000:55.3)")
-    return (_positive_number(parts[0], f"--section {text!r}: pole"),
-            _positive_number(parts[1], f"--section {text!r}: zero"))
+    return (positive_number(parts[0], f"--section {text!r}: pole", "rad/s"),
+            positive_number(parts[1], f"--section {text!r}: zero", "rad/s"))
 
 
 def parse_param(text, specs=SPECS):

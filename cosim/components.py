@@ -18,7 +18,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["VariableInfo", "Component", "CoreComponent", "FmuComponent", "ComponentError", "extract_fmu"]
+__all__ = ["VariableInfo", "Component", "CoreComponent", "FmuComponent", "SignalComponent", "ComponentError",
+           "extract_fmu", "fmi2_callbacks"]
 
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
 _FATAL = 4
@@ -166,15 +167,32 @@ def _read_description(name, path):
         raise ComponentError(f"{name}: {path} has an unreadable modelDescription.xml: {text}") from None
 
 
+def fmi2_callbacks(log):
+    """FMI 2.0 callback functions whose logger appends ``(status, message)`` to the list ``log``.
+
+    Keep the returned object alive as long as the instance: the FMU holds its pointer.
+    """
+    from fmpy import calloc, free
+    from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
+                           fmi2CallbackLoggerTYPE)
+
+    def logger(env, instance, status, category, message):
+        log.append((status, message.decode("utf-8", "replace")))
+
+    callbacks = fmi2CallbackFunctions()
+    callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+    callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+    callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+    return callbacks
+
+
 class FmuComponent(Component):
     """An FMI 2.0 co-simulation FMU as a component, driven through fmpy."""
 
     kind = "fmu"
 
     def __init__(self, name, path):
-        from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, \
-            fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
-        from fmpy import calloc, free
+        from fmpy.fmi2 import FMU2Slave
 
         self.name = name
         self.path = Path(path)
@@ -193,14 +211,7 @@ class FmuComponent(Component):
             for v in description.modelVariables
         }
         self.log = []
-
-        def logger(env, instance, status, category, message):
-            self.log.append((status, message.decode("utf-8", "replace")))
-
-        callbacks = fmi2CallbackFunctions()
-        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
-        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        callbacks = fmi2_callbacks(self.log)
         self._callbacks = callbacks  # the FMU keeps the pointer: keep the object alive
 
         try:

@@ -352,12 +352,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         progress = _ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
     # Only now, with the system wired and checked, are earlier results replaced.
-    try:
-        files = prepare_output(out_dir)
-    except Exception:
-        for component in master.components.values():
-            component.terminate()
-        raise
+    files = prepare_output(out_dir, master)
     csv_path = files.get("csv")
     run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
                      limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
@@ -368,18 +363,24 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     return result
 
 
-def prepare_output(out_dir):
+def prepare_output(out_dir, master=None):
     """The result files of a run in ``out_dir`` (created), with earlier ones removed.
 
     Returns ``{}`` when ``out_dir`` is None, else ``{"csv", "plot", "summary"}``
-    paths: a rerun into the same folder never mixes old and new files.
+    paths: a rerun into the same folder never mixes old and new files.  If the
+    folder cannot be used, the components of ``master`` are released first.
     """
     if out_dir is None:
         return {}
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ConfigurationError(f"output folder {out} is a file; give a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if out.exists() and not out.is_dir():
+            raise ConfigurationError(f"output folder {out} is a file; give a folder")
+        out.mkdir(parents=True, exist_ok=True)
+    except Exception:
+        for component in (master.components.values() if master is not None else ()):
+            component.terminate()
+        raise
     files = {"csv": out / "result.csv", "plot": out / "tau_s.png", "summary": out / "summary.json"}
     for path in files.values():
         if path.exists():

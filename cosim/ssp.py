@@ -902,12 +902,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         if progress is None and not quiet:
             progress = _ProgressBar(f"{system.name} (SSP)")
         master = build_ssp_master(system, algorithm=algorithm, params=params)
-        try:  # earlier results are replaced only once the system is wired and checked
-            files = prepare_output(out_dir)
-        except Exception:
-            for component in master.components.values():
-                component.terminate()
-            raise
+        files = prepare_output(out_dir, master)  # only once the system is wired and checked
         csv_path = files.get("csv")
         run = master.run(stop_time, step, start_time=system.start_time, record=record,
                          output_interval=output_interval, limits=limits, csv_path=csv_path, progress=progress)

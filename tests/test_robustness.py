@@ -29,12 +29,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fmpy import extract, read_model_description
-from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+from fmpy.fmi2 import FMU2Slave
 from fmpy.util import read_csv
 
 import cosim.scenarios
 from cosim.cli import main
+from cosim.components import fmi2_callbacks
 from cosim.core import DriverCore
 from cosim.master import ConfigurationError
 from cosim.scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
@@ -80,21 +80,11 @@ class Raw:
     def __init__(self, extracted, name="raw", logging_on=True):
         self.x = extracted
         self.log = []
-
-        def logger(env, instance, status, category, message):
-            self.log.append((status, message.decode("utf-8", "replace")))
-
-        from fmpy import calloc, free
-
-        callbacks = fmi2CallbackFunctions()
-        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
-        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        self._callbacks = callbacks
+        self._callbacks = fmi2_callbacks(self.log)  # kept alive with the instance
         md = extracted.md
         self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=extracted.dir,
                              modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        self.fmu.instantiate(callbacks=callbacks, loggingOn=logging_on)
+        self.fmu.instantiate(callbacks=self._callbacks, loggingOn=logging_on)
         self.c = self.fmu.component
         self.dll = self.fmu.dll
 

@@ -25,19 +25,9 @@ def add_arguments(parser):
 
 def parse_kv(text):
     """``--kv`` text -> positive float, or :class:`~cosim.cliargs.UsageError`."""
-    import math
+    from ..cliargs import positive_number
 
-    from ..cliargs import UsageError
-
-    if text is None:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise UsageError(f"--kv {text!r} is not a number") from None
-    if not math.isfinite(value) or value <= 0.0:
-        raise UsageError(f"--kv {text!r} must be a finite number > 0")
-    return value
+    return None if text is None else positive_number(text, "--kv")
 
 
 def plant_overrides(texts):
