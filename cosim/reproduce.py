@@ -176,7 +176,7 @@ def _identification_step(out, settings, report, result, progress):
     for name, unit in (("J1", "kg.m2"), ("C1", "N.m.s/rad"), ("J2", "kg.m2"), ("C2", "N.m.s/rad")):
         value = result.identification[name]
         rows.append([name, unit, f"{EQ14[name]:g}", f"{value:.5g}", f"{found.std[name]:.2g}",
-                     f"{100 * (value / EQ14[name] - 1):+.2f} %"])
+                     f"{100 * (value / EQ14[name] - 1):+.3f} %"])
     report.table(["parameter", "unit", "paper eq. 14", "identified", "std. error", "difference"], rows)
     report.images([(Path("sysid") / Path(path).name, Path(path).stem) for path in figures])
 
