@@ -168,7 +168,7 @@ def check_parameters(parameters):
 
 
 def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=None, algorithm="gauss-seidel",
-                 inputs=None):
+                 inputs=None, components=None):
     """The :class:`~cosim.master.Master` of the EPS loop for one run.
 
     Parameters
@@ -182,8 +182,12 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
         FMU path by instance; default: built from this checkout.
     inputs : dict, optional
         Constant inputs; default: the scenario's speed on ``controller.v_car`` and ``tire.v_car``.
+    components : dict, optional
+        Ready components by instance (e.g. FMU instances a sweep worker reuses);
+        they take the place of those in ``fmus`` and stay the caller's to release.
     """
-    fmus = set(fmus)
+    given = dict(components or {})
+    fmus = set(fmus) - set(given)
     unknown = fmus - set(CORES)
     if unknown:
         raise ConfigurationError(f"unknown FMU instance(s) {', '.join(sorted(unknown))}; instances: {', '.join(CORES)}")
@@ -192,9 +196,12 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
 
         # The FMUs built from this checkout, for the instances not given a path.
         fmu_paths = {**ensure_fmus(), **(fmu_paths or {})}
-    components = {}
+    built = {}
+    components = built
     try:
         for instance in GAUSS_SEIDEL_ORDER:
+            if instance in given:
+                continue
             if instance in fmus:
                 components[instance] = FmuComponent(instance, fmu_paths[instance])
                 _check_interface(instance, components[instance], (parameters or {}).get(instance, {}))
@@ -210,15 +217,16 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
             instance, name = text.split(".", 1)
             if name in parameters.get(instance, {}):
                 inputs[text] = parameters[instance].pop(name)
+        components = {instance: given.get(instance) or built[instance] for instance in GAUSS_SEIDEL_ORDER}
         return Master(components, EPS_CONNECTIONS, inputs=inputs, parameters=parameters,
                       order=GAUSS_SEIDEL_ORDER, algorithm=algorithm)
     except ComponentError as error:
         # A missing, corrupt or unloadable FMU file: a configuration problem.
-        for component in components.values():
+        for component in built.values():
             component.terminate()
         raise ConfigurationError(str(error)) from None
     except Exception:
-        for component in components.values():
+        for component in built.values():
             component.terminate()
         raise
 

@@ -675,35 +675,25 @@ def _analysis_row(spec, plant):
 
 
 def _cosim_row(spec, params, fmu_paths, reuse):
-    from .components import CoreComponent
-    from .core import CORES
-    from .master import Master
-    from .metrics import vibration_index
-    from .scenarios import (DIVERGENCE_LIMIT, EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS,
-                            VIBRATION_THRESHOLD, check_parameters, resolve_parameters)
+    from .scenarios import (DIVERGENCE_LIMIT, SCENARIOS, VIBRATION_THRESHOLD, build_master, check_parameters,
+                            resolve_parameters, tau_s_metrics)
 
     scenario = SCENARIOS[SCENARIO]
     parameters = resolve_parameters(scenario, spec.sections, params)
     check_parameters(parameters)
     stop_time = spec.effective_stop_time
     with _fmu_instances(fmu_paths, reuse) as fmus:
-        components = {instance: fmus[instance] if instance in fmus else CoreComponent(instance, CORES[instance])
-                      for instance in GAUSS_SEIDEL_ORDER}
-        master = Master(components, EPS_CONNECTIONS,
-                        inputs={"controller.v_car": scenario.v_car, "tire.v_car": scenario.v_car},
-                        parameters=parameters, order=GAUSS_SEIDEL_ORDER)
+        master = build_master(scenario, parameters, fmus=(), components=fmus)
         run = master.run(stop_time, scenario.step, limits={"plant.tau_s": DIVERGENCE_LIMIT})
     _STATS["cosim_runs"] += 1
-    times, tau_s = run.traces["plant.tau_s"]
-    finite = tau_s[np.isfinite(tau_s)]
-    index = vibration_index(times, tau_s, stop_time) if run.completed else None
+    index, max_abs = tau_s_metrics(run, stop_time)
     row = {
         "status": run.status,
         "diverged": run.diverged,
         "vibration_index": index,
         "vibrates": None if index is None else bool(index >= VIBRATION_THRESHOLD),
         "diverged_at": run.diverged_at,
-        "max_abs_tau_s": float(np.abs(finite).max()) if len(finite) else None,
+        "max_abs_tau_s": max_abs if math.isfinite(max_abs) else None,
     }
     if run.status == "failed":
         row["error"] = " ".join(str(run.reason).split())
