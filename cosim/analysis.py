@@ -772,6 +772,18 @@ def bode_data(sections=None, kv=None, plant=None, w=None):
     return {"w": w, "L": loop.L(w), "T_zw": loop.T_zw(w)}
 
 
+def _save_bode(fig, axes, path):
+    """Grid the axes, write ``fig`` as PNG to ``path``, close it; return the path."""
+    import matplotlib.pyplot as plt
+
+    for ax in axes:
+        ax.grid(True, which="both", lw=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
     """Write Bode plots of L and T_zw (like the paper's Figs. 15 and 16) as PNG files.
 
@@ -826,13 +838,7 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
                      f"GM = {result.gm_db:.2f} dB (at {result.w_pc or float('nan'):.4g} rad/s), "
                      f"PM = {result.pm_deg:.2f} deg (at {result.w_gc or float('nan'):.4g} rad/s)",
                      fontsize=8)
-    for ax in (ax_mag, ax_ph):
-        ax.grid(True, which="both", lw=0.3)
-    path = out / f"bode_L_{label}.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    written.append(path)
+    written.append(_save_bode(fig, (ax_mag, ax_ph), out / f"bode_L_{label}.png"))
 
     fig, (ax_mag, ax_ph) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
     ax_mag.semilogx(w, 20 * np.log10(np.abs(data["T_zw"])))
@@ -844,11 +850,5 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
     ax_ph.set_xlabel("Frequency (rad/s)")
     ax_mag.set_title(f"Bode plot of T_zw, {name}: ||T_zw|| = {result.hinf_tzw:.4g} "
                      f"at {result.w_peak_tzw:.4g} rad/s", fontsize=8)
-    for ax in (ax_mag, ax_ph):
-        ax.grid(True, which="both", lw=0.3)
-    path = out / f"bode_Tzw_{label}.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    written.append(path)
+    written.append(_save_bode(fig, (ax_mag, ax_ph), out / f"bode_Tzw_{label}.png"))
     return written
