@@ -6,8 +6,9 @@ System", IEEE TCST 2017.  One topic per module:
 core
     Plain-Python time-domain cores (plant, controller, tire, driver) and the
     declarations of their variables: the single source of truth.
-build
-    Building, validating and caching the four FMI 2.0 co-simulation FMUs.
+build, binary_patch
+    Building, validating and caching the four FMI 2.0 co-simulation FMUs;
+    the mend of pythonfmu 0.7.0's Linux library that the build applies.
 components, master
     FMUs (through fmpy) and cores behind one interface; the fixed-step
     co-simulation master (Gauss-Seidel or Jacobi).

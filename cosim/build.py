@@ -12,7 +12,10 @@ import re
 import shutil
 import sys
 import tempfile
+import zipfile
 from pathlib import Path
+
+from .binary_patch import BinaryPatchError, mend_exit_double_release
 
 __all__ = [
     "FMU_MODELS",
@@ -54,7 +57,8 @@ def _source_files():
     if not _FMU_SRC.is_dir():
         raise BuildError(f"the FMU adapters are not at {_FMU_SRC}: reinstall eps-cosim or build from a checkout")
     files = sorted(_CORE_DIR.glob("*.py")) + sorted(_FMU_SRC.glob("*.py"))
-    return files
+    # The mend changes the shipped binary, so FMUs built before a change to it are stale.
+    return files + [_PACKAGE / "binary_patch.py"]
 
 
 def sources_hash():
@@ -133,7 +137,31 @@ def build_fmu(model, out_dir):
             for name in list(sys.modules):
                 if name.split(".")[0] in modules:
                     del sys.modules[name]
-    return Path(path)
+    path = Path(path)
+    _mend_linux_binary(path)
+    return path
+
+
+def _mend_linux_binary(fmu_path):
+    """Rewrite the FMU with its Linux binary mended (see :mod:`cosim.binary_patch`)."""
+    with zipfile.ZipFile(fmu_path) as archive:
+        entries = [(info, archive.read(info)) for info in archive.infolist()]
+    mended_any = False
+    for index, (info, data) in enumerate(entries):
+        if info.filename.startswith("binaries/linux64/") and info.filename.endswith(".so"):
+            try:
+                mended = mend_exit_double_release(data)
+            except BinaryPatchError as error:
+                raise BuildError(f"{fmu_path.name}: cannot mend {info.filename}: {error}") from error
+            entries[index] = (info, mended)
+            mended_any = mended_any or mended is not data
+    if not mended_any:
+        return
+    staged = fmu_path.with_suffix(".mending")
+    with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
+        for info, data in entries:
+            archive.writestr(info, data)
+    os.replace(staged, fmu_path)
 
 
 def validate(path):
