@@ -9,7 +9,9 @@ match the checkout without rebuilding them on every run.
 import hashlib
 import os
 import re
+import shlex
 import shutil
+import subprocess
 import sys
 import tempfile
 import zipfile
@@ -43,6 +45,7 @@ _FMU_SRC = _PACKAGE.parent / "fmu_src"
 if not _FMU_SRC.is_dir():
     _FMU_SRC = _PACKAGE / "_fmu_src"
 _ADAPTER = "eps_fmu"
+_GUARD_SOURCE = "status_guard.c"
 
 # pythonfmu FMUs report their state as JSON-compatible dicts, which CoreSlave
 # fills with the complete core state, so both capabilities hold.
@@ -56,7 +59,7 @@ class BuildError(RuntimeError):
 def _source_files():
     if not _FMU_SRC.is_dir():
         raise BuildError(f"the FMU adapters are not at {_FMU_SRC}: reinstall eps-cosim or build from a checkout")
-    files = sorted(_CORE_DIR.glob("*.py")) + sorted(_FMU_SRC.glob("*.py"))
+    files = sorted(_CORE_DIR.glob("*.py")) + sorted(_FMU_SRC.glob("*.py")) + [_FMU_SRC / _GUARD_SOURCE]
     # The mend changes the shipped binary, so FMUs built before a change to it are stale.
     return files + [_PACKAGE / "binary_patch.py"]
 
@@ -138,28 +141,66 @@ def build_fmu(model, out_dir):
                 if name.split(".")[0] in modules:
                     del sys.modules[name]
     path = Path(path)
-    _mend_linux_binary(path)
+    _install_linux_binary(path, digest)
     return path
 
 
-def _mend_linux_binary(fmu_path):
-    """Rewrite the FMU with its Linux binary mended (see :mod:`cosim.binary_patch`)."""
+_guard_libraries = {}  # sources hash -> compiled library, once per process
+
+
+def _guard_library(digest):
+    """The compiled status guard (``fmu_src/status_guard.c``) as bytes."""
+    if digest in _guard_libraries:
+        return _guard_libraries[digest]
+    compiler = os.environ.get("CC") or "cc"
+    source = _FMU_SRC / _GUARD_SOURCE
+    with tempfile.TemporaryDirectory(prefix="eps_guard_") as tmp:
+        output = Path(tmp) / "guard.so"
+        command = [*shlex.split(compiler), "-std=c99", "-O2", "-Wall", "-fPIC", "-shared",
+                   "-fvisibility=hidden", "-o", str(output), str(source), "-ldl", "-pthread"]
+        try:
+            result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+        except FileNotFoundError:
+            raise BuildError(f"building the FMUs' Linux library needs a C compiler: {compiler!r} was not found "
+                             "(install gcc, e.g. Debian's build-essential, or set CC)") from None
+        if result.returncode != 0:
+            raise BuildError(f"compiling {source} failed:\n{result.stderr.strip()}")
+        data = output.read_bytes()
+    _guard_libraries[digest] = data
+    return data
+
+
+def _install_linux_binary(fmu_path, digest):
+    """Put the status guard in front of pythonfmu's (mended) Linux library.
+
+    ``binaries/linux64/<model>.so`` becomes the guard; pythonfmu's library
+    moves beside it as ``<model>.pythonfmu.so``, where the guard loads it.
+    The guard is compiled with the build machine's C compiler, so only a
+    Linux build gets it; elsewhere pythonfmu's mended library stays the
+    entry point (its statuses are then pythonfmu's: see the README).
+    """
+    guarded = sys.platform.startswith("linux")
     with zipfile.ZipFile(fmu_path) as archive:
         entries = [(info, archive.read(info)) for info in archive.infolist()]
-    mended_any = False
-    for index, (info, data) in enumerate(entries):
-        if info.filename.startswith("binaries/linux64/") and info.filename.endswith(".so"):
+    rewritten = []
+    for info, data in entries:
+        name = info.filename
+        if name.startswith("binaries/linux64/") and name.endswith(".so") and not name.endswith(".pythonfmu.so"):
             try:
-                mended = mend_exit_double_release(data)
+                model_library = mend_exit_double_release(data)
             except BinaryPatchError as error:
-                raise BuildError(f"{fmu_path.name}: cannot mend {info.filename}: {error}") from error
-            entries[index] = (info, mended)
-            mended_any = mended_any or mended is not data
-    if not mended_any:
-        return
-    staged = fmu_path.with_suffix(".mending")
+                raise BuildError(f"{fmu_path.name}: cannot mend {name}: {error}") from error
+            if not guarded:
+                rewritten.append((info, model_library))
+                continue
+            moved = zipfile.ZipInfo(name[:-len(".so")] + ".pythonfmu.so", info.date_time)
+            moved.external_attr = info.external_attr
+            rewritten.append((moved, model_library))
+            data = _guard_library(digest)
+        rewritten.append((info, data))
+    staged = fmu_path.with_suffix(".staged")
     with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
-        for info, data in entries:
+        for info, data in rewritten:
             archive.writestr(info, data)
     os.replace(staged, fmu_path)
 

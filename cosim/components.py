@@ -171,13 +171,16 @@ def fmi2_callbacks(log):
     """FMI 2.0 callback functions whose logger appends ``(status, message)`` to the list ``log``.
 
     Keep the returned object alive as long as the instance: the FMU holds its pointer.
+    FMI 2.0 makes the message a printf format; ctypes cannot read the variable
+    arguments, so only the one conversion a message without arguments can hold,
+    ``%%``, is applied (eps-cosim's FMUs pass their text that way).
     """
     from fmpy import calloc, free
     from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
                            fmi2CallbackLoggerTYPE)
 
     def logger(env, instance, status, category, message):
-        log.append((status, message.decode("utf-8", "replace")))
+        log.append((status, message.decode("utf-8", "replace").replace("%%", "%")))
 
     callbacks = fmi2CallbackFunctions()
     callbacks.logger = fmi2CallbackLoggerTYPE(logger)
@@ -319,8 +322,8 @@ class FmuComponent(Component):
         """The message for a failed fmi2DoStep (and, after fmi2Fatal, no more calls)."""
         if status == _FATAL:
             self._fatal = True
-        if status == 2 and self.log and self.log[-1][1].startswith("KeyboardInterrupt"):
-            # Ctrl-C landed in the FMU's Python code (eps-cosim FMUs then discard the step):
+        if status in (2, 3) and any(message.startswith("KeyboardInterrupt") for _, message in self.log[-2:]):
+            # Ctrl-C landed in the FMU's Python code (eps-cosim FMUs then refuse the step):
             # the run was interrupted, it did not fail.
             raise KeyboardInterrupt
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
@@ -349,9 +352,8 @@ class FmuComponent(Component):
         except Exception:
             pass
         try:
-            # Free the instance but never unload the library: pythonfmu's shared
-            # library cannot be dlclose'd and loaded again in one process (it
-            # crashes), and other instances may still use it.
+            # Free the instance but keep the library loaded: other instances of
+            # the same FMU may still use it.
             self.fmu.fmi2FreeInstance(self._component)
         except Exception:
             pass

@@ -119,11 +119,10 @@ class CoreSlave(Fmi2Slave):
     ``PySlaveInstance.cpp``) lets Python code produce only three statuses:
 
     * ``do_step`` returning a true value gives fmi2OK, a false value
-      fmi2Discard (and pythonfmu then answers fmi2GetBooleanStatus(
-      fmi2Terminated) with fmi2True, for the rest of the instance's life);
+      fmi2Discard;
     * a Python exception in *any* callback gives fmi2Fatal, and pythonfmu
       has then already released the Python instance (``cleanPyObject``), so
-      no FMI call may follow: fmi2FreeInstance would release it again;
+      that fmi2FreeInstance would release it again;
     * fmi2Error comes only from a C++ exception other than pythonfmu's
       ``fatal_error``, which Python code cannot raise; the return value of
       every callback but ``do_step`` is ignored.
@@ -132,16 +131,19 @@ class CoreSlave(Fmi2Slave):
     step size that is not finite and > 0 or that would need more than
     :data:`MAX_INTERNAL_STEPS` internal steps, doStep before
     exitInitializationMode, an exception inside the core, a Ctrl-C) returns
-    **fmi2Discard** with an error-level message in the FMI log, and the
-    instance stays usable: for the checks made before the step, its state
-    is unchanged, so a master may retry, or restore a saved state
+    False with an error-level message in the FMI log, and the instance
+    stays usable: for the checks made before the step, its state is
+    unchanged, so a master may retry, or restore a saved state
     (fmi2SetFMUstate) and retry.  Invalid parameters (or a non-finite start
-    time) make exitInitializationMode raise, i.e. **fmi2Fatal**, after an
-    error-level message naming each parameter and its allowed range: there
-    is no way to refuse initialisation without that.  pythonfmu passes
-    messages to the logger callback only when the FMU was instantiated with
-    loggingOn = fmi2True (and, after fmi2SetDebugLogging with categories,
-    only those; ours use ``logStatusError``); nothing is printed.
+    time) make exitInitializationMode raise, after an error-level message
+    naming each parameter and its allowed range.  On Linux the FMU's entry
+    library (``status_guard.c``) turns these into the statuses FMI 2.0
+    means: the refused step into **fmi2Error**, the raise into
+    **fmi2Error** with every later call on that instance refused but
+    fmi2FreeInstance.  pythonfmu passes messages to the logger callback
+    only when the FMU was instantiated with loggingOn = fmi2True (and,
+    after fmi2SetDebugLogging with categories, only those; ours use
+    ``logStatusError``); nothing is printed.
     """
 
     core_class = None
@@ -224,7 +226,7 @@ class CoreSlave(Fmi2Slave):
         except KeyboardInterrupt:
             # A Ctrl-C that lands in the FMU's Python code (a Python host shares
             # its interpreter): pythonfmu would make it fmi2Fatal and release
-            # the instance.  Report a Discard instead; the message starts with
+            # the instance.  Refuse the step instead; the message starts with
             # "KeyboardInterrupt" so that a Python master can stop as interrupted.
             self.log(f"KeyboardInterrupt (Ctrl-C) during doStep(t = {current_time!r}, h = {step_size!r}): "
                      "the step was not completed", Fmi2Status.error)

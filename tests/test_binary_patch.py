@@ -1,5 +1,6 @@
 """The build mends pythonfmu 0.7.0's double release at exit (cosim.binary_patch)."""
 
+import os
 import shutil
 import subprocess
 import sys
@@ -63,7 +64,7 @@ def test_a_library_without_the_function_needs_no_mend():
 def test_every_built_fmu_ships_the_mended_library(fmu_paths):
     for path in fmu_paths.values():
         with zipfile.ZipFile(path) as archive:
-            binary = archive.read(f"binaries/linux64/{path.stem}.so")
+            binary = archive.read(f"binaries/linux64/{path.stem}.pythonfmu.so")
             windows = archive.read(f"binaries/win64/{path.stem}.dll")
         assert is_mended(binary), path.name
         assert windows == (PYTHONFMU_LINUX_LIBRARY.parents[1] / "win64" / "pythonfmu-export.dll").read_bytes()
@@ -82,10 +83,10 @@ _HOST = textwrap.dedent('''
     logger = Logger(lambda *args: None)
     callbacks = Callbacks(logger, ctypes.cast(libc.calloc, ctypes.c_void_p),
                           ctypes.cast(libc.free, ctypes.c_void_p), None, None)
-    guid = sys.argv[1].encode()
-    for folder in sys.argv[2:]:
+    guid, model = sys.argv[1].encode(), sys.argv[2]
+    for folder in sys.argv[3:]:
         root = pathlib.Path(folder)
-        library = ctypes.CDLL(str(next((root / "binaries" / "linux64").glob("*.so"))))
+        library = ctypes.CDLL(str(root / "binaries" / "linux64" / f"{model}.so"))
         library.fmi2Instantiate.restype = ctypes.c_void_p
         instance = library.fmi2Instantiate(root.name.encode(), 1, guid, (root / "resources").as_uri().encode(),
                                            ctypes.byref(callbacks), 0, 0)
@@ -93,7 +94,8 @@ _HOST = textwrap.dedent('''
 ''')
 
 
-@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind is not installed")
+@pytest.mark.skipif(shutil.which("valgrind") is None and not os.environ.get("CI"),
+                    reason="valgrind is not installed (.ci/run installs it)")
 @needs_linux_library
 def test_exit_releases_the_interpreter_guard_once(fmu_paths, tmp_path):
     """valgrind sees pythonfmu's own library touch freed memory at exit, and the mended one not."""
@@ -102,8 +104,8 @@ def test_exit_releases_the_interpreter_guard_once(fmu_paths, tmp_path):
         archive.extractall(tmp_path / "mended")
         guid = archive.read("modelDescription.xml").decode().split('guid="', 1)[1].split('"', 1)[0]
     shutil.copytree(tmp_path / "mended", tmp_path / "original")
-    shutil.copy(PYTHONFMU_LINUX_LIBRARY, tmp_path / "original" / "binaries" / "linux64" / f"{fmu.stem}.so")
-    result = subprocess.run(["valgrind", "--num-callers=8", sys.executable, "-c", _HOST, guid,
+    shutil.copy(PYTHONFMU_LINUX_LIBRARY, tmp_path / "original" / "binaries" / "linux64" / f"{fmu.stem}.pythonfmu.so")
+    result = subprocess.run(["valgrind", "--num-callers=8", sys.executable, "-c", _HOST, guid, fmu.stem,
                              str(tmp_path / "original"), str(tmp_path / "mended")],
                             capture_output=True, text=True, timeout=300,
                             env={"PYTHONMALLOC": "malloc", "PATH": "/usr/bin:/bin"})

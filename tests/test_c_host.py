@@ -145,10 +145,13 @@ def test_blocker_blocks(blocker):
         assert result.returncode != 0 and f"{name} is blocked" in result.stderr
 
 
-def test_without_libpython_the_library_does_not_load(host, controller, blocker):
+def test_without_libpython_instantiation_fails_with_the_reason(host, controller, blocker):
+    """The FMU's entry library loads; it cannot load the model's, and fmi2Instantiate says why."""
     result = _run(_command(host, controller), _env(blocker))
-    assert result.returncode == 2, result.stderr
-    assert "undefined symbol: " in result.stderr and "Py" in result.stderr.split("undefined symbol: ")[1]
+    assert result.returncode == 4, result.stderr  # the host's code for "fmi2Instantiate failed"
+    (logged,) = [line for line in result.stderr.splitlines() if line.startswith("[c_host] status 3")]
+    assert "fmi2Instantiate: cannot load the model library" in logged and "EpsController.pythonfmu.so" in logged
+    assert "undefined symbol: " in logged and "Py" in logged.split("undefined symbol: ")[1]
 
 
 def test_c_host_with_ld_preload_matches_the_core(host, controller, blocker):

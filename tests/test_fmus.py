@@ -260,7 +260,7 @@ def test_output_dependencies(fmu_paths, extracted):
 
 
 def test_fmu_refuses_a_bad_step_and_nonfinite_input(extracted):
-    """doStep with a NaN input is refused (fmi2Discard) and leaves the state as it was."""
+    """doStep with a NaN input is refused (fmi2Error) and leaves the state as it was."""
     unzipdir, md = extracted["plant"]
     slave = Slave(unzipdir, md, "refuses")
     try:
@@ -268,7 +268,7 @@ def test_fmu_refuses_a_bad_step_and_nonfinite_input(extracted):
         slave.fmu.doStep(0.0, 1e-3)
         before = slave.get(["theta_2", "omega_2", "tau_a"])
         slave.set("tau_h", float("nan"))
-        with pytest.raises(Exception, match=r"fmi2DoStep failed with status 2"):
+        with pytest.raises(Exception, match=r"fmi2DoStep failed with status 3"):
             slave.fmu.doStep(1e-3, 1e-3)
         assert slave.get(["theta_2", "omega_2", "tau_a"]) == before
     finally:

@@ -4,11 +4,12 @@
    ctypes functions, so that every status is seen, not raised): non-finite
    inputs, bad step sizes and times, steps far longer than the internal
    step, exceptions inside a core, invalid parameters and calls out of
-   order.  pythonfmu 0.7.0 cannot return fmi2Error from Python (see
-   ``fmu_src/eps_fmu.py``): a refused step is fmi2Discard with the state
-   unchanged, invalid parameters are fmi2Fatal at exitInitializationMode.
-   The cases that end in fmi2Fatal, or that might crash, run in a
-   subprocess.
+   order.  A refused step is fmi2Error with the state unchanged; invalid
+   parameters are fmi2Error at exitInitializationMode, after which the
+   instance refuses every call but fmi2FreeInstance (the FMUs' Linux entry
+   points, ``fmu_src/status_guard.c``, in front of pythonfmu 0.7.0, which
+   itself could only say fmi2Discard or fmi2Fatal).  The cases that leave
+   an instance failed, or that might crash, run in a subprocess.
 2. The CLI, end to end through ``cosim.cli.main``: every bad name, value or
    FMU file is exit status 2 with one line that names the problem and what
    would be valid, never a traceback.
@@ -129,7 +130,7 @@ class Raw:
         return [message for status, message in self.log if status >= ERROR]
 
     def free(self):
-        # Never fmpy's freeInstance: it unloads pythonfmu's library, which cannot be loaded again.
+        # The master's way: free the instance, keep the library loaded for the other instances.
         self.dll.fmi2Terminate(self.c)
         self.dll.fmi2FreeInstance(self.c)
 
@@ -156,7 +157,7 @@ NONFINITE_CASES = [(instance, name, value)
 
 
 @pytest.mark.parametrize("instance, name, bad", NONFINITE_CASES)
-def test_nonfinite_input_discards_the_step_and_keeps_the_state(fmus, instance, name, bad):
+def test_nonfinite_input_is_an_error_and_keeps_the_state(fmus, instance, name, bad):
     reference = make(fmus, instance, "reference")
     fmu = make(fmus, instance, "faulty")
     assert reference.init() == OK and fmu.init() == OK
@@ -168,7 +169,7 @@ def test_nonfinite_input_discards_the_step_and_keeps_the_state(fmus, instance, n
 
     assert fmu.set_real({name: bad}) == OK
     status = fmu.step(20 * H, H)
-    assert status == DISCARD
+    assert status == ERROR
     (message,) = fmu.errors()
     assert f"input {name} = {bad!r}" in message and "not finite" in message
     # Nothing moved but the bad input itself.
@@ -192,21 +193,22 @@ def test_nonfinite_input_discards_the_step_and_keeps_the_state(fmus, instance, n
     fmu.free()
 
 
-def test_discard_is_all_pythonfmu_can_report(fmus):
-    """What a master sees after the Discard: pythonfmu 0.7.0's fixed answers (documented in the README)."""
+def test_status_queries_after_a_refused_step(fmus):
+    """What a master can ask after the fmi2Error of a refused step (documented in the README)."""
     fmu = make(fmus, "plant")
     assert fmu.init() == OK
     fmu.drive(0, 5)
     assert fmu.set_real({"tau_h": math.nan}) == OK
-    assert fmu.step(5 * H, H) == DISCARD
+    assert fmu.step(5 * H, H) == ERROR
     last = ctypes.c_double()
     assert fmu.dll.fmi2GetRealStatus(fmu.c, 2, ctypes.byref(last)) == OK  # fmi2LastSuccessfulTime
-    assert last.value == 5 * H
-    terminated = ctypes.c_int()
+    assert last.value == 5 * H  # the start of the refused step
+    terminated = ctypes.c_int(7)
     assert fmu.dll.fmi2GetBooleanStatus(fmu.c, 3, ctypes.byref(terminated)) == OK  # fmi2Terminated
-    assert terminated.value == 1  # pythonfmu sets it on every Discard and never clears it ...
-    fmu.drive(5, 8)  # ... although the FMU steps on normally
-    assert fmu.dll.fmi2GetBooleanStatus(fmu.c, 3, ctypes.byref(terminated)) == OK and terminated.value == 1
+    assert terminated.value == 0  # the FMU never asks to end the simulation ...
+    fmu.drive(5, 8)  # ... and steps on once the input is finite
+    assert fmu.dll.fmi2GetBooleanStatus(fmu.c, 3, ctypes.byref(terminated)) == OK and terminated.value == 0
+    assert fmu.dll.fmi2GetRealStatus(fmu.c, 2, ctypes.byref(last)) == OK and last.value == pytest.approx(8 * H)
     fmu.free()
 
 
@@ -228,7 +230,7 @@ def test_bad_step_size_or_time_is_refused(fmus, instance):
     before = fmu.state_json()
     for t, h, problem in BAD_STEPS:
         fmu.log.clear()
-        assert fmu.step(t, h) == DISCARD, (t, h)
+        assert fmu.step(t, h) == ERROR, (t, h)
         (message,) = fmu.errors()
         assert problem in message and f"h = {h!r}" in message
         assert fmu.state_json() == before
@@ -270,7 +272,7 @@ def test_step_needing_too_many_internal_steps_is_refused(fmus):
     plant = make(fmus, "plant")
     assert plant.init() == OK
     before = plant.state_json()
-    assert plant.step(0.0, 5000.0) == DISCARD  # 5e7 RK4 steps of 1e-4 s
+    assert plant.step(0.0, 5000.0) == ERROR  # 5e7 RK4 steps of 1e-4 s
     (message,) = plant.errors()
     assert "5e+07 internal steps of 0.0001 s" in message and "shorter communication steps" in message
     assert plant.state_json() == before
@@ -281,21 +283,21 @@ def test_step_needing_too_many_internal_steps_is_refused(fmus):
     assert controller.init() == OK
     controller.drive(0, 3)
     # A time far ahead of the controller's clock would take 1e10 samples of Ts to catch up.
-    assert controller.step(1e6, H) == DISCARD
+    assert controller.step(1e6, H) == ERROR
     (message,) = controller.errors()
     assert "next sample is due at t = 0.003" in message and "continue from the previous step" in message
     controller.drive(3, 6)
     controller.free()
 
 
-def test_exception_inside_the_core_is_a_discard_not_fatal(fmus):
+def test_exception_inside_the_core_is_an_error_not_fatal(fmus):
     """J1 = 0 set after initialisation (fixed parameters must not change then): the core raises."""
     plant = make(fmus, "plant")
     assert plant.init() == OK
     plant.drive(0, 5)
     saved = plant.fmu.getFMUstate()
     assert plant.set_real({"J1": 0.0}) == OK
-    assert plant.step(5 * H, H) == DISCARD
+    assert plant.step(5 * H, H) == ERROR
     (message,) = plant.errors()
     assert "ZeroDivisionError" in message and "restore a saved FMU state" in message
     # The instance is alive: restore, go on, free.
@@ -306,8 +308,10 @@ def test_exception_inside_the_core_is_a_discard_not_fatal(fmus):
     plant.free()
 
 
-# Cases that end in fmi2Fatal (pythonfmu then releases the Python instance, so nothing may be
-# called after it) or that might crash: in a fresh interpreter, which must print nothing.
+# Cases that leave the instance failed (pythonfmu has then released its Python side; the guard
+# refuses every later call but fmi2FreeInstance) or that might crash: in a fresh interpreter,
+# which must print nothing.  After the case, each instance is asked for one more step, then
+# terminated and freed, whatever its status.
 _SUBPROCESS = textwrap.dedent(r'''
     import ctypes, json, sys, tempfile
     from fmpy import extract, read_model_description, calloc, free
@@ -347,10 +351,11 @@ _SUBPROCESS = textwrap.dedent(r'''
             if case["what"] == "nan_input" and status == 0:
                 fmu.setReal([vr[case["input"]]], [float("nan")])
                 status = dll.fmi2DoStep(c, 0.0, 1e-3, 1)
-        if status != 4:  # after fmi2Fatal, no FMI call at all
-            dll.fmi2Terminate(c)
-            dll.fmi2FreeInstance(c)
-        results.append({"status": status, "log": log})
+        n_before = len(log)
+        after = dll.fmi2DoStep(c, 0.0, 1e-3, 1)
+        dll.fmi2Terminate(c)
+        dll.fmi2FreeInstance(c)
+        results.append({"status": status, "log": log[:n_before], "after": after, "after_log": log[n_before:]})
     print(json.dumps(results))
     scratch.cleanup()
 ''')
@@ -396,18 +401,28 @@ def subprocess_results(fmu_paths):
 def test_invalid_parameter_is_rejected_at_exit_initialization_mode(subprocess_results, index):
     instance, params, expected = BAD_PARAMETERS[index]
     result = subprocess_results["results"][index]
-    # fmi2Fatal: pythonfmu turns the exception into Fatal; it has no way to say fmi2Error.
-    assert result["status"] == FATAL
+    assert result["status"] == ERROR
     errors = [message for status, message in result["log"] if status == ERROR]
-    assert len(errors) == 1, result["log"]
+    # The FMU's message naming the parameters, pythonfmu's about the exception, then the
+    # guard's: the instance is done.
+    assert len(errors) == 3, result["log"]
     for text in expected:
         assert text in errors[0]
+    assert errors[1].startswith("Fatal py exception encountered: [exitInitializationMode]")
+    assert errors[2].startswith("fmi2ExitInitializationMode failed") and "fmi2FreeInstance" in errors[2]
+    assert FATAL not in [status for status, _ in result["log"]]  # pythonfmu's own fatal line included
+    # Later calls are refused with a reason instead of touching the released instance.
+    assert result["after"] == ERROR
+    assert [m for s, m in result["after_log"] if s == ERROR] == [
+        "fmi2DoStep refused: this instance failed in fmi2ExitInitializationMode; only fmi2FreeInstance may follow",
+        "fmi2Terminate refused: this instance failed in fmi2ExitInitializationMode; only fmi2FreeInstance "
+        "may follow"]
 
 
 def test_do_step_before_initialization_is_an_error_not_a_crash(subprocess_results):
     first = len(BAD_PARAMETERS)
     for result in subprocess_results["results"][first:first + len(INSTANCES)]:
-        assert result["status"] == DISCARD
+        assert result["status"] == ERROR
         assert [m for s, m in result["log"] if s == ERROR] == [
             "doStep called before exitInitializationMode: call fmi2SetupExperiment, "
             "fmi2EnterInitializationMode and fmi2ExitInitializationMode first"]
@@ -415,7 +430,7 @@ def test_do_step_before_initialization_is_an_error_not_a_crash(subprocess_result
 
 def test_nonfinite_start_time_is_rejected(subprocess_results):
     result = subprocess_results["results"][len(BAD_PARAMETERS) + len(INSTANCES)]
-    assert result["status"] == FATAL
+    assert result["status"] == ERROR
     assert "start time nan (fmi2SetupExperiment) is not finite" in result["log"][0][1]
 
 
@@ -423,9 +438,9 @@ def test_messages_go_only_through_the_fmi_logger(subprocess_results):
     # Nothing printed by the FMUs in all the cases above; stdout is the one JSON line.
     assert subprocess_results["stderr"] == ""
     assert subprocess_results["stdout"].count("\n") == 1
-    # pythonfmu passes messages on only with loggingOn = fmi2True: with False, the Discard is silent.
+    # pythonfmu passes messages on only with loggingOn = fmi2True: with False, the refusal is silent.
     result = subprocess_results["results"][-1]
-    assert result["status"] == DISCARD and result["log"] == []
+    assert result["status"] == ERROR and result["log"] == []
 
 
 def test_fatal_at_initialization_in_the_master_is_a_configuration_error(fmu_paths):
@@ -437,7 +452,7 @@ def test_fatal_at_initialization_in_the_master_is_a_configuration_error(fmu_path
         master.run(0.01, 1e-4)
     text = str(error.value)
     assert "plant" in text and "J1 = -1.0 is out of range: must be > 0" in text and "\n" not in text
-    assert master.components["plant"]._fatal  # so no FMI call followed the Fatal
+    assert not master.components["plant"]._fatal  # an fmi2Error: the instance was freed
     # The process is intact: the next run, with new instances, works.
     again = build_master(scenario, resolve_parameters(scenario), fmu_paths=fmu_paths)
     assert again.run(0.01, 1e-4).completed
@@ -599,13 +614,13 @@ def test_fmu_failure_mid_run_keeps_the_csv(capsys, tmp_path, monkeypatch, fmu_pa
     assert status == 1
     assert "FAILED" in printed and "Traceback" not in printed + err
     (line,) = err.strip().splitlines()
-    assert "plant: fmi2DoStep(t=0.25, h=0.0001) returned fmi2Discard" in line
+    assert "plant: fmi2DoStep(t=0.25, h=0.0001) returned fmi2Error" in line
     assert "input tau_h = nan at t = 0.25" in line and f"results so far in {out / 'result.csv'}" in line
     # Rows for t = 0 .. 0.25 (the 2500 steps done): everything recorded, written as the run went.
     summary, data = _check_files(out, "failed", 2501)
     assert data["time"][-1] == pytest.approx(0.25)
     assert np.all(np.isfinite(data["plant.tau_s"]))
-    assert "fmi2Discard" in summary["reason"] and (out / "tau_s.png").is_file()
+    assert "fmi2Error" in summary["reason"] and (out / "tau_s.png").is_file()
 
 
 def _fmu_core_module(fmu_paths, instance):
@@ -633,7 +648,7 @@ def test_exception_inside_an_fmu_core_mid_run_fails_the_run_cleanly(tmp_path, mo
     _break_fmu_core(monkeypatch, fmu_paths, "controller", "ControllerCore", 0.3, RuntimeError("broken"))
     result = run_scenario("parking", stop_time=0.5, fmu_paths=fmu_paths, out_dir=tmp_path)
     assert result.run.status == "failed"
-    assert "controller: fmi2DoStep(t=0.3, h=0.0001) returned fmi2Discard" in result.run.reason
+    assert "controller: fmi2DoStep(t=0.3, h=0.0001) returned fmi2Error" in result.run.reason
     assert "RuntimeError: broken" in result.run.reason
     _check_files(tmp_path, "failed", 3001)
     # The FMU was not left Fatal: it was terminated and freed normally.
