@@ -157,7 +157,8 @@ def _guard_library(digest):
     with tempfile.TemporaryDirectory(prefix="eps_guard_") as tmp:
         output = Path(tmp) / "guard.so"
         command = [*shlex.split(compiler), "-std=c99", "-O2", "-Wall", "-fPIC", "-shared",
-                   "-fvisibility=hidden", "-o", str(output), str(source), "-ldl", "-pthread"]
+                   "-fvisibility=hidden", f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{digest}"',
+                   "-o", str(output), str(source), "-ldl", "-pthread"]
         try:
             result = subprocess.run(command, capture_output=True, text=True, timeout=120)
         except FileNotFoundError:

@@ -14,6 +14,7 @@ up each other's modules from ``sys.modules``.
 
 import operator
 import sys
+import threading
 from xml.etree.ElementTree import Element, SubElement
 
 from pythonfmu import Fmi2Slave
@@ -23,7 +24,7 @@ from pythonfmu.variables import Integer, Real, String
 
 from cosim.core.variables import UNITS, ParameterError
 
-__all__ = ["CoreSlave"]
+__all__ = ["CoreSlave", "claim_latest_slave"]
 
 _CAUSALITY = {
     "parameter": Fmi2Causality.parameter,
@@ -74,6 +75,17 @@ MAX_INTERNAL_STEPS = 10_000_000
 # script creates its slave class again, so __init_subclass__ pins the dict
 # once per execution, ahead of the DECREF that follows it.
 _PINNED_MODULE_DICTS = []
+
+# The slave made last in each thread: the FMU's entry library (status_guard.c)
+# claims it right after pythonfmu has made it, to reach its core directly.
+_made = threading.local()
+
+
+def claim_latest_slave():
+    """The CoreSlave made last in this thread, once (None if there is none)."""
+    slave = getattr(_made, "slave", None)
+    _made.slave = None
+    return slave
 
 
 def _fmi_variable(var, core):
@@ -172,6 +184,7 @@ class CoreSlave(Fmi2Slave):
         self._settable_real_names = [v.name if v.type == "Real" and v.causality != "output" else None
                                      for v in spec.variables]
         self._real_getters = {}
+        _made.slave = self
 
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._start_time = float(start_time)

@@ -18,6 +18,17 @@
  *   - the FMU never asks to terminate, so fmi2GetBooleanStatus(fmi2Terminated)
  *     is fmi2False (pythonfmu answers fmi2True forever after one discard).
  *
+ * The calls a master makes on every communication step, fmi2GetReal,
+ * fmi2SetReal and fmi2DoStep, take a shorter way when it is open: straight to
+ * the Python objects of the instance (the adapter's core attributes and its
+ * do_step), with names looked up once, instead of through pythonfmu's C++
+ * wrapper, which builds Python lists and looks methods up on every call. The
+ * results are the same (tests/test_status_guard.py); anything unusual (an
+ * unknown value reference, a Python error) takes pythonfmu's way, so errors
+ * are reported as before. Messages the model logs during a step are passed on
+ * at once. The Python C API is found at run time in the process, like
+ * pythonfmu's library needs it, so this library needs no Python headers.
+ *
  * Every other call is passed through unchanged. The FMI 2.0 types are written
  * out here from the standard (fmi2TypesPlatform.h, fmi2FunctionTypes.h).
  */
@@ -63,20 +74,14 @@ typedef struct {
 #define GUARDED_FUNCTIONS(X)                                                                               \
     X(fmi2SetDebugLogging, (fmi2Component c, fmi2Boolean on, size_t n, const fmi2String categories[]),     \
       (inner, on, n, categories))                                                                          \
-    X(fmi2SetupExperiment, (fmi2Component c, fmi2Boolean tol_on, fmi2Real tol, fmi2Real start,             \
-                            fmi2Boolean stop_on, fmi2Real stop), (inner, tol_on, tol, start, stop_on, stop)) \
     X(fmi2EnterInitializationMode, (fmi2Component c), (inner))                                             \
     X(fmi2ExitInitializationMode, (fmi2Component c), (inner))                                              \
     X(fmi2Terminate, (fmi2Component c), (inner))                                                           \
-    X(fmi2Reset, (fmi2Component c), (inner))                                                               \
-    X(fmi2GetReal, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real v[]), (inner, vr, n, v)) \
     X(fmi2GetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Integer v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetString, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[]), (inner, vr, n, v)) \
-    X(fmi2SetReal, (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real v[]),         \
-      (inner, vr, n, v))                                                                                   \
     X(fmi2SetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Integer v[]),   \
       (inner, vr, n, v))                                                                                   \
     X(fmi2SetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Boolean v[]),   \
@@ -100,7 +105,6 @@ typedef struct {
                                      const fmi2Integer order[], fmi2Real v[]), (inner, vr, n, order, v))   \
     X(fmi2CancelStep, (fmi2Component c), (inner))                                                          \
     X(fmi2GetStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Status *v), (inner, s, v))              \
-    X(fmi2GetRealStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Real *v), (inner, s, v))            \
     X(fmi2GetIntegerStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Integer *v), (inner, s, v))      \
     X(fmi2GetStringStatus, (fmi2Component c, const fmi2StatusKind s, fmi2String *v), (inner, s, v))
 
@@ -114,7 +118,39 @@ static struct {
     void (*fmi2FreeInstance)(fmi2Component);
     fmi2Status (*fmi2DoStep)(fmi2Component, fmi2Real, fmi2Real, fmi2Boolean);
     fmi2Status (*fmi2GetBooleanStatus)(fmi2Component, const fmi2StatusKind, fmi2Boolean *);
+    fmi2Status (*fmi2SetupExperiment)(fmi2Component, fmi2Boolean, fmi2Real, fmi2Real, fmi2Boolean, fmi2Real);
+    fmi2Status (*fmi2Reset)(fmi2Component);
+    fmi2Status (*fmi2GetReal)(fmi2Component, const fmi2ValueReference[], size_t, fmi2Real[]);
+    fmi2Status (*fmi2SetReal)(fmi2Component, const fmi2ValueReference[], size_t, const fmi2Real[]);
+    fmi2Status (*fmi2GetRealStatus)(fmi2Component, const fmi2StatusKind, fmi2Real *);
 } model;
+
+/* The few functions of the Python C API (stable ABI) the short way uses. */
+typedef struct PyObject PyObject;
+static struct {
+    int (*GILState_Ensure)(void);
+    void (*GILState_Release)(int);
+    PyObject *(*Import_ImportModule)(const char *);
+    PyObject *(*Object_GetAttrString)(PyObject *, const char *);
+    PyObject *(*Object_GetAttr)(PyObject *, PyObject *);
+    int (*Object_SetAttr)(PyObject *, PyObject *, PyObject *);
+    PyObject *(*Object_CallObject)(PyObject *, PyObject *);
+    PyObject *(*Object_CallFunctionObjArgs)(PyObject *, ...);
+    int (*Object_IsTrue)(PyObject *);
+    PyObject *(*Object_Str)(PyObject *);
+    double (*Float_AsDouble)(PyObject *);
+    PyObject *(*Float_FromDouble)(double);
+    PyObject *(*Err_Occurred)(void);
+    void (*Err_Clear)(void);
+    void (*Err_Fetch)(PyObject **, PyObject **, PyObject **);
+    void (*IncRef)(PyObject *);
+    void (*DecRef)(PyObject *);
+    ptrdiff_t (*List_Size)(PyObject *);
+    PyObject *(*List_GetItem)(PyObject *, ptrdiff_t);
+    const char *(*Unicode_AsUTF8AndSize)(PyObject *, ptrdiff_t *);
+    PyObject *None;
+    int found;
+} py;
 
 static pthread_once_t model_loaded = PTHREAD_ONCE_INIT;
 static char load_problem[1536];
@@ -124,7 +160,13 @@ typedef struct {
     fmi2CallbackFunctions host;  /* the host's callbacks */
     fmi2CallbackFunctions model; /* the model's: the host's, but the logger is relay */
     char *name;
-    const char *failed_in; /* set when the model reported fmi2Fatal */
+    const char *failed_in;  /* set when the instance failed */
+    int model_released;     /* the model reported fmi2Fatal: it has released its side */
+    double last_successful; /* fmi2LastSuccessfulTime */
+    /* The short way (all NULL when it is closed): strong references. */
+    PyObject *core, *do_step, *log_queue;
+    PyObject **real_names, **settable_names; /* by value reference; NULL where not Real / not settable */
+    size_t n_names;
 } Instance;
 
 static void *symbol(void *library, const char *path, const char *name)
@@ -161,6 +203,40 @@ static void load_model(void)
     *(void **)&model.fmi2FreeInstance = symbol(library, path, "fmi2FreeInstance");
     *(void **)&model.fmi2DoStep = symbol(library, path, "fmi2DoStep");
     *(void **)&model.fmi2GetBooleanStatus = symbol(library, path, "fmi2GetBooleanStatus");
+    *(void **)&model.fmi2SetupExperiment = symbol(library, path, "fmi2SetupExperiment");
+    *(void **)&model.fmi2Reset = symbol(library, path, "fmi2Reset");
+    *(void **)&model.fmi2GetReal = symbol(library, path, "fmi2GetReal");
+    *(void **)&model.fmi2SetReal = symbol(library, path, "fmi2SetReal");
+    *(void **)&model.fmi2GetRealStatus = symbol(library, path, "fmi2GetRealStatus");
+    if (load_problem[0] != '\0')
+        return;
+
+    /* The model's library resolved the Python C API in the process: so can we. */
+    int found = 1;
+#define PY(member, name) found &= (*(void **)&py.member = dlsym(RTLD_DEFAULT, name)) != NULL;
+    PY(GILState_Ensure, "PyGILState_Ensure")
+    PY(GILState_Release, "PyGILState_Release")
+    PY(Import_ImportModule, "PyImport_ImportModule")
+    PY(Object_GetAttrString, "PyObject_GetAttrString")
+    PY(Object_GetAttr, "PyObject_GetAttr")
+    PY(Object_SetAttr, "PyObject_SetAttr")
+    PY(Object_CallObject, "PyObject_CallObject")
+    PY(Object_CallFunctionObjArgs, "PyObject_CallFunctionObjArgs")
+    PY(Object_IsTrue, "PyObject_IsTrue")
+    PY(Object_Str, "PyObject_Str")
+    PY(Float_AsDouble, "PyFloat_AsDouble")
+    PY(Float_FromDouble, "PyFloat_FromDouble")
+    PY(Err_Occurred, "PyErr_Occurred")
+    PY(Err_Clear, "PyErr_Clear")
+    PY(Err_Fetch, "PyErr_Fetch")
+    PY(IncRef, "Py_IncRef")
+    PY(DecRef, "Py_DecRef")
+    PY(List_Size, "PyList_Size")
+    PY(List_GetItem, "PyList_GetItem")
+    PY(Unicode_AsUTF8AndSize, "PyUnicode_AsUTF8AndSize")
+    PY(None, "_Py_NoneStruct")
+#undef PY
+    py.found = found;
 }
 
 /* Pass `text` to the host's logger as it is: it becomes the logger's format,
@@ -211,6 +287,7 @@ static fmi2Status settle(Instance *instance, const char *function, fmi2Status st
 {
     if (status == fmi2Fatal) {
         instance->failed_in = function;
+        instance->model_released = 1;
         report(&instance->host, instance->name,
                "%s failed (see the messages before); this instance cannot be used any more: "
                "free it (fmi2FreeInstance) and instantiate a new one", function);
@@ -225,6 +302,100 @@ static fmi2Status refuse(Instance *instance, const char *function)
            "%s refused: this instance failed in %s; only fmi2FreeInstance may follow", function,
            instance->failed_in);
     return fmi2Error;
+}
+
+
+#ifndef EPS_ADAPTER_MODULE
+#define EPS_ADAPTER_MODULE NULL /* no short way: every call goes through pythonfmu */
+#endif
+
+static void drop_names(PyObject **names, size_t n)
+{
+    if (names == NULL)
+        return;
+    for (size_t i = 0; i < n; ++i)
+        if (names[i] != NULL)
+            py.DecRef(names[i]);
+    free(names);
+}
+
+/* Close the short way; the caller holds the GIL. */
+static void close_short_way(Instance *instance)
+{
+    PyObject **references[] = {&instance->core, &instance->do_step, &instance->log_queue};
+    for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i) {
+        if (*references[i] != NULL)
+            py.DecRef(*references[i]);
+        *references[i] = NULL;
+    }
+    drop_names(instance->real_names, instance->n_names);
+    drop_names(instance->settable_names, instance->n_names);
+    instance->real_names = instance->settable_names = NULL;
+    instance->n_names = 0;
+}
+
+/* A list of names or None by value reference, as a new array of strong references. */
+static PyObject **names_of(PyObject *list, size_t n)
+{
+    PyObject **names = calloc(n ? n : 1, sizeof *names);
+    if (names == NULL)
+        return NULL;
+    for (size_t i = 0; i < n; ++i) {
+        PyObject *item = py.List_GetItem(list, (ptrdiff_t)i);
+        if (item != NULL && item != py.None) {
+            py.IncRef(item);
+            names[i] = item;
+        }
+    }
+    return names;
+}
+
+/* Find the Python slave pythonfmu has just made for this instance (in this
+ * thread: the adapter keeps the last one made per thread) and open the short
+ * way to it. Whatever is missing leaves it closed. */
+static void open_short_way(Instance *instance)
+{
+    const char *adapter = EPS_ADAPTER_MODULE;
+    if (!py.found || adapter == NULL)
+        return;
+    int gil = py.GILState_Ensure();
+    close_short_way(instance);
+    PyObject *module = py.Import_ImportModule(adapter);
+    PyObject *claim = module != NULL ? py.Object_GetAttrString(module, "claim_latest_slave") : NULL;
+    PyObject *slave = claim != NULL ? py.Object_CallObject(claim, NULL) : NULL;
+    PyObject *real = NULL, *settable = NULL;
+    if (slave != NULL && slave != py.None) {
+        instance->core = py.Object_GetAttrString(slave, "core");
+        instance->do_step = py.Object_GetAttrString(slave, "do_step");
+        instance->log_queue = py.Object_GetAttrString(slave, "log_queue");
+        real = py.Object_GetAttrString(slave, "_real_names");
+        settable = py.Object_GetAttrString(slave, "_settable_real_names");
+    }
+    ptrdiff_t n = real != NULL ? py.List_Size(real) : -1;
+    if (instance->core != NULL && instance->do_step != NULL && instance->log_queue != NULL
+        && py.List_Size(instance->log_queue) >= 0 && n >= 0 && settable != NULL && py.List_Size(settable) == n) {
+        instance->n_names = (size_t)n;
+        instance->real_names = names_of(real, (size_t)n);
+        instance->settable_names = names_of(settable, (size_t)n);
+    }
+    if (instance->real_names == NULL || instance->settable_names == NULL)
+        close_short_way(instance);
+    PyObject *temporaries[] = {module, claim, slave, real, settable};
+    for (size_t i = 0; i < sizeof temporaries / sizeof temporaries[0]; ++i)
+        if (temporaries[i] != NULL)
+            py.DecRef(temporaries[i]);
+    py.Err_Clear();
+    py.GILState_Release(gil);
+}
+
+static void release_short_way(Instance *instance)
+{
+    if (instance->core == NULL && instance->real_names == NULL && instance->do_step == NULL
+        && instance->log_queue == NULL)
+        return;
+    int gil = py.GILState_Ensure();
+    close_short_way(instance);
+    py.GILState_Release(gil);
 }
 
 #define DEFINE_GUARDED(name, params, args)                                                                 \
@@ -271,6 +442,7 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
         free(instance);
         return NULL;
     }
+    open_short_way(instance);
     return instance;
 }
 
@@ -279,12 +451,28 @@ EXPORT void fmi2FreeInstance(fmi2Component c)
     Instance *instance = (Instance *)c;
     if (instance == NULL)
         return;
+    release_short_way(instance);
     /* After fmi2Fatal the model has released its side already: a second
      * release would be a double free, so what is left is leaked instead. */
-    if (instance->failed_in == NULL)
+    if (!instance->model_released)
         model.fmi2FreeInstance(instance->inner);
     free(instance->name);
     free(instance);
+}
+
+/* The text of the pending Python exception, which is cleared; GIL held. */
+static void describe_exception(char *text, size_t size)
+{
+    PyObject *type = NULL, *value = NULL, *traceback = NULL;
+    py.Err_Fetch(&type, &value, &traceback);
+    PyObject *string = value != NULL ? py.Object_Str(value) : NULL;
+    const char *utf8 = string != NULL ? py.Unicode_AsUTF8AndSize(string, NULL) : NULL;
+    snprintf(text, size, "%s", utf8 != NULL ? utf8 : "an exception without a message");
+    PyObject *references[] = {type, value, traceback, string};
+    for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i)
+        if (references[i] != NULL)
+            py.DecRef(references[i]);
+    py.Err_Clear();
 }
 
 EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_set_prior)
@@ -294,9 +482,142 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
         return fmi2Error;
     if (instance->failed_in != NULL)
         return refuse(instance, "fmi2DoStep");
-    fmi2Status status = model.fmi2DoStep(instance->inner, t, h, no_set_prior);
-    /* The model discards only steps it refused (its message says why). */
-    return status == fmi2Discard ? fmi2Error : settle(instance, "fmi2DoStep", status);
+    if (instance->do_step == NULL) {
+        fmi2Status status = model.fmi2DoStep(instance->inner, t, h, no_set_prior);
+        if (status == fmi2OK || status == fmi2Discard)
+            instance->last_successful = status == fmi2OK ? t + h : t;
+        /* The model discards only steps it refused (its message says why). */
+        return status == fmi2Discard ? fmi2Error : settle(instance, "fmi2DoStep", status);
+    }
+    int gil = py.GILState_Ensure();
+    PyObject *time = py.Float_FromDouble(t), *size = py.Float_FromDouble(h);
+    PyObject *result = time != NULL && size != NULL
+                           ? py.Object_CallFunctionObjArgs(instance->do_step, time, size, NULL)
+                           : NULL;
+    int taken = result != NULL ? py.Object_IsTrue(result) : -1;
+    char problem[1024] = "";
+    if (taken < 0)
+        describe_exception(problem, sizeof problem);
+    PyObject *references[] = {time, size, result};
+    for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i)
+        if (references[i] != NULL)
+            py.DecRef(references[i]);
+    int messages = py.List_Size(instance->log_queue) > 0;
+    py.GILState_Release(gil);
+    /* pythonfmu passes the log on after each of its calls: an empty fmi2SetReal does it now. */
+    if (messages)
+        model.fmi2SetReal(instance->inner, NULL, 0, NULL);
+    if (taken < 0) {
+        instance->failed_in = "fmi2DoStep";
+        report(&instance->host, instance->name,
+               "fmi2DoStep(t = %.17g, h = %.17g) failed: %s; this instance cannot be used any more: "
+               "free it (fmi2FreeInstance) and instantiate a new one", t, h, problem);
+        return fmi2Error;
+    }
+    instance->last_successful = taken ? t + h : t;
+    return taken ? fmi2OK : fmi2Error;
+}
+
+EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real value[])
+{
+    Instance *instance = (Instance *)c;
+    if (instance == NULL)
+        return fmi2Error;
+    if (instance->failed_in != NULL)
+        return refuse(instance, "fmi2GetReal");
+    if (instance->real_names != NULL) {
+        int gil = py.GILState_Ensure();
+        size_t i = 0;
+        for (; i < n; ++i) {
+            PyObject *name = vr[i] < instance->n_names ? instance->real_names[vr[i]] : NULL;
+            PyObject *item = name != NULL ? py.Object_GetAttr(instance->core, name) : NULL;
+            if (item == NULL)
+                break;
+            double x = py.Float_AsDouble(item);
+            py.DecRef(item);
+            if (x == -1.0 && py.Err_Occurred() != NULL)
+                break;
+            value[i] = x;
+        }
+        if (i < n)
+            py.Err_Clear(); /* pythonfmu's way below reports the problem */
+        py.GILState_Release(gil);
+        if (i == n)
+            return fmi2OK;
+    }
+    return settle(instance, "fmi2GetReal", model.fmi2GetReal(instance->inner, vr, n, value));
+}
+
+EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real value[])
+{
+    Instance *instance = (Instance *)c;
+    if (instance == NULL)
+        return fmi2Error;
+    if (instance->failed_in != NULL)
+        return refuse(instance, "fmi2SetReal");
+    if (instance->settable_names != NULL) {
+        int gil = py.GILState_Ensure();
+        size_t i = 0;
+        for (; i < n; ++i) {
+            PyObject *name = vr[i] < instance->n_names ? instance->settable_names[vr[i]] : NULL;
+            PyObject *item = name != NULL ? py.Float_FromDouble(value[i]) : NULL;
+            int failed = item == NULL || py.Object_SetAttr(instance->core, name, item) != 0;
+            if (item != NULL)
+                py.DecRef(item);
+            if (failed)
+                break;
+        }
+        if (i < n)
+            py.Err_Clear(); /* pythonfmu's way below sets them all again, or reports the problem */
+        py.GILState_Release(gil);
+        if (i == n)
+            return fmi2OK;
+    }
+    return settle(instance, "fmi2SetReal", model.fmi2SetReal(instance->inner, vr, n, value));
+}
+
+EXPORT fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolerance_defined, fmi2Real tolerance,
+                                      fmi2Real start, fmi2Boolean stop_defined, fmi2Real stop)
+{
+    Instance *instance = (Instance *)c;
+    if (instance == NULL)
+        return fmi2Error;
+    if (instance->failed_in != NULL)
+        return refuse(instance, "fmi2SetupExperiment");
+    instance->last_successful = start;
+    return settle(instance, "fmi2SetupExperiment",
+                  model.fmi2SetupExperiment(instance->inner, tolerance_defined, tolerance, start, stop_defined,
+                                            stop));
+}
+
+EXPORT fmi2Status fmi2Reset(fmi2Component c)
+{
+    Instance *instance = (Instance *)c;
+    if (instance == NULL)
+        return fmi2Error;
+    if (instance->failed_in != NULL)
+        return refuse(instance, "fmi2Reset");
+    /* pythonfmu makes a new Python slave: the short way leads to it afterwards. */
+    release_short_way(instance);
+    fmi2Status status = settle(instance, "fmi2Reset", model.fmi2Reset(instance->inner));
+    if (status == fmi2OK)
+        open_short_way(instance);
+    instance->last_successful = 0.0;
+    return status;
+}
+
+EXPORT fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind kind, fmi2Real *value)
+{
+    Instance *instance = (Instance *)c;
+    if (instance == NULL)
+        return fmi2Error;
+    if (instance->failed_in != NULL)
+        return refuse(instance, "fmi2GetRealStatus");
+    if (kind == fmi2LastSuccessfulTime) {
+        *value = instance->last_successful;
+        return fmi2OK;
+    }
+    return settle(instance, "fmi2GetRealStatus", model.fmi2GetRealStatus(instance->inner, kind, value));
 }
 
 EXPORT fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind kind, fmi2Boolean *value)

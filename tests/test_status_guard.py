@@ -186,3 +186,120 @@ def test_the_fmu_library_can_be_unloaded_and_loaded_again(fmu_paths):
     first, *again = json.loads(result.stdout.strip().splitlines()[-1])
     assert first == pytest.approx(3.0 * (1 - math.exp(-2 * math.pi * 100 * 1e-3)), rel=1e-6)
     assert again == [first, first]
+
+
+_SHORT_WAY = textwrap.dedent(r'''
+    import ctypes, json, sys
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    from cosim.components import fmi2_callbacks
+
+    path, closed_library = sys.argv[1], sys.argv[2]
+    md = read_model_description(path)
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    open_folder = extract(path)
+    closed_folder = extract(path)
+    # The same FMU with the entry library compiled without the short way.
+    import shutil
+    shutil.copy(closed_library, f"{closed_folder}/binaries/linux64/EpsPlant.so")
+    report, keep = {}, []
+
+    def instance(folder, name):
+        log = []
+        callbacks = fmi2_callbacks(log)
+        keep.append(callbacks)
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=folder, modelIdentifier="EpsPlant", instanceName=name)
+        fmu.instantiate(callbacks=callbacks, loggingOn=True)
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        return fmu, log
+
+    outputs = [vr[n] for n in ("theta_1", "omega_1", "theta_2", "omega_2", "tau_s", "tau_a")]
+    inputs = (ctypes.c_uint * 3)(vr["tau_h"], vr["tau_a_ref"], vr["tau_l"])
+    out = (ctypes.c_uint * 6)(*outputs)
+
+    def drive(fmu, steps, bad_at=None):
+        rows, statuses = [], []
+        values = (ctypes.c_double * 6)()
+        for k in range(steps):
+            u = (ctypes.c_double * 3)(2.0, 30.0 * ((k // 50) % 2) - 10.0, float("nan") if k == bad_at else -1.0)
+            statuses.append(fmu.dll.fmi2SetReal(fmu.component, inputs, 3, u))
+            statuses.append(fmu.dll.fmi2DoStep(fmu.component, k * 1e-3, 1e-3, 1))
+            statuses.append(fmu.dll.fmi2GetReal(fmu.component, out, 6, values))
+            rows.append(list(values))
+        last = ctypes.c_double()
+        fmu.dll.fmi2GetRealStatus(fmu.component, 2, ctypes.byref(last))
+        return rows, statuses, last.value
+
+    fast, fast_log = instance(open_folder, "open")
+    slow, slow_log = instance(closed_folder, "closed")
+    report["open"] = drive(fast, 300, bad_at=120)
+    report["closed"] = drive(slow, 300, bad_at=120)
+    report["open_log"], report["closed_log"] = list(fast_log), list(slow_log)
+
+    # The short way does not go through the adapter's get_real/set_real at all ...
+    adapter = next(m for name, m in sys.modules.items() if name.startswith("eps_fmu_"))
+    def broken(self, *args):
+        raise RuntimeError("pythonfmu's way was taken")
+    adapter.CoreSlave.get_real = adapter.CoreSlave.set_real = broken
+    report["bypass"] = drive(fast, 3)[1]
+    # ... and an unknown value reference goes pythonfmu's way, which reports the problem.
+    bogus = (ctypes.c_uint * 1)(9999)
+    value = (ctypes.c_double * 1)()
+    del fast_log[:]
+    report["unknown_vr"] = fast.dll.fmi2GetReal(fast.component, bogus, 1, value)
+    report["unknown_vr_log"] = list(fast_log)
+
+    # An exception that escapes do_step (not an Exception: those it reports itself).
+    def escape(self, t, h):
+        raise SystemExit("left the step")
+    adapter.CoreSlave.do_step = escape
+    fresh, fresh_log = instance(open_folder, "fresh")
+    report["escaped"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)
+    report["after_escape"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)
+    report["escape_log"] = fresh_log
+    fresh.dll.fmi2FreeInstance(fresh.component)
+    print(json.dumps(report))
+''')
+
+
+@pytest.fixture(scope="module")
+def short_way(fmu_paths, tmp_path_factory):
+    from cosim.build import _FMU_SRC
+
+    closed = tmp_path_factory.mktemp("closed") / "EpsPlant.so"
+    subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-o", str(closed),
+                    str(_FMU_SRC / "status_guard.c"), "-ldl", "-pthread"], check=True, timeout=120)
+    result = subprocess.run([sys.executable, "-c", _SHORT_WAY, str(fmu_paths["plant"]), str(closed)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def test_the_short_way_gives_what_pythonfmus_way_gives(short_way):
+    open_rows, open_statuses, open_last = short_way["open"]
+    closed_rows, closed_statuses, closed_last = short_way["closed"]
+    assert open_rows == closed_rows  # bit for bit, refused step included
+    assert open_statuses == closed_statuses
+    assert open_statuses.count(3) == 1 and open_statuses[120 * 3 + 1] == 3  # the NaN step, refused
+    assert open_last == closed_last == pytest.approx(0.3)
+    # The refusal's message reached the logger at once, the same on both ways.
+    assert short_way["open_log"] == short_way["closed_log"]
+    ((status, message),) = short_way["open_log"]
+    assert status == 3 and "input tau_l = nan at t = 0.12" in message
+
+
+def test_the_short_way_is_taken(short_way):
+    assert short_way["bypass"] == [0] * 9
+    # pythonfmu's way runs the (here broken) get_real, and the failure is reported.
+    assert short_way["unknown_vr"] == 3
+    assert any("pythonfmu's way was taken" in m for _, m in short_way["unknown_vr_log"])
+
+
+def test_an_exception_escaping_the_step_fails_only_that_instance(short_way):
+    assert short_way["escaped"] == short_way["after_escape"] == 3
+    messages = [m for s, m in short_way["escape_log"] if s == 3]
+    assert messages[0] == ("fmi2DoStep(t = 0, h = 0.001) failed: left the step; this instance cannot be used "
+                           "any more: free it (fmi2FreeInstance) and instantiate a new one")
+    assert messages[1].startswith("fmi2DoStep refused: this instance failed in fmi2DoStep")
