@@ -62,14 +62,17 @@ def _direct_fmi_loop(fmu_paths, stop_time, step):
     p_values = (ctypes.c_double * 4)()
     p_inputs = (ctypes.c_double * 3)()
     c_value = (ctypes.c_double * 1)()
-    p_c, c_c = plant.fmu.component, controller.fmu.component
-    get_p, set_p, step_p = plant.fmu.dll.fmi2GetReal, plant.fmu.dll.fmi2SetReal, plant.fmu.dll.fmi2DoStep
-    get_c, set_c, step_c = (controller.fmu.dll.fmi2GetReal, controller.fmu.dll.fmi2SetReal,
-                            controller.fmu.dll.fmi2DoStep)
+    # The master's calling convention (see FmuComponent): PyDLL functions, ready ctypes arguments.
+    p_c, c_c = plant._handle, controller._handle
+    get_p, set_p, step_p = (plant._hot[name] for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"))
+    get_c, set_c, step_c = (controller._hot[name] for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"))
+    one, three, four = ctypes.c_size_t(1), ctypes.c_size_t(3), ctypes.c_size_t(4)
+    c_double = ctypes.c_double
+    h = c_double(step)
     d, t_core = driver.core, tire.core
     n = round(stop_time / step)
     start = time.perf_counter()
-    get_p(p_c, p_out, 4, p_values)
+    get_p(p_c, p_out, four, p_values)
     for i in range(n):
         t = i * step
         d.theta_1 = p_values[0]
@@ -78,15 +81,16 @@ def _direct_fmi_loop(fmu_paths, stop_time, step):
         t_core.theta_2 = p_values[2]
         t_core.step(t, step)
         c_value[0] = p_values[3]
-        set_c(c_c, c_in, 1, c_value)
-        step_c(c_c, t, step, 1)
-        get_c(c_c, c_out, 1, c_value)
+        now = c_double(t)
+        set_c(c_c, c_in, one, c_value)
+        step_c(c_c, now, h, 1)
+        get_c(c_c, c_out, one, c_value)
         p_inputs[0] = d.tau_h
         p_inputs[1] = t_core.tau_l
         p_inputs[2] = c_value[0]
-        set_p(p_c, p_in, 3, p_inputs)
-        step_p(p_c, t, step, 1)
-        get_p(p_c, p_out, 4, p_values)
+        set_p(p_c, p_in, three, p_inputs)
+        step_p(p_c, now, h, 1)
+        get_p(p_c, p_out, four, p_values)
     elapsed = time.perf_counter() - start
     plant.terminate()
     controller.terminate()

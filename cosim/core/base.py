@@ -14,6 +14,8 @@ indirection.  Its life cycle mirrors FMI co-simulation, without FMI:
 internal memories included, as plain JSON-compatible data.
 """
 
+import operator
+
 from .variables import ParameterError
 
 __all__ = ["Core"]
@@ -35,6 +37,12 @@ class Core:
         super().__init_subclass__(**kwargs)
         if cls.SPEC is not None:
             cls._REAL_INPUTS = tuple(v.name for v in cls.SPEC.inputs if v.type == "Real")
+            # One C call for all inputs; it gives a tuple only for two or more.
+            getter = operator.attrgetter(*cls._REAL_INPUTS) if cls._REAL_INPUTS else None
+            if len(cls._REAL_INPUTS) == 1:
+                cls._input_sum = staticmethod(getter)
+            elif getter is not None:
+                cls._input_sum = staticmethod(lambda core, _get=getter: sum(_get(core)))
 
     def __init__(self, **values):
         for var in self.SPEC.variables:
@@ -97,8 +105,15 @@ class Core:
         """Advance from ``t`` to ``t + h`` with the inputs held constant."""
         raise NotImplementedError
 
+    @staticmethod
+    def _input_sum(core):
+        return 0.0
+
     def nonfinite_input(self):
         """Name and value of the first non-finite input, or ``None``."""
+        total = self._input_sum(self)
+        if total - total == 0.0:  # all finite (NaN or +-inf would make it NaN)
+            return None
         for name in self._REAL_INPUTS:
             value = getattr(self, name)
             if value - value != 0.0:  # NaN or +-inf; cheaper than math.isfinite per input
