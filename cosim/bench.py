@@ -1,7 +1,8 @@
 """Benchmark of the parking co-simulation (issue 9): where a step's time goes.
 
-Every figure is measured in the same process, one after another, and
-reported as the median of several repetitions:
+Every figure is measured in the same process, the measurements taking
+turns (round robin, so that a machine whose speed drifts shifts them all
+alike), and reported as the median of several repetitions:
 
 * ``cosim``: the parking scenario through :func:`cosim.scenarios.run_scenario`
   (plant and controller FMUs, tire and driver cores, recording, metrics);
@@ -130,19 +131,33 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
     run_scenario("parking", stop_time=0.05, fmu_paths=fmu_paths)  # warm: extraction, imports
 
     results = {"stop_time": stop_time, "step": step, "steps": round(stop_time / step), "repeat": repeat}
-    results["cosim"] = _median_time(
-        lambda: run_scenario("parking", controller=4, stop_time=stop_time, step=step, fmu_paths=fmu_paths),
-        repeat)
+
+    def timed(function):
+        def run():
+            start = time.perf_counter()
+            function()
+            return time.perf_counter() - start
+        return run
 
     def bare_master():
         master = build_master(scenario, parameters, fmu_paths=fmu_paths)
         master.run(stop_time, step)
 
-    results["master_no_recording"] = _median_time(bare_master, repeat)
-    results["direct_fmi"] = statistics.median(_direct_fmi_loop(fmu_paths, stop_time, step) for _ in range(repeat))
-    results["core_steps_tire_driver"] = statistics.median(_core_steps_only(stop_time, step) for _ in range(repeat))
-    results["monolithic"] = _median_time(lambda: simulate_monolithic("parking", stop_time=stop_time, step=step),
-                                         repeat)
+    measurements = {
+        "cosim": timed(lambda: run_scenario("parking", controller=4, stop_time=stop_time, step=step,
+                                            fmu_paths=fmu_paths)),
+        "master_no_recording": timed(bare_master),
+        "direct_fmi": lambda: _direct_fmi_loop(fmu_paths, stop_time, step),
+        "core_steps_tire_driver": lambda: _core_steps_only(stop_time, step),
+        "monolithic": timed(lambda: simulate_monolithic("parking", stop_time=stop_time, step=step)),
+    }
+    # Round robin, so that a machine that speeds up or slows down during the
+    # benchmark shifts every figure alike and leaves their ratios alone.
+    times = {name: [] for name in measurements}
+    for _ in range(repeat):
+        for name, function in measurements.items():
+            times[name].append(function())
+    results.update({name: statistics.median(values) for name, values in times.items()})
     results["libcosim"] = None
     if libcosim:
         results["libcosim"] = _libcosim_time(fmu_paths, stop_time, step, max(1, repeat // 2))

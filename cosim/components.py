@@ -66,6 +66,29 @@ class Component:
     def step(self, t, h):
         raise NotImplementedError
 
+    def stage(self, input_names, slots, values, output_names, offset):
+        """``advance(t, h)`` for a Gauss-Seidel master: set the inputs, step, read the outputs.
+
+        The same as :meth:`input_writer`, the step and :meth:`output_reader`
+        one after another (subclasses fuse them into one closure, which saves
+        the calls in between).  ``advance`` returns the step's FMI status when
+        it is above fmi2Warning (the outputs are then not read), else 0.
+        """
+        write = self.input_writer(input_names, values, slots) if input_names else None
+        read = self.output_reader(output_names, values, offset) if output_names else None
+        step = self.bind_step()
+
+        def advance(t, h):
+            if write is not None:
+                write()
+            code = step(t, h)
+            if code and code > 1:
+                return code
+            if read is not None:
+                read()
+            return 0
+        return advance
+
     def terminate(self):
         pass
 
@@ -128,6 +151,45 @@ class CoreComponent(Component):
     def bind_step(self):
         """The core's bound ``step``, for the master's loop."""
         return self.core.step
+
+    def stage(self, input_names, slots, values, output_names, offset):
+        if len(input_names) not in (1, 2) or not output_names:
+            return super().stage(input_names, slots, values, output_names, offset)
+        core, step = self.core, self.core.step
+        end = offset + len(output_names)
+        get = operator.attrgetter(*output_names)
+        single_output = len(output_names) == 1
+        if len(input_names) == 1:
+            ((name, slot),) = zip(input_names, slots)
+
+            def set_inputs():
+                setattr(core, name, values[slot])
+        else:
+            (name_a, slot_a), (name_b, slot_b) = zip(input_names, slots)
+
+            def set_inputs():
+                setattr(core, name_a, values[slot_a])
+                setattr(core, name_b, values[slot_b])
+        if len(input_names) == 1 and single_output:
+            def advance(t, h):
+                setattr(core, name, values[slot])
+                step(t, h)
+                values[offset] = get(core)
+                return 0
+        elif single_output:
+            def advance(t, h):
+                setattr(core, name_a, values[slot_a])
+                setattr(core, name_b, values[slot_b])
+                step(t, h)
+                values[offset] = get(core)
+                return 0
+        else:
+            def advance(t, h):
+                set_inputs()
+                step(t, h)
+                values[offset:end] = get(core)
+                return 0
+        return advance
 
 
 _extracted = {}
@@ -337,6 +399,41 @@ class FmuComponent(Component):
                 if status > 1:
                     fail(status)
         return write
+
+    def stage(self, input_names, slots, values, output_names, offset):
+        if not input_names or not output_names:
+            return super().stage(input_names, slots, values, output_names, offset)
+        refs_in, n_in = self._references(input_names)
+        refs_out, n_out = self._references(output_names)
+        buffer_in, buffer_out = (ctypes.c_double * n_in)(), (ctypes.c_double * n_out)()
+        count_in, count_out = ctypes.c_size_t(n_in), ctypes.c_size_t(n_out)
+        get_real, set_real, do_step = (self._hot[name] for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"))
+        handle, c_double = self._handle, ctypes.c_double
+        end = offset + n_out
+        pick = operator.itemgetter(*slots)
+        single = n_in == 1
+
+        def fail(call, status):
+            self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
+            raise ComponentError(f"{self.name}: {call} failed{self._log_text()}")
+
+        def advance(t, h):
+            if single:
+                buffer_in[0] = pick(values)
+            else:
+                buffer_in[:] = pick(values)
+            status = set_real(handle, refs_in, count_in, buffer_in)
+            if status > 1:
+                fail("fmi2SetReal", status)
+            status = do_step(handle, c_double(t), c_double(h), 1)
+            if status > 1:
+                return status
+            status = get_real(handle, refs_out, count_out, buffer_out)
+            if status > 1:
+                fail("fmi2GetReal", status)
+            values[offset:end] = buffer_out
+            return 0
+        return advance
 
     def step(self, t, h):
         status = self._do_step(self._component, t, h, 1)

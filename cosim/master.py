@@ -331,6 +331,14 @@ class Master:
         step_functions = [self.components[instance].bind_step() for instance in self.order]
         stages = [(write.get(instance), step_function, read.get(instance), instance)
                   for instance, step_function in zip(self.order, step_functions)]
+        # Gauss-Seidel: one closure per component does its inputs, step and outputs.
+        advances = []
+        for instance in self.order:
+            feeds = [c for c in self.connections if c.target == instance]
+            output_names, offset = readers.get(instance, ((), 0))
+            advances.append((self.components[instance].stage(
+                [c.input for c in feeds], [slots[f"{c.source}.{c.output}"] for c in feeds], values,
+                output_names, offset), instance))
 
         # Rows and traces grow in flat array('d') buffers: appending a tuple of
         # floats is one C call, where a numpy row assignment costs microseconds.
@@ -352,11 +360,13 @@ class Master:
                 else:
                     rows.extend(record_get(values))
 
+        trace_add = traced.append if single_watch else traced.extend
+        rows_append = rows.append
+        row_add = rows.append if single else rows.extend
+
         def store_trace():
-            if single_watch:
-                traced.append(trace_get(values))
-            elif watched:
-                traced.extend(trace_get(values))
+            if watched:
+                trace_add(trace_get(values))
 
         writer = _CsvWriter(csv_path, names) if csv_path is not None else None
         store_row(start_time)
@@ -375,14 +385,10 @@ class Master:
                 t = start_time + i * step
                 h = step if i < n_steps - 1 else stop_time - t
                 if gauss_seidel:
-                    for write_inputs, step_function, read_outputs, instance in stages:
-                        if write_inputs is not None:
-                            write_inputs()
-                        code = step_function(t, h)
-                        if code and code > 1:
+                    for advance, instance in advances:
+                        code = advance(t, h)
+                        if code:
                             raise ComponentError(self.components[instance].step_failure(code, t, h))
-                        if read_outputs is not None:
-                            read_outputs()
                 else:
                     for write_inputs, _, _, _ in stages:
                         if write_inputs is not None:
@@ -395,7 +401,8 @@ class Master:
                         if read_outputs is not None:
                             read_outputs()
                 taken = i + 1
-                store_trace()
+                if watched:
+                    trace_add(trace_get(values))
                 total = sum(values)
                 if total - total != 0.0:  # NaN or inf somewhere; cheaper than isfinite per value
                     bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
@@ -403,15 +410,22 @@ class Master:
                     reason = f"{', '.join(bad)} not finite at t = {t + h:.6g} s"
                     store_row(t + h)
                     break
-                for text, slot, limit in watched:
-                    if abs(values[slot]) > limit:
-                        status, diverged_at = "diverged", t + h
-                        reason = f"|{text}| = {abs(values[slot]):.4g} exceeds {limit:g} at t = {t + h:.6g} s"
+                exceeded = None
+                for watch in watched:
+                    if abs(values[watch[1]]) > watch[2]:
+                        exceeded = watch
                         break
-                if status == "diverged":
+                if exceeded is not None:
+                    text, slot, limit = exceeded
+                    status, diverged_at = "diverged", t + h
+                    reason = f"|{text}| = {abs(values[slot]):.4g} exceeds {limit:g} at t = {t + h:.6g} s"
                     store_row(t + h)
                     break
-                if taken % every == 0 or taken == n_steps:
+                if every == 1:
+                    rows_append(t + h)
+                    if record_get is not None:
+                        row_add(record_get(values))
+                elif taken % every == 0 or taken == n_steps:
                     store_row(t + h)
                 if taken % 64 == 0 and interrupted:
                     raise KeyboardInterrupt
