@@ -398,14 +398,18 @@ static void release_short_way(Instance *instance)
     py.GILState_Release(gil);
 }
 
+/* The start of every function on an instance `c`: a failed instance refuses the call. */
+#define ENTER(function)                                                                                    \
+    Instance *instance = (Instance *)c;                                                                    \
+    if (instance == NULL)                                                                                  \
+        return fmi2Error;                                                                                  \
+    if (instance->failed_in != NULL)                                                                       \
+        return refuse(instance, function);
+
 #define DEFINE_GUARDED(name, params, args)                                                                 \
     EXPORT fmi2Status name params                                                                          \
     {                                                                                                      \
-        Instance *instance = (Instance *)c;                                                                \
-        if (instance == NULL)                                                                              \
-            return fmi2Error;                                                                              \
-        if (instance->failed_in != NULL)                                                                   \
-            return refuse(instance, #name);                                                                \
+        ENTER(#name)                                                                                       \
         fmi2Component inner = instance->inner;                                                             \
         return settle(instance, #name, model.name args);                                                   \
     }
@@ -477,11 +481,7 @@ static void describe_exception(char *text, size_t size)
 
 EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_set_prior)
 {
-    Instance *instance = (Instance *)c;
-    if (instance == NULL)
-        return fmi2Error;
-    if (instance->failed_in != NULL)
-        return refuse(instance, "fmi2DoStep");
+    ENTER("fmi2DoStep")
     if (instance->do_step == NULL) {
         fmi2Status status = model.fmi2DoStep(instance->inner, t, h, no_set_prior);
         if (status == fmi2OK || status == fmi2Discard)
@@ -520,11 +520,7 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
 
 EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real value[])
 {
-    Instance *instance = (Instance *)c;
-    if (instance == NULL)
-        return fmi2Error;
-    if (instance->failed_in != NULL)
-        return refuse(instance, "fmi2GetReal");
+    ENTER("fmi2GetReal")
     if (instance->real_names != NULL) {
         int gil = py.GILState_Ensure();
         size_t i = 0;
@@ -550,11 +546,7 @@ EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], si
 
 EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real value[])
 {
-    Instance *instance = (Instance *)c;
-    if (instance == NULL)
-        return fmi2Error;
-    if (instance->failed_in != NULL)
-        return refuse(instance, "fmi2SetReal");
+    ENTER("fmi2SetReal")
     if (instance->settable_names != NULL) {
         int gil = py.GILState_Ensure();
         size_t i = 0;
@@ -579,11 +571,7 @@ EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], si
 EXPORT fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolerance_defined, fmi2Real tolerance,
                                       fmi2Real start, fmi2Boolean stop_defined, fmi2Real stop)
 {
-    Instance *instance = (Instance *)c;
-    if (instance == NULL)
-        return fmi2Error;
-    if (instance->failed_in != NULL)
-        return refuse(instance, "fmi2SetupExperiment");
+    ENTER("fmi2SetupExperiment")
     instance->last_successful = start;
     return settle(instance, "fmi2SetupExperiment",
                   model.fmi2SetupExperiment(instance->inner, tolerance_defined, tolerance, start, stop_defined,
@@ -592,11 +580,7 @@ EXPORT fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolerance_def
 
 EXPORT fmi2Status fmi2Reset(fmi2Component c)
 {
-    Instance *instance = (Instance *)c;
-    if (instance == NULL)
-        return fmi2Error;
-    if (instance->failed_in != NULL)
-        return refuse(instance, "fmi2Reset");
+    ENTER("fmi2Reset")
     /* pythonfmu makes a new Python slave: the short way leads to it afterwards. */
     release_short_way(instance);
     fmi2Status status = settle(instance, "fmi2Reset", model.fmi2Reset(instance->inner));
@@ -608,11 +592,7 @@ EXPORT fmi2Status fmi2Reset(fmi2Component c)
 
 EXPORT fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind kind, fmi2Real *value)
 {
-    Instance *instance = (Instance *)c;
-    if (instance == NULL)
-        return fmi2Error;
-    if (instance->failed_in != NULL)
-        return refuse(instance, "fmi2GetRealStatus");
+    ENTER("fmi2GetRealStatus")
     if (kind == fmi2LastSuccessfulTime) {
         *value = instance->last_successful;
         return fmi2OK;
@@ -622,11 +602,7 @@ EXPORT fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind kind, 
 
 EXPORT fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind kind, fmi2Boolean *value)
 {
-    Instance *instance = (Instance *)c;
-    if (instance == NULL)
-        return fmi2Error;
-    if (instance->failed_in != NULL)
-        return refuse(instance, "fmi2GetBooleanStatus");
+    ENTER("fmi2GetBooleanStatus")
     if (kind == fmi2Terminated) {
         *value = 0;
         return fmi2OK;
