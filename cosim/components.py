@@ -299,13 +299,18 @@ class FmuComponent(Component):
         self._pending = []
         self._do_step = self.fmu.dll.fmi2DoStep
         self._component = self.fmu.component
-        # The calls of every step go through a PyDLL handle of the same library,
-        # so the GIL stays held instead of being released and taken back around
-        # each call (the FMU's Python code needs it at once), and without
-        # argtypes, whose per-argument conversion costs more than the call
-        # itself: the arguments are ready ctypes objects.  Measured: fmi2GetReal
-        # of 4 values 2.3 us through fmpy's function, 0.5 us this way.
-        hot = ctypes.PyDLL(self.fmu.dll._name)
+        # The calls of every step go through a second handle of the same
+        # library, without argtypes, whose per-argument conversion costs more
+        # than the call itself: the arguments are ready ctypes objects.  For an
+        # eps-cosim FMU (its pythonfmu library beside the entry library) it is a
+        # PyDLL handle, so the GIL stays held instead of being released and
+        # taken back around each call: the model's Python code needs it at
+        # once.  Measured: fmi2GetReal of 4 values 2.3 us through fmpy's
+        # function, 0.5 us this way.  Other FMUs keep the GIL released while
+        # they run, as they may call back (the logger) from threads of theirs.
+        library = Path(self.fmu.dll._name)
+        ours = library.with_name(library.stem + ".pythonfmu.so").is_file()
+        hot = (ctypes.PyDLL if ours else ctypes.CDLL)(str(library))
         self._hot = {name: getattr(hot, name) for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep")}
         self._handle = ctypes.c_void_p(self._component)
         self._initialized = False

@@ -13,6 +13,7 @@ import sys
 import textwrap
 import zipfile
 
+import numpy as np
 import pytest
 
 from cosim.master import ConfigurationError
@@ -303,3 +304,23 @@ def test_an_exception_escaping_the_step_fails_only_that_instance(short_way):
     assert messages[0] == ("fmi2DoStep(t = 0, h = 0.001) failed: left the step; this instance cannot be used "
                            "any more: free it (fmi2FreeInstance) and instantiate a new one")
     assert messages[1].startswith("fmi2DoStep refused: this instance failed in fmi2DoStep")
+
+
+def test_an_fmu_without_the_entry_library_runs_the_same(fmu_paths, tmp_path):
+    """A plain pythonfmu FMU (another vendor's, say) takes the master's other calling way."""
+    from cosim.binary_patch import mend_exit_double_release
+    from cosim.scenarios import run_scenario
+
+    plain = tmp_path / "EpsPlant.fmu"
+    with zipfile.ZipFile(fmu_paths["plant"]) as source, zipfile.ZipFile(plain, "w") as target:
+        for info in source.infolist():
+            if info.filename == "binaries/linux64/EpsPlant.so":
+                continue
+            data = source.read(info)
+            if info.filename == "binaries/linux64/EpsPlant.pythonfmu.so":
+                info.filename, data = "binaries/linux64/EpsPlant.so", mend_exit_double_release(data)
+            target.writestr(info, data)
+    ours = run_scenario("parking", stop_time=0.3, fmu_paths=fmu_paths)
+    theirs = run_scenario("parking", stop_time=0.3, fmu_paths={**fmu_paths, "plant": plain})
+    assert theirs.run.completed
+    np.testing.assert_array_equal(theirs.run.data["plant.tau_s"], ours.run.data["plant.tau_s"])
