@@ -36,6 +36,7 @@ __all__ = [
     "VIBRATION_THRESHOLD",
     "ScenarioResult",
     "controller_parameters",
+    "controller_sections",
     "resolve_parameters",
     "check_parameters",
     "prepare_output",
@@ -301,9 +302,18 @@ class ScenarioResult:
         }
 
 
-def _sections_of(parameters):
-    controller = {**SPECS["controller"].defaults(), **parameters.get("controller", {})}
-    return [(controller[f"p_{i}"], controller[f"z_{i}"]) for i in range(1, int(controller["n_sections"]) + 1)]
+def controller_sections(values):
+    """The lead-lag cascade ``[(p, z), ...]`` that controller parameter values make.
+
+    Parameters missing from ``values`` take their defaults; values that make
+    no cascade (unparsable, or a section without its pole or zero) give ``[]``.
+    """
+    controller = {**SPECS["controller"].defaults(), **values}
+    try:
+        n = int(controller["n_sections"])
+        return [(float(controller[f"p_{i}"]), float(controller[f"z_{i}"])) for i in range(1, n + 1)]
+    except (KeyError, ValueError, TypeError):
+        return []
 
 
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
@@ -365,7 +375,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
                      limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
     index, max_abs = tau_s_metrics(run, stop_time)
-    result = ScenarioResult(scenario=name, controller=label, sections=_sections_of(parameters), run=run,
+    result = ScenarioResult(scenario=name, controller=label, sections=controller_sections(parameters.get("controller", {})), run=run,
                             vibration_index=index, max_abs_tau_s=max_abs, files=files)
     write_outputs(result, f"{name}, controller {label}")
     return result

@@ -818,15 +818,13 @@ def build_ssp_master(system, algorithm="gauss-seidel", params=None):
 
 
 def _sections(system, params):
+    from .scenarios import controller_sections
+
     if "controller" not in system.components:
         return []
     values = system.values("controller")
     values.update((params or {}).get("controller", {}))
-    try:
-        n = int(values["n_sections"])
-        return [(float(values[f"p_{i}"]), float(values[f"z_{i}"])) for i in range(1, n + 1)]
-    except (KeyError, ValueError, TypeError):
-        return []
+    return controller_sections(values)
 
 
 @dataclass

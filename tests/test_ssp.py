@@ -360,3 +360,15 @@ def test_libcosimpy_missing_is_a_clear_error(parking_ssp, monkeypatch):
     monkeypatch.setitem(sys.modules, "libcosimpy.CosimExecution", None)
     with pytest.raises(LibcosimError, match="pip install libcosimpy"):
         run_ssp_with_libcosim(parking_ssp)
+
+
+def test_controller_sections_read_from_parameter_values():
+    """The cascade a run reports, from an SSP's (possibly hand-edited) controller values."""
+    from cosim.paper import TABLE_IV
+    from cosim.scenarios import controller_sections
+
+    assert controller_sections({}) == [tuple(map(float, s)) for s in TABLE_IV[4]]  # the defaults
+    assert controller_sections({"n_sections": 1, "p_1": "5", "z_1": 2}) == [(5.0, 2.0)]
+    assert controller_sections({"n_sections": 0}) == []
+    assert controller_sections({"n_sections": "two"}) == []
+    assert controller_sections({"n_sections": 2, "p_2": "pole"}) == []
