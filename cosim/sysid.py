@@ -60,14 +60,13 @@ The experiment, :func:`run_experiment`, takes a *run one sine* callable
 ``run_sine(frequency_hz, amplitude_nm, duration_s, step_s) -> (time, i_q,
 theta_2, tau_s)``, arrays from a fresh start at rest.  :class:`CoreSineRunner`
 runs it on :class:`cosim.core.PlantCore`, :class:`FmuSineRunner` on the plant
-FMU through fmpy; a co-simulation master can offer a third.  Every runner
-applies the command :func:`sine_command`.
+FMU in a loop of its own, :class:`MasterSineRunner` as a run of the
+co-simulation master.  Every runner applies the command :func:`sine_command`.
 """
 
 import csv
 import math
-import shutil
-import tempfile
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -426,13 +425,15 @@ class MasterSineRunner:
 
 
 class FmuSineRunner:
-    """``run_sine`` on the EpsPlant FMU through fmpy's :class:`fmpy.fmi2.FMU2Slave`.
+    """``run_sine`` on the EpsPlant FMU, in a loop of its own (no master).
 
-    The FMU is instantiated and initialised once, with value references
-    resolved once; its state right after initialisation is saved with
+    The FMU is loaded, instantiated and initialised once, through
+    :class:`cosim.components.FmuComponent` (the master's way of calling an
+    FMU); its state right after initialisation is saved with
     ``fmi2GetFMUstate`` and restored before every sine, so each test starts
-    from rest without a new instance.  Use as a context manager, or call
-    :meth:`close`.
+    from rest without a new instance (about 3x faster than
+    :class:`MasterSineRunner`, which runs the master from a new instance per
+    sine).  Use as a context manager, or call :meth:`close`.
 
     Parameters
     ----------
@@ -445,82 +446,72 @@ class FmuSineRunner:
     ------
     cosim.core.ParameterError
         When a parameter is out of range (checked before the FMU is loaded).
+    cosim.components.ComponentError
+        When the FMU cannot be loaded, or a call fails (with the FMU's log).
     """
 
+    _OUTPUTS = ["theta_2", "tau_s", "tau_a"]
+
     def __init__(self, fmu_path, params=None, K_m=K_M):
-        from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave
+        from .components import FmuComponent
 
         self.parameters = synthetic_plant_parameters(params)
         self.K_m = float(K_m)
         _check_plant(self.parameters)
-        self._fmu = None
+        self._plant = None
         self._state = None
-        description = read_model_description(str(fmu_path))
-        refs = {v.name: v.valueReference for v in description.modelVariables}
-        self._unzipped = extract(str(fmu_path), unzipdir=tempfile.mkdtemp(prefix="eps_sysid_fmu_"))
+        plant = FmuComponent("plant", fmu_path)
         try:
-            fmu = FMU2Slave(guid=description.guid, unzipDirectory=self._unzipped,
-                            modelIdentifier=description.coSimulation.modelIdentifier,
-                            instanceName="plant")
-            fmu.instantiate()
-            self._fmu = fmu
-            fmu.setupExperiment(startTime=0.0)
-            fmu.enterInitializationMode()
-            names = [name for name in self.parameters
-                     if name in refs and isinstance(self.parameters[name], float)]
-            fmu.setReal([refs[n] for n in names] + [refs["tau_h"], refs["tau_l"], refs["tau_a_ref"]],
-                        [self.parameters[n] for n in names] + [0.0, 0.0, 0.0])
-            fmu.exitInitializationMode()
-            self._state = fmu.getFMUstate()
+            for name, value in self.parameters.items():
+                if name in plant.variables and isinstance(value, float):
+                    plant.set(name, value)
+            for name in ("tau_h", "tau_l", "tau_a_ref"):
+                plant.set(name, 0.0)
+            plant.initialize(0.0, None)
+            self._state = plant.fmu.getFMUstate()
         except Exception:
-            self.close()
+            plant.terminate()
             raise
-        import ctypes
-
-        self._in_refs = (ctypes.c_uint * 1)(refs["tau_a_ref"])
-        self._in_values = (ctypes.c_double * 1)()
-        self._out_refs = (ctypes.c_uint * 3)(refs["theta_2"], refs["tau_s"], refs["tau_a"])
-        self._out_values = (ctypes.c_double * 3)()
+        self._plant = plant
+        # Slot 0: the command; slots 1-3: the outputs.
+        self._values = [0.0] * (1 + len(self._OUTPUTS))
+        self._advance = plant.stage(["tau_a_ref"], [0], self._values, self._OUTPUTS, 1)
+        self._read = plant.output_reader(self._OUTPUTS, self._values, 1)
 
     def __call__(self, frequency_hz, amplitude_nm, duration_s, step_s):
         """Run one sine test from rest; return ``(time, i_q, theta_2, tau_s)`` arrays."""
-        fmu = self._fmu
-        if fmu is None:
+        from .components import ComponentError
+
+        plant = self._plant
+        if plant is None:
             raise RuntimeError("the FMU runner is closed")
-        fmu.setFMUstate(self._state)
+        plant.fmu.setFMUstate(self._state)
         n = int(math.ceil(duration_s / step_s - 1e-9))
         time = np.arange(n + 1) * step_s
         command = sine_command(time[:-1], frequency_hz, amplitude_nm).tolist()
-        component = fmu.component
-        set_real, do_step, get_real = fmu.fmi2SetReal, fmu.fmi2DoStep, fmu.fmi2GetReal
-        in_refs, in_values = self._in_refs, self._in_values
-        out_refs, out_values = self._out_refs, self._out_values
-        get_real(component, out_refs, 3, out_values)
-        out = np.empty((n + 1, 3))
-        out[0] = out_values
+        values, advance = self._values, self._advance
+        self._read()
+        recorded = array("d", values[1:])
+        extend = recorded.extend
         for k in range(n):
-            in_values[0] = command[k]
-            set_real(component, in_refs, 1, in_values)
-            do_step(component, k * step_s, step_s, 1)
-            get_real(component, out_refs, 3, out_values)
-            out[k + 1] = out_values
+            values[0] = command[k]
+            code = advance(k * step_s, step_s)
+            if code:
+                raise ComponentError(plant.step_failure(code, k * step_s, step_s))
+            extend(values[1:])
+        out = np.frombuffer(recorded, dtype=float).reshape(n + 1, len(self._OUTPUTS))
         return time, out[:, 2] / self.K_m, out[:, 0].copy(), out[:, 1].copy()
 
     def close(self):
-        """Free the FMU instance and its unpacked files."""
-        fmu, self._fmu = self._fmu, None
-        if fmu is not None:
+        """Free the FMU instance."""
+        plant, self._plant = self._plant, None
+        if plant is not None:
             try:
                 if self._state is not None:
-                    fmu.freeFMUstate(self._state)
-                fmu.terminate()
+                    plant.fmu.freeFMUstate(self._state)
             finally:
-                fmu.freeInstance()
                 self._state = None
-        if getattr(self, "_unzipped", None):
-            shutil.rmtree(self._unzipped, ignore_errors=True)
-            self._unzipped = None
+                plant.terminate()
 
     def __enter__(self):
         return self

@@ -47,7 +47,7 @@ def add_arguments(parser):
                            help="relative measurement noise on i_q, theta_2, tau_s (default 0.01)")
     synthetic.add_argument("--seed", type=str, default="0", help="seed of the noise (default 0)")
     synthetic.add_argument("--fmu", action="store_true",
-                           help="run it on the EpsPlant FMU through fmpy (default: the plant core, faster)")
+                           help="run it on the EpsPlant FMU (default: the plant core, faster)")
     synthetic.add_argument("--master", action="store_true",
                            help="run it as the co-simulation master's sysid scenario: a signal-source "
                                 "instance 'rig' drives plant.tau_a_ref (with --fmu: the plant FMU)")
@@ -156,7 +156,7 @@ def _synthetic(args, options):
         runner = sysid.CoreSineRunner(options["plant"], options["K_m"])
         outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
                                        options["noise"], options["seed"], keep_records=keep,
-                                           progress=progress)
+                                       progress=progress)
     runtime = time.perf_counter() - started
     frf, records = outcome if keep else (outcome, None)
     if keep:
