@@ -383,6 +383,18 @@ def test_limit_then_resume_equals_an_uninterrupted_sweep(local_client, tmp_path)
     assert replaced.resumed == 0 and replaced.computed == 24
 
 
+def test_timeout_stops_waiting_and_keeps_the_file_for_a_resume(local_client, tmp_path):
+    """One batch of 4 cars (4 parking runs: seconds of work) cannot finish within 50 ms."""
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=4, seed=3)
+    out = tmp_path / "slow"
+    stopped = run_sweep(spec, out, client=local_client, batch_size=4, plots=False, timeout=0.05)
+    assert stopped.status == "timeout" and stopped.computed == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "timeout" and summary["complete"] is False and summary["finished"] == 0
+    resumed = run_sweep(spec, out, client=local_client, plots=False, timeout=WAIT)
+    assert resumed.status == "complete" and resumed.computed == 4 and len(read_rows(out / "samples.csv")) == 4
+
+
 def test_a_monte_carlo_sweep_can_be_extended(local_client, tmp_path):
     small = SweepSpec.create(TABLE_IV[4], {"plant.C2": 0.3}, samples=6, method="mc", seed=2)
     large = SweepSpec.create(TABLE_IV[4], {"plant.C2": 0.3}, samples=10, method="mc", seed=2)
