@@ -384,8 +384,9 @@ def test_limit_then_resume_equals_an_uninterrupted_sweep(local_client, tmp_path)
 
 
 def test_timeout_stops_waiting_and_keeps_the_file_for_a_resume(local_client, tmp_path):
-    """One batch of 4 cars (4 parking runs: seconds of work) cannot finish within 50 ms."""
-    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=4, seed=3)
+    """One batch of 4 cars, each with its 4 s parking co-simulation (seconds of work), cannot
+    finish within 50 ms, however warm the workers are."""
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=4, seed=3, cosim=True)
     out = tmp_path / "slow"
     stopped = run_sweep(spec, out, client=local_client, batch_size=4, plots=False, timeout=0.05)
     assert stopped.status == "timeout" and stopped.computed == 0
