@@ -272,6 +272,55 @@ def test_timeseries_file_gives_the_same_fit_as_the_records(tmp_path, capsys):
     np.testing.assert_allclose(again.mag_theta2_per_iq, direct.mag_theta2_per_iq, rtol=1e-8)
 
 
+def test_a_rigs_file_without_frequencies_is_cut_into_its_sines(tmp_path, capsys):
+    """The issue's format, time,i_q,theta_2,tau_s: the sines are found in the current."""
+    settings = sysid.SweepSettings(step_s=1e-3, settle_s=1.2, measure_s=0.4)
+    frequencies = sysid.table_ii_frequencies(6)
+    truth = sysid.synthetic_plant_parameters({"C1": 0.3})
+    _, records = sysid.run_experiment(sysid.CoreSineRunner({"C1": 0.3}), frequencies, [5.0, 7.0, 9.0], settings,
+                                      noise=0.01, seed=4, keep_records=True)
+    path = tmp_path / "sweep.csv"
+    sysid.write_timeseries_csv(path, records, pause_s=0.05)  # three amplitudes per frequency, a pause between
+    bare = tmp_path / "rig.csv"
+    bare.write_text("".join(",".join(line.split(",")[:4]) + "\n" for line in path.read_text().splitlines()))
+    assert bare.read_text().splitlines()[0] == "time,i_q,theta_2,tau_s"
+
+    read = sysid.read_timeseries_csv(bare, settle_s=1.2)
+    assert [r.frequency_hz for r in read] == pytest.approx([r.frequency_hz for r in records], rel=2e-3)
+    # Each sine is found whole but for the few samples of its start inside the band around zero.
+    for found, written in zip(read, records):
+        assert 0 <= len(written.time) - len(found.time) < 0.02 * len(written.time)
+    direct, from_file = sysid.frf_from_records(records), sysid.frf_from_records(read)
+    np.testing.assert_allclose(from_file.mag_theta2_per_iq, direct.mag_theta2_per_iq, rtol=3e-3)
+    np.testing.assert_allclose(from_file.mag_theta2_per_tau_s, direct.mag_theta2_per_tau_s, rtol=3e-3)
+
+    status, out, err = run_cli(capsys, "--timeseries", bare, "--settle", "1.2", "--json")
+    assert status == 0, err
+    for name, error in relative_errors(json.loads(out), truth).items():
+        assert abs(error) < 0.02, (name, error)
+
+
+def test_sine_segments_splits_where_the_frequency_steps():
+    step = 1e-3
+    time = np.arange(0.0, 6.0, step)
+    frequency = np.where(time < 3.0, 4.0, 7.0)
+    phase = np.where(time < 3.0, 2 * np.pi * 4.0 * time, 2 * np.pi * 7.0 * (time - 3.0))
+    segments = sysid.sine_segments(time, np.sin(phase))
+    assert [round(f, 6) for _, _, f in segments] == [4.0, 7.0]
+    (lo_a, hi_a, _), (lo_b, hi_b, _) = segments
+    assert time[lo_a] < 0.01 and abs(time[hi_a] - 3.0) < 0.02 and abs(time[lo_b] - 3.0) < 0.02
+    assert time[hi_b] > 5.97
+    assert np.all(frequency[lo_a:hi_a + 1] == 4.0) and np.all(frequency[lo_b:hi_b + 1] == 7.0)
+    assert sysid.sine_segments(time, np.zeros_like(time)) == []
+
+
+def test_a_file_without_frequencies_and_without_sines_exits_2(tmp_path, capsys):
+    rows = [[k * 1e-3, 0.0, 0.0, 0.0] for k in range(2000)]
+    path = write_csv(tmp_path / "flat.csv", sysid.TIMESERIES_COLUMNS, rows)
+    status, out, err = run_cli(capsys, "--timeseries", path)
+    assert status == 2 and str(path) in err and "only 0 distinct sine frequencies found in i_q" in err
+
+
 # ---------------------------------------------------------------- bad files
 
 GOOD_FRF = [(f, 0.01 / f ** 2, 0.3, 0.01 / f ** 2 / 0.3) for f in (1.0, 2.0, 3.0, 5.0, 8.0, 13.0)]
@@ -325,7 +374,7 @@ def _timeseries_rows(segments, step=1e-3, length=1.0):
 
 
 @pytest.mark.parametrize("edit, line, problem", [
-    (lambda rows: [r[:4] for r in rows], 1, "freq_hz"),
+    (lambda rows: [r[:3] + r[4:] for r in rows], 1, "missing column(s) tau_s"),
     (lambda rows: rows[:9] + [[rows[9][0], "x", *rows[9][2:]]] + rows[10:], 11, "not a number"),
     (lambda rows: rows[:99] + [[rows[98][0], *rows[99][1:]]] + rows[100:], 101, "does not increase"),
     (lambda rows: rows[:3000], 2, "only 3 distinct sine frequencies"),
@@ -334,7 +383,7 @@ def _timeseries_rows(segments, step=1e-3, length=1.0):
 ])
 def test_bad_timeseries_files_exit_2(tmp_path, capsys, edit, line, problem):
     rows = edit(_timeseries_rows([3.0, 4.0, 5.0, 6.0, 7.0]))
-    header = sysid.TIMESERIES_COLUMNS if len(rows[0]) == 5 else sysid.TIMESERIES_COLUMNS[:4]
+    header = (*sysid.TIMESERIES_COLUMNS, "freq_hz") if len(rows[0]) == 5 else ("time", "i_q", "theta_2", "freq_hz")
     path = write_csv(tmp_path / "bad_ts.csv", header, rows)
     status, out, err = run_cli(capsys, "--timeseries", path, "--settle", "0.2")
     assert status == 2, err

@@ -26,8 +26,8 @@ def add_arguments(parser):
     source.add_argument("--frf", metavar="FILE",
                         help="FRF CSV: freq_hz,mag_theta2_per_iq,mag_tau_s_per_iq,mag_theta2_per_tau_s (SI)")
     source.add_argument("--timeseries", metavar="FILE",
-                        help="stepped-sine time series CSV: time,i_q,theta_2,tau_s,freq_hz "
-                             "[,segment][,amplitude_nm]")
+                        help="stepped-sine time series CSV: time,i_q,theta_2,tau_s [,freq_hz][,segment]"
+                             "[,amplitude_nm]; without freq_hz the sines are found in i_q")
     source.add_argument("--synthetic", action="store_true",
                         help="run the Table II experiment on the plant model (lift-on, free handle)")
     parser.add_argument("--param", action="append", default=[], metavar="plant.NAME=VALUE",
