@@ -23,7 +23,7 @@ from .components import ComponentError, CoreComponent, FmuComponent
 from .core import CORES, SPECS
 from .core.controller import MAX_SECTIONS
 from .master import ConfigurationError, Master
-from .metrics import vibration_index
+from .metrics import VibrationIndexUnavailable, vibration_index
 from .paper import TABLE_IV
 
 __all__ = [
@@ -269,6 +269,7 @@ class ScenarioResult:
     vibration_index: float | None
     max_abs_tau_s: float
     files: dict = field(default_factory=dict)
+    note: str | None = None  # why a completed run has no vibration index
 
     @property
     def diverged(self):
@@ -291,6 +292,7 @@ class ScenarioResult:
             "reason": run.reason,
             "vibration_index": self.vibration_index,
             "vibrates": None if self.vibration_index is None else self.vibration_index >= VIBRATION_THRESHOLD,
+            "note": self.note,
             "max_abs_tau_s": self.max_abs_tau_s,
             "stop_time": run.stop_time,
             "step": run.step,
@@ -374,9 +376,10 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     csv_path = files.get("csv")
     run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
                      limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
-    index, max_abs = tau_s_metrics(run, stop_time)
-    result = ScenarioResult(scenario=name, controller=label, sections=controller_sections(parameters.get("controller", {})), run=run,
-                            vibration_index=index, max_abs_tau_s=max_abs, files=files)
+    index, max_abs, note = tau_s_metrics(run, stop_time)
+    result = ScenarioResult(scenario=name, controller=label,
+                            sections=controller_sections(parameters.get("controller", {})), run=run,
+                            vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note)
     write_outputs(result, f"{name}, controller {label}")
     return result
 
@@ -407,16 +410,24 @@ def prepare_output(out_dir, master=None):
 
 
 def tau_s_metrics(run, stop_time, start_time=0.0):
-    """``(vibration index or None, max |tau_s|)`` of a run from its full-rate ``plant.tau_s`` trace."""
+    """``(vibration index or None, max |tau_s|, note)`` of a run from its full-rate ``plant.tau_s`` trace.
+
+    The index is computed for completed runs only; ``note`` says why a
+    completed run has none (a step too coarse for the band, a run too short),
+    else it is None.
+    """
     if "plant.tau_s" not in run.traces:
-        return None, float("nan")
+        return None, float("nan"), None
     times, tau_s = run.traces["plant.tau_s"]
     finite = tau_s[np.isfinite(tau_s)]
     max_abs = float(np.abs(finite).max()) if len(finite) else float("nan")
-    index = None
+    index = note = None
     if run.completed:
-        index = vibration_index(times - start_time, tau_s, stop_time - start_time)
-    return index, max_abs
+        try:
+            index = vibration_index(times - start_time, tau_s, stop_time - start_time)
+        except VibrationIndexUnavailable as problem:
+            note = f"no vibration index: {problem}"
+    return index, max_abs, note
 
 
 def write_outputs(result, title):

@@ -906,10 +906,10 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
                          output_interval=output_interval, limits=limits, csv_path=csv_path, progress=progress)
     finally:
         system.close()
-    index, max_abs = tau_s_metrics(run, stop_time, system.start_time)
+    index, max_abs, note = tau_s_metrics(run, stop_time, system.start_time)
     result = SspResult(ssp=Path(system.path), result=ScenarioResult(
         scenario=system.name, controller=label, sections=sections, run=run, vibration_index=index,
-        max_abs_tau_s=max_abs, files=files))
+        max_abs_tau_s=max_abs, files=files, note=note))
     write_outputs(result, f"{system.name} (SSP), controller {label}")
     return result
 

@@ -686,7 +686,7 @@ def _cosim_row(spec, params, fmu_paths, reuse):
         master = build_master(scenario, parameters, fmus=(), components=fmus)
         run = master.run(stop_time, scenario.step, limits={"plant.tau_s": DIVERGENCE_LIMIT})
     _STATS["cosim_runs"] += 1
-    index, max_abs = tau_s_metrics(run, stop_time)
+    index, max_abs, _ = tau_s_metrics(run, stop_time)
     row = {
         "status": run.status,
         "diverged": run.diverged,

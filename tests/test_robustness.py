@@ -681,7 +681,7 @@ def test_ctrl_c_keeps_the_csv_and_says_interrupted(capsys, tmp_path, monkeypatch
     out = tmp_path / "o"
     status = main(["run", "parking", "--stop-time", "0.5", "--out", str(out)] + built(fmu_paths, "plant", "controller"))
     printed, err = capsys.readouterr()
-    assert status == 130 and "INTERRUPTED: interrupted at t = 0.2 s" in printed
+    assert status == 1 and "INTERRUPTED: interrupted at t = 0.2 s" in printed
     # The progress update comes every 2000 steps, after the rows so far were written.
     summary, data = _check_files(out, "interrupted", 2001)
     assert data["time"][-1] == pytest.approx(0.2) and summary["steps"] == 2000
@@ -701,3 +701,21 @@ def test_rerun_into_the_same_folder_leaves_nothing_of_the_earlier_run(tmp_path, 
     summary, data = _check_files(tmp_path, "failed", 1)
     assert summary["plot"] is None and summary["steps"] == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "summary.json"]
+
+
+@pytest.mark.parametrize("extra, note", [
+    (["--step", "0.01", "--param", "controller.tau_s0=1000"],
+     "no vibration index: the sample time 0.01 s is too coarse for the 15-100 Hz band"),
+    (["--stop-time", "0.001"], "no vibration index: 11 samples are too few for the zero-phase band-pass"),
+])
+def test_a_run_without_a_vibration_index_still_writes_everything(capsys, tmp_path, extra, note):
+    """A completed run too coarse or too short for the index: exit 0, every file, the reason."""
+    out = tmp_path / "o"
+    status = main(["run", "parking", "--cores", "--out", str(out), "--quiet", "--json", *extra])
+    printed, err = capsys.readouterr()
+    assert status == 0, err
+    summary = json.loads(printed)
+    assert summary["status"] == "completed" and summary["vibration_index"] is None
+    assert summary["note"].startswith(note)
+    assert json.loads((out / "summary.json").read_text())["note"] == summary["note"]
+    assert (out / "result.csv").is_file() and (out / "tau_s.png").is_file()

@@ -4,7 +4,8 @@ Scenarios: parking (paper Sec. IV-B, Figs. 11-14) and driving.  The
 controller and the plant run as FMUs built from this checkout; the tire and
 the driver as plain-Python cores (``--fmu-all``: as FMUs too).  Writes
 DIR/result.csv (fmpy CSV, written as the run goes), DIR/tau_s.png and
-DIR/summary.json.  Exit status 0 for a completed or diverged run.
+DIR/summary.json.  Exit status 0 for a completed or diverged run, 1 for a run that
+failed or was interrupted (what it had is kept), 2 for a usage error.
 
 ``--ssp FILE`` runs an SSP file (from ``eps-cosim export-ssp``, or edited)
 instead of a scenario: every component as an FMU from the file, with its
@@ -98,7 +99,7 @@ def run(args):
     else:
         print(_text(summary))
     if result.run.status == "interrupted":
-        return 130
+        return 1  # issue 3's contract for run: 0 completed or diverged, 2 usage, 1 anything else
     if result.run.status == "failed":
         print(f"eps-cosim: error: {result.run.reason} (results so far in {summary['result_csv']})", file=sys.stderr)
         return 1
@@ -130,6 +131,8 @@ def _text(summary):
         lines.append(f"  DIVERGED at t = {summary['diverged_at']:.4f} s: {summary['reason']}")
     elif summary["status"] != "completed":
         lines.append(f"  {summary['status'].upper()}: {summary['reason']}")
+    elif summary["vibration_index"] is None:
+        lines.append(f"  completed; {summary['note']}")
     else:
         lines.append(f"  vibration index {summary['vibration_index']:.4f} N.m (RMS of tau_s, 15-100 Hz, "
                      f"t >= {summary['stop_time'] / 3:.3g} s)")
