@@ -436,6 +436,16 @@ class Master:
                         progress(taken / n_steps)
         except ComponentError as error:
             status, reason = "failed", str(error)
+            bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
+            if bad:
+                # A component refused a non-finite input that another produced
+                # earlier in this step: the loop diverged, nothing failed.
+                t = start_time + taken * step
+                h = step if taken < n_steps - 1 else stop_time - t
+                taken += 1  # the step that produced it, as when the check after a step finds it
+                status, diverged_at = "diverged", t + h
+                reason = f"{', '.join(bad)} not finite at t = {t + h:.6g} s ({error})"
+                store_row(t + h)
         except KeyboardInterrupt:
             status, reason = "interrupted", f"interrupted at t = {start_time + taken * step:.6g} s"
         except Exception as error:  # a core or a callback raised: the run failed, its results stay

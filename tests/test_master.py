@@ -154,10 +154,12 @@ def test_divergence_stops_at_once_and_keeps_the_record(tmp_path):
     assert len(back) == len(result.data)
 
 
-def test_nonfinite_signal_is_divergence():
+@pytest.mark.parametrize("fmus", [(), ("plant", "controller")], ids=["cores", "fmus"])
+def test_nonfinite_signal_is_divergence(fmus, fmu_paths):
+    """Whether the check after the step finds it, or the plant FMU refuses it as an input."""
     scenario = SCENARIOS["parking"]
     parameters = resolve_parameters(scenario)
-    master = build_master(scenario, parameters, fmus=())
+    master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths)
     driver = master.components["driver"].core
 
     def step_to_nan(t, h):  # a driver whose torque turns non-finite from t = 5e-4 on
@@ -165,9 +167,10 @@ def test_nonfinite_signal_is_divergence():
 
     driver.step = step_to_nan
     result = master.run(0.01, 1e-4, record=["plant.tau_s"])
-    assert result.diverged
+    assert result.diverged and result.status == "diverged"
     assert "driver.tau_h" in result.reason and "not finite" in result.reason
     assert result.steps == 6  # the step from t = 5e-4 is the sixth
+    assert result.diverged_at == pytest.approx(6e-4)
 
 
 def test_a_given_speed_replaces_the_scenarios_constant_input():
