@@ -37,13 +37,12 @@ FMU reuse
     reuses them for every co-simulation it runs: after a run it calls
     ``fmi2Terminate`` and ``fmi2Reset`` (pythonfmu then re-creates the Python
     slave, so no state leaks from one car to the next) and sets the next car's
-    parameters.  Measured on the 2-core development machine (interleaved pairs,
-    same car fresh and reused), this saves a fixed ~24 ms per sample against
-    fresh instances (reading the model description and ``fmi2Instantiate``
-    for two FMUs): half of a 0.01 s run, ~15% of a 0.1 s run, lost in the
-    noise from 1 s on; the results are bit-identical.  The FMUs' shared
-    libraries stay loaded for the life of the process: a pythonfmu library
-    must never be unloaded and loaded again in one process.
+    parameters.  ``benchmarks/bench_sweep_reuse.py`` measures it: about
+    11 ms saved per car against fresh instances (reading the model
+    description and ``fmi2Instantiate`` for two FMUs), more than half of a
+    car with a 0.01 s run, lost in the noise from 1 s on; the results are
+    identical.  The FMUs' shared libraries stay loaded for the life of the
+    process.
 
 Files in the output folder
     ``sweep.json``
@@ -891,6 +890,8 @@ def _prepare_folder(spec, out, fresh):
                 i = row["sample"]
                 if i in seen or not 0 <= i < spec.samples:
                     continue
+                if row.get("error") is not None:
+                    continue  # a car that failed to evaluate is computed again
                 if any(row[t] != values[i, j] for j, t in enumerate(spec.targets)):
                     raise SweepError(f"{csv_path}: sample {i} has other parameter values than this sweep draws; "
                                      "give --fresh to replace it")
@@ -966,7 +967,8 @@ class SweepResult:
     status : {"complete", "partial", "interrupted", "timeout", "failed"}
         ``partial``: stopped at ``limit``; ``timeout``: stopped at
         ``timeout``; ``failed``: some batches raised (their samples are not
-        in the file; a rerun retries them).
+        in the file), or some cars failed to evaluate (their rows carry the
+        ``error``); a rerun computes both again.
     computed, resumed : int
         Samples computed now, and found finished from an earlier run.
     failures : list of str
@@ -1127,7 +1129,7 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
             if cluster is not None:
                 cluster.close()
         if status not in ("interrupted", "timeout"):
-            if failures:
+            if failures or any(row.get("error") is not None for row in new_rows):
                 status = "failed"
             elif len(new_rows) < len(todo):
                 status = "partial"

@@ -417,3 +417,55 @@ def test_summary_counts_samples_that_fail():
     assert summary["fractions"]["condition_1"] == 0.5 and summary["fractions"]["both"] == 0.5
     assert summary["worst"]["pm_deg"][0]["sample"] == 1 and summary["worst"]["hinf_tzw"][0]["sample"] == 1
     assert math.isclose(summary["nominal"]["pm_deg"], analyze(TABLE_IV[4]).pm_deg)
+
+
+def test_cars_that_fail_to_evaluate_fail_the_sweep_and_are_retried(tmp_path, monkeypatch, capsys):
+    """A car whose analysis raises: exit 1 naming it, its row marked; the rerun computes it again."""
+    from dask.distributed import Client
+
+    real = sweep._analysis_row
+    broken = {"on": True}
+
+    def flaky(spec, plant):
+        if broken["on"] and plant["J1"] > 0.044:
+            raise RuntimeError("the rig was unplugged")
+        return real(spec, plant)
+
+    monkeypatch.setattr(sweep, "_analysis_row", flaky)
+    out = tmp_path / "flaky"
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=6, seed=1)
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as client:
+        first = run_sweep(spec, out, client=client, plots=False, timeout=WAIT)
+        failed = [row for row in first.rows if row["error"] is not None]
+        assert first.status == "failed" and 0 < len(failed) < 6
+        assert all("RuntimeError: the rig was unplugged" == row["error"] for row in failed)
+        assert json.loads((out / "summary.json").read_text())["errors"] == len(failed)
+        broken["on"] = False
+        second = run_sweep(spec, out, client=client, plots=False, timeout=WAIT)
+    assert second.status == "complete" and second.computed == len(failed) and second.resumed == 6 - len(failed)
+    assert all(row["error"] is None for row in second.rows)
+    assert len(read_rows(out / "samples.csv")) == 6
+
+
+def test_the_cli_exits_1_when_cars_fail(tmp_path, monkeypatch, capsys):
+    """The command's message and exit status, on a real sweep in which one car's analysis raises."""
+    from dask.distributed import Client
+
+    real_row, real_sweep = sweep._analysis_row, sweep.run_sweep
+
+    def flaky(spec, plant):
+        if plant["J1"] > 0.044:
+            raise RuntimeError("the rig was unplugged")
+        return real_row(spec, plant)
+
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as client:
+        monkeypatch.setattr(sweep, "_analysis_row", flaky)
+        # The command's own cluster would run in other processes, out of the patch's reach.
+        monkeypatch.setattr(sweep, "run_sweep", lambda spec, out, **kwargs: real_sweep(
+            spec, out, **{**kwargs, "client": client, "scheduler": None}))
+        status = main(["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "4",
+                       "--out", str(tmp_path / "s"), "--quiet"])
+    err = capsys.readouterr().err
+    assert status == 1, err
+    assert "cars failed to evaluate (car " in err and "RuntimeError: the rig was unplugged" in err
+    assert "run the same command again to retry them" in err

@@ -172,7 +172,7 @@ def run(args):
         result = run_sweep(spec, args.out, scheduler=args.scheduler,
                            workers=args.workers if args.workers is not None else 2,
                            batch_size=args.batch_size, fresh=args.fresh, limit=args.limit,
-                           progress=not (args.quiet or args.json), worst=args.worst, timeout=args.timeout)
+                           progress=not args.quiet, worst=args.worst, timeout=args.timeout)
     except SweepError as error:
         raise UsageError(str(error)) from None
     summary = result.summary
@@ -189,8 +189,14 @@ def run(args):
               f"cars are in {summary['files']['samples']}; run the same command again to continue", file=sys.stderr)
         return 1
     if result.status == "failed":
-        print(f"eps-cosim: error: {len(result.failures)} batches failed ({result.failures[0]}); "
-              "run the same command again to retry them", file=sys.stderr)
+        if result.failures:
+            print(f"eps-cosim: error: {len(result.failures)} batches failed ({result.failures[0]}); "
+                  "run the same command again to retry them", file=sys.stderr)
+        else:
+            failed = [row for row in result.rows if row.get("error") is not None]
+            print(f"eps-cosim: error: {len(failed)} cars failed to evaluate (car {failed[0]['sample']}: "
+                  f"{failed[0]['error']}); they are marked in {summary['files']['samples']}; run the same "
+                  "command again to retry them", file=sys.stderr)
         return 1
     if result.status == "partial":
         print(f"eps-cosim: stopped at --limit {args.limit}: {summary['finished']} of {spec.samples} cars done; "
