@@ -196,6 +196,7 @@ def _table_iv_step(report, result, progress):
                      f"{paper['pm_deg']:g}", _fmt(found.pm_deg, 2), f"{found.pm_deg - paper['pm_deg']:+.2f}",
                      f"{paper['gm_db']:g}", _fmt(found.gm_db, 2), f"{found.gm_db - paper['gm_db']:+.2f}",
                      f"{paper['hinf_tzw']:g}", _fmt(found.hinf_tzw, 3),
+                     f"{found.hinf_tzw - paper['hinf_tzw']:+.3f}",
                      "yes" if found.condition_1 else "no", "yes" if found.condition_2 else "no"])
     bare = analyze(())
     result.no_compensator_pm_deg = bare.pm_deg
@@ -207,7 +208,7 @@ def _table_iv_step(report, result, progress):
         f"Without compensator (H = K_v): PM = {bare.pm_deg:.2f} deg computed, "
         f"{PM_WITHOUT_COMPENSATOR_DEG:g} deg in the paper.")
     report.table(["ctrl", "sections P:Z", "PM paper", "PM", "diff", "GM paper", "GM", "diff",
-                  "||Tzw|| paper", "||Tzw||", "cond. 1", "cond. 2"], rows)
+                  "||Tzw|| paper", "||Tzw||", "diff", "cond. 1", "cond. 2"], rows)
 
 
 def _parking_step(out, settings, report, result, progress):
@@ -272,16 +273,19 @@ def _design_step(out, settings, report, result, progress):
     result.design_parking = {key: summary[key] for key in
                              ("status", "diverged", "vibration_index", "vibrates", "max_abs_tau_s")}
     four = result.table_iv.get(4, {})
-    cost_four = 0.1 * four.get("gm_db", float("nan")) + four.get("pm_deg", float("nan"))
+    a, b = found.settings["a"], found.settings["b"]
+    cost_four = a * four.get("gm_db", float("nan")) + b * four.get("pm_deg", float("nan"))
     paper_four = TABLE_IV_MARGINS[4]
     report.heading("5. Optimised compensator (paper eqs. 29-30), beside controller 4")
     report.paragraph(
-        f"Maximise J = 0.1 GM_dB + PM_deg subject to ||T_zw||_inf <= {found.settings['hinf_max']:g} (< 1 with a "
+        f"Maximise J = {found.settings['a']:g} GM_dB + {found.settings['b']:g} PM_deg subject to "
+        f"||T_zw||_inf <= {found.settings['hinf_max']:g} (< 1 with a "
         f"safety margin) and {found.settings['p_min']:g} <= p_lag < z_lag < z_lead < p_lead <= "
-        f"{found.settings['p_max']:g} rad/s, one lag and two leads, K_v = 35: scipy differential evolution "
+        f"{found.settings['p_max']:g} rad/s, one lag and two leads, K_v = {found.settings['kv']:g}: "
+        f"scipy differential evolution "
         f"(seed {settings.seed}) and a local polish, {found.wall_time_s:.1f} s, {found.evaluations} evaluations. "
         f"The paper's local MATLAB solver found controller 4 (J = "
-        f"{0.1 * paper_four['gm_db'] + paper_four['pm_deg']:.1f} from its printed margins).")
+        f"{a * paper_four['gm_db'] + b * paper_four['pm_deg']:.1f} from its printed margins).")
     parking_four = result.parking.get(4, {})
     report.table(["", "sections P:Z", "PM [deg]", "GM [dB]", "||Tzw||", "J", "vibration index [N.m]"], [
         ["controller 4", " ".join(f"{p:g}:{z:g}" for p, z in TABLE_IV[4]), _fmt(four.get("pm_deg"), 2),

@@ -7,15 +7,25 @@ import pytest
 
 from cosim.analysis import analyze
 from cosim.cli import main
-from cosim.paper import TABLE_IV
-from cosim.reproduce import QUICK, reproduce
+from cosim.paper import TABLE_IV, TABLE_IV_MARGINS
+from cosim.reproduce import QUICK
 from cosim.scenarios import run_scenario
+
+
+class Report:
+    """What ``eps-cosim reproduce --quick`` wrote: the folder, the Markdown, the saved results."""
+
+    def __init__(self, out_dir):
+        self.out_dir = out_dir
+        self.markdown = (out_dir / "report.md").read_text()
+        self.saved = json.loads((out_dir / "results.json").read_text())
 
 
 @pytest.fixture(scope="module")
 def quick_report(fmu_paths, tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
-    return reproduce(out, QUICK)
+    assert main(["reproduce", "--quick", "--out", str(out)]) == 0
+    return Report(out)
 
 
 def table_rows(markdown, first_header):
@@ -46,39 +56,63 @@ def test_report_and_figures_exist(quick_report):
 
 
 def test_table_iv_in_the_report_is_what_the_library_computes(quick_report):
-    rows = table_rows((quick_report.out_dir / "report.md").read_text(), "ctrl")
+    rows = table_rows(quick_report.markdown, "ctrl")
     assert [row[0] for row in rows] == ["1", "2", "3", "4"]
     for row in rows:
-        found = analyze(TABLE_IV[int(row[0])])
-        assert row[3] == f"{found.pm_deg:.2f}"
-        assert row[6] == f"{found.gm_db:.2f}"
-        assert row[9] == f"{found.hinf_tzw:.3f}"
-        assert row[10] == ("yes" if found.condition_1 else "no")
-        assert row[11] == ("yes" if found.condition_2 else "no")
+        number = int(row[0])
+        found, paper = analyze(TABLE_IV[number]), TABLE_IV_MARGINS[number]
+        assert row[2:5] == [f"{paper['pm_deg']:g}", f"{found.pm_deg:.2f}", f"{found.pm_deg - paper['pm_deg']:+.2f}"]
+        assert row[5:8] == [f"{paper['gm_db']:g}", f"{found.gm_db:.2f}", f"{found.gm_db - paper['gm_db']:+.2f}"]
+        assert row[8:11] == [f"{paper['hinf_tzw']:g}", f"{found.hinf_tzw:.3f}",
+                             f"{found.hinf_tzw - paper['hinf_tzw']:+.3f}"]
+        assert row[11] == ("yes" if found.condition_1 else "no")
+        assert row[12] == ("yes" if found.condition_2 else "no")
 
 
-def test_parking_rows_are_what_a_run_gives(quick_report, fmu_paths):
-    markdown = (quick_report.out_dir / "report.md").read_text()
-    rows = {row[0]: row for row in table_rows(markdown, "controller") if row[1] in ("diverges", "vibrates",
-                                                                             "no vibration")}
-    assert rows["1"][2].startswith("diverged at")
-    again = run_scenario("parking", controller=2, stop_time=QUICK.parking_stop_time, fmu_paths=fmu_paths)
-    assert rows["2"][3] == f"{again.vibration_index:.4f}"
-    saved = json.loads((quick_report.out_dir / "results.json").read_text())
-    assert saved["parking"]["2"]["vibration_index"] == again.vibration_index
+def test_parking_rows_are_what_runs_give(quick_report, fmu_paths):
+    rows = {row[0]: row for row in table_rows(quick_report.markdown, "controller")
+            if row[1] in ("diverges", "vibrates", "no vibration")}
+    assert sorted(rows) == ["1", "2", "3", "4"]
+    for number, row in rows.items():
+        again = run_scenario("parking", controller=int(number), stop_time=QUICK.parking_stop_time,
+                             fmu_paths=fmu_paths)
+        saved = quick_report.saved["parking"][number]
+        if again.diverged:
+            assert row[2] == f"diverged at {again.run.diverged_at:.3f} s" and saved["diverged_at"] == again.run.diverged_at
+        else:
+            assert row[3] == f"{again.vibration_index:.4f}" and saved["vibration_index"] == again.vibration_index
 
 
-def test_identification_and_design_numbers_match_the_saved_results(quick_report):
-    markdown = (quick_report.out_dir / "report.md").read_text()
-    saved = json.loads((quick_report.out_dir / "results.json").read_text())
-    identified = {row[0]: row for row in table_rows(markdown, "parameter")}
+def test_identification_is_what_the_library_identifies(quick_report):
+    from cosim.core import PLANT
+    from cosim.paper import TABLE_II
+    from cosim.sysid import CoreSineRunner, identify, run_experiment, table_ii_frequencies
+
+    frf = run_experiment(CoreSineRunner(), frequencies_hz=table_ii_frequencies(count=QUICK.sysid_frequencies),
+                         amplitudes_nm=QUICK.sysid_amplitudes, noise=QUICK.sysid_noise, seed=QUICK.seed)
+    found = identify(frf, K=PLANT["K"].start, K_m=TABLE_II["K_m"])
+    rows = {row[0]: row for row in table_rows(quick_report.markdown, "parameter")}
     for name in ("J1", "C1", "J2", "C2"):
-        assert identified[name][3] == f"{saved['identification'][name]:.5g}"
-        assert abs(saved["identification"][name] / {"J1": 0.044, "C1": 0.25, "J2": 0.11, "C2": 1.35}[name] - 1) < 0.02
-    designed = next(row for row in table_rows(markdown, "") if row[0] == "designed")
-    assert designed[2] == f"{saved['design']['pm_deg']:.2f}"
-    assert designed[5] == f"{saved['design']['cost']:.2f}"
-    assert saved["design"]["condition_1"] and saved["design"]["condition_2"]
+        assert quick_report.saved["identification"][name] == getattr(found, name)
+        assert rows[name][3] == f"{getattr(found, name):.5g}"
+        assert abs(getattr(found, name) / {"J1": 0.044, "C1": 0.25, "J2": 0.11, "C2": 1.35}[name] - 1) < 0.02
+
+
+def test_design_is_what_the_library_designs(quick_report, fmu_paths):
+    from cosim.design import design
+
+    options = {key: value for key, value in (("maxiter", QUICK.design_maxiter), ("popsize", QUICK.design_popsize))
+               if value is not None}
+    found = design(seed=QUICK.seed, **options)
+    saved = quick_report.saved["design"]
+    assert [tuple(s) for s in saved["sections"]] == [tuple(s) for s in found.sections]
+    designed = next(row for row in table_rows(quick_report.markdown, "") if row[0] == "designed")
+    assert designed[2:6] == [f"{found.pm_deg:.2f}", f"{found.gm_db:.2f}", f"{found.hinf_tzw:.3f}",
+                             f"{found.cost:.2f}"]
+    assert found.condition_1 and found.condition_2
+    parked = run_scenario("parking", sections=found.sections, stop_time=QUICK.parking_stop_time, fmu_paths=fmu_paths)
+    assert designed[6] == f"{parked.vibration_index:.4f}"
+    assert quick_report.saved["design_parking"]["vibration_index"] == parked.vibration_index
 
 
 def test_cli_rejects_bad_options(capsys):

@@ -4,7 +4,7 @@ System identification (Figs. 3-4), Table IV computed beside the paper's
 values, the parking co-simulations of controllers 1-4 (Figs. 11-14), the
 Bode plots of controller 4 (Figs. 15-16) and the optimised compensator with
 its co-simulation.  Writes DIR/report.md, DIR/report.html, DIR/results.json
-and the figures.  A few minutes on a 2-core machine (--quick: well under one).
+and the figures.  About half a minute on a 2-core machine (--quick: about 10 s).
 """
 
 HELP = "reproduce the paper: identification, Table IV, Figs. 11-16, design; writes a report"
