@@ -606,7 +606,7 @@ def _check_files(out, status, rows):
 
 
 def test_fmu_failure_mid_run_keeps_the_csv(capsys, tmp_path, monkeypatch, fmu_paths):
-    _nan_driver_from(monkeypatch, 0.25)
+    _break_fmu_core(monkeypatch, fmu_paths, "plant", "PlantCore", 0.25, RuntimeError("broken"))
     out = tmp_path / "o"
     status = main(["run", "parking", "--stop-time", "0.4", "--out", str(out), "--quiet"]
                   + built(fmu_paths, "plant", "controller"))
@@ -615,12 +615,26 @@ def test_fmu_failure_mid_run_keeps_the_csv(capsys, tmp_path, monkeypatch, fmu_pa
     assert "FAILED" in printed and "Traceback" not in printed + err
     (line,) = err.strip().splitlines()
     assert "plant: fmi2DoStep(t=0.25, h=0.0001) returned fmi2Error" in line
-    assert "input tau_h = nan at t = 0.25" in line and f"results so far in {out / 'result.csv'}" in line
+    assert "RuntimeError: broken" in line and f"results so far in {out / 'result.csv'}" in line
     # Rows for t = 0 .. 0.25 (the 2500 steps done): everything recorded, written as the run went.
     summary, data = _check_files(out, "failed", 2501)
     assert data["time"][-1] == pytest.approx(0.25)
     assert np.all(np.isfinite(data["plant.tau_s"]))
     assert "fmi2Error" in summary["reason"] and (out / "tau_s.png").is_file()
+
+
+def test_a_nan_the_plant_fmu_refuses_is_a_divergence_with_the_csv_kept(capsys, tmp_path, monkeypatch, fmu_paths):
+    _nan_driver_from(monkeypatch, 0.25)
+    out = tmp_path / "o"
+    status = main(["run", "parking", "--stop-time", "0.4", "--out", str(out), "--quiet", "--json"]
+                  + built(fmu_paths, "plant", "controller"))
+    printed, err = capsys.readouterr()
+    assert status == 0, err
+    summary = json.loads(printed)
+    assert summary["diverged"] and summary["diverged_at"] == pytest.approx(0.2501)
+    assert "driver.tau_h not finite" in summary["reason"] and "input tau_h = nan" in summary["reason"]
+    _, data = _check_files(out, "diverged", 2502)  # t = 0 .. 0.25, and the row with the NaN
+    assert math.isnan(data["driver.tau_h"][-1])
 
 
 def _fmu_core_module(fmu_paths, instance):
@@ -694,7 +708,7 @@ def test_rerun_into_the_same_folder_leaves_nothing_of_the_earlier_run(tmp_path, 
         assert (tmp_path / name).is_file()
     # A rerun that fails at its first step records only t = 0 and makes no plot:
     # the earlier plot must not stay behind as if it were this run's.
-    _nan_driver_from(monkeypatch, 0.0)
+    _break_fmu_core(monkeypatch, fmu_paths, "plant", "PlantCore", 0.0, RuntimeError("broken"))
     second = run_scenario("parking", stop_time=0.05, fmu_paths=fmu_paths, out_dir=tmp_path)
     assert second.run.status == "failed"
     assert not (tmp_path / "tau_s.png").exists()

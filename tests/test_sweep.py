@@ -434,7 +434,7 @@ def test_cars_that_fail_to_evaluate_fail_the_sweep_and_are_retried(tmp_path, mon
     monkeypatch.setattr(sweep, "_analysis_row", flaky)
     out = tmp_path / "flaky"
     spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=6, seed=1)
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as client:
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
         first = run_sweep(spec, out, client=client, plots=False, timeout=WAIT)
         failed = [row for row in first.rows if row["error"] is not None]
         assert first.status == "failed" and 0 < len(failed) < 6
@@ -458,7 +458,7 @@ def test_the_cli_exits_1_when_cars_fail(tmp_path, monkeypatch, capsys):
             raise RuntimeError("the rig was unplugged")
         return real_row(spec, plant)
 
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as client:
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
         monkeypatch.setattr(sweep, "_analysis_row", flaky)
         # The command's own cluster would run in other processes, out of the patch's reach.
         monkeypatch.setattr(sweep, "run_sweep", lambda spec, out, **kwargs: real_sweep(
