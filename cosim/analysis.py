@@ -118,6 +118,13 @@ def plant_parameters(plant=None):
     return values
 
 
+#: Poles and zeros (rad/s) and K_v the analysis accepts: far beyond any steering
+#: compensator, short of where the frequency grid (corners / 100 to corners * 100)
+#: and the state-space arithmetic overflow.
+SECTION_RANGE = (1e-4, 1e8)
+KV_RANGE = (1e-6, 1e6)
+
+
 def default_kv():
     """``K_v`` at standstill (parking), the first point of the controller's K_v table."""
     return float(CONTROLLER.defaults()["kv_gain_1"])
@@ -148,6 +155,9 @@ def check_sections(sections):
         for what, value in (("pole", p), ("zero", z)):
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f"section {i}: {what} {value!r} must be a finite number > 0 (rad/s)")
+            if not SECTION_RANGE[0] <= value <= SECTION_RANGE[1]:
+                raise ValueError(f"section {i}: {what} {value!r} rad/s is outside {SECTION_RANGE[0]:g} to "
+                                 f"{SECTION_RANGE[1]:g} rad/s, where the analysis is numerically sound")
         found.append((p, z))
     return tuple(found)
 
@@ -156,6 +166,9 @@ def _check_kv(kv):
     kv = default_kv() if kv is None else float(kv)
     if not math.isfinite(kv) or kv <= 0.0:
         raise ValueError(f"K_v {kv!r} must be a finite number > 0")
+    if not KV_RANGE[0] <= kv <= KV_RANGE[1]:
+        raise ValueError(f"K_v {kv!r} is outside {KV_RANGE[0]:g} to {KV_RANGE[1]:g}, where the analysis is "
+                         "numerically sound")
     return kv
 
 

@@ -601,8 +601,17 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
     best_u = np.clip(np.array(result.x), 0.0, 1.0)
     best = float(objective(best_u[:, None])[0])
     if best >= 100.0:
+        closest = decode(best_u, structure, p_min, p_max)
+        gm, pm, _ = evaluator.margins(*decode_batch(best_u[None, :], structure, p_min, p_max))
+        if not (math.isfinite(gm[0]) and math.isfinite(pm[0])):
+            # Conditions 1 and 2 may hold (an infinite margin is no violation), but J is not defined.
+            raise RuntimeError(
+                f"J = a GM + b PM is not defined here: at K_v = {evaluator.kv:g} the loop L of the closest "
+                f"cascade found ({closest}) has no {'phase' if not math.isfinite(gm[0]) else 'gain'} crossover, "
+                "so its margin is infinite; design at a K_v where L crosses 0 dB and -180 deg "
+                "(the paper's 35)")
         raise RuntimeError("no cascade satisfies Conditions 1 and 2 within the bounds "
-                           f"(closest: {decode(best_u, structure, p_min, p_max)}); "
+                           f"(closest: {closest}); "
                            "try other bounds, another structure or a larger budget")
     if polish:
         best_u, best = _polish(evaluator, objective, structure, p_min, p_max, best_u, best)

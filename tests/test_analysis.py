@@ -365,6 +365,36 @@ def test_plant_core_sine_response_is_g1_gm(w):
     assert abs(measured - expected) <= 2e-3 * abs(expected), (w, measured, expected)
 
 
+def test_a_change_of_j1_reaches_the_plant_fmu_and_the_analysis_alike(fmu_paths):
+    """--param plant.J1: the FMU's measured tau_a_ref -> tau_s response is the analysis' -P_eq G_m."""
+    from cosim.components import FmuComponent
+
+    w, h, changed = 67.3, 1e-4, {"J1": 0.08, "F_c": 0.0}
+    plant = FmuComponent("plant", fmu_paths["plant"])
+    for name, value in changed.items():
+        plant.set(name, value)
+    for name in ("tau_h", "tau_l", "tau_a_ref"):
+        plant.set(name, 0.0)
+    plant.initialize(0.0, None)
+    values = [0.0, 0.0]
+    advance = plant.stage(["tau_a_ref"], [0], values, ["tau_s"], 1)
+    n_settle = int(round(2.5 / h))
+    ts, ys = [], []
+    for k in range(n_settle + int(round(3 * 2 * math.pi / w / h))):
+        values[0] = math.cos(w * (k + 0.5) * h)
+        assert advance(k * h, h) == 0
+        if k >= n_settle:
+            ts.append((k + 1) * h)
+            ys.append(values[1])
+    plant.terminate()
+    measured = _fit(np.array(ts), np.array(ys), w)
+    loop, default = analysis.Loop((), plant={"J1": changed["J1"]}), analysis.Loop(())
+    expected = -(loop.P_eq([w]) * loop.G_m([w]))[0]
+    assert abs(measured - expected) <= 2e-3 * abs(expected)
+    # ... and J1 matters there: the default plant answers quite differently.
+    assert abs(measured - (-(default.P_eq([w]) * default.G_m([w]))[0])) > 0.3 * abs(expected)
+
+
 @pytest.mark.parametrize("w", [10.0, 67.3])
 def test_plant_core_driver_torque_response_is_g2(w):
     expected = analysis.Loop(()).G2([w])[0]
@@ -497,6 +527,10 @@ def test_cli_plot(tmp_path, capsys):
     (["--section", "a:b"], "is not a number"),
     (["--kv", "-3"], "must be a finite number > 0"),
     (["--kv", "abc"], "is not a number"),
+    (["--section", "1e-300:1e300"], "is outside 0.0001 to 1e+08 rad/s"),
+    (["--section", "300:1e9"], "zero 1000000000.0 rad/s is outside"),
+    (["--kv", "1e-300"], "K_v 1e-300 is outside 1e-06 to 1e+06"),
+    (["--kv", "1e300"], "K_v 1e+300 is outside"),
     (["--controller", "9"], "invalid choice"),
     (["--param", "plant.J9=1"], "no parameter or input"),
     (["--param", "plant.F_c=1"], "does not enter the linear analysis"),

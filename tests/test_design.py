@@ -209,6 +209,14 @@ def test_impossible_design_raises():
         design.design(hinf_max=0.7, seed=0, maxiter=5, popsize=4)
 
 
+def test_a_loop_without_crossover_is_no_design_problem_it_names():
+    """At K_v = 1e-6 L never reaches 0 dB: both Conditions hold (analysis), but J is not defined."""
+    assert analysis.analyze(kv=1e-6).condition_1 and analysis.analyze(kv=1e-6).condition_2
+    with pytest.raises(RuntimeError, match="J = a GM \\+ b PM is not defined here: at K_v = 1e-06 .* no gain "
+                                           "crossover"):
+        design.design(kv=1e-6, seed=0, maxiter=3, popsize=4)
+
+
 @pytest.mark.parametrize("kwargs", [
     {"p_min": 0.0}, {"p_min": 100.0, "p_max": 50.0}, {"hinf_max": 1.5}, {"hinf_max": 0.0},
     {"a": -1.0}, {"a": 0.0, "b": 0.0}, {"structure": ("lag", "leed")}, {"kv": -1.0}, {"maxiter": 0},
@@ -243,6 +251,9 @@ def test_cli_text_and_options(capsys):
     sections = [tuple(float(x) for x in s.split(":")) for s in line.split()[1::2]]
     assert len(sections) == 3 and all(8.0 <= v <= 900.0 for s in sections for v in s)
     assert design.ordering_problems(sections, ("lead", "lag", "lead"), p_min=8.0, p_max=900.0) == []
+    # The printed line is the design itself, not a rounding of it.
+    assert main([*args, "--json"]) == 0
+    assert [tuple(s) for s in json.loads(capsys.readouterr().out)["sections"]] == sections
 
 
 @pytest.mark.parametrize("args, message", [

@@ -146,7 +146,8 @@ def run(args):
               f"poles/zeros in [{out['p_min']:g}, {out['p_max']:g}] rad/s, ||T_zw|| <= {out['hinf_max']:g}:")
         for (p, z), kind in zip(result.sections, result.structure):
             print(f"  {kind:4s}  p = {p:10.4f}  z = {z:10.4f} rad/s")
-        print("  --section " + " --section ".join(f"{p:.12g}:{z:.12g}" for p, z in result.sections))
+        # repr: the shortest text that reads back as the same float, so the line runs the design itself
+        print("  --section " + " --section ".join(f"{p!r}:{z!r}" for p, z in result.sections))
         print(f"J = {result.cost:.3f}   PM = {result.pm_deg:.2f} deg   GM = {result.gm_db:.2f} dB   "
               f"||T_zw|| = {result.hinf_tzw:.6f} ({result.hinf_tzw_with_hold:.6f} with the ECU's "
               "sample-and-hold as a Ts/2 delay)")
