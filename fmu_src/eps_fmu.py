@@ -114,10 +114,25 @@ def _fmi_variable(var, core):
         # parameters and start inputs (theta_1 = theta_1_start, K_v = K_v(v_car)),
         # so a start value in the XML would be a promise the FMU cannot keep.
         kwargs["initial"] = Fmi2Initial.calculated
+    elif var.causality == "parameter":
+        convert = var.convert
+
+        def set_parameter(value):
+            if core.initialized:
+                _refuse_parameter(name)
+            setattr(core, name, convert(value))
+        kwargs["setter"] = set_parameter
     else:
         convert = var.convert
         kwargs["setter"] = lambda value: setattr(core, name, convert(value))
     return _CLASSES[var.type](name, extra, **kwargs)
+
+
+def _refuse_parameter(name):
+    # pythonfmu turns the exception into fmi2Fatal (the entry library: fmi2Error);
+    # the entry library's short way refuses such a set itself and keeps the instance.
+    raise ValueError(f"{name} is a parameter (variability fixed): it cannot change after "
+                     "fmi2ExitInitializationMode")
 
 
 class CoreSlave(Fmi2Slave):
@@ -183,6 +198,8 @@ class CoreSlave(Fmi2Slave):
         self._real_names = [v.name if v.type == "Real" else None for v in spec.variables]
         self._settable_real_names = [v.name if v.type == "Real" and v.causality != "output" else None
                                      for v in spec.variables]
+        # The variables that are fixed once initialised (all types), for the entry library.
+        self._parameter_names = [v.name if v.causality == "parameter" else None for v in spec.variables]
         self._real_getters = {}
         _made.slave = self
 
@@ -297,10 +314,15 @@ class CoreSlave(Fmi2Slave):
     def set_real(self, vrs, values):
         core = self.core
         names = self._settable_real_names
+        fixed = self._parameter_names if core.initialized else ()
         for vr, value in zip(vrs, values):
             name = names[vr] if 0 <= vr < len(names) else None
             if name is None:
                 raise TypeError(f"Variable with valueReference={vr} is not a settable Real")
+            if fixed and fixed[vr] is not None:
+                self.log(f"fmi2SetReal: {name} is a parameter (variability fixed): it cannot change after "
+                         "fmi2ExitInitializationMode", Fmi2Status.error)
+                _refuse_parameter(name)
             setattr(core, name, value)
 
     def _get_fmu_state(self):
@@ -329,9 +351,15 @@ class CoreSlave(Fmi2Slave):
         for unknown in outputs:
             var = spec.variables[int(unknown.get("index")) - 1]
             unknown.set("dependencies", " ".join(str(index[name]) for name in var.depends_on))
-        # Every calculated output is an initial unknown; without a dependencies
-        # attribute it may depend on every parameter and start input, which is true.
+        # Every calculated output is an initial unknown.  At initialisation it
+        # depends on the parameters (initial="exact"; the cores do not say which,
+        # so all of them) and on the inputs its declaration names (by default
+        # those of a step; the plant's outputs and the controller's torques on
+        # none), so an importer sees no loop in initialization mode.
+        parameters = [str(index[var.name]) for var in spec.variables if var.causality == "parameter"]
         initial = SubElement(structure, "InitialUnknowns")
         for unknown in outputs:
-            SubElement(initial, "Unknown", {"index": unknown.get("index")})
+            var = spec.variables[int(unknown.get("index")) - 1]
+            depends = sorted(parameters + [str(index[name]) for name in var.initial_dependencies], key=int)
+            SubElement(initial, "Unknown", {"index": unknown.get("index"), "dependencies": " ".join(depends)})
         return root

@@ -75,19 +75,12 @@ typedef struct {
     X(fmi2SetDebugLogging, (fmi2Component c, fmi2Boolean on, size_t n, const fmi2String categories[]),     \
       (inner, on, n, categories))                                                                          \
     X(fmi2EnterInitializationMode, (fmi2Component c), (inner))                                             \
-    X(fmi2ExitInitializationMode, (fmi2Component c), (inner))                                              \
     X(fmi2Terminate, (fmi2Component c), (inner))                                                           \
     X(fmi2GetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Integer v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetString, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[]), (inner, vr, n, v)) \
-    X(fmi2SetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Integer v[]),   \
-      (inner, vr, n, v))                                                                                   \
-    X(fmi2SetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Boolean v[]),   \
-      (inner, vr, n, v))                                                                                   \
-    X(fmi2SetString, (fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2String v[]),     \
-      (inner, vr, n, v))                                                                                   \
     X(fmi2GetFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                     \
     X(fmi2SetFMUstate, (fmi2Component c, fmi2FMUstate s), (inner, s))                                      \
     X(fmi2FreeFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                    \
@@ -123,6 +116,10 @@ static struct {
     fmi2Status (*fmi2GetReal)(fmi2Component, const fmi2ValueReference[], size_t, fmi2Real[]);
     fmi2Status (*fmi2SetReal)(fmi2Component, const fmi2ValueReference[], size_t, const fmi2Real[]);
     fmi2Status (*fmi2GetRealStatus)(fmi2Component, const fmi2StatusKind, fmi2Real *);
+    fmi2Status (*fmi2ExitInitializationMode)(fmi2Component);
+    fmi2Status (*fmi2SetInteger)(fmi2Component, const fmi2ValueReference[], size_t, const fmi2Integer[]);
+    fmi2Status (*fmi2SetBoolean)(fmi2Component, const fmi2ValueReference[], size_t, const fmi2Boolean[]);
+    fmi2Status (*fmi2SetString)(fmi2Component, const fmi2ValueReference[], size_t, const fmi2String[]);
 } model;
 
 /* The few functions of the Python C API (stable ABI) the short way uses. */
@@ -163,6 +160,9 @@ typedef struct {
     const char *failed_in;  /* set when the instance failed */
     int model_released;     /* the model reported fmi2Fatal: it has released its side */
     double last_successful; /* fmi2LastSuccessfulTime */
+    int initialized;        /* past fmi2ExitInitializationMode (until fmi2Reset) */
+    char **parameter_names; /* by value reference; NULL where not a parameter */
+    size_t n_parameters;
     /* The short way (all NULL when it is closed): strong references. */
     PyObject *core, *do_step, *log_queue;
     PyObject **real_names, **settable_names; /* by value reference; NULL where not Real / not settable */
@@ -208,6 +208,10 @@ static void load_model(void)
     *(void **)&model.fmi2GetReal = symbol(library, path, "fmi2GetReal");
     *(void **)&model.fmi2SetReal = symbol(library, path, "fmi2SetReal");
     *(void **)&model.fmi2GetRealStatus = symbol(library, path, "fmi2GetRealStatus");
+    *(void **)&model.fmi2ExitInitializationMode = symbol(library, path, "fmi2ExitInitializationMode");
+    *(void **)&model.fmi2SetInteger = symbol(library, path, "fmi2SetInteger");
+    *(void **)&model.fmi2SetBoolean = symbol(library, path, "fmi2SetBoolean");
+    *(void **)&model.fmi2SetString = symbol(library, path, "fmi2SetString");
     if (load_problem[0] != '\0')
         return;
 
@@ -332,6 +336,28 @@ static void close_short_way(Instance *instance)
     drop_names(instance->settable_names, instance->n_names);
     instance->real_names = instance->settable_names = NULL;
     instance->n_names = 0;
+    if (instance->parameter_names != NULL) {
+        for (size_t i = 0; i < instance->n_parameters; ++i)
+            free(instance->parameter_names[i]);
+        free(instance->parameter_names);
+    }
+    instance->parameter_names = NULL;
+    instance->n_parameters = 0;
+}
+
+/* A list of names or None as a new array of C strings (NULL for None). */
+static char **strings_of(PyObject *list, size_t n)
+{
+    char **strings = calloc(n ? n : 1, sizeof *strings);
+    if (strings == NULL)
+        return NULL;
+    for (size_t i = 0; i < n; ++i) {
+        PyObject *item = py.List_GetItem(list, (ptrdiff_t)i);
+        const char *text = item != NULL && item != py.None ? py.Unicode_AsUTF8AndSize(item, NULL) : NULL;
+        if (text != NULL)
+            strings[i] = strdup(text);
+    }
+    return strings;
 }
 
 /* A list of names or None by value reference, as a new array of strong references. */
@@ -363,8 +389,9 @@ static void open_short_way(Instance *instance)
     PyObject *module = py.Import_ImportModule(adapter);
     PyObject *claim = module != NULL ? py.Object_GetAttrString(module, "claim_latest_slave") : NULL;
     PyObject *slave = claim != NULL ? py.Object_CallObject(claim, NULL) : NULL;
-    PyObject *real = NULL, *settable = NULL;
+    PyObject *real = NULL, *settable = NULL, *parameters = NULL;
     if (slave != NULL && slave != py.None) {
+        parameters = py.Object_GetAttrString(slave, "_parameter_names");
         instance->core = py.Object_GetAttrString(slave, "core");
         instance->do_step = py.Object_GetAttrString(slave, "do_step");
         instance->log_queue = py.Object_GetAttrString(slave, "log_queue");
@@ -378,9 +405,14 @@ static void open_short_way(Instance *instance)
         instance->real_names = names_of(real, (size_t)n);
         instance->settable_names = names_of(settable, (size_t)n);
     }
+    ptrdiff_t n_parameters = parameters != NULL ? py.List_Size(parameters) : -1;
+    if (instance->real_names != NULL && n_parameters >= 0) {
+        instance->parameter_names = strings_of(parameters, (size_t)n_parameters);
+        instance->n_parameters = instance->parameter_names != NULL ? (size_t)n_parameters : 0;
+    }
     if (instance->real_names == NULL || instance->settable_names == NULL)
         close_short_way(instance);
-    PyObject *temporaries[] = {module, claim, slave, real, settable};
+    PyObject *temporaries[] = {module, claim, slave, real, settable, parameters};
     for (size_t i = 0; i < sizeof temporaries / sizeof temporaries[0]; ++i)
         if (temporaries[i] != NULL)
             py.DecRef(temporaries[i]);
@@ -391,7 +423,7 @@ static void open_short_way(Instance *instance)
 static void release_short_way(Instance *instance)
 {
     if (instance->core == NULL && instance->real_names == NULL && instance->do_step == NULL
-        && instance->log_queue == NULL)
+        && instance->log_queue == NULL && instance->parameter_names == NULL)
         return;
     int gil = py.GILState_Ensure();
     close_short_way(instance);
@@ -544,9 +576,30 @@ EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], si
     return settle(instance, "fmi2GetReal", model.fmi2GetReal(instance->inner, vr, n, value));
 }
 
+/* After initialisation a parameter cannot change (FMI 2.0: variability fixed). The
+ * model refuses it too, but by an exception, which pythonfmu makes fmi2Fatal: refused
+ * here, the call is an fmi2Error that leaves the instance as it was. */
+static int refuses_parameter(Instance *instance, const char *function, const fmi2ValueReference vr[], size_t n)
+{
+    if (!instance->initialized || instance->parameter_names == NULL)
+        return 0;
+    for (size_t i = 0; i < n; ++i) {
+        const char *name = vr[i] < instance->n_parameters ? instance->parameter_names[vr[i]] : NULL;
+        if (name != NULL) {
+            report(&instance->host, instance->name,
+                   "%s: %s is a parameter (variability fixed): it cannot change after "
+                   "fmi2ExitInitializationMode; nothing was set", function, name);
+            return 1;
+        }
+    }
+    return 0;
+}
+
 EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real value[])
 {
     ENTER("fmi2SetReal")
+    if (refuses_parameter(instance, "fmi2SetReal", vr, n))
+        return fmi2Error;
     if (instance->settable_names != NULL) {
         int gil = py.GILState_Ensure();
         size_t i = 0;
@@ -578,6 +631,26 @@ EXPORT fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolerance_def
                                             stop));
 }
 
+EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c)
+{
+    ENTER("fmi2ExitInitializationMode")
+    fmi2Status status = settle(instance, "fmi2ExitInitializationMode", model.fmi2ExitInitializationMode(instance->inner));
+    instance->initialized = status <= fmi2Warning;
+    return status;
+}
+
+#define DEFINE_SETTER(name, type)                                                                          \
+    EXPORT fmi2Status name(fmi2Component c, const fmi2ValueReference vr[], size_t n, const type value[])  \
+    {                                                                                                      \
+        ENTER(#name)                                                                                       \
+        if (refuses_parameter(instance, #name, vr, n))                                                     \
+            return fmi2Error;                                                                              \
+        return settle(instance, #name, model.name(instance->inner, vr, n, value));                         \
+    }
+DEFINE_SETTER(fmi2SetInteger, fmi2Integer)
+DEFINE_SETTER(fmi2SetBoolean, fmi2Boolean)
+DEFINE_SETTER(fmi2SetString, fmi2String)
+
 EXPORT fmi2Status fmi2Reset(fmi2Component c)
 {
     ENTER("fmi2Reset")
@@ -587,6 +660,7 @@ EXPORT fmi2Status fmi2Reset(fmi2Component c)
     if (status == fmi2OK)
         open_short_way(instance);
     instance->last_successful = 0.0;
+    instance->initialized = 0;
     return status;
 }
 

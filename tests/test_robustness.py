@@ -290,22 +290,53 @@ def test_step_needing_too_many_internal_steps_is_refused(fmus):
     controller.free()
 
 
-def test_exception_inside_the_core_is_an_error_not_fatal(fmus):
-    """J1 = 0 set after initialisation (fixed parameters must not change then): the core raises."""
+def test_exception_inside_the_core_is_an_error_not_fatal(fmus, monkeypatch):
+    """The plant core raises in its step (patched in this interpreter, where the FMU runs)."""
     plant = make(fmus, "plant")
     assert plant.init() == OK
     plant.drive(0, 5)
     saved = plant.fmu.getFMUstate()
-    assert plant.set_real({"J1": 0.0}) == OK
+    core_class = next(m for name, m in sys.modules.items()
+                      if name.startswith("eps_core_") and name.endswith(".plant")).PlantCore
+    original = core_class.step
+
+    def broken(self, t, h):
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(core_class, "step", broken)
     assert plant.step(5 * H, H) == ERROR
     (message,) = plant.errors()
     assert "ZeroDivisionError" in message and "restore a saved FMU state" in message
     # The instance is alive: restore, go on, free.
+    monkeypatch.setattr(core_class, "step", original)
     assert plant.fmu.fmi2SetFMUstate(plant.c, saved) == OK
     rows = plant.drive(5, 10)
     assert np.all(np.isfinite(rows))
     plant.fmu.freeFMUstate(saved)
     plant.free()
+
+
+@pytest.mark.parametrize("instance, name, value, setter", [
+    ("plant", "J1", -5.0, "Real"), ("plant", "J1", math.nan, "Real"), ("tire", "theta_max", -1.0, "Real"),
+    ("driver", "Kp", math.nan, "Real"), ("controller", "n_sections", 2, "Integer"),
+    ("driver", "angle_table", "0,0; 1,1", "String"),
+])
+def test_a_parameter_cannot_change_after_initialisation(fmus, instance, name, value, setter):
+    """FMI 2.0 fixes parameters at initialisation: a later set is an fmi2Error that changes nothing."""
+    fmu = make(fmus, instance)
+    assert fmu.init() == OK
+    fmu.drive(0, 5)
+    before = fmu.state_json()
+    vr = (ctypes.c_uint * 1)(fmu.x.vr[name])
+    data = {"Real": ctypes.c_double, "Integer": ctypes.c_int, "String": ctypes.c_char_p}[setter]
+    payload = (data * 1)(value.encode() if setter == "String" else value)
+    assert getattr(fmu.dll, f"fmi2Set{setter}")(fmu.c, vr, 1, payload) == ERROR
+    (message,) = fmu.errors()
+    assert message == (f"fmi2Set{setter}: {name} is a parameter (variability fixed): it cannot change after "
+                       "fmi2ExitInitializationMode; nothing was set")
+    assert fmu.state_json() == before
+    fmu.drive(5, 8)  # the instance goes on
+    fmu.free()
 
 
 # Cases that leave the instance failed (pythonfmu has then released its Python side; the guard
@@ -380,6 +411,10 @@ BAD_PARAMETERS = [
     ("tire", {"mode": 3}, ["mode = 3 is out of range: must be >= 0 and <= 2"]),
     ("driver", {"angle_table": "0,0; 1"}, ["angle_table entry 2 '1' is not 'time,angle'"]),
     ("driver", {"angle_table": "0,0; 2,1; 1,0"}, ["angle_table times must increase"]),
+    # Start values of inputs, from which the initial outputs and states are computed.
+    ("tire", {"theta_2": math.nan}, ["input theta_2 = nan is not finite"]),
+    ("controller", {"v_car": math.inf}, ["input v_car = inf is not finite"]),
+    ("driver", {"theta_1": -math.inf}, ["input theta_1 = -inf is not finite"]),
 ]
 
 
@@ -469,6 +504,10 @@ def bad_files(tmp_path_factory):
     with zipfile.ZipFile(folder / "badxml.fmu", "w") as archive:
         archive.writestr("modelDescription.xml", "<fmiModelDescription fmiVersion='2.0'")
     (folder / "truncated.fmu").write_bytes(b"PK\x03\x04" + b"\x00" * 40)
+    for version in ("1.0", "3.0"):
+        with zipfile.ZipFile(folder / f"fmi{version[0]}.fmu", "w") as archive:
+            archive.writestr("modelDescription.xml", f'<?xml version="1.0"?><fmiModelDescription '
+                             f'fmiVersion="{version}" modelName="other"><ModelVariables/></fmiModelDescription>')
     return folder
 
 
@@ -539,6 +578,8 @@ BAD_FMUS = [
     ("plant", "badxml.fmu", ["badxml.fmu has an unreadable modelDescription.xml"]),
     ("tire", "truncated.fmu", ["truncated.fmu is not an FMU"]),
     ("plant", ".", ["is a folder; give the .fmu file"]),
+    ("plant", "fmi3.fmu", ["fmi3.fmu is an FMI 3.0 FMU; only FMI 2.0 co-simulation FMUs are supported"]),
+    ("controller", "fmi1.fmu", ["fmi1.fmu is an FMI 1.0 FMU; only FMI 2.0 co-simulation FMUs are supported"]),
 ]
 
 

@@ -70,12 +70,20 @@ class Core:
         return getattr(self, name)
 
     def problems(self):
-        """Every parameter problem, as a list of messages (empty when valid)."""
+        """Every parameter problem, and every non-finite input, as messages (empty when valid).
+
+        Inputs count at initialisation: the initial outputs and internal
+        states (e.g. the tire's hysteresis) are computed from them.
+        """
         found = []
         for var in self.SPEC.parameters:
             message = var.range_problem(getattr(self, var.name))
             if message:
                 found.append(message)
+        for name in self._REAL_INPUTS:
+            value = getattr(self, name)
+            if value - value != 0.0:
+                found.append(f"input {name} = {value!r} is not finite")
         if not found:
             found.extend(self._extra_problems())
         return found
@@ -89,7 +97,8 @@ class Core:
         Raises
         ------
         ParameterError
-            Naming each invalid parameter and its allowed range.
+            Naming each invalid parameter and its allowed range, and each
+            non-finite input.
         """
         found = self.problems()
         if found:
