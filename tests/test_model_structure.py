@@ -44,6 +44,10 @@ EXPECTED = {
     "driver": {"tau_h": {"theta_1", "omega_1"}, "theta_ref": set()},
 }
 
+# Where the outputs right after initialisation depend on other inputs than after a step:
+# the controller takes its first sample in the first step.
+EXPECTED_INITIAL = {"controller": {"tau_a_ref": set(), "tau_a_map": set()}}
+
 # The EPS system's connections (from instance.output to instance.input).
 CONNECTIONS = [
     ("plant.tau_s", "controller.tau_s"),
@@ -93,6 +97,55 @@ def test_declared_dependencies(fmu_paths, instance):
         assert inputs == set(SPECS[instance][output].depends_on)
     if instance == "plant":
         assert all(attribute == "" for attribute in outputs.values())
+
+
+@pytest.mark.parametrize("instance", INSTANCES)
+def test_initial_unknowns_depend_on_the_parameters_and_the_same_inputs(fmu_paths, instance):
+    """At initialisation: the parameters, and only the inputs a step depends on (plant: none)."""
+    with zipfile.ZipFile(fmu_paths[instance]) as archive:
+        root = ET.fromstring(archive.read("modelDescription.xml"))
+    variables = [(v.get("name"), v.get("causality", "local"))
+                 for v in root.find("ModelVariables").findall("ScalarVariable")]
+    parameters = {name for name, causality in variables if causality == "parameter"}
+    initial = {variables[int(u.get("index")) - 1][0]: u.get("dependencies")
+               for u in root.find("ModelStructure/InitialUnknowns").findall("Unknown")}
+    assert list(initial) == [name for name, c in variables if c == "output"]
+    for output, attribute in initial.items():
+        assert attribute is not None, output
+        names = {variables[int(i) - 1][0] for i in attribute.split()}
+        assert names == parameters | EXPECTED_INITIAL.get(instance, {}).get(output, EXPECTED[instance][output]), output
+
+
+def _initial_outputs(fmu_paths, instance, inputs):
+    """The outputs right after fmi2ExitInitializationMode, with ``inputs`` as start values."""
+    path = fmu_paths[instance]
+    md = read_model_description(str(path))
+    refs = {v.name: v.valueReference for v in md.modelVariables}
+    outputs = [v.name for v in md.modelVariables if v.causality == "output"]
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(path)),
+                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName="initial")
+    fmu.instantiate()
+    fmu.setupExperiment(startTime=0.0)
+    fmu.enterInitializationMode()
+    fmu.setReal([refs[name] for name in inputs], list(inputs.values()))
+    fmu.exitInitializationMode()
+    values = dict(zip(outputs, fmu.getReal([refs[name] for name in outputs])))
+    fmu.terminate()
+    fmu.fmi2FreeInstance(fmu.component)
+    return values
+
+
+def test_initial_outputs_behave_as_declared(fmu_paths):
+    # The plant's initial outputs ignore its inputs ...
+    assert (_initial_outputs(fmu_paths, "plant", {"tau_h": 0.0, "tau_a_ref": 0.0, "tau_l": 0.0})
+            == _initial_outputs(fmu_paths, "plant", {"tau_h": 5.0, "tau_a_ref": -20.0, "tau_l": 3.0}))
+    # ... the controller's torques ignore tau_s until the first step samples it, its K_v follows v_car ...
+    low = _initial_outputs(fmu_paths, "controller", {"tau_s": 0.0, "v_car": 0.0})
+    high = _initial_outputs(fmu_paths, "controller", {"tau_s": 4.0, "v_car": 30.0})
+    assert low["tau_a_map"] == high["tau_a_map"] == low["tau_a_ref"] == high["tau_a_ref"] == 0.0
+    assert low["K_v"] == 35.0 and high["K_v"] < 35.0
+    # ... and the tire's follow theta_2 (theta_t starts at theta_2).
+    assert _initial_outputs(fmu_paths, "tire", {"theta_2": 0.3, "v_car": 0.0})["theta_t"] == 0.3
 
 
 def test_no_algebraic_loop_in_the_eps_system(fmu_paths):

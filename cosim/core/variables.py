@@ -72,6 +72,9 @@ class Variable:
     depends_on : tuple of str
         For outputs: the inputs that reach this output without delay (direct
         feedthrough).  Empty means the output depends on the state only.
+    initial_depends_on : tuple of str, optional
+        For outputs: the inputs the value after initialisation depends on
+        (besides the parameters); by default the same as ``depends_on``.
     """
 
     name: str
@@ -84,6 +87,12 @@ class Variable:
     max: float | None = None
     min_exclusive: bool = False
     depends_on: tuple = ()
+    initial_depends_on: tuple | None = None
+
+    @property
+    def initial_dependencies(self):
+        """The inputs the output depends on right after initialisation."""
+        return self.depends_on if self.initial_depends_on is None else self.initial_depends_on
 
     def __post_init__(self):
         if self.causality not in _CAUSALITIES:
@@ -164,7 +173,7 @@ class ComponentSpec:
                 raise ValueError(f"{self.model_name}: {var.name} declared twice")
             by_name[var.name] = var
         for var in self.variables:
-            for dep in var.depends_on:
+            for dep in (*var.depends_on, *(var.initial_depends_on or ())):
                 if dep not in by_name or by_name[dep].causality != "input":
                     raise ValueError(f"{self.model_name}.{var.name}: depends_on {dep!r} is no input")
         object.__setattr__(self, "_by_name", by_name)
