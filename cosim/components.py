@@ -211,6 +211,7 @@ def extract_fmu(path):
 def _read_description(name, path):
     """fmpy's model description of ``path``, or a ComponentError naming the file and the problem."""
     import zipfile
+    from xml.etree import ElementTree
 
     from fmpy import read_model_description
 
@@ -227,6 +228,15 @@ def _read_description(name, path):
         raise ComponentError(f"{name}: {path} is not an FMU: the archive has no modelDescription.xml") from None
     except Exception as error:
         raise ComponentError(f"{name}: {path} is not a readable zip archive: {error}") from None
+    try:
+        with zipfile.ZipFile(path) as archive, archive.open("modelDescription.xml") as xml:
+            version = next(ElementTree.iterparse(xml, events=("start",)))[1].get("fmiVersion")
+    except Exception as error:
+        text = " ".join(str(error).split())
+        raise ComponentError(f"{name}: {path} has an unreadable modelDescription.xml: {text}") from None
+    if version != "2.0":
+        raise ComponentError(f"{name}: {path} is an FMI {version or '(no fmiVersion)'} FMU; "
+                             "only FMI 2.0 co-simulation FMUs are supported")
     try:
         return read_model_description(str(path), validate=False)
     except Exception as error:

@@ -423,6 +423,7 @@ def test_cli_synthetic_plant_that_differs_and_plots(tmp_path, capsys):
     (["--synthetic", "--step", "0.01"], "too coarse"),
     (["--synthetic", "--km", "0"], "--km"),
     (["--synthetic", "--param", "plant.K=-3"], "K"),
+    (["--synthetic", "--param", "plant.tau_h=1"], "--param: plant 'tau_h' is an input, not a parameter"),
     (["--frf", "x.csv", "--synthetic"], "not allowed"),
 ])
 def test_cli_usage_errors(capsys, argv, problem):

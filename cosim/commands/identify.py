@@ -123,6 +123,8 @@ def _options(args):
             sysid.CoreSineRunner(plant, options["K_m"])
         except ValueError as error:
             raise UsageError(f"--param: {error}") from None
+        except KeyError as error:  # a name that is no plant parameter: its message says what is
+            raise UsageError(f"--param: {error.args[0] if error.args else error}") from None
     return options
 
 
