@@ -302,6 +302,22 @@ def _design_step(out, settings, report, result, progress):
         report.images(images)
 
 
+#: What a reproduction writes into its folder (and a new one removes first).
+REPORT_FILES = ("report.md", "report.html", "results.json")
+REPORT_FOLDERS = ("sysid", "bode", "parking_1", "parking_2", "parking_3", "parking_4", "parking_designed")
+
+
+def _clear_earlier_report(out):
+    """Remove what an earlier reproduction wrote, so none of it passes for this run's; nothing else."""
+    import shutil
+
+    for name in REPORT_FILES:
+        (out / name).unlink(missing_ok=True)
+    for name in REPORT_FOLDERS:
+        if (out / name).is_dir():
+            shutil.rmtree(out / name)
+
+
 def reproduce(out_dir="report", settings=ReproductionSettings(), progress=None):
     """Run the whole chain and write ``report.md``, ``report.html`` and ``results.json``.
 
@@ -321,6 +337,7 @@ def reproduce(out_dir="report", settings=ReproductionSettings(), progress=None):
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _clear_earlier_report(out)
     start = time.perf_counter()
     result = Reproduction(out_dir=out)
     report = _Report()

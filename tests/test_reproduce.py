@@ -118,3 +118,21 @@ def test_design_is_what_the_library_designs(quick_report, fmu_paths):
 def test_cli_rejects_bad_options(capsys):
     assert main(["reproduce", "--seed", "x"]) == 2
     assert "invalid int value" in capsys.readouterr().err
+
+
+def test_a_rerun_removes_the_earlier_report_first(tmp_path, monkeypatch):
+    """An interrupted rerun leaves nothing of the earlier report that could pass for its own."""
+    from cosim import reproduce as module
+
+    (tmp_path / "report.md").write_text("an earlier report")
+    (tmp_path / "parking_3").mkdir()
+    (tmp_path / "parking_3" / "tau_s.png").write_bytes(b"earlier")
+    (tmp_path / "notes.txt").write_text("the user's own")
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(module, "_identification_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        module.reproduce(tmp_path, QUICK)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
