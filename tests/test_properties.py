@@ -12,7 +12,8 @@ What must hold for every valid draw:
   and never beyond ``tau_a_max``;
 * the parking tire load never exceeds ``K_tire_park*theta_max`` (up to the
   rounding of ``theta_2``), and the driving load is the spring;
-* an FMU gives, bit for bit, what its core gives.
+* each of the four FMUs gives, bit for bit, what its core gives (the tire
+  in all three modes, the driver with and without an angle table).
 
 Parameter ranges: the valid range of each declaration where the physics
 allows any value (controller, tire, driver), and a band around the
@@ -96,7 +97,9 @@ def test_plant_without_input_comes_to_rest_and_never_gains_energy(params):
         previous = now
     # At rest: nearly all the initial energy dissipated, no motor torque without a reference.
     assert previous <= 1e-4 * start
-    assert abs(plant.omega_1) < 0.02 and abs(plant.omega_2) < 0.02
+    # Speeds on the scale of the initial energy (a large twist rings longer in absolute terms).
+    assert abs(plant.omega_1) < 0.02 * math.sqrt(2 * start / plant.J1)
+    assert abs(plant.omega_2) < 0.02 * math.sqrt(2 * start / plant.J2)
     assert plant.tau_a == 0.0
     assert plant.tau_s == plant.K * (plant.theta_1 - plant.theta_2)
 
@@ -242,7 +245,7 @@ def test_driver_is_finite_pd_tracking(params, states, h):
 @pytest.fixture(scope="module")
 def extracted(fmu_paths, tmp_path_factory):
     found = {}
-    for name in ("plant", "controller"):
+    for name in ("plant", "controller", "tire", "driver"):
         md = read_model_description(str(fmu_paths[name]))
         found[name] = (md, extract(str(fmu_paths[name]), unzipdir=str(tmp_path_factory.mktemp(name))))
     return found
@@ -261,7 +264,8 @@ def fmu_run(extracted, instance, params, inputs, h):
         fmu.setupExperiment(startTime=0.0)
         fmu.enterInitializationMode()
         for name, value in params.items():
-            (fmu.setInteger if types[name] == "Integer" else fmu.setReal)([vr[name]], [value])
+            {"Integer": fmu.setInteger, "String": fmu.setString, "Real": fmu.setReal}[types[name]]([vr[name]],
+                                                                                                  [value])
         fmu.exitInitializationMode()  # fmpy raises on any status above fmi2Warning
         rows = []
         for k, values in enumerate(inputs):
@@ -303,3 +307,35 @@ def test_controller_fmu_is_finite_and_equals_its_core(extracted, params, tau_s, 
     outputs, rows = fmu_run(extracted, "controller", params, steps, h)
     assert np.all(np.isfinite(rows))
     assert rows.tobytes() == core_run(ControllerCore, params, steps, h, outputs).tobytes()
+
+
+@FMU
+@given(params=tire_parameters, mode=st.sampled_from([0, 1, 2]), v_park_max=real(0.0, 5.0),
+       steps=st.lists(st.tuples(real(-50.0, 50.0), real(-60.0, 60.0)), min_size=1, max_size=40),
+       h=real(1e-5, 0.05))
+def test_tire_fmu_is_finite_and_equals_its_core(extracted, params, mode, v_park_max, steps, h):
+    params = {**params, "mode": mode, "v_park_max": v_park_max}
+    inputs = [{"theta_2": angle, "v_car": speed} for angle, speed in steps]
+    outputs, rows = fmu_run(extracted, "tire", params, inputs, h)
+    assert np.all(np.isfinite(rows))
+    assert rows.tobytes() == core_run(TireCore, params, inputs, h, outputs).tobytes()
+
+
+angle_tables = st.one_of(
+    st.just(""),
+    st.lists(st.tuples(real(1e-3, 2.0), real(-10.0, 10.0)), min_size=1, max_size=6).map(
+        lambda points: "; ".join(f"{t!r},{a!r}" for t, a in zip(np.cumsum([p[0] for p in points]).tolist(),
+                                                                  [p[1] for p in points]))))
+
+
+@FMU
+@given(params=st.fixed_dictionaries({"Kp": real(0.0, 200.0), "Kd": real(0.0, 20.0), "amplitude": real(-5.0, 5.0),
+                                     "frequency": real(0.0, 20.0), "offset": real(-3.0, 3.0),
+                                     "angle_table": angle_tables}),
+       states=st.lists(st.tuples(real(-10.0, 10.0), real(-100.0, 100.0)), min_size=1, max_size=40),
+       h=real(1e-5, 0.1))
+def test_driver_fmu_is_finite_and_equals_its_core(extracted, params, states, h):
+    inputs = [{"theta_1": theta, "omega_1": omega} for theta, omega in states]
+    outputs, rows = fmu_run(extracted, "driver", params, inputs, h)
+    assert np.all(np.isfinite(rows))
+    assert rows.tobytes() == core_run(DriverCore, params, inputs, h, outputs).tobytes()
