@@ -417,6 +417,7 @@ def test_cli_synthetic_plant_that_differs_and_plots(tmp_path, capsys):
     (["--frf", "x.csv", "--param", "controller.Ts=1e-3"], "only plant parameters"),
     (["--frf", "x.csv", "--param", "plant.J1=0.05"], "only plant.K"),
     (["--frf", "x.csv", "--noise", "0.05"], "only to --synthetic"),
+    (["--frf", "x.csv", "--runner", "core"], "--runner applies only to --synthetic"),
     (["--synthetic", "--noise", "-1"], "--noise"),
     (["--synthetic", "--count", "3"], "--count"),
     (["--synthetic", "--amplitudes", "5,x"], "amplitude"),
@@ -450,12 +451,14 @@ def test_the_master_sysid_scenario_equals_the_core_runner(fmu_paths):
             np.testing.assert_allclose(found, expected, rtol=1e-12, atol=1e-14)
 
 
-def test_identify_cli_runs_the_master_scenario(fmu_paths, capsys):
+@pytest.mark.parametrize("runner", [None, "fmu", "core"])
+def test_identify_cli_recovers_eq14_with_1_percent_noise(fmu_paths, capsys, runner):
+    """By default the master's sysid scenario on the plant FMU (issue 6.1), with 1 % noise (6.4)."""
     from cosim.cli import main
 
-    assert main(["identify", "--synthetic", "--master", "--fmu", "--count", "6", "--amplitudes", "7",
-                 "--noise", "0", "--json"]) == 0
+    extra = [] if runner is None else ["--runner", runner]
+    assert main(["identify", "--synthetic", "--count", "8", "--noise", "0.01", "--json", *extra]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert result["input"]["runner"] == "master+fmu"
+    assert result["input"]["runner"] == (runner or "master")
     for name, truth in (("J1", 0.044), ("C1", 0.25), ("J2", 0.11), ("C2", 1.35)):
-        assert abs(result[name] / truth - 1) < 0.01
+        assert abs(result[name] / truth - 1) < 0.02, (name, result[name])

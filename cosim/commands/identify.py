@@ -1,8 +1,10 @@
 """Identify J1, C1, J2, C2 of the two-mass plant from sine tests (paper Sec. II-B, eqs. 11-14).
 
 The input is one of: an FRF file (--frf), a stepped-sine time series as a
-rig records it (--timeseries), or the synthetic experiment of Table II run
-on the plant model (--synthetic).  K (--param plant.K=..., default the
+rig records it (--timeseries), or the synthetic experiment of Table II
+(--synthetic): by default the co-simulation master's sysid scenario on the
+EpsPlant FMU (--runner fmu or core for the FMU in a loop of its own, or the
+plant core).  K (--param plant.K=..., default the
 declared 143.24 N.m/rad) and the motor constant K_m (--km) are known.  The
 fit is the paper's: J1, C1 from |theta_2/tau_s| (eq. 13), then J2, C2 from
 |theta_2/i_q| (eq. 11), by bounded least squares on log-magnitudes.
@@ -14,6 +16,9 @@ import sys
 import time
 
 from ..cliargs import UsageError, parse_params
+
+#: How the synthetic experiment runs each sine (``--runner``).
+RUNNERS = ("master", "fmu", "core")
 
 HELP = "identify the plant parameters from sine-sweep data (paper Sec. II-B)"
 
@@ -46,11 +51,11 @@ def add_arguments(parser):
     synthetic.add_argument("--noise", type=str, default="0.01",
                            help="relative measurement noise on i_q, theta_2, tau_s (default 0.01)")
     synthetic.add_argument("--seed", type=str, default="0", help="seed of the noise (default 0)")
-    synthetic.add_argument("--fmu", action="store_true",
-                           help="run it on the EpsPlant FMU (default: the plant core, faster)")
-    synthetic.add_argument("--master", action="store_true",
-                           help="run it as the co-simulation master's sysid scenario: a signal-source "
-                                "instance 'rig' drives plant.tau_a_ref (with --fmu: the plant FMU)")
+    synthetic.add_argument("--runner", choices=RUNNERS, default="master",
+                           help="master (default): the co-simulation master's sysid scenario, a signal-source "
+                                "instance 'rig' driving the EpsPlant FMU's tau_a_ref; fmu: the plant FMU in a "
+                                "loop of its own, its state restored before each sine (about as fast); core: "
+                                "the plant core without FMI (about 3x faster)")
     synthetic.add_argument("--count", type=str, default="51",
                            help="number of frequencies (default 51, Table II: 1 Hz * 1.0615^(i-1)); another "
                                 "count spans the same 1-19.8 Hz geometrically")
@@ -92,8 +97,9 @@ def _options(args):
             default = {"noise": "0.01", "count": "51", "amplitudes": "5,7,9", "step": None}[name]
             if getattr(args, name) != default:
                 raise UsageError(f"--{name} applies only to --synthetic")
-        if args.fmu or args.write_timeseries:
-            raise UsageError(f"--{'fmu' if args.fmu else 'write-timeseries'} applies only to --synthetic")
+        if args.runner != "master" or args.write_timeseries:
+            raise UsageError(f"--{'runner' if args.runner != 'master' else 'write-timeseries'} applies only "
+                             "to --synthetic")
     if args.frf and (args.settle is not None or args.write_frf):
         raise UsageError(f"--{'settle' if args.settle is not None else 'write-frf'} does not apply to --frf")
     options = {
@@ -136,29 +142,25 @@ def _synthetic(args, options):
     keep = bool(args.write_timeseries)
     progress = _progress if sys.stderr.isatty() else None
     started = time.perf_counter()
-    if args.master:
-        path = None
-        if args.fmu:
-            from ..build import ensure_fmus
-
-            path = ensure_fmus()["plant"]
-        runner = sysid.MasterSineRunner(path, options["plant"], options["K_m"])
-        outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
-                                       options["noise"], options["seed"], keep_records=keep,
-                                       progress=progress)
-    elif args.fmu:
-        from ..build import ensure_fmus
-
-        path = ensure_fmus()["plant"]
-        with sysid.FmuSineRunner(path, options["plant"], options["K_m"]) as runner:
-            outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
-                                           options["noise"], options["seed"], keep_records=keep,
-                                           progress=progress)
-    else:
+    if args.runner == "core":
         runner = sysid.CoreSineRunner(options["plant"], options["K_m"])
         outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
                                        options["noise"], options["seed"], keep_records=keep,
                                        progress=progress)
+    else:
+        from ..build import ensure_fmus
+
+        path = ensure_fmus()["plant"]
+        if args.runner == "master":
+            runner = sysid.MasterSineRunner(path, options["plant"], options["K_m"])
+            outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
+                                           options["noise"], options["seed"], keep_records=keep,
+                                           progress=progress)
+        else:
+            with sysid.FmuSineRunner(path, options["plant"], options["K_m"]) as runner:
+                outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
+                                               options["noise"], options["seed"], keep_records=keep,
+                                               progress=progress)
     runtime = time.perf_counter() - started
     frf, records = outcome if keep else (outcome, None)
     if keep:
@@ -166,7 +168,7 @@ def _synthetic(args, options):
     truth = sysid.synthetic_plant_parameters(options["plant"])
     info = {
         "source": "synthetic",
-        "runner": ("master+" if args.master else "") + ("fmu" if args.fmu else "core"),
+        "runner": args.runner,
         "frequencies": len(frequencies),
         "amplitudes_nm": options["amplitudes"],
         "noise": options["noise"],
