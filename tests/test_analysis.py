@@ -511,6 +511,10 @@ def test_cli_table(capsys):
     assert lines[3].split()[0] == "1" and lines[3].split()[-2:] == ["no", "no"]
     assert lines[4].split()[0] == "4" and lines[4].split()[-2:] == ["yes", "yes"]
     assert f"{analysis.analyze(TABLE_IV[4]).pm_deg:.2f}" in lines[4]
+    # A crossover far below 1 rad/s keeps its significant digits.
+    assert main(["analyze", "--section", "1e-4:1e8"]) == 0
+    row = capsys.readouterr().out.splitlines()[-1].split()
+    assert row[3] == f"{analysis.analyze([(1e-4, 1e8)]).w_gc:.3g}" and float(row[3]) > 0
 
 
 def test_cli_plot(tmp_path, capsys):

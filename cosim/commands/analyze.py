@@ -55,6 +55,13 @@ def _fmt(value, spec):
     return format(value, spec)
 
 
+def _frequency(value):
+    # One decimal where the crossings of a steering loop lie, significant digits below.
+    if value is not None and isinstance(value, float) and 0.0 < abs(value) < 1.0:
+        return format(value, ".3g")
+    return _fmt(value, ".1f")
+
+
 def format_table(rows):
     """Readable table of :meth:`cosim.analysis.Analysis.to_dict` rows (with ``controller``)."""
     header = ["ctrl", "sections p:z (rad/s)", "PM (deg)", "at (rad/s)", "GM (dB)", "at (rad/s)",
@@ -64,9 +71,9 @@ def format_table(rows):
         sections = " ".join(f"{p:g}:{z:g}" for p, z in row["sections"]) or "(none: H = K_v)"
         lines.append([
             str(row["controller"]), sections,
-            _fmt(row["pm_deg"], ".2f"), _fmt(row["w_gc"], ".1f"),
-            _fmt(row["gm_db"], ".2f"), _fmt(row["w_pc"], ".1f"),
-            _fmt(row["hinf_tzw"], ".4f"), _fmt(row["w_peak_tzw"], ".1f"),
+            _fmt(row["pm_deg"], ".2f"), _frequency(row["w_gc"]),
+            _fmt(row["gm_db"], ".2f"), _frequency(row["w_pc"]),
+            _fmt(row["hinf_tzw"], ".4f"), _frequency(row["w_peak_tzw"]),
             "yes" if row["condition_1"] else "no", "yes" if row["condition_2"] else "no",
         ])
     widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(header)]
