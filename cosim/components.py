@@ -153,42 +153,20 @@ class CoreComponent(Component):
         return self.core.step
 
     def stage(self, input_names, slots, values, output_names, offset):
-        if len(input_names) not in (1, 2) or not output_names:
+        if not input_names or not output_names:
             return super().stage(input_names, slots, values, output_names, offset)
         core, step = self.core, self.core.step
+        pairs = tuple(zip(input_names, slots))
+        get = operator.attrgetter(*output_names)  # a value for one name, a tuple for more
         end = offset + len(output_names)
-        get = operator.attrgetter(*output_names)
-        single_output = len(output_names) == 1
-        if len(input_names) == 1:
-            ((name, slot),) = zip(input_names, slots)
+        where = offset if len(output_names) == 1 else slice(offset, end)
 
-            def set_inputs():
+        def advance(t, h):
+            for name, slot in pairs:
                 setattr(core, name, values[slot])
-        else:
-            (name_a, slot_a), (name_b, slot_b) = zip(input_names, slots)
-
-            def set_inputs():
-                setattr(core, name_a, values[slot_a])
-                setattr(core, name_b, values[slot_b])
-        if len(input_names) == 1 and single_output:
-            def advance(t, h):
-                setattr(core, name, values[slot])
-                step(t, h)
-                values[offset] = get(core)
-                return 0
-        elif single_output:
-            def advance(t, h):
-                setattr(core, name_a, values[slot_a])
-                setattr(core, name_b, values[slot_b])
-                step(t, h)
-                values[offset] = get(core)
-                return 0
-        else:
-            def advance(t, h):
-                set_inputs()
-                step(t, h)
-                values[offset:end] = get(core)
-                return 0
+            step(t, h)
+            values[where] = get(core)
+            return 0
         return advance
 
 
