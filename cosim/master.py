@@ -319,26 +319,28 @@ class Master:
 
         read = {instance: self.components[instance].output_reader(names, values, offset)
                 for instance, (names, offset) in readers.items()}
-        write = {}
-        for instance in self.order:
-            feeds = [c for c in self.connections if c.target == instance]
-            if feeds:
-                write[instance] = self.components[instance].input_writer(
-                    [c.input for c in feeds], values, [slots[f"{c.source}.{c.output}"] for c in feeds])
         for reader in read.values():
             reader()
-
-        step_functions = [self.components[instance].bind_step() for instance in self.order]
-        stages = [(write.get(instance), step_function, read.get(instance), instance)
-                  for instance, step_function in zip(self.order, step_functions)]
-        # Gauss-Seidel: one closure per component does its inputs, step and outputs.
-        advances = []
+        # Per component: the inputs it is fed and the slots they come from.
+        feeds = {}
         for instance in self.order:
-            feeds = [c for c in self.connections if c.target == instance]
-            output_names, offset = readers.get(instance, ((), 0))
-            advances.append((self.components[instance].stage(
-                [c.input for c in feeds], [slots[f"{c.source}.{c.output}"] for c in feeds], values,
-                output_names, offset), instance))
+            mine = [c for c in self.connections if c.target == instance]
+            feeds[instance] = ([c.input for c in mine], [slots[f"{c.source}.{c.output}"] for c in mine])
+
+        gauss_seidel = self.algorithm == "gauss-seidel"
+        if gauss_seidel:
+            # One closure per component does its inputs, step and outputs.
+            advances = []
+            for instance in self.order:
+                (inputs, sources), (outputs, offset) = feeds[instance], readers.get(instance, ((), 0))
+                advances.append((self.components[instance].stage(inputs, sources, values, outputs, offset),
+                                 instance))
+        else:
+            stages = []
+            for instance in self.order:
+                component, (inputs, sources) = self.components[instance], feeds[instance]
+                writer = component.input_writer(inputs, values, sources) if inputs else None
+                stages.append((writer, component.bind_step(), read.get(instance), instance))
 
         # Rows and traces grow in flat array('d') buffers: appending a tuple of
         # floats is one C call, where a numpy row assignment costs microseconds.
@@ -374,7 +376,6 @@ class Master:
         status, reason, diverged_at = "completed", None, None
         taken = 0
         chunk = 2000
-        gauss_seidel = self.algorithm == "gauss-seidel"
         isfinite = math.isfinite
         # Ctrl-C sets a flag that the loop reads between steps: a KeyboardInterrupt
         # raised inside an FMU's Python code would make pythonfmu report fmi2Fatal.
