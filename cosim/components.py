@@ -3,9 +3,13 @@
 The master (:mod:`cosim.master`) sees every component as a
 :class:`Component`: named variables with a causality and a type, values set
 before initialisation, then ``step(t, h)``.  For the hot loop each component
-compiles two closures once, :meth:`Component.output_reader` and
-:meth:`Component.input_writer`, that move values between the component and
-the master's flat list of signal values without per-step allocation.
+describes its part of a communication step as a few lines of Python
+(:meth:`Component.step_code`: set the inputs, step, get the outputs), which
+the master compiles, with every component's, into one straight loop over
+its flat list of signal values: no per-step calls between components, no
+per-step allocation.  Components that know no better give calls to the
+closures :meth:`Component.input_writer`, ``bind_step`` and
+:meth:`Component.output_reader`.
 
 :class:`FmuComponent` calls the FMI 2.0 functions of the FMU's shared
 library directly, with value-reference arrays prepared once: fmpy's
@@ -13,13 +17,17 @@ convenience wrappers cost microseconds per call.
 """
 
 import ctypes
+import keyword
+from array import array
 import operator
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["VariableInfo", "Component", "CoreComponent", "FmuComponent", "SignalComponent", "ComponentError",
-           "extract_fmu", "fmi2_callbacks"]
+from . import fmi_stage
+
+__all__ = ["VariableInfo", "StepCode", "Component", "CoreComponent", "FmuComponent", "SignalComponent",
+           "ComponentError", "extract_fmu", "fmi2_callbacks"]
 
 _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
 _FATAL = 4
@@ -41,6 +49,43 @@ class VariableInfo:
     value_reference: int = -1
 
 
+@dataclass
+class StepCode:
+    """One component's part of a communication step, as Python source for the master's loop.
+
+    The lines run inside the master's loop with these local names:
+    ``values`` (the signal values, an ``array("d")`` or a list), ``t`` and
+    ``h`` (floats), ``t_c`` and ``h_c`` (the same as ``ctypes.c_double``,
+    when ``uses_ctypes_times``) and ``status`` (free to use).  Every other name they use is in
+    ``namespace``, prefixed by the component's prefix.
+
+    Attributes
+    ----------
+    set_inputs, step, get_outputs : list of str
+        Lines, each part complete on its own: a Gauss-Seidel master runs the
+        three parts of a component one after another, a Jacobi master all
+        components' ``set_inputs``, then all ``step``, then all ``get_outputs``.
+        A failed step raises :class:`ComponentError`.
+    whole : list of str or None
+        The three parts in one, when the component has a shorter way to do
+        them together (a Gauss-Seidel master then takes it).
+    namespace : dict
+        The objects the lines use, by name.
+    uses_ctypes_times : bool
+    """
+
+    set_inputs: list = field(default_factory=list)
+    step: list = field(default_factory=list)
+    get_outputs: list = field(default_factory=list)
+    whole: list | None = None
+    namespace: dict = field(default_factory=dict)
+    uses_ctypes_times: bool = False
+
+
+def _is_attribute_name(name):
+    return name.isidentifier() and not keyword.iskeyword(name)
+
+
 class Component:
     """Interface of a co-simulation component (see the module docstring)."""
 
@@ -56,7 +101,11 @@ class Component:
         raise NotImplementedError
 
     def output_reader(self, names, values, offset):
-        """A closure that copies outputs ``names`` into ``values[offset:offset+len(names)]``."""
+        """A closure that copies outputs ``names`` into ``values[offset:offset+len(names)]``.
+
+        ``values`` is a list or an ``array('d')``, as for :meth:`input_writer`
+        and :meth:`step_code`.
+        """
         raise NotImplementedError
 
     def input_writer(self, names, values, slots):
@@ -67,12 +116,14 @@ class Component:
         raise NotImplementedError
 
     def stage(self, input_names, slots, values, output_names, offset):
-        """``advance(t, h)`` for a Gauss-Seidel master: set the inputs, step, read the outputs.
+        """``advance(t, h)``: set the inputs, step, read the outputs, as one closure.
 
-        The same as :meth:`input_writer`, the step and :meth:`output_reader`
-        one after another (subclasses fuse them into one closure, which saves
-        the calls in between).  ``advance`` returns the step's FMI status when
-        it is above fmi2Warning (the outputs are then not read), else 0.
+        For a loop that drives one component by hand (the identification
+        runner); the master compiles :meth:`step_code` instead.  The same as
+        :meth:`input_writer`, the step and :meth:`output_reader` one after
+        another (subclasses fuse them into one closure, which saves the calls
+        in between).  ``advance`` returns the step's FMI status when it is
+        above fmi2Warning (the outputs are then not read), else 0.
         """
         write = self.input_writer(input_names, values, slots) if input_names else None
         read = self.output_reader(output_names, values, offset) if output_names else None
@@ -88,6 +139,41 @@ class Component:
                 read()
             return 0
         return advance
+
+    def step_code(self, prefix, values, input_names, slots, output_names, offset):
+        """This component's part of a communication step for the master's compiled loop.
+
+        Inputs ``input_names`` come from ``values[slot]`` for ``slots``;
+        outputs ``output_names`` go to ``values[offset:offset+len(output_names)]``.
+        This generic version calls the closures :meth:`input_writer`,
+        ``bind_step`` and :meth:`output_reader`; subclasses write the work
+        itself into the lines.
+
+        Returns
+        -------
+        StepCode
+        """
+        code = StepCode()
+        code.namespace[prefix + "step"] = self.bind_step()
+        code.namespace[prefix + "step_failed"] = self.raise_step_failure
+        code.step = [f"status = {prefix}step(t, h)",
+                     "if status and status > 1:",
+                     f"    {prefix}step_failed(status, t, h)"]
+        if input_names:
+            code.namespace[prefix + "write"] = self.input_writer(input_names, values, slots)
+            code.set_inputs = [f"{prefix}write()"]
+        if output_names:
+            code.namespace[prefix + "read"] = self.output_reader(output_names, values, offset)
+            code.get_outputs = [f"{prefix}read()"]
+        return code
+
+    def step_failure(self, status, t, h):
+        """The message for a step that returned ``status`` (above fmi2Warning)."""
+        return f"{self.name}: step(t={t:.6g}, h={h:.6g}) returned status {status}"
+
+    def raise_step_failure(self, status, t, h):
+        """Raise :class:`ComponentError` with :meth:`step_failure`'s message."""
+        raise ComponentError(self.step_failure(status, t, h))
 
     def terminate(self):
         pass
@@ -118,17 +204,11 @@ class CoreComponent(Component):
 
     def output_reader(self, names, values, offset):
         core = self.core
-        end = offset + len(names)
-        if len(names) == 1:
-            (name,) = names
+        pairs = tuple((offset + j, name) for j, name in enumerate(names))
 
-            def read():
-                values[offset] = getattr(core, name)
-        else:
-            getter = operator.attrgetter(*names)
-
-            def read():
-                values[offset:end] = getter(core)
+        def read():
+            for slot, name in pairs:
+                values[slot] = getattr(core, name)
         return read
 
     def input_writer(self, names, values, slots):
@@ -168,6 +248,17 @@ class CoreComponent(Component):
             values[where] = get(core)
             return 0
         return advance
+
+    def step_code(self, prefix, values, input_names, slots, output_names, offset):
+        if not all(_is_attribute_name(name) for name in (*input_names, *output_names)):
+            return super().step_code(prefix, values, input_names, slots, output_names, offset)
+        core = prefix + "core"
+        return StepCode(
+            set_inputs=[f"{core}.{name} = values[{slot}]" for name, slot in zip(input_names, slots)],
+            step=[f"{prefix}step(t, h)"],
+            get_outputs=[f"values[{offset + j}] = {core}.{name}" for j, name in enumerate(output_names)],
+            namespace={core: self.core, prefix + "step": self.core.step},
+        )
 
 
 _extracted = {}
@@ -298,6 +389,7 @@ class FmuComponent(Component):
         # they run, as they may call back (the logger) from threads of theirs.
         library = Path(self.fmu.dll._name)
         ours = library.with_name(library.stem + ".pythonfmu.so").is_file()
+        self._keeps_gil = ours
         hot = (ctypes.PyDLL if ours else ctypes.CDLL)(str(library))
         self._hot = {name: getattr(hot, name) for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep")}
         self._handle = ctypes.c_void_p(self._component)
@@ -356,14 +448,14 @@ class FmuComponent(Component):
         buffer = (ctypes.c_double * n)()
         get_real = self._hot["fmi2GetReal"]
         handle, count = self._handle, ctypes.c_size_t(n)
-        end = offset + n
+        pairs = tuple((offset + j, j) for j in range(n))
 
         def read():
             status = get_real(handle, refs, count, buffer)
             if status > 1:
-                self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
-                raise ComponentError(f"{self.name}: fmi2GetReal failed{self._log_text()}")
-            values[offset:end] = buffer
+                self._raise_call_failure("fmi2GetReal", status)
+            for slot, j in pairs:
+                values[slot] = buffer[j]
         return read
 
     def input_writer(self, names, values, slots):
@@ -371,9 +463,7 @@ class FmuComponent(Component):
         buffer = (ctypes.c_double * n)()
         set_real = self._hot["fmi2SetReal"]
         handle, count = self._handle, ctypes.c_size_t(n)
-        def fail(status):
-            self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
-            raise ComponentError(f"{self.name}: fmi2SetReal failed{self._log_text()}")
+        fail = self._raise_call_failure
 
         if n == 1:
             (slot,) = slots
@@ -382,7 +472,7 @@ class FmuComponent(Component):
                 buffer[0] = values[slot]
                 status = set_real(handle, refs, count, buffer)
                 if status > 1:
-                    fail(status)
+                    fail("fmi2SetReal", status)
         else:
             pick = operator.itemgetter(*slots)
 
@@ -390,7 +480,7 @@ class FmuComponent(Component):
                 buffer[:] = pick(values)
                 status = set_real(handle, refs, count, buffer)
                 if status > 1:
-                    fail(status)
+                    fail("fmi2SetReal", status)
         return write
 
     def stage(self, input_names, slots, values, output_names, offset):
@@ -406,9 +496,7 @@ class FmuComponent(Component):
         pick = operator.itemgetter(*slots)
         single = n_in == 1
 
-        def fail(call, status):
-            self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
-            raise ComponentError(f"{self.name}: {call} failed{self._log_text()}")
+        fail = self._raise_call_failure
 
         def advance(t, h):
             if single:
@@ -427,6 +515,90 @@ class FmuComponent(Component):
             values[offset:end] = buffer_out
             return 0
         return advance
+
+    def step_code(self, prefix, values, input_names, slots, output_names, offset):
+        in_place = isinstance(values, array) and values.typecode == "d"
+        stage = self.c_stage(values, input_names, slots, output_names, offset) if in_place else None
+        if stage is not None:
+            return self._c_stage_code(stage, prefix, input_names, output_names)
+        # Element by element: copying a ctypes array by slice costs about 1.8 us
+        # for 4 values, by index about 0.3 us.
+        p = prefix
+        code = StepCode(uses_ctypes_times=True)
+        ns = code.namespace
+        ns.update({p + "handle": self._handle, p + "call_failed": self._raise_call_failure,
+                   p + "do_step": self._hot["fmi2DoStep"], p + "step_failed": self.raise_step_failure})
+        if input_names:
+            refs, n = self._references(input_names)
+            ns.update({p + "set_real": self._hot["fmi2SetReal"], p + "input_refs": refs,
+                       p + "input_count": ctypes.c_size_t(n), p + "inputs": (ctypes.c_double * n)()})
+            code.set_inputs = [f"{p}inputs[{j}] = values[{slot}]" for j, slot in enumerate(slots)] + [
+                f"status = {p}set_real({p}handle, {p}input_refs, {p}input_count, {p}inputs)",
+                "if status > 1:",
+                f"    {p}call_failed('fmi2SetReal', status)"]
+        code.step = [f"status = {p}do_step({p}handle, t_c, h_c, 1)",
+                     "if status > 1:",
+                     f"    {p}step_failed(status, t, h)"]
+        if output_names:
+            refs, n = self._references(output_names)
+            # Into an array of doubles the FMU writes its outputs in place.
+            outputs = ((ctypes.c_double * n).from_buffer(values, 8 * offset) if in_place
+                       else (ctypes.c_double * n)())
+            ns.update({p + "get_real": self._hot["fmi2GetReal"], p + "output_refs": refs,
+                       p + "output_count": ctypes.c_size_t(n), p + "outputs": outputs})
+            code.get_outputs = [
+                f"status = {p}get_real({p}handle, {p}output_refs, {p}output_count, {p}outputs)",
+                "if status > 1:",
+                f"    {p}call_failed('fmi2GetReal', status)"]
+            if not in_place:
+                code.get_outputs += [f"values[{offset + j}] = {p}outputs[{j}]" for j in range(n)]
+        return code
+
+    def c_stage(self, values, input_names, slots, output_names, offset):
+        """A :mod:`cosim.fmi_stage` Stage making this FMU's calls of a step from C, or None.
+
+        None when the C helper is not available here.  ``values`` must be an
+        ``array('d')``; the arguments are as for :meth:`step_code`.
+        """
+        helper = fmi_stage.load()
+        if helper is None:
+            return None
+
+        def address(function):
+            return ctypes.cast(function, ctypes.c_void_p).value
+
+        input_refs = self._references(input_names)[0] if input_names else ()
+        output_refs = self._references(output_names)[0] if output_names else ()
+        return helper.Stage(
+            set_real=address(self._hot["fmi2SetReal"]), do_step=address(self._hot["fmi2DoStep"]),
+            get_real=address(self._hot["fmi2GetReal"]), component=self._handle.value, values=values,
+            input_refs=list(input_refs), input_slots=list(slots), output_refs=list(output_refs),
+            output_offset=offset, release_gil=not self._keeps_gil)
+
+    def _c_stage_code(self, stage, p, input_names, output_names):
+        def failed(status, t, h):
+            if stage.failed_call == "fmi2DoStep":
+                self.raise_step_failure(status, t, h)
+            self._raise_call_failure(stage.failed_call, status)
+
+        code = StepCode(namespace={p + "advance": stage.advance, p + "do_step": stage.do_step,
+                                   p + "failed": failed, p + "step_failed": self.raise_step_failure,
+                                   p + "call_failed": self._raise_call_failure})
+        code.whole = [f"status = {p}advance(t, h)", "if status:", f"    {p}failed(status, t, h)"]
+        code.step = [f"status = {p}do_step(t, h)", "if status:", f"    {p}step_failed(status, t, h)"]
+        if input_names:
+            code.namespace[p + "set_inputs"] = stage.set_inputs
+            code.set_inputs = [f"status = {p}set_inputs()", "if status:",
+                               f"    {p}call_failed('fmi2SetReal', status)"]
+        if output_names:
+            code.namespace[p + "get_outputs"] = stage.get_outputs
+            code.get_outputs = [f"status = {p}get_outputs()", "if status:",
+                                f"    {p}call_failed('fmi2GetReal', status)"]
+        return code
+
+    def _raise_call_failure(self, call, status):
+        self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
+        raise ComponentError(f"{self.name}: {call} failed{self._log_text()}")
 
     def step(self, t, h):
         status = self._do_step(self._component, t, h, 1)

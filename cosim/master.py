@@ -18,10 +18,17 @@ of size ``h`` from ``t``:
 The run stops at once when any signal turns non-finite or a watched signal
 exceeds its limit (divergence); whatever was recorded is kept, and written
 to the CSV file as the run goes.
+
+For speed, a run compiles its steps into one Python function: each
+component gives its part of a step as lines of code
+(:meth:`cosim.components.Component.step_code`), the master adds the checks
+and the recording (:attr:`Master.loop_source` is the result).  FMUs' calls
+go through a small C helper when it can be compiled (:mod:`cosim.fmi_stage`),
+else through ctypes, with the same results.
 """
 
+import ctypes
 import math
-import operator
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -123,21 +130,27 @@ class RunResult:
 
 
 class _CsvWriter:
-    """Appends rows to an fmpy-compatible CSV as the run goes."""
+    """Appends rows to an fmpy-compatible CSV as the run goes.
 
-    def __init__(self, path, names):
+    ``rows`` is a flat buffer of rows of ``width`` values, of which
+    ``columns`` are written, under ``names``.
+    """
+
+    def __init__(self, path, names, width, columns):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.file = open(self.path, "w", newline="")
         self.file.write(",".join(f'"{name}"' for name in names) + "\n")
+        self.width, self.columns = width, columns
         self.written = 0
 
-    def append(self, rows, width):
-        """Write the rows of the flat buffer ``rows`` not yet written."""
+    def append(self, rows):
+        """Write the rows of ``rows`` not yet written."""
+        width = self.width
         upto = len(rows) // width
         if upto > self.written:
-            block = np.array(rows[self.written * width:upto * width]).reshape(-1, width)
-            np.savetxt(self.file, block, fmt="%.17g", delimiter=",")
+            block = np.frombuffer(rows, dtype=float)[self.written * width:upto * width].reshape(-1, width)
+            np.savetxt(self.file, block[:, self.columns], fmt="%.17g", delimiter=",")
             self.file.flush()
             self.written = upto
 
@@ -163,12 +176,19 @@ class Master:
         Gauss-Seidel stepping order; default: the order of ``components``.
     algorithm : {"gauss-seidel", "jacobi"}
 
+    Attributes
+    ----------
+    loop_source : str or None
+        The Python source of the last run's compiled steps, for reading.
+
     Raises
     ------
     ConfigurationError
         Listing every unknown name, wrong causality or type, and unconnected
         input, with what exists.
     """
+
+    loop_source = None
 
     def __init__(self, components, connections, inputs=None, parameters=None, order=None,
                  algorithm="gauss-seidel"):
@@ -288,18 +308,20 @@ class Master:
             instance, name = text.split(".", 1)
             needed[instance].append(name)
         slots = {}
-        values = []
         readers = {}
+        n_values = 0
         for instance in self.order:
             component = self.components[instance]
             names = [n for n in component.variables if n in set(needed[instance])]
             if not names:
                 continue
-            offset = len(values)
             for i, name in enumerate(names):
-                slots[f"{instance}.{name}"] = offset + i
-            values.extend([0.0] * len(names))
-            readers[instance] = (names, offset)
+                slots[f"{instance}.{name}"] = n_values + i
+            readers[instance] = (names, n_values)
+            n_values += len(names)
+        # A flat array of doubles: FMUs write their outputs straight into it,
+        # and a recorded row is a copy of all of it, one memcpy.
+        values = array("d", bytes(8 * n_values))
 
         wall_start = time.perf_counter()
         for instance, component in self.components.items():
@@ -317,125 +339,76 @@ class Master:
                 message = str(error) if isinstance(error, ComponentError) else f"{instance}: {error}"
                 raise ConfigurationError(message) from None
 
-        read = {instance: self.components[instance].output_reader(names, values, offset)
-                for instance, (names, offset) in readers.items()}
-        for reader in read.values():
-            reader()
-        # Per component: the inputs it is fed and the slots they come from.
-        feeds = {}
-        for instance in self.order:
-            mine = [c for c in self.connections if c.target == instance]
-            feeds[instance] = ([c.input for c in mine], [slots[f"{c.source}.{c.output}"] for c in mine])
-
-        gauss_seidel = self.algorithm == "gauss-seidel"
-        if gauss_seidel:
-            # One closure per component does its inputs, step and outputs.
-            advances = []
-            for instance in self.order:
-                (inputs, sources), (outputs, offset) = feeds[instance], readers.get(instance, ((), 0))
-                advances.append((self.components[instance].stage(inputs, sources, values, outputs, offset),
-                                 instance))
-        else:
-            stages = []
-            for instance in self.order:
-                component, (inputs, sources) = self.components[instance], feeds[instance]
-                writer = component.input_writer(inputs, values, sources) if inputs else None
-                stages.append((writer, component.bind_step(), read.get(instance), instance))
-
-        # Rows and traces grow in flat array('d') buffers: appending a tuple of
-        # floats is one C call, where a numpy row assignment costs microseconds.
+        # Rows and traces grow in flat array('d') buffers, where a numpy row
+        # assignment would cost microseconds.  A row is the time and, when
+        # anything is recorded, every signal: the recorded columns are picked
+        # when the rows are written out.
         names = ["time"] + record
-        width = len(names)
+        width = 1 + n_values if record else 1
+        columns = [0] + [1 + slots[text] for text in record]
         rows = array("d")
-        record_get = operator.itemgetter(*[slots[text] for text in record]) if record else None
-        single = len(record) == 1
         watched = [(text, slots[text], float(limit)) for text, limit in limits.items()]
         traced = array("d")
-        trace_get = operator.itemgetter(*[slot for _, slot, _ in watched]) if watched else None
-        single_watch = len(watched) == 1
 
         def store_row(t):
             rows.append(t)
-            if record_get is not None:
-                if single:
-                    rows.append(record_get(values))
-                else:
-                    rows.extend(record_get(values))
+            if record:
+                rows.extend(values)
 
-        trace_add = traced.append if single_watch else traced.extend
-        rows_append = rows.append
-        row_add = rows.append if single else rows.extend
+        failed_at = [None]
+        try:
+            for instance, (names_read, offset) in readers.items():
+                self.components[instance].output_reader(names_read, values, offset)()
+            advance, self.loop_source = self._compile_loop(
+                values, slots, readers, start_time, stop_time, step, n_steps, every,
+                bool(record), watched, rows, traced, failed_at)
+        except Exception as error:  # e.g. an FMU output that is not Real, or fmi2GetReal failing
+            for component in self.components.values():
+                component.terminate()
+            raise ConfigurationError(str(error) if isinstance(error, ComponentError)
+                                     else f"{type(error).__name__}: {error}") from None
 
-        def store_trace():
-            if watched:
-                trace_add(trace_get(values))
-
-        writer = _CsvWriter(csv_path, names) if csv_path is not None else None
+        writer = _CsvWriter(csv_path, names, width, columns) if csv_path is not None else None
         store_row(start_time)
-        store_trace()
+        if watched:
+            traced.extend(values[slot] for _, slot, _ in watched)
         status, reason, diverged_at = "completed", None, None
         taken = 0
-        chunk = 2000
+        chunk, block = 2000, 100
         isfinite = math.isfinite
-        # Ctrl-C sets a flag that the loop reads between steps: a KeyboardInterrupt
-        # raised inside an FMU's Python code would make pythonfmu report fmi2Fatal.
+        # Ctrl-C sets a flag that the loop reads between blocks of steps: a
+        # KeyboardInterrupt raised inside an FMU's Python code would make
+        # pythonfmu report fmi2Fatal.
         interrupted = []
         previous_handler = _catch_sigint(interrupted)
         try:
-            for i in range(n_steps):
-                t = start_time + i * step
-                h = step if i < n_steps - 1 else stop_time - t
-                if gauss_seidel:
-                    for advance, instance in advances:
-                        code = advance(t, h)
-                        if code:
-                            raise ComponentError(self.components[instance].step_failure(code, t, h))
-                else:
-                    for write_inputs, _, _, _ in stages:
-                        if write_inputs is not None:
-                            write_inputs()
-                    for _, step_function, _, instance in stages:
-                        code = step_function(t, h)
-                        if code and code > 1:
-                            raise ComponentError(self.components[instance].step_failure(code, t, h))
-                    for _, _, read_outputs, _ in stages:
-                        if read_outputs is not None:
-                            read_outputs()
-                taken = i + 1
-                if watched:
-                    trace_add(trace_get(values))
-                total = sum(values)
-                if total - total != 0.0:  # NaN or inf somewhere; cheaper than isfinite per value
-                    bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
+            while taken < n_steps:
+                last = min(n_steps, taken + block)
+                event = advance(taken, last)
+                if event is not None:
+                    i, watch = event
+                    taken = i + 1
+                    t = start_time + i * step
+                    h = step if i < n_steps - 1 else stop_time - t
                     status, diverged_at = "diverged", t + h
-                    reason = f"{', '.join(bad)} not finite at t = {t + h:.6g} s"
+                    if watch is None:
+                        bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
+                        reason = f"{', '.join(bad)} not finite at t = {t + h:.6g} s"
+                    else:
+                        text, slot, limit = watched[watch]
+                        reason = f"|{text}| = {abs(values[slot]):.4g} exceeds {limit:g} at t = {t + h:.6g} s"
                     store_row(t + h)
                     break
-                exceeded = None
-                for watch in watched:
-                    if abs(values[watch[1]]) > watch[2]:
-                        exceeded = watch
-                        break
-                if exceeded is not None:
-                    text, slot, limit = exceeded
-                    status, diverged_at = "diverged", t + h
-                    reason = f"|{text}| = {abs(values[slot]):.4g} exceeds {limit:g} at t = {t + h:.6g} s"
-                    store_row(t + h)
-                    break
-                if every == 1:
-                    rows_append(t + h)
-                    if record_get is not None:
-                        row_add(record_get(values))
-                elif taken % every == 0 or taken == n_steps:
-                    store_row(t + h)
-                if taken % 64 == 0 and interrupted:
+                taken = last
+                if interrupted:
                     raise KeyboardInterrupt
                 if taken % chunk == 0:
                     if writer is not None:
-                        writer.append(rows, width)
+                        writer.append(rows)
                     if progress is not None:
                         progress(taken / n_steps)
         except ComponentError as error:
+            taken = failed_at[0] if failed_at[0] is not None else taken
             status, reason = "failed", str(error)
             bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
             if bad:
@@ -448,24 +421,26 @@ class Master:
                 reason = f"{', '.join(bad)} not finite at t = {t + h:.6g} s ({error})"
                 store_row(t + h)
         except KeyboardInterrupt:
+            taken = failed_at[0] if failed_at[0] is not None else taken
             status, reason = "interrupted", f"interrupted at t = {start_time + taken * step:.6g} s"
         except Exception as error:  # a core or a callback raised: the run failed, its results stay
+            taken = failed_at[0] if failed_at[0] is not None else taken
             status, reason = "failed", (f"{type(error).__name__} at t = {start_time + taken * step:.6g} s: "
                                         f"{error}")
         finally:
             _restore_sigint(previous_handler)
             if writer is not None:
-                writer.append(rows, width)
+                writer.append(rows)
                 writer.close()
             for instance in self.order:
                 self.components[instance].terminate()
         if progress is not None:
             progress(1.0 if status == "completed" else taken / n_steps)
 
-        table = np.array(rows).reshape(-1, width)
+        table = np.frombuffer(rows, dtype=float).reshape(-1, width)
         data = np.empty(len(table), dtype=[(name, "f8") for name in names])
-        for j, name in enumerate(names):
-            data[name] = table[:, j]
+        for name, column in zip(names, columns):
+            data[name] = table[:, column]
         times = start_time + np.arange(taken + 1) * step
         times[-1] = min(times[-1], stop_time)
         trace = np.array(traced).reshape(-1, max(1, len(watched)))
@@ -474,6 +449,91 @@ class Master:
                          wall_time_s=time.perf_counter() - wall_start, algorithm=self.algorithm,
                          diverged_at=diverged_at, reason=reason, traces=traces,
                          csv_path=Path(csv_path) if csv_path is not None else None)
+
+    def _compile_loop(self, values, slots, readers, start_time, stop_time, step, n_steps, every,
+                      record, watched, rows, traced, failed_at):
+        """Compile the communication steps into one function, ``advance(first, last)``.
+
+        Each component gives its part of a step as lines of Python
+        (:meth:`cosim.components.Component.step_code`); they are put in the
+        algorithm's order into one loop with the checks and the recording,
+        every slot a constant index, every object a local name.  Calls between
+        components, per-step tuples and ctypes conversions of the closures this
+        replaces cost the master more than the FMU calls themselves.
+
+        ``advance`` takes steps ``first`` to ``last - 1`` and returns None, or
+        ``(i, None)`` when step ``i`` left a signal non-finite, or ``(i, k)``
+        when it took ``watched[k]`` over its limit.  When a step raises, the
+        exception goes on, and ``failed_at[0]`` is the step's index.
+
+        Returns
+        -------
+        (function, str)
+            ``advance`` and its source.
+        """
+        namespace = {
+            "values": values, "rows_append": rows.append, "rows_extend": rows.extend,
+            "traced_append": traced.append, "traced_extend": traced.extend, "failed_at": failed_at,
+            "start_time": float(start_time), "stop_time": float(stop_time), "step": float(step),
+            "c_double": ctypes.c_double, "step_c": ctypes.c_double(step), "sum": sum, "abs": abs,
+            "range": range,
+        }
+        codes = []
+        for k, instance in enumerate(self.order):
+            fed = [c for c in self.connections if c.target == instance]
+            outputs, offset = readers.get(instance, ((), 0))
+            code = self.components[instance].step_code(
+                f"c{k}_", values, [c.input for c in fed], [slots[f"{c.source}.{c.output}"] for c in fed],
+                list(outputs), offset)
+            foreign = [name for name in code.namespace if not name.startswith(f"c{k}_")]
+            if foreign:
+                raise TypeError(f"{instance}: step_code names {foreign} lack the prefix c{k}_")
+            namespace.update(code.namespace)
+            codes.append(code)
+        if self.algorithm == "gauss-seidel":
+            body = [line for code in codes
+                    for line in (code.whole if code.whole is not None
+                                 else code.set_inputs + code.step + code.get_outputs)]
+        else:
+            body = ([line for code in codes for line in code.set_inputs]
+                    + [line for code in codes for line in code.step]
+                    + [line for code in codes for line in code.get_outputs])
+        ctypes_times = any(code.uses_ctypes_times for code in codes)
+        final = n_steps - 1
+        loop = ["t = start_time + i * step",
+                f"if i < {final}:",
+                "    h = step"]
+        loop += ["    h_c = step_c"] if ctypes_times else []
+        loop += ["else:",
+                 "    h = stop_time - t"]
+        loop += ["    h_c = c_double(h)", "t_c = c_double(t)"] if ctypes_times else []
+        loop += body
+        if len(watched) == 1:
+            loop.append(f"traced_append(values[{watched[0][1]}])")
+        elif watched:
+            loop.append(f"traced_extend(({', '.join(f'values[{slot}]' for _, slot, _ in watched)},))")
+        loop += ["total = sum(values)",
+                 "if total - total != 0.0:  # NaN or inf somewhere; cheaper than isfinite per value",
+                 "    return i, None"]
+        for k, (_, slot, limit) in enumerate(watched):
+            namespace[f"limit_{k}"] = limit
+            loop += [f"if abs(values[{slot}]) > limit_{k}:", f"    return i, {k}"]
+        row = ["rows_append(t + h)"] + (["rows_extend(values)"] if record else [])
+        loop += row if every == 1 else [f"if (i + 1) % {every} == 0 or i == {final}:"] + ["    " + line for line in row]
+        parameters = ", ".join(f"{name}={name}" for name in namespace)
+        source = "\n".join(
+            [f"def advance(first, last, *, {parameters}):",
+             "    i = first",
+             "    try:",
+             "        for i in range(first, last):"]
+            + ["            " + line for line in loop]
+            + ["    except BaseException:",
+               "        failed_at[0] = i",
+               "        raise",
+               "    return None", ""])
+        scope = dict(namespace)
+        exec(compile(source, "<cosim.master loop>", "exec"), scope)
+        return scope["advance"], source
 
 
 def _catch_sigint(flag):

@@ -200,6 +200,41 @@ def test_a_core_that_raises_fails_the_run_and_keeps_its_record(tmp_path):
     assert result.steps == 100 and len(read_csv(str(csv))) == 101
 
 
+def test_a_component_that_cannot_be_read_after_initialisation_is_a_clear_error():
+    """Reading the start outputs and compiling the loop come after initialisation: all are freed."""
+    from cosim.components import ComponentError
+
+    terminated = []
+
+    class Unreadable(CoreComponent):
+        def output_reader(self, names, values, offset):
+            raise ComponentError(f"{self.name}: fmi2GetReal failed")
+
+        def terminate(self):
+            terminated.append(self.name)
+
+    components = core_components()
+    components["plant"] = Unreadable("plant", PlantCore)
+    for name in ("controller", "tire", "driver"):
+        components[name].terminate = lambda name=name: terminated.append(name)
+    master = Master(components, EPS_CONNECTIONS, inputs=SPEED, order=GAUSS_SEIDEL_ORDER)
+    with pytest.raises(ConfigurationError, match="plant: fmi2GetReal failed"):
+        master.run(0.01, 1e-4, record=["plant.tau_s"])
+    assert sorted(terminated) == sorted(GAUSS_SEIDEL_ORDER)
+
+
+def test_the_compiled_loop_is_readable_and_uses_constant_slots():
+    master = Master(core_components(), EPS_CONNECTIONS, inputs=SPEED, order=GAUSS_SEIDEL_ORDER)
+    result = master.run(0.001, 1e-4, record=["plant.tau_s"], limits={"plant.tau_s": 50.0})
+    assert result.completed
+    source = master.loop_source
+    assert source.startswith("def advance(first, last, *,")
+    # Gauss-Seidel: driver, tire, controller, plant, each inputs then step then outputs.
+    steps = [source.index(f"c{k}_step(t, h)") for k in range(4)]
+    assert steps == sorted(steps)
+    assert "c3_core.tau_h = values[" in source and "traced_append(values[" in source
+
+
 def test_ctrl_c_between_steps_interrupts_cleanly(tmp_path):
     import os
     import signal

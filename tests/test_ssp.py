@@ -9,6 +9,7 @@ the vibration index of both traces (RMS of the 15-100 Hz band, over
 t >= stop_time/3 = 0.33 s) to 1 %.
 """
 
+import functools
 import io
 import json
 import os
@@ -26,6 +27,7 @@ from fmpy.util import read_csv
 
 import cosim.ssp
 from cosim.cli import main
+from cosim.components import Component
 from cosim.core import SPECS
 from cosim.master import ConfigurationError, parse_connection
 from cosim.metrics import vibration_index
@@ -70,6 +72,8 @@ def _jacobi(parking_ssp, time_grid_ns=None):
                     return step(t0, t1 - t0)
                 return on_grid
             component.bind_step = bind
+            # The generic step code calls bind_step's function; the FMUs' own bypasses it.
+            component.step_code = functools.partial(Component.step_code, component)
     return master.run(system.stop_time, system.step, record=RECORD)
 
 

@@ -1,0 +1,294 @@
+/* cosim._fmi_stage: one FMU's part of a communication step in one call.
+ *
+ * The master's compiled loop (cosim/master.py) calls, per FMU and step,
+ * fmi2SetReal, fmi2DoStep and fmi2GetReal.  Through ctypes each call costs
+ * about 0.6 us (arguments converted, a libffi call interface prepared);
+ * here a Stage holds the function pointers, value references and slots, and
+ * makes the three calls from C: the inputs are read from the master's array
+ * of signal values, the outputs written into it.  Nothing is allocated per
+ * call.  The FMI calls are the same, with the same arguments, in the same
+ * order: the results are bit for bit those of the ctypes way.
+ *
+ * Compiled and loaded by cosim/fmi_stage.py; without a C compiler the master
+ * keeps to ctypes.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef void *fmi2Component;
+typedef unsigned int fmi2ValueReference;
+typedef int fmi2Status; /* fmi2OK = 0, fmi2Warning = 1, fmi2Discard = 2, fmi2Error, fmi2Fatal, fmi2Pending */
+typedef fmi2Status (*SetReal)(fmi2Component, const fmi2ValueReference[], size_t, const double[]);
+typedef fmi2Status (*GetReal)(fmi2Component, const fmi2ValueReference[], size_t, double[]);
+typedef fmi2Status (*DoStep)(fmi2Component, double, double, int);
+
+/* Which call a failure came from (Stage.failed_call). */
+enum { CALL_NONE, CALL_SET_REAL, CALL_DO_STEP, CALL_GET_REAL };
+static const char *const CALL_NAMES[] = {"", "fmi2SetReal", "fmi2DoStep", "fmi2GetReal"};
+
+typedef struct {
+    PyObject_HEAD
+    SetReal set_real;
+    DoStep do_step;
+    GetReal get_real;
+    fmi2Component component;
+    int release_gil; /* for FMUs that may call back from threads of their own */
+    Py_buffer values; /* the master's array of doubles, held for the Stage's life */
+    size_t n_inputs, n_outputs;
+    fmi2ValueReference *input_refs, *output_refs;
+    Py_ssize_t *input_slots;
+    double *inputs;
+    Py_ssize_t output_offset;
+    int failed_call;
+} Stage;
+
+static int unsigned_array(PyObject *sequence, const char *what, size_t *n, unsigned long long limit,
+                          unsigned long long **out)
+{
+    PyObject *fast = PySequence_Fast(sequence, what);
+    if (fast == NULL)
+        return -1;
+    Py_ssize_t size = PySequence_Fast_GET_SIZE(fast);
+    unsigned long long *items = PyMem_Calloc(size > 0 ? (size_t)size : 1, sizeof *items);
+    if (items == NULL) {
+        Py_DECREF(fast);
+        PyErr_NoMemory();
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < size; ++i) {
+        unsigned long long value = PyLong_AsUnsignedLongLong(PySequence_Fast_GET_ITEM(fast, i));
+        if (PyErr_Occurred() || value > limit) {
+            PyErr_Clear();
+            PyErr_Format(PyExc_ValueError, "%s[%zd] must be an integer from 0 to %llu", what, i, limit);
+            PyMem_Free(items);
+            Py_DECREF(fast);
+            return -1;
+        }
+        items[i] = value;
+    }
+    Py_DECREF(fast);
+    *n = (size_t)size;
+    *out = items;
+    return 0;
+}
+
+static void Stage_dealloc(Stage *self)
+{
+    if (self->values.obj != NULL)
+        PyBuffer_Release(&self->values);
+    PyMem_Free(self->input_refs);
+    PyMem_Free(self->output_refs);
+    PyMem_Free(self->input_slots);
+    PyMem_Free(self->inputs);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int Stage_init(Stage *self, PyObject *args, PyObject *kwargs)
+{
+    static char *keywords[] = {"set_real", "do_step", "get_real", "component", "values", "input_refs",
+                               "input_slots", "output_refs", "output_offset", "release_gil", NULL};
+    unsigned long long set_real, do_step, get_real, component;
+    PyObject *values, *input_refs, *input_slots, *output_refs;
+    Py_ssize_t output_offset;
+    int release_gil;
+    if (self->values.obj != NULL) {
+        PyErr_SetString(PyExc_TypeError, "a Stage is initialised once");
+        return -1;
+    }
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "KKKKOOOOnp", keywords, &set_real, &do_step, &get_real,
+                                     &component, &values, &input_refs, &input_slots, &output_refs,
+                                     &output_offset, &release_gil))
+        return -1;
+    if (do_step == 0 || component == 0 || set_real == 0 || get_real == 0) {
+        PyErr_SetString(PyExc_ValueError, "the FMI functions and the component must not be NULL");
+        return -1;
+    }
+    if (PyObject_GetBuffer(values, &self->values, PyBUF_WRITABLE | PyBUF_FORMAT | PyBUF_C_CONTIGUOUS) < 0)
+        return -1;
+    Py_ssize_t n_values = self->values.len / (Py_ssize_t)sizeof(double);
+    if (self->values.itemsize != sizeof(double) || self->values.format == NULL
+        || strcmp(self->values.format, "d") != 0) {
+        PyErr_SetString(PyExc_TypeError, "values must be a writable buffer of doubles (array('d'))");
+        PyBuffer_Release(&self->values);
+        self->values.obj = NULL;
+        return -1;
+    }
+    unsigned long long *refs = NULL, *slots = NULL, *out_refs = NULL;
+    size_t n_slots = 0;
+    if (unsigned_array(input_refs, "input_refs", &self->n_inputs, 0xFFFFFFFFull, &refs) < 0
+        || unsigned_array(input_slots, "input_slots", &n_slots, n_values > 0 ? (unsigned long long)n_values - 1 : 0,
+                          &slots) < 0
+        || unsigned_array(output_refs, "output_refs", &self->n_outputs, 0xFFFFFFFFull, &out_refs) < 0)
+        goto fail;
+    if (n_slots != self->n_inputs) {
+        PyErr_Format(PyExc_ValueError, "%zu input_refs but %zu input_slots", self->n_inputs, n_slots);
+        goto fail;
+    }
+    if ((self->n_inputs > 0 && n_values == 0) || output_offset < 0
+        || (size_t)output_offset + self->n_outputs > (size_t)n_values) {
+        PyErr_Format(PyExc_ValueError, "outputs at %zd to %zd do not fit in %zd values", output_offset,
+                     output_offset + (Py_ssize_t)self->n_outputs, n_values);
+        goto fail;
+    }
+    size_t n_in = self->n_inputs ? self->n_inputs : 1, n_out = self->n_outputs ? self->n_outputs : 1;
+    self->input_refs = PyMem_Calloc(n_in, sizeof *self->input_refs);
+    self->input_slots = PyMem_Calloc(n_in, sizeof *self->input_slots);
+    self->inputs = PyMem_Calloc(n_in, sizeof *self->inputs);
+    self->output_refs = PyMem_Calloc(n_out, sizeof *self->output_refs);
+    if (self->input_refs == NULL || self->input_slots == NULL || self->inputs == NULL || self->output_refs == NULL) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    for (size_t i = 0; i < self->n_inputs; ++i) {
+        self->input_refs[i] = (fmi2ValueReference)refs[i];
+        self->input_slots[i] = (Py_ssize_t)slots[i];
+    }
+    for (size_t i = 0; i < self->n_outputs; ++i)
+        self->output_refs[i] = (fmi2ValueReference)out_refs[i];
+    PyMem_Free(refs);
+    PyMem_Free(slots);
+    PyMem_Free(out_refs);
+    self->set_real = (SetReal)(uintptr_t)set_real;
+    self->do_step = (DoStep)(uintptr_t)do_step;
+    self->get_real = (GetReal)(uintptr_t)get_real;
+    self->component = (fmi2Component)(uintptr_t)component;
+    self->output_offset = output_offset;
+    self->release_gil = release_gil;
+    return 0;
+fail:
+    PyMem_Free(refs);
+    PyMem_Free(slots);
+    PyMem_Free(out_refs);
+    PyBuffer_Release(&self->values);
+    self->values.obj = NULL;
+    return -1;
+}
+
+static int two_times(PyObject *const *args, Py_ssize_t nargs, double *t, double *h)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "expected (t, h)");
+        return -1;
+    }
+    *t = PyFloat_AsDouble(args[0]);
+    *h = PyFloat_AsDouble(args[1]);
+    return PyErr_Occurred() ? -1 : 0;
+}
+
+/* The calls themselves; `part` selects them: 1 set, 2 step, 4 get. Returns 0 or the failing status. */
+static fmi2Status run(Stage *self, int part, double t, double h)
+{
+    const double *values = self->values.buf;
+    fmi2Status status = 0;
+    self->failed_call = CALL_NONE;
+    if ((part & 1) && self->n_inputs > 0)
+        for (size_t i = 0; i < self->n_inputs; ++i)
+            self->inputs[i] = values[self->input_slots[i]];
+    PyThreadState *saved = self->release_gil ? PyEval_SaveThread() : NULL;
+    if ((part & 1) && self->n_inputs > 0) {
+        status = self->set_real(self->component, self->input_refs, self->n_inputs, self->inputs);
+        if (status > 1)
+            self->failed_call = CALL_SET_REAL;
+    }
+    if ((part & 2) && self->failed_call == CALL_NONE) {
+        status = self->do_step(self->component, t, h, 1);
+        if (status > 1)
+            self->failed_call = CALL_DO_STEP;
+    }
+    if ((part & 4) && self->failed_call == CALL_NONE && self->n_outputs > 0) {
+        status = self->get_real(self->component, self->output_refs, self->n_outputs,
+                                (double *)self->values.buf + self->output_offset);
+        if (status > 1)
+            self->failed_call = CALL_GET_REAL;
+    }
+    if (saved != NULL)
+        PyEval_RestoreThread(saved);
+    return self->failed_call == CALL_NONE ? 0 : status;
+}
+
+static PyObject *Stage_advance(Stage *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double t, h;
+    if (two_times(args, nargs, &t, &h) < 0)
+        return NULL;
+    return PyLong_FromLong(run(self, 7, t, h));
+}
+
+static PyObject *Stage_do_step(Stage *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double t, h;
+    if (two_times(args, nargs, &t, &h) < 0)
+        return NULL;
+    return PyLong_FromLong(run(self, 2, t, h));
+}
+
+static PyObject *Stage_set_inputs(Stage *self, PyObject *unused)
+{
+    return PyLong_FromLong(run(self, 1, 0.0, 0.0));
+}
+
+static PyObject *Stage_get_outputs(Stage *self, PyObject *unused)
+{
+    return PyLong_FromLong(run(self, 4, 0.0, 0.0));
+}
+
+static PyObject *Stage_failed_call(Stage *self, void *unused)
+{
+    return PyUnicode_FromString(CALL_NAMES[self->failed_call]);
+}
+
+static PyMethodDef Stage_methods[] = {
+    {"advance", (PyCFunction)(void (*)(void))Stage_advance, METH_FASTCALL,
+     "advance(t, h): fmi2SetReal of the inputs, fmi2DoStep(t, h, fmi2True), fmi2GetReal of the outputs; "
+     "0, or the status of the call that returned more than fmi2Warning (then failed_call names it and "
+     "the calls after it are not made)."},
+    {"do_step", (PyCFunction)(void (*)(void))Stage_do_step, METH_FASTCALL, "do_step(t, h): fmi2DoStep only."},
+    {"set_inputs", (PyCFunction)Stage_set_inputs, METH_NOARGS, "set_inputs(): fmi2SetReal of the inputs only."},
+    {"get_outputs", (PyCFunction)Stage_get_outputs, METH_NOARGS, "get_outputs(): fmi2GetReal of the outputs only."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyGetSetDef Stage_getset[] = {
+    {"failed_call", (getter)Stage_failed_call, NULL, "The FMI function that failed last ('' when none).", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
+static PyTypeObject StageType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "cosim._fmi_stage.Stage",
+    .tp_doc = "Stage(set_real, do_step, get_real, component, values, input_refs, input_slots, output_refs, "
+              "output_offset, release_gil): one FMU's FMI calls of a communication step. The first four "
+              "are addresses; values is the master's array('d'), input_slots index it, and the outputs "
+              "go to values[output_offset:output_offset + len(output_refs)].",
+    .tp_basicsize = sizeof(Stage),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Stage_init,
+    .tp_dealloc = (destructor)Stage_dealloc,
+    .tp_methods = Stage_methods,
+    .tp_getset = Stage_getset,
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_fmi_stage", "One FMU's FMI calls of a communication step, made from C.", -1, NULL,
+};
+
+PyMODINIT_FUNC PyInit__fmi_stage(void)
+{
+    if (PyType_Ready(&StageType) < 0)
+        return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL)
+        return NULL;
+    Py_INCREF(&StageType);
+    if (PyModule_AddObject(m, "Stage", (PyObject *)&StageType) < 0) {
+        Py_DECREF(&StageType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

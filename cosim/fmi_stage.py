@@ -1,0 +1,104 @@
+"""One FMU's FMI calls of a communication step made from C: the ``Stage`` helper.
+
+Through ctypes, each of the three FMI calls an FMU gets per step
+(fmi2SetReal, fmi2DoStep, fmi2GetReal) costs about 0.6 us before the FMU
+does anything; for the parking scenario that is more than the master's
+own work.  ``cosim/fmi_stage.c`` is a small CPython extension whose
+``Stage`` object makes the same three calls, with the same arguments, from
+C (see its header).  It is compiled on first use with the C compiler
+(``$CC``, else ``cc``) and the running Python's headers, and kept in the
+cache beside the FMUs (:func:`cosim.build.cache_dir`), named by the hash
+of its source and the interpreter's ABI.
+
+Without a compiler or headers, :func:`load` returns None and the master
+makes the calls through ctypes: slower, otherwise the same.  Setting
+``EPS_COSIM_C_STAGE=0`` forces that way (the tests compare the two).
+"""
+
+import hashlib
+import importlib.machinery
+import importlib.util
+import os
+import shlex
+import subprocess
+import sys
+import sysconfig
+import tempfile
+from pathlib import Path
+
+__all__ = ["load", "status", "StageUnavailable"]
+
+_SOURCE = Path(__file__).with_name("fmi_stage.c")
+_MODULE = "cosim._fmi_stage"
+_state = {}  # "module" or "problem", once per process
+
+
+class StageUnavailable(RuntimeError):
+    """The C helper cannot be built here (no compiler, no Python headers, compile error)."""
+
+
+def _library_path():
+    from .build import cache_dir
+
+    digest = hashlib.sha256(_SOURCE.read_bytes())
+    digest.update(sys.version.encode())
+    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+    return cache_dir() / "c_stage" / f"_fmi_stage_{digest.hexdigest()[:12]}{suffix}"
+
+
+def _compile(target):
+    include = sysconfig.get_paths().get("include")
+    if not include or not (Path(include) / "Python.h").is_file():
+        raise StageUnavailable(f"the Python headers are not installed (no Python.h in {include})")
+    compiler = os.environ.get("CC") or "cc"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # Compiled beside the target, then renamed: processes starting together
+    # never load a half-written library.
+    with tempfile.TemporaryDirectory(prefix="building_", dir=target.parent) as tmp:
+        output = Path(tmp) / target.name
+        command = [*shlex.split(compiler), "-O2", "-Wall", "-fPIC", "-shared", f"-I{include}",
+                   "-o", str(output), str(_SOURCE)]
+        try:
+            result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+        except (FileNotFoundError, PermissionError):
+            raise StageUnavailable(f"no C compiler: {compiler!r} was not found") from None
+        except subprocess.TimeoutExpired:
+            raise StageUnavailable(f"compiling {_SOURCE.name} took more than 120 s") from None
+        if result.returncode != 0:
+            raise StageUnavailable(f"compiling {_SOURCE.name} failed: {result.stderr.strip()[-2000:]}")
+        os.replace(output, target)
+
+
+def _import(path):
+    spec = importlib.util.spec_from_file_location(_MODULE, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def load():
+    """The compiled helper module (with its ``Stage`` type), or None when it is not available.
+
+    Compiled the first time (about a second), then taken from the cache.
+    Never raises: why it is unavailable is in :func:`status`.
+    """
+    if os.environ.get("EPS_COSIM_C_STAGE", "1").strip() == "0":
+        return None
+    if not _state:
+        try:
+            path = _library_path()
+            if not path.is_file():
+                _compile(path)
+            _state["module"] = _import(path)
+        except (StageUnavailable, OSError, ImportError) as error:
+            _state["problem"] = str(error)
+    return _state.get("module")
+
+
+def status():
+    """How the master makes FMU calls here: a sentence for ``eps-cosim bench`` and the README."""
+    if os.environ.get("EPS_COSIM_C_STAGE", "1").strip() == "0":
+        return "ctypes (EPS_COSIM_C_STAGE=0)"
+    if load() is not None:
+        return "the C helper (cosim/fmi_stage.c)"
+    return f"ctypes (the C helper is unavailable: {_state.get('problem')})"
