@@ -7,9 +7,14 @@ alike), and reported as the median of several repetitions:
 * ``cosim``: the parking scenario through :func:`cosim.scenarios.run_scenario`
   (plant and controller FMUs, tire and driver cores, recording, metrics);
 * ``master_no_recording``: the same master with nothing recorded or watched;
-* ``direct_fmi``: the same FMU calls (fmi2SetReal, fmi2DoStep, fmi2GetReal
-  for plant and controller, the same core steps for tire and driver) in a
+* ``master_ctypes``: that master making the FMU calls through ctypes
+  instead of the C helper (:mod:`cosim.fmi_stage`), as it does where no C
+  compiler is found;
+* ``direct_fmi``: the same FMU calls as the master (fmi2SetReal,
+  fmi2DoStep, fmi2GetReal for plant and controller, through the C helper
+  when it is available, the same core steps for tire and driver) in a
   hand-written loop: the cost of the FMU calls themselves;
+* ``direct_fmi_ctypes``: that loop with the FMU calls through ctypes;
 * ``monolithic``: the four cores in one loop, no FMI: the floor for this
   Python model;
 * ``libcosim``: the exported SSP run by libcosim, when libcosimpy and
@@ -21,8 +26,10 @@ tire and driver).
 """
 
 import ctypes
+import os
 import statistics
 import time
+from array import array
 
 __all__ = ["measure", "report"]
 
@@ -36,8 +43,12 @@ def _median_time(function, repeat):
     return statistics.median(times)
 
 
-def _direct_fmi_loop(fmu_paths, stop_time, step):
-    """The parking loop with the FMU calls made by hand: the floor for FMU-based runs."""
+def _direct_fmi_loop(fmu_paths, stop_time, step, through_c=True):
+    """The parking loop with the FMU calls made by hand: the floor for FMU-based runs.
+
+    ``through_c``: through the C helper's Stage when it is available, else ctypes.
+    """
+    from . import fmi_stage
     from .components import CoreComponent, FmuComponent
     from .core import DriverCore, TireCore
     from .scenarios import SCENARIOS, resolve_parameters
@@ -55,9 +66,46 @@ def _direct_fmi_loop(fmu_paths, stop_time, step):
     tire.set("v_car", 0.0)
     for component in (plant, controller, tire, driver):
         component.initialize(0.0, stop_time)
+    try:
+        if through_c and fmi_stage.load() is not None:
+            return _direct_stage_loop(plant, controller, driver.core, tire.core, stop_time, step)
+        return _direct_ctypes_loop(plant, controller, driver.core, tire.core, stop_time, step)
+    finally:
+        plant.terminate()
+        controller.terminate()
+
+
+_PLANT_OUTPUTS = ("theta_1", "omega_1", "theta_2", "tau_s")
+_PLANT_INPUTS = ("tau_h", "tau_l", "tau_a_ref")
+
+
+def _direct_stage_loop(plant, controller, d, t_core, stop_time, step):
+    # values: the plant's 4 outputs, the controller's tau_a_ref, tau_h, tau_l
+    values = array("d", bytes(8 * 7))
+    advance_p = plant.c_stage(values, _PLANT_INPUTS, [5, 6, 4], _PLANT_OUTPUTS, 0).advance
+    advance_c = controller.c_stage(values, ["tau_s"], [3], ["tau_a_ref"], 4).advance
+    if plant.c_stage(values, [], [], _PLANT_OUTPUTS, 0).get_outputs():
+        raise RuntimeError("fmi2GetReal failed")
+    n = round(stop_time / step)
+    start = time.perf_counter()
+    for i in range(n):
+        t = i * step
+        d.theta_1 = values[0]
+        d.omega_1 = values[1]
+        d.step(t, step)
+        values[5] = d.tau_h
+        t_core.theta_2 = values[2]
+        t_core.step(t, step)
+        values[6] = t_core.tau_l
+        if advance_c(t, step) or advance_p(t, step):
+            raise RuntimeError(f"an FMU call failed at t = {t}")
+    return time.perf_counter() - start
+
+
+def _direct_ctypes_loop(plant, controller, d, t_core, stop_time, step):
     p_vars, c_vars = plant.variables, controller.variables
-    p_out = (ctypes.c_uint * 4)(*[p_vars[n].value_reference for n in ("theta_1", "omega_1", "theta_2", "tau_s")])
-    p_in = (ctypes.c_uint * 3)(*[p_vars[n].value_reference for n in ("tau_h", "tau_l", "tau_a_ref")])
+    p_out = (ctypes.c_uint * 4)(*[p_vars[n].value_reference for n in _PLANT_OUTPUTS])
+    p_in = (ctypes.c_uint * 3)(*[p_vars[n].value_reference for n in _PLANT_INPUTS])
     c_in = (ctypes.c_uint * 1)(c_vars["tau_s"].value_reference)
     c_out = (ctypes.c_uint * 1)(c_vars["tau_a_ref"].value_reference)
     p_values = (ctypes.c_double * 4)()
@@ -70,7 +118,6 @@ def _direct_fmi_loop(fmu_paths, stop_time, step):
     one, three, four = ctypes.c_size_t(1), ctypes.c_size_t(3), ctypes.c_size_t(4)
     c_double = ctypes.c_double
     h = c_double(step)
-    d, t_core = driver.core, tire.core
     n = round(stop_time / step)
     start = time.perf_counter()
     get_p(p_c, p_out, four, p_values)
@@ -92,10 +139,7 @@ def _direct_fmi_loop(fmu_paths, stop_time, step):
         set_p(p_c, p_in, three, p_inputs)
         step_p(p_c, now, h, 1)
         get_p(p_c, p_out, four, p_values)
-    elapsed = time.perf_counter() - start
-    plant.terminate()
-    controller.terminate()
-    return elapsed
+    return time.perf_counter() - start
 
 
 def _core_steps_only(stop_time, step):
@@ -143,11 +187,27 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
         master = build_master(scenario, parameters, fmu_paths=fmu_paths)
         master.run(stop_time, step)
 
+    def ctypes_master():
+        previous = os.environ.get("EPS_COSIM_C_STAGE")
+        os.environ["EPS_COSIM_C_STAGE"] = "0"
+        try:
+            return timed(bare_master)()
+        finally:
+            if previous is None:
+                del os.environ["EPS_COSIM_C_STAGE"]
+            else:
+                os.environ["EPS_COSIM_C_STAGE"] = previous
+
+    from . import fmi_stage
+
+    results["fmu_calls_through"] = fmi_stage.status()
     measurements = {
         "cosim": timed(lambda: run_scenario("parking", controller=4, stop_time=stop_time, step=step,
                                             fmu_paths=fmu_paths)),
         "master_no_recording": timed(bare_master),
+        "master_ctypes": ctypes_master,
         "direct_fmi": lambda: _direct_fmi_loop(fmu_paths, stop_time, step),
+        "direct_fmi_ctypes": lambda: _direct_fmi_loop(fmu_paths, stop_time, step, through_c=False),
         "core_steps_tire_driver": lambda: _core_steps_only(stop_time, step),
         "monolithic": timed(lambda: simulate_monolithic("parking", stop_time=stop_time, step=step)),
     }
@@ -201,10 +261,12 @@ def report(results):
     cosim, bare, direct = results["cosim"], results["master_no_recording"], results["direct_fmi"]
     mono, cores = results["monolithic"], results["core_steps_tire_driver"]
     lines = [f"parking, controller 4: {simulated:g} s simulated, {steps} steps of {results['step']:g} s; "
-             f"medians of {results['repeat']} runs",
+             f"medians of {results['repeat']} runs; FMU calls through {results['fmu_calls_through']}",
              line("co-simulation (eps-cosim run)", cosim),
              line("master, nothing recorded", bare),
+             line("  the same, FMU calls via ctypes", results["master_ctypes"]),
              line("direct FMI calls, hand loop", direct),
+             line("  the same, via ctypes", results["direct_fmi_ctypes"]),
              line("monolithic loop of the cores", mono),
              line("libcosim on the exported SSP", results["libcosim"])]
     lines += ["", "per step:",
