@@ -18,9 +18,10 @@ convenience wrappers cost microseconds per call.
 
 import ctypes
 import keyword
-from array import array
 import operator
 import tempfile
+import weakref
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -396,6 +397,7 @@ class FmuComponent(Component):
         self._initialized = False
         self._freed = False
         self._fatal = False
+        self._stages = weakref.WeakSet()
 
     def _log_text(self):
         # One line: pythonfmu's fatal messages contain newlines.
@@ -567,13 +569,18 @@ class FmuComponent(Component):
         def address(function):
             return ctypes.cast(function, ctypes.c_void_p).value
 
+        if self._freed:
+            raise ComponentError(f"{self.name}: the FMU instance was freed (terminate)")
         input_refs = self._references(input_names)[0] if input_names else ()
         output_refs = self._references(output_names)[0] if output_names else ()
-        return helper.Stage(
+        stage = helper.Stage(
             set_real=address(self._hot["fmi2SetReal"]), do_step=address(self._hot["fmi2DoStep"]),
             get_real=address(self._hot["fmi2GetReal"]), component=self._handle.value, values=values,
             input_refs=list(input_refs), input_slots=list(slots), output_refs=list(output_refs),
             output_offset=offset, release_gil=not self._keeps_gil)
+        # terminate() closes it: a Stage kept beyond the instance refuses calls instead of crashing.
+        self._stages.add(stage)
+        return stage
 
     def _c_stage_code(self, stage, p, input_names, output_names):
         def failed(status, t, h):
@@ -630,6 +637,8 @@ class FmuComponent(Component):
         if self._freed:
             return
         self._freed = True
+        for stage in list(self._stages):
+            stage.close()
         if self._fatal:
             # FMI 2.0 allows no call after fmi2Fatal; pythonfmu has already
             # destroyed the Python side, and fmi2FreeInstance would free it twice.

@@ -15,6 +15,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -44,6 +45,8 @@ typedef struct {
     double *inputs;
     Py_ssize_t output_offset;
     int failed_call;
+    int closed; /* the instance was freed: no more calls */
+    PyObject *weak_references; /* the FMU component keeps a weak set of its Stages */
 } Stage;
 
 static int unsigned_array(PyObject *sequence, const char *what, size_t *n, unsigned long long limit,
@@ -78,6 +81,8 @@ static int unsigned_array(PyObject *sequence, const char *what, size_t *n, unsig
 
 static void Stage_dealloc(Stage *self)
 {
+    if (self->weak_references != NULL)
+        PyObject_ClearWeakRefs((PyObject *)self);
     if (self->values.obj != NULL)
         PyBuffer_Release(&self->values);
     PyMem_Free(self->input_refs);
@@ -168,8 +173,23 @@ fail:
     return -1;
 }
 
-static int two_times(PyObject *const *args, Py_ssize_t nargs, double *t, double *h)
+static int usable(Stage *self)
 {
+    if (self->values.obj == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "the Stage was not initialised");
+        return 0;
+    }
+    if (self->closed) {
+        PyErr_SetString(PyExc_RuntimeError, "the Stage is closed: its FMU instance was freed (fmi2FreeInstance)");
+        return 0;
+    }
+    return 1;
+}
+
+static int two_times(Stage *self, PyObject *const *args, Py_ssize_t nargs, double *t, double *h)
+{
+    if (!usable(self))
+        return -1;
     if (nargs != 2) {
         PyErr_SetString(PyExc_TypeError, "expected (t, h)");
         return -1;
@@ -213,7 +233,7 @@ static fmi2Status run(Stage *self, int part, double t, double h)
 static PyObject *Stage_advance(Stage *self, PyObject *const *args, Py_ssize_t nargs)
 {
     double t, h;
-    if (two_times(args, nargs, &t, &h) < 0)
+    if (two_times(self, args, nargs, &t, &h) < 0)
         return NULL;
     return PyLong_FromLong(run(self, 7, t, h));
 }
@@ -221,19 +241,25 @@ static PyObject *Stage_advance(Stage *self, PyObject *const *args, Py_ssize_t na
 static PyObject *Stage_do_step(Stage *self, PyObject *const *args, Py_ssize_t nargs)
 {
     double t, h;
-    if (two_times(args, nargs, &t, &h) < 0)
+    if (two_times(self, args, nargs, &t, &h) < 0)
         return NULL;
     return PyLong_FromLong(run(self, 2, t, h));
 }
 
 static PyObject *Stage_set_inputs(Stage *self, PyObject *unused)
 {
-    return PyLong_FromLong(run(self, 1, 0.0, 0.0));
+    return usable(self) ? PyLong_FromLong(run(self, 1, 0.0, 0.0)) : NULL;
 }
 
 static PyObject *Stage_get_outputs(Stage *self, PyObject *unused)
 {
-    return PyLong_FromLong(run(self, 4, 0.0, 0.0));
+    return usable(self) ? PyLong_FromLong(run(self, 4, 0.0, 0.0)) : NULL;
+}
+
+static PyObject *Stage_close(Stage *self, PyObject *unused)
+{
+    self->closed = 1;
+    Py_RETURN_NONE;
 }
 
 static PyObject *Stage_failed_call(Stage *self, void *unused)
@@ -249,6 +275,8 @@ static PyMethodDef Stage_methods[] = {
     {"do_step", (PyCFunction)(void (*)(void))Stage_do_step, METH_FASTCALL, "do_step(t, h): fmi2DoStep only."},
     {"set_inputs", (PyCFunction)Stage_set_inputs, METH_NOARGS, "set_inputs(): fmi2SetReal of the inputs only."},
     {"get_outputs", (PyCFunction)Stage_get_outputs, METH_NOARGS, "get_outputs(): fmi2GetReal of the outputs only."},
+    {"close", (PyCFunction)Stage_close, METH_NOARGS,
+     "close(): make no more calls (the instance is about to be freed); later calls raise RuntimeError."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -265,6 +293,7 @@ static PyTypeObject StageType = {
               "are addresses; values is the master's array('d'), input_slots index it, and the outputs "
               "go to values[output_offset:output_offset + len(output_refs)].",
     .tp_basicsize = sizeof(Stage),
+    .tp_weaklistoffset = offsetof(Stage, weak_references),
     .tp_flags = Py_TPFLAGS_DEFAULT,
     .tp_new = PyType_GenericNew,
     .tp_init = (initproc)Stage_init,

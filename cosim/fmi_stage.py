@@ -89,7 +89,11 @@ def load():
             path = _library_path()
             if not path.is_file():
                 _compile(path)
-            _state["module"] = _import(path)
+            try:
+                _state["module"] = _import(path)
+            except ImportError:  # a damaged file in the cache (a full disk?): build it again, once
+                _compile(path)
+                _state["module"] = _import(path)
         except (StageUnavailable, OSError, ImportError) as error:
             _state["problem"] = str(error)
     return _state.get("module")

@@ -170,3 +170,28 @@ def test_without_a_compiler_the_master_keeps_to_ctypes(monkeypatch, tmp_path, fm
     master, result = _parking(fmu_paths, stop_time=0.05)
     assert result.completed and "set_real(" in master.loop_source
     assert np.all(np.isfinite(result.data["plant.tau_s"]))
+
+
+def test_a_stage_kept_after_terminate_refuses_calls_instead_of_crashing(helper, fmu_paths):
+    plant = _plant(fmu_paths)
+    values = array("d", [0.0] * 5)
+    stage = plant.c_stage(values, ["tau_h", "tau_l", "tau_a_ref"], [0, 1, 2], ["tau_s"], 4)
+    assert stage.advance(0.0, 1e-4) == 0
+    plant.terminate()
+    for call in (lambda: stage.advance(1e-4, 1e-4), lambda: stage.do_step(1e-4, 1e-4), stage.set_inputs,
+                 stage.get_outputs):
+        with pytest.raises(RuntimeError, match="closed: its FMU instance was freed"):
+            call()
+    with pytest.raises(Exception, match="was freed"):
+        plant.c_stage(values, [], [], ["tau_s"], 4)
+
+
+def test_a_damaged_library_in_the_cache_is_built_again(monkeypatch, tmp_path):
+    monkeypatch.setattr(fmi_stage, "_state", {})
+    monkeypatch.setenv("EPS_COSIM_CACHE", str(tmp_path))
+    path = fmi_stage._library_path()
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"\x7fELF truncated")
+    module = fmi_stage.load()
+    assert module is not None, fmi_stage.status()
+    assert hasattr(module, "Stage") and path.stat().st_size > 1000
