@@ -6,10 +6,12 @@ before initialisation, then ``step(t, h)``.  For the hot loop each component
 describes its part of a communication step as a few lines of Python
 (:meth:`Component.step_code`: set the inputs, step, get the outputs), which
 the master compiles, with every component's, into one straight loop over
-its flat list of signal values: no per-step calls between components, no
-per-step allocation.  Components that know no better give calls to the
+its flat array of signal values: no calls between components, no per-step
+tuples or lists.  Components that know no better give calls to the
 closures :meth:`Component.input_writer`, ``bind_step`` and
-:meth:`Component.output_reader`.
+:meth:`Component.output_reader`, and so do cores and FMUs whose
+``bind_step`` was replaced (a wrapper around the step).  The master no
+longer calls :meth:`Component.stage`: overriding it changes nothing there.
 
 :class:`FmuComponent` calls the FMI 2.0 functions of the FMU's shared
 library directly, with value-reference arrays prepared once: fmpy's
@@ -84,7 +86,14 @@ class StepCode:
 
 
 def _is_attribute_name(name):
-    return name.isidentifier() and not keyword.iskeyword(name)
+    # ASCII only: Python normalises other identifiers in source code (NFKC),
+    # so a name such as "\ufb01" would set another attribute.
+    return name.isascii() and name.isidentifier() and not keyword.iskeyword(name) and name != "__debug__"
+
+
+def _overrides_bind_step(component, cls):
+    """Whether ``component`` has its own ``bind_step`` (a wrapper), which its step code must call."""
+    return "bind_step" in vars(component) or type(component).bind_step is not cls.bind_step
 
 
 class Component:
@@ -93,6 +102,8 @@ class Component:
     name = ""
     kind = ""
     variables = {}
+    #: True once the component can no longer run (an FMU instance freed by :meth:`terminate`).
+    freed = False
 
     def set(self, name, value):
         """Set a parameter or an input's start value, before :meth:`initialize`."""
@@ -251,7 +262,8 @@ class CoreComponent(Component):
         return advance
 
     def step_code(self, prefix, values, input_names, slots, output_names, offset):
-        if not all(_is_attribute_name(name) for name in (*input_names, *output_names)):
+        if _overrides_bind_step(self, CoreComponent) or not all(
+                _is_attribute_name(name) for name in (*input_names, *output_names)):
             return super().step_code(prefix, values, input_names, slots, output_names, offset)
         core = prefix + "core"
         return StepCode(
@@ -412,7 +424,18 @@ class FmuComponent(Component):
                 self._fatal = True
             raise ComponentError(f"{self.name}: {what} failed ({error}){self._log_text()}") from None
 
+    @property
+    def freed(self):
+        return self._freed
+
+    def _check_not_freed(self):
+        # Any call on a freed instance would crash the process.
+        if self._freed:
+            raise ComponentError(f"{self.name}: this FMU instance was freed when its run ended; "
+                                 "make a new component (or master) for each run")
+
     def set(self, name, value):
+        self._check_not_freed()
         var = self.variables[name]
         setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger,
                   "Boolean": self.fmu.setBoolean, "String": self.fmu.setString}[var.type]
@@ -428,6 +451,7 @@ class FmuComponent(Component):
             self._pending.append((name, setter, var.value_reference, value))
 
     def initialize(self, start_time, stop_time):
+        self._check_not_freed()
         fmu = self.fmu
         self._call("fmi2SetupExperiment", fmu.setupExperiment, None, start_time, stop_time)
         self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
@@ -519,6 +543,8 @@ class FmuComponent(Component):
         return advance
 
     def step_code(self, prefix, values, input_names, slots, output_names, offset):
+        if _overrides_bind_step(self, FmuComponent):
+            return super().step_code(prefix, values, input_names, slots, output_names, offset)
         in_place = isinstance(values, array) and values.typecode == "d"
         stage = self.c_stage(values, input_names, slots, output_names, offset) if in_place else None
         if stage is not None:
@@ -543,16 +569,20 @@ class FmuComponent(Component):
                      f"    {p}step_failed(status, t, h)"]
         if output_names:
             refs, n = self._references(output_names)
-            # Into an array of doubles the FMU writes its outputs in place.
-            outputs = ((ctypes.c_double * n).from_buffer(values, 8 * offset) if in_place
-                       else (ctypes.c_double * n)())
+            # The FMU writes into a scratch array (after a failed fmi2GetReal FMI
+            # leaves the outputs undefined), copied as a whole on success.
+            scratch = array("d", bytes(8 * n)) if in_place else None
+            outputs = (ctypes.c_double * n).from_buffer(scratch) if in_place else (ctypes.c_double * n)()
             ns.update({p + "get_real": self._hot["fmi2GetReal"], p + "output_refs": refs,
-                       p + "output_count": ctypes.c_size_t(n), p + "outputs": outputs})
+                       p + "output_count": ctypes.c_size_t(n), p + "outputs": outputs,
+                       p + "scratch": scratch})
             code.get_outputs = [
                 f"status = {p}get_real({p}handle, {p}output_refs, {p}output_count, {p}outputs)",
                 "if status > 1:",
                 f"    {p}call_failed('fmi2GetReal', status)"]
-            if not in_place:
+            if in_place:
+                code.get_outputs.append(f"values[{offset}:{offset + n}] = {p}scratch")
+            else:
                 code.get_outputs += [f"values[{offset + j}] = {p}outputs[{j}]" for j in range(n)]
         return code
 
@@ -569,8 +599,7 @@ class FmuComponent(Component):
         def address(function):
             return ctypes.cast(function, ctypes.c_void_p).value
 
-        if self._freed:
-            raise ComponentError(f"{self.name}: the FMU instance was freed (terminate)")
+        self._check_not_freed()
         input_refs = self._references(input_names)[0] if input_names else ()
         output_refs = self._references(output_names)[0] if output_names else ()
         stage = helper.Stage(

@@ -5,7 +5,8 @@
  * about 0.6 us (arguments converted, a libffi call interface prepared);
  * here a Stage holds the function pointers, value references and slots, and
  * makes the three calls from C: the inputs are read from the master's array
- * of signal values, the outputs written into it.  Nothing is allocated per
+ * of signal values, the outputs copied into it when fmi2GetReal succeeded
+ * (after a failure FMI leaves them undefined).  Nothing is allocated per
  * call.  The FMI calls are the same, with the same arguments, in the same
  * order: the results are bit for bit those of the ctypes way.
  *
@@ -42,7 +43,7 @@ typedef struct {
     size_t n_inputs, n_outputs;
     fmi2ValueReference *input_refs, *output_refs;
     Py_ssize_t *input_slots;
-    double *inputs;
+    double *inputs, *outputs;
     Py_ssize_t output_offset;
     int failed_call;
     int closed; /* the instance was freed: no more calls */
@@ -89,6 +90,7 @@ static void Stage_dealloc(Stage *self)
     PyMem_Free(self->output_refs);
     PyMem_Free(self->input_slots);
     PyMem_Free(self->inputs);
+    PyMem_Free(self->outputs);
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
@@ -135,8 +137,8 @@ static int Stage_init(Stage *self, PyObject *args, PyObject *kwargs)
     }
     if ((self->n_inputs > 0 && n_values == 0) || output_offset < 0
         || (size_t)output_offset + self->n_outputs > (size_t)n_values) {
-        PyErr_Format(PyExc_ValueError, "outputs at %zd to %zd do not fit in %zd values", output_offset,
-                     output_offset + (Py_ssize_t)self->n_outputs, n_values);
+        PyErr_Format(PyExc_ValueError, "%zu outputs at offset %zd do not fit in %zd values", self->n_outputs,
+                     output_offset, n_values);
         goto fail;
     }
     size_t n_in = self->n_inputs ? self->n_inputs : 1, n_out = self->n_outputs ? self->n_outputs : 1;
@@ -144,7 +146,9 @@ static int Stage_init(Stage *self, PyObject *args, PyObject *kwargs)
     self->input_slots = PyMem_Calloc(n_in, sizeof *self->input_slots);
     self->inputs = PyMem_Calloc(n_in, sizeof *self->inputs);
     self->output_refs = PyMem_Calloc(n_out, sizeof *self->output_refs);
-    if (self->input_refs == NULL || self->input_slots == NULL || self->inputs == NULL || self->output_refs == NULL) {
+    self->outputs = PyMem_Calloc(n_out, sizeof *self->outputs);
+    if (self->input_refs == NULL || self->input_slots == NULL || self->inputs == NULL || self->output_refs == NULL
+        || self->outputs == NULL) {
         PyErr_NoMemory();
         goto fail;
     }
@@ -195,8 +199,10 @@ static int two_times(Stage *self, PyObject *const *args, Py_ssize_t nargs, doubl
         return -1;
     }
     *t = PyFloat_AsDouble(args[0]);
+    if (*t == -1.0 && PyErr_Occurred())
+        return -1;
     *h = PyFloat_AsDouble(args[1]);
-    return PyErr_Occurred() ? -1 : 0;
+    return *h == -1.0 && PyErr_Occurred() ? -1 : 0;
 }
 
 /* The calls themselves; `part` selects them: 1 set, 2 step, 4 get. Returns 0 or the failing status. */
@@ -220,13 +226,15 @@ static fmi2Status run(Stage *self, int part, double t, double h)
             self->failed_call = CALL_DO_STEP;
     }
     if ((part & 4) && self->failed_call == CALL_NONE && self->n_outputs > 0) {
-        status = self->get_real(self->component, self->output_refs, self->n_outputs,
-                                (double *)self->values.buf + self->output_offset);
+        status = self->get_real(self->component, self->output_refs, self->n_outputs, self->outputs);
         if (status > 1)
             self->failed_call = CALL_GET_REAL;
     }
     if (saved != NULL)
         PyEval_RestoreThread(saved);
+    if ((part & 4) && self->failed_call == CALL_NONE && self->n_outputs > 0)
+        memcpy((double *)self->values.buf + self->output_offset, self->outputs,
+               self->n_outputs * sizeof *self->outputs);
     return self->failed_call == CALL_NONE ? 0 : status;
 }
 

@@ -292,6 +292,10 @@ class Master:
             raise ConfigurationError(f"step {step!r} must be a finite number > 0 (s)")
         if not (stop_time > start_time and math.isfinite(stop_time)):
             raise ConfigurationError(f"stop time {stop_time!r} must be finite and after the start time {start_time!r}")
+        spent = [name for name, component in self.components.items() if component.freed]
+        if spent:
+            raise ConfigurationError(f"{', '.join(spent)}: freed when an earlier run ended; a master runs "
+                                     "once: make a new one (e.g. cosim.scenarios.build_master) for each run")
         limits = dict(limits or {})
         record = list(record)
         for text in record + list(limits):
@@ -340,20 +344,22 @@ class Master:
                 raise ConfigurationError(message) from None
 
         # Rows and traces grow in flat array('d') buffers, where a numpy row
-        # assignment would cost microseconds.  A row is the time and, when
-        # anything is recorded, every signal: the recorded columns are picked
-        # when the rows are written out.
+        # assignment would cost microseconds.  A row is the time and the
+        # recorded signals; when they are most of the signals, it is the time
+        # and all of them (one memcpy instead of a tuple), and the recorded
+        # columns are picked when the rows are written out.
         names = ["time"] + record
-        width = 1 + n_values if record else 1
-        columns = [0] + [1 + slots[text] for text in record]
+        record_slots = [slots[text] for text in record]
+        whole = bool(record) and n_values <= 2 * len(set(record_slots))
+        width = 1 + (n_values if whole else len(record_slots))
+        columns = [0] + ([1 + slot for slot in record_slots] if whole else list(range(1, width)))
         rows = array("d")
         watched = [(text, slots[text], float(limit)) for text, limit in limits.items()]
         traced = array("d")
 
         def store_row(t):
             rows.append(t)
-            if record:
-                rows.extend(values)
+            rows.extend(values if whole else [values[slot] for slot in record_slots])
 
         failed_at = [None]
         try:
@@ -361,7 +367,7 @@ class Master:
                 self.components[instance].output_reader(names_read, values, offset)()
             advance, self.loop_source = self._compile_loop(
                 values, slots, readers, start_time, stop_time, step, n_steps, every,
-                bool(record), watched, rows, traced, failed_at)
+                None if whole else record_slots, watched, rows, traced, failed_at)
         except Exception as error:  # e.g. an FMU output that is not Real, or fmi2GetReal failing
             for component in self.components.values():
                 component.terminate()
@@ -451,7 +457,7 @@ class Master:
                          csv_path=Path(csv_path) if csv_path is not None else None)
 
     def _compile_loop(self, values, slots, readers, start_time, stop_time, step, n_steps, every,
-                      record, watched, rows, traced, failed_at):
+                      record_slots, watched, rows, traced, failed_at):
         """Compile the communication steps into one function, ``advance(first, last)``.
 
         Each component gives its part of a step as lines of Python
@@ -460,6 +466,9 @@ class Master:
         every slot a constant index, every object a local name.  Calls between
         components, per-step tuples and ctypes conversions of the closures this
         replaces cost the master more than the FMU calls themselves.
+
+        A recorded row is the time and ``values[slot]`` for ``record_slots``,
+        or all of ``values`` when ``record_slots`` is None.
 
         ``advance`` takes steps ``first`` to ``last - 1`` and returns None, or
         ``(i, None)`` when step ``i`` left a signal non-finite, or ``(i, k)``
@@ -518,7 +527,12 @@ class Master:
         for k, (_, slot, limit) in enumerate(watched):
             namespace[f"limit_{k}"] = limit
             loop += [f"if abs(values[{slot}]) > limit_{k}:", f"    return i, {k}"]
-        row = ["rows_append(t + h)"] + (["rows_extend(values)"] if record else [])
+        if record_slots is None:
+            row = ["rows_append(t + h)", "rows_extend(values)"]
+        elif not record_slots:
+            row = ["rows_append(t + h)"]
+        else:
+            row = [f"rows_extend((t + h, {''.join(f'values[{slot}], ' for slot in record_slots)}))"]
         loop += row if every == 1 else [f"if (i + 1) % {every} == 0 or i == {final}:"] + ["    " + line for line in row]
         parameters = ", ".join(f"{name}={name}" for name in namespace)
         source = "\n".join(
@@ -533,7 +547,9 @@ class Master:
                "    return None", ""])
         scope = dict(namespace)
         exec(compile(source, "<cosim.master loop>", "exec"), scope)
-        return scope["advance"], source
+        # Taken out of its own globals: else the function and its scope form a
+        # cycle that keeps the run's buffers alive until the garbage collector runs.
+        return scope.pop("advance"), source
 
 
 def _catch_sigint(flag):

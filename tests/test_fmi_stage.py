@@ -195,3 +195,67 @@ def test_a_damaged_library_in_the_cache_is_built_again(monkeypatch, tmp_path):
     module = fmi_stage.load()
     assert module is not None, fmi_stage.status()
     assert hasattr(module, "Stage") and path.stat().st_size > 1000
+
+
+_FAILING_GET_REAL = r"""
+#include <math.h>
+#include <stddef.h>
+static int steps = 0;
+int fmi2SetReal(void *c, const unsigned *vr, size_t n, const double *v) { return 0; }
+int fmi2DoStep(void *c, double t, double h, int x) { steps++; return 0; }
+/* At the 7th step fmi2GetReal fails and leaves garbage: FMI says the outputs are then undefined. */
+int fmi2GetReal(void *c, const unsigned *vr, size_t n, double *v) {
+    for (size_t i = 0; i < n; ++i) v[i] = steps == 7 ? NAN : steps + 0.5 * i;
+    return steps == 7 ? 3 : 0;
+}
+"""
+
+
+@pytest.mark.parametrize("way", ["helper", "ctypes"])
+def test_a_failed_get_real_leaves_the_signals_as_they_were(way, ctypes_way, fmu_paths, tmp_path):
+    """A failure, not a divergence: the garbage of a failed fmi2GetReal never reaches the signals."""
+    import ctypes
+    import subprocess
+
+    from cosim.components import SignalComponent
+    from cosim.master import Master
+
+    source, library = tmp_path / "fake.c", tmp_path / "libfake.so"
+    source.write_text(_FAILING_GET_REAL)
+    subprocess.run(["cc", "-shared", "-fPIC", "-o", str(library), str(source)], check=True)
+    if way == "ctypes":
+        ctypes_way()
+    fake = ctypes.PyDLL(str(library))
+    plant = FmuComponent("plant", fmu_paths["plant"])
+    real_calls = plant._hot
+    plant._hot = {name: getattr(fake, name) for name in real_calls}
+    signals = SignalComponent("s", {"a": lambda t: 0.1, "b": lambda t: 0.2, "c": lambda t: 0.3})
+    master = Master({"s": signals, "plant": plant},
+                    ["s.a -> plant.tau_h", "s.b -> plant.tau_l", "s.c -> plant.tau_a_ref"])
+    result = master.run(0.002, 1e-4, record=["plant.tau_s", "plant.theta_1"])
+    assert result.status == "failed" and result.reason.startswith("plant: fmi2GetReal failed")
+    assert result.steps == 6 and len(result.data) == 7
+    assert np.all(np.isfinite(result.data.view((float, 3))))
+    assert ("_advance(" in master.loop_source) == (way == "helper")
+
+
+def test_a_master_runs_once_and_says_so(fmu_paths):
+    from cosim.master import ConfigurationError
+
+    master, first = _parking(fmu_paths, stop_time=0.01)
+    assert first.completed
+    with pytest.raises(ConfigurationError, match="controller, plant: freed when an earlier run ended"):
+        master.run(0.01, 1e-4)
+
+
+def test_a_run_leaves_no_cycle_holding_its_buffers(helper, fmu_paths):
+    import gc
+
+    gc.disable()
+    try:
+        master, result = _parking(fmu_paths, stop_time=0.01)
+        plant = master.components["plant"]
+        assert result.completed
+        assert len(plant._stages) == 0  # freed at once, not at the next garbage collection
+    finally:
+        gc.enable()

@@ -270,3 +270,27 @@ def test_a_configuration_error_leaves_earlier_results_alone(tmp_path, capsys):
     file.write_text("x")
     assert main(["run", "parking", "--cores", "--stop-time", "0.05", "--out", str(file), "--quiet"]) == 2
     assert "is a file" in capsys.readouterr().err
+
+
+def test_only_ascii_identifiers_are_written_into_the_compiled_loop():
+    """Python normalises other identifiers in source (NFKC): such names take the generic way."""
+    from cosim.components import _is_attribute_name
+
+    assert _is_attribute_name("tau_s") and _is_attribute_name("K_v")
+    for name in ("\ufb01", "\u00b5", "__debug__", "class", "a.b", "1x", "tau s"):
+        assert not _is_attribute_name(name), name
+
+
+@pytest.mark.parametrize("record, whole", [
+    (["plant.tau_s"], False),
+    (["plant.tau_s", "plant.theta_1", "plant.omega_1", "plant.theta_2", "controller.tau_a_ref",
+      "tire.tau_l", "driver.tau_h"], True),
+])
+def test_a_row_holds_the_recorded_signals_or_all_when_they_are_most(record, whole):
+    scenario = SCENARIOS["parking"]
+    master = build_master(scenario, resolve_parameters(scenario), fmus=())
+    result = master.run(0.01, 1e-4, record=record)
+    assert ("rows_extend(values)" in master.loop_source) == whole
+    expected = hand_loop(100, 1e-4, jacobi=False)
+    np.testing.assert_array_equal(result.data["plant.tau_s"], expected)
+    assert result.data.dtype.names == ("time", *record)

@@ -9,7 +9,6 @@ the vibration index of both traces (RMS of the 15-100 Hz band, over
 t >= stop_time/3 = 0.33 s) to 1 %.
 """
 
-import functools
 import io
 import json
 import os
@@ -27,7 +26,6 @@ from fmpy.util import read_csv
 
 import cosim.ssp
 from cosim.cli import main
-from cosim.components import Component
 from cosim.core import SPECS
 from cosim.master import ConfigurationError, parse_connection
 from cosim.metrics import vibration_index
@@ -71,9 +69,7 @@ def _jacobi(parking_ssp, time_grid_ns=None):
                     t0, t1 = k * time_grid_ns / 1e9, (k + 1) * time_grid_ns / 1e9
                     return step(t0, t1 - t0)
                 return on_grid
-            component.bind_step = bind
-            # The generic step code calls bind_step's function; the FMUs' own bypasses it.
-            component.step_code = functools.partial(Component.step_code, component)
+            component.bind_step = bind  # the master then calls it (Component.step_code)
     return master.run(system.stop_time, system.step, record=RECORD)
 
 
