@@ -1,7 +1,8 @@
 """Benchmark the parking co-simulation: wall time, real-time factor and the cost per step.
 
-Medians of several runs, all measured in this process one after another:
-the co-simulation, the bare master, a hand loop of the same FMU calls, the
+Medians of several runs, all measured in this process taking turns: the
+co-simulation, the bare master (its FMU calls through the C helper, and
+through ctypes), a hand loop of the same FMU calls (both ways), the
 monolithic loop of the cores, and libcosim on the exported SSP.
 """
 
