@@ -611,11 +611,15 @@ class FmuComponent(Component):
         self._stages.add(stage)
         return stage
 
+    def raise_stage_failure(self, stage, status, t, h):
+        """Raise :class:`ComponentError` for ``stage.advance(t, h)`` having returned ``status``."""
+        if stage.failed_call == "fmi2DoStep":
+            self.raise_step_failure(status, t, h)
+        self._raise_call_failure(stage.failed_call, status)
+
     def _c_stage_code(self, stage, p, input_names, output_names):
         def failed(status, t, h):
-            if stage.failed_call == "fmi2DoStep":
-                self.raise_step_failure(status, t, h)
-            self._raise_call_failure(stage.failed_call, status)
+            self.raise_stage_failure(stage, status, t, h)
 
         code = StepCode(namespace={p + "advance": stage.advance, p + "do_step": stage.do_step,
                                    p + "failed": failed, p + "step_failed": self.raise_step_failure,

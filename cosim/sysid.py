@@ -478,9 +478,15 @@ class FmuSineRunner:
             plant.terminate()
             raise
         self._plant = plant
-        # Slot 0: the command; slots 1-3: the outputs.
-        self._values = [0.0] * (1 + len(self._OUTPUTS))
-        self._advance = plant.stage(["tau_a_ref"], [0], self._values, self._OUTPUTS, 1)
+        # Slot 0: the command; slots 1-3: the outputs.  The FMI calls of a step
+        # go through the C helper's Stage when there is one, as in the master.
+        self._values = array("d", bytes(8 * (1 + len(self._OUTPUTS))))
+        self._stage = plant.c_stage(self._values, ["tau_a_ref"], [0], self._OUTPUTS, 1)
+        if self._stage is None:
+            self._values = [0.0] * (1 + len(self._OUTPUTS))
+            self._advance = plant.stage(["tau_a_ref"], [0], self._values, self._OUTPUTS, 1)
+        else:
+            self._advance = self._stage.advance
         self._read = plant.output_reader(self._OUTPUTS, self._values, 1)
 
     def __call__(self, frequency_hz, amplitude_nm, duration_s, step_s):
@@ -502,6 +508,8 @@ class FmuSineRunner:
             values[0] = command[k]
             code = advance(k * step_s, step_s)
             if code:
+                if self._stage is not None:
+                    plant.raise_stage_failure(self._stage, code, k * step_s, step_s)
                 raise ComponentError(plant.step_failure(code, k * step_s, step_s))
             extend(values[1:])
         out = np.frombuffer(recorded, dtype=float).reshape(n + 1, len(self._OUTPUTS))

@@ -164,6 +164,17 @@ def test_fmu_experiment_agrees_with_the_core(fmu_paths):
         assert abs(error) < 0.02, (name, error)
 
 
+def test_fmu_runner_gives_the_same_record_through_the_c_helper_and_ctypes(fmu_paths, monkeypatch):
+    records = {}
+    for way in ("1", "0"):
+        monkeypatch.setenv("EPS_COSIM_C_STAGE", way)
+        with sysid.FmuSineRunner(fmu_paths["plant"], {"J2": 0.13}) as runner:
+            assert (runner._stage is not None) == (way == "1")
+            records[way] = runner(3.0, 5.0, 0.2, 2e-4)
+    for a, b in zip(records["1"], records["0"]):
+        assert a.tobytes() == b.tobytes()
+
+
 def test_bad_synthetic_plant_is_refused():
     with pytest.raises(ValueError, match="J1"):
         sysid.CoreSineRunner({"J1": -1.0})
