@@ -56,7 +56,10 @@ def _compile(target):
     # never load a half-written library.
     with tempfile.TemporaryDirectory(prefix="building_", dir=target.parent) as tmp:
         output = Path(tmp) / target.name
-        command = [*shlex.split(compiler), "-O2", "-Wall", "-fPIC", "-shared", f"-I{include}",
+        # An extension takes the interpreter's symbols from the process; macOS's
+        # linker must be told to leave them undefined.
+        darwin = ["-undefined", "dynamic_lookup"] if sys.platform == "darwin" else []
+        command = [*shlex.split(compiler), "-O2", "-Wall", "-fPIC", "-shared", *darwin, f"-I{include}",
                    "-o", str(output), str(_SOURCE)]
         try:
             result = subprocess.run(command, capture_output=True, text=True, timeout=120)
