@@ -57,7 +57,7 @@ class StepCode:
     """One component's part of a communication step, as Python source for the master's loop.
 
     The lines run inside the master's loop with these local names:
-    ``values`` (the signal values, an ``array("d")`` or a list), ``t`` and
+    ``values`` (the signal values, an ``array("d")``), ``t`` and
     ``h`` (floats), ``t_c`` and ``h_c`` (the same as ``ctypes.c_double``,
     when ``uses_ctypes_times``) and ``status`` (free to use).  Every other name they use is in
     ``namespace``, prefixed by the component's prefix.
@@ -116,7 +116,7 @@ class Component:
         """A closure that copies outputs ``names`` into ``values[offset:offset+len(names)]``.
 
         ``values`` is a list or an ``array('d')``, as for :meth:`input_writer`
-        and :meth:`step_code`.
+        (:meth:`step_code` takes the master's ``array('d')`` only).
         """
         raise NotImplementedError
 
@@ -156,7 +156,8 @@ class Component:
         """This component's part of a communication step for the master's compiled loop.
 
         Inputs ``input_names`` come from ``values[slot]`` for ``slots``;
-        outputs ``output_names`` go to ``values[offset:offset+len(output_names)]``.
+        outputs ``output_names`` go to ``values[offset:offset+len(output_names)]``,
+        ``values`` being the master's ``array('d')`` of signals.
         This generic version calls the closures :meth:`input_writer`,
         ``bind_step`` and :meth:`output_reader`; subclasses write the work
         itself into the lines.
@@ -243,23 +244,6 @@ class CoreComponent(Component):
     def bind_step(self):
         """The core's bound ``step``, for the master's loop."""
         return self.core.step
-
-    def stage(self, input_names, slots, values, output_names, offset):
-        if not input_names or not output_names:
-            return super().stage(input_names, slots, values, output_names, offset)
-        core, step = self.core, self.core.step
-        pairs = tuple(zip(input_names, slots))
-        get = operator.attrgetter(*output_names)  # a value for one name, a tuple for more
-        end = offset + len(output_names)
-        where = offset if len(output_names) == 1 else slice(offset, end)
-
-        def advance(t, h):
-            for name, slot in pairs:
-                setattr(core, name, values[slot])
-            step(t, h)
-            values[where] = get(core)
-            return 0
-        return advance
 
     def step_code(self, prefix, values, input_names, slots, output_names, offset):
         if _overrides_bind_step(self, CoreComponent) or not all(
@@ -545,12 +529,11 @@ class FmuComponent(Component):
     def step_code(self, prefix, values, input_names, slots, output_names, offset):
         if _overrides_bind_step(self, FmuComponent):
             return super().step_code(prefix, values, input_names, slots, output_names, offset)
-        in_place = isinstance(values, array) and values.typecode == "d"
-        stage = self.c_stage(values, input_names, slots, output_names, offset) if in_place else None
+        stage = self.c_stage(values, input_names, slots, output_names, offset)
         if stage is not None:
             return self._c_stage_code(stage, prefix, input_names, output_names)
-        # Element by element: copying a ctypes array by slice costs about 1.8 us
-        # for 4 values, by index about 0.3 us.
+        # The inputs element by element: filling a ctypes array by slice costs
+        # several times more.
         p = prefix
         code = StepCode(uses_ctypes_times=True)
         ns = code.namespace
@@ -571,19 +554,15 @@ class FmuComponent(Component):
             refs, n = self._references(output_names)
             # The FMU writes into a scratch array (after a failed fmi2GetReal FMI
             # leaves the outputs undefined), copied as a whole on success.
-            scratch = array("d", bytes(8 * n)) if in_place else None
-            outputs = (ctypes.c_double * n).from_buffer(scratch) if in_place else (ctypes.c_double * n)()
+            scratch = array("d", bytes(8 * n))
             ns.update({p + "get_real": self._hot["fmi2GetReal"], p + "output_refs": refs,
-                       p + "output_count": ctypes.c_size_t(n), p + "outputs": outputs,
-                       p + "scratch": scratch})
+                       p + "output_count": ctypes.c_size_t(n), p + "scratch": scratch,
+                       p + "outputs": (ctypes.c_double * n).from_buffer(scratch)})
             code.get_outputs = [
                 f"status = {p}get_real({p}handle, {p}output_refs, {p}output_count, {p}outputs)",
                 "if status > 1:",
-                f"    {p}call_failed('fmi2GetReal', status)"]
-            if in_place:
-                code.get_outputs.append(f"values[{offset}:{offset + n}] = {p}scratch")
-            else:
-                code.get_outputs += [f"values[{offset + j}] = {p}outputs[{j}]" for j in range(n)]
+                f"    {p}call_failed('fmi2GetReal', status)",
+                f"values[{offset}:{offset + n}] = {p}scratch"]
         return code
 
     def c_stage(self, values, input_names, slots, output_names, offset):
