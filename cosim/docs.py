@@ -1,12 +1,16 @@
-"""Reference documentation generated from the component declarations.
+"""Reference documentation generated from the code: the FMU variables and the command line.
 
-``python -m cosim.docs > docs/fmu-interface.md`` rewrites the FMU variable
-reference; a test keeps the committed file equal to the declarations.
+``python -m cosim.docs`` rewrites ``docs/fmu-interface.md`` (from the component
+declarations) and ``docs/cli.md`` (from the argparse parsers); tests keep the
+committed files equal to what the code declares.
 """
+
+import os
+from pathlib import Path
 
 from .core import SPECS
 
-__all__ = ["interface_markdown"]
+__all__ = ["interface_markdown", "cli_markdown", "write_all"]
 
 
 def _start(var):
@@ -39,5 +43,46 @@ def interface_markdown():
     return "\n".join(lines) + "\n"
 
 
+def cli_markdown():
+    """Every ``eps-cosim`` subcommand's ``--help`` text, as Markdown."""
+    from .cli import COMMANDS, _parser
+
+    parser = _parser()
+    # argparse wraps to the terminal's width: fix it so the page is the same everywhere.
+    previous = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100"
+    try:
+        subparsers = next(a for a in parser._actions if a.dest == "command").choices
+        lines = [
+            "# Command-line reference",
+            "",
+            "Generated from the argparse parsers by `python -m cosim.docs`; each section is what "
+            "`eps-cosim COMMAND --help` prints.",
+            "",
+        ]
+        lines += [f"- [`{name}`](#eps-cosim-{name}): {subparsers[name].description.strip().splitlines()[0]}"
+                  for name in COMMANDS if name in subparsers]
+        for name in COMMANDS:
+            if name not in subparsers:
+                continue
+            lines += ["", f"## eps-cosim {name}", "", "```", subparsers[name].format_help().rstrip(), "```"]
+    finally:
+        if previous is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = previous
+    return "\n".join(lines) + "\n"
+
+
+#: Generated page -> the function that writes it.
+PAGES = {"fmu-interface.md": interface_markdown, "cli.md": cli_markdown}
+
+
+def write_all(docs_dir=Path(__file__).resolve().parents[1] / "docs"):
+    """Rewrite every generated page under ``docs_dir``."""
+    for name, make in PAGES.items():
+        (Path(docs_dir) / name).write_text(make())
+
+
 if __name__ == "__main__":
-    print(interface_markdown(), end="")
+    write_all()

@@ -2,14 +2,17 @@
 
 from pathlib import Path
 
-from cosim.docs import interface_markdown
+import pytest
+
+from cosim.docs import PAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_fmu_interface_reference_is_current():
-    committed = (ROOT / "docs" / "fmu-interface.md").read_text()
-    assert committed == interface_markdown(), "run: python -m cosim.docs > docs/fmu-interface.md"
+@pytest.mark.parametrize("page", sorted(PAGES))
+def test_generated_reference_page_is_current(page):
+    committed = (ROOT / "docs" / page).read_text()
+    assert committed == PAGES[page](), "run: python -m cosim.docs"
 
 
 def test_readme_names_every_contract_variable():
