@@ -24,7 +24,7 @@ import pytest
 from fmpy import read_model_description
 from fmpy.util import read_csv
 
-import cosim.ssp
+import cosim.ssp.libcosim
 from cosim.cli import main
 from cosim.core import SPECS
 from cosim.master import ConfigurationError, parse_connection
@@ -349,7 +349,7 @@ def test_libcosim_errors_are_exceptions(parking_ssp, tmp_path, monkeypatch):
     with pytest.raises(ConfigurationError, match="whole number of"):
         run_ssp_with_libcosim(parking_ssp, stop_time=0.00015)
     # a crash of the child (libcosim segfaults on some FMU failures) is an error, not a dead caller
-    monkeypatch.setattr(cosim.ssp, "_child_command", lambda *args: [
+    monkeypatch.setattr(cosim.ssp.libcosim, "_child_command", lambda *args: [
         sys.executable, "-c", f"import os; os.kill(os.getpid(), {int(signal.SIGSEGV)})"])
     with pytest.raises(LibcosimError, match=r"crashed \(SIGSEGV\)"):
         run_ssp_with_libcosim(parking_ssp, stop_time=0.01)

@@ -1,0 +1,7 @@
+"""``python -m cosim.ssp libcosim ...``: the child process of :func:`cosim.ssp.run_ssp_with_libcosim`."""
+
+import sys
+
+from .libcosim import _main
+
+sys.exit(_main())

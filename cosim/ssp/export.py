@@ -1,0 +1,123 @@
+"""Export a scenario of the EPS loop as an SSP 1.0 file.
+
+The archive holds the four FMUs under ``resources/``, every input and
+output as a connector, the connections of
+:data:`cosim.scenarios.EPS_CONNECTIONS`, one inline parameter binding per
+component (every parameter at its value for the run, and the unconnected
+inputs ``controller.v_car`` and ``tire.v_car`` at their constant value),
+and a ``ssd:DefaultExperiment`` with the communication step as the Open
+Simulation Platform annotation that libcosim reads.
+"""
+
+import math
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+from ..master import ConfigurationError
+from .ssd import SSD_NAME, _model_variables, _start_value, write_ssd
+
+
+def export_ssp(path, scenario="parking", sections=None, controller=None, params=None, stop_time=None,
+               step=None, fmu_paths=None):
+    """Write a scenario of the EPS loop as an SSP 1.0 file.
+
+    Parameters
+    ----------
+    path : path-like
+        The ``.ssp`` file to write (replaced if it exists).
+    scenario : str
+        A key of :data:`cosim.scenarios.SCENARIOS`.
+    sections : list of (p, z), optional
+        The lead-lag cascade (rad/s); exclusive with ``controller``.
+    controller : int, optional
+        A Table IV controller (1-4).  With neither, the controller FMU's
+        defaults (Table IV controller 4).
+    params : dict, optional
+        ``{instance: {name: value}}`` overrides of parameters or of input
+        values, applied last.
+    stop_time, step : float, optional
+        Override the scenario's, for the DefaultExperiment.
+    fmu_paths : dict, optional
+        FMU by instance; default: :func:`cosim.build.ensure_fmus`.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ConfigurationError
+        For an unknown scenario or controller, or invalid parameters.
+    """
+    from ..build import FMU_MODELS
+    from ..core import SPECS
+    from ..paper import TABLE_IV
+    from ..scenarios import EPS_CONNECTIONS, SCENARIOS, check_parameters, resolve_parameters
+
+    if scenario not in SCENARIOS:
+        raise ConfigurationError(f"unknown scenario {scenario!r}; scenarios: {', '.join(SCENARIOS)}")
+    if sections is not None and controller is not None:
+        raise ConfigurationError("give a Table IV controller or sections, not both")
+    if controller is not None:
+        if controller not in TABLE_IV:
+            raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
+        sections = TABLE_IV[controller]
+    preset = SCENARIOS[scenario]
+    stop_time = preset.stop_time if stop_time is None else float(stop_time)
+    step = preset.step if step is None else float(step)
+    if not (step > 0 and math.isfinite(step)):
+        raise ConfigurationError(f"step {step!r} must be a finite number > 0 (s)")
+    if not (stop_time > 0 and math.isfinite(stop_time)):
+        raise ConfigurationError(f"stop time {stop_time!r} must be a finite number > 0 (s)")
+    resolved = resolve_parameters(preset, sections, params)
+    check_parameters(resolved)
+    if fmu_paths is None:
+        from ..build import ensure_fmus
+
+        fmu_paths = ensure_fmus()
+
+    connected = set(_targets(EPS_CONNECTIONS))
+    components, bindings = {}, {}
+    for instance, model_name in FMU_MODELS.items():
+        model = _model_variables(fmu_paths[instance])
+        components[instance] = (f"resources/{model_name}.fmu", model)
+        # The declarations' defaults, not the modelDescription's start values: those are
+        # decimal text that need not round-trip to the very double the core starts from.
+        defaults = {**SPECS[instance].defaults("input"), **SPECS[instance].defaults()}
+        overrides = resolved.get(instance, {})
+        values = {}
+        for var in model.modelVariables:
+            if var.causality == "parameter":
+                values[var.name] = overrides.get(var.name, defaults.get(var.name, _start_value(var)))
+            elif var.causality == "input" and (instance, var.name) not in connected:
+                # the scenario's speed, unless an override gives the input a value
+                default = preset.v_car if var.name == "v_car" else defaults.get(var.name, _start_value(var))
+                values[var.name] = overrides.get(var.name, default)
+        bindings[instance] = values
+    text = write_ssd(components, EPS_CONNECTIONS, bindings, name=scenario, stop_time=stop_time, step=step,
+                     description=preset.description)
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(handle)
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+            archive.writestr(SSD_NAME, text)
+            for instance, (source, _) in components.items():
+                archive.write(fmu_paths[instance], source)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _targets(connections):
+    from ..master import parse_connection
+
+    for text in connections:
+        c = parse_connection(text)
+        yield (c.target, c.input)

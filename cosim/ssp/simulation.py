@@ -1,0 +1,182 @@
+"""Run an SSP with our master (:class:`cosim.master.Master`), every component an FMU."""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..master import ConfigurationError, Master
+from .ssd import SspSystem, read_ssp
+
+
+def _check_core_parameters(system, params):
+    """Range checks of the cores for components that are our FMUs under their default names."""
+    from ..build import FMU_MODELS
+    from ..scenarios import check_parameters
+
+    values = {}
+    for instance, component in system.components.items():
+        if FMU_MODELS.get(instance) == component.model.modelName:
+            bound = dict(system.parameters.get(instance, {}))
+            bound.update((params or {}).get(instance, {}))
+            variables = component.variables
+            values[instance] = {k: v for k, v in bound.items()
+                                if k in variables and variables[k].causality == "parameter"}
+    check_parameters(values)
+
+
+def _split_overrides(system, params):
+    parameters = {k: dict(v) for k, v in system.parameters.items()}
+    inputs = dict(system.inputs)
+    fed = {(c.target, c.input) for c in system.connections}
+    for instance, values in (params or {}).items():
+        if instance not in system.components:
+            raise ConfigurationError(f"override for unknown instance {instance!r}; instances: "
+                                     f"{', '.join(system.components)}")
+        variables = system.components[instance].variables
+        for name, value in values.items():
+            var = variables.get(name)
+            if var is not None and var.causality == "input" and (instance, name) not in fed:
+                inputs[f"{instance}.{name}"] = value
+            else:
+                parameters.setdefault(instance, {})[name] = value
+    return parameters, inputs
+
+
+def build_ssp_master(system, algorithm="gauss-seidel", params=None):
+    """A :class:`~cosim.master.Master` of an SSP, every component an FMU from the SSP.
+
+    Parameters
+    ----------
+    system : SspSystem or path-like
+        As from :func:`read_ssp`.
+    algorithm : {"gauss-seidel", "jacobi"}
+        Gauss-Seidel steps the EPS instances in
+        :data:`cosim.scenarios.GAUSS_SEIDEL_ORDER`; a system with other
+        instance names in document order.
+    params : dict, optional
+        ``{instance: {name: value}}`` overriding the SSP's bindings.
+
+    Raises
+    ------
+    ConfigurationError
+        Naming every wiring problem (e.g. an input neither connected nor bound).
+    """
+    from ..components import ComponentError, FmuComponent
+    from ..scenarios import GAUSS_SEIDEL_ORDER
+
+    if not isinstance(system, SspSystem):
+        system = read_ssp(system)
+    _check_core_parameters(system, params)
+    parameters, inputs = _split_overrides(system, params)
+    order = list(GAUSS_SEIDEL_ORDER) if set(system.components) == set(GAUSS_SEIDEL_ORDER) else list(system.components)
+    components = {}
+    try:
+        for instance in order:
+            component = system.components[instance]
+            try:
+                components[instance] = FmuComponent(instance, component.fmu)
+            except ComponentError as error:
+                message = str(error).replace(str(component.fmu), component.source)
+                raise ConfigurationError(f"{system.path}: {message}") from None
+        return Master(components, system.connections, inputs=inputs, parameters=parameters, order=order,
+                      algorithm=algorithm)
+    except BaseException:
+        for component in components.values():
+            component.terminate()
+        raise
+
+
+def _sections(system, params):
+    from ..scenarios import controller_sections
+
+    if "controller" not in system.components:
+        return []
+    values = system.values("controller")
+    values.update((params or {}).get("controller", {}))
+    return controller_sections(values)
+
+
+@dataclass
+class SspResult:
+    """A run of an SSP with our master: like :class:`cosim.scenarios.ScenarioResult`, plus the file."""
+
+    ssp: Path
+    result: object
+
+    def __getattr__(self, name):
+        if name in ("ssp", "result"):
+            raise AttributeError(name)
+        return getattr(self.result, name)
+
+    def summary(self):
+        """The JSON-ready summary: that of ``run SCENARIO`` plus ``"ssp"``."""
+        found = self.result.summary()
+        found["ssp"] = str(self.ssp)
+        return found
+
+
+def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=None, out_dir=None,
+            output_interval=None, quiet=True, progress=None):
+    """Run an SSP with our master, every component as an FMU, and compute the metrics.
+
+    Parameters
+    ----------
+    path : path-like or SspSystem
+        An :class:`SspSystem` is closed after the run.
+    algorithm : {"gauss-seidel", "jacobi"}
+    params : dict, optional
+        ``{instance: {name: value}}`` overriding the SSP's bindings.
+    stop_time, step : float, optional
+        Override the DefaultExperiment's stop time and OSP step.
+    out_dir, output_interval, quiet, progress
+        As for :func:`cosim.scenarios.run_scenario`.
+
+    Returns
+    -------
+    SspResult
+        ``.summary()`` as ``eps-cosim run SCENARIO`` reports it, with the
+        SSD's name as the scenario, the controller as its Table IV number
+        when the bound cascade is one of Table IV (else ``"custom"``), and
+        ``"ssp"``: the file.
+
+    Raises
+    ------
+    ConfigurationError
+        For a malformed SSP, missing FMU, unknown connector, bad binding, or
+        no stop time or step (in the file or given).
+    """
+    from ..paper import TABLE_IV
+    from ..scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, ScenarioResult, _ProgressBar, prepare_output,
+                             tau_s_metrics, write_outputs)
+
+    system = path if isinstance(path, SspSystem) else read_ssp(path)
+    try:
+        stop_time = system.stop_time if stop_time is None else float(stop_time)
+        step = system.step if step is None else float(step)
+        if stop_time is None:
+            raise ConfigurationError(f"{system.path}: no stopTime in ssd:DefaultExperiment; give a stop time")
+        if step is None:
+            raise ConfigurationError(f"{system.path}: no step (osp:FixedStepAlgorithm baseStepSize in "
+                                     "ssd:DefaultExperiment); give a step")
+        sections = _sections(system, params)
+        label = next((number for number, cascade in TABLE_IV.items()
+                      if [tuple(map(float, s)) for s in cascade] == sections), "custom")
+        outputs = {f"{i}.{n}" for i, c in system.components.items() for n, v in c.variables.items()
+                   if v.causality == "output" and v.type == "Real"}
+        record = [name for name in DEFAULT_RECORD if name in outputs]
+        limits = {"plant.tau_s": DIVERGENCE_LIMIT} if "plant.tau_s" in outputs else {}
+
+        if progress is None and not quiet:
+            progress = _ProgressBar(f"{system.name} (SSP)")
+        master = build_ssp_master(system, algorithm=algorithm, params=params)
+        files = prepare_output(out_dir, master)  # only once the system is wired and checked
+        csv_path = files.get("csv")
+        run = master.run(stop_time, step, start_time=system.start_time, record=record,
+                         output_interval=output_interval, limits=limits, csv_path=csv_path, progress=progress)
+    finally:
+        system.close()
+    index, max_abs, note = tau_s_metrics(run, stop_time, system.start_time)
+    result = SspResult(ssp=Path(system.path), result=ScenarioResult(
+        scenario=system.name, controller=label, sections=sections, run=run, vibration_index=index,
+        max_abs_tau_s=max_abs, files=files, note=note))
+    write_outputs(result, f"{system.name} (SSP), controller {label}")
+    return result
