@@ -423,7 +423,7 @@ def test_cars_that_fail_to_evaluate_fail_the_sweep_and_are_retried(tmp_path, mon
     """A car whose analysis raises: exit 1 naming it, its row marked; the rerun computes it again."""
     from dask.distributed import Client
 
-    real = sweep._analysis_row
+    real = sweep.evaluate._analysis_row
     broken = {"on": True}
 
     def flaky(spec, plant):
@@ -431,7 +431,7 @@ def test_cars_that_fail_to_evaluate_fail_the_sweep_and_are_retried(tmp_path, mon
             raise RuntimeError("the rig was unplugged")
         return real(spec, plant)
 
-    monkeypatch.setattr(sweep, "_analysis_row", flaky)
+    monkeypatch.setattr(sweep.evaluate, "_analysis_row", flaky)
     out = tmp_path / "flaky"
     spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=6, seed=1)
     with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
@@ -451,7 +451,7 @@ def test_the_cli_exits_1_when_cars_fail(tmp_path, monkeypatch, capsys):
     """The command's message and exit status, on a real sweep in which one car's analysis raises."""
     from dask.distributed import Client
 
-    real_row, real_sweep = sweep._analysis_row, sweep.run_sweep
+    real_row, real_sweep = sweep.evaluate._analysis_row, sweep.run_sweep
 
     def flaky(spec, plant):
         if plant["J1"] > 0.044:
@@ -459,7 +459,7 @@ def test_the_cli_exits_1_when_cars_fail(tmp_path, monkeypatch, capsys):
         return real_row(spec, plant)
 
     with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
-        monkeypatch.setattr(sweep, "_analysis_row", flaky)
+        monkeypatch.setattr(sweep.evaluate, "_analysis_row", flaky)
         # The command's own cluster would run in other processes, out of the patch's reach.
         monkeypatch.setattr(sweep, "run_sweep", lambda spec, out, **kwargs: real_sweep(
             spec, out, **{**kwargs, "client": client, "scheduler": None}))

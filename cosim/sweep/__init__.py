@@ -1,0 +1,50 @@
+"""Robustness sweeps: car-to-car parameter variation, on Dask.
+
+A sweep draws ``N`` cars from uniform distributions around the nominal plant
+and tire parameters and, for each one, computes the linear analysis of
+:func:`cosim.analysis.analyze` and optionally (``cosim=True``) the parking
+co-simulation with the plant and the controller as FMUs.
+
+spec
+    The specification (:class:`SweepSpec`), the sampling of the cars, and
+    the fingerprint of the code that computes them.
+evaluate
+    Evaluating cars in one process, with reusable FMU instances.
+store
+    ``samples.csv`` and ``sweep.json`` in the output folder, and resuming.
+execution
+    Running a sweep on a Dask cluster (:func:`run_sweep`).
+summary
+    ``summary.json`` and the plots.
+"""
+
+from .evaluate import FmuBundle, evaluate_samples, worker_stats
+from .execution import SweepResult, auto_batch_size, run_sweep
+from .spec import (ANALYSIS_COLUMNS, COSIM_COLUMNS, LINEAR_PARAMETERS, METHODS, SCENARIO, SPREADABLE, Spread,
+                   SweepError, SweepSpec, code_fingerprint, generate_samples, parse_spread)
+from .store import read_samples
+from .summary import plot_sweep, summarize
+
+__all__ = [
+    "SPREADABLE",
+    "LINEAR_PARAMETERS",
+    "METHODS",
+    "SCENARIO",
+    "ANALYSIS_COLUMNS",
+    "COSIM_COLUMNS",
+    "SweepError",
+    "Spread",
+    "SweepSpec",
+    "parse_spread",
+    "generate_samples",
+    "evaluate_samples",
+    "FmuBundle",
+    "SweepResult",
+    "run_sweep",
+    "read_samples",
+    "summarize",
+    "plot_sweep",
+    "auto_batch_size",
+    "code_fingerprint",
+    "worker_stats",
+]

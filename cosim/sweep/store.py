@@ -1,0 +1,172 @@
+"""The result store of a sweep (``samples.csv``, ``sweep.json``) and resuming it.
+
+``samples.csv`` gets one row per finished sample, appended and flushed as
+batches complete, so an interrupted sweep keeps what it finished; a later
+run with the same specification (``sweep.json``) computes only the others.
+
+Files in the output folder: ``sweep.json`` (the specification),
+``samples.csv`` (columns ``sample``, the spread parameters,
+:data:`~cosim.sweep.spec.ANALYSIS_COLUMNS`, with ``cosim``
+:data:`~cosim.sweep.spec.COSIM_COLUMNS`, and ``error``), ``summary.json``
+(:func:`~cosim.sweep.summary.summarize`) and the PNG plots
+(:func:`~cosim.sweep.summary.plot_sweep`).
+"""
+
+import csv
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .spec import SweepError, code_fingerprint, generate_samples
+
+_BOOL_COLUMNS = {"condition_1", "condition_2", "closed_loop_stable", "tzw_stable", "diverged", "vibrates"}
+_TEXT_COLUMNS = {"status", "error"}
+_SPEC_FILE = "sweep.json"
+_SAMPLES_FILE = "samples.csv"
+_SUMMARY_FILE = "summary.json"
+_PLOT_FILES = ("hist_pm.png", "hist_gm.png", "hist_hinf.png", "vibration_vs_hinf.png")
+
+
+def _format(value):
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return "True" if value else "False"
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))
+    return str(value)
+
+
+def _parse(column, text):
+    if column == "sample":
+        return int(text)
+    if text == "":
+        return None
+    if column in _TEXT_COLUMNS:
+        return text
+    if column in _BOOL_COLUMNS:
+        if text not in ("True", "False"):
+            raise ValueError(f"{column}: {text!r} is not True or False")
+        return text == "True"
+    return float(text)
+
+
+def _read_raw(path):
+    with open(path, newline="") as file:
+        return file.read()
+
+
+def read_samples(path, columns=None):
+    """The valid rows of a ``samples.csv``, as dicts (file order).
+
+    Rows that do not parse (a line cut short by an interruption) are left out.
+
+    Parameters
+    ----------
+    path : path-like
+    columns : sequence of str, optional
+        Expected header; a different header raises :class:`SweepError`.
+
+    Returns
+    -------
+    list of dict
+    """
+    path = Path(path)
+    lines = _read_raw(path).split("\n")
+    lines = [line[:-1] if line.endswith("\r") else line for line in lines[:-1]]  # the last is cut short or ""
+    if not lines:
+        return []
+    reader = csv.reader(lines)
+    header = next(reader)
+    if columns is not None and tuple(header) != tuple(columns):
+        raise SweepError(f"{path} has columns {', '.join(header)}, not those of this sweep")
+    rows = []
+    for record in reader:
+        if len(record) != len(header):
+            continue
+        try:
+            rows.append({column: _parse(column, value) for column, value in zip(header, record)})
+        except ValueError:
+            continue
+    return rows
+
+
+class _CsvAppender:
+    def __init__(self, path, columns):
+        self.path = Path(path)
+        self.columns = list(columns)
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        self.file = open(self.path, "a", newline="")
+        self.writer = csv.writer(self.file, lineterminator="\n")
+        if new:
+            self.writer.writerow(self.columns)
+            self.file.flush()
+
+    def write(self, rows):
+        for row in rows:
+            self.writer.writerow([_format(row.get(column)) for column in self.columns])
+        self.file.flush()
+
+    def close(self):
+        self.file.close()
+
+
+def _rewrite(path, columns, rows):
+    partial = path.with_name(path.name + ".part")
+    with open(partial, "w", newline="") as file:
+        writer = csv.writer(file, lineterminator="\n")
+        writer.writerow(list(columns))
+        for row in rows:
+            writer.writerow([_format(row.get(column)) for column in columns])
+    os.replace(partial, path)
+
+
+def _prepare_folder(spec, out, fresh):
+    """Check ``out`` against ``spec``; return the finished rows that belong to this sweep."""
+    out.mkdir(parents=True, exist_ok=True)
+    spec_path, csv_path = out / _SPEC_FILE, out / _SAMPLES_FILE
+    if fresh:
+        for name in (_SPEC_FILE, _SAMPLES_FILE, _SUMMARY_FILE, *_PLOT_FILES):
+            if (out / name).exists():
+                (out / name).unlink()
+    finished = []
+    if spec_path.exists():
+        try:
+            old = json.loads(spec_path.read_text())
+        except ValueError:
+            raise SweepError(f"{spec_path} is not readable JSON; give --fresh to replace the sweep in {out}") from None
+        mine = spec.identity()
+        theirs = {key: old.get(key) for key in mine}
+        if theirs != mine:
+            differ = ", ".join(key for key in mine if theirs[key] != mine[key])
+            raise SweepError(f"{out} holds a different sweep (it differs in: {differ}); "
+                             "give another --out, or --fresh to replace it")
+        if old.get("code_fingerprint") != code_fingerprint():
+            print(f"eps-cosim: warning: the samples in {csv_path} were computed by other eps-cosim sources "
+                  f"({old.get('code_fingerprint')}, now {code_fingerprint()})", file=sys.stderr)
+        if csv_path.exists():
+            values = generate_samples(spec)
+            rows = read_samples(csv_path, spec.columns)
+            seen = set()
+            for row in rows:
+                i = row["sample"]
+                if i in seen or not 0 <= i < spec.samples:
+                    continue
+                if row.get("error") is not None:
+                    continue  # a car that failed to evaluate is computed again
+                if any(row[t] != values[i, j] for j, t in enumerate(spec.targets)):
+                    raise SweepError(f"{csv_path}: sample {i} has other parameter values than this sweep draws; "
+                                     "give --fresh to replace it")
+                seen.add(i)
+                finished.append(row)
+            raw = _read_raw(csv_path)
+            expected = 1 + len(rows)
+            if len(finished) != len(rows) or raw.count("\n") != expected or not raw.endswith("\n"):
+                _rewrite(csv_path, spec.columns, finished)
+    elif csv_path.exists():
+        raise SweepError(f"{csv_path} exists without {spec_path}: give another --out, or --fresh to replace it")
+    spec_path.write_text(json.dumps(spec.to_dict(), indent=2) + "\n")
+    return finished

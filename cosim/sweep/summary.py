@@ -1,0 +1,246 @@
+"""The summary of a sweep (``summary.json``) and its plots."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .spec import LINEAR_PARAMETERS
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {key: _jsonable(v) for key, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def _spearman(x, y):
+    from scipy.stats import spearmanr
+
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None, None
+    result = spearmanr(x, y)
+    return float(result.statistic), float(result.pvalue)
+
+
+def _stats(values):
+    values = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if not len(values):
+        return None
+    p5, p50, p95 = np.percentile(values, [5, 50, 95])
+    return {"min": float(values.min()), "p5": float(p5), "median": float(p50), "p95": float(p95),
+            "max": float(values.max()), "n": int(len(values))}
+
+
+def summarize(spec, rows, worst=3):
+    """Fractions meeting each condition, statistics, the worst cases and rank correlations.
+
+    Parameters
+    ----------
+    spec : SweepSpec
+    rows : list of dict
+        Finished samples (:func:`read_samples` or :attr:`SweepResult.rows`).
+    worst : int
+        Cases listed per criterion.
+
+    Returns
+    -------
+    dict
+        JSON-ready after :func:`json.dumps` (infinite margins, i.e. no crossing,
+        appear as ``null`` in ``summary.json``).  Keys: ``samples`` (asked),
+        ``finished``, ``errors``, ``fractions`` (over the samples without
+        error), ``counts``, ``nominal`` (analysis of the nominal car),
+        ``stats``, ``worst``, ``sensitivity`` (Spearman rank correlation of
+        each parameter with each result) and, with ``cosim``,
+        ``vibration_vs_hinf`` (Spearman rank correlation of the vibration index
+        with ``||T_zw||`` over the runs that completed; and with diverged runs
+        ranked above every completed one).
+    """
+    from ..analysis import analyze
+
+    ok = [row for row in rows if row.get("error") is None]
+    n = len(ok)
+
+    def fraction(key, among=None):
+        among = ok if among is None else among
+        return (sum(1 for row in among if row.get(key)) / len(among)) if among else None
+
+    nominal_plant = {k: v for k, v in spec.nominal().get("plant", {}).items() if k in LINEAR_PARAMETERS}
+    nominal = analyze(spec.sections, kv=spec.kv, plant=nominal_plant)
+    summary = {
+        "controller": spec.controller,
+        "sections": [list(s) for s in spec.sections],
+        "kv": spec.kv,
+        "method": spec.method,
+        "seed": spec.seed,
+        "spreads": {s.target: {"fraction": s.fraction, "nominal": s.nominal, "low": s.low, "high": s.high}
+                    for s in spec.spreads},
+        "samples": spec.samples,
+        "finished": len(rows),
+        "complete": len(rows) == spec.samples,
+        "errors": len(rows) - n,
+        "nominal": {"pm_deg": nominal.pm_deg, "gm_db": nominal.gm_db, "hinf_tzw": float(nominal.hinf_tzw),
+                    "condition_1": nominal.condition_1, "condition_2": nominal.condition_2},
+        "fractions": {
+            "condition_1": fraction("condition_1"),
+            "condition_2": fraction("condition_2"),
+            "both": (sum(1 for r in ok if r["condition_1"] and r["condition_2"]) / n) if n else None,
+            "closed_loop_stable": fraction("closed_loop_stable"),
+        },
+        "counts": {
+            "condition_1": sum(1 for r in ok if r["condition_1"]),
+            "condition_2": sum(1 for r in ok if r["condition_2"]),
+            "both": sum(1 for r in ok if r["condition_1"] and r["condition_2"]),
+        },
+        "stats": {key: _stats(r[key] for r in ok) for key in ("pm_deg", "gm_db", "hinf_tzw")},
+    }
+
+    def case(row):
+        found = {"sample": row["sample"], "params": {t: row[t] for t in spec.targets}}
+        for key in ("pm_deg", "gm_db", "hinf_tzw", "condition_1", "condition_2"):
+            found[key] = row[key]
+        if spec.cosim:
+            for key in ("status", "vibration_index"):
+                found[key] = row[key]
+        return found
+
+    def ranked(key, reverse):
+        candidates = [r for r in ok if r.get(key) is not None and math.isfinite(r[key])]
+        return [case(r) for r in sorted(candidates, key=lambda r: (r[key], r["sample"]) if not reverse
+                                        else (-r[key], r["sample"]))[:worst]]
+
+    summary["worst"] = {"pm_deg": ranked("pm_deg", False), "gm_db": ranked("gm_db", False),
+                        "hinf_tzw": ranked("hinf_tzw", True)}
+    results = ["pm_deg", "gm_db", "hinf_tzw"]
+    if spec.cosim:
+        runs = [r for r in ok if r.get("status") is not None]
+        completed = [r for r in runs if r["status"] == "completed"]
+        diverged = [r for r in runs if r["diverged"]]
+        summary["fractions"]["diverged"] = fraction("diverged", runs)
+        summary["fractions"]["vibrates"] = fraction("vibrates", completed)
+        summary["counts"]["diverged"] = len(diverged)
+        summary["counts"]["vibrates"] = sum(1 for r in completed if r["vibrates"])
+        summary["counts"]["failed"] = sum(1 for r in rows if r.get("status") == "failed")
+        summary["stats"]["vibration_index"] = _stats(r["vibration_index"] for r in completed)
+        summary["worst"]["vibration_index"] = ranked("vibration_index", True)
+        summary["worst"]["diverged"] = [case(r) for r in diverged[:worst]]
+        rho, p = _spearman([r["hinf_tzw"] for r in completed], [r["vibration_index"] for r in completed])
+        both = completed + diverged
+        top = max((r["vibration_index"] for r in completed), default=0.0) + 1.0
+        rho_all, p_all = _spearman([r["hinf_tzw"] for r in both],
+                                   [r["vibration_index"] for r in completed] + [top] * len(diverged))
+        summary["vibration_vs_hinf"] = {
+            "method": "spearman", "rho": rho, "p_value": p, "n": len(completed),
+            "rho_with_diverged": rho_all, "p_value_with_diverged": p_all, "n_with_diverged": len(both),
+            "stop_time": spec.effective_stop_time,
+        }
+        results.append("vibration_index")
+    sensitivity = {}
+    for target in spec.targets:
+        sensitivity[target] = {}
+        for key in results:
+            pairs = [(r[target], r[key]) for r in ok if r.get(key) is not None and math.isfinite(r[key])]
+            rho, _ = _spearman([a for a, _ in pairs], [b for _, b in pairs]) if pairs else (None, None)
+            sensitivity[target][key] = rho
+    summary["sensitivity"] = sensitivity
+    return summary
+
+
+def plot_sweep(spec, rows, out_dir, summary=None):
+    """Histograms of PM, GM and ``||T_zw||``; with ``cosim`` the vibration index against ``||T_zw||``.
+
+    Returns
+    -------
+    dict
+        ``{"hist_pm": path, "hist_gm": path, "hist_hinf": path[, "vibration_vs_hinf": path]}``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..scenarios import VIBRATION_THRESHOLD
+
+    summary = summary or summarize(spec, rows)
+    out = Path(out_dir)
+    ok = [r for r in rows if r.get("error") is None]
+    label = f"controller {spec.controller}" if spec.controller != "custom" else "custom controller"
+    spread_text = ", ".join(f"{s.target} ±{100 * s.fraction:g}%" for s in spec.spreads)
+    written = {}
+
+    def histogram(key, file_key, xlabel, limit, limit_label, good_text):
+        values = [r[key] for r in ok if r[key] is not None]
+        finite = [v for v in values if math.isfinite(v)]
+        figure, axis = plt.subplots(figsize=(7, 4.2))
+        if finite:
+            axis.hist(finite, bins=min(40, max(5, int(math.sqrt(len(finite))) * 2)), color="tab:blue", alpha=0.8)
+        axis.axvline(limit, color="tab:red", lw=1.2, label=limit_label)
+        nominal = summary["nominal"][key]
+        if nominal is not None and math.isfinite(nominal):
+            axis.axvline(nominal, color="k", lw=1.0, ls="--", label=f"nominal car ({nominal:.4g})")
+        axis.set_xlabel(xlabel)
+        axis.set_ylabel("samples")
+        extra = f"; {len(values) - len(finite)} without crossing" if len(values) > len(finite) else ""
+        axis.set_title(f"{label}, {len(values)} cars ({spread_text}){extra}\n{good_text}", fontsize=8)
+        axis.legend(fontsize="small")
+        axis.grid(True, alpha=0.3)
+        figure.tight_layout()
+        path = out / f"{file_key}.png"
+        figure.savefig(path, dpi=110)
+        plt.close(figure)
+        written[file_key] = path
+
+    fr = summary["fractions"]
+
+    def pct(x):
+        return "n/a" if x is None else f"{100 * x:.1f}%"
+
+    histogram("pm_deg", "hist_pm", "phase margin of L (deg)", 0.0, "PM = 0 (Condition 1)",
+              f"Condition 1 (GM > 0 dB and PM > 0 deg) met by {pct(fr['condition_1'])}")
+    histogram("gm_db", "hist_gm", "gain margin of L (dB)", 0.0, "GM = 0 (Condition 1)",
+              f"Condition 1 (GM > 0 dB and PM > 0 deg) met by {pct(fr['condition_1'])}")
+    histogram("hinf_tzw", "hist_hinf", "||T_zw||", 1.0, "||T_zw|| = 1 (Condition 2)",
+              f"Condition 2 (||T_zw|| < 1) met by {pct(fr['condition_2'])}")
+
+    if spec.cosim:
+        completed = [r for r in ok if r.get("status") == "completed"]
+        diverged = [r for r in ok if r.get("diverged")]
+        figure, axis = plt.subplots(figsize=(7, 4.8))
+        if completed:
+            axis.scatter([r["hinf_tzw"] for r in completed], [r["vibration_index"] for r in completed], s=14,
+                         color="tab:blue", label="completed runs")
+        ys = [r["vibration_index"] for r in completed if r["vibration_index"] and r["vibration_index"] > 0]
+        top = (max(ys) * 2.0) if ys else 1.0
+        if diverged:
+            axis.scatter([r["hinf_tzw"] for r in diverged], [top] * len(diverged), marker="x", color="tab:red",
+                         label="diverged (drawn at the top)")
+        axis.axhline(VIBRATION_THRESHOLD, color="tab:orange", lw=1.0, ls="--",
+                     label=f"vibration threshold {VIBRATION_THRESHOLD:g} N.m")
+        axis.axvline(1.0, color="tab:red", lw=1.0, label="||T_zw|| = 1")
+        if ys:
+            axis.set_yscale("log")
+        axis.set_xlabel("||T_zw||")
+        axis.set_ylabel("vibration index (N.m), RMS of tau_s 15-100 Hz")
+        corr = summary.get("vibration_vs_hinf", {})
+        rho = corr.get("rho")
+        rho_text = "n/a" if rho is None else f"{rho:.3f} (p = {corr['p_value']:.2g}, n = {corr['n']})"
+        axis.set_title(f"{label}, parking {spec.effective_stop_time:g} s, {len(ok)} cars\n"
+                       f"Spearman rank correlation of vibration with ||T_zw||: {rho_text}", fontsize=8)
+        axis.legend(fontsize="small")
+        axis.grid(True, which="both", alpha=0.3)
+        figure.tight_layout()
+        path = out / "vibration_vs_hinf.png"
+        figure.savefig(path, dpi=110)
+        plt.close(figure)
+        written["vibration_vs_hinf"] = path
+    return written
