@@ -82,6 +82,7 @@ def _number(text, option, low=None, low_inclusive=False, integer=False):
 def _options(args):
     """Check every option before anything runs; return the parsed values."""
     from .. import sysid
+    from ..core import PLANT
 
     params = parse_params(args.param)
     others = sorted(set(params) - {"plant"})
@@ -104,7 +105,7 @@ def _options(args):
         raise UsageError(f"--{'settle' if args.settle is not None else 'write-frf'} does not apply to --frf")
     options = {
         "plant": plant,
-        "K": plant.get("K", sysid.PLANT["K"].start),
+        "K": plant.get("K", PLANT["K"].start),
         "K_m": _number(args.km, "--km", low=0.0) if args.km is not None else sysid.K_M,
         "settle": (_number(args.settle, "--settle", low=0.0, low_inclusive=True)
                    if args.settle is not None else sysid.SweepSettings.settle_s),
