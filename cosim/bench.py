@@ -8,7 +8,7 @@ alike), and reported as the median of several repetitions:
   (plant and controller FMUs, tire and driver cores, recording, metrics);
 * ``master_no_recording``: the same master with nothing recorded or watched;
 * ``master_ctypes``: that master making the FMU calls through ctypes
-  instead of the C helper (:mod:`cosim.fmi_stage`), as it does where no C
+  instead of the C helper (:mod:`cosim.fmi.fmi_stage`), as it does where no C
   compiler is found;
 * ``direct_fmi``: the same FMU calls as the master (fmi2SetReal,
   fmi2DoStep, fmi2GetReal for plant and controller, through the C helper
@@ -48,8 +48,8 @@ def _direct_fmi_loop(fmu_paths, stop_time, step, through_c=True):
 
     ``through_c``: through the C helper's Stage when it is available, else ctypes.
     """
-    from . import fmi_stage
-    from .components import CoreComponent, FmuComponent
+    from .components import CoreComponent
+    from .fmi import FmuComponent, fmi_stage
     from .core import DriverCore, TireCore
     from .scenarios import SCENARIOS, resolve_parameters
 
@@ -198,7 +198,7 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
             else:
                 os.environ["EPS_COSIM_C_STAGE"] = previous
 
-    from . import fmi_stage
+    from .fmi import fmi_stage
 
     results["fmu_calls_through"] = fmi_stage.status()
     measurements = {

@@ -9,15 +9,14 @@ match the checkout without rebuilding them on every run.
 import hashlib
 import os
 import re
-import shlex
 import shutil
-import subprocess
 import sys
 import tempfile
 import zipfile
 from pathlib import Path
 
 from .binary_patch import BinaryPatchError, mend_exit_double_release
+from .fmi.compile import CompileError, compile_c, fmi_headers
 
 __all__ = [
     "FMU_MODELS",
@@ -152,20 +151,15 @@ def _guard_library(digest):
     """The compiled status guard (``fmu_src/status_guard.c``) as bytes."""
     if digest in _guard_libraries:
         return _guard_libraries[digest]
-    compiler = os.environ.get("CC") or "cc"
     source = _FMU_SRC / _GUARD_SOURCE
     with tempfile.TemporaryDirectory(prefix="eps_guard_") as tmp:
         output = Path(tmp) / "guard.so"
-        command = [*shlex.split(compiler), "-std=c99", "-O2", "-Wall", "-fPIC", "-shared",
-                   "-fvisibility=hidden", f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{digest}"',
-                   "-o", str(output), str(source), "-ldl", "-pthread"]
         try:
-            result = subprocess.run(command, capture_output=True, text=True, timeout=120)
-        except FileNotFoundError:
-            raise BuildError(f"building the FMUs' Linux library needs a C compiler: {compiler!r} was not found "
-                             "(install gcc, e.g. Debian's build-essential, or set CC)") from None
-        if result.returncode != 0:
-            raise BuildError(f"compiling {source} failed:\n{result.stderr.strip()}")
+            compile_c([source], output, flags=["-std=c99", "-O2", "-Wall", "-fvisibility=hidden",
+                                               f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{digest}"'],
+                      include_dirs=[fmi_headers()], libraries=["-ldl", "-pthread"])
+        except CompileError as error:
+            raise BuildError(f"building the FMUs' Linux library: {error}") from None
         data = output.read_bytes()
     _guard_libraries[digest] = data
     return data

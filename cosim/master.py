@@ -23,7 +23,7 @@ For speed, a run compiles its steps into one Python function: each
 component gives its part of a step as lines of code
 (:meth:`cosim.components.Component.step_code`), the master adds the checks
 and the recording (:attr:`Master.loop_source` is the result).  FMUs' calls
-go through a small C helper when it can be compiled (:mod:`cosim.fmi_stage`),
+go through a small C helper when it can be compiled (:mod:`cosim.fmi.fmi_stage`),
 else through ctypes, with the same results.
 """
 

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .components import ComponentError, CoreComponent, FmuComponent
+from .components import ComponentError, CoreComponent
+from .fmi import FmuComponent
 from .core import CORES, SPECS
 from .core.controller import MAX_SECTIONS
 from .master import ConfigurationError, Master

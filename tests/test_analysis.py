@@ -367,7 +367,7 @@ def test_plant_core_sine_response_is_g1_gm(w):
 
 def test_a_change_of_j1_reaches_the_plant_fmu_and_the_analysis_alike(fmu_paths):
     """--param plant.J1: the FMU's measured tau_a_ref -> tau_s response is the analysis' -P_eq G_m."""
-    from cosim.components import FmuComponent
+    from cosim.fmi import FmuComponent
 
     w, h, changed = 67.3, 1e-4, {"J1": 0.08, "F_c": 0.0}
     plant = FmuComponent("plant", fmu_paths["plant"])

@@ -33,13 +33,14 @@ from pathlib import Path
 import pytest
 
 from cosim.core import ControllerCore
+from cosim.fmi.compile import compile_c, compiler, fmi_headers
 
 HOST_SOURCE = Path(__file__).parent / "c_host" / "fmu_host.c"
-COMPILER = shutil.which("cc") or shutil.which("gcc")
+COMPILER = shutil.which(compiler()[0])
 
 pytestmark = [
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the FMUs ship linux64 binaries"),
-    pytest.mark.skipif(COMPILER is None, reason="no C compiler (cc/gcc) on PATH"),
+    pytest.mark.skipif(COMPILER is None, reason="no C compiler ($CC or cc) on PATH"),
 ]
 
 STEP = 1e-3
@@ -61,10 +62,8 @@ def _libpython():
 @pytest.fixture(scope="module")
 def host(tmp_path_factory):
     exe = tmp_path_factory.mktemp("c_host") / "fmu_host"
-    result = subprocess.run([COMPILER, "-std=c99", "-Wall", "-Wextra", "-Werror", "-O1",
-                             "-o", str(exe), str(HOST_SOURCE), "-ldl"],
-                            capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
+    compile_c([HOST_SOURCE], exe, flags=["-std=c99", "-Wall", "-Wextra", "-Werror", "-O1"],
+              include_dirs=[fmi_headers()], libraries=["-ldl"], shared=False)
     return exe
 
 

@@ -1,4 +1,4 @@
-"""The C helper that makes an FMU's calls of a step (cosim/fmi_stage.c), and the master's two ways.
+"""The C helper that makes an FMU's calls of a step (cosim/fmi/fmi_stage.c), and the master's two ways.
 
 The master makes FMU calls through the helper when it can be compiled, else
 through ctypes; both must give the same results bit for bit, fail alike, and
@@ -12,8 +12,7 @@ from array import array
 import numpy as np
 import pytest
 
-from cosim import fmi_stage
-from cosim.components import FmuComponent
+from cosim.fmi import FmuComponent, fmi_stage
 from cosim.scenarios import SCENARIOS, build_master, resolve_parameters
 
 

@@ -35,7 +35,7 @@ from fmpy.util import read_csv
 
 import cosim.scenarios
 from cosim.cli import main
-from cosim.components import fmi2_callbacks
+from cosim.fmi import fmi2_callbacks
 from cosim.core import DriverCore
 from cosim.master import ConfigurationError
 from cosim.scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
@@ -75,7 +75,7 @@ class Raw:
     """One FMU instance driven by raw FMI calls; statuses are returned, not raised.
 
     The FMI log goes to ``self.log`` as ``(status, message)``, like
-    ``cosim.components.FmuComponent`` collects it.
+    ``cosim.fmi.FmuComponent`` collects it.
     """
 
     def __init__(self, extracted, name="raw", logging_on=True):

@@ -43,7 +43,7 @@ _HOST = textwrap.dedent(r'''
     import json, shutil, sys
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
-    from cosim.components import fmi2_callbacks
+    from cosim.fmi import fmi2_callbacks
 
     path, lonely = sys.argv[1], sys.argv[2]
     md = read_model_description(path)
@@ -193,7 +193,7 @@ _SHORT_WAY = textwrap.dedent(r'''
     import ctypes, json, sys
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
-    from cosim.components import fmi2_callbacks
+    from cosim.fmi import fmi2_callbacks
 
     path, closed_library = sys.argv[1], sys.argv[2]
     md = read_model_description(path)

@@ -60,7 +60,8 @@ def build_ssp_master(system, algorithm="gauss-seidel", params=None):
     ConfigurationError
         Naming every wiring problem (e.g. an input neither connected nor bound).
     """
-    from ..components import ComponentError, FmuComponent
+    from ..components import ComponentError
+    from ..fmi import FmuComponent
     from ..scenarios import GAUSS_SEIDEL_ORDER
 
     if not isinstance(system, SspSystem):

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..components import ComponentError
+from ..fmi import FmuComponent
 from .spec import LINEAR_PARAMETERS, SCENARIO
 
 
@@ -88,50 +90,27 @@ def worker_stats():
         return {**_STATS, "pid": os.getpid(), "pooled": sum(len(v) for v in _POOL.values())}
 
 
-def _reusable_fmu_class():
-    from ..components import FmuComponent
+class ReusableFmu(FmuComponent):
+    """An FMU instance that a finished run resets (:meth:`FmuComponent.reset`) instead of freeing."""
 
-    class ReusableFmu(FmuComponent):
-        """An FMU instance that a finished run resets (``fmi2Reset``) instead of freeing."""
+    def __init__(self, name, path):
+        super().__init__(name, path)
+        self.broken = False
+        _STATS["fmus_instantiated"] += 1
 
-        def __init__(self, name, path):
-            super().__init__(name, path)
-            self.used = False
-            self.broken = False
-            _STATS["fmus_instantiated"] += 1
+    def terminate(self):
+        # Called by the master when a run ends: make the instance as new.
+        if self.broken or self.freed:
+            return
+        try:
+            if self.reset():
+                _STATS["fmu_resets"] += 1
+        except ComponentError:
+            self.broken = True
 
-        def initialize(self, start_time, stop_time):
-            self.used = True
-            super().initialize(start_time, stop_time)
-
-        def terminate(self):
-            # Called by the master when a run ends: make the instance as new.
-            self._pending = []
-            if not self.used or self.broken or self._freed:
-                return
-            if self._fatal:
-                self.broken = True
-                return
-            try:
-                if self._initialized:
-                    self.fmu.terminate()
-                self.fmu.reset()
-            except Exception:
-                self.broken = True
-                return
-            self._initialized = False
-            self.used = False
-            self.log.clear()
-            _STATS["fmu_resets"] += 1
-
-        def close(self):
-            """Free the instance for good (the library stays loaded)."""
-            FmuComponent.terminate(self)
-
-    return ReusableFmu
-
-
-_REUSABLE = None
+    def close(self):
+        """Free the instance for good (the library stays loaded)."""
+        FmuComponent.terminate(self)
 
 
 @contextmanager
@@ -140,13 +119,10 @@ def _fmu_instances(paths, reuse=True):
 
     With ``reuse`` the instances are :class:`ReusableFmu` that the master's
     final ``terminate`` resets; they go back to the pool unless broken.
-    Without, they are plain :class:`~cosim.components.FmuComponent` that the
+    Without, they are plain :class:`~cosim.fmi.FmuComponent` that the
     master frees.
     """
-    global _REUSABLE
     if not reuse:
-        from ..components import FmuComponent
-
         fmus = {}
         try:
             for instance, path in paths.items():
@@ -157,8 +133,6 @@ def _fmu_instances(paths, reuse=True):
             for fmu in fmus.values():
                 fmu.terminate()
         return
-    if _REUSABLE is None:
-        _REUSABLE = _reusable_fmu_class()
     key = tuple(sorted((instance, str(path)) for instance, path in paths.items()))
     with _POOL_LOCK:
         free = _POOL.get(key)
@@ -167,7 +141,7 @@ def _fmu_instances(paths, reuse=True):
         fmus = {}
         try:
             for instance, path in paths.items():
-                fmus[instance] = _REUSABLE(instance, path)
+                fmus[instance] = ReusableFmu(instance, path)
         except Exception:
             for fmu in fmus.values():
                 fmu.close()

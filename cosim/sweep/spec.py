@@ -370,11 +370,11 @@ def code_fingerprint():
     """
     global _FINGERPRINT
     if _FINGERPRINT is None:
-        from .. import analysis, components, core, master, metrics, scenarios
+        from .. import analysis, components, core, fmi, master, metrics, scenarios
 
         digest = hashlib.sha256()
         files = [Path(m.__file__) for m in (analysis, components, master, metrics, scenarios)]
-        for package in (core.__file__, __file__):  # the cores, and this package
+        for package in (core.__file__, fmi.__file__, __file__):  # the cores, FMU hosting, and this package
             files += sorted(Path(package).parent.glob("*.py"))
         for path in files:
             digest.update(path.name.encode())

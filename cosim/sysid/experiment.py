@@ -255,7 +255,8 @@ class MasterSineRunner:
 
     def __call__(self, frequency_hz, amplitude_nm, duration_s, step_s):
         """Run one sine test from rest; return ``(time, i_q, theta_2, tau_s)`` arrays."""
-        from ..components import CoreComponent, FmuComponent, SignalComponent
+        from ..components import CoreComponent, SignalComponent
+        from ..fmi import FmuComponent
         from ..master import Master
 
         omega = 2.0 * math.pi * frequency_hz
@@ -278,7 +279,7 @@ class FmuSineRunner:
     """``run_sine`` on the EpsPlant FMU, in a loop of its own (no master).
 
     The FMU is loaded, instantiated and initialised once, through
-    :class:`cosim.components.FmuComponent` (the master's way of calling an
+    :class:`cosim.fmi.FmuComponent` (the master's way of calling an
     FMU); its state right after initialisation is saved with
     ``fmi2GetFMUstate`` and restored before every sine, so each test starts
     from rest without a new instance (about 3x faster than
@@ -303,7 +304,7 @@ class FmuSineRunner:
     _OUTPUTS = ["theta_2", "tau_s", "tau_a"]
 
     def __init__(self, fmu_path, params=None, K_m=K_M):
-        from ..components import FmuComponent
+        from ..fmi import FmuComponent
 
         self.parameters = synthetic_plant_parameters(params)
         self.K_m = float(K_m)

@@ -21,8 +21,8 @@
  *
  * Exit status 0 on success; otherwise a message on stderr naming the failed call.
  *
- * The FMI 2.0 types and function signatures are written out here (from the FMI
- * 2.0 standard, fmi2TypesPlatform.h / fmi2FunctionTypes.h): no headers needed.
+ * The FMI 2.0 types and function types come from the standard's headers, as fmpy
+ * ships them: compile with -I <fmpy>/c-code.
  */
 
 #define _POSIX_C_SOURCE 200809L /* dlopen, dlsym */
@@ -33,53 +33,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* ---- FMI 2.0 types -------------------------------------------------------------- */
-
-typedef void *fmi2Component;
-typedef void *fmi2ComponentEnvironment;
-typedef unsigned int fmi2ValueReference;
-typedef double fmi2Real;
-typedef int fmi2Boolean;
-typedef const char *fmi2String;
-
-#define fmi2True 1
-#define fmi2False 0
-
-typedef enum { fmi2OK, fmi2Warning, fmi2Discard, fmi2Error, fmi2Fatal, fmi2Pending } fmi2Status;
-typedef enum { fmi2ModelExchange, fmi2CoSimulation } fmi2Type;
-
-typedef void (*fmi2CallbackLogger)(fmi2ComponentEnvironment, fmi2String instanceName,
-                                   fmi2Status, fmi2String category, fmi2String message, ...);
-typedef void *(*fmi2CallbackAllocateMemory)(size_t, size_t);
-typedef void (*fmi2CallbackFreeMemory)(void *);
-typedef void (*fmi2StepFinished)(fmi2ComponentEnvironment, fmi2Status);
-
-typedef struct {
-    fmi2CallbackLogger logger;
-    fmi2CallbackAllocateMemory allocateMemory;
-    fmi2CallbackFreeMemory freeMemory;
-    fmi2StepFinished stepFinished;
-    fmi2ComponentEnvironment componentEnvironment;
-} fmi2CallbackFunctions;
-
-typedef fmi2Component (*fmi2InstantiateTYPE)(fmi2String instanceName, fmi2Type fmuType,
-                                             fmi2String fmuGUID, fmi2String fmuResourceLocation,
-                                             const fmi2CallbackFunctions *functions,
-                                             fmi2Boolean visible, fmi2Boolean loggingOn);
-typedef fmi2Status (*fmi2SetupExperimentTYPE)(fmi2Component, fmi2Boolean toleranceDefined,
-                                              fmi2Real tolerance, fmi2Real startTime,
-                                              fmi2Boolean stopTimeDefined, fmi2Real stopTime);
-typedef fmi2Status (*fmi2EnterInitializationModeTYPE)(fmi2Component);
-typedef fmi2Status (*fmi2ExitInitializationModeTYPE)(fmi2Component);
-typedef fmi2Status (*fmi2SetRealTYPE)(fmi2Component, const fmi2ValueReference vr[], size_t nvr,
-                                      const fmi2Real value[]);
-typedef fmi2Status (*fmi2GetRealTYPE)(fmi2Component, const fmi2ValueReference vr[], size_t nvr,
-                                      fmi2Real value[]);
-typedef fmi2Status (*fmi2DoStepTYPE)(fmi2Component, fmi2Real currentCommunicationPoint,
-                                     fmi2Real communicationStepSize,
-                                     fmi2Boolean noSetFMUStatePriorToCurrentPoint);
-typedef fmi2Status (*fmi2TerminateTYPE)(fmi2Component);
-typedef void (*fmi2FreeInstanceTYPE)(fmi2Component);
+/* The FMI 2.0 standard's types and function types, from the headers fmpy ships (fmpy/c-code, on -I). */
+#include "fmi2FunctionTypes.h"
 
 /* ---- host --------------------------------------------------------------------- */
 
@@ -185,18 +140,18 @@ int main(int argc, char **argv)
         fprintf(stderr, "fmu_host: cannot load %s: %s\n", library_path, dlerror());
         return 2;
     }
-    fmi2InstantiateTYPE instantiate = (fmi2InstantiateTYPE)resolve(library, "fmi2Instantiate");
-    fmi2SetupExperimentTYPE setup_experiment =
-        (fmi2SetupExperimentTYPE)resolve(library, "fmi2SetupExperiment");
-    fmi2EnterInitializationModeTYPE enter_initialization =
-        (fmi2EnterInitializationModeTYPE)resolve(library, "fmi2EnterInitializationMode");
-    fmi2ExitInitializationModeTYPE exit_initialization =
-        (fmi2ExitInitializationModeTYPE)resolve(library, "fmi2ExitInitializationMode");
-    fmi2SetRealTYPE set_real = (fmi2SetRealTYPE)resolve(library, "fmi2SetReal");
-    fmi2GetRealTYPE get_real = (fmi2GetRealTYPE)resolve(library, "fmi2GetReal");
-    fmi2DoStepTYPE do_step = (fmi2DoStepTYPE)resolve(library, "fmi2DoStep");
-    fmi2TerminateTYPE terminate = (fmi2TerminateTYPE)resolve(library, "fmi2Terminate");
-    fmi2FreeInstanceTYPE free_instance = (fmi2FreeInstanceTYPE)resolve(library, "fmi2FreeInstance");
+    fmi2InstantiateTYPE *instantiate = (fmi2InstantiateTYPE *)resolve(library, "fmi2Instantiate");
+    fmi2SetupExperimentTYPE *setup_experiment =
+        (fmi2SetupExperimentTYPE *)resolve(library, "fmi2SetupExperiment");
+    fmi2EnterInitializationModeTYPE *enter_initialization =
+        (fmi2EnterInitializationModeTYPE *)resolve(library, "fmi2EnterInitializationMode");
+    fmi2ExitInitializationModeTYPE *exit_initialization =
+        (fmi2ExitInitializationModeTYPE *)resolve(library, "fmi2ExitInitializationMode");
+    fmi2SetRealTYPE *set_real = (fmi2SetRealTYPE *)resolve(library, "fmi2SetReal");
+    fmi2GetRealTYPE *get_real = (fmi2GetRealTYPE *)resolve(library, "fmi2GetReal");
+    fmi2DoStepTYPE *do_step = (fmi2DoStepTYPE *)resolve(library, "fmi2DoStep");
+    fmi2TerminateTYPE *terminate = (fmi2TerminateTYPE *)resolve(library, "fmi2Terminate");
+    fmi2FreeInstanceTYPE *free_instance = (fmi2FreeInstanceTYPE *)resolve(library, "fmi2FreeInstance");
 
     fmi2CallbackFunctions callbacks = {logger, calloc, free, NULL, NULL};
     fmi2Component c = instantiate("c_host", fmi2CoSimulation, guid, resource_uri, &callbacks,

@@ -3,10 +3,10 @@
 Through ctypes, each of the three FMI calls an FMU gets per step
 (fmi2SetReal, fmi2DoStep, fmi2GetReal) costs about 0.6 us before the FMU
 does anything; for the parking scenario that is more than the master's
-own work.  ``cosim/fmi_stage.c`` is a small CPython extension whose
+own work.  ``cosim/fmi/fmi_stage.c`` is a small CPython extension whose
 ``Stage`` object makes the same three calls, with the same arguments, from
-C (see its header).  It is compiled on first use with the C compiler
-(``$CC``, else ``cc``) and the running Python's headers, and kept in the
+C (see its header).  It is compiled on first use (:func:`cosim.fmi.compile.compile_c`)
+with the running Python's headers and fmpy's FMI 2.0 headers, and kept in the
 cache beside the FMUs (:func:`cosim.build.cache_dir`), named by the hash
 of its source and the interpreter's ABI.
 
@@ -19,17 +19,17 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import os
-import shlex
-import subprocess
 import sys
 import sysconfig
 import tempfile
 from pathlib import Path
 
+from .compile import CompileError, compile_c, fmi_headers
+
 __all__ = ["load", "status", "StageUnavailable"]
 
 _SOURCE = Path(__file__).with_name("fmi_stage.c")
-_MODULE = "cosim._fmi_stage"
+_MODULE = "cosim.fmi._fmi_stage"
 _state = {}  # "module" or "problem", once per process
 
 
@@ -38,7 +38,7 @@ class StageUnavailable(RuntimeError):
 
 
 def _library_path():
-    from .build import cache_dir
+    from ..build import cache_dir
 
     digest = hashlib.sha256(_SOURCE.read_bytes())
     digest.update(sys.version.encode())
@@ -50,7 +50,6 @@ def _compile(target):
     include = sysconfig.get_paths().get("include")
     if not include or not (Path(include) / "Python.h").is_file():
         raise StageUnavailable(f"the Python headers are not installed (no Python.h in {include})")
-    compiler = os.environ.get("CC") or "cc"
     target.parent.mkdir(parents=True, exist_ok=True)
     # Compiled beside the target, then renamed: processes starting together
     # never load a half-written library.
@@ -59,16 +58,10 @@ def _compile(target):
         # An extension takes the interpreter's symbols from the process; macOS's
         # linker must be told to leave them undefined.
         darwin = ["-undefined", "dynamic_lookup"] if sys.platform == "darwin" else []
-        command = [*shlex.split(compiler), "-O2", "-Wall", "-fPIC", "-shared", *darwin, f"-I{include}",
-                   "-o", str(output), str(_SOURCE)]
         try:
-            result = subprocess.run(command, capture_output=True, text=True, timeout=120)
-        except (FileNotFoundError, PermissionError):
-            raise StageUnavailable(f"no C compiler: {compiler!r} was not found") from None
-        except subprocess.TimeoutExpired:
-            raise StageUnavailable(f"compiling {_SOURCE.name} took more than 120 s") from None
-        if result.returncode != 0:
-            raise StageUnavailable(f"compiling {_SOURCE.name} failed: {result.stderr.strip()[-2000:]}")
+            compile_c([_SOURCE], output, flags=["-O2", "-Wall", *darwin], include_dirs=[include, fmi_headers()])
+        except CompileError as error:
+            raise StageUnavailable(str(error)) from None
         os.replace(output, target)
 
 
@@ -107,5 +100,5 @@ def status():
     if os.environ.get("EPS_COSIM_C_STAGE", "1").strip() == "0":
         return "ctypes (EPS_COSIM_C_STAGE=0)"
     if load() is not None:
-        return "the C helper (cosim/fmi_stage.c)"
+        return "the C helper (cosim/fmi/fmi_stage.c)"
     return f"ctypes (the C helper is unavailable: {_state.get('problem')})"

@@ -1,4 +1,4 @@
-/* cosim._fmi_stage: one FMU's part of a communication step in one call.
+/* cosim.fmi._fmi_stage: one FMU's part of a communication step in one call.
  *
  * The master's compiled loop (cosim/master.py) calls, per FMU and step,
  * fmi2SetReal, fmi2DoStep and fmi2GetReal.  Through ctypes each call costs
@@ -10,8 +10,8 @@
  * call.  The FMI calls are the same, with the same arguments, in the same
  * order: the results are bit for bit those of the ctypes way.
  *
- * Compiled and loaded by cosim/fmi_stage.py; without a C compiler the master
- * keeps to ctypes.
+ * Compiled and loaded by cosim/fmi/fmi_stage.py, with fmpy's FMI 2.0 headers; without
+ * a C compiler the master keeps to ctypes.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -21,12 +21,8 @@
 #include <stdlib.h>
 #include <string.h>
 
-typedef void *fmi2Component;
-typedef unsigned int fmi2ValueReference;
-typedef int fmi2Status; /* fmi2OK = 0, fmi2Warning = 1, fmi2Discard = 2, fmi2Error, fmi2Fatal, fmi2Pending */
-typedef fmi2Status (*SetReal)(fmi2Component, const fmi2ValueReference[], size_t, const double[]);
-typedef fmi2Status (*GetReal)(fmi2Component, const fmi2ValueReference[], size_t, double[]);
-typedef fmi2Status (*DoStep)(fmi2Component, double, double, int);
+/* The FMI 2.0 standard's types and function types, from the headers fmpy ships (fmpy/c-code, on -I). */
+#include "fmi2FunctionTypes.h"
 
 /* Which call a failure came from (Stage.failed_call). */
 enum { CALL_NONE, CALL_SET_REAL, CALL_DO_STEP, CALL_GET_REAL };
@@ -34,9 +30,9 @@ static const char *const CALL_NAMES[] = {"", "fmi2SetReal", "fmi2DoStep", "fmi2G
 
 typedef struct {
     PyObject_HEAD
-    SetReal set_real;
-    DoStep do_step;
-    GetReal get_real;
+    fmi2SetRealTYPE *set_real;
+    fmi2DoStepTYPE *do_step;
+    fmi2GetRealTYPE *get_real;
     fmi2Component component;
     int release_gil; /* for FMUs that may call back from threads of their own */
     Py_buffer values; /* the master's array of doubles, held for the Stage's life */
@@ -161,9 +157,9 @@ static int Stage_init(Stage *self, PyObject *args, PyObject *kwargs)
     PyMem_Free(refs);
     PyMem_Free(slots);
     PyMem_Free(out_refs);
-    self->set_real = (SetReal)(uintptr_t)set_real;
-    self->do_step = (DoStep)(uintptr_t)do_step;
-    self->get_real = (GetReal)(uintptr_t)get_real;
+    self->set_real = (fmi2SetRealTYPE *)(uintptr_t)set_real;
+    self->do_step = (fmi2DoStepTYPE *)(uintptr_t)do_step;
+    self->get_real = (fmi2GetRealTYPE *)(uintptr_t)get_real;
     self->component = (fmi2Component)(uintptr_t)component;
     self->output_offset = output_offset;
     self->release_gil = release_gil;
@@ -209,7 +205,7 @@ static int two_times(Stage *self, PyObject *const *args, Py_ssize_t nargs, doubl
 static fmi2Status run(Stage *self, int part, double t, double h)
 {
     const double *values = self->values.buf;
-    fmi2Status status = 0;
+    fmi2Status status = fmi2OK;
     self->failed_call = CALL_NONE;
     if ((part & 1) && self->n_inputs > 0)
         for (size_t i = 0; i < self->n_inputs; ++i)
@@ -221,7 +217,7 @@ static fmi2Status run(Stage *self, int part, double t, double h)
             self->failed_call = CALL_SET_REAL;
     }
     if ((part & 2) && self->failed_call == CALL_NONE) {
-        status = self->do_step(self->component, t, h, 1);
+        status = self->do_step(self->component, t, h, fmi2True);
         if (status > 1)
             self->failed_call = CALL_DO_STEP;
     }
@@ -235,7 +231,7 @@ static fmi2Status run(Stage *self, int part, double t, double h)
     if ((part & 4) && self->failed_call == CALL_NONE && self->n_outputs > 0)
         memcpy((double *)self->values.buf + self->output_offset, self->outputs,
                self->n_outputs * sizeof *self->outputs);
-    return self->failed_call == CALL_NONE ? 0 : status;
+    return self->failed_call == CALL_NONE ? fmi2OK : status;
 }
 
 static PyObject *Stage_advance(Stage *self, PyObject *const *args, Py_ssize_t nargs)
@@ -295,7 +291,7 @@ static PyGetSetDef Stage_getset[] = {
 
 static PyTypeObject StageType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "cosim._fmi_stage.Stage",
+    .tp_name = "cosim.fmi._fmi_stage.Stage",
     .tp_doc = "Stage(set_real, do_step, get_real, component, values, input_refs, input_slots, output_refs, "
               "output_offset, release_gil): one FMU's FMI calls of a communication step. The first four "
               "are addresses; values is the master's array('d'), input_slots index it, and the outputs "

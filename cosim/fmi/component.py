@@ -1,0 +1,471 @@
+"""An FMI 2.0 co-simulation FMU as a component of the master, through fmpy.
+
+:class:`FmuComponent` calls the FMI 2.0 functions of the FMU's shared
+library directly, with value-reference arrays prepared once: fmpy's
+convenience wrappers cost microseconds per call.
+"""
+
+import ctypes
+import operator
+import tempfile
+import weakref
+from array import array
+from pathlib import Path
+
+from ..components import Component, ComponentError, StepCode, VariableInfo, _overrides_bind_step
+from . import fmi_stage
+
+__all__ = ["FmuComponent", "extract_fmu", "fmi2_callbacks"]
+
+_STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
+_FATAL = 4
+
+
+_extracted = {}
+
+
+def extract_fmu(path):
+    """Unzip an FMU once per process (keyed by path and modification time)."""
+    import fmpy
+
+    path = Path(path).resolve()
+    key = (str(path), path.stat().st_mtime_ns)
+    folder = _extracted.get(key)
+    if folder is None or not Path(folder).is_dir():
+        folder = fmpy.extract(str(path), unzipdir=tempfile.mkdtemp(prefix=f"eps_{path.stem}_"))
+        _extracted[key] = folder
+    return folder
+
+
+def _read_description(name, path):
+    """fmpy's model description of ``path``, or a ComponentError naming the file and the problem."""
+    import zipfile
+    from xml.etree import ElementTree
+
+    from fmpy import read_model_description
+
+    if not path.exists():
+        raise ComponentError(f"{name}: FMU file {path} does not exist")
+    if path.is_dir():
+        raise ComponentError(f"{name}: {path} is a folder; give the .fmu file")
+    if not zipfile.is_zipfile(path):
+        raise ComponentError(f"{name}: {path} is not an FMU: not a zip archive")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            archive.getinfo("modelDescription.xml")
+    except KeyError:
+        raise ComponentError(f"{name}: {path} is not an FMU: the archive has no modelDescription.xml") from None
+    except Exception as error:
+        raise ComponentError(f"{name}: {path} is not a readable zip archive: {error}") from None
+    try:
+        with zipfile.ZipFile(path) as archive, archive.open("modelDescription.xml") as xml:
+            version = next(ElementTree.iterparse(xml, events=("start",)))[1].get("fmiVersion")
+    except Exception as error:
+        text = " ".join(str(error).split())
+        raise ComponentError(f"{name}: {path} has an unreadable modelDescription.xml: {text}") from None
+    if version != "2.0":
+        raise ComponentError(f"{name}: {path} is an FMI {version or '(no fmiVersion)'} FMU; "
+                             "only FMI 2.0 co-simulation FMUs are supported")
+    try:
+        return read_model_description(str(path), validate=False)
+    except Exception as error:
+        text = " ".join(str(error).split())
+        raise ComponentError(f"{name}: {path} has an unreadable modelDescription.xml: {text}") from None
+
+
+def fmi2_callbacks(log):
+    """FMI 2.0 callback functions whose logger appends ``(status, message)`` to the list ``log``.
+
+    Keep the returned object alive as long as the instance: the FMU holds its pointer.
+    FMI 2.0 makes the message a printf format; ctypes cannot read the variable
+    arguments, so only the one conversion a message without arguments can hold,
+    ``%%``, is applied (eps-cosim's FMUs pass their text that way).
+    """
+    from fmpy import calloc, free
+    from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
+                           fmi2CallbackLoggerTYPE)
+
+    def logger(env, instance, status, category, message):
+        log.append((status, message.decode("utf-8", "replace").replace("%%", "%")))
+
+    callbacks = fmi2CallbackFunctions()
+    callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+    callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+    callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+    return callbacks
+
+
+class FmuComponent(Component):
+    """An FMI 2.0 co-simulation FMU as a component, driven through fmpy."""
+
+    kind = "fmu"
+
+    def __init__(self, name, path):
+        from fmpy.fmi2 import FMU2Slave
+
+        self.name = name
+        self.path = Path(path)
+        description = _read_description(name, self.path)
+        if description.fmiVersion != "2.0":
+            raise ComponentError(f"{name}: {self.path} is an FMI {description.fmiVersion} FMU; "
+                                 "only FMI 2.0 co-simulation FMUs are supported")
+        if description.coSimulation is None:
+            raise ComponentError(f"{name}: {self.path} has no co-simulation interface "
+                                 "(model exchange only); an FMI 2.0 co-simulation FMU is needed")
+        self.description = description
+        self.model_name = description.modelName
+        self.variables = {
+            v.name: VariableInfo(v.name, v.causality, v.type, v.unit or "", v.description or "",
+                                 v.valueReference)
+            for v in description.modelVariables
+        }
+        self.log = []
+        callbacks = fmi2_callbacks(self.log)
+        self._callbacks = callbacks  # the FMU keeps the pointer: keep the object alive
+
+        try:
+            folder = extract_fmu(self.path)
+            self.fmu = FMU2Slave(guid=description.guid, unzipDirectory=folder,
+                                 modelIdentifier=description.coSimulation.modelIdentifier,
+                                 instanceName=name)
+        except Exception as error:
+            raise ComponentError(f"{name}: could not load {self.path} (a corrupt archive, or no binary "
+                                 f"for this platform?): {error}") from None
+        try:
+            self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
+        except Exception as error:
+            raise ComponentError(f"{name}: could not instantiate {self.path}: {error}{self._log_text()}") from None
+        self._pending = []
+        self._do_step = self.fmu.dll.fmi2DoStep
+        self._component = self.fmu.component
+        # The calls of every step go through a second handle of the same
+        # library, without argtypes, whose per-argument conversion costs more
+        # than the call itself: the arguments are ready ctypes objects.  For an
+        # eps-cosim FMU (its pythonfmu library beside the entry library) it is a
+        # PyDLL handle, so the GIL stays held instead of being released and
+        # taken back around each call: the model's Python code needs it at
+        # once.  Measured: fmi2GetReal of 4 values 2.3 us through fmpy's
+        # function, 0.5 us this way.  Other FMUs keep the GIL released while
+        # they run, as they may call back (the logger) from threads of theirs.
+        library = Path(self.fmu.dll._name)
+        ours = library.with_name(library.stem + ".pythonfmu.so").is_file()
+        self._keeps_gil = ours
+        hot = (ctypes.PyDLL if ours else ctypes.CDLL)(str(library))
+        self._hot = {name: getattr(hot, name) for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep")}
+        self._handle = ctypes.c_void_p(self._component)
+        self._initialized = False
+        self._started = False  # initialize() has made FMI calls since instantiation or reset()
+        self._freed = False
+        self._fatal = False
+        self._stages = weakref.WeakSet()
+
+    def _log_text(self):
+        # One line: pythonfmu's fatal messages contain newlines.
+        messages = [" ".join(message.split()) for status, message in self.log if status >= 2]
+        return ("; FMU log: " + " | ".join(messages[-3:])) if messages else ""
+
+    def _call(self, what, function, *args):
+        try:
+            return function(*args)
+        except Exception as error:
+            if getattr(error, "status", None) == _FATAL:
+                self._fatal = True
+            raise ComponentError(f"{self.name}: {what} failed ({error}){self._log_text()}") from None
+
+    @property
+    def freed(self):
+        return self._freed
+
+    def _check_not_freed(self):
+        # Any call on a freed instance would crash the process.
+        if self._freed:
+            raise ComponentError(f"{self.name}: this FMU instance was freed when its run ended; "
+                                 "make a new component (or master) for each run")
+
+    def set(self, name, value):
+        self._check_not_freed()
+        var = self.variables[name]
+        setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger,
+                  "Boolean": self.fmu.setBoolean, "String": self.fmu.setString}[var.type]
+        if var.type == "Real":
+            value = float(value)
+        elif var.type == "Integer":
+            value = int(value)
+        elif var.type == "String":
+            value = str(value)  # fmpy's setString encodes to UTF-8 itself
+        if self._initialized:
+            self._call(f"setting {name}", setter, [var.value_reference], [value])
+        else:
+            self._pending.append((name, setter, var.value_reference, value))
+
+    def initialize(self, start_time, stop_time):
+        self._check_not_freed()
+        self._started = True
+        fmu = self.fmu
+        self._call("fmi2SetupExperiment", fmu.setupExperiment, None, start_time, stop_time)
+        self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+        for name, setter, vr, value in self._pending:
+            self._call(f"setting {name} = {value!r}", setter, [vr], [value])
+        self._pending = []
+        self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
+        self._initialized = True
+
+    def _references(self, names):
+        for name in names:
+            if self.variables[name].type != "Real":
+                raise ComponentError(f"{self.name}.{name} is {self.variables[name].type}: "
+                                     "only Real variables can be connected or recorded")
+        n = len(names)
+        return (ctypes.c_uint * n)(*[self.variables[name].value_reference for name in names]), n
+
+    def output_reader(self, names, values, offset):
+        refs, n = self._references(names)
+        buffer = (ctypes.c_double * n)()
+        get_real = self._hot["fmi2GetReal"]
+        handle, count = self._handle, ctypes.c_size_t(n)
+        pairs = tuple((offset + j, j) for j in range(n))
+
+        def read():
+            status = get_real(handle, refs, count, buffer)
+            if status > 1:
+                self._raise_call_failure("fmi2GetReal", status)
+            for slot, j in pairs:
+                values[slot] = buffer[j]
+        return read
+
+    def input_writer(self, names, values, slots):
+        refs, n = self._references(names)
+        buffer = (ctypes.c_double * n)()
+        set_real = self._hot["fmi2SetReal"]
+        handle, count = self._handle, ctypes.c_size_t(n)
+        fail = self._raise_call_failure
+
+        if n == 1:
+            (slot,) = slots
+
+            def write():
+                buffer[0] = values[slot]
+                status = set_real(handle, refs, count, buffer)
+                if status > 1:
+                    fail("fmi2SetReal", status)
+        else:
+            pick = operator.itemgetter(*slots)
+
+            def write():
+                buffer[:] = pick(values)
+                status = set_real(handle, refs, count, buffer)
+                if status > 1:
+                    fail("fmi2SetReal", status)
+        return write
+
+    def stage(self, input_names, slots, values, output_names, offset):
+        if not input_names or not output_names:
+            return super().stage(input_names, slots, values, output_names, offset)
+        refs_in, n_in = self._references(input_names)
+        refs_out, n_out = self._references(output_names)
+        buffer_in, buffer_out = (ctypes.c_double * n_in)(), (ctypes.c_double * n_out)()
+        count_in, count_out = ctypes.c_size_t(n_in), ctypes.c_size_t(n_out)
+        get_real, set_real, do_step = (self._hot[name] for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"))
+        handle, c_double = self._handle, ctypes.c_double
+        end = offset + n_out
+        pick = operator.itemgetter(*slots)
+        single = n_in == 1
+
+        fail = self._raise_call_failure
+
+        def advance(t, h):
+            if single:
+                buffer_in[0] = pick(values)
+            else:
+                buffer_in[:] = pick(values)
+            status = set_real(handle, refs_in, count_in, buffer_in)
+            if status > 1:
+                fail("fmi2SetReal", status)
+            status = do_step(handle, c_double(t), c_double(h), 1)
+            if status > 1:
+                return status
+            status = get_real(handle, refs_out, count_out, buffer_out)
+            if status > 1:
+                fail("fmi2GetReal", status)
+            values[offset:end] = buffer_out
+            return 0
+        return advance
+
+    def step_code(self, prefix, values, input_names, slots, output_names, offset):
+        if _overrides_bind_step(self, FmuComponent):
+            return super().step_code(prefix, values, input_names, slots, output_names, offset)
+        stage = self.c_stage(values, input_names, slots, output_names, offset)
+        if stage is not None:
+            return self._c_stage_code(stage, prefix, input_names, output_names)
+        # The inputs element by element: filling a ctypes array by slice costs
+        # several times more.
+        p = prefix
+        code = StepCode(uses_ctypes_times=True)
+        ns = code.namespace
+        ns.update({p + "handle": self._handle, p + "call_failed": self._raise_call_failure,
+                   p + "do_step": self._hot["fmi2DoStep"], p + "step_failed": self.raise_step_failure})
+        if input_names:
+            refs, n = self._references(input_names)
+            ns.update({p + "set_real": self._hot["fmi2SetReal"], p + "input_refs": refs,
+                       p + "input_count": ctypes.c_size_t(n), p + "inputs": (ctypes.c_double * n)()})
+            code.set_inputs = [f"{p}inputs[{j}] = values[{slot}]" for j, slot in enumerate(slots)] + [
+                f"status = {p}set_real({p}handle, {p}input_refs, {p}input_count, {p}inputs)",
+                "if status > 1:",
+                f"    {p}call_failed('fmi2SetReal', status)"]
+        code.step = [f"status = {p}do_step({p}handle, t_c, h_c, 1)",
+                     "if status > 1:",
+                     f"    {p}step_failed(status, t, h)"]
+        if output_names:
+            refs, n = self._references(output_names)
+            # The FMU writes into a scratch array (after a failed fmi2GetReal FMI
+            # leaves the outputs undefined), copied as a whole on success.
+            scratch = array("d", bytes(8 * n))
+            ns.update({p + "get_real": self._hot["fmi2GetReal"], p + "output_refs": refs,
+                       p + "output_count": ctypes.c_size_t(n), p + "scratch": scratch,
+                       p + "outputs": (ctypes.c_double * n).from_buffer(scratch)})
+            code.get_outputs = [
+                f"status = {p}get_real({p}handle, {p}output_refs, {p}output_count, {p}outputs)",
+                "if status > 1:",
+                f"    {p}call_failed('fmi2GetReal', status)",
+                f"values[{offset}:{offset + n}] = {p}scratch"]
+        return code
+
+    def c_stage(self, values, input_names, slots, output_names, offset):
+        """A :mod:`cosim.fmi_stage` Stage making this FMU's calls of a step from C, or None.
+
+        None when the C helper is not available here.  ``values`` must be an
+        ``array('d')``; the arguments are as for :meth:`step_code`.
+        """
+        helper = fmi_stage.load()
+        if helper is None:
+            return None
+
+        def address(function):
+            return ctypes.cast(function, ctypes.c_void_p).value
+
+        self._check_not_freed()
+        input_refs = self._references(input_names)[0] if input_names else ()
+        output_refs = self._references(output_names)[0] if output_names else ()
+        stage = helper.Stage(
+            set_real=address(self._hot["fmi2SetReal"]), do_step=address(self._hot["fmi2DoStep"]),
+            get_real=address(self._hot["fmi2GetReal"]), component=self._handle.value, values=values,
+            input_refs=list(input_refs), input_slots=list(slots), output_refs=list(output_refs),
+            output_offset=offset, release_gil=not self._keeps_gil)
+        # terminate() closes it: a Stage kept beyond the instance refuses calls instead of crashing.
+        self._stages.add(stage)
+        return stage
+
+    def raise_stage_failure(self, stage, status, t, h):
+        """Raise :class:`ComponentError` for ``stage.advance(t, h)`` having returned ``status``."""
+        if stage.failed_call == "fmi2DoStep":
+            self.raise_step_failure(status, t, h)
+        self._raise_call_failure(stage.failed_call, status)
+
+    def _c_stage_code(self, stage, p, input_names, output_names):
+        def failed(status, t, h):
+            self.raise_stage_failure(stage, status, t, h)
+
+        code = StepCode(namespace={p + "advance": stage.advance, p + "do_step": stage.do_step,
+                                   p + "failed": failed, p + "step_failed": self.raise_step_failure,
+                                   p + "call_failed": self._raise_call_failure})
+        code.whole = [f"status = {p}advance(t, h)", "if status:", f"    {p}failed(status, t, h)"]
+        code.step = [f"status = {p}do_step(t, h)", "if status:", f"    {p}step_failed(status, t, h)"]
+        if input_names:
+            code.namespace[p + "set_inputs"] = stage.set_inputs
+            code.set_inputs = [f"status = {p}set_inputs()", "if status:",
+                               f"    {p}call_failed('fmi2SetReal', status)"]
+        if output_names:
+            code.namespace[p + "get_outputs"] = stage.get_outputs
+            code.get_outputs = [f"status = {p}get_outputs()", "if status:",
+                                f"    {p}call_failed('fmi2GetReal', status)"]
+        return code
+
+    def _raise_call_failure(self, call, status):
+        self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
+        raise ComponentError(f"{self.name}: {call} failed{self._log_text()}")
+
+    def step(self, t, h):
+        status = self._do_step(self._component, t, h, 1)
+        if status > 1:
+            raise ComponentError(self.step_failure(status, t, h))
+
+    def step_failure(self, status, t, h):
+        """The message for a failed fmi2DoStep (and, after fmi2Fatal, no more calls)."""
+        if status == _FATAL:
+            self._fatal = True
+        if status in (2, 3) and any(message.startswith("KeyboardInterrupt") for _, message in self.log[-2:]):
+            # Ctrl-C landed in the FMU's Python code (eps-cosim FMUs then refuse the step):
+            # the run was interrupted, it did not fail.
+            raise KeyboardInterrupt
+        label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
+        return f"{self.name}: fmi2DoStep(t={t:.6g}, h={h:.6g}) returned fmi2{label}{self._log_text()}"
+
+    def bind_step(self):
+        """A ``step(t, h)`` that returns the FMI status instead of raising, for the master's loop."""
+        do_step = self._hot["fmi2DoStep"]
+        handle = self._handle
+        c_double = ctypes.c_double
+
+        def step(t, h):
+            return do_step(handle, c_double(t), c_double(h), 1)
+        return step
+
+    def reset(self):
+        """Make the instance as new, for another run without reading and instantiating the FMU again.
+
+        Values given to :meth:`set` and not yet applied are dropped.  If the
+        instance has been initialised (or tried to be), it gets
+        ``fmi2Terminate`` (when initialised) and ``fmi2Reset``, and the log is
+        cleared; :meth:`set` and :meth:`initialize` then start the next run
+        as on a fresh instance.  A master's :meth:`terminate` frees the
+        instance instead: a subclass that reuses instances makes its
+        ``terminate`` call this.
+
+        Returns
+        -------
+        bool
+            Whether the FMU was reset (False: it had not been initialised,
+            and only the pending values were dropped).
+
+        Raises
+        ------
+        ComponentError
+            When the instance was freed, reported ``fmi2Fatal``, or
+            ``fmi2Terminate`` or ``fmi2Reset`` failed: it cannot be reused,
+            and :meth:`terminate` frees it.
+        """
+        self._check_not_freed()
+        self._pending = []
+        if not self._started:
+            return False
+        if self._fatal:
+            raise ComponentError(f"{self.name}: the FMU reported fmi2Fatal; the instance cannot be reset")
+        if self._initialized:
+            self._call("fmi2Terminate", self.fmu.terminate)
+            self._initialized = False
+        self._call("fmi2Reset", self.fmu.reset)
+        self._started = False
+        self.log.clear()
+        return True
+
+    def terminate(self):
+        if self._freed:
+            return
+        self._freed = True
+        for stage in list(self._stages):
+            stage.close()
+        if self._fatal:
+            # FMI 2.0 allows no call after fmi2Fatal; pythonfmu has already
+            # destroyed the Python side, and fmi2FreeInstance would free it twice.
+            return
+        try:
+            if self._initialized:
+                self.fmu.terminate()
+        except Exception:
+            pass
+        try:
+            # Free the instance but keep the library loaded: other instances of
+            # the same FMU may still use it.
+            self.fmu.fmi2FreeInstance(self._component)
+        except Exception:
+            pass

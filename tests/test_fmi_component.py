@@ -1,0 +1,73 @@
+"""FmuComponent (cosim/fmi/component.py): reusing an instance with reset()."""
+
+from array import array
+
+import pytest
+
+from cosim.components import ComponentError
+from cosim.fmi import FmuComponent
+
+STEP = 1e-4
+
+
+def _run(plant, steps=50, J1=None):
+    """Initialise, drive the plant with a constant motor torque, and return its tau_s after each step."""
+    if J1 is not None:
+        plant.set("J1", J1)
+    plant.initialize(0.0, 1.0)
+    values = array("d", [0.3, 0.0, 1.5, 0.0])
+    write = plant.input_writer(["tau_h", "tau_l", "tau_a_ref"], values, [0, 1, 2])
+    read = plant.output_reader(["tau_s"], values, 3)
+    trace = []
+    for k in range(steps):
+        write()
+        plant.step(k * STEP, STEP)
+        read()
+        trace.append(values[3])
+    return trace
+
+
+def test_a_reset_instance_runs_as_a_fresh_one_bit_for_bit(fmu_paths):
+    fresh = FmuComponent("plant", fmu_paths["plant"])
+    reused = FmuComponent("plant", fmu_paths["plant"])
+    try:
+        expected = _run(fresh, J1=0.06)
+        first = _run(reused, J1=0.03)  # another parameter, so a leak would show
+        assert reused.reset() is True
+        assert reused.log == []
+        again = _run(reused, J1=0.06)
+        assert again == expected and again != first
+    finally:
+        fresh.terminate()
+        reused.terminate()
+
+
+def test_reset_before_initialize_drops_the_pending_values_and_makes_no_fmi_call(fmu_paths):
+    plant = FmuComponent("plant", fmu_paths["plant"])
+    default = FmuComponent("plant", fmu_paths["plant"])
+    try:
+        plant.set("J1", 0.03)
+        assert plant.reset() is False  # nothing to reset: the value was not yet applied
+        assert _run(plant) == _run(default)
+    finally:
+        plant.terminate()
+        default.terminate()
+
+
+def test_a_freed_instance_cannot_be_reset(fmu_paths):
+    plant = FmuComponent("plant", fmu_paths["plant"])
+    _run(plant, steps=2)
+    plant.terminate()
+    with pytest.raises(ComponentError, match="was freed"):
+        plant.reset()
+
+
+def test_an_instance_that_reported_fatal_cannot_be_reset(fmu_paths):
+    plant = FmuComponent("plant", fmu_paths["plant"])
+    try:
+        _run(plant, steps=2)
+        plant._fatal = True  # as after an fmi2Fatal status: FMI 2.0 allows no further call
+        with pytest.raises(ComponentError, match="fmi2Fatal"):
+            plant.reset()
+    finally:
+        plant.terminate()
