@@ -331,7 +331,7 @@ class FmuComponent(Component):
         return code
 
     def c_stage(self, values, input_names, slots, output_names, offset):
-        """A :mod:`cosim.fmi_stage` Stage making this FMU's calls of a step from C, or None.
+        """A :mod:`cosim.fmi.fmi_stage` Stage making this FMU's calls of a step from C, or None.
 
         None when the C helper is not available here.  ``values`` must be an
         ``array('d')``; the arguments are as for :meth:`step_code`.
