@@ -1,17 +1,18 @@
 """Co-simulation components behind one interface: the interface, cores and signal sources.
 
 The master (:mod:`cosim.master`) sees every component as a
-:class:`Component`: named variables with a causality and a type, values set
-before initialisation, then ``step(t, h)``.  For the hot loop each component
-describes its part of a communication step as a few lines of Python
-(:meth:`Component.step_code`: set the inputs, step, get the outputs), which
-the master compiles, with every component's, into one straight loop over
-its flat array of signal values: no calls between components, no per-step
-tuples or lists.  Components that know no better give calls to the
-closures :meth:`Component.input_writer`, ``bind_step`` and
-:meth:`Component.output_reader`, and so do cores and FMUs whose
-``bind_step`` was replaced (a wrapper around the step).  The master no
-longer calls :meth:`Component.stage`: overriding it changes nothing there.
+:class:`Component`: named variables with a causality and a type, values
+set before :meth:`~Component.initialize`, then steps.  A component offers
+its step three ways, each built on the one below:
+
+* :meth:`Component.step_code`: its part of a communication step as lines
+  of Python, which the master compiles, with every component's, into one
+  loop over its flat array of signal values (no calls between components);
+* :meth:`Component.stage`: one closure that sets the inputs, steps and
+  reads the outputs, for loops that drive one component by hand;
+* :meth:`Component.bind_step`, with :meth:`Component.input_writer` and
+  :meth:`Component.output_reader`: the closures that the generic versions
+  of the two above call.
 
 FMUs are components too: :class:`cosim.fmi.FmuComponent`.
 """
@@ -95,6 +96,7 @@ class Component:
         raise NotImplementedError
 
     def initialize(self, start_time, stop_time):
+        """Initialise at ``start_time`` (``stop_time`` may be None) with the values given to :meth:`set`."""
         raise NotImplementedError
 
     def output_reader(self, names, values, offset):
@@ -109,7 +111,16 @@ class Component:
         """A closure that sets inputs ``names`` from ``values[slot]``, slot by slot."""
         raise NotImplementedError
 
-    def step(self, t, h):
+    def bind_step(self):
+        """A function ``step(t, h)`` that advances the component from ``t`` by ``h``.
+
+        It uses the inputs last written and returns a status instead of
+        raising for a refused step: 0 or None when the step went well, 1 for
+        a warning, above 1 for a failure (FMI's fmi2Discard, fmi2Error,
+        fmi2Fatal); :meth:`step_failure` words it.  The generic
+        :meth:`stage` and :meth:`step_code` call it; a wrapper set on an
+        instance (``component.bind_step = ...``) is called by the master.
+        """
         raise NotImplementedError
 
     def stage(self, input_names, slots, values, output_names, offset):
@@ -117,10 +128,11 @@ class Component:
 
         For a loop that drives one component by hand (the identification
         runner); the master compiles :meth:`step_code` instead.  The same as
-        :meth:`input_writer`, the step and :meth:`output_reader` one after
-        another (subclasses fuse them into one closure, which saves the calls
-        in between).  ``advance`` returns the step's FMI status when it is
-        above fmi2Warning (the outputs are then not read), else 0.
+        :meth:`input_writer`, :meth:`bind_step`'s step and
+        :meth:`output_reader` one after another (subclasses fuse them into
+        one closure, which saves the calls in between).  ``advance`` returns
+        the step's status when it is above fmi2Warning (the outputs are then
+        not read), else 0.
         """
         write = self.input_writer(input_names, values, slots) if input_names else None
         read = self.output_reader(output_names, values, offset) if output_names else None
@@ -144,8 +156,8 @@ class Component:
         outputs ``output_names`` go to ``values[offset:offset+len(output_names)]``,
         ``values`` being the master's ``array('d')`` of signals.
         This generic version calls the closures :meth:`input_writer`,
-        ``bind_step`` and :meth:`output_reader`; subclasses write the work
-        itself into the lines.
+        :meth:`bind_step` and :meth:`output_reader`; subclasses write the
+        work itself into the lines.
 
         Returns
         -------
@@ -174,7 +186,7 @@ class Component:
         raise ComponentError(self.step_failure(status, t, h))
 
     def terminate(self):
-        pass
+        """End the run and release what the component holds (the master calls it when a run ends)."""
 
     def describe_variables(self, causality=None):
         """Names of the variables of one causality (all when None), for messages."""
@@ -223,11 +235,8 @@ class CoreComponent(Component):
                     setattr(core, name, values[slot])
         return write
 
-    def step(self, t, h):
-        self.core.step(t, h)
-
     def bind_step(self):
-        """The core's bound ``step``, for the master's loop."""
+        """The core's bound ``step`` (it returns None, and raises when the core fails)."""
         return self.core.step
 
     def step_code(self, prefix, values, input_names, slots, output_names, offset):
@@ -251,7 +260,8 @@ class SignalComponent(Component):
     name : str
     signals : dict
         ``{output name: function of t}``.  Like the other components, the
-        value is evaluated at ``t`` in ``step(t, h)`` and holds over the step.
+        value is evaluated at ``t`` in the step from ``t`` to ``t + h`` and
+        holds over the step.
     """
 
     kind = "signal"
@@ -282,10 +292,10 @@ class SignalComponent(Component):
     def input_writer(self, names, values, slots):
         raise KeyError(f"{self.name} has no inputs")
 
-    def step(self, t, h):
-        current = self.values
-        for key, function in self.signals.items():
-            current[key] = function(t)
-
     def bind_step(self):
-        return self.step
+        current, signals = self.values, self.signals
+
+        def step(t, h):
+            for key, function in signals.items():
+                current[key] = function(t)
+        return step

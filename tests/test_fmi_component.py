@@ -1,7 +1,5 @@
 """FmuComponent (cosim/fmi/component.py): reusing an instance with reset()."""
 
-from array import array
-
 import pytest
 
 from cosim.components import ComponentError
@@ -15,14 +13,11 @@ def _run(plant, steps=50, J1=None):
     if J1 is not None:
         plant.set("J1", J1)
     plant.initialize(0.0, 1.0)
-    values = array("d", [0.3, 0.0, 1.5, 0.0])
-    write = plant.input_writer(["tau_h", "tau_l", "tau_a_ref"], values, [0, 1, 2])
-    read = plant.output_reader(["tau_s"], values, 3)
+    values = [0.3, 0.0, 1.5, 0.0]
+    advance = plant.stage(["tau_h", "tau_l", "tau_a_ref"], [0, 1, 2], values, ["tau_s"], 3)
     trace = []
     for k in range(steps):
-        write()
-        plant.step(k * STEP, STEP)
-        read()
+        assert advance(k * STEP, STEP) == 0
         trace.append(values[3])
     return trace
 

@@ -136,7 +136,6 @@ class FmuComponent(Component):
         except Exception as error:
             raise ComponentError(f"{name}: could not instantiate {self.path}: {error}{self._log_text()}") from None
         self._pending = []
-        self._do_step = self.fmu.dll.fmi2DoStep
         self._component = self.fmu.component
         # The calls of every step go through a second handle of the same
         # library, without argtypes, whose per-argument conversion costs more
@@ -383,11 +382,6 @@ class FmuComponent(Component):
     def _raise_call_failure(self, call, status):
         self._fatal = self._fatal or status == _FATAL  # then no more FMI calls
         raise ComponentError(f"{self.name}: {call} failed{self._log_text()}")
-
-    def step(self, t, h):
-        status = self._do_step(self._component, t, h, 1)
-        if status > 1:
-            raise ComponentError(self.step_failure(status, t, h))
 
     def step_failure(self, status, t, h):
         """The message for a failed fmi2DoStep (and, after fmi2Fatal, no more calls)."""
