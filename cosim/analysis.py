@@ -53,6 +53,8 @@ __all__ = [
     "default_kv",
     "default_sections",
     "check_sections",
+    "plant_polynomials",
+    "loop_state_space",
     "LoopTransferFunctions",
     "transfer_functions",
     "Loop",
@@ -172,7 +174,20 @@ def _check_kv(kv):
     return kv
 
 
-def _plant_polynomials(pp):
+def plant_polynomials(pp):
+    """The two-mass plant's polynomials in ``s`` (coefficients, highest power first).
+
+    Parameters
+    ----------
+    pp : dict
+        Plant parameters ``J1, C1, J2, C2, K`` (:func:`plant_parameters`).
+
+    Returns
+    -------
+    g1, g2, den : numpy.ndarray
+        ``G1 = g1/den`` (``tau_a -> -tau_s``) and ``G2 = g2/den``
+        (``tau_h -> tau_s``) share the denominator ``den``.
+    """
     j1, c1, j2, c2, k = pp["J1"], pp["C1"], pp["J2"], pp["C2"], pp["K"]
     den = np.array([j1 * j2, j1 * c2 + j2 * c1, c1 * c2 + (j1 + j2) * k, (c1 + c2) * k])
     g1 = np.array([k * j1, k * c1])
@@ -232,7 +247,7 @@ def transfer_functions(sections=None, kv=None, plant=None):
     pp = plant_parameters(plant)
     sections = default_sections() if sections is None else check_sections(sections)
     kv = _check_kv(kv)
-    g1n, g2n, den = _plant_polynomials(pp)
+    g1n, g2n, den = plant_polynomials(pp)
     g1 = control.tf(g1n, den)
     g2 = control.tf(g2n, den)
     wm = pp["omega_m"]
@@ -268,7 +283,7 @@ class Loop:
         self.plant = plant_parameters(plant)
         self.sections = default_sections() if sections is None else check_sections(sections)
         self.kv = _check_kv(kv)
-        self._g1, self._g2, self._den = _plant_polynomials(self.plant)
+        self._g1, self._g2, self._den = plant_polynomials(self.plant)
         self._ss = None
 
     # frequency responses -------------------------------------------------
@@ -312,7 +327,7 @@ class Loop:
     def state_space(self):
         """Minimal realisation ``(A, B, C, D)`` of L (input tau_s error, output tau_s)."""
         if self._ss is None:
-            self._ss = _loop_state_space(self.plant, self.sections, self.kv)
+            self._ss = loop_state_space(self.plant, self.sections, self.kv)
         return self._ss
 
     def closed_loop(self, gain=1.0):
@@ -367,7 +382,24 @@ def _series(first, second):
     return a, b, c, d2 * d1
 
 
-def _loop_state_space(pp, sections, kv):
+def loop_state_space(pp, sections, kv):
+    """State space ``(A, B, C, D)`` of the open loop ``L = P_eq G_m H`` from ``tau_s`` to ``-tau_s``.
+
+    Parameters
+    ----------
+    pp : dict
+        Plant parameters, :data:`LINEAR_PLANT_PARAMETERS` among them.
+    sections : sequence of (p, z)
+        The lead-lag cascade, rad/s.
+    kv : float
+        The torque map's gain ``K_v``.
+
+    Returns
+    -------
+    a : numpy.ndarray, (n, n)
+    b, c : numpy.ndarray, (n,)
+    d : float
+    """
     j1, c1, j2, c2, k, wm = (pp[n] for n in LINEAR_PLANT_PARAMETERS)
     # controller: K_v, then each section (s/z + 1)/(s/p + 1) = p/z + (p/z)(z - p)/(s + p)
     system = (np.zeros((0, 0)), np.zeros(0), np.zeros(0), kv)

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .analysis import (_loop_state_space, _plant_polynomials, analyze, check_sections, default_kv,
-                       hinf_tzw_with_delay, linf_norm, plant_parameters)
+from .analysis import (analyze, check_sections, default_kv, hinf_tzw_with_delay, linf_norm, loop_state_space,
+                       plant_parameters, plant_polynomials)
 from .core import CONTROLLER
 from .core.controller import MAX_SECTIONS
 
@@ -292,7 +292,7 @@ class Evaluator:
         self.w = np.logspace(math.log10(w_lo), math.log10(w_hi), n)
         self.logw = np.log(self.w)
         self.s = 1j * self.w
-        self._num, _, self._den = _plant_polynomials(self.plant)
+        self._num, _, self._den = plant_polynomials(self.plant)
         self.base = self._base(self.w)
         self.calls = 0
 
@@ -650,7 +650,7 @@ def _polish(evaluator, objective, structure, p_min, p_max, u0, f0):
             poles, zeros = decode_batch(np.asarray(u)[None, :], structure, p_min, p_max)
             gm, pm, _ = evaluator.margins(poles, zeros)
             sections = tuple(zip(poles[0], zeros[0]))
-            a, b, c, _ = _loop_state_space(evaluator.plant, sections, evaluator.kv)
+            a, b, c, _ = loop_state_space(evaluator.plant, sections, evaluator.kv)
             acl = a - 0.5 * np.outer(b, c)
             norm, _ = linf_norm(acl, b, 0.5 * c, rtol=1e-10)
             value = cost(gm[0], pm[0], evaluator.a, evaluator.b)

@@ -45,6 +45,7 @@ __all__ = [
     "write_outputs",
     "build_master",
     "run_scenario",
+    "ProgressBar",
 ]
 
 #: The EPS loop: the plant's outputs feed driver, tire and controller, theirs feed the plant.
@@ -370,7 +371,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     step = scenario.step if step is None else float(step)
 
     if progress is None and not quiet:
-        progress = _ProgressBar(f"{name} {label}")
+        progress = ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
     # Only now, with the system wired and checked, are earlier results replaced.
     files = prepare_output(out_dir, master)
@@ -451,7 +452,7 @@ def write_outputs(result, title):
     files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
 
 
-class _ProgressBar:
+class ProgressBar:
     """A one-line progress bar on stderr, shown only on a terminal and for runs over ~2 s."""
 
     def __init__(self, label):

@@ -732,7 +732,7 @@ def test_ctrl_c_keeps_the_csv_and_says_interrupted(capsys, tmp_path, monkeypatch
                 Interrupting.hits += 1
                 raise KeyboardInterrupt
 
-    monkeypatch.setattr(cosim.scenarios, "_ProgressBar", Interrupting)
+    monkeypatch.setattr(cosim.scenarios, "ProgressBar", Interrupting)
     out = tmp_path / "o"
     status = main(["run", "parking", "--stop-time", "0.5", "--out", str(out)] + built(fmu_paths, "plant", "controller"))
     printed, err = capsys.readouterr()

@@ -146,7 +146,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         no stop time or step (in the file or given).
     """
     from ..paper import TABLE_IV
-    from ..scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, ScenarioResult, _ProgressBar, prepare_output,
+    from ..scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, ProgressBar, ScenarioResult, prepare_output,
                              tau_s_metrics, write_outputs)
 
     system = path if isinstance(path, SspSystem) else read_ssp(path)
@@ -167,7 +167,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         limits = {"plant.tau_s": DIVERGENCE_LIMIT} if "plant.tau_s" in outputs else {}
 
         if progress is None and not quiet:
-            progress = _ProgressBar(f"{system.name} (SSP)")
+            progress = ProgressBar(f"{system.name} (SSP)")
         master = build_ssp_master(system, algorithm=algorithm, params=params)
         files = prepare_output(out_dir, master)  # only once the system is wired and checked
         csv_path = files.get("csv")
