@@ -1,0 +1,197 @@
+"""Sweeps on Dask clusters: resume, determinism whatever the batching, failures (cosim/sweep/execution.py).
+
+Every cluster and subprocess started here is shut down in a ``finally``, and
+everything that waits has a timeout.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+from scipy.stats import spearmanr
+from sweep_helpers import COSIM_ARGS, SAMPLES, WAIT, by_sample, cosim_spec, read_rows
+
+from cosim import sweep
+from cosim.cli import main
+from cosim.paper import TABLE_IV
+from cosim.sweep import SweepError, SweepSpec, evaluate_samples, generate_samples, run_sweep
+
+
+def test_ctrl_c_stops_the_sweep_and_keeps_the_finished_samples(interrupted_then_resumed):
+    _, interrupted, _ = interrupted_then_resumed
+    assert interrupted["status"] == 130, interrupted["stderr"]
+    assert "run the same command again" in interrupted["stderr"] and "Traceback" not in interrupted["stderr"]
+    assert 1 <= len(interrupted["rows"]) < SAMPLES
+    assert interrupted["summary"]["status"] == "interrupted"
+    assert interrupted["summary"]["finished"] == len(interrupted["rows"])
+
+
+def test_the_same_command_resumes_on_a_local_cluster(interrupted_then_resumed, capsys, fmu_paths):
+    out, interrupted, status = interrupted_then_resumed
+    assert status == 0
+    summary = json.loads((out / "summary.json").read_text())
+    kept = len(interrupted["rows"])
+    assert summary["status"] == "complete" and summary["finished"] == SAMPLES
+    assert summary["resumed"] == kept and summary["computed_now"] == SAMPLES - kept
+    spec = cosim_spec()
+    assert json.loads((out / "sweep.json").read_text())["spreads"] == {"plant.J1": 0.1, "plant.C2": 0.2,
+                                                                       "tire.K_tire_park": 0.2}
+    rows = sweep.read_samples(out / "samples.csv", spec.columns)
+    assert sorted(r["sample"] for r in rows) == list(range(SAMPLES))
+    rows.sort(key=lambda r: r["sample"])
+    # the interrupted run's rows are kept as they were
+    assert all(by_sample(read_rows(out / "samples.csv"))[int(r["sample"])] == r for r in interrupted["rows"])
+    # the union is the uninterrupted sweep: the same samples and results as evaluated in this process
+    assert rows == evaluate_samples(spec, range(SAMPLES), generate_samples(spec), fmu_paths=fmu_paths)
+
+    assert summary["fractions"]["condition_1"] == sum(r["condition_1"] for r in rows) / SAMPLES
+    assert summary["fractions"]["condition_2"] == sum(r["condition_2"] for r in rows) / SAMPLES
+    assert summary["counts"]["diverged"] == sum(r["diverged"] for r in rows)
+    worst = min(rows, key=lambda r: r["pm_deg"])
+    assert summary["worst"]["pm_deg"][0]["sample"] == worst["sample"]
+    assert summary["worst"]["pm_deg"][0]["params"] == {t: worst[t] for t in spec.targets}
+    assert summary["worst"]["hinf_tzw"][0]["hinf_tzw"] == max(r["hinf_tzw"] for r in rows)
+    completed = [r for r in rows if r["status"] == "completed"]
+    rho = spearmanr([r["hinf_tzw"] for r in completed], [r["vibration_index"] for r in completed]).statistic
+    assert summary["vibration_vs_hinf"]["rho"] == pytest.approx(rho)
+    for name in ("hist_pm", "hist_gm", "hist_hinf", "vibration_vs_hinf"):
+        assert Path(summary["files"][name]).stat().st_size > 5_000
+    # once more: every sample is done, nothing is computed
+    assert main(["sweep", *COSIM_ARGS, "--out", str(out), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert again["computed_now"] == 0 and again["resumed"] == SAMPLES
+    assert again["fractions"] == summary["fractions"]
+
+
+def test_sweep_on_a_scheduler_on_loopback(loopback_scheduler, interrupted_then_resumed, tmp_path, capsys):
+    from dask.distributed import Client
+
+    out = tmp_path / "remote"
+    assert main(["sweep", *COSIM_ARGS, "--scheduler", loopback_scheduler, "--batch-size", "4", "--out", str(out),
+                 "--json", "--timeout", str(WAIT)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["status"] == "complete" and summary["computed_now"] == SAMPLES
+    # the same samples and results as on the local cluster
+    local, _, _ = interrupted_then_resumed
+    assert by_sample(read_rows(out / "samples.csv")) == by_sample(read_rows(local / "samples.csv"))
+    with Client(loopback_scheduler, timeout=WAIT) as client:
+        stats = client.run(sweep.worker_stats)
+    assert len(stats) == 2
+    assert sum(s["cosim_runs"] for s in stats.values()) == SAMPLES
+    for s in stats.values():
+        if s["cosim_runs"]:
+            # each worker instantiated the plant and the controller once and reset them after every run
+            assert s["fmus_instantiated"] == 2 and s["fmu_resets"] == 2 * s["cosim_runs"]
+
+
+def test_same_seed_same_results_whatever_the_batching(local_client, tmp_path):
+    spec = SweepSpec.create(TABLE_IV[2], {"plant.J1": 0.2, "plant.C2": 0.3, "plant.omega_m": 0.2}, samples=20,
+                            seed=11, method="mc")
+    one = run_sweep(spec, tmp_path / "one", client=local_client, batch_size=3, plots=False, timeout=WAIT)
+    two = run_sweep(spec, tmp_path / "two", client=local_client, batch_size=7, plots=False, timeout=WAIT)
+    assert one.status == two.status == "complete"
+    assert one.rows == two.rows and len(one.rows) == 20
+    assert read_rows(tmp_path / "one" / "samples.csv") != []
+    assert by_sample(read_rows(tmp_path / "one" / "samples.csv")) == by_sample(read_rows(tmp_path / "two" / "samples.csv"))
+    # controller 2 sits near its stability limit: the spread moves some cars across Condition 1
+    assert 0 < one.summary["counts"]["condition_1"] < 20
+    other = run_sweep(SweepSpec.create(TABLE_IV[2], {"plant.J1": 0.2, "plant.C2": 0.3, "plant.omega_m": 0.2},
+                                       samples=20, seed=12, method="mc"),
+                      tmp_path / "other", client=local_client, plots=False, timeout=WAIT)
+    assert [r["pm_deg"] for r in other.rows] != [r["pm_deg"] for r in one.rows]
+
+
+def test_limit_then_resume_equals_an_uninterrupted_sweep(local_client, tmp_path):
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1, "plant.K": 0.1}, samples=24, seed=5)
+    whole = run_sweep(spec, tmp_path / "whole", client=local_client, batch_size=4, plots=False, timeout=WAIT)
+    out = tmp_path / "parts"
+    first = run_sweep(spec, out, client=local_client, batch_size=4, limit=5, plots=False, timeout=WAIT)
+    assert first.status == "partial" and first.computed == 5 and len(read_rows(out / "samples.csv")) == 5
+    assert first.summary["complete"] is False and first.summary["finished"] == 5
+    with open(out / "samples.csv", "a") as file:
+        file.write("17,0.04")  # a row cut short by a crash
+    rest = run_sweep(spec, out, client=local_client, batch_size=4, plots=False, timeout=WAIT)
+    assert rest.status == "complete" and rest.resumed == 5 and rest.computed == 19
+    assert rest.rows == whole.rows
+    assert by_sample(read_rows(out / "samples.csv")) == by_sample(read_rows(tmp_path / "whole" / "samples.csv"))
+    assert len(read_rows(out / "samples.csv")) == 24
+    # a different sweep does not mix with it
+    other = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1, "plant.K": 0.1}, samples=24, seed=6)
+    with pytest.raises(SweepError, match="differs in: seed"):
+        run_sweep(other, out, client=local_client)
+    replaced = run_sweep(other, out, client=local_client, fresh=True, plots=False, timeout=WAIT)
+    assert replaced.resumed == 0 and replaced.computed == 24
+
+
+def test_timeout_stops_waiting_and_keeps_the_file_for_a_resume(local_client, tmp_path):
+    """One batch of 4 cars, each with its 4 s parking co-simulation (seconds of work), cannot
+    finish within 50 ms, however warm the workers are."""
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=4, seed=3, cosim=True)
+    out = tmp_path / "slow"
+    stopped = run_sweep(spec, out, client=local_client, batch_size=4, plots=False, timeout=0.05)
+    assert stopped.status == "timeout" and stopped.computed == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "timeout" and summary["complete"] is False and summary["finished"] == 0
+    resumed = run_sweep(spec, out, client=local_client, plots=False, timeout=WAIT)
+    assert resumed.status == "complete" and resumed.computed == 4 and len(read_rows(out / "samples.csv")) == 4
+
+
+def test_a_monte_carlo_sweep_can_be_extended(local_client, tmp_path):
+    small = SweepSpec.create(TABLE_IV[4], {"plant.C2": 0.3}, samples=6, method="mc", seed=2)
+    large = SweepSpec.create(TABLE_IV[4], {"plant.C2": 0.3}, samples=10, method="mc", seed=2)
+    run_sweep(small, tmp_path / "grow", client=local_client, plots=False, timeout=WAIT)
+    grown = run_sweep(large, tmp_path / "grow", client=local_client, plots=False, timeout=WAIT)
+    assert grown.resumed == 6 and grown.computed == 4
+    assert grown.rows == run_sweep(large, tmp_path / "direct", client=local_client, plots=False, timeout=WAIT).rows
+
+
+def test_cars_that_fail_to_evaluate_fail_the_sweep_and_are_retried(tmp_path, monkeypatch, capsys):
+    """A car whose analysis raises: exit 1 naming it, its row marked; the rerun computes it again."""
+    from dask.distributed import Client
+
+    real = sweep.evaluate._analysis_row
+    broken = {"on": True}
+
+    def flaky(spec, plant):
+        if broken["on"] and plant["J1"] > 0.044:
+            raise RuntimeError("the rig was unplugged")
+        return real(spec, plant)
+
+    monkeypatch.setattr(sweep.evaluate, "_analysis_row", flaky)
+    out = tmp_path / "flaky"
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=6, seed=1)
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
+        first = run_sweep(spec, out, client=client, plots=False, timeout=WAIT)
+        failed = [row for row in first.rows if row["error"] is not None]
+        assert first.status == "failed" and 0 < len(failed) < 6
+        assert all("RuntimeError: the rig was unplugged" == row["error"] for row in failed)
+        assert json.loads((out / "summary.json").read_text())["errors"] == len(failed)
+        broken["on"] = False
+        second = run_sweep(spec, out, client=client, plots=False, timeout=WAIT)
+    assert second.status == "complete" and second.computed == len(failed) and second.resumed == 6 - len(failed)
+    assert all(row["error"] is None for row in second.rows)
+    assert len(read_rows(out / "samples.csv")) == 6
+
+
+def test_the_cli_exits_1_when_cars_fail(tmp_path, monkeypatch, capsys):
+    """The command's message and exit status, on a real sweep in which one car's analysis raises."""
+    from dask.distributed import Client
+
+    real_row, real_sweep = sweep.evaluate._analysis_row, sweep.run_sweep
+
+    def flaky(spec, plant):
+        if plant["J1"] > 0.044:
+            raise RuntimeError("the rig was unplugged")
+        return real_row(spec, plant)
+
+    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
+        monkeypatch.setattr(sweep.evaluate, "_analysis_row", flaky)
+        # The command's own cluster would run in other processes, out of the patch's reach.
+        monkeypatch.setattr(sweep, "run_sweep", lambda spec, out, **kwargs: real_sweep(
+            spec, out, **{**kwargs, "client": client, "scheduler": None}))
+        status = main(["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "4",
+                       "--out", str(tmp_path / "s"), "--quiet"])
+    err = capsys.readouterr().err
+    assert status == 1, err
+    assert "cars failed to evaluate (car " in err and "RuntimeError: the rig was unplugged" in err
+    assert "run the same command again to retry them" in err
