@@ -583,8 +583,8 @@ def test_driver_pd_on_sine(t, theta_1, omega_1, expected):
 def test_driver_gains_and_offset():
     driver = DriverCore(Kp=5.0, Kd=0.5, amplitude=1.0, frequency=0.25, offset=0.1, theta_1=0.3, omega_1=1.0)
     driver.initialize()
-    driver.step(1.0, 1e-3)  # sin(pi/2) = 1, cos = 0
-    assert driver.theta_ref == pytest.approx(1.1, abs=1e-12)
+    driver.step(1.0, 1e-3)  # the law at t = 1: sin(pi/2) = 1, cos = 0
+    assert driver.theta_ref == pytest.approx(0.1 + math.sin(0.5 * math.pi * 1.001), abs=1e-12)  # at t + h
     assert driver.tau_h == pytest.approx(5.0 * (1.1 - 0.3) + 0.5 * (0.0 - 1.0), abs=1e-12)
 
 
@@ -592,7 +592,7 @@ def test_driver_default_command_is_the_parking_sine():
     driver = DriverCore()
     driver.initialize()
     driver.step(0.5, 1e-4)
-    assert driver.theta_ref == pytest.approx(math.radians(120.0), rel=1e-12)
+    assert driver.theta_ref == pytest.approx(math.radians(120.0) * math.sin(math.pi * 0.5001), rel=1e-12)
     assert driver.tau_h == pytest.approx(20.0 * math.radians(120.0), rel=1e-12)
 
 
@@ -609,7 +609,7 @@ def test_driver_angle_table(t, ref, rate):
     driver = DriverCore(angle_table="0,0; 1,0.5; 3,0.5; 4,0", theta_1=0.1, omega_1=0.2)
     driver.initialize()
     driver.step(t, 1e-3)
-    assert driver.theta_ref == pytest.approx(ref, abs=1e-12)
+    assert driver.theta_ref == pytest.approx(ref + rate * 1e-3, abs=1e-12)  # the command at t + h
     assert driver.tau_h == pytest.approx(20.0 * (ref - 0.1) + 1.0 * (rate - 0.2), abs=1e-12)
 
 

@@ -323,7 +323,8 @@ def test_tire_fmu_is_finite_and_equals_its_core(extracted, params, mode, v_park_
 
 angle_tables = st.one_of(
     st.just(""),
-    st.lists(st.tuples(real(1e-3, 2.0), real(-10.0, 10.0)), min_size=1, max_size=6).map(
+    # (gaps of 0.25 s or more: the table's slope stays within the Driver's 100 rad/s)
+    st.lists(st.tuples(real(0.25, 2.0), real(-10.0, 10.0)), min_size=1, max_size=6).map(
         lambda points: "; ".join(f"{t!r},{a!r}" for t, a in zip(np.cumsum([p[0] for p in points]).tolist(),
                                                                   [p[1] for p in points]))))
 

@@ -1,43 +1,134 @@
 """An angle-driven driver: PD tracking of a steering-wheel angle command.
 
 ``tau_h = Kp*(theta_ref - theta_1) + Kd*(theta_ref' - omega_1)``
-(spec section 5).  The command is ``offset + amplitude*sin(2*pi*frequency*t)``,
-or, when ``angle_table`` is not empty, linear interpolation in a table of
-``time,angle`` pairs separated by ``;`` (s, rad), held beyond its ends, e.g.
-``"0,0; 1,0.5; 3,0.5; 4,0"``.
+(spec section 5).  The angle command ``theta_ref(t)`` is one of five
+manoeuvres, chosen by the Integer parameter ``manoeuvre``.  With
+``s = t - t_start``, ``A = amplitude``, ``f = frequency``, ``w = 2*pi*f``,
+every analytic manoeuvre is ``offset`` (rate 0) for ``s < 0``, and for
+``s >= 0``:
 
-``step(t, h)`` evaluates the law at ``t`` with the inputs set for ``t``; the
-output then applies over ``[t, t + h]``.
+1. **sine**: ``offset + A*sin(w*s)``, rate ``A*w*cos(w*s)``.
+2. **step steer**: a linear rise from ``offset`` to ``offset + A`` over
+   ``rise_time``: ``offset + (A/rise_time)*s`` (rate ``A/rise_time``) while
+   ``s < rise_time``, then ``offset + A`` (rate 0).  ``rise_time = 0`` is
+   an ideal step (``offset + A`` from ``s = 0`` on, rate 0).
+3. **ramp**: ``offset + rate*s`` (rate ``rate``); when ``A`` is not 0 the
+   ramp stops at ``offset + A`` and holds it (rate 0) from
+   ``s >= A/rate`` on; ``A`` and ``rate`` must then have the same sign.
+   ``A = 0``: no hold, the ramp goes on.
+4. **sine with dwell** (the FMVSS 126 / ESC test shape, usually
+   ``f = 0.7`` Hz and ``dwell_time = 0.5`` s): with ``q = 0.75/f`` and
+   ``e = 1/f + dwell_time``: the sine ``offset + A*sin(w*s)`` while
+   ``s < q`` (up to its second peak, ``offset - A``); then ``offset - A``
+   (rate 0) while ``s < q + dwell_time``; then the last quarter period,
+   ``offset + A*sin(w*(s - dwell_time))`` (rate ``A*w*cos(w*(s -
+   dwell_time))``) while ``s < e``; then ``offset`` (rate 0).  A negative
+   ``A`` mirrors it (first peak to the other side).
+5. **table**: linear interpolation in ``angle_table``, ``time,angle``
+   pairs separated by ``;`` (s, rad), times strictly increasing, held
+   beyond its ends (rate 0 there), e.g. ``"0,0; 1,0.5; 3,0.5; 4,0"``;
+   ``offset`` and ``t_start`` do not apply.
+
+``manoeuvre = 0`` (the default) chooses the table when ``angle_table`` is
+given, else the sine; with the default parameters the command is the
+parking scenario's ``120 deg * sin(2 pi 0.5 t)``.
+
+**Timing.**  ``step(t, h)`` evaluates the PD law at ``t`` with the inputs
+set for ``t``: that ``tau_h`` is the torque applied over ``[t, t + h]``
+(as the tire's load and the controller's assist, it answers the inputs of
+its instant; it has direct feedthrough from ``theta_1`` and ``omega_1``).
+``theta_ref`` depends on no input, so after ``step(t, h)`` it is the
+command at ``t + h``.
+
+**Table search** (mirrored exactly by the C port).  The interval used by
+the last lookup, ``k`` (``1 <= k <= last``, ``last = len(times) - 1``,
+meaning ``times[k-1] < t <= times[k]``), is kept.  For ``times[0] < t <
+times[last]``: keep ``k`` if ``times[k-1] < t <= times[k]``; else take
+``k + 1`` if ``k < last`` and ``times[k] < t <= times[k+1]``; else bisect:
+``lo, hi = 1, last; while lo < hi: mid = (lo + hi) // 2; if times[mid] <
+t: lo = mid + 1 else: hi = mid``; ``k = lo`` (Python's
+``bisect_left(times, t, 1, last)``).  The value is then ``angles[k-1] +
+slope*(t - times[k-1])`` with ``slope = (angles[k] - angles[k-1]) /
+(times[k] - times[k-1])``.
+
+**Bounds.**  Angles (amplitude, offset, table angles) are at most
+:data:`MAX_ANGLE` (720 deg, two turns either way, beyond any steering
+lock) in magnitude; every rate of the command (ramp, step rise, table
+slope) at most :data:`MAX_RATE`; a table has at most
+:data:`MAX_TABLE_ENTRIES` entries.
 """
 
 import math
+from bisect import bisect_left
 
 from .base import Core
 from .variables import ComponentSpec, Variable
 
-__all__ = ["DRIVER", "DriverCore", "parse_angle_table"]
+__all__ = [
+    "DRIVER", "DriverCore", "parse_angle_table",
+    "MANOEUVRE_AUTO", "MANOEUVRE_SINE", "MANOEUVRE_STEP", "MANOEUVRE_RAMP", "MANOEUVRE_SINE_DWELL",
+    "MANOEUVRE_TABLE", "MANOEUVRES", "MAX_ANGLE", "MAX_RATE", "MAX_FREQUENCY", "MAX_TABLE_ENTRIES",
+]
+
+MANOEUVRE_AUTO = 0
+MANOEUVRE_SINE = 1
+MANOEUVRE_STEP = 2
+MANOEUVRE_RAMP = 3
+MANOEUVRE_SINE_DWELL = 4
+MANOEUVRE_TABLE = 5
+
+#: Manoeuvre name -> value of the ``manoeuvre`` parameter.
+MANOEUVRES = {"auto": MANOEUVRE_AUTO, "sine": MANOEUVRE_SINE, "step": MANOEUVRE_STEP, "ramp": MANOEUVRE_RAMP,
+              "sine-with-dwell": MANOEUVRE_SINE_DWELL, "table": MANOEUVRE_TABLE}
+
+#: Largest steering-wheel angle of a command, rad (720 deg).
+MAX_ANGLE = 4.0 * math.pi
+#: Largest rate of a command (ramp rate, step rise, table slope), rad/s (about 5730 deg/s).
+MAX_RATE = 100.0
+#: Highest sine frequency, Hz.
+MAX_FREQUENCY = 100.0
+#: Most entries of an angle table.
+MAX_TABLE_ENTRIES = 100_000
 
 DRIVER = ComponentSpec(
     model_name="Driver",
     instance_name="driver",
     description=(
-        "Angle-driven driver: a PD law on the steering-wheel angle tracks a sine or a "
-        "tabulated angle command and produces the driver torque."
+        "Angle-driven driver: a PD law on the steering-wheel angle tracks an angle command (sine, "
+        "step steer, ramp, sine with dwell or a table) and produces the driver torque."
     ),
     variables=(
-        Variable("Kp", "parameter", 20.0, "N.m/rad", "Proportional gain of the driver's angle tracking", min=0.0),
-        Variable("Kd", "parameter", 1.0, "N.m.s/rad", "Derivative gain of the driver's angle tracking", min=0.0),
-        Variable("amplitude", "parameter", math.radians(120.0), "rad", "Amplitude of the sine angle command"),
-        Variable("frequency", "parameter", 0.5, "Hz", "Frequency of the sine angle command", min=0.0),
-        Variable("offset", "parameter", 0.0, "rad", "Constant added to the sine angle command"),
+        Variable("manoeuvre", "parameter", MANOEUVRE_AUTO, "",
+                 "Angle command: 0 = table if angle_table is given, else sine; 1 = sine; 2 = step steer; "
+                 "3 = ramp; 4 = sine with dwell; 5 = table", type="Integer", min=0, max=5),
+        Variable("Kp", "parameter", 20.0, "N.m/rad", "Proportional gain of the driver's angle tracking",
+                 min=0.0, max=1e4),
+        Variable("Kd", "parameter", 1.0, "N.m.s/rad", "Derivative gain of the driver's angle tracking",
+                 min=0.0, max=1e3),
+        Variable("amplitude", "parameter", math.radians(120.0), "rad",
+                 "Sine and sine-with-dwell amplitude; step size of the step steer; ramp: the change at "
+                 "which it holds (0: no hold)", min=-MAX_ANGLE, max=MAX_ANGLE),
+        Variable("frequency", "parameter", 0.5, "Hz", "Frequency of the sine and of the sine with dwell",
+                 min=0.0, max=MAX_FREQUENCY),
+        Variable("offset", "parameter", 0.0, "rad",
+                 "Angle before the manoeuvre starts, added to it (not to the table)",
+                 min=-MAX_ANGLE, max=MAX_ANGLE),
+        Variable("t_start", "parameter", 0.0, "s",
+                 "Time at which the sine, step steer, ramp or sine with dwell starts", min=0.0),
+        Variable("rise_time", "parameter", 0.2, "s",
+                 "Step steer: time of the linear rise to the full step (0: an ideal step)", min=0.0),
+        Variable("rate", "parameter", 0.5, "rad/s", "Ramp: rate of the steering-wheel angle",
+                 min=-MAX_RATE, max=MAX_RATE),
+        Variable("dwell_time", "parameter", 0.5, "s",
+                 "Sine with dwell: how long the second peak is held", min=0.0),
         Variable("angle_table", "parameter", "", "",
-                 "Angle command as 'time,angle; time,angle; ...' (s, rad), times increasing; "
-                 "empty for the sine command", type="String"),
+                 "Angle command as 'time,angle; time,angle; ...' (s, rad), times increasing, at most "
+                 f"{MAX_TABLE_ENTRIES} entries; used by manoeuvre 5, and by 0 when not empty", type="String"),
         Variable("theta_1", "input", 0.0, "rad", "Steering-wheel angle"),
         Variable("omega_1", "input", 0.0, "rad/s", "Steering-wheel angular velocity"),
-        Variable("tau_h", "output", 0.0, "N.m", "Driver torque on the steering wheel",
-                 depends_on=("theta_1", "omega_1")),
-        Variable("theta_ref", "output", 0.0, "rad", "Steering-wheel angle command"),
+        Variable("tau_h", "output", 0.0, "N.m", "Driver torque on the steering wheel over the step that "
+                 "starts: the PD law at its start", depends_on=("theta_1", "omega_1")),
+        Variable("theta_ref", "output", 0.0, "rad", "Steering-wheel angle command at the current time"),
     ),
 )
 
@@ -48,8 +139,13 @@ def parse_angle_table(text):
     Raises
     ------
     ValueError
-        Naming the malformed entry, or the first time that does not increase.
+        Naming the malformed entry, the first time that does not increase,
+        an angle beyond :data:`MAX_ANGLE`, a slope beyond :data:`MAX_RATE`,
+        or a table of more than :data:`MAX_TABLE_ENTRIES` entries.
     """
+    if text.count(";") >= MAX_TABLE_ENTRIES and \
+            sum(1 for part in text.split(";") if part.strip()) > MAX_TABLE_ENTRIES:
+        raise ValueError(f"angle_table has more than {MAX_TABLE_ENTRIES} entries")
     times, angles = [], []
     for number, entry in enumerate(part for part in text.split(";") if part.strip()):
         fields = entry.split(",")
@@ -61,8 +157,14 @@ def parse_angle_table(text):
             raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r} is not numeric") from None
         if not (math.isfinite(t) and math.isfinite(angle)):
             raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r} is not finite")
+        if abs(angle) > MAX_ANGLE:
+            raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r}: the angle is beyond "
+                             f"+-{MAX_ANGLE:.6g} rad (720 deg)")
         if times and not t > times[-1]:
             raise ValueError(f"angle_table times must increase: entry {number + 1} has {t!r} after {times[-1]!r}")
+        if times and abs(angle - angles[-1]) > MAX_RATE * (t - times[-1]):
+            raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r}: the angle changes faster than "
+                             f"{MAX_RATE:g} rad/s since the entry before")
         times.append(t)
         angles.append(angle)
     if not times:
@@ -76,44 +178,106 @@ class DriverCore(Core):
     SPEC = DRIVER
 
     def _extra_problems(self):
-        if self.angle_table.strip():
+        kind = self._chosen()
+        if kind == MANOEUVRE_TABLE or self.angle_table.strip():
+            if kind == MANOEUVRE_TABLE and not self.angle_table.strip():
+                return ["manoeuvre 5 (table) needs an angle_table"]
+            if kind != MANOEUVRE_TABLE:
+                return [f"angle_table is given but manoeuvre {self.manoeuvre} does not use it; "
+                        "use manoeuvre 5 (or 0) for the table, or leave angle_table empty"]
             try:
                 parse_angle_table(self.angle_table)
             except ValueError as error:
                 return [str(error)]
+        if kind == MANOEUVRE_STEP and self.rise_time > 0.0 and abs(self.amplitude) > MAX_RATE * self.rise_time:
+            return [f"step steer: amplitude {self.amplitude!r} rad over rise_time {self.rise_time!r} s rises "
+                    f"faster than {MAX_RATE:g} rad/s; make rise_time >= {abs(self.amplitude) / MAX_RATE:.3g} s "
+                    "(or 0 for an ideal step)"]
+        if kind == MANOEUVRE_RAMP:
+            if self.rate == 0.0:
+                return ["ramp: rate must not be 0"]
+            if self.amplitude != 0.0 and (self.amplitude > 0.0) != (self.rate > 0.0):
+                return [f"ramp: rate {self.rate!r} rad/s moves away from the hold at amplitude "
+                        f"{self.amplitude!r} rad; give them the same sign (or amplitude 0 for no hold)"]
+        if kind == MANOEUVRE_SINE_DWELL and not self.frequency > 0.0:
+            return ["sine with dwell: frequency must be > 0 Hz"]
         return []
 
+    def _chosen(self):
+        """The manoeuvre that runs (``manoeuvre`` 0 resolved to the table or the sine)."""
+        if self.manoeuvre != MANOEUVRE_AUTO:
+            return self.manoeuvre
+        return MANOEUVRE_TABLE if self.angle_table.strip() else MANOEUVRE_SINE
+
     def _setup(self):
-        if self.angle_table.strip():
+        self._kind = self._chosen()
+        if self._kind == MANOEUVRE_TABLE:
             self._times, self._angles = parse_angle_table(self.angle_table)
         else:
             self._times, self._angles = [], []
+        self._k = 1
         self._omega = 2.0 * math.pi * self.frequency
-        self._update(self.start_time)
+        ref, rate = self.command(self.start_time)
+        self.theta_ref = ref
+        self.tau_h = self.Kp * (ref - self.theta_1) + self.Kd * (rate - self.omega_1)
 
     def command(self, t):
         """The angle command and its time derivative at ``t``."""
-        times = self._times
-        if not times:
-            phase = self._omega * t
+        kind = self._kind
+        if kind == MANOEUVRE_TABLE:
+            return self._table(t)
+        s = t - self.t_start
+        if s < 0.0:
+            return self.offset, 0.0
+        if kind == MANOEUVRE_SINE:
+            phase = self._omega * s
             return (self.offset + self.amplitude * math.sin(phase),
                     self.amplitude * self._omega * math.cos(phase))
+        if kind == MANOEUVRE_STEP:
+            rise = self.rise_time
+            if s >= rise:
+                return self.offset + self.amplitude, 0.0
+            slope = self.amplitude / rise
+            return self.offset + slope * s, slope
+        if kind == MANOEUVRE_RAMP:
+            rate = self.rate
+            if self.amplitude != 0.0 and s >= self.amplitude / rate:
+                return self.offset + self.amplitude, 0.0
+            return self.offset + rate * s, rate
+        # MANOEUVRE_SINE_DWELL
+        frequency = self.frequency
+        dwell = self.dwell_time
+        q = 0.75 / frequency
+        if s < q:
+            phase = self._omega * s
+        elif s < q + dwell:
+            return self.offset - self.amplitude, 0.0
+        elif s < 1.0 / frequency + dwell:
+            phase = self._omega * (s - dwell)
+        else:
+            return self.offset, 0.0
+        return (self.offset + self.amplitude * math.sin(phase),
+                self.amplitude * self._omega * math.cos(phase))
+
+    def _table(self, t):
+        times = self._times
         angles = self._angles
         if t <= times[0]:
             return angles[0], 0.0
         last = len(times) - 1
         if t >= times[last]:
             return angles[last], 0.0
-        i = 1
-        while times[i] < t:
-            i += 1
-        slope = (angles[i] - angles[i - 1]) / (times[i] - times[i - 1])
-        return angles[i - 1] + slope * (t - times[i - 1]), slope
-
-    def _update(self, t):
-        ref, rate = self.command(t)
-        self.theta_ref = ref
-        self.tau_h = self.Kp * (ref - self.theta_1) + self.Kd * (rate - self.omega_1)
+        k = self._k
+        if not (times[k - 1] < t <= times[k]):
+            if k < last and times[k] < t <= times[k + 1]:
+                k += 1
+            else:
+                k = bisect_left(times, t, 1, last)
+            self._k = k
+        slope = (angles[k] - angles[k - 1]) / (times[k] - times[k - 1])
+        return angles[k - 1] + slope * (t - times[k - 1]), slope
 
     def step(self, t, h):
-        self._update(t)
+        ref, rate = self.command(t)
+        self.tau_h = self.Kp * (ref - self.theta_1) + self.Kd * (rate - self.omega_1)
+        self.theta_ref = self.command(t + h)[0]
