@@ -65,7 +65,7 @@ from .base import Core
 from .variables import ComponentSpec, Variable
 
 __all__ = [
-    "DRIVER", "DriverCore", "parse_angle_table",
+    "DRIVER", "DriverCore", "parse_angle_table", "table_problem",
     "MANOEUVRE_AUTO", "MANOEUVRE_SINE", "MANOEUVRE_STEP", "MANOEUVRE_RAMP", "MANOEUVRE_SINE_DWELL",
     "MANOEUVRE_TABLE", "MANOEUVRES", "MAX_ANGLE", "MAX_RATE", "MAX_FREQUENCY", "MAX_TABLE_ENTRIES",
 ]
@@ -133,21 +133,46 @@ DRIVER = ComponentSpec(
 )
 
 
+def table_problem(times, angles):
+    """The first problem of a table given as two lists, as ``(index, message)``, or ``None``.
+
+    ``index`` is the 0-based entry at fault; ``message`` names it as
+    "entry N" (1-based).  The rules: at most :data:`MAX_TABLE_ENTRIES`
+    entries (at least one), all finite, angles within :data:`MAX_ANGLE`,
+    times strictly increasing, and no slope beyond :data:`MAX_RATE`.
+    """
+    if not times:
+        return 0, "has no 'time,angle' entries"
+    if len(times) > MAX_TABLE_ENTRIES:
+        return MAX_TABLE_ENTRIES, f"has more than {MAX_TABLE_ENTRIES} entries"
+    for i, (t, angle) in enumerate(zip(times, angles)):
+        if not (math.isfinite(t) and math.isfinite(angle)):
+            return i, f"entry {i + 1} ({t!r}, {angle!r}) is not finite"
+        if abs(angle) > MAX_ANGLE:
+            return i, f"entry {i + 1}: the angle {angle!r} rad is beyond +-{MAX_ANGLE:.6g} rad (720 deg)"
+        if i and not t > times[i - 1]:
+            return i, f"times must increase: entry {i + 1} has {t!r} after {times[i - 1]!r}"
+        if i and abs(angle - angles[i - 1]) > MAX_RATE * (t - times[i - 1]):
+            return i, (f"entry {i + 1}: the angle changes faster than {MAX_RATE:g} rad/s since the entry before "
+                       f"({angles[i - 1]!r} rad at {times[i - 1]!r} s, {angle!r} rad at {t!r} s)")
+    return None
+
+
 def parse_angle_table(text):
     """Parse ``"t,angle; t,angle; ..."`` into two lists of floats.
 
     Raises
     ------
     ValueError
-        Naming the malformed entry, the first time that does not increase,
-        an angle beyond :data:`MAX_ANGLE`, a slope beyond :data:`MAX_RATE`,
-        or a table of more than :data:`MAX_TABLE_ENTRIES` entries.
+        Naming the malformed entry, or the first problem of
+        :func:`table_problem` (non-finite, out of bounds, times not
+        increasing, too steep, too many entries).
     """
-    if text.count(";") >= MAX_TABLE_ENTRIES and \
-            sum(1 for part in text.split(";") if part.strip()) > MAX_TABLE_ENTRIES:
+    entries = [part for part in text.split(";") if part.strip()]
+    if len(entries) > MAX_TABLE_ENTRIES:
         raise ValueError(f"angle_table has more than {MAX_TABLE_ENTRIES} entries")
     times, angles = [], []
-    for number, entry in enumerate(part for part in text.split(";") if part.strip()):
+    for number, entry in enumerate(entries):
         fields = entry.split(",")
         if len(fields) != 2:
             raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r} is not 'time,angle'")
@@ -155,20 +180,11 @@ def parse_angle_table(text):
             t, angle = float(fields[0]), float(fields[1])
         except ValueError:
             raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r} is not numeric") from None
-        if not (math.isfinite(t) and math.isfinite(angle)):
-            raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r} is not finite")
-        if abs(angle) > MAX_ANGLE:
-            raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r}: the angle is beyond "
-                             f"+-{MAX_ANGLE:.6g} rad (720 deg)")
-        if times and not t > times[-1]:
-            raise ValueError(f"angle_table times must increase: entry {number + 1} has {t!r} after {times[-1]!r}")
-        if times and abs(angle - angles[-1]) > MAX_RATE * (t - times[-1]):
-            raise ValueError(f"angle_table entry {number + 1} {entry.strip()!r}: the angle changes faster than "
-                             f"{MAX_RATE:g} rad/s since the entry before")
         times.append(t)
         angles.append(angle)
-    if not times:
-        raise ValueError("angle_table has no 'time,angle' entries")
+    problem = table_problem(times, angles)
+    if problem is not None:
+        raise ValueError(f"angle_table {problem[1]}")
     return times, angles
 
 
