@@ -22,6 +22,7 @@ __all__ = ["main", "COMMANDS"]
 COMMANDS = {
     "reproduce": "reproduce",
     "run": "run",
+    "scenarios": "scenarios",
     "analyze": "analyze",
     "design": "design",
     "identify": "identify",

@@ -85,6 +85,8 @@ class Scenario:
     step: float
     v_car: float
     parameters: dict = field(default_factory=dict)
+    #: The outputs recorded (``"instance.output"``).
+    record: tuple = DEFAULT_RECORD
 
 
 SCENARIOS = {
@@ -325,8 +327,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
 
     Parameters
     ----------
-    name : str
-        A key of :data:`SCENARIOS`.
+    name : str or Scenario
+        A key of :data:`SCENARIOS`, or a scenario (e.g. read from a file).
     sections : list of (p, z), optional
         The lead-lag cascade (rad/s).  Exclusive with ``controller``.
     controller : int, optional
@@ -353,11 +355,14 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     -------
     ScenarioResult
     """
-    if name not in SCENARIOS:
+    if isinstance(name, Scenario):  # e.g. from a scenario file (cosim.scenario_file)
+        scenario, name = name, name.name
+    elif name not in SCENARIOS:
         raise ConfigurationError(f"unknown scenario {name!r}; scenarios: {', '.join(SCENARIOS)}")
+    else:
+        scenario = SCENARIOS[name]
     if sections is not None and controller is not None:
         raise ConfigurationError("give a Table IV controller or sections, not both")
-    scenario = SCENARIOS[name]
     if controller is not None:
         if controller not in TABLE_IV:
             raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
@@ -374,7 +379,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     # Only now, with the system wired and checked, are earlier results replaced.
     files = prepare_output(out_dir, master)
     csv_path = files.get("csv")
-    run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
+    run = master.run(stop_time, step, record=scenario.record, output_interval=output_interval,
                      limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
     index, max_abs, note = tau_s_metrics(run, stop_time)
     result = ScenarioResult(scenario=name, controller=label,

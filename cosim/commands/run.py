@@ -11,6 +11,12 @@ failed or was interrupted (what it had is kept), 2 for a usage error.
 instead of a scenario: every component as an FMU from the file, with its
 parameter bindings and its DefaultExperiment's stop time and step, which
 --param, --stop-time and --step override.
+
+``--scenario-file FILE.toml`` runs a scenario file (docs/scenarios.md; ``eps-cosim
+scenarios --show parking`` prints the built-in one as a file): its stop time,
+step, algorithm, speed, manoeuvre, instances and outputs, which --param,
+--controller/--section, --stop-time, --step, --output-interval, --algorithm
+and --fmu override.
 """
 
 import json
@@ -18,13 +24,17 @@ import sys
 
 from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
 
-HELP = "run a co-simulation scenario (parking, driving), or an SSP file (--ssp)"
+HELP = "run a co-simulation scenario (parking, driving), a scenario file (--scenario-file) or an SSP file (--ssp)"
 
 
 def add_arguments(parser):
     from ..scenarios import SCENARIOS
 
-    parser.add_argument("scenario", nargs="?", choices=sorted(SCENARIOS), help="the scenario (or give --ssp)")
+    parser.add_argument("scenario", nargs="?", choices=sorted(SCENARIOS),
+                        help="the scenario (or give --scenario-file or --ssp)")
+    parser.add_argument("--scenario-file", metavar="FILE.toml",
+                        help="run this scenario file (TOML, see docs/scenarios.md; "
+                             "'eps-cosim scenarios --show parking' prints one)")
     parser.add_argument("--ssp", metavar="FILE",
                         help="run this SSP file (export-ssp's, or edited) instead of a scenario, "
                              "all components as FMUs")
@@ -34,8 +44,9 @@ def add_arguments(parser):
     parser.add_argument("--stop-time", type=float, help="stop time, s (default: the scenario's)")
     parser.add_argument("--step", type=float, help="communication step, s (default: the scenario's, 1e-4)")
     parser.add_argument("--output-interval", type=float, help="recording interval, s (default: every step)")
-    parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
-                        help="coupling: gauss-seidel (default; driver, tire, controller, then plant) or jacobi")
+    parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"),
+                        help="coupling: gauss-seidel (default, or the scenario file's; driver, tire, controller, "
+                             "then plant) or jacobi")
     parser.add_argument("--fmu-all", action="store_true", help="run the tire and the driver as FMUs too")
     parser.add_argument("--cores", action="store_true",
                         help="run every component as a plain-Python core (no FMI), for comparison")
@@ -53,10 +64,18 @@ def run(args):
 
     if args.controller is not None and args.section:
         raise UsageError("give --controller or --section, not both")
-    if args.ssp is not None and args.scenario is not None:
-        raise UsageError("give a scenario or --ssp FILE, not both")
-    if args.ssp is None and args.scenario is None:
-        raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + ") or --ssp FILE")
+    given = [text for text, value in ((f"scenario {args.scenario}", args.scenario),
+                                      ("--scenario-file", args.scenario_file), ("--ssp", args.ssp))
+             if value is not None]
+    if len(given) > 1:
+        raise UsageError(f"give one of a scenario, --scenario-file FILE or --ssp FILE, not {' and '.join(given)}")
+    if not given:
+        raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + "), --scenario-file FILE or --ssp FILE")
+    if args.scenario_file is not None:
+        for flag, option in ((args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
+            if flag:
+                raise UsageError(f"{option} does not apply to --scenario-file: the file sets each instance's "
+                                 "kind ([instances.NAME] kind = ...; override one with --fmu INSTANCE=PATH)")
     if args.ssp is not None:
         for given, option in ((args.controller is not None or args.section, "--controller/--section"),
                               (args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
@@ -78,19 +97,31 @@ def run(args):
         ((_, sections),) = cascades_from_args(args)
     params = parse_params(args.param)
     fmus = ("plant", "controller", "tire", "driver") if args.fmu_all else () if args.cores else ("plant", "controller")
+    scenario, algorithm, output_interval = args.scenario, args.algorithm or "gauss-seidel", args.output_interval
+    if args.scenario_file is not None:
+        from ..scenario_file import ScenarioFileError, load
+
+        try:
+            found = load(args.scenario_file)
+        except ScenarioFileError as error:
+            raise UsageError(str(error)) from None
+        scenario, fmus = found.scenario, found.fmus
+        fmu_paths = {**found.fmu_paths, **fmu_paths}
+        algorithm = args.algorithm or found.algorithm
+        output_interval = output_interval if output_interval is not None else found.output_interval
     fmus = fmus + tuple(instance for instance in fmu_paths if instance not in fmus)
     try:
         if args.ssp is not None:
             from ..ssp import run_ssp
 
-            result = run_ssp(args.ssp, algorithm=args.algorithm, params=params, stop_time=args.stop_time,
+            result = run_ssp(args.ssp, algorithm=algorithm, params=params, stop_time=args.stop_time,
                              step=args.step, out_dir=args.out, output_interval=args.output_interval,
                              quiet=args.quiet)
         else:
-            result = run_scenario(args.scenario, sections=sections, controller=args.controller, params=params,
-                                  stop_time=args.stop_time, step=args.step, algorithm=args.algorithm, fmus=fmus,
+            result = run_scenario(scenario, sections=sections, controller=args.controller, params=params,
+                                  stop_time=args.stop_time, step=args.step, algorithm=algorithm, fmus=fmus,
                                   fmu_paths=fmu_paths or None, out_dir=args.out,
-                                  output_interval=args.output_interval, quiet=args.quiet)
+                                  output_interval=output_interval, quiet=args.quiet)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     summary = result.summary()
