@@ -378,9 +378,10 @@ def test_csv_unit_must_agree_with_angle_unit(tmp_path):
 
 
 @pytest.mark.parametrize("argv, expected", [
-    (["run", "parking", "--scenario-file", "x.toml"], "give one of a scenario, --scenario-file FILE or --ssp FILE, "
-                                                      "not scenario parking and --scenario-file"),
-    (["run", "--scenario-file", "x.toml", "--ssp", "y.ssp"], "not --scenario-file and --ssp"),
+    (["run", "parking", "--scenario-file", "x.toml"], "scenario parking and --scenario-file given: give one of a "
+                                                      "scenario, --scenario-file FILE or --ssp FILE, not both"),
+    (["run", "--scenario-file", "x.toml", "--ssp", "y.ssp"], "--scenario-file and --ssp given"),
+    (["run", "parking", "--scenario-file", "x.toml", "--ssp", "y.ssp"], "not all three"),
     (["run", "--scenario-file", "x.toml", "--cores"], "--cores does not apply to --scenario-file"),
     (["run", "--scenario-file", "x.toml", "--fmu-all"], "--fmu-all does not apply to --scenario-file"),
     (["run"], "give a scenario (driving, parking), --scenario-file FILE or --ssp FILE"),

@@ -68,7 +68,8 @@ def run(args):
                                       ("--scenario-file", args.scenario_file), ("--ssp", args.ssp))
              if value is not None]
     if len(given) > 1:
-        raise UsageError(f"give one of a scenario, --scenario-file FILE or --ssp FILE, not {' and '.join(given)}")
+        raise UsageError(f"{' and '.join(given)} given: give one of a scenario, --scenario-file FILE or --ssp FILE, "
+                         + ("not both" if len(given) == 2 else "not all three"))
     if not given:
         raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + "), --scenario-file FILE or --ssp FILE")
     if args.scenario_file is not None:
