@@ -137,33 +137,28 @@ def test_each_manoeuvre_sets_the_driver(table, expected):
     assert loads(text).scenario.parameters["driver"] == expected
 
 
-@pytest.mark.parametrize("header, unit_key, scale", [
-    ("time,angle_deg", "", math.pi / 180), ("time_s,angle_rad", "", 1.0), ("time,angle", 'angle_unit = "deg"\n',
-                                                                          math.pi / 180),
-    ("speed,time,angle_deg,other", "", math.pi / 180),
+@pytest.mark.parametrize("csv_text, unit_key, in_degrees", [
+    ("time,angle_deg\n0,0\n0.5,10\n1.5,-20\n", "", True),
+    ("time_s,angle_rad\n0,0\n0.5,0.1\n1.5,-0.2\n", "", False),
+    ("time,angle\n0,0\n0.5,10\n1.5,-20\n", 'angle_unit = "deg"\n', True),
+    ("time,angle\n0,0\n0.5,0.1\n1.5,-0.2\n", 'angle_unit = "rad"\n', False),
+    ("speed,Time,ANGLE_DEG,note\n3,0,0,a\n\n3,0.5,10,b\n3,1.5,-20,c\n", "", True),  # other columns, a blank row
 ])
-def test_table_from_a_csv_file(tmp_path, header, unit_key, scale):
-    columns = header.split(",")
-    rows = [(0.0, 0.0), (0.5, 10.0), (1.5, -20.0)] if scale != 1.0 else [(0.0, 0.0), (0.5, 0.2), (1.5, -0.3)]
-    lines = [header] + [",".join({"time": str(t), "time_s": str(t)}.get(c, str(a) if c.startswith("angle")
-                                                                      else "7") for c in columns)
-                        for t, a in rows]
-    (tmp_path / "profile.csv").write_text("\n".join(lines) + "\n")
+def test_table_from_a_csv_file(tmp_path, csv_text, unit_key, in_degrees):
+    (tmp_path / "profile.csv").write_text(csv_text)
     text = MINIMAL[:MINIMAL.index("[manoeuvre]")] + f'[manoeuvre]\nkind = "table"\n{unit_key}file = "profile.csv"\n'
     found = load(write(tmp_path, text))
-    angles = [a * scale if scale != 1.0 else a for _, a in rows]
-    if scale != 1.0:
-        angles = [math.radians(a) for _, a in rows]
-    assert found.scenario.parameters["driver"]["angle_table"] == "; ".join(
-        f"{t!r},{a!r}" for (t, _), a in zip(rows, angles))
+    angles = [math.radians(a) for a in (0.0, 10.0, -20.0)] if in_degrees else [0.0, 0.1, -0.2]
+    assert found.scenario.parameters["driver"] == {
+        "manoeuvre": MANOEUVRE_TABLE,
+        "angle_table": "; ".join(f"{t!r},{a!r}" for t, a in zip((0.0, 0.5, 1.5), angles))}
 
 
 def test_instances_kinds_paths_parameters_and_outputs(tmp_path, fmu_paths):
     copy = tmp_path / "fmus" / "my plant.fmu"
     copy.parent.mkdir()
     shutil.copy(fmu_paths["plant"], copy)
-    text = MINIMAL + """
-algorithm = "jacobi"
+    text = MINIMAL.replace("speed = 0.0", 'speed = 0.0\nalgorithm = "jacobi"') + """
 [instances.plant]
 path = "fmus/my plant.fmu"
 parameters = { J1 = 0.05 }
@@ -179,8 +174,7 @@ parameters = { Kp = 25.0 }
 [outputs]
 record = ["plant.tau_s", "driver.theta_ref"]
 interval = 1e-3
-""".replace('algorithm = "jacobi"\n', "")
-    text = text.replace("speed = 0.0", 'speed = 0.0\nalgorithm = "jacobi"')
+"""
     found = load(write(tmp_path, text))
     assert found.kinds == {"plant": "fmu", "controller": "core", "tire": "core", "driver": "pythonfmu"}
     assert found.fmu_paths == {"plant": copy} and found.fmus == ("driver", "plant")
