@@ -190,12 +190,19 @@ class _Reader:
         text = self.string(value, key)
         if not text.strip():
             self.fail(key, f"is empty; give the path of the {what}")
+        if not text.isprintable():
+            self.fail(key, f"{text!r} holds a control character; give the path of the {what}")
         path = Path(text)
         if not path.is_absolute() and self.base is not None:
             path = self.base / path
-        if not path.exists():
+        try:
+            exists, folder = path.exists(), path.is_dir()
+        except (OSError, ValueError) as error:  # a NUL in the name, a name too long, ...
+            self.fail(key, f"{text!r} is not a usable path ({getattr(error, 'strerror', None) or error}); "
+                      f"give the path of the {what}")
+        if not exists:
             self.fail(key, f"{path} does not exist; give the path of the {what} (relative to the scenario file)")
-        if path.is_dir():
+        if folder:
             self.fail(key, f"{path} is a folder; give the path of the {what}")
         return path
 
@@ -230,11 +237,11 @@ def load(path):
     """
     path = Path(path)
     label = str(path)
-    if not path.exists():
-        raise ScenarioFileError(f"{label}: no such file; give a scenario file (.toml)")
-    if path.is_dir():
-        raise ScenarioFileError(f"{label}: is a folder; give a scenario file (.toml)")
     try:
+        if not path.exists():
+            raise ScenarioFileError(f"{label}: no such file; give a scenario file (.toml)")
+        if path.is_dir():
+            raise ScenarioFileError(f"{label}: is a folder; give a scenario file (.toml)")
         size = path.stat().st_size
         if size > MAX_FILE_BYTES:
             raise ScenarioFileError(f"{label}: {size} bytes; a scenario file is at most {MAX_FILE_BYTES} bytes")
@@ -258,6 +265,8 @@ def loads(text, label="<scenario>", base=None, name=None, path=None):
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         reader.fail("", f"not valid TOML: {error}")
+    except RecursionError:
+        reader.fail("", "not valid TOML here: arrays or tables nested too deeply")
     reader.keys(document, "", _TOP_KEYS, "a scenario file")
 
     name = reader.string(document.get("name", name or "scenario"), "name")
@@ -467,6 +476,13 @@ def read_angle_csv(path, unit=None):
     if "\x00" in text:
         raise ScenarioFileError(f"{label}: not a text CSV file (it holds NUL bytes)")
     rows = csv.reader(io.StringIO(text))
+    try:
+        return _read_rows(rows, label, unit)
+    except csv.Error as error:
+        raise ScenarioFileError(f"{label} line {rows.line_num}: not readable as CSV: {error}") from None
+
+
+def _read_rows(rows, label, unit):
     header = None
     for header in rows:
         if any(cell.strip() for cell in header):

@@ -308,6 +308,10 @@ BAD_FILES = [
     ("stop_time = 4\nstep = \n", ["not valid TOML: Invalid value (at line 2, column 8)"]),
     ("[manoeuvre\n", ["not valid TOML"]),
     (MINIMAL + MINIMAL, ["not valid TOML"]),
+    ("x = " + "[" * 100_000 + "]" * 100_000 + "\n", ["not valid TOML here: arrays or tables nested too deeply"]),
+    (_with(plus='[instances.plant]\npath = "a\\u0000b.fmu"\n'), ["instances.plant.path: 'a\\x00b.fmu' holds a control "
+                                                                  "character"]),
+    (_with(plus=f'[instances.plant]\npath = "{"x" * 5000}.fmu"\n'), ["instances.plant.path:", "not a usable path"]),
 ]
 
 
@@ -341,6 +345,8 @@ def test_missing_file_and_folder(capsys, tmp_path):
     assert f"{tmp_path / 'nope.toml'}: no such file" in line
     line = usage_error(capsys, ["scenarios", "--check", str(tmp_path)])
     assert f"{tmp_path}: is a folder" in line
+    line = usage_error(capsys, ["scenarios", "--check", "x" * 5000 + ".toml"])
+    assert "cannot be read: File name too long" in line
 
 
 @pytest.mark.parametrize("csv_bytes, expected", [
@@ -355,6 +361,7 @@ def test_missing_file_and_folder(capsys, tmp_path):
     (b"time,angle_deg\n0,0\n1\n", "profile.csv line 3: no angle_deg value"),
     (b"\xff\xfe\x00t\x00i", "not a UTF-8 text CSV file"),
     (b"time,angle_deg,angle_rad\n0,0,0\n", "the header needs one angle column"),
+    (b"time,angle_deg\n0,0\n1,\"" + b"9" * 200_000 + b"\"\n", "line 3: not readable as CSV: field larger"),
 ])
 def test_bad_table_csv_names_the_csv_line(capsys, tmp_path, csv_bytes, expected):
     (tmp_path / "profile.csv").write_bytes(csv_bytes)
