@@ -418,8 +418,14 @@ def test_every_example_is_in_the_docs_and_each_manoeuvre_has_one():
     assert (EXAMPLES / "parking.toml").read_text() == dumps(SCENARIOS["parking"])
 
 
+def _other_docs_blocks():
+    """The TOML blocks of the docs that are not an example file (those run as files)."""
+    files = {path.read_text() for path in EXAMPLES.glob("*.toml")}
+    return [i for i, block in enumerate(_docs_blocks()) if block not in files]
+
+
 @pytest.mark.parametrize("source", [f"examples/{p.name}" for p in sorted(EXAMPLES.glob("*.toml"))]
-                         + [f"docs block {i}" for i in range(len(_docs_blocks()))])
+                         + [f"docs block {i}" for i in _other_docs_blocks()])
 def test_every_example_runs(capsys, tmp_path, fmu_paths, source):
     for csv in EXAMPLES.glob("*.csv"):
         shutil.copy(csv, tmp_path / csv.name)
