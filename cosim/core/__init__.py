@@ -9,11 +9,13 @@ from .base import Core
 from .controller import CONTROLLER, ControllerCore
 from .driver import DRIVER, DriverCore
 from .plant import PLANT, PlantCore
+from .system import SYSTEM, SystemCore
 from .tire import TIRE, TireCore
 from .variables import UNITS, ComponentSpec, ParameterError, Variable
+from .vehicle import VEHICLE, VehicleCore
 
 #: Component specification by default instance name.
-SPECS = {spec.instance_name: spec for spec in (PLANT, CONTROLLER, TIRE, DRIVER)}
+SPECS = {spec.instance_name: spec for spec in (PLANT, CONTROLLER, TIRE, DRIVER, SYSTEM, VEHICLE)}
 
 #: Core class by default instance name.
 CORES = {
@@ -21,10 +23,12 @@ CORES = {
     "controller": ControllerCore,
     "tire": TireCore,
     "driver": DriverCore,
+    "system": SystemCore,
+    "vehicle": VehicleCore,
 }
 
 __all__ = [
     "Core", "ComponentSpec", "Variable", "ParameterError", "UNITS", "SPECS", "CORES",
-    "PLANT", "CONTROLLER", "TIRE", "DRIVER",
-    "PlantCore", "ControllerCore", "TireCore", "DriverCore",
+    "PLANT", "CONTROLLER", "TIRE", "DRIVER", "SYSTEM", "VEHICLE",
+    "PlantCore", "ControllerCore", "TireCore", "DriverCore", "SystemCore", "VehicleCore",
 ]

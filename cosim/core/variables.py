@@ -33,6 +33,10 @@ UNITS = {
     "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
     "kg.m2": {"kg": 1, "m": 2},
     "N.m/A": {"kg": 1, "m": 2, "s": -2, "A": -1},
+    "kg": {"kg": 1},
+    "m": {"m": 1},
+    "m/s2": {"m": 1, "s": -2},
+    "N/rad": {"kg": 1, "m": 1, "s": -2, "rad": -1},
 }
 
 _TYPES = {"Real": float, "Integer": int, "String": str}
