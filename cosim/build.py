@@ -1,4 +1,4 @@
-"""Build the four FMUs from ``fmu_src/`` and the cores, and validate them.
+"""Build the FMUs from ``fmu_src/`` and the cores, and validate them.
 
 Each FMU ships its adapter and the cores under module names that carry a
 hash of their sources (see ``fmu_src/eps_fmu.py``).  :func:`ensure_fmus`
@@ -21,6 +21,7 @@ from .binary_patch import BinaryPatchError, mend_exit_double_release
 
 __all__ = [
     "FMU_MODELS",
+    "ALL_FMU_MODELS",
     "BuildError",
     "sources_hash",
     "build_fmu",
@@ -37,6 +38,10 @@ FMU_MODELS = {
     "tire": "TireLoad",
     "driver": "Driver",
 }
+
+#: Every FMU built: the four of the EPS loop, and for vehicle masters the controller and
+#: plant in one (EpsSystem, for coarse communication steps) and a single-track Vehicle.
+ALL_FMU_MODELS = {**FMU_MODELS, "system": "EpsSystem", "vehicle": "Vehicle"}
 
 _PACKAGE = Path(__file__).resolve().parent
 _CORE_DIR = _PACKAGE / "core"
@@ -115,7 +120,7 @@ def build_fmu(model, out_dir):
     Parameters
     ----------
     model : str
-        One of the values of :data:`FMU_MODELS`, e.g. ``"EpsPlant"``.
+        One of the values of :data:`ALL_FMU_MODELS`, e.g. ``"EpsPlant"``.
     out_dir : path-like
     """
     from pythonfmu.builder import FmuBuilder
@@ -214,7 +219,7 @@ def validate(path):
 
 
 def build_all(out_dir="dist", check=True):
-    """Build the four FMUs into ``out_dir``; with ``check``, validate each.
+    """Build every FMU (:data:`ALL_FMU_MODELS`) into ``out_dir``; with ``check``, validate each.
 
     Returns
     -------
@@ -227,7 +232,7 @@ def build_all(out_dir="dist", check=True):
         Naming the FMU and every validation problem.
     """
     built = {}
-    for instance, model in FMU_MODELS.items():
+    for instance, model in ALL_FMU_MODELS.items():
         path = build_fmu(model, out_dir)
         if check:
             problems = validate(path)
@@ -258,7 +263,7 @@ def ensure_fmus():
         Path of each FMU by instance name.
     """
     target = cache_dir() / sources_hash()
-    paths = {instance: target / f"{model}.fmu" for instance, model in FMU_MODELS.items()}
+    paths = {instance: target / f"{model}.fmu" for instance, model in ALL_FMU_MODELS.items()}
     if all(path.is_file() for path in paths.values()):
         return paths
     target.parent.mkdir(parents=True, exist_ok=True)

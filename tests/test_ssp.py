@@ -30,7 +30,7 @@ from cosim.core import SPECS
 from cosim.master import ConfigurationError, parse_connection
 from cosim.metrics import vibration_index
 from cosim.paper import TABLE_IV
-from cosim.scenarios import EPS_CONNECTIONS, SCENARIOS, run_scenario
+from cosim.scenarios import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS, run_scenario
 from cosim.ssp import (NAMESPACES, LibcosimError, build_ssp_master, export_ssp, read_ssp, run_ssp,
                        run_ssp_with_libcosim)
 
@@ -144,7 +144,7 @@ def test_export_writes_an_ssp_1_0_archive(parking_ssp, fmu_paths):
     assert system.name == "parking" and system.stop_time == STOP and system.step == STEP
     assert system.inputs == {"controller.v_car": 0.0, "tire.v_car": 0.0}
     # every parameter is bound, at exactly the value the run uses (scenario values, else the declared default)
-    for instance, spec in SPECS.items():
+    for instance, spec in ((name, SPECS[name]) for name in GAUSS_SEIDEL_ORDER):
         expected = {**spec.defaults(), **SCENARIOS["parking"].parameters.get(instance, {})}
         assert system.parameters[instance] == expected
         assert all(type(system.parameters[instance][k]) is type(v) for k, v in expected.items())
@@ -169,7 +169,7 @@ def test_export_cli_binds_the_cascade_the_overrides_and_the_speed(fmu_paths, tmp
     # the run of the file (a String binding included) is that of the scenario with the same options
     short = run_ssp(out, stop_time=0.05)
     reference = run_scenario("driving", controller=3, params={"plant": {"J1": 0.05}, "driver": {
-        "angle_table": "0,0; 1,0.5"}}, stop_time=0.05, step=2e-4, fmus=SPECS, fmu_paths=fmu_paths)
+        "angle_table": "0,0; 1,0.5"}}, stop_time=0.05, step=2e-4, fmus=GAUSS_SEIDEL_ORDER, fmu_paths=fmu_paths)
     assert short.run.completed and short.run.steps == 250
     for name in reference.data.dtype.names:
         np.testing.assert_array_equal(short.data[name], reference.data[name])

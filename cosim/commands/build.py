@@ -1,6 +1,6 @@
-"""Build the four FMUs (EpsPlant, EpsController, TireLoad, Driver) and validate each with fmpy."""
+"""Build the FMUs (EpsPlant, EpsController, TireLoad, Driver, EpsSystem, Vehicle) and validate each with fmpy."""
 
-HELP = "build and validate the four FMUs"
+HELP = "build and validate the six FMUs"
 
 
 def add_arguments(parser):
