@@ -5,12 +5,12 @@ import numpy as np
 __all__ = ["plot_run"]
 
 
-def plot_run(data, path, title):
+def plot_run(data, path, title, instance="plant"):
     """Torque-sensor torque and steering angle against time, written as PNG to ``path``.
 
     ``data`` is the structured array of a run; it needs ``time`` and
-    ``plant.tau_s``, and uses ``plant.theta_1`` / ``driver.theta_ref`` when
-    recorded.
+    ``INSTANCE.tau_s`` (``plant``, or ``system`` for EpsSystem), and uses
+    ``INSTANCE.theta_1`` / ``driver.theta_ref`` when recorded.
     """
     import matplotlib
 
@@ -19,15 +19,15 @@ def plot_run(data, path, title):
 
     names = data.dtype.names
     figure, (torque, angle) = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
-    torque.plot(data["time"], data["plant.tau_s"], lw=0.8, color="tab:blue")
+    torque.plot(data["time"], data[f"{instance}.tau_s"], lw=0.8, color="tab:blue")
     torque.set_ylabel("torque sensor tau_s [N.m]")
     torque.grid(True, alpha=0.4)
     torque.set_title(title)
     if "driver.theta_ref" in names:
         angle.plot(data["time"], np.degrees(data["driver.theta_ref"]), lw=0.8, ls="--", color="gray",
                    label="command")
-    if "plant.theta_1" in names:
-        angle.plot(data["time"], np.degrees(data["plant.theta_1"]), lw=0.9, color="tab:red",
+    if f"{instance}.theta_1" in names:
+        angle.plot(data["time"], np.degrees(data[f"{instance}.theta_1"]), lw=0.9, color="tab:red",
                    label="steering wheel")
     angle.set_ylabel("steering angle [deg]")
     angle.set_xlabel("time [s]")

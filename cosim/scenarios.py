@@ -3,8 +3,15 @@
 A scenario fixes the stop time, the communication step, the parameters that
 differ from the component defaults, and the inputs held constant (the
 vehicle speed).  :func:`run_scenario` wires the four instances ``plant``,
-``controller``, ``tire`` and ``driver`` (spec section 6), runs them with
+``controller``, ``tire`` and ``driver``, runs them with
 :class:`cosim.master.Master`, and computes the metrics.
+
+Two variations of the wiring (:func:`layout`): with ``system=True`` one
+``system`` instance (EpsSystem: the controller and the plant in one, their
+torque loop stepped inside at the controller's sample time) takes the place
+of ``controller`` and ``plant``, as a vehicle master couples at 1 ms; and a
+scenario whose ``load`` is ``"vehicle"`` takes its load torque from the
+single-track ``vehicle`` instead of the ``tire``.
 
 By default the controller and the plant run as FMUs built from this
 checkout (cached, rebuilt when their sources change) and the tire and the
@@ -31,6 +38,8 @@ __all__ = [
     "SCENARIOS",
     "EPS_CONNECTIONS",
     "GAUSS_SEIDEL_ORDER",
+    "Layout",
+    "layout",
     "DEFAULT_RECORD",
     "DIVERGENCE_LIMIT",
     "VIBRATION_THRESHOLD",
@@ -85,6 +94,10 @@ class Scenario:
     step: float
     v_car: float
     parameters: dict = field(default_factory=dict)
+    #: Where the load torque comes from: ``"tire"`` (TireLoad) or ``"vehicle"`` (single-track Vehicle).
+    load: str = "tire"
+    #: The communication step with EpsSystem (``system=True``): a vehicle master's.
+    system_step: float = 1e-3
 
 
 SCENARIOS = {
@@ -112,7 +125,76 @@ SCENARIOS = {
             "driver": {"amplitude": math.radians(60.0), "frequency": 0.4},
         },
     ),
+    "driving-vehicle": Scenario(
+        name="driving-vehicle",
+        description=("Driving at 60 km/h (16.67 m/s; K_v = 8) as in driving, the load torque from a "
+                     "single-track vehicle (its aligning torque at the column) instead of the tire spring, "
+                     "command 60 deg * sin(2 pi 0.4 t), 5 s; 1e-4 s with the separate controller and "
+                     "plant, 1 ms with EpsSystem (--system), as a vehicle master couples."),
+        stop_time=5.0,
+        step=1e-4,
+        v_car=16.6667,
+        parameters={
+            "driver": {"amplitude": math.radians(60.0), "frequency": 0.4},
+        },
+        load="vehicle",
+    ),
 }
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Which instances a run wires, in which Gauss-Seidel order, and how."""
+
+    order: tuple
+    connections: tuple
+    #: The instance whose ``tau_s`` is watched and measured (``plant`` or ``system``).
+    torque: str
+    #: The instance giving the load torque (``tire`` or ``vehicle``).
+    load: str
+    #: The instances that take the vehicle speed as a constant input.
+    speed_inputs: tuple
+
+    @property
+    def system(self):
+        return self.torque == "system"
+
+    def instance(self, name):
+        """The instance that plays default instance ``name``'s part here (or None)."""
+        if self.system and name in ("plant", "controller"):
+            return "system"
+        return name if name in self.order else None
+
+
+def layout(scenario, system=False):
+    """The :class:`Layout` of a run of ``scenario``, with EpsSystem or the separate controller and plant."""
+    load = scenario.load
+    if system:
+        order = ("driver", load, "system")
+        connections = tuple(
+            text.replace("plant.", "system.").replace("tire.", f"{load}.") for text in EPS_CONNECTIONS
+            if "controller." not in text)
+        return Layout(order, connections, "system", load, ("system", load))
+    order = tuple(load if name == "tire" else name for name in GAUSS_SEIDEL_ORDER)
+    connections = tuple(text.replace("tire.", f"{load}.") for text in EPS_CONNECTIONS)
+    return Layout(order, connections, "plant", load, ("controller", load))
+
+
+def _record(wiring):
+    """The default recorded outputs of a layout."""
+    found = []
+    for text in DEFAULT_RECORD:
+        instance, name = text.split(".", 1)
+        if wiring.system and text == "controller.tau_a_map":
+            continue  # internal to EpsSystem
+        if instance == "tire" and wiring.load == "vehicle":
+            continue
+        found.append(f"{wiring.instance(instance)}.{name}")
+    if wiring.system:
+        found.append("system.tau_s_vib")
+    if wiring.load == "vehicle":
+        found += [f"vehicle.{name}" for name in ("tau_l", "yaw_rate", "a_y", "beta", "delta")]
+    return tuple(found)
 
 
 def controller_parameters(sections):
@@ -130,8 +212,13 @@ def controller_parameters(sections):
     return found
 
 
-def resolve_parameters(scenario, sections=None, params=None):
-    """The parameters of every instance for a run: scenario, then cascade, then overrides."""
+def resolve_parameters(scenario, sections=None, params=None, system=False):
+    """The parameters of every instance for a run: scenario, then cascade, then overrides.
+
+    With ``system``, the plant's and the controller's parameters (same names)
+    go to the ``system`` instance (EpsSystem); a parameter of an instance the
+    run does not have is an error.
+    """
     merged = {instance: dict(values) for instance, values in scenario.parameters.items()}
     if sections is not None:
         merged.setdefault("controller", {}).update(controller_parameters(sections))
@@ -139,7 +226,16 @@ def resolve_parameters(scenario, sections=None, params=None):
         if instance not in SPECS:
             raise ConfigurationError(f"unknown instance {instance!r}; instances: {', '.join(SPECS)}")
         merged.setdefault(instance, {}).update(values)
-    return merged
+    wiring = layout(scenario, system)
+    found = {}
+    for instance, values in merged.items():
+        target = wiring.instance(instance)
+        if target is None:
+            raise ConfigurationError(
+                f"{instance}: no such instance in this run of {scenario.name} (its instances: "
+                f"{', '.join(wiring.order)}{'' if wiring.system else '; system only with EpsSystem, --system'})")
+        found.setdefault(target, {}).update(values)
+    return found
 
 
 def check_parameters(parameters):
@@ -169,7 +265,7 @@ def check_parameters(parameters):
 
 
 def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=None, algorithm="gauss-seidel",
-                 inputs=None, components=None):
+                 inputs=None, components=None, system=False):
     """The :class:`~cosim.master.Master` of the EPS loop for one run.
 
     Parameters
@@ -186,12 +282,18 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
     components : dict, optional
         Ready components by instance (e.g. FMU instances a sweep worker reuses);
         they take the place of those in ``fmus`` and stay the caller's to release.
+    system : bool
+        EpsSystem (instance ``system``) in place of the controller and the
+        plant; then ``plant`` or ``controller`` in ``fmus`` means ``system``.
     """
+    wiring = layout(scenario, system)
     given = dict(components or {})
-    fmus = set(fmus) - set(given)
-    unknown = fmus - set(CORES)
+    # "tire" stands for the run's load (--fmu-all names the four default instances).
+    fmus = {wiring.instance(wiring.load if name == "tire" else name) or name for name in fmus} - set(given)
+    unknown = fmus - set(wiring.order)
     if unknown:
-        raise ConfigurationError(f"unknown FMU instance(s) {', '.join(sorted(unknown))}; instances: {', '.join(CORES)}")
+        raise ConfigurationError(f"unknown FMU instance(s) {', '.join(sorted(unknown))} for this run; "
+                                 f"instances: {', '.join(wiring.order)}")
     if fmus and (fmu_paths is None or not fmus <= set(fmu_paths)):
         from .build import ensure_fmus
 
@@ -200,7 +302,7 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
     built = {}
     components = built
     try:
-        for instance in GAUSS_SEIDEL_ORDER:
+        for instance in wiring.order:
             if instance in given:
                 continue
             if instance in fmus:
@@ -209,7 +311,7 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
             else:
                 components[instance] = CoreComponent(instance, CORES[instance])
         if inputs is None:
-            inputs = {"controller.v_car": scenario.v_car, "tire.v_car": scenario.v_car}
+            inputs = {f"{instance}.v_car": scenario.v_car for instance in wiring.speed_inputs}
         # A value given for a constant input (--param controller.v_car=...) replaces
         # the scenario's: the master would otherwise set it and then overwrite it.
         inputs = dict(inputs)
@@ -218,9 +320,9 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
             instance, name = text.split(".", 1)
             if name in parameters.get(instance, {}):
                 inputs[text] = parameters[instance].pop(name)
-        components = {instance: given.get(instance) or built[instance] for instance in GAUSS_SEIDEL_ORDER}
-        return Master(components, EPS_CONNECTIONS, inputs=inputs, parameters=parameters,
-                      order=GAUSS_SEIDEL_ORDER, algorithm=algorithm)
+        components = {instance: given.get(instance) or built[instance] for instance in wiring.order}
+        return Master(components, wiring.connections, inputs=inputs, parameters=parameters,
+                      order=wiring.order, algorithm=algorithm)
     except ComponentError as error:
         # A missing, corrupt or unloadable FMU file: a configuration problem.
         for component in built.values():
@@ -270,6 +372,9 @@ class ScenarioResult:
     max_abs_tau_s: float
     files: dict = field(default_factory=dict)
     note: str | None = None  # why a completed run has no vibration index
+    #: EpsSystem's own vibration measure at the end of the run (None without EpsSystem).
+    tau_s_vib: float | None = None
+    components: tuple = GAUSS_SEIDEL_ORDER
 
     @property
     def diverged(self):
@@ -282,8 +387,12 @@ class ScenarioResult:
     def summary(self):
         """The JSON-ready summary of the run."""
         run = self.run
+        vibrating = None if self.vibration_index is None else self.vibration_index >= VIBRATION_THRESHOLD
+        if vibrating is None and self.tau_s_vib is not None and run.completed:
+            vibrating = self.tau_s_vib >= VIBRATION_THRESHOLD
         return {
             "scenario": self.scenario,
+            "components": list(self.components),
             "controller": self.controller,
             "sections": [list(s) for s in self.sections],
             "status": run.status,
@@ -291,7 +400,8 @@ class ScenarioResult:
             "diverged_at": run.diverged_at,
             "reason": run.reason,
             "vibration_index": self.vibration_index,
-            "vibrates": None if self.vibration_index is None else self.vibration_index >= VIBRATION_THRESHOLD,
+            "tau_s_vib": self.tau_s_vib,
+            "vibrates": vibrating,
             "note": self.note,
             "max_abs_tau_s": self.max_abs_tau_s,
             "stop_time": run.stop_time,
@@ -320,7 +430,7 @@ def controller_sections(values):
 
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
                  algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
-                 output_interval=None, quiet=True, progress=None):
+                 output_interval=None, quiet=True, progress=None, system=False):
     """Run a named scenario of the EPS loop.
 
     Parameters
@@ -335,7 +445,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     params : dict, optional
         ``{instance: {name: value}}`` overrides, applied last.
     stop_time, step : float, optional
-        Override the scenario's.
+        Override the scenario's (with ``system``, its ``system_step``).
     algorithm : {"gauss-seidel", "jacobi"}
     fmus : iterable of str
         Instances that run as FMUs (default plant and controller).
@@ -348,6 +458,11 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         No progress bar.
     progress : callable, optional
         ``progress(fraction)``, overrides the default progress bar.
+    system : bool
+        Run EpsSystem (instance ``system``, the controller and the plant in
+        one) in place of the separate controller and plant; its
+        ``vib_start`` is ``stop_time/3`` unless given, so that its
+        ``tau_s_vib`` at the end stands for the vibration index.
 
     Returns
     -------
@@ -363,23 +478,28 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
             raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
         sections = TABLE_IV[controller]
     label = controller if controller is not None else ("custom" if sections is not None else "default")
-    parameters = resolve_parameters(scenario, sections, params)
+    parameters = resolve_parameters(scenario, sections, params, system=system)
     check_parameters(parameters)
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
-    step = scenario.step if step is None else float(step)
+    step = (scenario.system_step if system else scenario.step) if step is None else float(step)
+    wiring = layout(scenario, system)
+    if system:
+        parameters.setdefault("system", {}).setdefault("vib_start", stop_time / 3.0)
 
     if progress is None and not quiet:
         progress = _ProgressBar(f"{name} {label}")
-    master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
+    master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm,
+                          system=system)
     # Only now, with the system wired and checked, are earlier results replaced.
     files = prepare_output(out_dir, master)
     csv_path = files.get("csv")
-    run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
-                     limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
+    run = master.run(stop_time, step, record=_record(wiring), output_interval=output_interval,
+                     limits={f"{wiring.torque}.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
     index, max_abs, note = tau_s_metrics(run, stop_time)
     result = ScenarioResult(scenario=name, controller=label,
-                            sections=controller_sections(parameters.get("controller", {})), run=run,
-                            vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note)
+                            sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
+                            run=run, vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
+                            tau_s_vib=_tau_s_vib(run), components=wiring.order)
     write_outputs(result, f"{name}, controller {label}")
     return result
 
@@ -410,15 +530,17 @@ def prepare_output(out_dir, master=None):
 
 
 def tau_s_metrics(run, stop_time, start_time=0.0):
-    """``(vibration index or None, max |tau_s|, note)`` of a run from its full-rate ``plant.tau_s`` trace.
+    """``(vibration index or None, max |tau_s|, note)`` of a run from its full-rate ``tau_s`` trace.
 
+    The trace is ``plant.tau_s``, or ``system.tau_s`` for a run with EpsSystem.
     The index is computed for completed runs only; ``note`` says why a
     completed run has none (a step too coarse for the band, a run too short),
     else it is None.
     """
-    if "plant.tau_s" not in run.traces:
+    key = next((key for key in ("plant.tau_s", "system.tau_s") if key in run.traces), None)
+    if key is None:
         return None, float("nan"), None
-    times, tau_s = run.traces["plant.tau_s"]
+    times, tau_s = run.traces[key]
     finite = tau_s[np.isfinite(tau_s)]
     max_abs = float(np.abs(finite).max()) if len(finite) else float("nan")
     index = note = None
@@ -428,6 +550,13 @@ def tau_s_metrics(run, stop_time, start_time=0.0):
         except VibrationIndexUnavailable as problem:
             note = f"no vibration index: {problem}"
     return index, max_abs, note
+
+
+def _tau_s_vib(run):
+    """EpsSystem's ``tau_s_vib`` at the end of a completed run, else None."""
+    if not run.completed or "system.tau_s_vib" not in run.data.dtype.names or not len(run.data):
+        return None
+    return float(run.data["system.tau_s_vib"][-1])
 
 
 def write_outputs(result, title):
@@ -443,8 +572,9 @@ def write_outputs(result, title):
         state = f" - diverged at {run.diverged_at:.3f} s"
     else:
         state = f" - {run.status}"
-    if len(run.data) > 1 and "plant.tau_s" in run.data.dtype.names:
-        plot_run(run.data, files["plot"], title + state)
+    instance = next((i for i in ("plant", "system") if f"{i}.tau_s" in run.data.dtype.names), None)
+    if len(run.data) > 1 and instance is not None:
+        plot_run(run.data, files["plot"], title + state, instance)
     else:
         files.pop("plot", None)
     files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")

@@ -7,6 +7,13 @@ DIR/result.csv (fmpy CSV, written as the run goes), DIR/tau_s.png and
 DIR/summary.json.  Exit status 0 for a completed or diverged run, 1 for a run that
 failed or was interrupted (what it had is kept), 2 for a usage error.
 
+``--system`` runs EpsSystem (the controller and the plant in one FMU, their
+torque loop stepped inside at the controller's sample time) in place of the
+separate controller and plant, at 1 ms unless --step says otherwise: what a
+vehicle master couples.  When the step is too coarse for the vibration
+index's band, the run says so and reports EpsSystem's own measure,
+``tau_s_vib``, instead.
+
 ``--ssp FILE`` runs an SSP file (from ``eps-cosim export-ssp``, or edited)
 instead of a scenario: every component as an FMU from the file, with its
 parameter bindings and its DefaultExperiment's stop time and step, which
@@ -18,7 +25,7 @@ import sys
 
 from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
 
-HELP = "run a co-simulation scenario (parking, driving), or an SSP file (--ssp)"
+HELP = "run a co-simulation scenario (parking, driving, driving-vehicle), or an SSP file (--ssp)"
 
 
 def add_arguments(parser):
@@ -32,11 +39,16 @@ def add_arguments(parser):
     parser.add_argument("--param", action="append", default=[], metavar="INSTANCE.NAME=VALUE",
                         help="override a parameter or input start value, e.g. plant.J1=0.05 (repeatable)")
     parser.add_argument("--stop-time", type=float, help="stop time, s (default: the scenario's)")
-    parser.add_argument("--step", type=float, help="communication step, s (default: the scenario's, 1e-4)")
+    parser.add_argument("--step", type=float,
+                        help="communication step, s (default: the scenario's, 1e-4; with --system 1e-3)")
     parser.add_argument("--output-interval", type=float, help="recording interval, s (default: every step)")
     parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
                         help="coupling: gauss-seidel (default; driver, tire, controller, then plant) or jacobi")
-    parser.add_argument("--fmu-all", action="store_true", help="run the tire and the driver as FMUs too")
+    parser.add_argument("--system", action="store_true",
+                        help="EpsSystem (controller and plant in one FMU, stepped inside at Ts) in place of the "
+                             "separate controller and plant; default step 1 ms")
+    parser.add_argument("--fmu-all", action="store_true",
+                        help="run the load (tire or vehicle) and the driver as FMUs too")
     parser.add_argument("--cores", action="store_true",
                         help="run every component as a plain-Python core (no FMI), for comparison")
     parser.add_argument("--fmu", action="append", default=[], metavar="INSTANCE=PATH",
@@ -59,7 +71,7 @@ def run(args):
         raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + ") or --ssp FILE")
     if args.ssp is not None:
         for given, option in ((args.controller is not None or args.section, "--controller/--section"),
-                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
+                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores"), (args.system, "--system")):
             if given:
                 raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
                                  "(override parameters with --param)")
@@ -69,6 +81,11 @@ def run(args):
     if fmu_paths and (args.ssp is not None or args.cores):
         raise UsageError("--fmu does not apply to " + ("--ssp (the SSP names its FMUs)" if args.ssp is not None
                                                        else "--cores (every component a core)"))
+    wrong = [i for i in fmu_paths if i in (("plant", "controller") if args.system else ("system",))]
+    if wrong:
+        raise UsageError(f"--fmu {wrong[0]}=...: " + ("with --system, EpsSystem (instance system) takes the place "
+                                                      "of the plant and the controller" if args.system else
+                                                      "the system instance (EpsSystem) runs only with --system"))
     for option in ("stop_time", "step", "output_interval"):
         value = getattr(args, option)
         if value is not None and not (value > 0 and value < float("inf")):
@@ -90,7 +107,7 @@ def run(args):
             result = run_scenario(args.scenario, sections=sections, controller=args.controller, params=params,
                                   stop_time=args.stop_time, step=args.step, algorithm=args.algorithm, fmus=fmus,
                                   fmu_paths=fmu_paths or None, out_dir=args.out,
-                                  output_interval=args.output_interval, quiet=args.quiet)
+                                  output_interval=args.output_interval, quiet=args.quiet, system=args.system)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     summary = result.summary()
@@ -133,6 +150,9 @@ def _text(summary):
         lines.append(f"  {summary['status'].upper()}: {summary['reason']}")
     elif summary["vibration_index"] is None:
         lines.append(f"  completed; {summary['note']}")
+        if summary.get("tau_s_vib") is not None:
+            lines.append(f"  EpsSystem's own measure from its Ts samples: tau_s_vib {summary['tau_s_vib']:.4f} N.m "
+                         f"(RMS of tau_s, 15-100 Hz, t >= {summary['stop_time'] / 3:.3g} s)")
     else:
         lines.append(f"  vibration index {summary['vibration_index']:.4f} N.m (RMS of tau_s, 15-100 Hz, "
                      f"t >= {summary['stop_time'] / 3:.3g} s)")
