@@ -226,12 +226,14 @@ class CoreSlave(Fmi2Slave):
     # of an instance that was given a state instead).
     _span_limit = None
     _sampled = False
+    _refusal = None  # the core's step_refusal(t, h), if it has one
 
     def _set_limits(self):
         core = self.core
         resolution = getattr(core, "h_max", None) or getattr(core, "Ts", None)
         self._span_limit = MAX_INTERNAL_STEPS * resolution if resolution else sys.float_info.max
         self._sampled = hasattr(core, "_next_sample")
+        self._refusal = getattr(core, "step_refusal", None)
 
     def do_step(self, current_time, step_size):
         core = self.core
@@ -251,6 +253,12 @@ class CoreSlave(Fmi2Slave):
                 self.log(f"input {bad[0]} = {bad[1]!r} at t = {current_time!r} is not finite; "
                          "the step was not taken and the state is unchanged", Fmi2Status.error)
                 return False
+            refusal = self._refusal
+            if refusal is not None:
+                problem = refusal(current_time, step_size)
+                if problem:
+                    self.log(f"{problem}; the step was not taken and the state is unchanged", Fmi2Status.error)
+                    return False
             core.step(current_time, step_size)
             return True
         except KeyboardInterrupt:

@@ -254,4 +254,5 @@ def test_vehicle_fmu_refuses_a_speed_below_1_m_s_with_a_logged_message(fmu_paths
     assert any("v_car = 0.0 m/s is below 1 m/s" in m for s, m in start["messages"]), start["messages"]
     later = report["stops_later"]
     assert later["outcome"].startswith("doStep") and later["outcome"].endswith("; unchanged"), later
-    assert any("v_car = 0.3 m/s is below 1 m/s" in m for s, m in later["messages"]), later["messages"]
+    assert any("v_car = 0.3 m/s is below 1 m/s" in m and "(at t = 0.001 s); the step was not taken and the state "
+               "is unchanged" in m for s, m in later["messages"]), later["messages"]

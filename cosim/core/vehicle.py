@@ -115,10 +115,15 @@ class VehicleCore(Core):
         self.a_y = (f_f + f_r) / self.m
         self.beta = math.atan(vy / v)
 
+    def step_refusal(self, t, h):
+        """Why ``step(t, h)`` cannot be taken (the speed), or None; the FMU asks before stepping."""
+        v = self.v_car
+        return None if v >= MIN_SPEED else _speed_problem(v) + f" (at t = {t!r} s)"
+
     def step(self, t, h):
         v = self.v_car
         if not v >= MIN_SPEED:
-            raise VehicleSpeedError(_speed_problem(v) + f" (at t = {t!r} s)")
+            raise VehicleSpeedError(self.step_refusal(t, h))
         n = math.ceil(h / self.h_max - 1e-9)
         if n < 1:
             n = 1
