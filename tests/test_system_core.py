@@ -122,6 +122,22 @@ def test_system_takes_no_sample_in_a_step_shorter_than_Ts_between_samples():
     assert system._controller._sample_count == 2
 
 
+def test_system_after_a_gap_in_time_takes_the_overdue_samples_and_never_integrates_backwards():
+    system = SystemCore(tau_h=4.0, tau_s0=0.0)
+    reference = SystemCore(tau_h=4.0, tau_s0=0.0)
+    system.initialize(0.0)
+    reference.initialize(0.0)
+    system.step(0.0, 1e-3)
+    reference.step(0.0, 1e-3)
+    system.step(5e-3, 1e-3)  # the master skipped [1e-3, 5e-3)
+    # samples at 1e-3 .. 5e-3 (41) on one tau_s, then 5.1e-3 .. 5.9e-3 (9)
+    assert system._controller._sample_count == 60
+    # the plant moved by one step of 1 ms, as the reference's second step moves it (not backwards)
+    reference.step(1e-3, 1e-3)
+    assert system.theta_1 == pytest.approx(reference.theta_1, rel=0.05)
+    assert system.theta_1 > 0.0
+
+
 def test_system_outputs_do_not_move_when_an_input_is_set_without_a_step():
     system = SystemCore(tau_h=1.0)
     system.initialize(0.0)

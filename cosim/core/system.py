@@ -19,7 +19,11 @@ own clock does.  ``step(t, h)`` holds the inputs (``tau_h``, ``tau_l``,
   with its inputs held, with its own RK4 sub-steps (at most ``h_max``).
 
 A sample due at ``t + h`` itself (within ``1e-6*Ts``) is taken by the next
-step, with that step's inputs, as the separate controller takes it.  So
+step, with that step's inputs, as the separate controller takes it.  (A
+master that skips time, against FMI's rule that each step starts where the
+last ended, gets the overdue samples at the start of the step, on one
+``tau_s``, as the separate controller would take them; the plant never
+integrates backwards.)  So
 when ``h`` is a multiple of ``Ts`` (and ``t`` on the sample grid), every
 plant interval is exactly ``Ts`` long, and at ``h = Ts`` a step is exactly
 one step of the separate controller and plant coupled Gauss-Seidel
@@ -203,6 +207,10 @@ class SystemCore(Core):
         ts = self.Ts
         tol = self._tolerance
         vib_start = self.vib_start - tol
+        coefficients = self._vib_coefficients
+        memory = self._vib_memory
+        vib_sum = self._vib_sum
+        vib_count = self._vib_count
         done = 0.0
         while True:
             now = t + done
@@ -210,11 +218,11 @@ class SystemCore(Core):
             if sample <= now + tol:
                 tau_s = plant.tau_s
                 controller.tau_s = tau_s
-                controller.step(sample, ts)
+                # Every sample due by now: one, unless the master skipped time (then the
+                # overdue ones take this tau_s, as the separate controller takes them).
+                controller.step(sample, now - sample + 2.0 * tol)
                 plant.tau_a_ref = controller.tau_a_ref
                 # The vibration filter: eight sections, transposed direct form II.
-                coefficients = self._vib_coefficients
-                memory = self._vib_memory
                 y = tau_s
                 j = 0
                 m = 0
@@ -229,8 +237,8 @@ class SystemCore(Core):
                     j += 3
                     m += 2
                 if sample >= vib_start:
-                    self._vib_sum += y * y
-                    self._vib_count += 1
+                    vib_sum += y * y
+                    vib_count += 1
             remaining = h - done
             piece = controller._next_sample - now
             last = piece >= remaining - tol
@@ -245,9 +253,11 @@ class SystemCore(Core):
             if last:
                 break
             done += piece
+        self._vib_sum = vib_sum
+        self._vib_count = vib_count
         self._outputs_from_inner()
-        if self._vib_count:
-            self.tau_s_vib = math.sqrt(self._vib_sum / self._vib_count)
+        if vib_count:
+            self.tau_s_vib = math.sqrt(vib_sum / vib_count)
 
     def get_state(self):
         state = {key: value for key, value in self.__dict__.items() if key not in ("_plant", "_controller")}
