@@ -41,6 +41,7 @@ __all__ = [
     "GAUSS_SEIDEL_ORDER",
     "Layout",
     "layout",
+    "known_layout",
     "DEFAULT_RECORD",
     "DIVERGENCE_LIMIT",
     "VIBRATION_THRESHOLD",
@@ -170,7 +171,20 @@ class Layout:
 
 def layout(scenario, system=False):
     """The :class:`Layout` of a run of ``scenario``, with EpsSystem or the separate controller and plant."""
-    load = scenario.load
+    return _layout(scenario.load, system)
+
+
+def known_layout(instances):
+    """The :class:`Layout` whose instances are exactly ``instances`` (e.g. an SSP's), or None."""
+    for load in ("tire", "vehicle"):
+        for system in (False, True):
+            wiring = _layout(load, system)
+            if set(wiring.order) == set(instances):
+                return wiring
+    return None
+
+
+def _layout(load, system):
     if system:
         order = ("driver", load, "system")
         connections = tuple(

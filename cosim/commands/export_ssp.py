@@ -1,8 +1,9 @@
 """Export a scenario of the EPS loop as an SSP 1.0 file, for other co-simulation tools.
 
-The file (a zip archive) holds the four FMUs under resources/ and
-SystemStructure.ssd: the instances plant, controller, tire and driver with
-their inputs and outputs, the connections of the EPS loop, the run's
+The file (a zip archive) holds the run's FMUs under resources/ and
+SystemStructure.ssd: the instances plant, controller, tire (or vehicle) and
+driver, or with --system driver, tire (or vehicle) and EpsSystem as system,
+with their inputs and outputs, the connections of the EPS loop, the run's
 parameter values and the constant vehicle speed as parameter bindings, and
 a DefaultExperiment with the stop time and, as the Open Simulation
 Platform annotation libcosim reads, the communication step.  Run it with
@@ -25,7 +26,11 @@ def add_arguments(parser):
                         help="override a parameter or input value, e.g. plant.J1=0.05 (repeatable)")
     parser.add_argument("--stop-time", type=float,
                         help="stop time of the DefaultExperiment, s (default: the scenario's)")
-    parser.add_argument("--step", type=float, help="communication step, s (default: the scenario's, 1e-4)")
+    parser.add_argument("--step", type=float,
+                        help="communication step, s (default: the scenario's, 1e-4; with --system 1e-3)")
+    parser.add_argument("--system", action="store_true",
+                        help="EpsSystem (controller and plant in one FMU, stepped inside at Ts) in place of the "
+                             "separate controller and plant, as run --system")
 
 
 def run(args):
@@ -46,8 +51,13 @@ def run(args):
     params = parse_params(args.param)
     try:
         path = export_ssp(args.out, scenario=args.scenario, sections=sections, controller=args.controller,
-                          params=params, stop_time=args.stop_time, step=args.step)
+                          params=params, stop_time=args.stop_time, step=args.step, system=args.system)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
-    print(f"{path}: SSP 1.0 of scenario {args.scenario} (plant, controller, tire, driver)")
+    from ..build import ALL_FMU_MODELS
+    from ..scenarios import SCENARIOS, layout
+
+    order = layout(SCENARIOS[args.scenario], args.system).order
+    instances = ", ".join(instance for instance in ALL_FMU_MODELS if instance in order)
+    print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances})")
     return 0

@@ -1,11 +1,13 @@
 """Export a scenario of the EPS loop as an SSP 1.0 file.
 
-The archive holds the four FMUs under ``resources/``, every input and
-output as a connector, the connections of
-:data:`cosim.scenarios.EPS_CONNECTIONS`, one inline parameter binding per
-component (every parameter at its value for the run, and the unconnected
-inputs ``controller.v_car`` and ``tire.v_car`` at their constant value),
-and a ``ssd:DefaultExperiment`` with the communication step as the Open
+The archive holds the run's FMUs under ``resources/`` (plant, controller,
+tire or vehicle, driver; or with ``system=True`` EpsSystem in place of the
+controller and the plant), every input and output as a connector, the
+connections of the run's :func:`cosim.scenarios.layout` (those of
+:data:`cosim.scenarios.EPS_CONNECTIONS`, renamed), one inline parameter
+binding per component (every parameter at its value for the run, and the
+unconnected inputs, the speeds ``v_car``, at their constant value), and a
+``ssd:DefaultExperiment`` with the communication step as the Open
 Simulation Platform annotation that libcosim reads.
 """
 
@@ -20,7 +22,7 @@ from .ssd import SSD_NAME, _model_variables, _start_value, write_ssd
 
 
 def export_ssp(path, scenario="parking", sections=None, controller=None, params=None, stop_time=None,
-               step=None, fmu_paths=None):
+               step=None, fmu_paths=None, system=False):
     """Write a scenario of the EPS loop as an SSP 1.0 file.
 
     Parameters
@@ -41,6 +43,11 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
         Override the scenario's, for the DefaultExperiment.
     fmu_paths : dict, optional
         FMU by instance; default: :func:`cosim.build.ensure_fmus`.
+    system : bool
+        EpsSystem (instance ``system``) in place of the controller and the
+        plant, as ``eps-cosim run --system``: the default step is then the
+        scenario's ``system_step`` (1 ms), and ``vib_start`` a third of the
+        stop time unless given.
 
     Returns
     -------
@@ -51,10 +58,10 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
     ConfigurationError
         For an unknown scenario or controller, or invalid parameters.
     """
-    from ..build import FMU_MODELS
+    from ..build import ALL_FMU_MODELS
     from ..core import SPECS
     from ..paper import TABLE_IV
-    from ..scenarios import EPS_CONNECTIONS, SCENARIOS, check_parameters, resolve_parameters
+    from ..scenarios import SCENARIOS, check_parameters, layout, resolve_parameters
 
     if scenario not in SCENARIOS:
         raise ConfigurationError(f"unknown scenario {scenario!r}; scenarios: {', '.join(SCENARIOS)}")
@@ -66,21 +73,26 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
         sections = TABLE_IV[controller]
     preset = SCENARIOS[scenario]
     stop_time = preset.stop_time if stop_time is None else float(stop_time)
-    step = preset.step if step is None else float(step)
+    step = (preset.system_step if system else preset.step) if step is None else float(step)
     if not (step > 0 and math.isfinite(step)):
         raise ConfigurationError(f"step {step!r} must be a finite number > 0 (s)")
     if not (stop_time > 0 and math.isfinite(stop_time)):
         raise ConfigurationError(f"stop time {stop_time!r} must be a finite number > 0 (s)")
-    resolved = resolve_parameters(preset, sections, params)
+    resolved = resolve_parameters(preset, sections, params, system=system)
+    if system:
+        resolved.setdefault("system", {}).setdefault("vib_start", stop_time / 3.0)
     check_parameters(resolved)
+    wiring = layout(preset, system)
     if fmu_paths is None:
         from ..build import ensure_fmus
 
         fmu_paths = ensure_fmus()
 
-    connected = set(_targets(EPS_CONNECTIONS))
+    connected = set(_targets(wiring.connections))
     components, bindings = {}, {}
-    for instance, model_name in FMU_MODELS.items():
+    for instance, model_name in ALL_FMU_MODELS.items():
+        if instance not in wiring.order:
+            continue
         model = _model_variables(fmu_paths[instance])
         components[instance] = (f"resources/{model_name}.fmu", model)
         # The declarations' defaults, not the modelDescription's start values: those are
@@ -96,7 +108,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
                 default = preset.v_car if var.name == "v_car" else defaults.get(var.name, _start_value(var))
                 values[var.name] = overrides.get(var.name, default)
         bindings[instance] = values
-    text = write_ssd(components, EPS_CONNECTIONS, bindings, name=scenario, stop_time=stop_time, step=step,
+    text = write_ssd(components, wiring.connections, bindings, name=scenario, stop_time=stop_time, step=step,
                      description=preset.description)
 
     path = Path(path)

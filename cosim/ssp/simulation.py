@@ -9,12 +9,12 @@ from .ssd import SspSystem, read_ssp
 
 def _check_core_parameters(system, params):
     """Range checks of the cores for components that are our FMUs under their default names."""
-    from ..build import FMU_MODELS
+    from ..build import ALL_FMU_MODELS
     from ..scenarios import check_parameters
 
     values = {}
     for instance, component in system.components.items():
-        if FMU_MODELS.get(instance) == component.model.modelName:
+        if ALL_FMU_MODELS.get(instance) == component.model.modelName:
             bound = dict(system.parameters.get(instance, {}))
             bound.update((params or {}).get(instance, {}))
             variables = component.variables
@@ -49,9 +49,10 @@ def build_ssp_master(system, algorithm="gauss-seidel", params=None):
     system : SspSystem or path-like
         As from :func:`read_ssp`.
     algorithm : {"gauss-seidel", "jacobi"}
-        Gauss-Seidel steps the EPS instances in
-        :data:`cosim.scenarios.GAUSS_SEIDEL_ORDER`; a system with other
-        instance names in document order.
+        Gauss-Seidel steps the EPS instances in the order of their
+        :func:`cosim.scenarios.known_layout` (driver, load, controller, plant;
+        or driver, load, system); a system with other instance names in
+        document order.
     params : dict, optional
         ``{instance: {name: value}}`` overriding the SSP's bindings.
 
@@ -62,13 +63,14 @@ def build_ssp_master(system, algorithm="gauss-seidel", params=None):
     """
     from ..components import ComponentError
     from ..fmi import FmuComponent
-    from ..scenarios import GAUSS_SEIDEL_ORDER
+    from ..scenarios import known_layout
 
     if not isinstance(system, SspSystem):
         system = read_ssp(system)
     _check_core_parameters(system, params)
     parameters, inputs = _split_overrides(system, params)
-    order = list(GAUSS_SEIDEL_ORDER) if set(system.components) == set(GAUSS_SEIDEL_ORDER) else list(system.components)
+    wiring = known_layout(system.components)
+    order = list(wiring.order) if wiring is not None else list(system.components)
     components = {}
     try:
         for instance in order:
@@ -89,10 +91,11 @@ def build_ssp_master(system, algorithm="gauss-seidel", params=None):
 def _sections(system, params):
     from ..scenarios import controller_sections
 
-    if "controller" not in system.components:
+    instance = next((i for i in ("controller", "system") if i in system.components), None)
+    if instance is None:
         return []
-    values = system.values("controller")
-    values.update((params or {}).get("controller", {}))
+    values = system.values(instance)
+    values.update((params or {}).get(instance, {}))
     return controller_sections(values)
 
 
@@ -146,8 +149,8 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         no stop time or step (in the file or given).
     """
     from ..paper import TABLE_IV
-    from ..scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, ProgressBar, ScenarioResult, prepare_output,
-                             tau_s_metrics, write_outputs)
+    from ..scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, GAUSS_SEIDEL_ORDER, ProgressBar, ScenarioResult,
+                             _record, _tau_s_vib, known_layout, prepare_output, tau_s_metrics, write_outputs)
 
     system = path if isinstance(path, SspSystem) else read_ssp(path)
     try:
@@ -163,8 +166,10 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
                       if [tuple(map(float, s)) for s in cascade] == sections), "custom")
         outputs = {f"{i}.{n}" for i, c in system.components.items() for n, v in c.variables.items()
                    if v.causality == "output" and v.type == "Real"}
-        record = [name for name in DEFAULT_RECORD if name in outputs]
-        limits = {"plant.tau_s": DIVERGENCE_LIMIT} if "plant.tau_s" in outputs else {}
+        wiring = known_layout(system.components)
+        record = [name for name in (DEFAULT_RECORD if wiring is None else _record(wiring)) if name in outputs]
+        watched = next((name for name in ("plant.tau_s", "system.tau_s") if name in outputs), None)
+        limits = {watched: DIVERGENCE_LIMIT} if watched else {}
 
         if progress is None and not quiet:
             progress = ProgressBar(f"{system.name} (SSP)")
@@ -178,6 +183,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     index, max_abs, note = tau_s_metrics(run, stop_time, system.start_time)
     result = SspResult(ssp=Path(system.path), result=ScenarioResult(
         scenario=system.name, controller=label, sections=sections, run=run, vibration_index=index,
-        max_abs_tau_s=max_abs, files=files, note=note))
+        max_abs_tau_s=max_abs, files=files, note=note, tau_s_vib=_tau_s_vib(run),
+        components=tuple(wiring.order if wiring is not None else GAUSS_SEIDEL_ORDER)))
     write_outputs(result, f"{system.name} (SSP), controller {label}")
     return result
