@@ -32,7 +32,7 @@ from fmpy.fmi2 import FMU2Slave
 
 from cosim.core import SPECS
 
-INSTANCES = ["plant", "controller", "tire", "driver"]
+INSTANCES = ["plant", "controller", "tire", "driver", "system", "vehicle"]
 
 # The declared truth, written out (spec section 7): output -> inputs it depends on.
 EXPECTED = {
@@ -42,11 +42,17 @@ EXPECTED = {
                    "K_v": {"v_car"}},
     "tire": {"tau_l": {"theta_2", "v_car"}, "theta_t": {"theta_2", "v_car"}},
     "driver": {"tau_h": {"theta_1", "omega_1"}, "theta_ref": set()},
+    # EpsSystem: the plant's states; the reference takes K_v from v_car at the step's first sample.
+    "system": {"theta_1": set(), "omega_1": set(), "theta_2": set(), "omega_2": set(), "tau_s": set(),
+               "tau_a": set(), "tau_a_ref": {"v_car"}, "tau_s_vib": set()},
+    "vehicle": {"tau_l": {"theta_2", "v_car"}, "yaw_rate": set(), "a_y": {"theta_2", "v_car"},
+                "beta": {"v_car"}, "delta": {"theta_2"}},
 }
 
 # Where the outputs right after initialisation depend on other inputs than after a step:
 # the controller takes its first sample in the first step.
-EXPECTED_INITIAL = {"controller": {"tau_a_ref": set(), "tau_a_map": set()}}
+EXPECTED_INITIAL = {"controller": {"tau_a_ref": set(), "tau_a_map": set()}, "system": {"tau_a_ref": set()},
+                    "vehicle": {"beta": set()}}
 
 # The EPS system's connections (from instance.output to instance.input).
 CONNECTIONS = [
@@ -204,6 +210,13 @@ SETUPS = {
     "driver": ({},
                lambda t: {"theta_1": 0.3 * math.sin(10 * t), "omega_1": 3 * math.cos(10 * t)},
                {"theta_1": (0.2, 0.1), "omega_1": (1.0, 0.5)}),
+    # tau_s beyond the deadband at t1, so that K_v (from v_car) shapes the reference.
+    "system": ({},
+               lambda t: {"tau_h": 12 * math.sin(40 * t), "tau_l": 2 * math.cos(25 * t), "v_car": 5.0},
+               {"tau_h": (8.0, 3.0), "tau_l": (1.0, 3.0), "v_car": (5.0, 3.0)}),
+    "vehicle": ({},
+                lambda t: {"theta_2": 0.5 * math.sin(10 * t), "v_car": 15.0},
+                {"theta_2": (0.3, 0.1), "v_car": (15.0, 3.0)}),
 }
 N_WARM = 40  # warm-up steps of H; t1 = N_WARM*H is a controller sample instant
 

@@ -68,8 +68,9 @@ def test_system_declares_every_plant_and_controller_parameter_unchanged():
     assert [v.name for v in SYSTEM.outputs][:7] == [
         "theta_1", "omega_1", "theta_2", "omega_2", "tau_s", "tau_a", "tau_a_ref"]
     assert SPECS["system"] is SYSTEM
-    # Every output is a state or held: none feeds through from an input.
-    assert all(v.depends_on == () and v.initial_dependencies == () for v in SYSTEM.outputs)
+    # The plant's outputs are states; the reference takes K_v from the held v_car at the step's first sample.
+    assert {v.name: v.depends_on for v in SYSTEM.outputs if v.depends_on} == {"tau_a_ref": ("v_car",)}
+    assert all(v.initial_dependencies == () for v in SYSTEM.outputs)
 
 
 @pytest.mark.parametrize("controller", [2, 4])

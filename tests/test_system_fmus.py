@@ -126,8 +126,10 @@ def _dependencies(fmu_path):
             for u in root.find("ModelStructure/Outputs")}
 
 
-def test_system_outputs_have_no_feedthrough_and_the_vehicle_load_feeds_through(fmu_paths):
-    assert _dependencies(fmu_paths["system"]) == {name: [] for name in CONTRACT["system"]["output"]}
+def test_system_outputs_feed_through_only_v_car_to_tau_a_ref_and_the_vehicle_load_feeds_through(fmu_paths):
+    expected = {name: [] for name in CONTRACT["system"]["output"]}
+    expected["tau_a_ref"] = ["v_car"]
+    assert _dependencies(fmu_paths["system"]) == expected
     vehicle = _dependencies(fmu_paths["vehicle"])
     assert vehicle == {"tau_l": ["theta_2", "v_car"], "yaw_rate": [], "a_y": ["theta_2", "v_car"],
                        "beta": ["v_car"], "delta": ["theta_2"]}

@@ -36,8 +36,10 @@ step.  ``h < Ts`` is allowed too (some steps then contain no sample).
 
 Outputs after ``step(t, h)`` are the plant's states at ``t + h`` and the
 assist-torque reference in force at ``t + h`` (from the last sample before
-it); none depends on an input without a step, so there is no direct
-feedthrough.
+it).  The plant's outputs reach the inputs only through states; the
+reference depends on the held ``v_car`` directly (its ``K_v`` at the first
+sample of the step, as the separate controller's does), not on ``tau_h`` or
+``tau_l``.
 
 ``tau_s_vib``, the vibration seen inside.  A master at 10 ms cannot compute
 the vibration index (its 15-100 Hz band is above the 50 Hz Nyquist
@@ -71,13 +73,15 @@ _BAND_ORDER = 4
 
 
 def _tau_a_ref():
-    # The separate controller's tau_a_ref feeds through from tau_s: it is
-    # computed in the step from the tau_s set for that step.  Here tau_s is
-    # internal and the output after a step is the reference in force at its
-    # end, from the last sample: it depends on no input without a step.
+    # The separate controller's tau_a_ref feeds through from tau_s and v_car:
+    # the step samples the values set for its start.  Here tau_s is internal
+    # (a state), but the held v_car still sets K_v at the step's first sample,
+    # which falls at its start when the step begins on the sample grid: the
+    # reference after the step depends on v_car without passing through a
+    # state, however short the step.  After initialisation it is 0.
     var = CONTROLLER["tau_a_ref"]
     return dataclasses.replace(
-        var, depends_on=(), initial_depends_on=None,
+        var, depends_on=("v_car",), initial_depends_on=(),
         description=var.description + "; the value in force at the end of the step (held since the last sample)")
 
 
