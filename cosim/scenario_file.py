@@ -70,7 +70,9 @@ __all__ = [
 KINDS = ("core", "pythonfmu", "fmu")
 
 #: Each instance's kind when the file does not say (as ``eps-cosim run`` without options).
-DEFAULT_KINDS = {"plant": "pythonfmu", "controller": "pythonfmu", "tire": "core", "driver": "core"}
+DEFAULT_KINDS = {"plant": "pythonfmu", "controller": "pythonfmu", "tire": "core", "vehicle": "core", "driver": "core"}
+#: Where the load torque comes from -> the instances a scenario file may configure.
+LOAD_INSTANCES = {load: ("plant", "controller", load, "driver") for load in ("tire", "vehicle")}
 
 #: Manoeuvre kind -> (value of the Driver's ``manoeuvre`` parameter, required keys, optional keys).
 MANOEUVRE_KINDS = {
@@ -96,7 +98,8 @@ _MANOEUVRE_PARAMETERS = {
 MANOEUVRE_PARAMETERS = ("manoeuvre", "angle_table") + tuple(p for p, _ in _MANOEUVRE_PARAMETERS.values())
 
 _ANGLE_UNITS = ("deg", "rad")
-_TOP_KEYS = ("name", "description", "stop_time", "step", "speed", "algorithm", "manoeuvre", "instances", "outputs")
+_TOP_KEYS = ("name", "description", "stop_time", "step", "speed", "algorithm", "load", "manoeuvre", "instances",
+             "outputs")
 _INSTANCE_KEYS = ("kind", "path", "parameters")
 _OUTPUT_KEYS = ("record", "interval")
 
@@ -136,7 +139,8 @@ class ScenarioFile:
     @property
     def fmus(self):
         """The instances that run as FMUs, in stepping order."""
-        return tuple(instance for instance in GAUSS_SEIDEL_ORDER if self.kinds[instance] != "core")
+        order = ("driver", self.scenario.load) + GAUSS_SEIDEL_ORDER[2:]
+        return tuple(instance for instance in order if self.kinds.get(instance, "core") != "core")
 
 
 # --- reading ---------------------------------------------------------------------------------------
@@ -277,15 +281,17 @@ def loads(text, label="<scenario>", base=None, name=None, path=None):
     step = reader.number(reader.required(document, "step", ""), "step", "s", low=0.0, strictly=True)
     speed = reader.number(reader.required(document, "speed", ""), "speed", "m/s")
     algorithm = reader.string(document.get("algorithm", "gauss-seidel"), "algorithm", ALGORITHMS)
+    load_kind = reader.string(document.get("load", "tire"), "load", tuple(LOAD_INSTANCES))
+    allowed = LOAD_INSTANCES[load_kind]
 
     parameters = {}
-    kinds = dict(DEFAULT_KINDS)
+    kinds = {instance: DEFAULT_KINDS[instance] for instance in allowed}
     fmu_paths = {}
     instances = reader.table(document.get("instances", {}), "instances")
     for instance, entry in instances.items():
         key = f"instances.{instance}"
-        if instance not in SPECS:
-            reader.fail(key, f"unknown instance; instances: {', '.join(SPECS)}")
+        if instance not in allowed:
+            reader.fail(key, f"unknown instance; instances: {', '.join(allowed)} (with load = {load_kind!r})")
         entry = reader.table(entry, key)
         reader.keys(entry, key, _INSTANCE_KEYS, "an instance")
         if "path" in entry:
@@ -315,7 +321,7 @@ def loads(text, label="<scenario>", base=None, name=None, path=None):
 
     _check_together(reader, parameters)
     scenario = Scenario(name=name, description=description, stop_time=stop_time, step=step, v_car=speed,
-                        parameters=parameters, record=record)
+                        parameters=parameters, record=record, load=load_kind)
     return ScenarioFile(scenario=scenario, algorithm=algorithm, kinds=kinds, fmu_paths=fmu_paths,
                         output_interval=interval, path=Path(path) if path is not None else None)
 
@@ -543,7 +549,7 @@ def _record(reader, value, kinds):
             reader.fail(key, f"{text!r} is not INSTANCE.OUTPUT with an instance of: {', '.join(SPECS)}")
         outputs = [v.name for v in SPECS[instance].outputs]
         # An FMU file of the user's may have more outputs: the master checks those.
-        if kinds[instance] != "fmu" and output not in outputs:
+        if kinds.get(instance) != "fmu" and output not in outputs:
             reader.fail(key, f"{text!r}: {instance} has no output {output!r}; its outputs: {', '.join(outputs)}")
         if text in found:
             reader.fail(key, f"{text!r} is recorded twice")
@@ -567,7 +573,8 @@ def _check_together(reader, parameters):
 
 def from_scenario(scenario, algorithm="gauss-seidel", kinds=None, fmu_paths=None, output_interval=None):
     """A :class:`ScenarioFile` for a built-in :class:`~cosim.scenarios.Scenario`, to write with :func:`dumps`."""
-    return ScenarioFile(scenario=scenario, algorithm=algorithm, kinds={**DEFAULT_KINDS, **(kinds or {})},
+    defaults = {instance: DEFAULT_KINDS[instance] for instance in LOAD_INSTANCES[scenario.load]}
+    return ScenarioFile(scenario=scenario, algorithm=algorithm, kinds={**defaults, **(kinds or {})},
                         fmu_paths=dict(fmu_paths or {}), output_interval=output_interval)
 
 
@@ -586,10 +593,12 @@ def dumps(source):
     document = {"name": scenario.name, "description": scenario.description,
                 "stop_time": float(scenario.stop_time), "step": float(scenario.step),
                 "speed": float(scenario.v_car), "algorithm": source.algorithm}
+    if scenario.load != "tire":  # the default, left out so that the common files stay short
+        document["load"] = scenario.load
     driver = dict(scenario.parameters.get("driver", {}))
     document["manoeuvre"] = _manoeuvre_table(driver)
     instances = {}
-    for instance in SPECS:
+    for instance in LOAD_INSTANCES[scenario.load]:
         entry = {"kind": source.kinds.get(instance, DEFAULT_KINDS[instance])}
         if instance in source.fmu_paths:
             entry["path"] = str(source.fmu_paths[instance])

@@ -17,7 +17,7 @@ from fmpy import read_csv
 
 from cosim.cli import main
 from cosim.core.driver import MANOEUVRE_RAMP, MANOEUVRE_SINE, MANOEUVRE_SINE_DWELL, MANOEUVRE_STEP, MANOEUVRE_TABLE
-from cosim.scenario_file import DEFAULT_KINDS, ScenarioFileError, dumps, load, loads
+from cosim.scenario_file import DEFAULT_KINDS, LOAD_INSTANCES, ScenarioFileError, dumps, load, loads
 from cosim.scenarios import DEFAULT_RECORD, SCENARIOS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,7 +75,8 @@ def test_shown_builtin_reads_back_to_the_same_settings(capsys, name):
     builtin = SCENARIOS[name]
     assert (found.scenario.name, found.scenario.stop_time, found.scenario.step, found.scenario.v_car) == \
         (builtin.name, builtin.stop_time, builtin.step, builtin.v_car)
-    assert found.scenario.record == DEFAULT_RECORD and found.kinds == DEFAULT_KINDS
+    assert found.scenario.record == DEFAULT_RECORD and found.scenario.load == builtin.load
+    assert found.kinds == {instance: DEFAULT_KINDS[instance] for instance in LOAD_INSTANCES[builtin.load]}
     assert found.algorithm == "gauss-seidel" and found.output_interval is None
     # the same parameters, the manoeuvre now said explicitly (a sine), the angles exactly
     expected = {instance: dict(values) for instance, values in builtin.parameters.items()}
@@ -106,6 +107,25 @@ def test_shown_driving_runs_to_identical_results_with_cores(capsys, tmp_path):
     run_cli(capsys, ["run", "--scenario-file", str(shown), "--stop-time", "0.5", "--out", str(tmp_path / "b"),
                      "--quiet"])
     assert (tmp_path / "a" / "result.csv").read_bytes() == (tmp_path / "b" / "result.csv").read_bytes()
+
+
+def test_shown_driving_vehicle_runs_to_identical_results_with_cores(capsys, tmp_path):
+    shown = write(tmp_path, run_cli(capsys, ["scenarios", "--show", "driving-vehicle"]).replace('"pythonfmu"', '"core"'))
+    assert 'load = "vehicle"' in shown.read_text() and "[instances.vehicle]" in shown.read_text()
+    run_cli(capsys, ["run", "driving-vehicle", "--cores", "--stop-time", "0.2", "--out", str(tmp_path / "a"),
+                     "--quiet"])
+    run_cli(capsys, ["run", "--scenario-file", str(shown), "--stop-time", "0.2", "--out", str(tmp_path / "b"),
+                     "--quiet"])
+    header = (tmp_path / "b" / "result.csv").read_text().splitlines()[0]
+    assert "vehicle.yaw_rate" in header and "tire." not in header
+    assert (tmp_path / "a" / "result.csv").read_bytes() == (tmp_path / "b" / "result.csv").read_bytes()
+
+
+def test_tire_instance_is_refused_with_a_vehicle_load(capsys, tmp_path):
+    text = MINIMAL.replace("[manoeuvre]", 'load = "vehicle"\n\n[manoeuvre]', 1)
+    path = write(tmp_path, text + '\n[instances.tire]\nkind = "core"\n')
+    line = usage_error(capsys, ["run", "--scenario-file", str(path)])
+    assert "instances.tire: unknown instance; instances: plant, controller, vehicle, driver" in line
 
 
 # --- what a file sets --------------------------------------------------------------------------------------
@@ -385,7 +405,7 @@ def test_csv_unit_must_agree_with_angle_unit(tmp_path):
     (["run", "parking", "--scenario-file", "x.toml", "--ssp", "y.ssp"], "not all three"),
     (["run", "--scenario-file", "x.toml", "--cores"], "--cores does not apply to --scenario-file"),
     (["run", "--scenario-file", "x.toml", "--fmu-all"], "--fmu-all does not apply to --scenario-file"),
-    (["run"], "give a scenario (driving, parking), --scenario-file FILE or --ssp FILE"),
+    (["run"], "give a scenario (driving, driving-vehicle, parking), --scenario-file FILE or --ssp FILE"),
 ])
 def test_conflicting_options(capsys, argv, expected):
     assert expected in usage_error(capsys, argv)
