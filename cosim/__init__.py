@@ -1,7 +1,8 @@
 """eps-cosim: design and co-simulation of a column-type EPS controller.
 
 After Lee, Kim, Kim, "Controller Design of an Electric Power Steering
-System", IEEE TCST 2017.  One topic per module:
+System", IEEE TCST 2017.  One topic per module (``docs/architecture.md``
+has the full table):
 
 core
     Plain-Python time-domain cores (plant, controller, tire, driver) and the
@@ -9,9 +10,12 @@ core
 build, binary_patch
     Building, validating and caching the four FMI 2.0 co-simulation FMUs;
     the mend of pythonfmu 0.7.0's Linux library that the build applies.
+fmi
+    Hosting FMUs: :class:`~cosim.fmi.FmuComponent`, the C helper that makes
+    an FMU's calls of a step, and the one routine that compiles C.
 components, master
-    FMUs (through fmpy) and cores behind one interface; the fixed-step
-    co-simulation master (Gauss-Seidel or Jacobi).
+    The component interface, cores and signal sources as components; the
+    fixed-step co-simulation master (Gauss-Seidel or Jacobi).
 scenarios, metrics, monolithic, plots
     The parking and driving scenarios, the vibration index, the one-loop
     reference simulation, the figures.
@@ -19,14 +23,17 @@ analysis, design
     Transfer functions, margins, ||T_zw||, Conditions 1 and 2; the optimised
     lead-lag design.
 sysid
-    System identification from sine sweeps.
-ssp, sweep, bench, reproduce
-    SSP export and libcosim; Monte Carlo sweeps on Dask; the benchmark; the
-    one-command reproduction report.
+    System identification from sine tests (model, experiment, fit, files, plots).
+ssp
+    SSP 1.0 files: the SSD model, export, running with our master and with libcosim.
+sweep
+    Monte Carlo sweeps on Dask (specification, evaluation, result store, execution, summary).
+bench, reproduce
+    The benchmark; the one-command reproduction report.
 paper
     The paper's published numbers, for comparison only.
-cli, cliargs, commands
-    The ``eps-cosim`` command line.
+cli, cliargs, commands, docs
+    The ``eps-cosim`` command line; the reference pages generated from the declarations.
 """
 
 __version__ = "0.1.0"
