@@ -96,7 +96,12 @@ def fmi2_callbacks(log):
 
 
 class FmuComponent(Component):
-    """An FMI 2.0 co-simulation FMU as a component, driven through fmpy."""
+    """An FMI 2.0 co-simulation FMU as a component, driven through fmpy.
+
+    A master's :meth:`terminate` frees the instance at the end of a run;
+    :meth:`reset` instead makes it ready for another run (the sweep's
+    workers reuse their instances that way).
+    """
 
     kind = "fmu"
 
