@@ -16,9 +16,9 @@ fmi
 components, master
     The component interface, cores and signal sources as components; the
     fixed-step co-simulation master (Gauss-Seidel or Jacobi).
-scenarios, metrics, monolithic, plots
-    The parking and driving scenarios, the vibration index, the one-loop
-    reference simulation, the figures.
+scenarios, scenario_file, metrics, monolithic, plots
+    The parking and driving scenarios and scenario files (TOML), the
+    vibration index, the one-loop reference simulation, the figures.
 analysis, design
     Transfer functions, margins, ||T_zw||, Conditions 1 and 2; the optimised
     lead-lag design.
