@@ -56,7 +56,6 @@ first of them.  With ``vib_start = stop_time/3`` its value at the stop time
 stands for the vibration index.
 """
 
-import cmath
 import dataclasses
 import math
 
@@ -121,30 +120,52 @@ def butterworth_band_pass(order, band, sample_time):
     transform.  Each section is ``(b0, b1, b2, a1, a2)`` of
     ``(b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2)``; there are
     ``order`` of them, each with one zero at ``z = 1`` and one at ``z = -1``.
+
+    Written in real arithmetic (complex numbers as pairs) with only the
+    libm functions sin, cos, tan, sqrt and pow, in a fixed order, so that a
+    C port computes the same coefficients bit for bit.
     """
     fs2 = 2.0 / sample_time
     low = fs2 * math.tan(math.pi * band[0] * sample_time)
     high = fs2 * math.tan(math.pi * band[1] * sample_time)
     width = high - low
     centre2 = low * high
-    poles = []
+    poles = []  # (a1, a2) of each pole pair in the upper half plane
+    den_re = 1.0  # the product of (fs2 - p) over every pole p
+    den_im = 0.0
     for m in range(-order + 1, order, 2):
-        prototype = -cmath.exp(1j * math.pi * m / (2 * order))
-        half = prototype * width / 2.0
-        root = cmath.sqrt(half * half - centre2)
-        poles.extend((half + root, half - root))
-    # scipy's bilinear gain: k * prod(fs2 - zeros) / prod(fs2 - poles), order zeros at s = 0.
-    gain = complex((width * fs2) ** order)
-    for p in poles:
-        gain /= fs2 - p
-    upper = [(fs2 + p) / (fs2 - p) for p in poles if p.imag > 0.0]
-    if len(upper) != order:
+        angle = math.pi * m / (2 * order)
+        # half = p_prototype*width/2 with p_prototype = -exp(j*angle)
+        half_re = -math.cos(angle) * width / 2.0
+        half_im = -math.sin(angle) * width / 2.0
+        # root = sqrt(half^2 - centre2), principal branch
+        arg_re = half_re * half_re - half_im * half_im - centre2
+        arg_im = 2.0 * half_re * half_im
+        modulus = math.sqrt(arg_re * arg_re + arg_im * arg_im)
+        root_re = math.sqrt((modulus + arg_re) / 2.0)
+        root_im = math.sqrt((modulus - arg_re) / 2.0)
+        if arg_im < 0.0:
+            root_im = -root_im
+        for x, y in ((half_re + root_re, half_im + root_im), (half_re - root_re, half_im - root_im)):
+            d_re = fs2 - x
+            product_re = den_re * d_re + den_im * y
+            den_im = den_im * d_re - den_re * y
+            den_re = product_re
+            if y > 0.0:
+                # z = (fs2 + p)/(fs2 - p); the section's denominator is 1 - 2 Re(z) z^-1 + |z|^2 z^-2
+                q = d_re * d_re + y * y
+                z_re = ((fs2 + x) * d_re - y * y) / q
+                z_abs2 = ((fs2 + x) * (fs2 + x) + y * y) / q
+                poles.append((-2.0 * z_re, z_abs2))
+    if len(poles) != order:
         raise ValueError(f"band {band} Hz at {sample_time:g} s gives real poles; it has no {order} pole pairs")
-    scale = abs(gain.real) ** (1.0 / order)
+    # scipy's bilinear gain: k * prod(fs2 - zeros) / prod(fs2 - poles), order zeros at s = 0.
+    gain = math.pow(width * fs2, order) / den_re
+    scale = math.pow(abs(gain), 1.0 / order)
     sections = []
-    for i, z in enumerate(upper):
-        g = scale if i or gain.real > 0.0 else -scale
-        sections.append((g, 0.0, -g, -2.0 * z.real, z.real * z.real + z.imag * z.imag))
+    for i, (a1, a2) in enumerate(poles):
+        g = scale if i or gain > 0.0 else -scale
+        sections.append((g, 0.0, -g, a1, a2))
     return sections
 
 
