@@ -97,6 +97,8 @@ class Scenario:
     step: float
     v_car: float
     parameters: dict = field(default_factory=dict)
+    #: The outputs recorded (``"instance.output"``).
+    record: tuple = DEFAULT_RECORD
     #: Where the load torque comes from: ``"tire"`` (TireLoad) or ``"vehicle"`` (single-track Vehicle).
     load: str = "tire"
     #: The communication step with EpsSystem (``system=True``): a vehicle master's.
@@ -196,10 +198,10 @@ def _layout(load, system):
     return Layout(order, connections, "plant", load, ("controller", load))
 
 
-def _record(wiring):
-    """The default recorded outputs of a layout."""
+def _record(wiring, record=DEFAULT_RECORD):
+    """The outputs ``record`` (named as in the separate layout) as they are named in ``wiring``."""
     found = []
-    for text in DEFAULT_RECORD:
+    for text in record:
         instance, name = text.split(".", 1)
         if wiring.system and text == "controller.tau_a_map":
             continue  # internal to EpsSystem
@@ -210,7 +212,7 @@ def _record(wiring):
         found.append("system.tau_s_vib")
     if wiring.load == "vehicle":
         found += [f"vehicle.{name}" for name in ("tau_l", "yaw_rate", "a_y", "beta", "delta")]
-    return tuple(found)
+    return tuple(dict.fromkeys(found))
 
 
 def controller_parameters(sections):
@@ -451,8 +453,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
 
     Parameters
     ----------
-    name : str
-        A key of :data:`SCENARIOS`.
+    name : str or Scenario
+        A key of :data:`SCENARIOS`, or a scenario (e.g. read from a file).
     sections : list of (p, z), optional
         The lead-lag cascade (rad/s).  Exclusive with ``controller``.
     controller : int, optional
@@ -484,11 +486,14 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     -------
     ScenarioResult
     """
-    if name not in SCENARIOS:
+    if isinstance(name, Scenario):  # e.g. from a scenario file (cosim.scenario_file)
+        scenario, name = name, name.name
+    elif name not in SCENARIOS:
         raise ConfigurationError(f"unknown scenario {name!r}; scenarios: {', '.join(SCENARIOS)}")
+    else:
+        scenario = SCENARIOS[name]
     if sections is not None and controller is not None:
         raise ConfigurationError("give a Table IV controller or sections, not both")
-    scenario = SCENARIOS[name]
     if controller is not None:
         if controller not in TABLE_IV:
             raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
@@ -509,7 +514,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     # Only now, with the system wired and checked, are earlier results replaced.
     files = prepare_output(out_dir, master)
     csv_path = files.get("csv")
-    run = master.run(stop_time, step, record=_record(wiring), output_interval=output_interval,
+    run = master.run(stop_time, step, record=_record(wiring, scenario.record), output_interval=output_interval,
                      limits={f"{wiring.torque}.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
     index, max_abs, note = tau_s_metrics(run, stop_time)
     result = ScenarioResult(scenario=name, controller=label,
