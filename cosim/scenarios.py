@@ -393,6 +393,8 @@ class ScenarioResult:
     #: EpsSystem's own vibration measure at the end of the run (None without EpsSystem).
     tau_s_vib: float | None = None
     components: tuple = GAUSS_SEIDEL_ORDER
+    #: EpsSystem's vib_start: tau_s_vib is the RMS from there on (None without EpsSystem).
+    vib_start: float | None = None
 
     @property
     def diverged(self):
@@ -419,6 +421,7 @@ class ScenarioResult:
             "reason": run.reason,
             "vibration_index": self.vibration_index,
             "tau_s_vib": self.tau_s_vib,
+            "vib_start": self.vib_start,
             "vibrates": vibrating,
             "note": self.note,
             "max_abs_tau_s": self.max_abs_tau_s,
@@ -520,7 +523,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     result = ScenarioResult(scenario=name, controller=label,
                             sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
                             run=run, vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
-                            tau_s_vib=_tau_s_vib(run), components=wiring.order)
+                            tau_s_vib=_tau_s_vib(run), components=wiring.order,
+                            vib_start=float(parameters["system"]["vib_start"]) if system else None)
     write_outputs(result, f"{name}, controller {label}")
     return result
 

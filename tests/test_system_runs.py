@@ -111,7 +111,14 @@ def test_run_cli_with_system_at_10ms_says_why_it_has_no_vibration_index(fmu_path
     assert "vibration index 0." not in text  # no number from a trace that cannot carry the band
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["components"] == ["driver", "tire", "system"] and summary["step"] == 1e-2
-    assert summary["tau_s_vib"] > 0.0
+    assert summary["tau_s_vib"] > 0.0 and summary["vib_start"] == STOP / 3
+    assert f"tau_s_vib {summary['tau_s_vib']:.4f} N.m (RMS of tau_s, 15-100 Hz, t >= 1.33 s)" in text
+
+
+def test_run_cli_reports_the_vib_start_it_was_given(fmu_paths, tmp_path, capsys):
+    assert main(["run", "parking", "--system", "--step", "1e-2", "--stop-time", "1.5", "--quiet",
+                 "--param", "system.vib_start=1.0", "--out", str(tmp_path / "out")]) == 0
+    assert "15-100 Hz, t >= 1 s)" in capsys.readouterr().out
 
 
 def test_run_cli_default_step_with_system_is_1ms(fmu_paths, tmp_path, capsys):

@@ -78,6 +78,7 @@ def test_our_master_runs_the_system_ssp_as_run_system_does(system_ssp, fmu_paths
     for name in ("system.tau_s", "system.tau_s_vib", "tire.tau_l"):
         assert np.array_equal(ours.data[name], scenario.data[name]), name
     assert ours.summary()["controller"] == 3 and ours.tau_s_vib == scenario.tau_s_vib
+    assert ours.summary()["vib_start"] == scenario.summary()["vib_start"] == STOP / 3
 
 
 def test_libcosim_runs_the_system_ssp_at_1ms_as_our_jacobi_master(libcosim_run, system_ssp):

@@ -183,8 +183,10 @@ def _text(summary):
     elif summary["vibration_index"] is None:
         lines.append(f"  completed; {summary['note']}")
         if summary.get("tau_s_vib") is not None:
+            since = summary.get("vib_start")
+            since = f"t >= {since:.3g} s" if since is not None else "from vib_start on"
             lines.append(f"  EpsSystem's own measure from its Ts samples: tau_s_vib {summary['tau_s_vib']:.4f} N.m "
-                         f"(RMS of tau_s, 15-100 Hz, t >= {summary['stop_time'] / 3:.3g} s)")
+                         f"(RMS of tau_s, 15-100 Hz, {since})")
     else:
         lines.append(f"  vibration index {summary['vibration_index']:.4f} N.m (RMS of tau_s, 15-100 Hz, "
                      f"t >= {summary['stop_time'] / 3:.3g} s)")

@@ -162,6 +162,9 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
             raise ConfigurationError(f"{system.path}: no step (osp:FixedStepAlgorithm baseStepSize in "
                                      "ssd:DefaultExperiment); give a step")
         sections = _sections(system, params)
+        vib_start = None
+        if "system" in system.components and "vib_start" in system.components["system"].variables:
+            vib_start = float({**system.values("system"), **(params or {}).get("system", {})}["vib_start"])
         label = next((number for number, cascade in TABLE_IV.items()
                       if [tuple(map(float, s)) for s in cascade] == sections), "custom")
         outputs = {f"{i}.{n}" for i, c in system.components.items() for n, v in c.variables.items()
@@ -184,6 +187,6 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     result = SspResult(ssp=Path(system.path), result=ScenarioResult(
         scenario=system.name, controller=label, sections=sections, run=run, vibration_index=index,
         max_abs_tau_s=max_abs, files=files, note=note, tau_s_vib=_tau_s_vib(run),
-        components=tuple(wiring.order if wiring is not None else GAUSS_SEIDEL_ORDER)))
+        components=tuple(wiring.order if wiring is not None else GAUSS_SEIDEL_ORDER), vib_start=vib_start))
     write_outputs(result, f"{system.name} (SSP), controller {label}")
     return result
