@@ -4,6 +4,11 @@ For each controller: the critical gain and phase margins of the open loop
 L = P_eq H G_m (Condition 1: GM > 0 dB and PM > 0 deg) and the peak gain
 ||T_zw|| of T_zw = (L/2)/(1 + L/2) (Condition 2: ||T_zw|| < 1).  With neither
 --controller nor --section, controllers 1-4 of the paper's Table IV.
+
+--step H adds the loop as co-simulated at communication step H
+(:mod:`cosim.sampled`): the spectral radius of one step of the linearised
+sampled loop and whether it is below 1; --max-step adds the step limit, the
+largest stable communication step, for the coupling --algorithm.
 """
 
 HELP = "gain/phase margins and ||T_zw|| (Conditions 1 and 2) of Table IV or a custom cascade"
@@ -17,7 +22,15 @@ def add_arguments(parser):
                         help="torque-map gain K_v (default: the controller's K_v at standstill, 35)")
     parser.add_argument("--param", action="append", default=[], metavar="plant.NAME=VALUE",
                         help="override a plant parameter of the linear model "
-                             "(J1, C1, J2, C2, K, omega_m); repeatable")
+                             "(J1, C1, J2, C2, K, omega_m); with --step/--max-step also controller.Ts, "
+                             "driver.Kp, driver.Kd, tire.mode, tire.K_tire_park, tire.K_tire_drive; repeatable")
+    parser.add_argument("--step", metavar="H",
+                        help="also analyse the loop as co-simulated at communication step H (s): "
+                             "spectral radius of one step and stability (< 1)")
+    parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
+                        help="coupling of the co-simulated loop for --step/--max-step (default gauss-seidel)")
+    parser.add_argument("--max-step", action="store_true",
+                        help="also report max_step_s, the largest stable communication step (the step limit)")
     parser.add_argument("--json", action="store_true", help="print a JSON list, one object per controller")
     parser.add_argument("--plot", metavar="DIR",
                         help="write Bode plots of L and T_zw (PNG) into DIR, like the paper's Figs. 15-16")
@@ -30,21 +43,41 @@ def parse_kv(text):
     return None if text is None else positive_number(text, "--kv")
 
 
-def plant_overrides(texts):
-    """``--param plant.NAME=VALUE`` texts -> ``{name: value}`` of linear-model parameters."""
+#: Parameters besides the plant's that enter the analysis of the co-simulated loop.
+SAMPLED_PARAMETERS = {"controller": ("Ts",), "driver": ("Kp", "Kd"),
+                      "tire": ("mode", "K_tire_park", "K_tire_drive")}
+
+
+def plant_overrides(texts, sampled=False):
+    """``--param plant.NAME=VALUE`` texts -> ``{name: value}`` of linear-model parameters.
+
+    With ``sampled``, returns ``(plant, others)``, ``others`` the
+    ``{instance: {name: value}}`` of :data:`SAMPLED_PARAMETERS` given.
+    """
     from ..analysis import plant_parameters
     from ..cliargs import UsageError, parse_params
 
     params = parse_params(texts)
-    others = sorted(set(params) - {"plant"})
-    if others:
-        raise UsageError(f"--param: only plant parameters enter the linear analysis, not {', '.join(others)}")
+    others = {}
+    for instance, values in params.items():
+        if instance == "plant":
+            continue
+        allowed = SAMPLED_PARAMETERS.get(instance, ()) if sampled else ()
+        bad = sorted(set(values) - set(allowed))
+        if bad:
+            where = ("only plant parameters enter the linear analysis" if not sampled else
+                     "the analysis uses plant parameters and " + ", ".join(
+                         f"{i}.{n}" for i, names in SAMPLED_PARAMETERS.items() for n in names))
+            raise UsageError(f"--param: {where}, not {instance}.{bad[0]}"
+                             + ("" if sampled else " (that needs --step or --max-step)"
+                                if bad[0] in SAMPLED_PARAMETERS.get(instance, ()) else ""))
+        others[instance] = dict(values)
     overrides = params.get("plant", {})
     try:
         plant_parameters(overrides)
     except ValueError as error:
         raise UsageError(f"--param: {error}") from None
-    return overrides
+    return (overrides, others) if sampled else overrides
 
 
 def _fmt(value, spec):
@@ -82,9 +115,42 @@ def format_table(rows):
     def join(cells):
         return "  ".join(c.ljust(w) if i in left else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
 
+    if any("spectral_radius" in row or "max_step_s" in row for row in rows):
+        header.append("sampled loop")
+        for line, row in zip(lines, rows):
+            line.append(sampled_text(row))
+        widths.append(max(len(header[-1]), *(len(line[-1]) for line in lines)))
+        left.add(len(header) - 1)
     out = [join(header), join(["-" * w for w in widths])]
     out.extend(join(line) for line in lines)
     return "\n".join(out)
+
+
+def sampled_text(row):
+    """``"h = 5e-4 s: radius 0.9979, stable; limit 5.82e-4 s"`` for a row with the sampled-loop keys."""
+    parts = []
+    if row.get("spectral_radius") is not None:
+        parts.append(f"h = {row['step']:g} s: radius {row['spectral_radius']:.4f}, "
+                     + ("stable" if row["stable"] else "UNSTABLE"))
+    if "max_step_s" in row:
+        limit = row["max_step_s"]
+        parts.append("limit " + ("none (unstable at every step)" if limit is None else f"{limit:.3g} s"))
+    return "; ".join(parts)
+
+
+def sampled_rows(sections, kv, plant, others, step, algorithm, want_max_step, v_car=0.0):
+    """The keys the co-simulated loop adds to a row: step, algorithm, spectral_radius, stable, max_step_s."""
+    from ..sampled import analyze_step, loop_settings
+
+    settings = loop_settings(others.get("controller"), others.get("driver"), others.get("tire"), v_car=v_car)
+    found = analyze_step(step, sections, kv=kv, plant=plant, settings=settings, algorithm=algorithm,
+                         want_max_step=want_max_step).to_dict()
+    if step is None:
+        for key in ("step", "spectral_radius", "stable"):
+            found.pop(key)
+    if not want_max_step:
+        found.pop("max_step_s")
+    return found
 
 
 def run(args):
@@ -92,14 +158,22 @@ def run(args):
     import sys
 
     from ..analysis import analyze, hinf_tzw_with_delay, plot_bode
-    from ..cliargs import UsageError, cascades_from_args
+    from ..cliargs import UsageError, cascades_from_args, positive_number
     from ..core import CONTROLLER
-
-    ts = CONTROLLER["Ts"].start
 
     cascades = cascades_from_args(args, default=[1, 2, 3, 4])
     kv = parse_kv(args.kv)
-    plant = plant_overrides(args.param)
+    sampled = args.step is not None or args.max_step
+    step = None if args.step is None else positive_number(args.step, "--step", "s")
+    plant, others = plant_overrides(args.param, sampled=True)
+    if not sampled and others:
+        instance = next(iter(others))
+        raise UsageError(f"--param {instance}.{next(iter(others[instance]))} enters only the analysis of the "
+                         "co-simulated loop: give --step H or --max-step")
+    ts = float(others.get("controller", {}).get("Ts", CONTROLLER["Ts"].start))
+    if step is not None and step < ts / 40:
+        raise UsageError(f"--step {args.step}: below Ts/40 = {ts / 40:g} s, too many steps per controller "
+                         "sample for the analysis")
     rows = []
     for label, sections in cascades:
         try:
@@ -109,6 +183,11 @@ def run(args):
         row = {"controller": label, **result.to_dict()}
         # the ECU samples at Ts and holds: about a delay of Ts/2 in the loop
         row["hinf_tzw_with_hold"] = hinf_tzw_with_delay(0.5 * ts, sections, kv=kv, plant=plant)[0]
+        if sampled:
+            try:
+                row.update(sampled_rows(sections, kv, plant, others, step, args.algorithm, args.max_step))
+            except ValueError as error:
+                raise UsageError(str(error)) from None
         rows.append(row)
         if args.plot:
             for path in plot_bode(args.plot, sections, kv=kv, plant=plant, label=label):
@@ -118,5 +197,8 @@ def run(args):
     else:
         kv_used = rows[0]["kv"]
         print(f"K_v = {kv_used:g}; Condition 1: GM > 0 dB and PM > 0 deg; Condition 2: ||T_zw|| < 1")
+        if sampled:
+            print(f"sampled loop: linearised co-simulated loop ({args.algorithm}, controller Ts = {ts:g} s), "
+                  "stable when the spectral radius of one communication step is < 1")
         print(format_table(rows))
     return 0
