@@ -1,0 +1,141 @@
+"""The loop as co-simulated: the one-step map, its spectral radius and the step limit.
+
+Checked against co-simulation (the cores, as the master runs them), not against itself.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from cosim.cli import main
+from cosim.core import ControllerCore
+from cosim.paper import TABLE_IV
+from cosim.sampled import (LoopSettings, loop_settings, max_step, run_is_clean, sample_counts,
+                           spectral_radius)
+from cosim.scenarios import run_scenario
+
+#: The parking loop made linear: no deadband, no friction, an elastic tire, no command.
+LINEAR_PARKING = {"controller": {"tau_s0": 0.0}, "plant": {"F_c": 0.0, "theta_1_start": 0.01},
+                  "driver": {"amplitude": 0.0}, "tire": {"mode": 2, "K_tire_drive": 100.0}}
+
+
+def growth_per_step(h, algorithm):
+    """The measured decay (or growth) factor per step of |tau_s| in the linear co-simulation."""
+    run = run_scenario("parking", controller=4, step=h, stop_time=3.0, fmus=(), params=LINEAR_PARKING,
+                       algorithm=algorithm)
+    tau_s = np.abs(run.data["plant.tau_s"])
+    n = len(tau_s)
+    first, last = tau_s[n // 3:2 * n // 3].max(), tau_s[2 * n // 3:].max()
+    return (last / first) ** (1.0 / (n // 3))
+
+
+@pytest.mark.parametrize("h, algorithm", [(5e-4, "gauss-seidel"), (5.6e-4, "gauss-seidel"),
+                                          (6e-4, "gauss-seidel"), (5.5e-4, "jacobi"), (6e-4, "jacobi")])
+def test_spectral_radius_is_the_growth_per_step_of_the_linear_cosimulation(h, algorithm):
+    settings = LoopSettings(ts=1e-4, kp=20.0, kd=1.0, tire_slopes=(100.0,))
+    predicted = spectral_radius(h, TABLE_IV[4], settings=settings, algorithm=algorithm)
+    measured = growth_per_step(h, algorithm)
+    # a second, faster-decaying mode blurs the estimate a little when the loop is well damped
+    assert measured == pytest.approx(predicted, abs=1.5e-4)
+    assert (measured < 1.0) == (predicted < 1.0)
+
+
+@pytest.mark.parametrize("ratio", [1.0, 0.5, 2.0, 5.5, 5.6, 0.25, 3.0 + 1.0 / 3.0])
+def test_sample_counts_are_those_the_controller_core_takes(ratio):
+    ts = 1e-4
+    h = ratio * ts
+    counts = sample_counts(h, ts)
+    core = ControllerCore(Ts=ts)
+    core.initialize(0.0)
+    taken = []
+    for i in range(3 * len(counts)):
+        before = core._sample_count
+        core.step(i * h, h)
+        taken.append(core._sample_count - before)
+    assert taken == counts * 3
+
+
+def test_controller_4_parking_limit_lies_between_the_clean_and_the_vibrating_run():
+    # measured: clean up to 5e-4 s, vibrating strongly at 6e-4 s, with both couplings
+    for algorithm in ("gauss-seidel", "jacobi"):
+        limit = max_step(TABLE_IV[4], algorithm=algorithm)
+        assert 5e-4 < limit < 6e-4
+        assert spectral_radius(0.999 * limit, TABLE_IV[4], algorithm=algorithm) < 1.0
+        assert spectral_radius(1.01 * limit, TABLE_IV[4], algorithm=algorithm) > 1.0
+
+
+def test_controller_1_is_unstable_at_every_step_and_jacobi_costs_controller_2_its_nominal_step():
+    assert max_step(TABLE_IV[1]) is None
+    assert max_step(TABLE_IV[2], algorithm="jacobi") < 1e-4 < max_step(TABLE_IV[2])
+
+
+def test_parking_checks_both_branches_of_the_tire_hysteresis():
+    both = loop_settings()
+    assert both.tire_slopes == (100.0, 0.0)
+    radius = spectral_radius(6e-4, TABLE_IV[4], settings=both)
+    each = [spectral_radius(6e-4, TABLE_IV[4], settings=LoopSettings(1e-4, 20.0, 1.0, (s,))) for s in (100.0, 0.0)]
+    assert radius == max(each) and each[0] != each[1]
+    assert loop_settings(v_car=16.7).tire_slopes == (15.0,)
+
+
+# A few compensators and plants drawn at random (seed 3) around the paper's controllers 2-4, with
+# Condition 1 met and ||T_zw|| at most 4 like the paper's controllers 2 and 3.
+RANDOM_LOOPS = [
+    ([(851.1, 71.1), (4.3, 35.4), (856.1, 62.5)], {"J1": 0.0368, "J2": 0.1005, "C2": 1.4377, "K": 146.8524},
+     "gauss-seidel"),
+    ([(730.3, 40.3), (4.7, 44.5), (823.3, 106.1)], {"J1": 0.0466, "J2": 0.106, "C2": 1.359, "K": 148.6953},
+     "jacobi"),
+    ([(236.6, 82.7), (6.1, 21.0)], {"J1": 0.0437, "J2": 0.1333, "C2": 1.6238, "K": 156.7164}, "gauss-seidel"),
+]
+
+
+@pytest.mark.parametrize("sections, plant, algorithm", [
+    (TABLE_IV[2], None, "gauss-seidel"),
+    (TABLE_IV[3], None, "gauss-seidel"),
+    (TABLE_IV[3], None, "jacobi"),
+    (TABLE_IV[4], None, "gauss-seidel"),
+    (TABLE_IV[4], None, "jacobi"),
+    *RANDOM_LOOPS,
+])
+def test_parking_run_is_clean_15_percent_below_the_predicted_limit_and_not_15_percent_above(
+        sections, plant, algorithm):
+    limit = max_step(sections, plant=plant, algorithm=algorithm)
+    reference = run_scenario("parking", sections=list(sections), fmus=(),
+                             params={"plant": plant} if plant else None).vibration_index
+    below, record_below = run_is_clean(limit / 1.15, sections, plant, algorithm, reference)
+    above, record_above = run_is_clean(limit * 1.15, sections, plant, algorithm, reference)
+    assert below, record_below
+    assert not above, record_above
+
+
+def test_analyze_json_rows_keep_their_keys_and_add_the_sampled_loop(capsys):
+    assert main(["analyze", "--controller", "4", "--json"]) == 0
+    plain = json.loads(capsys.readouterr().out)[0]
+    assert main(["analyze", "--controller", "4", "--step", "6e-4", "--algorithm", "jacobi", "--max-step",
+                 "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    assert {k: row[k] for k in plain} == plain
+    assert row["step"] == 6e-4 and row["algorithm"] == "jacobi"
+    assert row["stable"] is False and row["spectral_radius"] > 1.0
+    assert row["max_step_s"] == pytest.approx(max_step(TABLE_IV[4], algorithm="jacobi"))
+
+
+def test_analyze_text_names_the_limit_and_the_parameters_of_the_sampled_loop_change_it(capsys):
+    assert main(["analyze", "--controller", "4", "--step", "5e-4", "--max-step"]) == 0
+    out = capsys.readouterr().out
+    assert "radius 0.99" in out and "stable" in out and "limit 0.000582 s" in out
+    assert main(["analyze", "--controller", "4", "--max-step", "--json", "--param", "driver.Kd=0"]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    assert row["max_step_s"] < 5.75e-4 and "spectral_radius" not in row
+
+
+@pytest.mark.parametrize("args", [
+    ["--step", "0"], ["--step", "x"], ["--step", "1e-7"], ["--param", "driver.Kp=3"],
+    ["--step", "1e-3", "--param", "driver.amplitude=3"], ["--step", "1e-3", "--algorithm", "x"],
+])
+def test_analyze_bad_step_options_are_usage_errors(args, capsys):
+    assert main(["analyze", "--controller", "4", *args]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.strip()
