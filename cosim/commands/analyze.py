@@ -168,8 +168,9 @@ def run(args):
     plant, others = plant_overrides(args.param, sampled=True)
     if not sampled and others:
         instance = next(iter(others))
-        raise UsageError(f"--param {instance}.{next(iter(others[instance]))} enters only the analysis of the "
-                         "co-simulated loop: give --step H or --max-step")
+        name = f"{instance}.{next(iter(others[instance]))}"
+        raise UsageError(f"--param {name}: only plant parameters enter the continuous analysis; {name} enters "
+                         "the analysis of the co-simulated loop, with --step H or --max-step")
     ts = float(others.get("controller", {}).get("Ts", CONTROLLER["Ts"].start))
     if step is not None and step < ts / 40:
         raise UsageError(f"--step {args.step}: below Ts/40 = {ts / 40:g} s, too many steps per controller "
