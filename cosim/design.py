@@ -13,6 +13,11 @@ the poles and zeros of a cascade of lag and lead sections, subject to
   sample of delay.  The cost pays for it: the optimum J falls steeply with the
   bound (J = 73.4 at 1.0, 72.1 at 0.998, 70.0 at 0.995, 66.1 at 0.99);
 * Condition 1: ``GM > 0 dB`` and ``PM > 0 deg``;
+* with ``max_step = H``: the loop as co-simulated at communication step ``H``
+  (:mod:`cosim.sampled`: the controller's Tustin sections on the held input,
+  the plant over ``H``, the parking driver and tire, the coupling
+  ``algorithm``) stable, spectral radius below 1 (a design for an ECU or a
+  master stepping at ``H``);
 * the ordering of spec section 3, ``p_min <= p_lag < z_lag < z_lead,i < p_lead,i
   <= p_max``, with every strict ``<`` meaning "at least a factor ``1 + SEPARATION``
   apart" so that no section degenerates into the identity.
@@ -280,7 +285,8 @@ class Evaluator:
     """
 
     def __init__(self, kv=None, plant=None, hinf_max=HINF_MAX, a=A_WEIGHT, b=B_WEIGHT,
-                 w_lo=1e-2, w_hi=1e5, points_per_decade=60):
+                 w_lo=1e-2, w_hi=1e5, points_per_decade=60, max_step=None, algorithm="gauss-seidel",
+                 loop_settings=None):
         self.kv = default_kv() if kv is None else float(kv)
         if not math.isfinite(self.kv) or self.kv <= 0.0:
             raise ValueError(f"K_v {kv!r} must be a finite number > 0")
@@ -295,6 +301,12 @@ class Evaluator:
         self._num, _, self._den = _plant_polynomials(self.plant)
         self.base = self._base(self.w)
         self.calls = 0
+        # the co-simulated loop at communication step max_step must be stable too
+        from .sampled import loop_settings as default_loop_settings
+
+        self.max_step = None if max_step is None else float(max_step)
+        self.algorithm = algorithm
+        self.loop_settings = loop_settings or default_loop_settings()
 
     def _base(self, w):
         s = 1j * w
@@ -403,6 +415,11 @@ class Evaluator:
         half = 0.5 * resp
         peak = np.max(np.abs(half / (1.0 + half)), axis=1)
         violation += np.where(peak >= self.hinf_max, 1.0 + (peak - self.hinf_max), 0.0)
+        if self.max_step is not None:
+            todo = np.nonzero(violation == 0.0)[0]
+            if todo.size:
+                radius = self.step_radius(poles[todo], zeros[todo])
+                violation[todo] += np.where(radius < 1.0, 0.0, 1.0 + (radius - 1.0))
         todo = np.nonzero(violation == 0.0)[0]
         if todo.size:
             a, b, c = _tzw_state_space_batch(self.plant, poles[todo], zeros[todo], self.kv)
@@ -422,6 +439,13 @@ class Evaluator:
                 violation[idx[crossing]] += 1.0
         return {"cost": cost(gm, pm, self.a, self.b), "gm_db": gm, "pm_deg": pm,
                 "feasible": violation == 0.0, "violation": violation}
+
+    def step_radius(self, poles, zeros):
+        """Spectral radius of the co-simulated loop at ``max_step`` for cascades (m, n)."""
+        from .sampled import spectral_radius_batch
+
+        return spectral_radius_batch(self.max_step, self.plant, poles, zeros, self.kv, self.loop_settings,
+                                     self.algorithm)
 
     def penalised(self, poles, zeros):
         """``-J`` where feasible, else ``100 + violation`` (above any feasible value)."""
@@ -488,7 +512,13 @@ class DesignResult:
         (Ts, the controller's default sample time).
     condition_1, condition_2 : bool
     feasible : bool
-        Both conditions, ``T_zw`` stable, ``||T_zw|| <= hinf_max`` and the ordering.
+        Both conditions, ``T_zw`` stable, ``||T_zw|| <= hinf_max``, the ordering,
+        and with ``max_step`` the co-simulated loop stable at that step.
+    max_step_s : float or None
+        The design's own step limit (parking, coupling ``algorithm``), from
+        :func:`cosim.sampled.max_step`; None if unstable at every step.
+    step_radius : float or None
+        With ``max_step``: the spectral radius of the co-simulated loop there.
     wall_time_s : float
     evaluations : int
     settings : dict
@@ -508,6 +538,8 @@ class DesignResult:
     wall_time_s: float
     evaluations: int
     settings: dict
+    max_step_s: float | None = None
+    step_radius: float | None = None
 
     def to_dict(self):
         """JSON-ready dict."""
@@ -522,6 +554,8 @@ class DesignResult:
             "condition_1": self.condition_1,
             "condition_2": self.condition_2,
             "feasible": self.feasible,
+            "max_step_s": self.max_step_s,
+            "step_radius": self.step_radius,
             "wall_time_s": self.wall_time_s,
             "evaluations": self.evaluations,
             **self.settings,
@@ -530,7 +564,7 @@ class DesignResult:
 
 def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN, p_max=P_MAX,
            seed=0, hinf_max=HINF_MAX, plant=None, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
-           polish=True):
+           polish=True, max_step=None, algorithm="gauss-seidel"):
     """Maximise ``J = a GM_dB + b PM_deg`` under Conditions 1 and 2 and the ordering.
 
     Parameters
@@ -554,6 +588,11 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
         population per dimension).
     polish : bool
         Run the SLSQP polish after the global search.
+    max_step : float, optional
+        A communication (or ECU) step at which the co-simulated parking loop
+        must be stable too (s).
+    algorithm : {"gauss-seidel", "jacobi"}
+        The coupling for ``max_step`` and for the reported ``max_step_s``.
 
     Returns
     -------
@@ -585,8 +624,20 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
         raise ValueError(f"hinf_max = {hinf_max!r} must be in (0, 1]")
     if int(maxiter) < 1 or int(popsize) < 1:
         raise ValueError("maxiter and popsize must be >= 1")
+    from .sampled import ALGORITHMS, MAX_PERIOD, loop_settings
+    from .sampled import max_step as step_limit
+
+    settings = loop_settings()
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+    if max_step is not None:
+        max_step = float(max_step)
+        if not (math.isfinite(max_step) and max_step >= settings.ts / MAX_PERIOD):
+            raise ValueError(f"max_step = {max_step!r} must be a finite step >= Ts/{MAX_PERIOD} = "
+                             f"{settings.ts / MAX_PERIOD:g} s")
     evaluator = Evaluator(kv=kv, plant=plant, hinf_max=hinf_max, a=a, b=b,
-                          w_lo=min(1e-2, p_min / 100.0), w_hi=max(1e6, p_max * 1e3))
+                          w_lo=min(1e-2, p_min / 100.0), w_hi=max(1e6, p_max * 1e3), max_step=max_step,
+                          algorithm=algorithm, loop_settings=settings)
 
     def objective(u):
         # scipy passes (dim, S) when vectorised
@@ -610,15 +661,21 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
                 f"cascade found ({closest}) has no {'phase' if not math.isfinite(gm[0]) else 'gain'} crossover, "
                 "so its margin is infinite; design at a K_v where L crosses 0 dB and -180 deg "
                 "(the paper's 35)")
-        raise RuntimeError("no cascade satisfies Conditions 1 and 2 within the bounds "
+        raise RuntimeError("no cascade satisfies Conditions 1 and 2"
+                           + ("" if max_step is None else f" and is stable at a {max_step:g} s step")
+                           + " within the bounds "
                            f"(closest: {closest}); "
                            "try other bounds, another structure or a larger budget")
     if polish:
         best_u, best = _polish(evaluator, objective, structure, p_min, p_max, best_u, best)
     sections = decode(best_u, structure, p_min, p_max)
     check = analyze(sections, kv=evaluator.kv, plant=plant)
+    from .sampled import spectral_radius
+
+    radius = None if max_step is None else spectral_radius(max_step, sections, evaluator.kv, plant, settings,
+                                                           algorithm)
     feasible = bool(check.condition_1 and check.condition_2 and check.tzw_stable
-                    and check.hinf_tzw <= hinf_max
+                    and check.hinf_tzw <= hinf_max and (radius is None or radius < 1.0)
                     and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
     return DesignResult(
         sections=sections,
@@ -633,7 +690,10 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
         feasible=feasible,
         wall_time_s=time.perf_counter() - start,
         evaluations=evaluator.calls,
-        settings={"kv": evaluator.kv, "a": a, "b": b, "p_min": p_min, "p_max": p_max,
+        max_step_s=step_limit(sections, evaluator.kv, plant, settings, algorithm),
+        step_radius=radius,
+        settings={"max_step": max_step, "algorithm": algorithm,
+                  "kv": evaluator.kv, "a": a, "b": b, "p_min": p_min, "p_max": p_max,
                   "hinf_max": hinf_max, "seed": int(seed), "maxiter": int(maxiter), "popsize": int(popsize)},
     )
 
@@ -658,9 +718,16 @@ def _polish(evaluator, objective, structure, p_min, p_max, u0, f0):
         return cache[key]
 
     limit = evaluator.hinf_max * (1.0 - 1e-9)
+    constraints = [{"type": "ineq", "fun": lambda u: limit - analyse(u)[1]}]
+    if evaluator.max_step is not None:
+        def radius(u):
+            poles, zeros = decode_batch(np.asarray(u)[None, :], structure, p_min, p_max)
+            return float(evaluator.step_radius(poles, zeros)[0])
+
+        constraints.append({"type": "ineq", "fun": lambda u: (1.0 - 1e-7) - radius(u)})
     try:
         res = minimize(lambda u: -analyse(u)[0], u0, method="SLSQP", bounds=[(0.0, 1.0)] * len(u0),
-                       constraints=[{"type": "ineq", "fun": lambda u: limit - analyse(u)[1]}],
+                       constraints=constraints,
                        options={"maxiter": 100, "ftol": 1e-10, "eps": 1e-8})
         u1 = np.clip(res.x, 0.0, 1.0)
     except (ValueError, np.linalg.LinAlgError, ArithmeticError):

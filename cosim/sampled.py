@@ -539,3 +539,61 @@ def measured_boundary(sections, plant=None, algorithm="gauss-seidel", guess=None
         else:
             hi = mid
     return {"clean_step": lo, "bad_step": hi, "reference_index": reference, "runs": runs}
+
+
+# --------------------------------------------------------------------------- a run's parameters
+
+def loop_of_run(parameters, v_car=0.0):
+    """``(sections, kv, plant, settings)`` of the linearised loop a run's parameters make.
+
+    Parameters
+    ----------
+    parameters : dict
+        ``{instance: {name: value}}`` as :func:`cosim.scenarios.resolve_parameters` gives.
+    v_car : float
+        The vehicle speed (m/s): picks ``K_v`` from the controller's table, as the
+        controller does, and the tire law in automatic mode.
+    """
+    from .analysis import LINEAR_PLANT_PARAMETERS
+    from .core import ControllerCore
+
+    controller = dict(parameters.get("controller", {}))
+    v_car = float(controller.pop("v_car", v_car))
+    core = ControllerCore(**controller)
+    core.v_car = v_car
+    core.initialize(0.0)
+    sections = tuple((float(getattr(core, f"p_{i}")), float(getattr(core, f"z_{i}")))
+                     for i in range(1, core.n_sections + 1))
+    plant = {k: v for k, v in parameters.get("plant", {}).items() if k in LINEAR_PLANT_PARAMETERS}
+    tire = dict(parameters.get("tire", {}))
+    v_tire = float(tire.pop("v_car", v_car))
+    settings = loop_settings(controller, parameters.get("driver"), tire, v_car=v_tire)
+    return sections, float(core.K_v), plant, settings
+
+
+def step_warnings(parameters, step, algorithm="gauss-seidel", v_car=0.0):
+    """Warnings for a run at communication step ``step`` whose linearised loop is unstable there.
+
+    Returns
+    -------
+    list of str
+        Empty when the loop is stable at ``step`` (or cannot be analysed, e.g.
+        no torque-map gain, which the run itself reports).
+    """
+    try:
+        sections, kv, plant, settings = loop_of_run(parameters, v_car)
+        if kv <= 0.0 or step < settings.ts / MAX_PERIOD:
+            return []
+        radius = spectral_radius(step, sections, kv, plant, settings, algorithm)
+        if radius < 1.0:
+            return []
+        limit = max_step(sections, kv, plant, settings, algorithm)
+    except (ValueError, KeyError, ArithmeticError, np.linalg.LinAlgError):
+        return []
+    if limit is None:
+        where = "the linearised loop of this compensator is unstable at every communication step"
+    else:
+        where = (f"the step {step:g} s exceeds the step limit {limit:.3g} s of this compensator, "
+                 f"parameters and coupling ({algorithm})")
+    return [f"{where}: the linearised co-simulated loop is unstable at this step (spectral radius "
+            f"{radius:.4f} >= 1); expect vibration or divergence (eps-cosim analyze --max-step)"]

@@ -270,6 +270,7 @@ class ScenarioResult:
     max_abs_tau_s: float
     files: dict = field(default_factory=dict)
     note: str | None = None  # why a completed run has no vibration index
+    warnings: list = field(default_factory=list)  # e.g. a step beyond the loop's step limit
 
     @property
     def diverged(self):
@@ -301,6 +302,7 @@ class ScenarioResult:
             "wall_time_s": run.wall_time_s,
             "result_csv": str(self.files["csv"]) if "csv" in self.files else None,
             "plot": str(self.files["plot"]) if "plot" in self.files else None,
+            "warnings": list(self.warnings),
         }
 
 
@@ -368,6 +370,9 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
     step = scenario.step if step is None else float(step)
 
+    from .sampled import step_warnings
+
+    warnings = step_warnings(parameters, step, algorithm, scenario.v_car)
     if progress is None and not quiet:
         progress = _ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
@@ -379,7 +384,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     index, max_abs, note = tau_s_metrics(run, stop_time)
     result = ScenarioResult(scenario=name, controller=label,
                             sections=controller_sections(parameters.get("controller", {})), run=run,
-                            vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note)
+                            vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
+                            warnings=warnings)
     write_outputs(result, f"{name}, controller {label}")
     return result
 

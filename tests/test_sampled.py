@@ -139,3 +139,48 @@ def test_analyze_bad_step_options_are_usage_errors(args, capsys):
     assert main(["analyze", "--controller", "4", *args]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.strip()
+
+
+def test_run_warns_beyond_the_step_limit_in_the_result_summary_json_and_stderr(tmp_path, capsys):
+    quiet = run_scenario("parking", step=5e-4, fmus=())
+    assert quiet.warnings == [] and quiet.summary()["warnings"] == []
+    loud = run_scenario("parking", step=1e-3, fmus=(), out_dir=tmp_path / "a")
+    assert len(loud.warnings) == 1 and "step limit 0.000582 s" in loud.warnings[0]
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["warnings"] == loud.warnings
+    # Jacobi costs controller 2 its nominal step: the warning follows the coupling
+    assert run_scenario("parking", controller=2, fmus=(), stop_time=0.2).warnings == []
+    assert run_scenario("parking", controller=2, fmus=(), stop_time=0.2, algorithm="jacobi").warnings
+    assert main(["run", "parking", "--cores", "--step", "1e-3", "--json", "--quiet",
+                 "--out", str(tmp_path / "b")]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["warnings"] == loud.warnings
+    assert "warning: the step 0.001 s exceeds the step limit" in captured.err
+
+
+def test_run_warning_uses_the_runs_parameters():
+    # a heavier steering wheel lowers the limit from 5.82e-4 to 5.70e-4 s
+    params = {"plant": {"J1": 0.06}}
+    assert max_step(TABLE_IV[4], plant=params["plant"]) < 5.75e-4 < max_step(TABLE_IV[4])
+    assert run_scenario("parking", step=5.75e-4, fmus=(), stop_time=0.2, params=params).warnings
+    assert not run_scenario("parking", step=5.75e-4, fmus=(), stop_time=0.2).warnings
+
+
+def test_design_with_max_step_is_stable_there_and_its_parking_run_is_clean_where_controller_4_diverges():
+    from cosim.design import design
+
+    nominal = design(maxiter=30)
+    assert nominal.max_step_s < 5e-4  # today's nominal optimum is limited to ~4.3e-4 s
+    robust = design(max_step=1e-3, maxiter=30)
+    assert robust.feasible and robust.step_radius < 1.0 and robust.max_step_s >= 1e-3 * (1 - 1e-6)
+    assert robust.cost < nominal.cost  # the constraint is active and costs J
+    clean, record = run_is_clean(1e-3, robust.sections)
+    assert clean, record
+    assert run_scenario("parking", controller=4, step=1e-3, fmus=()).diverged
+
+
+def test_design_cli_max_step_reports_the_limit(capsys):
+    assert main(["design", "--max-step", "1e-3", "--maxiter", "20", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["max_step"] == 1e-3 and out["step_radius"] < 1.0 and out["max_step_s"] >= 0.999e-3
+    assert main(["design", "--max-step", "-1"]) == 2
+    assert main(["design", "--max-step", "1e-9"]) == 2

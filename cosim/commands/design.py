@@ -33,6 +33,11 @@ def add_arguments(parser):
                         help=f"generations of the global search (default {DEFAULT_MAXITER})")
     parser.add_argument("--popsize", metavar="N", default=str(DEFAULT_POPSIZE),
                         help=f"population per search dimension (default {DEFAULT_POPSIZE})")
+    parser.add_argument("--max-step", metavar="H",
+                        help="also require the co-simulated parking loop to be stable at communication (or ECU) "
+                             "step H, s (see analyze --max-step)")
+    parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
+                        help="coupling for --max-step and the reported step limit (default gauss-seidel)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--verify", action="store_true",
                         help="also run the parking co-simulation with the design and with controller 4")
@@ -88,6 +93,8 @@ def settings_from_args(args):
         "seed": _integer(args.seed, "--seed", 0),
         "maxiter": _integer(args.maxiter, "--maxiter", 1),
         "popsize": _integer(args.popsize, "--popsize", 1),
+        "max_step": None if args.max_step is None else _number(args.max_step, "--max-step", positive=True),
+        "algorithm": args.algorithm,
     }
     if settings["a"] == 0.0 and settings["b"] == 0.0:
         raise UsageError("--a and --b are both 0: nothing to maximise")
@@ -151,6 +158,11 @@ def run(args):
         print(f"J = {result.cost:.3f}   PM = {result.pm_deg:.2f} deg   GM = {result.gm_db:.2f} dB   "
               f"||T_zw|| = {result.hinf_tzw:.6f} ({result.hinf_tzw_with_hold:.6f} with the ECU's "
               "sample-and-hold as a Ts/2 delay)")
+        limit = result.max_step_s
+        print(f"step limit ({out['algorithm']}): "
+              + ("none, unstable at every step" if limit is None else f"{limit:.4g} s")
+              + ("" if result.step_radius is None else
+                 f"; at the required {out['max_step']:g} s the spectral radius is {result.step_radius:.7f}"))
         print(f"Condition 1: {'yes' if result.condition_1 else 'no'}   "
               f"Condition 2: {'yes' if result.condition_2 else 'no'}   "
               f"({result.evaluations} evaluations, {result.wall_time_s:.2f} s, seed {out['seed']})")

@@ -94,6 +94,8 @@ def run(args):
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     summary = result.summary()
+    for warning in summary.get("warnings") or ():
+        print(f"eps-cosim: warning: {warning}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
     else:
