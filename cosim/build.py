@@ -61,7 +61,7 @@ def _source_files():
         raise BuildError(f"the FMU adapters are not at {_FMU_SRC}: reinstall eps-cosim or build from a checkout")
     files = sorted(_CORE_DIR.glob("*.py")) + sorted(_FMU_SRC.glob("*.py")) + [_FMU_SRC / _GUARD_SOURCE]
     # The mend changes the shipped binary, so FMUs built before a change to it are stale.
-    return files + [_PACKAGE / "binary_patch.py"]
+    return files + [_PACKAGE / "binary_patch.py", _PACKAGE / "sampled.py"]
 
 
 def sources_hash():
@@ -106,6 +106,11 @@ def _stage(model, stage_dir, digest):
     staged_core.mkdir()
     for path in sorted(_CORE_DIR.glob("*.py")):
         shutil.copy2(path, staged_core / path.name)
+    from .sampled import step_limit_statement  # the FMU's description states its default's step limit
+
+    with open(staged_core / "controller.py", "a") as handle:
+        note = " " + step_limit_statement(subject="its default compensator")
+        handle.write(f"\nobject.__setattr__(CONTROLLER, 'description', CONTROLLER.description + {note!r})\n")
     return staged_script, [staged_adapter, staged_core], [staged_script.stem, adapter_module, core_module]
 
 

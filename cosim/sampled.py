@@ -597,3 +597,22 @@ def step_warnings(parameters, step, algorithm="gauss-seidel", v_car=0.0):
                  f"parameters and coupling ({algorithm})")
     return [f"{where}: the linearised co-simulated loop is unstable at this step (spectral radius "
             f"{radius:.4f} >= 1); expect vibration or divergence (eps-cosim analyze --max-step)"]
+
+
+def step_limits(parameters=None, v_car=0.0):
+    """``{algorithm: step limit or None}`` of the loop a run's parameters make (see :func:`loop_of_run`)."""
+    sections, kv, plant, settings = loop_of_run(parameters or {}, v_car)
+    return {algorithm: max_step(sections, kv, plant, settings, algorithm) for algorithm in ALGORITHMS}
+
+
+def step_limit_statement(parameters=None, v_car=0.0, subject="the compensator"):
+    """One sentence stating the step limits of a loop, for descriptions and summaries."""
+    limits = step_limits(parameters, v_car)
+
+    def text(value):
+        return "none (unstable at every step)" if value is None else f"{value:.3g} s"
+
+    load = "parking" if loop_of_run(parameters or {}, v_car)[3].tire_slopes[-1] == 0.0 else "driving"
+    return (f"Step limit of {subject} ({load}; the largest communication step at which the linearised "
+            f"co-simulated loop is stable): {text(limits['gauss-seidel'])} with Gauss-Seidel coupling, "
+            f"{text(limits['jacobi'])} with Jacobi; at coarser steps the loop vibrates or diverges.")

@@ -312,8 +312,11 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
                 default = preset.v_car if var.name == "v_car" else defaults.get(var.name, _start_value(var))
                 values[var.name] = overrides.get(var.name, default)
         bindings[instance] = values
+    from .sampled import step_limit_statement
+
+    description = f"{preset.description} {step_limit_statement(resolved, preset.v_car)}"
     text = write_ssd(components, EPS_CONNECTIONS, bindings, name=scenario, stop_time=stop_time, step=step,
-                     description=preset.description)
+                     description=description)
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

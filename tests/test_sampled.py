@@ -184,3 +184,24 @@ def test_design_cli_max_step_reports_the_limit(capsys):
     assert out["max_step"] == 1e-3 and out["step_radius"] < 1.0 and out["max_step_s"] >= 0.999e-3
     assert main(["design", "--max-step", "-1"]) == 2
     assert main(["design", "--max-step", "1e-9"]) == 2
+
+
+def test_controller_fmu_description_states_the_step_limit_of_its_default_compensator(fmu_paths):
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu_paths["controller"]))
+    assert f"{max_step(TABLE_IV[4]):.3g} s with Gauss-Seidel" in md.description
+    assert f"{max_step(TABLE_IV[4], algorithm='jacobi'):.3g} s with Jacobi" in md.description
+    assert float(md.defaultExperiment.stepSize) == 1e-4
+
+
+def test_export_ssp_states_the_step_limit_of_its_compensator(tmp_path, capsys):
+    import zipfile
+
+    path = tmp_path / "c3.ssp"
+    assert main(["export-ssp", str(path), "--controller", "3"]) == 0
+    printed = capsys.readouterr().out
+    with zipfile.ZipFile(path) as archive:
+        ssd = archive.read("SystemStructure.ssd").decode()
+    stated = f"{max_step(TABLE_IV[3]):.3g} s with Gauss-Seidel"
+    assert stated in printed and stated in ssd

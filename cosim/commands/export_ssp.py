@@ -10,6 +10,7 @@ Platform annotation libcosim reads, the communication step.  Run it with
 """
 
 from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
+from ..paper import TABLE_IV
 
 HELP = "export a scenario as an SSP 1.0 file (FMUs, connections, parameters)"
 
@@ -50,4 +51,10 @@ def run(args):
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     print(f"{path}: SSP 1.0 of scenario {args.scenario} (plant, controller, tire, driver)")
+    from ..scenarios import SCENARIOS, resolve_parameters
+    from ..sampled import step_limit_statement
+
+    preset = SCENARIOS[args.scenario]
+    print(step_limit_statement(resolve_parameters(preset, sections or (TABLE_IV[args.controller] if args.controller
+                                                                        else None), params), preset.v_car))
     return 0
