@@ -282,15 +282,32 @@ class Evaluator:
         Grid range in rad/s; it must hold every crossing (the default does for
         poles and zeros in [0.1, 1e4] rad/s).
     points_per_decade : int
+    max_step : float, optional
+        Also require the co-simulated loop to be stable at this communication step.
+    algorithm : {"gauss-seidel", "jacobi"}
+        Coupling for ``max_step``.
+    loop_settings : cosim.sampled.LoopSettings, optional
+        Driver, tire and controller sample time for ``max_step`` (default parking).
+    cars : list of dict, optional
+        Many loops at once (car-to-car spread, speed points): each a dict of
+        plant parameter overrides and optionally ``"kv"`` and ``"loop_settings"``.
+        :meth:`evaluate` then pairs each cascade with a car by index, so one
+        call covers every candidate on every car.  Car 0 is the evaluator's own
+        ``kv``/``plant`` when ``cars`` is not given.
+    infinite_ok : bool
+        Accept a loop without a gain or phase crossover (an infinite margin)
+        as meeting Condition 1; its J is then infinite, which a worst case over
+        cars ignores.  Off for the nominal design, whose J must be defined.
     """
 
     def __init__(self, kv=None, plant=None, hinf_max=HINF_MAX, a=A_WEIGHT, b=B_WEIGHT,
                  w_lo=1e-2, w_hi=1e5, points_per_decade=60, max_step=None, algorithm="gauss-seidel",
-                 loop_settings=None):
+                 loop_settings=None, cars=None, infinite_ok=False):
         self.kv = default_kv() if kv is None else float(kv)
         if not math.isfinite(self.kv) or self.kv <= 0.0:
             raise ValueError(f"K_v {kv!r} must be a finite number > 0")
         self.plant = plant_parameters(plant)
+        self.infinite_ok = bool(infinite_ok)
         self.hinf_max = float(hinf_max)
         self.a = float(a)
         self.b = float(b)
@@ -298,26 +315,55 @@ class Evaluator:
         self.w = np.logspace(math.log10(w_lo), math.log10(w_hi), n)
         self.logw = np.log(self.w)
         self.s = 1j * self.w
-        self._num, _, self._den = _plant_polynomials(self.plant)
-        self.base = self._base(self.w)
-        self.calls = 0
         # the co-simulated loop at communication step max_step must be stable too
         from .sampled import loop_settings as default_loop_settings
 
         self.max_step = None if max_step is None else float(max_step)
         self.algorithm = algorithm
         self.loop_settings = loop_settings or default_loop_settings()
+        if cars is None:
+            cars = [{"kv": self.kv, **self.plant}]
+        self.cars = [dict(car) for car in cars]
+        plants = [plant_parameters({k: v for k, v in car.items() if k not in ("kv", "loop_settings")})
+                  for car in self.cars]
+        self.car_plants = {name: np.array([pp[name] for pp in plants]) for name in plants[0]}
+        self.car_kv = np.array([float(car.get("kv", self.kv)) for car in self.cars])
+        if not np.all(np.isfinite(self.car_kv) & (self.car_kv > 0.0)):
+            raise ValueError("every car's K_v must be a finite number > 0")
+        settings = [car.get("loop_settings") or self.loop_settings for car in self.cars]
+        self._setting_groups = {}
+        for i, setting in enumerate(settings):
+            self._setting_groups.setdefault(setting, []).append(i)
+        self._setting_of_car = np.zeros(len(self.cars), dtype=int)
+        self._settings = list(self._setting_groups)
+        for k, members in enumerate(self._setting_groups.values()):
+            self._setting_of_car[members] = k
+        polys = [_plant_polynomials(pp) for pp in plants]
+        self._num = np.array([g1 for g1, _, _ in polys])  # (c, 2)
+        self._den = np.array([den for _, _, den in polys])  # (c, 4)
+        self.base = self._base(np.broadcast_to(self.w, (len(self.cars), self.w.size)),
+                               np.arange(len(self.cars)))
+        self.calls = 0
 
-    def _base(self, w):
+    def _base(self, w, car):
+        """``K_v P_eq G_m`` of car ``car[i]`` at ``w[i]`` (shape (m,) or (m, k))."""
         s = 1j * w
-        wm = self.plant["omega_m"]
-        return self.kv * np.polyval(self._num, s) / np.polyval(self._den, s) * wm / (s + wm)
+        expand = (slice(None), None) if w.ndim == 2 else (slice(None),)
+        num, den = self._num[car], self._den[car]
+        top = num[:, 0][expand] * s + num[:, 1][expand]
+        bottom = ((den[:, 0][expand] * s + den[:, 1][expand]) * s + den[:, 2][expand]) * s + den[:, 3][expand]
+        wm = self.car_plants["omega_m"][car][expand]
+        return self.car_kv[car][expand] * top / bottom * wm / (s + wm)
 
-    def response(self, poles, zeros, w):
-        """``L(jw)`` for cascades ``poles``/``zeros`` of shape (m, n) at ``w`` of shape (m,) or (m, k)."""
+    def response(self, poles, zeros, w, car=None):
+        """``L(jw)`` for cascades ``poles``/``zeros`` of shape (m, n) at ``w`` of shape (m,) or (m, k).
+
+        ``car`` (m,): the car of each row (default car 0).
+        """
         w = np.asarray(w, dtype=float)
         expand = w.ndim == 2
-        resp = self._base(w)
+        car = np.zeros(poles.shape[0], dtype=int) if car is None else car
+        resp = self._base(w, car)
         s = 1j * w
         for i in range(poles.shape[1]):
             p = poles[:, i:i + 1] if expand else poles[:, i]
@@ -325,29 +371,32 @@ class Evaluator:
             resp = resp * (s / z + 1.0) / (s / p + 1.0)
         return resp
 
-    def _refine(self, poles, zeros, rows, xa, xb, fa, fb, fun, iterations=30):
+    def _refine(self, poles, zeros, rows, xa, xb, fa, fb, fun, iterations=30, car=None):
         """Illinois (modified regula falsi) on log-frequency brackets, vectorised."""
         p, z = poles[rows], zeros[rows]
+        car = np.zeros(rows.size, dtype=int) if car is None else car[rows]
         for _ in range(iterations):
             denom = fb - fa
             ok = denom != 0.0
             xc = np.where(ok, xb - fb * (xb - xa) / np.where(ok, denom, 1.0), 0.5 * (xa + xb))
             step = np.abs(xc - xb)
-            fc = fun(self.response(p, z, np.exp(xc)))
+            fc = fun(self.response(p, z, np.exp(xc), car))
             flip = np.signbit(fc) != np.signbit(fb)
             xa = np.where(flip, xb, xa)
             fa = np.where(flip, fb, 0.5 * fa)
             xb, fb = xc, fc
             if np.all(step < 1e-13):
                 break
-        return self.response(p, z, np.exp(xb))
+        return self.response(p, z, np.exp(xb), car)
 
-    def margins(self, poles, zeros):
+    def margins(self, poles, zeros, car=None):
         """Critical margins ``(gm_db, pm_deg)`` (smallest magnitude) and ``L`` on the grid.
 
         Parameters
         ----------
         poles, zeros : ndarray, shape (m, n)
+        car : ndarray of int, shape (m,), optional
+            The car of each row (default car 0).
 
         Returns
         -------
@@ -356,8 +405,9 @@ class Evaluator:
         resp : ndarray, shape (m, len(w))
         """
         m = poles.shape[0]
+        car = np.zeros(m, dtype=int) if car is None else np.asarray(car)
         s = self.s[None, :]
-        resp = self.base[None, :] * ((s + zeros[:, 0:1]) / (s + poles[:, 0:1]) * (poles[:, 0:1] / zeros[:, 0:1]))
+        resp = self.base[car] * ((s + zeros[:, 0:1]) / (s + poles[:, 0:1]) * (poles[:, 0:1] / zeros[:, 0:1]))
         for i in range(1, poles.shape[1]):
             resp *= (s + zeros[:, i:i + 1]) / (s + poles[:, i:i + 1]) * (poles[:, i:i + 1] / zeros[:, i:i + 1])
         logw = self.logw
@@ -376,7 +426,8 @@ class Evaluator:
         if rows.size:
             fa = np.log(np.abs(resp[rows, cols]))
             fb = np.log(np.abs(resp[rows, cols + 1]))
-            v = self._refine(poles, zeros, rows, logw[cols], logw[cols + 1], fa, fb, lambda r: np.log(np.abs(r)))
+            v = self._refine(poles, zeros, rows, logw[cols], logw[cols + 1], fa, fb, lambda r: np.log(np.abs(r)),
+                             car=car)
             pm = pick(rows, np.degrees(np.angle(v)) % 360.0 - 180.0)
         negative = np.signbit(resp.imag)
         rows, cols = np.nonzero(negative[:, :-1] != negative[:, 1:])
@@ -384,18 +435,20 @@ class Evaluator:
         if rows.size:
             ra, rb = resp[rows, cols], resp[rows, cols + 1]
             v = self._refine(poles, zeros, rows, logw[cols], logw[cols + 1], ra.imag / np.abs(ra),
-                             rb.imag / np.abs(rb), lambda r: r.imag / np.abs(r))
+                             rb.imag / np.abs(rb), lambda r: r.imag / np.abs(r), car=car)
             left = v.real < 0.0
             if np.any(left):
                 gm = pick(rows[left], -20.0 * np.log10(np.abs(v[left])))
         return gm, pm, resp
 
-    def evaluate(self, poles, zeros):
+    def evaluate(self, poles, zeros, car=None):
         """Cost and constraint status of many cascades.
 
         Parameters
         ----------
         poles, zeros : ndarray, shape (m, n)
+        car : ndarray of int, shape (m,), optional
+            The car each cascade is evaluated on (default car 0).
 
         Returns
         -------
@@ -406,9 +459,12 @@ class Evaluator:
         poles = np.atleast_2d(np.asarray(poles, dtype=float))
         zeros = np.atleast_2d(np.asarray(zeros, dtype=float))
         m = poles.shape[0]
+        car = np.zeros(m, dtype=int) if car is None else np.asarray(car)
         self.calls += m
-        gm, pm, resp = self.margins(poles, zeros)
+        gm, pm, resp = self.margins(poles, zeros, car)
         finite = np.isfinite(gm) & np.isfinite(pm)
+        if self.infinite_ok:
+            finite = np.ones(m, dtype=bool)
         violation = np.where(finite, 0.0, 10.0)
         violation += np.where(finite & (pm <= 0.0), 1.0 - pm / 180.0, 0.0)
         violation += np.where(finite & (gm <= 0.0), 1.0 - gm / 20.0, 0.0)
@@ -418,11 +474,13 @@ class Evaluator:
         if self.max_step is not None:
             todo = np.nonzero(violation == 0.0)[0]
             if todo.size:
-                radius = self.step_radius(poles[todo], zeros[todo])
+                radius = self.step_radius(poles[todo], zeros[todo], car[todo])
                 violation[todo] += np.where(radius < 1.0, 0.0, 1.0 + (radius - 1.0))
         todo = np.nonzero(violation == 0.0)[0]
         if todo.size:
-            a, b, c = _tzw_state_space_batch(self.plant, poles[todo], zeros[todo], self.kv)
+            rows = car[todo]
+            a, b, c = _tzw_state_space_batch({k: v[rows] for k, v in self.car_plants.items()}, poles[todo],
+                                             zeros[todo], self.car_kv[rows])
             unstable = np.any(np.linalg.eigvals(a).real >= 0.0, axis=1)
             violation[todo[unstable]] += 1.0
             keep = ~unstable
@@ -440,12 +498,20 @@ class Evaluator:
         return {"cost": cost(gm, pm, self.a, self.b), "gm_db": gm, "pm_deg": pm,
                 "feasible": violation == 0.0, "violation": violation}
 
-    def step_radius(self, poles, zeros):
-        """Spectral radius of the co-simulated loop at ``max_step`` for cascades (m, n)."""
+    def step_radius(self, poles, zeros, car=None):
+        """Spectral radius of the co-simulated loop at ``max_step`` for cascades (m, n) on cars ``car``."""
         from .sampled import spectral_radius_batch
 
-        return spectral_radius_batch(self.max_step, self.plant, poles, zeros, self.kv, self.loop_settings,
-                                     self.algorithm)
+        car = np.zeros(poles.shape[0], dtype=int) if car is None else np.asarray(car)
+        radius = np.empty(poles.shape[0])
+        group = self._setting_of_car[car]
+        for k, settings in enumerate(self._settings):
+            rows = np.nonzero(group == k)[0]
+            if rows.size:
+                radius[rows] = spectral_radius_batch(
+                    self.max_step, {n: v[car[rows]] for n, v in self.car_plants.items()}, poles[rows],
+                    zeros[rows], self.car_kv[car[rows]], settings, self.algorithm)
+        return radius
 
     def penalised(self, poles, zeros):
         """``-J`` where feasible, else ``100 + violation`` (above any feasible value)."""
@@ -461,11 +527,12 @@ def _tzw_state_space_batch(pp, poles, zeros, kv):
     """
     m, n = poles.shape
     size = n + 4
-    j1, c1, j2, c2, k, wm = (pp[name] for name in ("J1", "C1", "J2", "C2", "K", "omega_m"))
+    j1, c1, j2, c2, k, wm = (np.broadcast_to(np.asarray(pp[name], dtype=float), (m,))
+                             for name in ("J1", "C1", "J2", "C2", "K", "omega_m"))
     a = np.zeros((m, size, size))
     bvec = np.zeros((m, size))
     row = np.zeros((m, size))  # input of the next block as row @ x + gain * e
-    gain = np.full(m, float(kv))
+    gain = np.array(np.broadcast_to(np.asarray(kv, dtype=float), (m,)))
     for i in range(n):
         p, z = poles[:, i], zeros[:, i]
         a[:, i, :] = p[:, None] * row
@@ -476,7 +543,7 @@ def _tzw_state_space_batch(pp, poles, zeros, kv):
         row[:, i] += (z - p) / z
         gain = d * gain
     mot, dl, w1, w2 = n, n + 1, n + 2, n + 3
-    a[:, mot, :] = wm * row
+    a[:, mot, :] = wm[:, None] * row
     a[:, mot, mot] -= wm
     bvec[:, mot] = wm * gain
     a[:, dl, w1] = 1.0
