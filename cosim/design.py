@@ -341,6 +341,7 @@ class Evaluator:
         polys = [_plant_polynomials(pp) for pp in plants]
         self._num = np.array([g1 for g1, _, _ in polys])  # (c, 2)
         self._den = np.array([den for _, _, den in polys])  # (c, 4)
+        self._plant_maps = None
         self.base = self._base(np.broadcast_to(self.w, (len(self.cars), self.w.size)),
                                np.arange(len(self.cars)))
         self.calls = 0
@@ -500,17 +501,22 @@ class Evaluator:
 
     def step_radius(self, poles, zeros, car=None):
         """Spectral radius of the co-simulated loop at ``max_step`` for cascades (m, n) on cars ``car``."""
-        from .sampled import spectral_radius_batch
+        from .sampled import plant_map, spectral_radius_batch
 
         car = np.zeros(poles.shape[0], dtype=int) if car is None else np.asarray(car)
+        if self._plant_maps is None:
+            # the plant over the step depends on the car only: once per car
+            self._plant_maps = plant_map(self.car_plants, self.max_step, self.loop_settings.ts)
         radius = np.empty(poles.shape[0])
         group = self._setting_of_car[car]
         for k, settings in enumerate(self._settings):
             rows = np.nonzero(group == k)[0]
             if rows.size:
+                phi, gam = self._plant_maps
                 radius[rows] = spectral_radius_batch(
                     self.max_step, {n: v[car[rows]] for n, v in self.car_plants.items()}, poles[rows],
-                    zeros[rows], self.car_kv[car[rows]], settings, self.algorithm)
+                    zeros[rows], self.car_kv[car[rows]], settings, self.algorithm,
+                    plant_map=(phi[car[rows]], gam[car[rows]]))
         return radius
 
     def penalised(self, poles, zeros):
@@ -814,3 +820,366 @@ def _polish(evaluator, objective, structure, p_min, p_max, u0, f0):
     if f1 < f0:
         return u1, f1
     return u0, f0
+
+
+# --------------------------------------------------------------------------- robust design
+
+#: Plant parameters a robust design may spread: those of the linear model.
+ROBUST_PARAMETERS = ("J1", "C1", "J2", "C2", "K", "omega_m")
+#: Cars sampled from the spread box by default, and the most refinement rounds.
+ROBUST_SAMPLES = 200
+ROBUST_ROUNDS = 12
+
+
+def parse_robust_spread(text):
+    """``"plant.J1=10%"`` -> ``("J1", 0.1)``.
+
+    Raises
+    ------
+    ValueError
+        With one line naming the problem and what would be valid.
+    """
+    allowed = ", ".join(f"plant.{n}" for n in ROBUST_PARAMETERS)
+    target, sep, value = (part.strip() for part in str(text).partition("="))
+    if not sep:
+        raise ValueError(f"--spread {text!r} is not INSTANCE.NAME=PERCENT%, e.g. plant.J1=10%")
+    instance, dot, name = target.partition(".")
+    if not dot or instance != "plant" or name not in ROBUST_PARAMETERS:
+        raise ValueError(f"--spread {text!r}: the design spreads the plant parameters of the linear model: {allowed}")
+    if not value.endswith("%"):
+        raise ValueError(f"--spread {text!r}: give the relative half-width in percent, e.g. {target}=10%")
+    try:
+        percent = float(value[:-1])
+    except ValueError:
+        raise ValueError(f"--spread {text!r}: {value[:-1]!r} is not a number") from None
+    if not (math.isfinite(percent) and 0.0 < percent < 100.0):
+        raise ValueError(f"--spread {text!r}: the half-width must be > 0% and < 100%")
+    return name, percent / 100.0
+
+
+def _check_spreads(spreads, plant=None):
+    nominal = plant_parameters(plant)
+    found = {}
+    for name, fraction in spreads:
+        if name not in ROBUST_PARAMETERS:
+            raise ValueError(f"plant.{name} cannot be spread; the design spreads {', '.join(ROBUST_PARAMETERS)}")
+        if name in found:
+            raise ValueError(f"plant.{name} is spread twice")
+        fraction = float(fraction)
+        if not (math.isfinite(fraction) and 0.0 < fraction < 1.0):
+            raise ValueError(f"spread of plant.{name} = {fraction!r} must be > 0 and < 1 (100%)")
+        found[name] = fraction
+    if not found:
+        raise ValueError("give at least one spread, e.g. plant.J1=10%")
+    # the box must stay inside the declared ranges
+    for name, fraction in found.items():
+        for end in (nominal[name] * (1 - fraction), nominal[name] * (1 + fraction)):
+            plant_parameters({**(plant or {}), name: end})
+    return nominal, found
+
+
+def spread_plants(spreads, samples=ROBUST_SAMPLES, seed=0, plant=None):
+    """The cars of a spread: the nominal one, the corners of the box, and ``samples`` drawn uniformly.
+
+    Parameters
+    ----------
+    spreads : sequence of (name, fraction)
+        Plant parameters and relative half-widths, e.g. ``[("J1", 0.1)]``.
+    samples : int
+    seed : int
+        Seed of :func:`numpy.random.default_rng`; the draw depends only on it,
+        the spreads (in order) and ``samples``.
+    plant : dict, optional
+        Nominal plant overrides.
+
+    Returns
+    -------
+    (list of dict, list of dict, list of dict)
+        Nominal (one), corners (``2^d``) and sampled cars, each a full dict of
+        the linear plant parameters.
+    """
+    nominal, found = _check_spreads(spreads, plant)
+    names = list(found)
+    fractions = np.array([found[n] for n in names])
+    centre = np.array([nominal[n] for n in names])
+
+    def car(values):
+        return {**nominal, **{n: float(v) for n, v in zip(names, values)}}
+
+    corners = [car(centre * (1.0 + fractions * np.array(signs)))
+               for signs in np.array(np.meshgrid(*[[-1.0, 1.0]] * len(names), indexing="ij")).reshape(len(names), -1).T]
+    unit = np.random.default_rng(int(seed)).random((int(samples), len(names)))
+    drawn = [car(row) for row in centre * (1.0 + fractions * (2.0 * unit - 1.0))]
+    return [car(centre)], corners, drawn
+
+
+def speed_points():
+    """``[(v_car, K_v), ...]``: the controller's K_v table (declared defaults)."""
+    defaults = CONTROLLER.defaults()
+    return [(float(defaults[f"kv_speed_{i}"]), float(defaults[f"kv_gain_{i}"]))
+            for i in range(1, int(defaults["kv_points"]) + 1)]
+
+
+def _with_speeds(plants, speeds, kv):
+    """Cars as Evaluator rows: every plant at every speed point (or at ``kv`` alone)."""
+    from .sampled import loop_settings
+
+    if not speeds:
+        return [{**pp, "kv": kv, "speed": None} for pp in plants]
+    rows = []
+    for pp in plants:
+        for v, gain in speed_points():
+            rows.append({**pp, "kv": gain, "speed": v, "loop_settings": loop_settings(v_car=v)})
+    return rows
+
+
+def _evaluator_cars(rows):
+    return [{k: v for k, v in row.items() if k != "speed"} for row in rows]
+
+
+@dataclass(frozen=True)
+class RobustResult:
+    """A compensator designed for every car of a spread (and every speed point).
+
+    Attributes
+    ----------
+    sections, structure
+    nominal : dict
+        ``pm_deg, gm_db, hinf_tzw, cost`` of the nominal car (at parking K_v).
+    worst : dict
+        ``pm_deg`` and ``gm_db`` (the smallest over the cars), ``hinf_tzw``
+        (the largest), ``cost`` (the smallest J, the objective), each with the
+        car where it occurs; ``car``: the parameters of the car of the worst J.
+    cars : int
+        Cars checked (nominal, corners and samples, times speed points).
+    active : int
+        Cars the optimiser carried when it stopped (the rest only checked).
+    rounds : int
+        Refinement rounds (a round adds the worst violating car and re-optimises).
+    all_feasible : bool
+        Every car meets both conditions (with the safety margin hinf_max) and,
+        with max_step, is stable at that step.
+    max_step_s : float or None
+        The step limit of the nominal car at parking.
+    wall_time_s : float
+    settings : dict
+    verify : dict or None
+        See :func:`verify_robust`.
+    """
+
+    sections: tuple
+    structure: tuple
+    nominal: dict
+    worst: dict
+    cars: int
+    active: int
+    rounds: int
+    all_feasible: bool
+    max_step_s: float | None
+    wall_time_s: float
+    settings: dict
+    verify: dict | None = None
+
+    def to_dict(self):
+        return {"sections": [[p, z] for p, z in self.sections], "structure": list(self.structure),
+                "nominal": self.nominal, "worst": self.worst, "cars": self.cars, "active": self.active,
+                "rounds": self.rounds, "all_feasible": self.all_feasible, "max_step_s": self.max_step_s,
+                "wall_time_s": self.wall_time_s, **self.settings, "verify": self.verify}
+
+
+def _car_label(row):
+    text = {k: v for k, v in row.items() if k in ROBUST_PARAMETERS}
+    if row.get("speed") is not None:
+        text["v_car"] = row["speed"]
+        text["K_v"] = row["kv"]
+    return text
+
+
+def car_margins(sections, rows, hinf_level=1.0, max_step=None, algorithm="gauss-seidel", evaluator=None):
+    """Margins and conditions of one cascade on many cars, vectorised over the cars.
+
+    Returns
+    -------
+    dict of ndarray (cars,)
+        ``gm_db``, ``pm_deg``, ``cost``, ``peak_tzw`` (grid peak of |T_zw|, a
+        lower bound of the norm), ``ok`` (Conditions 1 and 2 at ``hinf_level``
+        and, with ``max_step``, stable there) and ``violation``.
+    """
+    ev = evaluator or Evaluator(hinf_max=hinf_level, cars=_evaluator_cars(rows), infinite_ok=True,
+                                max_step=max_step, algorithm=algorithm, w_lo=1e-2, w_hi=1e6)
+    n = len(rows)
+    poles = np.repeat(np.array([[p for p, _ in sections]]), n, axis=0)
+    zeros = np.repeat(np.array([[z for _, z in sections]]), n, axis=0)
+    car = np.arange(n)
+    r = ev.evaluate(poles, zeros, car)
+    _, _, resp = ev.margins(poles, zeros, car)
+    half = 0.5 * resp
+    return {"gm_db": r["gm_db"], "pm_deg": r["pm_deg"], "cost": r["cost"], "ok": r["feasible"],
+            "violation": r["violation"], "peak_tzw": np.max(np.abs(half / (1.0 + half)), axis=1)}
+
+
+def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_step=None, algorithm="gauss-seidel",
+                  kv=None, plant=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN,
+                  p_max=P_MAX, hinf_max=HINF_MAX, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
+                  rounds=ROBUST_ROUNDS):
+    """Maximise the worst-case J over a spread of cars subject to both conditions on every car.
+
+    The cars are the nominal one, the ``2^d`` corners of the parameter box and
+    ``samples`` drawn uniformly in it (:func:`spread_plants`), with ``speeds``
+    each at every speed point of the controller's K_v table (its own K_v; for
+    ``max_step`` also its own tire law).  The optimiser carries the nominal car
+    and the corners; after each optimisation every car is checked (one
+    vectorised evaluation), the worst violating car is added, and the design
+    is re-optimised from the last optimum, until no car violates or
+    ``rounds`` rounds have passed.
+
+    Returns
+    -------
+    RobustResult
+
+    Raises
+    ------
+    ValueError
+        For a bad spread or setting.
+    RuntimeError
+        If no cascade meets the conditions on the carried cars.
+    """
+    from scipy.optimize import differential_evolution
+
+    from .sampled import ALGORITHMS, MAX_PERIOD, loop_settings
+    from .sampled import max_step as step_limit
+
+    start = time.perf_counter()
+    structure = check_structure(structure)
+    kv = default_kv() if kv is None else float(kv)
+    if int(samples) < 0 or int(rounds) < 1 or int(maxiter) < 1 or int(popsize) < 1:
+        raise ValueError("samples must be >= 0 and rounds, maxiter, popsize >= 1")
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+    if max_step is not None:
+        max_step = float(max_step)
+        ts = loop_settings().ts
+        if not (math.isfinite(max_step) and max_step >= ts / MAX_PERIOD):
+            raise ValueError(f"max_step = {max_step!r} must be a finite step >= Ts/{MAX_PERIOD} = {ts / MAX_PERIOD:g} s")
+    if not p_max > p_min * (1.0 + SEPARATION) ** (2 * len(structure) + 1):
+        raise ValueError(f"p_max = {p_max!r} must be above p_min = {p_min!r} with room for the sections")
+    nominal, corners, drawn = spread_plants(spreads, samples, seed, plant)
+    rows = _with_speeds(nominal + corners + drawn, speeds, kv)
+    per_plant = len(speed_points()) if speeds else 1
+    carried = list(range((1 + len(corners)) * per_plant))
+    evaluator = Evaluator(kv=kv, plant=plant, hinf_max=hinf_max, a=a, b=b, cars=_evaluator_cars(rows),
+                          infinite_ok=True, max_step=max_step, algorithm=algorithm,
+                          w_lo=min(1e-2, p_min / 100.0), w_hi=max(1e6, p_max * 1e3))
+    dim = 2 * len(structure)
+
+    def objective_for(active):
+        active = np.asarray(active)
+
+        def objective(u):
+            u = np.atleast_2d(np.asarray(u).T)
+            poles, zeros = decode_batch(u, structure, p_min, p_max)
+            m, c = poles.shape[0], active.size
+            r = evaluator.evaluate(np.repeat(poles, c, axis=0), np.repeat(zeros, c, axis=0), np.tile(active, m))
+            cost_ = r["cost"].reshape(m, c)
+            worst = np.min(cost_, axis=1)
+            feasible = np.all(r["feasible"].reshape(m, c), axis=1) & np.isfinite(worst)
+            violation = r["violation"].reshape(m, c).sum(axis=1) + np.where(np.isfinite(worst), 0.0, 5.0)
+            return np.where(feasible, -worst, 100.0 + violation)
+        return objective
+
+    best_u = None
+    done_rounds = 0
+    every = np.arange(len(rows))
+    for done_rounds in range(1, int(rounds) + 1):
+        objective = objective_for(carried)
+        result = differential_evolution(
+            objective, [(0.0, 1.0)] * dim, rng=int(seed) + done_rounds, maxiter=int(maxiter), popsize=int(popsize),
+            tol=1e-8, mutation=(0.5, 1.0), recombination=0.9, init="latinhypercube", polish=False, workers=1,
+            updating="deferred", vectorized=True, x0=best_u)
+        best_u = np.clip(np.array(result.x), 0.0, 1.0)
+        if float(objective(best_u[:, None])[0]) >= 100.0:
+            raise RuntimeError("no cascade meets Conditions 1 and 2"
+                               + ("" if max_step is None else f" and is stable at a {max_step:g} s step")
+                               + f" on the {len(carried)} cars carried (nominal, corners"
+                               + (", worst samples" if done_rounds > 1 else "") + "); try a smaller spread")
+        sections = decode(best_u, structure, p_min, p_max)
+        check = car_margins(sections, rows, evaluator=evaluator)
+        bad = np.nonzero(~check["ok"])[0]
+        bad = bad[~np.isin(bad, carried)]
+        if bad.size == 0:
+            break
+        carried.append(int(bad[np.argmax(check["violation"][bad])]))
+    sections = decode(best_u, structure, p_min, p_max)
+    check = car_margins(sections, rows, evaluator=evaluator)
+    summary = _robust_summary(sections, rows, check, a, b)
+    return RobustResult(
+        sections=sections, structure=structure, nominal=summary["nominal"], worst=summary["worst"],
+        cars=len(rows), active=len(carried), rounds=done_rounds, all_feasible=bool(np.all(check["ok"])),
+        max_step_s=step_limit(sections, kv, plant, loop_settings(), algorithm),
+        wall_time_s=time.perf_counter() - start,
+        settings={"spreads": {f"plant.{n}": f for n, f in spreads}, "samples": int(samples), "seed": int(seed),
+                  "speeds": bool(speeds), "max_step": max_step, "algorithm": algorithm, "kv": kv, "a": a, "b": b,
+                  "p_min": p_min, "p_max": p_max, "hinf_max": hinf_max, "maxiter": int(maxiter),
+                  "popsize": int(popsize)})
+
+
+def _robust_summary(sections, rows, check, a, b):
+    """Nominal and worst-case margins, exact (:func:`cosim.analysis.analyze`) at the worst cars."""
+    def exact(row):
+        found = analyze(sections, kv=row["kv"], plant={k: row[k] for k in ROBUST_PARAMETERS})
+        return {"pm_deg": found.pm_deg, "gm_db": found.gm_db, "hinf_tzw": float(found.hinf_tzw),
+                "cost": cost(found.gm_db, found.pm_deg, a, b)}
+
+    nominal = exact(rows[0])
+
+    def pick(values, largest=False):
+        values = np.where(np.isfinite(values), values, -np.inf if largest else np.inf)
+        return int(np.argmax(values) if largest else np.argmin(values))
+
+    worst = {}
+    for key, index in (("cost", pick(check["cost"])), ("pm_deg", pick(check["pm_deg"])),
+                       ("gm_db", pick(check["gm_db"])), ("hinf_tzw", pick(check["peak_tzw"], largest=True))):
+        worst[key] = exact(rows[index])[key]
+        worst[f"{key}_car"] = _car_label(rows[index])
+    worst["car"] = worst["cost_car"]
+    return {"nominal": nominal, "worst": worst}
+
+
+def verify_robust(result, samples=None, seed=None, cosim=True):
+    """A fresh sweep of unseen cars from the same spread, and the parking run of the worst car.
+
+    Draws ``samples`` cars (default: as many as the design) with another seed
+    (default: the design's + 1) and checks every one (at every speed point
+    when the design was for speeds) for Condition 1, Condition 2 (``||T_zw||
+    < 1``, decided exactly by the Hamiltonian test) and, with the design's
+    ``max_step``, stability there; then co-simulates parking with the worst
+    car of the design (cores, the FMUs' arithmetic).
+
+    Returns
+    -------
+    dict
+        ``samples``, ``seed``, ``fraction_ok``, ``failures`` (cars that miss),
+        ``worst_car_parking`` (``vibration_index``, ``diverged``, ``vibrates``)
+        and ``passed``.
+    """
+    from .scenarios import VIBRATION_THRESHOLD, run_scenario
+
+    s = result.settings
+    samples = s["samples"] if samples is None else int(samples)
+    seed = s["seed"] + 1 if seed is None else int(seed)
+    spreads = [(name.split(".", 1)[1], f) for name, f in s["spreads"].items()]
+    _, _, drawn = spread_plants(spreads, samples, seed)
+    rows = _with_speeds(drawn, s["speeds"], s["kv"])
+    check = car_margins(result.sections, rows, hinf_level=1.0, max_step=s["max_step"], algorithm=s["algorithm"])
+    failures = [_car_label(rows[i]) for i in np.nonzero(~check["ok"])[0]]
+    found = {"samples": samples, "seed": seed, "cars": len(rows), "fraction_ok": float(np.mean(check["ok"])),
+             "failures": failures[:10]}
+    if cosim:
+        car = {k: v for k, v in result.worst["car"].items() if k in ROBUST_PARAMETERS}
+        run = run_scenario("parking", sections=list(result.sections), params={"plant": car}, fmus=())
+        found["worst_car_parking"] = {
+            "plant": car, "vibration_index": run.vibration_index, "diverged": bool(run.diverged),
+            "vibrates": bool(run.diverged or run.vibration_index is None
+                             or run.vibration_index >= VIBRATION_THRESHOLD)}
+    found["passed"] = bool(not failures and (not cosim or not found["worst_car_parking"]["vibrates"]))
+    return found

@@ -172,6 +172,15 @@ def _as_batch(plant, poles, zeros, kv):
     return pp, poles, zeros, np.broadcast_to(np.asarray(kv, dtype=float), (m,))
 
 
+def plant_map(plant, h, ts):
+    """``(Phi, Gamma)`` of the plant over the step analysed for ``h`` (see :func:`analysed_step`).
+
+    ``plant``: ``{name: array (m,)}``; for :func:`spectral_radius_batch`'s ``plant_map``.
+    """
+    return _plant_map({k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in plant.items()},
+                      analysed_step(h, ts)[0])
+
+
 def _plant_map(pp, h):
     """``Phi`` (m, 5, 5) and ``Gamma`` (m, 5, 3) of the plant and motor lag over ``h``."""
     from scipy.linalg import expm
@@ -222,10 +231,10 @@ def _sample_map(poles, zeros, ts):
     return s, v
 
 
-def _step_maps(pp, poles, zeros, kv, h, settings, slope, algorithm, counts):
+def _step_maps(pp, poles, zeros, kv, h, settings, slope, algorithm, counts, plant_map=None):
     """The one-step map ``T`` (m, d, d) for each distinct sample count in ``counts``."""
     m, n = poles.shape
-    phi, gam = _plant_map(pp, h)
+    phi, gam = _plant_map(pp, h) if plant_map is None else plant_map
     s, cd = _sample_map(poles, zeros, settings.ts)
     jacobi = algorithm == "jacobi"
     d = 5 + n + 1 + (2 if jacobi else 0)
@@ -269,7 +278,7 @@ def _step_maps(pp, poles, zeros, kv, h, settings, slope, algorithm, counts):
     return maps
 
 
-def spectral_radius_batch(h, plant, poles, zeros, kv, settings, algorithm="gauss-seidel"):
+def spectral_radius_batch(h, plant, poles, zeros, kv, settings, algorithm="gauss-seidel", plant_map=None):
     """Spectral radius of the co-simulated loop's step map for many loops at once.
 
     Parameters
@@ -284,6 +293,9 @@ def spectral_radius_batch(h, plant, poles, zeros, kv, settings, algorithm="gauss
         Torque-map slope.
     settings : LoopSettings
     algorithm : {"gauss-seidel", "jacobi"}
+    plant_map : (ndarray, ndarray), optional
+        ``Phi`` (m, 5, 5) and ``Gamma`` (m, 5, 3) of :func:`plant_map` at the
+        analysed step, when the caller has them (they depend on the plant only).
 
     Returns
     -------
@@ -301,7 +313,7 @@ def spectral_radius_batch(h, plant, poles, zeros, kv, settings, algorithm="gauss
     counts = sample_counts(h, settings.ts)
     worst = None
     for slope in settings.tire_slopes:
-        maps = _step_maps(pp, poles, zeros, kv, h, settings, slope, algorithm, counts)
+        maps = _step_maps(pp, poles, zeros, kv, h, settings, slope, algorithm, counts, plant_map)
         total = maps[counts[0]]
         for count in counts[1:]:
             total = maps[count] @ total
