@@ -1021,14 +1021,15 @@ def car_margins(sections, rows, hinf_level=1.0, max_step=None, algorithm="gauss-
 def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_step=None, algorithm="gauss-seidel",
                   kv=None, plant=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN,
                   p_max=P_MAX, hinf_max=HINF_MAX, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
-                  rounds=ROBUST_ROUNDS):
+                  rounds=ROBUST_ROUNDS, carry_corners=True):
     """Maximise the worst-case J over a spread of cars subject to both conditions on every car.
 
     The cars are the nominal one, the ``2^d`` corners of the parameter box and
     ``samples`` drawn uniformly in it (:func:`spread_plants`), with ``speeds``
     each at every speed point of the controller's K_v table (its own K_v; for
     ``max_step`` also its own tire law).  The optimiser carries the nominal car
-    and the corners; after each optimisation every car is checked (one
+    and the corners (``carry_corners``; without them it starts from the
+    nominal car alone); after each optimisation every car is checked (one
     vectorised evaluation), the worst violating car is added, and the design
     is re-optimised from the last optimum, until no car violates or
     ``rounds`` rounds have passed.
@@ -1066,7 +1067,9 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
     nominal, corners, drawn = spread_plants(spreads, samples, seed, plant)
     rows = _with_speeds(nominal + corners + drawn, speeds, kv)
     per_plant = len(speed_points()) if speeds else 1
-    carried = list(range((1 + len(corners)) * per_plant))
+    # carried from the start: the nominal car at every speed point and the corners at the first
+    # (parking, the largest K_v); the refinement adds any other car that violates
+    carried = list(range(per_plant)) + ([per_plant * (1 + i) for i in range(len(corners))] if carry_corners else [])
     evaluator = Evaluator(kv=kv, plant=plant, hinf_max=hinf_max, a=a, b=b, cars=_evaluator_cars(rows),
                           infinite_ok=True, max_step=max_step, algorithm=algorithm,
                           w_lo=min(1e-2, p_min / 100.0), w_hi=max(1e6, p_max * 1e3))
@@ -1153,14 +1156,14 @@ def verify_robust(result, samples=None, seed=None, cosim=True):
     when the design was for speeds) for Condition 1, Condition 2 (``||T_zw||
     < 1``, decided exactly by the Hamiltonian test) and, with the design's
     ``max_step``, stability there; then co-simulates parking with the worst
-    car of the design (cores, the FMUs' arithmetic).
+    cars of the design, of J and of ||T_zw|| (cores, the FMUs' arithmetic).
 
     Returns
     -------
     dict
         ``samples``, ``seed``, ``fraction_ok``, ``failures`` (cars that miss),
-        ``worst_car_parking`` (``vibration_index``, ``diverged``, ``vibrates``)
-        and ``passed``.
+        ``worst_car_parking`` (per co-simulated car: ``plant``, ``worst_of``,
+        ``vibration_index``, ``diverged``, ``vibrates``) and ``passed``.
     """
     from .scenarios import VIBRATION_THRESHOLD, run_scenario
 
@@ -1175,11 +1178,17 @@ def verify_robust(result, samples=None, seed=None, cosim=True):
     found = {"samples": samples, "seed": seed, "cars": len(rows), "fraction_ok": float(np.mean(check["ok"])),
              "failures": failures[:10]}
     if cosim:
-        car = {k: v for k, v in result.worst["car"].items() if k in ROBUST_PARAMETERS}
-        run = run_scenario("parking", sections=list(result.sections), params={"plant": car}, fmus=())
-        found["worst_car_parking"] = {
-            "plant": car, "vibration_index": run.vibration_index, "diverged": bool(run.diverged),
-            "vibrates": bool(run.diverged or run.vibration_index is None
-                             or run.vibration_index >= VIBRATION_THRESHOLD)}
-    found["passed"] = bool(not failures and (not cosim or not found["worst_car_parking"]["vibrates"]))
+        # the car of the worst J, and the car of the largest ||T_zw|| (vibration grows with it)
+        runs = []
+        for key in ("car", "hinf_tzw_car"):
+            car = {k: v for k, v in result.worst[key].items() if k in ROBUST_PARAMETERS}
+            if any(car == r["plant"] for r in runs):
+                continue
+            run = run_scenario("parking", sections=list(result.sections), params={"plant": car}, fmus=())
+            runs.append({"plant": car, "worst_of": "J" if key == "car" else "||T_zw||",
+                         "vibration_index": run.vibration_index, "diverged": bool(run.diverged),
+                         "vibrates": bool(run.diverged or run.vibration_index is None
+                                          or run.vibration_index >= VIBRATION_THRESHOLD)})
+        found["worst_car_parking"] = runs
+    found["passed"] = bool(not failures and (not cosim or not any(r["vibrates"] for r in found["worst_car_parking"])))
     return found

@@ -9,6 +9,10 @@ L = P_eq H G_m (Condition 1: GM > 0 dB and PM > 0 deg) and the peak gain
 (:mod:`cosim.sampled`): the spectral radius of one step of the linearised
 sampled loop and whether it is below 1; --max-step adds the step limit, the
 largest stable communication step, for the coupling --algorithm.
+
+--speeds reports every speed point of the controller's K_v table (each with
+its own K_v and, for the co-simulated loop, its own tire law) instead of one
+K_v.
 """
 
 HELP = "gain/phase margins and ||T_zw|| (Conditions 1 and 2) of Table IV or a custom cascade"
@@ -29,6 +33,8 @@ def add_arguments(parser):
                              "spectral radius of one step and stability (< 1)")
     parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
                         help="coupling of the co-simulated loop for --step/--max-step (default gauss-seidel)")
+    parser.add_argument("--speeds", action="store_true",
+                        help="one row per speed point of the controller's K_v table, each with its K_v")
     parser.add_argument("--max-step", action="store_true",
                         help="also report max_step_s, the largest stable communication step (the step limit)")
     parser.add_argument("--json", action="store_true", help="print a JSON list, one object per controller")
@@ -103,7 +109,7 @@ def format_table(rows):
     for row in rows:
         sections = " ".join(f"{p:g}:{z:g}" for p, z in row["sections"]) or "(none: H = K_v)"
         lines.append([
-            str(row["controller"]), sections,
+            str(row["controller"]) + (f" @ {row['v_car']:g} m/s" if "v_car" in row else ""), sections,
             _fmt(row["pm_deg"], ".2f"), _frequency(row["w_gc"]),
             _fmt(row["gm_db"], ".2f"), _frequency(row["w_pc"]),
             _fmt(row["hinf_tzw"], ".4f"), _frequency(row["w_peak_tzw"]),
@@ -175,18 +181,27 @@ def run(args):
     if step is not None and step < ts / 40:
         raise UsageError(f"--step {args.step}: below Ts/40 = {ts / 40:g} s, too many steps per controller "
                          "sample for the analysis")
+    if args.speeds and kv is not None:
+        raise UsageError("give --kv or --speeds, not both: --speeds takes each speed point's K_v from the table")
+    if args.speeds:
+        from ..design import speed_points
+
+        points = speed_points()
+    else:
+        points = [(None, kv)]
     rows = []
-    for label, sections in cascades:
+    for (label, sections), (v_car, kv) in ((c, p) for c in cascades for p in points):
         try:
             result = analyze(sections, kv=kv, plant=plant)
         except ValueError as error:
             raise UsageError(str(error)) from None
-        row = {"controller": label, **result.to_dict()}
+        row = {"controller": label, **({} if v_car is None else {"v_car": v_car}), **result.to_dict()}
         # the ECU samples at Ts and holds: about a delay of Ts/2 in the loop
         row["hinf_tzw_with_hold"] = hinf_tzw_with_delay(0.5 * ts, sections, kv=kv, plant=plant)[0]
         if sampled:
             try:
-                row.update(sampled_rows(sections, kv, plant, others, step, args.algorithm, args.max_step))
+                row.update(sampled_rows(sections, kv, plant, others, step, args.algorithm, args.max_step,
+                                        v_car=v_car or 0.0))
             except ValueError as error:
                 raise UsageError(str(error)) from None
         rows.append(row)
@@ -196,8 +211,9 @@ def run(args):
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
-        kv_used = rows[0]["kv"]
-        print(f"K_v = {kv_used:g}; Condition 1: GM > 0 dB and PM > 0 deg; Condition 2: ||T_zw|| < 1")
+        kv_used = "each speed point's (" + ", ".join(f"{k:g}" for _, k in points) + ")" if args.speeds \
+            else f"{rows[0]['kv']:g}"
+        print(f"K_v = {kv_used}; Condition 1: GM > 0 dB and PM > 0 deg; Condition 2: ||T_zw|| < 1")
         if sampled:
             print(f"sampled loop: linearised co-simulated loop ({args.algorithm}, controller Ts = {ts:g} s), "
                   "stable when the spectral radius of one communication step is < 1")

@@ -8,6 +8,14 @@ SLSQP polish; the result is re-analysed independently.  --verify also runs the
 parking co-simulation with the design and with Table IV controller 4 and
 compares their vibration indices (exit status 1 if the design vibrates more
 or diverges).
+
+--robust --spread plant.NAME=PCT% ...: maximise the worst-case J over the cars
+of the spread (the corners of the box and --samples drawn cars, refined with
+the worst violating car), subject to both conditions on every car; --speeds
+also over every speed point of the controller's K_v table; --max-step H also
+the co-simulated loop stable at H on every car.  --verify then checks a fresh
+sample of unseen cars (seed + 1) and co-simulates parking with the worst car
+(exit status 1 if a car misses a condition or the worst car vibrates).
 """
 
 HELP = "optimise the lead-lag cascade (max a*GM + b*PM s.t. ||T_zw|| < 1); --verify co-simulates it"
@@ -38,6 +46,15 @@ def add_arguments(parser):
                              "step H, s (see analyze --max-step)")
     parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
                         help="coupling for --max-step and the reported step limit (default gauss-seidel)")
+    parser.add_argument("--robust", action="store_true",
+                        help="design for every car of the --spread (worst-case J, both conditions on every car)")
+    parser.add_argument("--spread", action="append", default=[], metavar="plant.NAME=PCT%",
+                        help="with --robust: uniform spread of a plant parameter of the linear model "
+                             "(J1, C1, J2, C2, K, omega_m), e.g. plant.J1=10%%; repeatable")
+    parser.add_argument("--samples", metavar="N", default=None,
+                        help="with --robust: cars drawn from the spread besides its corners (default 200)")
+    parser.add_argument("--speeds", action="store_true",
+                        help="with --robust: also over every speed point of the controller's K_v table")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--verify", action="store_true",
                         help="also run the parking co-simulation with the design and with controller 4")
@@ -131,6 +148,76 @@ def verify(sections, kv=None):
     return found
 
 
+def run_robust(args, settings):
+    """``design --robust``: the worst-case design over a spread; returns the exit status."""
+    import json
+
+    from ..cliargs import UsageError
+    from ..design import ROBUST_SAMPLES, parse_robust_spread, robust_design, verify_robust
+
+    if not args.spread:
+        raise UsageError("--robust needs at least one --spread plant.NAME=PCT%, e.g. --spread plant.J1=10%")
+    try:
+        spreads = [parse_robust_spread(text) for text in args.spread]
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    samples = ROBUST_SAMPLES if args.samples is None else _integer(args.samples, "--samples", 0)
+    try:
+        result = robust_design(spreads, samples=samples, speeds=args.speeds, **settings)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    out = result.to_dict()
+    if args.verify:
+        out["verify"] = verify_robust(result)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print_robust(result, out)
+    if args.verify and not out["verify"]["passed"]:
+        return 1
+    return 0
+
+
+def _car_text(car):
+    return ", ".join(f"{k} = {v:.5g}" for k, v in car.items())
+
+
+def print_robust(result, out):
+    """The readable report of a robust design."""
+    spreads = ", ".join(f"{k} +-{100 * f:g}%" for k, f in out["spreads"].items())
+    print(f"Robust cascade ({', '.join(result.structure)}) for {spreads}"
+          + (", every K_v speed point" if out["speeds"] else f", K_v = {out['kv']:g}")
+          + ("" if out["max_step"] is None else f", stable at a {out['max_step']:g} s step ({out['algorithm']})")
+          + f": {result.cars} cars (nominal, corners, {out['samples']} drawn, seed {out['seed']})")
+    for (p, z), kind in zip(result.sections, result.structure):
+        print(f"  {kind:4s}  p = {p:10.4f}  z = {z:10.4f} rad/s")
+    print("  --section " + " --section ".join(f"{p!r}:{z!r}" for p, z in result.sections))
+    n, w = result.nominal, result.worst
+    print(f"nominal car:  J = {n['cost']:.3f}   PM = {n['pm_deg']:.2f} deg   GM = {n['gm_db']:.2f} dB   "
+          f"||T_zw|| = {n['hinf_tzw']:.6f}")
+    print(f"worst case:   J = {w['cost']:.3f}   PM = {w['pm_deg']:.2f} deg   GM = {w['gm_db']:.2f} dB   "
+          f"||T_zw|| = {w['hinf_tzw']:.6f}")
+    print(f"worst car (of J): {_car_text(w['car'])}")
+    if w["hinf_tzw_car"] != w["car"]:
+        print(f"largest ||T_zw|| at: {_car_text(w['hinf_tzw_car'])}")
+    limit = result.max_step_s
+    print(f"every car meets both conditions: {'yes' if result.all_feasible else 'NO'}   "
+          f"step limit (nominal car, parking, {out['algorithm']}): "
+          + ("none" if limit is None else f"{limit:.4g} s")
+          + f"   ({result.rounds} round(s), {result.active} cars carried, {result.wall_time_s:.1f} s)")
+    v = out.get("verify")
+    if v:
+        print(f"verify: {v['cars']} unseen cars (seed {v['seed']}): {100 * v['fraction_ok']:.1f}% meet both conditions"
+              + ("" if out["max_step"] is None else " and the step"))
+        for car in v["failures"]:
+            print(f"  misses: {_car_text(car)}")
+        for park in v.get("worst_car_parking") or ():
+            text = "diverged" if park["diverged"] else f"vibration index {park['vibration_index']:.4f} N.m"
+            print(f"  parking with the worst car of {park['worst_of']}: {text}"
+                  + (" (vibrates)" if park["vibrates"] else ""))
+        print("verify: " + ("passed" if v["passed"] else "FAILED"))
+
+
 def run(args):
     import json
 
@@ -138,6 +225,12 @@ def run(args):
     from ..design import design
 
     settings = settings_from_args(args)
+    if args.robust:
+        return run_robust(args, settings)
+    for given, option in ((args.spread, "--spread"), (args.samples is not None, "--samples"),
+                          (args.speeds, "--speeds")):
+        if given:
+            raise UsageError(f"{option} needs --robust")
     try:
         result = design(**settings)
     except ValueError as error:
