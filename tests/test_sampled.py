@@ -205,3 +205,10 @@ def test_export_ssp_states_the_step_limit_of_its_compensator(tmp_path, capsys):
         ssd = archive.read("SystemStructure.ssd").decode()
     stated = f"{max_step(TABLE_IV[3]):.3g} s with Gauss-Seidel"
     assert stated in printed and stated in ssd
+
+
+def test_design_verify_with_max_step_co_simulates_at_that_step(capsys):
+    main(["design", "--max-step", "1e-3", "--maxiter", "20", "--verify", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    at = out["verify"]["at_max_step"]
+    assert at["step"] == 1e-3 and at["clean"] and not at["diverged"]

@@ -238,6 +238,12 @@ def run(args):
     out = result.to_dict()
     if args.verify:
         out["verify"] = verify(result.sections, settings["kv"])
+        if settings["max_step"] is not None:
+            from ..sampled import run_is_clean
+
+            clean, record = run_is_clean(settings["max_step"], result.sections, algorithm=settings["algorithm"])
+            out["verify"]["at_max_step"] = {**record, "clean": clean}
+            out["verify"]["passed"] = bool(out["verify"]["passed"] and clean)
     if args.json:
         print(json.dumps(out, indent=2))
     else:
@@ -266,8 +272,15 @@ def run(args):
                 index = row["vibration_index"]
                 text = "diverged" if row["diverged"] else f"vibration index {index:.4f} N.m"
                 print(f"parking, {name.replace('_', ' ')}: {text} (max |tau_s| {row['max_abs_tau_s']:.2f} N.m)")
-            print("verify: " + ("passed, the design does not vibrate more than controller 4" if v["passed"]
-                                else "FAILED, the design vibrates more than controller 4 or diverged"))
+            at = v.get("at_max_step")
+            if at:
+                text = "diverged" if at["diverged"] else f"vibration index {at['vibration_index']:.4f} N.m"
+                print(f"parking at the required {at['step']:g} s step: {text} "
+                      + ("(clean)" if at["clean"] else f"(vibrates strongly: >= {at['limit']:g} N.m)"))
+            print("verify: " + ("passed, the design does not vibrate more than controller 4"
+                                + (" and runs clean at the required step" if at else "") if v["passed"]
+                                else "FAILED, the design vibrates more than controller 4, diverged"
+                                + (" or is not clean at the required step" if at else "")))
     if not result.feasible:
         raise RuntimeError("the re-analysed optimum violates a constraint: " + json.dumps(out))
     if args.verify and not out["verify"]["passed"]:
