@@ -106,10 +106,10 @@ def _stage(model, stage_dir, digest):
     staged_core.mkdir()
     for path in sorted(_CORE_DIR.glob("*.py")):
         shutil.copy2(path, staged_core / path.name)
-    from .sampled import step_limit_statement  # the FMU's description states its default's step limit
+    from .sampled import default_step_limit_statement  # the description states the default step limit
 
     with open(staged_core / "controller.py", "a") as handle:
-        note = " " + step_limit_statement(subject="its default compensator")
+        note = " " + default_step_limit_statement("its default compensator")
         handle.write(f"\nobject.__setattr__(CONTROLLER, 'description', CONTROLLER.description + {note!r})\n")
     return staged_script, [staged_adapter, staged_core], [staged_script.stem, adapter_module, core_module]
 

@@ -22,6 +22,10 @@ the poles and zeros of a cascade of lag and lead sections, subject to
   <= p_max``, with every strict ``<`` meaning "at least a factor ``1 + SEPARATION``
   apart" so that no section degenerates into the identity.
 
+:func:`robust_design` maximises the worst-case J over a spread of cars (and the
+speed points of the K_v table), with both conditions on every car; see its
+docstring and ``docs/analysis.md``.
+
 The ordering is built into the search variables: a point of the unit cube maps
 onto an ordered set of log-frequencies (:func:`decode`), so every candidate
 respects it and the optimiser handles only the nonlinear constraints.  The
@@ -62,6 +66,15 @@ __all__ = [
     "Evaluator",
     "DesignResult",
     "design",
+    "ROBUST_PARAMETERS",
+    "ROBUST_SAMPLES",
+    "parse_robust_spread",
+    "spread_plants",
+    "speed_points",
+    "car_margins",
+    "RobustResult",
+    "robust_design",
+    "verify_robust",
 ]
 
 #: Cost weights of eq. 29 (paper Table III).

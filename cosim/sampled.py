@@ -44,6 +44,7 @@ general, so it scans a log grid for the first ``h`` where the loop is
 unstable and bisects between it and the grid point below.
 """
 
+import functools
 import math
 from dataclasses import dataclass
 from fractions import Fraction
@@ -68,6 +69,15 @@ __all__ = [
     "max_step_batch",
     "StepAnalysis",
     "analyze_step",
+    "loop_of_run",
+    "step_warnings",
+    "step_limits",
+    "step_limit_statement",
+    "default_step_limit_statement",
+    "run_is_clean",
+    "measured_boundary",
+    "plant_map",
+    "analysed_step",
 ]
 
 ALGORITHMS = ("gauss-seidel", "jacobi")
@@ -628,3 +638,9 @@ def step_limit_statement(parameters=None, v_car=0.0, subject="the compensator"):
     return (f"Step limit of {subject} ({load}; the largest communication step at which the linearised "
             f"co-simulated loop is stable): {text(limits['gauss-seidel'])} with Gauss-Seidel coupling, "
             f"{text(limits['jacobi'])} with Jacobi; at coarser steps the loop vibrates or diverges.")
+
+
+@functools.lru_cache(maxsize=None)
+def default_step_limit_statement(subject="the default compensator"):
+    """:func:`step_limit_statement` of the declared defaults (parking), computed once per process."""
+    return step_limit_statement(subject=subject)
