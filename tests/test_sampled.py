@@ -212,3 +212,14 @@ def test_design_verify_with_max_step_co_simulates_at_that_step(capsys):
     out = json.loads(capsys.readouterr().out)
     at = out["verify"]["at_max_step"]
     assert at["step"] == 1e-3 and at["clean"] and not at["diverged"]
+
+
+def test_max_step_takes_the_first_loss_of_stability_when_the_radius_is_not_monotone(monkeypatch):
+    import cosim.sampled as sampled
+
+    def radius(h, plant, poles, zeros, kv, settings, algorithm="gauss-seidel", plant_map=None):
+        # unstable only in a window: a bisection over the whole range could land beyond it
+        return np.full(np.atleast_2d(poles).shape[0], 1.1 if 2e-4 < h < 3e-4 else 0.9)
+
+    monkeypatch.setattr(sampled, "spectral_radius_batch", radius)
+    assert max_step(TABLE_IV[4]) == pytest.approx(2e-4, rel=1e-6)
