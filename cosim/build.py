@@ -1,4 +1,4 @@
-"""Build the four FMUs from ``fmu_src/`` and the cores, and validate them.
+"""Build the FMUs from ``fmu_src/`` and the cores, and validate them.
 
 Each FMU ships its adapter and the cores under module names that carry a
 hash of their sources (see ``fmu_src/eps_fmu.py``).  :func:`ensure_fmus`
@@ -9,18 +9,18 @@ match the checkout without rebuilding them on every run.
 import hashlib
 import os
 import re
-import shlex
 import shutil
-import subprocess
 import sys
 import tempfile
 import zipfile
 from pathlib import Path
 
 from .binary_patch import BinaryPatchError, mend_exit_double_release
+from .fmi.compile import CompileError, compile_c, fmi_headers
 
 __all__ = [
     "FMU_MODELS",
+    "ALL_FMU_MODELS",
     "BuildError",
     "sources_hash",
     "build_fmu",
@@ -37,6 +37,10 @@ FMU_MODELS = {
     "tire": "TireLoad",
     "driver": "Driver",
 }
+
+#: Every FMU built: the four of the EPS loop, and for vehicle masters the controller and
+#: plant in one (EpsSystem, for coarse communication steps) and a single-track Vehicle.
+ALL_FMU_MODELS = {**FMU_MODELS, "system": "EpsSystem", "vehicle": "Vehicle"}
 
 _PACKAGE = Path(__file__).resolve().parent
 _CORE_DIR = _PACKAGE / "core"
@@ -120,7 +124,7 @@ def build_fmu(model, out_dir):
     Parameters
     ----------
     model : str
-        One of the values of :data:`FMU_MODELS`, e.g. ``"EpsPlant"``.
+        One of the values of :data:`ALL_FMU_MODELS`, e.g. ``"EpsPlant"``.
     out_dir : path-like
     """
     from pythonfmu.builder import FmuBuilder
@@ -157,20 +161,15 @@ def _guard_library(digest):
     """The compiled status guard (``fmu_src/status_guard.c``) as bytes."""
     if digest in _guard_libraries:
         return _guard_libraries[digest]
-    compiler = os.environ.get("CC") or "cc"
     source = _FMU_SRC / _GUARD_SOURCE
     with tempfile.TemporaryDirectory(prefix="eps_guard_") as tmp:
         output = Path(tmp) / "guard.so"
-        command = [*shlex.split(compiler), "-std=c99", "-O2", "-Wall", "-fPIC", "-shared",
-                   "-fvisibility=hidden", f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{digest}"',
-                   "-o", str(output), str(source), "-ldl", "-pthread"]
         try:
-            result = subprocess.run(command, capture_output=True, text=True, timeout=120)
-        except FileNotFoundError:
-            raise BuildError(f"building the FMUs' Linux library needs a C compiler: {compiler!r} was not found "
-                             "(install gcc, e.g. Debian's build-essential, or set CC)") from None
-        if result.returncode != 0:
-            raise BuildError(f"compiling {source} failed:\n{result.stderr.strip()}")
+            compile_c([source], output, flags=["-std=c99", "-O2", "-Wall", "-fvisibility=hidden",
+                                               f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{digest}"'],
+                      include_dirs=[fmi_headers()], libraries=["-ldl", "-pthread"])
+        except CompileError as error:
+            raise BuildError(f"building the FMUs' Linux library: {error}") from None
         data = output.read_bytes()
     _guard_libraries[digest] = data
     return data
@@ -219,7 +218,7 @@ def validate(path):
 
 
 def build_all(out_dir="dist", check=True):
-    """Build the four FMUs into ``out_dir``; with ``check``, validate each.
+    """Build every FMU (:data:`ALL_FMU_MODELS`) into ``out_dir``; with ``check``, validate each.
 
     Returns
     -------
@@ -232,7 +231,7 @@ def build_all(out_dir="dist", check=True):
         Naming the FMU and every validation problem.
     """
     built = {}
-    for instance, model in FMU_MODELS.items():
+    for instance, model in ALL_FMU_MODELS.items():
         path = build_fmu(model, out_dir)
         if check:
             problems = validate(path)
@@ -263,7 +262,7 @@ def ensure_fmus():
         Path of each FMU by instance name.
     """
     target = cache_dir() / sources_hash()
-    paths = {instance: target / f"{model}.fmu" for instance, model in FMU_MODELS.items()}
+    paths = {instance: target / f"{model}.fmu" for instance, model in ALL_FMU_MODELS.items()}
     if all(path.is_file() for path in paths.values()):
         return paths
     target.parent.mkdir(parents=True, exist_ok=True)

@@ -41,8 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .analysis import (_loop_state_space, _plant_polynomials, analyze, check_sections, default_kv,
-                       hinf_tzw_with_delay, linf_norm, plant_parameters)
+from .analysis import (analyze, check_sections, default_kv, hinf_tzw_with_delay, linf_norm, loop_state_space,
+                       plant_parameters, plant_polynomials)
 from .core import CONTROLLER
 from .core.controller import MAX_SECTIONS
 
@@ -351,7 +351,7 @@ class Evaluator:
         self._settings = list(self._setting_groups)
         for k, members in enumerate(self._setting_groups.values()):
             self._setting_of_car[members] = k
-        polys = [_plant_polynomials(pp) for pp in plants]
+        polys = [plant_polynomials(pp) for pp in plants]
         self._num = np.array([g1 for g1, _, _ in polys])  # (c, 2)
         self._den = np.array([den for _, _, den in polys])  # (c, 4)
         self._plant_maps = None
@@ -796,7 +796,7 @@ def _polish(evaluator, objective, structure, p_min, p_max, u0, f0):
             poles, zeros = decode_batch(np.asarray(u)[None, :], structure, p_min, p_max)
             gm, pm, _ = evaluator.margins(poles, zeros)
             sections = tuple(zip(poles[0], zeros[0]))
-            a, b, c, _ = _loop_state_space(evaluator.plant, sections, evaluator.kv)
+            a, b, c, _ = loop_state_space(evaluator.plant, sections, evaluator.kv)
             acl = a - 0.5 * np.outer(b, c)
             norm, _ = linf_norm(acl, b, 0.5 * c, rtol=1e-10)
             value = cost(gm[0], pm[0], evaluator.a, evaluator.b)
