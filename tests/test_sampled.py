@@ -223,3 +223,9 @@ def test_max_step_takes_the_first_loss_of_stability_when_the_radius_is_not_monot
 
     monkeypatch.setattr(sampled, "spectral_radius_batch", radius)
     assert max_step(TABLE_IV[4]) == pytest.approx(2e-4, rel=1e-6)
+
+
+def test_no_step_limit_warning_for_eps_system_which_closes_its_torque_loop_inside():
+    # the separate FMUs diverge at 1 ms; EpsSystem runs its torque loop at Ts whatever the step
+    result = run_scenario("parking", system=True, step=1e-3, stop_time=0.5, fmus=())
+    assert result.warnings == [] and not result.diverged
