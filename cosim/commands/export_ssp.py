@@ -11,6 +11,7 @@ Platform annotation libcosim reads, the communication step.  Run it with
 """
 
 from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
+from ..paper import TABLE_IV
 
 HELP = "export a scenario as an SSP 1.0 file (FMUs, connections, parameters)"
 
@@ -55,9 +56,14 @@ def run(args):
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     from ..build import ALL_FMU_MODELS
-    from ..scenarios import SCENARIOS, layout
+    from ..sampled import step_limit_statement
+    from ..scenarios import SCENARIOS, layout, resolve_parameters
 
-    order = layout(SCENARIOS[args.scenario], args.system).order
-    instances = ", ".join(instance for instance in ALL_FMU_MODELS if instance in order)
+    preset = SCENARIOS[args.scenario]
+    wiring = layout(preset, args.system)
+    instances = ", ".join(instance for instance in ALL_FMU_MODELS if instance in wiring.order)
     print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances})")
+    if not args.system and wiring.load == "tire":
+        cascade = sections or (TABLE_IV[args.controller] if args.controller else None)
+        print(step_limit_statement(resolve_parameters(preset, cascade, params), preset.v_car))
     return 0
