@@ -60,7 +60,7 @@ def test_bad_parameters_and_records_name_the_problem():
         master.run(0.01, 1e-4, record=["plant.tau_x"])
     bad = Master(core_components(), EPS_CONNECTIONS, inputs=SPEED, order=GAUSS_SEIDEL_ORDER,
                  parameters={"plant": {"J1": -1.0}})
-    with pytest.raises(ConfigurationError, match="J1 = -1.0 is out of range: must be > 0"):
+    with pytest.raises(ConfigurationError, match="J1 = -1.0 is out of range: must be >= 1e-06"):
         bad.run(0.01, 1e-4)
 
 

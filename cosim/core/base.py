@@ -32,6 +32,12 @@ class Core:
 
     SPEC = None
     _REAL_INPUTS = ()
+    #: Attributes besides the outputs that ``step`` changes (floats, ints, or
+    #: lists that ``step`` replaces rather than changes in place): with the
+    #: outputs, what :meth:`save_step` keeps and :meth:`restore_step` puts back.
+    _STEP_STATE = ()
+    #: Of ``_STEP_STATE``, the lists of floats: :meth:`step_total` sums them too.
+    _STEP_LISTS = ()
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -43,6 +49,26 @@ class Core:
                 cls._input_sum = staticmethod(getter)
             elif getter is not None:
                 cls._input_sum = staticmethod(lambda core, _get=getter: sum(_get(core)))
+            outputs = tuple(v.name for v in cls.SPEC.outputs)
+            cls._STEP_NAMES = outputs + tuple(cls._STEP_STATE)
+            # Always a tuple (attrgetter gives one only for two or more names).
+            cls._save_step = staticmethod(operator.attrgetter(*cls._STEP_NAMES) if len(cls._STEP_NAMES) > 1
+                                             else lambda core, _name=cls._STEP_NAMES[0]: (getattr(core, _name),))
+            numbers = cls._REAL_INPUTS + tuple(v.name for v in cls.SPEC.outputs if v.type == "Real") + tuple(
+                name for name in cls._STEP_STATE if name not in cls._STEP_LISTS)
+            summed = operator.attrgetter(*numbers)
+            if len(numbers) == 1:
+                summed = (lambda core, _get=summed: (_get(core),))
+            if not cls._STEP_LISTS:
+                cls._step_total = staticmethod(lambda core, _get=summed: sum(_get(core)))
+            elif len(cls._STEP_LISTS) == 1:
+                cls._step_total = staticmethod(
+                    lambda core, _get=summed, _list=operator.attrgetter(cls._STEP_LISTS[0]): sum(
+                        _get(core), sum(_list(core))))
+            else:
+                lists = operator.attrgetter(*cls._STEP_LISTS)
+                cls._step_total = staticmethod(
+                    lambda core, _get=summed, _lists=lists: sum(_get(core), sum(map(sum, _lists(core)))))
 
     def __init__(self, **values):
         for var in self.SPEC.variables:
@@ -128,6 +154,24 @@ class Core:
             if value - value != 0.0:  # NaN or +-inf; cheaper than math.isfinite per input
                 return name, value
         return None
+
+    def save_step(self):
+        """What ``step`` changes, as a tuple for :meth:`restore_step`."""
+        return self._save_step(self)
+
+    def restore_step(self, saved):
+        """Undo a ``step``: put back what :meth:`save_step` returned before it."""
+        for name, value in zip(self._STEP_NAMES, saved):
+            setattr(self, name, value)
+
+    def step_total(self):
+        """The sum of every Real input, output and step state (set per subclass).
+
+        One number that is finite exactly when all of them are (barring an
+        overflow of the sum itself, which is then refused too): the FMU
+        adapter's check after each step.
+        """
+        return self._step_total(self)
 
     def get_state(self):
         """A deep, JSON-compatible copy of the complete state."""

@@ -32,6 +32,12 @@ _KV_SPEEDS = (0.0, 2.7778, 8.3333, 16.6667, 27.7778, 41.6667)
 _KV_GAINS = (35.0, 25.0, 15.0, 8.0, 5.0, 4.0)
 
 
+# Physical ranges: far outside any EPS controller, but inside them the Tustin
+# coefficients 2/(Ts*p) and the torque map stay finite for any finite input
+# that the plant can produce.
+_FREQUENCY = {"min": 1e-6, "max": 1e8}
+
+
 def _section_variables():
     found = []
     for i in range(1, MAX_SECTIONS + 1):
@@ -39,11 +45,11 @@ def _section_variables():
         found.append(Variable(
             f"p_{i}", "parameter", p, "rad/s",
             f"Pole of lead-lag section {i}, (s/z_{i} + 1)/(s/p_{i} + 1); used when n_sections >= {i}",
-            min=0.0, min_exclusive=True))
+            **_FREQUENCY))
         found.append(Variable(
             f"z_{i}", "parameter", z, "rad/s",
             f"Zero of lead-lag section {i}; used when n_sections >= {i}",
-            min=0.0, min_exclusive=True))
+            **_FREQUENCY))
     return found
 
 
@@ -52,10 +58,10 @@ def _table_variables():
     for i in range(1, KV_TABLE_SIZE + 1):
         found.append(Variable(
             f"kv_speed_{i}", "parameter", _KV_SPEEDS[i - 1], "m/s",
-            f"Vehicle speed of K_v table point {i}; speeds must increase strictly"))
+            f"Vehicle speed of K_v table point {i}; speeds must increase strictly", min=-1e3, max=1e3))
         found.append(Variable(
             f"kv_gain_{i}", "parameter", _KV_GAINS[i - 1], "1",
-            f"Torque-map gain K_v at table point {i}", min=0.0))
+            f"Torque-map gain K_v at table point {i}", min=0.0, max=1e6))
     return found
 
 
@@ -68,7 +74,7 @@ CONTROLLER = ComponentSpec(
         "at Ts and held, with an output limit (Lee, Kim, Kim, IEEE TCST 2017, eqs. 15-17)."
     ),
     variables=(
-        Variable("tau_s0", "parameter", 2.0, "N.m", "Deadband of the torque map", min=0.0),
+        Variable("tau_s0", "parameter", 2.0, "N.m", "Deadband of the torque map", min=0.0, max=1e6),
         Variable("n_sections", "parameter", len(DEFAULT_SECTIONS), "",
                  f"Number of lead-lag sections in use, 0 to {MAX_SECTIONS}", type="Integer",
                  min=0, max=MAX_SECTIONS),
@@ -77,11 +83,11 @@ CONTROLLER = ComponentSpec(
                  f"Number of K_v table points in use, 1 to {KV_TABLE_SIZE}", type="Integer",
                  min=1, max=KV_TABLE_SIZE),
         *_table_variables(),
-        Variable("Ts", "parameter", 1e-4, "s", "Sample time of the controller", min=0.0, min_exclusive=True),
+        Variable("Ts", "parameter", 1e-4, "s", "Sample time of the controller, 1e-7 s (10 MHz) to 1 s", min=1e-7, max=1.0),
         Variable("tau_a_max", "parameter", 1000.0, "N.m",
                  "Limit of the assist torque reference; the default is far above the ~50 N.m the "
                  "parking scenario needs, as in the paper, so that an unstable loop shows as divergence",
-                 min=0.0, min_exclusive=True),
+                 min=0.0, min_exclusive=True, max=1e12),
         Variable("tau_s", "input", 0.0, "N.m", "Measured torque-sensor torque"),
         Variable("v_car", "input", 0.0, "m/s", "Vehicle speed"),
         # Both are 0 after initialisation: the first sample is taken by the first step.
@@ -112,6 +118,10 @@ class ControllerCore(Core):
     """Time-domain core of :data:`CONTROLLER`; see the module docstring."""
 
     SPEC = CONTROLLER
+    # A step replaces the section memories with a new list (never changes the
+    # old one), so that saving the state before a step costs no copy.
+    _STEP_STATE = ("_memory", "_sample_count", "_next_sample")
+    _STEP_LISTS = ("_memory",)
 
     def _extra_problems(self):
         found = []
@@ -166,7 +176,7 @@ class ControllerCore(Core):
         else:
             u = 0.0
         coefficients = self._coefficients
-        memory = self._memory
+        memory = self._memory[:]
         n = len(memory)
         ts = self.Ts
         start = self.start_time
@@ -187,6 +197,7 @@ class ControllerCore(Core):
             next_sample = start + k * ts
             if next_sample > end:
                 break
+        self._memory = memory
         self._sample_count = k
         self._next_sample = next_sample
         limit = self.tau_a_max

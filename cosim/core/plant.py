@@ -19,7 +19,14 @@ from .variables import ComponentSpec, Variable
 
 __all__ = ["PLANT", "PlantCore"]
 
-_POSITIVE = {"min": 0.0, "min_exclusive": True}
+# Physical ranges.  Each bound is far outside any steering system (a steering
+# wheel is about 0.03-0.05 kg.m2, a torsion bar 100-2000 N.m/rad, a column
+# turns a few revolutions) but keeps the RK4 arithmetic finite: with
+# inertias above 1e-6 kg.m2 and stiffnesses below 1e7 N.m/rad, no finite
+# parameter set divides by almost zero or overflows within a step.
+_INERTIA = {"min": 1e-6, "max": 1e3}
+_DAMPING = {"min": 0.0, "max": 1e5}
+_ANGLE = {"min": -1e4, "max": 1e4}
 
 PLANT = ComponentSpec(
     model_name="EpsPlant",
@@ -30,22 +37,23 @@ PLANT = ComponentSpec(
         "regularised Coulomb friction (Lee, Kim, Kim, IEEE TCST 2017, eqs. 1, 6, 8, 10)."
     ),
     variables=(
-        Variable("J1", "parameter", 0.044, "kg.m2", "Moment of inertia of the steering wheel", **_POSITIVE),
-        Variable("C1", "parameter", 0.25, "N.m.s/rad", "Damping coefficient of the steering wheel", min=0.0),
+        Variable("J1", "parameter", 0.044, "kg.m2", "Moment of inertia of the steering wheel", **_INERTIA),
+        Variable("C1", "parameter", 0.25, "N.m.s/rad", "Damping coefficient of the steering wheel", **_DAMPING),
         Variable("J2", "parameter", 0.11, "kg.m2",
-                 "Equivalent moment of inertia of column, motor and rack, at the column", **_POSITIVE),
+                 "Equivalent moment of inertia of column, motor and rack, at the column", **_INERTIA),
         Variable("C2", "parameter", 1.35, "N.m.s/rad",
-                 "Equivalent damping coefficient of column, motor and rack, at the column", min=0.0),
-        Variable("K", "parameter", 143.24, "N.m/rad", "Torsional stiffness of the torque sensor", **_POSITIVE),
+                 "Equivalent damping coefficient of column, motor and rack, at the column", **_DAMPING),
+        Variable("K", "parameter", 143.24, "N.m/rad", "Torsional stiffness of the torque sensor (bounded: a stiffer bar would need RK4 steps below 1e-6 s)",
+                 min=1e-3, max=1e7),
         Variable("omega_m", "parameter", 2 * math.pi * 100, "rad/s",
-                 "Cut-off frequency of the motor torque lag G_m(s) = omega_m/(s + omega_m)", **_POSITIVE),
-        Variable("F_c", "parameter", 2.0, "N.m", "Coulomb friction torque at the column", min=0.0),
+                 "Cut-off frequency of the motor torque lag G_m(s) = omega_m/(s + omega_m)", min=1e-3, max=1e7),
+        Variable("F_c", "parameter", 2.0, "N.m", "Coulomb friction torque at the column", min=0.0, max=1e5),
         Variable("omega_eps", "parameter", 0.01, "rad/s",
-                 "Velocity scale of the friction regularisation tanh(omega_2/omega_eps)", **_POSITIVE),
+                 "Velocity scale of the friction regularisation tanh(omega_2/omega_eps)", min=1e-9, max=1e3),
         Variable("h_max", "parameter", 1e-4, "s",
-                 "Largest internal RK4 step; a longer communication step is sub-stepped", **_POSITIVE),
-        Variable("theta_1_start", "parameter", 0.0, "rad", "Steering-wheel angle at the start time"),
-        Variable("theta_2_start", "parameter", 0.0, "rad", "Column angle at the start time"),
+                 "Largest internal RK4 step; a longer communication step is sub-stepped", min=1e-9, max=1.0),
+        Variable("theta_1_start", "parameter", 0.0, "rad", "Steering-wheel angle at the start time", **_ANGLE),
+        Variable("theta_2_start", "parameter", 0.0, "rad", "Column angle at the start time", **_ANGLE),
         Variable("tau_h", "input", 0.0, "N.m", "Driver torque on the steering wheel"),
         Variable("tau_a_ref", "input", 0.0, "N.m", "Assist torque reference from the controller, at the column"),
         Variable("tau_l", "input", 0.0, "N.m", "Load torque from tire and road, at the column"),

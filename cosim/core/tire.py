@@ -25,6 +25,9 @@ MODE_AUTO = 0
 MODE_PARK = 1
 MODE_DRIVE = 2
 
+# Physical ranges: far beyond any tire and road (parking loads are tens of
+# N.m at the column), but they keep K_tire*theta finite for any angle the
+# plant can reach; theta_max > 0 (a zero-width hysteresis is the spring law).
 TIRE = ComponentSpec(
     model_name="TireLoad",
     instance_name="tire",
@@ -37,14 +40,14 @@ TIRE = ComponentSpec(
                  "Load law: 0 = automatic by speed, 1 = parking (hysteresis), 2 = driving (spring)",
                  type="Integer", min=0, max=2),
         Variable("K_tire_park", "parameter", 100.0, "N.m/rad",
-                 "Stiffness of the parking load before it saturates", min=0.0),
+                 "Stiffness of the parking load before it saturates", min=0.0, max=1e7),
         Variable("theta_max", "parameter", 0.5, "rad",
                  "Column-angle width of the parking hysteresis; the load saturates at "
-                 "K_tire_park*theta_max", min=0.0, min_exclusive=True),
+                 "K_tire_park*theta_max", min=1e-9, max=1e4),
         Variable("K_tire_drive", "parameter", 15.0, "N.m/rad",
-                 "Stiffness of the driving load (self-aligning torque at the column)", min=0.0),
+                 "Stiffness of the driving load (self-aligning torque at the column)", min=0.0, max=1e7),
         Variable("v_park_max", "parameter", 0.5, "m/s",
-                 "In automatic mode, speeds below this use the parking law", min=0.0),
+                 "In automatic mode, speeds below this use the parking law", min=0.0, max=1e3),
         Variable("theta_2", "input", 0.0, "rad", "Column angle"),
         Variable("v_car", "input", 0.0, "m/s", "Vehicle speed"),
         Variable("tau_l", "output", 0.0, "N.m", "Load torque at the column",
