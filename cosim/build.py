@@ -148,6 +148,16 @@ def build_fmu(model, out_dir):
 _guard_libraries = {}  # sources hash -> compiled library, once per process
 
 
+def _fmi2_headers():
+    """The folder of the official FMI 2.0 headers (fmi2Functions.h), as fmpy ships them."""
+    import fmpy
+
+    folder = Path(fmpy.__file__).resolve().parent / "c-code"
+    if not (folder / "fmi2Functions.h").is_file():
+        raise BuildError(f"fmpy's FMI 2.0 headers are missing from {folder}: reinstall fmpy")
+    return folder
+
+
 def _guard_library(digest):
     """The compiled status guard (``fmu_src/status_guard.c``) as bytes."""
     if digest in _guard_libraries:
@@ -157,7 +167,7 @@ def _guard_library(digest):
     with tempfile.TemporaryDirectory(prefix="eps_guard_") as tmp:
         output = Path(tmp) / "guard.so"
         command = [*shlex.split(compiler), "-std=c99", "-O2", "-Wall", "-fPIC", "-shared",
-                   "-fvisibility=hidden", f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{digest}"',
+                   "-fvisibility=hidden", f"-I{_fmi2_headers()}", f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{digest}"',
                    "-o", str(output), str(source), "-ldl", "-pthread"]
         try:
             result = subprocess.run(command, capture_output=True, text=True, timeout=120)

@@ -12,8 +12,11 @@ FMUs of different builds, and a host that has ``cosim`` installed, never pick
 up each other's modules from ``sys.modules``.
 """
 
+import json
+import math
 import operator
 import sys
+from itertools import repeat
 import threading
 from xml.etree.ElementTree import Element, SubElement
 
@@ -128,6 +131,67 @@ def _fmi_variable(var, core):
     return _CLASSES[var.type](name, extra, **kwargs)
 
 
+def backward_tolerance(end):
+    """How far a communication point may fall before ``end`` (rounding) and still continue from it."""
+    return 1e-9 * (abs(end) if abs(end) > 1.0 else 1.0)
+
+
+_TEMPLATES = {}
+
+
+def _state_templates(core_class):
+    """The core state of a fresh ``core_class`` before and after initialisation: key -> type or list."""
+    templates = _TEMPLATES.get(core_class)
+    if templates is None:
+        core = core_class()
+        before = {key: _type_of(value) for key, value in core.get_state().items()}
+        core.initialize(0.0)
+        after = {key: _type_of(value) for key, value in core.get_state().items()}
+        templates = _TEMPLATES[core_class] = (before, after)
+    return templates
+
+
+def _parameters(core_class):
+    found = _PARAMETERS.get(core_class)
+    if found is None:
+        found = _PARAMETERS[core_class] = core_class.SPEC.parameters
+    return found
+
+
+_PARAMETERS = {}
+
+
+def _range_problem(var, state):
+    return var.range_problem(state[var.name])
+
+
+def _type_of(value):
+    return list if isinstance(value, list) else type(value)
+
+
+def _shape_problem(where, state, template):
+    """Whether ``state`` has exactly the keys of ``template`` with values of its types, all finite."""
+    missing = sorted(set(template) - set(state))
+    extra = sorted(set(state) - set(template))
+    if missing or extra:
+        parts = ([f"missing {', '.join(missing)}"] if missing else []) + (
+            [f"unknown {', '.join(map(str, extra))}"] if extra else [])
+        return f"{where}: " + "; ".join(parts)
+    for key, kind in template.items():
+        value = state[key]
+        if kind is float and type(value) is int:
+            state[key] = value = float(value)
+        if type(value) is not kind:
+            return f"{where}: {key} is a {type(value).__name__} ({value!r:.40}), not a {kind.__name__}"
+        if kind is float and not math.isfinite(value):
+            return f"{where}: {key} = {value!r} is not finite"
+        if kind is list:
+            for item in value:
+                if type(item) is not float or not math.isfinite(item):
+                    return f"{where}: {key} holds {item!r:.40}, not a finite float"
+    return None
+
+
 def _refuse_parameter(name):
     # pythonfmu turns the exception into fmi2Fatal (the entry library: fmi2Error);
     # the entry library's short way refuses such a set itself and keeps the instance.
@@ -201,10 +265,39 @@ class CoreSlave(Fmi2Slave):
         # The variables that are fixed once initialised (all types), for the entry library.
         self._parameter_names = [v.name if v.causality == "parameter" else None for v in spec.variables]
         self._real_getters = {}
+        core_class = self.core_class
+        self._save = core_class._save_step
+        self._total = core_class._step_total
+        # The end of the last step taken: a step must not start before it.  On
+        # its short way the entry library keeps the time itself and sets this
+        # before each call that reads it (fmi2GetFMUstate, a refused step).
+        self._time = 0.0
+        self._terminated = False
+        # The entry library's list for error-level messages, which it passes to
+        # the host's logger whatever loggingOn says (pythonfmu would drop them
+        # when logging is off); None without it: pythonfmu's log queue.
+        self._error_sink = None
         _made.slave = self
+
+    def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
+        sink = self._error_sink
+        if sink is not None and status >= Fmi2Status.error:
+            sink.append(str(msg))
+            return
+        super().log(msg, status, category)
 
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._start_time = float(start_time)
+        self._time = self._start_time
+
+    def terminate(self):
+        self._terminated = True
+
+    def _entry_view(self):
+        """What the entry library mirrors of this instance, after a call that may change it."""
+        if self.core.initialized and self._span_limit is None:
+            self._set_limits()
+        return [self.core.initialized, self._time, self._span_limit or 0.0, self._sampled, self._terminated]
 
     def exit_initialization_mode(self):
         start = self._start_time
@@ -234,38 +327,84 @@ class CoreSlave(Fmi2Slave):
         self._sampled = hasattr(core, "_next_sample")
 
     def do_step(self, current_time, step_size):
-        core = self.core
-        try:
-            if not core.initialized:
-                self.log("doStep called before exitInitializationMode: call fmi2SetupExperiment, "
-                         "fmi2EnterInitializationMode and fmi2ExitInitializationMode first", Fmi2Status.error)
-                return False
-            if self._span_limit is None:
-                self._set_limits()
-            if not 0.0 < step_size <= self._span_limit or current_time - current_time != 0.0 \
-                    or (self._sampled and current_time + step_size - core._next_sample > self._span_limit):
-                self.log(self._step_problem(current_time, step_size), Fmi2Status.error)
-                return False
-            bad = core.nonfinite_input()
-            if bad is not None:
-                self.log(f"input {bad[0]} = {bad[1]!r} at t = {current_time!r} is not finite; "
-                         "the step was not taken and the state is unchanged", Fmi2Status.error)
-                return False
-            core.step(current_time, step_size)
+        """pythonfmu's doStep: every check of the call, then :meth:`_step`.
+
+        The entry library's short way makes the checks of the call itself, in
+        C, and calls :meth:`_step` directly; it comes here only when one of
+        them fails, for the message.
+        """
+        problem = self._call_problem(current_time, step_size)
+        if problem is not None:
+            self.log(problem, Fmi2Status.error)
+            return False
+        if self._step(current_time, step_size):
+            self._time = current_time + step_size
             return True
+        return False
+
+    def _call_problem(self, t, h):
+        """Why doStep(t, h) must be refused before it is tried, or None."""
+        core = self.core
+        if not core.initialized:
+            return ("doStep called before exitInitializationMode: call fmi2SetupExperiment, "
+                    "fmi2EnterInitializationMode and fmi2ExitInitializationMode first")
+        if self._terminated:
+            return f"doStep(t = {t!r}, h = {h!r}) after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow"
+        if self._span_limit is None:
+            self._set_limits()
+        if not 0.0 < h <= self._span_limit or t - t != 0.0 \
+                or (self._sampled and t + h - core._next_sample > self._span_limit):
+            return self._step_problem(t, h)
+        end = self._time
+        if t < end - backward_tolerance(end):
+            return (f"doStep(t = {t!r}, h = {h!r}): the communication point goes back from t = {end!r}, "
+                    "where the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back")
+        return None
+
+    def _step(self, t, h):
+        """Take the step; refuse it, with the state unchanged, if its result is not finite.
+
+        The check is one sum over every input, output and step state of the
+        core (``Core.step_total``): finite exactly when they all are.
+        """
+        core = self.core
+        saved = self._save(core)
+        try:
+            core.step(t, h)
+            total = self._total(core)
+            if total - total == 0.0:
+                return True
+            message = self._result_problem(t, h)
         except KeyboardInterrupt:
             # A Ctrl-C that lands in the FMU's Python code (a Python host shares
             # its interpreter): pythonfmu would make it fmi2Fatal and release
             # the instance.  Refuse the step instead; the message starts with
             # "KeyboardInterrupt" so that a Python master can stop as interrupted.
-            self.log(f"KeyboardInterrupt (Ctrl-C) during doStep(t = {current_time!r}, h = {step_size!r}): "
-                     "the step was not completed", Fmi2Status.error)
-            return False
+            message = (f"KeyboardInterrupt (Ctrl-C) during doStep(t = {t!r}, h = {h!r}): "
+                       "the step was not completed; the state is unchanged")
         except Exception as error:
-            self.log(f"doStep(t = {current_time!r}, h = {step_size!r}) failed: {type(error).__name__}: {error}; "
-                     "the state may be partly updated: restore a saved FMU state before retrying",
-                     Fmi2Status.error)
-            return False
+            message = (f"doStep(t = {t!r}, h = {h!r}) failed: {type(error).__name__}: {error}; "
+                       "the step was not taken and the state is unchanged")
+        core.restore_step(saved)
+        self.log(message, Fmi2Status.error)
+        return False
+
+    def _result_problem(self, t, h):
+        """Why the result of the step just taken is refused (called only when it is)."""
+        core = self.core
+        bad = core.nonfinite_input()
+        if bad is not None:
+            return (f"input {bad[0]} = {bad[1]!r} at t = {t!r} is not finite; "
+                    "the step was not taken and the state is unchanged")
+        values = [(name, getattr(core, name)) for name in core._STEP_NAMES]
+        for name, value in values:
+            items = value if isinstance(value, list) else (value,)
+            if any(isinstance(x, float) and not math.isfinite(x) for x in items):
+                return (f"doStep(t = {t!r}, h = {h!r}): the result is not finite ({name} = {value!r}): "
+                        "an input or a parameter is too large for this model; "
+                        "the step was not taken and the state is unchanged")
+        return (f"doStep(t = {t!r}, h = {h!r}): the result is too large (its values add up beyond "
+                f"{sys.float_info.max:g}); the step was not taken and the state is unchanged")
 
     def _step_problem(self, t, h):
         """Why doStep(t, h) is refused (called only when it is)."""
@@ -313,6 +452,10 @@ class CoreSlave(Fmi2Slave):
 
     def set_real(self, vrs, values):
         core = self.core
+        if self._terminated:
+            self.log("fmi2SetReal after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow",
+                     Fmi2Status.error)
+            raise ValueError("fmi2SetReal after fmi2Terminate")
         names = self._settable_real_names
         fixed = self._parameter_names if core.initialized else ()
         for vr, value in zip(vrs, values):
@@ -326,11 +469,68 @@ class CoreSlave(Fmi2Slave):
             setattr(core, name, value)
 
     def _get_fmu_state(self):
-        return {"core": self.core.get_state(), "start_time": self._start_time}
+        return {"model": self.core_class.SPEC.model_name, "core": self.core.get_state(),
+                "start_time": self._start_time, "time": self._time, "terminated": self._terminated}
 
     def _set_fmu_state(self, state):
+        problem = self._state_problem(state)
+        if problem is not None:
+            self.log(problem, Fmi2Status.error)
+            raise ValueError(problem)
         self.core.set_state(state["core"])
         self._start_time = state["start_time"]
+        self._time = state["time"]
+        self._terminated = state["terminated"]
+        self._span_limit = None  # from the restored parameters, at the next step
+
+    @classmethod
+    def _fmu_state_from_bytes(cls, data):
+        problem = cls._serialized_state_problem(data)
+        if problem is not None:
+            raise ValueError(problem)
+        return json.loads(data.decode("utf-8"))
+
+    @classmethod
+    def _serialized_state_problem(cls, data):
+        """Why serialized state bytes cannot be restored into this model, or None."""
+        try:
+            state = json.loads(bytes(data).decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as error:
+            return f"fmi2DeSerializeFMUstate: the bytes are not a serialized FMU state ({error})"
+        return cls._state_problem(state)
+
+    @classmethod
+    def _state_problem(cls, state):
+        """Why ``state`` (from _get_fmu_state, perhaps via JSON) is not a valid state of this model, or None.
+
+        Checks the model, every key and the type of every value against a
+        state of a fresh core (before and after initialisation), that every
+        number is finite, and, for an initialised state, the parameter ranges.
+        """
+        where = "FMU state"
+        model = cls.core_class.SPEC.model_name
+        if not isinstance(state, dict):
+            return f"{where}: not a state of {model} (a {type(state).__name__}, not a dict)"
+        if state.get("model") != model:
+            return f"{where}: a state of {state.get('model')!r}, not of {model}"
+        top = {"model": str, "core": dict, "start_time": float, "time": float, "terminated": bool}
+        problem = _shape_problem(where, state, top)
+        if problem is not None:
+            return problem
+        before, after = _state_templates(cls.core_class)
+        core_state = state["core"]
+        template = after if core_state.get("initialized") is True else before
+        problem = _shape_problem(f"{where} of {model}", core_state, template)
+        if problem is not None:
+            return problem
+        if template is after:
+            # The ranges of an initialised state's parameters (the checks across
+            # parameters, e.g. the K_v speed order, were made when it was taken).
+            found = [problem for problem in map(_range_problem, _parameters(cls.core_class), repeat(core_state))
+                     if problem is not None]
+            if found:
+                return f"{where} of {model}: " + "; ".join(found)
+        return None
 
     def to_xml(self, model_options=dict()):
         root = super().to_xml(model_options)

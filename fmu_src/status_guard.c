@@ -29,13 +29,18 @@
  * at once. The Python C API is found at run time in the process, like
  * pythonfmu's library needs it, so this library needs no Python headers.
  *
- * Every other call is passed through unchanged. The FMI 2.0 types are written
- * out here from the standard (fmi2TypesPlatform.h, fmi2FunctionTypes.h).
+ * Every other call is passed through unchanged. The FMI 2.0 types come from
+ * the standard's own headers, fmi2Functions.h, as fmpy ships them.
  */
 
-#define _GNU_SOURCE /* dladdr */
+#define _GNU_SOURCE /* dladdr, O_DIRECTORY, O_CLOEXEC */
 
 #include <dlfcn.h>
+#include <errno.h>
+#include <fcntl.h>
+#include <unistd.h>
+#include <math.h>
+#include <sys/stat.h>
 #include <pthread.h>
 #include <stdarg.h>
 #include <stddef.h>
@@ -45,50 +50,31 @@
 
 #define EXPORT __attribute__((visibility("default")))
 
-typedef void *fmi2Component;
-typedef void *fmi2ComponentEnvironment;
-typedef void *fmi2FMUstate;
-typedef unsigned int fmi2ValueReference;
-typedef double fmi2Real;
-typedef int fmi2Integer;
-typedef int fmi2Boolean;
-typedef char fmi2Char;
-typedef const fmi2Char *fmi2String;
-typedef char fmi2Byte;
-
-typedef enum { fmi2OK, fmi2Warning, fmi2Discard, fmi2Error, fmi2Fatal, fmi2Pending } fmi2Status;
-typedef enum { fmi2ModelExchange, fmi2CoSimulation } fmi2Type;
-typedef enum { fmi2DoStepStatus, fmi2PendingStatus, fmi2LastSuccessfulTime, fmi2Terminated } fmi2StatusKind;
-
-typedef void (*fmi2CallbackLogger)(fmi2ComponentEnvironment, fmi2String, fmi2Status, fmi2String, fmi2String, ...);
-typedef struct {
-    fmi2CallbackLogger logger;
-    void *(*allocateMemory)(size_t, size_t);
-    void (*freeMemory)(void *);
-    void (*stepFinished)(fmi2ComponentEnvironment, fmi2Status);
-    fmi2ComponentEnvironment componentEnvironment;
-} fmi2CallbackFunctions;
+/* The official FMI 2.0 headers (fmpy ships them; the build passes their folder with -I). */
+#include "fmi2Functions.h"
 
 /* The functions that take an instance and return a status, passed through:
  * X(name, parameter list, argument list), where the model's instance is `inner`. */
-#define GUARDED_FUNCTIONS(X)                                                                               \
+#define WRAPPED_FUNCTIONS(X)                                                                               \
     X(fmi2SetDebugLogging, (fmi2Component c, fmi2Boolean on, size_t n, const fmi2String categories[]),     \
       (inner, on, n, categories))                                                                          \
-    X(fmi2EnterInitializationMode, (fmi2Component c), (inner))                                             \
     X(fmi2Terminate, (fmi2Component c), (inner))                                                           \
+    X(fmi2GetFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                     \
+    X(fmi2SetFMUstate, (fmi2Component c, fmi2FMUstate s), (inner, s))                                      \
+    X(fmi2DeSerializeFMUstate, (fmi2Component c, const fmi2Byte bytes[], size_t size, fmi2FMUstate *s),    \
+      (inner, bytes, size, s))
+
+#define GUARDED_FUNCTIONS(X)                                                                               \
+    X(fmi2EnterInitializationMode, (fmi2Component c), (inner))                                             \
     X(fmi2GetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Integer v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetString, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[]), (inner, vr, n, v)) \
-    X(fmi2GetFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                     \
-    X(fmi2SetFMUstate, (fmi2Component c, fmi2FMUstate s), (inner, s))                                      \
     X(fmi2FreeFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                    \
     X(fmi2SerializedFMUstateSize, (fmi2Component c, fmi2FMUstate s, size_t *size), (inner, s, size))       \
     X(fmi2SerializeFMUstate, (fmi2Component c, fmi2FMUstate s, fmi2Byte bytes[], size_t size),             \
       (inner, s, bytes, size))                                                                             \
-    X(fmi2DeSerializeFMUstate, (fmi2Component c, const fmi2Byte bytes[], size_t size, fmi2FMUstate *s),    \
-      (inner, bytes, size, s))                                                                             \
     X(fmi2GetDirectionalDerivative, (fmi2Component c, const fmi2ValueReference u[], size_t nu,             \
                                      const fmi2ValueReference z[], size_t nz, const fmi2Real du[],         \
                                      fmi2Real dz[]), (inner, u, nu, z, nz, du, dz))                        \
@@ -105,6 +91,7 @@ typedef struct {
 static struct {
 #define MEMBER(name, params, args) fmi2Status(*name) params;
     GUARDED_FUNCTIONS(MEMBER)
+    WRAPPED_FUNCTIONS(MEMBER)
 #undef MEMBER
     fmi2Component (*fmi2Instantiate)(fmi2String, fmi2Type, fmi2String, fmi2String,
                                      const fmi2CallbackFunctions *, fmi2Boolean, fmi2Boolean);
@@ -131,8 +118,14 @@ static struct {
     PyObject *(*Object_GetAttrString)(PyObject *, const char *);
     PyObject *(*Object_GetAttr)(PyObject *, PyObject *);
     int (*Object_SetAttr)(PyObject *, PyObject *, PyObject *);
+    int (*Object_SetAttrString)(PyObject *, const char *, PyObject *);
+    PyObject *(*Bytes_FromStringAndSize)(const char *, ptrdiff_t);
+    PyObject *(*List_New)(ptrdiff_t);
+    int (*List_SetSlice)(PyObject *, ptrdiff_t, ptrdiff_t, PyObject *);
     PyObject *(*Object_CallObject)(PyObject *, PyObject *);
     PyObject *(*Object_CallFunctionObjArgs)(PyObject *, ...);
+    PyObject *(*Object_CallMethodObjArgs)(PyObject *, PyObject *, ...);
+    PyObject *(*Unicode_FromString)(const char *);
     int (*Object_IsTrue)(PyObject *);
     PyObject *(*Object_Str)(PyObject *);
     double (*Float_AsDouble)(PyObject *);
@@ -160,11 +153,16 @@ typedef struct {
     const char *failed_in;  /* set when the instance failed */
     int model_released;     /* the model reported fmi2Fatal: it has released its side */
     double last_successful; /* fmi2LastSuccessfulTime */
-    int initialized;        /* past fmi2ExitInitializationMode (until fmi2Reset) */
+    double end;             /* where the last step ended: the next may not start before it */
+    int initialized;        /* past fmi2ExitInitializationMode (until fmi2Reset), as the model's state says */
+    int terminated;         /* after fmi2Terminate (until fmi2Reset) */
+    double span;            /* the longest step the model takes (its checks), 0 when not known */
+    int sampled;            /* the model has samples: a step may not skip ahead by more than span */
     char **parameter_names; /* by value reference; NULL where not a parameter */
     size_t n_parameters;
     /* The short way (all NULL when it is closed): strong references. */
     PyObject *core, *do_step, *log_queue;
+    PyObject *slave, *step, *errors; /* the slave, its unchecked _step, its error sink (a list) */
     PyObject **real_names, **settable_names; /* by value reference; NULL where not Real / not settable */
     size_t n_names;
 } Instance;
@@ -198,6 +196,7 @@ static void load_model(void)
     }
 #define RESOLVE(name, params, args) *(void **)&model.name = symbol(library, path, #name);
     GUARDED_FUNCTIONS(RESOLVE)
+    WRAPPED_FUNCTIONS(RESOLVE)
 #undef RESOLVE
     *(void **)&model.fmi2Instantiate = symbol(library, path, "fmi2Instantiate");
     *(void **)&model.fmi2FreeInstance = symbol(library, path, "fmi2FreeInstance");
@@ -224,8 +223,14 @@ static void load_model(void)
     PY(Object_GetAttrString, "PyObject_GetAttrString")
     PY(Object_GetAttr, "PyObject_GetAttr")
     PY(Object_SetAttr, "PyObject_SetAttr")
+    PY(Object_SetAttrString, "PyObject_SetAttrString")
+    PY(Bytes_FromStringAndSize, "PyBytes_FromStringAndSize")
+    PY(List_New, "PyList_New")
+    PY(List_SetSlice, "PyList_SetSlice")
     PY(Object_CallObject, "PyObject_CallObject")
     PY(Object_CallFunctionObjArgs, "PyObject_CallFunctionObjArgs")
+    PY(Object_CallMethodObjArgs, "PyObject_CallMethodObjArgs")
+    PY(Unicode_FromString, "PyUnicode_FromString")
     PY(Object_IsTrue, "PyObject_IsTrue")
     PY(Object_Str, "PyObject_Str")
     PY(Float_AsDouble, "PyFloat_AsDouble")
@@ -273,6 +278,8 @@ static void report(const fmi2CallbackFunctions *callbacks, fmi2String name, cons
     pass_on(callbacks, name, fmi2Error, "logStatusError", message);
 }
 
+static void pass_on_errors(Instance *instance);
+
 /* The model's logger: its messages go to the host's with the status the host
  * sees for the call (fmi2Fatal becomes fmi2Error, see settle). pythonfmu
  * passes finished text, never a format with arguments. */
@@ -282,13 +289,42 @@ static void relay(fmi2ComponentEnvironment environment, fmi2String name, fmi2Sta
     Instance *instance = (Instance *)environment;
     if (instance == NULL || instance->host.logger == NULL || message == NULL)
         return;
+    pass_on_errors(instance); /* the adapter's reasons come before pythonfmu's lines */
     pass_on(&instance->host, name, status == fmi2Fatal ? fmi2Error : status,
             category != NULL ? category : "", message);
+}
+
+/* Pass the model's error messages on (the GIL held): FMI 2.0 leaves debug
+ * logging to loggingOn and fmi2SetDebugLogging, not errors, but pythonfmu drops
+ * every message when logging is off. The adapter puts its error messages in
+ * this list instead of pythonfmu's queue once the short way is open. */
+static void pass_on_errors_locked(Instance *instance)
+{
+    ptrdiff_t n = instance->errors != NULL ? py.List_Size(instance->errors) : 0;
+    for (ptrdiff_t i = 0; i < n; ++i) {
+        PyObject *item = py.List_GetItem(instance->errors, i);
+        const char *text = item != NULL ? py.Unicode_AsUTF8AndSize(item, NULL) : NULL;
+        if (text != NULL && instance->host.logger != NULL)
+            pass_on(&instance->host, instance->name, fmi2Error, "logStatusError", text);
+    }
+    if (n > 0)
+        py.List_SetSlice(instance->errors, 0, n, NULL);
+    py.Err_Clear();
+}
+
+static void pass_on_errors(Instance *instance)
+{
+    if (instance->errors == NULL)
+        return;
+    int gil = py.GILState_Ensure();
+    pass_on_errors_locked(instance);
+    py.GILState_Release(gil);
 }
 
 /* The status a host sees for the model's status of one call. */
 static fmi2Status settle(Instance *instance, const char *function, fmi2Status status)
 {
+    pass_on_errors(instance);
     if (status == fmi2Fatal) {
         instance->failed_in = function;
         instance->model_released = 1;
@@ -326,7 +362,8 @@ static void drop_names(PyObject **names, size_t n)
 /* Close the short way; the caller holds the GIL. */
 static void close_short_way(Instance *instance)
 {
-    PyObject **references[] = {&instance->core, &instance->do_step, &instance->log_queue};
+    PyObject **references[] = {&instance->core, &instance->do_step, &instance->log_queue,
+                               &instance->slave, &instance->step, &instance->errors};
     for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i) {
         if (*references[i] != NULL)
             py.DecRef(*references[i]);
@@ -397,6 +434,13 @@ static void open_short_way(Instance *instance)
         instance->log_queue = py.Object_GetAttrString(slave, "log_queue");
         real = py.Object_GetAttrString(slave, "_real_names");
         settable = py.Object_GetAttrString(slave, "_settable_real_names");
+        instance->step = py.Object_GetAttrString(slave, "_step");
+        instance->errors = py.List_New(0);
+        if (instance->step != NULL && instance->errors != NULL
+            && py.Object_SetAttrString(slave, "_error_sink", instance->errors) == 0) {
+            py.IncRef(slave);
+            instance->slave = slave;
+        }
     }
     ptrdiff_t n = real != NULL ? py.List_Size(real) : -1;
     if (instance->core != NULL && instance->do_step != NULL && instance->log_queue != NULL
@@ -410,7 +454,7 @@ static void open_short_way(Instance *instance)
         instance->parameter_names = strings_of(parameters, (size_t)n_parameters);
         instance->n_parameters = instance->parameter_names != NULL ? (size_t)n_parameters : 0;
     }
-    if (instance->real_names == NULL || instance->settable_names == NULL)
+    if (instance->real_names == NULL || instance->settable_names == NULL || instance->slave == NULL)
         close_short_way(instance);
     PyObject *temporaries[] = {module, claim, slave, real, settable, parameters};
     for (size_t i = 0; i < sizeof temporaries / sizeof temporaries[0]; ++i)
@@ -423,11 +467,55 @@ static void open_short_way(Instance *instance)
 static void release_short_way(Instance *instance)
 {
     if (instance->core == NULL && instance->real_names == NULL && instance->do_step == NULL
-        && instance->log_queue == NULL && instance->parameter_names == NULL)
+        && instance->log_queue == NULL && instance->parameter_names == NULL && instance->slave == NULL)
         return;
     int gil = py.GILState_Ensure();
     close_short_way(instance);
     py.GILState_Release(gil);
+}
+
+/* What the entry library mirrors of the Python slave (its _entry_view), after a
+ * call that may change it: initialised, where the last step ended, the longest
+ * step, whether it has samples, terminated. The GIL is taken here. */
+static void mirror(Instance *instance)
+{
+    if (instance->slave == NULL)
+        return;
+    int gil = py.GILState_Ensure();
+    PyObject *method = py.Object_GetAttrString(instance->slave, "_entry_view");
+    PyObject *view = method != NULL ? py.Object_CallObject(method, NULL) : NULL;
+    if (method != NULL)
+        py.DecRef(method);
+    if (view != NULL && py.List_Size(view) == 5) {
+        double values[5];
+        int ok = 1;
+        for (ptrdiff_t i = 0; i < 5; ++i) {
+            values[i] = py.Float_AsDouble(py.List_GetItem(view, i));
+            ok &= !(values[i] == -1.0 && py.Err_Occurred() != NULL);
+        }
+        if (ok) {
+            instance->initialized = values[0] != 0.0;
+            instance->end = instance->last_successful = values[1];
+            instance->span = values[2];
+            instance->sampled = values[3] != 0.0;
+            instance->terminated = values[4] != 0.0;
+        }
+    }
+    if (view != NULL)
+        py.DecRef(view);
+    py.Err_Clear();
+    py.GILState_Release(gil);
+}
+
+/* Tell the slave where the last step ended (it reads it for a state or a refusal); GIL held. */
+static void push_time_locked(Instance *instance)
+{
+    PyObject *time = instance->slave != NULL ? py.Float_FromDouble(instance->end) : NULL;
+    if (time != NULL) {
+        py.Object_SetAttrString(instance->slave, "_time", time);
+        py.DecRef(time);
+    }
+    py.Err_Clear();
 }
 
 /* The start of every function on an instance `c`: a failed instance refuses the call. */
@@ -447,9 +535,154 @@ static void release_short_way(Instance *instance)
     }
 GUARDED_FUNCTIONS(DEFINE_GUARDED)
 
-EXPORT const char *fmi2GetTypesPlatform(void) { return "default"; }
+EXPORT const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
 
-EXPORT const char *fmi2GetVersion(void) { return "2.0"; }
+EXPORT const char *fmi2GetVersion(void) { return fmi2Version; }
+
+static int hex_value(char c)
+{
+    if (c >= '0' && c <= '9')
+        return c - '0';
+    if (c >= 'a' && c <= 'f')
+        return c - 'a' + 10;
+    if (c >= 'A' && c <= 'F')
+        return c - 'A' + 10;
+    return -1;
+}
+
+/* The local folder of a file URI (RFC 8089: file:///path, file:/path,
+ * file://localhost/path; %XX decoded, bytes kept as they are, so a UTF-8 path
+ * stays UTF-8 whatever the locale), or NULL with the reason in `problem`. */
+static char *resource_folder(const char *uri, char *problem, size_t size)
+{
+    if (uri == NULL || uri[0] == '\0') {
+        snprintf(problem, size, "no resource location was given (fmuResourceLocation is %s)",
+                 uri == NULL ? "NULL" : "empty");
+        return NULL;
+    }
+    const char *path = NULL;
+    if (strncmp(uri, "file:", 5) == 0) {
+        const char *rest = uri + 5;
+        if (strncmp(rest, "//", 2) == 0) {
+            const char *authority = rest + 2, *slash = strchr(authority, '/');
+            size_t length = slash != NULL ? (size_t)(slash - authority) : strlen(authority);
+            if (slash == NULL || !(length == 0 || (length == 9 && strncmp(authority, "localhost", 9) == 0))) {
+                snprintf(problem, size, "the resource location %.300s names the host %.*s: only local files "
+                         "(file:///path or file://localhost/path) can be read", uri, (int)(length < 200 ? length : 200),
+                         authority);
+                return NULL;
+            }
+            path = slash;
+        } else if (rest[0] == '/') {
+            path = rest;
+        }
+    }
+    if (path == NULL) {
+        snprintf(problem, size, "the resource location %.300s is not a file URI (file:///path)", uri);
+        return NULL;
+    }
+    char *folder = malloc(strlen(path) + 1);
+    if (folder == NULL) {
+        snprintf(problem, size, "out of memory");
+        return NULL;
+    }
+    size_t out = 0;
+    for (const char *in = path; *in != '\0'; ++in) {
+        if (*in == '%') {
+            int high = hex_value(in[1]), low = high >= 0 ? hex_value(in[2]) : -1;
+            if (low < 0 || (high == 0 && low == 0)) {
+                snprintf(problem, size, "the resource location %.300s has a bad percent-encoding at \"%.3s\"", uri, in);
+                free(folder);
+                return NULL;
+            }
+            folder[out++] = (char)(high * 16 + low);
+            in += 2;
+        } else if (*in == '?' || *in == '#') {
+            break; /* a query or fragment is not part of the path */
+        } else {
+            folder[out++] = *in;
+        }
+    }
+    while (out > 1 && folder[out - 1] == '/')
+        --out;
+    folder[out] = '\0';
+    return folder;
+}
+
+/* Why pythonfmu could not start the model from `folder`, which would crash it, or 0. */
+static int resources_problem(const char *folder, char *problem, size_t size)
+{
+    struct stat info;
+    if (stat(folder, &info) != 0 || !S_ISDIR(info.st_mode)) {
+        snprintf(problem, size, "the resource folder %.600s %s", folder,
+                 errno == ENOENT ? "does not exist" : "is not a readable folder");
+        return 1;
+    }
+    char path[4200];
+    snprintf(path, sizeof path, "%s/slavemodule.txt", folder);
+    FILE *file = fopen(path, "r");
+    if (file == NULL) {
+        snprintf(problem, size, "the resource folder %.600s has no slavemodule.txt (the model's script name)", folder);
+        return 1;
+    }
+    char module[256] = "";
+    char *line = fgets(module, sizeof module, file);
+    fclose(file);
+    size_t length = line != NULL ? strcspn(module, "\r\n") : 0;
+    module[length] = '\0';
+    if (length == 0) {
+        snprintf(problem, size, "%.600s is empty: it must name the model's script", path);
+        return 1;
+    }
+    snprintf(path, sizeof path, "%s/%s.py", folder, module);
+    if (stat(path, &info) != 0 || !S_ISREG(info.st_mode)) {
+        snprintf(problem, size, "the model's script %.600s (named by slavemodule.txt) is missing", path);
+        return 1;
+    }
+    return 0;
+}
+
+/* The folder as pythonfmu should see it. pythonfmu hands the path to Python as
+ * UTF-8 text, which Python encodes with the locale's encoding to open files:
+ * under a C locale (a C host that embeds Python) a non-ASCII path then cannot
+ * be opened. Such a folder is passed as /proc/self/fd/N instead, a descriptor of
+ * it kept open for the rest of the process (Python keeps the path in sys.path),
+ * one per folder. */
+static const char *ascii_folder(const char *folder, char *alias, size_t size)
+{
+    const unsigned char *at = (const unsigned char *)folder;
+    while (*at != '\0' && *at < 0x80)
+        ++at;
+    if (*at == '\0')
+        return folder;
+    static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
+    static struct {
+        char *folder;
+        int fd;
+    } kept[64];
+    static size_t n_kept;
+    int fd = -1;
+    pthread_mutex_lock(&lock);
+    for (size_t i = 0; i < n_kept && fd < 0; ++i)
+        if (strcmp(kept[i].folder, folder) == 0)
+            fd = kept[i].fd;
+    if (fd < 0 && n_kept < sizeof kept / sizeof kept[0]) {
+        fd = open(folder, O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+        char *copy = fd >= 0 ? strdup(folder) : NULL;
+        if (copy != NULL) {
+            kept[n_kept].folder = copy;
+            kept[n_kept++].fd = fd;
+        } else if (fd >= 0) {
+            close(fd);
+            fd = -1;
+        }
+    }
+    pthread_mutex_unlock(&lock);
+    if (fd < 0)
+        return folder;
+    snprintf(alias, size, "/proc/self/fd/%d", fd);
+    return alias;
+}
 
 EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String resources,
                                      const fmi2CallbackFunctions *callbacks, fmi2Boolean visible,
@@ -460,17 +693,38 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
         report(callbacks, name, "fmi2Instantiate: %s", load_problem);
         return NULL;
     }
-    Instance *instance = calloc(1, sizeof *instance);
-    if (instance == NULL)
+    if (type != fmi2CoSimulation) {
+        report(callbacks, name, "fmi2Instantiate: this FMU is for co-simulation only (fmi2CoSimulation); "
+               "it has no model-exchange interface");
         return NULL;
+    }
+    char problem[1200];
+    char *folder = resource_folder(resources, problem, sizeof problem);
+    if (folder == NULL || resources_problem(folder, problem, sizeof problem)) {
+        report(callbacks, name, "fmi2Instantiate: %s", problem);
+        free(folder);
+        return NULL;
+    }
+    Instance *instance = calloc(1, sizeof *instance);
+    if (instance == NULL) {
+        free(folder);
+        return NULL;
+    }
     if (callbacks != NULL)
-        instance->host = *callbacks;
-    instance->model = instance->host;
-    instance->model.logger = relay;
-    instance->model.componentEnvironment = instance;
+        memcpy(&instance->host, callbacks, sizeof *callbacks);
+    /* The model's callbacks: the host's, but the logger is relay (the members are const). */
+    fmi2CallbackFunctions inner_callbacks = {relay, instance->host.allocateMemory, instance->host.freeMemory,
+                                             instance->host.stepFinished, instance};
+    memcpy(&instance->model, &inner_callbacks, sizeof inner_callbacks);
     instance->name = strdup(name != NULL ? name : "");
-    instance->inner = model.fmi2Instantiate(name, type, guid, resources, &instance->model, visible,
-                                            logging_on);
+    /* A plain path: pythonfmu takes what follows "file://" as it is (it decodes only %20). */
+    char alias[64];
+    instance->inner = model.fmi2Instantiate(name, type, guid, ascii_folder(folder, alias, sizeof alias),
+                                            &instance->model, visible, logging_on);
+    if (instance->inner == NULL)
+        report(callbacks, name, "fmi2Instantiate: the model could not be started from %.600s "
+               "(pythonfmu's messages, when loggingOn is fmi2True, say why)", folder);
+    free(folder);
     if (instance->inner == NULL || instance->name == NULL) {
         if (instance->inner != NULL)
             model.fmi2FreeInstance(instance->inner);
@@ -496,6 +750,27 @@ EXPORT void fmi2FreeInstance(fmi2Component c)
     free(instance);
 }
 
+EXPORT fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean on, size_t n, const fmi2String categories[])
+{
+    ENTER("fmi2SetDebugLogging")
+    for (size_t i = 0; i < n; ++i)
+        if (categories == NULL || categories[i] == NULL) {
+            report(&instance->host, instance->name,
+                   "fmi2SetDebugLogging: category %zu of %zu is NULL; nothing was changed", i + 1, n);
+            return fmi2Error;
+        }
+    return settle(instance, "fmi2SetDebugLogging", model.fmi2SetDebugLogging(instance->inner, on, n, categories));
+}
+
+EXPORT fmi2Status fmi2Terminate(fmi2Component c)
+{
+    ENTER("fmi2Terminate")
+    fmi2Status status = settle(instance, "fmi2Terminate", model.fmi2Terminate(instance->inner));
+    if (status <= fmi2Warning)
+        instance->terminated = 1;
+    return status;
+}
+
 /* The text of the pending Python exception, which is cleared; GIL held. */
 static void describe_exception(char *text, size_t size)
 {
@@ -511,20 +786,54 @@ static void describe_exception(char *text, size_t size)
     py.Err_Clear();
 }
 
+static int refuses_after_terminate(Instance *instance, const char *function)
+{
+    if (!instance->terminated)
+        return 0;
+    report(&instance->host, instance->name,
+           "%s after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow", function);
+    return 1;
+}
+
+/* Whether the short way may take doStep(t, h) without the model's checks of the call. */
+static int step_is_plain(const Instance *instance, double t, double h)
+{
+    double end = instance->end, tolerance = 1e-9 * (fabs(end) > 1.0 ? fabs(end) : 1.0);
+    return instance->initialized && instance->span > 0.0 && h > 0.0 && h <= instance->span && t - t == 0.0
+           && t >= end - tolerance && !(instance->sampled && t + h - end > instance->span);
+}
+
 EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_set_prior)
 {
     ENTER("fmi2DoStep")
+    if (refuses_after_terminate(instance, "fmi2DoStep"))
+        return fmi2Error;
     if (instance->do_step == NULL) {
+        double end = instance->end, tolerance = 1e-9 * (fabs(end) > 1.0 ? fabs(end) : 1.0);
+        if (instance->initialized && t < end - tolerance) {
+            report(&instance->host, instance->name,
+                   "fmi2DoStep(t = %.17g, h = %.17g): the communication point goes back from t = %.17g, where "
+                   "the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back", t, h, end);
+            return fmi2Error;
+        }
         fmi2Status status = model.fmi2DoStep(instance->inner, t, h, no_set_prior);
         if (status == fmi2OK || status == fmi2Discard)
             instance->last_successful = status == fmi2OK ? t + h : t;
+        if (status == fmi2OK)
+            instance->end = t + h;
         /* The model discards only steps it refused (its message says why). */
         return status == fmi2Discard ? fmi2Error : settle(instance, "fmi2DoStep", status);
     }
     int gil = py.GILState_Ensure();
+    PyObject *function = instance->step;
+    if (!step_is_plain(instance, t, h)) {
+        /* The model's own doStep checks the call again and says what is wrong. */
+        push_time_locked(instance);
+        function = instance->do_step;
+    }
     PyObject *time = py.Float_FromDouble(t), *size = py.Float_FromDouble(h);
     PyObject *result = time != NULL && size != NULL
-                           ? py.Object_CallFunctionObjArgs(instance->do_step, time, size, NULL)
+                           ? py.Object_CallFunctionObjArgs(function, time, size, NULL)
                            : NULL;
     int taken = result != NULL ? py.Object_IsTrue(result) : -1;
     char problem[1024] = "";
@@ -534,6 +843,8 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
     for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i)
         if (references[i] != NULL)
             py.DecRef(references[i]);
+    if (taken != 1)
+        pass_on_errors_locked(instance);
     int messages = py.List_Size(instance->log_queue) > 0;
     py.GILState_Release(gil);
     /* pythonfmu passes the log on after each of its calls: an empty fmi2SetReal does it now. */
@@ -546,6 +857,8 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
                "free it (fmi2FreeInstance) and instantiate a new one", t, h, problem);
         return fmi2Error;
     }
+    if (taken)
+        instance->end = t + h;
     instance->last_successful = taken ? t + h : t;
     return taken ? fmi2OK : fmi2Error;
 }
@@ -598,7 +911,7 @@ static int refuses_parameter(Instance *instance, const char *function, const fmi
 EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real value[])
 {
     ENTER("fmi2SetReal")
-    if (refuses_parameter(instance, "fmi2SetReal", vr, n))
+    if (refuses_after_terminate(instance, "fmi2SetReal") || refuses_parameter(instance, "fmi2SetReal", vr, n))
         return fmi2Error;
     if (instance->settable_names != NULL) {
         int gil = py.GILState_Ensure();
@@ -625,7 +938,7 @@ EXPORT fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolerance_def
                                       fmi2Real start, fmi2Boolean stop_defined, fmi2Real stop)
 {
     ENTER("fmi2SetupExperiment")
-    instance->last_successful = start;
+    instance->last_successful = instance->end = start;
     return settle(instance, "fmi2SetupExperiment",
                   model.fmi2SetupExperiment(instance->inner, tolerance_defined, tolerance, start, stop_defined,
                                             stop));
@@ -636,6 +949,8 @@ EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c)
     ENTER("fmi2ExitInitializationMode")
     fmi2Status status = settle(instance, "fmi2ExitInitializationMode", model.fmi2ExitInitializationMode(instance->inner));
     instance->initialized = status <= fmi2Warning;
+    if (instance->initialized)
+        mirror(instance);
     return status;
 }
 
@@ -643,7 +958,7 @@ EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c)
     EXPORT fmi2Status name(fmi2Component c, const fmi2ValueReference vr[], size_t n, const type value[])  \
     {                                                                                                      \
         ENTER(#name)                                                                                       \
-        if (refuses_parameter(instance, #name, vr, n))                                                     \
+        if (refuses_after_terminate(instance, #name) || refuses_parameter(instance, #name, vr, n))         \
             return fmi2Error;                                                                              \
         return settle(instance, #name, model.name(instance->inner, vr, n, value));                         \
     }
@@ -659,9 +974,89 @@ EXPORT fmi2Status fmi2Reset(fmi2Component c)
     fmi2Status status = settle(instance, "fmi2Reset", model.fmi2Reset(instance->inner));
     if (status == fmi2OK)
         open_short_way(instance);
-    instance->last_successful = 0.0;
-    instance->initialized = 0;
+    instance->last_successful = instance->end = 0.0;
+    instance->initialized = instance->terminated = 0;
+    instance->span = 0.0;
     return status;
+}
+
+EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *state)
+{
+    ENTER("fmi2GetFMUstate")
+    if (instance->slave != NULL) {
+        int gil = py.GILState_Ensure();
+        push_time_locked(instance);
+        py.GILState_Release(gil);
+    }
+    return settle(instance, "fmi2GetFMUstate", model.fmi2GetFMUstate(instance->inner, state));
+}
+
+/* Ask the slave's `method` about `argument` (a new reference, which is released):
+ * 1 with the reason in `problem` when it says the state is not one of this model. */
+static int state_refused(Instance *instance, const char *method, PyObject *argument, char *problem, size_t size)
+{
+    PyObject *name = py.Unicode_FromString(method);
+    PyObject *answer = name != NULL && argument != NULL
+                           ? py.Object_CallMethodObjArgs(instance->slave, name, argument, NULL) : NULL;
+    const char *text = answer != NULL && answer != py.None ? py.Unicode_AsUTF8AndSize(answer, NULL) : NULL;
+    int refused = answer == NULL || answer != py.None;
+    if (answer == NULL)
+        describe_exception(problem, size);
+    else
+        snprintf(problem, size, "%s", text != NULL ? text : "the state is not one of this model");
+    PyObject *references[] = {name, answer, argument};
+    for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i)
+        if (references[i] != NULL)
+            py.DecRef(references[i]);
+    py.Err_Clear();
+    return refused;
+}
+
+EXPORT fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate state)
+{
+    ENTER("fmi2SetFMUstate")
+    if (state == NULL) {
+        report(&instance->host, instance->name, "fmi2SetFMUstate: the state is NULL; nothing was changed");
+        return fmi2Error;
+    }
+    if (instance->slave != NULL) {
+        char problem[1200];
+        int gil = py.GILState_Ensure();
+        py.IncRef((PyObject *)state); /* pythonfmu's state is the Python object itself */
+        int refused = state_refused(instance, "_state_problem", (PyObject *)state, problem, sizeof problem);
+        py.GILState_Release(gil);
+        if (refused) {
+            report(&instance->host, instance->name, "fmi2SetFMUstate: %s; nothing was changed", problem);
+            return fmi2Error;
+        }
+    }
+    fmi2Status status = settle(instance, "fmi2SetFMUstate", model.fmi2SetFMUstate(instance->inner, state));
+    if (status <= fmi2Warning)
+        mirror(instance);
+    return status;
+}
+
+EXPORT fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte bytes[], size_t size, fmi2FMUstate *state)
+{
+    ENTER("fmi2DeSerializeFMUstate")
+    if (bytes == NULL || state == NULL) {
+        report(&instance->host, instance->name, "fmi2DeSerializeFMUstate: %s is NULL",
+               bytes == NULL ? "the byte vector" : "the state pointer");
+        return fmi2Error;
+    }
+    if (instance->slave != NULL) {
+        char problem[1200];
+        int gil = py.GILState_Ensure();
+        PyObject *data = py.Bytes_FromStringAndSize(bytes, (ptrdiff_t)size);
+        int refused = state_refused(instance, "_serialized_state_problem", data, problem, sizeof problem);
+        py.GILState_Release(gil);
+        if (refused) {
+            report(&instance->host, instance->name, "fmi2DeSerializeFMUstate: %s", problem);
+            return fmi2Error;
+        }
+    }
+    return settle(instance, "fmi2DeSerializeFMUstate",
+                  model.fmi2DeSerializeFMUstate(instance->inner, bytes, size, state));
 }
 
 EXPORT fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind kind, fmi2Real *value)

@@ -303,10 +303,12 @@ def test_exception_inside_the_core_is_an_error_not_fatal(fmus, monkeypatch):
     def broken(self, t, h):
         raise ZeroDivisionError("float division by zero")
 
+    before = plant.reals()
     monkeypatch.setattr(core_class, "step", broken)
     assert plant.step(5 * H, H) == ERROR
     (message,) = plant.errors()
-    assert "ZeroDivisionError" in message and "restore a saved FMU state" in message
+    assert "ZeroDivisionError" in message and "the state is unchanged" in message
+    assert plant.reals().tobytes() == before.tobytes()
     # The instance is alive: restore, go on, free.
     monkeypatch.setattr(core_class, "step", original)
     assert plant.fmu.fmi2SetFMUstate(plant.c, saved) == OK
@@ -392,22 +394,28 @@ _SUBPROCESS = textwrap.dedent(r'''
 ''')
 
 BAD_PARAMETERS = [
-    ("plant", {"J1": 0.0}, ["J1 = 0.0 is out of range: must be > 0"]),
-    ("plant", {"J2": -0.1}, ["J2 = -0.1 is out of range: must be > 0"]),
-    ("plant", {"K": 0.0}, ["K = 0.0 is out of range: must be > 0"]),
-    ("plant", {"omega_m": -1.0}, ["omega_m = -1.0 is out of range: must be > 0"]),
-    ("plant", {"h_max": 0.0}, ["h_max = 0.0 is out of range: must be > 0"]),
-    ("plant", {"C1": -0.5}, ["C1 = -0.5 is out of range: must be >= 0"]),
+    ("plant", {"J1": 0.0}, ["J1 = 0.0 is out of range: must be >= 1e-06 and <= 1000"]),
+    # Finite but unphysical: they would make the RK4 arithmetic overflow (a NaN after fmi2OK).
+    ("plant", {"J1": 1e-300}, ["J1 = 1e-300 is out of range: must be >= 1e-06"]),
+    ("plant", {"K": 1e308}, ["K = 1e+308 is out of range: must be >= 0.001 and <= 1e+07"]),
+    ("plant", {"theta_1_start": 1e308}, ["theta_1_start = 1e+308 is out of range: must be >= -10000"]),
+    ("controller", {"p_1": 1e-300}, ["p_1 = 1e-300 is out of range: must be >= 1e-06"]),
+    ("tire", {"K_tire_park": 1e308}, ["K_tire_park = 1e+308 is out of range: must be >= 0 and <= 1e+07"]),
+    ("plant", {"J2": -0.1}, ["J2 = -0.1 is out of range: must be >= 1e-06"]),
+    ("plant", {"K": 0.0}, ["K = 0.0 is out of range: must be >= 0.001"]),
+    ("plant", {"omega_m": -1.0}, ["omega_m = -1.0 is out of range: must be >= 0.001"]),
+    ("plant", {"h_max": 0.0}, ["h_max = 0.0 is out of range: must be >= 1e-09"]),
+    ("plant", {"C1": -0.5}, ["C1 = -0.5 is out of range: must be >= 0 and <= 100000"]),
     ("plant", {"J1": 0.0, "K": -1.0}, ["J1 = 0.0 is out of range", "K = -1.0 is out of range"]),
-    ("controller", {"Ts": 0.0}, ["Ts = 0.0 is out of range: must be > 0"]),
-    ("controller", {"p_1": 0.0}, ["p_1 = 0.0 is out of range: must be > 0"]),
-    ("controller", {"z_2": -5.0}, ["z_2 = -5.0 is out of range: must be > 0"]),
+    ("controller", {"Ts": 0.0}, ["Ts = 0.0 is out of range: must be >= 1e-07 and <= 1"]),
+    ("controller", {"p_1": 0.0}, ["p_1 = 0.0 is out of range: must be >= 1e-06"]),
+    ("controller", {"z_2": -5.0}, ["z_2 = -5.0 is out of range: must be >= 1e-06"]),
     ("controller", {"n_sections": 5}, ["n_sections = 5 is out of range: must be >= 0 and <= 4"]),
     ("controller", {"n_sections": -1}, ["n_sections = -1 is out of range: must be >= 0 and <= 4"]),
     ("controller", {"kv_speed_3": 1.0}, ["kv_speed_3 = 1.0 must be > kv_speed_2 = 2.7778",
                                          "must increase strictly"]),
     ("controller", {"kv_points": 0}, ["kv_points = 0 is out of range: must be >= 1 and <= 6"]),
-    ("tire", {"theta_max": 0.0}, ["theta_max = 0.0 is out of range: must be > 0"]),
+    ("tire", {"theta_max": 0.0}, ["theta_max = 0.0 is out of range: must be >= 1e-09"]),
     ("tire", {"mode": 3}, ["mode = 3 is out of range: must be >= 0 and <= 2"]),
     ("driver", {"angle_table": "0,0; 1"}, ["angle_table entry 2 '1' is not 'time,angle'"]),
     ("driver", {"angle_table": "0,0; 2,1; 1,0"}, ["angle_table times must increase"]),
@@ -473,9 +481,11 @@ def test_messages_go_only_through_the_fmi_logger(subprocess_results):
     # Nothing printed by the FMUs in all the cases above; stdout is the one JSON line.
     assert subprocess_results["stderr"] == ""
     assert subprocess_results["stdout"].count("\n") == 1
-    # pythonfmu passes messages on only with loggingOn = fmi2True: with False, the refusal is silent.
+    # Errors reach the logger whatever loggingOn says (pythonfmu alone would drop them with False).
     result = subprocess_results["results"][-1]
-    assert result["status"] == ERROR and result["log"] == []
+    assert result["status"] == ERROR
+    assert result["log"] == [[ERROR, "input tau_h = nan at t = 0.0 is not finite; "
+                                     "the step was not taken and the state is unchanged"]]
 
 
 def test_fatal_at_initialization_in_the_master_is_a_configuration_error(fmu_paths):
@@ -486,7 +496,7 @@ def test_fatal_at_initialization_in_the_master_is_a_configuration_error(fmu_path
     with pytest.raises(ConfigurationError) as error:
         master.run(0.01, 1e-4)
     text = str(error.value)
-    assert "plant" in text and "J1 = -1.0 is out of range: must be > 0" in text and "\n" not in text
+    assert "plant" in text and "J1 = -1.0 is out of range: must be >= 1e-06" in text and "\n" not in text
     assert not master.components["plant"]._fatal  # an fmi2Error: the instance was freed
     # The process is intact: the next run, with new instances, works.
     again = build_master(scenario, resolve_parameters(scenario), fmu_paths=fmu_paths)
@@ -536,7 +546,7 @@ CLI_USAGE_ERRORS = [
     (["--param", "plant.theta_1=0.1"], ["plant has no parameter or input 'theta_1'", "tau_h"]),
     (["--param", "plant.J1=abc"], ["'abc' is not a valid Real for plant.J1"]),
     (["--param", "plant.J1"], ["'plant.J1' is not INSTANCE.NAME=VALUE"]),
-    (["--param", "plant.J1=-1"], ["plant.J1 = -1.0 is out of range: must be > 0"]),
+    (["--param", "plant.J1=-1"], ["plant.J1 = -1.0 is out of range: must be >= 1e-06 and <= 1000"]),
     (["--param", "plant.J1=nan"], ["plant.J1 = nan is not finite"]),
     (["--param", "controller.n_sections=2.5"], ["'2.5' is not a valid Integer for controller.n_sections"]),
     (["--param", "controller.n_sections=7"], ["n_sections = 7 is out of range: must be >= 0 and <= 4"]),

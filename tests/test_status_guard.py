@@ -122,7 +122,7 @@ def test_a_failed_instance_refuses_every_call_with_a_reason(guarded):
     statuses = {status for status, _ in guarded["bad_log"]}
     assert statuses == {3}  # pythonfmu's fatal line arrives as an error too
     messages = [message for _, message in guarded["bad_log"]]
-    assert "J1 = -2.0 is out of range: must be > 0" in messages[0]
+    assert "J1 = -2.0 is out of range: must be >= 1e-06" in messages[0]
     refusals = [m for m in messages if " refused: " in m]
     assert [m.split(" refused")[0] for m in refusals] == ["fmi2GetReal", "fmi2DoStep", "fmi2Reset"]
     assert all("failed in fmi2ExitInitializationMode; only fmi2FreeInstance may follow" in m for m in refusals)
@@ -220,13 +220,13 @@ _SHORT_WAY = textwrap.dedent(r'''
     inputs = (ctypes.c_uint * 3)(vr["tau_h"], vr["tau_a_ref"], vr["tau_l"])
     out = (ctypes.c_uint * 6)(*outputs)
 
-    def drive(fmu, steps, bad_at=None):
+    def drive(fmu, steps, bad_at=None, start=0):
         rows, statuses = [], []
         values = (ctypes.c_double * 6)()
         for k in range(steps):
             u = (ctypes.c_double * 3)(2.0, 30.0 * ((k // 50) % 2) - 10.0, float("nan") if k == bad_at else -1.0)
             statuses.append(fmu.dll.fmi2SetReal(fmu.component, inputs, 3, u))
-            statuses.append(fmu.dll.fmi2DoStep(fmu.component, k * 1e-3, 1e-3, 1))
+            statuses.append(fmu.dll.fmi2DoStep(fmu.component, (start + k) * 1e-3, 1e-3, 1))
             statuses.append(fmu.dll.fmi2GetReal(fmu.component, out, 6, values))
             rows.append(list(values))
         last = ctypes.c_double()
@@ -244,7 +244,7 @@ _SHORT_WAY = textwrap.dedent(r'''
     def broken(self, *args):
         raise RuntimeError("pythonfmu's way was taken")
     adapter.CoreSlave.get_real = adapter.CoreSlave.set_real = broken
-    report["bypass"] = drive(fast, 3)[1]
+    report["bypass"] = drive(fast, 3, start=300)[1]
     # ... and an unknown value reference goes pythonfmu's way, which reports the problem.
     bogus = (ctypes.c_uint * 1)(9999)
     value = (ctypes.c_double * 1)()
@@ -255,7 +255,7 @@ _SHORT_WAY = textwrap.dedent(r'''
     # An exception that escapes do_step (not an Exception: those it reports itself).
     def escape(self, t, h):
         raise SystemExit("left the step")
-    adapter.CoreSlave.do_step = escape
+    adapter.CoreSlave.do_step = adapter.CoreSlave._step = escape
     fresh, fresh_log = instance(open_folder, "fresh")
     report["escaped"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)
     report["after_escape"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)
@@ -267,10 +267,11 @@ _SHORT_WAY = textwrap.dedent(r'''
 
 @pytest.fixture(scope="module")
 def short_way(fmu_paths, tmp_path_factory):
-    from cosim.build import _FMU_SRC
+    from cosim.build import _FMU_SRC, _fmi2_headers
 
     closed = tmp_path_factory.mktemp("closed") / "EpsPlant.so"
-    subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-o", str(closed),
+    subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", f"-I{_fmi2_headers()}",
+                    "-o", str(closed),
                     str(_FMU_SRC / "status_guard.c"), "-ldl", "-pthread"], check=True, timeout=120)
     result = subprocess.run([sys.executable, "-c", _SHORT_WAY, str(fmu_paths["plant"]), str(closed)],
                             capture_output=True, text=True, timeout=120)

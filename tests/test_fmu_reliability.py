@@ -1,0 +1,287 @@
+"""The FMUs against bad input and misuse from other hosts: refused with fmi2Error or NULL and a
+logged reason, never fmi2OK with a wrong answer, never a crash.
+
+Raw FMI 2.0 calls through fmpy's ctypes functions (statuses are returned, not raised), with the
+helpers of ``test_robustness``.  What could crash a process before the fixes runs in a subprocess.
+"""
+
+import ctypes
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy import extract
+
+from cosim.components import fmi2_callbacks
+from test_robustness import ERROR, H, OK, Extracted, make
+
+
+@pytest.fixture(scope="module")
+def fmus(fmu_paths, tmp_path_factory):
+    return {name: Extracted(path, tmp_path_factory.mktemp(name)) for name, path in fmu_paths.items()}
+
+
+# --- a step whose result is not finite --------------------------------------------------------
+
+HUGE_INPUTS = [
+    ("plant", {"tau_h": 1e308}),
+    ("plant", {"tau_l": -1e308}),
+    ("controller", {"tau_s": 1e308}),
+    ("tire", {"theta_2": 1e308, "v_car": 10.0}),
+    ("driver", {"theta_1": 1e308}),
+]
+
+
+@pytest.mark.parametrize("instance, inputs", HUGE_INPUTS, ids=[f"{i}-{'-'.join(v)}" for i, v in HUGE_INPUTS])
+def test_a_step_whose_result_is_not_finite_is_refused_with_the_state_unchanged(fmus, instance, inputs):
+    fmu = make(fmus, instance)
+    assert fmu.init() == OK
+    fmu.drive(0, 10)
+    outputs = [fmus[instance].reals.index(v.name) for v in fmu.x.md.modelVariables if v.causality == "output"]
+    before, state_before = fmu.reals(), fmu.state_json()
+    assert fmu.set_real(inputs) == OK
+    assert fmu.step(10 * H, H) == ERROR
+    (message,) = fmu.errors()
+    assert "not finite" in message and "the state is unchanged" in message
+    assert fmu.reals()[outputs].tobytes() == before[outputs].tobytes()
+    state_after = fmu.state_json()
+    for name in inputs:
+        state_after["core"][name] = state_before["core"][name]
+    assert state_after == state_before
+    # Finite inputs again: the instance goes on.
+    rows = fmu.drive(10, 15)
+    assert np.all(np.isfinite(rows))
+    fmu.free()
+
+
+# --- FMU state deserialisation ----------------------------------------------------------------
+
+def _bad_states(good, driver_state):
+    def edited(change):
+        state = json.loads(json.dumps(good))
+        change(state)
+        return json.dumps(state).encode()
+
+    return {
+        "a string for a Real": (edited(lambda s: s["core"].__setitem__("theta_1", "1.0")),
+                                "theta_1 is a str"),
+        "NaN": (edited(lambda s: s["core"].__setitem__("omega_2", math.nan)), "omega_2 = nan is not finite"),
+        "a Driver state": (json.dumps(driver_state).encode(), "a state of 'Driver', not of EpsPlant"),
+        "a missing key": (edited(lambda s: s["core"].pop("tau_a")), "missing tau_a"),
+        "an unknown key": (edited(lambda s: s["core"].__setitem__("evil", 1.0)), "unknown evil"),
+        "a bool for a Real": (edited(lambda s: s["core"].__setitem__("J1", True)), "J1 is a bool"),
+        "an invalid parameter": (edited(lambda s: s["core"].__setitem__("J1", 0.0)), "J1 = 0.0 is out of range"),
+        "a list for a Real": (edited(lambda s: s.__setitem__("time", [1.0])), "time is a list"),
+        "not JSON": (b"\xff{not json", "not a serialized FMU state"),
+        "a JSON list": (b"[1, 2]", "not a dict"),
+    }
+
+
+def test_deserialising_an_invalid_state_is_an_error_and_keeps_the_instance(fmus):
+    plant, driver = make(fmus, "plant"), make(fmus, "driver")
+    assert plant.init() == OK and driver.init() == OK
+    plant.drive(0, 10)
+    driver_state = driver.state_json()
+    good = plant.state_json()
+    expected = plant.reals()
+    for case, (data, reason) in _bad_states(good, driver_state).items():
+        del plant.log[:]
+        handle = ctypes.c_void_p()
+        buffer = ctypes.create_string_buffer(data, len(data))
+        status = plant.dll.fmi2DeSerializeFMUstate(plant.c, buffer, len(data), ctypes.byref(handle))
+        assert status == ERROR, case
+        (message,) = plant.errors()
+        assert reason in message, (case, message)
+        # Nothing changed and nothing is pending: the instance answers as before.
+        assert plant.reals().tobytes() == expected.tobytes(), case
+    # A good state still loads, and the instance steps on.
+    data = json.dumps(good).encode()
+    handle = plant.fmu.deSerializeFMUstate(data)
+    assert plant.dll.fmi2SetFMUstate(plant.c, handle) == OK
+    plant.fmu.freeFMUstate(handle)
+    assert np.all(np.isfinite(plant.drive(10, 12)))
+    plant.free()
+    driver.free()
+
+
+def test_a_state_handle_of_another_model_is_refused(fmus):
+    plant, tire = make(fmus, "plant"), make(fmus, "tire")
+    assert plant.init() == OK and tire.init() == OK
+    handle = tire.fmu.getFMUstate()
+    assert plant.dll.fmi2SetFMUstate(plant.c, handle) == ERROR
+    (message,) = plant.errors()
+    assert "a state of 'TireLoad', not of EpsPlant" in message
+    tire.fmu.freeFMUstate(handle)
+    assert np.all(np.isfinite(plant.drive(0, 3)))
+    plant.free()
+    tire.free()
+
+
+def test_after_reset_a_restored_state_keeps_its_parameters_fixed(fmus):
+    plant = make(fmus, "plant")
+    assert plant.init() == OK
+    plant.drive(0, 5)
+    saved = plant.fmu.getFMUstate()
+    assert plant.dll.fmi2Reset(plant.c) == OK
+    assert plant.dll.fmi2SetFMUstate(plant.c, saved) == OK
+    assert plant.set_real({"J1": 0.0}) == ERROR
+    assert "J1 is a parameter (variability fixed)" in plant.errors()[-1]
+    # The restored instance continues where the state was taken.
+    assert np.all(np.isfinite(plant.drive(5, 8)))
+    plant.fmu.freeFMUstate(saved)
+    plant.free()
+
+
+# --- calls out of order and bad arguments -----------------------------------------------------
+
+def test_null_debug_logging_category_is_an_error_not_an_abort(fmus):
+    plant = make(fmus, "plant")
+    categories = (ctypes.c_char_p * 2)(b"logStatusError", None)
+    assert plant.dll.fmi2SetDebugLogging(plant.c, 1, 2, categories) == ERROR
+    assert "category 2 of 2 is NULL" in plant.errors()[-1]
+    assert plant.dll.fmi2SetDebugLogging(plant.c, 1, 1, None) == ERROR
+    assert plant.init() == OK
+    plant.free()
+
+
+def test_do_step_and_set_real_after_terminate_are_errors(fmus):
+    plant = make(fmus, "plant")
+    assert plant.init() == OK
+    plant.drive(0, 3)
+    assert plant.dll.fmi2Terminate(plant.c) == OK
+    assert plant.step(3 * H, H) == ERROR
+    assert "fmi2DoStep after fmi2Terminate" in plant.errors()[-1]
+    assert plant.set_real({"tau_h": 1.0}) == ERROR
+    assert "fmi2SetReal after fmi2Terminate" in plant.errors()[-1]
+    plant.dll.fmi2FreeInstance(plant.c)
+
+
+def test_a_communication_point_that_goes_back_is_refused(fmus):
+    for instance in ("plant", "controller"):
+        fmu = make(fmus, instance)
+        assert fmu.init() == OK
+        fmu.drive(0, 10)
+        before = fmu.reals()
+        assert fmu.step(5 * H, H) == ERROR
+        assert "goes back from t = 0.01" in fmu.errors()[-1]
+        assert fmu.reals().tobytes() == before.tobytes()
+        # Rounding is not going back: t = 10*H computed another way continues.
+        assert fmu.step(sum([H] * 10), H) == OK
+        fmu.free()
+
+
+def _instantiate(extracted, uri, kind=1, logging_on=0):
+    """fmi2Instantiate through the FMU's library; returns (component or None, log)."""
+    log = []
+    callbacks = fmi2_callbacks(log)
+    probe = make_probe(extracted)
+    dll = probe.dll
+    component = dll.fmi2Instantiate(b"probe", kind, extracted.md.guid.encode(),
+                                    uri if isinstance(uri, bytes) else uri.encode("utf-8"),
+                                    ctypes.byref(callbacks), 0, logging_on)
+    if component:
+        dll.fmi2FreeInstance(component)
+    probe.free()
+    return bool(component), [message for _, message in log]
+
+
+def make_probe(extracted):
+    raw = make({"x": extracted}, "x", "holder")
+    return raw
+
+
+def test_instantiating_as_model_exchange_is_refused(fmus):
+    folder = Path(fmus["plant"].dir) / "resources"
+    made, log = _instantiate(fmus["plant"], folder.as_uri(), kind=0)
+    assert not made
+    assert "co-simulation only" in log[-1]
+
+
+def _copy_to(extracted, folder):
+    shutil.copytree(extracted.dir, folder)
+    return Path(folder) / "resources"
+
+
+def test_resource_uris_are_decoded_per_rfc_8089(fmus, tmp_path):
+    plant = fmus["plant"]
+    resources = Path(plant.dir) / "resources"
+    spaced = _copy_to(plant, tmp_path / "a dir ü")
+    good = {
+        "file:///": resources.as_uri(),
+        "file:/ (no authority)": "file:" + str(resources),
+        "file://localhost/": "file://localhost" + str(resources),
+        "trailing slash": resources.as_uri() + "/",
+        "percent-encoded space and non-ASCII": spaced.as_uri(),
+    }
+    for case, uri in good.items():
+        made, log = _instantiate(plant, uri)
+        assert made, (case, uri, log)
+    bad = {
+        "http": ("http://example.com/resources", "is not a file URI"),
+        "empty": ("", "no resource location was given"),
+        "another host": ("file://server" + str(resources), "names the host server"),
+        "a relative path": ("resources", "is not a file URI"),
+        "bad percent-encoding": (resources.as_uri() + "%zz", "bad percent-encoding"),
+        "a missing folder": ((tmp_path / "nowhere").as_uri(), "does not exist"),
+    }
+    for case, (uri, reason) in bad.items():
+        made, log = _instantiate(plant, uri)
+        assert not made, case
+        assert any(reason in m for m in log), (case, log)
+
+
+_C_LOCALE_HOST = textwrap.dedent('''
+    import ctypes, json, os, sys
+    from fmpy import read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    from cosim.components import fmi2_callbacks
+    fmu_path, folder = sys.argv[1], sys.argv[2]
+    md = read_model_description(fmu_path)
+    log = []
+    callbacks = fmi2_callbacks(log)
+    slave = FMU2Slave(guid=md.guid, unzipDirectory=folder, modelIdentifier=md.coSimulation.modelIdentifier,
+                      instanceName="c")
+    uri = b"file://" + os.fsencode(folder) + b"/resources"  # raw UTF-8 bytes, not percent-encoded
+    component = slave.dll.fmi2Instantiate(b"c", 1, md.guid.encode(), uri, ctypes.byref(callbacks), 0, 0)
+    status = slave.dll.fmi2SetupExperiment(component, 0, 0.0, 0.0, 0, 0.0) if component else None
+    print(json.dumps({"made": bool(component), "status": status, "log": [m for _, m in log]}))
+''')
+
+
+def test_a_raw_utf8_resource_path_works_under_the_c_locale(fmu_paths, tmp_path):
+    folder = tmp_path / "ünïcode"
+    extract(str(fmu_paths["plant"]), unzipdir=str(folder))
+    env = dict(os.environ, LC_ALL="C", LANG="C", PYTHONUTF8="0", PYTHONCOERCECLOCALE="0")
+    result = subprocess.run([sys.executable, "-c", _C_LOCALE_HOST, str(fmu_paths["plant"]), str(folder)],
+                            capture_output=True, text=True, timeout=120, env=env)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["made"] and report["status"] == OK, report
+
+
+def test_an_fmu_whose_slave_script_is_missing_is_not_instantiated(fmus, tmp_path):
+    resources = _copy_to(fmus["plant"], tmp_path / "broken")
+    module = (resources / "slavemodule.txt").read_text().strip()
+    (resources / f"{module}.py").unlink()
+    made, log = _instantiate(fmus["plant"], resources.as_uri())
+    assert not made
+    assert any(f"{module}.py (named by slavemodule.txt) is missing" in m for m in log), log
+
+
+# --- errors reach the logger whatever loggingOn says ------------------------------------------
+
+def test_fmpy_simulate_with_logging_off_prints_the_reason(fmu_paths):
+    fmpy = shutil.which("fmpy", path=str(Path(sys.executable).parent)) or shutil.which("fmpy")
+    command = ([fmpy] if fmpy else [sys.executable, "-m", "fmpy.command_line"]) + [
+        "simulate", str(fmu_paths["controller"]), "--start-values", "Ts", "-1"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    output = result.stdout + result.stderr
+    assert result.returncode != 0
+    assert "Ts = -1.0 is out of range: must be >= 1e-07" in output, output[-3000:]
