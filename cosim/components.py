@@ -274,6 +274,23 @@ def extract_fmu(path):
     return folder
 
 
+def missing_slave_script(path):
+    """For a pythonfmu FMU whose slave script is missing, the script's path in the archive; else None.
+
+    pythonfmu 0.7.0's fmi2Instantiate crashes the process (in any importer) on
+    such an FMU, so importers check before they instantiate.
+    """
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        names = set(archive.namelist())
+        if "resources/slavemodule.txt" not in names:
+            return None
+        module = archive.read("resources/slavemodule.txt").decode("utf-8", "replace").strip()
+    script = f"resources/{module}.py"
+    return None if script in names else script
+
+
 def _read_description(name, path):
     """fmpy's model description of ``path``, or a ComponentError naming the file and the problem."""
     import zipfile
@@ -304,10 +321,15 @@ def _read_description(name, path):
         raise ComponentError(f"{name}: {path} is an FMI {version or '(no fmiVersion)'} FMU; "
                              "only FMI 2.0 co-simulation FMUs are supported")
     try:
-        return read_model_description(str(path), validate=False)
+        description = read_model_description(str(path), validate=False)
     except Exception as error:
         text = " ".join(str(error).split())
         raise ComponentError(f"{name}: {path} has an unreadable modelDescription.xml: {text}") from None
+    script = missing_slave_script(path)
+    if script is not None:
+        raise ComponentError(f"{name}: {path} is a pythonfmu FMU without its slave script {script}; "
+                             "instantiating it would crash")
+    return description
 
 
 def fmi2_callbacks(log):

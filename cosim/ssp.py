@@ -724,15 +724,14 @@ def _model_variables_for(fmu, where, instance, source):
         _fail(where, f"component {instance!r}: {source} is not a readable FMU")
     if model.coSimulation is None:
         _fail(where, f"component {instance!r}: {source} has no co-simulation interface")
+    from .components import missing_slave_script
+
     # pythonfmu 0.7.0's fmi2Instantiate crashes the process (in any importer) when the
     # slave script it names is missing from the FMU: say so instead.
-    with zipfile.ZipFile(fmu) as archive:
-        names = set(archive.namelist())
-        if "resources/slavemodule.txt" in names:
-            module = archive.read("resources/slavemodule.txt").decode("utf-8", "replace").strip()
-            if f"resources/{module}.py" not in names:
-                _fail(where, f"component {instance!r}: {source} is a pythonfmu FMU without its slave script "
-                             f"resources/{module}.py; instantiating it would crash")
+    script = missing_slave_script(fmu)
+    if script is not None:
+        _fail(where, f"component {instance!r}: {source} is a pythonfmu FMU without its slave script "
+                     f"{script}; instantiating it would crash")
     return model
 
 

@@ -618,6 +618,27 @@ def test_cli_fmu_with_another_interface_is_exit_2(capsys, tmp_path, fmu_paths):
     assert "no input theta_2" in line and "no parameter mode" in line
 
 
+@pytest.mark.parametrize("defect", ["script removed", "names a missing module"])
+def test_cli_fmu_without_its_slave_script_is_exit_2_not_a_crash(tmp_path, fmu_paths, defect):
+    """The check the SSP path makes, on --fmu too; a subprocess, since without it the run segfaults."""
+    broken = tmp_path / "broken.fmu"
+    with zipfile.ZipFile(fmu_paths["plant"]) as source, zipfile.ZipFile(broken, "w") as target:
+        module = source.read("resources/slavemodule.txt").decode().strip()
+        for info in source.infolist():
+            data = source.read(info)
+            if defect == "script removed" and info.filename == f"resources/{module}.py":
+                continue
+            if defect == "names a missing module" and info.filename == "resources/slavemodule.txt":
+                module, data = "nowhere", b"nowhere\n"
+            target.writestr(info, data)
+    result = subprocess.run([sys.executable, "-m", "cosim", "run", "parking", "--stop-time", "0.01", "--quiet",
+                             "--out", str(tmp_path / "o"), "--fmu", f"plant={broken}",
+                             *built(fmu_paths, "controller")], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stderr[-2000:]
+    (line,) = result.stderr.strip().splitlines()
+    assert f"{broken} is a pythonfmu FMU without its slave script resources/{module}.py" in line
+
+
 def test_cli_fmu_option_runs_the_given_file(capsys, tmp_path, fmu_paths):
     copy = tmp_path / "my plant.fmu"
     copy.write_bytes(Path(fmu_paths["plant"]).read_bytes())
