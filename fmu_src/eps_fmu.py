@@ -131,6 +131,49 @@ def _fmi_variable(var, core):
     return _CLASSES[var.type](name, extra, **kwargs)
 
 
+_collisions = {}  # resource folder -> problem or None, once per process
+
+
+def _module_collision(resources, core_package):
+    """Why this FMU's shipped modules are not the ones loaded under their names, or None.
+
+    The modules' names carry the hash of the sources they were built from, so
+    FMUs of one build share them; an FMU edited afterwards ships other content
+    under the same names, which Python would silently replace by the first
+    loaded.  Compares the files in ``resources`` with those of the loaded
+    modules.
+    """
+    if not resources:
+        return None
+    if resources in _collisions:
+        return _collisions[resources]
+    from pathlib import Path
+
+    folder = Path(resources)
+    problem = None
+    pairs = []
+    adapter = sys.modules.get(__name__)
+    if adapter is not None and getattr(adapter, "__file__", None):
+        pairs.append((Path(adapter.__file__), folder / f"{__name__}.py"))
+    core = sys.modules.get(core_package)
+    if core is not None and getattr(core, "__file__", None):
+        loaded = Path(core.__file__).parent
+        pairs.extend((path, folder / core_package / path.name) for path in sorted(loaded.glob("*.py")))
+    for loaded, shipped in pairs:
+        try:
+            same = loaded.resolve() == shipped.resolve() or loaded.read_bytes() == shipped.read_bytes()
+        except OSError:
+            same = False
+        if not same:
+            module = shipped.relative_to(folder).as_posix()
+            problem = (f"this FMU's {module} differs from the module of that name already loaded in this "
+                       f"process from {loaded} (another FMU of the same build, edited?): Python runs only "
+                       "one of them, so this FMU is refused; run it in another process, or rebuild it")
+            break
+    _collisions[resources] = problem
+    return problem
+
+
 def backward_tolerance(end):
     """How far a communication point may fall before ``end`` (rounding) and still continue from it."""
     return 1e-9 * (abs(end) if abs(end) > 1.0 else 1.0)
@@ -277,6 +320,10 @@ class CoreSlave(Fmi2Slave):
         # the host's logger whatever loggingOn says (pythonfmu would drop them
         # when logging is off); None without it: pythonfmu's log queue.
         self._error_sink = None
+        # Another FMU whose shipped modules have these names but other content
+        # (an edited copy): Python would run whichever was loaded first.
+        # Refused at exitInitializationMode (a failed instantiation crashes some hosts).
+        self._load_problem = _module_collision(kwargs.get("resources"), core_class.__module__.split(".")[0])
         _made.slave = self
 
     def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
@@ -300,6 +347,9 @@ class CoreSlave(Fmi2Slave):
         return [self.core.initialized, self._time, self._span_limit or 0.0, self._sampled, self._terminated]
 
     def exit_initialization_mode(self):
+        if self._load_problem is not None:
+            self.log(self._load_problem, Fmi2Status.error)
+            raise RuntimeError(self._load_problem)
         start = self._start_time
         if start - start != 0.0:
             self.log(f"start time {start!r} (fmi2SetupExperiment) is not finite", Fmi2Status.error)

@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -285,3 +286,62 @@ def test_fmpy_simulate_with_logging_off_prints_the_reason(fmu_paths):
     output = result.stdout + result.stderr
     assert result.returncode != 0
     assert "Ts = -1.0 is out of range: must be >= 1e-07" in output, output[-3000:]
+
+
+# --- two FMUs that ship different modules under one name --------------------------------------
+
+_COLLISION_HOST = textwrap.dedent('''
+    import json, sys
+    from cosim.components import fmi2_callbacks
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    report = {}
+    for label, path in zip(sys.argv[1::2], sys.argv[2::2]):
+        md = read_model_description(path)
+        log = []
+        callbacks = fmi2_callbacks(log)
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier,
+                        instanceName=label)
+        fmu.instantiate(callbacks=callbacks, loggingOn=False)
+        fmu.dll.fmi2SetupExperiment(fmu.component, 0, 0.0, 0.0, 0, 0.0)
+        fmu.dll.fmi2EnterInitializationMode(fmu.component)
+        status = fmu.dll.fmi2ExitInitializationMode(fmu.component)
+        report[label] = [status, [m for _, m in log]]
+        report.setdefault("_keep", []).append((fmu, callbacks))
+    report.pop("_keep")
+    print(json.dumps(report))
+''')
+
+
+def _edited_plant(fmu_paths, target):
+    """The plant FMU with its shipped core edited to raise from t = 0.5 s (same module names)."""
+    with zipfile.ZipFile(fmu_paths["plant"]) as source, zipfile.ZipFile(target, "w") as edited:
+        for info in source.infolist():
+            data = source.read(info)
+            if info.filename.startswith("resources/eps_core_") and info.filename.endswith("/plant.py"):
+                text = data.decode()
+                text = text.replace("    def step(self, t, h):\n",
+                                    "    def step(self, t, h):\n        if t >= 0.5:\n"
+                                    "            raise RuntimeError('edited')\n", 1)
+                assert "edited" in text
+                data = text.encode()
+            edited.writestr(info, data)
+    return target
+
+
+@pytest.mark.parametrize("order", ["genuine first", "edited first"])
+def test_fmus_shipping_different_modules_under_one_name_are_refused(fmu_paths, tmp_path, order):
+    edited = _edited_plant(fmu_paths, tmp_path / "EpsPlant.fmu")
+    pairs = [("controller", str(fmu_paths["controller"])), ("plant", str(edited))]
+    if order == "edited first":
+        pairs.reverse()
+    argv = [item for pair in pairs for item in pair]
+    result = subprocess.run([sys.executable, "-c", _COLLISION_HOST, *argv], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    first, second = (label for label, _ in pairs)
+    assert report[first][0] == OK
+    status, log = report[second]
+    assert status == ERROR
+    assert "differs from the module of that name already loaded in this process" in log[0], log
