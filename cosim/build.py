@@ -14,6 +14,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -54,6 +55,18 @@ _CAPABILITIES = {"canGetAndSetFMUstate": True, "canSerializeFMUstate": True}
 
 class BuildError(RuntimeError):
     """An FMU could not be built, or it failed validation."""
+
+
+class NoCompilerWarning(UserWarning):
+    """The FMUs were built without their entry library: no C compiler was found."""
+
+
+#: What an FMU loses without its entry library (``fmu_src/status_guard.c``), in one line.
+NO_COMPILER_LOSS = (
+    "the FMUs are built with pythonfmu's own library as their entry point: a refused step is "
+    "fmi2Discard and a Python failure fmi2Fatal (not fmi2Error, with the instance kept), errors reach the "
+    "logger only with loggingOn, resource URIs and call arguments are not checked before pythonfmu, "
+    "and FMU calls are slower")
 
 
 def _source_files():
@@ -158,10 +171,32 @@ def _fmi2_headers():
     return folder
 
 
+def _compiler():
+    """The C compiler's command (``$CC``, else ``cc``) as a list, or None when it is not installed."""
+    command = shlex.split(os.environ.get("CC") or "cc")
+    if not command or shutil.which(command[0]) is None:
+        return None
+    return command
+
+
+_warned_no_compiler = []
+
+
+def _warn_no_compiler():
+    if not _warned_no_compiler:
+        _warned_no_compiler.append(True)
+        compiler = os.environ.get("CC") or "cc"
+        warnings.warn(f"no C compiler ({compiler!r} was not found; install gcc or set CC): {NO_COMPILER_LOSS}",
+                      NoCompilerWarning, stacklevel=3)
+
+
 def _guard_library(digest):
-    """The compiled status guard (``fmu_src/status_guard.c``) as bytes."""
+    """The compiled status guard (``fmu_src/status_guard.c``) as bytes, or None without a C compiler."""
     if digest in _guard_libraries:
         return _guard_libraries[digest]
+    if _compiler() is None:
+        _warn_no_compiler()
+        return None
     compiler = os.environ.get("CC") or "cc"
     source = _FMU_SRC / _GUARD_SOURCE
     with tempfile.TemporaryDirectory(prefix="eps_guard_") as tmp:
@@ -187,10 +222,12 @@ def _install_linux_binary(fmu_path, digest):
     ``binaries/linux64/<model>.so`` becomes the guard; pythonfmu's library
     moves beside it as ``<model>.pythonfmu.so``, where the guard loads it.
     The guard is compiled with the build machine's C compiler, so only a
-    Linux build gets it; elsewhere pythonfmu's mended library stays the
-    entry point (its statuses are then pythonfmu's: see the README).
+    Linux build with a C compiler gets it; elsewhere pythonfmu's mended
+    library stays the entry point (its statuses are then pythonfmu's, see
+    :data:`NO_COMPILER_LOSS`; without a compiler a warning says so).
     """
-    guarded = sys.platform.startswith("linux")
+    guard = _guard_library(digest) if sys.platform.startswith("linux") else None
+    guarded = guard is not None
     with zipfile.ZipFile(fmu_path) as archive:
         entries = [(info, archive.read(info)) for info in archive.infolist()]
     rewritten = []
@@ -207,7 +244,7 @@ def _install_linux_binary(fmu_path, digest):
             moved = zipfile.ZipInfo(name[:-len(".so")] + ".pythonfmu.so", info.date_time)
             moved.external_attr = info.external_attr
             rewritten.append((moved, model_library))
-            data = _guard_library(digest)
+            data = guard
         rewritten.append((info, data))
     staged = fmu_path.with_suffix(".staged")
     with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
@@ -267,7 +304,9 @@ def ensure_fmus():
     dict
         Path of each FMU by instance name.
     """
-    target = cache_dir() / sources_hash()
+    # FMUs built without a C compiler lack the entry library: kept apart from the others.
+    guarded = not sys.platform.startswith("linux") or _compiler() is not None
+    target = cache_dir() / (sources_hash() + ("" if guarded else "-unguarded"))
     paths = {instance: target / f"{model}.fmu" for instance, model in FMU_MODELS.items()}
     if all(path.is_file() for path in paths.values()):
         return paths

@@ -345,3 +345,40 @@ def test_fmus_shipping_different_modules_under_one_name_are_refused(fmu_paths, t
     status, log = report[second]
     assert status == ERROR
     assert "differs from the module of that name already loaded in this process" in log[0], log
+
+
+# --- building without a C compiler ------------------------------------------------------------
+
+_UNGUARDED_RUN = textwrap.dedent('''
+    import json, math, sys
+    from fmpy import simulate_fmu
+    result = simulate_fmu(sys.argv[1], stop_time=0.01, output_interval=1e-3, start_values={"tau_h": 1.0})
+    print(json.dumps({"rows": len(result), "finite": all(math.isfinite(r["theta_1"]) for r in result)}))
+''')
+
+
+def test_without_a_c_compiler_the_fmus_fall_back_to_pythonfmus_library(tmp_path, monkeypatch, capsys):
+    from cosim.binary_patch import is_mended
+    from cosim.build import validate
+    from cosim.cli import main
+
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    monkeypatch.setattr("cosim.build._warned_no_compiler", [])
+    monkeypatch.setattr("cosim.build._guard_libraries", {})
+    assert main(["build", "--out", str(tmp_path)]) == 0
+    printed, err = capsys.readouterr()
+    (warning,) = err.strip().splitlines()  # one warning for the four FMUs
+    assert warning.startswith("eps-cosim: warning: no C compiler ('/nonexistent/cc' was not found")
+    assert "a refused step is fmi2Discard and a Python failure fmi2Fatal (not fmi2Error" in warning
+    assert printed.count("No problems found") == 4
+    plant = tmp_path / "EpsPlant.fmu"
+    with zipfile.ZipFile(plant) as archive:
+        names = archive.namelist()
+        library = archive.read("binaries/linux64/EpsPlant.so")
+    assert "binaries/linux64/EpsPlant.pythonfmu.so" not in names
+    assert is_mended(library)  # pythonfmu's own library, mended at exit as always
+    assert validate(plant) == []
+    result = subprocess.run([sys.executable, "-c", _UNGUARDED_RUN, str(plant)], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == {"rows": 11, "finite": True}

@@ -8,12 +8,22 @@ def add_arguments(parser):
 
 
 def run(args):
-    from ..build import BuildError, build_all
+    import sys
+    import warnings
+
+    from ..build import BuildError, NoCompilerWarning, build_all
 
     try:
-        built = build_all(args.out, check=True)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", NoCompilerWarning)
+            built = build_all(args.out, check=True)
     except BuildError as error:
         raise RuntimeError(str(error)) from None
+    for warning in caught:
+        if issubclass(warning.category, NoCompilerWarning):
+            print(f"eps-cosim: warning: {warning.message}", file=sys.stderr)
+        else:
+            warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
     for path in built.values():
         print(f"{path}: No problems found")
     return 0
