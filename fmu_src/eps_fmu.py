@@ -79,6 +79,35 @@ MAX_INTERNAL_STEPS = 10_000_000
 # once per execution, ahead of the DECREF that follows it.
 _PINNED_MODULE_DICTS = []
 
+
+
+class _ReusedClass(type(Fmi2Slave)):
+    """Make a script's slave class once, and give the same class on every later execution.
+
+    pythonfmu 0.7.0's findClass executes the script again on every
+    fmi2Instantiate, and keeps (leaks) a list of each new class's MRO, so every
+    instance left a class object behind (about 2.5 kB).  pythonfmu then uses
+    the class the module got at its first import anyway, so returning that one
+    changes nothing else.  The module dict is pinned on every execution (see
+    ``_PINNED_MODULE_DICTS``), as pythonfmu releases a reference to it each time.
+    """
+
+    _made = {}
+
+    def __new__(mcls, name, bases, namespace, **kwargs):
+        module_name = namespace.get("__module__")
+        key = (module_name, name, bases, namespace.get("core_class"))
+        cls = mcls._made.get(key)
+        if cls is None or namespace.get("core_class") is None:
+            cls = super().__new__(mcls, name, bases, namespace, **kwargs)
+            mcls._made[key] = cls
+        else:
+            module = sys.modules.get(module_name)
+            if module is not None:
+                _PINNED_MODULE_DICTS.append(vars(module))
+        return cls
+
+
 # The slave made last in each thread: the FMU's entry library (status_guard.c)
 # claims it right after pythonfmu has made it, to reach its core directly.
 _made = threading.local()
@@ -242,7 +271,7 @@ def _refuse_parameter(name):
                      "fmi2ExitInitializationMode")
 
 
-class CoreSlave(Fmi2Slave):
+class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
     """An FMI 2.0 co-simulation slave over one core.
 
     Subclasses set ``core_class``; everything else comes from its ``SPEC``.

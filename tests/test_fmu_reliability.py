@@ -382,3 +382,37 @@ def test_without_a_c_compiler_the_fmus_fall_back_to_pythonfmus_library(tmp_path,
                             timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
     assert json.loads(result.stdout.strip().splitlines()[-1]) == {"rows": 11, "finite": True}
+
+
+# --- memory per instantiate/free cycle --------------------------------------------------------
+
+def test_an_instantiate_free_cycle_no_longer_leaves_a_slave_class_behind(fmus):
+    """pythonfmu 0.7.0 executes the script again per instance and pins each new class (about
+    2.5 kB); the adapter hands back the class made first.  What pythonfmu's C++ still leaks per
+    cycle (about 2.3 kB of Python objects, docs/faults.md) stays below the bound."""
+    import tracemalloc
+
+    holder = make(fmus, "plant", "holder")  # keeps the library loaded
+    log = []
+    callbacks = fmi2_callbacks(log)
+    x = fmus["plant"]
+    uri = (Path(x.dir) / "resources").as_uri().encode()
+
+    def cycle():
+        component = holder.dll.fmi2Instantiate(b"cycle", 1, x.md.guid.encode(), uri, ctypes.byref(callbacks), 0, 0)
+        assert component
+        holder.dll.fmi2FreeInstance(component)
+
+    for _ in range(20):
+        cycle()
+    n = 300
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(n):
+            cycle()
+        growth = (tracemalloc.get_traced_memory()[0] - before) / n
+    finally:
+        tracemalloc.stop()
+    assert growth < 3500, f"{growth:.0f} bytes per cycle"
+    holder.free()
