@@ -338,8 +338,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         self._parameter_names = [v.name if v.causality == "parameter" else None for v in spec.variables]
         self._real_getters = {}
         core_class = self.core_class
-        self._save = core_class._save_step
-        self._total = core_class._step_total
+        self._step = self._checked_step()
         # The end of the last step taken: a step must not start before it.  On
         # its short way the entry library keeps the time itself and sets this
         # before each call that reads it (fmi2GetFMUstate, a refused step).
@@ -440,31 +439,64 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
                     "where the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back")
         return None
 
-    def _step(self, t, h):
-        """Take the step; refuse it, with the state unchanged, if its result is not finite.
+    def _checked_step(self):
+        """The function ``_step(t, h)``: take the step; refuse it, with the state unchanged, if its
+        result is not finite.
 
         The check is one sum over every input, output and step state of the
-        core (``Core.step_total``): finite exactly when they all are.
+        core (``Core.step_total``): finite exactly when they all are.  A
+        closure over the core's bound functions, since the entry library calls
+        it on every communication step (``core.step`` is looked up on each
+        call, so that a core's step can be replaced, as the tests do).
         """
         core = self.core
-        saved = self._save(core)
-        try:
-            core.step(t, h)
-            total = self._total(core)
-            if total - total == 0.0:
-                return True
+        save = core._save_step
+        numbers = core._step_numbers
+        total = core._step_total
+        refuse = self._refuse_step
+        if core._STEP_LISTS:
+            def checked_step(t, h):
+                saved = save(core)
+                try:
+                    core.step(t, h)
+                    value = total(core)
+                    if value - value == 0.0:
+                        return True
+                except KeyboardInterrupt as error:
+                    return refuse(t, h, saved, error)
+                except Exception as error:
+                    return refuse(t, h, saved, error)
+                return refuse(t, h, saved, None)
+        else:
+            def checked_step(t, h):
+                saved = save(core)
+                try:
+                    core.step(t, h)
+                    value = sum(numbers(core))
+                    if value - value == 0.0:
+                        return True
+                except KeyboardInterrupt as error:
+                    return refuse(t, h, saved, error)
+                except Exception as error:
+                    return refuse(t, h, saved, error)
+                return refuse(t, h, saved, None)
+        return checked_step
+
+    def _refuse_step(self, t, h, saved, error):
+        """Put the state back after a step that failed (``error``) or whose result is not finite."""
+        if error is None:
             message = self._result_problem(t, h)
-        except KeyboardInterrupt:
+        elif isinstance(error, KeyboardInterrupt):
             # A Ctrl-C that lands in the FMU's Python code (a Python host shares
             # its interpreter): pythonfmu would make it fmi2Fatal and release
             # the instance.  Refuse the step instead; the message starts with
             # "KeyboardInterrupt" so that a Python master can stop as interrupted.
             message = (f"KeyboardInterrupt (Ctrl-C) during doStep(t = {t!r}, h = {h!r}): "
                        "the step was not completed; the state is unchanged")
-        except Exception as error:
+        else:
             message = (f"doStep(t = {t!r}, h = {h!r}) failed: {type(error).__name__}: {error}; "
                        "the step was not taken and the state is unchanged")
-        core.restore_step(saved)
+        self.core.restore_step(saved)
         self.log(message, Fmi2Status.error)
         return False
 

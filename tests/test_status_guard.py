@@ -255,7 +255,8 @@ _SHORT_WAY = textwrap.dedent(r'''
     # An exception that escapes do_step (not an Exception: those it reports itself).
     def escape(self, t, h):
         raise SystemExit("left the step")
-    adapter.CoreSlave.do_step = adapter.CoreSlave._step = escape
+    adapter.CoreSlave.do_step = escape
+    adapter.CoreSlave._checked_step = lambda self: lambda t, h: escape(self, t, h)
     fresh, fresh_log = instance(open_folder, "fresh")
     report["escaped"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)
     report["after_escape"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)

@@ -59,6 +59,7 @@ class Core:
             summed = operator.attrgetter(*numbers)
             if len(numbers) == 1:
                 summed = (lambda core, _get=summed: (_get(core),))
+            cls._step_numbers = staticmethod(summed)
             if not cls._STEP_LISTS:
                 cls._step_total = staticmethod(lambda core, _get=summed: sum(_get(core)))
             elif len(cls._STEP_LISTS) == 1:
