@@ -16,6 +16,7 @@ import json
 import math
 import operator
 import sys
+import weakref
 from itertools import repeat
 import threading
 from xml.etree.ElementTree import Element, SubElement
@@ -392,6 +393,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
             self.log(text, Fmi2Status.error)
             raise
         self._set_limits()
+        self._retake()
 
     # Set from the parameters at exitInitializationMode (or at the first step
     # of an instance that was given a state instead).
@@ -443,43 +445,63 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         """The function ``_step(t, h)``: take the step; refuse it, with the state unchanged, if its
         result is not finite.
 
-        The check is one sum over every input, output and step state of the
-        core (``Core.step_total``): finite exactly when they all are.  A
-        closure over the core's bound functions, since the entry library calls
-        it on every communication step (``core.step`` is looked up on each
-        call, so that a core's step can be replaced, as the tests do).
+        The check is one sum over every output, step state and Real input of
+        the core, taken after the step (``Core.snapshot``): finite exactly when
+        they all are.  That tuple is also what a refused step puts back, so an
+        accepted step costs one attrgetter call and one sum.  A closure, since
+        the entry library calls it on every communication step (``core.step``
+        is looked up on each call, so that a core's step can be replaced, as
+        the tests do).
         """
         core = self.core
-        save = core._save_step
-        numbers = core._step_numbers
-        total = core._step_total
-        refuse = self._refuse_step
-        if core._STEP_LISTS:
+        numbers = core._numbers
+        step_list = core._step_list
+        # Weakly: the instance holds the closure, which would otherwise hold the
+        # instance in a reference cycle (freed only by the garbage collector).
+        refuse_step = weakref.WeakMethod(self._refuse_step)
+
+        def refuse(t, h, saved, error):
+            return refuse_step()(t, h, saved, error)
+
+        last = None
+
+        def retake():
+            """The state changed otherwise (initialisation, a restored state): snapshot it."""
+            nonlocal last
+            last = core.snapshot()
+
+        if step_list is None:
             def checked_step(t, h):
-                saved = save(core)
+                nonlocal last
                 try:
                     core.step(t, h)
-                    value = total(core)
-                    if value - value == 0.0:
+                    values = numbers(core)
+                    total = sum(values)
+                    if total - total == 0.0:
+                        last = (values, None)
                         return True
                 except KeyboardInterrupt as error:
-                    return refuse(t, h, saved, error)
+                    return refuse(t, h, last, error)
                 except Exception as error:
-                    return refuse(t, h, saved, error)
-                return refuse(t, h, saved, None)
+                    return refuse(t, h, last, error)
+                return refuse(t, h, last, None)
         else:
             def checked_step(t, h):
-                saved = save(core)
+                nonlocal last
                 try:
                     core.step(t, h)
-                    value = sum(numbers(core))
-                    if value - value == 0.0:
+                    values = numbers(core)
+                    items = step_list(core)
+                    total = sum(values) + sum(items)
+                    if total - total == 0.0:
+                        last = (values, items)
                         return True
                 except KeyboardInterrupt as error:
-                    return refuse(t, h, saved, error)
+                    return refuse(t, h, last, error)
                 except Exception as error:
-                    return refuse(t, h, saved, error)
-                return refuse(t, h, saved, None)
+                    return refuse(t, h, last, error)
+                return refuse(t, h, last, None)
+        self._retake = retake
         return checked_step
 
     def _refuse_step(self, t, h, saved, error):
@@ -496,7 +518,8 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         else:
             message = (f"doStep(t = {t!r}, h = {h!r}) failed: {type(error).__name__}: {error}; "
                        "the step was not taken and the state is unchanged")
-        self.core.restore_step(saved)
+        if saved is not None:
+            self.core.restore_step(saved)
         self.log(message, Fmi2Status.error)
         return False
 
@@ -507,7 +530,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         if bad is not None:
             return (f"input {bad[0]} = {bad[1]!r} at t = {t!r} is not finite; "
                     "the step was not taken and the state is unchanged")
-        values = [(name, getattr(core, name)) for name in core._STEP_NAMES]
+        values = [(name, getattr(core, name)) for name in core._RESTORED + tuple(core._STEP_LISTS)]
         for name, value in values:
             items = value if isinstance(value, list) else (value,)
             if any(isinstance(x, float) and not math.isfinite(x) for x in items):
@@ -593,6 +616,8 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         self._time = state["time"]
         self._terminated = state["terminated"]
         self._span_limit = None  # from the restored parameters, at the next step
+        if self.core.initialized:
+            self._retake()
 
     @classmethod
     def _fmu_state_from_bytes(cls, data):

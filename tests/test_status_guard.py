@@ -256,7 +256,12 @@ _SHORT_WAY = textwrap.dedent(r'''
     def escape(self, t, h):
         raise SystemExit("left the step")
     adapter.CoreSlave.do_step = escape
-    adapter.CoreSlave._checked_step = lambda self: lambda t, h: escape(self, t, h)
+    checked_step = adapter.CoreSlave._checked_step
+
+    def escaping_step(self):
+        checked_step(self)
+        return lambda t, h: escape(self, t, h)
+    adapter.CoreSlave._checked_step = escaping_step
     fresh, fresh_log = instance(open_folder, "fresh")
     report["escaped"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)
     report["after_escape"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)

@@ -32,11 +32,11 @@ class Core:
 
     SPEC = None
     _REAL_INPUTS = ()
-    #: Attributes besides the outputs that ``step`` changes (floats, ints, or
-    #: lists that ``step`` replaces rather than changes in place): with the
-    #: outputs, what :meth:`save_step` keeps and :meth:`restore_step` puts back.
+    #: Attributes besides the outputs that ``step`` changes (floats, ints, or a
+    #: list that ``step`` replaces rather than changes in place): with the
+    #: outputs, what :meth:`snapshot` keeps and :meth:`restore_step` puts back.
     _STEP_STATE = ()
-    #: Of ``_STEP_STATE``, the lists of floats: :meth:`step_total` sums them too.
+    #: Of ``_STEP_STATE``, the list of floats (at most one): summed too.
     _STEP_LISTS = ()
 
     def __init_subclass__(cls, **kwargs):
@@ -49,27 +49,17 @@ class Core:
                 cls._input_sum = staticmethod(getter)
             elif getter is not None:
                 cls._input_sum = staticmethod(lambda core, _get=getter: sum(_get(core)))
-            outputs = tuple(v.name for v in cls.SPEC.outputs)
-            cls._STEP_NAMES = outputs + tuple(cls._STEP_STATE)
-            # Always a tuple (attrgetter gives one only for two or more names).
-            cls._save_step = staticmethod(operator.attrgetter(*cls._STEP_NAMES) if len(cls._STEP_NAMES) > 1
-                                             else lambda core, _name=cls._STEP_NAMES[0]: (getattr(core, _name),))
-            numbers = cls._REAL_INPUTS + tuple(v.name for v in cls.SPEC.outputs if v.type == "Real") + tuple(
-                name for name in cls._STEP_STATE if name not in cls._STEP_LISTS)
-            summed = operator.attrgetter(*numbers)
-            if len(numbers) == 1:
-                summed = (lambda core, _get=summed: (_get(core),))
-            cls._step_numbers = staticmethod(summed)
-            if not cls._STEP_LISTS:
-                cls._step_total = staticmethod(lambda core, _get=summed: sum(_get(core)))
-            elif len(cls._STEP_LISTS) == 1:
-                cls._step_total = staticmethod(
-                    lambda core, _get=summed, _list=operator.attrgetter(cls._STEP_LISTS[0]): sum(
-                        _get(core), sum(_list(core))))
-            else:
-                lists = operator.attrgetter(*cls._STEP_LISTS)
-                cls._step_total = staticmethod(
-                    lambda core, _get=summed, _lists=lists: sum(_get(core), sum(map(sum, _lists(core)))))
+            lists = tuple(cls._STEP_LISTS)
+            if len(lists) > 1:
+                raise TypeError(f"{cls.__name__}: at most one list in _STEP_LISTS")
+            cls._RESTORED = tuple(v.name for v in cls.SPEC.outputs) + tuple(
+                name for name in cls._STEP_STATE if name not in lists)
+            # Every number a step changes, then the Real inputs: one C call, one tuple.
+            names = cls._RESTORED + cls._REAL_INPUTS
+            # attrgetter gives a tuple for two or more names (an output and an input at least).
+            cls._numbers = staticmethod(operator.attrgetter(*names) if len(names) > 1
+                                        else lambda core, _name=names[0]: (getattr(core, _name),))
+            cls._step_list = staticmethod(operator.attrgetter(lists[0])) if lists else None
 
     def __init__(self, **values):
         for var in self.SPEC.variables:
@@ -156,23 +146,33 @@ class Core:
                 return name, value
         return None
 
-    def save_step(self):
-        """What ``step`` changes, as a tuple for :meth:`restore_step`."""
-        return self._save_step(self)
+    def snapshot(self):
+        """What ``step`` changes, and the Real inputs: ``(numbers, list or None)``.
 
-    def restore_step(self, saved):
-        """Undo a ``step``: put back what :meth:`save_step` returned before it."""
-        for name, value in zip(self._STEP_NAMES, saved):
-            setattr(self, name, value)
-
-    def step_total(self):
-        """The sum of every Real input, output and step state (set per subclass).
-
-        One number that is finite exactly when all of them are (barring an
-        overflow of the sum itself, which is then refused too): the FMU
-        adapter's check after each step.
+        The numbers are the outputs and the step state (``_RESTORED``) followed
+        by the Real inputs; a step state that is a list comes apart (a step
+        replaces it, never changes it in place, so the reference is a copy).
         """
-        return self._step_total(self)
+        return self._numbers(self), (self._step_list(self) if self._step_list is not None else None)
+
+    @staticmethod
+    def snapshot_total(snapshot):
+        """The sum of every number in a :meth:`snapshot`: finite exactly when all of them are.
+
+        (Barring an overflow of the sum itself, beyond 1.8e308, which counts as
+        not finite too.)  The FMU adapter's one check after each step.
+        """
+        numbers, values = snapshot
+        total = sum(numbers)
+        return total + sum(values) if values is not None else total
+
+    def restore_step(self, snapshot):
+        """Undo a ``step``: put back the outputs and step state of a :meth:`snapshot` (not the inputs)."""
+        numbers, values = snapshot
+        for name, value in zip(self._RESTORED, numbers):
+            setattr(self, name, value)
+        if values is not None:
+            setattr(self, self._STEP_LISTS[0], values)
 
     def get_state(self):
         """A deep, JSON-compatible copy of the complete state."""
