@@ -291,23 +291,23 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
       ``fatal_error``, which Python code cannot raise; the return value of
       every callback but ``do_step`` is ignored.
 
-    So a step that cannot be taken (non-finite input, non-finite time, a
-    step size that is not finite and > 0 or that would need more than
-    :data:`MAX_INTERNAL_STEPS` internal steps, doStep before
-    exitInitializationMode, an exception inside the core, a Ctrl-C) returns
-    False with an error-level message in the FMI log, and the instance
-    stays usable: for the checks made before the step, its state is
-    unchanged, so a master may retry, or restore a saved state
-    (fmi2SetFMUstate) and retry.  Invalid parameters (or a non-finite start
-    time) make exitInitializationMode raise, after an error-level message
-    naming each parameter and its allowed range.  On Linux the FMU's entry
-    library (``status_guard.c``) turns these into the statuses FMI 2.0
-    means: the refused step into **fmi2Error**, the raise into
-    **fmi2Error** with every later call on that instance refused but
-    fmi2FreeInstance.  pythonfmu passes messages to the logger callback
-    only when the FMU was instantiated with loggingOn = fmi2True (and,
-    after fmi2SetDebugLogging with categories, only those; ours use
-    ``logStatusError``); nothing is printed.
+    So a step that cannot be taken (a non-finite input or result, a
+    non-finite time, a step size that is not finite and > 0 or that would
+    need more than :data:`MAX_INTERNAL_STEPS` internal steps, a time before
+    the end of the last step, doStep before exitInitializationMode or after
+    fmi2Terminate, an exception inside the core, a Ctrl-C) returns False with
+    an error-level message in the FMI log, and the instance stays usable
+    with its state unchanged, so a master may retry, or restore a saved
+    state (fmi2SetFMUstate) and retry.  Invalid parameters (or a non-finite
+    start time) make exitInitializationMode raise, after an error-level
+    message naming each parameter and its allowed range.  On Linux the FMU's
+    entry library (``status_guard.c``) turns these into the statuses FMI 2.0
+    means: the refused step into **fmi2Error**, the raise into **fmi2Error**
+    with every later call on that instance refused but fmi2FreeInstance; it
+    also passes the error-level messages to the host's logger whatever
+    loggingOn says (through ``_error_sink``).  Without it, pythonfmu passes
+    messages only with loggingOn = fmi2True.  Nothing is printed.  See
+    docs/faults.md.
     """
 
     core_class = None

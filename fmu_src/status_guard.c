@@ -29,6 +29,17 @@
  * at once. The Python C API is found at run time in the process, like
  * pythonfmu's library needs it, so this library needs no Python headers.
  *
+ * It also refuses what pythonfmu would crash on or accept wrongly (docs/faults.md):
+ * a resource URI that is not a local file URI (decoded per RFC 8089 here), a
+ * missing slave script, fmi2ModelExchange, a NULL debug-logging category, a
+ * state that is not one of this model, doStep or a set after fmi2Terminate, a
+ * communication point that goes back. On the short way it checks each doStep
+ * call itself, from a mirror of the slave's state it refreshes after
+ * fmi2ExitInitializationMode, fmi2SetFMUstate and fmi2Reset, and calls the
+ * adapter's _step; when a check fails, the adapter's do_step says why. The
+ * adapter's error messages go to a list that is passed to the host's logger
+ * after each call, whatever loggingOn says.
+ *
  * Every other call is passed through unchanged. The FMI 2.0 types come from
  * the standard's own headers, fmi2Functions.h, as fmpy ships them.
  */
@@ -152,6 +163,7 @@ typedef struct {
     char *name;
     const char *failed_in;  /* set when the instance failed */
     int model_released;     /* the model reported fmi2Fatal: it has released its side */
+    unsigned long relayed;  /* messages of the model passed on */
     double last_successful; /* fmi2LastSuccessfulTime */
     double end;             /* where the last step ended: the next may not start before it */
     int initialized;        /* past fmi2ExitInitializationMode (until fmi2Reset), as the model's state says */
@@ -290,6 +302,7 @@ static void relay(fmi2ComponentEnvironment environment, fmi2String name, fmi2Sta
     if (instance == NULL || instance->host.logger == NULL || message == NULL)
         return;
     pass_on_errors(instance); /* the adapter's reasons come before pythonfmu's lines */
+    instance->relayed += 1;
     pass_on(&instance->host, name, status == fmi2Fatal ? fmi2Error : status,
             category != NULL ? category : "", message);
 }
@@ -721,7 +734,7 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
     char alias[64];
     instance->inner = model.fmi2Instantiate(name, type, guid, ascii_folder(folder, alias, sizeof alias),
                                             &instance->model, visible, logging_on);
-    if (instance->inner == NULL)
+    if (instance->inner == NULL && instance->relayed == 0) /* else pythonfmu's message says why */
         report(callbacks, name, "fmi2Instantiate: the model could not be started from %.600s "
                "(pythonfmu's messages, when loggingOn is fmi2True, say why)", folder);
     free(folder);
