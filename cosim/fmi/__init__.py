@@ -8,6 +8,6 @@ compile
     Compiling the project's C sources, with the FMI 2.0 headers that fmpy ships.
 """
 
-from .component import FmuComponent, extract_fmu, fmi2_callbacks
+from .component import FmuComponent, extract_fmu, fmi2_callbacks, missing_slave_script
 
-__all__ = ["FmuComponent", "extract_fmu", "fmi2_callbacks"]
+__all__ = ["FmuComponent", "extract_fmu", "fmi2_callbacks", "missing_slave_script"]
