@@ -1,15 +1,155 @@
-"""Figures of merit of a steering run (spec section 6)."""
+"""Figures of merit of a steering run: the vibration index and its band-pass.
+
+The band-pass is ``scipy.signal.butter(4, (15, 100), "bandpass",
+output="sos")`` run forwards and backwards as ``scipy.signal.sosfiltfilt``
+does (odd extension of 3 * (2 * sections + 1) samples at each end, initial
+states from ``sosfilt_zi``).  Importing ``scipy.signal`` costs about 0.6 s
+(it imports scipy.stats, scipy.interpolate, ...), three times the
+co-simulation of the parking scenario, so this module repeats
+``sosfiltfilt``'s few steps itself, with the filter coefficients and initial
+states of the default 1e-4 s step stored below (designed by scipy.signal for
+other steps), and runs the per-sample recursion in scipy's own compiled
+kernel.  The results are those of ``scipy.signal.sosfiltfilt`` bit for bit
+(a test checks it on a co-simulated trace).
+
+:class:`VibrationIndexStream` computes the same index from a trace given in
+pieces as a run goes, keeping only the forward-filtered samples of the
+metric's window, so that a long run needs no full-rate trace in memory.
+"""
 
 import numpy as np
 
-__all__ = ["VIBRATION_BAND_HZ", "VibrationIndexUnavailable", "vibration_index", "band_pass"]
+__all__ = ["VIBRATION_BAND_HZ", "VibrationIndexUnavailable", "vibration_index", "band_pass",
+           "butter_band_pass", "sosfiltfilt", "VibrationIndexStream"]
 
 #: Pass band of the vibration index, Hz.
 VIBRATION_BAND_HZ = (15.0, 100.0)
 
+# scipy.signal.butter(4, (15.0, 100.0), btype="bandpass", fs=10000.0, output="sos")
+# and scipy.signal.sosfilt_zi of it, exactly (float.hex).  A test checks them against scipy.
+_STORED = {
+    (4, VIBRATION_BAND_HZ, 10000.0): (
+        [["0x1.fda875b7d59a3p-22", "0x1.fda875b7d59a3p-21", "0x1.fda875b7d59a3p-22",
+          "0x1.0000000000000p+0", "-0x1.ec1bd1f462a8ep+0", "0x1.d9596f25227a4p-1"],
+         ["0x1.0000000000000p+0", "0x1.0000000000000p+1", "0x1.0000000000000p+0",
+          "0x1.0000000000000p+0", "-0x1.f62edf80b763ap+0", "0x1.ee401da862dbbp-1"],
+         ["0x1.0000000000000p+0", "-0x1.0000000000000p+1", "0x1.0000000000000p+0",
+          "0x1.0000000000000p+0", "-0x1.fad5e71bb12dfp+0", "0x1.f5bf9c5929d52p-1"],
+         ["0x1.0000000000000p+0", "-0x1.0000000000000p+1", "0x1.0000000000000p+0",
+          "0x1.0000000000000p+0", "-0x1.fe8d357eb98b6p+0", "0x1.fd26a73774d23p-1"]],
+        [["0x1.c1f9e5d9f3a9bp-11", "-0x1.9ffd274cccac4p-11"],
+         ["0x1.dd70ea5c470c7p-1", "-0x1.ccdfd4faf3f9ap-1"],
+         ["-0x1.dde178c30145fp-1", "0x1.dde178c30145bp-1"],
+         ["-0x0.0p+0", "0x0.0p+0"]]),
+}
+_designs = {}
+
 
 class VibrationIndexUnavailable(ValueError):
     """A trace from which the vibration index cannot be computed (too coarse, too short)."""
+
+
+def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=4):
+    """``(sos, zi)``: scipy.signal's Butterworth band-pass in second-order sections and ``sosfilt_zi``.
+
+    Stored for the default step, designed by scipy.signal (imported then) for others.
+
+    Raises
+    ------
+    VibrationIndexUnavailable
+        When the band reaches the Nyquist frequency of ``sample_time``.
+    """
+    nyquist = 0.5 / sample_time
+    if band[1] >= nyquist:
+        raise VibrationIndexUnavailable(
+            f"the sample time {sample_time:g} s is too coarse for the {band[0]:g}-{band[1]:g} Hz band "
+            f"(it needs a step below {0.5 / band[1]:g} s)")
+    key = (order, tuple(band), 1.0 / sample_time)
+    found = _designs.get(key)
+    if found is None:
+        if key in _STORED:
+            sos, zi = (np.array([[float.fromhex(v) for v in row] for row in table]) for table in _STORED[key])
+        else:
+            from scipy.signal import butter, sosfilt_zi
+
+            sos = butter(order, band, btype="bandpass", fs=key[2], output="sos")
+            zi = sosfilt_zi(sos)
+        found = _designs[key] = (np.ascontiguousarray(sos, dtype=float), np.ascontiguousarray(zi, dtype=float))
+    return found
+
+
+def _padding(sos):
+    """sosfiltfilt's default odd-extension length for ``sos``."""
+    ntaps = 2 * len(sos) + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum()))
+    return 3 * ntaps
+
+
+_kernel = []
+
+
+def _sosfilt_kernel():
+    """scipy's compiled second-order-section recursion ``f(sos, x, zi)`` (in place), or None.
+
+    It lives in ``scipy.signal._sosfilt``; loading that extension module by
+    its file avoids running ``scipy/signal/__init__.py``.  Anything unexpected
+    gives None, and :func:`_sosfilt` then calls ``scipy.signal.sosfilt``, the
+    same recursion.
+    """
+    if not _kernel:
+        kernel = None
+        try:
+            import importlib.machinery
+            import importlib.util
+            import os
+            import sys
+
+            import scipy
+
+            module = sys.modules.get("scipy.signal._sosfilt")
+            if module is None:
+                folder = os.path.join(os.path.dirname(scipy.__file__), "signal")
+                for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+                    path = os.path.join(folder, "_sosfilt" + suffix)
+                    if os.path.isfile(path):
+                        spec = importlib.util.spec_from_file_location("scipy.signal._sosfilt", path)
+                        module = importlib.util.module_from_spec(spec)
+                        spec.loader.exec_module(module)
+                        break
+            kernel = getattr(module, "_sosfilt", None)
+        except Exception:
+            kernel = None
+        _kernel.append(kernel)
+    return _kernel[0]
+
+
+def _sosfilt(sos, x, zi):
+    """``scipy.signal.sosfilt(sos, x, zi=zi)`` for a 1-D float array; ``zi`` (sections x 2) is updated in place.
+
+    Returns the filtered copy of ``x``.
+    """
+    kernel = _sosfilt_kernel()
+    out = np.array(x, dtype=float, order="C", ndmin=2)
+    if kernel is not None:
+        state = zi.reshape(1, -1, 2)
+        kernel(sos, out, state)
+        return out[0]
+    from scipy.signal import sosfilt
+
+    y, final = sosfilt(sos, out[0], zi=zi)
+    zi[...] = final
+    return y
+
+
+def sosfiltfilt(sos, zi, x):
+    """``scipy.signal.sosfiltfilt(sos, x)`` (default odd padding), given ``zi = sosfilt_zi(sos)``."""
+    x = np.asarray(x, dtype=float)
+    edge = _padding(sos)
+    if len(x) <= edge:
+        raise ValueError(f"The length of the input vector x must be greater than padlen, which is {edge}.")
+    ext = np.concatenate((2 * x[:1] - x[edge:0:-1], x, 2 * x[-1:] - x[-2:-(edge + 2):-1]))
+    y = _sosfilt(sos, ext, zi * ext[:1])
+    y = _sosfilt(sos, y[::-1], zi * y[-1:])
+    return y[::-1][edge:-edge]
 
 
 def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=4):
@@ -18,21 +158,14 @@ def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=4):
     ``scipy.signal.butter(order, band, "bandpass")`` run forwards and
     backwards (``sosfiltfilt``), so the filtered signal has no phase lag.
     """
-    from scipy.signal import butter, sosfiltfilt
-
-    nyquist = 0.5 / sample_time
-    if band[1] >= nyquist:
-        raise VibrationIndexUnavailable(
-            f"the sample time {sample_time:g} s is too coarse for the {band[0]:g}-{band[1]:g} Hz band "
-            f"(it needs a step below {0.5 / band[1]:g} s)")
-    sos = butter(order, band, btype="bandpass", fs=1.0 / sample_time, output="sos")
+    sos, zi = butter_band_pass(sample_time, band, order)
     signal = np.asarray(signal, dtype=float)
     # sosfiltfilt pads with 3 * (2 * sections + 1) samples each side and needs more than that.
     needed = 3 * (2 * len(sos) + 1) + 1
     if len(signal) < needed:
         raise VibrationIndexUnavailable(f"{len(signal)} samples are too few for the zero-phase band-pass "
                                         f"(it needs {needed}): run longer")
-    return sosfiltfilt(sos, signal)
+    return sosfiltfilt(sos, zi, signal)
 
 
 def vibration_index(time, tau_s, stop_time):
@@ -61,3 +194,124 @@ def vibration_index(time, tau_s, stop_time):
     filtered = band_pass(tau_s, sample_time)
     window = time >= stop_time / 3.0
     return float(np.sqrt(np.mean(filtered[window] ** 2)))
+
+
+class VibrationIndexStream:
+    """The vibration index and max |tau_s| of a run from its ``tau_s`` trace given in pieces.
+
+    Equal, bit for bit, to :func:`vibration_index` of the whole trace
+    (``time = start + k * step``, the last sample at ``stop_time``): the
+    forward pass of the zero-phase filter runs on each piece as it comes
+    (the recursion is causal), keeping only its output over the window
+    ``t >= stop_time / 3`` and the end padding; the backward pass runs at
+    the end over that part only, which is all the window's values depend on.
+    Memory: 8 bytes per step of the window, nothing else that grows.
+
+    Parameters
+    ----------
+    start_time, stop_time, step : float
+    n_steps : int
+        Steps of a completed run; the trace then has ``n_steps + 1`` samples.
+    """
+
+    def __init__(self, start_time, stop_time, step, n_steps):
+        self.start_time, self.stop_time, self.step, self.n_steps = start_time, stop_time, step, n_steps
+        self.count = 0
+        self.max_abs = float("nan")
+        self.problem = None
+        n = n_steps + 1
+        # vibration_index(times - start_time, tau_s, stop_time - start_time), with
+        # times = start_time + k * step and the last one min(.., stop_time), as the master's.
+        last = min(start_time + n_steps * step, stop_time) - start_time
+        if n < 2:
+            self.problem = f"{n} samples are too few for the vibration index: run longer"
+            return
+        try:
+            self.sos, zi = butter_band_pass(last / n_steps)
+        except VibrationIndexUnavailable as problem:
+            self.problem = str(problem)
+            return
+        self.zi = zi
+        self.edge = _padding(self.sos)
+        needed = 3 * (2 * len(self.sos) + 1) + 1
+        if n < needed:
+            self.problem = (f"{n} samples are too few for the zero-phase band-pass (it needs {needed}): "
+                            "run longer")
+            return
+        threshold = (stop_time - start_time) / 3.0
+        k0 = int(threshold / step)
+        k0 = max(0, min(k0 - 2, n - 1))
+        while k0 < n - 1 and self._time(k0) < threshold:
+            k0 += 1
+        while k0 > 0 and self._time(k0 - 1) >= threshold:
+            k0 -= 1
+        self.k0 = k0 if self._time(k0) >= threshold else n
+        self.pieces = []        # the samples until there are edge + 1, for the left padding
+        self.state = None       # the forward pass's filter state once it runs
+        self.kept = np.empty(n - self.k0 + self.edge)   # forward output over the window and the right padding
+        self.tail = np.empty(0)  # the last edge + 1 samples, for the right padding
+
+    def _time(self, k):
+        t = self.start_time + k * self.step
+        if k == self.n_steps:
+            t = min(t, self.stop_time)
+        return t - self.start_time
+
+    def feed(self, values):
+        """The next samples of the trace (a float array)."""
+        values = np.asarray(values, dtype=float)
+        if not len(values):
+            return
+        finite = values[np.isfinite(values)]
+        if len(finite):
+            largest = float(np.abs(finite).max())
+            if not self.max_abs >= largest:  # also when max_abs is still NaN
+                self.max_abs = largest
+        first = self.count
+        self.count += len(values)
+        if self.problem is not None:
+            return
+        if self.count > self.n_steps + 1:
+            self.problem = "the trace is longer than the run"
+            return
+        self.tail = np.concatenate((self.tail, values))[-(self.edge + 1):]
+        if self.state is None:
+            self.pieces.append(values)
+            if self.count <= self.edge:
+                return
+            values, first, self.pieces = np.concatenate(self.pieces), 0, None
+            left = 2 * values[:1] - values[self.edge:0:-1]
+            self.state = self.zi * left[:1]
+            _sosfilt(self.sos, left, self.state)
+        self._forward(first, values)
+
+    def _forward(self, first, values):
+        y = _sosfilt(self.sos, values, self.state)
+        start = max(first, self.k0)
+        if start < first + len(y):
+            self.kept[start - self.k0:first + len(y) - self.k0] = y[start - first:]
+
+    def result(self, completed=True):
+        """``(vibration index or None, max |tau_s|, note or None)`` as :func:`cosim.scenarios.tau_s_metrics`."""
+        if not completed:
+            return None, self.max_abs, None
+        if self.problem is None and self.count != self.n_steps + 1:
+            self.problem = f"the trace has {self.count} samples, not {self.n_steps + 1}"
+        if self.problem is not None:
+            return None, self.max_abs, f"no vibration index: {self.problem}"
+        edge, tail = self.edge, self.tail
+        right = 2 * tail[-1:] - tail[-2:-(edge + 2):-1]
+        n_window = self.n_steps + 1 - self.k0
+        kept = self.kept
+        kept[n_window:] = _sosfilt(self.sos, right, self.state)
+        state = self.zi * kept[-1:]
+        # Backward pass from the end down to the window's start, in pieces, in place.
+        chunk = 1 << 16
+        upto = len(kept)
+        while upto > 0:
+            lower = max(0, upto - chunk)
+            kept[lower:upto] = _sosfilt(self.sos, kept[lower:upto][::-1], state)[::-1]
+            upto = lower
+        window = kept[:n_window]
+        np.multiply(window, window, out=window)
+        return float(np.sqrt(np.mean(window))), self.max_abs, None

@@ -1,0 +1,103 @@
+"""The vibration index's band-pass: scipy.signal's definition, computed without importing scipy.signal."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from cosim import metrics
+from cosim.metrics import VibrationIndexStream, VibrationIndexUnavailable, band_pass, vibration_index
+from cosim.monolithic import simulate_monolithic
+from cosim.paper import TABLE_IV
+
+
+@pytest.fixture(scope="module")
+def vibrating_trace():
+    """tau_s of the parking scenario with Table IV controller 2 (which vibrates), every step."""
+    run = simulate_monolithic("parking", sections=TABLE_IV[2])
+    return run["time"], run["tau_s"]
+
+
+def reference_index(time, tau_s, stop_time, sample_time):
+    sos = scipy.signal.butter(4, (15.0, 100.0), btype="bandpass", fs=1.0 / sample_time, output="sos")
+    filtered = scipy.signal.sosfiltfilt(sos, tau_s)
+    return filtered, float(np.sqrt(np.mean(filtered[time >= stop_time / 3.0] ** 2)))
+
+
+def test_stored_filter_is_scipys_butterworth_design_exactly():
+    sos, zi = metrics.butter_band_pass(1e-4)
+    expected = scipy.signal.butter(4, (15.0, 100.0), btype="bandpass", fs=10000.0, output="sos")
+    assert sos.tobytes() == expected.tobytes()
+    assert zi.tobytes() == scipy.signal.sosfilt_zi(expected).tobytes()
+
+
+@pytest.mark.parametrize("sample_time", [1e-4, 2.5e-4])
+def test_band_pass_equals_scipy_sosfiltfilt_bit_for_bit_on_a_cosimulated_trace(vibrating_trace, sample_time):
+    time, tau_s = vibrating_trace
+    expected, _ = reference_index(time, tau_s, 4.0, sample_time)
+    assert band_pass(tau_s, sample_time).tobytes() == expected.tobytes()
+
+
+def test_vibration_index_equals_the_scipy_definition_bit_for_bit(vibrating_trace):
+    time, tau_s = vibrating_trace
+    _, expected = reference_index(time, tau_s, 4.0, 1e-4)
+    assert vibration_index(time, tau_s, 4.0) == expected
+    assert expected == 0.19681695235124005  # the value before this module stopped importing scipy.signal
+
+
+def test_the_filter_falls_back_to_scipy_signal_without_the_compiled_kernel(vibrating_trace, monkeypatch):
+    time, tau_s = vibrating_trace
+    monkeypatch.setattr(metrics, "_kernel", [None])
+    expected, index = reference_index(time, tau_s, 4.0, 1e-4)
+    assert band_pass(tau_s, 1e-4).tobytes() == expected.tobytes()
+    assert vibration_index(time, tau_s, 4.0) == index
+
+
+@pytest.mark.parametrize("piece", [1, 13, 2000, 50_000])
+def test_streamed_index_equals_the_whole_trace_index_bit_for_bit(vibrating_trace, piece):
+    time, tau_s = vibrating_trace
+    stream = VibrationIndexStream(0.0, 4.0, 1e-4, len(tau_s) - 1)
+    for start in range(0, len(tau_s), piece):
+        stream.feed(tau_s[start:start + piece])
+    index, max_abs, note = stream.result()
+    assert index == vibration_index(time, tau_s, 4.0) and note is None
+    assert max_abs == float(np.abs(tau_s).max())
+    # it keeps the window's samples only, not the whole trace
+    assert len(stream.kept) < 0.7 * len(tau_s)
+
+
+def test_streamed_index_with_a_start_time_and_a_short_last_step():
+    rng = np.random.default_rng(1)
+    start, stop, step = 0.5, 1.73, 1e-4
+    n = int(np.ceil((stop - start) / step - 1e-9))
+    times = start + np.arange(n + 1) * step
+    times[-1] = min(times[-1], stop)
+    tau_s = np.sin(2 * np.pi * 40 * times) + 0.1 * rng.standard_normal(n + 1)
+    stream = VibrationIndexStream(start, stop, step, n)
+    for k in range(0, n + 1, 777):
+        stream.feed(tau_s[k:k + 777])
+    assert stream.result()[0] == vibration_index(times - start, tau_s, stop - start)
+
+
+def test_streamed_index_says_why_there_is_none():
+    coarse = VibrationIndexStream(0.0, 4.0, 0.01, 400)
+    coarse.feed(np.zeros(401))
+    assert coarse.result()[2].startswith("no vibration index: the sample time 0.01 s is too coarse")
+    short = VibrationIndexStream(0.0, 0.002, 1e-4, 20)
+    short.feed(np.zeros(21))
+    assert "too few for the zero-phase band-pass" in short.result()[2]
+    with pytest.raises(VibrationIndexUnavailable, match="too few"):
+        vibration_index(np.arange(21) * 1e-4, np.zeros(21), 0.002)
+    unfinished = VibrationIndexStream(0.0, 4.0, 1e-4, 40000)
+    unfinished.feed(np.array([1.0, -3.0, np.nan]))
+    assert unfinished.result(completed=False) == (None, 3.0, None)
+
+
+def test_computing_the_index_does_not_import_scipy_signal():
+    code = ("import sys, numpy as np; from cosim.metrics import vibration_index; "
+            "t = np.arange(4001) * 1e-4; vibration_index(t, np.sin(300 * t), 0.4); "
+            "print('scipy.signal' in sys.modules)")
+    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert found.stdout.strip() == "False"
