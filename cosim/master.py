@@ -28,6 +28,7 @@ else through ctypes, with the same results.
 """
 
 import ctypes
+import functools
 import math
 import time
 from array import array
@@ -44,7 +45,13 @@ __all__ = [
     "parse_connection",
     "Master",
     "RunResult",
+    "Recorder",
+    "RecordingError",
+    "read_result",
+    "step_end",
     "ALGORITHMS",
+    "FORMATS",
+    "MAX_STEPS",
 ]
 
 ALGORITHMS = ("gauss-seidel", "jacobi")
@@ -89,6 +96,31 @@ def parse_connection(text):
     return Connection(source, output, target, input_)
 
 
+#: At most this many communication steps in one run (a step count is checked before anything runs).
+MAX_STEPS = 100_000_000
+
+#: Result file formats, by file suffix.
+FORMATS = {"csv": ".csv", "mat": ".mat", "parquet": ".parquet"}
+
+#: Recorded values (rows x columns) and traced samples kept in memory by default
+#: when they are also streamed to a file or consumed: 32 MB of doubles each.
+KEEP_VALUES = 4_000_000
+
+#: Buckets of the run's preview (the min/max envelope a plot draws): more than a figure's pixel columns.
+PREVIEW_BUCKETS = 2000
+
+
+class RecordingError(OSError):
+    """The result file could not be written (e.g. a full disk); the rows written before are complete."""
+
+
+def step_end(start_time, stop_time, step, n_steps, i):
+    """The time at the end of step ``i`` of ``n_steps``: ``t + h``, the last step landing on ``stop_time``."""
+    t = start_time + i * step
+    h = step if i < n_steps - 1 else stop_time - t
+    return t + h
+
+
 @dataclass
 class RunResult:
     """What a run produced.
@@ -97,7 +129,9 @@ class RunResult:
     ----------
     data : numpy structured array
         ``time`` and each recorded variable (``"instance.variable"``), at the
-        output interval, up to where the run stopped.
+        output interval, up to where the run stopped.  When the rows were
+        streamed to a file and are too many to keep (see ``keep`` of
+        :meth:`Master.run`), they are read back from the file on first use.
     status : {"completed", "diverged", "failed", "interrupted"}
     diverged_at : float or None
         Time of the step at which divergence was detected.
@@ -105,10 +139,17 @@ class RunResult:
         Why the run stopped early.
     traces : dict
         Full-rate (every communication step) trace of each watched variable,
-        ``{"instance.variable": (time, values)}``, for the metrics.
+        ``{"instance.variable": (time, values)}``, for the metrics; without
+        the variables whose trace went to a consumer and was too long to keep.
+    preview : numpy structured array
+        The recorded columns decimated to at most ``2 * PREVIEW_BUCKETS`` rows
+        for a figure: the minimum and the maximum of each column over each
+        bucket of rows, at the time of the bucket's first row (the rows
+        themselves when they are few).
+    csv_path : Path or None
+        The result file (of any format) the rows were streamed to.
     """
 
-    data: np.ndarray
     status: str
     stop_time: float
     step: float
@@ -119,6 +160,14 @@ class RunResult:
     reason: str | None = None
     traces: dict = field(default_factory=dict)
     csv_path: Path | None = None
+    preview: np.ndarray | None = None
+    _data: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def data(self):
+        if self._data is None and self.csv_path is not None:
+            self._data = read_result(self.csv_path)
+        return self._data
 
     @property
     def diverged(self):
@@ -129,33 +178,355 @@ class RunResult:
         return self.status == "completed"
 
 
-class _CsvWriter:
-    """Appends rows to an fmpy-compatible CSV as the run goes.
+def read_result(path):
+    """A result file (CSV, MAT or Parquet, by its suffix) as a numpy structured array."""
+    path = Path(path)
+    if path.suffix == ".mat":
+        from scipy.io import loadmat
 
-    ``rows`` is a flat buffer of rows of ``width`` values, of which
-    ``columns`` are written, under ``names``.
+        found = loadmat(str(path), squeeze_me=True, chars_as_strings=True)
+        names = ["time"] + [str(name) for name in np.atleast_1d(found["signal_names"])]
+        columns = [np.atleast_1d(found[_mat_name(name)]).astype(float) for name in names]
+    elif path.suffix == ".parquet":
+        import pyarrow.parquet
+
+        table = pyarrow.parquet.read_table(str(path))
+        names = table.column_names
+        columns = [table.column(name).to_numpy() for name in names]
+    else:
+        with open(path) as handle:
+            names = [name.strip().strip('"') for name in handle.readline().rstrip("\n").split(",")]
+            block = np.loadtxt(handle, delimiter=",", ndmin=2).reshape(-1, len(names))
+        columns = [block[:, j] for j in range(len(names))]
+    data = np.empty(len(columns[0]) if columns else 0, dtype=[(name, "f8") for name in names])
+    for name, column in zip(names, columns):
+        data[name] = column
+    return data
+
+
+def _mat_name(name):
+    """The MAT-file variable of a signal: ``plant.tau_s`` -> ``plant_tau_s`` (MATLAB names have no dots)."""
+    return name.replace(".", "_")
+
+
+class _CsvWriter:
+    """Streams rows to an fmpy-compatible CSV, a chunk of rows formatted at a time.
+
+    The text is that of ``np.savetxt(fmt="%.17g", delimiter=",")`` (Python's
+    ``%`` formatting of each double, 17 significant digits: every value reads
+    back exactly).  A failed write (e.g. a full disk) cuts the file after
+    the last complete row and raises :class:`RecordingError`.
     """
 
-    def __init__(self, path, names, width, columns):
+    def __init__(self, path, names):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.file = open(self.path, "w", newline="")
-        self.file.write(",".join(f'"{name}"' for name in names) + "\n")
-        self.width, self.columns = width, columns
-        self.written = 0
+        self.file = open(self.path, "wb", buffering=0)
+        self.size = 0
+        self.width = len(names)
+        self._write((",".join(f'"{name}"' for name in names) + "\n").encode())
 
-    def append(self, rows):
-        """Write the rows of ``rows`` not yet written."""
-        width = self.width
-        upto = len(rows) // width
-        if upto > self.written:
-            block = np.frombuffer(rows, dtype=float)[self.written * width:upto * width].reshape(-1, width)
-            np.savetxt(self.file, block[:, self.columns], fmt="%.17g", delimiter=",")
-            self.file.flush()
-            self.written = upto
+    def append(self, block):
+        """Write the rows of the 2-D float array ``block``."""
+        if len(block):
+            line = ",".join(["%.17g"] * self.width) + "\n"
+            self._write(((line * len(block)) % tuple(block.ravel().tolist())).encode())
+
+    def _write(self, data):
+        view = memoryview(data)
+        done = 0
+        try:
+            while done < len(view):
+                done += self.file.write(view[done:])
+        except OSError as error:
+            complete = data.rfind(b"\n", 0, done) + 1
+            try:
+                self.file.truncate(self.size + complete)
+            except OSError:
+                pass
+            self.size += complete
+            raise RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}") from None
+        self.size += len(data)
 
     def close(self):
         self.file.close()
+
+
+class _ParquetWriter:
+    """Streams rows to a Parquet file (pyarrow), a row group per 65536 rows."""
+
+    group = 65536
+
+    def __init__(self, path, names):
+        import pyarrow
+        import pyarrow.parquet
+
+        self.path, self.names, self.pyarrow = Path(path), list(names), pyarrow
+        schema = pyarrow.schema([(name, pyarrow.float64()) for name in self.names])
+        try:
+            self.writer = pyarrow.parquet.ParquetWriter(str(self.path), schema)
+        except OSError as error:
+            raise RecordingError(getattr(error, "errno", None) or 0, f"cannot write {self.path}: {error}") from None
+        self.pending = []
+        self.rows = 0
+
+    def append(self, block):
+        if len(block):
+            self.pending.append(block.copy())
+            self.rows += len(block)
+            if self.rows >= self.group:
+                self._flush()
+
+    def _flush(self):
+        if not self.pending:
+            return
+        block = np.concatenate(self.pending)
+        self.pending, self.rows = [], 0
+        table = self.pyarrow.table({name: block[:, j] for j, name in enumerate(self.names)})
+        try:
+            self.writer.write_table(table)
+        except OSError as error:
+            raise RecordingError(getattr(error, "errno", None) or 0, f"cannot write {self.path}: {error}") from None
+
+    def close(self):
+        try:
+            self._flush()
+        finally:
+            self.writer.close()
+
+
+class _MatWriter:
+    """Writes the kept rows as a MAT file (scipy.io.savemat, version 5) when the run ends.
+
+    One column vector per signal (``time``, ``plant_tau_s``, ...) and
+    ``signal_names``, a cell array of the signals' own names.
+    """
+
+    needs_rows = True
+
+    def __init__(self, path, names):
+        self.path, self.names = Path(path), list(names)
+        self.path.write_bytes(b"")  # fail now, not at the end, if the folder cannot be written
+
+    def append(self, block):
+        pass
+
+    def write(self, data):
+        from scipy.io import savemat
+
+        variables = {_mat_name(name): np.ascontiguousarray(data[name]) for name in self.names}
+        variables["signal_names"] = np.array(self.names[1:], dtype=object)
+        try:
+            savemat(str(self.path), variables, oned_as="column")
+        except OSError as error:
+            raise RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}") from None
+
+    def close(self):
+        pass
+
+
+_WRITERS = {"csv": _CsvWriter, "parquet": _ParquetWriter, "mat": _MatWriter}
+
+
+def result_format(path, output_format=None):
+    """The format of a result file: ``output_format``, else from the suffix (CSV by default)."""
+    if output_format is not None:
+        if output_format not in FORMATS:
+            raise ConfigurationError(f"format {output_format!r} is not one of {', '.join(FORMATS)}")
+        return output_format
+    suffix = Path(path).suffix
+    return next((name for name, ending in FORMATS.items() if ending == suffix), "csv")
+
+
+def check_format(output_format):
+    """Raise ConfigurationError when ``output_format`` cannot be written here (Parquet without pyarrow)."""
+    if output_format not in FORMATS:
+        raise ConfigurationError(f"format {output_format!r} is not one of {', '.join(FORMATS)}")
+    if output_format == "parquet":
+        import importlib.util
+
+        if importlib.util.find_spec("pyarrow") is None:
+            raise ConfigurationError("the parquet format needs pyarrow, which is not installed "
+                                     "(pip install pyarrow), or give --format csv or mat")
+
+
+class Recorder:
+    """The recorded rows of a run: a buffer the loop appends to, a file, a table, a preview.
+
+    The compiled loop appends each row to :attr:`rows`, a flat ``array('d')``
+    (a numpy row assignment would cost microseconds): the time, then the
+    recorded values, or all the run's values when the recorded ones are
+    most of them (one memcpy; ``columns`` then picks the recorded ones).
+    :meth:`flush` hands the rows since the last flush to the file, the kept
+    table and the preview, and empties the buffer, so the buffer holds at
+    most a flush's worth of rows.
+
+    Parameters
+    ----------
+    names : list of str
+        ``["time", recorded...]``.
+    width : int
+        Values per buffered row.
+    columns : list of int
+        The index in a buffered row of each of ``names``.
+    capacity : int
+        The most rows the run can record.
+    path : path-like, optional
+        Stream the rows to this file.
+    output_format : {"csv", "mat", "parquet"}, optional
+        Default: from the suffix of ``path``.
+    keep : bool or None
+        Keep the rows in memory (:attr:`data`); None: when there is no file,
+        or the format needs them (MAT), or they are at most :data:`KEEP_VALUES` values.
+    """
+
+    def __init__(self, names, width, columns, capacity, path=None, output_format=None, keep=None):
+        self.names, self.width, self.columns = list(names), width, list(columns)
+        self.capacity = capacity
+        self.path = Path(path) if path is not None else None
+        self.format = result_format(path, output_format) if path is not None else None
+        if keep is None:
+            keep = path is None or self.format == "mat" or capacity * len(self.names) <= KEEP_VALUES
+        self.keep = keep or self.format == "mat"
+        self.rows = array("d")
+        self.count = 0
+        self.writer = None
+        self.error = None
+        self._table = np.empty((capacity, len(self.names))) if self.keep else None
+        self._bucket = max(1, -(-capacity // PREVIEW_BUCKETS))
+        buckets = -(-capacity // self._bucket)
+        self._first = np.empty(buckets)
+        self._low = np.full((buckets, len(self.names) - 1), np.inf)
+        self._high = np.full((buckets, len(self.names) - 1), -np.inf)
+
+    def open(self):
+        """Create the file (raises RecordingError when it cannot be written)."""
+        if self.path is not None:
+            try:
+                self.writer = _WRITERS[self.format](self.path, self.names)
+            except RecordingError:
+                raise
+            except OSError as error:
+                raise RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}") from None
+
+    def flush(self):
+        """Pass on the buffered rows; raises RecordingError when the file cannot take them."""
+        rows = self.rows
+        if not rows:
+            return
+        block = np.frombuffer(rows, dtype=float).reshape(-1, self.width)
+        if self.columns != list(range(self.width)):
+            block = block[:, self.columns]
+        else:
+            block = block.copy()
+        del rows[:]
+        first = self.count
+        self.count += len(block)
+        if self._table is not None:
+            self._table[first:self.count] = block
+        self._preview(first, block)
+        if self.writer is not None and self.error is None:
+            try:
+                self.writer.append(block)
+            except RecordingError as error:
+                self.error = error
+                raise
+
+    def _preview(self, first, block):
+        ids = (first + np.arange(len(block))) // self._bucket
+        starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+        buckets = ids[starts]
+        values = block[:, 1:]
+        low = np.minimum.reduceat(values, starts, axis=0)
+        high = np.maximum.reduceat(values, starts, axis=0)
+        self._low[buckets] = np.minimum(self._low[buckets], low)
+        self._high[buckets] = np.maximum(self._high[buckets], high)
+        fresh = (first + starts) % self._bucket == 0
+        self._first[buckets[fresh]] = block[starts[fresh], 0]
+
+    def close(self):
+        """Close the file; a MAT file is written now, from the kept rows."""
+        writer, self.writer = self.writer, None
+        if writer is None:
+            return
+        try:
+            if getattr(writer, "needs_rows", False) and self.error is None:
+                writer.write(self.data)
+        except RecordingError as error:
+            self.error = error
+        finally:
+            try:
+                writer.close()
+            except OSError as error:
+                if self.error is None:
+                    self.error = RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}")
+
+    @property
+    def data(self):
+        """The kept rows as a structured array (a view: no copy), or None."""
+        if self._table is None:
+            return None
+        return self._table[:self.count].view([(name, "f8") for name in self.names]).reshape(-1)
+
+    @property
+    def preview(self):
+        """See :attr:`RunResult.preview`."""
+        dtype = [(name, "f8") for name in self.names]
+        n = -(-self.count // self._bucket)
+        if self._bucket == 1:
+            found = np.empty(n, dtype=dtype)
+            found["time"] = self._first[:n]
+            for j, name in enumerate(self.names[1:]):
+                found[name] = self._low[:n, j]
+            return found
+        found = np.empty(2 * n, dtype=dtype)
+        found["time"] = np.repeat(self._first[:n], 2)
+        for j, name in enumerate(self.names[1:]):
+            found[name][0::2] = self._low[:n, j]
+            found[name][1::2] = self._high[:n, j]
+        return found
+
+
+class _Tracer:
+    """Full-rate traces of some signals: buffered as the loop appends them, kept and/or consumed.
+
+    ``consumers`` (``{"instance.output": object with feed(array)}``) get each
+    signal's samples in order as the run goes; a signal's trace is kept in
+    memory unless it has a consumer and is longer than :data:`KEEP_VALUES`
+    (``keep`` None), or ``keep`` says otherwise.
+    """
+
+    def __init__(self, names, consumers, n_steps, keep=None):
+        self.names = list(names)
+        self.consumers = [consumers.get(name) for name in self.names]
+        self.buffer = array("d")
+        self.count = 0
+        n = max(1, len(self.names))
+        if keep is None:
+            keep = (n_steps + 1) * n <= KEEP_VALUES
+        self.kept = [name for name, consumer in zip(self.names, self.consumers) if consumer is None or keep]
+        self._table = np.empty((n_steps + 2, n)) if self.kept else None
+
+    def flush(self, upto=None):
+        """Pass on the buffered samples (at most ``upto`` in all)."""
+        if not self.buffer or not self.names:
+            del self.buffer[:]
+            return
+        block = np.frombuffer(self.buffer, dtype=float).reshape(-1, len(self.names))
+        if upto is not None:
+            block = block[:max(0, upto - self.count)]
+        first = self.count
+        self.count += len(block)
+        if self._table is not None:
+            self._table[first:self.count] = block
+        for j, consumer in enumerate(self.consumers):
+            if consumer is not None:
+                consumer.feed(block[:, j].copy())
+        del block
+        del self.buffer[:]
+
+    def traces(self, times):
+        taken = len(times)
+        return {name: (times, self._table[:taken, self.names.index(name)].copy()) for name in self.kept}
 
 
 class Master:
@@ -262,13 +633,14 @@ class Master:
             raise ConfigurationError("; ".join(problems))
 
     def run(self, stop_time, step, start_time=0.0, record=(), output_interval=None, limits=None,
-            csv_path=None, progress=None):
+            csv_path=None, progress=None, trace_to=None, output_format=None, keep=None):
         """Initialise the components and run from ``start_time`` to ``stop_time``.
 
         Parameters
         ----------
         stop_time, step, start_time : float
             In seconds; the last step is shortened to land on ``stop_time``.
+            At most :data:`MAX_STEPS` steps.
         record : sequence of str
             ``"instance.output"`` names to record.
         output_interval : float, optional
@@ -278,56 +650,216 @@ class Master:
             value exceeds the limit.  Watched outputs are also traced at every
             step, whatever the output interval.
         csv_path : path-like, optional
-            Write the recording there as the run goes (fmpy ``read_csv`` format).
+            Stream the recording there as the run goes: a CSV file (fmpy
+            ``read_csv`` format), or as ``output_format`` says.
         progress : callable, optional
             ``progress(fraction_done)``, called about every 2000 steps and at the end.
+        trace_to : dict, optional
+            ``{"instance.output": consumer}``: trace these outputs at every step
+            and hand their samples, in order, to ``consumer.feed(array)`` as
+            the run goes (e.g. a :class:`cosim.metrics.VibrationIndexStream`).
+        output_format : {"csv", "mat", "parquet"}, optional
+            The format of ``csv_path``; default: from its suffix, else CSV.
+        keep : bool, optional
+            Keep the rows and the traces in memory too.  Default: yes, unless
+            they also went to a file or a consumer and are more than
+            :data:`KEEP_VALUES` values (then :attr:`RunResult.data` reads the
+            file back when asked for).
 
         Returns
         -------
         RunResult
             Also when the run diverges, fails or is interrupted: then with
-            what was recorded so far (and written to ``csv_path``).
+            what was recorded so far (and written to ``csv_path``).  A file
+            that cannot be written (a full disk) fails the run, with the rows
+            up to the last complete one kept in the file.
         """
-        if not (step > 0.0 and math.isfinite(step)):
-            raise ConfigurationError(f"step {step!r} must be a finite number > 0 (s)")
-        if not (stop_time > start_time and math.isfinite(stop_time)):
-            raise ConfigurationError(f"stop time {stop_time!r} must be finite and after the start time {start_time!r}")
+        n_steps, every = self._timing(stop_time, step, start_time, output_interval)
         spent = [name for name, component in self.components.items() if component.freed]
         if spent:
             raise ConfigurationError(f"{', '.join(spent)}: freed when an earlier run ended; a master runs "
                                      "once: make a new one (e.g. cosim.scenarios.build_master) for each run")
         limits = dict(limits or {})
+        trace_to = dict(trace_to or {})
         record = list(record)
-        for text in record + list(limits):
+        for text in record + list(limits) + list(trace_to):
             instance, name = _split_name(text, "recorded variable")
             self._variable(instance, name, ("output",), f"recorded variable {text!r}")
-        every = 1 if output_interval is None else max(1, round(output_interval / step))
-        n_steps = max(1, math.ceil((stop_time - start_time) / step - 1e-9))
-
-        # One slot per output anybody reads: contiguous per component.
-        needed = {instance: [] for instance in self.components}
-        for connection in self.connections:
-            needed[connection.source].append(connection.output)
-        for text in record + list(limits):
-            instance, name = text.split(".", 1)
-            needed[instance].append(name)
-        slots = {}
-        readers = {}
-        n_values = 0
-        for instance in self.order:
-            component = self.components[instance]
-            names = [n for n in component.variables if n in set(needed[instance])]
-            if not names:
-                continue
-            for i, name in enumerate(names):
-                slots[f"{instance}.{name}"] = n_values + i
-            readers[instance] = (names, n_values)
-            n_values += len(names)
+        traced_names = list(limits) + [name for name in trace_to if name not in limits]
+        slots, readers, n_values = self._slot_layout(record + traced_names)
         # A flat array of doubles: FMUs write their outputs straight into it,
         # and a recorded row is a copy of all of it, one memcpy.
         values = array("d", bytes(8 * n_values))
 
         wall_start = time.perf_counter()
+        self._initialize(start_time, stop_time)
+
+        record_slots = [slots[text] for text in record]
+        whole = bool(record) and n_values <= 2 * len(set(record_slots))
+        width = 1 + (n_values if whole else len(record_slots))
+        columns = [0] + ([1 + slot for slot in record_slots] if whole else list(range(1, width)))
+        recorder = Recorder(["time"] + record, width, columns, n_steps // every + 3, csv_path, output_format, keep)
+        tracer = _Tracer(traced_names, trace_to, n_steps, keep)
+        watched = [(text, slots[text], float(limit)) for text, limit in limits.items()]
+        traced = [slots[text] for text in traced_names]
+
+        def store_row(t):
+            recorder.rows.append(t)
+            recorder.rows.extend(values if whole else [values[slot] for slot in record_slots])
+
+        failed_at = [None]
+        try:
+            for instance, (names_read, offset) in readers.items():
+                self.components[instance].output_reader(names_read, values, offset)()
+            advance, self.loop_source = self._compile_loop(
+                values, slots, readers, start_time, stop_time, step, n_steps, every,
+                None if whole else record_slots, watched, recorder.rows, tracer.buffer, failed_at, traced)
+            recorder.open()
+        except Exception as error:  # e.g. an FMU output that is not Real, fmi2GetReal failing, no file
+            for component in self.components.values():
+                component.terminate()
+            raise ConfigurationError(str(error) if isinstance(error, (ComponentError, RecordingError))
+                                     else f"{type(error).__name__}: {error}") from None
+
+        store_row(start_time)
+        tracer.buffer.extend(values[slot] for slot in traced)
+        end = functools.partial(step_end, start_time, stop_time, step, n_steps)
+        status, reason, diverged_at = "completed", None, None
+        taken = 0
+        chunk, block = 2000, 100
+        isfinite = math.isfinite
+        # Ctrl-C and SIGTERM set a flag that the loop reads between blocks of
+        # steps: a KeyboardInterrupt raised inside an FMU's Python code would
+        # make pythonfmu report fmi2Fatal.
+        interrupted = []
+        previous_handlers = _catch_signals(interrupted)
+        try:
+            while taken < n_steps:
+                last = min(n_steps, taken + block)
+                event = advance(taken, last)
+                if event is not None:
+                    i, watch = event
+                    taken = i + 1
+                    status, diverged_at = "diverged", end(i)
+                    if watch is None:
+                        bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
+                        reason = f"{', '.join(bad)} not finite at t = {end(i):.6g} s"
+                    else:
+                        text, slot, limit = watched[watch]
+                        reason = f"|{text}| = {abs(values[slot]):.4g} exceeds {limit:g} at t = {end(i):.6g} s"
+                    store_row(end(i))
+                    break
+                taken = last
+                if interrupted:
+                    raise KeyboardInterrupt
+                if taken % chunk == 0:
+                    recorder.flush()
+                    tracer.flush()
+                    if progress is not None:
+                        progress(taken / n_steps)
+        except RecordingError as error:
+            status, reason = "failed", f"{error.strerror}; stopped at t = {end(taken - 1) if taken else start_time:.6g} s"
+        except ComponentError as error:
+            taken = failed_at[0] if failed_at[0] is not None else taken
+            status, reason = "failed", str(error)
+            bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
+            if len(interrupted) > 1:
+                # A second Ctrl-C raised KeyboardInterrupt inside a component's step
+                # (e.g. an FMU that hangs), which reported it as its own failure.
+                status = "interrupted"
+                reason = (f"interrupted at t = {start_time + taken * step:.6g} s by a second Ctrl-C or SIGTERM "
+                          f"inside a step of a component (which then reported: {str(error).strip() or 'nothing'})")
+            elif bad:
+                # A component refused a non-finite input that another produced
+                # earlier in this step: the loop diverged, nothing failed.
+                status, diverged_at = "diverged", end(taken)
+                reason = f"{', '.join(bad)} not finite at t = {end(taken):.6g} s ({error})"
+                store_row(end(taken))
+                taken += 1  # the step that produced it, as when the check after a step finds it
+        except KeyboardInterrupt:
+            taken = failed_at[0] if failed_at[0] is not None else taken
+            status, reason = "interrupted", f"interrupted at t = {start_time + taken * step:.6g} s"
+        except Exception as error:  # a core or a callback raised: the run failed, its results stay
+            taken = failed_at[0] if failed_at[0] is not None else taken
+            status, reason = "failed", (f"{type(error).__name__} at t = {start_time + taken * step:.6g} s: "
+                                        f"{error}")
+        finally:
+            try:
+                for instance in self.order:
+                    self.components[instance].terminate()
+                if recorder.error is None:
+                    try:
+                        recorder.flush()
+                    except RecordingError:
+                        pass
+                recorder.close()
+                tracer.flush(upto=taken + 1)
+            finally:
+                _restore_signals(previous_handlers)
+        if recorder.error is not None and status != "failed":
+            written = recorder.error.strerror
+            status, reason = "failed", f"{written}; the run reached t = {end(taken - 1) if taken else start_time:.6g} s"
+        if progress is not None:
+            progress(1.0 if status == "completed" else taken / n_steps)
+
+        times = start_time + np.arange(taken + 1) * step
+        times[-1] = min(times[-1], stop_time)
+        return RunResult(status=status, stop_time=stop_time, step=step, steps=taken,
+                         wall_time_s=time.perf_counter() - wall_start, algorithm=self.algorithm,
+                         diverged_at=diverged_at, reason=reason, traces=tracer.traces(times),
+                         csv_path=recorder.path, preview=recorder.preview, _data=recorder.data)
+
+    @staticmethod
+    def count_steps(stop_time, step, start_time=0.0):
+        """The number of communication steps of a run; ConfigurationError as :meth:`run` raises it."""
+        return Master._timing(stop_time, step, start_time, None)[0]
+
+    @staticmethod
+    def _timing(stop_time, step, start_time, output_interval):
+        """``(n_steps, every)`` of a run, or ConfigurationError naming the value that is not usable."""
+        if not (step > 0.0 and math.isfinite(step)):
+            raise ConfigurationError(f"step {step!r} must be a finite number > 0 (s)")
+        if not (stop_time > start_time and math.isfinite(stop_time)):
+            raise ConfigurationError(f"stop time {stop_time!r} must be finite and after the start time {start_time!r}")
+        steps = (stop_time - start_time) / step
+        if not steps <= MAX_STEPS:
+            raise ConfigurationError(f"a stop time of {stop_time:g} s with a step of {step:g} s makes {steps:.3g} "
+                                     f"steps; at most {MAX_STEPS:.0e} are allowed")
+        n_steps = max(1, math.ceil(steps - 1e-9))
+        every = 1
+        if output_interval is not None:
+            if not output_interval > 0:
+                raise ConfigurationError(f"output interval {output_interval!r} must be a number > 0 (s)")
+            ratio = output_interval / step
+            every = n_steps if not ratio < n_steps else max(1, round(ratio))
+        return n_steps, every
+
+    def _slot_layout(self, names):
+        """``(slots, readers, size)``: one slot per output anybody reads, contiguous per component.
+
+        ``names``: the ``"instance.output"`` recorded or traced, besides the
+        connections' sources.  ``slots[name]`` is its index in the run's value
+        array; ``readers[instance] = (outputs, offset)``.
+        """
+        needed = {instance: set() for instance in self.components}
+        for connection in self.connections:
+            needed[connection.source].add(connection.output)
+        for text in names:
+            instance, name = text.split(".", 1)
+            needed[instance].add(name)
+        slots, readers, size = {}, {}, 0
+        for instance in self.order:
+            outputs = [n for n in self.components[instance].variables if n in needed[instance]]
+            if not outputs:
+                continue
+            for i, name in enumerate(outputs):
+                slots[f"{instance}.{name}"] = size + i
+            readers[instance] = (outputs, size)
+            size += len(outputs)
+        return slots, readers, size
+
+    def _initialize(self, start_time, stop_time):
+        """Set parameters and constant inputs and initialise every component; on failure, release them all."""
         for instance, component in self.components.items():
             for name, value in self.parameters.get(instance, {}).items():
                 component.set(name, value)
@@ -343,121 +875,8 @@ class Master:
                 message = str(error) if isinstance(error, ComponentError) else f"{instance}: {error}"
                 raise ConfigurationError(message) from None
 
-        # Rows and traces grow in flat array('d') buffers, where a numpy row
-        # assignment would cost microseconds.  A row is the time and the
-        # recorded signals; when they are most of the signals, it is the time
-        # and all of them (one memcpy instead of a tuple), and the recorded
-        # columns are picked when the rows are written out.
-        names = ["time"] + record
-        record_slots = [slots[text] for text in record]
-        whole = bool(record) and n_values <= 2 * len(set(record_slots))
-        width = 1 + (n_values if whole else len(record_slots))
-        columns = [0] + ([1 + slot for slot in record_slots] if whole else list(range(1, width)))
-        rows = array("d")
-        watched = [(text, slots[text], float(limit)) for text, limit in limits.items()]
-        traced = array("d")
-
-        def store_row(t):
-            rows.append(t)
-            rows.extend(values if whole else [values[slot] for slot in record_slots])
-
-        failed_at = [None]
-        try:
-            for instance, (names_read, offset) in readers.items():
-                self.components[instance].output_reader(names_read, values, offset)()
-            advance, self.loop_source = self._compile_loop(
-                values, slots, readers, start_time, stop_time, step, n_steps, every,
-                None if whole else record_slots, watched, rows, traced, failed_at)
-        except Exception as error:  # e.g. an FMU output that is not Real, or fmi2GetReal failing
-            for component in self.components.values():
-                component.terminate()
-            raise ConfigurationError(str(error) if isinstance(error, ComponentError)
-                                     else f"{type(error).__name__}: {error}") from None
-
-        writer = _CsvWriter(csv_path, names, width, columns) if csv_path is not None else None
-        store_row(start_time)
-        if watched:
-            traced.extend(values[slot] for _, slot, _ in watched)
-        status, reason, diverged_at = "completed", None, None
-        taken = 0
-        chunk, block = 2000, 100
-        isfinite = math.isfinite
-        # Ctrl-C sets a flag that the loop reads between blocks of steps: a
-        # KeyboardInterrupt raised inside an FMU's Python code would make
-        # pythonfmu report fmi2Fatal.
-        interrupted = []
-        previous_handler = _catch_sigint(interrupted)
-        try:
-            while taken < n_steps:
-                last = min(n_steps, taken + block)
-                event = advance(taken, last)
-                if event is not None:
-                    i, watch = event
-                    taken = i + 1
-                    t = start_time + i * step
-                    h = step if i < n_steps - 1 else stop_time - t
-                    status, diverged_at = "diverged", t + h
-                    if watch is None:
-                        bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
-                        reason = f"{', '.join(bad)} not finite at t = {t + h:.6g} s"
-                    else:
-                        text, slot, limit = watched[watch]
-                        reason = f"|{text}| = {abs(values[slot]):.4g} exceeds {limit:g} at t = {t + h:.6g} s"
-                    store_row(t + h)
-                    break
-                taken = last
-                if interrupted:
-                    raise KeyboardInterrupt
-                if taken % chunk == 0:
-                    if writer is not None:
-                        writer.append(rows)
-                    if progress is not None:
-                        progress(taken / n_steps)
-        except ComponentError as error:
-            taken = failed_at[0] if failed_at[0] is not None else taken
-            status, reason = "failed", str(error)
-            bad = [text for text, slot in slots.items() if not isfinite(values[slot])]
-            if bad:
-                # A component refused a non-finite input that another produced
-                # earlier in this step: the loop diverged, nothing failed.
-                t = start_time + taken * step
-                h = step if taken < n_steps - 1 else stop_time - t
-                taken += 1  # the step that produced it, as when the check after a step finds it
-                status, diverged_at = "diverged", t + h
-                reason = f"{', '.join(bad)} not finite at t = {t + h:.6g} s ({error})"
-                store_row(t + h)
-        except KeyboardInterrupt:
-            taken = failed_at[0] if failed_at[0] is not None else taken
-            status, reason = "interrupted", f"interrupted at t = {start_time + taken * step:.6g} s"
-        except Exception as error:  # a core or a callback raised: the run failed, its results stay
-            taken = failed_at[0] if failed_at[0] is not None else taken
-            status, reason = "failed", (f"{type(error).__name__} at t = {start_time + taken * step:.6g} s: "
-                                        f"{error}")
-        finally:
-            _restore_sigint(previous_handler)
-            if writer is not None:
-                writer.append(rows)
-                writer.close()
-            for instance in self.order:
-                self.components[instance].terminate()
-        if progress is not None:
-            progress(1.0 if status == "completed" else taken / n_steps)
-
-        table = np.frombuffer(rows, dtype=float).reshape(-1, width)
-        data = np.empty(len(table), dtype=[(name, "f8") for name in names])
-        for name, column in zip(names, columns):
-            data[name] = table[:, column]
-        times = start_time + np.arange(taken + 1) * step
-        times[-1] = min(times[-1], stop_time)
-        trace = np.array(traced).reshape(-1, max(1, len(watched)))
-        traces = {text: (times, trace[:taken + 1, j].copy()) for j, (text, _, _) in enumerate(watched)}
-        return RunResult(data=data, status=status, stop_time=stop_time, step=step, steps=taken,
-                         wall_time_s=time.perf_counter() - wall_start, algorithm=self.algorithm,
-                         diverged_at=diverged_at, reason=reason, traces=traces,
-                         csv_path=Path(csv_path) if csv_path is not None else None)
-
     def _compile_loop(self, values, slots, readers, start_time, stop_time, step, n_steps, every,
-                      record_slots, watched, rows, traced, failed_at):
+                      record_slots, watched, rows, traced, failed_at, traced_slots):
         """Compile the communication steps into one function, ``advance(first, last)``.
 
         Each component gives its part of a step as lines of Python
@@ -472,7 +891,8 @@ class Master:
 
         ``advance`` takes steps ``first`` to ``last - 1`` and returns None, or
         ``(i, None)`` when step ``i`` left a signal non-finite, or ``(i, k)``
-        when it took ``watched[k]`` over its limit.  When a step raises, the
+        when it took ``watched[k]`` over its limit.  After each step the
+        values of ``traced_slots`` are appended to ``traced``.  When a step raises, the
         exception goes on, and ``failed_at[0]`` is the step's index.
 
         Returns
@@ -517,10 +937,10 @@ class Master:
                  "    h = stop_time - t"]
         loop += ["    h_c = c_double(h)", "t_c = c_double(t)"] if ctypes_times else []
         loop += body
-        if len(watched) == 1:
-            loop.append(f"traced_append(values[{watched[0][1]}])")
-        elif watched:
-            loop.append(f"traced_extend(({', '.join(f'values[{slot}]' for _, slot, _ in watched)},))")
+        if len(traced_slots) == 1:
+            loop.append(f"traced_append(values[{traced_slots[0]}])")
+        elif traced_slots:
+            loop.append(f"traced_extend(({', '.join(f'values[{slot}]' for slot in traced_slots)},))")
         loop += ["total = sum(values)",
                  "if total - total != 0.0:  # NaN or inf somewhere; cheaper than isfinite per value",
                  "    return i, None"]
@@ -552,28 +972,37 @@ class Master:
         return scope.pop("advance"), source
 
 
-def _catch_sigint(flag):
-    """Make SIGINT append to ``flag`` instead of raising; return the previous handler (or None)."""
+def _catch_signals(flag):
+    """Make SIGINT and SIGTERM append to ``flag`` instead of stopping the process; return what to restore.
+
+    Only signals left to Python's defaults are taken (Ctrl-C raising
+    KeyboardInterrupt, SIGTERM ending the process): somebody else's handler
+    is left alone.  A second signal raises KeyboardInterrupt at once.
+    """
     import signal
     import threading
 
     if threading.current_thread() is not threading.main_thread():
-        return None
-    previous = signal.getsignal(signal.SIGINT)
-    if previous is not signal.default_int_handler:
-        return None  # somebody else handles Ctrl-C: leave it alone
+        return {}
 
     def handler(signum, frame):
-        if flag:  # a second Ctrl-C: stop now
+        flag.append(signum)
+        if len(flag) > 1:  # a second Ctrl-C: stop now
             raise KeyboardInterrupt
-        flag.append(True)
 
-    signal.signal(signal.SIGINT, handler)
+    previous = {}
+    for number, defaults in ((signal.SIGINT, (signal.default_int_handler,)),
+                             (signal.SIGTERM, (signal.SIG_DFL, signal.default_int_handler))):
+        current = signal.getsignal(number)
+        if current in defaults:
+            previous[number] = current
+            signal.signal(number, handler)
     return previous
 
 
-def _restore_sigint(previous):
-    if previous is not None:
+def _restore_signals(previous):
+    if previous:
         import signal
 
-        signal.signal(signal.SIGINT, previous)
+        for number, handler in previous.items():
+            signal.signal(number, handler)

@@ -13,6 +13,7 @@ driver as plain-Python cores.
 
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,8 +23,8 @@ import numpy as np
 from .components import ComponentError, CoreComponent, FmuComponent
 from .core import CORES, SPECS
 from .core.controller import MAX_SECTIONS
-from .master import ConfigurationError, Master
-from .metrics import VibrationIndexUnavailable, vibration_index
+from .master import ConfigurationError, Master, check_format
+from .metrics import VibrationIndexStream, VibrationIndexUnavailable, vibration_index
 from .paper import TABLE_IV
 
 __all__ = [
@@ -35,6 +36,7 @@ __all__ = [
     "DIVERGENCE_LIMIT",
     "VIBRATION_THRESHOLD",
     "ScenarioResult",
+    "OutputFiles",
     "controller_parameters",
     "controller_sections",
     "resolve_parameters",
@@ -270,6 +272,7 @@ class ScenarioResult:
     max_abs_tau_s: float
     files: dict = field(default_factory=dict)
     note: str | None = None  # why a completed run has no vibration index
+    output_error: str | None = None  # a result file that could not be written
 
     @property
     def diverged(self):
@@ -299,9 +302,16 @@ class ScenarioResult:
             "steps": run.steps,
             "algorithm": run.algorithm,
             "wall_time_s": run.wall_time_s,
-            "result_csv": str(self.files["csv"]) if "csv" in self.files else None,
-            "plot": str(self.files["plot"]) if "plot" in self.files else None,
+            "result_csv": _path_text(self.files, "csv"),
+            "result_file": _path_text(self.files, "result"),
+            "format": getattr(self.files, "format", "csv" if "csv" in self.files else None),
+            "plot": _path_text(self.files, "plot"),
         }
+
+
+def _path_text(files, key):
+    path = _final(files, key)
+    return None if path is None else str(path)
 
 
 def controller_sections(values):
@@ -320,7 +330,8 @@ def controller_sections(values):
 
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
                  algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
-                 output_interval=None, quiet=True, progress=None):
+                 output_interval=None, quiet=True, progress=None, output_format="csv", plot=True, finish=True,
+                 keep=None):
     """Run a named scenario of the EPS loop.
 
     Parameters
@@ -340,14 +351,28 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     fmus : iterable of str
         Instances that run as FMUs (default plant and controller).
     out_dir : path-like, optional
-        If given: ``result.csv`` (written as the run goes), ``tau_s.png``
-        and ``summary.json`` go there; earlier results there are replaced.
+        If given: ``result.csv`` (or ``result.mat``, ``result.parquet``;
+        written as the run goes), ``tau_s.png`` and ``summary.json`` go
+        there, replacing earlier results when the run ends (see
+        :func:`prepare_output`).
     output_interval : float, optional
         Recording interval (default: every step).
     quiet : bool
         No progress bar.
     progress : callable, optional
         ``progress(fraction)``, overrides the default progress bar.
+    output_format : {"csv", "mat", "parquet"}
+        The result file's format.
+    plot : bool
+        Make ``tau_s.png``.
+    finish : bool
+        Write the plot and the summary and move the files into ``out_dir``
+        before returning; with False the caller does it with
+        :func:`write_outputs` (e.g. after printing the summary).
+    keep : bool, optional
+        Keep the recorded rows in memory (``result.data``) even for a long
+        run; by default a long run streamed to a file reads them back from
+        it when asked for (see :meth:`cosim.master.Master.run`).
 
     Returns
     -------
@@ -367,55 +392,164 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     check_parameters(parameters)
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
     step = scenario.step if step is None else float(step)
+    check_format(output_format)
+    n_steps = Master.count_steps(stop_time, step)
 
     if progress is None and not quiet:
         progress = _ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
-    # Only now, with the system wired and checked, are earlier results replaced.
-    files = prepare_output(out_dir, master)
-    csv_path = files.get("csv")
-    run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
-                     limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
-    index, max_abs, note = tau_s_metrics(run, stop_time)
+    # Only now, with the system wired and checked, is the output folder taken.
+    files = prepare_output(out_dir, master, output_format)
+    if not plot:
+        files.pop("plot", None)
+    try:
+        stream = VibrationIndexStream(0.0, stop_time, step, n_steps)
+        run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
+                         limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=files.get("result"),
+                         progress=progress, trace_to={"plant.tau_s": stream}, output_format=output_format,
+                         keep=keep)
+    except BaseException:
+        if hasattr(files, "discard"):
+            files.discard()
+        raise
+    index, max_abs, note = tau_s_metrics(run, stop_time, stream=stream)
     result = ScenarioResult(scenario=name, controller=label,
                             sections=controller_sections(parameters.get("controller", {})), run=run,
                             vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note)
-    write_outputs(result, f"{name}, controller {label}")
+    if finish:
+        write_outputs(result, f"{name}, controller {label}")
     return result
 
 
-def prepare_output(out_dir, master=None):
-    """The result files of a run in ``out_dir`` (created), with earlier ones removed.
+#: The files of a run in its output folder, by key.
+OUTPUT_NAMES = {"csv": "result.csv", "mat": "result.mat", "parquet": "result.parquet",
+                "plot": "tau_s.png", "summary": "summary.json"}
 
-    Returns ``{}`` when ``out_dir`` is None, else ``{"csv", "plot", "summary"}``
-    paths: a rerun into the same folder never mixes old and new files.  If the
-    folder cannot be used, the components of ``master`` are released first.
+
+class OutputFiles(dict):
+    """The result files of one run in an output folder: ``{"result", "csv", "plot", "summary"}`` paths.
+
+    While the run goes, the paths are in a private folder inside the output
+    folder (``.partial-*``), and the output folder is locked (``flock``) so
+    that a second run into it is refused; :meth:`commit` moves the files into
+    place (each ``os.replace`` atomic), removes older results this run did
+    not make, and releases the folder.  :meth:`final` gives a file's path
+    after the commit.  Not committed (an error, the process killed), the
+    earlier results stay as they were and the private folder is removed.
+    """
+
+    def __init__(self, out, staging, lock, output_format):
+        self.out, self.staging, self.format = Path(out), Path(staging), output_format
+        result = self.staging / OUTPUT_NAMES[output_format]
+        super().__init__({"result": result, **({"csv": result} if output_format == "csv" else {}),
+                          "plot": self.staging / OUTPUT_NAMES["plot"],
+                          "summary": self.staging / OUTPUT_NAMES["summary"]})
+        import weakref
+
+        self._finalizer = weakref.finalize(self, _release_output, str(self.staging), lock)
+
+    def final(self, key):
+        """Where the file ``key`` is once the run is committed."""
+        return self.out / self[key].name
+
+    @property
+    def committed(self):
+        return not self._finalizer.alive
+
+    def commit(self):
+        """Move the run's files into the output folder; paths then point there."""
+        if self.committed:
+            return
+        try:
+            produced = {path.name for path in self.values() if path.exists()}
+            for key in ("result", "plot", "summary"):  # the summary last: it describes the others
+                path = self.get(key)
+                if path is not None and path.exists():
+                    os.replace(path, self.out / path.name)
+            for stale in set(OUTPUT_NAMES.values()) - produced:
+                try:
+                    (self.out / stale).unlink()
+                except FileNotFoundError:
+                    pass
+            for key, path in list(self.items()):
+                self[key] = self.out / path.name
+        finally:
+            self._finalizer()
+
+    def discard(self):
+        """Leave the output folder as it was (remove this run's files)."""
+        self._finalizer()
+
+
+def _release_output(staging, lock):
+    import shutil
+
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        os.close(lock)  # closing the descriptor releases the flock
+    except OSError:
+        pass
+
+
+def prepare_output(out_dir, master=None, output_format="csv"):
+    """The result files of a run in ``out_dir`` (created), as an :class:`OutputFiles`.
+
+    Returns ``{}`` when ``out_dir`` is None.  Earlier results there stay
+    until the run is committed (:func:`write_outputs`), and are then
+    replaced all together, so a rerun into the same folder never mixes old
+    and new files.  If the folder cannot be used (a file, not writable, or in
+    use by another run), the components of ``master`` are released and
+    ConfigurationError says so.
     """
     if out_dir is None:
         return {}
     out = Path(out_dir)
+    lock = None
     try:
         if out.exists() and not out.is_dir():
             raise ConfigurationError(f"output folder {out} is a file; give a folder")
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            lock = os.open(out, os.O_RDONLY)
+        except OSError as error:
+            raise ConfigurationError(f"cannot use the output folder {out}: {error.strerror}") from None
+        import fcntl
+
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ConfigurationError(f"output folder {out} is in use by another run; wait for it to end "
+                                     "or give another folder") from None
+        # Private folders of runs that did not end (killed): nobody holds them any more.
+        import shutil
+
+        for stale in out.glob(".partial-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        import tempfile
+
+        try:
+            staging = tempfile.mkdtemp(prefix=".partial-", dir=out)
+        except OSError as error:
+            raise ConfigurationError(f"cannot write in the output folder {out}: {error.strerror}") from None
+        return OutputFiles(out, staging, lock, output_format)
     except Exception:
+        if lock is not None:
+            os.close(lock)
         for component in (master.components.values() if master is not None else ()):
             component.terminate()
         raise
-    files = {"csv": out / "result.csv", "plot": out / "tau_s.png", "summary": out / "summary.json"}
-    for path in files.values():
-        if path.exists():
-            path.unlink()
-    return files
 
 
-def tau_s_metrics(run, stop_time, start_time=0.0):
-    """``(vibration index or None, max |tau_s|, note)`` of a run from its full-rate ``plant.tau_s`` trace.
+def tau_s_metrics(run, stop_time, start_time=0.0, stream=None):
+    """``(vibration index or None, max |tau_s|, note)`` of a run's ``plant.tau_s``.
 
-    The index is computed for completed runs only; ``note`` says why a
-    completed run has none (a step too coarse for the band, a run too short),
-    else it is None.
+    From ``stream``, the :class:`~cosim.metrics.VibrationIndexStream` the
+    run fed, or else from the run's full-rate trace.  The index is computed
+    for completed runs only; ``note`` says why a completed run has none (a
+    step too coarse for the band, a run too short), else it is None.
     """
+    if stream is not None:
+        return stream.result(run.completed)
     if "plant.tau_s" not in run.traces:
         return None, float("nan"), None
     times, tau_s = run.traces["plant.tau_s"]
@@ -430,24 +564,51 @@ def tau_s_metrics(run, stop_time, start_time=0.0):
     return index, max_abs, note
 
 
-def write_outputs(result, title):
-    """The plot and the summary of a finished run into ``result.files`` (if any)."""
+def write_outputs(result, title, plot=True):
+    """The plot and the summary of a finished run into ``result.files``, then the files into place.
+
+    The plot is made from the run's preview (at most a few thousand points,
+    what a figure shows) unless ``plot`` is False or the files have no
+    ``"plot"``.  A file that cannot be written (e.g. a full disk) is left
+    out; ``result.output_error`` then says why.
+    """
     files, run = result.files, result.run
     if not files:
         return
-    from .plots import plot_run
+    if plot and "plot" in files and run.preview is not None and len(run.preview) > 1 \
+            and "plant.tau_s" in run.preview.dtype.names:
+        from .plots import plot_run
 
-    if run.completed:
-        state = f" - vibration index {result.vibration_index:.3f} N.m" if result.vibration_index is not None else ""
-    elif run.diverged:
-        state = f" - diverged at {run.diverged_at:.3f} s"
-    else:
-        state = f" - {run.status}"
-    if len(run.data) > 1 and "plant.tau_s" in run.data.dtype.names:
-        plot_run(run.data, files["plot"], title + state)
+        if run.completed:
+            state = f" - vibration index {result.vibration_index:.3f} N.m" if result.vibration_index is not None else ""
+        elif run.diverged:
+            state = f" - diverged at {run.diverged_at:.3f} s"
+        else:
+            state = f" - {run.status}"
+        try:
+            plot_run(run.preview, files["plot"], title + state)
+        except OSError as error:
+            result.output_error = f"cannot write {_final(files, 'plot')}: {error.strerror or error}"
+            files.pop("plot", None)
     else:
         files.pop("plot", None)
-    files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
+    try:
+        files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
+    except OSError as error:
+        result.output_error = f"cannot write {_final(files, 'summary')}: {error.strerror or error}"
+        try:
+            files["summary"].unlink()
+        except OSError:
+            pass
+    if hasattr(files, "commit"):
+        files.commit()
+
+
+def _final(files, key):
+    """The path of result file ``key`` once the run's files are in place."""
+    if key not in files:
+        return None
+    return files.final(key) if hasattr(files, "final") else files[key]
 
 
 class _ProgressBar:

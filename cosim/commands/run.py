@@ -43,13 +43,29 @@ def add_arguments(parser):
                         help="run INSTANCE (plant, controller, tire, driver) as the FMU file PATH instead of "
                              "the one built from this checkout; it must have the same interface (repeatable)")
     parser.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
+    parser.add_argument("--format", choices=("csv", "mat", "parquet"), default="csv",
+                        help="result file format: csv (default, fmpy's), mat (MATLAB, scipy.io.savemat: one "
+                             "variable per signal), parquet (needs pyarrow)")
+    parser.add_argument("--no-plot", action="store_true", help="do not make tau_s.png")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args):
-    from ..master import ConfigurationError
-    from ..scenarios import SCENARIOS, run_scenario
+    import signal
+
+    # SIGTERM stops a run as Ctrl-C does: status interrupted, the results so far kept.
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        with _private_tmpdir():
+            return _run(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args):
+    from ..master import MAX_STEPS, ConfigurationError, check_format
+    from ..scenarios import SCENARIOS, run_scenario, write_outputs
 
     if args.controller is not None and args.section:
         raise UsageError("give --controller or --section, not both")
@@ -59,7 +75,8 @@ def run(args):
         raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + ") or --ssp FILE")
     if args.ssp is not None:
         for given, option in ((args.controller is not None or args.section, "--controller/--section"),
-                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
+                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores"),
+                              (args.format != "csv", "--format")):
             if given:
                 raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
                                  "(override parameters with --param)")
@@ -73,6 +90,23 @@ def run(args):
         value = getattr(args, option)
         if value is not None and not (value > 0 and value < float("inf")):
             raise UsageError(f"--{option.replace('_', '-')} {value!r} must be a finite number > 0")
+    if args.ssp is None:
+        scenario = SCENARIOS[args.scenario]
+        stop_time = scenario.stop_time if args.stop_time is None else args.stop_time
+        step = scenario.step if args.step is None else args.step
+        steps = stop_time / step
+        if not steps <= MAX_STEPS:
+            option = "--step" if args.step is not None else "--stop-time"
+            raise UsageError(f"{option} {getattr(args, option[2:].replace('-', '_'))!r}: a stop time of "
+                             f"{stop_time:g} s in steps of {step:g} s makes {steps:.3g} steps; at most "
+                             f"{MAX_STEPS:.0e} are allowed (give a larger --step or a smaller --stop-time)")
+        if args.output_interval is not None and args.output_interval > stop_time:
+            raise UsageError(f"--output-interval {args.output_interval!r} is longer than the run "
+                             f"({stop_time:g} s)")
+    try:
+        check_format(args.format)
+    except ConfigurationError as error:
+        raise UsageError(f"--format {args.format}: {error}") from None
     sections = None
     if args.section:
         ((_, sections),) = cascades_from_args(args)
@@ -86,24 +120,55 @@ def run(args):
             result = run_ssp(args.ssp, algorithm=args.algorithm, params=params, stop_time=args.stop_time,
                              step=args.step, out_dir=args.out, output_interval=args.output_interval,
                              quiet=args.quiet)
+            finish = None
         else:
             result = run_scenario(args.scenario, sections=sections, controller=args.controller, params=params,
                                   stop_time=args.stop_time, step=args.step, algorithm=args.algorithm, fmus=fmus,
                                   fmu_paths=fmu_paths or None, out_dir=args.out,
-                                  output_interval=args.output_interval, quiet=args.quiet)
+                                  output_interval=args.output_interval, quiet=args.quiet,
+                                  output_format=args.format, plot=not args.no_plot, finish=False)
+            finish = result
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     summary = result.summary()
+    # The summary first; then the plot, and the files moved into place.
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary), flush=True)
     else:
-        print(_text(summary))
+        print(_text(summary), flush=True)
+    if finish is not None:
+        write_outputs(finish, f"{finish.scenario}, controller {finish.controller}", plot=not args.no_plot)
+    error = getattr(result, "output_error", None) or getattr(getattr(result, "result", None), "output_error", None)
+    if error:
+        print(f"eps-cosim: error: {error}", file=sys.stderr)
+        return 1
     if result.run.status == "interrupted":
-        return 1  # issue 3's contract for run: 0 completed or diverged, 2 usage, 1 anything else
+        return 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
     if result.run.status == "failed":
-        print(f"eps-cosim: error: {result.run.reason} (results so far in {summary['result_csv']})", file=sys.stderr)
+        print(f"eps-cosim: error: {result.run.reason} (results so far in {summary.get('result_file') or summary['result_csv']})",
+              file=sys.stderr)
         return 1
     return 0
+
+
+class _private_tmpdir:
+    """Everything the run extracts (the FMUs) goes into one private temporary folder, removed at the end."""
+
+    def __enter__(self):
+        import tempfile
+
+        self.previous = tempfile.tempdir
+        self.folder = tempfile.mkdtemp(prefix="eps-cosim-run-")
+        tempfile.tempdir = self.folder
+        return self
+
+    def __exit__(self, *exc):
+        import shutil
+        import tempfile
+
+        tempfile.tempdir = self.previous
+        shutil.rmtree(self.folder, ignore_errors=True)
+        return False
 
 
 def _parse_fmu_options(texts):
@@ -138,5 +203,6 @@ def _text(summary):
                      f"t >= {summary['stop_time'] / 3:.3g} s)")
     lines.append(f"  max |tau_s| {summary['max_abs_tau_s']:.3f} N.m; {summary['steps']} steps of "
                  f"{summary['step']:g} s ({summary['algorithm']}) in {summary['wall_time_s']:.2f} s")
-    lines.append(f"  results: {summary['result_csv']}" + (f", {summary['plot']}" if summary["plot"] else ""))
+    lines.append(f"  results: {summary.get('result_file') or summary['result_csv']}"
+                 + (f", {summary['plot']}" if summary["plot"] else ""))
     return "\n".join(lines)
