@@ -203,9 +203,12 @@ class VibrationIndexStream:
     (``time = start + k * step``, the last sample at ``stop_time``): the
     forward pass of the zero-phase filter runs on each piece as it comes
     (the recursion is causal), keeping only its output over the window
-    ``t >= stop_time / 3`` and the end padding; the backward pass runs at
-    the end over that part only, which is all the window's values depend on.
-    Memory: 8 bytes per step of the window, nothing else that grows.
+    ``t >= stop_time / 3``; the backward pass runs at the end over that
+    part only (from the end padding down), which is all the window's values
+    depend on.  The mean of the squares is numpy's pairwise sum, evaluated
+    over pieces of the window in the same tree.  The forward output is kept
+    in memory up to :attr:`in_memory` samples (8 MB), beyond in an unnamed
+    temporary file, so that memory does not grow with the run.
 
     Parameters
     ----------
@@ -214,11 +217,15 @@ class VibrationIndexStream:
         Steps of a completed run; the trace then has ``n_steps + 1`` samples.
     """
 
+    in_memory = 1 << 20
+    piece = 1 << 16
+
     def __init__(self, start_time, stop_time, step, n_steps):
         self.start_time, self.stop_time, self.step, self.n_steps = start_time, stop_time, step, n_steps
         self.count = 0
         self.max_abs = float("nan")
         self.problem = None
+        self.kept = self.file = None
         n = n_steps + 1
         # vibration_index(times - start_time, tau_s, stop_time - start_time), with
         # times = start_time + k * step and the last one min(.., stop_time), as the master's.
@@ -248,7 +255,14 @@ class VibrationIndexStream:
         self.k0 = k0 if self._time(k0) >= threshold else n
         self.pieces = []        # the samples until there are edge + 1, for the left padding
         self.state = None       # the forward pass's filter state once it runs
-        self.kept = np.empty(n - self.k0 + self.edge)   # forward output over the window and the right padding
+        self.n_window = n - self.k0
+        # the forward output over the window, in memory or in a temporary file
+        if self.n_window <= self.in_memory:
+            self.kept, self.file = np.empty(self.n_window), None
+        else:
+            import tempfile
+
+            self.kept, self.file = None, tempfile.TemporaryFile(prefix="eps_vibration_")
         self.tail = np.empty(0)  # the last edge + 1 samples, for the right padding
 
     def _time(self, k):
@@ -289,29 +303,67 @@ class VibrationIndexStream:
         y = _sosfilt(self.sos, values, self.state)
         start = max(first, self.k0)
         if start < first + len(y):
-            self.kept[start - self.k0:first + len(y) - self.k0] = y[start - first:]
+            part = y[start - first:]
+            if self.kept is not None:
+                self.kept[start - self.k0:start - self.k0 + len(part)] = part
+            else:
+                self.file.write(part.tobytes())
+
+    def _window(self, lo, n):
+        """The forward output at window samples ``lo .. lo + n - 1``."""
+        if self.kept is not None:
+            return self.kept[lo:lo + n]
+        self.file.seek(8 * lo)
+        return np.fromfile(self.file, dtype=float, count=n)
 
     def result(self, completed=True):
         """``(vibration index or None, max |tau_s|, note or None)`` as :func:`cosim.scenarios.tau_s_metrics`."""
         if not completed:
+            self.close()
             return None, self.max_abs, None
         if self.problem is None and self.count != self.n_steps + 1:
             self.problem = f"the trace has {self.count} samples, not {self.n_steps + 1}"
         if self.problem is not None:
+            self.close()
             return None, self.max_abs, f"no vibration index: {self.problem}"
-        edge, tail = self.edge, self.tail
-        right = 2 * tail[-1:] - tail[-2:-(edge + 2):-1]
-        n_window = self.n_steps + 1 - self.k0
-        kept = self.kept
-        kept[n_window:] = _sosfilt(self.sos, right, self.state)
-        state = self.zi * kept[-1:]
-        # Backward pass from the end down to the window's start, in pieces, in place.
-        chunk = 1 << 16
-        upto = len(kept)
-        while upto > 0:
-            lower = max(0, upto - chunk)
-            kept[lower:upto] = _sosfilt(self.sos, kept[lower:upto][::-1], state)[::-1]
-            upto = lower
-        window = kept[:n_window]
-        np.multiply(window, window, out=window)
-        return float(np.sqrt(np.mean(window))), self.max_abs, None
+        try:
+            edge, tail = self.edge, self.tail
+            right = _sosfilt(self.sos, 2 * tail[-1:] - tail[-2:-(edge + 2):-1], self.state)
+            state = self.zi * right[-1:]
+            _sosfilt(self.sos, right[::-1], state)  # the backward pass over the end padding
+            # The backward pass over the window, from its end, a leaf of numpy's
+            # pairwise-summation tree at a time; each leaf's sum of squares is np.add.reduce's.
+            sums = {}
+            for lo, n in reversed(_pairwise_leaves(0, self.n_window, self.piece)):
+                filtered = _sosfilt(self.sos, self._window(lo, n)[::-1], state)
+                np.multiply(filtered, filtered, out=filtered)
+                sums[lo] = np.add.reduce(filtered)
+            total = _pairwise_total(0, self.n_window, self.piece, sums)
+            return float(np.sqrt(total / self.n_window)), self.max_abs, None
+        finally:
+            self.close()
+
+    def close(self):
+        """Release the temporary file (if any)."""
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+
+
+def _pairwise_leaves(lo, n, limit):
+    """The ranges ``(lo, n)`` of at most ``limit`` samples at which numpy's pairwise sum of
+    ``n`` values splits, in order (``n // 2`` rounded down to a multiple of 8, recursively)."""
+    if n <= limit:
+        return [(lo, n)]
+    half = n // 2
+    half -= half % 8
+    return _pairwise_leaves(lo, half, limit) + _pairwise_leaves(lo + half, n - half, limit)
+
+
+def _pairwise_total(lo, n, limit, sums):
+    """numpy's pairwise sum of ``n`` values from the sums of its leaves (see :func:`_pairwise_leaves`)."""
+    if n <= limit:
+        return sums[lo]
+    half = n // 2
+    half -= half % 8
+    return _pairwise_total(lo, half, limit, sums) + _pairwise_total(lo + half, n - half, limit, sums)

@@ -65,7 +65,21 @@ def test_streamed_index_equals_the_whole_trace_index_bit_for_bit(vibrating_trace
     assert index == vibration_index(time, tau_s, 4.0) and note is None
     assert max_abs == float(np.abs(tau_s).max())
     # it keeps the window's samples only, not the whole trace
-    assert len(stream.kept) < 0.7 * len(tau_s)
+    assert stream.n_window < 0.7 * len(tau_s)
+
+
+@pytest.mark.parametrize("in_memory, piece", [(10, 1 << 16), (10, 100), (1 << 30, 37)])
+def test_streamed_index_from_a_temporary_file_and_in_small_sums_is_the_same(vibrating_trace, monkeypatch,
+                                                                             in_memory, piece):
+    time, tau_s = vibrating_trace
+    monkeypatch.setattr(VibrationIndexStream, "in_memory", in_memory)
+    monkeypatch.setattr(VibrationIndexStream, "piece", piece)
+    stream = VibrationIndexStream(0.0, 4.0, 1e-4, len(tau_s) - 1)
+    assert (stream.file is not None) == (in_memory == 10)
+    for start in range(0, len(tau_s), 2000):
+        stream.feed(tau_s[start:start + 2000])
+    assert stream.result()[0] == vibration_index(time, tau_s, 4.0)
+    assert stream.file is None
 
 
 def test_streamed_index_with_a_start_time_and_a_short_last_step():
