@@ -802,11 +802,14 @@ class Master:
         if progress is not None:
             progress(1.0 if status == "completed" else taken / n_steps)
 
-        times = start_time + np.arange(taken + 1) * step
-        times[-1] = min(times[-1], stop_time)
+        traces = {}
+        if tracer.kept:
+            times = start_time + np.arange(taken + 1) * step
+            times[-1] = min(times[-1], stop_time)
+            traces = tracer.traces(times)
         return RunResult(status=status, stop_time=stop_time, step=step, steps=taken,
                          wall_time_s=time.perf_counter() - wall_start, algorithm=self.algorithm,
-                         diverged_at=diverged_at, reason=reason, traces=tracer.traces(times),
+                         diverged_at=diverged_at, reason=reason, traces=traces,
                          csv_path=recorder.path, preview=recorder.preview, _data=recorder.data)
 
     @staticmethod
@@ -823,7 +826,8 @@ class Master:
             raise ConfigurationError(f"stop time {stop_time!r} must be finite and after the start time {start_time!r}")
         steps = (stop_time - start_time) / step
         if not steps <= MAX_STEPS:
-            raise ConfigurationError(f"a stop time of {stop_time:g} s with a step of {step:g} s makes {steps:.3g} "
+            raise ConfigurationError(f"a stop time of {stop_time:g} s with a step of {step:g} s makes "
+                                     f"{f'{steps:.3g}' if steps < math.inf else 'over 1e+308'} "
                                      f"steps; at most {MAX_STEPS:.0e} are allowed")
         n_steps = max(1, math.ceil(steps - 1e-9))
         every = 1

@@ -602,6 +602,8 @@ def write_outputs(result, title, plot=True):
             pass
     if hasattr(files, "commit"):
         files.commit()
+        if run.csv_path is not None:
+            run.csv_path = files["result"]  # where the rows are now, for run.data
 
 
 def _final(files, key):

@@ -98,7 +98,7 @@ def _run(args):
         if not steps <= MAX_STEPS:
             option = "--step" if args.step is not None else "--stop-time"
             raise UsageError(f"{option} {getattr(args, option[2:].replace('-', '_'))!r}: a stop time of "
-                             f"{stop_time:g} s in steps of {step:g} s makes {steps:.3g} steps; at most "
+                             f"{stop_time:g} s in steps of {step:g} s makes {_count(steps)} steps; at most "
                              f"{MAX_STEPS:.0e} are allowed (give a larger --step or a smaller --stop-time)")
         if args.output_interval is not None and args.output_interval > stop_time:
             raise UsageError(f"--output-interval {args.output_interval!r} is longer than the run "
@@ -149,6 +149,10 @@ def _run(args):
               file=sys.stderr)
         return 1
     return 0
+
+
+def _count(steps):
+    return f"{steps:.3g}" if steps < float("inf") else "over 1e+308"
 
 
 class _private_tmpdir:

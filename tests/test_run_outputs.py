@@ -1,0 +1,379 @@
+"""What a run leaves behind: its files (formats, atomic replacement, a locked folder), on a full disk,
+after SIGTERM or a second Ctrl-C, in TMPDIR; and the limits on its size and memory."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy.util import read_csv
+
+import cosim.master
+from cosim.cli import main
+from cosim.master import ConfigurationError, read_result
+from cosim.scenarios import SCENARIOS, build_master, prepare_output, resolve_parameters, run_scenario
+
+
+def one_line_error(capsys, argv, status=2):
+    code = main(argv)
+    out, err = capsys.readouterr()
+    assert code == status, (argv, out, err)
+    assert "Traceback" not in out + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("eps-cosim: error: "), err
+    return lines[0]
+
+
+def cores_run(out, *extra):
+    return ["run", "parking", "--cores", "--stop-time", "0.05", "--out", str(out), "--quiet", *extra]
+
+
+# ----------------------------------------------------------------------------- formats
+
+
+@pytest.mark.parametrize("output_format", ["csv", "mat", "parquet"])
+def test_each_result_format_reads_back_exactly(tmp_path, output_format):
+    if output_format == "parquet":
+        pytest.importorskip("pyarrow")
+    result = run_scenario("parking", fmus=(), stop_time=0.05, out_dir=tmp_path, output_format=output_format)
+    path = tmp_path / f"result.{output_format}"
+    assert result.files["result"] == path and path.is_file()
+    back = read_result(path)
+    assert back.dtype.names == result.data.dtype.names and len(back) == 501
+    assert back.tobytes() == result.data.tobytes()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["format"] == output_format and summary["result_file"] == str(path)
+    assert summary["result_csv"] == (str(path) if output_format == "csv" else None)
+
+
+def test_the_mat_file_has_one_matlab_variable_per_signal_and_time(tmp_path):
+    from scipy.io import loadmat
+
+    result = run_scenario("parking", fmus=(), stop_time=0.02, out_dir=tmp_path, output_format="mat")
+    found = loadmat(str(tmp_path / "result.mat"))
+    assert found["time"].shape == (201, 1)
+    np.testing.assert_array_equal(found["plant_tau_s"][:, 0], result.data["plant.tau_s"])
+    np.testing.assert_array_equal(found["driver_theta_ref"][:, 0], result.data["driver.theta_ref"])
+    assert [str(name[0]) for name in found["signal_names"].ravel()] == list(result.data.dtype.names[1:])
+
+
+def test_parquet_without_pyarrow_is_a_clear_usage_error(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "pyarrow" else real(name, *a))
+    line = one_line_error(capsys, cores_run(tmp_path / "o", "--format", "parquet"))
+    assert "--format parquet" in line and "pyarrow" in line and "not installed" in line
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_csv_text_is_that_of_numpy_savetxt(tmp_path):
+    import io
+
+    result = run_scenario("parking", fmus=(), stop_time=0.05, out_dir=tmp_path)
+    expected = io.StringIO()
+    names = result.data.dtype.names
+    np.savetxt(expected, result.data.view((float, len(names))), fmt="%.17g", delimiter=",",
+               header=",".join(f'"{name}"' for name in names), comments="")
+    assert (tmp_path / "result.csv").read_text() == expected.getvalue()
+
+
+def test_no_plot_makes_no_figure_and_says_so(tmp_path, capsys):
+    assert main(cores_run(tmp_path, "--no-plot", "--json")) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["plot"] is None and not (tmp_path / "tau_s.png").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "summary.json"]
+
+
+def test_the_plot_is_drawn_from_a_preview_of_a_few_thousand_points(tmp_path):
+    result = run_scenario("parking", fmus=(), stop_time=1.0, out_dir=tmp_path)
+    preview, data = result.run.preview, result.data
+    assert len(data) == 10001 and len(preview) <= 2 * cosim.master.PREVIEW_BUCKETS
+    # each pair of rows is the min and max of a bucket of consecutive rows
+    bucket = -(-len(data) // cosim.master.PREVIEW_BUCKETS)
+    tau_s = data["plant.tau_s"]
+    for k in (0, 7, len(preview) // 2 - 1):
+        rows = tau_s[k * bucket:(k + 1) * bucket]
+        assert preview["plant.tau_s"][2 * k] == rows.min() and preview["plant.tau_s"][2 * k + 1] == rows.max()
+        assert preview["time"][2 * k] == data["time"][k * bucket]
+    assert (tmp_path / "tau_s.png").stat().st_size > 10_000
+
+
+# ----------------------------------------------------------------------------- the output folder
+
+
+def test_a_second_run_into_a_folder_in_use_is_refused(tmp_path, capsys):
+    held = prepare_output(tmp_path)  # as another run holds it
+    try:
+        line = one_line_error(capsys, cores_run(tmp_path))
+        assert f"output folder {tmp_path} is in use by another run" in line
+        assert not (tmp_path / "summary.json").exists()
+    finally:
+        held.discard()
+    assert main(cores_run(tmp_path)) == 0
+    capsys.readouterr()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_earlier_results_stay_whole_until_the_rerun_ends(tmp_path):
+    first = run_scenario("parking", fmus=(), stop_time=0.05, out_dir=tmp_path)
+    before = {name: (tmp_path / name).read_bytes() for name in ("result.csv", "summary.json", "tau_s.png")}
+    seen = []
+
+    def look(fraction):
+        seen.append({name: (tmp_path / name).read_bytes() for name in before})
+
+    second = run_scenario("parking", fmus=(), stop_time=0.4, out_dir=tmp_path, progress=look)
+    assert seen and all(files == before for files in seen)
+    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == second.run.steps == 4000
+    assert len(read_csv(str(tmp_path / "result.csv"))) == 4001
+    assert first.files["result"] == second.files["result"] == tmp_path / "result.csv"
+
+
+def test_a_rerun_in_another_format_leaves_no_file_of_the_earlier_one(tmp_path):
+    run_scenario("parking", fmus=(), stop_time=0.02, out_dir=tmp_path)
+    run_scenario("parking", fmus=(), stop_time=0.02, out_dir=tmp_path, output_format="mat", plot=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.mat", "summary.json"]
+
+
+def test_a_run_that_raises_leaves_the_folder_as_it_was(tmp_path, monkeypatch):
+    run_scenario("parking", fmus=(), stop_time=0.02, out_dir=tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+
+    def refuse(*args, **kwargs):
+        raise ConfigurationError("plant: bad parameter at initialisation")
+
+    monkeypatch.setattr(cosim.master.Master, "run", refuse)
+    with pytest.raises(ConfigurationError):
+        run_scenario("parking", fmus=(), stop_time=0.02, out_dir=tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def _cli(*args, env=None):
+    return subprocess.Popen([sys.executable, "-m", "cosim", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _wait_for_rows(folder, timeout=60.0):
+    """Wait until the running run's private result file has rows."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        partial = [p for p in folder.glob(".partial-*/result.csv") if p.stat().st_size > 10_000]
+        if partial:
+            return partial[0]
+        time.sleep(0.05)
+    raise AssertionError("the run wrote no rows")
+
+
+def test_sigterm_interrupts_a_run_as_ctrl_c_does(tmp_path):
+    out = tmp_path / "o"
+    process = _cli("run", "parking", "--cores", "--stop-time", "200", "--out", str(out), "--quiet")
+    _wait_for_rows(out)
+    process.send_signal(signal.SIGTERM)
+    printed, err = process.communicate(timeout=60)
+    assert process.returncode == 1, err
+    assert "INTERRUPTED: interrupted at t =" in printed and "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
+    assert not list(out.glob(".partial-*"))
+
+
+def test_a_killed_run_leaves_the_earlier_results_and_the_next_run_clears_its_leftovers(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(cores_run(out)) == 0
+    capsys.readouterr()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    process = _cli("run", "parking", "--cores", "--stop-time", "200", "--out", str(out), "--quiet")
+    _wait_for_rows(out)
+    process.kill()
+    process.communicate(timeout=60)
+    assert {p.name: p.read_bytes() for p in out.iterdir() if not p.name.startswith(".")} == before
+    assert main(cores_run(out)) == 0
+    capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == sorted(before)
+
+
+# ----------------------------------------------------------------------------- a full disk
+
+
+class _DiskThatFills:
+    """A file that takes ``room`` bytes, then raises ENOSPC (as a full disk does), after a short write."""
+
+    def __init__(self, file, room):
+        self.file, self.room = file, room
+
+    def write(self, data):
+        if self.room <= 0:
+            raise OSError(28, "No space left on device")
+        taken = min(len(data), self.room)
+        self.room -= taken
+        return self.file.write(data[:taken])
+
+    def __getattr__(self, name):
+        return getattr(self.file, name)
+
+
+def test_a_full_disk_fails_the_run_and_keeps_the_complete_rows(tmp_path, capsys, monkeypatch):
+    original = cosim.master._CsvWriter.__init__
+
+    def small_disk(self, path, names):
+        original(self, path, names)
+        self.file = _DiskThatFills(self.file, 300_000)
+
+    monkeypatch.setattr(cosim.master._CsvWriter, "__init__", small_disk)
+    out = tmp_path / "o"
+    status = main(["run", "parking", "--cores", "--stop-time", "1", "--out", str(out), "--quiet"])
+    printed, err = capsys.readouterr()
+    assert status == 1 and "Traceback" not in printed + err
+    (line,) = err.strip().splitlines()
+    assert "No space left on device" in line and "stopped at t = 0.2 s" in line
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed"
+    assert "No space left on device" in summary["reason"] and "stopped at t = 0.2 s" in summary["reason"]
+    text = (out / "result.csv").read_text()
+    header = text.index("\n") + 1
+    assert text.endswith("\n") and len(text) <= header + 300_000
+    data = read_csv(str(out / "result.csv"))
+    rows = len(text.splitlines()) - 1
+    assert len(data) == rows > 100
+    # the rows kept are exactly the first ones of the run
+    reference = run_scenario("parking", fmus=(), stop_time=1.0)
+    np.testing.assert_array_equal(data["plant.tau_s"], reference.data["plant.tau_s"][:rows])
+
+
+def _tmpfs(tmp_path, size):
+    folder = tmp_path / "small"
+    folder.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+                          capture_output=True)
+    if done.returncode:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    return folder
+
+
+def test_a_real_full_disk_fails_the_run_cleanly(tmp_path, capsys):
+    small = _tmpfs(tmp_path, "1m")
+    try:
+        out = small / "o"
+        status = main(["run", "parking", "--cores", "--stop-time", "1", "--out", str(out), "--quiet"])
+        printed, err = capsys.readouterr()
+        assert status == 1 and "Traceback" not in printed + err
+        assert "No space left on device" in err
+        assert "FAILED" in printed and "No space left on device" in printed
+        text = (out / "result.csv").read_text()
+        assert text.endswith("\n")
+        assert len(read_csv(str(out / "result.csv"))) == len(text.splitlines()) - 1 > 100
+        assert not list(out.glob(".partial-*"))
+    finally:
+        subprocess.run(["umount", str(small)], check=False)
+
+
+# ----------------------------------------------------------------------------- temporary files
+
+
+def _count(folder):
+    return sorted(p.name for p in Path(folder).iterdir())
+
+
+@pytest.mark.parametrize("case", ["completed", "failed", "interrupted"])
+def test_extracted_fmus_are_removed_from_tmpdir_when_the_run_ends(tmp_path, fmu_paths, case):
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmpdir)}
+    fmus = [option for instance in ("plant", "controller")
+            for option in ("--fmu", f"{instance}={fmu_paths[instance]}")]
+    out = tmp_path / "o"
+    if case == "completed":
+        args = ["--stop-time", "0.05", "--out", str(out)]
+    elif case == "failed":  # the FMUs are loaded, then the output folder cannot be made
+        (tmp_path / "file").write_text("x")
+        args = ["--stop-time", "0.05", "--out", str(tmp_path / "file" / "o")]
+    else:
+        args = ["--stop-time", "200", "--out", str(out)]
+    process = _cli("run", "parking", "--quiet", *fmus, *args, env=env)
+    if case == "interrupted":
+        _wait_for_rows(out)
+        process.send_signal(signal.SIGINT)
+    printed, err = process.communicate(timeout=120)
+    assert process.returncode == {"completed": 0, "failed": 2, "interrupted": 1}[case], err
+    assert _count(tmpdir) == []
+
+
+# ----------------------------------------------------------------------------- limits
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--step", "1e-300"], ["--step 1e-300", "4e+300 steps", "at most 1e+08"]),
+    (["--stop-time", "1e308"], ["--stop-time 1e+308", "over 1e+308 steps", "at most 1e+08"]),
+    (["--step", "1e-9", "--stop-time", "1000"], ["--step 1e-09", "1e+12 steps"]),
+    (["--output-interval", "1e308"], ["--output-interval 1e+308", "longer than the run (4 s)"]),
+])
+def test_a_run_too_long_to_take_is_refused_naming_the_option(tmp_path, capsys, argv, words):
+    line = one_line_error(capsys, ["run", "parking", "--cores", "--out", str(tmp_path / "o"), *argv])
+    for word in words:
+        assert word in line, line
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_master_bounds_the_step_count_and_takes_any_output_interval():
+    scenario = SCENARIOS["parking"]
+    for stop_time, step in ((1e308, 1e-4), (4.0, 1e-300)):
+        master = build_master(scenario, resolve_parameters(scenario), fmus=())
+        with pytest.raises(ConfigurationError, match="steps; at most 1e\\+08 are allowed"):
+            master.run(stop_time, step)
+    master = build_master(scenario, resolve_parameters(scenario), fmus=())
+    result = master.run(0.01, 1e-4, record=["plant.tau_s"], output_interval=1e308)
+    assert result.completed and list(result.data["time"]) == [0.0, pytest.approx(0.01)]
+
+
+def test_a_second_ctrl_c_inside_a_hanging_step_gives_a_clear_reason(tmp_path):
+    """The second Ctrl-C lands inside a component's step, which reports its own failure (an FMU
+    says little more than "failed: ;"): the run is interrupted, and says so."""
+    from cosim.components import ComponentError
+
+    scenario = SCENARIOS["parking"]
+    master = build_master(scenario, resolve_parameters(scenario), fmus=())
+    plant = master.components["plant"].core
+    original = plant.step
+
+    def hang(t, h):
+        if t >= 0.02 - 1e-12:
+            try:
+                os.kill(os.getpid(), signal.SIGINT)  # the first Ctrl-C waits for the step to end,
+                while True:                          # which does not come: the user presses again
+                    os.kill(os.getpid(), signal.SIGINT)
+                    time.sleep(0.01)
+            except KeyboardInterrupt:
+                raise ComponentError("plant: fmi2DoStep failed: ;") from None
+        original(t, h)
+
+    plant.step = hang
+    result = master.run(0.5, 1e-4, record=["plant.tau_s"], csv_path=tmp_path / "r.csv")
+    assert result.status == "interrupted"
+    assert result.reason.startswith("interrupted at t = 0.02 s by a second Ctrl-C or SIGTERM inside a step"), \
+        result.reason
+    assert "plant: fmi2DoStep failed: ;" in result.reason
+    assert len(read_csv(str(tmp_path / "r.csv"))) == 201
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_long_streamed_run_keeps_neither_its_rows_nor_its_trace(tmp_path, monkeypatch):
+    """Over KEEP_VALUES, rows are only in the file and tau_s only in the streamed index."""
+    kept = run_scenario("parking", fmus=(), stop_time=0.6, out_dir=tmp_path / "kept")
+    monkeypatch.setattr(cosim.master, "KEEP_VALUES", 1000)
+    streamed = run_scenario("parking", fmus=(), stop_time=0.6, out_dir=tmp_path / "streamed")
+    assert streamed.run._data is None and "plant.tau_s" not in streamed.run.traces
+    assert kept.run._data is not None and "plant.tau_s" in kept.run.traces
+    assert streamed.vibration_index == kept.vibration_index and streamed.vibration_index is not None
+    assert streamed.max_abs_tau_s == kept.max_abs_tau_s
+    # the rows are read back from the file when asked for
+    assert streamed.data.tobytes() == kept.data.tobytes()
+    assert streamed.run.preview.tobytes() == kept.run.preview.tobytes()
