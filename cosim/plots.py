@@ -8,17 +8,19 @@ __all__ = ["plot_run"]
 def plot_run(data, path, title):
     """Torque-sensor torque and steering angle against time, written as PNG to ``path``.
 
-    ``data`` is the structured array of a run; it needs ``time`` and
-    ``plant.tau_s``, and uses ``plant.theta_1`` / ``driver.theta_ref`` when
-    recorded.
+    ``data`` is a structured array with ``time`` and ``plant.tau_s``, and
+    ``plant.theta_1`` / ``driver.theta_ref`` when recorded: a run's
+    :attr:`~cosim.master.RunResult.preview` (its min/max envelope, as many
+    points as the figure shows) or its rows.  Drawn with matplotlib's Agg
+    canvas directly (no pyplot, no GUI backend).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     names = data.dtype.names
-    figure, (torque, angle) = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
+    figure = Figure(figsize=(8, 5.5))
+    FigureCanvasAgg(figure)
+    torque, angle = figure.subplots(2, 1, sharex=True)
     torque.plot(data["time"], data["plant.tau_s"], lw=0.8, color="tab:blue")
     torque.set_ylabel("torque sensor tau_s [N.m]")
     torque.grid(True, alpha=0.4)
@@ -35,5 +37,4 @@ def plot_run(data, path, title):
     angle.legend(loc="upper right", fontsize="small")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
-    plt.close(figure)
     return path
