@@ -20,6 +20,13 @@ alike), and reported as the median of several repetitions:
 * ``libcosim``: the exported SSP run by libcosim, when libcosimpy and
   :mod:`cosim.ssp` are available.
 
+:func:`measure_processes` times whole processes, as a user waits for them
+(interpreter start, imports, FMU loading, the loop, the files): ``eps-cosim
+run parking --controller 4`` with its default outputs, the same with
+``--no-plot``, and a process that runs the monolithic loop alone, taking
+turns.  :func:`measure_memory` compares the peak memory of a long and a
+short run.
+
 From these: recording = cosim - master_no_recording, master bookkeeping =
 master_no_recording - direct_fmi, FMU calls = direct_fmi - (core steps of
 tire and driver).
@@ -31,7 +38,7 @@ import statistics
 import time
 from array import array
 
-__all__ = ["measure", "report"]
+__all__ = ["measure", "report", "measure_processes", "report_processes", "measure_memory", "report_memory"]
 
 
 def _median_time(function, repeat):
@@ -284,3 +291,122 @@ def report(results):
         lines.append(f"  >= 2x faster than libcosim          {'met' if 2 * cosim <= libcosim else 'NOT met'} "
                      f"({libcosim / cosim:.2f}x)")
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- whole processes
+
+
+def _process(argv, cwd):
+    """``(wall time s, peak resident memory MB)`` of a child process running ``argv``."""
+    import subprocess
+
+    start = time.perf_counter()
+    child = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(child.pid, 0)
+    elapsed = time.perf_counter() - start
+    child.returncode = os.waitstatus_to_exitcode(status)
+    error = child.stderr.read().decode(errors="replace").strip()
+    child.stderr.close()
+    if child.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv[1:])} exited with {child.returncode}: {error[-500:]}")
+    return elapsed, usage.ru_maxrss / 1024.0  # ru_maxrss is in KiB on Linux
+
+
+def _process_commands(stop_time, folder):
+    import sys
+
+    run = [sys.executable, "-m", "cosim", "run", "parking", "--controller", "4", "--quiet"]
+    if stop_time != 4.0:
+        run += ["--stop-time", repr(stop_time)]
+    return {
+        "run": run + ["--out", os.path.join(folder, "run")],
+        "run_no_plot": run + ["--no-plot", "--out", os.path.join(folder, "run_no_plot")],
+        "monolithic": [sys.executable, "-c", "from cosim.monolithic import simulate_monolithic; "
+                       f"simulate_monolithic('parking', stop_time={stop_time!r})"],
+    }
+
+
+def measure_processes(repeat=5, stop_time=4.0):
+    """Whole processes, taking turns (A B C A B C ...): medians of wall time and peak memory.
+
+    Returns ``{name: {"wall_s", "peak_mb"}}`` for ``run`` (``eps-cosim run
+    parking --controller 4``, default outputs: CSV, plot, summary),
+    ``run_no_plot`` and ``monolithic`` (a process running the monolithic
+    loop of the cores alone), and the ratios to ``monolithic``.
+    """
+    import tempfile
+
+    from .build import ensure_fmus
+
+    ensure_fmus()  # built before the first measurement, not inside it
+    with tempfile.TemporaryDirectory(prefix="eps_bench_") as folder:
+        commands = _process_commands(stop_time, folder)
+        _process(commands["run"], folder)  # warm: the FMU cache, the C helper, the page cache
+        times = {name: [] for name in commands}
+        memory = {name: [] for name in commands}
+        for _ in range(repeat):
+            for name, argv in commands.items():
+                elapsed, peak = _process(argv, folder)
+                times[name].append(elapsed)
+                memory[name].append(peak)
+    found = {name: {"wall_s": statistics.median(times[name]), "peak_mb": statistics.median(memory[name])}
+             for name in commands}
+    floor = found["monolithic"]["wall_s"]
+    for name in ("run", "run_no_plot"):
+        found[name]["x_monolithic"] = found[name]["wall_s"] / floor
+    found.update(stop_time=stop_time, repeat=repeat)
+    return found
+
+
+def report_processes(found):
+    """The whole-process figures as text."""
+    lines = [f"whole processes, parking {found['stop_time']:g} s, controller 4; medians of {found['repeat']}, "
+             "taking turns:"]
+    labels = {"run": "eps-cosim run (CSV, plot, summary)", "run_no_plot": "eps-cosim run --no-plot",
+              "monolithic": "monolithic loop alone"}
+    for name, label in labels.items():
+        figure = found[name]
+        ratio = f"  {figure['x_monolithic']:5.2f}x the monolithic process" if "x_monolithic" in figure else ""
+        lines.append(f"  {label:<36} {figure['wall_s']:7.3f} s  {figure['peak_mb']:6.1f} MB{ratio}")
+    ratio = found["run"]["x_monolithic"]
+    lines.append(f"  target: eps-cosim run <= 2x the monolithic process  {'met' if ratio <= 2.0 else 'NOT met'} "
+                 f"({ratio:.2f}x; {found['run_no_plot']['x_monolithic']:.2f}x without the plot)")
+    return "\n".join(lines)
+
+
+def measure_memory(long_stop_time=400.0, short_stop_time=4.0, output_interval=0.01):
+    """Peak memory of ``eps-cosim run parking`` for a long and a short run, recording every ``output_interval``.
+
+    Once each (the long one takes a minute or so); also the long run with
+    every step recorded, whose rows only go to the file.
+    """
+    import sys
+    import tempfile
+
+    from .build import ensure_fmus
+
+    ensure_fmus()
+    found = {"output_interval": output_interval}
+    with tempfile.TemporaryDirectory(prefix="eps_bench_") as folder:
+        base = [sys.executable, "-m", "cosim", "run", "parking", "--controller", "4", "--quiet"]
+        for name, extra in (("short", ["--stop-time", repr(short_stop_time), "--output-interval",
+                                       repr(output_interval)]),
+                            ("long", ["--stop-time", repr(long_stop_time), "--output-interval",
+                                      repr(output_interval)]),
+                            ("long_every_step", ["--stop-time", repr(long_stop_time / 10), "--no-plot"])):
+            elapsed, peak = _process(base + extra + ["--out", os.path.join(folder, name)], folder)
+            found[name] = {"stop_time": float(extra[1]), "wall_s": elapsed, "peak_mb": peak}
+    found["long_x_short"] = found["long"]["peak_mb"] / found["short"]["peak_mb"]
+    return found
+
+
+def report_memory(found):
+    """The memory figures as text."""
+    short, long, every = found["short"], found["long"], found["long_every_step"]
+    ratio = found["long_x_short"]
+    return "\n".join([
+        f"peak memory, recording every {found['output_interval']:g} s:",
+        f"  --stop-time {short['stop_time']:g}   {short['peak_mb']:6.1f} MB  ({short['wall_s']:.1f} s)",
+        f"  --stop-time {long['stop_time']:g} {long['peak_mb']:6.1f} MB  ({long['wall_s']:.1f} s)",
+        f"  target: <= 1.2x  {'met' if ratio <= 1.2 else 'NOT met'} ({ratio:.2f}x)",
+        f"  --stop-time {every['stop_time']:g}, every step recorded (to the file only): {every['peak_mb']:.1f} MB"])

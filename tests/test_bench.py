@@ -20,7 +20,7 @@ def test_bench_measures_every_way_and_reports_the_targets():
 
 
 def test_bench_command_prints_json(capsys):
-    assert main(["bench", "--repeat", "1", "--stop-time", "0.01", "--no-libcosim", "--json"]) == 0
+    assert main(["bench", "--repeat", "1", "--stop-time", "0.01", "--no-libcosim", "--no-processes", "--json"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert figures["steps"] == 100 and figures["libcosim"] is None
 
@@ -28,3 +28,24 @@ def test_bench_command_prints_json(capsys):
 def test_bench_refuses_bad_arguments(capsys):
     assert main(["bench", "--repeat", "0"]) == 2
     assert "--repeat must be >= 1" in capsys.readouterr().err
+
+
+def test_bench_times_whole_processes_taking_turns_and_reports_the_ratio():
+    from cosim.bench import measure_processes, report_processes
+
+    found = measure_processes(repeat=1, stop_time=0.02)
+    for name in ("run", "run_no_plot", "monolithic"):
+        assert found[name]["wall_s"] > 0.0 and found[name]["peak_mb"] > 10.0, name
+    assert found["run"]["x_monolithic"] == found["run"]["wall_s"] / found["monolithic"]["wall_s"]
+    text = report_processes(found)
+    assert "eps-cosim run (CSV, plot, summary)" in text and "the monolithic process" in text
+    assert "target: eps-cosim run <= 2x the monolithic process" in text
+
+
+def test_bench_memory_compares_a_long_and_a_short_run():
+    from cosim.bench import measure_memory, report_memory
+
+    found = measure_memory(long_stop_time=0.4, short_stop_time=0.04)
+    assert found["long"]["stop_time"] == 0.4 and found["short"]["stop_time"] == 0.04
+    assert found["long_x_short"] == found["long"]["peak_mb"] / found["short"]["peak_mb"]
+    assert "target: <= 1.2x" in report_memory(found) and found["long_every_step"]["peak_mb"] > 10.0
