@@ -37,7 +37,9 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def _parser():
+def _parser(only=None):
+    """The parser; with ``only`` (a command), only that command's arguments are declared (its
+    add_arguments may import what it needs: the others' imports are not paid for)."""
     parser = _Parser(prog="eps-cosim", description="Design and co-simulate the controller of a column EPS.")
     from . import __version__
 
@@ -48,7 +50,8 @@ def _parser():
             continue
         module = importlib.import_module(f"cosim.commands.{module_name}")
         sub = subparsers.add_parser(name, help=module.HELP, description=module.__doc__)
-        module.add_arguments(sub)
+        if only is None or name == only:
+            module.add_arguments(sub)
         sub.set_defaults(handler=module.run)
     return parser
 
@@ -56,7 +59,9 @@ def _parser():
 def main(argv=None):
     """Run ``eps-cosim`` with ``argv`` (default ``sys.argv[1:]``); return the exit status."""
     try:
-        parser = _parser()
+        argv = sys.argv[1:] if argv is None else list(argv)
+        # The first word that is a command is the command: options before it take no value.
+        parser = _parser(next((word for word in argv if word in COMMANDS), None))
         args = parser.parse_args(argv)
         if args.command is None:
             parser.print_help()
