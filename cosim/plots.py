@@ -35,6 +35,6 @@ def plot_run(data, path, title):
     angle.set_xlabel("time [s]")
     angle.grid(True, alpha=0.4)
     angle.legend(loc="upper right", fontsize="small")
-    figure.tight_layout()
+    figure.subplots_adjust(left=0.1, right=0.97, bottom=0.09, top=0.94, hspace=0.12)  # as tight_layout placed them, without measuring every label first
     figure.savefig(path, dpi=110)
     return path
