@@ -3,9 +3,12 @@
 Scenarios: parking (paper Sec. IV-B, Figs. 11-14) and driving.  The
 controller and the plant run as FMUs built from this checkout; the tire and
 the driver as plain-Python cores (``--fmu-all``: as FMUs too).  Writes
-DIR/result.csv (fmpy CSV, written as the run goes), DIR/tau_s.png and
-DIR/summary.json.  Exit status 0 for a completed or diverged run, 1 for a run that
-failed or was interrupted (what it had is kept), 2 for a usage error.
+DIR/result.csv (fmpy CSV, written as the run goes; or result.mat or
+result.parquet with --format), DIR/tau_s.png and DIR/summary.json; they
+replace the earlier ones in DIR when the run ends, and a second run into a
+DIR in use is refused.  Exit status 0 for a completed or diverged run, 1 for
+a run that failed or was interrupted (Ctrl-C or SIGTERM; what it had is
+kept), 2 for a usage error.
 
 ``--ssp FILE`` runs an SSP file (from ``eps-cosim export-ssp``, or edited)
 instead of a scenario: every component as an FMU from the file, with its
@@ -138,41 +141,18 @@ def _run(args):
         print(_text(summary), flush=True)
     if finish is not None:
         write_outputs(finish, f"{finish.scenario}, controller {finish.controller}", plot=not args.no_plot)
+    status = 0
+    if result.run.status == "interrupted":
+        status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
+    if result.run.status == "failed":
+        print(f"eps-cosim: error: {result.run.reason} (results so far in "
+              f"{summary.get('result_file') or summary['result_csv']})", file=sys.stderr)
+        status = 1
     error = getattr(result, "output_error", None) or getattr(getattr(result, "result", None), "output_error", None)
     if error:
         print(f"eps-cosim: error: {error}", file=sys.stderr)
-        return 1
-    if result.run.status == "interrupted":
-        return 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
-    if result.run.status == "failed":
-        print(f"eps-cosim: error: {result.run.reason} (results so far in {summary.get('result_file') or summary['result_csv']})",
-              file=sys.stderr)
-        return 1
-    return 0
-
-
-def _count(steps):
-    return f"{steps:.3g}" if steps < float("inf") else "over 1e+308"
-
-
-class _private_tmpdir:
-    """Everything the run extracts (the FMUs) goes into one private temporary folder, removed at the end."""
-
-    def __enter__(self):
-        import tempfile
-
-        self.previous = tempfile.tempdir
-        self.folder = tempfile.mkdtemp(prefix="eps-cosim-run-")
-        tempfile.tempdir = self.folder
-        return self
-
-    def __exit__(self, *exc):
-        import shutil
-        import tempfile
-
-        tempfile.tempdir = self.previous
-        shutil.rmtree(self.folder, ignore_errors=True)
-        return False
+        status = 1
+    return status
 
 
 def _parse_fmu_options(texts):
