@@ -155,6 +155,30 @@ def _run(args):
     return status
 
 
+def _count(steps):
+    return f"{steps:.3g}" if steps < float("inf") else "over 1e+308"
+
+
+class _private_tmpdir:
+    """Everything the run extracts (the FMUs) goes into one private temporary folder, removed at the end."""
+
+    def __enter__(self):
+        import tempfile
+
+        self.previous = tempfile.tempdir
+        self.folder = tempfile.mkdtemp(prefix="eps-cosim-run-")
+        tempfile.tempdir = self.folder
+        return self
+
+    def __exit__(self, *exc):
+        import shutil
+        import tempfile
+
+        tempfile.tempdir = self.previous
+        shutil.rmtree(self.folder, ignore_errors=True)
+        return False
+
+
 def _parse_fmu_options(texts):
     """``--fmu INSTANCE=PATH`` values -> ``{instance: path}``."""
     from ..core import SPECS
