@@ -724,15 +724,56 @@ class Master:
         store_row(start_time)
         tracer.buffer.extend(values[slot] for slot in traced)
         end = functools.partial(step_end, start_time, stop_time, step, n_steps)
-        status, reason, diverged_at = "completed", None, None
-        taken = 0
-        chunk, block = 2000, 100
-        isfinite = math.isfinite
         # Ctrl-C and SIGTERM set a flag that the loop reads between blocks of
         # steps: a KeyboardInterrupt raised inside an FMU's Python code would
         # make pythonfmu report fmi2Fatal.
         interrupted = []
         previous_handlers = _catch_signals(interrupted)
+        taken = 0
+        try:
+            status, reason, diverged_at, taken = self._take_steps(
+                advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder, tracer,
+                progress, failed_at, interrupted)
+        finally:
+            try:
+                for instance in self.order:
+                    self.components[instance].terminate()
+                if recorder.error is None:
+                    try:
+                        recorder.flush()
+                    except RecordingError:
+                        pass
+                recorder.close()
+                tracer.flush(upto=taken + 1)
+            finally:
+                _restore_signals(previous_handlers)
+        if recorder.error is not None and status != "failed":
+            written = recorder.error.strerror
+            status, reason = "failed", f"{written}; the run reached t = {end(taken - 1) if taken else start_time:.6g} s"
+        if progress is not None:
+            progress(1.0 if status == "completed" else taken / n_steps)
+
+        traces = {}
+        if tracer.kept:
+            times = start_time + np.arange(taken + 1) * step
+            times[-1] = min(times[-1], stop_time)
+            traces = tracer.traces(times)
+        return RunResult(status=status, stop_time=stop_time, step=step, steps=taken,
+                         wall_time_s=time.perf_counter() - wall_start, algorithm=self.algorithm,
+                         diverged_at=diverged_at, reason=reason, traces=traces,
+                         csv_path=recorder.path, preview=recorder.preview, _data=recorder.data)
+
+    def _take_steps(self, advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder,
+                    tracer, progress, failed_at, interrupted):
+        """Run the compiled steps in blocks to the end or the first event; ``(status, reason, diverged_at, taken)``.
+
+        Between blocks: Ctrl-C/SIGTERM (``interrupted``), and every 2000 steps the
+        recorder's and the tracer's flush and the progress callback.
+        """
+        status, reason, diverged_at = "completed", None, None
+        taken = 0
+        chunk, block = 2000, 100
+        isfinite = math.isfinite
         try:
             while taken < n_steps:
                 last = min(n_steps, taken + block)
@@ -783,34 +824,7 @@ class Master:
             taken = failed_at[0] if failed_at[0] is not None else taken
             status, reason = "failed", (f"{type(error).__name__} at t = {start_time + taken * step:.6g} s: "
                                         f"{error}")
-        finally:
-            try:
-                for instance in self.order:
-                    self.components[instance].terminate()
-                if recorder.error is None:
-                    try:
-                        recorder.flush()
-                    except RecordingError:
-                        pass
-                recorder.close()
-                tracer.flush(upto=taken + 1)
-            finally:
-                _restore_signals(previous_handlers)
-        if recorder.error is not None and status != "failed":
-            written = recorder.error.strerror
-            status, reason = "failed", f"{written}; the run reached t = {end(taken - 1) if taken else start_time:.6g} s"
-        if progress is not None:
-            progress(1.0 if status == "completed" else taken / n_steps)
-
-        traces = {}
-        if tracer.kept:
-            times = start_time + np.arange(taken + 1) * step
-            times[-1] = min(times[-1], stop_time)
-            traces = tracer.traces(times)
-        return RunResult(status=status, stop_time=stop_time, step=step, steps=taken,
-                         wall_time_s=time.perf_counter() - wall_start, algorithm=self.algorithm,
-                         diverged_at=diverged_at, reason=reason, traces=traces,
-                         csv_path=recorder.path, preview=recorder.preview, _data=recorder.data)
+        return status, reason, diverged_at, taken
 
     @staticmethod
     def count_steps(stop_time, step, start_time=0.0):
