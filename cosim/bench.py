@@ -297,19 +297,38 @@ def report(results):
 
 
 def _process(argv, cwd):
-    """``(wall time s, peak resident memory MB)`` of a child process running ``argv``."""
-    import subprocess
+    """``(wall time s, peak resident memory MB)`` of a child process running ``argv``.
 
-    start = time.perf_counter()
-    child = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(child.pid, 0)
-    elapsed = time.perf_counter() - start
-    child.returncode = os.waitstatus_to_exitcode(status)
-    error = child.stderr.read().decode(errors="replace").strip()
-    child.stderr.close()
-    if child.returncode != 0:
-        raise RuntimeError(f"{' '.join(argv[1:])} exited with {child.returncode}: {error[-500:]}")
-    return elapsed, usage.ru_maxrss / 1024.0  # ru_maxrss is in KiB on Linux
+    The peak comes from GNU time (``/usr/bin/time -f %M``) when it is there: Linux counts in a
+    child's ``ru_maxrss`` the memory of the process it was forked from (this one, with its
+    in-process measurements) until it calls exec.  Without GNU time the peak is None.
+    """
+    import subprocess
+    import tempfile
+
+    gnu_time = "/usr/bin/time" if os.access("/usr/bin/time", os.X_OK) else None
+    with tempfile.NamedTemporaryFile(prefix="eps_bench_", suffix=".rss", dir=cwd, delete=False) as handle:
+        report = handle.name
+    command = [gnu_time, "-f", "%M", "-o", report] + list(argv) if gnu_time else list(argv)
+    try:
+        start = time.perf_counter()
+        done = subprocess.run(command, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        elapsed = time.perf_counter() - start
+        if done.returncode != 0:
+            error = done.stderr.decode(errors="replace").strip()
+            raise RuntimeError(f"{' '.join(argv[1:])} exited with {done.returncode}: {error[-500:]}")
+        peak = None
+        if gnu_time:
+            lines = [line for line in open(report).read().split() if line.isdigit()]
+            peak = int(lines[-1]) / 1024.0 if lines else None  # KiB
+        return elapsed, peak
+    finally:
+        os.unlink(report)
+
+
+def _median(values):
+    values = [value for value in values if value is not None]
+    return statistics.median(values) if values else None
 
 
 def _process_commands(stop_time, folder):
@@ -349,7 +368,7 @@ def measure_processes(repeat=5, stop_time=4.0):
                 elapsed, peak = _process(argv, folder)
                 times[name].append(elapsed)
                 memory[name].append(peak)
-    found = {name: {"wall_s": statistics.median(times[name]), "peak_mb": statistics.median(memory[name])}
+    found = {name: {"wall_s": statistics.median(times[name]), "peak_mb": _median(memory[name])}
              for name in commands}
     floor = found["monolithic"]["wall_s"]
     for name in ("run", "run_no_plot"):
@@ -367,7 +386,8 @@ def report_processes(found):
     for name, label in labels.items():
         figure = found[name]
         ratio = f"  {figure['x_monolithic']:5.2f}x the monolithic process" if "x_monolithic" in figure else ""
-        lines.append(f"  {label:<36} {figure['wall_s']:7.3f} s  {figure['peak_mb']:6.1f} MB{ratio}")
+        peak = "   n/a" if figure["peak_mb"] is None else f"{figure['peak_mb']:6.1f}"
+        lines.append(f"  {label:<36} {figure['wall_s']:7.3f} s  {peak} MB{ratio}")
     ratio = found["run"]["x_monolithic"]
     lines.append(f"  target: eps-cosim run <= 2x the monolithic process  {'met' if ratio <= 2.0 else 'NOT met'} "
                  f"({ratio:.2f}x; {found['run_no_plot']['x_monolithic']:.2f}x without the plot)")
@@ -396,6 +416,8 @@ def measure_memory(long_stop_time=400.0, short_stop_time=4.0, output_interval=0.
                             ("long_every_step", ["--stop-time", repr(long_stop_time / 10), "--no-plot"])):
             elapsed, peak = _process(base + extra + ["--out", os.path.join(folder, name)], folder)
             found[name] = {"stop_time": float(extra[1]), "wall_s": elapsed, "peak_mb": peak}
+    if found["long"]["peak_mb"] is None:
+        raise RuntimeError("measuring peak memory needs GNU time (/usr/bin/time)")
     found["long_x_short"] = found["long"]["peak_mb"] / found["short"]["peak_mb"]
     return found
 

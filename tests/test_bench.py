@@ -34,8 +34,14 @@ def test_bench_times_whole_processes_taking_turns_and_reports_the_ratio():
     from cosim.bench import measure_processes, report_processes
 
     found = measure_processes(repeat=1, stop_time=0.02)
+    import os
+
     for name in ("run", "run_no_plot", "monolithic"):
-        assert found[name]["wall_s"] > 0.0 and found[name]["peak_mb"] > 10.0, name
+        assert found[name]["wall_s"] > 0.0, name
+        if os.access("/usr/bin/time", os.X_OK):  # the child's own peak, not this process's
+            assert 10.0 < found[name]["peak_mb"] < 500.0, name
+        else:
+            assert found[name]["peak_mb"] is None
     assert found["run"]["x_monolithic"] == found["run"]["wall_s"] / found["monolithic"]["wall_s"]
     text = report_processes(found)
     assert "eps-cosim run (CSV, plot, summary)" in text and "the monolithic process" in text
