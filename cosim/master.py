@@ -432,16 +432,26 @@ class Recorder:
                 raise
 
     def _preview(self, first, block):
-        ids = (first + np.arange(len(block))) // self._bucket
-        starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
-        buckets = ids[starts]
+        """Fold the rows ``first ..`` of ``block`` into the min/max of their buckets."""
+        k, n = self._bucket, len(block)
         values = block[:, 1:]
-        low = np.minimum.reduceat(values, starts, axis=0)
-        high = np.maximum.reduceat(values, starts, axis=0)
-        self._low[buckets] = np.minimum(self._low[buckets], low)
-        self._high[buckets] = np.maximum(self._high[buckets], high)
-        fresh = (first + starts) % self._bucket == 0
-        self._first[buckets[fresh]] = block[starts[fresh], 0]
+        head = min(n, (-first) % k)  # rows that complete a bucket begun by the previous block
+        if head:
+            bucket = first // k
+            np.minimum(self._low[bucket], values[:head].min(axis=0), out=self._low[bucket])
+            np.maximum(self._high[bucket], values[:head].max(axis=0), out=self._high[bucket])
+        full = (n - head) // k
+        start = (first + head) // k  # the first bucket that begins in this block
+        if full:
+            whole = values[head:head + full * k].reshape(full, k, -1)
+            self._low[start:start + full] = whole.min(axis=1)
+            self._high[start:start + full] = whole.max(axis=1)
+        rest = values[head + full * k:]
+        if len(rest):
+            self._low[start + full] = rest.min(axis=0)
+            self._high[start + full] = rest.max(axis=0)
+        begins = block[head::k, 0]
+        self._first[start:start + len(begins)] = begins
 
     def close(self):
         """Close the file; a MAT file is written now, from the kept rows."""

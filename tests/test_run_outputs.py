@@ -96,11 +96,15 @@ def test_the_plot_is_drawn_from_a_preview_of_a_few_thousand_points(tmp_path):
     assert len(data) == 10001 and len(preview) <= 2 * cosim.master.PREVIEW_BUCKETS
     # each pair of rows is the min and max of a bucket of consecutive rows
     bucket = -(-len(data) // cosim.master.PREVIEW_BUCKETS)
-    tau_s = data["plant.tau_s"]
-    for k in (0, 7, len(preview) // 2 - 1):
-        rows = tau_s[k * bucket:(k + 1) * bucket]
-        assert preview["plant.tau_s"][2 * k] == rows.min() and preview["plant.tau_s"][2 * k + 1] == rows.max()
-        assert preview["time"][2 * k] == data["time"][k * bucket]
+    n = -(-len(data) // bucket)
+    assert len(preview) == 2 * n
+    for name in data.dtype.names[1:]:
+        padded = np.full(n * bucket, np.nan)
+        padded[:len(data)] = data[name]
+        rows = padded.reshape(n, bucket)
+        np.testing.assert_array_equal(preview[name][0::2], np.nanmin(rows, axis=1))
+        np.testing.assert_array_equal(preview[name][1::2], np.nanmax(rows, axis=1))
+    np.testing.assert_array_equal(preview["time"][0::2], data["time"][::bucket])
     assert (tmp_path / "tau_s.png").stat().st_size > 10_000
 
 
