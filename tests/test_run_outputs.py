@@ -72,6 +72,11 @@ def test_parquet_without_pyarrow_is_a_clear_usage_error(tmp_path, capsys, monkey
     assert not (tmp_path / "o").exists()
 
 
+def test_format_with_an_ssp_is_a_clear_usage_error(tmp_path, capsys):
+    line = one_line_error(capsys, ["run", "--ssp", str(tmp_path / "x.ssp"), "--format", "mat"])
+    assert "--format mat is not available with --ssp" in line
+
+
 def test_the_csv_text_is_that_of_numpy_savetxt(tmp_path):
     import io
 

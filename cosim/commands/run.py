@@ -78,11 +78,12 @@ def _run(args):
         raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + ") or --ssp FILE")
     if args.ssp is not None:
         for given, option in ((args.controller is not None or args.section, "--controller/--section"),
-                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores"),
-                              (args.format != "csv", "--format")):
+                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
             if given:
                 raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
                                  "(override parameters with --param)")
+        if args.format != "csv":
+            raise UsageError(f"--format {args.format} is not available with --ssp: an SSP run writes CSV")
     if args.fmu_all and args.cores:
         raise UsageError("give --fmu-all or --cores, not both")
     fmu_paths = _parse_fmu_options(args.fmu)
