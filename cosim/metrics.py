@@ -335,9 +335,9 @@ class VibrationIndexStream:
             # pairwise-summation tree at a time; each leaf's sum of squares is np.add.reduce's.
             sums = {}
             for lo, n in reversed(_pairwise_leaves(0, self.n_window, self.piece)):
-                filtered = _sosfilt(self.sos, self._window(lo, n)[::-1], state)
+                filtered = np.ascontiguousarray(_sosfilt(self.sos, self._window(lo, n)[::-1], state)[::-1])
                 np.multiply(filtered, filtered, out=filtered)
-                sums[lo] = np.add.reduce(filtered)
+                sums[lo] = np.add.reduce(filtered)  # in time order, as np.mean adds them
             total = _pairwise_total(0, self.n_window, self.piece, sums)
             return float(np.sqrt(total / self.n_window)), self.max_abs, None
         finally:

@@ -82,6 +82,19 @@ def test_streamed_index_from_a_temporary_file_and_in_small_sums_is_the_same(vibr
     assert stream.file is None
 
 
+@pytest.mark.parametrize("stop_time", [0.3, 1.0, 2.05])
+@pytest.mark.parametrize("piece", [1 << 16, 1000])
+def test_streamed_index_is_bit_for_bit_for_other_stop_times(stop_time, piece, monkeypatch):
+    """Their windows are not a multiple of numpy's pairwise blocks: the sum's order matters."""
+    run = simulate_monolithic("parking", sections=TABLE_IV[4], stop_time=stop_time)
+    time, tau_s = run["time"], run["tau_s"]
+    monkeypatch.setattr(VibrationIndexStream, "piece", piece)
+    stream = VibrationIndexStream(0.0, stop_time, 1e-4, len(tau_s) - 1)
+    for start in range(0, len(tau_s), 2000):
+        stream.feed(tau_s[start:start + 2000])
+    assert stream.result()[0] == vibration_index(time, tau_s, stop_time)
+
+
 def test_streamed_index_with_a_start_time_and_a_short_last_step():
     rng = np.random.default_rng(1)
     start, stop, step = 0.5, 1.73, 1e-4
