@@ -485,10 +485,11 @@ def _release_output(staging, lock):
     import shutil
 
     shutil.rmtree(staging, ignore_errors=True)
-    try:
-        os.close(lock)  # closing the descriptor releases the flock
-    except OSError:
-        pass
+    if lock is not None:
+        try:
+            os.close(lock)  # closing the descriptor releases the flock
+        except OSError:
+            pass
 
 
 def prepare_output(out_dir, master=None, output_format="csv"):
@@ -510,16 +511,22 @@ def prepare_output(out_dir, master=None, output_format="csv"):
             raise ConfigurationError(f"output folder {out} is a file; give a folder")
         try:
             out.mkdir(parents=True, exist_ok=True)
-            lock = os.open(out, os.O_RDONLY)
         except OSError as error:
             raise ConfigurationError(f"cannot use the output folder {out}: {error.strerror}") from None
-        import fcntl
-
         try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise ConfigurationError(f"output folder {out} is in use by another run; wait for it to end "
-                                     "or give another folder") from None
+            import fcntl
+        except ImportError:  # not POSIX (Windows): no lock; the files are still replaced at the end
+            fcntl = None
+        if fcntl is not None:
+            try:
+                lock = os.open(out, os.O_RDONLY)
+            except OSError as error:
+                raise ConfigurationError(f"cannot use the output folder {out}: {error.strerror}") from None
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                raise ConfigurationError(f"output folder {out} is in use by another run; wait for it to end "
+                                         "or give another folder") from None
         # Private folders of runs that did not end (killed): nobody holds them any more.
         import shutil
 
