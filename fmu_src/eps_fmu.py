@@ -162,6 +162,19 @@ def _fmi_variable(var, core):
 
 
 _collisions = {}  # resource folder -> problem or None, once per process
+_loaded_sources = {}  # path of a loaded module's file -> its bytes, read once (the file may go later)
+_core_files = {}  # loaded core package -> the paths of its module files, listed once
+
+
+def _loaded_source(path):
+    """The content of the loaded module file ``path``, as first read in this process.
+
+    Kept, since the folder an FMU was extracted into may be removed while its
+    modules stay loaded (a host that cleans up after each run).
+    """
+    if path not in _loaded_sources:
+        _loaded_sources[path] = path.read_bytes()
+    return _loaded_sources[path]
 
 
 def _module_collision(resources, core_package):
@@ -187,11 +200,15 @@ def _module_collision(resources, core_package):
         pairs.append((Path(adapter.__file__), folder / f"{__name__}.py"))
     core = sys.modules.get(core_package)
     if core is not None and getattr(core, "__file__", None):
-        loaded = Path(core.__file__).parent
-        pairs.extend((path, folder / core_package / path.name) for path in sorted(loaded.glob("*.py")))
+        if core_package not in _core_files:
+            files = sorted(Path(core.__file__).parent.glob("*.py"))
+            for path in files:
+                _loaded_source(path)
+            _core_files[core_package] = files
+        pairs.extend((path, folder / core_package / path.name) for path in _core_files[core_package])
     for loaded, shipped in pairs:
         try:
-            same = loaded.resolve() == shipped.resolve() or loaded.read_bytes() == shipped.read_bytes()
+            same = _loaded_source(loaded) == shipped.read_bytes()
         except OSError:
             same = False
         if not same:

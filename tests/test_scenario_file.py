@@ -96,7 +96,7 @@ def test_shown_parking_runs_unchanged_to_identical_results(capsys, tmp_path, fmu
     assert a.dtype == b.dtype and len(a) == 40001
     assert (a == b).all()
     assert (tmp_path / "a" / "result.csv").read_bytes() == (tmp_path / "b" / "result.csv").read_bytes()
-    for key in ("wall_time_s", "result_csv", "plot"):
+    for key in ("wall_time_s", "result_csv", "result_file", "plot"):
         builtin.pop(key), from_file.pop(key)
     assert builtin == from_file
 
@@ -309,7 +309,7 @@ BAD_FILES = [
     (_with(plus='[instances.plant.parameters]\nJ1 = "heavy"\n'), ["instances.plant.parameters.J1: is the string "
                                                                    "'heavy'; give a number (kg.m2)"]),
     (_with(plus='[instances.plant.parameters]\nJ1 = 0.0\n'), ["instances.plant.parameters.J1: 0.0 is out of "
-                                                               "range: must be > 0"]),
+                                                               "range: must be >= 1e-06 and <= 1000"]),
     (_with(plus='[instances.tire.parameters]\nmode = 1.0\n'), ["instances.tire.parameters.mode: is the number 1.0; "
                                                                 "give an integer"]),
     (_with(plus='[instances.tire.parameters]\nmode = 3\n'), ["instances.tire.parameters.mode: 3 is out of range"]),
