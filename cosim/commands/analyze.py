@@ -6,7 +6,7 @@ L = P_eq H G_m (Condition 1: GM > 0 dB and PM > 0 deg) and the peak gain
 --controller nor --section, controllers 1-4 of the paper's Table IV.
 
 --step H adds the loop as co-simulated at communication step H
-(:mod:`cosim.sampled`): the spectral radius of one step of the linearised
+(cosim.sampled): the spectral radius of one step of the linearised
 sampled loop and whether it is below 1; --max-step adds the step limit, the
 largest stable communication step, for the coupling --algorithm.
 
