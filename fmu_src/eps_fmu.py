@@ -265,6 +265,43 @@ def _shape_problem(where, state, template):
     return None
 
 
+def _core_state_problem(where, core_class, core_state, initialized=None):
+    """Why ``core_state`` is not a state of a ``core_class`` core, or None.
+
+    Keys and types against a fresh core's state (before or after
+    initialisation, as ``initialized`` says, else as the state says), every
+    number finite, an initialised state's parameters in range; and so for
+    each inner core (``_INNER_CORES``), which must be initialised with its
+    outer core and have its parameters.
+    """
+    before, after = _state_templates(core_class)
+    if initialized is None:
+        initialized = core_state.get("initialized") is True
+    problem = _shape_problem(where, core_state, after if initialized else before)
+    if problem is not None:
+        return problem
+    if core_state["initialized"] is not initialized:
+        return f"{where}: initialized is {core_state['initialized']!r}, not {initialized!r} as its outer core"
+    if initialized:
+        # The ranges of an initialised state's parameters (the checks across
+        # parameters, e.g. the K_v speed order, were made when it was taken).
+        found = [problem for problem in map(_range_problem, _parameters(core_class), repeat(core_state))
+                 if problem is not None]
+        if found:
+            return f"{where}: " + "; ".join(found)
+        for attribute, kind in core_class._INNER_CORES:
+            inner_where = f"{where}, inner {kind.SPEC.model_name} ({attribute})"
+            inner = core_state[attribute]
+            problem = _core_state_problem(inner_where, kind, inner, initialized=True)
+            if problem is not None:
+                return problem
+            for var in kind.SPEC.parameters:
+                if inner[var.name] != core_state[var.name]:
+                    return (f"{inner_where}: {var.name} = {inner[var.name]!r} differs from the outer "
+                            f"{var.name} = {core_state[var.name]!r}")
+    return None
+
+
 def _refuse_parameter(name):
     # pythonfmu turns the exception into fmi2Fatal (the entry library: fmi2Error);
     # the entry library's short way refuses such a set itself and keeps the instance.
@@ -546,6 +583,10 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
             return (f"input {bad[0]} = {bad[1]!r} at t = {t!r} is not finite; "
                     "the step was not taken and the state is unchanged")
         values = [(name, getattr(core, name)) for name in core._RESTORED + tuple(core._STEP_LISTS)]
+        for attribute, kind in core._INNER_CORES:
+            inner = getattr(core, attribute)
+            values += [(f"{attribute}.{name}", getattr(inner, name))
+                       for name in kind._RESTORED + tuple(kind._STEP_LISTS)]
         for name, value in values:
             items = value if isinstance(value, list) else (value,)
             if any(isinstance(x, float) and not math.isfinite(x) for x in items):
@@ -668,20 +709,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         problem = _shape_problem(where, state, top)
         if problem is not None:
             return problem
-        before, after = _state_templates(cls.core_class)
-        core_state = state["core"]
-        template = after if core_state.get("initialized") is True else before
-        problem = _shape_problem(f"{where} of {model}", core_state, template)
-        if problem is not None:
-            return problem
-        if template is after:
-            # The ranges of an initialised state's parameters (the checks across
-            # parameters, e.g. the K_v speed order, were made when it was taken).
-            found = [problem for problem in map(_range_problem, _parameters(cls.core_class), repeat(core_state))
-                     if problem is not None]
-            if found:
-                return f"{where} of {model}: " + "; ".join(found)
-        return None
+        return _core_state_problem(f"{where} of {model}", cls.core_class, state["core"])
 
     def to_xml(self, model_options=dict()):
         root = super().to_xml(model_options)

@@ -15,9 +15,16 @@ import math
 
 import numpy as np
 import pytest
-
-from cosim.core import ControllerCore, DriverCore, PlantCore, SystemCore, TireCore, VehicleCore
 from test_robustness import ERROR, OK, Extracted, make
+
+from cosim.core import (
+    ControllerCore,
+    DriverCore,
+    PlantCore,
+    SystemCore,
+    TireCore,
+    VehicleCore,
+)
 
 H = 1e-3
 TABLE = "0,0; 0.005,0.1; 0.0105,0.05; 0.02,0.3; 1,0"
@@ -147,6 +154,8 @@ def _inner_cases(good):
         "a missing key in the controller": (pop("_controller", "_next_sample"), "missing _next_sample"),
         "an unknown key in the plant": (inner("_plant", "evil", 1.0), "unknown evil"),
         "an invalid inner parameter": (inner("_plant", "J1", 0.0), "J1 = 0.0 is out of range"),
+        "an inner parameter other than the outer one": (inner("_plant", "J1", 0.05), "differs from the outer"),
+        "an uninitialised controller": (inner("_controller", "initialized", False), "initialized is False"),
         "a list for the plant": (lambda s: s["core"].__setitem__("_plant", [1.0]), "_plant is a list"),
     }
 

@@ -38,6 +38,11 @@ class Core:
     _STEP_STATE = ()
     #: Of ``_STEP_STATE``, the list of floats (at most one): summed too.
     _STEP_LISTS = ()
+    #: Cores inside this one, as ``(attribute, core class)`` pairs (set up by
+    #: ``_setup``), whose step this core's ``step`` takes: their outputs, step
+    #: state and Real inputs (which this core's step sets) are part of its
+    #: snapshot, after its own numbers, and their lists after its own list.
+    _INNER_CORES = ()
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -60,6 +65,44 @@ class Core:
             cls._numbers = staticmethod(operator.attrgetter(*names) if len(names) > 1
                                         else lambda core, _name=names[0]: (getattr(core, _name),))
             cls._step_list = staticmethod(operator.attrgetter(lists[0])) if lists else None
+            cls._OWN_NUMBERS = len(names)
+            if cls._INNER_CORES:
+                cls._compose_snapshot()
+
+    @classmethod
+    def _compose_snapshot(cls):
+        """``_numbers`` and ``_step_list`` of a core with inner cores: its own, then each inner one's.
+
+        The list is a new one (the concatenation), so a step may change the
+        lists in place.  One level only: an inner core has no inner cores.
+        """
+        own_numbers = cls._numbers
+        own_list = cls._step_list
+        parts = []
+        lists = [own_list] if own_list is not None else []
+        for attribute, kind in cls._INNER_CORES:
+            if kind._INNER_CORES:
+                raise TypeError(f"{cls.__name__}: inner core {kind.__name__} has inner cores itself")
+            get = operator.attrgetter(attribute)
+            parts.append((get, kind._numbers))
+            if kind._step_list is not None:
+                lists.append(lambda core, _get=get, _list=kind._step_list: _list(_get(core)))
+        parts = tuple(parts)
+
+        def numbers(core):
+            values = own_numbers(core)
+            for get, inner_numbers in parts:
+                values += inner_numbers(get(core))
+            return values
+
+        def step_list(core):
+            values = []
+            for get in lists:
+                values += get(core)
+            return values
+
+        cls._numbers = staticmethod(numbers)
+        cls._step_list = staticmethod(step_list) if lists else None
 
     def __init__(self, **values):
         for var in self.SPEC.variables:
@@ -169,10 +212,36 @@ class Core:
     def restore_step(self, snapshot):
         """Undo a ``step``: put back the outputs and step state of a :meth:`snapshot` (not the inputs)."""
         numbers, values = snapshot
+        if self._INNER_CORES:
+            self._restore_composite(numbers, values)
+            return
         for name, value in zip(self._RESTORED, numbers):
             setattr(self, name, value)
         if values is not None:
             setattr(self, self._STEP_LISTS[0], values)
+
+    def _restore_composite(self, numbers, values):
+        """``restore_step`` of a core with inner cores: its own part, then each inner core's,
+        inputs included (this core's step sets them: they are its state)."""
+        for name, value in zip(self._RESTORED, numbers):
+            setattr(self, name, value)
+        start = 0
+        if self._STEP_LISTS:
+            name = self._STEP_LISTS[0]
+            start = len(getattr(self, name))
+            setattr(self, name, values[:start])
+        i = self._OWN_NUMBERS
+        for attribute, kind in self._INNER_CORES:
+            inner = getattr(self, attribute)
+            names = kind._RESTORED + kind._REAL_INPUTS
+            for name, value in zip(names, numbers[i:i + len(names)]):
+                setattr(inner, name, value)
+            i += len(names)
+            if kind._STEP_LISTS:
+                name = kind._STEP_LISTS[0]
+                end = start + len(getattr(inner, name))
+                setattr(inner, name, values[start:end])
+                start = end
 
     def get_state(self):
         """A deep, JSON-compatible copy of the complete state."""

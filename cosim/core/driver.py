@@ -204,6 +204,8 @@ class DriverCore(Core):
     """Time-domain core of :data:`DRIVER`; see the module docstring."""
 
     SPEC = DRIVER
+    # The table search's interval: a step moves it, so a refused step puts it back.
+    _STEP_STATE = ("_k",)
 
     def _extra_problems(self):
         kind = self._chosen()

@@ -90,6 +90,7 @@ class VehicleCore(Core):
     """Time-domain core of :data:`VEHICLE`; see the module docstring."""
 
     SPEC = VEHICLE
+    _STEP_STATE = ("_v_y",)  # the lateral velocity, a state that is no output
 
     def _extra_problems(self):
         return [] if self.v_car >= MIN_SPEED else [_speed_problem(self.v_car)]
