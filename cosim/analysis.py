@@ -68,6 +68,7 @@ __all__ = [
     "analyze",
     "bode_data",
     "plot_bode",
+    "analysis_table",
 ]
 
 #: Plant parameters that enter the linear model; the others (friction, RK4 step,
@@ -753,6 +754,18 @@ class Analysis:
             "phase_crossings": [{"w": c.w, "gm_db": c.margin} for c in self.margins.phase_crossings],
         }
 
+    def to_pandas(self):
+        """The scalar results of :meth:`to_dict` as a :class:`pandas.Series` (needs pandas).
+
+        ``sections`` is kept as a list; the crossing lists are left out
+        (they are in :attr:`margins`).
+        """
+        from .extras import require
+
+        pd = require("pandas", "results as tables")
+        row = {k: v for k, v in self.to_dict().items() if k not in ("gain_crossings", "phase_crossings")}
+        return pd.Series(row, dtype=object)
+
 
 def analyze(sections=None, kv=None, plant=None):
     """Margins of L, ``||T_zw||`` and Conditions 1 and 2 for one cascade.
@@ -800,6 +813,14 @@ def analyze(sections=None, kv=None, plant=None):
 
 def bode_data(sections=None, kv=None, plant=None, w=None):
     """Frequency responses for Bode plots.
+
+    Parameters
+    ----------
+    sections, kv, plant
+        As for :func:`analyze`.
+    w : array_like, optional
+        Frequencies, rad/s; default a log grid a decade beyond the loop's
+        corners (at least 1 to 1e4 rad/s) and the peak of ``T_zw``.
 
     Returns
     -------
@@ -897,3 +918,59 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
                      f"at {result.w_peak_tzw:.4g} rad/s", fontsize=8)
     written.append(_save_bode(fig, (ax_mag, ax_ph), out / f"bode_Tzw_{label}.png"))
     return written
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def analysis_table(controllers=(1, 2, 3, 4), kv=None, plant=None):
+    """Conditions 1 and 2 of several controllers, one row each, as ``eps-cosim analyze`` prints them.
+
+    Parameters
+    ----------
+    controllers : iterable or dict
+        Table IV numbers (``1``-``4``) and/or cascades (sequences of
+        ``(p, z)``, rad/s), or a dict ``{label: cascade}``.
+    kv, plant
+        As for :func:`analyze`.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Indexed by ``controller`` (the Table IV number, or ``custom N`` for
+        the N-th cascade given); the columns of :meth:`Analysis.to_dict`
+        without the crossing lists, and ``hinf_tzw_with_hold``: ``||T_zw||``
+        with the ECU's sample-and-hold as a delay of ``Ts/2``.
+
+    Raises
+    ------
+    ValueError
+        For an unknown controller number or a bad cascade, K_v or plant parameter.
+    ImportError
+        Without pandas, naming ``pip install pandas``.
+    """
+    from .core import CONTROLLER
+    from .extras import require
+    from .paper import TABLE_IV
+
+    pd = require("pandas", "results as tables")
+    if isinstance(controllers, dict):
+        items = list(controllers.items())
+    else:
+        items, custom = [], 0
+        for entry in controllers:
+            if isinstance(entry, int):
+                if entry not in TABLE_IV:
+                    raise ValueError(f"controller {entry!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
+                items.append((entry, TABLE_IV[entry]))
+            else:
+                custom += 1
+                items.append((f"custom {custom}", entry))
+    rows = []
+    for label, sections in items:
+        row = {"controller": label, **analyze(sections, kv=kv, plant=plant).to_pandas().to_dict()}
+        # the ECU samples at Ts and holds: about a delay of Ts/2 in the loop (as the analyze command reports)
+        row["hinf_tzw_with_hold"] = hinf_tzw_with_delay(0.5 * CONTROLLER["Ts"].start, sections, kv=kv,
+                                                        plant=plant)[0]
+        rows.append(row)
+    return pd.DataFrame(rows).set_index("controller")

@@ -215,6 +215,13 @@ def validate(path):
 def build_all(out_dir="dist", check=True):
     """Build every FMU (:data:`ALL_FMU_MODELS`) into ``out_dir``; with ``check``, validate each.
 
+    Parameters
+    ----------
+    out_dir : path-like
+        Created if missing.
+    check : bool
+        Validate each FMU with fmpy.
+
     Returns
     -------
     dict

@@ -60,6 +60,7 @@ __all__ = [
     "MANOEUVRE_KINDS",
     "load",
     "loads",
+    "run",
     "dumps",
     "from_scenario",
     "read_angle_csv",
@@ -233,6 +234,17 @@ def _describe(value):
 
 def load(path):
     """Read and check the scenario file ``path``.
+
+    Parameters
+    ----------
+    path : path-like
+        A scenario file (TOML); relative paths in it are relative to its folder.
+
+    Returns
+    -------
+    ScenarioFile
+        Its scenario, algorithm, each instance's kind and FMU path, and the
+        output interval; run it with :func:`run`.
 
     Raises
     ------
@@ -567,6 +579,49 @@ def _check_together(reader, parameters):
         if problems:
             key = "manoeuvre" if instance == "driver" else f"instances.{instance}.parameters"
             reader.fail(key, f"{instance}: " + "; ".join(problems))
+
+
+# --- running ----------------------------------------------------------------------------------------
+
+def run(source, fmu_paths=None, algorithm=None, output_interval=None, **options):
+    """Run a scenario file as ``eps-cosim run --scenario-file FILE`` does.
+
+    Parameters
+    ----------
+    source : path-like or ScenarioFile
+        A scenario file (read with :func:`load`), or one already read.
+    fmu_paths : dict, optional
+        ``{instance: path}``: run these instances as these FMUs, over the
+        file's (``--fmu INSTANCE=PATH``).
+    algorithm : {"gauss-seidel", "jacobi"}, optional
+        Overrides the file's ``algorithm``.
+    output_interval : float, optional
+        Overrides the file's ``[outputs] interval``.
+    **options
+        Passed on to :func:`cosim.scenarios.run_scenario`: ``sections``,
+        ``controller``, ``params``, ``stop_time``, ``step``, ``out_dir``,
+        ``quiet``, ``system``.
+
+    Returns
+    -------
+    ScenarioResult
+
+    Raises
+    ------
+    ScenarioFileError
+        The file cannot be used (one line naming the file and the key).
+    cosim.master.ConfigurationError
+        A parameter or an FMU does not fit.
+    """
+    from .scenarios import run_scenario
+
+    found = source if isinstance(source, ScenarioFile) else load(source)
+    fmu_paths = {**found.fmu_paths, **(fmu_paths or {})}
+    fmus = found.fmus + tuple(instance for instance in fmu_paths if instance not in found.fmus)
+    return run_scenario(found.scenario, fmus=fmus, fmu_paths=fmu_paths or None,
+                        algorithm=algorithm or found.algorithm,
+                        output_interval=output_interval if output_interval is not None else found.output_interval,
+                        **options)
 
 
 # --- writing ----------------------------------------------------------------------------------------

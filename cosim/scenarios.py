@@ -402,6 +402,20 @@ class ScenarioResult:
     def data(self):
         return self.run.data
 
+    def to_pandas(self):
+        """The recorded signals as a :class:`pandas.DataFrame` indexed by ``time`` (s); needs pandas.
+
+        One column per recorded variable (``"instance.variable"``), at the
+        output interval, up to where the run stopped.
+        """
+        from .extras import require
+
+        pd = require("pandas", "results as tables")
+        data = self.run.data
+        return pd.DataFrame({name: data[name] for name in data.dtype.names}).set_index("time")
+
+    to_dataframe = to_pandas
+
     def summary(self):
         """The JSON-ready summary of the run."""
         run = self.run

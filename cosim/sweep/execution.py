@@ -113,6 +113,17 @@ class SweepResult:
     failures: list = field(default_factory=list)
     wall_time_s: float = 0.0
 
+    def to_pandas(self):
+        """The finished cars as a :class:`pandas.DataFrame` indexed by ``sample`` (needs pandas).
+
+        The columns of ``samples.csv``: each spread parameter's value and the
+        analysis (and co-simulation) results of that car.
+        """
+        from ..extras import require
+
+        pd = require("pandas", "results as tables")
+        return pd.DataFrame(self.rows).set_index("sample")
+
     @property
     def files(self):
         return self.summary.get("files", {})

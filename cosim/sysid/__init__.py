@@ -11,6 +11,8 @@ files
     FRF and time-series CSV files.
 plots
     Measured against fitted magnitudes.
+synthetic
+    Simulated sine tests and the fit in one call (:func:`identify_synthetic`).
 """
 
 from .experiment import (CoreSineRunner, FmuSineRunner, MasterSineRunner, SineRecord, SweepSettings, add_noise,
@@ -21,6 +23,7 @@ from .files import (FRF_COLUMNS, TIMESERIES_COLUMNS, TIMESERIES_OPTIONAL, read_f
 from .fit import BOUNDS, Identification, StageFit, fit_column, fit_wheel, identify
 from .model import K_M, FrequencyResponse, model_frf, tau_s_per_iq, theta2_per_iq, theta2_per_tau_s
 from .plots import plot_identification
+from .synthetic import identify_synthetic
 
 __all__ = [
     "K_M",
@@ -51,6 +54,7 @@ __all__ = [
     "fit_wheel",
     "fit_column",
     "identify",
+    "identify_synthetic",
     "read_frf_csv",
     "write_frf_csv",
     "read_timeseries_csv",

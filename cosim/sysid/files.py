@@ -83,6 +83,14 @@ def read_frf_csv(path):
     columns, blank lines and lines starting with ``#`` are ignored.  A
     frequency may repeat (several amplitudes); at least 5 distinct ones.
 
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    FrequencyResponse
+
     Raises
     ------
     cosim.cliargs.UsageError
