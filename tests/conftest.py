@@ -1,6 +1,8 @@
-"""Shared fixtures: FMUs built once per test session into a private cache."""
+"""Shared fixtures: FMUs built once per test session into a private cache; the markers of tests that need tools."""
 
+import importlib.util
 import os
+import shutil
 import tempfile
 
 import pytest
@@ -15,6 +17,35 @@ if os.environ.get("CI"):
 
     settings.register_profile("ci", derandomize=True)
     settings.load_profile("ci")
+
+
+def _tool_missing():
+    """``{marker: reason}`` for the markers whose tool is missing here."""
+    from cosim.fmi.compile import compiler
+
+    missing = {}
+    if shutil.which(compiler()[0]) is None:
+        missing["needs_cc"] = "no C compiler ($CC or cc) on PATH (.ci/run installs one)"
+    if shutil.which("valgrind") is None:
+        missing["needs_valgrind"] = "valgrind is not installed (.ci/run installs it)"
+    if importlib.util.find_spec("libcosimpy") is None:
+        missing["needs_libcosim"] = "libcosimpy is not installed (it is in the test extra)"
+    return missing
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip a test marked ``needs_cc``, ``needs_valgrind`` or ``needs_libcosim`` without its tool, except in CI.
+
+    CI (``$CI`` set) installs every tool, so there a missing one fails the test instead of skipping it.
+    """
+    if os.environ.get("CI"):
+        return
+    missing = _tool_missing()
+    for item in items:
+        for marker, reason in missing.items():
+            if item.get_closest_marker(marker) is not None:
+                item.add_marker(pytest.mark.skip(reason=reason))
+
 
 
 @pytest.fixture(scope="session")

@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import usage_error
 
 from cosim import analysis
 from cosim.cli import main
@@ -543,8 +544,4 @@ def test_cli_plot(tmp_path, capsys):
     (["--param", "J1=0.1"], "not INSTANCE.NAME"),
 ])
 def test_cli_bad_input_exits_2_with_one_line(args, message, capsys):
-    assert main(["analyze", *args]) == 2
-    captured = capsys.readouterr()
-    assert captured.out == ""
-    lines = captured.err.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], captured.err
+    assert message in usage_error(capsys, ["analyze", *args])

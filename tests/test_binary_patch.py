@@ -1,6 +1,5 @@
 """The build mends pythonfmu 0.7.0's double release at exit (cosim.binary_patch)."""
 
-import os
 import shutil
 import subprocess
 import sys
@@ -94,8 +93,7 @@ _HOST = textwrap.dedent('''
 ''')
 
 
-@pytest.mark.skipif(shutil.which("valgrind") is None and not os.environ.get("CI"),
-                    reason="valgrind is not installed (.ci/run installs it)")
+@pytest.mark.needs_valgrind
 @needs_linux_library
 def test_exit_releases_the_interpreter_guard_once(fmu_paths, tmp_path):
     """valgrind sees pythonfmu's own library touch freed memory at exit, and the mended one not."""

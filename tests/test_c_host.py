@@ -40,7 +40,7 @@ COMPILER = shutil.which(compiler()[0])
 
 pytestmark = [
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the FMUs ship linux64 binaries"),
-    pytest.mark.skipif(COMPILER is None, reason="no C compiler ($CC or cc) on PATH"),
+    pytest.mark.needs_cc,
 ]
 
 STEP = 1e-3

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import usage_error
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -268,11 +269,7 @@ def test_cli_text_and_options(capsys):
     (["--a", "0", "--b", "0"], "nothing to maximise"),
 ])
 def test_cli_bad_input_exits_2_with_one_line(args, message, capsys):
-    assert main(["design", *args]) == 2
-    captured = capsys.readouterr()
-    assert captured.out == ""
-    lines = captured.err.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], captured.err
+    assert message in usage_error(capsys, ["design", *args])
 
 
 def test_cli_verify_parking(capsys):

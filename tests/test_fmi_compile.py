@@ -1,6 +1,5 @@
 """The one routine that compiles the project's C sources (cosim/fmi/compile.py)."""
 
-import shutil
 import stat
 import sys
 
@@ -8,7 +7,7 @@ import pytest
 
 from cosim.fmi.compile import CompileError, compile_c, compiler, fmi_headers
 
-needs_cc = pytest.mark.skipif(shutil.which(compiler()[0]) is None, reason="no C compiler ($CC or cc) on PATH")
+needs_cc = pytest.mark.needs_cc
 
 
 def test_fmi_headers_are_fmpy_s_official_ones():

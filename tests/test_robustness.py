@@ -32,6 +32,7 @@ import pytest
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 from fmpy.util import read_csv
+from helpers import usage_error as _usage_error
 
 import cosim.scenarios
 from cosim.cli import main
@@ -515,19 +516,6 @@ def built(fmu_paths, *instances, but=None):
     """``--fmu`` options for the session's FMUs, so that the CLI does not rebuild while others edit sources."""
     return [option for instance in instances if instance != but
             for option in ("--fmu", f"{instance}={fmu_paths[instance]}")]
-
-
-def _usage_error(capsys, argv):
-    """Run the CLI; assert exit 2 and one line; return that line."""
-    status = main(argv)
-    out, err = capsys.readouterr()
-    assert status == 2, (argv, out, err)
-    assert "Traceback" not in out + err
-    assert out == ""
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("eps-cosim: error: ")
-    return lines[0]
 
 
 CLI_USAGE_ERRORS = [

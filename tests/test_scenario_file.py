@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fmpy import read_csv
+from helpers import usage_error
 
 from cosim.cli import main
 from cosim.core.driver import MANOEUVRE_RAMP, MANOEUVRE_SINE, MANOEUVRE_SINE_DWELL, MANOEUVRE_STEP, MANOEUVRE_TABLE
@@ -40,17 +41,6 @@ def write(tmp_path, text, name="s.toml"):
     path = tmp_path / name
     path.write_text(text)
     return path
-
-
-def usage_error(capsys, argv):
-    """Run the CLI; assert exit 2 and one line on stderr; return it."""
-    status = main(argv)
-    out, err = capsys.readouterr()
-    assert status == 2, (out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    return lines[0]
 
 
 def run_cli(capsys, argv):

@@ -80,6 +80,7 @@ def test_our_master_runs_the_system_ssp_as_run_system_does(system_ssp, fmu_paths
     assert ours.summary()["controller"] == 3 and ours.tau_s_vib == scenario.tau_s_vib
 
 
+@pytest.mark.needs_libcosim
 def test_libcosim_runs_the_system_ssp_at_1ms_as_our_jacobi_master(libcosim_run, system_ssp):
     lib, ours = libcosim_run, _jacobi(system_ssp)
     assert ours.completed and len(lib) == len(ours.data) == round(STOP / STEP) + 1
@@ -93,6 +94,7 @@ def test_libcosim_runs_the_system_ssp_at_1ms_as_our_jacobi_master(libcosim_run, 
     assert lib["system.tau_s_vib"][-1] == pytest.approx(ours.data["system.tau_s_vib"][-1], rel=1e-9)
 
 
+@pytest.mark.needs_libcosim
 def test_libcosim_equals_our_jacobi_master_on_the_system_ssp_bit_for_bit_on_its_time_grid(libcosim_run, system_ssp):
     run = _jacobi(system_ssp, time_grid_ns=1_000_000)
     for name in RECORD:

@@ -165,8 +165,10 @@ def run(args):
     import sys
 
     from ..cliargs import UsageError
+    from ..extras import require
     from ..sweep import SweepError, run_sweep
 
+    require("dask.distributed", "sweeps")  # the sweep extra, named in one line when missing
     spec = _spec(args)
     try:
         result = run_sweep(spec, args.out, scheduler=args.scheduler,

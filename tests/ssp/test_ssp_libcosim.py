@@ -23,6 +23,7 @@ from cosim.metrics import vibration_index
 from cosim.ssp import LibcosimError, build_ssp_master, read_ssp, run_ssp_with_libcosim
 
 
+@pytest.mark.needs_libcosim
 def test_libcosim_matches_our_jacobi_master_to_floating_point_noise(libcosim_run, jacobi_run, parking_ssp):
     lib, ours = libcosim_run, jacobi_run.data
     assert jacobi_run.completed and len(lib) == len(ours) == round(STOP / STEP) + 1
@@ -45,6 +46,7 @@ def test_libcosim_matches_our_jacobi_master_to_floating_point_noise(libcosim_run
     assert np.max(np.abs(gauss_seidel.data["plant.tau_s"] - tau_lib[:n])) > 1e4 * 1e-9 * scale
 
 
+@pytest.mark.needs_libcosim
 def test_libcosim_equals_our_jacobi_master_bit_for_bit_on_its_time_grid(libcosim_run, parking_ssp):
     """The only difference is time: fed libcosim's t and h, our Jacobi master gives the same doubles."""
     run = _jacobi(parking_ssp, time_grid_ns=100000)
@@ -52,6 +54,7 @@ def test_libcosim_equals_our_jacobi_master_bit_for_bit_on_its_time_grid(libcosim
         np.testing.assert_array_equal(run.data[name], libcosim_run[name])
 
 
+@pytest.mark.needs_libcosim
 def test_libcosim_errors_are_exceptions(parking_ssp, tmp_path, monkeypatch):
     # an FMU whose slave class fails: libcosim reports it, the child exits, we raise
     failing = _edit(parking_ssp, tmp_path / "failing.ssp",

@@ -8,6 +8,7 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import pytest
 from fmpy.util import read_csv
+from helpers import usage_error
 from ssp_helpers import SSD, SSV, _edit
 
 from cosim.cli import main
@@ -125,9 +126,7 @@ def test_run_ssp_cli_errors(parking_ssp, tmp_path, capsys):
         (["run", "--ssp", str(parking_ssp), "--param", "plant.J1=0"], "J1"),
     ]
     for argv, expected in cases:
-        assert main(argv + ["--out", str(tmp_path / "out")]) == 2, argv
-        lines = capsys.readouterr().err.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("eps-cosim: error: ") and expected in lines[0], (argv, lines)
+        assert expected in usage_error(capsys, argv + ["--out", str(tmp_path / "out")]), argv
 
 
 def test_controller_sections_read_from_parameter_values():

@@ -1,0 +1,63 @@
+"""The core runs without the optional extras; what needs one names the command that installs it."""
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from cosim.extras import MissingExtra, require
+
+# Run the CLI in a child whose imports of the given packages fail, as if they were not installed.
+_BLOCKED_CLI = textwrap.dedent("""
+    import sys
+
+    class Blocker:
+        def find_spec(self, name, path=None, target=None):
+            if name.partition(".")[0] in BLOCKED:
+                raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+            return None
+
+    BLOCKED = set(sys.argv[1].split(","))
+    sys.meta_path.insert(0, Blocker())
+    from cosim.cli import main
+    status = main(sys.argv[2:])
+    print("loaded:", ",".join(sorted(m for m in BLOCKED if m in sys.modules)))
+    sys.exit(status)
+""")
+
+
+def _cli_without(packages, *argv):
+    return subprocess.run([sys.executable, "-c", _BLOCKED_CLI, ",".join(packages), *map(str, argv)],
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_run_works_without_dask_and_distributed(tmp_path):
+    done = _cli_without(["dask", "distributed"], "run", "parking", "--cores", "--stop-time", "0.1",
+                        "--out", tmp_path / "out", "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr
+    assert done.stdout.rstrip().endswith("loaded:")
+    assert (tmp_path / "out" / "summary.json").is_file()
+
+
+def test_sweep_without_dask_names_the_sweep_extra_in_one_line(tmp_path):
+    done = _cli_without(["dask", "distributed"], "sweep", "--samples", "2", "--spread", "plant.J1=0.1",
+                        "--out", tmp_path / "sweep", "--quiet")
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    assert "sweeps need dask, which is not installed: pip install 'eps-cosim[sweep]'" in lines[0]
+    assert not (tmp_path / "sweep" / "samples.csv").exists()
+
+
+def test_require_names_pip_install_for_a_missing_optional_package(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pandas", None)  # import pandas fails
+    with pytest.raises(MissingExtra, match=r"^tables need pandas, which is not installed: pip install pandas$"):
+        require("pandas", "tables")
+
+
+def test_require_lets_a_missing_non_optional_module_through():
+    with pytest.raises(ModuleNotFoundError) as caught:
+        require("no_such_module_of_eps_cosim", "this")
+    assert not isinstance(caught.value, MissingExtra)
