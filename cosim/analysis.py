@@ -838,12 +838,22 @@ def bode_data(sections=None, kv=None, plant=None, w=None):
     return {"w": w, "L": loop.L(w), "T_zw": loop.T_zw(w)}
 
 
+def _phase_ticks(ax, phase):
+    """Phase ticks every 45 degrees (every 90, with 45-degree minor ticks, over more than 360 degrees)."""
+    from matplotlib.ticker import MultipleLocator
+
+    span = float(np.nanmax(phase) - np.nanmin(phase)) if len(phase) else 0.0
+    ax.yaxis.set_major_locator(MultipleLocator(45.0 if span <= 360.0 else 90.0))
+    ax.yaxis.set_minor_locator(MultipleLocator(45.0 if span > 360.0 else 15.0))
+
+
 def _save_bode(fig, axes, path):
     """Grid the axes, write ``fig`` as PNG to ``path``, close it; return the path."""
     import matplotlib.pyplot as plt
 
     for ax in axes:
-        ax.grid(True, which="both", lw=0.3)
+        ax.grid(True, which="major", lw=0.5)
+        ax.grid(True, which="minor", lw=0.2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -892,12 +902,21 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
     for line in range(-720, 361, 360):
         if phase.min() - 10 < line - 180 < phase.max() + 10 and line != 0:
             ax_ph.axhline(line - 180.0, color="k", lw=0.3, ls=":")
+    # the crossovers, labelled with their frequency and margin (legend in the empty lower left)
     if result.w_gc:
-        ax_mag.axvline(result.w_gc, color="C1", lw=0.8, ls="--")
-        ax_ph.axvline(result.w_gc, color="C1", lw=0.8, ls="--")
+        text = f"gain crossover {result.w_gc:.4g} rad/s: PM = {result.pm_deg:.2f} deg"
+        ax_mag.axvline(result.w_gc, color="C1", lw=0.9, ls="--", label=text)
+        ax_ph.axvline(result.w_gc, color="C1", lw=0.9, ls="--")
+        ax_ph.plot([result.w_gc], [np.interp(result.w_gc, w, phase)], "o", color="C1", ms=4)
     if result.w_pc:
-        ax_mag.axvline(result.w_pc, color="C2", lw=0.8, ls="--")
-        ax_ph.axvline(result.w_pc, color="C2", lw=0.8, ls="--")
+        text = f"phase crossover {result.w_pc:.4g} rad/s: GM = {result.gm_db:.2f} dB"
+        ax_mag.axvline(result.w_pc, color="C2", lw=0.9, ls="--", label=text)
+        ax_ph.axvline(result.w_pc, color="C2", lw=0.9, ls="--")
+        ax_mag.plot([result.w_pc], [20 * np.log10(np.interp(result.w_pc, w, np.abs(data["L"])))], "o",
+                    color="C2", ms=4)
+    if result.w_gc or result.w_pc:
+        ax_mag.legend(loc="lower left", fontsize=8, framealpha=0.9)
+    _phase_ticks(ax_ph, phase)
     ax_ph.set_ylabel("Phase (deg)")
     ax_ph.set_xlabel("Frequency (rad/s)")
     ax_mag.set_title(f"Bode plot of P_eq H G_m, {name}: "
@@ -909,9 +928,16 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
     fig, (ax_mag, ax_ph) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
     ax_mag.semilogx(w, 20 * np.log10(np.abs(data["T_zw"])))
     ax_mag.axhline(0.0, color="k", lw=0.6)
-    ax_mag.plot([result.w_peak_tzw], [20 * np.log10(result.hinf_tzw)], "o", color="C3", ms=4)
+    ax_mag.plot([result.w_peak_tzw], [20 * np.log10(result.hinf_tzw)], "o", color="C3", ms=4,
+                label=f"peak ||T_zw|| = {result.hinf_tzw:.4g} ({20 * np.log10(result.hinf_tzw):.3f} dB) "
+                      f"at {result.w_peak_tzw:.4g} rad/s")
+    ax_mag.axvline(result.w_peak_tzw, color="C3", lw=0.9, ls="--")
+    ax_mag.legend(loc="lower left", fontsize=8, framealpha=0.9)
     ax_mag.set_ylabel("Magnitude (dB)")
-    ax_ph.semilogx(w, np.degrees(np.unwrap(np.angle(data["T_zw"]))))
+    phase_tzw = np.degrees(np.unwrap(np.angle(data["T_zw"])))
+    ax_ph.semilogx(w, phase_tzw)
+    ax_ph.axvline(result.w_peak_tzw, color="C3", lw=0.9, ls="--")
+    _phase_ticks(ax_ph, phase_tzw)
     ax_ph.set_ylabel("Phase (deg)")
     ax_ph.set_xlabel("Frequency (rad/s)")
     ax_mag.set_title(f"Bode plot of T_zw, {name}: ||T_zw|| = {result.hinf_tzw:.4g} "

@@ -460,6 +460,20 @@ def controller_sections(values):
         return []
 
 
+def controller_title(sections, label="custom"):
+    """``"controller 4"`` when ``sections`` is a Table IV cascade (the default is controller 4's), else from ``label``.
+
+    For figure titles: a run with neither a controller nor sections given is
+    labelled ``"default"`` in its summary, but its cascade is Table IV's
+    controller 4, and the title says so.
+    """
+    cascade = [(float(p), float(z)) for p, z in sections]
+    number = next((n for n, table in TABLE_IV.items() if [tuple(map(float, s)) for s in table] == cascade), None)
+    if number is not None:
+        return f"controller {number}"
+    return "custom controller" if label in ("custom", "default") else f"controller {label}"
+
+
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
                  algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
                  output_interval=None, quiet=True, progress=None, system=False):
@@ -535,7 +549,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
                             sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
                             run=run, vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
                             tau_s_vib=_tau_s_vib(run), components=wiring.order)
-    write_outputs(result, f"{name}, controller {label}")
+    write_outputs(result, f"{name}, {controller_title(result.sections, label)}")
     return result
 
 

@@ -7,6 +7,22 @@ import numpy as np
 _TICKS_HZ = (0.1, 0.2, 0.5, 1, 2, 3, 5, 7, 10, 15, 20, 30, 50, 100, 200, 500, 1000)
 
 
+def _footer(result):
+    """Three lines: each stage's fitted values with standard error and unit (from the declarations), the known ones."""
+    from ..core import PLANT
+
+    def value(name):
+        std = result.std.get(name)
+        spread = f" +/- {std:.2g}" if std is not None and np.isfinite(std) else ""
+        return f"{name} = {getattr(result, name):.6g}{spread} {PLANT[name].unit}"
+
+    wheel = ", ".join(value(name) for name in ("J1", "C1"))
+    column = ", ".join(value(name) for name in ("J2", "C2"))
+    known = (f"known: K = {result.K:.6g} {PLANT['K'].unit}, K_m = {result.K_m:.6g} N.m/A; "
+             f"RMS log-residual {result.residual_rms:.2g}")
+    return f"stage 1: {wheel}\nstage 2: {column}\n{known}"
+
+
 def plot_identification(result, frf, out_dir):
     """The paper's Figs. 3 and 4 (and eq. 11's fit): measured against fitted magnitude.
 
@@ -29,8 +45,7 @@ def plot_identification(result, frf, out_dir):
     low, high = float(np.min(frf.freq_hz)), float(np.max(frf.freq_hz))
     dense = np.geomspace(low, high, 600)
     model = result.model(dense)
-    fitted = (f"J1 = {result.J1:.4g}, C1 = {result.C1:.4g}, J2 = {result.J2:.4g}, C2 = {result.C2:.4g}, "
-              f"K = {result.K:.5g}")
+    fitted = _footer(result)
     figures = [
         ("fig3_theta2_per_tau_s.png", "mag_theta2_per_tau_s", "|theta_2 / tau_s|  (dB re 1 rad/N.m)",
          "Fig. 3: theta_2/tau_s, eq. 13 (stage 1: J1, C1)"),
@@ -61,8 +76,8 @@ def plot_identification(result, frf, out_dir):
         ax.set_title(title, fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-        fig.text(0.01, 0.01, fitted, fontsize=7)
-        fig.tight_layout(rect=(0, 0.03, 1, 1))
+        fig.text(0.01, 0.01, fitted, fontsize=7, va="bottom", family="monospace")
+        fig.tight_layout(rect=(0, 0.1, 1, 1))
         path = out_dir / name
         fig.savefig(path, dpi=120)
         plt.close(fig)
