@@ -879,8 +879,9 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
     """
     import pathlib
 
-    import matplotlib
+    from .extras import require
 
+    matplotlib = require("matplotlib", "Bode plots")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

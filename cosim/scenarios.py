@@ -608,11 +608,33 @@ def _tau_s_vib(run):
     return float(run.data["system.tau_s_vib"][-1])
 
 
+def _can_plot():
+    """Whether matplotlib is installed; without it, say once on stderr that runs write no figure."""
+    global _PLOT_WARNED
+    from .extras import MissingExtra, require
+
+    try:
+        require("matplotlib", "figures")
+    except MissingExtra as error:
+        if not _PLOT_WARNED:
+            import sys
+
+            print(f"eps-cosim: warning: no tau_s.png: {error}", file=sys.stderr)
+            _PLOT_WARNED = True
+        return False
+    return True
+
+
+_PLOT_WARNED = False
+
+
 def write_outputs(result, title):
     """The plot and the summary of a finished run into ``result.files`` (if any)."""
     files, run = result.files, result.run
     if not files:
         return
+    if "plot" in files and not _can_plot():
+        files.pop("plot")
     from .plots import plot_run
 
     if run.completed:
@@ -622,7 +644,7 @@ def write_outputs(result, title):
     else:
         state = f" - {run.status}"
     instance = next((i for i in ("plant", "system") if f"{i}.tau_s" in run.data.dtype.names), None)
-    if len(run.data) > 1 and instance is not None:
+    if len(run.data) > 1 and instance is not None and "plot" in files:
         plot_run(run.data, files["plot"], title + state, instance)
     else:
         files.pop("plot", None)

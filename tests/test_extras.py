@@ -51,6 +51,31 @@ def test_sweep_without_dask_names_the_sweep_extra_in_one_line(tmp_path):
     assert not (tmp_path / "sweep" / "samples.csv").exists()
 
 
+def test_run_without_matplotlib_writes_no_figure_and_warns_once(tmp_path):
+    import json
+
+    done = _cli_without(["matplotlib"], "run", "parking", "--cores", "--stop-time", "0.1",
+                        "--out", tmp_path / "out", "--quiet", "--json")
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "eps-cosim: warning: no tau_s.png: figures need matplotlib, which is not installed: "
+        "pip install 'eps-cosim[plots]'"]
+    summary = json.loads(done.stdout.splitlines()[0])
+    assert summary["status"] == "completed" and summary["plot"] is None
+    assert summary["vibration_index"] is None or summary["vibration_index"] >= 0
+    assert (tmp_path / "out" / "result.csv").is_file() and not (tmp_path / "out" / "tau_s.png").exists()
+
+
+def test_plotting_commands_without_matplotlib_name_the_plots_extra(tmp_path):
+    for argv in (["analyze", "--controller", "4", "--plot", tmp_path / "bode"],
+                 ["sweep", "--samples", "2", "--spread", "plant.J1=0.1", "--out", tmp_path / "sweep", "--quiet"]):
+        done = _cli_without(["matplotlib"], *argv)
+        assert done.returncode == 1, (argv, done.stderr)
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1, done.stderr
+        assert "need matplotlib, which is not installed: pip install 'eps-cosim[plots]'" in lines[0], lines
+
+
 def test_require_names_pip_install_for_a_missing_optional_package(monkeypatch):
     monkeypatch.setitem(sys.modules, "pandas", None)  # import pandas fails
     with pytest.raises(MissingExtra, match=r"^tables need pandas, which is not installed: pip install pandas$"):

@@ -21,8 +21,10 @@ def add_arguments(parser):
 def run(args):
     import dataclasses
 
+    from ..extras import require
     from ..reproduce import QUICK, ReproductionSettings, print_progress, reproduce
 
+    require("matplotlib", "the report's figures")  # before minutes of work, not after
     settings = dataclasses.replace(QUICK if args.quick else ReproductionSettings(), seed=args.seed)
     result = reproduce(args.out, settings, progress=None if args.quiet else print_progress)
     print(f"report: {result.files['markdown']} ({result.files['html'].name}, {result.files['json'].name}); "

@@ -168,7 +168,8 @@ def run(args):
     from ..extras import require
     from ..sweep import SweepError, run_sweep
 
-    require("dask.distributed", "sweeps")  # the sweep extra, named in one line when missing
+    require("dask.distributed", "sweeps")  # the extras, named in one line when missing
+    require("matplotlib", "sweep plots")
     spec = _spec(args)
     try:
         result = run_sweep(spec, args.out, scheduler=args.scheduler,

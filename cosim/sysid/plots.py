@@ -34,8 +34,9 @@ def plot_identification(result, frf, out_dir):
     -------
     list of pathlib.Path
     """
-    import matplotlib
+    from ..extras import require
 
+    matplotlib = require("matplotlib", "identification plots")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import NullFormatter
