@@ -393,6 +393,9 @@ class ScenarioResult:
     #: EpsSystem's own vibration measure at the end of the run (None without EpsSystem).
     tau_s_vib: float | None = None
     components: tuple = GAUSS_SEIDEL_ORDER
+    #: EpsSystem's vib_start: tau_s_vib is the RMS from there on (None without EpsSystem).
+    vib_start: float | None = None
+    warnings: list = field(default_factory=list)  # e.g. a step beyond the loop's step limit
 
     @property
     def diverged(self):
@@ -433,6 +436,7 @@ class ScenarioResult:
             "reason": run.reason,
             "vibration_index": self.vibration_index,
             "tau_s_vib": self.tau_s_vib,
+            "vib_start": self.vib_start,
             "vibrates": vibrating,
             "note": self.note,
             "max_abs_tau_s": self.max_abs_tau_s,
@@ -443,6 +447,7 @@ class ScenarioResult:
             "wall_time_s": run.wall_time_s,
             "result_csv": str(self.files["csv"]) if "csv" in self.files else None,
             "plot": str(self.files["plot"]) if "plot" in self.files else None,
+            "warnings": list(self.warnings),
         }
 
 
@@ -535,6 +540,11 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     if system:
         parameters.setdefault("system", {}).setdefault("vib_start", stop_time / 3.0)
 
+    from .sampled import step_warnings
+
+    # the step limit is that of the controller and the plant coupled through the master with a tire
+    # load; EpsSystem closes its torque loop inside at Ts, and a vehicle load is not in the analysis
+    warnings = [] if system or wiring.load != "tire" else step_warnings(parameters, step, algorithm, scenario.v_car)
     if progress is None and not quiet:
         progress = ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm,
@@ -548,7 +558,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     result = ScenarioResult(scenario=name, controller=label,
                             sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
                             run=run, vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
-                            tau_s_vib=_tau_s_vib(run), components=wiring.order)
+                            tau_s_vib=_tau_s_vib(run), components=wiring.order, warnings=warnings,
+                            vib_start=float(parameters["system"]["vib_start"]) if system else None)
     write_outputs(result, f"{name}, {controller_title(result.sections, label)}")
     return result
 
