@@ -114,3 +114,17 @@ def test_to_pandas_without_pandas_names_pip_install_pandas():
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "results as tables need pandas, which is not installed: pip install pandas"
+
+
+def test_analysis_table_equals_the_analyze_command_s_json(capsys):
+    import json
+
+    from cosim.cli import main
+
+    assert main(["analyze", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    table = cosim.analysis_table()
+    assert list(table.index) == [row["controller"] for row in rows]
+    for row in rows:
+        for key in ("pm_deg", "gm_db", "hinf_tzw", "hinf_tzw_with_hold", "condition_1", "condition_2"):
+            assert table.loc[row["controller"], key] == row[key], key
