@@ -408,6 +408,20 @@ class ScenarioResult:
     def data(self):
         return self.run.data
 
+    def to_pandas(self):
+        """The recorded signals as a :class:`pandas.DataFrame` indexed by ``time`` (s); needs pandas.
+
+        One column per recorded variable (``"instance.variable"``), at the
+        output interval, up to where the run stopped.
+        """
+        from .extras import require
+
+        pd = require("pandas", "results as tables")
+        data = self.run.data
+        return pd.DataFrame({name: data[name] for name in data.dtype.names}).set_index("time")
+
+    to_dataframe = to_pandas
+
     def summary(self):
         """The JSON-ready summary of the run."""
         run = self.run
@@ -459,6 +473,20 @@ def controller_sections(values):
         return [(float(controller[f"p_{i}"]), float(controller[f"z_{i}"])) for i in range(1, n + 1)]
     except (KeyError, ValueError, TypeError):
         return []
+
+
+def controller_title(sections, label="custom"):
+    """``"controller 4"`` when ``sections`` is a Table IV cascade (the default is controller 4's), else from ``label``.
+
+    For figure titles: a run with neither a controller nor sections given is
+    labelled ``"default"`` in its summary, but its cascade is Table IV's
+    controller 4, and the title says so.
+    """
+    cascade = [(float(p), float(z)) for p, z in sections]
+    number = next((n for n, table in TABLE_IV.items() if [tuple(map(float, s)) for s in table] == cascade), None)
+    if number is not None:
+        return f"controller {number}"
+    return "custom controller" if label in ("custom", "default") else f"controller {label}"
 
 
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
@@ -550,7 +578,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
                           system=system)
     # Only now, with the system wired and checked, is the output folder taken.
     files = prepare_output(out_dir, master, output_format)
-    if not plot:
+    if not plot or not _can_plot():  # without matplotlib: no figure, said once
         files.pop("plot", None)
     torque = f"{wiring.torque}.tau_s"
     try:
@@ -571,7 +599,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
                             warnings=warnings,
                             vib_start=float(parameters["system"]["vib_start"]) if system else None)
     if finish:
-        write_outputs(result, f"{name}, controller {label}")
+        write_outputs(result, f"{name}, {controller_title(result.sections, label)}")
     return result
 
 
@@ -734,6 +762,26 @@ def _tau_s_vib(run):
     return float(run.data["system.tau_s_vib"][-1])
 
 
+def _can_plot():
+    """Whether matplotlib is installed; without it, say once on stderr that runs write no figure."""
+    global _PLOT_WARNED
+    from .extras import MissingExtra, require
+
+    try:
+        require("matplotlib", "figures")
+    except MissingExtra as error:
+        if not _PLOT_WARNED:
+            import sys
+
+            print(f"eps-cosim: warning: no tau_s.png: {error}", file=sys.stderr)
+            _PLOT_WARNED = True
+        return False
+    return True
+
+
+_PLOT_WARNED = False
+
+
 def write_outputs(result, title, plot=True):
     """The plot and the summary of a finished run into ``result.files``, then the files into place.
 
@@ -747,7 +795,7 @@ def write_outputs(result, title, plot=True):
         return
     instance = next((i for i in ("plant", "system")
                      if run.preview is not None and f"{i}.tau_s" in run.preview.dtype.names), None)
-    if plot and "plot" in files and instance is not None and len(run.preview) > 1:
+    if plot and "plot" in files and instance is not None and len(run.preview) > 1 and _can_plot():
         from .plots import plot_run
 
         if run.completed:

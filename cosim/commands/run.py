@@ -91,7 +91,7 @@ def run(args):
 
 def _run(args):
     from ..master import MAX_STEPS, ConfigurationError, check_format
-    from ..scenarios import SCENARIOS, run_scenario, write_outputs
+    from ..scenarios import SCENARIOS, controller_title, run_scenario, write_outputs
 
     if args.controller is not None and args.section:
         raise UsageError("give --controller or --section, not both")
@@ -193,7 +193,8 @@ def _run(args):
     else:
         print(_text(summary), flush=True)
     if finish is not None:
-        write_outputs(finish, f"{finish.scenario}, controller {finish.controller}", plot=not args.no_plot)
+        write_outputs(finish, f"{finish.scenario}, {controller_title(finish.sections, finish.controller)}",
+                      plot=not args.no_plot)
     status = 0
     if result.run.status == "interrupted":
         status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
