@@ -1,4 +1,4 @@
-"""Linear stability analysis of the EPS torque loop (spec section 3; paper Sec. III, Appendix).
+"""Linear stability analysis of the EPS torque loop (paper Sec. III, Appendix).
 
 The torque map is replaced by its largest slope ``K_v`` and the loop is cut at
 the controller input::
@@ -200,7 +200,7 @@ def plant_polynomials(pp):
 
 @dataclass(frozen=True)
 class LoopTransferFunctions:
-    """The transfer functions of spec section 3 as :class:`control.TransferFunction`.
+    """The transfer functions of the loop (paper eqs. 24-28) as :class:`control.TransferFunction`.
 
     Attributes
     ----------

@@ -1,4 +1,4 @@
-"""Benchmark of the parking co-simulation (issue 9): where a step's time goes.
+"""Benchmark of the parking co-simulation: where a step's time goes.
 
 Every figure is measured in the same process, the measurements taking
 turns (round robin, so that a machine whose speed drifts shifts them all

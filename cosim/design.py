@@ -1,4 +1,4 @@
-"""Lead-lag compensator design by optimisation (spec section 3; paper eqs. 29-30).
+"""Lead-lag compensator design by optimisation (paper eqs. 29-30).
 
 Maximise ``J = a * GM_dB + b * PM_deg`` of the open loop ``L = P_eq H G_m`` over
 the poles and zeros of a cascade of lag and lead sections, subject to
@@ -18,7 +18,7 @@ the poles and zeros of a cascade of lag and lead sections, subject to
   the plant over ``H``, the parking driver and tire, the coupling
   ``algorithm``) stable, spectral radius below 1 (a design for an ECU or a
   master stepping at ``H``);
-* the ordering of spec section 3, ``p_min <= p_lag < z_lag < z_lead,i < p_lead,i
+* the ordering of the paper's eq. 30, ``p_min <= p_lag < z_lag < z_lead,i < p_lead,i
   <= p_max``, with every strict ``<`` meaning "at least a factor ``1 + SEPARATION``
   apart" so that no section degenerates into the identity.
 

@@ -79,7 +79,7 @@ DEFAULT_RECORD = (
     "controller.tau_a_ref", "controller.tau_a_map", "tire.tau_l", "driver.tau_h", "driver.theta_ref",
 )
 
-#: |tau_s| above this (N.m) counts as divergence (spec section 6).
+#: |tau_s| above this (N.m) counts as divergence.
 DIVERGENCE_LIMIT = 50.0
 
 #: A completed run whose vibration index reaches this (N.m) is reported as vibrating.
@@ -355,7 +355,7 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
 
 
 def _check_interface(instance, component, parameters):
-    """Raise ConfigurationError unless FMU ``component`` has the interface of ``instance`` (spec section 7).
+    """Raise ConfigurationError unless FMU ``component`` has the interface of ``instance``.
 
     Every declared input and output must be there with its causality and
     type, and every parameter the run sets; more variables are fine.

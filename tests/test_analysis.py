@@ -1,4 +1,4 @@
-"""The linear analysis (spec section 3): Table IV, independent cross-checks, the time-domain cores, the CLI.
+"""The linear analysis: Table IV, independent cross-checks, the time-domain cores, the CLI.
 
 Tolerances for Table IV.  The paper prints its poles and zeros rounded (150,
 55.3, 6, 713.0, ...), so its margins are those of *some* cascade within half a

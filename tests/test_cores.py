@@ -37,7 +37,7 @@ OMEGA_M = 2 * math.pi * 100
 # --------------------------------------------------------------------------
 
 def _plant_transfer_functions():
-    """Transfer functions of the linear plant (F_c = 0), from spec section 3.
+    """Transfer functions of the linear plant (F_c = 0), (paper eqs. 24-28).
 
     dom(s) = (J1 s^2 + C1 s + K)(J2 s^2 + C2 s + K) - K^2, written out as in the
     spec.  Eliminating theta_1 from the two mass equations gives, for a torque
@@ -48,7 +48,7 @@ def _plant_transfer_functions():
                 = -G1 T + G2 tau_h
 
     and tau_a = G_m tau_a_ref with G_m = omega_m / (s + omega_m).  So a step of
-    tau_a_ref gives tau_s through -G1*G_m, the loop of spec section 3.
+    tau_a_ref gives tau_s through -G1*G_m, the loop of the analysis.
     Returns {input: {output: (num, den)}} for the inputs tau_a_ref, tau_h, tau_l.
     """
     dom = np.array([J1 * J2, J1 * C2 + J2 * C1, C1 * C2 + J1 * K + J2 * K, C1 * K + C2 * K, 0.0])

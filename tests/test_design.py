@@ -1,4 +1,4 @@
-"""Compensator design (spec section 3, paper eqs. 29-30): constraints, determinism, the optimum, the CLI.
+"""Compensator design (paper eqs. 29-30): constraints, determinism, the optimum, the CLI.
 
 The designs here use a reduced budget of the global search (the SLSQP polish
 still runs); the full design with the default budget is

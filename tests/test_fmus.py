@@ -3,7 +3,7 @@
 The FMUs are driven through fmpy's ``FMU2Slave`` (the raw FMI 2.0 calls).
 Their expectation is the plain-Python core of the same component (itself
 tested against independent references in ``test_cores.py``), the interface
-table of spec section 7, and the FMI 2.0 rules for the modelDescription.
+interface table of the contract, and the FMI 2.0 rules for the modelDescription.
 
 Whatever could crash the process (several instances, exit, a fatal error)
 runs in a subprocess whose return code is checked.
@@ -27,7 +27,7 @@ from cosim.core import CORES
 
 INSTANCES = ("plant", "controller", "tire", "driver")
 
-# Spec section 7, written out here: the names are the contract with third-party models.
+# The interface contract, written out here: the names are the contract with third-party models.
 CONTRACT = {
     "plant": {
         "model": "EpsPlant",
@@ -342,7 +342,7 @@ _MULTI = textwrap.dedent('''
         report[instance] = {"worst": worst, "a": a[2](out), "b": b[2](out), "c": c[2](out)}
         alive += [a, b, c]
 
-    # All four FMUs in a closed loop (Gauss-Seidel, spec section 6), against the cores.
+    # All four FMUs in a closed loop (Gauss-Seidel), against the cores.
     loop = {i: slave(i, i + "_loop", {}) for i in ("plant", "controller", "tire", "driver")}
     cores = {i: core(i, {}) for i in loop}
     worst = 0.0

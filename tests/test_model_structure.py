@@ -34,7 +34,7 @@ from cosim.core import SPECS
 
 INSTANCES = ["plant", "controller", "tire", "driver", "system", "vehicle"]
 
-# The declared truth, written out (spec section 7): output -> inputs it depends on.
+# The declared truth, written out: output -> inputs it depends on.
 EXPECTED = {
     "plant": {"theta_1": set(), "omega_1": set(), "theta_2": set(), "omega_2": set(),
               "tau_s": set(), "tau_a": set()},

@@ -1,4 +1,4 @@
-"""The paper's parking scenario end to end, with the controller and plant FMUs (issue 3)."""
+"""The paper's parking scenario end to end, with the controller and plant FMUs."""
 
 import json
 import subprocess
@@ -50,7 +50,7 @@ def test_result_files(parking_runs):
     assert files["plot"].stat().st_size > 10_000
     summary = json.loads(files["summary"].read_text())
     assert summary["vibration_index"] == run.vibration_index
-    # the index recomputed from the CSV, by the definition of spec section 6
+    # the index recomputed from the CSV, by the definition of the vibration index
     assert vibration_index(data["time"], data["plant.tau_s"], 4.0) == pytest.approx(run.vibration_index, rel=1e-9)
     diverged = json.loads(parking_runs[1].files["summary"].read_text())
     assert diverged["diverged"] is True and diverged["vibration_index"] is None

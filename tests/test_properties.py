@@ -1,4 +1,4 @@
-"""Property-based tests (hypothesis): random valid parameters and inputs (issue 8).
+"""Property-based tests (hypothesis): random valid parameters and inputs.
 
 Mostly the plain-Python cores (cheap), and a few examples through the FMUs.
 What must hold for every valid draw:

@@ -1,4 +1,4 @@
-"""Bad input, faults and limits: clear errors, no crash, nothing lost (issue 8).
+"""Bad input, faults and limits: clear errors, no crash, nothing lost.
 
 1. The FMUs, through raw FMI 2.0 calls (fmpy's ``FMU2Slave`` and its
    ctypes functions, so that every status is seen, not raised): non-finite

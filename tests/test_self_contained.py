@@ -1,4 +1,4 @@
-"""The FMUs are self-contained (issue 2, item 6; spec section 7).
+"""The FMUs are self-contained.
 
 Each FMU must run in a host Python that has only fmpy and numpy installed,
 without this project installed or on the path, started from another

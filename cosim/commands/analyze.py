@@ -1,4 +1,4 @@
-"""Linear stability analysis of the EPS torque loop (spec section 3).
+"""Linear stability analysis of the EPS torque loop.
 
 For each controller: the critical gain and phase margins of the open loop
 L = P_eq H G_m (Condition 1: GM > 0 dB and PM > 0 deg) and the peak gain

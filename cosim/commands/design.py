@@ -1,4 +1,4 @@
-"""Design the lead-lag compensator by optimisation (paper eqs. 29-30, spec section 3).
+"""Design the lead-lag compensator by optimisation (paper eqs. 29-30).
 
 Maximises J = a*GM_dB + b*PM_deg of L = P_eq H G_m subject to T_zw stable and
 ||T_zw|| <= --hinf-max (Condition 2 with a safety margin), GM > 0 dB and

@@ -1,6 +1,6 @@
 """The EPS controller: deadband torque map and lead-lag cascade, sampled.
 
-Torque map (spec section 2, paper eq. 15 made odd-symmetric)::
+Torque map (paper eq. 15 made odd-symmetric)::
 
     tau_a* = sign(tau_s) * K_v(v_car) * max(|tau_s| - tau_s0, 0)
 

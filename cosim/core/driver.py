@@ -1,7 +1,7 @@
 """An angle-driven driver: PD tracking of a steering-wheel angle command.
 
 ``tau_h = Kp*(theta_ref - theta_1) + Kd*(theta_ref' - omega_1)``
-(spec section 5).  The angle command ``theta_ref(t)`` is one of five
+The angle command ``theta_ref(t)`` is one of five
 manoeuvres, chosen by the Integer parameter ``manoeuvre``.  With
 ``s = t - t_start``, ``A = amplitude``, ``f = frequency``, ``w = 2*pi*f``,
 every analytic manoeuvre is ``offset`` (rate 0) for ``s < 0``, and for

@@ -1,6 +1,6 @@
 """The two-mass steering plant with motor lag and Coulomb friction.
 
-Equations (spec section 1; paper eqs. 1, 6, 8, 10)::
+Equations (paper eqs. 1, 6, 8, 10)::
 
     J1*th1'' + C1*th1' + K*(th1 - th2) = tau_h
     J2*th2'' + C2*th2' + K*(th2 - th1) = tau_a - tau_l - F_c*tanh(th2'/omega_eps)

@@ -1,4 +1,4 @@
-"""Tire and road load torque at the column (spec section 4; paper eqs. 31-32).
+"""Tire and road load torque at the column (paper eqs. 31-32).
 
 Parking, a saturation with hysteresis (the paper's sign typo fixed)::
 

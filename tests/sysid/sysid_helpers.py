@@ -9,7 +9,7 @@ FITTED = ("J1", "C1", "J2", "C2")
 
 
 def state_space_frf(freq_hz, J1, C1, J2, C2, K, K_m):
-    """|theta_2/i_q|, |tau_s/i_q|, |theta_2/tau_s| of the two-mass ODEs (spec section 1), tau_h = tau_l = 0.
+    """|theta_2/i_q|, |tau_s/i_q|, |theta_2/tau_s| of the two-mass ODEs, tau_h = tau_l = 0.
 
     States (theta_1, omega_1, theta_2, omega_2), input tau_a = K_m * i_q.
     """

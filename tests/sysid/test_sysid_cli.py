@@ -71,7 +71,7 @@ def test_the_master_sysid_scenario_equals_the_core_runner(fmu_paths):
 
 @pytest.mark.parametrize("runner", [None, "fmu", "core"])
 def test_identify_cli_recovers_eq14_with_1_percent_noise(fmu_paths, capsys, runner):
-    """By default the master's sysid scenario on the plant FMU (issue 6.1), with 1 % noise (6.4)."""
+    """By default the master's sysid scenario on the plant FMU, with 1 % noise (6.4)."""
     from cosim.cli import main
 
     extra = [] if runner is None else ["--runner", runner]
