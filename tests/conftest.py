@@ -23,3 +23,11 @@ def fmu_paths():
     from cosim.build import ensure_fmus
 
     return ensure_fmus()
+
+
+@pytest.fixture(scope="session")
+def native_fmu_paths():
+    """Path of each built and validated native (C source-code) FMU, by instance name."""
+    from cosim.fmi.native import ensure_native_fmus
+
+    return ensure_native_fmus()

@@ -1,0 +1,199 @@
+"""Native FMUs: FMI 2.0 co-simulation source-code FMUs that need no Python.
+
+Each FMU carries its C99 sources under ``sources/`` (listed in
+``<SourceFiles>``) and a binary for the build machine compiled from them at
+build time.  The physics is hand-written C that performs the same
+floating-point operations, in the same order, as the Python cores in
+``cosim/core``, so both give equal results bit for bit (the tests compare
+them with ``==``); the modelDescription and the C variable table are
+generated from the cores' declarations (:mod:`.generate`).
+
+    from cosim.fmi.native import build_all
+    build_all("dist/native")          # EpsPlant.fmu, EpsController.fmu, ...
+"""
+
+import hashlib
+import os
+import shlex
+import subprocess
+import tempfile
+import zipfile
+from pathlib import Path
+
+from .generate import C_FLAGS, MODELS, SHARED_SOURCES, model_description, model_header
+
+__all__ = [
+    "NATIVE_MODELS",
+    "C_FLAGS",
+    "NativeBuildError",
+    "c_source_dir",
+    "fmi_include_dir",
+    "sources_hash",
+    "build_fmu",
+    "build_all",
+    "ensure_native_fmus",
+    "platform_folder",
+]
+
+#: Model name of the native FMU for each default instance name.
+NATIVE_MODELS = {spec.spec.instance_name: model for model, spec in MODELS.items()}
+
+_C_DIR = Path(__file__).resolve().parent / "c"
+
+
+class NativeBuildError(RuntimeError):
+    """A native FMU could not be built, or it failed validation."""
+
+
+def c_source_dir():
+    """The folder of the hand-written C sources."""
+    return _C_DIR
+
+
+def fmi_include_dir():
+    """The official FMI 2.0 headers, as fmpy ships them (``fmpy/c-code``)."""
+    import fmpy
+
+    return Path(os.path.dirname(fmpy.__file__)) / "c-code"
+
+
+def platform_folder():
+    """``(folder, suffix)`` of this machine's binaries in an FMU, e.g. ``("linux64", ".so")``."""
+    import fmpy
+
+    return fmpy.platform, fmpy.sharedLibraryExtension
+
+
+def _source_names(model):
+    return (*MODELS[model].sources, *SHARED_SOURCES)
+
+
+def sources_hash():
+    """A short hash of everything that goes into the native FMUs."""
+    from ...build import _FMU_SRC
+
+    digest = hashlib.sha256()
+    package = Path(__file__).resolve().parent
+    core = package.parent.parent / "core"
+    for path in [*sorted(_C_DIR.glob("*.[ch]")), *sorted(package.glob("*.py")), *sorted(core.glob("*.py")),
+                 _FMU_SRC / "eps_fmu.py"]:
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    digest.update(" ".join(_compiler_command()).encode())
+    return digest.hexdigest()[:12]
+
+
+def _c_digest(model):
+    digest = hashlib.sha256()
+    for name in _source_names(model):
+        digest.update(name.encode())
+        digest.update((_C_DIR / name).read_bytes())
+    return digest.hexdigest()
+
+
+def _compiler_command():
+    return shlex.split(os.environ.get("CC") or "cc")
+
+
+def compile_library(sources, output, include_dirs=()):
+    """Compile C ``sources`` into the shared library ``output`` with the required flags.
+
+    Raises
+    ------
+    NativeBuildError
+        When there is no C compiler, or it fails (with its messages).
+    """
+    compiler = _compiler_command()
+    command = [*compiler, *C_FLAGS, "-Wall", "-fPIC", "-shared", "-fvisibility=hidden",
+               *(f"-I{d}" for d in include_dirs), "-o", str(output), *map(str, sources), "-lm"]
+    if os.uname().sysname == "Darwin":  # pragma: no cover - built and run on Linux here
+        command[command.index("-shared")] = "-dynamiclib"
+    try:
+        result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    except FileNotFoundError:
+        raise NativeBuildError(f"building the native FMUs needs a C compiler: {compiler[0]!r} was not found "
+                               "(install gcc or clang, or set CC)") from None
+    if result.returncode != 0:
+        raise NativeBuildError(f"compiling {output.name} failed:\n{result.stderr.strip()}")
+
+
+def build_fmu(model, out_dir):
+    """Build the native FMU of ``model`` (e.g. ``"EpsPlant"``) into ``out_dir``; return its path."""
+    if model not in MODELS:
+        raise NativeBuildError(f"no native FMU {model!r}; they are: {', '.join(MODELS)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = _source_names(model)
+    xml, guid = model_description(model, names, _c_digest(model))
+    header = model_header(model, guid)
+    folder, suffix = platform_folder()
+    with tempfile.TemporaryDirectory(prefix="eps_native_") as tmp:
+        tmp = Path(tmp)
+        (tmp / "eps_model.h").write_text(header)
+        library = tmp / f"{model}{suffix}"
+        compile_library([_C_DIR / name for name in names if name.endswith(".c")], library,
+                        include_dirs=(tmp, _C_DIR, fmi_include_dir()))
+        target = out_dir / f"{model}.fmu"
+        staged = out_dir / f".{model}.fmu.part"
+        try:
+            with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
+                archive.writestr("modelDescription.xml", xml)
+                archive.writestr("sources/eps_model.h", header)
+                for name in names:
+                    archive.write(_C_DIR / name, f"sources/{name}")
+                archive.write(library, f"binaries/{folder}/{model}{suffix}")
+            os.replace(staged, target)
+        finally:
+            if staged.exists():
+                staged.unlink()
+    return target
+
+
+def build_all(out_dir="dist/native", check=True, models=None):
+    """Build the native FMUs into ``out_dir``; with ``check``, validate each with fmpy.
+
+    Returns
+    -------
+    dict
+        Path of each FMU by instance name (``"plant"``, ...).
+    """
+    from ...build import validate
+
+    built = {}
+    for instance, model in NATIVE_MODELS.items():
+        if models is not None and model not in models:
+            continue
+        path = build_fmu(model, out_dir)
+        if check:
+            problems = validate(path)
+            if problems:
+                raise NativeBuildError(f"{path} failed validation:\n  " + "\n  ".join(problems))
+        built[instance] = path
+    return built
+
+
+def ensure_native_fmus():
+    """Native FMUs built from the current sources, from the cache or built now.
+
+    Returns
+    -------
+    dict
+        Path of each FMU by instance name.
+    """
+    from ...build import cache_dir
+
+    target = cache_dir() / f"native-{sources_hash()}"
+    paths = {instance: target / f"{model}.fmu" for instance, model in NATIVE_MODELS.items()}
+    if all(path.is_file() for path in paths.values()):
+        return paths
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="building_native_", dir=target.parent) as tmp:
+        build_all(tmp, check=True)
+        try:
+            os.rename(tmp, target)
+        except OSError:
+            if not all(path.is_file() for path in paths.values()):
+                raise
+        else:
+            os.mkdir(tmp)  # TemporaryDirectory wants something to remove
+    return paths

@@ -1,0 +1,216 @@
+"""The modelDescription and the C variable table of a native FMU, from one declaration.
+
+Both come from the component's :class:`~cosim.core.variables.ComponentSpec`:
+the modelDescription through the same code that writes the pythonfmu FMUs'
+(``fmu_src/eps_fmu.py``'s ``CoreSlave.to_xml``), changed only where a
+native FMU differs (no execution tool, source files, GUID); the C table
+(``eps_model.h``) lists the same variables with the same value references
+(declaration index), types, causalities, start values and ranges.
+"""
+
+import hashlib
+import importlib.util
+import sys
+from dataclasses import dataclass
+from xml.etree import ElementTree as ET
+
+from ...core import CONTROLLER, DRIVER, PLANT, TIRE
+from ...core.controller import ControllerCore
+from ...core.driver import DriverCore
+from ...core.plant import PlantCore
+from ...core.tire import TireCore
+
+__all__ = ["NativeModel", "MODELS", "model_description", "model_header", "guid_of", "C_FLAGS", "SHARED_SOURCES"]
+
+#: Flags the sources need (besides the FMI 2.0 headers on the include path and
+#: linking libm): C99, and no fused multiply-add or fast-math, so that the
+#: results equal the Python cores' bit for bit.
+C_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off")
+
+#: The FMI layer shared by every native FMU.
+SHARED_SOURCES = ("eps_fmi2.c",)
+
+# Same capability flags as the pythonfmu FMUs, and no execution tool.
+_OPTIONS = {
+    "needsExecutionTool": False,
+    "canHandleVariableCommunicationStepSize": True,
+    "canInterpolateInputs": False,
+    "canBeInstantiatedOnlyOncePerProcess": False,
+    "canGetAndSetFMUstate": True,
+    "canSerializeFMUstate": True,
+}
+
+
+@dataclass(frozen=True)
+class NativeModel:
+    """How one component's C core plugs into the shared FMI layer.
+
+    ``hooks`` are C expressions over ``c`` (a pointer to the core struct),
+    ``t``, ``h``, ``start``, ``buf`` and ``n``.
+    """
+
+    spec: object
+    core_class: type
+    core_type: str
+    sources: tuple
+    hooks: dict
+
+
+def _hooks(**given):
+    hooks = {
+        "check": "0",
+        "release": "(void)0",
+        "rederive": "0",
+        "resolution": "0.0",
+        "sampled": "0",
+        "next_sample": "0.0",
+    }
+    hooks.update(given)
+    return hooks
+
+
+MODELS = {
+    "EpsPlant": NativeModel(
+        PLANT, PlantCore, "EpsPlant", ("eps_plant.h", "eps_plant.c"),
+        _hooks(setup="(eps_plant_setup(c), 0)", step="eps_plant_step(c, h)", resolution="(c)->h_max")),
+    "EpsController": NativeModel(
+        CONTROLLER, ControllerCore, "EpsController", ("eps_controller.h", "eps_controller.c"),
+        _hooks(setup="(eps_controller_setup(c, start), 0)", step="eps_controller_step(c, t, h)",
+               check="eps_controller_check(c, buf, n)", resolution="(c)->Ts", sampled="1",
+               next_sample="(c)->next_sample")),
+    "TireLoad": NativeModel(
+        TIRE, TireCore, "EpsTire", ("eps_tire.h", "eps_tire.c"),
+        _hooks(setup="eps_tire_setup(c)", step="eps_tire_step(c)")),
+    "Driver": NativeModel(
+        DRIVER, DriverCore, "EpsDriver", ("eps_driver.h", "eps_driver.c"),
+        _hooks(setup="eps_driver_setup(c, start)", step="eps_driver_step(c, t)", check="eps_driver_check(c, buf, n)",
+               release="eps_driver_release(c)", rederive="eps_driver_rederive(c)")),
+}
+
+
+def _adapter():
+    """``fmu_src/eps_fmu.py``, the pythonfmu adapter whose XML writer is reused."""
+    from ...build import _FMU_SRC
+
+    name = "_eps_fmu_for_native"
+    module = sys.modules.get(name)
+    if module is None:
+        path = _FMU_SRC / "eps_fmu.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sys.modules[name] = module
+    return module
+
+
+def guid_of(text):
+    """A GUID made of the SHA-256 of ``text``: the same text, the same GUID."""
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    return "{%s-%s-%s-%s-%s}" % (digest[:8], digest[8:12], digest[12:16], digest[16:20], digest[20:32])
+
+
+def _xml_text(root):
+    ET.indent(root)
+    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def model_description(model, source_names, source_digest):
+    """``(xml_text, guid)`` of the native FMU of ``model`` (e.g. ``"EpsPlant"``).
+
+    ``source_digest`` (a hash of the C sources) enters the GUID with the
+    description itself, so a binary of other sources is told apart.
+    """
+    native = MODELS[model]
+    adapter = _adapter()
+    slave_class = type(model, (adapter.CoreSlave,), {"core_class": native.core_class})
+    slave = slave_class(instance_name=model, resources=None)
+    root = slave.to_xml(model_options=_OPTIONS)
+    root.attrib.pop("generationDateAndTime", None)
+    root.set("generationTool", "eps-cosim native C")
+    cosim = root.find("CoSimulation")
+    cosim.set("modelIdentifier", model)
+    files = ET.SubElement(cosim, "SourceFiles")
+    for name in source_names:
+        if name.endswith(".c"):
+            ET.SubElement(files, "File", {"name": name})
+    root.set("guid", "")
+    guid = guid_of(_xml_text(root) + source_digest)
+    root.set("guid", guid)
+    return _xml_text(root), guid
+
+
+def _c_string(text):
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+
+
+def _c_real(value):
+    value = float(value)
+    return value.hex() if value != 0.0 else "0.0"
+
+
+_TYPE = {"Real": "EPS_REAL", "Integer": "EPS_INTEGER", "String": "EPS_STRING"}
+_CAUSALITY = {"parameter": "EPS_PARAMETER", "input": "EPS_INPUT", "output": "EPS_OUTPUT"}
+
+
+def model_header(model, guid):
+    """The C text of ``eps_model.h`` for ``model``: identity, variable table, core hooks."""
+    native = MODELS[model]
+    spec = native.spec
+    hooks = native.hooks
+    lines = [
+        f"/* {model}: generated by eps-cosim from the variable declarations of cosim/core; do not edit. */",
+        "#ifndef EPS_MODEL_H",
+        "#define EPS_MODEL_H",
+        "",
+        "#include <stddef.h>",
+        "",
+        f'#include "{native.sources[0]}"',
+        "",
+        f"#define EPS_MODEL_NAME {_c_string(model)}",
+        f"#define EPS_GUID {_c_string(guid)}",
+        f"typedef {native.core_type} EpsCore;",
+        "",
+        "enum { EPS_REAL, EPS_INTEGER, EPS_BOOLEAN, EPS_STRING };",
+        "enum { EPS_PARAMETER, EPS_INPUT, EPS_OUTPUT };",
+        "",
+        "typedef struct EpsVariable {",
+        "    const char *name;",
+        "    int type, causality;",
+        "    size_t offset; /* of the value in EpsCore */",
+        "    double start_real;",
+        "    int start_integer;",
+        "    const char *start_string;",
+        "    int has_min, min_exclusive, has_max;",
+        "    double min, max;",
+        "    const char *range_text;",
+        "} EpsVariable;",
+        "",
+        f"#define EPS_N_VARIABLES {len(spec.variables)}",
+        "",
+        "/* Indexed by value reference. */",
+        "static const EpsVariable eps_variables[EPS_N_VARIABLES] = {",
+    ]
+    for vr, var in enumerate(spec.variables):
+        start_real = _c_real(var.start) if var.type == "Real" else "0.0"
+        start_int = str(int(var.start)) if var.type == "Integer" else "0"
+        start_text = _c_string(var.start) if var.type == "String" else "NULL"
+        lines.append(
+            f"    /* {vr} */ {{{_c_string(var.name)}, {_TYPE[var.type]}, {_CAUSALITY[var.causality]}, "
+            f"offsetof(EpsCore, {var.name}), {start_real}, {start_int}, {start_text}, "
+            f"{int(var.min is not None)}, {int(bool(var.min_exclusive))}, {int(var.max is not None)}, "
+            f"{_c_real(var.min or 0.0)}, {_c_real(var.max or 0.0)}, {_c_string(var.range_text())}}},")
+    lines += ["};", ""]
+    lines += [
+        f"#define EPS_CORE_SETUP(c, start) {hooks['setup']}",
+        f"#define EPS_CORE_STEP(c, t, h) {hooks['step']}",
+        f"#define EPS_CORE_CHECK(c, buf, n) {hooks['check']}",
+        f"#define EPS_CORE_RELEASE(c) {hooks['release']}",
+        f"#define EPS_CORE_REDERIVE(c) {hooks['rederive']}",
+        f"#define EPS_CORE_RESOLUTION(c) {hooks['resolution']}",
+        f"#define EPS_CORE_SAMPLED {hooks['sampled']}",
+        f"#define EPS_CORE_NEXT_SAMPLE(c) {hooks['next_sample']}",
+        "",
+        "#endif",
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,199 @@
+"""The native FMUs give the Python cores' results bit for bit.
+
+Every comparison is ``==`` (``np.array_equal``) over every recorded value:
+the C step functions must make the same floating-point operations in the
+same order as the cores.
+"""
+
+import random
+
+import numpy as np
+import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+
+from cosim.core import CORES, SPECS
+from cosim.scenarios import run_scenario
+
+ALL = ("plant", "controller", "tire", "driver")
+
+
+def assert_runs_equal(cores, native):
+    assert cores.data.dtype.names == native.data.dtype.names
+    assert len(cores.data) == len(native.data)
+    for name in cores.data.dtype.names:
+        assert np.array_equal(cores.data[name], native.data[name]), name
+
+
+@pytest.mark.parametrize("controller", [1, 2, 3, 4])
+def test_native_parking_equals_the_cores_bit_for_bit(native_fmu_paths, controller):
+    cores = run_scenario("parking", controller=controller, fmus=(), stop_time=1.5)
+    native = run_scenario("parking", controller=controller, fmus=ALL, fmu_paths=native_fmu_paths, stop_time=1.5)
+    assert_runs_equal(cores, native)
+    assert cores.run.steps > 1000
+
+
+@pytest.mark.parametrize("algorithm", ["gauss-seidel", "jacobi"])
+def test_native_driving_equals_the_cores_bit_for_bit_with_either_coupling(native_fmu_paths, algorithm):
+    cores = run_scenario("driving", fmus=(), stop_time=1.0, algorithm=algorithm)
+    native = run_scenario("driving", fmus=ALL, fmu_paths=native_fmu_paths, stop_time=1.0, algorithm=algorithm)
+    assert_runs_equal(cores, native)
+
+
+def test_native_parking_jacobi_equals_the_cores_bit_for_bit(native_fmu_paths):
+    cores = run_scenario("parking", controller=2, fmus=(), stop_time=0.5, algorithm="jacobi")
+    native = run_scenario("parking", controller=2, fmus=ALL, fmu_paths=native_fmu_paths, stop_time=0.5,
+                          algorithm="jacobi")
+    assert_runs_equal(cores, native)
+
+
+def test_native_mixed_with_cores_equals_the_cores(native_fmu_paths):
+    cores = run_scenario("parking", controller=3, fmus=(), stop_time=0.5)
+    mixed = run_scenario("parking", controller=3, fmus=("plant", "tire"), fmu_paths=native_fmu_paths, stop_time=0.5)
+    assert_runs_equal(cores, mixed)
+
+
+def random_parameters(rng):
+    return {
+        "plant": {"J1": rng.uniform(0.02, 0.08), "C1": rng.uniform(0.0, 0.5), "J2": rng.uniform(0.05, 0.2),
+                  "C2": rng.uniform(0.5, 2.0), "K": rng.uniform(80.0, 200.0), "F_c": rng.uniform(0.0, 3.0),
+                  "omega_eps": rng.uniform(0.005, 0.05), "h_max": rng.choice([5e-5, 1e-4, 3e-4]),
+                  "theta_1_start": rng.uniform(-0.1, 0.1)},
+        "controller": {"tau_s0": rng.uniform(0.0, 3.0), "n_sections": 2, "p_1": rng.uniform(500, 1500),
+                       "z_1": rng.uniform(30, 80), "p_2": rng.uniform(3, 10), "z_2": rng.uniform(20, 40),
+                       "Ts": rng.choice([1e-4, 2e-4, 3e-4]), "kv_gain_1": rng.uniform(20, 40),
+                       "tau_a_max": rng.uniform(20.0, 60.0)},
+        "tire": {"K_tire_park": rng.uniform(50, 150), "theta_max": rng.uniform(0.2, 0.8)},
+        "driver": {"Kp": rng.uniform(10, 30), "Kd": rng.uniform(0.5, 2.0), "amplitude": rng.uniform(0.5, 2.0),
+                   "frequency": rng.uniform(0.2, 1.0), "offset": rng.uniform(-0.2, 0.2)},
+    }
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_native_random_parameter_set_equals_the_cores_bit_for_bit(native_fmu_paths, seed):
+    params = random_parameters(random.Random(seed))
+    cores = run_scenario("parking", params=params, fmus=(), stop_time=0.6, step=2.5e-4)
+    native = run_scenario("parking", params=params, fmus=ALL, fmu_paths=native_fmu_paths, stop_time=0.6,
+                          step=2.5e-4)
+    assert_runs_equal(cores, native)
+
+
+def test_native_angle_table_driver_equals_the_core(native_fmu_paths):
+    params = {"driver": {"angle_table": " 0,0; 0.2, 0.5;0.35,0.5 ; 0.5,-0.25;"}}
+    cores = run_scenario("parking", params=params, fmus=(), stop_time=0.6)
+    native = run_scenario("parking", params=params, fmus=ALL, fmu_paths=native_fmu_paths, stop_time=0.6)
+    assert_runs_equal(cores, native)
+    assert np.any(native.data["driver.theta_ref"] == 0.5)
+
+
+def _fmu(path, name):
+    description = read_model_description(str(path))
+    fmu = FMU2Slave(guid=description.guid, unzipDirectory=extract(str(path)),
+                    modelIdentifier=description.coSimulation.modelIdentifier, instanceName=name)
+    fmu.instantiate()
+    refs = {v.name: v.valueReference for v in description.modelVariables}
+    return fmu, refs
+
+
+def _set(fmu, refs, spec, name, value):
+    var = spec[name]
+    if var.type == "Real":
+        fmu.setReal([refs[name]], [value])
+    elif var.type == "Integer":
+        fmu.setInteger([refs[name]], [value])
+    else:
+        fmu.setString([refs[name]], [value])
+
+
+INPUT_RANGE = {"plant": 5.0, "controller": 6.0, "tire": 1.5, "driver": 1.0}
+
+
+@pytest.mark.parametrize("instance", ALL)
+def test_native_fmu_state_saved_and_restored_mid_run_repeats_the_core(native_fmu_paths, instance):
+    """Random inputs into one FMU and its core; save at step 150, run on, restore, run again: all equal."""
+    spec = SPECS[instance]
+    rng = random.Random(instance)
+    h = 2.7e-4
+    inputs = [{v.name: rng.uniform(-INPUT_RANGE[instance], INPUT_RANGE[instance]) for v in spec.inputs}
+              for _ in range(300)]
+    if instance in ("controller", "tire"):
+        for row in inputs:  # speed through the parking, gain-table and driving ranges
+            row["v_car"] = abs(row["v_car"]) * 8.0
+    outputs = [v.name for v in spec.outputs]
+
+    core = CORES[instance]()
+    core.initialize(0.0)
+    expected = []
+    for k, row in enumerate(inputs):
+        for name, value in row.items():
+            setattr(core, name, value)
+        core.step(k * h, h)
+        expected.append([getattr(core, name) for name in outputs])
+
+    fmu, refs = _fmu(native_fmu_paths[instance], instance)
+    try:
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        out_refs = [refs[name] for name in outputs]
+        in_refs = [refs[v.name] for v in spec.inputs]
+
+        def run(first, last):
+            got = []
+            for k in range(first, last):
+                fmu.setReal(in_refs, [inputs[k][v.name] for v in spec.inputs])
+                fmu.doStep(k * h, h)
+                got.append(list(fmu.getReal(out_refs)))
+            return got
+
+        before = run(0, 150)
+        state = fmu.getFMUstate()
+        serialised = fmu.serializeFMUstate(state)
+        after = run(150, 300)
+        fmu.setFMUstate(state)
+        again = run(150, 300)
+        restored = fmu.deSerializeFMUstate(serialised)
+        fmu.setFMUstate(restored)
+        once_more = run(150, 300)
+        fmu.freeFMUstate(state)
+        fmu.freeFMUstate(restored)
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
+    assert before + after == expected
+    assert again == expected[150:]
+    assert once_more == expected[150:]
+
+
+def test_native_controller_with_parameters_equals_the_core_through_a_restore(native_fmu_paths):
+    """Integer and table parameters reach the C core: 4 sections, 3 K_v points, Ts of 3 communication steps."""
+    params = {"n_sections": 4, "p_1": 900.0, "z_1": 40.0, "p_2": 7.0, "z_2": 30.0, "p_3": 600.0, "z_3": 90.0,
+              "p_4": 50.0, "z_4": 25.0, "kv_points": 3, "kv_speed_2": 5.0, "kv_gain_2": 18.0,
+              "kv_speed_3": 12.0, "kv_gain_3": 9.0, "Ts": 3e-4, "tau_s0": 1.0}
+    spec = SPECS["controller"]
+    core = CORES["controller"](**params)
+    core.v_car = 3.0
+    core.initialize(0.5)
+    fmu, refs = _fmu(native_fmu_paths["controller"], "controller")
+    try:
+        fmu.setupExperiment(startTime=0.5)
+        fmu.enterInitializationMode()
+        for name, value in params.items():
+            _set(fmu, refs, spec, name, value)
+        fmu.setReal([refs["v_car"]], [3.0])
+        fmu.exitInitializationMode()
+        outputs = [refs[v.name] for v in spec.outputs]
+        assert list(fmu.getReal(outputs)) == [getattr(core, v.name) for v in spec.outputs]
+        rng = random.Random(7)
+        t = 0.5
+        for k in range(400):
+            tau_s, v = rng.uniform(-8, 8), rng.uniform(0, 15)
+            core.tau_s, core.v_car = tau_s, v
+            fmu.setReal([refs["tau_s"], refs["v_car"]], [tau_s, v])
+            core.step(t, 1e-4)
+            fmu.doStep(t, 1e-4)
+            t += 1e-4
+            assert list(fmu.getReal(outputs)) == [getattr(core, v.name) for v in spec.outputs], k
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
