@@ -197,3 +197,62 @@ def test_native_controller_with_parameters_equals_the_core_through_a_restore(nat
     finally:
         fmu.terminate()
         fmu.freeInstance()
+
+
+MANOEUVRES = {
+    "sine": {"manoeuvre": 1, "t_start": 0.013, "offset": 0.1},
+    "step": {"manoeuvre": 2, "t_start": 0.02, "rise_time": 0.03, "amplitude": 1.5},
+    "ideal step": {"manoeuvre": 2, "t_start": 0.02, "rise_time": 0.0, "amplitude": -1.0},
+    "ramp with hold": {"manoeuvre": 3, "t_start": 0.01, "rate": -20.0, "amplitude": -0.9},
+    "ramp": {"manoeuvre": 3, "rate": 3.0, "amplitude": 0.0},
+    "sine with dwell": {"manoeuvre": 4, "frequency": 7.0, "dwell_time": 0.02, "amplitude": 2.0},
+    "table": {"manoeuvre": 5, "angle_table": "0,0; 0.01,0.3; 0.011,0.31; 0.05,-0.5; 0.06,-0.5; 0.09,0.2"},
+    "auto table": {"angle_table": ";0,0.1;0.02,0.2;;0.04,-0.1 ; "},
+}
+
+
+@pytest.mark.parametrize("name", list(MANOEUVRES))
+def test_native_driver_manoeuvres_equal_the_core_through_a_restore(native_fmu_paths, name):
+    """Every manoeuvre, with the table search's kept interval saved and restored mid-run."""
+    params = MANOEUVRES[name]
+    spec = SPECS["driver"]
+    core = CORES["driver"](**params)
+    core.initialize(0.0)
+    fmu, refs = _fmu(native_fmu_paths["driver"], "driver")
+    outputs = [refs[v.name] for v in spec.outputs]
+    rng = random.Random(name)
+    inputs = [(rng.uniform(-1, 1), rng.uniform(-5, 5)) for _ in range(500)]
+    h = 2.1e-4
+    try:
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        for key, value in params.items():
+            _set(fmu, refs, spec, key, value)
+        fmu.exitInitializationMode()
+        assert list(fmu.getReal(outputs)) == [core.tau_h, core.theta_ref]
+
+        def run(first, last):
+            got = []
+            for k in range(first, last):
+                fmu.setReal([refs["theta_1"], refs["omega_1"]], list(inputs[k]))
+                fmu.doStep(k * h, h)
+                got.append(list(fmu.getReal(outputs)))
+            return got
+
+        expected = []
+        for k, (theta, omega) in enumerate(inputs):
+            core.theta_1, core.omega_1 = theta, omega
+            core.step(k * h, h)
+            expected.append([core.tau_h, core.theta_ref])
+        first = run(0, 250)
+        state = fmu.getFMUstate()
+        second = run(250, 500)
+        fmu.setFMUstate(state)
+        fmu.freeFMUstate(state)
+        again = run(250, 500)
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
+    assert first + second == expected
+    assert again == expected[250:]
+    assert len({row[1] for row in expected}) >= 2  # the command moves

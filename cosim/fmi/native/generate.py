@@ -83,7 +83,7 @@ MODELS = {
         _hooks(setup="eps_tire_setup(c)", step="eps_tire_step(c)")),
     "Driver": NativeModel(
         DRIVER, DriverCore, "EpsDriver", ("eps_driver.h", "eps_driver.c"),
-        _hooks(setup="eps_driver_setup(c, start)", step="eps_driver_step(c, t)", check="eps_driver_check(c, buf, n)",
+        _hooks(setup="eps_driver_setup(c, start)", step="eps_driver_step(c, t, h)", check="eps_driver_check(c, buf, n)",
                release="eps_driver_release(c)", rederive="eps_driver_rederive(c)")),
 }
 

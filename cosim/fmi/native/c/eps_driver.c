@@ -7,17 +7,38 @@
 #include "eps_driver.h"
 
 #define EPS_PI 3.141592653589793
+#define MAX_ANGLE (4.0 * EPS_PI)
+#define MAX_RATE 100.0
+#define MAX_TABLE_ENTRIES 100000
 
-/* The fields of one "time,angle" entry [begin, end): what float() accepts for
- * decimal numbers (no hexadecimal, no inf/nan). */
+static int is_space(char ch)
+{
+    return ch == ' ' || ch == '\t' || ch == '\n' || ch == '\r' || ch == '\v' || ch == '\f';
+}
+
+static int is_blank(const char *begin, const char *end)
+{
+    for (; begin < end; begin++)
+        if (!is_space(*begin))
+            return 0;
+    return 1;
+}
+
+static int blank_text(const char *text)
+{
+    return text == NULL || is_blank(text, text + strlen(text));
+}
+
+/* A decimal number in [begin, end), surrounding spaces allowed, as float() reads it
+ * (hexadecimal, inf and nan are refused). */
 static int parse_number(const char *begin, const char *end, double *out)
 {
     char text[64], *stop;
     const char *p;
     size_t n;
-    while (begin < end && (*begin == ' ' || *begin == '\t' || *begin == '\n' || *begin == '\r'))
+    while (begin < end && is_space(*begin))
         begin++;
-    while (end > begin && (end[-1] == ' ' || end[-1] == '\t' || end[-1] == '\n' || end[-1] == '\r'))
+    while (end > begin && is_space(end[-1]))
         end--;
     n = (size_t)(end - begin);
     if (n == 0 || n >= sizeof text)
@@ -31,20 +52,13 @@ static int parse_number(const char *begin, const char *end, double *out)
     return *stop != '\0';
 }
 
-static int is_blank(const char *begin, const char *end)
-{
-    for (; begin < end; begin++)
-        if (!(*begin == ' ' || *begin == '\t' || *begin == '\n' || *begin == '\r'))
-            return 0;
-    return 1;
-}
-
-/* Parse text into times/angles (may be NULL: count only).  0 on success, else a message in buf. */
+/* Parse text into times/angles (NULL: count only), as parse_angle_table.
+ * 0 on success, else a message in buf. */
 static int parse_table(const char *text, double *times, double *angles, int *count, char *buf, unsigned long n)
 {
     const char *entry = text, *stop, *comma, *p;
-    int number = 0;
-    double t, angle, last = 0.0;
+    long number = 0;
+    double t, angle, last_t = 0.0, last_angle = 0.0;
     for (;;) {
         stop = strchr(entry, ';');
         if (stop == NULL)
@@ -52,11 +66,15 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
         if (!is_blank(entry, stop)) {
             const char *b = entry, *e = stop;
             int commas = 0;
-            while (b < e && (*b == ' ' || *b == '\t' || *b == '\n' || *b == '\r'))
+            while (b < e && is_space(*b))
                 b++;
-            while (e > b && (e[-1] == ' ' || e[-1] == '\t' || e[-1] == '\n' || e[-1] == '\r'))
+            while (e > b && is_space(e[-1]))
                 e--;
             number++;
+            if (number > MAX_TABLE_ENTRIES) {
+                snprintf(buf, n, "angle_table has more than %d entries", MAX_TABLE_ENTRIES);
+                return 1;
+            }
             comma = NULL;
             for (p = entry; p < stop; p++)
                 if (*p == ',') {
@@ -65,26 +83,38 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
                         comma = p;
                 }
             if (commas != 1) {
-                snprintf(buf, n, "angle_table entry %d '%.*s' is not 'time,angle'", number, (int)(e - b), b);
+                snprintf(buf, n, "angle_table entry %ld '%.*s' is not 'time,angle'", number, (int)(e - b), b);
                 return 1;
             }
             if (parse_number(entry, comma, &t) || parse_number(comma + 1, stop, &angle)) {
-                snprintf(buf, n, "angle_table entry %d '%.*s' is not numeric", number, (int)(e - b), b);
+                snprintf(buf, n, "angle_table entry %ld '%.*s' is not numeric", number, (int)(e - b), b);
                 return 1;
             }
             if (t - t != 0.0 || angle - angle != 0.0) {
-                snprintf(buf, n, "angle_table entry %d '%.*s' is not finite", number, (int)(e - b), b);
+                snprintf(buf, n, "angle_table entry %ld '%.*s' is not finite", number, (int)(e - b), b);
                 return 1;
             }
-            if (number > 1 && !(t > last)) {
-                snprintf(buf, n, "angle_table times must increase: entry %d has %.17g after %.17g", number, t, last);
+            if (fabs(angle) > MAX_ANGLE) {
+                snprintf(buf, n, "angle_table entry %ld '%.*s': the angle is beyond +-%.6g rad (720 deg)", number,
+                         (int)(e - b), b, MAX_ANGLE);
+                return 1;
+            }
+            if (number > 1 && !(t > last_t)) {
+                snprintf(buf, n, "angle_table times must increase: entry %ld has %.17g after %.17g", number, t,
+                         last_t);
+                return 1;
+            }
+            if (number > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t)) {
+                snprintf(buf, n, "angle_table entry %ld '%.*s': the angle changes faster than %g rad/s since "
+                         "the entry before", number, (int)(e - b), b, MAX_RATE);
                 return 1;
             }
             if (times != NULL) {
                 times[number - 1] = t;
                 angles[number - 1] = angle;
             }
-            last = t;
+            last_t = t;
+            last_angle = angle;
         }
         if (*stop == '\0')
             break;
@@ -94,58 +124,173 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
         snprintf(buf, n, "angle_table has no 'time,angle' entries");
         return 1;
     }
-    *count = number;
+    *count = (int)number;
     return 0;
+}
+
+static int chosen(const EpsDriver *c)
+{
+    if (c->manoeuvre != EPS_DRIVER_AUTO)
+        return c->manoeuvre;
+    return blank_text(c->angle_table) ? EPS_DRIVER_SINE : EPS_DRIVER_TABLE;
 }
 
 int eps_driver_check(const EpsDriver *c, char *buf, unsigned long n)
 {
-    int count;
-    if (c->angle_table == NULL || is_blank(c->angle_table, c->angle_table + strlen(c->angle_table)))
-        return 0;
-    return parse_table(c->angle_table, NULL, NULL, &count, buf, n);
+    int kind = chosen(c), count;
+    int has_table = !blank_text(c->angle_table);
+    if (kind == EPS_DRIVER_TABLE || has_table) {
+        if (kind == EPS_DRIVER_TABLE && !has_table) {
+            snprintf(buf, n, "manoeuvre 5 (table) needs an angle_table");
+            return 1;
+        }
+        if (kind != EPS_DRIVER_TABLE) {
+            snprintf(buf, n, "angle_table is given but manoeuvre %d does not use it; use manoeuvre 5 (or 0) "
+                     "for the table, or leave angle_table empty", c->manoeuvre);
+            return 1;
+        }
+        if (parse_table(c->angle_table, NULL, NULL, &count, buf, n))
+            return 1;
+    }
+    if (kind == EPS_DRIVER_STEP && c->rise_time > 0.0 && fabs(c->amplitude) > MAX_RATE * c->rise_time) {
+        snprintf(buf, n, "step steer: amplitude %.17g rad over rise_time %.17g s rises faster than %g rad/s; "
+                 "make rise_time >= %.3g s (or 0 for an ideal step)", c->amplitude, c->rise_time, MAX_RATE,
+                 fabs(c->amplitude) / MAX_RATE);
+        return 1;
+    }
+    if (kind == EPS_DRIVER_RAMP) {
+        if (c->rate == 0.0) {
+            snprintf(buf, n, "ramp: rate must not be 0");
+            return 1;
+        }
+        if (c->amplitude != 0.0 && (c->amplitude > 0.0) != (c->rate > 0.0)) {
+            snprintf(buf, n, "ramp: rate %.17g rad/s moves away from the hold at amplitude %.17g rad; give them "
+                     "the same sign (or amplitude 0 for no hold)", c->rate, c->amplitude);
+            return 1;
+        }
+    }
+    if (kind == EPS_DRIVER_SINE_DWELL && !(c->frequency > 0.0)) {
+        snprintf(buf, n, "sine with dwell: frequency must be > 0 Hz");
+        return 1;
+    }
+    return 0;
 }
 
-/* The command and its derivative at t. */
-static void command(const EpsDriver *c, double t, double *ref, double *rate)
+/* The table value and slope at t; *k is the interval kept between lookups. */
+static void table(const EpsDriver *c, double t, int *kp, double *ref, double *rate)
 {
     const double *times = c->times, *angles = c->angles;
-    int last, i;
+    int last = c->n_points - 1, k;
     double slope;
-    if (c->n_points == 0) {
-        double phase = c->omega * t;
-        *ref = c->offset + c->amplitude * sin(phase);
-        *rate = c->amplitude * c->omega * cos(phase);
-        return;
-    }
     if (t <= times[0]) {
         *ref = angles[0];
         *rate = 0.0;
         return;
     }
-    last = c->n_points - 1;
     if (t >= times[last]) {
         *ref = angles[last];
         *rate = 0.0;
         return;
     }
-    i = 1;
-    while (times[i] < t)
-        i++;
-    slope = (angles[i] - angles[i - 1]) / (times[i] - times[i - 1]);
-    *ref = angles[i - 1] + slope * (t - times[i - 1]);
+    k = *kp;
+    if (!(times[k - 1] < t && t <= times[k])) {
+        if (k < last && times[k] < t && t <= times[k + 1]) {
+            k += 1;
+        } else {
+            int lo = 1, hi = last;
+            while (lo < hi) {
+                int mid = (lo + hi) / 2;
+                if (times[mid] < t)
+                    lo = mid + 1;
+                else
+                    hi = mid;
+            }
+            k = lo;
+        }
+        *kp = k;
+    }
+    slope = (angles[k] - angles[k - 1]) / (times[k] - times[k - 1]);
+    *ref = angles[k - 1] + slope * (t - times[k - 1]);
     *rate = slope;
 }
 
-int eps_driver_step(EpsDriver *c, double t)
+/* The command and its derivative at t. */
+static void command(const EpsDriver *c, double t, int *k, double *ref, double *rate)
 {
-    double ref, rate, tau_h;
-    command(c, t, &ref, &rate);
+    double s, phase;
+    int kind = c->kind;
+    if (kind == EPS_DRIVER_TABLE) {
+        table(c, t, k, ref, rate);
+        return;
+    }
+    s = t - c->t_start;
+    if (s < 0.0) {
+        *ref = c->offset;
+        *rate = 0.0;
+        return;
+    }
+    if (kind == EPS_DRIVER_SINE) {
+        phase = c->omega * s;
+        *ref = c->offset + c->amplitude * sin(phase);
+        *rate = c->amplitude * c->omega * cos(phase);
+        return;
+    }
+    if (kind == EPS_DRIVER_STEP) {
+        double rise = c->rise_time, slope;
+        if (s >= rise) {
+            *ref = c->offset + c->amplitude;
+            *rate = 0.0;
+            return;
+        }
+        slope = c->amplitude / rise;
+        *ref = c->offset + slope * s;
+        *rate = slope;
+        return;
+    }
+    if (kind == EPS_DRIVER_RAMP) {
+        double r = c->rate;
+        if (c->amplitude != 0.0 && s >= c->amplitude / r) {
+            *ref = c->offset + c->amplitude;
+            *rate = 0.0;
+            return;
+        }
+        *ref = c->offset + r * s;
+        *rate = r;
+        return;
+    }
+    /* sine with dwell */
+    {
+        double frequency = c->frequency, dwell = c->dwell_time, q = 0.75 / frequency;
+        if (s < q) {
+            phase = c->omega * s;
+        } else if (s < q + dwell) {
+            *ref = c->offset - c->amplitude;
+            *rate = 0.0;
+            return;
+        } else if (s < 1.0 / frequency + dwell) {
+            phase = c->omega * (s - dwell);
+        } else {
+            *ref = c->offset;
+            *rate = 0.0;
+            return;
+        }
+        *ref = c->offset + c->amplitude * sin(phase);
+        *rate = c->amplitude * c->omega * cos(phase);
+    }
+}
+
+int eps_driver_step(EpsDriver *c, double t, double h)
+{
+    double ref, rate, tau_h, next, unused;
+    int k = c->k;
+    command(c, t, &k, &ref, &rate);
     tau_h = c->Kp * (ref - c->theta_1) + c->Kd * (rate - c->omega_1);
-    if ((ref - ref) + (tau_h - tau_h) != 0.0)
+    command(c, t + h, &k, &next, &unused);
+    if ((next - next) + (tau_h - tau_h) != 0.0)
         return 1;
-    c->theta_ref = ref;
+    c->k = k;
     c->tau_h = tau_h;
+    c->theta_ref = next;
     return 0;
 }
 
@@ -155,10 +300,8 @@ static int load_table(EpsDriver *c)
     int count = 0;
     c->n_points = 0;
     c->times = c->angles = NULL;
-    if (eps_driver_check(c, message, sizeof message) != 0 || c->angle_table == NULL ||
-        is_blank(c->angle_table, c->angle_table + strlen(c->angle_table)))
+    if (c->kind != EPS_DRIVER_TABLE || parse_table(c->angle_table, NULL, NULL, &count, message, sizeof message))
         return 0;
-    parse_table(c->angle_table, NULL, NULL, &count, message, sizeof message);
     c->times = (double *)malloc(sizeof(double) * (size_t)count);
     c->angles = (double *)malloc(sizeof(double) * (size_t)count);
     if (c->times == NULL || c->angles == NULL) {
@@ -174,12 +317,19 @@ static int load_table(EpsDriver *c)
 
 int eps_driver_setup(EpsDriver *c, double start_time)
 {
+    double ref, rate, tau_h;
     c->start_time = start_time;
+    c->kind = chosen(c);
     if (load_table(c))
         return 1;
+    c->k = 1;
     c->omega = 2.0 * EPS_PI * c->frequency;
     c->ready = 1;
-    return eps_driver_step(c, start_time) ? 2 : 0;
+    command(c, start_time, &c->k, &ref, &rate);
+    tau_h = c->Kp * (ref - c->theta_1) + c->Kd * (rate - c->omega_1);
+    c->theta_ref = ref;
+    c->tau_h = tau_h;
+    return (ref - ref) + (tau_h - tau_h) != 0.0 ? 2 : 0;
 }
 
 void eps_driver_release(EpsDriver *c)

@@ -1,14 +1,24 @@
 /*
  * The angle-driven driver as plain C: a PD law on the steering-wheel angle
- * tracks a sine or a tabulated angle command.  The same operations as the
- * Python core cosim/core/driver.py.  Compile with -ffp-contract=off.
+ * tracks an angle command (sine, step steer, ramp, sine with dwell, table).
+ * The same operations, and the same table search, as the Python core
+ * cosim/core/driver.py (whose docstring defines the manoeuvres).
+ * Compile with -ffp-contract=off and without -ffast-math.
  */
 #ifndef EPS_DRIVER_H
 #define EPS_DRIVER_H
 
+#define EPS_DRIVER_AUTO 0
+#define EPS_DRIVER_SINE 1
+#define EPS_DRIVER_STEP 2
+#define EPS_DRIVER_RAMP 3
+#define EPS_DRIVER_SINE_DWELL 4
+#define EPS_DRIVER_TABLE 5
+
 typedef struct EpsDriver {
     /* parameters */
-    double Kp, Kd, amplitude, frequency, offset;
+    int manoeuvre;
+    double Kp, Kd, amplitude, frequency, offset, t_start, rise_time, rate, dwell_time;
     char *angle_table; /* owned by the FMU layer */
     /* inputs */
     double theta_1, omega_1;
@@ -16,20 +26,23 @@ typedef struct EpsDriver {
     double tau_h, theta_ref;
     /* internal state */
     double start_time, omega;
+    int kind;           /* the manoeuvre that runs */
     int ready;          /* set up: the table below is parsed from angle_table */
+    int k;              /* the table interval of the last lookup */
     int n_points;
-    double *times;      /* n_points each, or NULL for the sine; derived from angle_table */
+    double *times;      /* n_points each (the table manoeuvre), else NULL; derived from angle_table */
     double *angles;
 } EpsDriver;
 
-/* Why angle_table cannot be parsed, into buf (size n); 0 if it can. */
+/* Why the parameters cannot make a command (as the core's _extra_problems), into buf; 0 if they can. */
 int eps_driver_check(const EpsDriver *c, char *buf, unsigned long n);
 
-/* Parse the table and compute the first output; 1 if out of memory, 2 if it would be non-finite. */
+/* Parse the table and compute the first outputs; 1 if out of memory, 2 if they would be non-finite. */
 int eps_driver_setup(EpsDriver *c, double start_time);
 
-/* Evaluate the law at t.  Returns 0, or 1 if a result would be non-finite. */
-int eps_driver_step(EpsDriver *c, double t);
+/* The law at t, the command at t + h.  Returns 0, or 1 if a result would be non-finite
+ * (then nothing is changed). */
+int eps_driver_step(EpsDriver *c, double t, double h);
 
 /* Free what setup allocated (not angle_table). */
 void eps_driver_release(EpsDriver *c);
