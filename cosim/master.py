@@ -365,9 +365,13 @@ class Master:
         try:
             for instance, (names_read, offset) in readers.items():
                 self.components[instance].output_reader(names_read, values, offset)()
-            advance, self.loop_source = self._compile_loop(
-                values, slots, readers, start_time, stop_time, step, n_steps, every,
-                None if whole else record_slots, watched, rows, traced, failed_at)
+            loop_arguments = (values, slots, readers, start_time, stop_time, step, n_steps, every,
+                              None if whole else record_slots, watched, rows, traced, failed_at)
+            # Every component a native FMU: the same loop in C (cosim/fmi/native/loop.py).
+            from .fmi.native.loop import native_advance
+
+            compiled = native_advance(self, *loop_arguments) or self._compile_loop(*loop_arguments)
+            advance, self.loop_source = compiled
         except Exception as error:  # e.g. an FMU output that is not Real, or fmi2GetReal failing
             for component in self.components.values():
                 component.terminate()

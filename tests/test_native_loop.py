@@ -1,0 +1,74 @@
+"""The master's C loop over native FMUs gives what its Python loop gives, event for event."""
+
+import numpy as np
+import pytest
+
+from cosim.scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
+
+ALL = ("plant", "controller", "tire", "driver")
+
+
+def _both(monkeypatch, run):
+    monkeypatch.setenv("EPS_COSIM_C_LOOP", "1")
+    fast = run()
+    monkeypatch.setenv("EPS_COSIM_C_LOOP", "0")
+    slow = run()
+    return fast, slow
+
+
+def _assert_same(fast, slow):
+    assert fast.status == slow.status
+    assert fast.reason == slow.reason
+    assert fast.steps == slow.steps
+    assert fast.diverged_at == slow.diverged_at
+    assert fast.data.dtype.names == slow.data.dtype.names
+    for name in fast.data.dtype.names:
+        assert np.array_equal(fast.data[name], slow.data[name]), name
+    assert fast.traces.keys() == slow.traces.keys()
+    for key in fast.traces:
+        assert np.array_equal(fast.traces[key][1], slow.traces[key][1])
+
+
+def test_master_uses_the_c_loop_only_when_every_component_is_native(native_fmu_paths):
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario)
+    master = build_master(scenario, parameters, fmus=ALL, fmu_paths=native_fmu_paths)
+    master.run(0.01, 1e-4)
+    assert master.loop_source.startswith("advance(first, last) in C")
+    mixed = build_master(scenario, parameters, fmus=("plant",), fmu_paths=native_fmu_paths)
+    mixed.run(0.01, 1e-4)
+    assert "def advance" in mixed.loop_source
+
+
+@pytest.mark.parametrize("controller, algorithm, interval", [(4, "gauss-seidel", None), (2, "jacobi", None),
+                                                             (3, "gauss-seidel", 7e-4)])
+def test_c_loop_equals_the_python_loop(native_fmu_paths, monkeypatch, controller, algorithm, interval):
+    fast, slow = _both(monkeypatch, lambda: run_scenario(
+        "parking", controller=controller, fmus=ALL, fmu_paths=native_fmu_paths, stop_time=0.8,
+        algorithm=algorithm, output_interval=interval).run)
+    _assert_same(fast, slow)
+    assert fast.status == "completed"
+
+
+def test_c_loop_stops_at_the_divergence_limit_as_the_python_loop(native_fmu_paths, monkeypatch):
+    fast, slow = _both(monkeypatch, lambda: run_scenario(
+        "parking", controller=1, fmus=ALL, fmu_paths=native_fmu_paths, stop_time=1.5).run)
+    _assert_same(fast, slow)
+    assert fast.status == "diverged" and "exceeds 50" in fast.reason
+
+
+def test_c_loop_reports_a_refused_step_as_the_python_loop(native_fmu_paths, monkeypatch):
+    """Unwatched, an unstable RK4 step (a tiny inertia) grows until the plant refuses to overflow."""
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario, params={"plant": {"J1": 1e-6, "h_max": 5e-4}})
+
+    def run():
+        master = build_master(scenario, parameters, fmus=ALL, fmu_paths=native_fmu_paths)
+        return master.run(2.0, 5e-4, record=("plant.tau_s",))
+
+    fast, slow = _both(monkeypatch, run)
+    _assert_same(fast, slow)
+    assert fast.status == "failed"
+    assert "plant: fmi2DoStep(t=0.0195, h=0.0005) returned fmi2Error" in fast.reason
+    assert "would make the state or an output non-finite" in fast.reason
+    assert np.all(np.isfinite(fast.data["plant.tau_s"]))
