@@ -1,0 +1,107 @@
+"""A C host with no Python runs the four native FMUs in the parking loop (tests/c_host/native_host.c).
+
+The host is compiled against the official FMI 2.0 headers that fmpy ships, and
+runs under ``env -i``: no Python in its environment, none in its process (it
+checks that no Python C-API symbol is reachable).  Its tau_s equals that of
+``eps-cosim run parking --fmu-all`` (the pythonfmu FMUs) bit for bit.
+"""
+
+import csv
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+from fmpy import read_model_description
+
+from cosim.fmi.native import fmi_include_dir
+from cosim.scenarios import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS, resolve_parameters
+
+HOST_SOURCE = Path(__file__).parent / "c_host" / "native_host.c"
+COMPILER = shutil.which("cc") or shutil.which("gcc")
+
+pytestmark = pytest.mark.skipif(COMPILER is None or not sys.platform.startswith("linux"),
+                                reason="needs a C compiler on Linux")
+
+
+@pytest.fixture(scope="module")
+def host(tmp_path_factory):
+    output = tmp_path_factory.mktemp("native_host") / "native_host"
+    subprocess.run([COMPILER, "-std=c99", "-O2", "-Wall", "-Werror", f"-I{fmi_include_dir()}", "-o", str(output),
+                    str(HOST_SOURCE), "-ldl", "-lm"], check=True)
+    return output
+
+
+def unpack(path, folder):
+    """``(library, resource URI, GUID, {name: value reference})`` of an FMU unzipped into ``folder``."""
+    with zipfile.ZipFile(path) as archive:
+        archive.extractall(folder)
+    description = read_model_description(str(path))
+    library = folder / "binaries" / "linux64" / f"{description.coSimulation.modelIdentifier}.so"
+    refs = {v.name: v.valueReference for v in description.modelVariables}
+    types = {v.name: v.type for v in description.modelVariables}
+    return library, (folder / "resources").as_uri(), description.guid, refs, types
+
+
+def host_arguments(paths, folder, stop, step, record=("plant", "tau_s")):
+    """The parking scenario of the eps-cosim master, as native_host arguments."""
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario)
+    inputs = {"controller.v_car": scenario.v_car, "tire.v_car": scenario.v_car}
+    args, refs, types = [], {}, {}
+    for instance in GAUSS_SEIDEL_ORDER:
+        library, uri, guid, refs[instance], types[instance] = unpack(paths[instance], folder / f"{instance} ü")
+        args += ["--fmu", instance, str(library), uri, guid]
+    for instance, values in parameters.items():
+        for name, value in values.items():
+            kind = "--real" if types[instance][name] == "Real" else "--integer"
+            args += [kind, instance, str(refs[instance][name]), repr(value)]
+    for text, value in inputs.items():
+        instance, name = text.split(".")
+        args += ["--real", instance, str(refs[instance][name]), repr(value)]
+    for connection in EPS_CONNECTIONS:
+        left, right = (part.strip() for part in connection.split("->"))
+        (source, output), (target, input_) = left.split("."), right.split(".")
+        args += ["--connect", source, str(refs[source][output]), target, str(refs[target][input_])]
+    args += ["--record", record[0], str(refs[record[0]][record[1]]), "--stop", repr(stop), "--step", repr(step)]
+    return args
+
+
+def test_c_host_runs_the_native_fmus_without_python_and_equals_the_pythonfmu_run(host, native_fmu_paths,
+                                                                                 tmp_path):
+    stop = 1.0
+    result = subprocess.run(["env", "-i", str(host), *host_arguments(native_fmu_paths, tmp_path, stop, 1e-4)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "python symbols: absent" in result.stderr
+    assert "python symbols after the run: absent" in result.stderr
+    rows = [line.split() for line in result.stdout.splitlines()]
+    host_tau_s = [float(row[1]) for row in rows]
+
+    out = tmp_path / "pythonfmu run"
+    subprocess.run([sys.executable, "-m", "cosim", "run", "parking", "--fmu-all", "--stop-time", repr(stop),
+                    "--out", str(out), "--quiet"], check=True, capture_output=True, timeout=600)
+    with open(out / "result.csv") as file:
+        table = list(csv.DictReader(file))
+    assert len(table) == len(rows) + 1  # the CSV has the initial row too
+    assert [float(row["time"]) for row in table[1:]] == [float(row[0]) for row in rows]
+    assert [float(row["plant.tau_s"]) for row in table[1:]] == host_tau_s
+    assert max(abs(x) for x in host_tau_s) > 1.0
+
+
+def test_c_host_loads_only_the_c_library_and_libm(host, native_fmu_paths, tmp_path):
+    """The host itself links no Python: what runs in it is the FMUs' C code alone."""
+    linked = subprocess.run(["ldd", str(host)], capture_output=True, text=True).stdout
+    assert "python" not in linked.lower()
+
+
+def test_no_memory_growth_over_10000_instantiate_free_cycles(host, native_fmu_paths, tmp_path):
+    for instance in ("driver", "controller"):
+        library, uri, guid, _, _ = unpack(native_fmu_paths[instance], tmp_path / instance)
+        result = subprocess.run(["env", "-i", str(host), "--cycles", "10000", str(library), uri, guid],
+                                capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+        (early, late) = [int(line.split(":")[1]) for line in result.stdout.splitlines()]
+        assert late - early <= 64, (instance, early, late)  # kB; a leak of 100 bytes a cycle would be ~900
