@@ -100,3 +100,30 @@ def test_native_binary_needs_no_python(native_fmu_paths, instance, tmp_path):
     if shutil.which("ldd"):
         linked = subprocess.run(["ldd", str(library)], capture_output=True, text=True).stdout
         assert "python" not in linked.lower()
+
+
+STANDARD_HEADERS = {"float.h", "math.h", "stdarg.h", "stddef.h", "stdio.h", "stdlib.h", "string.h"}
+
+
+@pytest.mark.parametrize("instance", ALL)
+def test_native_sources_are_strict_c99_with_only_standard_headers(native_fmu_paths, instance, tmp_path):
+    """No operating-system call or header: the sources compile for any platform with a C99 compiler."""
+    import re
+
+    from cosim.fmi.native import fmi_include_dir
+
+    with zipfile.ZipFile(native_fmu_paths[instance]) as archive:
+        names = [n for n in archive.namelist() if n.startswith("sources/")]
+        archive.extractall(tmp_path, names)
+    sources = tmp_path / "sources"
+    for path in sources.iterdir():
+        for header in re.findall(r'#include\s*[<"]([^>"]+)[>"]', path.read_text()):
+            assert header in STANDARD_HEADERS or header == "fmi2Functions.h" or \
+                (header.startswith("eps_") and (sources / header).is_file()), (path.name, header)
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        pytest.skip("no C compiler")
+    for path in sources.glob("*.c"):
+        subprocess.run([compiler, "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-ffp-contract=off",
+                        f"-I{sources}", f"-I{fmi_include_dir()}", "-c", str(path), "-o", str(tmp_path / "x.o")],
+                       check=True)

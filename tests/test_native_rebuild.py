@@ -1,0 +1,53 @@
+"""The native FMUs' sources compile elsewhere: fmpy's compiler rebuilds each binary from ``sources/`` alone.
+
+fmpy.build.build_platform_binary (cmake and the system C compiler, the
+official FMI 2.0 headers of fmpy) compiles the files the modelDescription
+lists under <SourceFiles>; the rebuilt FMUs must give the cores' results
+bit for bit.
+"""
+
+import shutil
+import zipfile
+
+import numpy as np
+import pytest
+
+from cosim.scenarios import run_scenario
+
+pytestmark = pytest.mark.skipif(shutil.which("cmake") is None, reason="fmpy's source-code build needs cmake")
+
+#: What a tool compiling the sources must pass (see docs/native-fmus.md): no contraction into
+#: fused multiply-adds; libm for tanh, sin and cos (fmpy's CMakeLists does not link it).
+CMAKE_OPTIONS = {"CMAKE_C_FLAGS:STRING": "-ffp-contract=off", "CMAKE_SHARED_LINKER_FLAGS:STRING": "-lm"}
+
+
+def rebuild(path, folder):
+    """Unzip the FMU without its binaries, compile them with fmpy, zip it again."""
+    from fmpy.build import build_platform_binary
+
+    unpacked = folder / path.stem
+    with zipfile.ZipFile(path) as archive:
+        for name in archive.namelist():
+            if not name.startswith("binaries/"):
+                archive.extract(name, unpacked)
+    build_platform_binary(unpacked, build_dir=None, cmake_options=dict(CMAKE_OPTIONS))
+    libraries = list((unpacked / "binaries").rglob("*.so"))
+    assert [p.name for p in libraries] == [f"{path.stem}.so"]
+    target = folder / f"{path.stem}.fmu"
+    with zipfile.ZipFile(target, "w", zipfile.ZIP_DEFLATED) as archive:
+        for file in sorted(unpacked.rglob("*")):
+            if file.is_file():
+                archive.write(file, file.relative_to(unpacked).as_posix())
+    return target
+
+
+def test_fmpy_rebuilds_every_native_fmu_from_its_sources_with_the_same_results(native_fmu_paths, tmp_path):
+    rebuilt = {instance: rebuild(path, tmp_path) for instance, path in native_fmu_paths.items()}
+    all_fmus = tuple(rebuilt)
+    cores = run_scenario("parking", controller=3, fmus=(), stop_time=0.6)
+    again = run_scenario("parking", controller=3, fmus=all_fmus, fmu_paths=rebuilt, stop_time=0.6)
+    driving = run_scenario("driving", fmus=(), stop_time=0.4, algorithm="jacobi")
+    driving_again = run_scenario("driving", fmus=all_fmus, fmu_paths=rebuilt, stop_time=0.4, algorithm="jacobi")
+    for expected, got in ((cores, again), (driving, driving_again)):
+        for name in expected.data.dtype.names:
+            assert np.array_equal(expected.data[name], got.data[name]), name
