@@ -28,7 +28,7 @@ __all__ = ["NativeModel", "MODELS", "model_description", "model_header", "guid_o
 C_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off")
 
 #: The FMI layer shared by every native FMU.
-SHARED_SOURCES = ("eps_fmi2.c",)
+SHARED_SOURCES = ("eps_format.h", "eps_format.c", "eps_fmi2.c")
 
 # Same capability flags as the pythonfmu FMUs, and no execution tool.
 _OPTIONS = {
@@ -61,6 +61,7 @@ def _hooks(**given):
         "check": "0",
         "release": "(void)0",
         "rederive": "0",
+        "scrub": "(void)0",
         "resolution": "0.0",
         "sampled": "0",
         "next_sample": "0.0",
@@ -84,7 +85,8 @@ MODELS = {
     "Driver": NativeModel(
         DRIVER, DriverCore, "EpsDriver", ("eps_driver.h", "eps_driver.c"),
         _hooks(setup="eps_driver_setup(c, start)", step="eps_driver_step(c, t, h)", check="eps_driver_check(c, buf, n)",
-               release="eps_driver_release(c)", rederive="eps_driver_rederive(c)")),
+               release="eps_driver_release(c)", rederive="eps_driver_rederive(c)",
+               scrub="((c)->times = (c)->angles = NULL)")),
 }
 
 
@@ -206,6 +208,7 @@ def model_header(model, guid):
         f"#define EPS_CORE_CHECK(c, buf, n) {hooks['check']}",
         f"#define EPS_CORE_RELEASE(c) {hooks['release']}",
         f"#define EPS_CORE_REDERIVE(c) {hooks['rederive']}",
+        f"#define EPS_CORE_SCRUB(c) {hooks['scrub']}",
         f"#define EPS_CORE_RESOLUTION(c) {hooks['resolution']}",
         f"#define EPS_CORE_SAMPLED {hooks['sampled']}",
         f"#define EPS_CORE_NEXT_SAMPLE(c) {hooks['next_sample']}",

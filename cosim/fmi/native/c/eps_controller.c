@@ -3,6 +3,7 @@
 #include <stdio.h>
 
 #include "eps_controller.h"
+#include "eps_format.h"
 
 static const double *speed_field(const EpsController *c, int i)
 {
@@ -24,8 +25,11 @@ int eps_controller_check(const EpsController *c, char *buf, unsigned long n)
     for (i = 1; i < c->kv_points; i++) {
         double a = *speed_field(c, i - 1), b = *speed_field(c, i);
         if (!(b > a)) {
-            snprintf(buf, n, "kv_speed_%d = %.17g must be > kv_speed_%d = %.17g: "
-                     "the K_v speed table must increase strictly", i + 1, b, i, a);
+            char at[40], before[40];
+            eps_repr(b, at, sizeof at);
+            eps_repr(a, before, sizeof before);
+            snprintf(buf, n, "kv_speed_%d = %s must be > kv_speed_%d = %s: "
+                     "the K_v speed table must increase strictly", i + 1, at, i, before);
             return 1;
         }
     }

@@ -5,6 +5,7 @@
 #include <string.h>
 
 #include "eps_driver.h"
+#include "eps_format.h"
 
 #define EPS_PI 3.141592653589793
 #define MAX_ANGLE (4.0 * EPS_PI)
@@ -29,13 +30,35 @@ static int blank_text(const char *text)
     return text == NULL || is_blank(text, text + strlen(text));
 }
 
-/* A decimal number in [begin, end), surrounding spaces allowed, as float() reads it
- * (hexadecimal, inf and nan are refused). */
+static int lower(char ch)
+{
+    return ch >= 'A' && ch <= 'Z' ? ch - 'A' + 'a' : ch;
+}
+
+/* Whether [p, p + n) is word, ignoring case. */
+static int is_word(const char *p, size_t n, const char *word)
+{
+    size_t i;
+    if (strlen(word) != n)
+        return 0;
+    for (i = 0; i < n; i++)
+        if (lower(p[i]) != word[i])
+            return 0;
+    return 1;
+}
+
+static int is_digit(char ch)
+{
+    return ch >= '0' && ch <= '9';
+}
+
+/* A number in [begin, end), surrounding spaces allowed, as Python's float() reads it:
+ * decimal, with '_' between digits, or inf, infinity, nan (any case, signed). */
 static int parse_number(const char *begin, const char *end, double *out)
 {
-    char text[64], *stop;
-    const char *p;
-    size_t n;
+    char text[128], *stop;
+    const char *p, *body;
+    size_t n, used = 0;
     while (begin < end && is_space(*begin))
         begin++;
     while (end > begin && is_space(end[-1]))
@@ -43,11 +66,26 @@ static int parse_number(const char *begin, const char *end, double *out)
     n = (size_t)(end - begin);
     if (n == 0 || n >= sizeof text)
         return 1;
-    for (p = begin; p < end; p++)
-        if (!((*p >= '0' && *p <= '9') || *p == '.' || *p == 'e' || *p == 'E' || *p == '+' || *p == '-'))
+    body = begin + (*begin == '+' || *begin == '-');
+    if (is_word(body, (size_t)(end - body), "inf") || is_word(body, (size_t)(end - body), "infinity")) {
+        *out = *begin == '-' ? -HUGE_VAL : HUGE_VAL;
+        return 0;
+    }
+    if (is_word(body, (size_t)(end - body), "nan")) {
+        *out = HUGE_VAL - HUGE_VAL;
+        return 0;
+    }
+    for (p = begin; p < end; p++) {
+        if (*p == '_') {
+            if (p == begin || p + 1 == end || !is_digit(p[-1]) || !is_digit(p[1]))
+                return 1;
+            continue;
+        }
+        if (!(is_digit(*p) || *p == '.' || *p == 'e' || *p == 'E' || *p == '+' || *p == '-'))
             return 1;
-    memcpy(text, begin, n);
-    text[n] = '\0';
+        text[used++] = *p;
+    }
+    text[used] = '\0';
     *out = strtod(text, &stop);
     return *stop != '\0';
 }
@@ -100,8 +138,10 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
                 return 1;
             }
             if (number > 1 && !(t > last_t)) {
-                snprintf(buf, n, "angle_table times must increase: entry %ld has %.17g after %.17g", number, t,
-                         last_t);
+                char at[40], before[40];
+                eps_repr(t, at, sizeof at);
+                eps_repr(last_t, before, sizeof before);
+                snprintf(buf, n, "angle_table times must increase: entry %ld has %s after %s", number, at, before);
                 return 1;
             }
             if (number > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t)) {
@@ -153,8 +193,11 @@ int eps_driver_check(const EpsDriver *c, char *buf, unsigned long n)
             return 1;
     }
     if (kind == EPS_DRIVER_STEP && c->rise_time > 0.0 && fabs(c->amplitude) > MAX_RATE * c->rise_time) {
-        snprintf(buf, n, "step steer: amplitude %.17g rad over rise_time %.17g s rises faster than %g rad/s; "
-                 "make rise_time >= %.3g s (or 0 for an ideal step)", c->amplitude, c->rise_time, MAX_RATE,
+        char amplitude[40], rise[40];
+        eps_repr(c->amplitude, amplitude, sizeof amplitude);
+        eps_repr(c->rise_time, rise, sizeof rise);
+        snprintf(buf, n, "step steer: amplitude %s rad over rise_time %s s rises faster than %g rad/s; "
+                 "make rise_time >= %.3g s (or 0 for an ideal step)", amplitude, rise, MAX_RATE,
                  fabs(c->amplitude) / MAX_RATE);
         return 1;
     }
@@ -164,8 +207,11 @@ int eps_driver_check(const EpsDriver *c, char *buf, unsigned long n)
             return 1;
         }
         if (c->amplitude != 0.0 && (c->amplitude > 0.0) != (c->rate > 0.0)) {
-            snprintf(buf, n, "ramp: rate %.17g rad/s moves away from the hold at amplitude %.17g rad; give them "
-                     "the same sign (or amplitude 0 for no hold)", c->rate, c->amplitude);
+            char rate[40], amplitude[40];
+            eps_repr(c->rate, rate, sizeof rate);
+            eps_repr(c->amplitude, amplitude, sizeof amplitude);
+            snprintf(buf, n, "ramp: rate %s rad/s moves away from the hold at amplitude %s rad; give them "
+                     "the same sign (or amplitude 0 for no hold)", rate, amplitude);
             return 1;
         }
     }

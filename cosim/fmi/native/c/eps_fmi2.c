@@ -27,6 +27,7 @@
 
 #include "fmi2Functions.h"
 
+#include "eps_format.h"
 #include "eps_model.h"
 
 /* A doStep that would need more internal steps than this (RK4 sub-steps of
@@ -63,18 +64,7 @@ typedef struct Instance {
 
 /* ---- messages ---------------------------------------------------------------- */
 
-/* The shortest %g text of x that reads back as x, with ".0" on an integer, as Python's repr. */
-static void real_text(double x, char *buf, size_t n)
-{
-    int digits;
-    for (digits = 15; digits <= 17; digits++) {
-        snprintf(buf, n, "%.*g", digits, x);
-        if (strtod(buf, NULL) == x || x != x)
-            break;
-    }
-    if (x == x && x - x == 0.0 && strpbrk(buf, ".e") == NULL && strlen(buf) + 3 < n)
-        strcat(buf, ".0");
-}
+#define real_text eps_repr
 
 /* Pass a message to the logger: errors (and warnings) always, other messages
  * only with logging on and their category enabled.  '%' is escaped: the FMI
@@ -96,6 +86,15 @@ static void log_text(const Instance *inst, fmi2Status status, int category, cons
     escaped[j] = '\0';
     inst->functions.logger(inst->functions.componentEnvironment, inst->instance_name, status,
                            category_names[category], escaped);
+}
+
+/* Log an informative message (logging on, category logAll enabled). */
+static void log_info(const Instance *inst, const char *fmt, ...)
+{
+    va_list args;
+    va_start(args, fmt);
+    log_text(inst, fmi2OK, N_CATEGORIES - 1, fmt, args);
+    va_end(args);
 }
 
 /* Log an error message (whatever loggingOn says) and return fmi2Error. */
@@ -304,6 +303,8 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     inst->logging_on = loggingOn ? 1 : 0;
     inst->categories = ALL_CATEGORIES;
     inst->phase = PHASE_INSTANTIATED;
+    if (resources != NULL)
+        log_info(inst, "fmi2Instantiate: resources at '%s' (this FMU reads none)", resources);
     if (reset_core(inst)) {
         release_core(inst);
         free(inst->resource_path);
@@ -452,17 +453,17 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c)
         inst->phase = PHASE_FAILED;
         return LOG_ERROR(inst, "%s: %s", EPS_MODEL_NAME, found);
     }
-    inst->backup = inst->core;
+    memcpy(&inst->backup, &inst->core, sizeof inst->core);
     failed = EPS_CORE_SETUP(&inst->core, inst->start_time);
     if (failed == 1) {
         EPS_CORE_RELEASE(&inst->core);
-        inst->core = inst->backup;
+        memcpy(&inst->core, &inst->backup, sizeof inst->core);
         inst->phase = PHASE_FAILED;
         return LOG_ERROR(inst, "%s: out of memory in fmi2ExitInitializationMode", EPS_MODEL_NAME);
     }
     if (failed) {
         EPS_CORE_RELEASE(&inst->core);
-        inst->core = inst->backup;
+        memcpy(&inst->core, &inst->backup, sizeof inst->core);
         inst->phase = PHASE_FAILED;
         return LOG_ERROR(inst, "%s: the parameters and start inputs, all finite, give a non-finite initial "
                          "output: they are out of the range the model can compute", EPS_MODEL_NAME);
@@ -474,7 +475,7 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c)
             if (x - x != 0.0) {
                 real_text(x, value, sizeof value);
                 EPS_CORE_RELEASE(&inst->core);
-                inst->core = inst->backup;
+                memcpy(&inst->core, &inst->backup, sizeof inst->core);
                 inst->phase = PHASE_FAILED;
                 return LOG_ERROR(inst, "%s: the parameters and start inputs, all finite, give the initial output "
                              "%s = %s: they are out of the range the model can compute", EPS_MODEL_NAME,
@@ -765,7 +766,10 @@ fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Int
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value)
 {
-    (void)s, (void)value;
+    if (c != NULL && s == fmi2Terminated && value != NULL) {
+        *value = fmi2False; /* the FMU never asks to end the simulation */
+        return fmi2OK;
+    }
     return no_status(c, "fmi2GetBooleanStatus");
 }
 
@@ -810,6 +814,7 @@ static void put(unsigned char **p, const void *data, size_t n)
 
 static void serialise(const Instance *inst, unsigned char *bytes, size_t size)
 {
+    EpsCore core;
     unsigned char *p = bytes;
     char guid[EPS_GUID_SIZE];
     unsigned int version = STATE_VERSION, name_length = (unsigned int)strlen(EPS_MODEL_NAME);
@@ -828,7 +833,14 @@ static void serialise(const Instance *inst, unsigned char *bytes, size_t size)
     put(&p, &inst->start_time, 8);
     put(&p, &inst->last_t, 8);
     put(&p, &inst->last_h, 8);
-    put(&p, &inst->core, sizeof(EpsCore));
+    /* The core's bytes without its pointers, which mean nothing outside this instance
+     * (the texts follow; what the pointers held is derived again on restore). */
+    memcpy(&core, &inst->core, sizeof core);
+    for (i = 0; i < EPS_N_VARIABLES; i++)
+        if (eps_variables[i].type == EPS_STRING)
+            *(char **)((char *)&core + eps_variables[i].offset) = NULL;
+    EPS_CORE_SCRUB(&core);
+    put(&p, &core, sizeof(EpsCore));
     for (i = 0; i < EPS_N_VARIABLES; i++)
         if (eps_variables[i].type == EPS_STRING) {
             const char *text = *(char *const *)((const char *)&inst->core + eps_variables[i].offset);
@@ -915,7 +927,7 @@ static int deserialise(Instance *inst, const unsigned char *bytes)
         return 1;
     }
     release_core(inst);
-    inst->core = core;
+    memcpy(&inst->core, &core, sizeof core);
     memcpy(&inst->phase, bytes + 32 + EPS_GUID_SIZE, 4);
     memcpy(&inst->have_last, bytes + 36 + EPS_GUID_SIZE, 4);
     memcpy(&inst->start_time, bytes + 40 + EPS_GUID_SIZE, 8);

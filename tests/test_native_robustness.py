@@ -1,0 +1,386 @@
+"""Bad input on the native FMUs: as the pythonfmu FMUs do it (tests/test_robustness.py), and better.
+
+Raw FMI 2.0 calls through ctypes, so that every status is seen: a refused
+step is fmi2Error with the state unchanged; bad parameters are refused at
+exitInitializationMode with the core's own message; finite values that
+would give a non-finite result are refused; every error reaches the logger
+whatever loggingOn says; the GUID, the resource URI, call order and saved
+states are checked; memory does not grow; instances are independent across
+threads.
+"""
+
+import ctypes
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim.components import fmi2_callbacks
+from cosim.core import CORES
+from test_robustness import INSTANCES, Extracted, Raw, inputs_at
+
+OK, ERROR = 0, 3
+H = 1e-3
+
+
+@pytest.fixture(scope="module")
+def fmus(native_fmu_paths, tmp_path_factory):
+    return {name: Extracted(path, tmp_path_factory.mktemp(name)) for name, path in native_fmu_paths.items()}
+
+
+class Native(Raw):
+    """A raw instance of a native FMU; its state compared as serialised bytes."""
+
+    def state_bytes(self):
+        state = self.fmu.getFMUstate()
+        data = bytes(self.fmu.serializeFMUstate(state))
+        self.fmu.freeFMUstate(state)
+        return data
+
+
+def make(fmus, instance, name="raw", **kwargs):
+    raw = Native(fmus[instance], name, **kwargs)
+    raw.instance = instance
+    return raw
+
+
+@pytest.mark.parametrize("instance", INSTANCES)
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_native_nonfinite_input_is_an_error_and_keeps_the_state(fmus, instance, bad):
+    reference, fmu = make(fmus, instance, "reference"), make(fmus, instance, "faulty")
+    assert reference.init() == OK and fmu.init() == OK
+    reference.drive(0, 20)
+    fmu.drive(0, 20)
+    expected = reference.drive(20, 30)
+    name = fmus[instance].inputs[-1]
+    before = fmu.reals()
+    assert fmu.set_real({name: bad}) == OK
+    assert fmu.step(20 * H, H) == ERROR
+    (message,) = fmu.errors()
+    assert f"input {name} = {bad!r} at t = 0.02 is not finite" in message and "state is unchanged" in message
+    keep = [i for i, n in enumerate(fmus[instance].reals) if n != name]
+    assert fmu.reals()[keep].tobytes() == before[keep].tobytes()
+    np.testing.assert_array_equal(fmu.drive(20, 30), expected)  # a retry goes on as if nothing happened
+    reference.free()
+    fmu.free()
+
+
+OVERFLOWING_INPUTS = {
+    "plant": {"tau_h": 1e308, "tau_a_ref": 0.0, "tau_l": -1e308},
+    "controller": {"tau_s": 1.7e308, "v_car": 0.0},
+    "tire": {"theta_2": 1e308, "v_car": 0.0},
+    "driver": {"theta_1": -1e308, "omega_1": 1e308},
+}
+
+
+@pytest.mark.parametrize("instance", INSTANCES)
+def test_native_finite_input_with_a_nonfinite_result_is_refused_not_answered_with_nan(fmus, instance):
+    """The pythonfmu FMUs step to inf/NaN and say fmi2OK here; the native ones refuse the step."""
+    params = {"tire": {"mode": 2}, "controller": {"tau_a_max": 1e308}}.get(instance, {})
+    core = CORES[instance](**params)
+    core.initialize(0.0)
+    for name, value in OVERFLOWING_INPUTS[instance].items():
+        setattr(core, name, value)
+    core.step(0.0, H)
+    assert not all(math.isfinite(getattr(core, v.name)) for v in core.SPEC.outputs)  # the core does overflow
+    fmu = make(fmus, instance)
+    assert fmu.init(params) == OK
+    before = fmu.state_bytes()
+    assert fmu.set_real(OVERFLOWING_INPUTS[instance]) == OK
+    assert fmu.step(0.0, H) == ERROR
+    (message,) = fmu.errors()
+    assert "would make the state or an output non-finite" in message and "state is unchanged" in message
+    assert np.all(np.isfinite(fmu.reals()[[fmus[instance].reals.index(v.name) for v in core.SPEC.outputs]]))
+    assert fmu.set_real(inputs_at(instance, 0)) == OK
+    after = fmu.state_bytes()
+    fmu.free()
+    fresh = make(fmus, instance)
+    assert fresh.init(params) == OK and fresh.set_real(inputs_at(instance, 0)) == OK
+    assert after == fresh.state_bytes()  # nothing of the refused step stayed
+    fresh.free()
+
+
+BAD_PARAMETERS = [
+    ("plant", {"J1": 0.0, "C1": -1.0}),
+    ("plant", {"h_max": math.nan}),
+    ("plant", {"K": math.inf}),
+    ("controller", {"n_sections": 5}),
+    ("controller", {"Ts": -1e-4, "tau_a_max": 0.0, "kv_points": 0}),
+    ("tire", {"mode": 3, "theta_max": 0.0}),
+    ("driver", {"Kp": 2e4, "amplitude": 20.0, "frequency": -1.0}),
+    ("driver", {"manoeuvre": 6}),
+]
+
+
+@pytest.mark.parametrize("instance, params", BAD_PARAMETERS)
+def test_native_bad_parameters_are_refused_at_exit_initialization_with_the_cores_message(fmus, instance, params):
+    core = CORES[instance](**params)
+    expected = f"{core.SPEC.model_name}: " + "; ".join(core.problems())
+    fmu = make(fmus, instance, logging_on=False)
+    assert fmu.init(params) == ERROR
+    assert fmu.errors() == [expected]
+    # A failed instance refuses to step, can be reset and initialised again with good parameters.
+    assert fmu.step(0.0, H) == ERROR and "before exitInitializationMode" in fmu.errors()[-1]
+    assert fmu.dll.fmi2Reset(fmu.c) == OK
+    assert fmu.init() == OK
+    fmu.drive(0, 3)
+    fmu.free()
+
+
+CROSS_PARAMETER_PROBLEMS = [
+    ("controller", {"kv_speed_3": 2.0}, "kv_speed_3 = 2.0 must be > kv_speed_2 = 2.7778: the K_v speed table "
+     "must increase strictly"),
+    ("driver", {"manoeuvre": 5}, "manoeuvre 5 (table) needs an angle_table"),
+    ("driver", {"angle_table": "0,0; 1"}, "angle_table entry 2 '1' is not 'time,angle'"),
+    ("driver", {"angle_table": "0,0; 0x1,1"}, "angle_table entry 2 '0x1,1' is not numeric"),
+    ("driver", {"angle_table": "0,0; 1,nan"}, "angle_table entry 2 '1,nan' is not finite"),
+    ("driver", {"angle_table": "0,0; 1,-Infinity"}, "angle_table entry 2 '1,-Infinity' is not finite"),
+    ("driver", {"angle_table": "0,0; 1_,1"}, "angle_table entry 2 '1_,1' is not numeric"),
+    ("driver", {"angle_table": "0,0; 0,1"}, "angle_table times must increase: entry 2 has 0.0 after 0.0"),
+    ("driver", {"angle_table": "0,0; 0.001,1"}, "the angle changes faster than 100 rad/s"),
+    ("driver", {"angle_table": " ; ; ", "manoeuvre": 5}, "angle_table has no 'time,angle' entries"),
+    ("driver", {"angle_table": " \t ", "manoeuvre": 5}, "manoeuvre 5 (table) needs an angle_table"),
+    ("driver", {"manoeuvre": 3, "rate": 0.0}, "ramp: rate must not be 0"),
+    ("driver", {"manoeuvre": 2, "rise_time": 0.001, "amplitude": 1.0}, "rises faster than 100 rad/s"),
+    ("driver", {"manoeuvre": 1, "angle_table": "0,0"}, "angle_table is given but manoeuvre 1 does not use it"),
+]
+
+
+@pytest.mark.parametrize("instance, params, text", CROSS_PARAMETER_PROBLEMS)
+def test_native_checks_spanning_parameters_match_the_core(fmus, instance, params, text):
+    core = CORES[instance](**params)
+    assert core.problems()  # the core refuses them too
+    fmu = make(fmus, instance)
+    assert fmu.init(params) == ERROR
+    (message,) = fmu.errors()
+    assert message == f"{core.SPEC.model_name}: {core.problems()[0]}"
+    assert text in message
+    fmu.free()
+
+
+@pytest.mark.parametrize("table", ["0,0; 1e-5,0", "0,0; 1e1_0,1", " +.5 , -1.25e-1 ;\t1.5,+0.25;;", "0,1_0.0"])
+def test_native_driver_reads_tables_as_pythons_float_does(fmus, table):
+    core = CORES["driver"](angle_table=table)
+    core.initialize(0.0)
+    fmu = make(fmus, "driver")
+    assert fmu.init({"angle_table": table}) == OK, fmu.errors()
+    for k in range(40):
+        t = k * 0.05
+        core.step(t, 0.05)
+        assert fmu.step(t, 0.05) == OK
+        assert list(fmu.fmu.getReal([fmus["driver"].vr["theta_ref"]])) == [core.theta_ref]
+    fmu.free()
+
+
+def test_native_finite_parameters_with_a_nonfinite_initial_output_are_refused(fmus):
+    fmu = make(fmus, "plant")
+    assert fmu.init({"K": 1e308, "theta_1_start": 10.0, "theta_2_start": -10.0}) == ERROR
+    (message,) = fmu.errors()
+    assert "give the initial output tau_s = inf" in message
+    fmu.free()
+
+
+def test_native_errors_reach_the_logger_with_logging_off(fmus):
+    fmu = make(fmus, "plant", logging_on=False)
+    assert fmu.step(0.0, H) == ERROR
+    assert fmu.init({"J1": -1.0}) == ERROR
+    assert len(fmu.errors()) == 2
+    # Also after fmi2SetDebugLogging(off, only some categories).
+    categories = (ctypes.c_char_p * 1)(b"logStatusWarning")
+    assert fmu.dll.fmi2SetDebugLogging(fmu.c, 0, 1, categories) == OK
+    assert fmu.dll.fmi2DoStep(fmu.c, 0.0, H, 1) == ERROR
+    assert len(fmu.errors()) == 3
+    fmu.free()
+
+
+def test_native_call_order_errors_are_refused(fmus):
+    fmu = make(fmus, "controller")
+    dll, c = fmu.dll, fmu.c
+    assert dll.fmi2ExitInitializationMode(c) == ERROR and "call fmi2EnterInitializationMode first" in fmu.errors()[-1]
+    assert dll.fmi2SetDebugLogging(c, 1, 2, None) == ERROR and "categories is NULL" in fmu.errors()[-1]
+    unknown = (ctypes.c_char_p * 1)(b"logNothing")
+    assert dll.fmi2SetDebugLogging(c, 1, 1, unknown) == ERROR and "unknown log category" in fmu.errors()[-1]
+    assert fmu.init() == OK
+    assert dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == ERROR
+    fmu.drive(0, 5)
+    # A parameter after initialisation; an output; a value reference that does not exist.
+    assert fmu.set_real({"Ts": 1e-3}) == ERROR and "Ts is a parameter (variability fixed)" in fmu.errors()[-1]
+    assert fmu.set_real({"tau_a_ref": 1.0}) == ERROR and "tau_a_ref is an output" in fmu.errors()[-1]
+    vr = (ctypes.c_uint * 1)(999)
+    value = (ctypes.c_double * 1)(0.0)
+    assert dll.fmi2GetReal(c, vr, 1, value) == ERROR and "no variable has value reference 999" in fmu.errors()[-1]
+    vr[0] = fmus["controller"].vr["n_sections"]
+    assert dll.fmi2GetReal(c, vr, 1, value) == ERROR and "n_sections, a Integer, not a Real" in fmu.errors()[-1]
+    # A communication point that goes backwards.
+    assert fmu.step(0.001, H) == ERROR and "goes backwards" in fmu.errors()[-1]
+    assert dll.fmi2Terminate(c) == OK
+    assert fmu.step(5 * H, H) == ERROR and "terminated" in fmu.errors()[-1]
+    dll.fmi2FreeInstance(c)
+
+
+def _instantiate(extracted, log, guid=None, kind=1, uri=None, logging_on=True):
+    callbacks = fmi2_callbacks(log)
+    library = ctypes.CDLL(str(Path(extracted.dir) / "binaries" / "linux64" /
+                              f"{extracted.md.coSimulation.modelIdentifier}.so"))
+    library.fmi2Instantiate.restype = ctypes.c_void_p
+    library.fmi2Instantiate.argtypes = [ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_char_p,
+                                        ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+    library.fmi2FreeInstance.argtypes = [ctypes.c_void_p]
+    handle = library.fmi2Instantiate(b"x", kind, (guid or extracted.md.guid).encode(),
+                                     None if uri is None else uri.encode(), ctypes.addressof(callbacks), 0,
+                                     int(logging_on))
+    if handle:
+        library.fmi2FreeInstance(handle)
+    return handle
+
+
+def test_native_guid_and_interface_type_are_checked_at_instantiate(fmus):
+    log = []
+    assert not _instantiate(fmus["tire"], log, guid="{00000000-0000-0000-0000-000000000000}")
+    assert "does not match this FMU's" in log[-1][1]
+    assert not _instantiate(fmus["tire"], log, guid=fmus["plant"].md.guid)
+    assert not _instantiate(fmus["tire"], log, kind=0)
+    assert "co-simulation FMU only" in log[-1][1]
+    assert _instantiate(fmus["tire"], log)
+
+
+@pytest.mark.parametrize("uri, path", [
+    ("file:///tmp/a%20b/%C3%BC%2Fres", "/tmp/a b/ü/res"),
+    ("file:/tmp/x", "/tmp/x"),
+    ("file://localhost/tmp/x%25", "/tmp/x%"),
+    ("file:///C:/models/r%C3%A9s", "C:/models/rés"),
+    ("file:///tmp/caf\u00e9", "/tmp/caf\u00e9"),
+])
+def test_native_resource_uris_are_decoded(fmus, uri, path):
+    log = []
+    assert _instantiate(fmus["plant"], log, uri=uri)
+    assert any(f"resources at '{path}'" in message for _, message in log), log
+
+
+@pytest.mark.parametrize("uri, why", [
+    ("http://example.com/r", "not a file: URI"),
+    ("file://server/share/r", "names a host other than localhost"),
+    ("file:relative/r", "not absolute"),
+    ("file:///tmp/a%2", "not followed by two hexadecimal digits"),
+    ("file:///tmp/a%zz", "not followed by two hexadecimal digits"),
+    ("file:///tmp/a%00b", "NUL"),
+])
+def test_native_malformed_resource_uri_gives_null_with_a_message(fmus, uri, why):
+    log = []
+    assert not _instantiate(fmus["plant"], log, uri=uri, logging_on=False)
+    assert why in log[-1][1] and uri in log[-1][1]
+
+
+def test_native_damaged_or_foreign_serialised_states_are_refused(fmus):
+    plant, tire = make(fmus, "plant"), make(fmus, "tire")
+    assert plant.init() == OK and tire.init() == OK
+    plant.drive(0, 10)
+    tire.drive(0, 10)
+    state = plant.fmu.getFMUstate()
+    good = bytes(plant.fmu.serializeFMUstate(state))
+    foreign = bytes(tire.fmu.serializeFMUstate(tire.fmu.getFMUstate()))
+    before = plant.state_bytes()
+    damaged = {
+        "truncated": (good[:-1], "does not match the size"),
+        "padded": (good + b"\0", "does not match the size"),
+        "short": (good[:20], "too short"),
+        "magic": (b"X" + good[1:], "not a serialised FMU state"),
+        "version": (good[:8] + b"\x07" + good[9:], "another version"),
+        "model": (foreign, "GUID differs"),
+    }
+    for name, (data, why) in damaged.items():
+        out = ctypes.c_void_p()
+        buffer = (ctypes.c_char * len(data)).from_buffer_copy(data)
+        assert plant.dll.fmi2DeSerializeFMUstate(plant.c, buffer, len(data), ctypes.byref(out)) == ERROR, name
+        assert why in plant.errors()[-1], (name, plant.errors()[-1])
+    assert plant.state_bytes() == before
+    restored = plant.fmu.deSerializeFMUstate(good)
+    plant.fmu.setFMUstate(restored)
+    assert plant.state_bytes() == good
+    plant.fmu.freeFMUstate(restored)
+    plant.fmu.freeFMUstate(state)
+    plant.free()
+    tire.free()
+
+
+def _resident_kb():
+    with open("/proc/self/statm") as file:
+        return int(file.read().split()[1]) * 4
+
+
+def test_native_no_memory_growth_over_10000_cycles_with_a_table_and_saved_states(fmus):
+    """Instantiate, initialise with an angle table, step, save/serialise/restore, reset, free: 10,000 times."""
+    host = make(fmus, "driver", logging_on=False)  # keeps the library loaded; raw calls below
+    dll, md = host.dll, fmus["driver"].md
+    table = "; ".join(f"{k * 0.01:.2f},{0.3 * math.sin(k / 7):.6f}" for k in range(200)).encode()
+    vr = (ctypes.c_uint * 1)(fmus["driver"].vr["angle_table"])
+    text = (ctypes.c_char_p * 1)(table)
+    size = ctypes.c_size_t()
+
+    def cycle():
+        c = dll.fmi2Instantiate(b"cycle", 1, md.guid.encode(), b"file:///tmp", ctypes.byref(host._callbacks), 0, 0)
+        assert c
+        assert dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == OK
+        assert dll.fmi2EnterInitializationMode(c) == OK
+        assert dll.fmi2SetString(c, vr, 1, text) == OK
+        assert dll.fmi2ExitInitializationMode(c) == OK
+        assert dll.fmi2DoStep(c, 0.0, H, 1) == OK
+        state, again = ctypes.c_void_p(), ctypes.c_void_p()
+        assert dll.fmi2GetFMUstate(c, ctypes.byref(state)) == OK
+        assert dll.fmi2SerializedFMUstateSize(c, state, ctypes.byref(size)) == OK
+        data = (ctypes.c_char * size.value)()
+        assert dll.fmi2SerializeFMUstate(c, state, data, size) == OK
+        assert dll.fmi2DeSerializeFMUstate(c, data, size, ctypes.byref(again)) == OK
+        assert dll.fmi2SetFMUstate(c, again) == OK
+        assert dll.fmi2FreeFMUstate(c, ctypes.byref(again)) == OK
+        assert dll.fmi2FreeFMUstate(c, ctypes.byref(state)) == OK
+        assert dll.fmi2Reset(c) == OK
+        dll.fmi2FreeInstance(c)
+
+    for _ in range(1000):
+        cycle()
+    early = _resident_kb()
+    for _ in range(10_000):
+        cycle()
+    assert _resident_kb() - early < 1024  # kB: a leaked table (3.2 kB) a cycle would be 32 MB
+    host.free()
+
+
+def test_native_instances_are_independent_across_threads(fmus):
+    plant = fmus["plant"]
+
+    def run(k, results):
+        fmu = Native(plant, f"thread{k}", logging_on=False)
+        assert fmu.init({"K": 100.0 + k}) == OK
+        rows = []
+        for i in range(3000):
+            assert fmu.set_real({"tau_h": math.sin(i * 1e-3 * (k + 1)), "tau_a_ref": 0.0, "tau_l": 0.0}) == OK
+            assert fmu.step(i * 1e-4, 1e-4) == OK
+            rows.append(fmu.reals())
+        fmu.free()
+        results[k] = np.array(rows)
+
+    alone = {}
+    for k in range(4):
+        run(k, alone)
+    together = {}
+    threads = [threading.Thread(target=run, args=(k, together)) for k in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for k in range(4):
+        assert np.array_equal(alone[k], together[k])
+    assert not np.array_equal(alone[0], alone[1])
+
+
+def test_native_step_needing_too_many_internal_steps_is_refused(fmus):
+    fmu = make(fmus, "plant")
+    assert fmu.init() == OK
+    before = fmu.state_bytes()
+    assert fmu.step(0.0, 1e4) == ERROR
+    assert "internal steps of 0.0001 s, more than 10000000" in fmu.errors()[-1]
+    assert fmu.state_bytes() == before
+    fmu.free()
