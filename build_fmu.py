@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Build the four EPS FMUs and validate them with fmpy.
 
-    python build_fmu.py [--out DIR]      (default DIR: dist/)
+    python build_fmu.py [--out DIR]            (default DIR: dist/)
+    python build_fmu.py --native [--out DIR]   (C source-code FMUs that need no Python)
 
 Same as ``eps-cosim build``.  Exits non-zero with a message on any problem.
 """

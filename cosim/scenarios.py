@@ -169,7 +169,7 @@ def check_parameters(parameters):
 
 
 def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=None, algorithm="gauss-seidel",
-                 inputs=None, components=None):
+                 inputs=None, components=None, native=False):
     """The :class:`~cosim.master.Master` of the EPS loop for one run.
 
     Parameters
@@ -186,6 +186,8 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
     components : dict, optional
         Ready components by instance (e.g. FMU instances a sweep worker reuses);
         they take the place of those in ``fmus`` and stay the caller's to release.
+    native : bool
+        The FMUs not given a path are the native (C source-code) ones, not the pythonfmu ones.
     """
     given = dict(components or {})
     fmus = set(fmus) - set(given)
@@ -193,7 +195,10 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
     if unknown:
         raise ConfigurationError(f"unknown FMU instance(s) {', '.join(sorted(unknown))}; instances: {', '.join(CORES)}")
     if fmus and (fmu_paths is None or not fmus <= set(fmu_paths)):
-        from .build import ensure_fmus
+        if native:
+            from .fmi.native import ensure_native_fmus as ensure_fmus
+        else:
+            from .build import ensure_fmus
 
         # The FMUs built from this checkout, for the instances not given a path.
         fmu_paths = {**ensure_fmus(), **(fmu_paths or {})}
@@ -320,7 +325,7 @@ def controller_sections(values):
 
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
                  algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
-                 output_interval=None, quiet=True, progress=None):
+                 output_interval=None, quiet=True, progress=None, native=False):
     """Run a named scenario of the EPS loop.
 
     Parameters
@@ -348,6 +353,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         No progress bar.
     progress : callable, optional
         ``progress(fraction)``, overrides the default progress bar.
+    native : bool
+        The FMUs are the native (C source-code) ones built from this checkout.
 
     Returns
     -------
@@ -370,7 +377,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
 
     if progress is None and not quiet:
         progress = _ProgressBar(f"{name} {label}")
-    master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
+    master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm, native=native)
     # Only now, with the system wired and checked, are earlier results replaced.
     files = prepare_output(out_dir, master)
     csv_path = files.get("csv")

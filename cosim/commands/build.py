@@ -1,18 +1,30 @@
-"""Build the four FMUs (EpsPlant, EpsController, TireLoad, Driver) and validate each with fmpy."""
+"""Build the four FMUs (EpsPlant, EpsController, TireLoad, Driver) and validate each with fmpy.
 
-HELP = "build and validate the four FMUs"
+``--native`` builds them as FMI 2.0 source-code FMUs in C instead: their C
+sources under ``sources/`` and a binary for this machine compiled from them,
+no Python needed where they run.
+"""
+
+HELP = "build and validate the four FMUs (--native: as C source-code FMUs that need no Python)"
 
 
 def add_arguments(parser):
-    parser.add_argument("--out", default="dist", help="output folder (default: dist)")
+    parser.add_argument("--out", help="output folder (default: dist, with --native dist/native)")
+    parser.add_argument("--native", action="store_true",
+                        help="build the native FMUs: C99 sources and a compiled binary, no Python inside")
 
 
 def run(args):
     from ..build import BuildError, build_all
+    from ..fmi.native import NativeBuildError
+    from ..fmi.native import build_all as build_native
 
     try:
-        built = build_all(args.out, check=True)
-    except BuildError as error:
+        if args.native:
+            built = build_native(args.out or "dist/native", check=True)
+        else:
+            built = build_all(args.out or "dist", check=True)
+    except (BuildError, NativeBuildError) as error:
         raise RuntimeError(str(error)) from None
     for path in built.values():
         print(f"{path}: No problems found")

@@ -2,7 +2,8 @@
 
 Scenarios: parking (paper Sec. IV-B, Figs. 11-14) and driving.  The
 controller and the plant run as FMUs built from this checkout; the tire and
-the driver as plain-Python cores (``--fmu-all``: as FMUs too).  Writes
+the driver as plain-Python cores (``--fmu-all``: as FMUs too); ``--native``
+takes the FMUs from the native set (C, no Python inside).  Writes
 DIR/result.csv (fmpy CSV, written as the run goes), DIR/tau_s.png and
 DIR/summary.json.  Exit status 0 for a completed or diverged run, 1 for a run that
 failed or was interrupted (what it had is kept), 2 for a usage error.
@@ -37,6 +38,9 @@ def add_arguments(parser):
     parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
                         help="coupling: gauss-seidel (default; driver, tire, controller, then plant) or jacobi")
     parser.add_argument("--fmu-all", action="store_true", help="run the tire and the driver as FMUs too")
+    parser.add_argument("--native", action="store_true",
+                        help="run the FMUs from the native set (C source-code FMUs, no Python inside) instead "
+                             "of the pythonfmu ones")
     parser.add_argument("--cores", action="store_true",
                         help="run every component as a plain-Python core (no FMI), for comparison")
     parser.add_argument("--fmu", action="append", default=[], metavar="INSTANCE=PATH",
@@ -59,12 +63,14 @@ def run(args):
         raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + ") or --ssp FILE")
     if args.ssp is not None:
         for given, option in ((args.controller is not None or args.section, "--controller/--section"),
-                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
+                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores"), (args.native, "--native")):
             if given:
                 raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
                                  "(override parameters with --param)")
     if args.fmu_all and args.cores:
         raise UsageError("give --fmu-all or --cores, not both")
+    if args.native and args.cores:
+        raise UsageError("give --native or --cores, not both")
     fmu_paths = _parse_fmu_options(args.fmu)
     if fmu_paths and (args.ssp is not None or args.cores):
         raise UsageError("--fmu does not apply to " + ("--ssp (the SSP names its FMUs)" if args.ssp is not None
@@ -90,7 +96,7 @@ def run(args):
             result = run_scenario(args.scenario, sections=sections, controller=args.controller, params=params,
                                   stop_time=args.stop_time, step=args.step, algorithm=args.algorithm, fmus=fmus,
                                   fmu_paths=fmu_paths or None, out_dir=args.out,
-                                  output_interval=args.output_interval, quiet=args.quiet)
+                                  output_interval=args.output_interval, quiet=args.quiet, native=args.native)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     summary = result.summary()
