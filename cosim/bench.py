@@ -18,7 +18,14 @@ alike), and reported as the median of several repetitions:
 * ``monolithic``: the four cores in one loop, no FMI: the floor for this
   Python model;
 * ``libcosim``: the exported SSP run by libcosim, when libcosimpy and
-  :mod:`cosim.ssp` are available.
+  :mod:`cosim.ssp` are available;
+* ``native_cosim``: the parking scenario with all four components as
+  native FMUs (C, no Python inside) through the master, which then runs
+  its step loop in C; ``native_cosim_python_loop``: the same with the
+  master's Python loop;
+* ``pythonfmu_cosim``: the same four components as the pythonfmu FMUs;
+* ``plain_c``: the same closed loop in plain C with no FMI, compiled from
+  the native FMUs' step functions: the physical floor of this model.
 
 From these: recording = cosim - master_no_recording, master bookkeeping =
 master_no_recording - direct_fmi, FMU calls = direct_fmi - (core steps of
@@ -211,6 +218,7 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
         "core_steps_tire_driver": lambda: _core_steps_only(stop_time, step),
         "monolithic": timed(lambda: simulate_monolithic("parking", stop_time=stop_time, step=step)),
     }
+    measurements.update(_native_measurements(fmu_paths, stop_time, step, timed))
     # Round robin, so that a machine that speeds up or slows down during the
     # benchmark shifts every figure alike and leaves their ratios alone.
     times = {name: [] for name in measurements}
@@ -222,6 +230,49 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
     if libcosim:
         results["libcosim"] = _libcosim_time(fmu_paths, stop_time, step, max(1, repeat // 2))
     return results
+
+
+def _native_measurements(fmu_paths, stop_time, step, timed):
+    """The native FMUs' co-simulation, the pythonfmu one of the same four components, the plain-C loop.
+
+    The co-simulations are timed over ``Master.run`` (initialisation, the
+    steps, recording and the divergence watch of the parking scenario), the
+    FMUs loaded beforehand, as a run of many steps amortises the loading.
+    """
+    from .fmi.native import ensure_native_fmus
+    from .fmi.native.plain import run_plain
+    from .scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, SCENARIOS, TABLE_IV, build_master,
+                            resolve_parameters)
+
+    every = ("plant", "controller", "tire", "driver")
+    native_paths = ensure_native_fmus()
+    scenario = SCENARIOS["parking"]
+    parameters = resolve_parameters(scenario, TABLE_IV[4])
+
+    def co_simulation(paths, c_loop=True):
+        def run():
+            master = build_master(scenario, parameters, fmus=every, fmu_paths=paths)
+            previous = os.environ.get("EPS_COSIM_C_LOOP")
+            os.environ["EPS_COSIM_C_LOOP"] = "1" if c_loop else "0"
+            try:
+                start = time.perf_counter()
+                master.run(stop_time, step, record=DEFAULT_RECORD, limits={"plant.tau_s": DIVERGENCE_LIMIT})
+                return time.perf_counter() - start
+            finally:
+                if previous is None:
+                    del os.environ["EPS_COSIM_C_LOOP"]
+                else:
+                    os.environ["EPS_COSIM_C_LOOP"] = previous
+        return run
+
+    co_simulation(native_paths)()  # warm: build, extraction, the C loop's library
+    run_plain("parking", controller=4, stop_time=0.01, step=step)
+    return {
+        "native_cosim": co_simulation(native_paths),
+        "native_cosim_python_loop": co_simulation(native_paths, c_loop=False),
+        "pythonfmu_cosim": co_simulation(fmu_paths),
+        "plain_c": timed(lambda: run_plain("parking", controller=4, stop_time=stop_time, step=step)),
+    }
 
 
 def _libcosim_time(fmu_paths, stop_time, step, repeat):
@@ -268,7 +319,13 @@ def report(results):
              line("direct FMI calls, hand loop", direct),
              line("  the same, via ctypes", results["direct_fmi_ctypes"]),
              line("monolithic loop of the cores", mono),
-             line("libcosim on the exported SSP", results["libcosim"])]
+             line("libcosim on the exported SSP", results["libcosim"]),
+             "",
+             "all four components as FMUs (Master.run, recording as the scenario does):",
+             line("native FMUs (C), master's C loop", results["native_cosim"]),
+             line("  the same, master's Python loop", results["native_cosim_python_loop"]),
+             line("pythonfmu FMUs", results["pythonfmu_cosim"]),
+             line("plain C loop, no FMI", results["plain_c"])]
     lines += ["", "per step:",
               f"  FMU calls (2 FMUs, set/step/get)   {1e6 * (direct - cores) / steps:7.2f} us",
               f"  tire + driver core steps           {1e6 * cores / steps:7.2f} us",
@@ -279,6 +336,11 @@ def report(results):
               f"({cosim:.3f} s)",
               f"  <= 3x the monolithic loop           {'met' if cosim <= 3 * mono else 'NOT met'} "
               f"({cosim / mono:.2f}x)"]
+    native, pythonfmu, plain = results["native_cosim"], results["pythonfmu_cosim"], results["plain_c"]
+    lines += [f"  native >= 10x faster than pythonfmu  {'met' if 10 * native <= pythonfmu else 'NOT met'} "
+              f"({pythonfmu / native:.1f}x)",
+              f"  native within 5x of the plain C loop {'met' if native <= 5 * plain else 'NOT met'} "
+              f"({native / plain:.2f}x)"]
     libcosim = results["libcosim"]
     if isinstance(libcosim, float):
         lines.append(f"  >= 2x faster than libcosim          {'met' if 2 * cosim <= libcosim else 'NOT met'} "

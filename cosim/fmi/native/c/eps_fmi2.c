@@ -684,16 +684,14 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
                          "ended at t = %s (restore a saved FMU state to go back)", a, b);
         }
     }
-    for (i = 0; i < EPS_N_VARIABLES; i++) {
-        const EpsVariable *var = &eps_variables[i];
-        if (var->causality == EPS_INPUT && var->type == EPS_REAL) {
-            double x = *REAL_AT(inst, var);
-            if (x - x != 0.0) {
-                real_text(x, a, sizeof a);
-                real_text(t, b, sizeof b);
-                return LOG_ERROR(inst, "input %s = %s at t = %s is not finite; the step was not taken and the "
+    for (i = 0; i < EPS_N_REAL_INPUTS; i++) {
+        const EpsVariable *var = &eps_variables[eps_real_inputs[i]];
+        double x = *REAL_AT(inst, var);
+        if (x - x != 0.0) {
+            real_text(x, a, sizeof a);
+            real_text(t, b, sizeof b);
+            return LOG_ERROR(inst, "input %s = %s at t = %s is not finite; the step was not taken and the "
                              "state is unchanged", var->name, a, b);
-            }
         }
     }
     if (EPS_CORE_STEP(&inst->core, t, h)) {
