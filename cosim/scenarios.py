@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .components import ComponentError, CoreComponent, FmuComponent
+from .components import ComponentError, CoreComponent
+from .fmi import FmuComponent
 from .core import CORES, SPECS
 from .core.controller import MAX_SECTIONS
 from .master import ConfigurationError, Master
@@ -44,6 +45,7 @@ __all__ = [
     "write_outputs",
     "build_master",
     "run_scenario",
+    "ProgressBar",
 ]
 
 #: The EPS loop: the plant's outputs feed driver, tire and controller, theirs feed the plant.
@@ -85,6 +87,8 @@ class Scenario:
     step: float
     v_car: float
     parameters: dict = field(default_factory=dict)
+    #: The outputs recorded (``"instance.output"``).
+    record: tuple = DEFAULT_RECORD
 
 
 SCENARIOS = {
@@ -330,8 +334,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
 
     Parameters
     ----------
-    name : str
-        A key of :data:`SCENARIOS`.
+    name : str or Scenario
+        A key of :data:`SCENARIOS`, or a scenario (e.g. read from a file).
     sections : list of (p, z), optional
         The lead-lag cascade (rad/s).  Exclusive with ``controller``.
     controller : int, optional
@@ -360,11 +364,14 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     -------
     ScenarioResult
     """
-    if name not in SCENARIOS:
+    if isinstance(name, Scenario):  # e.g. from a scenario file (cosim.scenario_file)
+        scenario, name = name, name.name
+    elif name not in SCENARIOS:
         raise ConfigurationError(f"unknown scenario {name!r}; scenarios: {', '.join(SCENARIOS)}")
+    else:
+        scenario = SCENARIOS[name]
     if sections is not None and controller is not None:
         raise ConfigurationError("give a Table IV controller or sections, not both")
-    scenario = SCENARIOS[name]
     if controller is not None:
         if controller not in TABLE_IV:
             raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
@@ -376,12 +383,12 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     step = scenario.step if step is None else float(step)
 
     if progress is None and not quiet:
-        progress = _ProgressBar(f"{name} {label}")
+        progress = ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm, native=native)
     # Only now, with the system wired and checked, are earlier results replaced.
     files = prepare_output(out_dir, master)
     csv_path = files.get("csv")
-    run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
+    run = master.run(stop_time, step, record=scenario.record, output_interval=output_interval,
                      limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
     index, max_abs, note = tau_s_metrics(run, stop_time)
     result = ScenarioResult(scenario=name, controller=label,
@@ -457,7 +464,7 @@ def write_outputs(result, title):
     files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
 
 
-class _ProgressBar:
+class ProgressBar:
     """A one-line progress bar on stderr, shown only on a terminal and for runs over ~2 s."""
 
     def __init__(self, label):

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.components import fmi2_callbacks
+from cosim.fmi import fmi2_callbacks
 from cosim.core import CORES
 from test_robustness import INSTANCES, Extracted, Raw, inputs_at
 

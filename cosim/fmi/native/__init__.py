@@ -14,8 +14,7 @@ generated from the cores' declarations (:mod:`.generate`).
 
 import hashlib
 import os
-import shlex
-import subprocess
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
@@ -52,9 +51,9 @@ def c_source_dir():
 
 def fmi_include_dir():
     """The official FMI 2.0 headers, as fmpy ships them (``fmpy/c-code``)."""
-    import fmpy
+    from ..compile import fmi_headers
 
-    return Path(os.path.dirname(fmpy.__file__)) / "c-code"
+    return fmi_headers()
 
 
 def platform_folder():
@@ -92,7 +91,9 @@ def _c_digest(model):
 
 
 def _compiler_command():
-    return shlex.split(os.environ.get("CC") or "cc")
+    from ..compile import compiler
+
+    return compiler()
 
 
 def compile_library(sources, output, include_dirs=()):
@@ -103,18 +104,15 @@ def compile_library(sources, output, include_dirs=()):
     NativeBuildError
         When there is no C compiler, or it fails (with its messages).
     """
-    compiler = _compiler_command()
-    command = [*compiler, *C_FLAGS, "-Wall", "-fPIC", "-shared", "-fvisibility=hidden",
-               *(f"-I{d}" for d in include_dirs), "-o", str(output), *map(str, sources), "-lm"]
-    if os.uname().sysname == "Darwin":  # pragma: no cover - built and run on Linux here
-        command[command.index("-shared")] = "-dynamiclib"
+    from ..compile import CompileError, compile_c
+
+    flags = [*C_FLAGS, "-Wall", "-fvisibility=hidden"]
+    if sys.platform == "darwin":  # pragma: no cover - built and run on Linux here
+        flags.append("-dynamiclib")
     try:
-        result = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    except FileNotFoundError:
-        raise NativeBuildError(f"building the native FMUs needs a C compiler: {compiler[0]!r} was not found "
-                               "(install gcc or clang, or set CC)") from None
-    if result.returncode != 0:
-        raise NativeBuildError(f"compiling {output.name} failed:\n{result.stderr.strip()}")
+        compile_c(sources, output, flags=flags, include_dirs=include_dirs, libraries=("-lm",), timeout=300)
+    except CompileError as error:
+        raise NativeBuildError(f"building the native FMUs: {error}") from None
 
 
 def build_fmu(model, out_dir):

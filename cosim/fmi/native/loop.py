@@ -91,7 +91,7 @@ def load_library():
 
 def is_native(component):
     """Whether ``component`` is a plain FmuComponent of a native FMU."""
-    from ...components import FmuComponent
+    from .. import FmuComponent
 
     description = getattr(component, "description", None)
     return (type(component) is FmuComponent and description is not None
