@@ -90,79 +90,101 @@ static int parse_number(const char *begin, const char *end, double *out)
     return *stop != '\0';
 }
 
-/* Parse text into times/angles (NULL: count only), as parse_angle_table.
- * 0 on success, else a message in buf. */
-static int parse_table(const char *text, double *times, double *angles, int *count, char *buf, unsigned long n)
+/* The next non-blank entry of a table from *cursor: [*begin, *end) trimmed; 0 at the end. */
+static int next_entry(const char **cursor, const char **begin, const char **end)
 {
-    const char *entry = text, *stop, *comma, *p;
-    long number = 0;
-    double t, angle, last_t = 0.0, last_angle = 0.0;
     for (;;) {
+        const char *entry = *cursor, *stop;
+        if (entry == NULL)
+            return 0;
         stop = strchr(entry, ';');
         if (stop == NULL)
             stop = entry + strlen(entry);
+        *cursor = *stop == '\0' ? NULL : stop + 1;
         if (!is_blank(entry, stop)) {
-            const char *b = entry, *e = stop;
-            int commas = 0;
-            while (b < e && is_space(*b))
-                b++;
-            while (e > b && is_space(e[-1]))
-                e--;
-            number++;
-            if (number > MAX_TABLE_ENTRIES) {
-                snprintf(buf, n, "angle_table has more than %d entries", MAX_TABLE_ENTRIES);
-                return 1;
-            }
-            comma = NULL;
-            for (p = entry; p < stop; p++)
-                if (*p == ',') {
-                    commas++;
-                    if (comma == NULL)
-                        comma = p;
-                }
-            if (commas != 1) {
-                snprintf(buf, n, "angle_table entry %ld '%.*s' is not 'time,angle'", number, (int)(e - b), b);
-                return 1;
-            }
-            if (parse_number(entry, comma, &t) || parse_number(comma + 1, stop, &angle)) {
-                snprintf(buf, n, "angle_table entry %ld '%.*s' is not numeric", number, (int)(e - b), b);
-                return 1;
-            }
-            if (t - t != 0.0 || angle - angle != 0.0) {
-                snprintf(buf, n, "angle_table entry %ld '%.*s' is not finite", number, (int)(e - b), b);
-                return 1;
-            }
-            if (fabs(angle) > MAX_ANGLE) {
-                snprintf(buf, n, "angle_table entry %ld '%.*s': the angle is beyond +-%.6g rad (720 deg)", number,
-                         (int)(e - b), b, MAX_ANGLE);
-                return 1;
-            }
-            if (number > 1 && !(t > last_t)) {
-                char at[40], before[40];
-                eps_repr(t, at, sizeof at);
-                eps_repr(last_t, before, sizeof before);
-                snprintf(buf, n, "angle_table times must increase: entry %ld has %s after %s", number, at, before);
-                return 1;
-            }
-            if (number > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t)) {
-                snprintf(buf, n, "angle_table entry %ld '%.*s': the angle changes faster than %g rad/s since "
-                         "the entry before", number, (int)(e - b), b, MAX_RATE);
-                return 1;
-            }
-            if (times != NULL) {
-                times[number - 1] = t;
-                angles[number - 1] = angle;
-            }
-            last_t = t;
-            last_angle = angle;
+            while (entry < stop && is_space(*entry))
+                entry++;
+            while (stop > entry && is_space(stop[-1]))
+                stop--;
+            *begin = entry;
+            *end = stop;
+            return 1;
         }
-        if (*stop == '\0')
-            break;
-        entry = stop + 1;
+    }
+}
+
+/* Parse text into times/angles (NULL: check only), as parse_angle_table: first every entry's
+ * form, then the table's rules (table_problem).  0 on success, else a message in buf. */
+static int parse_table(const char *text, double *times, double *angles, int *count, char *buf, unsigned long n)
+{
+    const char *cursor = text, *b, *e, *p, *comma;
+    long number = 0, i;
+    double t, angle, last_t = 0.0, last_angle = 0.0;
+    char x[40], y[40], u[40], v[40];
+    while (next_entry(&cursor, &b, &e))
+        number++;
+    if (number > MAX_TABLE_ENTRIES) {
+        snprintf(buf, n, "angle_table has more than %d entries", MAX_TABLE_ENTRIES);
+        return 1;
     }
     if (number == 0) {
         snprintf(buf, n, "angle_table has no 'time,angle' entries");
         return 1;
+    }
+    /* The form of every entry. */
+    cursor = text;
+    for (i = 1; next_entry(&cursor, &b, &e); i++) {
+        int commas = 0;
+        comma = NULL;
+        for (p = b; p < e; p++)
+            if (*p == ',') {
+                commas++;
+                if (comma == NULL)
+                    comma = p;
+            }
+        if (commas != 1) {
+            snprintf(buf, n, "angle_table entry %ld '%.*s' is not 'time,angle'", i, (int)(e - b), b);
+            return 1;
+        }
+        if (parse_number(b, comma, &t) || parse_number(comma + 1, e, &angle)) {
+            snprintf(buf, n, "angle_table entry %ld '%.*s' is not numeric", i, (int)(e - b), b);
+            return 1;
+        }
+    }
+    /* The rules of the table. */
+    cursor = text;
+    for (i = 1; next_entry(&cursor, &b, &e); i++) {
+        comma = strchr(b, ',');
+        parse_number(b, comma, &t);
+        parse_number(comma + 1, e, &angle);
+        eps_repr(t, x, sizeof x);
+        eps_repr(angle, y, sizeof y);
+        eps_repr(last_t, u, sizeof u);
+        eps_repr(last_angle, v, sizeof v);
+        if (t - t != 0.0 || angle - angle != 0.0) {
+            snprintf(buf, n, "angle_table entry %ld (%s, %s) is not finite", i, x, y);
+            return 1;
+        }
+        if (fabs(angle) > MAX_ANGLE) {
+            snprintf(buf, n, "angle_table entry %ld: the angle %s rad is beyond +-%.6g rad (720 deg)", i, y,
+                     MAX_ANGLE);
+            return 1;
+        }
+        if (i > 1 && !(t > last_t)) {
+            snprintf(buf, n, "angle_table times must increase: entry %ld has %s after %s", i, x, u);
+            return 1;
+        }
+        if (i > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t)) {
+            snprintf(buf, n, "angle_table entry %ld: the angle changes faster than %g rad/s since the entry "
+                     "before (%s rad at %s s, %s rad at %s s)", i, MAX_RATE, v, u, y, x);
+            return 1;
+        }
+        if (times != NULL) {
+            times[i - 1] = t;
+            angles[i - 1] = angle;
+        }
+        last_t = t;
+        last_angle = angle;
     }
     *count = (int)number;
     return 0;
