@@ -53,3 +53,63 @@ def test_run_native_with_cores_or_ssp_is_a_usage_error(tmp_path, capsys):
     assert "give --native or --cores, not both" in capsys.readouterr().err
     assert main(["run", "--ssp", str(tmp_path / "x.ssp"), "--native", "--out", str(tmp_path)]) == 2
     assert "--native does not apply to --ssp" in capsys.readouterr().err
+
+
+def test_export_ssp_native_carries_the_native_fmus_and_runs_as_the_pythonfmu_one(tmp_path, capsys):
+    native, python = tmp_path / "native.ssp", tmp_path / "python.ssp"
+    common = ["--stop-time", "0.2", "--controller", "3"]
+    assert main(["export-ssp", str(native), "--native", *common]) == 0
+    assert "native FMUs" in capsys.readouterr().out
+    assert main(["export-ssp", str(python), *common]) == 0
+    with zipfile.ZipFile(native) as archive:
+        fmus = [name for name in archive.namelist() if name.endswith(".fmu")]
+        assert len(fmus) == 4
+        for name in fmus:
+            (tmp_path / "x.fmu").write_bytes(archive.read(name))
+            assert read_model_description(str(tmp_path / "x.fmu")).generationTool == "eps-cosim native C"
+    runs = {}
+    for path in (native, python):
+        out = tmp_path / path.stem
+        assert main(["run", "--ssp", str(path), "--quiet", "--out", str(out)]) == 0
+        runs[path.stem] = _tau_s(out)
+    assert runs["native"] == runs["python"]
+
+
+def test_identify_fmu_runner_native_equals_the_pythonfmu_plant(capsys):
+    import json
+
+    figures = {}
+    for extra in ([], ["--native"]):
+        assert main(["identify", "--synthetic", "--runner", "fmu", "--count", "5", "--amplitudes", "5",
+                     "--settle", "0.2", "--json", *extra]) == 0
+        figures[bool(extra)] = json.loads(capsys.readouterr().out)
+    assert figures[True]["n_frequencies"] == 5
+    assert figures[True]["J1"] == figures[False]["J1"]
+
+    def comparable(value):  # everything but timings
+        if isinstance(value, dict):
+            return {k: comparable(v) for k, v in value.items() if "time" not in k and "runtime" not in k}
+        return value
+
+    assert comparable(figures[True]) == comparable(figures[False])
+
+
+def test_identify_and_sweep_refuse_native_where_no_fmu_runs(capsys):
+    assert main(["identify", "--synthetic", "--runner", "core", "--native"]) == 2
+    assert "--native applies to --runner master or fmu" in capsys.readouterr().err
+    assert main(["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--native", "--samples", "2"]) == 2
+    assert "--native applies to --cosim" in capsys.readouterr().err
+
+
+def test_sweep_cosim_native_gives_the_pythonfmu_sweeps_samples(tmp_path, capsys):
+    rows = {}
+    for extra in ([], ["--native"]):
+        out = tmp_path / ("native" if extra else "python")
+        assert main(["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--cosim", "--samples", "2", "--stop-time", "0.05", "--workers", "1", "--quiet",
+                     "--out", str(out), *extra]) == 0
+        with open(out / "samples.csv") as file:
+            rows[bool(extra)] = sorted(csv.DictReader(file), key=lambda row: row["sample"])
+    assert len(rows[True]) == 2 and any("vibration" in key for key in rows[True][0])
+    drop = {"seconds", "wall_time_s", "runtime_s"}
+    assert [{k: v for k, v in row.items() if k not in drop} for row in rows[True]] == \
+        [{k: v for k, v in row.items() if k not in drop} for row in rows[False]]

@@ -26,6 +26,9 @@ def add_arguments(parser):
     parser.add_argument("--stop-time", type=float,
                         help="stop time of the DefaultExperiment, s (default: the scenario's)")
     parser.add_argument("--step", type=float, help="communication step, s (default: the scenario's, 1e-4)")
+    parser.add_argument("--native", action="store_true",
+                        help="put the native FMUs (C source-code FMUs, no Python inside) in the SSP instead of "
+                             "the pythonfmu ones")
 
 
 def run(args):
@@ -45,9 +48,15 @@ def run(args):
         ((_, sections),) = cascades_from_args(args)
     params = parse_params(args.param)
     try:
+        fmu_paths = None
+        if args.native:
+            from ..fmi.native import ensure_native_fmus
+
+            fmu_paths = ensure_native_fmus()
         path = export_ssp(args.out, scenario=args.scenario, sections=sections, controller=args.controller,
-                          params=params, stop_time=args.stop_time, step=args.step)
+                          params=params, stop_time=args.stop_time, step=args.step, fmu_paths=fmu_paths)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
-    print(f"{path}: SSP 1.0 of scenario {args.scenario} (plant, controller, tire, driver)")
+    kind = "native FMUs" if args.native else "pythonfmu FMUs"
+    print(f"{path}: SSP 1.0 of scenario {args.scenario} (plant, controller, tire, driver; {kind})")
     return 0

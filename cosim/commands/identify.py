@@ -56,6 +56,9 @@ def add_arguments(parser):
                                 "instance 'rig' driving the EpsPlant FMU's tau_a_ref; fmu: the plant FMU in a "
                                 "loop of its own, its state restored before each sine (about as fast); core: "
                                 "the plant core without FMI (about 3x faster)")
+    synthetic.add_argument("--native", action="store_true",
+                           help="with --runner master or fmu: the native EpsPlant FMU (C, no Python inside) "
+                                "instead of the pythonfmu one")
     synthetic.add_argument("--count", type=str, default="51",
                            help="number of frequencies (default 51, Table II: 1 Hz * 1.0615^(i-1)); another "
                                 "count spans the same 1-19.8 Hz geometrically")
@@ -101,6 +104,10 @@ def _options(args):
         if args.runner != "master" or args.write_timeseries:
             raise UsageError(f"--{'runner' if args.runner != 'master' else 'write-timeseries'} applies only "
                              "to --synthetic")
+        if args.native:
+            raise UsageError("--native applies only to --synthetic")
+    if args.native and args.runner == "core":
+        raise UsageError("--native applies to --runner master or fmu (the core runner runs no FMU)")
     if args.frf and (args.settle is not None or args.write_frf):
         raise UsageError(f"--{'settle' if args.settle is not None else 'write-frf'} does not apply to --frf")
     options = {
@@ -149,7 +156,10 @@ def _synthetic(args, options):
                                        options["noise"], options["seed"], keep_records=keep,
                                        progress=progress)
     else:
-        from ..build import ensure_fmus
+        if args.native:
+            from ..fmi.native import ensure_native_fmus as ensure_fmus
+        else:
+            from ..build import ensure_fmus
 
         path = ensure_fmus()["plant"]
         if args.runner == "master":

@@ -35,6 +35,9 @@ def add_arguments(parser):
                         help="lhs: Latin hypercube (default); mc: independent uniform draws (Monte Carlo)")
     parser.add_argument("--cosim", action="store_true",
                         help="also co-simulate parking for every car: vibration index and divergence")
+    parser.add_argument("--native", action="store_true",
+                        help="with --cosim: co-simulate with the native FMUs (C, no Python inside) instead of "
+                             "the pythonfmu ones (the same results)")
     parser.add_argument("--stop-time", type=float, metavar="T",
                         help="co-simulation stop time, s (default: the parking scenario's 4 s)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
@@ -167,12 +170,14 @@ def run(args):
     from ..cliargs import UsageError
     from ..sweep import SweepError, run_sweep
 
+    if args.native and not args.cosim:
+        raise UsageError("--native applies to --cosim (it chooses the FMUs of the co-simulations)")
     spec = _spec(args)
     try:
         result = run_sweep(spec, args.out, scheduler=args.scheduler,
                            workers=args.workers if args.workers is not None else 2,
                            batch_size=args.batch_size, fresh=args.fresh, limit=args.limit,
-                           progress=not args.quiet, worst=args.worst, timeout=args.timeout)
+                           progress=not args.quiet, worst=args.worst, timeout=args.timeout, native=args.native)
     except SweepError as error:
         raise UsageError(str(error)) from None
     summary = result.summary

@@ -146,7 +146,7 @@ def _start_client(scheduler, workers):
 
 
 def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=None, fresh=False,
-              limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None):
+              limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None, native=False):
     """Run (or resume) a sweep on Dask, streaming the samples to ``out_dir/samples.csv``.
 
     Parameters
@@ -181,6 +181,9 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     timeout : float, optional
         Seconds to wait for the samples; then the sweep stops with status
         ``"timeout"`` (finished samples stay in the file).
+    native : bool
+        Co-simulate with the native FMUs (C, no Python inside) instead of the
+        pythonfmu ones; the results are the same bit for bit.
 
     Returns
     -------
@@ -203,7 +206,10 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         values = generate_samples(spec)
         bundle = None
         if spec.cosim:
-            from ..build import ensure_fmus
+            if native:
+                from ..fmi.native import ensure_native_fmus as ensure_fmus
+            else:
+                from ..build import ensure_fmus
 
             bundle = FmuBundle.from_paths(ensure_fmus())
         own_client = cluster = bar = None
