@@ -105,3 +105,20 @@ def test_no_memory_growth_over_10000_instantiate_free_cycles(host, native_fmu_pa
         assert result.returncode == 0, result.stderr
         (early, late) = [int(line.split(":")[1]) for line in result.stdout.splitlines()]
         assert late - early <= 64, (instance, early, late)  # kB; a leak of 100 bytes a cycle would be ~900
+
+
+@pytest.mark.skipif(shutil.which("valgrind") is None, reason="needs valgrind")
+def test_native_fmus_in_the_c_host_are_clean_under_valgrind(host, native_fmu_paths, tmp_path):
+    """No invalid read or write, no leak: the parking loop of the four FMUs, then instantiate/free cycles."""
+    valgrind = ["valgrind", "-q", "--leak-check=full", "--errors-for-leak-kinds=definite,indirect",
+                "--error-exitcode=9"]
+    loop = subprocess.run(["env", "-i", *valgrind, str(host),
+                           *host_arguments(native_fmu_paths, tmp_path, 0.02, 1e-4)],
+                          capture_output=True, text=True, timeout=600)
+    assert loop.returncode == 0, loop.stderr[-3000:]
+    assert len(loop.stdout.splitlines()) == 200
+    for instance in ("plant", "controller", "tire", "driver"):
+        library, uri, guid, _, _ = unpack(native_fmu_paths[instance], tmp_path / f"cycles {instance}")
+        cycles = subprocess.run(["env", "-i", *valgrind, str(host), "--cycles", "50", str(library), uri, guid],
+                                capture_output=True, text=True, timeout=600)
+        assert cycles.returncode == 0, cycles.stderr[-3000:]
