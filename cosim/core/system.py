@@ -19,7 +19,11 @@ own clock does.  ``step(t, h)`` holds the inputs (``tau_h``, ``tau_l``,
   with its inputs held, with its own RK4 sub-steps (at most ``h_max``).
 
 A sample due at ``t + h`` itself (within ``1e-6*Ts``) is taken by the next
-step, with that step's inputs, as the separate controller takes it.  So
+step, with that step's inputs, as the separate controller takes it.  (A
+master that skips time, against FMI's rule that each step starts where the
+last ended, gets the overdue samples at the start of the step, on one
+``tau_s``, as the separate controller would take them; the plant never
+integrates backwards.)  So
 when ``h`` is a multiple of ``Ts`` (and ``t`` on the sample grid), every
 plant interval is exactly ``Ts`` long, and at ``h = Ts`` a step is exactly
 one step of the separate controller and plant coupled Gauss-Seidel
@@ -32,8 +36,10 @@ step.  ``h < Ts`` is allowed too (some steps then contain no sample).
 
 Outputs after ``step(t, h)`` are the plant's states at ``t + h`` and the
 assist-torque reference in force at ``t + h`` (from the last sample before
-it); none depends on an input without a step, so there is no direct
-feedthrough.
+it).  The plant's outputs reach the inputs only through states; the
+reference depends on the held ``v_car`` directly (its ``K_v`` at the first
+sample of the step, as the separate controller's does), not on ``tau_h`` or
+``tau_l``.
 
 ``tau_s_vib``, the vibration seen inside.  A master at 10 ms cannot compute
 the vibration index (its 15-100 Hz band is above the 50 Hz Nyquist
@@ -50,7 +56,6 @@ first of them.  With ``vib_start = stop_time/3`` its value at the stop time
 stands for the vibration index.
 """
 
-import cmath
 import dataclasses
 import math
 
@@ -67,13 +72,15 @@ _BAND_ORDER = 4
 
 
 def _tau_a_ref():
-    # The separate controller's tau_a_ref feeds through from tau_s: it is
-    # computed in the step from the tau_s set for that step.  Here tau_s is
-    # internal and the output after a step is the reference in force at its
-    # end, from the last sample: it depends on no input without a step.
+    # The separate controller's tau_a_ref feeds through from tau_s and v_car:
+    # the step samples the values set for its start.  Here tau_s is internal
+    # (a state), but the held v_car still sets K_v at the step's first sample,
+    # which falls at its start when the step begins on the sample grid: the
+    # reference after the step depends on v_car without passing through a
+    # state, however short the step.  After initialisation it is 0.
     var = CONTROLLER["tau_a_ref"]
     return dataclasses.replace(
-        var, depends_on=(), initial_depends_on=None,
+        var, depends_on=("v_car",), initial_depends_on=(),
         description=var.description + "; the value in force at the end of the step (held since the last sample)")
 
 
@@ -113,30 +120,52 @@ def butterworth_band_pass(order, band, sample_time):
     transform.  Each section is ``(b0, b1, b2, a1, a2)`` of
     ``(b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2)``; there are
     ``order`` of them, each with one zero at ``z = 1`` and one at ``z = -1``.
+
+    Written in real arithmetic (complex numbers as pairs) with only the
+    libm functions sin, cos, tan, sqrt and pow, in a fixed order, so that a
+    C port computes the same coefficients bit for bit.
     """
     fs2 = 2.0 / sample_time
     low = fs2 * math.tan(math.pi * band[0] * sample_time)
     high = fs2 * math.tan(math.pi * band[1] * sample_time)
     width = high - low
     centre2 = low * high
-    poles = []
+    poles = []  # (a1, a2) of each pole pair in the upper half plane
+    den_re = 1.0  # the product of (fs2 - p) over every pole p
+    den_im = 0.0
     for m in range(-order + 1, order, 2):
-        prototype = -cmath.exp(1j * math.pi * m / (2 * order))
-        half = prototype * width / 2.0
-        root = cmath.sqrt(half * half - centre2)
-        poles.extend((half + root, half - root))
-    # scipy's bilinear gain: k * prod(fs2 - zeros) / prod(fs2 - poles), order zeros at s = 0.
-    gain = complex((width * fs2) ** order)
-    for p in poles:
-        gain /= fs2 - p
-    upper = [(fs2 + p) / (fs2 - p) for p in poles if p.imag > 0.0]
-    if len(upper) != order:
+        angle = math.pi * m / (2 * order)
+        # half = p_prototype*width/2 with p_prototype = -exp(j*angle)
+        half_re = -math.cos(angle) * width / 2.0
+        half_im = -math.sin(angle) * width / 2.0
+        # root = sqrt(half^2 - centre2), principal branch
+        arg_re = half_re * half_re - half_im * half_im - centre2
+        arg_im = 2.0 * half_re * half_im
+        modulus = math.sqrt(arg_re * arg_re + arg_im * arg_im)
+        root_re = math.sqrt((modulus + arg_re) / 2.0)
+        root_im = math.sqrt((modulus - arg_re) / 2.0)
+        if arg_im < 0.0:
+            root_im = -root_im
+        for x, y in ((half_re + root_re, half_im + root_im), (half_re - root_re, half_im - root_im)):
+            d_re = fs2 - x
+            product_re = den_re * d_re + den_im * y
+            den_im = den_im * d_re - den_re * y
+            den_re = product_re
+            if y > 0.0:
+                # z = (fs2 + p)/(fs2 - p); the section's denominator is 1 - 2 Re(z) z^-1 + |z|^2 z^-2
+                q = d_re * d_re + y * y
+                z_re = ((fs2 + x) * d_re - y * y) / q
+                z_abs2 = ((fs2 + x) * (fs2 + x) + y * y) / q
+                poles.append((-2.0 * z_re, z_abs2))
+    if len(poles) != order:
         raise ValueError(f"band {band} Hz at {sample_time:g} s gives real poles; it has no {order} pole pairs")
-    scale = abs(gain.real) ** (1.0 / order)
+    # scipy's bilinear gain: k * prod(fs2 - zeros) / prod(fs2 - poles), order zeros at s = 0.
+    gain = math.pow(width * fs2, order) / den_re
+    scale = math.pow(abs(gain), 1.0 / order)
     sections = []
-    for i, z in enumerate(upper):
-        g = scale if i or gain.real > 0.0 else -scale
-        sections.append((g, 0.0, -g, -2.0 * z.real, z.real * z.real + z.imag * z.imag))
+    for i, (a1, a2) in enumerate(poles):
+        g = scale if i or gain > 0.0 else -scale
+        sections.append((g, 0.0, -g, a1, a2))
     return sections
 
 
@@ -203,6 +232,10 @@ class SystemCore(Core):
         ts = self.Ts
         tol = self._tolerance
         vib_start = self.vib_start - tol
+        coefficients = self._vib_coefficients
+        memory = self._vib_memory
+        vib_sum = self._vib_sum
+        vib_count = self._vib_count
         done = 0.0
         while True:
             now = t + done
@@ -210,11 +243,11 @@ class SystemCore(Core):
             if sample <= now + tol:
                 tau_s = plant.tau_s
                 controller.tau_s = tau_s
-                controller.step(sample, ts)
+                # Every sample due by now: one, unless the master skipped time (then the
+                # overdue ones take this tau_s, as the separate controller takes them).
+                controller.step(sample, now - sample + 2.0 * tol)
                 plant.tau_a_ref = controller.tau_a_ref
                 # The vibration filter: eight sections, transposed direct form II.
-                coefficients = self._vib_coefficients
-                memory = self._vib_memory
                 y = tau_s
                 j = 0
                 m = 0
@@ -229,8 +262,8 @@ class SystemCore(Core):
                     j += 3
                     m += 2
                 if sample >= vib_start:
-                    self._vib_sum += y * y
-                    self._vib_count += 1
+                    vib_sum += y * y
+                    vib_count += 1
             remaining = h - done
             piece = controller._next_sample - now
             last = piece >= remaining - tol
@@ -245,9 +278,11 @@ class SystemCore(Core):
             if last:
                 break
             done += piece
+        self._vib_sum = vib_sum
+        self._vib_count = vib_count
         self._outputs_from_inner()
-        if self._vib_count:
-            self.tau_s_vib = math.sqrt(self._vib_sum / self._vib_count)
+        if vib_count:
+            self.tau_s_vib = math.sqrt(vib_sum / vib_count)
 
     def get_state(self):
         state = {key: value for key, value in self.__dict__.items() if key not in ("_plant", "_controller")}
