@@ -256,3 +256,58 @@ def test_native_driver_manoeuvres_equal_the_core_through_a_restore(native_fmu_pa
     assert first + second == expected
     assert again == expected[250:]
     assert len({row[1] for row in expected}) >= 2  # the command moves
+
+
+@pytest.mark.parametrize("step, controller", [(1e-3, 4), (3.3e-4, 3), (5e-5, 1)])
+def test_native_eps_system_run_equals_the_cores_bit_for_bit(native_fmu_paths, step, controller):
+    kw = dict(system=True, stop_time=0.6, step=step, controller=controller)
+    cores = run_scenario("parking", fmus=(), **kw)
+    native = run_scenario("parking", fmus=("system", "tire", "driver"), fmu_paths=native_fmu_paths, **kw)
+    assert_runs_equal(cores, native)
+
+
+def test_native_eps_system_with_irregular_steps_equals_the_core_through_a_restore(native_fmu_paths):
+    """Steps shorter and longer than Ts, off its grid; tau_s_vib from a window start; state saved mid-run."""
+    spec = SPECS["system"]
+    params = {"vib_start": 0.01, "Ts": 2e-4, "n_sections": 2, "kv_gain_1": 30.0}
+    core = CORES["system"](**params)
+    core.initialize(0.0)
+    fmu, refs = _fmu(native_fmu_paths["system"], "system")
+    rng = random.Random(11)
+    steps = [rng.choice([5e-5, 1.3e-4, 2e-4, 7.7e-4, 1e-3]) for _ in range(300)]
+    inputs = [(rng.uniform(-3, 3), rng.uniform(-5, 5), rng.uniform(0, 20)) for _ in steps]
+    outputs = [refs[v.name] for v in spec.outputs]
+    try:
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        for key, value in params.items():
+            _set(fmu, refs, spec, key, value)
+        fmu.exitInitializationMode()
+
+        def run(first, last):
+            got, t = [], sum(steps[:first])
+            for k in range(first, last):
+                fmu.setReal([refs["tau_h"], refs["tau_l"], refs["v_car"]], list(inputs[k]))
+                fmu.doStep(t, steps[k])
+                t += steps[k]
+                got.append(list(fmu.getReal(outputs)))
+            return got
+
+        expected, t = [], 0.0
+        for k, (tau_h, tau_l, v_car) in enumerate(inputs):
+            core.tau_h, core.tau_l, core.v_car = tau_h, tau_l, v_car
+            core.step(t, steps[k])
+            t += steps[k]
+            expected.append([getattr(core, v.name) for v in spec.outputs])
+        first = run(0, 150)
+        state = fmu.getFMUstate()
+        second = run(150, 300)
+        fmu.setFMUstate(state)
+        fmu.freeFMUstate(state)
+        again = run(150, 300)
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
+    assert first + second == expected
+    assert again == expected[150:]
+    assert expected[-1][spec.outputs.index(spec["tau_s_vib"])] > 0.0

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from xml.etree import ElementTree as ET
 
 from ...core import CONTROLLER, DRIVER, PLANT, TIRE
+from ...core.system import SYSTEM, SystemCore
 from ...core.controller import ControllerCore
 from ...core.driver import DriverCore
 from ...core.plant import PlantCore
@@ -87,6 +88,11 @@ MODELS = {
         _hooks(setup="eps_driver_setup(c, start)", step="eps_driver_step(c, t, h)", check="eps_driver_check(c, buf, n)",
                release="eps_driver_release(c)", rederive="eps_driver_rederive(c)",
                scrub="((c)->times = (c)->angles = NULL)")),
+    "EpsSystem": NativeModel(
+        SYSTEM, SystemCore, "EpsSystem",
+        ("eps_system.h", "eps_system.c", "eps_plant.h", "eps_plant.c", "eps_controller.h", "eps_controller.c"),
+        _hooks(setup="eps_system_setup(c, start)", step="eps_system_step(c, t, h)",
+               check="eps_system_check(c, buf, n)", resolution="(c)->h_max")),
 }
 
 
@@ -103,6 +109,33 @@ def _adapter():
         spec.loader.exec_module(module)
         sys.modules[name] = module
     return module
+
+
+def _slave_class(model):
+    """The pythonfmu FMU's slave class of ``model``, from its script ``fmu_src/<model>.py``."""
+    from ...build import _FMU_SRC
+
+    name = f"_eps_fmu_script_{model}"
+    module = sys.modules.get(name)
+    if module is None:
+        adapter = _adapter()
+        saved = sys.modules.get("eps_fmu")
+        sys.modules["eps_fmu"] = adapter  # what the script imports CoreSlave from
+        try:
+            spec = importlib.util.spec_from_file_location(name, _FMU_SRC / f"{model}.py")
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+        finally:
+            if saved is None:
+                del sys.modules["eps_fmu"]
+            else:
+                sys.modules["eps_fmu"] = saved
+        sys.modules[name] = module
+    slave_class = getattr(module, model)
+    if slave_class.core_class is not MODELS[model].core_class:
+        raise ValueError(f"fmu_src/{model}.py runs {slave_class.core_class.__name__}, not "
+                         f"{MODELS[model].core_class.__name__}")
+    return slave_class
 
 
 def guid_of(text):
@@ -122,10 +155,7 @@ def model_description(model, source_names, source_digest):
     ``source_digest`` (a hash of the C sources) enters the GUID with the
     description itself, so a binary of other sources is told apart.
     """
-    native = MODELS[model]
-    adapter = _adapter()
-    slave_class = type(model, (adapter.CoreSlave,), {"core_class": native.core_class})
-    slave = slave_class(instance_name=model, resources=None)
+    slave = _slave_class(model)(instance_name=model, resources=None)
     root = slave.to_xml(model_options=_OPTIONS)
     root.attrib.pop("generationDateAndTime", None)
     root.set("generationTool", "eps-cosim native C")

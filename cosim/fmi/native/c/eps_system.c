@@ -1,0 +1,212 @@
+/* EpsSystem: see eps_system.h.  Required flags: -ffp-contract=off, no -ffast-math. */
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "eps_format.h"
+#include "eps_system.h"
+
+#define EPS_PI 3.141592653589793
+#define BAND_LOW 15.0
+#define BAND_HIGH 100.0
+#define BAND_ORDER 4
+
+static void inner_cores(const EpsSystem *c, EpsPlant *plant, EpsController *controller)
+{
+    memset(plant, 0, sizeof *plant);
+    memset(controller, 0, sizeof *controller);
+    plant->J1 = c->J1, plant->C1 = c->C1, plant->J2 = c->J2, plant->C2 = c->C2, plant->K = c->K;
+    plant->omega_m = c->omega_m, plant->F_c = c->F_c, plant->omega_eps = c->omega_eps, plant->h_max = c->h_max;
+    plant->theta_1_start = c->theta_1_start, plant->theta_2_start = c->theta_2_start;
+    controller->tau_s0 = c->tau_s0, controller->n_sections = c->n_sections;
+    controller->p_1 = c->p_1, controller->z_1 = c->z_1, controller->p_2 = c->p_2, controller->z_2 = c->z_2;
+    controller->p_3 = c->p_3, controller->z_3 = c->z_3, controller->p_4 = c->p_4, controller->z_4 = c->z_4;
+    controller->kv_points = c->kv_points;
+    controller->kv_speed_1 = c->kv_speed_1, controller->kv_gain_1 = c->kv_gain_1;
+    controller->kv_speed_2 = c->kv_speed_2, controller->kv_gain_2 = c->kv_gain_2;
+    controller->kv_speed_3 = c->kv_speed_3, controller->kv_gain_3 = c->kv_gain_3;
+    controller->kv_speed_4 = c->kv_speed_4, controller->kv_gain_4 = c->kv_gain_4;
+    controller->kv_speed_5 = c->kv_speed_5, controller->kv_gain_5 = c->kv_gain_5;
+    controller->kv_speed_6 = c->kv_speed_6, controller->kv_gain_6 = c->kv_gain_6;
+    controller->Ts = c->Ts, controller->tau_a_max = c->tau_a_max;
+    plant->tau_h = c->tau_h;
+    plant->tau_l = c->tau_l;
+    controller->v_car = c->v_car;
+}
+
+int eps_system_check(const EpsSystem *c, char *buf, unsigned long n)
+{
+    EpsPlant plant;
+    EpsController controller;
+    char ts[40];
+    size_t used = 0;
+    inner_cores(c, &plant, &controller);
+    buf[0] = '\0';
+    if (eps_controller_check(&controller, buf, n))
+        used = strlen(buf);
+    if (!(BAND_HIGH < 0.5 / c->Ts) && used + 2 < n) {
+        eps_repr(c->Ts, ts, sizeof ts);
+        snprintf(buf + used, n - used, "%sTs = %s is too long for tau_s_vib's %g-%g Hz band: it must be < %g s",
+                 used ? "; " : "", ts, BAND_LOW, BAND_HIGH, 0.5 / BAND_HIGH);
+    }
+    return buf[0] != '\0';
+}
+
+/* butterworth_band_pass(4, (15, 100), Ts) of cosim/core/system.py, (b0, a1, a2) per section; 0 if it has
+ * the 4 pole pairs. */
+static int band_pass(double sample_time, double *b0, double *a1, double *a2)
+{
+    double fs2 = 2.0 / sample_time;
+    double low = fs2 * tan(EPS_PI * BAND_LOW * sample_time);
+    double high = fs2 * tan(EPS_PI * BAND_HIGH * sample_time);
+    double width = high - low;
+    double centre2 = low * high;
+    double den_re = 1.0, den_im = 0.0, gain, scale;
+    int m, found = 0, i, k;
+    for (m = -BAND_ORDER + 1; m < BAND_ORDER; m += 2) {
+        double angle = EPS_PI * (double)m / (double)(2 * BAND_ORDER);
+        double half_re = -cos(angle) * width / 2.0;
+        double half_im = -sin(angle) * width / 2.0;
+        double arg_re = half_re * half_re - half_im * half_im - centre2;
+        double arg_im = 2.0 * half_re * half_im;
+        double modulus = sqrt(arg_re * arg_re + arg_im * arg_im);
+        double root_re = sqrt((modulus + arg_re) / 2.0);
+        double root_im = sqrt((modulus - arg_re) / 2.0);
+        double xs[2], ys[2];
+        if (arg_im < 0.0)
+            root_im = -root_im;
+        xs[0] = half_re + root_re, ys[0] = half_im + root_im;
+        xs[1] = half_re - root_re, ys[1] = half_im - root_im;
+        for (k = 0; k < 2; k++) {
+            double x = xs[k], y = ys[k];
+            double d_re = fs2 - x;
+            double product_re = den_re * d_re + den_im * y;
+            den_im = den_im * d_re - den_re * y;
+            den_re = product_re;
+            if (y > 0.0) {
+                double q = d_re * d_re + y * y;
+                double z_re = ((fs2 + x) * d_re - y * y) / q;
+                double z_abs2 = ((fs2 + x) * (fs2 + x) + y * y) / q;
+                if (found == BAND_ORDER)
+                    return 1;
+                a1[found] = -2.0 * z_re;
+                a2[found] = z_abs2;
+                found++;
+            }
+        }
+    }
+    if (found != BAND_ORDER)
+        return 1;
+    gain = pow(width * fs2, (double)BAND_ORDER) / den_re;
+    scale = pow(fabs(gain), 1.0 / (double)BAND_ORDER);
+    for (i = 0; i < BAND_ORDER; i++)
+        b0[i] = (i || gain > 0.0) ? scale : -scale;
+    return 0;
+}
+
+static void outputs_from_inner(EpsSystem *c)
+{
+    c->theta_1 = c->plant.theta_1;
+    c->omega_1 = c->plant.omega_1;
+    c->theta_2 = c->plant.theta_2;
+    c->omega_2 = c->plant.omega_2;
+    c->tau_s = c->plant.tau_s;
+    c->tau_a = c->plant.tau_a;
+    c->tau_a_ref = c->controller.tau_a_ref;
+}
+
+int eps_system_setup(EpsSystem *c, double start_time)
+{
+    double b0[BAND_ORDER], a1[BAND_ORDER], a2[BAND_ORDER];
+    int i, j;
+    inner_cores(c, &c->plant, &c->controller);
+    eps_plant_setup(&c->plant);
+    eps_controller_setup(&c->controller, start_time);
+    c->tolerance = c->controller.tolerance;
+    if (band_pass(c->Ts, b0, a1, a2))
+        return 2;
+    for (j = 0; j < 2; j++) /* the band-pass twice: eight sections */
+        for (i = 0; i < BAND_ORDER; i++) {
+            double *s = c->vib_coefficients + 3 * (j * BAND_ORDER + i);
+            s[0] = b0[i], s[1] = a1[i], s[2] = a2[i];
+        }
+    for (i = 0; i < 2 * EPS_SYSTEM_VIB_SECTIONS; i++)
+        c->vib_memory[i] = 0.0;
+    c->vib_sum = 0.0;
+    c->vib_count = 0.0;
+    outputs_from_inner(c);
+    c->tau_s_vib = 0.0;
+    return 0;
+}
+
+int eps_system_step(EpsSystem *c, double t, double h)
+{
+    EpsSystem saved;
+    EpsPlant *plant = &c->plant;
+    EpsController *controller = &c->controller;
+    double ts = c->Ts, tol = c->tolerance, vib_start = c->vib_start - tol;
+    const double *coefficients = c->vib_coefficients;
+    double *memory = c->vib_memory;
+    double vib_sum = c->vib_sum, vib_count = c->vib_count, done = 0.0;
+    memcpy(&saved, c, sizeof saved);
+    plant->tau_h = c->tau_h;
+    plant->tau_l = c->tau_l;
+    controller->v_car = c->v_car;
+    for (;;) {
+        double now = t + done, sample = controller->next_sample, remaining, piece;
+        int last;
+        if (sample <= now + tol) {
+            double tau_s = plant->tau_s, y = tau_s;
+            int j = 0, m = 0, k;
+            controller->tau_s = tau_s;
+            if (eps_controller_step(controller, sample, now - sample + 2.0 * tol))
+                goto refused;
+            plant->tau_a_ref = controller->tau_a_ref;
+            for (k = 0; k < EPS_SYSTEM_VIB_SECTIONS; k++) {
+                double b0 = coefficients[j], a1 = coefficients[j + 1], a2 = coefficients[j + 2];
+                double out = b0 * y + memory[m];
+                memory[m] = memory[m + 1] - a1 * out;
+                memory[m + 1] = -b0 * y - a2 * out;
+                y = out;
+                j += 3;
+                m += 2;
+            }
+            if (sample >= vib_start) {
+                vib_sum += y * y;
+                vib_count += 1.0;
+            }
+        }
+        remaining = h - done;
+        piece = controller->next_sample - now;
+        last = piece >= remaining - tol;
+        if (last) {
+            piece = remaining;
+            if (done > 0.0 && -tol <= piece - ts && piece - ts <= tol)
+                piece = ts;
+        } else if (-tol <= piece - ts && piece - ts <= tol) {
+            piece = ts;
+        }
+        if (eps_plant_step(plant, piece))
+            goto refused;
+        if (last)
+            break;
+        done += piece;
+    }
+    {
+        double check = vib_sum - vib_sum;
+        int i;
+        for (i = 0; i < 2 * EPS_SYSTEM_VIB_SECTIONS; i++)
+            check += memory[i] - memory[i];
+        if (check != 0.0)
+            goto refused;
+    }
+    c->vib_sum = vib_sum;
+    c->vib_count = vib_count;
+    outputs_from_inner(c);
+    if (vib_count != 0.0)
+        c->tau_s_vib = sqrt(vib_sum / vib_count);
+    return 0;
+refused:
+    memcpy(c, &saved, sizeof saved);
+    return 1;
+}
