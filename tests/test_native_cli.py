@@ -13,11 +13,11 @@ def _tau_s(folder):
         return [float(row["plant.tau_s"]) for row in csv.DictReader(file)]
 
 
-def test_build_native_writes_four_valid_source_code_fmus(tmp_path, capsys):
+def test_build_native_writes_six_valid_source_code_fmus(tmp_path, capsys):
     assert main(["build", "--native", "--out", str(tmp_path)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 4 and all(line.endswith("No problems found") for line in lines)
-    for model in ("EpsPlant", "EpsController", "TireLoad", "Driver"):
+    assert len(lines) == 6 and all(line.endswith("No problems found") for line in lines)
+    for model in ("EpsPlant", "EpsController", "TireLoad", "Driver", "EpsSystem", "Vehicle"):
         path = tmp_path / f"{model}.fmu"
         assert read_model_description(str(path)).coSimulation.needsExecutionTool is False
         assert any(name.startswith("sources/") for name in zipfile.ZipFile(path).namelist())
@@ -46,6 +46,15 @@ def test_run_native_uses_the_native_fmus_for_the_fmu_instances(tmp_path, capsys,
     assert sorted(name for name, _ in seen) == ["controller", "plant"]
     for _, path in seen:
         assert read_model_description(str(path)).generationTool == "eps-cosim native C"
+
+
+def test_run_system_native_equals_the_cores_run(tmp_path, capsys):
+    native, cores = tmp_path / "native", tmp_path / "cores"
+    common = ["driving-vehicle", "--system", "--stop-time", "0.3", "--quiet"]
+    assert main(["run", *common, "--native", "--fmu-all", "--out", str(native)]) == 0
+    assert main(["run", *common, "--cores", "--out", str(cores)]) == 0
+    with open(native / "result.csv") as a, open(cores / "result.csv") as b:
+        assert list(csv.reader(a)) == list(csv.reader(b))
 
 
 def test_run_native_with_cores_or_ssp_is_a_usage_error(tmp_path, capsys):

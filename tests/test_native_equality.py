@@ -311,3 +311,59 @@ def test_native_eps_system_with_irregular_steps_equals_the_core_through_a_restor
     assert first + second == expected
     assert again == expected[150:]
     assert expected[-1][spec.outputs.index(spec["tau_s_vib"])] > 0.0
+
+
+@pytest.mark.parametrize("system, step", [(False, 1e-4), (True, 1e-3)])
+def test_native_vehicle_run_equals_the_cores_bit_for_bit(native_fmu_paths, system, step):
+    kw = dict(system=system, stop_time=0.8, step=step)
+    fmus = ("system", "vehicle", "driver") if system else ("plant", "controller", "vehicle", "driver")
+    cores = run_scenario("driving-vehicle", fmus=(), **kw)
+    native = run_scenario("driving-vehicle", fmus=fmus, fmu_paths=native_fmu_paths, **kw)
+    assert_runs_equal(cores, native)
+    assert cores.run.status == "completed"
+
+
+def test_native_vehicle_through_a_restore_and_refusing_standstill(native_fmu_paths):
+    spec = SPECS["vehicle"]
+    core = CORES["vehicle"](v_car=12.0)
+    core.initialize(0.0)
+    fmu, refs = _fmu(native_fmu_paths["vehicle"], "vehicle")
+    outputs = [refs[v.name] for v in spec.outputs]
+    rng = random.Random(5)
+    inputs = [(rng.uniform(-2, 2), rng.uniform(3, 30)) for _ in range(200)]
+    h = 2.3e-3
+    try:
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.setReal([refs["v_car"]], [12.0])
+        fmu.exitInitializationMode()
+        assert list(fmu.getReal(outputs)) == [getattr(core, v.name) for v in spec.outputs]
+
+        def run(first, last):
+            got = []
+            for k in range(first, last):
+                fmu.setReal([refs["theta_2"], refs["v_car"]], list(inputs[k]))
+                fmu.doStep(k * h, h)
+                got.append(list(fmu.getReal(outputs)))
+            return got
+
+        expected = []
+        for k, (theta, v) in enumerate(inputs):
+            core.theta_2, core.v_car = theta, v
+            core.step(k * h, h)
+            expected.append([getattr(core, v.name) for v in spec.outputs])
+        first = run(0, 100)
+        state = fmu.getFMUstate()
+        second = run(100, 200)
+        fmu.setFMUstate(state)
+        fmu.freeFMUstate(state)
+        again = run(100, 200)
+        fmu.setReal([refs["v_car"]], [0.5])
+        status = fmu.dll.fmi2DoStep(fmu.component, 200 * h, h, 1)
+        assert status == 3
+        assert list(fmu.getReal(outputs)) == again[-1]
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
+    assert first + second == expected
+    assert again == expected[100:]

@@ -1,11 +1,11 @@
 """Build the FMUs (EpsPlant, EpsController, TireLoad, Driver, EpsSystem, Vehicle) and validate each with fmpy.
 
-``--native`` builds EpsPlant, EpsController, TireLoad and Driver as FMI 2.0
-source-code FMUs in C instead: their C sources under ``sources/`` and a
-binary for this machine compiled from them, no Python needed where they run.
+``--native`` builds them as FMI 2.0 source-code FMUs in C instead: their C
+sources under ``sources/`` and a binary for this machine compiled from
+them, no Python needed where they run.
 """
 
-HELP = "build and validate the six FMUs (--native: four as C source-code FMUs that need no Python)"
+HELP = "build and validate the six FMUs (--native: as C source-code FMUs that need no Python)"
 
 
 def add_arguments(parser):

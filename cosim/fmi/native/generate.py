@@ -16,6 +16,7 @@ from xml.etree import ElementTree as ET
 
 from ...core import CONTROLLER, DRIVER, PLANT, TIRE
 from ...core.system import SYSTEM, SystemCore
+from ...core.vehicle import VEHICLE, VehicleCore
 from ...core.controller import ControllerCore
 from ...core.driver import DriverCore
 from ...core.plant import PlantCore
@@ -63,6 +64,7 @@ def _hooks(**given):
         "release": "(void)0",
         "rederive": "0",
         "scrub": "(void)0",
+        "refusal": "0",
         "resolution": "0.0",
         "sampled": "0",
         "next_sample": "0.0",
@@ -93,6 +95,10 @@ MODELS = {
         ("eps_system.h", "eps_system.c", "eps_plant.h", "eps_plant.c", "eps_controller.h", "eps_controller.c"),
         _hooks(setup="eps_system_setup(c, start)", step="eps_system_step(c, t, h)",
                check="eps_system_check(c, buf, n)", resolution="(c)->h_max")),
+    "Vehicle": NativeModel(
+        VEHICLE, VehicleCore, "EpsVehicle", ("eps_vehicle.h", "eps_vehicle.c"),
+        _hooks(setup="eps_vehicle_setup(c)", step="eps_vehicle_step(c, h)", check="eps_vehicle_check(c, buf, n)",
+               refusal="eps_vehicle_refusal(c, t, buf, n)", resolution="(c)->h_max")),
 }
 
 
@@ -256,6 +262,7 @@ def model_header(model, guid):
         f"#define EPS_CORE_RELEASE(c) {hooks['release']}",
         f"#define EPS_CORE_REDERIVE(c) {hooks['rederive']}",
         f"#define EPS_CORE_SCRUB(c) {hooks['scrub']}",
+        f"#define EPS_CORE_REFUSAL(c, t, buf, n) {hooks['refusal']}",
         f"#define EPS_CORE_RESOLUTION(c) {hooks['resolution']}",
         f"#define EPS_CORE_SAMPLED {hooks['sampled']}",
         f"#define EPS_CORE_NEXT_SAMPLE(c) {hooks['next_sample']}",

@@ -694,6 +694,11 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
                              "state is unchanged", var->name, a, b);
         }
     }
+    {
+        char why[EPS_MESSAGE_SIZE / 2];
+        if (EPS_CORE_REFUSAL(&inst->core, t, why, sizeof why))
+            return LOG_ERROR(inst, "%s; the step was not taken and the state is unchanged", why);
+    }
     if (EPS_CORE_STEP(&inst->core, t, h)) {
         real_text(t, a, sizeof a);
         real_text(h, b, sizeof b);
