@@ -41,9 +41,10 @@ def rebuild(path, folder):
     return target
 
 
-def test_fmpy_rebuilds_every_native_fmu_from_its_sources_with_the_same_results(native_fmu_paths, tmp_path):
-    rebuilt = {instance: rebuild(path, tmp_path) for instance, path in native_fmu_paths.items()}
-    all_fmus = tuple(rebuilt)
+def test_fmpy_rebuilds_the_loops_native_fmus_from_their_sources_with_the_same_results(native_fmu_paths, tmp_path):
+    loop = ("plant", "controller", "tire", "driver")
+    rebuilt = {instance: rebuild(native_fmu_paths[instance], tmp_path) for instance in loop}
+    all_fmus = loop
     cores = run_scenario("parking", controller=3, fmus=(), stop_time=0.6)
     again = run_scenario("parking", controller=3, fmus=all_fmus, fmu_paths=rebuilt, stop_time=0.6)
     driving = run_scenario("driving", fmus=(), stop_time=0.4, algorithm="jacobi")
@@ -51,3 +52,10 @@ def test_fmpy_rebuilds_every_native_fmu_from_its_sources_with_the_same_results(n
     for expected, got in ((cores, again), (driving, driving_again)):
         for name in expected.data.dtype.names:
             assert np.array_equal(expected.data[name], got.data[name]), name
+    system = {"system": rebuild(native_fmu_paths["system"], tmp_path),
+              "vehicle": rebuild(native_fmu_paths["vehicle"], tmp_path), "driver": rebuilt["driver"]}
+    kw = dict(system=True, stop_time=0.3, step=1e-3)
+    expected = run_scenario("driving-vehicle", fmus=(), **kw)
+    got = run_scenario("driving-vehicle", fmus=tuple(system), fmu_paths=system, **kw)
+    for name in expected.data.dtype.names:
+        assert np.array_equal(expected.data[name], got.data[name]), name

@@ -71,8 +71,7 @@ def run(args):
     preset = SCENARIOS[args.scenario]
     wiring = layout(preset, args.system)
     instances = ", ".join(instance for instance in ALL_FMU_MODELS if instance in wiring.order)
-    kind = "native FMUs" if args.native else "pythonfmu FMUs"
-    print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances}; {kind})")
+    print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances})" + (", native FMUs" if args.native else ""))
     if not args.system and wiring.load == "tire":
         cascade = sections or (TABLE_IV[args.controller] if args.controller else None)
         print(step_limit_statement(resolve_parameters(preset, cascade, params), preset.v_car))

@@ -75,7 +75,7 @@ def sources_hash():
     package = Path(__file__).resolve().parent
     core = package.parent.parent / "core"
     for path in [*sorted(_C_DIR.glob("*.[ch]")), *sorted(package.glob("*.py")), *sorted(core.glob("*.py")),
-                 *sorted(_FMU_SRC.glob("*.py"))]:
+                 *sorted(_FMU_SRC.glob("*.py")), package.parent.parent / "sampled.py"]:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
     digest.update(" ".join(_compiler_command()).encode())

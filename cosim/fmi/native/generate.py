@@ -163,6 +163,11 @@ def model_description(model, source_names, source_digest):
     """
     slave = _slave_class(model)(instance_name=model, resources=None)
     root = slave.to_xml(model_options=_OPTIONS)
+    if model == "EpsController":
+        # As the pythonfmu build does (cosim/build.py): the description states the default step limit.
+        from ...sampled import default_step_limit_statement
+
+        root.set("description", f"{root.get('description')} {default_step_limit_statement('its default compensator')}")
     root.attrib.pop("generationDateAndTime", None)
     root.set("generationTool", "eps-cosim native C")
     cosim = root.find("CoSimulation")
