@@ -12,8 +12,12 @@ FMUs of different builds, and a host that has ``cosim`` installed, never pick
 up each other's modules from ``sys.modules``.
 """
 
+import json
+import math
 import operator
 import sys
+import weakref
+from itertools import repeat
 import threading
 from xml.etree.ElementTree import Element, SubElement
 
@@ -76,6 +80,35 @@ MAX_INTERNAL_STEPS = 10_000_000
 # once per execution, ahead of the DECREF that follows it.
 _PINNED_MODULE_DICTS = []
 
+
+
+class _ReusedClass(type(Fmi2Slave)):
+    """Make a script's slave class once, and give the same class on every later execution.
+
+    pythonfmu 0.7.0's findClass executes the script again on every
+    fmi2Instantiate, and keeps (leaks) a list of each new class's MRO, so every
+    instance left a class object behind (about 2.5 kB).  pythonfmu then uses
+    the class the module got at its first import anyway, so returning that one
+    changes nothing else.  The module dict is pinned on every execution (see
+    ``_PINNED_MODULE_DICTS``), as pythonfmu releases a reference to it each time.
+    """
+
+    _made = {}
+
+    def __new__(mcls, name, bases, namespace, **kwargs):
+        module_name = namespace.get("__module__")
+        key = (module_name, name, bases, namespace.get("core_class"))
+        cls = mcls._made.get(key)
+        if cls is None or namespace.get("core_class") is None:
+            cls = super().__new__(mcls, name, bases, namespace, **kwargs)
+            mcls._made[key] = cls
+        else:
+            module = sys.modules.get(module_name)
+            if module is not None:
+                _PINNED_MODULE_DICTS.append(vars(module))
+        return cls
+
+
 # The slave made last in each thread: the FMU's entry library (status_guard.c)
 # claims it right after pythonfmu has made it, to reach its core directly.
 _made = threading.local()
@@ -128,6 +161,164 @@ def _fmi_variable(var, core):
     return _CLASSES[var.type](name, extra, **kwargs)
 
 
+_collisions = {}  # resource folder -> problem or None, once per process
+_loaded_sources = {}  # path of a loaded module's file -> its bytes, read once (the file may go later)
+_core_files = {}  # loaded core package -> the paths of its module files, listed once
+
+
+def _loaded_source(path):
+    """The content of the loaded module file ``path``, as first read in this process.
+
+    Kept, since the folder an FMU was extracted into may be removed while its
+    modules stay loaded (a host that cleans up after each run).
+    """
+    if path not in _loaded_sources:
+        _loaded_sources[path] = path.read_bytes()
+    return _loaded_sources[path]
+
+
+def _module_collision(resources, core_package):
+    """Why this FMU's shipped modules are not the ones loaded under their names, or None.
+
+    The modules' names carry the hash of the sources they were built from, so
+    FMUs of one build share them; an FMU edited afterwards ships other content
+    under the same names, which Python would silently replace by the first
+    loaded.  Compares the files in ``resources`` with those of the loaded
+    modules.
+    """
+    if not resources:
+        return None
+    if resources in _collisions:
+        return _collisions[resources]
+    from pathlib import Path
+
+    folder = Path(resources)
+    problem = None
+    pairs = []
+    adapter = sys.modules.get(__name__)
+    if adapter is not None and getattr(adapter, "__file__", None):
+        pairs.append((Path(adapter.__file__), folder / f"{__name__}.py"))
+    core = sys.modules.get(core_package)
+    if core is not None and getattr(core, "__file__", None):
+        if core_package not in _core_files:
+            files = sorted(Path(core.__file__).parent.glob("*.py"))
+            for path in files:
+                _loaded_source(path)
+            _core_files[core_package] = files
+        pairs.extend((path, folder / core_package / path.name) for path in _core_files[core_package])
+    for loaded, shipped in pairs:
+        try:
+            same = _loaded_source(loaded) == shipped.read_bytes()
+        except OSError:
+            same = False
+        if not same:
+            module = shipped.relative_to(folder).as_posix()
+            problem = (f"this FMU's {module} differs from the module of that name already loaded in this "
+                       f"process from {loaded} (another FMU of the same build, edited?): Python runs only "
+                       "one of them, so this FMU is refused; run it in another process, or rebuild it")
+            break
+    _collisions[resources] = problem
+    return problem
+
+
+def backward_tolerance(end):
+    """How far a communication point may fall before ``end`` (rounding) and still continue from it."""
+    return 1e-9 * (abs(end) if abs(end) > 1.0 else 1.0)
+
+
+_TEMPLATES = {}
+
+
+def _state_templates(core_class):
+    """The core state of a fresh ``core_class`` before and after initialisation: key -> type or list."""
+    templates = _TEMPLATES.get(core_class)
+    if templates is None:
+        core = core_class()
+        before = {key: _type_of(value) for key, value in core.get_state().items()}
+        core.initialize(0.0)
+        after = {key: _type_of(value) for key, value in core.get_state().items()}
+        templates = _TEMPLATES[core_class] = (before, after)
+    return templates
+
+
+def _parameters(core_class):
+    found = _PARAMETERS.get(core_class)
+    if found is None:
+        found = _PARAMETERS[core_class] = core_class.SPEC.parameters
+    return found
+
+
+_PARAMETERS = {}
+
+
+def _range_problem(var, state):
+    return var.range_problem(state[var.name])
+
+
+def _type_of(value):
+    return list if isinstance(value, list) else type(value)
+
+
+def _shape_problem(where, state, template):
+    """Whether ``state`` has exactly the keys of ``template`` with values of its types, all finite."""
+    missing = sorted(set(template) - set(state))
+    extra = sorted(set(state) - set(template))
+    if missing or extra:
+        parts = ([f"missing {', '.join(missing)}"] if missing else []) + (
+            [f"unknown {', '.join(map(str, extra))}"] if extra else [])
+        return f"{where}: " + "; ".join(parts)
+    for key, kind in template.items():
+        value = state[key]
+        if kind is float and type(value) is int:
+            state[key] = value = float(value)
+        if type(value) is not kind:
+            return f"{where}: {key} is a {type(value).__name__} ({value!r:.40}), not a {kind.__name__}"
+        if kind is float and not math.isfinite(value):
+            return f"{where}: {key} = {value!r} is not finite"
+        if kind is list:
+            for item in value:
+                if type(item) is not float or not math.isfinite(item):
+                    return f"{where}: {key} holds {item!r:.40}, not a finite float"
+    return None
+
+
+def _core_state_problem(where, core_class, core_state, initialized=None):
+    """Why ``core_state`` is not a state of a ``core_class`` core, or None.
+
+    Keys and types against a fresh core's state (before or after
+    initialisation, as ``initialized`` says, else as the state says), every
+    number finite, an initialised state's parameters in range; and so for
+    each inner core (``_INNER_CORES``), which must be initialised with its
+    outer core and have its parameters.
+    """
+    before, after = _state_templates(core_class)
+    if initialized is None:
+        initialized = core_state.get("initialized") is True
+    problem = _shape_problem(where, core_state, after if initialized else before)
+    if problem is not None:
+        return problem
+    if core_state["initialized"] is not initialized:
+        return f"{where}: initialized is {core_state['initialized']!r}, not {initialized!r} as its outer core"
+    if initialized:
+        # The ranges of an initialised state's parameters (the checks across
+        # parameters, e.g. the K_v speed order, were made when it was taken).
+        found = [problem for problem in map(_range_problem, _parameters(core_class), repeat(core_state))
+                 if problem is not None]
+        if found:
+            return f"{where}: " + "; ".join(found)
+        for attribute, kind in core_class._INNER_CORES:
+            inner_where = f"{where}, inner {kind.SPEC.model_name} ({attribute})"
+            inner = core_state[attribute]
+            problem = _core_state_problem(inner_where, kind, inner, initialized=True)
+            if problem is not None:
+                return problem
+            for var in kind.SPEC.parameters:
+                if inner[var.name] != core_state[var.name]:
+                    return (f"{inner_where}: {var.name} = {inner[var.name]!r} differs from the outer "
+                            f"{var.name} = {core_state[var.name]!r}")
+    return None
+
+
 def _refuse_parameter(name):
     # pythonfmu turns the exception into fmi2Fatal (the entry library: fmi2Error);
     # the entry library's short way refuses such a set itself and keeps the instance.
@@ -135,7 +326,7 @@ def _refuse_parameter(name):
                      "fmi2ExitInitializationMode")
 
 
-class CoreSlave(Fmi2Slave):
+class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
     """An FMI 2.0 co-simulation slave over one core.
 
     Subclasses set ``core_class``; everything else comes from its ``SPEC``.
@@ -154,23 +345,23 @@ class CoreSlave(Fmi2Slave):
       ``fatal_error``, which Python code cannot raise; the return value of
       every callback but ``do_step`` is ignored.
 
-    So a step that cannot be taken (non-finite input, non-finite time, a
-    step size that is not finite and > 0 or that would need more than
-    :data:`MAX_INTERNAL_STEPS` internal steps, doStep before
-    exitInitializationMode, an exception inside the core, a Ctrl-C) returns
-    False with an error-level message in the FMI log, and the instance
-    stays usable: for the checks made before the step, its state is
-    unchanged, so a master may retry, or restore a saved state
-    (fmi2SetFMUstate) and retry.  Invalid parameters (or a non-finite start
-    time) make exitInitializationMode raise, after an error-level message
-    naming each parameter and its allowed range.  On Linux the FMU's entry
-    library (``status_guard.c``) turns these into the statuses FMI 2.0
-    means: the refused step into **fmi2Error**, the raise into
-    **fmi2Error** with every later call on that instance refused but
-    fmi2FreeInstance.  pythonfmu passes messages to the logger callback
-    only when the FMU was instantiated with loggingOn = fmi2True (and,
-    after fmi2SetDebugLogging with categories, only those; ours use
-    ``logStatusError``); nothing is printed.
+    So a step that cannot be taken (a non-finite input or result, a
+    non-finite time, a step size that is not finite and > 0 or that would
+    need more than :data:`MAX_INTERNAL_STEPS` internal steps, a time before
+    the end of the last step, doStep before exitInitializationMode or after
+    fmi2Terminate, an exception inside the core, a Ctrl-C) returns False with
+    an error-level message in the FMI log, and the instance stays usable
+    with its state unchanged, so a master may retry, or restore a saved
+    state (fmi2SetFMUstate) and retry.  Invalid parameters (or a non-finite
+    start time) make exitInitializationMode raise, after an error-level
+    message naming each parameter and its allowed range.  On Linux the FMU's
+    entry library (``status_guard.c``) turns these into the statuses FMI 2.0
+    means: the refused step into **fmi2Error**, the raise into **fmi2Error**
+    with every later call on that instance refused but fmi2FreeInstance; it
+    also passes the error-level messages to the host's logger whatever
+    loggingOn says (through ``_error_sink``).  Without it, pythonfmu passes
+    messages only with loggingOn = fmi2True.  Nothing is printed.  See
+    docs/faults.md.
     """
 
     core_class = None
@@ -201,12 +392,47 @@ class CoreSlave(Fmi2Slave):
         # The variables that are fixed once initialised (all types), for the entry library.
         self._parameter_names = [v.name if v.causality == "parameter" else None for v in spec.variables]
         self._real_getters = {}
+        core_class = self.core_class
+        self._step = self._checked_step()
+        # The end of the last step taken: a step must not start before it.  On
+        # its short way the entry library keeps the time itself and sets this
+        # before each call that reads it (fmi2GetFMUstate, a refused step).
+        self._time = 0.0
+        self._terminated = False
+        # The entry library's list for error-level messages, which it passes to
+        # the host's logger whatever loggingOn says (pythonfmu would drop them
+        # when logging is off); None without it: pythonfmu's log queue.
+        self._error_sink = None
+        # Another FMU whose shipped modules have these names but other content
+        # (an edited copy): Python would run whichever was loaded first.
+        # Refused at exitInitializationMode (a failed instantiation crashes some hosts).
+        self._load_problem = _module_collision(kwargs.get("resources"), core_class.__module__.split(".")[0])
         _made.slave = self
+
+    def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
+        sink = self._error_sink
+        if sink is not None and status >= Fmi2Status.error:
+            sink.append(str(msg))
+            return
+        super().log(msg, status, category)
 
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._start_time = float(start_time)
+        self._time = self._start_time
+
+    def terminate(self):
+        self._terminated = True
+
+    def _entry_view(self):
+        """What the entry library mirrors of this instance, after a call that may change it."""
+        if self.core.initialized and self._span_limit is None:
+            self._set_limits()
+        return [self.core.initialized, self._time, self._span_limit or 0.0, self._sampled, self._terminated]
 
     def exit_initialization_mode(self):
+        if self._load_problem is not None:
+            self.log(self._load_problem, Fmi2Status.error)
+            raise RuntimeError(self._load_problem)
         start = self._start_time
         if start - start != 0.0:
             self.log(f"start time {start!r} (fmi2SetupExperiment) is not finite", Fmi2Status.error)
@@ -221,59 +447,171 @@ class CoreSlave(Fmi2Slave):
             self.log(text, Fmi2Status.error)
             raise
         self._set_limits()
+        self._retake()
 
     # Set from the parameters at exitInitializationMode (or at the first step
     # of an instance that was given a state instead).
     _span_limit = None
     _sampled = False
-    _refusal = None  # the core's step_refusal(t, h), if it has one
 
     def _set_limits(self):
         core = self.core
         resolution = getattr(core, "h_max", None) or getattr(core, "Ts", None)
         self._span_limit = MAX_INTERNAL_STEPS * resolution if resolution else sys.float_info.max
         self._sampled = hasattr(core, "_next_sample")
-        self._refusal = getattr(core, "step_refusal", None)
 
     def do_step(self, current_time, step_size):
-        core = self.core
-        try:
-            if not core.initialized:
-                self.log("doStep called before exitInitializationMode: call fmi2SetupExperiment, "
-                         "fmi2EnterInitializationMode and fmi2ExitInitializationMode first", Fmi2Status.error)
-                return False
-            if self._span_limit is None:
-                self._set_limits()
-            if not 0.0 < step_size <= self._span_limit or current_time - current_time != 0.0 \
-                    or (self._sampled and current_time + step_size - core._next_sample > self._span_limit):
-                self.log(self._step_problem(current_time, step_size), Fmi2Status.error)
-                return False
-            bad = core.nonfinite_input()
-            if bad is not None:
-                self.log(f"input {bad[0]} = {bad[1]!r} at t = {current_time!r} is not finite; "
-                         "the step was not taken and the state is unchanged", Fmi2Status.error)
-                return False
-            refusal = self._refusal
-            if refusal is not None:
-                problem = refusal(current_time, step_size)
-                if problem:
-                    self.log(f"{problem}; the step was not taken and the state is unchanged", Fmi2Status.error)
-                    return False
-            core.step(current_time, step_size)
+        """pythonfmu's doStep: every check of the call, then :meth:`_step`.
+
+        The entry library's short way makes the checks of the call itself, in
+        C, and calls :meth:`_step` directly; it comes here only when one of
+        them fails, for the message.
+        """
+        problem = self._call_problem(current_time, step_size)
+        if problem is not None:
+            self.log(problem, Fmi2Status.error)
+            return False
+        if self._step(current_time, step_size):
+            self._time = current_time + step_size
             return True
-        except KeyboardInterrupt:
+        return False
+
+    def _call_problem(self, t, h):
+        """Why doStep(t, h) must be refused before it is tried, or None."""
+        core = self.core
+        if not core.initialized:
+            return ("doStep called before exitInitializationMode: call fmi2SetupExperiment, "
+                    "fmi2EnterInitializationMode and fmi2ExitInitializationMode first")
+        if self._terminated:
+            return f"doStep(t = {t!r}, h = {h!r}) after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow"
+        if self._span_limit is None:
+            self._set_limits()
+        if not 0.0 < h <= self._span_limit or t - t != 0.0 \
+                or (self._sampled and t + h - core._next_sample > self._span_limit):
+            return self._step_problem(t, h)
+        end = self._time
+        if t < end - backward_tolerance(end):
+            return (f"doStep(t = {t!r}, h = {h!r}): the communication point goes back from t = {end!r}, "
+                    "where the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back")
+        return None
+
+    def _checked_step(self):
+        """The function ``_step(t, h)``: take the step; refuse it, with the state unchanged, if its
+        result is not finite.
+
+        The check is one sum over every output, step state and Real input of
+        the core, taken after the step (``Core.snapshot``): finite exactly when
+        they all are.  That tuple is also what a refused step puts back, so an
+        accepted step costs one attrgetter call and one sum.  A closure, since
+        the entry library calls it on every communication step (``core.step``
+        is looked up on each call, so that a core's step can be replaced, as
+        the tests do).
+        """
+        core = self.core
+        numbers = core._numbers
+        step_list = core._step_list
+        # Weakly: the instance holds the closure, which would otherwise hold the
+        # instance in a reference cycle (freed only by the garbage collector).
+        refuse_step = weakref.WeakMethod(self._refuse_step)
+
+        def refuse(t, h, saved, error):
+            return refuse_step()(t, h, saved, error)
+
+        last = None
+
+        def retake():
+            """The state changed otherwise (initialisation, a restored state): snapshot it."""
+            nonlocal last
+            last = core.snapshot()
+
+        if step_list is None:
+            def checked_step(t, h):
+                nonlocal last
+                try:
+                    core.step(t, h)
+                    values = numbers(core)
+                    total = sum(values)
+                    if total - total == 0.0:
+                        last = (values, None)
+                        return True
+                except KeyboardInterrupt as error:
+                    return refuse(t, h, last, error)
+                except Exception as error:
+                    return refuse(t, h, last, error)
+                return refuse(t, h, last, None)
+        else:
+            def checked_step(t, h):
+                nonlocal last
+                try:
+                    core.step(t, h)
+                    values = numbers(core)
+                    items = step_list(core)
+                    total = sum(values) + sum(items)
+                    if total - total == 0.0:
+                        last = (values, items)
+                        return True
+                except KeyboardInterrupt as error:
+                    return refuse(t, h, last, error)
+                except Exception as error:
+                    return refuse(t, h, last, error)
+                return refuse(t, h, last, None)
+        self._retake = retake
+        refusal = getattr(core, "step_refusal", None)
+        if refusal is None:
+            return checked_step
+        # A core that refuses some steps before taking them (the Vehicle below its lowest speed).
+        log_refusal = weakref.WeakMethod(self._log_refusal)
+
+        def refusing_step(t, h):
+            problem = refusal(t, h)
+            if problem:
+                log_refusal()(problem)
+                return False
+            return checked_step(t, h)
+        return refusing_step
+
+    def _log_refusal(self, problem):
+        self.log(f"{problem}; the step was not taken and the state is unchanged", Fmi2Status.error)
+
+    def _refuse_step(self, t, h, saved, error):
+        """Put the state back after a step that failed (``error``) or whose result is not finite."""
+        if error is None:
+            message = self._result_problem(t, h)
+        elif isinstance(error, KeyboardInterrupt):
             # A Ctrl-C that lands in the FMU's Python code (a Python host shares
             # its interpreter): pythonfmu would make it fmi2Fatal and release
             # the instance.  Refuse the step instead; the message starts with
             # "KeyboardInterrupt" so that a Python master can stop as interrupted.
-            self.log(f"KeyboardInterrupt (Ctrl-C) during doStep(t = {current_time!r}, h = {step_size!r}): "
-                     "the step was not completed", Fmi2Status.error)
-            return False
-        except Exception as error:
-            self.log(f"doStep(t = {current_time!r}, h = {step_size!r}) failed: {type(error).__name__}: {error}; "
-                     "the state may be partly updated: restore a saved FMU state before retrying",
-                     Fmi2Status.error)
-            return False
+            message = (f"KeyboardInterrupt (Ctrl-C) during doStep(t = {t!r}, h = {h!r}): "
+                       "the step was not completed; the state is unchanged")
+        else:
+            message = (f"doStep(t = {t!r}, h = {h!r}) failed: {type(error).__name__}: {error}; "
+                       "the step was not taken and the state is unchanged")
+        if saved is not None:
+            self.core.restore_step(saved)
+        self.log(message, Fmi2Status.error)
+        return False
+
+    def _result_problem(self, t, h):
+        """Why the result of the step just taken is refused (called only when it is)."""
+        core = self.core
+        bad = core.nonfinite_input()
+        if bad is not None:
+            return (f"input {bad[0]} = {bad[1]!r} at t = {t!r} is not finite; "
+                    "the step was not taken and the state is unchanged")
+        values = [(name, getattr(core, name)) for name in core._RESTORED + tuple(core._STEP_LISTS)]
+        for attribute, kind in core._INNER_CORES:
+            inner = getattr(core, attribute)
+            values += [(f"{attribute}.{name}", getattr(inner, name))
+                       for name in kind._RESTORED + tuple(kind._STEP_LISTS)]
+        for name, value in values:
+            items = value if isinstance(value, list) else (value,)
+            if any(isinstance(x, float) and not math.isfinite(x) for x in items):
+                return (f"doStep(t = {t!r}, h = {h!r}): the result is not finite ({name} = {value!r}): "
+                        "an input or a parameter is too large for this model; "
+                        "the step was not taken and the state is unchanged")
+        return (f"doStep(t = {t!r}, h = {h!r}): the result is too large (its values add up beyond "
+                f"{sys.float_info.max:g}); the step was not taken and the state is unchanged")
 
     def _step_problem(self, t, h):
         """Why doStep(t, h) is refused (called only when it is)."""
@@ -321,6 +659,10 @@ class CoreSlave(Fmi2Slave):
 
     def set_real(self, vrs, values):
         core = self.core
+        if self._terminated:
+            self.log("fmi2SetReal after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow",
+                     Fmi2Status.error)
+            raise ValueError("fmi2SetReal after fmi2Terminate")
         names = self._settable_real_names
         fixed = self._parameter_names if core.initialized else ()
         for vr, value in zip(vrs, values):
@@ -334,11 +676,57 @@ class CoreSlave(Fmi2Slave):
             setattr(core, name, value)
 
     def _get_fmu_state(self):
-        return {"core": self.core.get_state(), "start_time": self._start_time}
+        return {"model": self.core_class.SPEC.model_name, "core": self.core.get_state(),
+                "start_time": self._start_time, "time": self._time, "terminated": self._terminated}
 
     def _set_fmu_state(self, state):
+        problem = self._state_problem(state)
+        if problem is not None:
+            self.log(problem, Fmi2Status.error)
+            raise ValueError(problem)
         self.core.set_state(state["core"])
         self._start_time = state["start_time"]
+        self._time = state["time"]
+        self._terminated = state["terminated"]
+        self._span_limit = None  # from the restored parameters, at the next step
+        if self.core.initialized:
+            self._retake()
+
+    @classmethod
+    def _fmu_state_from_bytes(cls, data):
+        problem = cls._serialized_state_problem(data)
+        if problem is not None:
+            raise ValueError(problem)
+        return json.loads(data.decode("utf-8"))
+
+    @classmethod
+    def _serialized_state_problem(cls, data):
+        """Why serialized state bytes cannot be restored into this model, or None."""
+        try:
+            state = json.loads(bytes(data).decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as error:
+            return f"fmi2DeSerializeFMUstate: the bytes are not a serialized FMU state ({error})"
+        return cls._state_problem(state)
+
+    @classmethod
+    def _state_problem(cls, state):
+        """Why ``state`` (from _get_fmu_state, perhaps via JSON) is not a valid state of this model, or None.
+
+        Checks the model, every key and the type of every value against a
+        state of a fresh core (before and after initialisation), that every
+        number is finite, and, for an initialised state, the parameter ranges.
+        """
+        where = "FMU state"
+        model = cls.core_class.SPEC.model_name
+        if not isinstance(state, dict):
+            return f"{where}: not a state of {model} (a {type(state).__name__}, not a dict)"
+        if state.get("model") != model:
+            return f"{where}: a state of {state.get('model')!r}, not of {model}"
+        top = {"model": str, "core": dict, "start_time": float, "time": float, "terminated": bool}
+        problem = _shape_problem(where, state, top)
+        if problem is not None:
+            return problem
+        return _core_state_problem(f"{where} of {model}", cls.core_class, state["core"])
 
     def to_xml(self, model_options=dict()):
         root = super().to_xml(model_options)

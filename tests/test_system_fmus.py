@@ -183,6 +183,7 @@ def test_system_and_vehicle_fmu_state_restores_and_serialises(extracted, instanc
         state = a.fmu.getFMUstate()
         serialized = a.fmu.serializeFMUstate(state)
         expected = drive(a, 100, 200)
+        a.fmu.setFMUstate(state)  # a communication point may go back only through a restored state
         drive(a, 100, 150, flip=-2.0)  # elsewhere
         a.fmu.setFMUstate(state)
         assert drive(a, 100, 200) == expected

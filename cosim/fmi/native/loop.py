@@ -46,7 +46,8 @@ class _Loop(ctypes.Structure):
                 ("start_time", ctypes.c_double), ("stop_time", ctypes.c_double), ("step", ctypes.c_double),
                 ("n_steps", ctypes.c_long), ("every", ctypes.c_long), ("n_record", ctypes.c_size_t),
                 ("record_slots", _c_long_p), ("whole", ctypes.c_int), ("n_watched", ctypes.c_size_t),
-                ("watched_slots", _c_long_p), ("limits", _c_double_p)]
+                ("watched_slots", _c_long_p), ("limits", _c_double_p), ("n_traced", ctypes.c_size_t),
+                ("traced_slots", _c_long_p)]
 
 
 class _Result(ctypes.Structure):
@@ -99,7 +100,7 @@ def is_native(component):
 
 
 def native_advance(master, values, slots, readers, start_time, stop_time, step, n_steps, every, record_slots,
-                   watched, rows, traced, failed_at):
+                   watched, rows, traced, failed_at, traced_slots=()):
     """The C ``advance(first, last)`` for ``master``'s run, or None when it does not apply.
 
     The arguments are those of ``Master._compile_loop``.
@@ -170,6 +171,8 @@ def native_advance(master, values, slots, readers, start_time, stop_time, step, 
     limits = (ctypes.c_double * max(1, len(watched)))(*[limit for _, _, limit in watched])
     keep.append(limits)
     loop.limits = ctypes.cast(limits, _c_double_p)
+    loop.n_traced = len(traced_slots)
+    loop.traced_slots = longs(list(traced_slots))
     width = 1 + (n_values if record_slots is None else len(record_slots))
     result = _Result()
     buffers = {}
@@ -180,7 +183,7 @@ def native_advance(master, values, slots, readers, start_time, stop_time, step, 
     def scratch(n_rows):
         if buffers.get("rows") is None or len(buffers["rows"]) < n_rows * width:
             buffers["rows"] = array("d", bytes(8 * max(1, n_rows * width)))
-            buffers["traced"] = array("d", bytes(8 * max(1, n_rows * len(watched))))
+            buffers["traced"] = array("d", bytes(8 * max(1, n_rows * len(traced_slots))))
         return buffers["rows"], buffers["traced"]
 
     def advance(first, last):

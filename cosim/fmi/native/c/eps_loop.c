@@ -7,7 +7,7 @@
  * h = step (the last: stop - t); per component, in Gauss-Seidel order
  * fmi2SetReal of its inputs from the signal array, fmi2DoStep(t, h),
  * fmi2GetReal of its outputs into the array (Jacobi: all sets, all steps,
- * all gets); the watched signals traced; a plain sum of the signals tested
+ * all gets); the traced signals appended; a plain sum of the signals tested
  * for NaN/inf and the watched ones against their limits; the recorded row
  * appended.  So its results are those of the Python loop bit for bit.
  *
@@ -52,6 +52,8 @@ typedef struct EpsLoop {
     size_t n_watched;
     const long *watched_slots;
     const double *limits;
+    size_t n_traced; /* signals appended to traced after every step */
+    const long *traced_slots;
 } EpsLoop;
 
 /* What stopped the block (the return value of eps_loop_advance). */
@@ -135,8 +137,8 @@ EPS_LOOP_EXPORT int eps_loop_advance(const EpsLoop *loop, long first, long last,
                 if ((status = get_outputs(loop, &loop->components[k])) > fmi2Warning)
                     FAIL(k, CALL_GET_REAL, status);
         }
-        for (j = 0; j < loop->n_watched; j++)
-            traced[result->n_traced++] = values[loop->watched_slots[j]];
+        for (j = 0; j < loop->n_traced; j++)
+            traced[result->n_traced++] = values[loop->traced_slots[j]];
         total = 0.0;
         for (j = 0; j < loop->n_values; j++)
             total += values[j];
