@@ -78,7 +78,7 @@ OVERFLOWING_INPUTS = {
 @pytest.mark.parametrize("instance", INSTANCES)
 def test_native_finite_input_with_a_nonfinite_result_is_refused_not_answered_with_nan(fmus, instance):
     """The pythonfmu FMUs step to inf/NaN and say fmi2OK here; the native ones refuse the step."""
-    params = {"tire": {"mode": 2}, "controller": {"tau_a_max": 1e308}}.get(instance, {})
+    params = {"tire": {"mode": 2}, "controller": {"tau_a_max": 1e12}}.get(instance, {})
     core = CORES[instance](**params)
     core.initialize(0.0)
     for name, value in OVERFLOWING_INPUTS[instance].items():
@@ -176,11 +176,14 @@ def test_native_driver_reads_tables_as_pythons_float_does(fmus, table):
     fmu.free()
 
 
-def test_native_finite_parameters_with_a_nonfinite_initial_output_are_refused(fmus):
-    fmu = make(fmus, "plant")
-    assert fmu.init({"K": 1e308, "theta_1_start": 10.0, "theta_2_start": -10.0}) == ERROR
+def test_native_finite_start_values_with_a_nonfinite_initial_output_are_refused(fmus):
+    core = CORES["tire"](mode=2, theta_2=1e308)
+    core.initialize(0.0)
+    assert math.isinf(core.tau_l)  # the core computes it
+    fmu = make(fmus, "tire")
+    assert fmu.init({"mode": 2, "theta_2": 1e308}) == ERROR
     (message,) = fmu.errors()
-    assert "give the initial output tau_s = inf" in message
+    assert "give a non-finite initial output" in message
     fmu.free()
 
 
