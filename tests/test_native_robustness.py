@@ -77,7 +77,7 @@ OVERFLOWING_INPUTS = {
 
 @pytest.mark.parametrize("instance", INSTANCES)
 def test_native_finite_input_with_a_nonfinite_result_is_refused_not_answered_with_nan(fmus, instance):
-    """The pythonfmu FMUs step to inf/NaN and say fmi2OK here; the native ones refuse the step."""
+    """The core steps to inf/NaN here; the native FMU refuses the step and keeps its state."""
     params = {"tire": {"mode": 2}, "controller": {"tau_a_max": 1e12}}.get(instance, {})
     core = CORES[instance](**params)
     core.initialize(0.0)
