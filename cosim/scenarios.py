@@ -285,7 +285,7 @@ def check_parameters(parameters):
 
 
 def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=None, algorithm="gauss-seidel",
-                 inputs=None, components=None, system=False):
+                 inputs=None, components=None, system=False, native=False):
     """The :class:`~cosim.master.Master` of the EPS loop for one run.
 
     Parameters
@@ -305,6 +305,8 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
     system : bool
         EpsSystem (instance ``system``) in place of the controller and the
         plant; then ``plant`` or ``controller`` in ``fmus`` means ``system``.
+    native : bool
+        The FMUs not given a path are the native (C source-code) ones, not the pythonfmu ones.
     """
     wiring = layout(scenario, system)
     given = dict(components or {})
@@ -315,10 +317,18 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
         raise ConfigurationError(f"unknown FMU instance(s) {', '.join(sorted(unknown))} for this run; "
                                  f"instances: {', '.join(wiring.order)}")
     if fmus and (fmu_paths is None or not fmus <= set(fmu_paths)):
-        from .build import ensure_fmus
+        if native:
+            from .fmi.native import ensure_native_fmus as ensure_fmus
+        else:
+            from .build import ensure_fmus
 
         # The FMUs built from this checkout, for the instances not given a path.
         fmu_paths = {**ensure_fmus(), **(fmu_paths or {})}
+        missing = sorted(fmus - set(fmu_paths))
+        if native and missing:
+            raise ConfigurationError(f"no native FMU of {', '.join(missing)}: the native FMUs are "
+                                     f"{', '.join(sorted(set(fmu_paths)))} (run {', '.join(missing)} as pythonfmu "
+                                     "FMUs, without --native)")
     built = {}
     components = built
     try:
@@ -492,7 +502,7 @@ def controller_title(sections, label="custom"):
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
                  algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
                  output_interval=None, quiet=True, progress=None, system=False, output_format="csv", plot=True,
-                 finish=True, keep=None):
+                 finish=True, keep=None, native=False):
     """Run a named scenario of the EPS loop.
 
     Parameters
@@ -539,6 +549,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         Keep the recorded rows in memory (``result.data``) even for a long
         run; by default a long run streamed to a file reads them back from
         it when asked for (see :meth:`cosim.master.Master.run`).
+    native : bool
+        The FMUs are the native (C source-code) ones built from this checkout.
 
     Returns
     -------
@@ -575,7 +587,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     if progress is None and not quiet:
         progress = ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm,
-                          system=system)
+                          system=system, native=native)
     # Only now, with the system wired and checked, is the output folder taken.
     files = prepare_output(out_dir, master, output_format)
     if not plot or not _can_plot():  # without matplotlib: no figure, said once

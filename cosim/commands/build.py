@@ -1,10 +1,17 @@
-"""Build the FMUs (EpsPlant, EpsController, TireLoad, Driver, EpsSystem, Vehicle) and validate each with fmpy."""
+"""Build the FMUs (EpsPlant, EpsController, TireLoad, Driver, EpsSystem, Vehicle) and validate each with fmpy.
 
-HELP = "build and validate the six FMUs"
+``--native`` builds them as FMI 2.0 source-code FMUs in C instead: their C
+sources under ``sources/`` and a binary for this machine compiled from
+them, no Python needed where they run.
+"""
+
+HELP = "build and validate the six FMUs (--native: as C source-code FMUs that need no Python)"
 
 
 def add_arguments(parser):
-    parser.add_argument("--out", default="dist", help="output folder (default: dist)")
+    parser.add_argument("--out", help="output folder (default: dist, with --native dist/native)")
+    parser.add_argument("--native", action="store_true",
+                        help="build the native FMUs: C99 sources and a compiled binary, no Python inside")
 
 
 def run(args):
@@ -12,12 +19,17 @@ def run(args):
     import warnings
 
     from ..build import BuildError, NoCompilerWarning, build_all
+    from ..fmi.native import NativeBuildError
+    from ..fmi.native import build_all as build_native
 
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", NoCompilerWarning)
-            built = build_all(args.out, check=True)
-    except BuildError as error:
+            if args.native:
+                built = build_native(args.out or "dist/native", check=True)
+            else:
+                built = build_all(args.out or "dist", check=True)
+    except (BuildError, NativeBuildError) as error:
         raise RuntimeError(str(error)) from None
     for warning in caught:
         if issubclass(warning.category, NoCompilerWarning):

@@ -32,6 +32,9 @@ def add_arguments(parser):
     parser.add_argument("--system", action="store_true",
                         help="EpsSystem (controller and plant in one FMU, stepped inside at Ts) in place of the "
                              "separate controller and plant, as run --system")
+    parser.add_argument("--native", action="store_true",
+                        help="put the native FMUs (C source-code FMUs, no Python inside) in the SSP instead of "
+                             "the pythonfmu ones")
 
 
 def run(args):
@@ -51,8 +54,14 @@ def run(args):
         ((_, sections),) = cascades_from_args(args)
     params = parse_params(args.param)
     try:
+        fmu_paths = None
+        if args.native:
+            from ..fmi.native import ensure_native_fmus
+
+            fmu_paths = ensure_native_fmus()
         path = export_ssp(args.out, scenario=args.scenario, sections=sections, controller=args.controller,
-                          params=params, stop_time=args.stop_time, step=args.step, system=args.system)
+                          params=params, stop_time=args.stop_time, step=args.step, system=args.system,
+                          fmu_paths=fmu_paths)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
     from ..build import ALL_FMU_MODELS
@@ -62,7 +71,7 @@ def run(args):
     preset = SCENARIOS[args.scenario]
     wiring = layout(preset, args.system)
     instances = ", ".join(instance for instance in ALL_FMU_MODELS if instance in wiring.order)
-    print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances})")
+    print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances})" + (", native FMUs" if args.native else ""))
     if not args.system and wiring.load == "tire":
         cascade = sections or (TABLE_IV[args.controller] if args.controller else None)
         print(step_limit_statement(resolve_parameters(preset, cascade, params), preset.v_car))

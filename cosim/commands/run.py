@@ -2,7 +2,8 @@
 
 Scenarios: parking (paper Sec. IV-B, Figs. 11-14) and driving.  The
 controller and the plant run as FMUs built from this checkout; the tire and
-the driver as plain-Python cores (``--fmu-all``: as FMUs too).  Writes
+the driver as plain-Python cores (``--fmu-all``: as FMUs too); ``--native``
+takes the FMUs from the native set (C, no Python inside).  Writes
 DIR/result.csv (fmpy CSV, written as the run goes; or result.mat or
 result.parquet with --format), DIR/tau_s.png and DIR/summary.json; they
 replace the earlier ones in DIR when the run ends, and a second run into a
@@ -63,6 +64,9 @@ def add_arguments(parser):
                              "separate controller and plant; default step 1 ms")
     parser.add_argument("--fmu-all", action="store_true",
                         help="run the load (tire or vehicle) and the driver as FMUs too")
+    parser.add_argument("--native", action="store_true",
+                        help="run the FMUs from the native set (C source-code FMUs, no Python inside) instead "
+                             "of the pythonfmu ones")
     parser.add_argument("--cores", action="store_true",
                         help="run every component as a plain-Python core (no FMI), for comparison")
     parser.add_argument("--fmu", action="append", default=[], metavar="INSTANCE=PATH",
@@ -110,7 +114,8 @@ def _run(args):
                                  "kind ([instances.NAME] kind = ...; override one with --fmu INSTANCE=PATH)")
     if args.ssp is not None:
         for given, option in ((args.controller is not None or args.section, "--controller/--section"),
-                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores"), (args.system, "--system")):
+                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores"), (args.system, "--system"),
+                              (args.native, "--native")):
             if given:
                 raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
                                  "(override parameters with --param)")
@@ -118,6 +123,8 @@ def _run(args):
             raise UsageError(f"--format {args.format} is not available with --ssp: an SSP run writes CSV")
     if args.fmu_all and args.cores:
         raise UsageError("give --fmu-all or --cores, not both")
+    if args.native and args.cores:
+        raise UsageError("give --native or --cores, not both")
     fmu_paths = _parse_fmu_options(args.fmu)
     if fmu_paths and (args.ssp is not None or args.cores):
         raise UsageError("--fmu does not apply to " + ("--ssp (the SSP names its FMUs)" if args.ssp is not None
@@ -180,7 +187,7 @@ def _run(args):
                                   stop_time=args.stop_time, step=args.step, algorithm=algorithm, fmus=fmus,
                                   fmu_paths=fmu_paths or None, out_dir=args.out,
                                   output_interval=output_interval, quiet=args.quiet, system=args.system,
-                                  output_format=args.format, plot=not args.no_plot, finish=False)
+                                  native=args.native, output_format=args.format, plot=not args.no_plot, finish=False)
             finish = result
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
