@@ -68,7 +68,7 @@ __all__ = [
 
 #: What an instance runs as: a plain-Python core, the pythonfmu FMU built
 #: from this checkout, or the FMU file given as ``path``.
-KINDS = ("core", "pythonfmu", "fmu")
+KINDS = ("core", "pythonfmu", "native", "fmu")
 
 #: Each instance's kind when the file does not say (as ``eps-cosim run`` without options).
 DEFAULT_KINDS = {"plant": "pythonfmu", "controller": "pythonfmu", "tire": "core", "vehicle": "core", "driver": "core"}
@@ -142,6 +142,17 @@ class ScenarioFile:
         """The instances that run as FMUs, in stepping order."""
         order = ("driver", self.scenario.load) + GAUSS_SEIDEL_ORDER[2:]
         return tuple(instance for instance in order if self.kinds.get(instance, "core") != "core")
+
+    def all_fmu_paths(self, overrides=None):
+        """``{instance: path}`` of every FMU given by path: the file's kind ``fmu``, the native
+        FMUs (built on demand) for kind ``native``, then ``overrides`` (``--fmu INSTANCE=PATH``)."""
+        paths = dict(self.fmu_paths)
+        if any(kind == "native" for kind in self.kinds.values()):
+            from .fmi.native import ensure_native_fmus
+
+            native = ensure_native_fmus()
+            paths.update({instance: native[instance] for instance, kind in self.kinds.items() if kind == "native"})
+        return {**paths, **(overrides or {})}
 
 
 # --- reading ---------------------------------------------------------------------------------------
@@ -616,7 +627,7 @@ def run(source, fmu_paths=None, algorithm=None, output_interval=None, **options)
     from .scenarios import run_scenario
 
     found = source if isinstance(source, ScenarioFile) else load(source)
-    fmu_paths = {**found.fmu_paths, **(fmu_paths or {})}
+    fmu_paths = found.all_fmu_paths(fmu_paths)
     fmus = found.fmus + tuple(instance for instance in fmu_paths if instance not in found.fmus)
     return run_scenario(found.scenario, fmus=fmus, fmu_paths=fmu_paths or None,
                         algorithm=algorithm or found.algorithm,

@@ -118,6 +118,18 @@ def test_tire_instance_is_refused_with_a_vehicle_load(capsys, tmp_path):
     assert "instances.tire: unknown instance; instances: plant, controller, vehicle, driver" in line
 
 
+def test_native_kind_runs_the_native_fmus_with_the_same_results(capsys, tmp_path):
+    text = run_cli(capsys, ["scenarios", "--show", "parking"])
+    pythonfmu = write(tmp_path, text, "pythonfmu.toml")
+    native = write(tmp_path, text.replace('kind = "pythonfmu"', 'kind = "native"'), "native.toml")
+    assert 'kind = "native"' in native.read_text()
+    for path, out in ((pythonfmu, "a"), (native, "b")):
+        run_cli(capsys, ["run", "--scenario-file", str(path), "--stop-time", "0.2", "--out", str(tmp_path / out),
+                         "--quiet", "--no-plot"])
+    assert (tmp_path / "a" / "result.csv").read_bytes() == (tmp_path / "b" / "result.csv").read_bytes()
+    assert loads(native.read_text()).kinds["plant"] == "native"
+
+
 # --- what a file sets --------------------------------------------------------------------------------------
 
 def test_degrees_and_radians_give_the_same_driver_parameters():

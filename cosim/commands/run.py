@@ -156,7 +156,7 @@ def _run(args):
         except ScenarioFileError as error:
             raise UsageError(str(error)) from None
         scenario, fmus = found.scenario, found.fmus
-        fmu_paths = {**found.fmu_paths, **fmu_paths}
+        fmu_paths = found.all_fmu_paths(fmu_paths)
         algorithm = args.algorithm or found.algorithm
         output_interval = output_interval if output_interval is not None else found.output_interval
     fmus = fmus + tuple(instance for instance in fmu_paths if instance not in fmus)
