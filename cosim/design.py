@@ -1105,7 +1105,6 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
 
     best_u = None
     done_rounds = 0
-    every = np.arange(len(rows))
     for done_rounds in range(1, int(rounds) + 1):
         objective = objective_for(carried)
         result = differential_evolution(

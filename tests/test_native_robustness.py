@@ -87,7 +87,6 @@ def test_native_finite_input_with_a_nonfinite_result_is_refused_not_answered_wit
     assert not all(math.isfinite(getattr(core, v.name)) for v in core.SPEC.outputs)  # the core does overflow
     fmu = make(fmus, instance)
     assert fmu.init(params) == OK
-    before = fmu.state_bytes()
     assert fmu.set_real(OVERFLOWING_INPUTS[instance]) == OK
     assert fmu.step(0.0, H) == ERROR
     (message,) = fmu.errors()

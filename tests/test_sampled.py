@@ -4,7 +4,6 @@ Checked against co-simulation (the cores, as the master runs them), not against 
 """
 
 import json
-import math
 
 import numpy as np
 import pytest
