@@ -17,7 +17,12 @@ __all__ = [
     "parse_params",
     "add_cascade_arguments",
     "cascades_from_args",
+    "MAX_STEPS",
+    "step_count_problem",
 ]
+
+#: At most this many communication steps in one co-simulation (checked before anything runs).
+MAX_STEPS = 10**8
 
 
 class UsageError(Exception):
@@ -33,6 +38,21 @@ def positive_number(text, what, unit=""):
     if not math.isfinite(value) or value <= 0.0:
         raise UsageError(f"{what} {text!r} must be a finite number > 0" + (f" ({unit})" if unit else ""))
     return value
+
+
+def step_count_problem(stop_time, step, start_time=0.0):
+    """Why ``(stop_time - start_time) / step`` steps cannot be run, or ``None`` when they can.
+
+    More than :data:`MAX_STEPS` steps (or a count that is not finite) is refused.
+    """
+    try:
+        steps = (float(stop_time) - float(start_time)) / float(step)
+    except (ZeroDivisionError, OverflowError):
+        steps = math.inf
+    if not steps <= MAX_STEPS:
+        return (f"{stop_time:g} s in steps of {step:g} s would be {steps:.3g} steps; at most {MAX_STEPS:.0e} "
+                "are allowed")
+    return None
 
 
 def parse_section(text):

@@ -262,6 +262,8 @@ def test_cli_text_and_options(capsys):
     (["--b", "-1"], "must be >= 0"),
     (["--p-min", "0"], "must be > 0"),
     (["--p-min", "100", "--p-max", "50"], "must be above"),
+    (["--p-min", "1e-308"], "--p-min 1e-308 and --p-max 1000.0 must lie in"),
+    (["--p-max", "1e308"], "must lie in [0.001, 1e6] rad/s"),
     (["--hinf-max", "1.2"], "must be <= 1"),
     (["--seed", "1.5"], "is not an integer"),
     (["--kv", "0"], "must be > 0"),

@@ -91,6 +91,8 @@ def settings_from_args(args):
     }
     if settings["a"] == 0.0 and settings["b"] == 0.0:
         raise UsageError("--a and --b are both 0: nothing to maximise")
+    if not (1e-3 <= settings["p_min"] and settings["p_max"] <= 1e6):  # the frequency grid spans p_min/100..p_max*1e3
+        raise UsageError(f"--p-min {args.p_min} and --p-max {args.p_max} must lie in [0.001, 1e6] rad/s")
     if not settings["p_max"] > settings["p_min"]:
         raise UsageError(f"--p-max {args.p_max} must be above --p-min {args.p_min}")
     if settings["hinf_max"] > 1.0:

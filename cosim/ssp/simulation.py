@@ -158,6 +158,12 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         if step is None:
             raise ConfigurationError(f"{system.path}: no step (osp:FixedStepAlgorithm baseStepSize in "
                                      "ssd:DefaultExperiment); give a step")
+        from ..cliargs import step_count_problem
+
+        problem = step_count_problem(stop_time, step, system.start_time or 0.0)
+        if problem:
+            raise ConfigurationError(f"{system.path}: the stop time and step (baseStepSize in the file, or "
+                                     f"--stop-time and --step): {problem}")
         sections = _sections(system, params)
         label = next((number for number, cascade in TABLE_IV.items()
                       if [tuple(map(float, s)) for s in cascade] == sections), "custom")

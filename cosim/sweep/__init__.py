@@ -21,7 +21,7 @@ summary
 from .evaluate import FmuBundle, evaluate_samples, worker_stats
 from .execution import SweepResult, auto_batch_size, run_sweep
 from .spec import (ANALYSIS_COLUMNS, COSIM_COLUMNS, LINEAR_PARAMETERS, METHODS, SCENARIO, SPREADABLE, Spread,
-                   SweepError, SweepSpec, code_fingerprint, generate_samples, parse_spread)
+                   Sampler, SweepError, SweepSpec, code_fingerprint, generate_samples, parse_spread)
 from .store import read_samples
 from .summary import plot_sweep, summarize
 
@@ -37,6 +37,7 @@ __all__ = [
     "SweepSpec",
     "parse_spread",
     "generate_samples",
+    "Sampler",
     "evaluate_samples",
     "FmuBundle",
     "SweepResult",

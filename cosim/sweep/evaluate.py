@@ -159,6 +159,16 @@ def _fmu_instances(paths, reuse=True):
                 _POOL.setdefault(key, []).append(fmus)
 
 
+def close_pool():
+    """Free this process's pooled FMU instances (after a sweep run in the client's own process)."""
+    with _POOL_LOCK:
+        pooled = [fmus for free in _POOL.values() for fmus in free]
+        _POOL.clear()
+    for fmus in pooled:
+        for fmu in fmus.values():
+            fmu.close()
+
+
 def _num(value):
     return None if value is None else float(value)
 

@@ -12,14 +12,13 @@ import json
 import logging
 import math
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .evaluate import FmuBundle, evaluate_samples
-from .spec import SweepError, SweepSpec, code_fingerprint, generate_samples
+from .spec import Sampler, SweepError, SweepSpec, code_fingerprint
 from .store import _SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder
 from .summary import _jsonable, plot_sweep, summarize
 
@@ -48,34 +47,23 @@ def auto_batch_size(spec, workers, todo):
     return max(1, min(by_time, by_balance))
 
 
-class _Progress:
-    """One line on stderr, only on a terminal."""
+#: A local sweep whose cars take at most this long one after the other runs in this process:
+#: starting and stopping a cluster of worker processes costs about 1.5-2.5 s.
+IN_PROCESS_SECONDS = 3.0
 
-    def __init__(self, total, done, enabled):
-        self.total, self.done = total, done
-        self.start_done = done
-        self.enabled = enabled and sys.stderr.isatty()
-        self.start = time.perf_counter()
-        self.update(0)
+#: Seconds allowed for connecting to a scheduler (``--scheduler``), unless ``timeout`` is shorter.
+CONNECT_TIMEOUT = 20.0
 
-    def update(self, n):
-        self.done += n
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.start
-        new = self.done - self.start_done
-        rate = new / elapsed if elapsed > 0 and new else 0.0
-        eta = f", {(self.total - self.done) / rate:.0f} s left" if rate and self.done < self.total else ""
-        width = 30
-        filled = int(width * self.done / max(1, self.total))
-        sys.stderr.write(f"\rsweep [{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} samples, "
-                         f"{elapsed:.0f} s{eta}   ")
-        sys.stderr.flush()
 
-    def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+def _progress(spec, done, enabled):
+    from ..progress import bar
+
+    return bar(spec.samples, "sweep", unit="car", initial=done, quiet=not enabled)
+
+
+def estimated_seconds(spec, samples):
+    """Seconds ``samples`` cars take one after the other (2-core development machine)."""
+    return samples * (0.015 + (0.45 * spec.effective_stop_time if spec.cosim else 0.0))
 
 
 @dataclass
@@ -118,22 +106,52 @@ class SweepResult:
         return self.summary.get("files", {})
 
 
-def _start_client(scheduler, workers):
+def _connect(scheduler, timeout, reason=None):
+    """A client of the scheduler at ``scheduler``, or SweepError within ``timeout`` seconds.
+
+    Dask's own ``timeout`` does not cover a peer that accepts the connection
+    but never answers the handshake, so the connection is made in a thread
+    that is abandoned (it is a daemon) if it has not succeeded in time.
+    """
+    from dask.distributed import Client
+
+    found = {}
+
+    def connect():
+        try:
+            found["client"] = Client(scheduler, timeout=f"{timeout}s")
+        except BaseException as error:  # reported by the caller
+            found["error"] = error
+
+    thread = threading.Thread(target=connect, name="eps-cosim-connect", daemon=True)
+    thread.start()
+    thread.join(timeout)
+    if "client" in found:
+        return found["client"]
+    if "error" in found:
+        error = found["error"]
+        raise SweepError(f"--scheduler {scheduler}: cannot connect to the Dask scheduler at {scheduler}: "
+                         f"{error}") from None
+    raise SweepError(f"--scheduler {scheduler}: cannot connect to the Dask scheduler at {scheduler}: "
+                     f"{reason or f'no answer within {timeout:g} s'}")
+
+
+def _start_client(scheduler, workers, timeout=None, total=None):
+    """A client (and the local cluster it owns, or None); ``timeout``: seconds left of ``total``."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler is not None:
-        try:
-            client = Client(scheduler, timeout="20s")
-        except Exception as error:
-            raise RuntimeError(f"cannot connect to the Dask scheduler at {scheduler}: {error}") from None
-        return client, None
+        if timeout is not None and timeout < CONNECT_TIMEOUT:
+            return _connect(scheduler, timeout, f"no answer before the --timeout of {total:g} s"), None
+        return _connect(scheduler, CONNECT_TIMEOUT), None
     # The worker processes inherit an ignored SIGINT, so that Ctrl-C in a terminal (sent to the
     # whole process group) interrupts only this client, which then shuts the cluster down.
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
+        # The dashboard on a free port (":0"), not 8787 with a warning when that one is taken.
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=":0", silence_logs=logging.ERROR)
     finally:
         if main:
             signal.signal(signal.SIGINT, previous)
@@ -145,8 +163,123 @@ def _start_client(scheduler, workers):
     return client, cluster
 
 
+def _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline):
+    """Evaluate the cars one after the other in this process; returns (rows, status)."""
+    from ..build import ensure_fmus
+    from .evaluate import close_pool
+
+    paths = ensure_fmus() if spec.cosim else None
+    rows = []
+    try:
+        for i in todo[:wanted]:
+            if deadline is not None and time.monotonic() >= deadline:
+                return rows, "timeout"
+            found = evaluate_samples(spec, [i], sampler([i]), fmu_paths=paths, reuse=reuse)
+            appender.write(found)
+            rows.extend(found)
+            bar.update(len(found))
+    finally:
+        close_pool()
+    return rows, None
+
+
+def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, client, scheduler, workers,
+                 batch_size, failures, timeout):
+    """Evaluate the cars on a cluster, a few batches ahead of the results; returns (rows, status)."""
+    from dask.distributed import as_completed
+
+    bundle = None
+    if spec.cosim:
+        from ..build import ensure_fmus
+
+        bundle = FmuBundle.from_paths(ensure_fmus())
+    own_client = cluster = None
+    futures, rows = [], []
+    remaining = None if deadline is None else max(0.001, deadline - time.monotonic())
+    try:
+        own_client, cluster = ((client, None) if client is not None
+                               else _start_client(scheduler, workers, remaining, timeout))
+        if client is None and scheduler is not None:
+            wait = 60.0 if deadline is None else max(0.001, min(60.0, deadline - time.monotonic()))
+            try:
+                own_client.wait_for_workers(1, timeout=wait)
+            except TimeoutError:
+                raise RuntimeError(f"no worker joined the Dask cluster at {scheduler} within {wait:g} s") from None
+        nthreads = sum(own_client.nthreads().values()) or 1
+        size = batch_size or auto_batch_size(spec, nthreads, wanted)
+        shipped = own_client.scatter(bundle, broadcast=True, hash=False) if bundle is not None else None
+        fingerprint = code_fingerprint()
+        # Batches are submitted a few per worker ahead of the results, so that the work, the
+        # memory and the task graph follow the cars computed (--limit), not the cars of the sweep.
+        ahead = 2 * nthreads
+        batches = iter(range(0, len(todo), size))
+
+        def submit():
+            k = next(batches, None)
+            if k is None:
+                return None
+            indices = todo[k:k + size]
+            future = own_client.submit(_run_batch, spec, indices, sampler(indices), shipped, fingerprint,
+                                       reuse, pure=False)
+            futures.append(future)
+            return future
+
+        pending = as_completed([f for f in (submit() for _ in range(ahead)) if f is not None])
+        try:
+            while True:
+                left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                try:
+                    future = _next(pending, left)
+                except StopIteration:
+                    break
+                try:
+                    found = future.result()
+                except Exception as error:
+                    failures.append(f"{type(error).__name__}: {error}")
+                    found = None
+                finally:
+                    future.release()
+                if found is not None:
+                    found = found[:wanted - len(rows)]
+                    appender.write(found)
+                    rows.extend(found)
+                    bar.update(len(found))
+                    if len(rows) >= wanted:
+                        break
+                if len(rows) + size * pending.count() < wanted:
+                    nxt = submit()
+                    if nxt is not None:
+                        pending.add(nxt)
+        except TimeoutError:
+            return rows, "timeout"
+    finally:
+        for future in futures:
+            if not future.done():
+                future.cancel()
+        if client is None and own_client is not None:
+            own_client.close()
+        if cluster is not None:
+            cluster.close()
+    return rows, None
+
+
+def _next(pending, timeout):
+    """The next finished future of ``pending`` (an ``as_completed``), TimeoutError after ``timeout`` s."""
+    if pending.is_empty():
+        raise StopIteration
+    if timeout is None:
+        return next(pending)
+    deadline = time.monotonic() + timeout
+    while True:
+        if pending.has_ready():
+            return next(pending)
+        if time.monotonic() >= deadline:
+            raise TimeoutError
+        time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+
+
 def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=None, fresh=False,
-              limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None):
+              limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None, in_process=None):
     """Run (or resume) a sweep on Dask, streaming the samples to ``out_dir/samples.csv``.
 
     Parameters
@@ -179,14 +312,21 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     worst : int
         Worst cases listed per criterion in the summary.
     timeout : float, optional
-        Seconds to wait for the samples; then the sweep stops with status
-        ``"timeout"`` (finished samples stay in the file).
+        Seconds to wait for the samples (connecting to ``scheduler``
+        included); then the sweep stops with status ``"timeout"`` (finished
+        samples stay in the file).  In this process it is checked between cars.
+    in_process : bool, optional
+        Evaluate the cars in this process, one after the other, instead of on
+        a cluster.  Default: when neither ``client`` nor ``scheduler`` is
+        given and ``workers`` is 1 or the cars take at most
+        :data:`IN_PROCESS_SECONDS` (a cluster would cost more than it saves).
 
     Returns
     -------
     SweepResult
     """
     start = time.perf_counter()
+    deadline = None if timeout is None else time.monotonic() + timeout
     if limit is not None and (isinstance(limit, bool) or limit < 1):
         raise SweepError(f"limit {limit!r} must be >= 1")
     if batch_size is not None and (isinstance(batch_size, bool) or batch_size < 1):
@@ -198,64 +338,28 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     wanted = len(todo) if limit is None else min(limit, len(todo))
     new_rows, failures, status = [], [], "complete"
     if todo:
-        from dask.distributed import as_completed
-
-        values = generate_samples(spec)
-        bundle = None
-        if spec.cosim:
-            from ..build import ensure_fmus
-
-            bundle = FmuBundle.from_paths(ensure_fmus())
-        own_client = cluster = bar = None
-        futures = []
+        if in_process is None:
+            in_process = client is None and scheduler is None and (
+                workers == 1 or estimated_seconds(spec, wanted) <= IN_PROCESS_SECONDS)
+        sampler = Sampler(spec)
         appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
+        bar = _progress(spec, len(done), progress)
+        stopped = None
         try:
-            own_client, cluster = (client, None) if client is not None else _start_client(scheduler, workers)
-            if client is None and scheduler is not None:
-                try:
-                    own_client.wait_for_workers(1, timeout=60)
-                except TimeoutError:
-                    raise RuntimeError(f"no worker joined the Dask cluster at {scheduler} within 60 s") from None
-            nthreads = sum(own_client.nthreads().values()) or 1
-            size = batch_size or auto_batch_size(spec, nthreads, len(todo))
-            shipped = own_client.scatter(bundle, broadcast=True, hash=False) if bundle is not None else None
-            fingerprint = code_fingerprint()
-            for k in range(0, len(todo), size):
-                indices = todo[k:k + size]
-                futures.append(own_client.submit(_run_batch, spec, indices, values[indices], shipped, fingerprint,
-                                                 reuse, pure=False))
-            bar = _Progress(spec.samples, len(done), progress)
-            try:
-                for future in as_completed(futures, timeout=timeout):
-                    try:
-                        rows = future.result()
-                    except Exception as error:
-                        failures.append(f"{type(error).__name__}: {error}")
-                        continue
-                    finally:
-                        future.release()
-                    rows = rows[:wanted - len(new_rows)]
-                    appender.write(rows)
-                    new_rows.extend(rows)
-                    bar.update(len(rows))
-                    if len(new_rows) >= wanted:
-                        break
-            except TimeoutError:
-                status = "timeout"
+            if in_process:
+                new_rows, stopped = _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline)
+            else:
+                new_rows, stopped = _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                 client, scheduler, workers, batch_size, failures, timeout)
         except KeyboardInterrupt:
-            status = "interrupted"
+            stopped = "interrupted"
+            new_rows = appender.rows
         finally:
             appender.close()
-            if bar is not None:
-                bar.close()
-            for future in futures:
-                if not future.done():
-                    future.cancel()
-            if client is None and own_client is not None:
-                own_client.close()
-            if cluster is not None:
-                cluster.close()
-        if status not in ("interrupted", "timeout"):
+            bar.close()
+        if stopped is not None:
+            status = stopped
+        else:
             if failures or any(row.get("error") is not None for row in new_rows):
                 status = "failed"
             elif len(new_rows) < len(todo):

@@ -193,6 +193,7 @@ class SweepSpec:
             Naming the problem.
         """
         from ..analysis import check_sections, default_kv
+        from ..cliargs import step_count_problem
         from ..core.controller import MAX_SECTIONS
         from ..scenarios import SCENARIOS
 
@@ -214,6 +215,9 @@ class SweepSpec:
             stop_time = float(stop_time)
             if not (math.isfinite(stop_time) and stop_time > 0.0):
                 raise SweepError(f"stop time {stop_time!r} must be a finite number > 0 (s)")
+            problem = step_count_problem(stop_time, SCENARIOS[SCENARIO].step)
+            if problem:
+                raise SweepError(f"--stop-time {stop_time:g}: {problem} (give a smaller --stop-time)")
             if stop_time < 100 * SCENARIOS[SCENARIO].step:
                 raise SweepError(f"stop time {stop_time:g} s is too short for the vibration index "
                                  f"(at least {100 * SCENARIOS[SCENARIO].step:g} s)")
@@ -341,22 +345,88 @@ class SweepSpec:
         return spec
 
 
-def generate_samples(spec):
-    """The parameter values of every sample, ``(samples, len(spreads))``.
+def generate_samples(spec, indices=None):
+    """The parameter values of samples ``indices`` (default: all), ``(len(indices), len(spreads))``.
 
-    Column ``j`` is ``spec.spreads[j]``; row ``i`` is sample ``i``.
+    Column ``j`` is ``spec.spreads[j]``; row ``k`` is sample ``indices[k]``.
+    The values are those of the whole design drawn at once: ``method="mc"``
+    is ``default_rng(seed).random((N, d))`` and ``"lhs"``
+    ``qmc.LatinHypercube(d, rng=default_rng(seed)).random(N)``, bit for bit.
+    They are computed for the requested samples only (see :class:`Sampler`,
+    which keeps what several calls share).
     """
-    d = len(spec.spreads)
-    rng = np.random.default_rng(spec.seed)
-    if spec.method == "mc":
-        unit = rng.random((spec.samples, d))
-    else:
-        from scipy.stats import qmc
+    return Sampler(spec)(indices)
 
-        unit = qmc.LatinHypercube(d=d, rng=rng).random(spec.samples)
-    nominal = np.array([s.nominal for s in spec.spreads])
-    fraction = np.array([s.fraction for s in spec.spreads])
-    return nominal * (1.0 + fraction * (2.0 * unit - 1.0))
+
+class Sampler:
+    """The values of a sweep's samples, drawn for the samples asked for.
+
+    A Monte Carlo sample is drawn by jumping the generator ahead to its
+    draws, so its cost does not grow with ``N``.  A Latin hypercube needs the
+    permutation of the ``N`` strata of each parameter (O(N) work once, and 4
+    bytes per sample and parameter, kept for later calls), but draws no other
+    sample's offsets.
+    """
+
+    def __init__(self, spec):
+        self.spec = spec
+        self._strata = None
+
+    def __call__(self, indices=None):
+        spec = self.spec
+        n, d = spec.samples, len(spec.spreads)
+        if indices is None:
+            indices = np.arange(n)
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if indices.size and not (0 <= indices.min() and indices.max() < n):
+            raise IndexError(f"sample indices outside 0..{n - 1}")
+        # scipy's LatinHypercube draws from a child it spawns of the generator it is given
+        generator = _generator if spec.method == "mc" else _lhs_generator
+        unit = _draws(generator, spec.seed, indices, d)  # the uniforms of these rows: draws i*d .. i*d + d - 1
+        if spec.method == "lhs":
+            # scipy's LatinHypercube (scrambled, no optimisation): the n x d uniforms, then a shuffle
+            # of 1..n per parameter from the generator as it is after them; (stratum - uniform) / n.
+            if self._strata is None:
+                rng = _lhs_generator(spec.seed)
+                rng.bit_generator.advance(n * d)
+                self._strata = []
+                for _ in range(d):
+                    perm = np.arange(1, n + 1, dtype=np.int32 if n < 2**31 else np.int64)
+                    rng.shuffle(perm)
+                    self._strata.append(perm)
+            strata = np.column_stack([perm[indices] for perm in self._strata]).astype(float)
+            unit = (strata - unit) / n
+        nominal = np.array([s.nominal for s in spec.spreads])
+        fraction = np.array([s.fraction for s in spec.spreads])
+        return nominal * (1.0 + fraction * (2.0 * unit - 1.0))
+
+
+def _generator(seed):
+    return np.random.default_rng(seed)
+
+
+def _lhs_generator(seed):
+    return np.random.default_rng(seed).spawn(1)[0]
+
+
+def _draws(generator, seed, indices, d):
+    """Rows ``indices`` of ``generator(seed).random((N, d))``, without drawing the other rows.
+
+    Each double takes one 64-bit output of PCG64, so row ``i`` starts after
+    ``i * d`` outputs; consecutive rows are drawn in one call.
+    """
+    out = np.empty((len(indices), d))
+    if not len(indices):
+        return out
+    order = np.argsort(indices, kind="stable")
+    sorted_rows = indices[order]
+    breaks = np.flatnonzero(np.diff(sorted_rows) != 1) + 1
+    for run in np.split(np.arange(len(sorted_rows)), breaks):
+        first = int(sorted_rows[run[0]])
+        rng = generator(seed)
+        rng.bit_generator.advance(first * d)
+        out[order[run]] = rng.random((len(run), d))
+    return out
 
 
 _FINGERPRINT = None

@@ -98,6 +98,7 @@ class _CsvAppender:
     def __init__(self, path, columns):
         self.path = Path(path)
         self.columns = list(columns)
+        self.rows = []  # the rows written by this appender
         new = not self.path.exists() or self.path.stat().st_size == 0
         self.file = open(self.path, "a", newline="")
         self.writer = csv.writer(self.file, lineterminator="\n")
@@ -109,6 +110,7 @@ class _CsvAppender:
         for row in rows:
             self.writer.writerow([_format(row.get(column)) for column in self.columns])
         self.file.flush()
+        self.rows.extend(rows)
 
     def close(self):
         self.file.close()
@@ -148,8 +150,9 @@ def _prepare_folder(spec, out, fresh):
             print(f"eps-cosim: warning: the samples in {csv_path} were computed by other eps-cosim sources "
                   f"({old.get('code_fingerprint')}, now {code_fingerprint()})", file=sys.stderr)
         if csv_path.exists():
-            values = generate_samples(spec)
             rows = read_samples(csv_path, spec.columns)
+            candidates = sorted({row['sample'] for row in rows if 0 <= row['sample'] < spec.samples})
+            values = dict(zip(candidates, generate_samples(spec, candidates)))
             seen = set()
             for row in rows:
                 i = row["sample"]
@@ -157,7 +160,7 @@ def _prepare_folder(spec, out, fresh):
                     continue
                 if row.get("error") is not None:
                     continue  # a car that failed to evaluate is computed again
-                if any(row[t] != values[i, j] for j, t in enumerate(spec.targets)):
+                if any(row[t] != values[i][j] for j, t in enumerate(spec.targets)):
                     raise SweepError(f"{csv_path}: sample {i} has other parameter values than this sweep draws; "
                                      "give --fresh to replace it")
                 seen.add(i)

@@ -195,3 +195,50 @@ def test_the_cli_exits_1_when_cars_fail(tmp_path, monkeypatch, capsys):
     assert status == 1, err
     assert "cars failed to evaluate (car " in err and "RuntimeError: the rig was unplugged" in err
     assert "run the same command again to retry them" in err
+
+
+def test_a_limit_computes_only_the_cars_it_needs_whatever_the_number_of_samples(local_client, tmp_path):
+    """--samples 1000000 --limit 5: batches go out a few ahead of the results, not all at once."""
+    before = sum(stats["samples"] for stats in local_client.run(sweep.worker_stats).values())
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=1_000_000, seed=3, method="mc")
+    result = run_sweep(spec, tmp_path / "huge", client=local_client, limit=5, plots=False, timeout=WAIT)
+    after = sum(stats["samples"] for stats in local_client.run(sweep.worker_stats).values())
+    assert result.status == "partial" and result.computed == 5
+    assert [row["sample"] for row in result.rows] == [0, 1, 2, 3, 4]
+    assert after - before <= 5 + 2 * 2  # the five, and at most one batch in flight per worker slot
+
+
+def test_a_small_sweep_runs_in_this_process_and_gives_the_cluster_s_results(local_client, tmp_path, monkeypatch):
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1, "plant.K": 0.1}, samples=8, seed=5)
+    on_cluster = run_sweep(spec, tmp_path / "cluster", client=local_client, plots=False, timeout=WAIT)
+
+    def no_cluster(*args, **kwargs):
+        raise AssertionError("a cluster was started for a small sweep")
+
+    monkeypatch.setattr(sweep.execution, "_start_client", no_cluster)
+    here = run_sweep(spec, tmp_path / "here", plots=False)
+    assert here.status == on_cluster.status == "complete"
+    assert here.rows == on_cluster.rows
+    assert read_rows(tmp_path / "here" / "samples.csv") == read_rows(tmp_path / "cluster" / "samples.csv")
+
+
+def test_a_scheduler_that_accepts_but_never_answers_fails_within_the_timeout(tmp_path, capsys):
+    """A socket on 127.0.0.1 that accepts connections and never answers the handshake."""
+    import socket
+    import time
+
+    server = socket.socket()
+    try:
+        server.bind(("127.0.0.1", 0))
+        server.listen(8)
+        address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+        started = time.monotonic()
+        status = main(["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "3",
+                       "--scheduler", address, "--timeout", "2", "--out", str(tmp_path / "s"), "--quiet"])
+        waited = time.monotonic() - started
+    finally:
+        server.close()
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1, err
+    assert f"--scheduler {address}: cannot connect" in err and "no answer before the --timeout of 2 s" in err
+    assert waited < WAIT  # it returned (before the fix it hung for good)

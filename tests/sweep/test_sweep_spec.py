@@ -79,3 +79,40 @@ def test_monte_carlo_sample_i_does_not_depend_on_the_number_of_samples():
     large = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1, "plant.C2": 0.3}, samples=12, method="mc")
     np.testing.assert_array_equal(generate_samples(small), generate_samples(large)[:5])
     assert small.identity() == large.identity()  # so a Monte Carlo sweep can be extended
+
+
+@pytest.mark.parametrize("method", ["mc", "lhs"])
+def test_samples_drawn_by_index_equal_the_whole_design_drawn_at_once(method):
+    """The values of any samples asked for are those of numpy's / scipy's draw of the whole design."""
+    from scipy.stats import qmc
+
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1, "plant.C2": 0.3, "plant.K": 0.05}, samples=37, seed=9,
+                            method=method)
+    rng = np.random.default_rng(9)
+    unit = rng.random((37, 3)) if method == "mc" else qmc.LatinHypercube(d=3, rng=rng).random(37)
+    nominal = np.array([s.nominal for s in spec.spreads])
+    fraction = np.array([s.fraction for s in spec.spreads])
+    whole = nominal * (1.0 + fraction * (2.0 * unit - 1.0))
+    np.testing.assert_array_equal(generate_samples(spec), whole)
+    picked = [36, 0, 5, 6, 7, 20]
+    np.testing.assert_array_equal(generate_samples(spec, picked), whole[picked])
+
+
+def test_a_monte_carlo_sample_costs_nothing_for_the_samples_not_drawn():
+    """10**12 cars: drawing all of them would need 16 TB; the last one alone is drawn directly."""
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1, "plant.C2": 0.3}, samples=10**12, method="mc", seed=4)
+    last = generate_samples(spec, [10**12 - 1])
+    rng = np.random.default_rng(4)
+    rng.bit_generator.advance(2 * (10**12 - 1))
+    s = spec.spreads
+    expected = [s[j].nominal * (1.0 + s[j].fraction * (2.0 * u - 1.0)) for j, u in enumerate(rng.random(2))]
+    np.testing.assert_array_equal(last[0], expected)
+
+
+def test_a_co_simulation_stop_time_beyond_the_step_limit_is_refused_before_anything_runs(capsys, tmp_path):
+    status = main(["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--cosim", "--stop-time", "1e308",
+                   "--out", str(tmp_path / "never")])
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1, err
+    assert "--stop-time 1e+308" in err and "at most 1e+08" in err
+    assert not (tmp_path / "never").exists()
