@@ -37,6 +37,9 @@ OSP_ANNOTATION_TYPE = "com.opensimulationplatform"
 #: The name of the system structure inside an SSP archive.
 SSD_NAME = "SystemStructure.ssd"
 
+#: At most this many bytes are extracted from an SSP archive (its .ssd, FMUs and parameter sets).
+MAX_EXTRACTED_BYTES = 512 * 1024 * 1024
+
 _SSD, _SSC, _SSV, _OSP = (NAMESPACES[p] for p in ("ssd", "ssc", "ssv", "osp"))
 _TYPES = ("Real", "Integer", "Boolean", "String")
 
@@ -372,22 +375,22 @@ def read_ssp(path):
         tmp = tempfile.TemporaryDirectory(prefix="eps_ssp_")
         base = Path(tmp.name)
         try:
-            with zipfile.ZipFile(path) as archive:
-                names = set(archive.namelist())
-                if SSD_NAME not in names:
-                    raise ConfigurationError(f"{label}: the archive has no {SSD_NAME}")
-                for member in archive.infolist():
-                    target = posixpath.normpath(member.filename)
-                    if target.startswith("../") or target.startswith("/") or target == "..":
-                        raise ConfigurationError(f"{label}: archive member {member.filename!r} points outside it")
-                archive.extractall(base)
+            archive = zipfile.ZipFile(path)
         except zipfile.BadZipFile as error:
             tmp.cleanup()
             raise ConfigurationError(f"{label} is not a readable SSP archive: {error}") from None
-        except ConfigurationError:
+        try:
+            extractor = _Extractor(archive, base, label)
+            if SSD_NAME not in extractor.members:
+                raise ConfigurationError(f"{label}: the archive has no {SSD_NAME}")
+            extractor(SSD_NAME)
+            ssd_path = base / SSD_NAME
+            return _read_ssd(path, ssd_path, base, tmp, extractor)
+        except BaseException:
             tmp.cleanup()
             raise
-        ssd_path = base / SSD_NAME
+        finally:
+            archive.close()
     else:
         raise ConfigurationError(f"{label}: no such SSP file")
     try:
@@ -398,7 +401,77 @@ def read_ssp(path):
         raise
 
 
-def _read_ssd(path, ssd_path, base, tmp):
+class _Extractor:
+    """Extracts the members of an SSP archive that the .ssd references, one at a time, when asked.
+
+    Only those are written (not the whole archive, which may hold anything),
+    within :data:`MAX_EXTRACTED_BYTES` in all, counted as they are
+    decompressed (the sizes an archive declares may lie).
+    """
+
+    def __init__(self, archive, base, label):
+        self.archive, self.base, self.label = archive, base, label
+        self.members = {}
+        for member in archive.infolist():
+            target = posixpath.normpath(member.filename)
+            if target.startswith("../") or target.startswith("/") or target == "..":
+                raise ConfigurationError(f"{label}: archive member {member.filename!r} points outside it")
+            self.members[target] = member
+        self.extracted = 0
+
+    def __call__(self, relative):
+        """Extract member ``relative`` (normalised) if the archive has it; True when it is now on disk."""
+        import shutil
+        import stat
+        import zlib
+
+        member = self.members.get(relative)
+        if member is None or member.is_dir():
+            return False
+        target = self.base / relative
+        if target.is_file():
+            return True
+        name = member.filename
+        if stat.S_ISLNK(member.external_attr >> 16):
+            raise ConfigurationError(f"{self.label}: archive member {name!r} is a symbolic link; the members of an "
+                                     "SSP must be plain files")
+        if self.extracted + member.file_size > MAX_EXTRACTED_BYTES:
+            raise ConfigurationError(f"{self.label}: archive member {name!r} declares {member.file_size} bytes; "
+                                     f"at most {MAX_EXTRACTED_BYTES} bytes are extracted from an SSP")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        partial = target.with_name(target.name + ".part")
+        try:
+            with self.archive.open(member) as source, open(partial, "wb") as sink:
+                while True:
+                    chunk = source.read(1 << 20)
+                    if not chunk:
+                        break
+                    self.extracted += len(chunk)
+                    if self.extracted > MAX_EXTRACTED_BYTES:
+                        raise ConfigurationError(f"{self.label}: archive member {name!r} holds more than "
+                                                 f"{MAX_EXTRACTED_BYTES} bytes, the most extracted from an SSP")
+                    sink.write(chunk)
+        except (zipfile.BadZipFile, zlib.error, EOFError) as error:
+            partial.unlink(missing_ok=True)
+            raise ConfigurationError(f"{self.label}: archive member {name!r} is corrupt ({error})") from None
+        except NotImplementedError as error:
+            partial.unlink(missing_ok=True)
+            raise ConfigurationError(f"{self.label}: archive member {name!r} cannot be read ({error})") from None
+        except BaseException:
+            partial.unlink(missing_ok=True)
+            raise
+        shutil.move(partial, target)
+        return True
+
+
+def _present(base, relative, extract):
+    """Whether ``base / relative`` is a file, extracting it from the archive first when there is one."""
+    if extract is not None:
+        return extract(relative)
+    return (base / relative).is_file()
+
+
+def _read_ssd(path, ssd_path, base, tmp, extract=None):
     where = f"{path}: {SSD_NAME}" if ssd_path.name == SSD_NAME and path != ssd_path else str(ssd_path)
     root = _parse_xml(ssd_path, where)
     if root.tag != _q(_SSD, "SystemStructureDescription"):
@@ -434,7 +507,7 @@ def _read_ssd(path, ssd_path, base, tmp):
         if relative.startswith("../") or relative == "..":
             _fail(where, f"component {instance!r}: source {source!r} points outside the SSP")
         fmu = base / relative
-        if not fmu.is_file():
+        if not _present(base, relative, extract):
             _fail(where, f"component {instance!r}: its FMU {source!r} is not in the SSP")
         model = _model_variables_for(fmu, where, instance, source)
         component = SspComponent(instance, source, fmu, model)
@@ -508,7 +581,8 @@ def _read_ssd(path, ssd_path, base, tmp):
                 if ":" in source.split("/")[0] or source.startswith("/") or relative.startswith("../"):
                     _fail(bwhere, f"source {source!r} is not a path inside the SSP")
                 ssv_path = ssd_path.parent / relative
-                if not ssv_path.is_file():
+                if not _present(base, posixpath.normpath(posixpath.join(
+                        posixpath.dirname(posixpath.relpath(str(ssd_path), str(base))), relative)), extract):
                     _fail(bwhere, f"its source {source!r} is not in the SSP")
                 set_node = _parse_xml(ssv_path, f"{path}: {source}")
                 entries = _parameter_set(set_node, f"{bwhere} {source!r}")
@@ -553,7 +627,23 @@ def _read_ssd(path, ssd_path, base, tmp):
                      step=step, _tmp=tmp)
 
 
+def _fmi_version(fmu):
+    """The fmiVersion of an FMU's modelDescription.xml, or None when it cannot be read."""
+    try:
+        with zipfile.ZipFile(fmu) as archive:
+            with archive.open("modelDescription.xml") as file:
+                for _, node in ET.iterparse(file, events=("start",)):
+                    return node.get("fmiVersion")
+    except (OSError, KeyError, zipfile.BadZipFile, ET.ParseError):
+        return None
+    return None
+
+
 def _model_variables_for(fmu, where, instance, source):
+    version = _fmi_version(fmu)
+    if version is not None and not version.startswith("2."):
+        _fail(where, f"component {instance!r}: {source} is an FMI {version} FMU; only FMI 2.0 co-simulation "
+                     "FMUs are supported")
     try:
         model = _model_variables(fmu)
     except ConfigurationError:

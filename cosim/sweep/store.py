@@ -55,8 +55,12 @@ def _parse(column, text):
 
 
 def _read_raw(path):
-    with open(path, newline="") as file:
-        return file.read()
+    try:
+        with open(path, newline="", encoding="utf-8") as file:
+            return file.read()
+    except UnicodeDecodeError as error:
+        raise SweepError(f"{path} is not a text CSV file (byte {error.start} is not UTF-8); give --fresh to "
+                         "replace the sweep") from None
 
 
 def read_samples(path, columns=None):

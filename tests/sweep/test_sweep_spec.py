@@ -116,3 +116,14 @@ def test_a_co_simulation_stop_time_beyond_the_step_limit_is_refused_before_anyth
     assert status == 2 and err.count("\n") == 1, err
     assert "--stop-time 1e+308" in err and "at most 1e+08" in err
     assert not (tmp_path / "never").exists()
+
+
+def test_a_binary_samples_file_is_named_on_resume(capsys, tmp_path):
+    args = ["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "2", "--quiet",
+            "--out", str(tmp_path / "s")]
+    assert main(args) == 0
+    capsys.readouterr()
+    (tmp_path / "s" / "samples.csv").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe" + bytes(range(256)))
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "samples.csv is not a text CSV file (byte 0 is not UTF-8)" in err, err
