@@ -19,7 +19,6 @@ import html
 import json
 import math
 import platform
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -362,8 +361,13 @@ def reproduce(out_dir="report", settings=ReproductionSettings(), progress=None):
 
 
 def print_progress(text):
-    """Progress on stderr, with the time since the first message."""
+    """Progress on stderr (on a terminal only), with the time since the first message.
+
+    Written through tqdm, above any bar a step is drawing, so the two do not mix.
+    """
+    from .progress import note
+
     now = time.perf_counter()
     if not hasattr(print_progress, "start"):
         print_progress.start = now
-    print(f"[{now - print_progress.start:6.1f} s] {text}", file=sys.stderr, flush=True)
+    note(f"[{now - print_progress.start:6.1f} s] {text}")

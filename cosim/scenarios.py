@@ -13,7 +13,6 @@ driver as plain-Python cores.
 
 import json
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -370,14 +369,19 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
     step = scenario.step if step is None else float(step)
 
+    own_progress = progress is None and not quiet
     if progress is None and not quiet:
         progress = ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm)
     # Only now, with the system wired and checked, are earlier results replaced.
     files = prepare_output(out_dir, master)
     csv_path = files.get("csv")
-    run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
-                     limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
+    try:
+        run = master.run(stop_time, step, record=DEFAULT_RECORD, output_interval=output_interval,
+                         limits={"plant.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path, progress=progress)
+    finally:
+        if own_progress and hasattr(progress, "close"):
+            progress.close()  # its line ends, also when the run is interrupted
     index, max_abs, note = tau_s_metrics(run, stop_time)
     result = ScenarioResult(scenario=name, controller=label,
                             sections=controller_sections(parameters.get("controller", {})), run=run,
@@ -453,29 +457,26 @@ def write_outputs(result, title):
 
 
 class ProgressBar:
-    """A one-line progress bar on stderr, shown only on a terminal and for runs over ~2 s."""
+    """A run's progress bar on stderr (tqdm), drawn only on a terminal and once the run has taken 2 s.
+
+    Call it with the fraction done; :meth:`close` ends its line (also when the
+    run is interrupted), so the next line starts clean.
+    """
+
+    STEPS = 1000
 
     def __init__(self, label):
-        import sys
+        from .progress import bar
 
-        self.stream = sys.stderr
-        self.enabled = self.stream.isatty()
-        self.label = label
-        self.start = time.perf_counter()
-        self.shown = False
+        self.bar = bar(self.STEPS, label, delay=2.0,
+                       bar_format="{desc} {percentage:5.1f}%|{bar}| {elapsed}<{remaining}")
 
     def __call__(self, fraction):
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.start
-        if not self.shown and (elapsed < 2.0 and fraction < 1.0):
-            if fraction <= 0 or elapsed / fraction < 3.0:
-                return
-        self.shown = True
-        width = 30
-        filled = int(width * fraction)
-        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {100 * fraction:5.1f}% "
-                          f"{elapsed:5.1f} s")
+        n = min(self.STEPS, max(0, int(fraction * self.STEPS)))
+        if n > self.bar.n:
+            self.bar.update(n - self.bar.n)
         if fraction >= 1.0:
-            self.stream.write("\n")
-        self.stream.flush()
+            self.close()
+
+    def close(self):
+        self.bar.close()

@@ -137,31 +137,37 @@ def _options(args):
 
 def _synthetic(args, options):
     from .. import sysid
+    from ..progress import enabled
 
     settings = sysid.SweepSettings(step_s=options["step"], settle_s=options["settle"])
     frequencies = sysid.table_ii_frequencies(options["count"])
     keep = bool(args.write_timeseries)
-    progress = _progress if sys.stderr.isatty() else None
+    progress = _Progress() if enabled() else None
     started = time.perf_counter()
-    if args.runner == "core":
-        runner = sysid.CoreSineRunner(options["plant"], options["K_m"])
-        outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
-                                       options["noise"], options["seed"], keep_records=keep,
-                                       progress=progress)
-    else:
-        from ..build import ensure_fmus
-
-        path = ensure_fmus()["plant"]
-        if args.runner == "master":
-            runner = sysid.MasterSineRunner(path, options["plant"], options["K_m"])
+    try:
+        if args.runner == "core":
+            runner = sysid.CoreSineRunner(options["plant"], options["K_m"])
             outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
                                            options["noise"], options["seed"], keep_records=keep,
                                            progress=progress)
         else:
-            with sysid.FmuSineRunner(path, options["plant"], options["K_m"]) as runner:
+            from ..build import ensure_fmus
+
+            path = ensure_fmus()["plant"]
+            if args.runner == "master":
+                runner = sysid.MasterSineRunner(path, options["plant"], options["K_m"])
                 outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
                                                options["noise"], options["seed"], keep_records=keep,
                                                progress=progress)
+            else:
+                with sysid.FmuSineRunner(path, options["plant"], options["K_m"]) as runner:
+                    outcome = sysid.run_experiment(runner, frequencies, options["amplitudes"], settings,
+                                                   options["noise"], options["seed"], keep_records=keep,
+                                                   progress=progress)
+    finally:
+        if progress is not None:
+            progress.close()  # its line ends, also on Ctrl-C
+
     runtime = time.perf_counter() - started
     frf, records = outcome if keep else (outcome, None)
     if keep:
@@ -182,9 +188,24 @@ def _synthetic(args, options):
     return frf, info, {name: truth[name] for name in _FITTED}
 
 
-def _progress(done, total):
-    sys.stderr.write(f"\rsine {done}/{total}" + ("\n" if done == total else ""))
-    sys.stderr.flush()
+class _Progress:
+    """The sines done, as a tqdm bar on stderr; closed when the last is done or the command ends."""
+
+    def __init__(self):
+        self.bar = None
+
+    def __call__(self, done, total):
+        from ..progress import bar
+
+        if self.bar is None:
+            self.bar = bar(total, "sine", unit="sine")
+        self.bar.update(done - self.bar.n)
+        if done >= total:
+            self.close()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
 
 
 def run(args):

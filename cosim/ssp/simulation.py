@@ -149,6 +149,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     from ..scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, ProgressBar, ScenarioResult, prepare_output,
                              tau_s_metrics, write_outputs)
 
+    own_progress = progress is None and not quiet
     system = path if isinstance(path, SspSystem) else read_ssp(path)
     try:
         stop_time = system.stop_time if stop_time is None else float(stop_time)
@@ -180,6 +181,8 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         run = master.run(stop_time, step, start_time=system.start_time, record=record,
                          output_interval=output_interval, limits=limits, csv_path=csv_path, progress=progress)
     finally:
+        if own_progress and hasattr(progress, "close"):
+            progress.close()
         system.close()
     index, max_abs, note = tau_s_metrics(run, stop_time, system.start_time)
     result = SspResult(ssp=Path(system.path), result=ScenarioResult(

@@ -1,0 +1,92 @@
+"""Progress displays (cosim/progress.py and its users): tqdm on stderr, a clean line after an interruption."""
+
+import io
+import sys
+
+import pytest
+
+from cosim import progress as progress_module
+from cosim import sweep
+from cosim.paper import TABLE_IV
+from cosim.sweep import SweepSpec, run_sweep
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def _terminal(monkeypatch):
+    """stderr as a terminal, and bars drawn at once (no delay) so a short test sees them.
+
+    Called in the test itself: pytest sets its own sys.stderr after the fixtures are set up.
+    """
+    stream = _Terminal()
+    monkeypatch.setattr(sys, "stderr", stream)
+    real = progress_module.bar
+    monkeypatch.setattr(progress_module, "bar", lambda *args, **kwargs: real(
+        *args, **{**kwargs, "delay": 0, "mininterval": 0}))
+    return stream
+
+
+def _check_clean(text):
+    """The bar's line ends before the next line, and every redraw covers the one before it."""
+    assert text.endswith("\nnext line\n"), repr(text[-200:])
+    bar_line = text[:-len("next line\n")].rstrip("\n").split("\n")[-1]
+    draws = [part for part in bar_line.split("\r") if part]
+    assert draws, repr(text)
+    for before, after in zip(draws, draws[1:]):
+        assert len(after) >= len(before.rstrip()), (before, after)  # no tail of a longer draw is left
+
+
+def test_an_interrupted_sweep_leaves_its_bar_line_ended(tmp_path, monkeypatch):
+    terminal = _terminal(monkeypatch)
+    real = sweep.evaluate.evaluate_samples
+    calls = {"n": 0}
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sweep.execution, "evaluate_samples", interrupted)
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=40, seed=1)
+    result = run_sweep(spec, tmp_path / "s", plots=False, in_process=True)
+    print("next line", file=sys.stderr)
+    assert result.status == "interrupted" and result.computed == 3
+    text = terminal.getvalue()
+    assert "3/40" in text
+    _check_clean(text)
+
+
+def test_an_interrupted_run_leaves_its_bar_line_ended(tmp_path, monkeypatch):
+    terminal = _terminal(monkeypatch)
+    from cosim import scenarios
+
+    real_call = scenarios.ProgressBar.__call__
+
+    def interrupting(self, fraction):
+        real_call(self, fraction)
+        if fraction > 0.2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(scenarios.ProgressBar, "__call__", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        scenarios.run_scenario("parking", controller=4, quiet=False, stop_time=0.5)
+    print("next line", file=sys.stderr)
+    text = terminal.getvalue()
+    assert "parking 4" in text
+    _check_clean(text)
+
+
+def test_progress_is_off_when_stderr_is_not_a_terminal_or_quiet(monkeypatch):
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    with progress_module.bar(10, "x") as shown:
+        shown.update(5)
+    progress_module.note("hidden")
+    assert sys.stderr.getvalue() == ""
+    monkeypatch.setattr(sys, "stderr", _Terminal())
+    with progress_module.bar(10, "x", quiet=True) as shown:
+        shown.update(5)
+    assert sys.stderr.getvalue() == ""
