@@ -53,6 +53,10 @@ def add_arguments(parser):
     parser.add_argument("--worst", type=int, default=3, metavar="N",
                         help="worst cases listed per criterion (default 3)")
     parser.add_argument("--out", default="sweep", metavar="DIR", help="output folder (default: sweep)")
+    parser.add_argument("--format", choices=("csv", "mat", "parquet"), default="csv",
+                        help="also write the results as DIR/samples.mat (MATLAB, scipy.io.savemat: one variable "
+                             "per column) or DIR/samples.parquet (needs pyarrow); DIR/samples.csv is always "
+                             "written (default: csv only)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -155,7 +159,8 @@ def format_summary(summary):
     files = summary.get("files", {})
     if files:
         lines.append(f"  results: {files['samples']}, {files['summary']}"
-                     + "".join(f", {files[k]}" for k in ("hist_pm", "hist_gm", "hist_hinf", "vibration_vs_hinf")
+                     + "".join(f", {files[k]}" for k in ("samples_mat", "samples_parquet", "hist_pm", "hist_gm",
+                                                        "hist_hinf", "vibration_vs_hinf")
                                if k in files))
     return "\n".join(lines)
 
@@ -169,10 +174,14 @@ def run(args):
 
     spec = _spec(args)
     try:
+        from ..sweep.store import check_format
+
+        check_format(args.format)
         result = run_sweep(spec, args.out, scheduler=args.scheduler,
                            workers=args.workers if args.workers is not None else 2,
                            batch_size=args.batch_size, fresh=args.fresh, limit=args.limit,
-                           progress=not args.quiet, worst=args.worst, timeout=args.timeout)
+                           progress=not args.quiet, worst=args.worst, timeout=args.timeout,
+                           output_format=args.format)
     except SweepError as error:
         raise UsageError(str(error)) from None
     summary = result.summary

@@ -19,7 +19,8 @@ from pathlib import Path
 
 from .evaluate import FmuBundle, evaluate_samples
 from .spec import Sampler, SweepError, SweepSpec, code_fingerprint
-from .store import _SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder
+from .store import (FORMATS, _SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder, check_format,
+                    write_table)
 from .summary import _jsonable, plot_sweep, summarize
 
 
@@ -279,7 +280,8 @@ def _next(pending, timeout):
 
 
 def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=None, fresh=False,
-              limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None, in_process=None):
+              limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None, in_process=None,
+              output_format="csv"):
     """Run (or resume) a sweep on Dask, streaming the samples to ``out_dir/samples.csv``.
 
     Parameters
@@ -315,6 +317,10 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         Seconds to wait for the samples (connecting to ``scheduler``
         included); then the sweep stops with status ``"timeout"`` (finished
         samples stay in the file).  In this process it is checked between cars.
+    output_format : {"csv", "mat", "parquet"}
+        Also write the rows as ``samples.mat`` or ``samples.parquet``
+        (:func:`~cosim.sweep.store.write_table`); ``samples.csv`` is always
+        written, since a resume reads it.
     in_process : bool, optional
         Evaluate the cars in this process, one after the other, instead of on
         a cluster.  Default: when neither ``client`` nor ``scheduler`` is
@@ -331,6 +337,7 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         raise SweepError(f"limit {limit!r} must be >= 1")
     if batch_size is not None and (isinstance(batch_size, bool) or batch_size < 1):
         raise SweepError(f"batch size {batch_size!r} must be >= 1")
+    check_format(output_format)
     out = Path(out_dir)
     finished = _prepare_folder(spec, out, fresh)
     done = {row["sample"] for row in finished}
@@ -371,6 +378,9 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     summary["resumed"] = len(finished)
     summary["failures"] = failures
     files = {"spec": str(out / _SPEC_FILE), "samples": str(out / _SAMPLES_FILE), "summary": str(out / _SUMMARY_FILE)}
+    if output_format != "csv":
+        table = out / ("samples" + FORMATS[output_format])
+        files[f"samples_{output_format}"] = str(write_table(table, rows, spec.columns, output_format))
     if plots and rows and status not in ("interrupted", "timeout"):
         files.update({key: str(path) for key, path in plot_sweep(spec, rows, out, summary).items()})
     summary["files"] = files

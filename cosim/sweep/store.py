@@ -29,6 +29,10 @@ _SAMPLES_FILE = "samples.csv"
 _SUMMARY_FILE = "summary.json"
 _PLOT_FILES = ("hist_pm.png", "hist_gm.png", "hist_hinf.png", "vibration_vs_hinf.png")
 
+#: Formats of the sweep's result table besides ``samples.csv`` (which is always written: it is
+#: also what a resume reads), by file suffix.
+FORMATS = {"csv": ".csv", "mat": ".mat", "parquet": ".parquet"}
+
 
 def _format(value):
     if value is None:
@@ -135,7 +139,7 @@ def _prepare_folder(spec, out, fresh):
     out.mkdir(parents=True, exist_ok=True)
     spec_path, csv_path = out / _SPEC_FILE, out / _SAMPLES_FILE
     if fresh:
-        for name in (_SPEC_FILE, _SAMPLES_FILE, _SUMMARY_FILE, *_PLOT_FILES):
+        for name in (_SPEC_FILE, _SAMPLES_FILE, _SUMMARY_FILE, *_PLOT_FILES, "samples.mat", "samples.parquet"):
             if (out / name).exists():
                 (out / name).unlink()
     finished = []
@@ -177,3 +181,70 @@ def _prepare_folder(spec, out, fresh):
         raise SweepError(f"{csv_path} exists without {spec_path}: give another --out, or --fresh to replace it")
     spec_path.write_text(json.dumps(spec.to_dict(), indent=2) + "\n")
     return finished
+
+
+def check_format(output_format):
+    """Raise SweepError when ``output_format`` cannot be written here (Parquet without pyarrow).
+
+    The same rule as the run's result files (``eps-cosim run --format``).
+    """
+    if output_format not in FORMATS:
+        raise SweepError(f"format {output_format!r} is not one of {', '.join(FORMATS)}")
+    if output_format == "parquet":
+        import importlib.util
+
+        if importlib.util.find_spec("pyarrow") is None:
+            raise SweepError("--format parquet needs pyarrow, which is not installed (pip install pyarrow), "
+                             "or give --format csv or mat")
+
+
+def _mat_name(name):
+    """The MAT-file variable of a column: ``plant.J1`` -> ``plant_J1`` (MATLAB names have no dots)."""
+    return name.replace(".", "_")
+
+
+def write_table(path, rows, columns, output_format):
+    """Write the sweep's rows (dicts, by sample) as a MAT or Parquet file; the path written.
+
+    MAT (``scipy.io.savemat``, version 5): one column vector per column, named
+    as :func:`_mat_name` (numbers and booleans as doubles, a missing value as
+    NaN; ``status`` and ``error`` as cell arrays of strings, ``''`` when
+    missing), and ``column_names``, the columns' own names.  Parquet: one
+    column each, ``sample`` int64, booleans as booleans, text as strings, a
+    missing value as null.
+    """
+    path = Path(path)
+    partial = path.with_name(path.name + ".part")
+    if output_format == "mat":
+        from scipy.io import savemat
+
+        variables = {}
+        for column in columns:
+            values = [row.get(column) for row in rows]
+            if column in _TEXT_COLUMNS:
+                variables[_mat_name(column)] = np.array(["" if v is None else v for v in values], dtype=object)
+            else:
+                variables[_mat_name(column)] = np.array([np.nan if v is None else float(v) for v in values])
+        variables["column_names"] = np.array(list(columns), dtype=object)
+        with open(partial, "wb") as file:
+            savemat(file, variables, oned_as="column")
+    elif output_format == "parquet":
+        import pyarrow
+        import pyarrow.parquet
+
+        def kind(column):
+            if column == "sample":
+                return pyarrow.int64()
+            if column in _TEXT_COLUMNS:
+                return pyarrow.string()
+            if column in _BOOL_COLUMNS:
+                return pyarrow.bool_()
+            return pyarrow.float64()
+
+        table = pyarrow.table({column: pyarrow.array([row.get(column) for row in rows], type=kind(column))
+                               for column in columns})
+        pyarrow.parquet.write_table(table, str(partial))
+    else:
+        raise SweepError(f"format {output_format!r} is not one of mat, parquet")
+    os.replace(partial, path)
+    return path
