@@ -1,12 +1,18 @@
 """Export a scenario of the EPS loop as an SSP 1.0 file.
 
-The archive holds the four FMUs under ``resources/``, every input and
-output as a connector, the connections of
+The archive holds the four FMUs under ``resources/``, their connected
+inputs and their outputs as connectors, the connections of
 :data:`cosim.scenarios.EPS_CONNECTIONS`, one inline parameter binding per
 component (every parameter at its value for the run, and the unconnected
 inputs ``controller.v_car`` and ``tire.v_car`` at their constant value),
 and a ``ssd:DefaultExperiment`` with the communication step as the Open
 Simulation Platform annotation that libcosim reads.
+
+The unconnected inputs are bound but not declared as connectors: fmpy's
+``simulate_ssp`` reads no binding and feeds an input connector that has no
+connection from the source of the input before it, while without a
+connector it leaves the input at the FMU's start value (the declared
+default, 0 m/s, the parking scenario's speed).
 """
 
 import math
@@ -79,7 +85,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
         fmu_paths = ensure_fmus()
 
     connected = set(_targets(EPS_CONNECTIONS))
-    components, bindings = {}, {}
+    components, bindings, unconnected = {}, {}, set()
     for instance, model_name in FMU_MODELS.items():
         model = _model_variables(fmu_paths[instance])
         components[instance] = (f"resources/{model_name}.fmu", model)
@@ -95,9 +101,10 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
                 # the scenario's speed, unless an override gives the input a value
                 default = preset.v_car if var.name == "v_car" else defaults.get(var.name, _start_value(var))
                 values[var.name] = overrides.get(var.name, default)
+                unconnected.add((instance, var.name))
         bindings[instance] = values
     text = write_ssd(components, EPS_CONNECTIONS, bindings, name=scenario, stop_time=stop_time, step=step,
-                     description=preset.description)
+                     description=preset.description, unconnected=unconnected)
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -84,7 +84,8 @@ def _start_value(variable):
     return str(start)
 
 
-def write_ssd(components, connections, bindings, name, stop_time, step, start_time=0.0, description=""):
+def write_ssd(components, connections, bindings, name, stop_time, step, start_time=0.0, description="",
+              unconnected=()):
     """The ``SystemStructure.ssd`` text of a system of FMU components.
 
     Parameters
@@ -102,6 +103,11 @@ def write_ssd(components, connections, bindings, name, stop_time, step, start_ti
         Seconds; the step goes into the OSP annotation.
     description : str
         Of the system.
+    unconnected : collection of (instance, input)
+        Inputs with no connection, left out of the connectors (their value
+        is bound).  A host that reads connectors and not bindings (fmpy's
+        ``simulate_ssp``) then leaves them at the FMU's start value instead
+        of feeding them from another input's source.
 
     Returns
     -------
@@ -127,7 +133,7 @@ def write_ssd(components, connections, bindings, name, stop_time, step, start_ti
         connectors = ET.SubElement(element, _q(_SSD, "Connectors"))
         by_name = {v.name: v for v in model.modelVariables}
         for var in model.modelVariables:
-            if var.causality not in ("input", "output"):
+            if var.causality not in ("input", "output") or (instance, var.name) in unconnected:
                 continue
             connector = ET.SubElement(connectors, _q(_SSD, "Connector"),
                                       {"name": var.name, "kind": var.causality})

@@ -41,7 +41,9 @@ def test_export_writes_an_ssp_1_0_archive(parking_ssp, fmu_paths):
         assert component.get("type") == "application/x-fmu-sharedlibrary"
         assert component.get("source") == f"resources/{os.path.basename(fmu_paths[instance])}"
         model = read_model_description(str(fmu_paths[instance]))
-        expected = [(v.name, v.causality) for v in model.modelVariables if v.causality in ("input", "output")]
+        # the unconnected constant speed is bound, not a connector (see the fmpy test)
+        expected = [(v.name, v.causality) for v in model.modelVariables if v.causality in ("input", "output")
+                    and (instance, v.name) not in {("controller", "v_car"), ("tire", "v_car")}]
         connectors = component.findall(f"{SSD}Connectors/{SSD}Connector")
         assert [(c.get("name"), c.get("kind")) for c in connectors] == expected
         assert all(c.find(SSC + "Real") is not None for c in connectors)

@@ -140,3 +140,23 @@ def test_controller_sections_read_from_parameter_values():
     assert controller_sections({"n_sections": 0}) == []
     assert controller_sections({"n_sections": "two"}) == []
     assert controller_sections({"n_sections": 2, "p_2": "pole"}) == []
+
+
+def test_fmpy_simulate_ssp_reads_the_exported_parking_system_as_our_master_does(parking_ssp, tmp_path):
+    """fmpy's own SSP runner (a Jacobi loop that reads connectors and no bindings) on the exported file.
+
+    With the constant speed declared as an unconnected input connector, fmpy fed controller.v_car
+    from another input's source (K_v fell from 35 towards 15 as the column turned).
+    """
+    from fmpy.ssp.simulation import simulate_ssp
+
+    stop, step = 0.3, 1e-4
+    theirs = simulate_ssp(str(parking_ssp), stop_time=stop, step_size=step)
+    ours = run_ssp(parking_ssp, stop_time=stop, step=step, algorithm="jacobi", quiet=True).result.run.data
+    assert np.all(theirs["controller.K_v"] == 35.0)  # the parking gain at 0 m/s, throughout
+    assert "controller.v_car" not in theirs.dtype.names and "tire.v_car" not in theirs.dtype.names
+    n = min(len(theirs), len(ours))
+    # fmpy counts time by adding the step (one row more) and labels a row with the time before its
+    # step: the traces agree to 0.2 % of the peak, against 13 % with the speed misread.
+    peak = np.max(np.abs(ours["plant.tau_s"]))
+    assert np.max(np.abs(theirs["plant.tau_s"][:n] - ours["plant.tau_s"][:n])) < 2e-3 * peak
