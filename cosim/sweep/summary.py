@@ -164,12 +164,17 @@ def plot_sweep(spec, rows, out_dir, summary=None):
     dict
         ``{"hist_pm": path, "hist_gm": path, "hist_hinf": path[, "vibration_vs_hinf": path]}``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # The Agg canvas directly: no pyplot (its import and global state cost a sweep a second)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
 
     from ..scenarios import VIBRATION_THRESHOLD
+
+    def new_figure(size):
+        figure = Figure(figsize=size)
+        FigureCanvasAgg(figure)
+        return figure, figure.add_subplot()
 
     summary = summary or summarize(spec, rows)
     out = Path(out_dir)
@@ -181,23 +186,31 @@ def plot_sweep(spec, rows, out_dir, summary=None):
     def histogram(key, file_key, xlabel, limit, limit_label, good_text):
         values = [r[key] for r in ok if r[key] is not None]
         finite = [v for v in values if math.isfinite(v)]
-        figure, axis = plt.subplots(figsize=(7, 4.2))
+        figure, axis = new_figure((7, 4.2))
         if finite:
             axis.hist(finite, bins=min(40, max(5, int(math.sqrt(len(finite))) * 2)), color="tab:blue", alpha=0.8)
-        axis.axvline(limit, color="tab:red", lw=1.2, label=limit_label)
         nominal = summary["nominal"][key]
+        shown = finite + ([nominal] if nominal is not None and math.isfinite(nominal) else [])
+        low, high = (min(shown), max(shown)) if shown else (limit, limit)
+        span = max(high - low, 0.05 * abs(high), 1e-12)
+        if low - span <= limit <= high + span:
+            axis.axvline(limit, color="tab:red", lw=1.2, label=limit_label)
+        else:  # far from every car: a line there would squeeze the histogram into a sliver
+            side = "left" if limit < low else "right"
+            axis.plot([], [], color="tab:red", lw=1.2, label=f"{limit_label}: off the axes, to the {side}")
         if nominal is not None and math.isfinite(nominal):
             axis.axvline(nominal, color="k", lw=1.0, ls="--", label=f"nominal car ({nominal:.4g})")
         axis.set_xlabel(xlabel)
-        axis.set_ylabel("samples")
+        axis.set_ylabel("cars")
+        axis.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts: whole numbers only
         extra = f"; {len(values) - len(finite)} without crossing" if len(values) > len(finite) else ""
         axis.set_title(f"{label}, {len(values)} cars ({spread_text}){extra}\n{good_text}", fontsize=8)
-        axis.legend(fontsize="small")
+        # the legend below the axes, where it covers no bar
+        axis.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
         axis.grid(True, alpha=0.3)
         figure.tight_layout()
         path = out / f"{file_key}.png"
         figure.savefig(path, dpi=110)
-        plt.close(figure)
         written[file_key] = path
 
     fr = summary["fractions"]
@@ -215,7 +228,7 @@ def plot_sweep(spec, rows, out_dir, summary=None):
     if spec.cosim:
         completed = [r for r in ok if r.get("status") == "completed"]
         diverged = [r for r in ok if r.get("diverged")]
-        figure, axis = plt.subplots(figsize=(7, 4.8))
+        figure, axis = new_figure((7, 5.2))
         if completed:
             axis.scatter([r["hinf_tzw"] for r in completed], [r["vibration_index"] for r in completed], s=14,
                          color="tab:blue", label="completed runs")
@@ -229,6 +242,13 @@ def plot_sweep(spec, rows, out_dir, summary=None):
         axis.axvline(1.0, color="tab:red", lw=1.0, label="||T_zw|| = 1")
         if ys:
             axis.set_yscale("log")
+            # decades labelled 10^k, and 2 and 5 between them when the range is short
+            axis.yaxis.set_major_locator(LogLocator(base=10.0, numticks=12))
+            axis.yaxis.set_minor_locator(LogLocator(base=10.0, subs=(2.0, 5.0), numticks=12))
+            plain = FuncFormatter(lambda value, _: f"{value:g}")  # 0.01, 0.02, 0.05: read at a glance
+            axis.yaxis.set_major_formatter(plain)
+            short = max(ys + [VIBRATION_THRESHOLD, top]) / min(ys + [VIBRATION_THRESHOLD]) < 1e3
+            axis.yaxis.set_minor_formatter(plain if short else NullFormatter())
         axis.set_xlabel("||T_zw||")
         axis.set_ylabel("vibration index (N.m), RMS of tau_s 15-100 Hz")
         corr = summary.get("vibration_vs_hinf", {})
@@ -236,11 +256,10 @@ def plot_sweep(spec, rows, out_dir, summary=None):
         rho_text = "n/a" if rho is None else f"{rho:.3f} (p = {corr['p_value']:.2g}, n = {corr['n']})"
         axis.set_title(f"{label}, parking {spec.effective_stop_time:g} s, {len(ok)} cars\n"
                        f"Spearman rank correlation of vibration with ||T_zw||: {rho_text}", fontsize=8)
-        axis.legend(fontsize="small")
+        axis.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
         axis.grid(True, which="both", alpha=0.3)
         figure.tight_layout()
         path = out / "vibration_vs_hinf.png"
         figure.savefig(path, dpi=110)
-        plt.close(figure)
         written["vibration_vs_hinf"] = path
     return written

@@ -20,3 +20,29 @@ def test_summary_counts_samples_that_fail():
     assert summary["fractions"]["condition_1"] == 0.5 and summary["fractions"]["both"] == 0.5
     assert summary["worst"]["pm_deg"][0]["sample"] == 1 and summary["worst"]["hinf_tzw"][0]["sample"] == 1
     assert math.isclose(summary["nominal"]["pm_deg"], analyze(TABLE_IV[4]).pm_deg)
+
+
+def _rows(spec, pms):
+    return [{"sample": i, "plant.J1": 0.044, "pm_deg": pm, "gm_db": 10.0 + i, "hinf_tzw": 0.9 + 0.01 * i,
+             "condition_1": True, "condition_2": True, "closed_loop_stable": True, "error": None}
+            for i, pm in enumerate(pms)]
+
+
+def test_histograms_count_whole_cars_and_keep_a_far_limit_off_the_axes(tmp_path, monkeypatch):
+    """Integer count ticks; a limit line far from every car does not squeeze the bars into a sliver."""
+    from matplotlib.figure import Figure
+
+    figures = []
+    real_savefig = Figure.savefig
+    monkeypatch.setattr(Figure, "savefig", lambda self, *a, **k: (figures.append(self), real_savefig(self, *a, **k)))
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=7)
+    files = sweep.plot_sweep(spec, _rows(spec, [55.6, 55.7, 55.7, 55.8, 55.9, 56.0, 56.1]), tmp_path)
+    assert set(files) == {"hist_pm", "hist_gm", "hist_hinf"} and all(p.is_file() for p in files.values())
+    axis = figures[0].axes[0]
+    ticks = [t for t in axis.get_yticks() if axis.get_ylim()[0] <= t <= axis.get_ylim()[1]]
+    assert ticks and all(float(t).is_integer() for t in ticks), ticks
+    low, high = axis.get_xlim()
+    assert low > 50.0  # PM = 0 is 55 deg away: not drawn, but named in the legend
+    assert any("off the axes, to the left" in text.get_text() for text in axis.get_legend().get_texts())
+    # the legend sits below the axes, over no bar
+    assert axis.get_legend().get_bbox_to_anchor().y0 < axis.get_window_extent().y0
