@@ -284,3 +284,87 @@ def report(results):
         lines.append(f"  >= 2x faster than libcosim          {'met' if 2 * cosim <= libcosim else 'NOT met'} "
                      f"({libcosim / cosim:.2f}x)")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- sweeps, as whole processes
+
+#: The analysis sweep the process pair compares: 20 cars of controller 4.
+SWEEP_ARGS = ("--controller", "4", "--spread", "plant.J1=10%", "--spread", "plant.C2=20%", "--seed", "0")
+
+_PLAIN_LOOP = """
+from cosim.analysis import analyze
+from cosim.paper import TABLE_IV
+from cosim.sweep import SweepSpec, generate_samples
+spec = SweepSpec.create(TABLE_IV[4], {{"plant.J1": 0.1, "plant.C2": 0.2}}, samples={cars}, seed=0)
+for row in generate_samples(spec):
+    analyze(spec.sections, kv=spec.kv, plant={{"J1": float(row[0]), "C2": float(row[1])}})
+"""
+
+
+def _process_time(argv):
+    import subprocess
+    import sys
+
+    start = time.perf_counter()
+    subprocess.run([sys.executable, *argv], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                   timeout=1800)
+    return time.perf_counter() - start
+
+
+def measure_sweeps(repeat=5, cars=20, cosim_cars=8, cosim_stop_time=1.0):
+    """Sweeps as the user waits for them: whole processes, paired, medians (s).
+
+    ``sweep_process``: ``eps-cosim sweep`` of ``cars`` cars (analysis only,
+    its default outputs: CSV, summary, plots); ``plain_loop_process``: a
+    Python process that evaluates the same cars' analysis in a loop; taken
+    in turns ``repeat`` times.  ``cosim_workers_1`` / ``cosim_workers_2``: a
+    ``--cosim`` sweep of ``cosim_cars`` cars on 1 and 2 worker processes,
+    once each (the machine's load average is reported beside them: a shared
+    machine takes the second worker's core).
+    """
+    import tempfile
+    from pathlib import Path
+
+    folder = Path(tempfile.mkdtemp(prefix="eps_bench_sweep_"))
+    try:
+        sweep = ["-m", "cosim", "sweep", *SWEEP_ARGS, "--samples", str(cars), "--quiet", "--fresh",
+                 "--out", str(folder / "analysis")]
+        plain = ["-c", _PLAIN_LOOP.format(cars=cars)]
+        _process_time(plain)  # warm the file cache and the FMU build check
+        times = {"sweep_process": [], "plain_loop_process": []}
+        for _ in range(repeat):
+            times["sweep_process"].append(_process_time(sweep))
+            times["plain_loop_process"].append(_process_time(plain))
+        results = {name: statistics.median(values) for name, values in times.items()}
+        results.update({"cars": cars, "repeat": repeat, "cosim_cars": cosim_cars,
+                        "cosim_stop_time": cosim_stop_time, "load_before": os.getloadavg()[0]})
+        for workers in (1, 2):
+            argv = ["-m", "cosim", "sweep", *SWEEP_ARGS, "--samples", str(cosim_cars), "--cosim",
+                    "--stop-time", f"{cosim_stop_time:g}", "--workers", str(workers), "--quiet", "--fresh",
+                    "--out", str(folder / f"cosim{workers}")]
+            results[f"cosim_workers_{workers}"] = _process_time(argv)
+        results["load_after"] = os.getloadavg()[0]
+        return results
+    finally:
+        import shutil
+
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def report_sweeps(results):
+    """The sweep figures of :func:`measure_sweeps` as text, with their targets."""
+    ratio = results["sweep_process"] / results["plain_loop_process"]
+    speedup = results["cosim_workers_1"] / results["cosim_workers_2"]
+    return "\n".join([
+        f"sweeps as whole processes ({results['cars']} cars, analysis only; medians of {results['repeat']} "
+        "paired runs):",
+        f"  eps-cosim sweep                    {results['sweep_process']:8.3f} s",
+        f"  plain loop over the same cars      {results['plain_loop_process']:8.3f} s",
+        f"  --cosim sweep of {results['cosim_cars']} cars, {results['cosim_stop_time']:g} s each: "
+        f"1 worker {results['cosim_workers_1']:.3f} s, 2 workers {results['cosim_workers_2']:.3f} s "
+        f"(load average {results['load_before']:.1f} before, {results['load_after']:.1f} after; "
+        f"{os.cpu_count()} cores)",
+        "targets:",
+        f"  sweep <= 1.5x the plain loop        {'met' if ratio <= 1.5 else 'NOT met'} ({ratio:.2f}x)",
+        f"  a second worker speeds --cosim up   {'met' if speedup > 1.0 else 'NOT met'} ({speedup:.2f}x)",
+    ])

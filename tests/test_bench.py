@@ -28,3 +28,13 @@ def test_bench_command_prints_json(capsys):
 def test_bench_refuses_bad_arguments(capsys):
     assert main(["bench", "--repeat", "0"]) == 2
     assert "--repeat must be >= 1" in capsys.readouterr().err
+
+
+def test_bench_sweeps_runs_every_process_and_reports_the_sweep_targets():
+    from cosim.bench import measure_sweeps, report_sweeps
+
+    results = measure_sweeps(repeat=1, cars=2, cosim_cars=1, cosim_stop_time=0.05)
+    for name in ("sweep_process", "plain_loop_process", "cosim_workers_1", "cosim_workers_2"):
+        assert results[name] > 0.0, name
+    text = report_sweeps(results)
+    assert "sweep <= 1.5x the plain loop" in text and "a second worker speeds --cosim up" in text

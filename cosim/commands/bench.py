@@ -16,6 +16,9 @@ def add_arguments(parser):
     parser.add_argument("--stop-time", type=float, default=4.0, help="simulated time, s (default 4)")
     parser.add_argument("--no-libcosim", action="store_true", help="skip the libcosim comparison")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--sweeps", action="store_true",
+                        help="also time sweeps as whole processes: eps-cosim sweep of 20 cars against a plain loop "
+                             "over the same cars, and a --cosim sweep on 1 and 2 workers")
 
 
 def run(args):
@@ -25,5 +28,11 @@ def run(args):
     if args.repeat < 1 or not args.stop_time > 0:
         raise UsageError("--repeat must be >= 1 and --stop-time > 0")
     results = measure(repeat=args.repeat, stop_time=args.stop_time, libcosim=not args.no_libcosim)
-    print(json.dumps(results) if args.json else report(results))
+    text = report(results)
+    if args.sweeps:
+        from ..bench import measure_sweeps, report_sweeps
+
+        results["sweeps"] = measure_sweeps(repeat=args.repeat)
+        text += "\n\n" + report_sweeps(results["sweeps"])
+    print(json.dumps(results) if args.json else text)
     return 0

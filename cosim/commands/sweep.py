@@ -59,6 +59,7 @@ def add_arguments(parser):
                              "written (default: csv only)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-plot", action="store_true", help="write no PNG plots")
 
 
 def _spec(args):
@@ -170,7 +171,7 @@ def run(args):
     import sys
 
     from ..cliargs import UsageError
-    from ..sweep import SweepError, run_sweep
+    from ..sweep import SweepError, add_plots, run_sweep
 
     spec = _spec(args)
     try:
@@ -181,14 +182,20 @@ def run(args):
                            workers=args.workers if args.workers is not None else 2,
                            batch_size=args.batch_size, fresh=args.fresh, limit=args.limit,
                            progress=not args.quiet, worst=args.worst, timeout=args.timeout,
-                           output_format=args.format)
+                           output_format=args.format, plots=False)
     except SweepError as error:
         raise UsageError(str(error)) from None
     summary = result.summary
     if args.json:
+        if not args.no_plot:
+            add_plots(result)
         print(json.dumps(summary))
     else:
-        print(format_summary(summary))
+        print(format_summary(summary), flush=True)  # the summary first; the plots take a second
+        if not args.no_plot:
+            plots = add_plots(result)
+            if plots:
+                print(f"  plots: {', '.join(plots.values())}")
     if result.status == "interrupted":
         print(f"eps-cosim: interrupted: {result.summary['finished']} of {spec.samples} cars are in "
               f"{summary['files']['samples']}; run the same command again to continue", file=sys.stderr)

@@ -19,7 +19,7 @@ summary
 """
 
 from .evaluate import FmuBundle, evaluate_samples, worker_stats
-from .execution import SweepResult, auto_batch_size, run_sweep
+from .execution import SweepResult, add_plots, auto_batch_size, run_sweep
 from .spec import (ANALYSIS_COLUMNS, COSIM_COLUMNS, LINEAR_PARAMETERS, METHODS, SCENARIO, SPREADABLE, Spread,
                    Sampler, SweepError, SweepSpec, code_fingerprint, generate_samples, parse_spread)
 from .store import read_samples
@@ -42,6 +42,7 @@ __all__ = [
     "FmuBundle",
     "SweepResult",
     "run_sweep",
+    "add_plots",
     "read_samples",
     "summarize",
     "plot_sweep",

@@ -24,6 +24,7 @@ def _jsonable(value):
 
 
 def _spearman(x, y):
+    """Spearman's rho and its p-value (scipy.stats.spearmanr), or (None, None) when undefined."""
     from scipy.stats import spearmanr
 
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
@@ -31,6 +32,27 @@ def _spearman(x, y):
         return None, None
     result = spearmanr(x, y)
     return float(result.statistic), float(result.pvalue)
+
+
+def _ranks(values):
+    """Average ranks (ties share the mean of their ranks), as scipy.stats.rankdata's default."""
+    _, inverse, counts = np.unique(values, return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    return ((ends - (counts - 1) / 2.0))[inverse]
+
+
+def _spearman_rho(x, y):
+    """Spearman's rho alone: the Pearson correlation of the average ranks, or None when undefined.
+
+    For the sensitivity table, which needs no p-value: numpy only, so an
+    analysis sweep does not import scipy.stats (a third of a second).
+    """
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    rx, ry = _ranks(x), _ranks(y)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    return float(np.dot(rx, ry) / math.sqrt(np.dot(rx, rx) * np.dot(ry, ry)))
 
 
 def _stats(values):
@@ -150,7 +172,7 @@ def summarize(spec, rows, worst=3):
         sensitivity[target] = {}
         for key in results:
             pairs = [(r[target], r[key]) for r in ok if r.get(key) is not None and math.isfinite(r[key])]
-            rho, _ = _spearman([a for a, _ in pairs], [b for _, b in pairs]) if pairs else (None, None)
+            rho = _spearman_rho([a for a, _ in pairs], [b for _, b in pairs]) if pairs else None
             sensitivity[target][key] = rho
     summary["sensitivity"] = sensitivity
     return summary
@@ -208,7 +230,7 @@ def plot_sweep(spec, rows, out_dir, summary=None):
         # the legend below the axes, where it covers no bar
         axis.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
         axis.grid(True, alpha=0.3)
-        figure.tight_layout()
+        figure.subplots_adjust(left=0.09, right=0.97, top=0.88, bottom=0.24)  # drawn once, not twice
         path = out / f"{file_key}.png"
         figure.savefig(path, dpi=110)
         written[file_key] = path
@@ -258,7 +280,7 @@ def plot_sweep(spec, rows, out_dir, summary=None):
                        f"Spearman rank correlation of vibration with ||T_zw||: {rho_text}", fontsize=8)
         axis.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
         axis.grid(True, which="both", alpha=0.3)
-        figure.tight_layout()
+        figure.subplots_adjust(left=0.11, right=0.97, top=0.9, bottom=0.24)
         path = out / "vibration_vs_hinf.png"
         figure.savefig(path, dpi=110)
         written["vibration_vs_hinf"] = path

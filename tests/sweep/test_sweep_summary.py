@@ -46,3 +46,26 @@ def test_histograms_count_whole_cars_and_keep_a_far_limit_off_the_axes(tmp_path,
     assert any("off the axes, to the left" in text.get_text() for text in axis.get_legend().get_texts())
     # the legend sits below the axes, over no bar
     assert axis.get_legend().get_bbox_to_anchor().y0 < axis.get_window_extent().y0
+
+
+def test_the_sensitivity_rho_is_scipy_s_spearman_ties_included():
+    import numpy as np
+    from scipy.stats import spearmanr
+
+    from cosim.sweep.summary import _spearman_rho
+
+    x = np.array([1.0, 2.0, 2.0, 3.0, 5.0, 5.0, 5.0, 0.5])
+    y = np.array([0.3, 0.1, 0.4, 0.4, 0.9, 0.2, 0.7, 0.0])
+    assert math.isclose(_spearman_rho(x, y), spearmanr(x, y).statistic, rel_tol=0, abs_tol=1e-14)
+    assert _spearman_rho([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) is None
+
+
+def test_the_summary_comes_before_the_plots_and_no_plot_writes_none(tmp_path, capsys):
+    from cosim.cli import main
+
+    args = ["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "3", "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    assert out.index("results:") < out.index("plots: ") and (tmp_path / "a" / "hist_pm.png").is_file()
+    assert main([*args, "--no-plot", "--out", str(tmp_path / "b")]) == 0
+    assert "plots:" not in capsys.readouterr().out and not list((tmp_path / "b").glob("*.png"))
