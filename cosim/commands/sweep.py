@@ -5,8 +5,9 @@ within +-PERCENT of its nominal value (the declared default, or the --param
 value), by Latin hypercube (default) or Monte Carlo, and for each car computes
 the margins of L, ||T_zw|| and Conditions 1 and 2; with --cosim also the
 parking co-simulation (plant and controller as FMUs): the vibration index and
-whether it diverged.  Runs on a local Dask cluster of --workers processes, or
-on an existing cluster (--scheduler tcp://HOST:PORT).
+whether it diverged.  Runs in this process (--workers 1, or a small sweep
+without --workers), on a local Dask cluster of --workers processes, or on an
+existing cluster (--scheduler tcp://HOST:PORT).
 
 Writes DIR/sweep.json (the specification), DIR/samples.csv (one row per car,
 appended as results arrive), DIR/summary.json and the plots DIR/hist_pm.png,
@@ -41,7 +42,8 @@ def add_arguments(parser):
                         help="run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (default: a local "
                              "cluster of worker processes)")
     parser.add_argument("--workers", type=int, metavar="N",
-                        help="worker processes of the local cluster (default 2)")
+                        help="worker processes of the local cluster (default 2); 1: the cars are computed in this "
+                             "process; not given, a small sweep (its cars take at most 3 s) also runs in this process")
     parser.add_argument("--batch-size", type=int, metavar="N",
                         help="cars per Dask task (default: about 1 s of work per task)")
     parser.add_argument("--limit", type=int, metavar="N",
@@ -180,6 +182,8 @@ def run(args):
         check_format(args.format)
         result = run_sweep(spec, args.out, scheduler=args.scheduler,
                            workers=args.workers if args.workers is not None else 2,
+                           # --workers 1: this process; --workers N: a cluster; neither: by the sweep's size
+                           in_process=None if args.workers is None or args.scheduler else args.workers == 1,
                            batch_size=args.batch_size, fresh=args.fresh, limit=args.limit,
                            progress=not args.quiet, worst=args.worst, timeout=args.timeout,
                            output_format=args.format, plots=False)

@@ -99,7 +99,7 @@ def interrupted_then_resumed(tmp_path_factory, fmu_paths):
     Both runs start their own LocalCluster of two worker processes, as for a user.
     """
     out = tmp_path_factory.mktemp("sweep_local")
-    args = [*COSIM_ARGS, "--batch-size", "1", "--out", str(out)]
+    args = [*COSIM_ARGS, "--batch-size", "1", "--workers", "2", "--out", str(out)]  # a cluster, not in-process
     process = subprocess.Popen([sys.executable, "-m", "cosim", "sweep", *args, "--quiet"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
