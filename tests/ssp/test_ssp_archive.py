@@ -112,3 +112,15 @@ def test_an_ssp_step_beyond_the_step_limit_is_refused_before_it_runs(parking_ssp
     with pytest.raises(ConfigurationError, match="at most 1e\\+08 are allowed"):
         run_ssp(parking_ssp, step=1e-300, out_dir=tmp_path / "never", quiet=True)
     assert not (tmp_path / "never").exists()
+
+
+def test_an_ssp_whose_file_step_is_tiny_is_a_usage_error_naming_it(parking_ssp, tmp_path, capsys):
+    from cosim.cli import main
+
+    tiny = _edit(parking_ssp, tmp_path / "tiny.ssp",
+                 lambda text: text.replace('baseStepSize="0.0001"', 'baseStepSize="1e-300"'))
+    assert 'baseStepSize="1e-300"' in zipfile.ZipFile(tiny).read("SystemStructure.ssd").decode()
+    assert main(["run", "--ssp", str(tiny), "--out", str(tmp_path / "never"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "baseStepSize in the file" in err and "at most 1e+08" in err, err
+    assert not (tmp_path / "never").exists()
