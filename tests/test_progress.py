@@ -90,3 +90,33 @@ def test_progress_is_off_when_stderr_is_not_a_terminal_or_quiet(monkeypatch):
     with progress_module.bar(10, "x", quiet=True) as shown:
         shown.update(5)
     assert sys.stderr.getvalue() == ""
+
+
+def test_identify_s_sine_counter_ends_its_line_when_closed_early(monkeypatch):
+    from cosim.commands.identify import _Progress
+
+    terminal = _terminal(monkeypatch)
+    shown = _Progress()
+    shown(1, 12)
+    shown(2, 12)
+    shown.close()  # what the command's finally does on Ctrl-C
+    print("next line", file=sys.stderr)
+    text = terminal.getvalue()
+    assert "2/12" in text
+    _check_clean(text)
+
+
+def test_reproduce_step_lines_go_through_tqdm_above_a_bar(monkeypatch):
+    from cosim.reproduce import print_progress
+
+    terminal = _terminal(monkeypatch)
+    with progress_module.bar(4, "parking 4") as shown:
+        shown.update(1)
+        print_progress("Table IV: margins and ||T_zw||")
+        shown.update(1)
+    lines = terminal.getvalue().split("\n")
+    step = [line for line in lines if "Table IV: margins" in line]
+    assert len(step) == 1
+    *before, shown_text = step[0].split("\r")
+    assert shown_text.startswith("[") and " s] Table IV" in shown_text
+    assert before[-1].strip() == ""  # the bar was wiped before the line was written, not left under it
