@@ -151,8 +151,10 @@ def _start_client(scheduler, workers, timeout=None, total=None):
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
         # The dashboard on a free port (":0"), not 8787 with a warning when that one is taken.
+        # Workers' log lines stay quiet (a heartbeat that races the shutdown after Ctrl-C logs a
+        # traceback at ERROR); a task's error comes back as its exception, a lost worker as KilledWorker.
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=":0", silence_logs=logging.ERROR)
+                               dashboard_address=":0", silence_logs=logging.CRITICAL)
     finally:
         if main:
             signal.signal(signal.SIGINT, previous)
