@@ -1,8 +1,9 @@
 """Export a scenario of the EPS loop as an SSP 1.0 file, for other co-simulation tools.
 
-The file (a zip archive) holds the four FMUs under resources/ and
-SystemStructure.ssd: the instances plant, controller, tire and driver with
-their inputs and outputs, the connections of the EPS loop, the run's
+The file (a zip archive) holds the run's FMUs under resources/ and
+SystemStructure.ssd: the instances plant, controller, tire (or vehicle) and
+driver, or with --system driver, tire (or vehicle) and EpsSystem as system,
+with their inputs and outputs, the connections of the EPS loop, the run's
 parameter values and the constant vehicle speed as parameter bindings, and
 a DefaultExperiment with the stop time and, as the Open Simulation
 Platform annotation libcosim reads, the communication step.  Run it with
@@ -10,6 +11,7 @@ Platform annotation libcosim reads, the communication step.  Run it with
 """
 
 from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
+from ..paper import TABLE_IV
 
 HELP = "export a scenario as an SSP 1.0 file (FMUs, connections, parameters)"
 
@@ -25,7 +27,11 @@ def add_arguments(parser):
                         help="override a parameter or input value, e.g. plant.J1=0.05 (repeatable)")
     parser.add_argument("--stop-time", type=float,
                         help="stop time of the DefaultExperiment, s (default: the scenario's)")
-    parser.add_argument("--step", type=float, help="communication step, s (default: the scenario's, 1e-4)")
+    parser.add_argument("--step", type=float,
+                        help="communication step, s (default: the scenario's, 1e-4; with --system 1e-3)")
+    parser.add_argument("--system", action="store_true",
+                        help="EpsSystem (controller and plant in one FMU, stepped inside at Ts) in place of the "
+                             "separate controller and plant, as run --system")
 
 
 def run(args):
@@ -46,8 +52,18 @@ def run(args):
     params = parse_params(args.param)
     try:
         path = export_ssp(args.out, scenario=args.scenario, sections=sections, controller=args.controller,
-                          params=params, stop_time=args.stop_time, step=args.step)
+                          params=params, stop_time=args.stop_time, step=args.step, system=args.system)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
-    print(f"{path}: SSP 1.0 of scenario {args.scenario} (plant, controller, tire, driver)")
+    from ..build import ALL_FMU_MODELS
+    from ..sampled import step_limit_statement
+    from ..scenarios import SCENARIOS, layout, resolve_parameters
+
+    preset = SCENARIOS[args.scenario]
+    wiring = layout(preset, args.system)
+    instances = ", ".join(instance for instance in ALL_FMU_MODELS if instance in wiring.order)
+    print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances})")
+    if not args.system and wiring.load == "tire":
+        cascade = sections or (TABLE_IV[args.controller] if args.controller else None)
+        print(step_limit_statement(resolve_parameters(preset, cascade, params), preset.v_car))
     return 0
