@@ -219,7 +219,9 @@ def test_a_small_sweep_runs_in_this_process_and_gives_the_cluster_s_results(loca
     here = run_sweep(spec, tmp_path / "here", plots=False)
     assert here.status == on_cluster.status == "complete"
     assert here.rows == on_cluster.rows
-    assert read_rows(tmp_path / "here" / "samples.csv") == read_rows(tmp_path / "cluster" / "samples.csv")
+    # the cluster appends rows as batches finish, in any order; the same rows
+    assert by_sample(read_rows(tmp_path / "here" / "samples.csv")) == by_sample(read_rows(tmp_path / "cluster"
+                                                                                          / "samples.csv"))
 
 
 def test_a_scheduler_that_accepts_but_never_answers_fails_within_the_timeout(tmp_path, capsys):
