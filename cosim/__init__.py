@@ -37,3 +37,53 @@ cli, cliargs, commands, docs
 """
 
 __version__ = "0.1.0"
+
+# The Python API: the names a notebook needs, imported on first use (PEP 562),
+# so that ``import cosim`` and ``eps-cosim --help`` do not load numpy, scipy or
+# matplotlib.  docs/api.md documents each one.
+_EXPORTS = {
+    # scenarios and co-simulation
+    "run_scenario": ("cosim.scenarios", "run_scenario"),
+    "ScenarioResult": ("cosim.scenarios", "ScenarioResult"),
+    "SCENARIOS": ("cosim.scenarios", "SCENARIOS"),
+    "load_scenario_file": ("cosim.scenario_file", "load"),
+    "run_scenario_file": ("cosim.scenario_file", "run"),
+    "TABLE_IV": ("cosim.paper", "TABLE_IV"),
+    # linear analysis and design
+    "analyze": ("cosim.analysis", "analyze"),
+    "margins": ("cosim.analysis", "margins"),
+    "hinf_tzw": ("cosim.analysis", "hinf_tzw"),
+    "hinf_tzw_with_delay": ("cosim.analysis", "hinf_tzw_with_delay"),
+    "bode_data": ("cosim.analysis", "bode_data"),
+    "plot_bode": ("cosim.analysis", "plot_bode"),
+    "analysis_table": ("cosim.analysis", "analysis_table"),
+    "design_controller": ("cosim.design", "design"),
+    # identification
+    "identify": ("cosim.sysid", "identify"),
+    "identify_synthetic": ("cosim.sysid", "identify_synthetic"),
+    "read_frf_csv": ("cosim.sysid", "read_frf_csv"),
+    # sweeps
+    "SweepSpec": ("cosim.sweep", "SweepSpec"),
+    "run_sweep": ("cosim.sweep", "run_sweep"),
+    # FMUs
+    "build_fmus": ("cosim.build", "build_all"),
+    "ensure_fmus": ("cosim.build", "ensure_fmus"),
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name):
+    try:
+        module, attribute = _EXPORTS[name]
+    except KeyError:
+        raise AttributeError(f"module 'cosim' has no attribute {name!r}") from None
+    import importlib
+
+    value = getattr(importlib.import_module(module), attribute)
+    globals()[name] = value  # later look-ups do not come here again
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -1,4 +1,4 @@
-"""Linear stability analysis of the EPS torque loop (spec section 3; paper Sec. III, Appendix).
+"""Linear stability analysis of the EPS torque loop (paper Sec. III, Appendix).
 
 The torque map is replaced by its largest slope ``K_v`` and the loop is cut at
 the controller input::
@@ -68,6 +68,7 @@ __all__ = [
     "analyze",
     "bode_data",
     "plot_bode",
+    "analysis_table",
 ]
 
 #: Plant parameters that enter the linear model; the others (friction, RK4 step,
@@ -199,7 +200,7 @@ def plant_polynomials(pp):
 
 @dataclass(frozen=True)
 class LoopTransferFunctions:
-    """The transfer functions of spec section 3 as :class:`control.TransferFunction`.
+    """The transfer functions of the loop (paper eqs. 24-28) as :class:`control.TransferFunction`.
 
     Attributes
     ----------
@@ -753,6 +754,18 @@ class Analysis:
             "phase_crossings": [{"w": c.w, "gm_db": c.margin} for c in self.margins.phase_crossings],
         }
 
+    def to_pandas(self):
+        """The scalar results of :meth:`to_dict` as a :class:`pandas.Series` (needs pandas).
+
+        ``sections`` is kept as a list; the crossing lists are left out
+        (they are in :attr:`margins`).
+        """
+        from .extras import require
+
+        pd = require("pandas", "results as tables")
+        row = {k: v for k, v in self.to_dict().items() if k not in ("gain_crossings", "phase_crossings")}
+        return pd.Series(row, dtype=object)
+
 
 def analyze(sections=None, kv=None, plant=None):
     """Margins of L, ``||T_zw||`` and Conditions 1 and 2 for one cascade.
@@ -801,6 +814,14 @@ def analyze(sections=None, kv=None, plant=None):
 def bode_data(sections=None, kv=None, plant=None, w=None):
     """Frequency responses for Bode plots.
 
+    Parameters
+    ----------
+    sections, kv, plant
+        As for :func:`analyze`.
+    w : array_like, optional
+        Frequencies, rad/s; default a log grid a decade beyond the loop's
+        corners (at least 1 to 1e4 rad/s) and the peak of ``T_zw``.
+
     Returns
     -------
     dict
@@ -817,12 +838,22 @@ def bode_data(sections=None, kv=None, plant=None, w=None):
     return {"w": w, "L": loop.L(w), "T_zw": loop.T_zw(w)}
 
 
+def _phase_ticks(ax, phase):
+    """Phase ticks every 45 degrees (every 90, with 45-degree minor ticks, over more than 360 degrees)."""
+    from matplotlib.ticker import MultipleLocator
+
+    span = float(np.nanmax(phase) - np.nanmin(phase)) if len(phase) else 0.0
+    ax.yaxis.set_major_locator(MultipleLocator(45.0 if span <= 360.0 else 90.0))
+    ax.yaxis.set_minor_locator(MultipleLocator(45.0 if span > 360.0 else 15.0))
+
+
 def _save_bode(fig, axes, path):
     """Grid the axes, write ``fig`` as PNG to ``path``, close it; return the path."""
     import matplotlib.pyplot as plt
 
     for ax in axes:
-        ax.grid(True, which="both", lw=0.3)
+        ax.grid(True, which="major", lw=0.5)
+        ax.grid(True, which="minor", lw=0.2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -848,8 +879,9 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
     """
     import pathlib
 
-    import matplotlib
+    from .extras import require
 
+    matplotlib = require("matplotlib", "Bode plots")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -871,12 +903,21 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
     for line in range(-720, 361, 360):
         if phase.min() - 10 < line - 180 < phase.max() + 10 and line != 0:
             ax_ph.axhline(line - 180.0, color="k", lw=0.3, ls=":")
+    # the crossovers, labelled with their frequency and margin (legend in the empty lower left)
     if result.w_gc:
-        ax_mag.axvline(result.w_gc, color="C1", lw=0.8, ls="--")
-        ax_ph.axvline(result.w_gc, color="C1", lw=0.8, ls="--")
+        text = f"gain crossover {result.w_gc:.4g} rad/s: PM = {result.pm_deg:.2f} deg"
+        ax_mag.axvline(result.w_gc, color="C1", lw=0.9, ls="--", label=text)
+        ax_ph.axvline(result.w_gc, color="C1", lw=0.9, ls="--")
+        ax_ph.plot([result.w_gc], [np.interp(result.w_gc, w, phase)], "o", color="C1", ms=4)
     if result.w_pc:
-        ax_mag.axvline(result.w_pc, color="C2", lw=0.8, ls="--")
-        ax_ph.axvline(result.w_pc, color="C2", lw=0.8, ls="--")
+        text = f"phase crossover {result.w_pc:.4g} rad/s: GM = {result.gm_db:.2f} dB"
+        ax_mag.axvline(result.w_pc, color="C2", lw=0.9, ls="--", label=text)
+        ax_ph.axvline(result.w_pc, color="C2", lw=0.9, ls="--")
+        ax_mag.plot([result.w_pc], [20 * np.log10(np.interp(result.w_pc, w, np.abs(data["L"])))], "o",
+                    color="C2", ms=4)
+    if result.w_gc or result.w_pc:
+        ax_mag.legend(loc="lower left", fontsize=8, framealpha=0.9)
+    _phase_ticks(ax_ph, phase)
     ax_ph.set_ylabel("Phase (deg)")
     ax_ph.set_xlabel("Frequency (rad/s)")
     ax_mag.set_title(f"Bode plot of P_eq H G_m, {name}: "
@@ -888,12 +929,75 @@ def plot_bode(directory, sections=None, kv=None, plant=None, label="custom"):
     fig, (ax_mag, ax_ph) = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
     ax_mag.semilogx(w, 20 * np.log10(np.abs(data["T_zw"])))
     ax_mag.axhline(0.0, color="k", lw=0.6)
-    ax_mag.plot([result.w_peak_tzw], [20 * np.log10(result.hinf_tzw)], "o", color="C3", ms=4)
+    ax_mag.plot([result.w_peak_tzw], [20 * np.log10(result.hinf_tzw)], "o", color="C3", ms=4,
+                label=f"peak ||T_zw|| = {result.hinf_tzw:.4g} ({20 * np.log10(result.hinf_tzw):.3f} dB) "
+                      f"at {result.w_peak_tzw:.4g} rad/s")
+    ax_mag.axvline(result.w_peak_tzw, color="C3", lw=0.9, ls="--")
+    ax_mag.legend(loc="lower left", fontsize=8, framealpha=0.9)
     ax_mag.set_ylabel("Magnitude (dB)")
-    ax_ph.semilogx(w, np.degrees(np.unwrap(np.angle(data["T_zw"]))))
+    phase_tzw = np.degrees(np.unwrap(np.angle(data["T_zw"])))
+    ax_ph.semilogx(w, phase_tzw)
+    ax_ph.axvline(result.w_peak_tzw, color="C3", lw=0.9, ls="--")
+    _phase_ticks(ax_ph, phase_tzw)
     ax_ph.set_ylabel("Phase (deg)")
     ax_ph.set_xlabel("Frequency (rad/s)")
     ax_mag.set_title(f"Bode plot of T_zw, {name}: ||T_zw|| = {result.hinf_tzw:.4g} "
                      f"at {result.w_peak_tzw:.4g} rad/s", fontsize=8)
     written.append(_save_bode(fig, (ax_mag, ax_ph), out / f"bode_Tzw_{label}.png"))
     return written
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def analysis_table(controllers=(1, 2, 3, 4), kv=None, plant=None):
+    """Conditions 1 and 2 of several controllers, one row each, as ``eps-cosim analyze`` prints them.
+
+    Parameters
+    ----------
+    controllers : iterable or dict
+        Table IV numbers (``1``-``4``) and/or cascades (sequences of
+        ``(p, z)``, rad/s), or a dict ``{label: cascade}``.
+    kv, plant
+        As for :func:`analyze`.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Indexed by ``controller`` (the Table IV number, or ``custom N`` for
+        the N-th cascade given); the columns of :meth:`Analysis.to_dict`
+        without the crossing lists, and ``hinf_tzw_with_hold``: ``||T_zw||``
+        with the ECU's sample-and-hold as a delay of ``Ts/2``.
+
+    Raises
+    ------
+    ValueError
+        For an unknown controller number or a bad cascade, K_v or plant parameter.
+    ImportError
+        Without pandas, naming ``pip install pandas``.
+    """
+    from .core import CONTROLLER
+    from .extras import require
+    from .paper import TABLE_IV
+
+    pd = require("pandas", "results as tables")
+    if isinstance(controllers, dict):
+        items = list(controllers.items())
+    else:
+        items, custom = [], 0
+        for entry in controllers:
+            if isinstance(entry, int):
+                if entry not in TABLE_IV:
+                    raise ValueError(f"controller {entry!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
+                items.append((entry, TABLE_IV[entry]))
+            else:
+                custom += 1
+                items.append((f"custom {custom}", entry))
+    rows = []
+    for label, sections in items:
+        row = {"controller": label, **analyze(sections, kv=kv, plant=plant).to_pandas().to_dict()}
+        # the ECU samples at Ts and holds: about a delay of Ts/2 in the loop (as the analyze command reports)
+        row["hinf_tzw_with_hold"] = hinf_tzw_with_delay(0.5 * CONTROLLER["Ts"].start, sections, kv=kv,
+                                                        plant=plant)[0]
+        rows.append(row)
+    return pd.DataFrame(rows).set_index("controller")

@@ -17,12 +17,8 @@ __all__ = [
     "parse_params",
     "add_cascade_arguments",
     "cascades_from_args",
-    "MAX_STEPS",
     "step_count_problem",
 ]
-
-#: At most this many communication steps in one co-simulation (checked before anything runs).
-MAX_STEPS = 10**8
 
 
 class UsageError(Exception):
@@ -43,8 +39,11 @@ def positive_number(text, what, unit=""):
 def step_count_problem(stop_time, step, start_time=0.0):
     """Why ``(stop_time - start_time) / step`` steps cannot be run, or ``None`` when they can.
 
-    More than :data:`MAX_STEPS` steps (or a count that is not finite) is refused.
+    More than :data:`cosim.master.MAX_STEPS` steps (the master's own limit), or a
+    count that is not finite, is refused.
     """
+    from .master import MAX_STEPS
+
     try:
         steps = (float(stop_time) - float(start_time)) / float(step)
     except (ZeroDivisionError, OverflowError):

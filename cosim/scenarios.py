@@ -20,6 +20,7 @@ driver as plain-Python cores.
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,8 +30,8 @@ from .components import ComponentError, CoreComponent
 from .fmi import FmuComponent
 from .core import CORES, SPECS
 from .core.controller import MAX_SECTIONS
-from .master import ConfigurationError, Master
-from .metrics import VibrationIndexUnavailable, vibration_index
+from .master import ConfigurationError, Master, check_format
+from .metrics import VibrationIndexStream, VibrationIndexUnavailable, vibration_index
 from .paper import TABLE_IV
 
 __all__ = [
@@ -45,6 +46,7 @@ __all__ = [
     "DIVERGENCE_LIMIT",
     "VIBRATION_THRESHOLD",
     "ScenarioResult",
+    "OutputFiles",
     "controller_parameters",
     "controller_sections",
     "resolve_parameters",
@@ -76,7 +78,7 @@ DEFAULT_RECORD = (
     "controller.tau_a_ref", "controller.tau_a_map", "tire.tau_l", "driver.tau_h", "driver.theta_ref",
 )
 
-#: |tau_s| above this (N.m) counts as divergence (spec section 6).
+#: |tau_s| above this (N.m) counts as divergence.
 DIVERGENCE_LIMIT = 50.0
 
 #: A completed run whose vibration index reaches this (N.m) is reported as vibrating.
@@ -352,7 +354,7 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
 
 
 def _check_interface(instance, component, parameters):
-    """Raise ConfigurationError unless FMU ``component`` has the interface of ``instance`` (spec section 7).
+    """Raise ConfigurationError unless FMU ``component`` has the interface of ``instance``.
 
     Every declared input and output must be there with its causality and
     type, and every parameter the run sets; more variables are fine.
@@ -395,6 +397,7 @@ class ScenarioResult:
     #: EpsSystem's vib_start: tau_s_vib is the RMS from there on (None without EpsSystem).
     vib_start: float | None = None
     warnings: list = field(default_factory=list)  # e.g. a step beyond the loop's step limit
+    output_error: str | None = None  # a result file that could not be written
 
     @property
     def diverged(self):
@@ -403,6 +406,20 @@ class ScenarioResult:
     @property
     def data(self):
         return self.run.data
+
+    def to_pandas(self):
+        """The recorded signals as a :class:`pandas.DataFrame` indexed by ``time`` (s); needs pandas.
+
+        One column per recorded variable (``"instance.variable"``), at the
+        output interval, up to where the run stopped.
+        """
+        from .extras import require
+
+        pd = require("pandas", "results as tables")
+        data = self.run.data
+        return pd.DataFrame({name: data[name] for name in data.dtype.names}).set_index("time")
+
+    to_dataframe = to_pandas
 
     def summary(self):
         """The JSON-ready summary of the run."""
@@ -430,10 +447,17 @@ class ScenarioResult:
             "steps": run.steps,
             "algorithm": run.algorithm,
             "wall_time_s": run.wall_time_s,
-            "result_csv": str(self.files["csv"]) if "csv" in self.files else None,
-            "plot": str(self.files["plot"]) if "plot" in self.files else None,
+            "result_csv": _path_text(self.files, "csv"),
+            "result_file": _path_text(self.files, "result"),
+            "format": getattr(self.files, "format", "csv" if "csv" in self.files else None),
+            "plot": _path_text(self.files, "plot"),
             "warnings": list(self.warnings),
         }
+
+
+def _path_text(files, key):
+    path = _final(files, key)
+    return None if path is None else str(path)
 
 
 def controller_sections(values):
@@ -450,9 +474,24 @@ def controller_sections(values):
         return []
 
 
+def controller_title(sections, label="custom"):
+    """``"controller 4"`` when ``sections`` is a Table IV cascade (the default is controller 4's), else from ``label``.
+
+    For figure titles: a run with neither a controller nor sections given is
+    labelled ``"default"`` in its summary, but its cascade is Table IV's
+    controller 4, and the title says so.
+    """
+    cascade = [(float(p), float(z)) for p, z in sections]
+    number = next((n for n, table in TABLE_IV.items() if [tuple(map(float, s)) for s in table] == cascade), None)
+    if number is not None:
+        return f"controller {number}"
+    return "custom controller" if label in ("custom", "default") else f"controller {label}"
+
+
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
                  algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
-                 output_interval=None, quiet=True, progress=None, system=False):
+                 output_interval=None, quiet=True, progress=None, system=False, output_format="csv", plot=True,
+                 finish=True, keep=None):
     """Run a named scenario of the EPS loop.
 
     Parameters
@@ -472,8 +511,10 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     fmus : iterable of str
         Instances that run as FMUs (default plant and controller).
     out_dir : path-like, optional
-        If given: ``result.csv`` (written as the run goes), ``tau_s.png``
-        and ``summary.json`` go there; earlier results there are replaced.
+        If given: ``result.csv`` (or ``result.mat``, ``result.parquet``;
+        written as the run goes), ``tau_s.png`` and ``summary.json`` go
+        there, replacing earlier results when the run ends (see
+        :func:`prepare_output`).
     output_interval : float, optional
         Recording interval (default: every step).
     quiet : bool
@@ -485,6 +526,18 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         one) in place of the separate controller and plant; its
         ``vib_start`` is ``stop_time/3`` unless given, so that its
         ``tau_s_vib`` at the end stands for the vibration index.
+    output_format : {"csv", "mat", "parquet"}
+        The result file's format.
+    plot : bool
+        Make ``tau_s.png``.
+    finish : bool
+        Write the plot and the summary and move the files into ``out_dir``
+        before returning; with False the caller does it with
+        :func:`write_outputs` (e.g. after printing the summary).
+    keep : bool, optional
+        Keep the recorded rows in memory (``result.data``) even for a long
+        run; by default a long run streamed to a file reads them back from
+        it when asked for (see :meth:`cosim.master.Master.run`).
 
     Returns
     -------
@@ -507,6 +560,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     check_parameters(parameters)
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
     step = (scenario.system_step if system else scenario.step) if step is None else float(step)
+    check_format(output_format)
+    n_steps = Master.count_steps(stop_time, step)
     wiring = layout(scenario, system)
     if system:
         parameters.setdefault("system", {}).setdefault("vib_start", stop_time / 3.0)
@@ -521,59 +576,173 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         progress = ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm,
                           system=system)
-    # Only now, with the system wired and checked, are earlier results replaced.
-    files = prepare_output(out_dir, master)
-    csv_path = files.get("csv")
+    # Only now, with the system wired and checked, is the output folder taken.
+    files = prepare_output(out_dir, master, output_format)
+    if not plot or not _can_plot():  # without matplotlib: no figure, said once
+        files.pop("plot", None)
+    torque = f"{wiring.torque}.tau_s"
     try:
+        stream = VibrationIndexStream(0.0, stop_time, step, n_steps)
         run = master.run(stop_time, step, record=_record(wiring, scenario.record), output_interval=output_interval,
-                         limits={f"{wiring.torque}.tau_s": DIVERGENCE_LIMIT}, csv_path=csv_path,
-                         progress=progress)
+                         limits={torque: DIVERGENCE_LIMIT}, csv_path=files.get("result"),
+                         progress=progress, trace_to={torque: stream}, output_format=output_format,
+                         keep=keep)
+    except BaseException:
+        if hasattr(files, "discard"):
+            files.discard()
+        raise
     finally:
         if own_progress and hasattr(progress, "close"):
             progress.close()  # its line ends, also when the run is interrupted
-    index, max_abs, note = tau_s_metrics(run, stop_time)
+    index, max_abs, note = tau_s_metrics(run, stop_time, stream=stream)
     result = ScenarioResult(scenario=name, controller=label,
                             sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
                             run=run, vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
-                            tau_s_vib=_tau_s_vib(run), components=wiring.order, warnings=warnings,
+                            tau_s_vib=_tau_s_vib(run) if system else None, components=wiring.order,
+                            warnings=warnings,
                             vib_start=float(parameters["system"]["vib_start"]) if system else None)
-    write_outputs(result, f"{name}, controller {label}")
+    if finish:
+        write_outputs(result, f"{name}, {controller_title(result.sections, label)}")
     return result
 
 
-def prepare_output(out_dir, master=None):
-    """The result files of a run in ``out_dir`` (created), with earlier ones removed.
+#: The files of a run in its output folder, by key.
+OUTPUT_NAMES = {"csv": "result.csv", "mat": "result.mat", "parquet": "result.parquet",
+                "plot": "tau_s.png", "summary": "summary.json"}
 
-    Returns ``{}`` when ``out_dir`` is None, else ``{"csv", "plot", "summary"}``
-    paths: a rerun into the same folder never mixes old and new files.  If the
-    folder cannot be used, the components of ``master`` are released first.
+
+class OutputFiles(dict):
+    """The result files of one run in an output folder: ``{"result", "csv", "plot", "summary"}`` paths.
+
+    While the run goes, the paths are in a private folder inside the output
+    folder (``.partial-*``), and the output folder is locked (``flock``) so
+    that a second run into it is refused; :meth:`commit` moves the files into
+    place (each ``os.replace`` atomic), removes older results this run did
+    not make, and releases the folder.  :meth:`final` gives a file's path
+    after the commit.  Not committed (an error, the process killed), the
+    earlier results stay as they were and the private folder is removed.
+    """
+
+    def __init__(self, out, staging, lock, output_format):
+        self.out, self.staging, self.format = Path(out), Path(staging), output_format
+        result = self.staging / OUTPUT_NAMES[output_format]
+        super().__init__({"result": result, **({"csv": result} if output_format == "csv" else {}),
+                          "plot": self.staging / OUTPUT_NAMES["plot"],
+                          "summary": self.staging / OUTPUT_NAMES["summary"]})
+        import weakref
+
+        self._finalizer = weakref.finalize(self, _release_output, str(self.staging), lock)
+
+    def final(self, key):
+        """Where the file ``key`` is once the run is committed."""
+        return self.out / self[key].name
+
+    @property
+    def committed(self):
+        return not self._finalizer.alive
+
+    def commit(self):
+        """Move the run's files into the output folder; paths then point there."""
+        if self.committed:
+            return
+        try:
+            produced = {path.name for path in self.values() if path.exists()}
+            for key in ("result", "plot", "summary"):  # the summary last: it describes the others
+                path = self.get(key)
+                if path is not None and path.exists():
+                    os.replace(path, self.out / path.name)
+            for stale in set(OUTPUT_NAMES.values()) - produced:
+                try:
+                    (self.out / stale).unlink()
+                except FileNotFoundError:
+                    pass
+            for key, path in list(self.items()):
+                self[key] = self.out / path.name
+        finally:
+            self._finalizer()
+
+    def discard(self):
+        """Leave the output folder as it was (remove this run's files)."""
+        self._finalizer()
+
+
+def _release_output(staging, lock):
+    import shutil
+
+    shutil.rmtree(staging, ignore_errors=True)
+    if lock is not None:
+        try:
+            os.close(lock)  # closing the descriptor releases the flock
+        except OSError:
+            pass
+
+
+def prepare_output(out_dir, master=None, output_format="csv"):
+    """The result files of a run in ``out_dir`` (created), as an :class:`OutputFiles`.
+
+    Returns ``{}`` when ``out_dir`` is None.  Earlier results there stay
+    until the run is committed (:func:`write_outputs`), and are then
+    replaced all together, so a rerun into the same folder never mixes old
+    and new files.  If the folder cannot be used (a file, not writable, or in
+    use by another run), the components of ``master`` are released and
+    ConfigurationError says so.
     """
     if out_dir is None:
         return {}
     out = Path(out_dir)
+    lock = None
     try:
         if out.exists() and not out.is_dir():
             raise ConfigurationError(f"output folder {out} is a file; give a folder")
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ConfigurationError(f"cannot use the output folder {out}: {error.strerror}") from None
+        try:
+            import fcntl
+        except ImportError:  # not POSIX (Windows): no lock; the files are still replaced at the end
+            fcntl = None
+        if fcntl is not None:
+            try:
+                lock = os.open(out, os.O_RDONLY)
+            except OSError as error:
+                raise ConfigurationError(f"cannot use the output folder {out}: {error.strerror}") from None
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                raise ConfigurationError(f"output folder {out} is in use by another run; wait for it to end "
+                                         "or give another folder") from None
+        # Private folders of runs that did not end (killed): nobody holds them any more.
+        import shutil
+
+        for stale in out.glob(".partial-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        import tempfile
+
+        try:
+            staging = tempfile.mkdtemp(prefix=".partial-", dir=out)
+        except OSError as error:
+            raise ConfigurationError(f"cannot write in the output folder {out}: {error.strerror}") from None
+        return OutputFiles(out, staging, lock, output_format)
     except Exception:
+        if lock is not None:
+            os.close(lock)
         for component in (master.components.values() if master is not None else ()):
             component.terminate()
         raise
-    files = {"csv": out / "result.csv", "plot": out / "tau_s.png", "summary": out / "summary.json"}
-    for path in files.values():
-        if path.exists():
-            path.unlink()
-    return files
 
 
-def tau_s_metrics(run, stop_time, start_time=0.0):
-    """``(vibration index or None, max |tau_s|, note)`` of a run from its full-rate ``tau_s`` trace.
+def tau_s_metrics(run, stop_time, start_time=0.0, stream=None):
+    """``(vibration index or None, max |tau_s|, note)`` of a run's ``tau_s``.
 
-    The trace is ``plant.tau_s``, or ``system.tau_s`` for a run with EpsSystem.
-    The index is computed for completed runs only; ``note`` says why a
-    completed run has none (a step too coarse for the band, a run too short),
-    else it is None.
+    From ``stream``, the :class:`~cosim.metrics.VibrationIndexStream` the
+    run fed, or else from the run's full-rate trace of ``plant.tau_s`` (or
+    ``system.tau_s`` for a run with EpsSystem).  The index is computed for
+    completed runs only; ``note`` says why a completed run has none (a step
+    too coarse for the band, a run too short), else it is None.
     """
+    if stream is not None:
+        return stream.result(run.completed)
     key = next((key for key in ("plant.tau_s", "system.tau_s") if key in run.traces), None)
     if key is None:
         return None, float("nan"), None
@@ -596,25 +765,74 @@ def _tau_s_vib(run):
     return float(run.data["system.tau_s_vib"][-1])
 
 
-def write_outputs(result, title):
-    """The plot and the summary of a finished run into ``result.files`` (if any)."""
+def _can_plot():
+    """Whether matplotlib is installed; without it, say once on stderr that runs write no figure."""
+    global _PLOT_WARNED
+    from .extras import MissingExtra, require
+
+    try:
+        require("matplotlib", "figures")
+    except MissingExtra as error:
+        if not _PLOT_WARNED:
+            import sys
+
+            print(f"eps-cosim: warning: no tau_s.png: {error}", file=sys.stderr)
+            _PLOT_WARNED = True
+        return False
+    return True
+
+
+_PLOT_WARNED = False
+
+
+def write_outputs(result, title, plot=True):
+    """The plot and the summary of a finished run into ``result.files``, then the files into place.
+
+    The plot is made from the run's preview (at most a few thousand points,
+    what a figure shows) unless ``plot`` is False or the files have no
+    ``"plot"``.  A file that cannot be written (e.g. a full disk) is left
+    out; ``result.output_error`` then says why.
+    """
     files, run = result.files, result.run
     if not files:
         return
-    from .plots import plot_run
+    instance = next((i for i in ("plant", "system")
+                     if run.preview is not None and f"{i}.tau_s" in run.preview.dtype.names), None)
+    if plot and "plot" in files and instance is not None and len(run.preview) > 1 and _can_plot():
+        from .plots import plot_run
 
-    if run.completed:
-        state = f" - vibration index {result.vibration_index:.3f} N.m" if result.vibration_index is not None else ""
-    elif run.diverged:
-        state = f" - diverged at {run.diverged_at:.3f} s"
-    else:
-        state = f" - {run.status}"
-    instance = next((i for i in ("plant", "system") if f"{i}.tau_s" in run.data.dtype.names), None)
-    if len(run.data) > 1 and instance is not None:
-        plot_run(run.data, files["plot"], title + state, instance)
+        if run.completed:
+            state = f" - vibration index {result.vibration_index:.3f} N.m" if result.vibration_index is not None else ""
+        elif run.diverged:
+            state = f" - diverged at {run.diverged_at:.3f} s"
+        else:
+            state = f" - {run.status}"
+        try:
+            plot_run(run.preview, files["plot"], title + state, instance)
+        except OSError as error:
+            result.output_error = f"cannot write {_final(files, 'plot')}: {error.strerror or error}"
+            files.pop("plot", None)
     else:
         files.pop("plot", None)
-    files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
+    try:
+        files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
+    except OSError as error:
+        result.output_error = f"cannot write {_final(files, 'summary')}: {error.strerror or error}"
+        try:
+            files["summary"].unlink()
+        except OSError:
+            pass
+    if hasattr(files, "commit"):
+        files.commit()
+        if run.csv_path is not None:
+            run.csv_path = files["result"]  # where the rows are now, for run.data
+
+
+def _final(files, key):
+    """The path of result file ``key`` once the run's files are in place."""
+    if key not in files:
+        return None
+    return files.final(key) if hasattr(files, "final") else files[key]
 
 
 class ProgressBar:

@@ -162,6 +162,19 @@ def _fmi_variable(var, core):
 
 
 _collisions = {}  # resource folder -> problem or None, once per process
+_loaded_sources = {}  # path of a loaded module's file -> its bytes, read once (the file may go later)
+_core_files = {}  # loaded core package -> the paths of its module files, listed once
+
+
+def _loaded_source(path):
+    """The content of the loaded module file ``path``, as first read in this process.
+
+    Kept, since the folder an FMU was extracted into may be removed while its
+    modules stay loaded (a host that cleans up after each run).
+    """
+    if path not in _loaded_sources:
+        _loaded_sources[path] = path.read_bytes()
+    return _loaded_sources[path]
 
 
 def _module_collision(resources, core_package):
@@ -187,11 +200,15 @@ def _module_collision(resources, core_package):
         pairs.append((Path(adapter.__file__), folder / f"{__name__}.py"))
     core = sys.modules.get(core_package)
     if core is not None and getattr(core, "__file__", None):
-        loaded = Path(core.__file__).parent
-        pairs.extend((path, folder / core_package / path.name) for path in sorted(loaded.glob("*.py")))
+        if core_package not in _core_files:
+            files = sorted(Path(core.__file__).parent.glob("*.py"))
+            for path in files:
+                _loaded_source(path)
+            _core_files[core_package] = files
+        pairs.extend((path, folder / core_package / path.name) for path in _core_files[core_package])
     for loaded, shipped in pairs:
         try:
-            same = loaded.resolve() == shipped.resolve() or loaded.read_bytes() == shipped.read_bytes()
+            same = _loaded_source(loaded) == shipped.read_bytes()
         except OSError:
             same = False
         if not same:
@@ -262,6 +279,43 @@ def _shape_problem(where, state, template):
             for item in value:
                 if type(item) is not float or not math.isfinite(item):
                     return f"{where}: {key} holds {item!r:.40}, not a finite float"
+    return None
+
+
+def _core_state_problem(where, core_class, core_state, initialized=None):
+    """Why ``core_state`` is not a state of a ``core_class`` core, or None.
+
+    Keys and types against a fresh core's state (before or after
+    initialisation, as ``initialized`` says, else as the state says), every
+    number finite, an initialised state's parameters in range; and so for
+    each inner core (``_INNER_CORES``), which must be initialised with its
+    outer core and have its parameters.
+    """
+    before, after = _state_templates(core_class)
+    if initialized is None:
+        initialized = core_state.get("initialized") is True
+    problem = _shape_problem(where, core_state, after if initialized else before)
+    if problem is not None:
+        return problem
+    if core_state["initialized"] is not initialized:
+        return f"{where}: initialized is {core_state['initialized']!r}, not {initialized!r} as its outer core"
+    if initialized:
+        # The ranges of an initialised state's parameters (the checks across
+        # parameters, e.g. the K_v speed order, were made when it was taken).
+        found = [problem for problem in map(_range_problem, _parameters(core_class), repeat(core_state))
+                 if problem is not None]
+        if found:
+            return f"{where}: " + "; ".join(found)
+        for attribute, kind in core_class._INNER_CORES:
+            inner_where = f"{where}, inner {kind.SPEC.model_name} ({attribute})"
+            inner = core_state[attribute]
+            problem = _core_state_problem(inner_where, kind, inner, initialized=True)
+            if problem is not None:
+                return problem
+            for var in kind.SPEC.parameters:
+                if inner[var.name] != core_state[var.name]:
+                    return (f"{inner_where}: {var.name} = {inner[var.name]!r} differs from the outer "
+                            f"{var.name} = {core_state[var.name]!r}")
     return None
 
 
@@ -546,6 +600,10 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
             return (f"input {bad[0]} = {bad[1]!r} at t = {t!r} is not finite; "
                     "the step was not taken and the state is unchanged")
         values = [(name, getattr(core, name)) for name in core._RESTORED + tuple(core._STEP_LISTS)]
+        for attribute, kind in core._INNER_CORES:
+            inner = getattr(core, attribute)
+            values += [(f"{attribute}.{name}", getattr(inner, name))
+                       for name in kind._RESTORED + tuple(kind._STEP_LISTS)]
         for name, value in values:
             items = value if isinstance(value, list) else (value,)
             if any(isinstance(x, float) and not math.isfinite(x) for x in items):
@@ -668,20 +726,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         problem = _shape_problem(where, state, top)
         if problem is not None:
             return problem
-        before, after = _state_templates(cls.core_class)
-        core_state = state["core"]
-        template = after if core_state.get("initialized") is True else before
-        problem = _shape_problem(f"{where} of {model}", core_state, template)
-        if problem is not None:
-            return problem
-        if template is after:
-            # The ranges of an initialised state's parameters (the checks across
-            # parameters, e.g. the K_v speed order, were made when it was taken).
-            found = [problem for problem in map(_range_problem, _parameters(cls.core_class), repeat(core_state))
-                     if problem is not None]
-            if found:
-                return f"{where} of {model}: " + "; ".join(found)
-        return None
+        return _core_state_problem(f"{where} of {model}", cls.core_class, state["core"])
 
     def to_xml(self, model_options=dict()):
         root = super().to_xml(model_options)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fmpy import read_csv
+from helpers import usage_error
 
 from cosim.cli import main
 from cosim.core.driver import MANOEUVRE_RAMP, MANOEUVRE_SINE, MANOEUVRE_SINE_DWELL, MANOEUVRE_STEP, MANOEUVRE_TABLE
@@ -40,17 +41,6 @@ def write(tmp_path, text, name="s.toml"):
     path = tmp_path / name
     path.write_text(text)
     return path
-
-
-def usage_error(capsys, argv):
-    """Run the CLI; assert exit 2 and one line on stderr; return it."""
-    status = main(argv)
-    out, err = capsys.readouterr()
-    assert status == 2, (out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    return lines[0]
 
 
 def run_cli(capsys, argv):
@@ -96,7 +86,7 @@ def test_shown_parking_runs_unchanged_to_identical_results(capsys, tmp_path, fmu
     assert a.dtype == b.dtype and len(a) == 40001
     assert (a == b).all()
     assert (tmp_path / "a" / "result.csv").read_bytes() == (tmp_path / "b" / "result.csv").read_bytes()
-    for key in ("wall_time_s", "result_csv", "plot"):
+    for key in ("wall_time_s", "result_csv", "result_file", "plot"):
         builtin.pop(key), from_file.pop(key)
     assert builtin == from_file
 
@@ -309,7 +299,7 @@ BAD_FILES = [
     (_with(plus='[instances.plant.parameters]\nJ1 = "heavy"\n'), ["instances.plant.parameters.J1: is the string "
                                                                    "'heavy'; give a number (kg.m2)"]),
     (_with(plus='[instances.plant.parameters]\nJ1 = 0.0\n'), ["instances.plant.parameters.J1: 0.0 is out of "
-                                                               "range: must be > 0"]),
+                                                               "range: must be >= 1e-06 and <= 1000"]),
     (_with(plus='[instances.tire.parameters]\nmode = 1.0\n'), ["instances.tire.parameters.mode: is the number 1.0; "
                                                                 "give an integer"]),
     (_with(plus='[instances.tire.parameters]\nmode = 3\n'), ["instances.tire.parameters.mode: 3 is out of range"]),

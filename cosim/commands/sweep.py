@@ -173,8 +173,12 @@ def run(args):
     import sys
 
     from ..cliargs import UsageError
+    from ..extras import require
     from ..sweep import SweepError, add_plots, run_sweep
 
+    require("dask.distributed", "sweeps")  # the extras, named in one line when missing
+    if not args.no_plot:
+        require("matplotlib", "sweep plots")
     spec = _spec(args)
     try:
         from ..sweep.store import check_format

@@ -19,7 +19,8 @@ from pathlib import Path
 
 from .evaluate import FmuBundle, evaluate_samples
 from .spec import Sampler, SweepError, SweepSpec, code_fingerprint
-from .store import (FORMATS, _SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder, check_format,
+from ..master import FORMATS
+from .store import (_SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder, check_format,
                     write_table)
 from .summary import _jsonable, plot_sweep, summarize
 
@@ -101,6 +102,17 @@ class SweepResult:
     resumed: int
     failures: list = field(default_factory=list)
     wall_time_s: float = 0.0
+
+    def to_pandas(self):
+        """The finished cars as a :class:`pandas.DataFrame` indexed by ``sample`` (needs pandas).
+
+        The columns of ``samples.csv``: each spread parameter's value and the
+        analysis (and co-simulation) results of that car.
+        """
+        from ..extras import require
+
+        pd = require("pandas", "results as tables")
+        return pd.DataFrame(self.rows).set_index("sample")
 
     @property
     def files(self):

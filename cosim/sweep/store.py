@@ -29,9 +29,9 @@ _SAMPLES_FILE = "samples.csv"
 _SUMMARY_FILE = "summary.json"
 _PLOT_FILES = ("hist_pm.png", "hist_gm.png", "hist_hinf.png", "vibration_vs_hinf.png")
 
-#: Formats of the sweep's result table besides ``samples.csv`` (which is always written: it is
-#: also what a resume reads), by file suffix.
-FORMATS = {"csv": ".csv", "mat": ".mat", "parquet": ".parquet"}
+#: The sweep's result table is always ``samples.csv`` (what a resume reads); with
+#: ``--format`` also ``samples.mat`` or ``samples.parquet``: the formats of a run's result file,
+#: :data:`cosim.master.FORMATS`.
 
 
 def _format(value):
@@ -186,28 +186,22 @@ def _prepare_folder(spec, out, fresh):
 def check_format(output_format):
     """Raise SweepError when ``output_format`` cannot be written here (Parquet without pyarrow).
 
-    The same rule as the run's result files (``eps-cosim run --format``).
+    The run's rule (:func:`cosim.master.check_format`), as a sweep error.
     """
-    if output_format not in FORMATS:
-        raise SweepError(f"format {output_format!r} is not one of {', '.join(FORMATS)}")
-    if output_format == "parquet":
-        import importlib.util
+    from ..master import ConfigurationError
+    from ..master import check_format as check
 
-        if importlib.util.find_spec("pyarrow") is None:
-            raise SweepError("--format parquet needs pyarrow, which is not installed (pip install pyarrow), "
-                             "or give --format csv or mat")
-
-
-def _mat_name(name):
-    """The MAT-file variable of a column: ``plant.J1`` -> ``plant_J1`` (MATLAB names have no dots)."""
-    return name.replace(".", "_")
+    try:
+        check(output_format)
+    except ConfigurationError as error:
+        raise SweepError(f"--format {output_format}: {error}") from None
 
 
 def write_table(path, rows, columns, output_format):
     """Write the sweep's rows (dicts, by sample) as a MAT or Parquet file; the path written.
 
     MAT (``scipy.io.savemat``, version 5): one column vector per column, named
-    as :func:`_mat_name` (numbers and booleans as doubles, a missing value as
+    without dots (numbers and booleans as doubles, a missing value as
     NaN; ``status`` and ``error`` as cell arrays of strings, ``''`` when
     missing), and ``column_names``, the columns' own names.  Parquet: one
     column each, ``sample`` int64, booleans as booleans, text as strings, a
@@ -217,6 +211,8 @@ def write_table(path, rows, columns, output_format):
     partial = path.with_name(path.name + ".part")
     if output_format == "mat":
         from scipy.io import savemat
+
+        from ..master import _mat_name  # the run's MAT names: plant.J1 -> plant_J1
 
         variables = {}
         for column in columns:

@@ -60,7 +60,7 @@ def test_parquet_without_pyarrow_is_a_usage_error(tmp_path, monkeypatch, capsys)
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "pyarrow" else real(name, *a))
     assert main([*ARGS, "--format", "parquet", "--out", str(tmp_path / "never")]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "--format parquet needs pyarrow, which is not installed" in err
+    assert err.count("\n") == 1 and "--format parquet: " in err and "needs pyarrow, which is not installed" in err
     assert not (tmp_path / "never").exists()
 
 
