@@ -23,6 +23,9 @@ def add_arguments(parser):
     parser.add_argument("--memory", action="store_true",
                         help="also the peak memory of a 400 s run against a 4 s one (a minute or more)")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--sweeps", action="store_true",
+                        help="also time sweeps as whole processes: eps-cosim sweep of 20 cars against a plain loop "
+                             "over the same cars, and a --cosim sweep on 1 and 2 workers")
 
 
 def run(args):
@@ -43,5 +46,10 @@ def run(args):
 
         results["memory"] = measure_memory()
         texts.append(report_memory(results["memory"]))
+    if args.sweeps:
+        from ..bench import measure_sweeps, report_sweeps
+
+        results["sweeps"] = measure_sweeps(repeat=args.repeat)
+        texts.append(report_sweeps(results["sweeps"]))
     print(json.dumps(results) if args.json else "\n\n".join(texts))
     return 0

@@ -5,8 +5,9 @@ within +-PERCENT of its nominal value (the declared default, or the --param
 value), by Latin hypercube (default) or Monte Carlo, and for each car computes
 the margins of L, ||T_zw|| and Conditions 1 and 2; with --cosim also the
 parking co-simulation (plant and controller as FMUs): the vibration index and
-whether it diverged.  Runs on a local Dask cluster of --workers processes, or
-on an existing cluster (--scheduler tcp://HOST:PORT).
+whether it diverged.  Runs in this process (--workers 1, or a small sweep
+without --workers), on a local Dask cluster of --workers processes, or on an
+existing cluster (--scheduler tcp://HOST:PORT).
 
 Writes DIR/sweep.json (the specification), DIR/samples.csv (one row per car,
 appended as results arrive), DIR/summary.json and the plots DIR/hist_pm.png,
@@ -44,7 +45,8 @@ def add_arguments(parser):
                         help="run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (default: a local "
                              "cluster of worker processes)")
     parser.add_argument("--workers", type=int, metavar="N",
-                        help="worker processes of the local cluster (default 2)")
+                        help="worker processes of the local cluster (default 2); 1: the cars are computed in this "
+                             "process; not given, a small sweep (its cars take at most 3 s) also runs in this process")
     parser.add_argument("--batch-size", type=int, metavar="N",
                         help="cars per Dask task (default: about 1 s of work per task)")
     parser.add_argument("--limit", type=int, metavar="N",
@@ -56,8 +58,13 @@ def add_arguments(parser):
     parser.add_argument("--worst", type=int, default=3, metavar="N",
                         help="worst cases listed per criterion (default 3)")
     parser.add_argument("--out", default="sweep", metavar="DIR", help="output folder (default: sweep)")
+    parser.add_argument("--format", choices=("csv", "mat", "parquet"), default="csv",
+                        help="also write the results as DIR/samples.mat (MATLAB, scipy.io.savemat: one variable "
+                             "per column) or DIR/samples.parquet (needs pyarrow); DIR/samples.csv is always "
+                             "written (default: csv only)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-plot", action="store_true", help="write no PNG plots")
 
 
 def _spec(args):
@@ -158,7 +165,8 @@ def format_summary(summary):
     files = summary.get("files", {})
     if files:
         lines.append(f"  results: {files['samples']}, {files['summary']}"
-                     + "".join(f", {files[k]}" for k in ("hist_pm", "hist_gm", "hist_hinf", "vibration_vs_hinf")
+                     + "".join(f", {files[k]}" for k in ("samples_mat", "samples_parquet", "hist_pm", "hist_gm",
+                                                        "hist_hinf", "vibration_vs_hinf")
                                if k in files))
     return "\n".join(lines)
 
@@ -169,25 +177,38 @@ def run(args):
 
     from ..cliargs import UsageError
     from ..extras import require
-    from ..sweep import SweepError, run_sweep
+    from ..sweep import SweepError, add_plots, run_sweep
 
     if args.native and not args.cosim:
         raise UsageError("--native applies to --cosim (it chooses the FMUs of the co-simulations)")
     require("dask.distributed", "sweeps")  # the extras, named in one line when missing
-    require("matplotlib", "sweep plots")
+    if not args.no_plot:
+        require("matplotlib", "sweep plots")
     spec = _spec(args)
     try:
+        from ..sweep.store import check_format
+
+        check_format(args.format)
         result = run_sweep(spec, args.out, scheduler=args.scheduler,
                            workers=args.workers if args.workers is not None else 2,
+                           # --workers 1: this process; --workers N: a cluster; neither: by the sweep's size
+                           in_process=None if args.workers is None or args.scheduler else args.workers == 1,
                            batch_size=args.batch_size, fresh=args.fresh, limit=args.limit,
-                           progress=not args.quiet, worst=args.worst, timeout=args.timeout, native=args.native)
+                           progress=not args.quiet, worst=args.worst, timeout=args.timeout, native=args.native,
+                           output_format=args.format, plots=False)
     except SweepError as error:
         raise UsageError(str(error)) from None
     summary = result.summary
     if args.json:
+        if not args.no_plot:
+            add_plots(result)
         print(json.dumps(summary))
     else:
-        print(format_summary(summary))
+        print(format_summary(summary), flush=True)  # the summary first; the plots take a second
+        if not args.no_plot:
+            plots = add_plots(result)
+            if plots:
+                print(f"  plots: {', '.join(plots.values())}")
     if result.status == "interrupted":
         print(f"eps-cosim: interrupted: {result.summary['finished']} of {spec.samples} cars are in "
               f"{summary['files']['samples']}; run the same command again to continue", file=sys.stderr)

@@ -2,13 +2,19 @@
 
 The archive holds the run's FMUs under ``resources/`` (plant, controller,
 tire or vehicle, driver; or with ``system=True`` EpsSystem in place of the
-controller and the plant), every input and output as a connector, the
-connections of the run's :func:`cosim.scenarios.layout` (those of
-:data:`cosim.scenarios.EPS_CONNECTIONS`, renamed), one inline parameter
-binding per component (every parameter at its value for the run, and the
-unconnected inputs, the speeds ``v_car``, at their constant value), and a
-``ssd:DefaultExperiment`` with the communication step as the Open
+controller and the plant), their connected inputs and their outputs as
+connectors, the connections of the run's :func:`cosim.scenarios.layout`
+(those of :data:`cosim.scenarios.EPS_CONNECTIONS`, renamed), one inline
+parameter binding per component (every parameter at its value for the run,
+and the unconnected inputs, the speeds ``v_car``, at their constant value),
+and a ``ssd:DefaultExperiment`` with the communication step as the Open
 Simulation Platform annotation that libcosim reads.
+
+The unconnected inputs are bound but not declared as connectors: fmpy's
+``simulate_ssp`` reads no binding and feeds an input connector that has no
+connection from the source of the input before it, while without a
+connector it leaves the input at the FMU's start value (the declared
+default, 0 m/s, the parking scenario's speed).
 """
 
 import math
@@ -89,7 +95,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
         fmu_paths = ensure_fmus()
 
     connected = set(_targets(wiring.connections))
-    components, bindings = {}, {}
+    components, bindings, unconnected = {}, {}, set()
     for instance, model_name in ALL_FMU_MODELS.items():
         if instance not in wiring.order:
             continue
@@ -107,6 +113,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
                 # the scenario's speed, unless an override gives the input a value
                 default = preset.v_car if var.name == "v_car" else defaults.get(var.name, _start_value(var))
                 values[var.name] = overrides.get(var.name, default)
+                unconnected.add((instance, var.name))
         bindings[instance] = values
     from ..sampled import step_limit_statement
 
@@ -114,7 +121,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
     if not system and wiring.load == "tire":  # EpsSystem closes its torque loop inside, at Ts
         description += " " + step_limit_statement(resolved, preset.v_car)
     text = write_ssd(components, wiring.connections, bindings, name=scenario, stop_time=stop_time, step=step,
-                     description=description)
+                     description=description, unconnected=unconnected)
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

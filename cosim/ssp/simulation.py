@@ -152,6 +152,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     from ..scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, GAUSS_SEIDEL_ORDER, ProgressBar, ScenarioResult,
                              _record, _tau_s_vib, known_layout, prepare_output, tau_s_metrics, write_outputs)
 
+    own_progress = progress is None and not quiet
     system = path if isinstance(path, SspSystem) else read_ssp(path)
     try:
         stop_time = system.stop_time if stop_time is None else float(stop_time)
@@ -161,6 +162,12 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         if step is None:
             raise ConfigurationError(f"{system.path}: no step (osp:FixedStepAlgorithm baseStepSize in "
                                      "ssd:DefaultExperiment); give a step")
+        from ..cliargs import step_count_problem
+
+        problem = step_count_problem(stop_time, step, system.start_time or 0.0)
+        if problem:
+            raise ConfigurationError(f"{system.path}: the stop time and step (baseStepSize in the file, or "
+                                     f"--stop-time and --step): {problem}")
         sections = _sections(system, params)
         vib_start = None
         if "system" in system.components and "vib_start" in system.components["system"].variables:
@@ -182,6 +189,8 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         run = master.run(stop_time, step, start_time=system.start_time, record=record,
                          output_interval=output_interval, limits=limits, csv_path=csv_path, progress=progress)
     finally:
+        if own_progress and hasattr(progress, "close"):
+            progress.close()
         system.close()
     index, max_abs, note = tau_s_metrics(run, stop_time, system.start_time)
     result = SspResult(ssp=Path(system.path), result=ScenarioResult(

@@ -19,9 +19,9 @@ summary
 """
 
 from .evaluate import FmuBundle, evaluate_samples, worker_stats
-from .execution import SweepResult, auto_batch_size, run_sweep
+from .execution import SweepResult, add_plots, auto_batch_size, run_sweep
 from .spec import (ANALYSIS_COLUMNS, COSIM_COLUMNS, LINEAR_PARAMETERS, METHODS, SCENARIO, SPREADABLE, Spread,
-                   SweepError, SweepSpec, code_fingerprint, generate_samples, parse_spread)
+                   Sampler, SweepError, SweepSpec, code_fingerprint, generate_samples, parse_spread)
 from .store import read_samples
 from .summary import plot_sweep, summarize
 
@@ -37,10 +37,12 @@ __all__ = [
     "SweepSpec",
     "parse_spread",
     "generate_samples",
+    "Sampler",
     "evaluate_samples",
     "FmuBundle",
     "SweepResult",
     "run_sweep",
+    "add_plots",
     "read_samples",
     "summarize",
     "plot_sweep",

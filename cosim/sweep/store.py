@@ -29,6 +29,10 @@ _SAMPLES_FILE = "samples.csv"
 _SUMMARY_FILE = "summary.json"
 _PLOT_FILES = ("hist_pm.png", "hist_gm.png", "hist_hinf.png", "vibration_vs_hinf.png")
 
+#: The sweep's result table is always ``samples.csv`` (what a resume reads); with
+#: ``--format`` also ``samples.mat`` or ``samples.parquet``: the formats of a run's result file,
+#: :data:`cosim.master.FORMATS`.
+
 
 def _format(value):
     if value is None:
@@ -55,8 +59,12 @@ def _parse(column, text):
 
 
 def _read_raw(path):
-    with open(path, newline="") as file:
-        return file.read()
+    try:
+        with open(path, newline="", encoding="utf-8") as file:
+            return file.read()
+    except UnicodeDecodeError as error:
+        raise SweepError(f"{path} is not a text CSV file (byte {error.start} is not UTF-8); give --fresh to "
+                         "replace the sweep") from None
 
 
 def read_samples(path, columns=None):
@@ -98,6 +106,7 @@ class _CsvAppender:
     def __init__(self, path, columns):
         self.path = Path(path)
         self.columns = list(columns)
+        self.rows = []  # the rows written by this appender
         new = not self.path.exists() or self.path.stat().st_size == 0
         self.file = open(self.path, "a", newline="")
         self.writer = csv.writer(self.file, lineterminator="\n")
@@ -109,6 +118,7 @@ class _CsvAppender:
         for row in rows:
             self.writer.writerow([_format(row.get(column)) for column in self.columns])
         self.file.flush()
+        self.rows.extend(rows)
 
     def close(self):
         self.file.close()
@@ -129,7 +139,7 @@ def _prepare_folder(spec, out, fresh):
     out.mkdir(parents=True, exist_ok=True)
     spec_path, csv_path = out / _SPEC_FILE, out / _SAMPLES_FILE
     if fresh:
-        for name in (_SPEC_FILE, _SAMPLES_FILE, _SUMMARY_FILE, *_PLOT_FILES):
+        for name in (_SPEC_FILE, _SAMPLES_FILE, _SUMMARY_FILE, *_PLOT_FILES, "samples.mat", "samples.parquet"):
             if (out / name).exists():
                 (out / name).unlink()
     finished = []
@@ -148,8 +158,9 @@ def _prepare_folder(spec, out, fresh):
             print(f"eps-cosim: warning: the samples in {csv_path} were computed by other eps-cosim sources "
                   f"({old.get('code_fingerprint')}, now {code_fingerprint()})", file=sys.stderr)
         if csv_path.exists():
-            values = generate_samples(spec)
             rows = read_samples(csv_path, spec.columns)
+            candidates = sorted({row['sample'] for row in rows if 0 <= row['sample'] < spec.samples})
+            values = dict(zip(candidates, generate_samples(spec, candidates)))
             seen = set()
             for row in rows:
                 i = row["sample"]
@@ -157,7 +168,7 @@ def _prepare_folder(spec, out, fresh):
                     continue
                 if row.get("error") is not None:
                     continue  # a car that failed to evaluate is computed again
-                if any(row[t] != values[i, j] for j, t in enumerate(spec.targets)):
+                if any(row[t] != values[i][j] for j, t in enumerate(spec.targets)):
                     raise SweepError(f"{csv_path}: sample {i} has other parameter values than this sweep draws; "
                                      "give --fresh to replace it")
                 seen.add(i)
@@ -170,3 +181,66 @@ def _prepare_folder(spec, out, fresh):
         raise SweepError(f"{csv_path} exists without {spec_path}: give another --out, or --fresh to replace it")
     spec_path.write_text(json.dumps(spec.to_dict(), indent=2) + "\n")
     return finished
+
+
+def check_format(output_format):
+    """Raise SweepError when ``output_format`` cannot be written here (Parquet without pyarrow).
+
+    The run's rule (:func:`cosim.master.check_format`), as a sweep error.
+    """
+    from ..master import ConfigurationError
+    from ..master import check_format as check
+
+    try:
+        check(output_format)
+    except ConfigurationError as error:
+        raise SweepError(f"--format {output_format}: {error}") from None
+
+
+def write_table(path, rows, columns, output_format):
+    """Write the sweep's rows (dicts, by sample) as a MAT or Parquet file; the path written.
+
+    MAT (``scipy.io.savemat``, version 5): one column vector per column, named
+    without dots (numbers and booleans as doubles, a missing value as
+    NaN; ``status`` and ``error`` as cell arrays of strings, ``''`` when
+    missing), and ``column_names``, the columns' own names.  Parquet: one
+    column each, ``sample`` int64, booleans as booleans, text as strings, a
+    missing value as null.
+    """
+    path = Path(path)
+    partial = path.with_name(path.name + ".part")
+    if output_format == "mat":
+        from scipy.io import savemat
+
+        from ..master import _mat_name  # the run's MAT names: plant.J1 -> plant_J1
+
+        variables = {}
+        for column in columns:
+            values = [row.get(column) for row in rows]
+            if column in _TEXT_COLUMNS:
+                variables[_mat_name(column)] = np.array(["" if v is None else v for v in values], dtype=object)
+            else:
+                variables[_mat_name(column)] = np.array([np.nan if v is None else float(v) for v in values])
+        variables["column_names"] = np.array(list(columns), dtype=object)
+        with open(partial, "wb") as file:
+            savemat(file, variables, oned_as="column")
+    elif output_format == "parquet":
+        import pyarrow
+        import pyarrow.parquet
+
+        def kind(column):
+            if column == "sample":
+                return pyarrow.int64()
+            if column in _TEXT_COLUMNS:
+                return pyarrow.string()
+            if column in _BOOL_COLUMNS:
+                return pyarrow.bool_()
+            return pyarrow.float64()
+
+        table = pyarrow.table({column: pyarrow.array([row.get(column) for row in rows], type=kind(column))
+                               for column in columns})
+        pyarrow.parquet.write_table(table, str(partial))
+    else:
+        raise SweepError(f"format {output_format!r} is not one of mat, parquet")
+    os.replace(partial, path)
+    return path

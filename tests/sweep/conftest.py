@@ -25,7 +25,7 @@ def local_client():
     cluster = client = None
     try:
         cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=40)
+                               dashboard_address=":0", silence_logs=40)
         client = Client(cluster, timeout=WAIT)
         yield client
     finally:
@@ -99,7 +99,7 @@ def interrupted_then_resumed(tmp_path_factory, fmu_paths):
     Both runs start their own LocalCluster of two worker processes, as for a user.
     """
     out = tmp_path_factory.mktemp("sweep_local")
-    args = [*COSIM_ARGS, "--batch-size", "1", "--out", str(out)]
+    args = [*COSIM_ARGS, "--batch-size", "1", "--workers", "2", "--out", str(out)]  # a cluster, not in-process
     process = subprocess.Popen([sys.executable, "-m", "cosim", "sweep", *args, "--quiet"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
