@@ -28,3 +28,18 @@ def test_readme_names_every_contract_variable():
         row = next(line for line in readme.splitlines() if line.startswith(f"| {model} "))
         for name in names:
             assert f"`{name}`" in row, (model, name)
+
+
+def test_every_relative_link_in_the_readme_and_docs_points_to_a_file():
+    import re
+
+    pages = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").glob("*.md"))]
+    broken = []
+    for page in pages:
+        for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+            if re.match(r"[a-z]+:", target) or target.startswith("#"):
+                continue  # a web address or an anchor in the same page
+            path = (page.parent / target.split("#", 1)[0]).resolve()
+            if not path.exists():
+                broken.append(f"{page.relative_to(ROOT)}: {target}")
+    assert not broken, broken
