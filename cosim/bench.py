@@ -63,8 +63,8 @@ def _direct_fmi_loop(fmu_paths, stop_time, step, through_c=True):
     ``through_c``: through the C helper's Stage when it is available, else ctypes.
     """
     from .components import CoreComponent
-    from .fmi import FmuComponent, fmi_stage
     from .core import DriverCore, TireCore
+    from .fmi import FmuComponent, fmi_stage
     from .scenarios import SCENARIOS, resolve_parameters
 
     scenario = SCENARIOS["parking"]
@@ -248,8 +248,7 @@ def _native_measurements(fmu_paths, stop_time, step, timed):
     """
     from .fmi.native import ensure_native_fmus
     from .fmi.native.plain import run_plain
-    from .scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, SCENARIOS, TABLE_IV, build_master,
-                            resolve_parameters)
+    from .scenarios import DEFAULT_RECORD, DIVERGENCE_LIMIT, SCENARIOS, TABLE_IV, build_master, resolve_parameters
 
     every = ("plant", "controller", "tire", "driver")
     native_paths = ensure_native_fmus()

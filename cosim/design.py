@@ -41,8 +41,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .analysis import (analyze, check_sections, default_kv, hinf_tzw_with_delay, linf_norm, loop_state_space,
-                       plant_parameters, plant_polynomials)
+from .analysis import (
+    analyze,
+    check_sections,
+    default_kv,
+    hinf_tzw_with_delay,
+    linf_norm,
+    loop_state_space,
+    plant_parameters,
+    plant_polynomials,
+)
 from .core import CONTROLLER
 from .core.controller import MAX_SECTIONS
 

@@ -47,8 +47,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .core import SPECS
-from .core.driver import (DRIVER, MANOEUVRE_AUTO, MANOEUVRE_RAMP, MANOEUVRE_SINE, MANOEUVRE_SINE_DWELL,
-                          MANOEUVRE_STEP, MANOEUVRE_TABLE, MAX_TABLE_ENTRIES, parse_angle_table, table_problem)
+from .core.driver import (
+    DRIVER,
+    MANOEUVRE_AUTO,
+    MANOEUVRE_RAMP,
+    MANOEUVRE_SINE,
+    MANOEUVRE_SINE_DWELL,
+    MANOEUVRE_STEP,
+    MANOEUVRE_TABLE,
+    MAX_TABLE_ENTRIES,
+    parse_angle_table,
+    table_problem,
+)
 from .master import ALGORITHMS
 from .scenarios import DEFAULT_RECORD, GAUSS_SEIDEL_ORDER, Scenario
 

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from .components import ComponentError, CoreComponent
-from .fmi import FmuComponent
 from .core import CORES, SPECS
 from .core.controller import MAX_SECTIONS
+from .fmi import FmuComponent
 from .master import ConfigurationError, Master, check_format
 from .metrics import VibrationIndexStream, VibrationIndexUnavailable, vibration_index
 from .paper import TABLE_IV

@@ -4,9 +4,8 @@ A thin adapter: the physics is `cosim.core.system.SystemCore` (which steps the p
 controller's cores at the controller's sample time), the interface its `SPEC`.
 """
 
-from pythonfmu.default_experiment import DefaultExperiment
-
 from eps_fmu import CoreSlave
+from pythonfmu.default_experiment import DefaultExperiment
 
 from cosim.core.system import SystemCore
 

@@ -3,9 +3,8 @@
 A thin adapter: the physics is `cosim.core.vehicle.VehicleCore`, the interface its `SPEC`.
 """
 
-from pythonfmu.default_experiment import DefaultExperiment
-
 from eps_fmu import CoreSlave
+from pythonfmu.default_experiment import DefaultExperiment
 
 from cosim.core.vehicle import VehicleCore
 

@@ -16,9 +16,9 @@ import json
 import math
 import operator
 import sys
+import threading
 import weakref
 from itertools import repeat
-import threading
 from xml.etree.ElementTree import Element, SubElement
 
 from pythonfmu import Fmi2Slave

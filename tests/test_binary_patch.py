@@ -8,10 +8,9 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
 import pythonfmu
-from cosim.binary_patch import (UNLOAD_SYMBOL, BinaryPatchError, _symbol_file_offset, is_mended,
-                                mend_exit_double_release)
+
+from cosim.binary_patch import UNLOAD_SYMBOL, BinaryPatchError, _symbol_file_offset, is_mended, mend_exit_double_release
 
 PYTHONFMU_LINUX_LIBRARY = (Path(pythonfmu.__file__).parent / "resources" / "binaries" / "linux64"
                            / "libpythonfmu-export.so")

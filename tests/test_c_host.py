@@ -26,8 +26,8 @@ import subprocess
 import sys
 import sysconfig
 import urllib.parse
-import zipfile
 import xml.etree.ElementTree as ET
+import zipfile
 from pathlib import Path
 
 import pytest

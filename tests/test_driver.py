@@ -13,8 +13,15 @@ from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
 from cosim.core import DriverCore, ParameterError
-from cosim.core.driver import (MANOEUVRE_RAMP, MANOEUVRE_SINE, MANOEUVRE_SINE_DWELL, MANOEUVRE_STEP,
-                               MANOEUVRE_TABLE, MAX_TABLE_ENTRIES, parse_angle_table)
+from cosim.core.driver import (
+    MANOEUVRE_RAMP,
+    MANOEUVRE_SINE,
+    MANOEUVRE_SINE_DWELL,
+    MANOEUVRE_STEP,
+    MANOEUVRE_TABLE,
+    MAX_TABLE_ENTRIES,
+    parse_angle_table,
+)
 
 
 def commands(params, times, h=1e-3):

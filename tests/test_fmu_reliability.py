@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fmpy import extract
+from test_robustness import ERROR, OK, Extracted, H, make
 
 from cosim.fmi import fmi2_callbacks
-from test_robustness import ERROR, H, OK, Extracted, make
 
 
 @pytest.fixture(scope="module")

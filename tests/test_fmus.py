@@ -14,8 +14,8 @@ import math
 import subprocess
 import sys
 import textwrap
-import zipfile
 import xml.etree.ElementTree as ET
+import zipfile
 
 import numpy as np
 import pytest

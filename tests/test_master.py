@@ -9,7 +9,7 @@ from fmpy.util import read_csv
 from cosim.components import CoreComponent
 from cosim.core import CORES, ControllerCore, DriverCore, PlantCore, TireCore
 from cosim.master import ConfigurationError, Master, parse_connection
-from cosim.scenarios import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, build_master, SCENARIOS, resolve_parameters
+from cosim.scenarios import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS, build_master, resolve_parameters
 
 
 def core_components():

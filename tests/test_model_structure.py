@@ -23,8 +23,8 @@ loop, which the last test checks on the declared graph.
 """
 
 import math
-import zipfile
 import xml.etree.ElementTree as ET
+import zipfile
 
 import pytest
 from fmpy import extract, read_model_description

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from cosim.fmi import fmi2_callbacks
-from cosim.core import CORES
 from test_robustness import INSTANCES, Extracted, Raw, inputs_at
+
+from cosim.core import CORES
+from cosim.fmi import fmi2_callbacks
 
 OK, ERROR = 0, 3
 H = 1e-3

@@ -36,8 +36,8 @@ from helpers import usage_error as _usage_error
 
 import cosim.scenarios
 from cosim.cli import main
-from cosim.fmi import fmi2_callbacks
 from cosim.core import DriverCore
+from cosim.fmi import fmi2_callbacks
 from cosim.master import ConfigurationError
 from cosim.scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
 

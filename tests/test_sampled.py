@@ -11,8 +11,7 @@ import pytest
 from cosim.cli import main
 from cosim.core import ControllerCore
 from cosim.paper import TABLE_IV
-from cosim.sampled import (LoopSettings, loop_settings, max_step, run_is_clean, sample_counts,
-                           spectral_radius)
+from cosim.sampled import LoopSettings, loop_settings, max_step, run_is_clean, sample_counts, spectral_radius
 from cosim.scenarios import run_scenario
 
 #: The parking loop made linear: no deadband, no friction, an elastic tire, no command.

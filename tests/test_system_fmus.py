@@ -11,8 +11,8 @@ import math
 import subprocess
 import sys
 import textwrap
-import zipfile
 import xml.etree.ElementTree as ET
+import zipfile
 
 import pytest
 from fmpy import extract, read_model_description

@@ -104,8 +104,12 @@ def fmi2_callbacks(log):
     ``%%``, is applied (eps-cosim's FMUs pass their text that way).
     """
     from fmpy import calloc, free
-    from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
-                           fmi2CallbackLoggerTYPE)
+    from fmpy.fmi2 import (
+        fmi2CallbackAllocateMemoryTYPE,
+        fmi2CallbackFreeMemoryTYPE,
+        fmi2CallbackFunctions,
+        fmi2CallbackLoggerTYPE,
+    )
 
     def logger(env, instance, status, category, message):
         log.append((status, message.decode("utf-8", "replace").replace("%%", "%")))

@@ -149,8 +149,19 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         no stop time or step (in the file or given).
     """
     from ..paper import TABLE_IV
-    from ..scenarios import (DEFAULT_RECORD, DIVERGENCE_LIMIT, GAUSS_SEIDEL_ORDER, ProgressBar, ScenarioResult,
-                             _record, _tau_s_vib, known_layout, prepare_output, tau_s_metrics, write_outputs)
+    from ..scenarios import (
+        DEFAULT_RECORD,
+        DIVERGENCE_LIMIT,
+        GAUSS_SEIDEL_ORDER,
+        ProgressBar,
+        ScenarioResult,
+        _record,
+        _tau_s_vib,
+        known_layout,
+        prepare_output,
+        tau_s_metrics,
+        write_outputs,
+    )
 
     own_progress = progress is None and not quiet
     system = path if isinstance(path, SspSystem) else read_ssp(path)

@@ -20,8 +20,21 @@ summary
 
 from .evaluate import FmuBundle, evaluate_samples, worker_stats
 from .execution import SweepResult, add_plots, auto_batch_size, run_sweep
-from .spec import (ANALYSIS_COLUMNS, COSIM_COLUMNS, LINEAR_PARAMETERS, METHODS, SCENARIO, SPREADABLE, Spread,
-                   Sampler, SweepError, SweepSpec, code_fingerprint, generate_samples, parse_spread)
+from .spec import (
+                   ANALYSIS_COLUMNS,
+                   COSIM_COLUMNS,
+                   LINEAR_PARAMETERS,
+                   METHODS,
+                   SCENARIO,
+                   SPREADABLE,
+                   Sampler,
+                   Spread,
+                   SweepError,
+                   SweepSpec,
+                   code_fingerprint,
+                   generate_samples,
+                   parse_spread,
+)
 from .store import read_samples
 from .summary import plot_sweep, summarize
 

@@ -193,8 +193,15 @@ def _analysis_row(spec, plant):
 
 
 def _cosim_row(spec, params, fmu_paths, reuse):
-    from ..scenarios import (DIVERGENCE_LIMIT, SCENARIOS, VIBRATION_THRESHOLD, build_master, check_parameters,
-                             resolve_parameters, tau_s_metrics)
+    from ..scenarios import (
+        DIVERGENCE_LIMIT,
+        SCENARIOS,
+        VIBRATION_THRESHOLD,
+        build_master,
+        check_parameters,
+        resolve_parameters,
+        tau_s_metrics,
+    )
 
     scenario = SCENARIOS[SCENARIO]
     parameters = resolve_parameters(scenario, spec.sections, params)

@@ -17,11 +17,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..master import FORMATS
 from .evaluate import FmuBundle, evaluate_samples
 from .spec import Sampler, SweepError, SweepSpec, code_fingerprint
-from ..master import FORMATS
-from .store import (_SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder, check_format,
-                    write_table)
+from .store import _SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder, check_format, write_table
 from .summary import _jsonable, plot_sweep, summarize
 
 

@@ -15,11 +15,31 @@ synthetic
     Simulated sine tests and the fit in one call (:func:`identify_synthetic`).
 """
 
-from .experiment import (CoreSineRunner, FmuSineRunner, MasterSineRunner, SineRecord, SweepSettings, add_noise,
-                         fit_sine, frf_from_records, frf_point, run_experiment, sine_command,
-                         synthetic_plant_parameters, table_ii_frequencies)
-from .files import (FRF_COLUMNS, TIMESERIES_COLUMNS, TIMESERIES_OPTIONAL, read_frf_csv, read_timeseries_csv,
-                    sine_segments, write_frf_csv, write_timeseries_csv)
+from .experiment import (
+                         CoreSineRunner,
+                         FmuSineRunner,
+                         MasterSineRunner,
+                         SineRecord,
+                         SweepSettings,
+                         add_noise,
+                         fit_sine,
+                         frf_from_records,
+                         frf_point,
+                         run_experiment,
+                         sine_command,
+                         synthetic_plant_parameters,
+                         table_ii_frequencies,
+)
+from .files import (
+                         FRF_COLUMNS,
+                         TIMESERIES_COLUMNS,
+                         TIMESERIES_OPTIONAL,
+                         read_frf_csv,
+                         read_timeseries_csv,
+                         sine_segments,
+                         write_frf_csv,
+                         write_timeseries_csv,
+)
 from .fit import BOUNDS, Identification, StageFit, fit_column, fit_wheel, identify
 from .model import K_M, FrequencyResponse, model_frf, tau_s_per_iq, theta2_per_iq, theta2_per_tau_s
 from .plots import plot_identification

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from cosim.cli import main
-from cosim.sweep import read_samples
-from cosim.sweep import store
+from cosim.sweep import read_samples, store
 
 ARGS = ["sweep", "--controller", "2", "--spread", "plant.J1=20%", "--spread", "plant.C2=30%", "--samples", "6",
         "--quiet"]

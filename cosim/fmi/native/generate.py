@@ -15,12 +15,12 @@ from dataclasses import dataclass
 from xml.etree import ElementTree as ET
 
 from ...core import CONTROLLER, DRIVER, PLANT, TIRE
-from ...core.system import SYSTEM, SystemCore
-from ...core.vehicle import VEHICLE, VehicleCore
 from ...core.controller import ControllerCore
 from ...core.driver import DriverCore
 from ...core.plant import PlantCore
+from ...core.system import SYSTEM, SystemCore
 from ...core.tire import TireCore
+from ...core.vehicle import VEHICLE, VehicleCore
 
 __all__ = ["NativeModel", "MODELS", "model_description", "model_header", "guid_of", "C_FLAGS", "SHARED_SOURCES"]
 
