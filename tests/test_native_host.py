@@ -104,7 +104,10 @@ def test_no_memory_growth_over_10000_instantiate_free_cycles(host, native_fmu_pa
                                 capture_output=True, text=True, timeout=300)
         assert result.returncode == 0, result.stderr
         (early, late) = [int(line.split(":")[1]) for line in result.stdout.splitlines()]
-        assert late - early <= 64, (instance, early, late)  # kB; a leak of 100 bytes a cycle would be ~900
+        # kB. Some runs (by the address layout) extend the heap once by 64 kB after the first
+        # measurement, whether the loop runs 10,000 or 100,000 cycles: a step, not a slope. A leak
+        # of 100 bytes a cycle would add about 900 kB over these 9,000 cycles.
+        assert late - early <= 128, (instance, early, late)
 
 
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="needs valgrind")

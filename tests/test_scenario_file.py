@@ -298,8 +298,8 @@ BAD_FILES = [
      ["manoeuvre.file:", "missing.csv does not exist"]),
     (_with(plus='[instances.plnt]\nkind = "core"\n'), ["instances.plnt: unknown instance; instances: plant, "
                                                         "controller, tire, driver"]),
-    (_with(plus='[instances.plant]\nkind = "native"\n'), ["instances.plant.kind: 'native' is not one of 'core', "
-                                                          "'pythonfmu', 'fmu'"]),
+    (_with(plus='[instances.plant]\nkind = "nativ"\n'), ["instances.plant.kind: 'nativ' is not one of 'core', "
+                                                            "'pythonfmu', 'native', 'fmu'"]),
     (_with(plus='[instances.plant]\nkind = "fmu"\n'), ["instances.plant.path: missing; kind 'fmu' needs"]),
     (_with(plus='[instances.plant]\npath = "nope.fmu"\n'), ["instances.plant.path:", "nope.fmu does not exist"]),
     (_with(plus='[instances.plant]\nkind = "core"\npath = "x.fmu"\n'), ["instances.plant.path: is given for kind "
