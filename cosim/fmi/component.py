@@ -5,8 +5,11 @@ library directly, with value-reference arrays prepared once: fmpy's
 convenience wrappers cost microseconds per call.
 """
 
+import atexit
 import ctypes
 import operator
+import os
+import shutil
 import tempfile
 import weakref
 from array import array
@@ -21,11 +24,16 @@ _STATUS = ["OK", "Warning", "Discard", "Error", "Fatal", "Pending"]
 _FATAL = 4
 
 
-_extracted = {}
+_extracted = {}  # (path, mtime) -> folder the FMU was unzipped into by this process
+_extracted_by = {}  # folder -> the process that made it (a forked child must leave it alone)
 
 
 def extract_fmu(path):
-    """Unzip an FMU once per process (keyed by path and modification time)."""
+    """Unzip an FMU once per process (keyed by path and modification time).
+
+    The folders are removed when the process exits (the FMUs' libraries and
+    modules stay loaded until then, so not earlier).
+    """
     import fmpy
 
     path = Path(path).resolve()
@@ -34,7 +42,15 @@ def extract_fmu(path):
     if folder is None or not Path(folder).is_dir():
         folder = fmpy.extract(str(path), unzipdir=tempfile.mkdtemp(prefix=f"eps_{path.stem}_"))
         _extracted[key] = folder
+        _extracted_by[folder] = os.getpid()
     return folder
+
+
+@atexit.register
+def _remove_extracted():
+    for folder, pid in _extracted_by.items():
+        if pid == os.getpid():
+            shutil.rmtree(folder, ignore_errors=True)
 
 
 def missing_slave_script(path):

@@ -66,3 +66,21 @@ def test_an_instance_that_reported_fatal_cannot_be_reset(fmu_paths):
             plant.reset()
     finally:
         plant.terminate()
+
+
+def test_a_process_that_ran_fmus_in_python_leaves_no_extracted_fmu_in_tmpdir(fmu_paths, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    script = ("from cosim.scenarios import run_scenario\n"
+              "r = run_scenario('parking', stop_time=0.01, fmus=('plant', 'controller', 'tire', 'driver'),\n"
+              f"                 fmu_paths={ {k: str(v) for k, v in fmu_paths.items()}!r})\n"
+              "import os, sys; sys.stdout.write(str(sorted(os.listdir(os.environ['TMPDIR']))))\n")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "TMPDIR": str(tmpdir)})
+    assert result.returncode == 0, result.stderr
+    assert "eps_EpsPlant_" in result.stdout  # extracted while the process ran ...
+    assert not [name for name in os.listdir(tmpdir) if name.startswith("eps_")]  # ... and removed at its exit
