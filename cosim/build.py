@@ -306,12 +306,22 @@ def ensure_fmus():
     # FMUs built without a C compiler lack the entry library: kept apart from the others.
     guarded = not sys.platform.startswith("linux") or _compiler() is not None
     target = cache_dir() / (sources_hash() + ("" if guarded else "-unguarded"))
-    paths = {instance: target / f"{model}.fmu" for instance, model in ALL_FMU_MODELS.items()}
+    return cached_build(target, ALL_FMU_MODELS, lambda folder: build_all(folder, check=True))
+
+
+def cached_build(target, models, build):
+    """``{instance: path}`` of the FMUs ``models`` (instance -> model name) in the cache folder ``target``.
+
+    When one is missing, ``build(folder)`` writes them all into a fresh folder
+    beside ``target``, which then takes its place in one rename, so that
+    processes building at the same time never see a half-written cache.
+    """
+    paths = {instance: target / f"{model}.fmu" for instance, model in models.items()}
     if all(path.is_file() for path in paths.values()):
         return paths
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="building_", dir=target.parent) as tmp:
-        build_all(tmp, check=True)
+        build(tmp)
         try:
             os.rename(tmp, target)
         except OSError:

@@ -1,9 +1,10 @@
 """One FMU's FMI calls of a communication step made from C: the ``Stage`` helper.
 
 Through ctypes, each of the three FMI calls an FMU gets per step
-(fmi2SetReal, fmi2DoStep, fmi2GetReal) costs about 0.6 us before the FMU
-does anything; for the parking scenario that is more than the master's
-own work.  ``cosim/fmi/fmi_stage.c`` is a small CPython extension whose
+(fmi2SetReal, fmi2DoStep, fmi2GetReal) costs ctypes' argument conversion
+and call set-up before the FMU does anything (measured in
+``docs/performance.md``); for the parking scenario that is more than the
+master's own work.  ``cosim/fmi/fmi_stage.c`` is a small CPython extension whose
 ``Stage`` object makes the same three calls, with the same arguments, from
 C (see its header).  It is compiled on first use (:func:`cosim.fmi.compile.compile_c`)
 with the running Python's headers and fmpy's FMI 2.0 headers, and kept in the

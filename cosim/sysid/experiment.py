@@ -28,9 +28,8 @@ synthetic experiment uses ``F_c = 0`` unless the caller sets ``F_c``
 explicitly.  With Coulomb friction on the column the response depends on the
 amplitude: to first order (describing function) friction acts as an extra
 column damping ``4 F_c / (pi * omega * |theta_2|)`` that grows as the motion
-shrinks, so the fitted ``C2`` and ``J2`` are biased upward (the full Table II
-experiment with ``F_c = 2`` N.m gives ``C2`` about +110 % and ``J2`` +20 %,
-with a column residual of 0.18 against 2e-4 without friction).
+shrinks, so the fitted ``C2`` and ``J2`` are biased upward (measured in
+``docs/identification.md``), and the column fit's residual shows it.
 ``theta_2/tau_s`` (eq. 13) involves only the steering wheel, on which no
 friction acts, so ``J1`` and ``C1`` stay unbiased with friction (within 0.1 %).
 

@@ -178,20 +178,7 @@ def ensure_native_fmus():
     dict
         Path of each FMU by instance name.
     """
-    from ...build import cache_dir
+    from ...build import cache_dir, cached_build
 
-    target = cache_dir() / f"native-{sources_hash()}"
-    paths = {instance: target / f"{model}.fmu" for instance, model in NATIVE_MODELS.items()}
-    if all(path.is_file() for path in paths.values()):
-        return paths
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="building_native_", dir=target.parent) as tmp:
-        build_all(tmp, check=True)
-        try:
-            os.rename(tmp, target)
-        except OSError:
-            if not all(path.is_file() for path in paths.values()):
-                raise
-        else:
-            os.mkdir(tmp)  # TemporaryDirectory wants something to remove
-    return paths
+    return cached_build(cache_dir() / f"native-{sources_hash()}", NATIVE_MODELS,
+                        lambda folder: build_all(folder, check=True))
