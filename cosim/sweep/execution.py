@@ -238,7 +238,7 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
             k = next(batches, None)
             if k is None:
                 return None
-            indices = todo[k:k + size]
+            indices = list(todo[k:k + size])
             future = own_client.submit(_run_batch, spec, indices, sampler(indices), shipped, fingerprint,
                                        reuse, pure=False)
             futures.append(future)
@@ -363,7 +363,8 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     out = Path(out_dir)
     finished = _prepare_folder(spec, out, fresh)
     done = {row["sample"] for row in finished}
-    todo = [i for i in range(spec.samples) if i not in done]
+    # A range while nothing is done: a sweep of 10**7 samples with --limit 5 holds no list of them.
+    todo = [i for i in range(spec.samples) if i not in done] if done else range(spec.samples)
     wanted = len(todo) if limit is None else min(limit, len(todo))
     new_rows, failures, status = [], [], "complete"
     if todo:

@@ -244,3 +244,18 @@ def test_a_scheduler_that_accepts_but_never_answers_fails_within_the_timeout(tmp
     assert status == 2 and err.count("\n") == 1, err
     assert f"--scheduler {address}: cannot connect" in err and "no answer before the --timeout of 2 s" in err
     assert waited < WAIT  # it returned (before the fix it hung for good)
+
+
+def test_a_limited_sweep_of_ten_million_samples_holds_no_list_of_them(tmp_path):
+    """Memory follows the cars computed: --samples 10**7 --limit 2 in this process stays small."""
+    import tracemalloc
+
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=10_000_000, seed=3, method="mc")
+    tracemalloc.start()
+    try:
+        result = run_sweep(spec, tmp_path / "huge", workers=1, limit=2, plots=False, progress=False)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert result.status == "partial" and [row["sample"] for row in result.rows] == [0, 1]
+    assert peak < 50e6, peak  # a list of the 10**7 sample numbers alone would take about 360 MB
