@@ -1,5 +1,6 @@
 """Shared fixtures: FMUs built once per test session into a private cache; the markers of tests that need tools."""
 
+import atexit
 import importlib.util
 import os
 import shutil
@@ -7,8 +8,16 @@ import tempfile
 
 import pytest
 
+# The session's temporary files (FMUs that fmpy unzips, pytest's tmp_path, the FMU cache) go
+# into one folder of its own, removed when the session ends: a run of the suite leaves
+# nothing in the user's TMPDIR. Subprocesses inherit it through TMPDIR.
+_SESSION_TMP = tempfile.mkdtemp(prefix="eps_cosim_tests_")
+os.environ["TMPDIR"] = _SESSION_TMP
+tempfile.tempdir = _SESSION_TMP
+atexit.register(shutil.rmtree, _SESSION_TMP, True)
+
 # Tests never read or write the user's FMU cache.
-os.environ.setdefault("EPS_COSIM_CACHE", tempfile.mkdtemp(prefix="eps_cosim_test_cache_"))
+os.environ.setdefault("EPS_COSIM_CACHE", os.path.join(_SESSION_TMP, "fmu-cache"))
 
 # In CI the property tests draw the same examples every run, so that a landing
 # never depends on luck; on a developer's machine they explore anew each run.
