@@ -14,7 +14,8 @@ SSV = "{%s}" % NAMESPACES["ssv"]
 OSP = "{%s}" % NAMESPACES["osp"]
 
 
-def _jacobi(parking_ssp, time_grid_ns=None):
+def _jacobi(parking_ssp, time_grid_ns=None, record=RECORD, step_size=STEP):
+    """Our master on the SSP file with Jacobi coupling, optionally on libcosim's nanosecond time grid."""
     system = read_ssp(parking_ssp)
     master = build_ssp_master(system, algorithm="jacobi")
     if time_grid_ns is not None:
@@ -24,12 +25,12 @@ def _jacobi(parking_ssp, time_grid_ns=None):
                 step = inner()
 
                 def on_grid(t, h):
-                    k = round(t / STEP)
+                    k = round(t / step_size)
                     t0, t1 = k * time_grid_ns / 1e9, (k + 1) * time_grid_ns / 1e9
                     return step(t0, t1 - t0)
                 return on_grid
             component.bind_step = bind  # the master then calls it (Component.step_code)
-    return master.run(system.stop_time, system.step, record=RECORD)
+    return master.run(system.stop_time, system.step, record=record)
 
 
 def _edit(ssp, out, edit=None, drop=(), fmu_edit=None):

@@ -11,12 +11,13 @@ import zipfile
 
 import numpy as np
 import pytest
+import ssp_helpers
 
 from cosim.cli import main
 from cosim.core import SYSTEM
 from cosim.metrics import vibration_index
 from cosim.scenarios import SCENARIOS, layout, run_scenario
-from cosim.ssp import build_ssp_master, export_ssp, read_ssp, run_ssp, run_ssp_with_libcosim
+from cosim.ssp import export_ssp, read_ssp, run_ssp, run_ssp_with_libcosim
 
 STOP = 4.0
 STEP = 1e-3
@@ -35,21 +36,7 @@ def libcosim_run(system_ssp):
 
 
 def _jacobi(path, time_grid_ns=None):
-    system = read_ssp(path)
-    master = build_ssp_master(system, algorithm="jacobi")
-    if time_grid_ns is not None:
-        # Hand every FMU libcosim's times: t_k = k*h_ns/1e9 and h = t_(k+1) - t_k.
-        for component in master.components.values():
-            def bind(inner=component.bind_step):
-                step = inner()
-
-                def on_grid(t, h):
-                    k = round(t / STEP)
-                    t0, t1 = k * time_grid_ns / 1e9, (k + 1) * time_grid_ns / 1e9
-                    return step(t0, t1 - t0)
-                return on_grid
-            component.bind_step = bind
-    return master.run(system.stop_time, system.step, record=RECORD)
+    return ssp_helpers._jacobi(path, time_grid_ns, record=RECORD, step_size=STEP)
 
 
 def test_export_ssp_with_system_holds_eps_system_tire_and_driver_at_1ms(system_ssp):
