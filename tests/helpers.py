@@ -1,4 +1,8 @@
-"""Assertions several test files share (``from helpers import ...``: pytest puts this folder on the path)."""
+"""Assertions and FMU drivers several test files share (``from helpers import ...``: pytest puts this folder on
+the path)."""
+
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
 
 from cosim.cli import main
 
@@ -14,3 +18,41 @@ def usage_error(capsys, argv):
     assert len(lines) == 1, (argv, err)
     assert lines[0].startswith("eps-cosim: error: "), lines[0]
     return lines[0]
+
+
+def extract_each(fmu_paths, instances, tmp_path_factory):
+    """``{instance: (unzip directory, model description)}`` of the FMUs of ``instances``, each extracted once."""
+    found = {}
+    for instance in instances:
+        target = tmp_path_factory.mktemp(instance)
+        found[instance] = (extract(str(fmu_paths[instance]), unzipdir=str(target)),
+                           read_model_description(str(fmu_paths[instance])))
+    return found
+
+
+class Slave:
+    """An FMU instance through fmpy's FMU2Slave, with values by name, initialised with ``params``."""
+
+    def __init__(self, unzipdir, md, name, params=None, start_time=0.0):
+        self.md = md
+        self.vars = {v.name: v for v in md.modelVariables}
+        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
+                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+        self.fmu.instantiate()
+        self.fmu.setupExperiment(startTime=start_time)
+        for key, value in (params or {}).items():
+            self.set(key, value)
+        self.fmu.enterInitializationMode()
+        self.fmu.exitInitializationMode()
+
+    def set(self, name, value):
+        var = self.vars[name]
+        {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger,
+         "String": self.fmu.setString}[var.type]([var.valueReference], [value])
+
+    def get(self, names):
+        return self.fmu.getReal([self.vars[n].valueReference for n in names])
+
+    def free(self):
+        self.fmu.terminate()
+        self.fmu.freeInstance()

@@ -19,8 +19,7 @@ import zipfile
 
 import numpy as np
 import pytest
-from fmpy import extract, read_model_description
-from fmpy.fmi2 import FMU2Slave
+from helpers import Slave, extract_each
 
 from cosim.build import validate
 from cosim.core import CORES
@@ -79,40 +78,7 @@ SI = {
 @pytest.fixture(scope="module")
 def extracted(fmu_paths, tmp_path_factory):
     """(unzip directory, model description) of each FMU, extracted once."""
-    found = {}
-    for instance in INSTANCES:
-        target = tmp_path_factory.mktemp(instance)
-        found[instance] = (extract(str(fmu_paths[instance]), unzipdir=str(target)),
-                           read_model_description(str(fmu_paths[instance])))
-    return found
-
-
-class Slave:
-    """An FMU instance through fmpy's FMU2Slave, with values by name."""
-
-    def __init__(self, unzipdir, md, name, params=None, start_time=0.0):
-        self.md = md
-        self.vars = {v.name: v for v in md.modelVariables}
-        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
-                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        self.fmu.instantiate()
-        self.fmu.setupExperiment(startTime=start_time)
-        for key, value in (params or {}).items():
-            self.set(key, value)
-        self.fmu.enterInitializationMode()
-        self.fmu.exitInitializationMode()
-
-    def set(self, name, value):
-        var = self.vars[name]
-        {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger,
-         "String": self.fmu.setString}[var.type]([var.valueReference], [value])
-
-    def get(self, names):
-        return self.fmu.getReal([self.vars[n].valueReference for n in names])
-
-    def free(self):
-        self.fmu.terminate()
-        self.fmu.freeInstance()
+    return extract_each(fmu_paths, INSTANCES, tmp_path_factory)
 
 
 # Parameter overrides that make every part of each core matter, and an input sequence.

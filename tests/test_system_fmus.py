@@ -15,8 +15,7 @@ import xml.etree.ElementTree as ET
 import zipfile
 
 import pytest
-from fmpy import extract, read_model_description
-from fmpy.fmi2 import FMU2Slave
+from helpers import Slave, extract_each
 
 from cosim.build import validate
 from cosim.core import CONTROLLER, PLANT, SystemCore, VehicleCore
@@ -64,36 +63,8 @@ def _steps(n):
 
 @pytest.fixture(scope="module")
 def extracted(fmu_paths, tmp_path_factory):
-    found = {}
-    for instance in INSTANCES:
-        target = tmp_path_factory.mktemp(instance)
-        found[instance] = (extract(str(fmu_paths[instance]), unzipdir=str(target)),
-                           read_model_description(str(fmu_paths[instance])))
-    return found
-
-
-class Slave:
-    def __init__(self, unzipdir, md, name, params=None, inputs=None):
-        self.vars = {v.name: v for v in md.modelVariables}
-        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
-                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        self.fmu.instantiate()
-        self.fmu.setupExperiment(startTime=0.0)
-        for key, value in {**(params or {}), **(inputs or {})}.items():
-            self.set(key, value)
-        self.fmu.enterInitializationMode()
-        self.fmu.exitInitializationMode()
-
-    def set(self, name, value):
-        var = self.vars[name]
-        {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger}[var.type]([var.valueReference], [value])
-
-    def get(self, names):
-        return self.fmu.getReal([self.vars[n].valueReference for n in names])
-
-    def free(self):
-        self.fmu.terminate()
-        self.fmu.freeInstance()
+    """(unzip directory, model description) of each FMU, extracted once."""
+    return extract_each(fmu_paths, INSTANCES, tmp_path_factory)
 
 
 @pytest.mark.parametrize("instance", INSTANCES)
@@ -140,7 +111,7 @@ def test_system_and_vehicle_fmus_equal_their_cores_bit_for_bit(extracted, instan
     unzipdir, md = extracted[instance]
     outputs = CONTRACT[instance]["output"]
     first = _inputs(instance, 0)
-    slave = Slave(unzipdir, md, f"{instance}_vs_core", PARAMS[instance], first)
+    slave = Slave(unzipdir, md, f"{instance}_vs_core", {**PARAMS[instance], **first})
     core = CORE[instance](**PARAMS[instance], **first)
     core.initialize(0.0)
     try:
@@ -176,8 +147,8 @@ def test_system_and_vehicle_fmu_state_restores_and_serialises(extracted, instanc
             seen.append(slave.get(outputs))
         return seen
 
-    a = Slave(unzipdir, md, f"{instance}_a", PARAMS[instance], _inputs(instance, 0))
-    b = Slave(unzipdir, md, f"{instance}_b", {}, _inputs(instance, 0))
+    a = Slave(unzipdir, md, f"{instance}_a", {**PARAMS[instance], **_inputs(instance, 0)})
+    b = Slave(unzipdir, md, f"{instance}_b", _inputs(instance, 0))
     try:
         drive(a, 0, 100)
         state = a.fmu.getFMUstate()
