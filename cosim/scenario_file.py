@@ -253,6 +253,17 @@ def _describe(value):
     return f"a {type(value).__name__}"
 
 
+def _read_bytes(path, what):
+    """The bytes of the file ``path`` (``what``: "a scenario file"), at most MAX_FILE_BYTES, or ScenarioFileError."""
+    try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioFileError(f"{path}: {size} bytes; {what} is at most {MAX_FILE_BYTES} bytes")
+        return path.read_bytes()
+    except OSError as error:
+        raise ScenarioFileError(f"{path}: cannot be read: {error.strerror or error}") from None
+
+
 def load(path):
     """Read and check the scenario file ``path``.
 
@@ -279,12 +290,9 @@ def load(path):
             raise ScenarioFileError(f"{label}: no such file; give a scenario file (.toml)")
         if path.is_dir():
             raise ScenarioFileError(f"{label}: is a folder; give a scenario file (.toml)")
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise ScenarioFileError(f"{label}: {size} bytes; a scenario file is at most {MAX_FILE_BYTES} bytes")
-        data = path.read_bytes()
     except OSError as error:
         raise ScenarioFileError(f"{label}: cannot be read: {error.strerror or error}") from None
+    data = _read_bytes(path, "a scenario file")
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as error:
@@ -501,13 +509,7 @@ def read_angle_csv(path, unit=None):
     """
     path = Path(path)
     label = str(path)
-    try:
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise ScenarioFileError(f"{label}: {size} bytes; a table file is at most {MAX_FILE_BYTES} bytes")
-        data = path.read_bytes()
-    except OSError as error:
-        raise ScenarioFileError(f"{label}: cannot be read: {error.strerror or error}") from None
+    data = _read_bytes(path, "a table file")
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as error:
