@@ -9,7 +9,9 @@ which it is.  The map mirrors the components step for step:
 * **plant and motor lag** (:mod:`cosim.core.plant`), states ``theta_1,
   omega_1, theta_2, omega_2, tau_a``, over ``h`` with the three inputs
   ``tau_h, tau_a_ref, tau_l`` held: ``x' = Phi x + Gamma u`` with ``[[Phi,
-  Gamma], [0, I]] = expm([[A, B], [0, 0]] h)`` (scipy.linalg.expm).  The
+  Gamma], [0, I]] = expm([[A, B], [0, 0]] h)`` (:func:`_expm`, equal to
+  scipy.linalg.expm to rounding; numpy alone, so that a run's step check does
+  not import scipy.linalg, about 0.16 s of a 0.6 s process).  The
   Coulomb friction ``F_c tanh(omega_2/omega_eps)`` is left out, as in the
   continuous analysis (:mod:`cosim.analysis`): its slope in sliding,
   ``|omega_2| >> omega_eps``, is zero (at ``omega_2 = 0`` it is a very large
@@ -191,10 +193,32 @@ def plant_map(plant, h, ts):
                       analysed_step(h, ts)[0])
 
 
+def _expm(a):
+    """The matrix exponential of each matrix of ``a`` (m, n, n), by scaling and squaring.
+
+    ``a / 2**s`` has a 1-norm of at most 1/2, where the Taylor series to
+    degree 18 is exact in double precision (its remainder is below 2e-23
+    relative); the result is squared ``s`` times.  scipy.linalg.expm (Pade
+    approximants, also scaled and squared) gives the same to rounding (a test
+    compares them); this one needs numpy only.
+    """
+    a = np.asarray(a, dtype=float)
+    norm = float(np.max(np.abs(a).sum(axis=-2))) if a.size else 0.0
+    if not math.isfinite(norm):
+        raise ValueError("the plant matrix is not finite")
+    squarings = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    x = a / 2.0 ** squarings
+    eye = np.broadcast_to(np.eye(a.shape[-1]), a.shape)
+    result = eye.copy()
+    for k in range(18, 0, -1):  # Horner: I + x/1 (I + x/2 (I + ... (I + x/18)))
+        result = eye + (x @ result) / k
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
 def _plant_map(pp, h):
     """``Phi`` (m, 5, 5) and ``Gamma`` (m, 5, 3) of the plant and motor lag over ``h``."""
-    from scipy.linalg import expm
-
     j1, c1, j2, c2, k, wm = (pp[n] for n in ("J1", "C1", "J2", "C2", "K", "omega_m"))
     m = j1.shape[0]
     a = np.zeros((m, 8, 8))
@@ -212,7 +236,7 @@ def _plant_map(pp, h):
     a[:, 3, 7] = -1.0 / j2
     a[:, 4, 4] = -wm
     a[:, 4, 6] = wm
-    e = expm(a * h)
+    e = _expm(a * h)
     return e[:, :5, :5], e[:, :5, 5:]
 
 

@@ -227,3 +227,26 @@ def test_no_step_limit_warning_for_eps_system_which_closes_its_torque_loop_insid
     # the separate FMUs diverge at 1 ms; EpsSystem runs its torque loop at Ts whatever the step
     result = run_scenario("parking", system=True, step=1e-3, stop_time=0.5, fmus=())
     assert result.warnings == [] and not result.diverged
+
+
+@pytest.mark.parametrize("scale", [1e-3, 0.3, 3.0, 50.0])
+def test_the_numpy_matrix_exponential_equals_scipys_to_rounding(scale):
+    from scipy.linalg import expm
+
+    from cosim.sampled import _expm
+
+    a = np.random.default_rng(1).normal(size=(20, 8, 8)) * scale
+    assert np.allclose(_expm(a), expm(a), rtol=1e-12, atol=1e-12 * np.abs(expm(a)).max())
+    assert np.array_equal(_expm(np.zeros((2, 3, 3))), np.broadcast_to(np.eye(3), (2, 3, 3)))
+
+
+def test_a_runs_step_check_imports_no_scipy_linalg():
+    import subprocess
+    import sys
+
+    code = ("import sys; from cosim.sampled import step_warnings; "
+            "from cosim.scenarios import SCENARIOS, resolve_parameters; "
+            "print(len(step_warnings(resolve_parameters(SCENARIOS['parking']), 1e-3)), "
+            "'scipy.linalg' in sys.modules)")
+    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert found.stdout.split() == ["1", "False"]  # controller 4 at 1 ms: past its limit, warned
