@@ -214,9 +214,16 @@ class _CsvWriter:
 
     The text is that of ``np.savetxt(fmt="%.17g", delimiter=",")`` (Python's
     ``%`` formatting of each double, 17 significant digits: every value reads
-    back exactly).  A failed write (e.g. a full disk) cuts the file after
-    the last complete row and raises :class:`RecordingError`.
+    back exactly).  Where the master's C helper formats rows
+    (:func:`cosim.fmi.fmi_stage.row_formatter`, the same text, checked) a
+    thread of this writer formats and writes each chunk while the run goes
+    on, at most two chunks behind; otherwise the chunk is formatted here, in
+    Python.  A failed write (e.g. a full disk) cuts the file after the last
+    complete row and raises :class:`RecordingError`, from the thread at the
+    next chunk handed over or at :meth:`close`.
     """
+
+    pending = 2  # chunks handed to the thread and not yet written: memory stays bounded
 
     def __init__(self, path, names):
         self.path = Path(path)
@@ -224,12 +231,41 @@ class _CsvWriter:
         self.size = 0
         self.width = len(names)
         self._write((",".join(f'"{name}"' for name in names) + "\n").encode())
+        from .fmi.fmi_stage import row_formatter
+
+        self._format = row_formatter()
+        self._thread = self._failure = None
+        if self._format is not None:
+            import queue
+            import threading
+
+            self._queue = queue.Queue(maxsize=self.pending)
+            self._thread = threading.Thread(target=self._drain, name="eps-cosim-csv", daemon=True)
+            self._thread.start()
 
     def append(self, block):
-        """Write the rows of the 2-D float array ``block``."""
-        if len(block):
+        """Write the rows of the 2-D float array ``block`` (not changed afterwards: the thread reads it)."""
+        if not len(block):
+            return
+        if self._thread is None:
             line = ",".join(["%.17g"] * self.width) + "\n"
             self._write(((line * len(block)) % tuple(block.ravel().tolist())).encode())
+            return
+        if self._failure is not None:
+            raise self._failure
+        self._queue.put(np.ascontiguousarray(block))
+
+    def _drain(self):
+        """The thread: format and write the chunks handed over, until None; keep the first failure."""
+        while True:
+            block = self._queue.get()
+            if block is None:
+                return
+            if self._failure is None:
+                try:
+                    self._write(self._format(block, self.width))
+                except BaseException as error:  # raised in the run's thread (RecordingError, MemoryError)
+                    self._failure = error
 
     def _write(self, data):
         view = memoryview(data)
@@ -248,7 +284,16 @@ class _CsvWriter:
         self.size += len(data)
 
     def close(self):
-        self.file.close()
+        """Write what is pending and close the file; raises the thread's failure, if any."""
+        try:
+            if self._thread is not None:
+                self._queue.put(None)
+                self._thread.join()
+                self._thread = None
+                if self._failure is not None:
+                    raise self._failure
+        finally:
+            self.file.close()
 
 
 class _ParquetWriter:
@@ -466,6 +511,9 @@ class Recorder:
         finally:
             try:
                 writer.close()
+            except RecordingError as error:
+                if self.error is None:
+                    self.error = error
             except OSError as error:
                 if self.error is None:
                     self.error = RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}")

@@ -3,6 +3,7 @@ after SIGTERM or a second Ctrl-C, in TMPDIR; and the limits on its size and memo
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -15,6 +16,7 @@ from fmpy.util import read_csv
 
 import cosim.master
 from cosim.cli import main
+from cosim.fmi.fmi_stage import row_formatter
 from cosim.master import ConfigurationError, read_result
 from cosim.scenarios import SCENARIOS, build_master, prepare_output, resolve_parameters, run_scenario
 
@@ -228,7 +230,9 @@ class _DiskThatFills:
         return getattr(self.file, name)
 
 
-def test_a_full_disk_fails_the_run_and_keeps_the_complete_rows(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("c_helper", ["1", "0"], ids=["writer-thread", "python-writer"])
+def test_a_full_disk_fails_the_run_and_keeps_the_complete_rows(tmp_path, capsys, monkeypatch, c_helper):
+    monkeypatch.setenv("EPS_COSIM_C_STAGE", c_helper)
     original = cosim.master._CsvWriter.__init__
 
     def small_disk(self, path, names):
@@ -241,10 +245,18 @@ def test_a_full_disk_fails_the_run_and_keeps_the_complete_rows(tmp_path, capsys,
     printed, err = capsys.readouterr()
     assert status == 1 and "Traceback" not in printed + err
     (line,) = err.strip().splitlines()
-    assert "No space left on device" in line and "stopped at t = 0.2 s" in line
+    # The rows fill the room within the first 2000-step chunk (t = 0.2 s); the run stops when
+    # that write fails, or, when a thread writes the file, at a later chunk handed over (or at
+    # the end, when the thread is slow).
+    stopped = re.search(r"(stopped at|the run reached) t = ([0-9.]+) s", line)
+    assert "No space left on device" in line and stopped
+    if row_formatter() is None:
+        assert stopped.group(0) == "stopped at t = 0.2 s"
+    else:
+        assert 0.2 <= float(stopped.group(2)) <= 1.0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed"
-    assert "No space left on device" in summary["reason"] and "stopped at t = 0.2 s" in summary["reason"]
+    assert "No space left on device" in summary["reason"] and stopped.group(0) in summary["reason"]
     text = (out / "result.csv").read_text()
     header = text.index("\n") + 1
     assert text.endswith("\n") and len(text) <= header + 300_000
@@ -386,3 +398,34 @@ def test_a_long_streamed_run_keeps_neither_its_rows_nor_its_trace(tmp_path, monk
     # the rows are read back from the file when asked for
     assert streamed.data.tobytes() == kept.data.tobytes()
     assert streamed.run.preview.tobytes() == kept.run.preview.tobytes()
+
+
+# ----------------------------------------------------------------------------- the CSV text
+
+
+def test_the_c_row_formatter_prints_every_double_as_pythons_percent_17g():
+    formatter = row_formatter()
+    if formatter is None:
+        pytest.skip("no C helper here (no compiler): the Python writer is the only one")
+    rng = np.random.default_rng(3)
+    bits = rng.integers(0, 2**63, size=20000, dtype=np.int64).view(np.float64)  # every exponent, NaNs too
+    values = np.concatenate([bits, rng.normal(size=20000), -bits[:100], [0.0, -0.0, np.inf, -np.inf, -np.nan]])
+    values = values[: len(values) // 5 * 5]
+    block = values.reshape(-1, 5)
+    expected = "".join(",".join("%.17g" % x for x in row) + "\n" for row in block.tolist())
+    assert formatter(block, 5) == expected.encode()
+    with pytest.raises(ValueError, match="not whole rows"):
+        formatter(block, 3)
+
+
+def test_the_writer_thread_and_the_python_writer_write_the_same_bytes(tmp_path, monkeypatch):
+    if row_formatter() is None:
+        pytest.skip("no C helper here (no compiler): the Python writer is the only one")
+    files = {}
+    for helper in ("1", "0"):
+        monkeypatch.setenv("EPS_COSIM_C_STAGE", helper)
+        out = tmp_path / helper
+        assert main(["run", "parking", "--cores", "--stop-time", "0.5", "--no-plot", "--quiet",
+                     "--out", str(out)]) == 0
+        files[helper] = (out / "result.csv").read_bytes()
+    assert files["1"] == files["0"] and files["1"].count(b"\n") == 5002

@@ -1,4 +1,5 @@
-/* cosim.fmi._fmi_stage: one FMU's part of a communication step in one call.
+/* cosim.fmi._fmi_stage: one FMU's part of a communication step in one call
+ * (and, at the end of this file, the CSV text of recorded rows).
  *
  * The master's compiled loop (cosim/master.py) calls, per FMU and step,
  * fmi2SetReal, fmi2DoStep and fmi2GetReal.  Through ctypes each call costs
@@ -18,6 +19,7 @@
 
 #include <stddef.h>
 #include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -306,8 +308,65 @@ static PyTypeObject StageType = {
     .tp_getset = Stage_getset,
 };
 
+/* format_rows(block, width): the text of recorded rows, as the Python way (master._CsvWriter) makes it.
+ *
+ * Each double is printed by the C library's "%.17g" (17 significant digits,
+ * correctly rounded, ties to even: the digits of Python's "%.17g" % x), a NaN
+ * of either sign as "nan" as Python prints it.  cosim/fmi/fmi_stage.py checks
+ * on load that the C library gives Python's text, and keeps to Python's way
+ * where it does not.  The GIL is released while the text is made, so a writer
+ * thread formats a block while the master's loop goes on. */
+static PyObject *format_rows(PyObject *unused, PyObject *args)
+{
+    Py_buffer block;
+    Py_ssize_t width;
+    if (!PyArg_ParseTuple(args, "y*n:format_rows", &block, &width))
+        return NULL;
+    PyObject *result = NULL;
+    size_t n = (size_t)block.len / sizeof(double);
+    if (width < 1 || block.len % (Py_ssize_t)sizeof(double) != 0 || n % (size_t)width != 0) {
+        PyErr_SetString(PyExc_ValueError, "format_rows: the block is not whole rows of doubles");
+        PyBuffer_Release(&block);
+        return NULL;
+    }
+    /* At most 24 characters a value ("-2.2250738585072014e-308") and its separator. */
+    size_t room = n * 26 + 1;
+    char *text = PyMem_RawMalloc(room), *end = text;
+    if (text == NULL) {
+        PyBuffer_Release(&block);
+        return PyErr_NoMemory();
+    }
+    const char *bytes = block.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (size_t i = 0; i < n; ++i) {
+        double x;
+        memcpy(&x, bytes + i * sizeof x, sizeof x);
+        if (x != x) {
+            memcpy(end, "nan", 3);
+            end += 3;
+        } else {
+            end += snprintf(end, (size_t)(text + room - end), "%.17g", x);
+        }
+        *end++ = (i + 1) % (size_t)width == 0 ? '\n' : ',';
+    }
+    Py_END_ALLOW_THREADS
+    result = PyBytes_FromStringAndSize(text, end - text);
+    PyMem_RawFree(text);
+    PyBuffer_Release(&block);
+    return result;
+}
+
+static PyMethodDef module_functions[] = {
+    {"format_rows", format_rows, METH_VARARGS,
+     "format_rows(block, width): the rows of the doubles in block (width a row) as CSV text: "
+     "'%.17g' of each, ',' between, a newline after each row."},
+    {NULL, NULL, 0, NULL},
+};
+
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "_fmi_stage", "One FMU's FMI calls of a communication step, made from C.", -1, NULL,
+    PyModuleDef_HEAD_INIT, "_fmi_stage",
+    "The master's C helper: one FMU's FMI calls of a communication step, and the text of recorded rows.", -1,
+    module_functions,
 };
 
 PyMODINIT_FUNC PyInit__fmi_stage(void)

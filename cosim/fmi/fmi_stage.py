@@ -11,6 +11,9 @@ with the running Python's headers and fmpy's FMI 2.0 headers, and kept in the
 cache beside the FMUs (:func:`cosim.build.cache_dir`), named by the hash
 of its source and the interpreter's ABI.
 
+The same module formats recorded rows as CSV text (:func:`row_formatter`), for
+the master's file writer.
+
 Without a compiler or headers, :func:`load` returns None and the master
 makes the calls through ctypes: slower, otherwise the same.  Setting
 ``EPS_COSIM_C_STAGE=0`` forces that way (the tests compare the two).
@@ -27,11 +30,12 @@ from pathlib import Path
 
 from .compile import CompileError, compile_c, fmi_headers
 
-__all__ = ["load", "status", "StageUnavailable"]
+__all__ = ["load", "row_formatter", "status", "StageUnavailable"]
 
 _SOURCE = Path(__file__).with_name("fmi_stage.c")
 _MODULE = "cosim.fmi._fmi_stage"
 _state = {}  # "module" or "problem", once per process
+_formatter = {}  # module -> its format_rows, or None when the C library's text is not Python's
 
 
 class StageUnavailable(RuntimeError):
@@ -103,3 +107,36 @@ def status():
     if load() is not None:
         return "the C helper (cosim/fmi/fmi_stage.c)"
     return f"ctypes (the C helper is unavailable: {_state.get('problem')})"
+
+
+#: Values whose text the C library must print as Python does before its formatter is used:
+#: signs, zeros, infinities, NaNs, subnormals, the extremes, ties at the 17th digit, the usual.
+_CHECKED_VALUES = (0.0, -0.0, 1.0, -1.0, 0.1, 1.0 / 3.0, 2.0 / 3.0, 1e-5, 1e16, 1e17, 123456789012345678.0,
+                   5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, float("inf"), float("-inf"),
+                   float("nan"), -float("nan"), 1125899906842624.25, 1125899906842624.75, 562949953421312.125,
+                   9007199254740993.0, 0.30000000000000004, 4.35e-5, -7.0373523580699255e-247)
+
+
+def row_formatter():
+    """``format_rows(block, width) -> bytes``: CSV text of rows of doubles, or None.
+
+    The text is that of Python's ``"%.17g" % x`` for each value, ``,`` between
+    the values of a row, a newline after each (see ``fmi_stage.c``); None
+    where the helper is unavailable or the C library does not print
+    :data:`_CHECKED_VALUES` as Python does.  The GIL is released while it
+    formats.
+    """
+    module = load()
+    if module is None:
+        return None
+    if module not in _formatter:
+        found = getattr(module, "format_rows", None)
+        if found is not None:
+            from array import array
+
+            values = array("d", _CHECKED_VALUES)
+            expected = ",".join("%.17g" % x for x in _CHECKED_VALUES) + "\n"
+            if found(values, len(values)) != expected.encode():
+                found = None
+        _formatter[module] = found
+    return _formatter[module]
