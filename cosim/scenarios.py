@@ -797,13 +797,14 @@ def _can_plot():
 _PLOT_WARNED = False
 
 
-def write_outputs(result, title, plot=True):
+def write_outputs(result, title, plot=True, figures=None):
     """The plot and the summary of a finished run into ``result.files``, then the files into place.
 
     The plot is made from the run's preview (at most a few thousand points,
     what a figure shows) unless ``plot`` is False or the files have no
-    ``"plot"``.  A file that cannot be written (e.g. a full disk) is left
-    out; ``result.output_error`` then says why.
+    ``"plot"``; by ``figures`` (a :class:`cosim.figure_worker.FigureWorker`)
+    when given, else in this process.  A file that cannot be written (e.g. a
+    full disk) is left out; ``result.output_error`` then says why.
     """
     files, run = result.files, result.run
     if not files:
@@ -820,7 +821,10 @@ def write_outputs(result, title, plot=True):
         else:
             state = f" - {run.status}"
         try:
-            plot_run(run.preview, files["plot"], title + state, instance)
+            if figures is not None:
+                figures.draw("cosim.plots", "plot_run", run.preview, files["plot"], title + state, instance)
+            else:
+                plot_run(run.preview, files["plot"], title + state, instance)
         except OSError as error:
             result.output_error = f"cannot write {_final(files, 'plot')}: {error.strerror or error}"
             files.pop("plot", None)

@@ -19,6 +19,11 @@ atexit.register(shutil.rmtree, _SESSION_TMP, True)
 # Tests never read or write the user's FMU cache.
 os.environ.setdefault("EPS_COSIM_CACHE", os.path.join(_SESSION_TMP, "fmu-cache"))
 
+# A run's figure is drawn in this process unless a test asks for the figure process
+# (tests/test_figure_worker.py): a child Python per run would cost the suite's runs a
+# matplotlib import each.
+os.environ.setdefault("EPS_COSIM_FIGURE_PROCESS", "0")
+
 # In CI the property tests draw the same examples every run, so that a landing
 # never depends on luck; on a developer's machine they explore anew each run.
 if os.environ.get("CI"):

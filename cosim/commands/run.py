@@ -94,6 +94,22 @@ def run(args):
 
 
 def _run(args):
+    # The figure's process first: it imports matplotlib while this one loads the FMUs and runs.
+    figures = None if args.no_plot or args.ssp is not None else _start_figures()
+    try:
+        return _checked_run(args, figures)
+    finally:
+        if figures is not None:
+            figures.discard()
+
+
+def _start_figures():
+    from ..figure_worker import start
+
+    return start()
+
+
+def _checked_run(args, figures):
     from ..master import MAX_STEPS, ConfigurationError, check_format
     from ..scenarios import SCENARIOS, controller_title, run_scenario, write_outputs
 
@@ -201,7 +217,7 @@ def _run(args):
         print(_text(summary), flush=True)
     if finish is not None:
         write_outputs(finish, f"{finish.scenario}, {controller_title(finish.sections, finish.controller)}",
-                      plot=not args.no_plot)
+                      plot=not args.no_plot, figures=figures)
     status = 0
     if result.run.status == "interrupted":
         status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else

@@ -1,0 +1,110 @@
+"""The figure process: the same figures as in-process, drawn here when the child cannot, no child left."""
+
+import os
+import signal
+
+import numpy as np
+import pytest
+
+import cosim.figure_worker as figure_worker
+from cosim.cli import main
+from cosim.figure_worker import FigureWorker
+from cosim.plots import plot_run
+
+pytest.importorskip("matplotlib")
+
+
+def _preview(n=500):
+    data = np.zeros(n, dtype=[("time", "f8"), ("plant.tau_s", "f8"), ("plant.theta_1", "f8"),
+                              ("driver.theta_ref", "f8")])
+    data["time"] = np.linspace(0.0, 1.0, n)
+    data["plant.tau_s"] = np.sin(40.0 * data["time"])
+    data["plant.theta_1"] = data["driver.theta_ref"] = 0.3 * data["time"]
+    return data
+
+
+def test_the_figure_process_draws_the_same_png_as_this_process(tmp_path):
+    here, there = tmp_path / "here.png", tmp_path / "there.png"
+    plot_run(_preview(), here, "a title")
+    with FigureWorker() as worker:
+        assert worker.draw("cosim.plots", "plot_run", _preview(), there, "a title") == there
+        assert not worker.broken
+        assert worker.draw("cosim.plots", "plot_run", _preview(), there, "a title") == there  # and again
+    assert worker.process.returncode == 0
+    assert there.read_bytes() == here.read_bytes()
+
+
+def test_a_file_the_child_cannot_write_is_an_oserror_here(tmp_path):
+    with FigureWorker() as worker:
+        with pytest.raises(OSError) as raised:
+            worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "missing" / "x.png", "t")
+        assert raised.value.errno is not None and "No such file" in str(raised.value)
+        assert not worker.broken
+
+
+def test_a_child_that_died_or_failed_leaves_the_figure_to_this_process(tmp_path):
+    worker = FigureWorker()
+    worker.process.kill()
+    worker.process.wait()
+    path = worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t")
+    assert worker.broken and path.stat().st_size > 1000
+    worker.close()
+    with FigureWorker() as worker:  # an error that is not about the file: drawn here, where it shows as it is
+        with pytest.raises(ValueError, match="no field"):
+            worker.draw("cosim.plots", "plot_run", np.zeros(3, dtype=[("time", "f8")]), tmp_path / "b.png", "t")
+        assert worker.broken
+
+
+def test_the_child_ignores_ctrl_c_and_ends_when_its_parent_closes_it(tmp_path):
+    worker = FigureWorker()
+    assert os.getsid(worker.process.pid) != os.getsid(0)  # a terminal's Ctrl-C does not reach it
+    assert worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t")
+    worker.process.send_signal(signal.SIGINT)  # nor does one sent to it
+    assert worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t") and not worker.broken
+    worker.close()
+    assert worker.process.returncode == 0
+    unused = FigureWorker()
+    unused.discard()
+    assert unused.process.returncode is not None
+
+
+def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
+    started = []
+    original = figure_worker.start
+
+    def start():
+        worker = original()
+        started.append(worker)
+        return worker
+
+    monkeypatch.setattr(figure_worker, "start", start)
+
+    def not_here(*args):
+        raise AssertionError("the figure was drawn in this process")
+
+    with monkeypatch.context() as patched:
+        patched.setattr("cosim.plots.plot_run", not_here)
+        out = tmp_path / "child"
+        assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 0
+    (worker,) = started
+    assert worker is not None and not worker.broken and worker.process.returncode is not None
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
+    here = tmp_path / "here"
+    assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(here)]) == 0
+    assert started[1] is None
+    assert (out / "tau_s.png").read_bytes() == (here / "tau_s.png").read_bytes()
+    capsys.readouterr()
+
+
+def test_no_figure_process_for_a_run_without_a_figure_or_a_usage_error(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
+    started = []
+    original = figure_worker.start
+    monkeypatch.setattr(figure_worker, "start", lambda: started.append(original()) or started[-1])
+    assert main(["run", "parking", "--cores", "--stop-time", "0.1", "--no-plot", "--quiet",
+                 "--out", str(tmp_path / "o")]) == 0
+    assert started == []
+    assert main(["run", "parking", "--cores", "--step", "-1", "--out", str(tmp_path / "p")]) == 2
+    assert len(started) == 1 and started[0].process.returncode is not None  # started, then stopped
+    capsys.readouterr()
