@@ -29,9 +29,10 @@ alike), and reported as the median of several repetitions:
 
 :func:`measure_processes` times whole processes, as a user waits for them
 (interpreter start, imports, FMU loading, the loop, the files): ``eps-cosim
-run parking --controller 4`` with its default outputs, the same with
-``--no-plot``, and a process that runs the monolithic loop alone, taking
-turns.  :func:`measure_memory` compares the peak memory of a long and a
+run parking --controller 4`` with its default outputs (its figure drawn by
+the child process it starts, :mod:`cosim.figure_worker`), the same with the
+figure drawn in its own process, the same with ``--no-plot``, and a process
+that runs the monolithic loop alone, taking turns.  :func:`measure_memory` compares the peak memory of a long and a
 short run.
 
 From these: recording = cosim - master_no_recording, master bookkeeping =
@@ -441,7 +442,7 @@ def report_sweeps(results):
 # ----------------------------------------------------------------------------- whole processes
 
 
-def _process(argv, cwd):
+def _process(argv, cwd, env=None):
     """``(wall time s, peak resident memory MB)`` of a child process running ``argv``.
 
     The peak comes from GNU time (``/usr/bin/time -f %M``) when it is there: Linux counts in a
@@ -457,7 +458,8 @@ def _process(argv, cwd):
     command = [gnu_time, "-f", "%M", "-o", report] + list(argv) if gnu_time else list(argv)
     try:
         start = time.perf_counter()
-        done = subprocess.run(command, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        done = subprocess.run(command, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              env=None if env is None else {**os.environ, **env})
         elapsed = time.perf_counter() - start
         if done.returncode != 0:
             error = done.stderr.decode(errors="replace").strip()
@@ -484,6 +486,7 @@ def _process_commands(stop_time, folder):
         run += ["--stop-time", repr(stop_time)]
     return {
         "run": run + ["--out", os.path.join(folder, "run")],
+        "run_figure_here": run + ["--out", os.path.join(folder, "run_figure_here")],
         "run_no_plot": run + ["--no-plot", "--out", os.path.join(folder, "run_no_plot")],
         "monolithic": [sys.executable, "-c", "from cosim.monolithic import simulate_monolithic; "
                        f"simulate_monolithic('parking', stop_time={stop_time!r})"],
@@ -510,13 +513,15 @@ def measure_processes(repeat=5, stop_time=4.0):
         memory = {name: [] for name in commands}
         for _ in range(repeat):
             for name, argv in commands.items():
-                elapsed, peak = _process(argv, folder)
+                # run_figure_here: the figure drawn by the run's own process, not by a child
+                env = {"EPS_COSIM_FIGURE_PROCESS": "0" if name == "run_figure_here" else "1"}
+                elapsed, peak = _process(argv, folder, env)
                 times[name].append(elapsed)
                 memory[name].append(peak)
     found = {name: {"wall_s": statistics.median(times[name]), "peak_mb": _median(memory[name])}
              for name in commands}
     floor = found["monolithic"]["wall_s"]
-    for name in ("run", "run_no_plot"):
+    for name in ("run", "run_figure_here", "run_no_plot"):
         found[name]["x_monolithic"] = found[name]["wall_s"] / floor
     found.update(stop_time=stop_time, repeat=repeat)
     return found
@@ -526,8 +531,9 @@ def report_processes(found):
     """The whole-process figures as text."""
     lines = [f"whole processes, parking {found['stop_time']:g} s, controller 4; medians of {found['repeat']}, "
              "taking turns:"]
-    labels = {"run": "eps-cosim run (CSV, plot, summary)", "run_no_plot": "eps-cosim run --no-plot",
-              "monolithic": "monolithic loop alone"}
+    labels = {"run": "eps-cosim run (CSV, plot, summary)",
+              "run_figure_here": "  the same, figure drawn in-process",
+              "run_no_plot": "eps-cosim run --no-plot", "monolithic": "monolithic loop alone"}
     for name, label in labels.items():
         figure = found[name]
         ratio = f"  {figure['x_monolithic']:5.2f}x the monolithic process" if "x_monolithic" in figure else ""

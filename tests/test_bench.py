@@ -46,7 +46,7 @@ def test_bench_times_whole_processes_taking_turns_and_reports_the_ratio():
     found = measure_processes(repeat=1, stop_time=0.02)
     import os
 
-    for name in ("run", "run_no_plot", "monolithic"):
+    for name in ("run", "run_figure_here", "run_no_plot", "monolithic"):
         assert found[name]["wall_s"] > 0.0, name
         if os.access("/usr/bin/time", os.X_OK):  # the child's own peak, not this process's
             assert 10.0 < found[name]["peak_mb"] < 500.0, name
@@ -55,6 +55,7 @@ def test_bench_times_whole_processes_taking_turns_and_reports_the_ratio():
     assert found["run"]["x_monolithic"] == found["run"]["wall_s"] / found["monolithic"]["wall_s"]
     text = report_processes(found)
     assert "eps-cosim run (CSV, plot, summary)" in text and "the monolithic process" in text
+    assert "the same, figure drawn in-process" in text
     assert "target: eps-cosim run <= 2x the monolithic process" in text
 
 
