@@ -235,6 +235,7 @@ class _CsvWriter:
 
         self._format = row_formatter()
         self._thread = self._failure = None
+        self._held = []  # chunks not handed over (an interrupted wait for room), written at close
         if self._format is not None:
             import queue
             import threading
@@ -253,7 +254,15 @@ class _CsvWriter:
             return
         if self._failure is not None:
             raise self._failure
-        self._queue.put(np.ascontiguousarray(block))
+        block = np.ascontiguousarray(block)
+        if self._held:  # after an interrupted hand-over, the rest follows the held chunk
+            self._held.append(block)
+            return
+        try:
+            self._queue.put(block)
+        except BaseException:  # Ctrl-C while waiting for room: the chunk is written at close
+            self._held.append(block)
+            raise
 
     def _drain(self):
         """The thread: format and write the chunks handed over, until None; keep the first failure."""
@@ -290,6 +299,10 @@ class _CsvWriter:
                 self._queue.put(None)
                 self._thread.join()
                 self._thread = None
+                held, self._held = self._held, []
+                for block in held:
+                    if self._failure is None:
+                        self._write(self._format(block, self.width))
                 if self._failure is not None:
                     raise self._failure
         finally:

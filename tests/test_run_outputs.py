@@ -429,3 +429,39 @@ def test_the_writer_thread_and_the_python_writer_write_the_same_bytes(tmp_path, 
                      "--out", str(out)]) == 0
         files[helper] = (out / "result.csv").read_bytes()
     assert files["1"] == files["0"] and files["1"].count(b"\n") == 5002
+
+
+def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
+    from cosim.master import _CsvWriter
+
+    if row_formatter() is None:
+        pytest.skip("no C helper here (no compiler): the Python writer is the only one")
+    writer = _CsvWriter(tmp_path / "r.csv", ["time", "x"])
+    blocks = [np.column_stack([np.arange(k * 10, k * 10 + 10) * 0.5, np.full(10, float(k))]) for k in range(6)]
+
+    class Interrupted:
+        """A queue that is full once: the wait for room ends in Ctrl-C."""
+
+        def __init__(self, queue):
+            self.queue, self.calls = queue, 0
+
+        def put(self, item):
+            self.calls += 1
+            if self.calls == 3:
+                raise KeyboardInterrupt
+            self.queue.put(item)
+
+        def get(self):
+            return self.queue.get()
+
+    writer._queue = Interrupted(writer._queue)
+    for k, block in enumerate(blocks):
+        if k == 2:
+            with pytest.raises(KeyboardInterrupt):
+                writer.append(block)
+        else:
+            writer.append(block)
+    writer.close()
+    data = read_csv(str(tmp_path / "r.csv"))
+    np.testing.assert_array_equal(data["time"], np.concatenate(blocks)[:, 0])
+    np.testing.assert_array_equal(data["x"], np.concatenate(blocks)[:, 1])
