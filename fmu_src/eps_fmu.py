@@ -319,6 +319,80 @@ def _core_state_problem(where, core_class, core_state, initialized=None):
     return None
 
 
+def _snapshot_paths(core_class):
+    """The attributes of a ``core_class`` core that ``Core.snapshot`` reads, in its order, as
+    Python expressions on ``core``: ``(numbers, lists)``.
+
+    Its own outputs, step state and Real inputs, then those of each inner
+    core; its own list, then each inner core's (tests/test_checked_step.py checks
+    them against ``Core.snapshot``).
+    """
+    numbers = [f"core.{name}" for name in core_class._RESTORED + core_class._REAL_INPUTS]
+    lists = [f"core.{name}" for name in core_class._STEP_LISTS]
+    for attribute, kind in core_class._INNER_CORES:
+        numbers += [f"core.{attribute}.{name}" for name in kind._RESTORED + kind._REAL_INPUTS]
+        lists += [f"core.{attribute}.{name}" for name in kind._STEP_LISTS]
+    return numbers, lists
+
+
+_STEP_SOURCE = """\
+def make(core, refuse):
+    values = items = None  # the snapshot of the last step taken (Core.snapshot): its numbers, its list
+
+    def retake():
+        # The state changed otherwise (initialisation, a restored state): snapshot it.
+        nonlocal values, items
+        values, items = core.snapshot()
+
+    def checked_step(t, h):
+        nonlocal values, items
+        try:
+            core.step(t, h)
+            new_values = ({numbers},)
+            new_items = {items}
+            # A float start takes sum's loop over floats at once.
+            total = sum(new_values, 0.0){add_items}
+            if total - total == 0.0:
+                values = new_values
+                items = new_items
+                return True
+        except KeyboardInterrupt as error:
+            return refuse(t, h, None if values is None else (values, items), error)
+        except Exception as error:
+            return refuse(t, h, None if values is None else (values, items), error)
+        return refuse(t, h, None if values is None else (values, items), None)
+
+    return checked_step, retake
+"""
+
+
+def _step_source(core_class):
+    """The source of the factory of the adapter's checked step for a ``core_class`` core."""
+    numbers, lists = _snapshot_paths(core_class)
+    if not lists:
+        items = "None"
+    elif core_class._INNER_CORES:  # a new list (the concatenation), so that a step may change the lists in place
+        items = "[" + ", ".join(f"*{path}" for path in lists) + "]"
+    else:  # the core's own list, which a step replaces (never changes in place)
+        (items,) = lists
+    return _STEP_SOURCE.format(numbers=", ".join(numbers), items=items,
+                               add_items=" + sum(new_items, 0.0)" if lists else "")
+
+
+_STEP_FACTORIES = {}
+
+
+def _step_factory(core_class):
+    """``make(core, refuse) -> (checked_step, retake)`` for ``core_class``, made once per class."""
+    factory = _STEP_FACTORIES.get(core_class)
+    if factory is None:
+        namespace = {}
+        exec(compile(_step_source(core_class), f"<checked step of {core_class.__name__}>", "exec"),
+             {"__builtins__": __builtins__}, namespace)
+        factory = _STEP_FACTORIES[core_class] = namespace["make"]
+    return factory
+
+
 def _refuse_parameter(name):
     # pythonfmu turns the exception into fmi2Fatal (the entry library: fmi2Error);
     # the entry library's short way refuses such a set itself and keeps the instance.
@@ -500,16 +574,17 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         result is not finite.
 
         The check is one sum over every output, step state and Real input of
-        the core, taken after the step (``Core.snapshot``): finite exactly when
-        they all are.  That tuple is also what a refused step puts back, so an
-        accepted step costs one attrgetter call and one sum.  A closure, since
-        the entry library calls it on every communication step (``core.step``
-        is looked up on each call, so that a core's step can be replaced, as
-        the tests do).
+        the core, taken after the step (the numbers of ``Core.snapshot``):
+        finite exactly when they all are.  That tuple is also what a refused
+        step puts back, so an accepted step costs reading those attributes and
+        one sum.  A closure made from source for each core class
+        (:func:`_step_source`), since the entry library calls it on every
+        communication step: it reads the attributes with the interpreter's
+        cached attribute loads rather than through ``operator.attrgetter``
+        (``core.step`` is looked up on each call, so that a core's step can be
+        replaced, as the tests do).
         """
         core = self.core
-        numbers = core._numbers
-        step_list = core._step_list
         # Weakly: the instance holds the closure, which would otherwise hold the
         # instance in a reference cycle (freed only by the garbage collector).
         refuse_step = weakref.WeakMethod(self._refuse_step)
@@ -517,44 +592,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         def refuse(t, h, saved, error):
             return refuse_step()(t, h, saved, error)
 
-        last = None
-
-        def retake():
-            """The state changed otherwise (initialisation, a restored state): snapshot it."""
-            nonlocal last
-            last = core.snapshot()
-
-        if step_list is None:
-            def checked_step(t, h):
-                nonlocal last
-                try:
-                    core.step(t, h)
-                    values = numbers(core)
-                    total = sum(values)
-                    if total - total == 0.0:
-                        last = (values, None)
-                        return True
-                except KeyboardInterrupt as error:
-                    return refuse(t, h, last, error)
-                except Exception as error:
-                    return refuse(t, h, last, error)
-                return refuse(t, h, last, None)
-        else:
-            def checked_step(t, h):
-                nonlocal last
-                try:
-                    core.step(t, h)
-                    values = numbers(core)
-                    items = step_list(core)
-                    total = sum(values) + sum(items)
-                    if total - total == 0.0:
-                        last = (values, items)
-                        return True
-                except KeyboardInterrupt as error:
-                    return refuse(t, h, last, error)
-                except Exception as error:
-                    return refuse(t, h, last, error)
-                return refuse(t, h, last, None)
+        checked_step, retake = _step_factory(type(core))(core, refuse)
         self._retake = retake
         refusal = getattr(core, "step_refusal", None)
         if refusal is None:

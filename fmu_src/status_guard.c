@@ -21,8 +21,10 @@
  * The calls a master makes on every communication step, fmi2GetReal,
  * fmi2SetReal and fmi2DoStep, take a shorter way when it is open: straight to
  * the Python objects of the instance (the adapter's core attributes and its
- * do_step), with names looked up once, instead of through pythonfmu's C++
- * wrapper, which builds Python lists and looks methods up on every call. The
+ * _step, called with PyObject_Vectorcall, or PyObject_CallFunctionObjArgs
+ * where the Python library has no such function, before 3.9), with names
+ * looked up once, instead of through pythonfmu's C++ wrapper, which builds
+ * Python lists and looks methods up on every call. The
  * results are the same (tests/test_status_guard.py); anything unusual (an
  * unknown value reference, a Python error) takes pythonfmu's way, so errors
  * are reported as before. Messages the model logs during a step are passed on
@@ -135,6 +137,8 @@ static struct {
     int (*List_SetSlice)(PyObject *, ptrdiff_t, ptrdiff_t, PyObject *);
     PyObject *(*Object_CallObject)(PyObject *, PyObject *);
     PyObject *(*Object_CallFunctionObjArgs)(PyObject *, ...);
+    /* PyObject_Vectorcall (exported by Python >= 3.9): NULL where missing, then CallFunctionObjArgs. */
+    PyObject *(*Object_Vectorcall)(PyObject *, PyObject *const *, size_t, PyObject *);
     PyObject *(*Object_CallMethodObjArgs)(PyObject *, PyObject *, ...);
     PyObject *(*Unicode_FromString)(const char *);
     int (*Object_IsTrue)(PyObject *);
@@ -152,6 +156,10 @@ static struct {
     PyObject *None;
     int found;
 } py;
+
+#ifndef EPS_VECTORCALL_SYMBOL
+#define EPS_VECTORCALL_SYMBOL "PyObject_Vectorcall" /* the tests name a missing one, for the fallback */
+#endif
 
 static pthread_once_t model_loaded = PTHREAD_ONCE_INIT;
 static char load_problem[1536];
@@ -257,6 +265,7 @@ static void load_model(void)
     PY(Unicode_AsUTF8AndSize, "PyUnicode_AsUTF8AndSize")
     PY(None, "_Py_NoneStruct")
 #undef PY
+    *(void **)&py.Object_Vectorcall = dlsym(RTLD_DEFAULT, EPS_VECTORCALL_SYMBOL);
     py.found = found;
 }
 
@@ -845,11 +854,13 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
         function = instance->do_step;
     }
     PyObject *time = py.Float_FromDouble(t), *size = py.Float_FromDouble(h);
-    PyObject *result = time != NULL && size != NULL
-                           ? py.Object_CallFunctionObjArgs(function, time, size, NULL)
-                           : NULL;
+    PyObject *arguments[] = {time, size};
+    PyObject *result = time == NULL || size == NULL ? NULL
+                       : py.Object_Vectorcall != NULL ? py.Object_Vectorcall(function, arguments, 2, NULL)
+                       : py.Object_CallFunctionObjArgs(function, time, size, NULL);
     int taken = result != NULL ? py.Object_IsTrue(result) : -1;
-    char problem[1024] = "";
+    char problem[1024];
+    problem[0] = '\0';
     if (taken < 0)
         describe_exception(problem, sizeof problem);
     PyObject *references[] = {time, size, result};

@@ -332,3 +332,71 @@ def test_an_fmu_without_the_entry_library_runs_the_same(fmu_paths, tmp_path):
     theirs = run_scenario("parking", stop_time=0.3, fmu_paths={**fmu_paths, "plant": plain})
     assert theirs.run.completed
     np.testing.assert_array_equal(theirs.run.data["plant.tau_s"], ours.run.data["plant.tau_s"])
+
+
+_FALLBACK = textwrap.dedent(r'''
+    import ctypes, json, shutil, sys
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    from cosim.fmi import fmi2_callbacks
+
+    path, fallback_library = sys.argv[1], sys.argv[2]
+    md = read_model_description(path)
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    folders = {"vectorcall": extract(path), "fallback": extract(path)}
+    shutil.copy(fallback_library, f"{folders['fallback']}/binaries/linux64/EpsPlant.so")
+    inputs = (ctypes.c_uint * 3)(vr["tau_h"], vr["tau_a_ref"], vr["tau_l"])
+    out = (ctypes.c_uint * 2)(vr["theta_1"], vr["tau_s"])
+    keep = []
+
+    def run(name, steps, bad_at=None):
+        log = []
+        callbacks = fmi2_callbacks(log)
+        keep.append(callbacks)
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=folders[name], modelIdentifier="EpsPlant", instanceName=name)
+        fmu.instantiate(callbacks=callbacks, loggingOn=False)
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        rows, statuses, values = [], [], (ctypes.c_double * 2)()
+        for k in range(steps):
+            u = (ctypes.c_double * 3)(2.0, 20.0 * ((k // 20) % 2) - 5.0, float("nan") if k == bad_at else -1.0)
+            statuses.append(fmu.dll.fmi2SetReal(fmu.component, inputs, 3, u))
+            statuses.append(fmu.dll.fmi2DoStep(fmu.component, k * 1e-3, 1e-3, 1))
+            statuses.append(fmu.dll.fmi2GetReal(fmu.component, out, 2, values))
+            rows.append(list(values))
+        fmu.dll.fmi2FreeInstance(fmu.component)
+        return rows, statuses, [message for _, message in log]
+
+    report = {name: run(name, 80, bad_at=40) for name in folders}
+    # With the adapter's do_step (pythonfmu's way, and the short way's way to a message) broken,
+    # plain steps still go: both libraries call the adapter's _step directly.
+    adapter = next(m for name, m in sys.modules.items() if name.startswith("eps_fmu_"))
+    def broken(self, *args):
+        raise RuntimeError("the adapter's do_step was called")
+    adapter.CoreSlave.do_step = broken
+    report["bypass"] = {name: run(name, 3)[1] for name in folders}
+    print(json.dumps(report))
+''')
+
+
+def test_without_pyobject_vectorcall_the_short_way_calls_the_step_the_older_way(fmu_paths, tmp_path):
+    """Python < 3.9 exports no PyObject_Vectorcall: the short way's doStep then uses
+    PyObject_CallFunctionObjArgs, with the same results, refusals and messages."""
+    from cosim.build import _ADAPTER, _FMU_SRC, sources_hash
+    from cosim.fmi.compile import fmi_headers
+
+    library = tmp_path / "EpsPlant.so"
+    subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", f"-I{fmi_headers()}",
+                    f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{sources_hash()}"',
+                    '-DEPS_VECTORCALL_SYMBOL="PyObject_NoSuchVectorcall"', "-o", str(library),
+                    str(_FMU_SRC / "status_guard.c"), "-ldl", "-pthread"], check=True, timeout=120)
+    result = subprocess.run([sys.executable, "-c", _FALLBACK, str(fmu_paths["plant"]), str(library)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    rows, statuses, messages = report["fallback"]
+    assert [rows, statuses, messages] == report["vectorcall"]  # bit for bit
+    assert statuses.count(3) == 1 and statuses[40 * 3 + 1] == 3  # the NaN step, refused
+    assert len(messages) == 1 and "input tau_l = nan at t = 0.04" in messages[0]
+    assert report["bypass"] == {"vectorcall": [0] * 9, "fallback": [0] * 9}
