@@ -355,7 +355,7 @@ def make(core, refuse):
             if total - total == 0.0:
                 values = new_values
                 items = new_items
-                return True
+                return new_values  # true: taken; the entry library reads the outputs from it
         except KeyboardInterrupt as error:
             return refuse(t, h, None if values is None else (values, items), error)
         except Exception as error:
@@ -463,6 +463,11 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         self._real_names = [v.name if v.type == "Real" else None for v in spec.variables]
         self._settable_real_names = [v.name if v.type == "Real" and v.causality != "output" else None
                                      for v in spec.variables]
+        # Where each Real output is in the numbers _step returns for a step taken (the
+        # outputs come first in Core.snapshot), for the entry library's fmi2GetReal.
+        self._output_slots = [self.core_class._RESTORED.index(v.name)
+                              if v.type == "Real" and v.causality == "output" else None
+                              for v in spec.variables]
         # The variables that are fixed once initialised (all types), for the entry library.
         self._parameter_names = [v.name if v.causality == "parameter" else None for v in spec.variables]
         self._real_getters = {}
@@ -571,7 +576,9 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
 
     def _checked_step(self):
         """The function ``_step(t, h)``: take the step; refuse it, with the state unchanged, if its
-        result is not finite.
+        result is not finite.  It returns False for a refused step, and for a step taken the
+        numbers of the snapshot (a tuple, true), outputs first (``_output_slots``), from which
+        the entry library's fmi2GetReal reads the outputs until the state changes otherwise.
 
         The check is one sum over every output, step state and Real input of
         the core, taken after the step (the numbers of ``Core.snapshot``):

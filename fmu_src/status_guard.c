@@ -24,7 +24,10 @@
  * _step, called with PyObject_Vectorcall, or PyObject_CallFunctionObjArgs
  * where the Python library has no such function, before 3.9), with names
  * looked up once, instead of through pythonfmu's C++ wrapper, which builds
- * Python lists and looks methods up on every call. The
+ * Python lists and looks methods up on every call. For a step taken, _step
+ * returns the numbers it read for its check (outputs first), and fmi2GetReal
+ * reads the outputs from them until a call that changes the state otherwise
+ * (fmi2ExitInitializationMode, fmi2SetFMUstate, fmi2Reset). The
  * results are the same (tests/test_status_guard.py); anything unusual (an
  * unknown value reference, a Python error) takes pythonfmu's way, so errors
  * are reported as before. Messages the model logs during a step are passed on
@@ -152,8 +155,11 @@ static struct {
     void (*DecRef)(PyObject *);
     ptrdiff_t (*List_Size)(PyObject *);
     PyObject *(*List_GetItem)(PyObject *, ptrdiff_t);
+    ptrdiff_t (*Tuple_Size)(PyObject *);
+    PyObject *(*Tuple_GetItem)(PyObject *, ptrdiff_t);
+    long (*Long_AsLong)(PyObject *);
     const char *(*Unicode_AsUTF8AndSize)(PyObject *, ptrdiff_t *);
-    PyObject *None;
+    PyObject *None, *True;
     int found;
 } py;
 
@@ -185,6 +191,11 @@ typedef struct {
     PyObject *slave, *step, *errors; /* the slave, its unchecked _step, its error sink (a list) */
     PyObject **real_names, **settable_names; /* by value reference; NULL where not Real / not settable */
     size_t n_names;
+    /* The numbers of the snapshot the adapter's _step returned for the last step taken (its outputs
+     * first), while nothing else has changed the state: fmi2GetReal reads outputs from it. */
+    PyObject *last_numbers;
+    ptrdiff_t n_last_numbers;
+    long *output_slots; /* by value reference: the output's place in that tuple, or -1; NULL if not known */
 } Instance;
 
 static void *symbol(void *library, const char *path, const char *name)
@@ -262,8 +273,12 @@ static void load_model(void)
     PY(DecRef, "Py_DecRef")
     PY(List_Size, "PyList_Size")
     PY(List_GetItem, "PyList_GetItem")
+    PY(Tuple_Size, "PyTuple_Size")
+    PY(Tuple_GetItem, "PyTuple_GetItem")
+    PY(Long_AsLong, "PyLong_AsLong")
     PY(Unicode_AsUTF8AndSize, "PyUnicode_AsUTF8AndSize")
     PY(None, "_Py_NoneStruct")
+    PY(True, "_Py_TrueStruct")
 #undef PY
     *(void **)&py.Object_Vectorcall = dlsym(RTLD_DEFAULT, EPS_VECTORCALL_SYMBOL);
     py.found = found;
@@ -381,6 +396,30 @@ static void drop_names(PyObject **names, size_t n)
     free(names);
 }
 
+/* The state changed otherwise than by a step taken: outputs are read from the core again (GIL held). */
+static void forget_last_numbers_locked(Instance *instance)
+{
+    if (instance->last_numbers != NULL)
+        py.DecRef(instance->last_numbers);
+    instance->last_numbers = NULL;
+    instance->n_last_numbers = 0;
+}
+
+/* A list of ints or None as a new array (-1 for None or a bad item). */
+static long *slots_of(PyObject *list, size_t n)
+{
+    long *slots = malloc((n ? n : 1) * sizeof *slots);
+    if (slots == NULL)
+        return NULL;
+    for (size_t i = 0; i < n; ++i) {
+        PyObject *item = py.List_GetItem(list, (ptrdiff_t)i);
+        long slot = item != NULL && item != py.None ? py.Long_AsLong(item) : -1;
+        slots[i] = slot >= 0 ? slot : -1;
+    }
+    py.Err_Clear();
+    return slots;
+}
+
 /* Close the short way; the caller holds the GIL. */
 static void close_short_way(Instance *instance)
 {
@@ -391,9 +430,12 @@ static void close_short_way(Instance *instance)
             py.DecRef(*references[i]);
         *references[i] = NULL;
     }
+    forget_last_numbers_locked(instance);
     drop_names(instance->real_names, instance->n_names);
     drop_names(instance->settable_names, instance->n_names);
     instance->real_names = instance->settable_names = NULL;
+    free(instance->output_slots);
+    instance->output_slots = NULL;
     instance->n_names = 0;
     if (instance->parameter_names != NULL) {
         for (size_t i = 0; i < instance->n_parameters; ++i)
@@ -448,7 +490,7 @@ static void open_short_way(Instance *instance)
     PyObject *module = py.Import_ImportModule(adapter);
     PyObject *claim = module != NULL ? py.Object_GetAttrString(module, "claim_latest_slave") : NULL;
     PyObject *slave = claim != NULL ? py.Object_CallObject(claim, NULL) : NULL;
-    PyObject *real = NULL, *settable = NULL, *parameters = NULL;
+    PyObject *real = NULL, *settable = NULL, *parameters = NULL, *slots = NULL;
     if (slave != NULL && slave != py.None) {
         parameters = py.Object_GetAttrString(slave, "_parameter_names");
         instance->core = py.Object_GetAttrString(slave, "core");
@@ -456,6 +498,7 @@ static void open_short_way(Instance *instance)
         instance->log_queue = py.Object_GetAttrString(slave, "log_queue");
         real = py.Object_GetAttrString(slave, "_real_names");
         settable = py.Object_GetAttrString(slave, "_settable_real_names");
+        slots = py.Object_GetAttrString(slave, "_output_slots");
         instance->step = py.Object_GetAttrString(slave, "_step");
         instance->errors = py.List_New(0);
         if (instance->step != NULL && instance->errors != NULL
@@ -470,6 +513,8 @@ static void open_short_way(Instance *instance)
         instance->n_names = (size_t)n;
         instance->real_names = names_of(real, (size_t)n);
         instance->settable_names = names_of(settable, (size_t)n);
+        if (slots != NULL && py.List_Size(slots) == n)
+            instance->output_slots = slots_of(slots, (size_t)n);
     }
     ptrdiff_t n_parameters = parameters != NULL ? py.List_Size(parameters) : -1;
     if (instance->real_names != NULL && n_parameters >= 0) {
@@ -478,7 +523,7 @@ static void open_short_way(Instance *instance)
     }
     if (instance->real_names == NULL || instance->settable_names == NULL || instance->slave == NULL)
         close_short_way(instance);
-    PyObject *temporaries[] = {module, claim, slave, real, settable, parameters};
+    PyObject *temporaries[] = {module, claim, slave, real, settable, parameters, slots};
     for (size_t i = 0; i < sizeof temporaries / sizeof temporaries[0]; ++i)
         if (temporaries[i] != NULL)
             py.DecRef(temporaries[i]);
@@ -504,6 +549,7 @@ static void mirror(Instance *instance)
     if (instance->slave == NULL)
         return;
     int gil = py.GILState_Ensure();
+    forget_last_numbers_locked(instance);
     PyObject *method = py.Object_GetAttrString(instance->slave, "_entry_view");
     PyObject *view = method != NULL ? py.Object_CallObject(method, NULL) : NULL;
     if (method != NULL)
@@ -858,7 +904,19 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
     PyObject *result = time == NULL || size == NULL ? NULL
                        : py.Object_Vectorcall != NULL ? py.Object_Vectorcall(function, arguments, 2, NULL)
                        : py.Object_CallFunctionObjArgs(function, time, size, NULL);
-    int taken = result != NULL ? py.Object_IsTrue(result) : -1;
+    forget_last_numbers_locked(instance);
+    /* For a step taken the adapter's _step returns the numbers of its snapshot, a tuple. */
+    ptrdiff_t numbers = result != NULL && result != py.True && function == instance->step
+                                && instance->output_slots != NULL
+                            ? py.Tuple_Size(result) : 0;
+    if (numbers > 0) {
+        py.IncRef(result);
+        instance->last_numbers = result;
+        instance->n_last_numbers = numbers;
+    } else if (numbers < 0) {
+        py.Err_Clear(); /* not a tuple */
+    }
+    int taken = result == NULL ? -1 : numbers > 0 || result == py.True ? 1 : py.Object_IsTrue(result);
     char problem[1024];
     problem[0] = '\0';
     if (taken < 0)
@@ -894,6 +952,15 @@ EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], si
         int gil = py.GILState_Ensure();
         size_t i = 0;
         for (; i < n; ++i) {
+            long slot = instance->last_numbers != NULL && vr[i] < instance->n_names ? instance->output_slots[vr[i]] : -1;
+            if (slot >= 0 && slot < instance->n_last_numbers) {
+                /* An output of the step just taken: what the core holds, as the adapter read it. */
+                double x = py.Float_AsDouble(py.Tuple_GetItem(instance->last_numbers, slot));
+                if (x == -1.0 && py.Err_Occurred() != NULL)
+                    break;
+                value[i] = x;
+                continue;
+            }
             PyObject *name = vr[i] < instance->n_names ? instance->real_names[vr[i]] : NULL;
             PyObject *item = name != NULL ? py.Object_GetAttr(instance->core, name) : NULL;
             if (item == NULL)

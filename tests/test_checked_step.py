@@ -54,7 +54,7 @@ def test_the_checked_step_keeps_and_hands_back_what_core_snapshot_gives(adapter,
     for k in range(BEFORE):
         for name, value in inputs(k).items():
             setattr(core, name, value)
-        assert step(k * H, H) is True
+        assert step(k * H, H) == core.snapshot()[0]
     numbers, items = core.snapshot()
     for name, value in huge.items():
         setattr(core, name, value)
@@ -76,9 +76,9 @@ def test_the_checked_step_keeps_and_hands_back_what_core_snapshot_gives(adapter,
 def test_an_exception_in_the_core_step_reaches_the_refusal_with_the_last_snapshot(adapter, raised):
     core = _core("controller")
     step, retake, refusals = _stepper(adapter, core)
-    assert step(0.0, H) is True  # a step before the first snapshot (retake) is checked too
+    assert step(0.0, H)  # a step before the first snapshot (retake) is checked too
     retake()
-    assert step(H, H) is True
+    assert step(H, H)
     numbers, _ = core.snapshot()
 
     def broken(t, h):

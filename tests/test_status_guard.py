@@ -400,3 +400,34 @@ def test_without_pyobject_vectorcall_the_short_way_calls_the_step_the_older_way(
     assert statuses.count(3) == 1 and statuses[40 * 3 + 1] == 3  # the NaN step, refused
     assert len(messages) == 1 and "input tau_l = nan at t = 0.04" in messages[0]
     assert report["bypass"] == {"vectorcall": [0] * 9, "fallback": [0] * 9}
+
+
+@pytest.mark.parametrize("instance", ["plant", "controller"])
+def test_outputs_read_right_after_a_restored_state_or_a_reset_are_the_cores(fmu_paths, tmp_path, instance):
+    """fmi2GetReal reads a step's outputs from what the step's check read; a restored state, a
+    reset, and a refused step must show the core's outputs again, not the last step's."""
+    from test_robustness import ERROR, OK, Extracted, H, make
+
+    fmus = {instance: Extracted(fmu_paths[instance], tmp_path)}
+    fmu, fresh = make(fmus, instance, "restored"), make(fmus, instance, "fresh")
+    assert fmu.init() == OK and fresh.init() == OK
+    initial = fresh.reals()
+    fmu.drive(0, 10)
+    at_ten, state = fmu.reals(), fmu.fmu.getFMUstate()
+    fmu.drive(10, 20)
+    assert fmu.reals().tobytes() != at_ten.tobytes()
+    fmu.fmu.setFMUstate(state)
+    assert fmu.reals().tobytes() == at_ten.tobytes()  # no step in between
+    fmu.fmu.freeFMUstate(state)
+    fmu.drive(10, 12)
+    after = fmu.reals()
+    huge = {"plant": {"tau_h": 1e308}, "controller": {"tau_s": 1e308}}[instance]
+    assert fmu.set_real(huge) == OK and fmu.step(12 * H, H) == ERROR
+    outputs = [i for i, name in enumerate(fmus[instance].reals)
+               if next(v for v in fmus[instance].md.modelVariables if v.name == name).causality == "output"]
+    assert fmu.reals()[outputs].tobytes() == after[outputs].tobytes()
+    assert fmu.dll.fmi2Reset(fmu.c) == OK
+    assert fmu.init() == OK
+    assert fmu.reals().tobytes() == initial.tobytes()
+    fmu.free()
+    fresh.free()
