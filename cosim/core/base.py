@@ -203,7 +203,8 @@ class Core:
         """The sum of every number in a :meth:`snapshot`: finite exactly when all of them are.
 
         (Barring an overflow of the sum itself, beyond 1.8e308, which counts as
-        not finite too.)  The FMU adapter's one check after each step.
+        not finite too.)  The check the FMU adapter makes after each step (it
+        sums the same numbers inline, in its checked step).
         """
         numbers, values = snapshot
         total = sum(numbers)
