@@ -77,8 +77,9 @@ def _source_files():
     if not _FMU_SRC.is_dir():
         raise BuildError(f"the FMU adapters are not at {_FMU_SRC}: reinstall eps-cosim or build from a checkout")
     files = sorted(_CORE_DIR.glob("*.py")) + sorted(_FMU_SRC.glob("*.py")) + [_FMU_SRC / _GUARD_SOURCE]
-    # The mend changes the shipped binary, so FMUs built before a change to it are stale.
-    return files + [_PACKAGE / "binary_patch.py", _PACKAGE / "sampled.py"]
+    # The mend changes the shipped binary, and this module puts the archive together (the
+    # guard, the bytecode), so FMUs built before a change to either are stale.
+    return files + [_PACKAGE / "binary_patch.py", _PACKAGE / "sampled.py", _PACKAGE / "build.py"]
 
 
 def sources_hash():
@@ -163,7 +164,7 @@ def build_fmu(model, out_dir):
                 if name.split(".")[0] in modules:
                     del sys.modules[name]
     path = Path(path)
-    _install_linux_binary(path, digest)
+    _finish_archive(path, digest)
     return path
 
 
@@ -208,8 +209,18 @@ def _guard_library(digest):
     return data
 
 
-def _install_linux_binary(fmu_path, digest):
-    """Put the status guard in front of pythonfmu's (mended) Linux library.
+def _finish_archive(fmu_path, digest):
+    """Rewrite the FMU pythonfmu built: the status guard in front of its Linux library, and bytecode.
+
+    * ``binaries/linux64/``: see below.
+    * ``resources/``: beside each Python module, its bytecode for this
+      interpreter (``__pycache__/NAME.cpython-3XX.pyc``, checked against the
+      source's hash when imported, as PEP 552 defines), so that a host running
+      the same Python version does not compile the FMU's modules every time it
+      loads the FMU (a host unpacks it afresh each time); another version
+      ignores them and compiles the sources as before.
+
+    Put the status guard in front of pythonfmu's (mended) Linux library.
 
     ``binaries/linux64/<model>.so`` becomes the guard; pythonfmu's library
     moves beside it as ``<model>.pythonfmu.so``, where the guard loads it.
@@ -238,11 +249,38 @@ def _install_linux_binary(fmu_path, digest):
             rewritten.append((moved, model_library))
             data = guard
         rewritten.append((info, data))
+    rewritten += _bytecode(entries)
     staged = fmu_path.with_suffix(".staged")
     with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
         for info, data in rewritten:
             archive.writestr(info, data)
     os.replace(staged, fmu_path)
+
+
+def _bytecode(entries):
+    """``[(ZipInfo, pyc bytes)]`` for the Python modules among ``entries`` under ``resources/``."""
+    import importlib.util
+    import py_compile
+
+    if sys.implementation.cache_tag is None:
+        return []
+    found = []
+    with tempfile.TemporaryDirectory(prefix="eps_pyc_") as tmp:
+        for k, (info, data) in enumerate(entries):
+            name = info.filename
+            if not (name.startswith("resources/") and name.endswith(".py")):
+                continue
+            source, compiled = Path(tmp) / f"{k}.py", Path(tmp) / f"{k}.pyc"
+            source.write_bytes(data)
+            try:
+                py_compile.compile(str(source), cfile=str(compiled), dfile=name, doraise=True,
+                                   invalidation_mode=py_compile.PycInvalidationMode.CHECKED_HASH)
+            except py_compile.PyCompileError as error:
+                raise BuildError(f"{name} does not compile: {error.msg}") from None
+            cached = zipfile.ZipInfo(importlib.util.cache_from_source(name), info.date_time)
+            cached.external_attr = info.external_attr
+            found.append((cached, compiled.read_bytes()))
+    return found
 
 
 def validate(path):

@@ -428,3 +428,39 @@ def test_fmu_reports_a_bad_parameter_by_name(fmu_paths):
         assert "fmi2ExitInitializationMode failed" in report[name]["outcome"], report[name]
         logged = " ".join(message for status, message in report[name]["messages"] if status >= 3)
         assert name in logged, report[name]["messages"]
+
+
+def test_each_fmu_ships_checked_bytecode_of_every_python_module_it_ships(fmu_paths):
+    import importlib.util
+
+    for instance, path in fmu_paths.items():
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            modules = [n for n in names if n.startswith("resources/") and n.endswith(".py")]
+            assert modules, instance
+            for module in modules:
+                cached = importlib.util.cache_from_source(module)
+                assert cached in names, (instance, module)
+                header = archive.read(cached)[:16]
+                assert header[:4] == importlib.util.MAGIC_NUMBER
+                assert int.from_bytes(header[4:8], "little") == 0b11  # hash-based, checked at import
+                assert header[8:16] == importlib.util.source_hash(archive.read(module))
+
+
+def test_loading_an_fmu_compiles_none_of_its_modules(fmu_paths):
+    code = f"""
+import importlib._bootstrap_external as external
+compiled = []
+original = external.SourceLoader.source_to_code
+def record(self, data, path, *args, **kwargs):
+    compiled.append(path)
+    return original(self, data, path, *args, **kwargs)
+external.SourceLoader.source_to_code = record
+from cosim.fmi import FmuComponent
+component = FmuComponent("plant", {str(fmu_paths["plant"])!r})
+component.initialize(0.0, 1.0)
+component.terminate()
+print([path for path in compiled if "resources" in path])
+"""
+    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert found.stdout.strip().splitlines()[-1] == "[]"
