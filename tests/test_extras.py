@@ -41,13 +41,22 @@ def test_run_works_without_dask_and_distributed(tmp_path):
     assert (tmp_path / "out" / "summary.json").is_file()
 
 
-def test_sweep_without_dask_names_the_sweep_extra_in_one_line(tmp_path):
-    done = _cli_without(["dask", "distributed"], "sweep", "--samples", "2", "--spread", "plant.J1=0.1",
-                        "--out", tmp_path / "sweep", "--quiet")
+def test_a_local_sweep_runs_without_dask_and_distributed(tmp_path):
+    done = _cli_without(["dask", "distributed"], "sweep", "--controller", "4", "--samples", "2",
+                        "--spread", "plant.J1=10%", "--out", tmp_path / "sweep", "--quiet", "--no-plot",
+                        "--workers", "2")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.rstrip().endswith("loaded:")
+    assert (tmp_path / "sweep" / "samples.csv").read_text().count("\n") == 3
+
+
+def test_sweep_on_a_scheduler_without_dask_names_the_sweep_extra_in_one_line(tmp_path):
+    done = _cli_without(["dask", "distributed"], "sweep", "--controller", "4", "--samples", "2",
+                        "--spread", "plant.J1=10%", "--scheduler", "tcp://127.0.0.1:8786", "--out", tmp_path / "sweep", "--quiet")
     assert done.returncode == 1
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1, done.stderr
-    assert "sweeps need dask, which is not installed: pip install 'eps-cosim[sweep]'" in lines[0]
+    assert "need dask and distributed, which are not installed: pip install 'eps-cosim[sweep]'" in lines[0]
     assert not (tmp_path / "sweep" / "samples.csv").exists()
 
 

@@ -6,8 +6,9 @@ value), by Latin hypercube (default) or Monte Carlo, and for each car computes
 the margins of L, ||T_zw|| and Conditions 1 and 2; with --cosim also the
 parking co-simulation (plant and controller as FMUs): the vibration index and
 whether it diverged.  Runs in this process (--workers 1, or a small sweep
-without --workers), on a local Dask cluster of --workers processes, or on an
-existing cluster (--scheduler tcp://HOST:PORT).
+without --workers), on --workers local worker processes (a Dask cluster of
+them for a sweep of more than 10 minutes of cars, when Dask is installed), or
+on an existing Dask cluster (--scheduler tcp://HOST:PORT).
 
 Writes DIR/sweep.json (the specification), DIR/samples.csv (one row per car,
 appended as results arrive), DIR/summary.json and the plots DIR/hist_pm.png,
@@ -17,7 +18,7 @@ when done (or stopped at --limit), 1 when some samples failed or --timeout
 was reached, 130 when interrupted.
 """
 
-HELP = "Monte Carlo / Latin hypercube robustness sweep over plant and tire parameters, on Dask"
+HELP = "Monte Carlo / Latin hypercube robustness sweep over plant and tire parameters, local or on Dask"
 
 
 def add_arguments(parser):
@@ -42,13 +43,13 @@ def add_arguments(parser):
     parser.add_argument("--stop-time", type=float, metavar="T",
                         help="co-simulation stop time, s (default: the parking scenario's 4 s)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
-                        help="run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (default: a local "
-                             "cluster of worker processes)")
+                        help="run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (default: local "
+                             "worker processes, or this process)")
     parser.add_argument("--workers", type=int, metavar="N",
-                        help="worker processes of the local cluster (default 2); 1: the cars are computed in this "
-                             "process; not given, a small sweep (its cars take at most 3 s) also runs in this process")
+                        help="local worker processes (default 2); 1: the cars are computed in this process; not "
+                             "given, a small sweep (its cars take at most 1 s) also runs in this process")
     parser.add_argument("--batch-size", type=int, metavar="N",
-                        help="cars per Dask task (default: about 1 s of work per task)")
+                        help="cars per task of a worker (default: about 1 s of work per task)")
     parser.add_argument("--limit", type=int, metavar="N",
                         help="stop after N newly finished cars; running the command again continues")
     parser.add_argument("--timeout", type=float, metavar="SECONDS",
@@ -171,19 +172,28 @@ def format_summary(summary):
     return "\n".join(lines)
 
 
+def _installed(module):
+    """Whether ``module`` is installed (found, not imported)."""
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def run(args):
     import json
     import sys
 
     from ..cliargs import UsageError
-    from ..extras import require
+    from ..extras import MissingExtra, require
     from ..sweep import SweepError, add_plots, run_sweep
 
     if args.native and not args.cosim:
         raise UsageError("--native applies to --cosim (it chooses the FMUs of the co-simulations)")
-    require("dask.distributed", "sweeps")  # the extras, named in one line when missing
-    if not args.no_plot:
-        require("matplotlib", "sweep plots")
+    if not args.no_plot and not _installed("matplotlib"):  # imported when the plots are drawn
+        require("matplotlib", "sweep plots")  # names the extra in one line
     spec = _spec(args)
     try:
         from ..sweep.store import check_format
@@ -198,6 +208,9 @@ def run(args):
                            output_format=args.format, plots=False)
     except SweepError as error:
         raise UsageError(str(error)) from None
+    except MissingExtra as error:  # Dask, for --scheduler
+        print(f"eps-cosim: error: {error}", file=sys.stderr)
+        return 1
     summary = result.summary
     if args.json:
         if not args.no_plot:
@@ -219,8 +232,11 @@ def run(args):
         return 1
     if result.status == "failed":
         if result.failures:
-            print(f"eps-cosim: error: {len(result.failures)} batches failed ({result.failures[0]}); "
-                  "run the same command again to retry them", file=sys.stderr)
+            count = len(result.failures)
+            print(f"eps-cosim: error: {result.failures[0]}" + (f" (and {count - 1} more failed batches)"
+                                                               if count > 1 else "")
+                  + f"; {summary['finished']} of {spec.samples} cars are in {summary['files']['samples']}; "
+                  "run the same command again to compute the others", file=sys.stderr)
         else:
             failed = [row for row in result.rows if row.get("error") is not None]
             print(f"eps-cosim: error: {len(failed)} cars failed to evaluate (car {failed[0]['sample']}: "

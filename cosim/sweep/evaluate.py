@@ -225,6 +225,21 @@ def _cosim_row(spec, params, fmu_paths, reuse):
     return row
 
 
+def warm_up(spec):
+    """Import what evaluating a car of ``spec`` imports, without loading an FMU.
+
+    Worker processes forked afterwards inherit the modules instead of each
+    importing them again (scipy's optimisers alone take about 0.3 s); the
+    summary of the sweep needs them here anyway.  It analyses the nominal car.
+    """
+    plant = {name: value for name, value in spec.nominal().get("plant", {}).items() if name in LINEAR_PARAMETERS}
+    _analysis_row(spec, plant)
+    if spec.cosim:
+        import fmpy.fmi2  # noqa: F401  (what FmuComponent loads an FMU with)
+
+        from .. import scenarios  # noqa: F401
+
+
 def evaluate_samples(spec, indices, values, fmu_paths=None, reuse=True):
     """Evaluate samples in this process: what a worker does with one batch.
 

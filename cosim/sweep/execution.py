@@ -1,11 +1,17 @@
-"""Running a sweep on a Dask cluster.
+"""Running a sweep: in this process, on a local pool of worker processes, or on a Dask cluster.
 
-Samples go to the cluster in batches: by default a
-:class:`~dask.distributed.LocalCluster` of worker *processes* with one
-thread each (pythonfmu FMUs hold the GIL), or an existing cluster given by
-its scheduler address.  The FMUs' bytes are broadcast to the workers once
-(:class:`~cosim.sweep.evaluate.FmuBundle`); the workers must run the same
-eps-cosim code as the client (checked: :func:`~cosim.sweep.spec.code_fingerprint`).
+:func:`run_sweep` picks where the cars are computed (:func:`where`): in this
+process when the cars take little time one after the other
+(:data:`IN_PROCESS_SECONDS`) or with one worker; on a local
+:class:`~cosim.sweep.pool.WorkerPool` of worker processes (the standard
+library's) otherwise; on a Dask :class:`~dask.distributed.LocalCluster` of
+worker processes (one thread each: pythonfmu FMUs hold the GIL) for a local
+sweep longer than :data:`DASK_SECONDS` when Dask is installed; and on an
+existing Dask cluster given by its scheduler address or a client.  Dask is
+imported only for the last two.  On Dask, the FMUs' bytes are broadcast to
+the workers once (:class:`~cosim.sweep.evaluate.FmuBundle`); the workers
+must run the same eps-cosim code as the client (checked:
+:func:`~cosim.sweep.spec.code_fingerprint`).
 """
 
 import json
@@ -14,11 +20,13 @@ import math
 import signal
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..master import FORMATS
-from .evaluate import FmuBundle, evaluate_samples
+from .evaluate import FmuBundle, evaluate_samples, warm_up
+from .pool import WorkerPool, _cars
 from .spec import Sampler, SweepError, SweepSpec, code_fingerprint
 from .store import _SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder, check_format, write_table
 from .summary import _jsonable, plot_sweep, summarize
@@ -36,21 +44,39 @@ def _run_batch(spec, indices, values, bundle, fingerprint, reuse):
     return evaluate_samples(spec, indices, values, fmu_paths=paths, reuse=reuse)
 
 
-def auto_batch_size(spec, workers, todo):
-    """Samples per Dask task: about 1 s of work, and at least four tasks per worker.
+# Seconds one car costs in a warm process, on the 2-core development machine (idle): the
+# linear analysis, and one simulated second of the parking co-simulation with the pythonfmu
+# FMUs or with the native ones.  Measured by timing evaluate_samples over 39 analysis cars and
+# 5 co-simulated cars of 1 s (after a first car that loads the FMUs): 2.0 ms, 60 ms and 18 ms
+# per car, rounded up here; a loaded machine takes longer.
+ANALYSIS_SECONDS = 0.003
+COSIM_SECONDS_PER_SECOND = 0.07
+NATIVE_COSIM_SECONDS_PER_SECOND = 0.02
 
-    An analysis takes about 15 ms; a co-simulation about 0.45 s per simulated
-    second (2-core development machine).
-    """
-    per_sample = 0.015 + (0.45 * spec.effective_stop_time if spec.cosim else 0.0)
-    by_time = max(1, int(1.0 / per_sample))
+
+def _seconds_per_car(spec, native=False):
+    if not spec.cosim:
+        return ANALYSIS_SECONDS
+    rate = NATIVE_COSIM_SECONDS_PER_SECOND if native else COSIM_SECONDS_PER_SECOND
+    return ANALYSIS_SECONDS + rate * spec.effective_stop_time
+
+
+def auto_batch_size(spec, workers, todo, native=False):
+    """Cars per task: about 1 s of work, and at least four tasks per worker."""
+    by_time = max(1, int(1.0 / _seconds_per_car(spec, native)))
     by_balance = max(1, math.ceil(todo / (4 * max(1, workers))))
     return max(1, min(by_time, by_balance))
 
 
-#: A local sweep whose cars take at most this long one after the other runs in this process:
-#: starting and stopping a cluster of worker processes costs about 1.5-2.5 s.
-IN_PROCESS_SECONDS = 3.0
+#: A local sweep without ``workers`` runs in this process when its cars take at most this long
+#: one after the other: a pool's workers pay their own imports (scipy's, about 0.3 s) and FMU
+#: loading before their first car, which a second core only wins back on longer sweeps.
+IN_PROCESS_SECONDS = 1.0
+
+#: A local sweep on several workers whose cars take longer than this one after the other goes to
+#: a Dask LocalCluster (when Dask is installed; else the local pool): there its start and stop
+#: (1.5-2.5 s) are small beside the sweep, and it gives a dashboard and replaces a lost worker.
+DASK_SECONDS = 600.0
 
 #: Seconds allowed for connecting to a scheduler (``--scheduler``), unless ``timeout`` is shorter.
 CONNECT_TIMEOUT = 20.0
@@ -62,9 +88,47 @@ def _progress(spec, done, enabled):
     return bar(spec.samples, "sweep", unit="car", initial=done, quiet=not enabled)
 
 
-def estimated_seconds(spec, samples):
-    """Seconds ``samples`` cars take one after the other (2-core development machine)."""
-    return samples * (0.015 + (0.45 * spec.effective_stop_time if spec.cosim else 0.0))
+def estimated_seconds(spec, samples, native=False):
+    """Seconds ``samples`` cars take one after the other in a warm process (2-core development machine)."""
+    return samples * _seconds_per_car(spec, native)
+
+
+def dask_installed():
+    """Whether dask and distributed can be imported (found, not imported)."""
+    import importlib.util
+
+    try:
+        return all(importlib.util.find_spec(name) is not None for name in ("dask", "distributed"))
+    except (ImportError, ValueError):
+        return False
+
+
+def _require_dask(purpose):
+    from ..extras import INSTALL, MissingExtra
+
+    if not dask_installed():
+        raise MissingExtra(f"{purpose} need dask and distributed, which are not installed: {INSTALL['dask']}")
+
+
+def where(spec, cars, client=None, scheduler=None, workers=2, in_process=None, native=False):
+    """Where :func:`run_sweep` computes ``cars`` cars: ``"here"``, ``"pool"`` or ``"dask"``.
+
+    ``"here"``: ``in_process``, or by default with neither ``client`` nor
+    ``scheduler`` when ``workers`` is 1 or the cars take at most
+    :data:`IN_PROCESS_SECONDS` one after the other.  ``"dask"``: a
+    ``client`` or ``scheduler``, or a local sweep longer than
+    :data:`DASK_SECONDS` when Dask is installed.  ``"pool"``: the other local
+    sweeps (:class:`~cosim.sweep.pool.WorkerPool` of ``workers`` processes).
+    """
+    remote = client is not None or scheduler is not None
+    seconds = estimated_seconds(spec, cars, native)
+    if in_process is None:
+        in_process = not remote and (workers == 1 or seconds <= IN_PROCESS_SECONDS)
+    if in_process:
+        return "here"
+    if remote or (seconds > DASK_SECONDS and dask_installed()):
+        return "dask"
+    return "pool"
 
 
 @dataclass
@@ -214,7 +278,7 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
 
     bundle = FmuBundle.from_paths(_ensure_fmus(native)) if spec.cosim else None
     own_client = cluster = None
-    futures, rows = [], []
+    futures, rows, cars = [], [], {}
     remaining = None if deadline is None else max(0.001, deadline - time.monotonic())
     try:
         own_client, cluster = ((client, None) if client is not None
@@ -226,7 +290,7 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
             except TimeoutError:
                 raise RuntimeError(f"no worker joined the Dask cluster at {scheduler} within {wait:g} s") from None
         nthreads = sum(own_client.nthreads().values()) or 1
-        size = batch_size or auto_batch_size(spec, nthreads, wanted)
+        size = batch_size or auto_batch_size(spec, nthreads, wanted, native)
         shipped = own_client.scatter(bundle, broadcast=True, hash=False) if bundle is not None else None
         fingerprint = code_fingerprint()
         # Batches are submitted a few per worker ahead of the results, so that the work, the
@@ -242,6 +306,7 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
             future = own_client.submit(_run_batch, spec, indices, sampler(indices), shipped, fingerprint,
                                        reuse, pure=False)
             futures.append(future)
+            cars[future.key] = indices
             return future
 
         pending = as_completed([f for f in (submit() for _ in range(ahead)) if f is not None])
@@ -255,7 +320,7 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
                 try:
                     found = future.result()
                 except Exception as error:
-                    failures.append(f"{type(error).__name__}: {error}")
+                    failures.append(f"cars {_cars(cars.pop(future.key, []))}: {type(error).__name__}: {error}")
                     found = None
                 finally:
                     future.release()
@@ -301,7 +366,10 @@ def _next(pending, timeout):
 def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=None, fresh=False,
               limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None, in_process=None,
               output_format="csv", native=False):
-    """Run (or resume) a sweep on Dask, streaming the samples to ``out_dir/samples.csv``.
+    """Run (or resume) a sweep, streaming the samples to ``out_dir/samples.csv``.
+
+    The cars are computed where :func:`where` says: in this process, on a
+    local pool of worker processes, or on Dask.
 
     Parameters
     ----------
@@ -317,9 +385,9 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         Address of an existing scheduler, e.g. ``"tcp://10.0.0.5:8786"``; its
         workers need eps-cosim installed (the same sources) and numpy.
     workers : int
-        Worker processes of the local cluster (neither ``client`` nor ``scheduler``).
+        Worker processes of the local pool or cluster (neither ``client`` nor ``scheduler``).
     batch_size : int, optional
-        Samples per task; default :func:`auto_batch_size`.
+        Samples per task (on a pool or a cluster); default :func:`auto_batch_size`.
     fresh : bool
         Discard the sweep in ``out_dir`` first.
     limit : int, optional
@@ -335,16 +403,18 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     timeout : float, optional
         Seconds to wait for the samples (connecting to ``scheduler``
         included); then the sweep stops with status ``"timeout"`` (finished
-        samples stay in the file).  In this process it is checked between cars.
+        samples stay in the file).  In this process it is checked between
+        cars; a pool's or a local cluster's workers are stopped at once.
     output_format : {"csv", "mat", "parquet"}
         Also write the rows as ``samples.mat`` or ``samples.parquet``
         (:func:`~cosim.sweep.store.write_table`); ``samples.csv`` is always
         written, since a resume reads it.
     in_process : bool, optional
-        Evaluate the cars in this process, one after the other, instead of on
-        a cluster.  Default: when neither ``client`` nor ``scheduler`` is
-        given and ``workers`` is 1 or the cars take at most
-        :data:`IN_PROCESS_SECONDS` (a cluster would cost more than it saves).
+        Evaluate the cars in this process, one after the other (True), or
+        in other processes (False).  Default: when neither ``client`` nor
+        ``scheduler`` is given and ``workers`` is 1 or the cars take at most
+        :data:`IN_PROCESS_SECONDS` (other processes would cost more than
+        they save).
     native : bool
         Co-simulate with the native FMUs (C, no Python inside) instead of the
         pythonfmu ones; the results are the same bit for bit.
@@ -355,6 +425,8 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     """
     start = time.perf_counter()
     deadline = None if timeout is None else time.monotonic() + timeout
+    if scheduler is not None and client is None:
+        _require_dask("sweeps on a Dask cluster (--scheduler)")
     if limit is not None and (isinstance(limit, bool) or limit < 1):
         raise SweepError(f"limit {limit!r} must be >= 1")
     if batch_size is not None and (isinstance(batch_size, bool) or batch_size < 1):
@@ -368,25 +440,34 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     wanted = len(todo) if limit is None else min(limit, len(todo))
     new_rows, failures, status = [], [], "complete"
     if todo:
-        if in_process is None:
-            in_process = client is None and scheduler is None and (
-                workers == 1 or estimated_seconds(spec, wanted) <= IN_PROCESS_SECONDS)
+        place = where(spec, wanted, client, scheduler, workers, in_process, native)
         sampler = Sampler(spec)
-        appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
-        bar = _progress(spec, len(done), progress)
         stopped = None
-        try:
-            if in_process:
-                new_rows, stopped = _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline, native)
-            else:
-                new_rows, stopped = _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
-                                                 client, scheduler, workers, batch_size, failures, timeout, native)
-        except KeyboardInterrupt:
-            stopped = "interrupted"
-            new_rows = appender.rows
-        finally:
-            appender.close()
-            bar.close()
+        with ExitStack() as stack:  # closed in reverse: the bar's line ended, the file, then the pool
+            if place == "pool":
+                paths = _ensure_fmus(native) if spec.cosim else None
+                warm_up(spec)
+                pool = WorkerPool(workers)  # before the file and the bar: the workers fork from one thread
+                stack.callback(pool.close)
+            appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
+            stack.callback(appender.close)
+            bar = _progress(spec, len(done), progress)
+            stack.callback(bar.close)
+            try:
+                if place == "here":
+                    new_rows, stopped = _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                  native)
+                elif place == "pool":
+                    size = batch_size or auto_batch_size(spec, workers, wanted, native)
+                    new_rows, stopped = pool.run(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                 size, paths, failures)
+                else:
+                    new_rows, stopped = _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                     client, scheduler, workers, batch_size, failures, timeout,
+                                                     native)
+            except KeyboardInterrupt:
+                stopped = "interrupted"
+                new_rows = appender.rows
         if stopped is not None:
             status = stopped
         else:

@@ -92,16 +92,50 @@ def loopback_scheduler(tmp_path):
             log.close()
 
 
-@pytest.fixture(scope="module")
-def interrupted_then_resumed(tmp_path_factory, fmu_paths):
-    """``eps-cosim sweep ... --cosim`` interrupted by Ctrl-C, then the same command again.
+# The command run in a child process, after a preamble (Python code) that sets it up.
+_CHILD = """
+import sys
+{preamble}
+from cosim.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
 
-    Both runs start their own LocalCluster of two worker processes, as for a user.
-    """
-    out = tmp_path_factory.mktemp("sweep_local")
-    args = [*COSIM_ARGS, "--batch-size", "1", "--workers", "2", "--out", str(out)]  # a cluster, not in-process
-    process = subprocess.Popen([sys.executable, "-m", "cosim", "sweep", *args, "--quiet"], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, start_new_session=True)
+#: Preamble: a local sweep on several workers goes to a Dask LocalCluster, whatever its size.
+ON_DASK = "from cosim.sweep import execution; execution.DASK_SECONDS = 0.0"
+
+#: Preamble: every co-simulated car takes 0.1 s longer (its results unchanged), so that a Ctrl-C
+#: lands in the middle of a sweep on a pool.  Forked workers inherit the patch.
+SLOWER = """
+import time
+from cosim.sweep import evaluate
+_row = evaluate._cosim_row
+def _slower(*args):
+    time.sleep(0.1)
+    return _row(*args)
+evaluate._cosim_row = _slower
+"""
+
+
+def start_child(preamble, argv, tmp):
+    """``eps-cosim ARGV`` in a child process of its own session (group), its TMPDIR ``tmp``."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    return subprocess.Popen([sys.executable, "-c", _CHILD.format(preamble=preamble), *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "TMPDIR": str(tmp)})
+
+
+def group_is_gone(process):
+    """Whether no process is left in the (finished) child's process group."""
+    try:
+        os.killpg(process.pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def _interrupt_then_resume(out, preamble, args):
+    """Ctrl-C a ``sweep ... --cosim`` once two rows are in, then run the same command in this process."""
+    process = start_child(preamble, ["sweep", *args, "--quiet"], out.parent / f"{out.name}_tmp")
     try:
         csv_path = out / "samples.csv"
         deadline = time.monotonic() + WAIT
@@ -111,9 +145,39 @@ def interrupted_then_resumed(tmp_path_factory, fmu_paths):
             time.sleep(0.02)
         os.killpg(process.pid, signal.SIGINT)  # Ctrl-C in a terminal reaches the whole process group
         _, err = process.communicate(timeout=WAIT)
+        gone = group_is_gone(process)
     finally:
         _stop_group(process)
     interrupted = {"status": process.returncode, "stderr": err, "rows": read_rows(out / "samples.csv"),
-                   "summary": json.loads((out / "summary.json").read_text())}
+                   "summary": json.loads((out / "summary.json").read_text()), "group_gone": gone,
+                   "tmp_left": sorted(p.name for p in (out.parent / f"{out.name}_tmp").iterdir())}
+    return interrupted
+
+
+@pytest.fixture(scope="module")
+def interrupted_then_resumed(tmp_path_factory, fmu_paths):
+    """``eps-cosim sweep ... --cosim`` on a local Dask cluster interrupted by Ctrl-C, then the same command again.
+
+    Both runs start their own LocalCluster of two worker processes, as for a user of a large sweep.
+    """
+    from cosim.sweep import execution
+
+    out = tmp_path_factory.mktemp("sweep_local") / "out"
+    args = [*COSIM_ARGS, "--batch-size", "1", "--workers", "2", "--out", str(out)]  # a cluster, not in-process
+    interrupted = _interrupt_then_resume(out, ON_DASK, args)
+    saved, execution.DASK_SECONDS = execution.DASK_SECONDS, 0.0
+    try:
+        status = main(["sweep", *args, "--json", "--timeout", str(WAIT)])
+    finally:
+        execution.DASK_SECONDS = saved
+    return out, interrupted, status
+
+
+@pytest.fixture(scope="module")
+def interrupted_then_resumed_on_a_pool(tmp_path_factory, fmu_paths):
+    """The same on the local pool of worker processes (forked in the child), resumed on a pool in this process."""
+    out = tmp_path_factory.mktemp("sweep_pool") / "out"
+    args = [*COSIM_ARGS, "--batch-size", "1", "--workers", "2", "--out", str(out)]
+    interrupted = _interrupt_then_resume(out, SLOWER, args)
     status = main(["sweep", *args, "--json", "--timeout", str(WAIT)])
     return out, interrupted, status
