@@ -70,7 +70,7 @@ def _die_with_parent():
 
 
 def _init_worker(scratch, parent):
-    """A new worker: no SIGINT, its temporary files in ``scratch``, its own counters."""
+    """A new worker: no SIGINT, its temporary files in ``scratch``, its own counters, FMUs freed at its end."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent()
     if parent is not None and os.getppid() != parent:  # the parent died before the line above
@@ -79,6 +79,11 @@ def _init_worker(scratch, parent):
     with evaluate._POOL_LOCK:
         evaluate._STATS.update(dict.fromkeys(evaluate._STATS, 0))
         evaluate._POOL.clear()  # instances of the parent (none, when forked safely) are not this worker's
+    # A worker stopped in order frees its FMU instances on its way out (multiprocessing runs these
+    # finalizers when the worker's loop returns; atexit handlers do not run in a forked process).
+    from multiprocessing.util import Finalize
+
+    Finalize(None, evaluate.close_pool, exitpriority=10)
 
 
 def _run_batch(spec, indices, values, fmu_paths, reuse):

@@ -228,6 +228,28 @@ def test_a_dead_worker_on_the_api_is_a_failure_not_an_exception(tmp_path):
     assert not pool.scratch.exists()
 
 
+def test_workers_fork_only_from_a_process_without_fmus_or_threads(fmu_paths):
+    """Forking copies an FMU's state and other threads' locks: then the workers start afresh."""
+    code = f"""
+import threading
+from cosim.sweep.pool import fork_is_safe, _start_method
+print(fork_is_safe(), _start_method())
+stop = threading.Event()
+thread = threading.Thread(target=stop.wait)
+thread.start()
+print(fork_is_safe())
+stop.set()
+thread.join()
+from cosim.fmi import FmuComponent
+fmu = FmuComponent("plant", {str(fmu_paths["plant"])!r})
+print(fork_is_safe(), _start_method())
+fmu.terminate()
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=WAIT)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[:3] == ["True fork", "False", "False forkserver"]
+
+
 def test_cars_are_named_as_ranges():
     assert _cars([9, 3, 4, 5, 11, 12]) == "3-5, 9, 11-12"
     assert _cars([7]) == "7" and _cars([]) == ""
