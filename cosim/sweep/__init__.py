@@ -1,4 +1,4 @@
-"""Robustness sweeps: car-to-car parameter variation, on Dask.
+"""Robustness sweeps: car-to-car parameter variation, in this process, on local worker processes or on Dask.
 
 A sweep draws ``N`` cars from uniform distributions around the nominal plant
 and tire parameters and, for each one, computes the linear analysis of
@@ -13,7 +13,9 @@ evaluate
 store
     ``samples.csv`` and ``sweep.json`` in the output folder, and resuming.
 execution
-    Running a sweep on a Dask cluster (:func:`run_sweep`).
+    Running a sweep (:func:`run_sweep`): choosing where, and on a Dask cluster.
+pool
+    The local pool of worker processes.
 summary
     ``summary.json`` and the plots.
 """
