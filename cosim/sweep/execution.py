@@ -443,17 +443,18 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         place = where(spec, wanted, client, scheduler, workers, in_process, native)
         sampler = Sampler(spec)
         stopped = None
+        appender = None
         with ExitStack() as stack:  # closed in reverse: the bar's line ended, the file, then the pool
-            if place == "pool":
-                paths = _ensure_fmus(native) if spec.cosim else None
-                warm_up(spec)
-                pool = WorkerPool(workers)  # before the file and the bar: the workers fork from one thread
-                stack.callback(pool.close)
-            appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
-            stack.callback(appender.close)
-            bar = _progress(spec, len(done), progress)
-            stack.callback(bar.close)
             try:
+                if place == "pool":
+                    paths = _ensure_fmus(native) if spec.cosim else None
+                    warm_up(spec)
+                    pool = WorkerPool(workers)  # before the file and the bar: the workers fork from one thread
+                    stack.callback(pool.close)
+                appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
+                stack.callback(appender.close)
+                bar = _progress(spec, len(done), progress)
+                stack.callback(bar.close)
                 if place == "here":
                     new_rows, stopped = _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
                                                   native)
@@ -467,7 +468,7 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
                                                      native)
             except KeyboardInterrupt:
                 stopped = "interrupted"
-                new_rows = appender.rows
+                new_rows = appender.rows if appender is not None else []
         if stopped is not None:
             status = stopped
         else:
