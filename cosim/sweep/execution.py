@@ -69,8 +69,9 @@ def auto_batch_size(spec, workers, todo, native=False):
 
 
 #: A local sweep without ``workers`` runs in this process when its cars take at most this long
-#: one after the other: a pool's workers pay their own imports (scipy's, about 0.3 s) and FMU
-#: loading before their first car, which a second core only wins back on longer sweeps.
+#: one after the other: what a second worker saves (half of it) is then within what starting the
+#: workers and loading their FMUs cost (a tenth of a second or more), and nothing on a machine
+#: whose other core is busy.
 IN_PROCESS_SECONDS = 1.0
 
 #: A local sweep on several workers whose cars take longer than this one after the other goes to
