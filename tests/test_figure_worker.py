@@ -108,3 +108,21 @@ def test_no_figure_process_for_a_run_without_a_figure_or_a_usage_error(monkeypat
     assert main(["run", "parking", "--cores", "--step", "-1", "--out", str(tmp_path / "p")]) == 2
     assert len(started) == 1 and started[0].process.returncode is not None  # started, then stopped
     capsys.readouterr()
+
+
+def test_a_sweep_draws_its_plots_in_the_child_the_same_as_here(tmp_path, monkeypatch, capsys):
+    arguments = ["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "6", "--seed", "1",
+                 "--workers", "1", "--quiet"]
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
+
+    def not_here(*args):
+        raise AssertionError("the plots were drawn in this process")
+
+    with monkeypatch.context() as patched:
+        patched.setattr("cosim.sweep.execution.plot_sweep", not_here)
+        assert main(arguments + ["--out", str(tmp_path / "child")]) == 0
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
+    assert main(arguments + ["--out", str(tmp_path / "here")]) == 0
+    for name in ("hist_pm", "hist_gm", "hist_hinf"):
+        assert (tmp_path / "child" / f"{name}.png").read_bytes() == (tmp_path / "here" / f"{name}.png").read_bytes()
+    assert "hist_pm.png" in capsys.readouterr().out

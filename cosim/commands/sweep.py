@@ -183,6 +183,20 @@ def _installed(module):
 
 
 def run(args):
+    # The plots' process first: it imports matplotlib while the cars are computed.
+    figures = None
+    if not args.no_plot:
+        from ..figure_worker import start
+
+        figures = start()
+    try:
+        return _run(args, figures)
+    finally:
+        if figures is not None:
+            figures.discard()
+
+
+def _run(args, figures):
     import json
     import sys
 
@@ -214,12 +228,12 @@ def run(args):
     summary = result.summary
     if args.json:
         if not args.no_plot:
-            add_plots(result)
+            add_plots(result, figures)
         print(json.dumps(summary))
     else:
         print(format_summary(summary), flush=True)  # the summary first; the plots take a second
         if not args.no_plot:
-            plots = add_plots(result)
+            plots = add_plots(result, figures)
             if plots:
                 print(f"  plots: {', '.join(plots.values())}")
     if result.status == "interrupted":

@@ -498,17 +498,22 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
                        wall_time_s=summary["wall_time_s"])
 
 
-def add_plots(result):
+def add_plots(result, figures=None):
     """Draw the plots of a finished :func:`run_sweep` made with ``plots=False``; record them in its summary.
 
     For a caller that shows the summary first (the command does): the plots
-    cost a second of rendering.  Returns ``{name: path}`` (empty when the
-    sweep was interrupted, timed out or has no rows).
+    cost a second of rendering.  ``figures``: a
+    :class:`cosim.figure_worker.FigureWorker` to draw them (started with the
+    sweep, it has imported matplotlib meanwhile), else they are drawn here.
+    Returns ``{name: path}`` (empty when the sweep was interrupted, timed out
+    or has no rows).
     """
     if not result.rows or result.status in ("interrupted", "timeout"):
         return {}
-    files = {key: str(path) for key, path in plot_sweep(result.spec, result.rows, result.out_dir,
-                                                         result.summary).items()}
+    arguments = (result.spec, result.rows, result.out_dir, result.summary)
+    drawn = (figures.draw("cosim.sweep.summary", "plot_sweep", *arguments) if figures is not None
+             else plot_sweep(*arguments))
+    files = {key: str(path) for key, path in drawn.items()}
     result.summary["files"].update(files)
     (result.out_dir / _SUMMARY_FILE).write_text(json.dumps(result.summary, indent=2) + "\n")
     return files
