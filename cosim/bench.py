@@ -5,7 +5,9 @@ turns (round robin, so that a machine whose speed drifts shifts them all
 alike), and reported as the median of several repetitions:
 
 * ``cosim``: the parking scenario through :func:`cosim.scenarios.run_scenario`
-  (plant and controller FMUs, tire and driver cores, recording, metrics);
+  (plant and controller FMUs, tire and driver cores, recording, metrics), the
+  master's step loop in C (``cosim/fmi/fmi_stage.c``'s Loop);
+  ``cosim_python_loop``: the same with the master's compiled Python loop;
 * ``master_no_recording``: the same master with nothing recorded or watched;
 * ``master_ctypes``: that master making the FMU calls through ctypes
   instead of the C helper (:mod:`cosim.fmi.fmi_stage`), as it does where no C
@@ -202,25 +204,28 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
         master = build_master(scenario, parameters, fmu_paths=fmu_paths)
         master.run(stop_time, step)
 
-    def ctypes_master():
-        previous = os.environ.get("EPS_COSIM_C_STAGE")
-        os.environ["EPS_COSIM_C_STAGE"] = "0"
-        try:
-            return timed(bare_master)()
-        finally:
-            if previous is None:
-                del os.environ["EPS_COSIM_C_STAGE"]
-            else:
-                os.environ["EPS_COSIM_C_STAGE"] = previous
+    def with_environment(variable, value, function):
+        def run():
+            previous = os.environ.get(variable)
+            os.environ[variable] = value
+            try:
+                return function()
+            finally:
+                if previous is None:
+                    del os.environ[variable]
+                else:
+                    os.environ[variable] = previous
+        return run
 
     from .fmi import fmi_stage
 
     results["fmu_calls_through"] = fmi_stage.status()
+    cosim = timed(lambda: run_scenario("parking", controller=4, stop_time=stop_time, step=step, fmu_paths=fmu_paths))
     measurements = {
-        "cosim": timed(lambda: run_scenario("parking", controller=4, stop_time=stop_time, step=step,
-                                            fmu_paths=fmu_paths)),
+        "cosim": cosim,
+        "cosim_python_loop": with_environment("EPS_COSIM_C_LOOP", "0", cosim),
         "master_no_recording": timed(bare_master),
-        "master_ctypes": ctypes_master,
+        "master_ctypes": with_environment("EPS_COSIM_C_STAGE", "0", timed(bare_master)),
         "direct_fmi": lambda: _direct_fmi_loop(fmu_paths, stop_time, step),
         "direct_fmi_ctypes": lambda: _direct_fmi_loop(fmu_paths, stop_time, step, through_c=False),
         "core_steps_tire_driver": lambda: _core_steps_only(stop_time, step),
@@ -321,6 +326,7 @@ def report(results):
     lines = [f"parking, controller 4: {simulated:g} s simulated, {steps} steps of {results['step']:g} s; "
              f"medians of {results['repeat']} runs; FMU calls through {results['fmu_calls_through']}",
              line("co-simulation (eps-cosim run)", cosim),
+             line("  the same, master's Python loop", results["cosim_python_loop"]),
              line("master, nothing recorded", bare),
              line("  the same, FMU calls via ctypes", results["master_ctypes"]),
              line("direct FMI calls, hand loop", direct),
@@ -342,6 +348,8 @@ def report(results):
               f"  wall time <= 1 s for 4 s simulated  {'met' if cosim <= simulated / 4 else 'NOT met'} "
               f"({cosim:.3f} s)",
               f"  <= 3x the monolithic loop           {'met' if cosim <= 3 * mono else 'NOT met'} "
+              f"({cosim / mono:.2f}x)",
+              f"  <= 1.3x the monolithic loop         {'met' if cosim <= 1.3 * mono else 'NOT met'} "
               f"({cosim / mono:.2f}x)"]
     native, pythonfmu, plain = results["native_cosim"], results["pythonfmu_cosim"], results["plain_c"]
     lines += [f"  native >= 10x faster than pythonfmu  {'met' if 10 * native <= pythonfmu else 'NOT met'} "

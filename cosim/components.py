@@ -61,6 +61,11 @@ class StepCode:
     namespace : dict
         The objects the lines use, by name.
     uses_ctypes_times : bool
+    c_op : tuple or None
+        The same work as an op of the master's loop in C (:mod:`cosim.fmi.fmi_stage`'s
+        ``Loop``): ``("core", core, step, input_names, input_slots, output_names, offset)``
+        for a core whose lines are just those, ``("stage", stage, failed)`` for an FMU
+        whose ``whole`` is its Stage's ``advance``; None when there is no such op.
     """
 
     set_inputs: list = field(default_factory=list)
@@ -69,6 +74,7 @@ class StepCode:
     whole: list | None = None
     namespace: dict = field(default_factory=dict)
     uses_ctypes_times: bool = False
+    c_op: tuple | None = None
 
 
 def _is_attribute_name(name):
@@ -244,11 +250,13 @@ class CoreComponent(Component):
                 _is_attribute_name(name) for name in (*input_names, *output_names)):
             return super().step_code(prefix, values, input_names, slots, output_names, offset)
         core = prefix + "core"
+        step = self.core.step
         return StepCode(
             set_inputs=[f"{core}.{name} = values[{slot}]" for name, slot in zip(input_names, slots)],
             step=[f"{prefix}step(t, h)"],
             get_outputs=[f"values[{offset + j}] = {core}.{name}" for j, name in enumerate(output_names)],
-            namespace={core: self.core, prefix + "step": self.core.step},
+            namespace={core: self.core, prefix + "step": step},
+            c_op=("core", self.core, step, list(input_names), list(slots), list(output_names), offset),
         )
 
 

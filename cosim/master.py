@@ -30,6 +30,7 @@ else through ctypes, with the same results.
 import ctypes
 import functools
 import math
+import os
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -1021,6 +1022,10 @@ class Master:
             body = ([line for code in codes for line in code.set_inputs]
                     + [line for code in codes for line in code.step]
                     + [line for code in codes for line in code.get_outputs])
+        in_c = self._c_loop(codes, values, start_time, stop_time, step, n_steps, every, record_slots, watched,
+                            rows, traced, failed_at, traced_slots)
+        if in_c is not None:
+            return in_c
         ctypes_times = any(code.uses_ctypes_times for code in codes)
         final = n_steps - 1
         loop = ["t = start_time + i * step",
@@ -1064,6 +1069,35 @@ class Master:
         # Taken out of its own globals: else the function and its scope form a
         # cycle that keeps the run's buffers alive until the garbage collector runs.
         return scope.pop("advance"), source
+
+
+    def _c_loop(self, codes, values, start_time, stop_time, step, n_steps, every, record_slots, watched, rows,
+                traced, failed_at, traced_slots):
+        """The loop that :meth:`_compile_loop` would write, taken in C, or None.
+
+        For a Gauss-Seidel run whose every component gives a ``c_op`` (plain
+        cores, FMUs with a Stage) when the C helper is built
+        (:mod:`cosim.fmi.fmi_stage`'s ``Loop``, which does step for step what
+        the Python source says; ``EPS_COSIM_C_LOOP=0`` keeps to the Python
+        loop; the tests compare the two bit for bit).
+        """
+        if self.algorithm != "gauss-seidel" or os.environ.get("EPS_COSIM_C_LOOP", "1").strip() == "0":
+            return None
+        if not codes or any(code.c_op is None for code in codes):
+            return None
+        from .fmi import fmi_stage
+
+        helper = fmi_stage.load()
+        if helper is None or not hasattr(helper, "Loop"):
+            return None
+        loop = helper.Loop(values=values, ops=[code.c_op for code in codes], start_time=float(start_time),
+                           stop_time=float(stop_time), step=float(step), n_steps=n_steps, every=every,
+                           record_slots=None if record_slots is None else list(record_slots),
+                           watched_slots=[slot for _, slot, _ in watched],
+                           limits=[limit for _, _, limit in watched], traced_slots=list(traced_slots),
+                           rows=rows, traced=traced, failed_at=failed_at)
+        return loop.advance, ("advance(first, last) in C: cosim/fmi/fmi_stage.c's Loop over "
+                              + ", ".join(self.order))
 
 
 def _catch_signals(flag):

@@ -8,14 +8,15 @@ from cosim.cli import main
 
 def test_bench_measures_every_way_and_reports_the_targets():
     results = measure(repeat=1, stop_time=0.02, libcosim=True)
-    for name in ("cosim", "master_no_recording", "master_ctypes", "direct_fmi", "direct_fmi_ctypes",
-                 "core_steps_tire_driver", "monolithic"):
+    for name in ("cosim", "cosim_python_loop", "master_no_recording", "master_ctypes", "direct_fmi",
+                 "direct_fmi_ctypes", "core_steps_tire_driver", "monolithic"):
         assert results[name] > 0.0, name
     assert isinstance(results["libcosim"], float) and results["libcosim"] > 0.0, results["libcosim"]
     assert results["fmu_calls_through"].startswith("the C helper")
     text = report(results)
     for words in ("co-simulation (eps-cosim run)", "the same, FMU calls via ctypes", "master bookkeeping",
-                  "<= 3x the monolithic loop", ">= 2x faster than libcosim"):
+                  "<= 3x the monolithic loop", "<= 1.3x the monolithic loop", "the same, master's Python loop",
+                  ">= 2x faster than libcosim"):
         assert words in text
 
 

@@ -223,7 +223,8 @@ def test_a_component_that_cannot_be_read_after_initialisation_is_a_clear_error()
     assert sorted(terminated) == sorted(GAUSS_SEIDEL_ORDER)
 
 
-def test_the_compiled_loop_is_readable_and_uses_constant_slots():
+def test_the_compiled_loop_is_readable_and_uses_constant_slots(monkeypatch):
+    monkeypatch.setenv("EPS_COSIM_C_LOOP", "0")  # the Python loop's source (the C loop does the same)
     master = Master(core_components(), EPS_CONNECTIONS, inputs=SPEED, order=GAUSS_SEIDEL_ORDER)
     result = master.run(0.001, 1e-4, record=["plant.tau_s"], limits={"plant.tau_s": 50.0})
     assert result.completed
@@ -286,7 +287,8 @@ def test_only_ascii_identifiers_are_written_into_the_compiled_loop():
     (["plant.tau_s", "plant.theta_1", "plant.omega_1", "plant.theta_2", "controller.tau_a_ref",
       "tire.tau_l", "driver.tau_h"], True),
 ])
-def test_a_row_holds_the_recorded_signals_or_all_when_they_are_most(record, whole):
+def test_a_row_holds_the_recorded_signals_or_all_when_they_are_most(record, whole, monkeypatch):
+    monkeypatch.setenv("EPS_COSIM_C_LOOP", "0")  # the Python loop's source (the C loop does the same)
     scenario = SCENARIOS["parking"]
     master = build_master(scenario, resolve_parameters(scenario), fmus=())
     result = master.run(0.01, 1e-4, record=record)

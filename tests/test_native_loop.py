@@ -37,7 +37,7 @@ def test_master_uses_the_c_loop_only_when_every_component_is_native(native_fmu_p
     assert master.loop_source.startswith("advance(first, last) in C")
     mixed = build_master(scenario, parameters, fmus=("plant",), fmu_paths=native_fmu_paths)
     mixed.run(0.01, 1e-4)
-    assert "def advance" in mixed.loop_source
+    assert "eps_loop.c" not in mixed.loop_source  # the master's own loop (in Python, or fmi_stage.c's Loop)
 
 
 @pytest.mark.parametrize("controller, algorithm, interval", [(4, "gauss-seidel", None), (2, "jacobi", None),

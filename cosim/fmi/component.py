@@ -70,8 +70,29 @@ def missing_slave_script(path):
     return None if script in names else script
 
 
+_descriptions = {}  # (path, mtime_ns, size) -> fmpy's model description, read once per process
+
+
 def _read_description(name, path):
-    """fmpy's model description of ``path``, or a ComponentError naming the file and the problem."""
+    """fmpy's model description of ``path``, or a ComponentError naming the file and the problem.
+
+    Read once per process and file version (path, modification time, size):
+    a sweep or a notebook that makes many instances of one FMU parses it once.
+    """
+    try:
+        stat = path.stat()
+        key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    except OSError:
+        key = None
+    if key is not None and key in _descriptions:
+        return _descriptions[key]
+    description = _checked_description(name, path)
+    if key is not None:
+        _descriptions[key] = description
+    return description
+
+
+def _checked_description(name, path):
     import zipfile
     from xml.etree import ElementTree
 
@@ -415,6 +436,7 @@ class FmuComponent(Component):
                                    p + "failed": failed, p + "step_failed": self.raise_step_failure,
                                    p + "call_failed": self._raise_call_failure})
         code.whole = [f"status = {p}advance(t, h)", "if status:", f"    {p}failed(status, t, h)"]
+        code.c_op = ("stage", stage, failed)
         code.step = [f"status = {p}do_step(t, h)", "if status:", f"    {p}step_failed(status, t, h)"]
         if input_names:
             code.namespace[p + "set_inputs"] = stage.set_inputs

@@ -17,6 +17,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <math.h>
 #include <stddef.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -308,6 +309,457 @@ static PyTypeObject StageType = {
     .tp_getset = Stage_getset,
 };
 
+/* ------------------------------------------------------------------------------------------------
+ * Loop: the master's compiled loop (cosim/master.py, Master._compile_loop) in C, for a
+ * Gauss-Seidel run whose components are plain-Python cores and FMUs with a Stage.
+ *
+ * Step for step it does what the Python loop's source says, in the same order and with the same
+ * arithmetic: t = start_time + i step, h = step (the last step: stop_time - t); for each
+ * component in order, a core gets its inputs (float attributes set from values[slot]), its
+ * step(t, h) is called and its outputs read back (as float(), into values[offset + j]); a Stage
+ * makes its FMU's three calls (a failure calls failed(status, t, h), which raises); then the
+ * traced values are kept, the step is refused when the sum of values is not finite (return
+ * (i, None)) or a watched value exceeds its limit (return (i, k)), and the row is recorded. The
+ * rows and the traced values go to the master's arrays in one frombytes each per call. When a
+ * step raises, failed_at[0] is its index and the exception goes on. What the cores compute is
+ * the cores' business: they run as Python, as before; the loop saves the interpreter's work
+ * between them.
+ */
+enum { OP_CORE, OP_STAGE };
+
+typedef struct {
+    int kind;
+    PyObject *target;     /* the core, or the Stage */
+    PyObject *step;       /* the core's bound step, or failed(status, t, h) */
+    Py_ssize_t n_inputs, n_outputs, output_offset;
+    PyObject **input_names, **output_names;
+    Py_ssize_t *input_slots;
+} Op;
+
+typedef struct {
+    PyObject_HEAD
+    Py_buffer values;
+    Py_ssize_t n_ops;
+    Op *ops;
+    double start_time, stop_time, step;
+    long long n_steps, every;
+    int whole; /* a row is the time and every value; else the time and record_slots */
+    Py_ssize_t n_record, n_watched, n_traced;
+    Py_ssize_t *record_slots, *watched_slots, *traced_slots;
+    double *limits;
+    PyObject *rows_frombytes, *traced_frombytes, *failed_at;
+    double *row_buffer, *trace_buffer;
+    size_t row_capacity, trace_capacity;
+} Loop;
+
+static void Loop_clear_ops(Loop *self)
+{
+    for (Py_ssize_t k = 0; k < self->n_ops; ++k) {
+        Op *op = &self->ops[k];
+        Py_XDECREF(op->target);
+        Py_XDECREF(op->step);
+        for (Py_ssize_t j = 0; j < op->n_inputs && op->input_names != NULL; ++j)
+            Py_XDECREF(op->input_names[j]);
+        for (Py_ssize_t j = 0; j < op->n_outputs && op->output_names != NULL; ++j)
+            Py_XDECREF(op->output_names[j]);
+        PyMem_Free(op->input_names);
+        PyMem_Free(op->output_names);
+        PyMem_Free(op->input_slots);
+    }
+    PyMem_Free(self->ops);
+    self->ops = NULL;
+    self->n_ops = 0;
+}
+
+static void Loop_dealloc(Loop *self)
+{
+    Loop_clear_ops(self);
+    if (self->values.obj != NULL)
+        PyBuffer_Release(&self->values);
+    Py_XDECREF(self->rows_frombytes);
+    Py_XDECREF(self->traced_frombytes);
+    Py_XDECREF(self->failed_at);
+    PyMem_Free(self->record_slots);
+    PyMem_Free(self->watched_slots);
+    PyMem_Free(self->traced_slots);
+    PyMem_Free(self->limits);
+    PyMem_Free(self->row_buffer);
+    PyMem_Free(self->trace_buffer);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* A list of slots (non-negative, below n_values) as a C array; *n its length. */
+static int slot_array(PyObject *sequence, const char *what, Py_ssize_t n_values, Py_ssize_t *n, Py_ssize_t **out)
+{
+    size_t count;
+    unsigned long long *items;
+    if (unsigned_array(sequence, what, &count, (unsigned long long)(n_values > 0 ? n_values - 1 : 0), &items) < 0)
+        return -1;
+    *out = PyMem_Calloc(count > 0 ? count : 1, sizeof **out);
+    if (*out == NULL) {
+        PyMem_Free(items);
+        PyErr_NoMemory();
+        return -1;
+    }
+    for (size_t i = 0; i < count; ++i)
+        (*out)[i] = (Py_ssize_t)items[i];
+    PyMem_Free(items);
+    *n = (Py_ssize_t)count;
+    return 0;
+}
+
+static int name_array(PyObject *sequence, Py_ssize_t n, PyObject ***out)
+{
+    PyObject *fast = PySequence_Fast(sequence, "names must be a sequence of str");
+    if (fast == NULL)
+        return -1;
+    if (PySequence_Fast_GET_SIZE(fast) != n) {
+        Py_DECREF(fast);
+        PyErr_SetString(PyExc_ValueError, "as many names as slots are needed");
+        return -1;
+    }
+    *out = PyMem_Calloc(n > 0 ? (size_t)n : 1, sizeof **out);
+    if (*out == NULL) {
+        Py_DECREF(fast);
+        PyErr_NoMemory();
+        return -1;
+    }
+    for (Py_ssize_t j = 0; j < n; ++j) {
+        PyObject *name = PySequence_Fast_GET_ITEM(fast, j);
+        if (!PyUnicode_Check(name)) {
+            Py_DECREF(fast);
+            PyErr_SetString(PyExc_TypeError, "names must be str");
+            return -1;
+        }
+        Py_INCREF(name);
+        PyUnicode_InternInPlace(&name);
+        (*out)[j] = name;
+    }
+    Py_DECREF(fast);
+    return 0;
+}
+
+static int Loop_init(Loop *self, PyObject *args, PyObject *kwargs)
+{
+    static char *keywords[] = {"values", "ops", "start_time", "stop_time", "step", "n_steps", "every",
+                               "record_slots", "watched_slots", "limits", "traced_slots", "rows", "traced",
+                               "failed_at", NULL};
+    PyObject *values, *ops, *record_slots, *watched_slots, *limits, *traced_slots, *rows, *traced, *failed_at;
+    double start_time, stop_time, step;
+    long long n_steps, every;
+    if (self->values.obj != NULL) {
+        PyErr_SetString(PyExc_TypeError, "a Loop is initialised once");
+        return -1;
+    }
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OOdddLLOOOOOOO", keywords, &values, &ops, &start_time,
+                                     &stop_time, &step, &n_steps, &every, &record_slots, &watched_slots, &limits,
+                                     &traced_slots, &rows, &traced, &failed_at))
+        return -1;
+    if (n_steps < 1 || every < 1) {
+        PyErr_SetString(PyExc_ValueError, "n_steps and every must be >= 1");
+        return -1;
+    }
+    if (PyObject_GetBuffer(values, &self->values, PyBUF_WRITABLE | PyBUF_FORMAT | PyBUF_C_CONTIGUOUS) < 0)
+        return -1;
+    Py_ssize_t n_values = self->values.len / (Py_ssize_t)sizeof(double);
+    if (self->values.format == NULL || strcmp(self->values.format, "d") != 0) {
+        PyErr_SetString(PyExc_TypeError, "values must be an array of doubles");
+        return -1;
+    }
+    self->start_time = start_time;
+    self->stop_time = stop_time;
+    self->step = step;
+    self->n_steps = n_steps;
+    self->every = every;
+    self->whole = record_slots == Py_None;
+    if (!self->whole && slot_array(record_slots, "record_slots", n_values, &self->n_record, &self->record_slots) < 0)
+        return -1;
+    if (slot_array(watched_slots, "watched_slots", n_values, &self->n_watched, &self->watched_slots) < 0
+        || slot_array(traced_slots, "traced_slots", n_values, &self->n_traced, &self->traced_slots) < 0)
+        return -1;
+    PyObject *fast = PySequence_Fast(limits, "limits must be a sequence");
+    if (fast == NULL)
+        return -1;
+    if (PySequence_Fast_GET_SIZE(fast) != self->n_watched) {
+        Py_DECREF(fast);
+        PyErr_SetString(PyExc_ValueError, "a limit per watched slot is needed");
+        return -1;
+    }
+    self->limits = PyMem_Calloc(self->n_watched > 0 ? (size_t)self->n_watched : 1, sizeof(double));
+    for (Py_ssize_t k = 0; self->limits != NULL && k < self->n_watched; ++k)
+        self->limits[k] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(fast, k));
+    Py_DECREF(fast);
+    if (self->limits == NULL)
+        return PyErr_NoMemory(), -1;
+    if (PyErr_Occurred())
+        return -1;
+    self->rows_frombytes = PyObject_GetAttrString(rows, "frombytes");
+    self->traced_frombytes = PyObject_GetAttrString(traced, "frombytes");
+    if (self->rows_frombytes == NULL || self->traced_frombytes == NULL)
+        return -1;
+    if (!PyList_Check(failed_at) || PyList_GET_SIZE(failed_at) < 1) {
+        PyErr_SetString(PyExc_TypeError, "failed_at must be a list of one item");
+        return -1;
+    }
+    Py_INCREF(failed_at);
+    self->failed_at = failed_at;
+    PyObject *ops_fast = PySequence_Fast(ops, "ops must be a sequence");
+    if (ops_fast == NULL)
+        return -1;
+    Py_ssize_t n_ops = PySequence_Fast_GET_SIZE(ops_fast);
+    self->ops = PyMem_Calloc(n_ops > 0 ? (size_t)n_ops : 1, sizeof *self->ops);
+    if (self->ops == NULL) {
+        Py_DECREF(ops_fast);
+        return PyErr_NoMemory(), -1;
+    }
+    for (Py_ssize_t k = 0; k < n_ops; ++k) {
+        PyObject *item = PySequence_Fast_GET_ITEM(ops_fast, k);
+        Op *op = &self->ops[k];
+        self->n_ops = k + 1;
+        const char *kind;
+        PyObject *target, *step_function, *input_names = NULL, *input_slots = NULL, *output_names = NULL;
+        Py_ssize_t output_offset = 0;
+        if (!PyTuple_Check(item) || PyTuple_GET_SIZE(item) < 1 || !PyUnicode_Check(PyTuple_GET_ITEM(item, 0))) {
+            PyErr_SetString(PyExc_TypeError, "an op is a tuple ('core', ...) or ('stage', ...)");
+            goto fail;
+        }
+        kind = PyUnicode_AsUTF8(PyTuple_GET_ITEM(item, 0));
+        if (kind != NULL && strcmp(kind, "stage") == 0) {
+            if (!PyArg_ParseTuple(item, "sO!O:stage op", &kind, &StageType, &target, &step_function))
+                goto fail;
+            op->kind = OP_STAGE;
+        } else if (kind != NULL && strcmp(kind, "core") == 0) {
+            if (!PyArg_ParseTuple(item, "sOOOOOn:core op", &kind, &target, &step_function, &input_names,
+                                  &input_slots, &output_names, &output_offset))
+                goto fail;
+            op->kind = OP_CORE;
+        } else {
+            PyErr_SetString(PyExc_ValueError, "an op is ('core', ...) or ('stage', ...)");
+            goto fail;
+        }
+        Py_INCREF(target);
+        Py_INCREF(step_function);
+        op->target = target;
+        op->step = step_function;
+        if (op->kind == OP_STAGE) {
+            if (((Stage *)target)->values.buf != self->values.buf) {
+                PyErr_SetString(PyExc_ValueError, "a Stage of another values array");
+                goto fail;
+            }
+            continue;
+        }
+        PyObject *names_fast = PySequence_Fast(output_names, "output names must be a sequence");
+        if (names_fast == NULL)
+            goto fail;
+        op->n_outputs = PySequence_Fast_GET_SIZE(names_fast);
+        Py_DECREF(names_fast);
+        if (output_offset < 0 || output_offset + op->n_outputs > n_values) {
+            PyErr_SetString(PyExc_ValueError, "the outputs go beyond values");
+            goto fail;
+        }
+        op->output_offset = output_offset;
+        if (slot_array(input_slots, "input slots", n_values, &op->n_inputs, &op->input_slots) < 0
+            || name_array(input_names, op->n_inputs, &op->input_names) < 0
+            || name_array(output_names, op->n_outputs, &op->output_names) < 0)
+            goto fail;
+    }
+    Py_DECREF(ops_fast);
+    return 0;
+fail:
+    Py_DECREF(ops_fast);
+    return -1;
+}
+
+/* Room for n rows and n traced steps. */
+static int Loop_room(Loop *self, size_t n)
+{
+    size_t width = 1 + (self->whole ? (size_t)(self->values.len / (Py_ssize_t)sizeof(double)) : (size_t)self->n_record);
+    if (n * width > self->row_capacity) {
+        double *grown = PyMem_Realloc(self->row_buffer, n * width * sizeof(double));
+        if (grown == NULL)
+            return PyErr_NoMemory(), -1;
+        self->row_buffer = grown;
+        self->row_capacity = n * width;
+    }
+    size_t traced = n * (size_t)self->n_traced;
+    if (traced > self->trace_capacity) {
+        double *grown = PyMem_Realloc(self->trace_buffer, (traced > 0 ? traced : 1) * sizeof(double));
+        if (grown == NULL)
+            return PyErr_NoMemory(), -1;
+        self->trace_buffer = grown;
+        self->trace_capacity = traced;
+    }
+    return 0;
+}
+
+/* Hand the rows and traced values kept so far to the master's arrays; -1 with an exception set. */
+static int Loop_hand_over(Loop *self, double *row_end, double *trace_end)
+{
+    PyObject *targets[2] = {self->rows_frombytes, self->traced_frombytes};
+    double *starts[2] = {self->row_buffer, self->trace_buffer}, *ends[2] = {row_end, trace_end};
+    for (int k = 0; k < 2; ++k) {
+        if (ends[k] == starts[k])
+            continue;
+        PyObject *view = PyMemoryView_FromMemory((char *)starts[k], (char *)ends[k] - (char *)starts[k], PyBUF_READ);
+        PyObject *done = view != NULL ? PyObject_CallOneArg(targets[k], view) : NULL;
+        Py_XDECREF(view);
+        if (done == NULL)
+            return -1;
+        Py_DECREF(done);
+    }
+    return 0;
+}
+
+static int Loop_core(Op *op, double *values, PyObject *const *times)
+{
+    for (Py_ssize_t j = 0; j < op->n_inputs; ++j) {
+        PyObject *value = PyFloat_FromDouble(values[op->input_slots[j]]);
+        int failed = value == NULL || PyObject_SetAttr(op->target, op->input_names[j], value) < 0;
+        Py_XDECREF(value);
+        if (failed)
+            return -1;
+    }
+    PyObject *result = PyObject_Vectorcall(op->step, times, 2, NULL);
+    if (result == NULL)
+        return -1;
+    Py_DECREF(result);
+    for (Py_ssize_t j = 0; j < op->n_outputs; ++j) {
+        PyObject *value = PyObject_GetAttr(op->target, op->output_names[j]);
+        if (value == NULL)
+            return -1;
+        double x = PyFloat_AsDouble(value);
+        Py_DECREF(value);
+        if (x == -1.0 && PyErr_Occurred())
+            return -1;
+        values[op->output_offset + j] = x;
+    }
+    return 0;
+}
+
+static PyObject *Loop_advance(Loop *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    long long first, last;
+    if (nargs != 2 || (first = PyLong_AsLongLong(args[0])) == -1 && PyErr_Occurred()
+        || (last = PyLong_AsLongLong(args[1])) == -1 && PyErr_Occurred()) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_TypeError, "advance(first, last)");
+        return NULL;
+    }
+    if (first < 0 || last > self->n_steps || last < first) {
+        PyErr_SetString(PyExc_ValueError, "advance(first, last): steps out of the run");
+        return NULL;
+    }
+    for (Py_ssize_t k = 0; k < self->n_ops; ++k)
+        if (self->ops[k].kind == OP_STAGE && !usable((Stage *)self->ops[k].target))
+            return NULL;
+    if (Loop_room(self, (size_t)(last - first)) < 0)
+        return NULL;
+    double *values = self->values.buf;
+    Py_ssize_t n_values = self->values.len / (Py_ssize_t)sizeof(double);
+    double *row = self->row_buffer, *trace = self->trace_buffer;
+    long long final = self->n_steps - 1, i = first;
+    PyObject *event = Py_None;
+    for (; i < last; ++i) {
+        double t = self->start_time + (double)i * self->step;
+        double h = i < final ? self->step : self->stop_time - t;
+        PyObject *times[2] = {PyFloat_FromDouble(t), PyFloat_FromDouble(h)};
+        int failed = times[0] == NULL || times[1] == NULL || PyErr_CheckSignals() < 0;
+        for (Py_ssize_t k = 0; !failed && k < self->n_ops; ++k) {
+            Op *op = &self->ops[k];
+            if (op->kind == OP_CORE) {
+                failed = Loop_core(op, values, times) < 0;
+                continue;
+            }
+            fmi2Status status = run((Stage *)op->target, 7, t, h);
+            if (status) {
+                PyObject *result = PyObject_CallFunction(op->step, "idd", (int)status, t, h);
+                failed = result == NULL;
+                Py_XDECREF(result);
+            }
+        }
+        Py_XDECREF(times[0]);
+        Py_XDECREF(times[1]);
+        if (failed)
+            goto raised;
+        for (Py_ssize_t k = 0; k < self->n_traced; ++k)
+            *trace++ = values[self->traced_slots[k]];
+        double total = 0.0;
+        for (Py_ssize_t k = 0; k < n_values; ++k)
+            total += values[k];
+        if (total - total != 0.0) { /* NaN or inf somewhere */
+            event = Py_BuildValue("(LO)", i, Py_None);
+            break;
+        }
+        Py_ssize_t watch = -1;
+        for (Py_ssize_t k = 0; k < self->n_watched && watch < 0; ++k)
+            if (fabs(values[self->watched_slots[k]]) > self->limits[k])
+                watch = k;
+        if (watch >= 0) {
+            event = Py_BuildValue("(Ln)", i, watch);
+            break;
+        }
+        if (self->every == 1 || (i + 1) % self->every == 0 || i == final) {
+            *row++ = t + h;
+            if (self->whole) {
+                memcpy(row, values, (size_t)n_values * sizeof(double));
+                row += n_values;
+            } else {
+                for (Py_ssize_t k = 0; k < self->n_record; ++k)
+                    *row++ = values[self->record_slots[k]];
+            }
+        }
+    }
+    if (event == NULL || Loop_hand_over(self, row, trace) < 0) {
+        Py_XDECREF(event == Py_None ? NULL : event);
+        goto failed_here;
+    }
+    if (event == Py_None)
+        Py_INCREF(Py_None);
+    return event;
+raised:
+    {
+        /* Keep the rows of the steps before, then let the exception go on. */
+        PyObject *type, *value, *traceback;
+        PyErr_Fetch(&type, &value, &traceback);
+        int handed = Loop_hand_over(self, row, trace);
+        if (handed < 0)
+            PyErr_Clear();
+        PyErr_Restore(type, value, traceback);
+    }
+failed_here:
+    {
+        PyObject *index = PyLong_FromLongLong(i);
+        if (index != NULL) {
+            PyObject *type, *value, *traceback;
+            PyErr_Fetch(&type, &value, &traceback);
+            PyList_SetItem(self->failed_at, 0, index);
+            PyErr_Restore(type, value, traceback);
+        }
+    }
+    return NULL;
+}
+
+static PyMethodDef Loop_methods[] = {
+    {"advance", (PyCFunction)(void (*)(void))Loop_advance, METH_FASTCALL,
+     "advance(first, last): take steps first to last - 1; None, (i, None) when step i left a value "
+     "non-finite, or (i, k) when it took watched value k over its limit."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject LoopType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "cosim.fmi._fmi_stage.Loop",
+    .tp_doc = "Loop(values, ops, start_time, stop_time, step, n_steps, every, record_slots, watched_slots, "
+              "limits, traced_slots, rows, traced, failed_at): the master's loop of a Gauss-Seidel run of "
+              "cores and Stages, in C (see fmi_stage.c).",
+    .tp_basicsize = sizeof(Loop),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Loop_init,
+    .tp_dealloc = (destructor)Loop_dealloc,
+    .tp_methods = Loop_methods,
+};
+
 /* format_rows(block, width): the text of recorded rows, as the Python way (master._CsvWriter) makes it.
  *
  * Each double is printed by the C library's "%.17g" (17 significant digits,
@@ -371,7 +823,7 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__fmi_stage(void)
 {
-    if (PyType_Ready(&StageType) < 0)
+    if (PyType_Ready(&StageType) < 0 || PyType_Ready(&LoopType) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)
@@ -379,6 +831,12 @@ PyMODINIT_FUNC PyInit__fmi_stage(void)
     Py_INCREF(&StageType);
     if (PyModule_AddObject(m, "Stage", (PyObject *)&StageType) < 0) {
         Py_DECREF(&StageType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&LoopType);
+    if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0) {
+        Py_DECREF(&LoopType);
         Py_DECREF(m);
         return NULL;
     }

@@ -11,8 +11,11 @@ with the running Python's headers and fmpy's FMI 2.0 headers, and kept in the
 cache beside the FMUs (:func:`cosim.build.cache_dir`), named by the hash
 of its source and the interpreter's ABI.
 
-The same module formats recorded rows as CSV text (:func:`row_formatter`), for
-the master's file writer.
+The same module has the master's loop in C (``Loop``: a Gauss-Seidel run of
+plain cores and FMUs with a Stage, step for step what the master's compiled
+Python loop does, see ``Master._c_loop``; ``EPS_COSIM_C_LOOP=0`` keeps to the
+Python loop) and formats recorded rows as CSV text (:func:`row_formatter`),
+for the master's file writer.
 
 Without a compiler or headers, :func:`load` returns None and the master
 makes the calls through ctypes: slower, otherwise the same.  Setting

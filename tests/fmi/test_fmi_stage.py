@@ -62,7 +62,8 @@ def test_the_helper_and_ctypes_give_the_same_run(helper, ctypes_way, fmu_paths, 
     ctypes_way()
     slow_master, slow = _parking(fmu_paths, algorithm)
     # The two runs took different ways, or this test would compare a way with itself.
-    assert "_advance(t, h)" in fast_master.loop_source or "_do_step(t, h)" in fast_master.loop_source
+    assert ("_advance(t, h)" in fast_master.loop_source or "_do_step(t, h)" in fast_master.loop_source
+            or "fmi_stage.c's Loop" in fast_master.loop_source)  # the Stages, from the Python loop or the C one
     assert "set_real(" not in fast_master.loop_source
     assert "set_real(" in slow_master.loop_source and "_advance(" not in slow_master.loop_source
     assert fast.completed
