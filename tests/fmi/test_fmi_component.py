@@ -84,3 +84,22 @@ def test_a_process_that_ran_fmus_in_python_leaves_no_extracted_fmu_in_tmpdir(fmu
     assert result.returncode == 0, result.stderr
     assert "eps_EpsPlant_" in result.stdout  # extracted while the process ran ...
     assert not [name for name in os.listdir(tmpdir) if name.startswith("eps_")]  # ... and removed at its exit
+
+
+def test_a_model_description_is_read_once_per_file_version(fmu_paths, tmp_path):
+    import os
+    import shutil
+
+    from cosim.fmi import component as component_module
+
+    copy = tmp_path / "EpsPlant.fmu"
+    shutil.copy(fmu_paths["plant"], copy)
+    first = component_module._read_description("plant", copy)
+    assert component_module._read_description("plant", copy) is first  # parsed once
+    stat = copy.stat()
+    os.utime(copy, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000))  # a new version of the file
+    again = component_module._read_description("plant", copy)
+    assert again is not first and again.guid == first.guid
+    copy.write_bytes(b"not a zip")  # a file replaced by a broken one is checked again, not served from memory
+    with pytest.raises(ComponentError, match="not a zip archive"):
+        component_module._read_description("plant", copy)
