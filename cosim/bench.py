@@ -388,16 +388,22 @@ def _process_time(argv):
     return time.perf_counter() - start
 
 
-def measure_sweeps(repeat=5, cars=20, cosim_cars=8, cosim_stop_time=1.0):
+#: The ``--cosim`` sweeps timed on 1 and 2 workers: (cars, simulated seconds each).  A small
+#: one, whose cars are a fraction of the process, and the parking manoeuvre's own 4 s.
+COSIM_SWEEPS = ((8, 1.0), (16, 4.0))
+
+
+def measure_sweeps(repeat=5, cars=20, cosim_sweeps=COSIM_SWEEPS):
     """Sweeps as the user waits for them: whole processes, paired, medians (s).
 
     ``sweep_process``: ``eps-cosim sweep`` of ``cars`` cars (analysis only,
-    its default outputs: CSV, summary, plots); ``plain_loop_process``: a
-    Python process that evaluates the same cars' analysis in a loop; taken
-    in turns ``repeat`` times.  ``cosim_workers_1`` / ``cosim_workers_2``: a
-    ``--cosim`` sweep of ``cosim_cars`` cars on 1 and 2 worker processes,
-    once each (the machine's load average is reported beside them: a shared
-    machine takes the second worker's core).
+    its default outputs: CSV, summary, plots); ``sweep_no_plot_process``: the
+    same with ``--no-plot``; ``plain_loop_process``: a Python process that
+    evaluates the same cars' analysis in a loop; taken in turns ``repeat``
+    times.  ``cosim``: for each ``(cars, stop time)`` of ``cosim_sweeps``, a
+    ``--cosim`` sweep on 1 and 2 worker processes, taking turns
+    ``min(repeat, 3)`` times (the machine's load average is reported beside
+    them: a shared machine takes the second worker's core).
     """
     import tempfile
     from pathlib import Path
@@ -406,20 +412,26 @@ def measure_sweeps(repeat=5, cars=20, cosim_cars=8, cosim_stop_time=1.0):
     try:
         sweep = ["-m", "cosim", "sweep", *SWEEP_ARGS, "--samples", str(cars), "--quiet", "--fresh",
                  "--out", str(folder / "analysis")]
-        plain = ["-c", _PLAIN_LOOP.format(cars=cars)]
-        _process_time(plain)  # warm the file cache and the FMU build check
-        times = {"sweep_process": [], "plain_loop_process": []}
+        commands = {"sweep_process": sweep, "sweep_no_plot_process": sweep + ["--no-plot"],
+                    "plain_loop_process": ["-c", _PLAIN_LOOP.format(cars=cars)]}
+        _process_time(commands["plain_loop_process"])  # warm the file cache and the FMU build check
+        times = {name: [] for name in commands}
         for _ in range(repeat):
-            times["sweep_process"].append(_process_time(sweep))
-            times["plain_loop_process"].append(_process_time(plain))
+            for name, argv in commands.items():
+                times[name].append(_process_time(argv))
         results = {name: statistics.median(values) for name, values in times.items()}
-        results.update({"cars": cars, "repeat": repeat, "cosim_cars": cosim_cars,
-                        "cosim_stop_time": cosim_stop_time, "load_before": os.getloadavg()[0]})
-        for workers in (1, 2):
-            argv = ["-m", "cosim", "sweep", *SWEEP_ARGS, "--samples", str(cosim_cars), "--cosim",
-                    "--stop-time", f"{cosim_stop_time:g}", "--workers", str(workers), "--quiet", "--fresh",
-                    "--out", str(folder / f"cosim{workers}")]
-            results[f"cosim_workers_{workers}"] = _process_time(argv)
+        results.update({"cars": cars, "repeat": repeat, "load_before": os.getloadavg()[0], "cosim": []})
+        for n_cars, stop_time in cosim_sweeps:
+            taken = {1: [], 2: []}
+            for _ in range(min(repeat, 3)):
+                for workers in (1, 2):
+                    argv = ["-m", "cosim", "sweep", *SWEEP_ARGS, "--samples", str(n_cars), "--cosim",
+                            "--stop-time", f"{stop_time:g}", "--workers", str(workers), "--quiet", "--fresh",
+                            "--out", str(folder / f"cosim{workers}")]
+                    taken[workers].append(_process_time(argv))
+            results["cosim"].append({"cars": n_cars, "stop_time": stop_time, "runs": len(taken[1]),
+                                     "workers_1": statistics.median(taken[1]),
+                                     "workers_2": statistics.median(taken[2])})
         results["load_after"] = os.getloadavg()[0]
         return results
     finally:
@@ -431,20 +443,27 @@ def measure_sweeps(repeat=5, cars=20, cosim_cars=8, cosim_stop_time=1.0):
 def report_sweeps(results):
     """The sweep figures of :func:`measure_sweeps` as text, with their targets."""
     ratio = results["sweep_process"] / results["plain_loop_process"]
-    speedup = results["cosim_workers_1"] / results["cosim_workers_2"]
-    return "\n".join([
+    bare = results["sweep_no_plot_process"] / results["plain_loop_process"]
+    lines = [
         f"sweeps as whole processes ({results['cars']} cars, analysis only; medians of {results['repeat']} "
-        "paired runs):",
-        f"  eps-cosim sweep                    {results['sweep_process']:8.3f} s",
+        "runs taking turns):",
+        f"  eps-cosim sweep (CSV, summary, plots) {results['sweep_process']:8.3f} s",
+        f"  eps-cosim sweep --no-plot          {results['sweep_no_plot_process']:8.3f} s",
         f"  plain loop over the same cars      {results['plain_loop_process']:8.3f} s",
-        f"  --cosim sweep of {results['cosim_cars']} cars, {results['cosim_stop_time']:g} s each: "
-        f"1 worker {results['cosim_workers_1']:.3f} s, 2 workers {results['cosim_workers_2']:.3f} s "
-        f"(load average {results['load_before']:.1f} before, {results['load_after']:.1f} after; "
-        f"{os.cpu_count()} cores)",
-        "targets:",
-        f"  sweep <= 1.5x the plain loop        {'met' if ratio <= 1.5 else 'NOT met'} ({ratio:.2f}x)",
-        f"  a second worker speeds --cosim up   {'met' if speedup > 1.0 else 'NOT met'} ({speedup:.2f}x)",
-    ])
+        f"--cosim sweeps on 1 and 2 workers (load average {results['load_before']:.1f} before, "
+        f"{results['load_after']:.1f} after; {os.cpu_count()} cores):"]
+    for case in results["cosim"]:
+        lines.append(f"  {case['cars']} cars of {case['stop_time']:g} s: 1 worker {case['workers_1']:.3f} s, "
+                     f"2 workers {case['workers_2']:.3f} s ({case['workers_1'] / case['workers_2']:.2f}x; "
+                     f"medians of {case['runs']})")
+    lines += ["targets:",
+              f"  sweep <= 1.5x the plain loop        {'met' if ratio <= 1.5 else 'NOT met'} ({ratio:.2f}x; "
+              f"{bare:.2f}x with --no-plot)"]
+    for case in results["cosim"]:
+        speedup = case["workers_1"] / case["workers_2"]
+        lines.append(f"  a second worker speeds --cosim up   {'met' if speedup > 1.0 else 'NOT met'} "
+                     f"({speedup:.2f}x, {case['cars']} cars of {case['stop_time']:g} s)")
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- whole processes

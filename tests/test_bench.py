@@ -34,9 +34,11 @@ def test_bench_refuses_bad_arguments(capsys):
 def test_bench_sweeps_runs_every_process_and_reports_the_sweep_targets():
     from cosim.bench import measure_sweeps, report_sweeps
 
-    results = measure_sweeps(repeat=1, cars=2, cosim_cars=1, cosim_stop_time=0.05)
-    for name in ("sweep_process", "plain_loop_process", "cosim_workers_1", "cosim_workers_2"):
+    results = measure_sweeps(repeat=1, cars=2, cosim_sweeps=((1, 0.05),))
+    for name in ("sweep_process", "sweep_no_plot_process", "plain_loop_process"):
         assert results[name] > 0.0, name
+    (case,) = results["cosim"]
+    assert case["cars"] == 1 and case["workers_1"] > 0.0 and case["workers_2"] > 0.0
     text = report_sweeps(results)
     assert "sweep <= 1.5x the plain loop" in text and "a second worker speeds --cosim up" in text
 
