@@ -38,8 +38,9 @@ that runs the monolithic loop alone, taking turns.  :func:`measure_memory` compa
 short run.
 
 From these: recording = cosim - master_no_recording, master bookkeeping =
-master_no_recording - direct_fmi, FMU calls = direct_fmi - (core steps of
-tire and driver).
+master_no_recording - direct_fmi (below zero when the master's loop runs in
+C: it then does less than the hand loop, which is Python), FMU calls =
+direct_fmi - (core steps of tire and driver).
 """
 
 import ctypes
@@ -342,7 +343,9 @@ def report(results):
     lines += ["", "per step:",
               f"  FMU calls (2 FMUs, set/step/get)   {1e6 * (direct - cores) / steps:7.2f} us",
               f"  tire + driver core steps           {1e6 * cores / steps:7.2f} us",
-              f"  master bookkeeping                 {1e6 * (bare - direct) / steps:7.2f} us",
+              f"  master bookkeeping                 {1e6 * (bare - direct) / steps:7.2f} us"
+              + ("  (below 0: the master's loop in C does less than the hand loop in Python)"
+                 if bare < direct else ""),
               f"  recording, tracing, metrics, files {1e6 * (cosim - bare) / steps:7.2f} us",
               "", "targets:",
               f"  wall time <= 1 s for 4 s simulated  {'met' if cosim <= simulated / 4 else 'NOT met'} "
