@@ -28,7 +28,16 @@ from ..master import FORMATS
 from .evaluate import FmuBundle, evaluate_samples, warm_up
 from .pool import WorkerPool, _cars
 from .spec import Sampler, SweepError, SweepSpec, code_fingerprint
-from .store import _SAMPLES_FILE, _SPEC_FILE, _SUMMARY_FILE, _CsvAppender, _prepare_folder, check_format, write_table
+from .store import (
+    _SAMPLES_FILE,
+    _SPEC_FILE,
+    _SUMMARY_FILE,
+    _CsvAppender,
+    _prepare_folder,
+    check_format,
+    keep_results,
+    write_table,
+)
 from .summary import _jsonable, plot_sweep, summarize
 
 
@@ -263,10 +272,8 @@ def _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline, nativ
         for i in todo[:wanted]:
             if deadline is not None and time.monotonic() >= deadline:
                 return rows, "timeout"
-            found = evaluate_samples(spec, [i], sampler([i]), fmu_paths=paths, reuse=reuse)
-            appender.write(found)
-            rows.extend(found)
-            bar.update(len(found))
+            keep_results(evaluate_samples(spec, [i], sampler([i]), fmu_paths=paths, reuse=reuse), rows, wanted,
+                         appender, bar)
     finally:
         close_pool()
     return rows, None
@@ -326,10 +333,7 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
                 finally:
                     future.release()
                 if found is not None:
-                    found = found[:wanted - len(rows)]
-                    appender.write(found)
-                    rows.extend(found)
-                    bar.update(len(found))
+                    keep_results(found, rows, wanted, appender, bar)
                     if len(rows) >= wanted:
                         break
                 if len(rows) + size * pending.count() < wanted:

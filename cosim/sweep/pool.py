@@ -29,6 +29,7 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from . import evaluate
+from .store import keep_results
 
 __all__ = ["WorkerPool", "fork_is_safe"]
 
@@ -215,10 +216,7 @@ class WorkerPool:
                     failures.append(f"cars {_cars(indices)}: {type(error).__name__}: {error}")
                     continue
                 self.stats[stats["pid"]] = stats
-                found = found[:wanted - len(rows)]
-                appender.write(found)
-                rows.extend(found)
-                bar.update(len(found))
+                keep_results(found, rows, wanted, appender, bar)
             if len(rows) >= wanted:
                 break
             if lost:

@@ -124,6 +124,14 @@ class _CsvAppender:
         self.file.close()
 
 
+def keep_results(found, rows, wanted, appender, bar):
+    """Take the rows ``found`` that ``wanted`` still needs: into the file, into ``rows``, onto the bar."""
+    found = found[:max(0, wanted - len(rows))]
+    appender.write(found)
+    rows.extend(found)
+    bar.update(len(found))
+
+
 def _rewrite(path, columns, rows):
     partial = path.with_name(path.name + ".part")
     with open(partial, "w", newline="") as file:
