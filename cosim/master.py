@@ -293,21 +293,42 @@ class _CsvWriter:
             raise RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}") from None
         self.size += len(data)
 
+    def _write_held(self):
+        held, self._held = self._held, []
+        for block in held:
+            if self._failure is None:
+                try:
+                    self._write(self._format(block, self.width))
+                except RecordingError as error:
+                    self._failure = error
+
     def close(self):
         """Write what is pending and close the file; raises the thread's failure, if any."""
         try:
             if self._thread is not None:
-                self._queue.put(None)
-                self._thread.join()
+                # A Ctrl-C here waits for the last rows (a few milliseconds), then goes on.
+                interrupted = _uninterrupted(lambda: self._queue.put(None))
+                interrupted |= _uninterrupted(self._thread.join)
                 self._thread = None
-                held, self._held = self._held, []
-                for block in held:
-                    if self._failure is None:
-                        self._write(self._format(block, self.width))
+                if interrupted:
+                    self._write_held()
+                    raise KeyboardInterrupt
+                self._write_held()
                 if self._failure is not None:
                     raise self._failure
         finally:
             self.file.close()
+
+
+def _uninterrupted(call):
+    """Call ``call()`` until it returns without a KeyboardInterrupt; whether one came."""
+    interrupted = False
+    while True:
+        try:
+            call()
+            return interrupted
+        except KeyboardInterrupt:
+            interrupted = True
 
 
 class _ParquetWriter:

@@ -465,3 +465,33 @@ def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
     data = read_csv(str(tmp_path / "r.csv"))
     np.testing.assert_array_equal(data["time"], np.concatenate(blocks)[:, 0])
     np.testing.assert_array_equal(data["x"], np.concatenate(blocks)[:, 1])
+
+
+def test_a_ctrl_c_while_the_writer_finishes_still_writes_every_row_then_goes_on(tmp_path, monkeypatch):
+    from cosim.master import _CsvWriter
+
+    if row_formatter() is None:
+        pytest.skip("no C helper here (no compiler): the Python writer is the only one")
+    writer = _CsvWriter(tmp_path / "r.csv", ["time", "x"])
+    block = np.column_stack([np.arange(50) * 0.5, np.arange(50) * 2.0])
+    writer.append(block)
+    thread, joins = writer._thread, []
+
+    class ImpatientThread:
+        """The writer's thread, whose first join a Ctrl-C interrupts."""
+
+        def join(self):
+            joins.append(1)
+            if len(joins) == 1:
+                raise KeyboardInterrupt
+            thread.join()
+
+        def is_alive(self):
+            return thread.is_alive()
+
+    writer._thread = ImpatientThread()
+    with pytest.raises(KeyboardInterrupt):
+        writer.close()
+    assert len(joins) == 2 and writer.file.closed
+    data = read_csv(str(tmp_path / "r.csv"))
+    np.testing.assert_array_equal(data["x"], block[:, 1])
