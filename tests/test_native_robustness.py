@@ -352,6 +352,28 @@ def test_native_no_memory_growth_over_10000_cycles_with_a_table_and_saved_states
     host.free()
 
 
+def test_native_deserialising_into_a_state_given_back_reuses_it_without_a_leak(fmus):
+    plant = make(fmus, "plant")
+    assert plant.init() == OK
+    plant.drive(0, 10)
+    data = bytes(plant.fmu.serializeFMUstate(plant.fmu.getFMUstate()))
+    buffer = (ctypes.c_char * len(data)).from_buffer_copy(data)
+    state = ctypes.c_void_p()
+    assert plant.dll.fmi2DeSerializeFMUstate(plant.c, buffer, len(data), ctypes.byref(state)) == OK
+    first = state.value
+    for _ in range(1000):
+        assert plant.dll.fmi2DeSerializeFMUstate(plant.c, buffer, len(data), ctypes.byref(state)) == OK
+    early = _resident_kb()
+    for _ in range(100_000):
+        plant.dll.fmi2DeSerializeFMUstate(plant.c, buffer, len(data), ctypes.byref(state))
+    assert state.value == first  # the same state, refilled
+    assert _resident_kb() - early < 1024  # kB: a state lost each time would be several MB
+    plant.fmu.setFMUstate(state.value)
+    assert plant.state_bytes() == data
+    assert plant.dll.fmi2FreeFMUstate(plant.c, ctypes.byref(state)) == OK and state.value is None
+    plant.free()
+
+
 def test_native_instances_are_independent_across_threads(fmus):
     plant = fmus["plant"]
 

@@ -1035,6 +1035,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
 {
     Instance *inst = (Instance *)c;
     SavedState *state;
+    unsigned char *bytes;
     const char *why;
     if (inst == NULL)
         return fmi2Error;
@@ -1043,12 +1044,23 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     why = state_problem((const unsigned char *)serializedState, size);
     if (why != NULL)
         return LOG_ERROR(inst, "fmi2DeSerializeFMUstate: the serialised state cannot be used: %s", why);
-    state = (SavedState *)calloc(1, sizeof *state);
-    if (state == NULL || (state->bytes = (unsigned char *)malloc(size)) == NULL) {
-        free(state);
+    bytes = (unsigned char *)malloc(size);
+    if (bytes == NULL)
         return LOG_ERROR(inst, "fmi2DeSerializeFMUstate: out of memory");
+    memcpy(bytes, serializedState, size);
+    /* A state given back (one this FMU returned before and that was not freed) is reused, as
+     * fmi2GetFMUstate reuses it, rather than overwritten and lost. */
+    state = (SavedState *)*FMUstate;
+    if (state == NULL) {
+        state = (SavedState *)calloc(1, sizeof *state);
+        if (state == NULL) {
+            free(bytes);
+            return LOG_ERROR(inst, "fmi2DeSerializeFMUstate: out of memory");
+        }
+    } else {
+        free(state->bytes);
     }
-    memcpy(state->bytes, serializedState, size);
+    state->bytes = bytes;
     state->size = size;
     *FMUstate = state;
     return fmi2OK;
