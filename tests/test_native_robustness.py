@@ -410,3 +410,58 @@ def test_native_step_needing_too_many_internal_steps_is_refused(fmus):
     assert "internal steps of 0.0001 s, more than 10000000" in fmu.errors()[-1]
     assert fmu.state_bytes() == before
     fmu.free()
+
+
+_LOCALE_HOST = r"""
+import locale, sys
+locale.setlocale(locale.LC_ALL, "de_DE.UTF-8")  # as a German host application may
+assert locale.localeconv()["decimal_point"] == ","
+from cosim.components import ComponentError
+from cosim.fmi import FmuComponent
+
+def driver(table):
+    fmu = FmuComponent("driver", sys.argv[1])
+    fmu.set("manoeuvre", 5)
+    fmu.set("angle_table", table)
+    return fmu
+
+from array import array
+fmu = driver("0, 0; 0.5, 0.25; 1.0, 0.5")
+fmu.initialize(0.0, 1.0)
+step, values = fmu.bind_step(), array("d", [0.0])
+for k in range(5001):
+    assert step(k * 1e-4, 1e-4) in (0, None)
+fmu.output_reader(["theta_ref"], values, 0)()
+print(repr(values[0]))
+fmu.terminate()
+try:
+    driver("0, 0; 0.5, 20.5").initialize(0.0, 1.0)
+except ComponentError as error:
+    print(error)
+"""
+
+
+def test_native_fmus_read_and_write_numbers_with_a_point_in_a_host_whose_locale_writes_a_comma(
+        native_fmu_paths, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    localedef = shutil.which("localedef")
+    if localedef is None or not Path("/usr/share/i18n/locales/de_DE").is_file():
+        pytest.skip("no localedef or no de_DE locale source here to make a comma-decimal locale")
+    folder = tmp_path / "locales"
+    folder.mkdir()
+    made = subprocess.run([localedef, "-i", "de_DE", "-f", "UTF-8", str(folder / "de_DE.UTF-8")],
+                          capture_output=True, text=True)
+    if not (folder / "de_DE.UTF-8").exists():
+        pytest.skip(f"localedef could not make de_DE.UTF-8: {made.stderr.strip()[:200]}")
+    import os
+
+    done = subprocess.run([sys.executable, "-c", _LOCALE_HOST, str(native_fmu_paths["driver"])],
+                          capture_output=True, text=True, env={**os.environ, "LOCPATH": str(folder)})
+    assert done.returncode == 0, done.stderr
+    angle, message = done.stdout.strip().splitlines()
+    assert float(angle) == pytest.approx(0.25 + 0.5 * 1e-4 / 1.0, rel=1e-6)  # the table read as written
+    assert "20.5 rad" in message and "20,5" not in message  # and its numbers written back with a point

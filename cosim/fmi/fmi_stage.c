@@ -17,6 +17,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <locale.h>
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
@@ -764,7 +765,8 @@ static PyTypeObject LoopType = {
  *
  * Each double is printed by the C library's "%.17g" (17 significant digits,
  * correctly rounded, ties to even: the digits of Python's "%.17g" % x), a NaN
- * of either sign as "nan" as Python prints it.  cosim/fmi/fmi_stage.py checks
+ * of either sign as "nan" as Python prints it, the decimal point '.' whatever
+ * the locale says.  cosim/fmi/fmi_stage.py checks
  * on load that the C library gives Python's text, and keeps to Python's way
  * where it does not.  The GIL is released while the text is made, so a writer
  * thread formats a block while the master's loop goes on. */
@@ -789,19 +791,48 @@ static PyObject *format_rows(PyObject *unused, PyObject *args)
         return PyErr_NoMemory();
     }
     const char *bytes = block.buf;
-    Py_BEGIN_ALLOW_THREADS
-    for (size_t i = 0; i < n; ++i) {
-        double x;
-        memcpy(&x, bytes + i * sizeof x, sizeof x);
-        if (x != x) {
-            memcpy(end, "nan", 3);
-            end += 3;
-        } else {
-            end += snprintf(end, (size_t)(text + room - end), "%.17g", x);
+    /* The C library writes the locale's decimal point (a host may have set LC_NUMERIC, as
+     * locale.setlocale does): a one-character point is put back to '.', a longer one takes
+     * Python's own formatting, with the GIL. */
+    const char *point = localeconv()->decimal_point;
+    char mark = point != NULL && point[0] != '\0' && point[1] == '\0' ? point[0] : '\0';
+    if (mark == '\0') {
+        for (size_t i = 0; i < n; ++i) {
+            double x;
+            memcpy(&x, bytes + i * sizeof x, sizeof x);
+            char *digits = PyOS_double_to_string(x, 'g', 17, 0, NULL);
+            if (digits == NULL) {
+                PyMem_RawFree(text);
+                PyBuffer_Release(&block);
+                return NULL;
+            }
+            size_t length = strlen(digits);
+            memcpy(end, digits, length);
+            PyMem_Free(digits);
+            end += length;
+            *end++ = (i + 1) % (size_t)width == 0 ? '\n' : ',';
         }
-        *end++ = (i + 1) % (size_t)width == 0 ? '\n' : ',';
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        for (size_t i = 0; i < n; ++i) {
+            double x;
+            memcpy(&x, bytes + i * sizeof x, sizeof x);
+            if (x != x) {
+                memcpy(end, "nan", 3);
+                end += 3;
+            } else {
+                int length = snprintf(end, (size_t)(text + room - end), "%.17g", x);
+                if (mark != '.') {
+                    char *at = memchr(end, mark, (size_t)length);
+                    if (at != NULL)
+                        *at = '.';
+                }
+                end += length;
+            }
+            *end++ = (i + 1) % (size_t)width == 0 ? '\n' : ',';
+        }
+        Py_END_ALLOW_THREADS
     }
-    Py_END_ALLOW_THREADS
     result = PyBytes_FromStringAndSize(text, end - text);
     PyMem_RawFree(text);
     PyBuffer_Release(&block);

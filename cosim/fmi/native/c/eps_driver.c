@@ -56,7 +56,7 @@ static int is_digit(char ch)
  * decimal, with '_' between digits, or inf, infinity, nan (any case, signed). */
 static int parse_number(const char *begin, const char *end, double *out)
 {
-    char text[128], *stop;
+    char text[128];
     const char *p, *body;
     size_t n, used = 0;
     while (begin < end && is_space(*begin))
@@ -86,8 +86,7 @@ static int parse_number(const char *begin, const char *end, double *out)
         text[used++] = *p;
     }
     text[used] = '\0';
-    *out = strtod(text, &stop);
-    return *stop != '\0';
+    return eps_read_c_number(text, out);
 }
 
 /* The next non-blank entry of a table from *cursor: [*begin, *end) trimmed; 0 at the end. */

@@ -1,9 +1,48 @@
 /* See eps_format.h. */
+#include <locale.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
 #include "eps_format.h"
+
+/* The host's decimal point (a host may have called setlocale: a German one writes 0,5). */
+static const char *decimal_point(void)
+{
+    const struct lconv *conventions = localeconv();
+    const char *point = conventions != NULL ? conventions->decimal_point : NULL;
+    return point != NULL && point[0] != '\0' ? point : ".";
+}
+
+/* The locale's decimal point in buf, if there, made '.'. */
+static void c_point(char *buf)
+{
+    const char *point = decimal_point();
+    size_t m = strlen(point);
+    char *at;
+    if (strcmp(point, ".") == 0 || (at = strstr(buf, point)) == NULL)
+        return;
+    *at = '.';
+    memmove(at + 1, at + m, strlen(at + m) + 1);
+}
+
+int eps_read_c_number(const char *text, double *out)
+{
+    char local[160], *stop;
+    const char *point = decimal_point(), *p;
+    size_t m = strlen(point), used = 0;
+    for (p = text; *p != '\0'; p++) {
+        const char *piece = *p == '.' ? point : p;
+        size_t k = *p == '.' ? m : 1;
+        if (used + k >= sizeof local)
+            return 1;
+        memcpy(local + used, piece, k);
+        used += k;
+    }
+    local[used] = '\0';
+    *out = strtod(local, &stop);
+    return used == 0 || *stop != '\0';
+}
 
 void eps_repr(double x, char *buf, size_t n)
 {
@@ -24,11 +63,13 @@ void eps_repr(double x, char *buf, size_t n)
             break;
     }
     snprintf(buf, n, "%.*e", digits - 1, x);
+    c_point(buf);
     e = strchr(buf, 'e');
     exponent = e != NULL ? atoi(e + 1) : 0;
     if (exponent < -4 || exponent >= 16)
         return; /* 1e-05, 1.5e+16: as repr writes them */
     snprintf(buf, n, "%.*f", digits - 1 - exponent > 0 ? digits - 1 - exponent : 0, x);
+    c_point(buf);
     if (strchr(buf, '.') == NULL && strlen(buf) + 3 < n)
         strcat(buf, ".0");
 }

@@ -5,7 +5,12 @@
 
 #include <stddef.h>
 
-/* The shortest text of x that reads back as x; ".0" on an integer; inf, -inf, nan. */
+/* The shortest text of x that reads back as x; ".0" on an integer; inf, -inf, nan. Written
+ * with '.' whatever the host's locale (LC_NUMERIC) says. */
 void eps_repr(double x, char *buf, size_t n);
+
+/* The number that text writes with a '.' decimal point (what strtod reads in the C locale),
+ * whatever the host's locale says; 0 when all of text is that number, else 1. */
+int eps_read_c_number(const char *text, double *out);
 
 #endif
