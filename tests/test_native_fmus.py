@@ -102,7 +102,7 @@ def test_native_binary_needs_no_python(native_fmu_paths, instance, tmp_path):
         assert "python" not in linked.lower()
 
 
-STANDARD_HEADERS = {"float.h", "math.h", "stdarg.h", "stddef.h", "stdio.h", "stdlib.h", "string.h"}
+STANDARD_HEADERS = {"float.h", "locale.h", "math.h", "stdarg.h", "stddef.h", "stdio.h", "stdlib.h", "string.h"}
 
 
 @pytest.mark.parametrize("instance", ALL)
