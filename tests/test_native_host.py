@@ -1,4 +1,5 @@
-"""A C host with no Python runs the four native FMUs in the parking loop (tests/c_host/native_host.c).
+"""A C host with no Python runs the native FMUs (tests/c_host/native_host.c): the four in the parking loop,
+and EpsSystem, the Vehicle and the Driver at 1 ms as a vehicle toolchain couples them.
 
 The host is compiled against the official FMI 2.0 headers that fmpy ships, and
 runs under ``env -i``: no Python in its environment, none in its process (it
@@ -17,7 +18,7 @@ import pytest
 from fmpy import read_model_description
 
 from cosim.fmi.native import fmi_include_dir
-from cosim.scenarios import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS, resolve_parameters
+from cosim.scenarios import SCENARIOS, layout, resolve_parameters
 
 HOST_SOURCE = Path(__file__).parent / "c_host" / "native_host.c"
 COMPILER = shutil.which("cc") or shutil.which("gcc")
@@ -45,13 +46,17 @@ def unpack(path, folder):
     return library, (folder / "resources").as_uri(), description.guid, refs, types
 
 
-def host_arguments(paths, folder, stop, step, record=("plant", "tau_s")):
-    """The parking scenario of the eps-cosim master, as native_host arguments."""
-    scenario = SCENARIOS["parking"]
-    parameters = resolve_parameters(scenario)
-    inputs = {"controller.v_car": scenario.v_car, "tire.v_car": scenario.v_car}
+def host_arguments(paths, folder, stop, step, record=("plant", "tau_s"), scenario="parking", system=False):
+    """A scenario of the eps-cosim master (its instances, order, parameters, inputs, connections), as
+    native_host arguments."""
+    scenario = SCENARIOS[scenario]
+    wiring = layout(scenario, system)
+    parameters = resolve_parameters(scenario, system=system)
+    if system:
+        parameters.setdefault("system", {}).setdefault("vib_start", stop / 3.0)  # as run_scenario sets it
+    inputs = {f"{instance}.v_car": scenario.v_car for instance in wiring.speed_inputs}
     args, refs, types = [], {}, {}
-    for instance in GAUSS_SEIDEL_ORDER:
+    for instance in wiring.order:
         library, uri, guid, refs[instance], types[instance] = unpack(paths[instance], folder / f"{instance} ü")
         args += ["--fmu", instance, str(library), uri, guid]
     for instance, values in parameters.items():
@@ -61,7 +66,7 @@ def host_arguments(paths, folder, stop, step, record=("plant", "tau_s")):
     for text, value in inputs.items():
         instance, name = text.split(".")
         args += ["--real", instance, str(refs[instance][name]), repr(value)]
-    for connection in EPS_CONNECTIONS:
+    for connection in wiring.connections:
         left, right = (part.strip() for part in connection.split("->"))
         (source, output), (target, input_) = left.split("."), right.split(".")
         args += ["--connect", source, str(refs[source][output]), target, str(refs[target][input_])]
@@ -89,6 +94,29 @@ def test_c_host_runs_the_native_fmus_without_python_and_equals_the_pythonfmu_run
     assert [float(row["time"]) for row in table[1:]] == [float(row[0]) for row in rows]
     assert [float(row["plant.tau_s"]) for row in table[1:]] == host_tau_s
     assert max(abs(x) for x in host_tau_s) > 1.0
+
+
+def test_c_host_couples_epssystem_a_vehicle_and_the_driver_at_1_ms_without_python_as_eps_cosim_does(
+        host, native_fmu_paths, tmp_path):
+    """What a vehicle toolchain with no Python does: EpsSystem at its 1 ms, the single-track Vehicle as the load."""
+    stop = 2.0
+    arguments = host_arguments(native_fmu_paths, tmp_path, stop, 1e-3, record=("system", "tau_s"),
+                               scenario="driving-vehicle", system=True)
+    result = subprocess.run(["env", "-i", str(host), *arguments], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "python symbols: absent" in result.stderr and "python symbols after the run: absent" in result.stderr
+    rows = [line.split() for line in result.stdout.splitlines()]
+    assert len(rows) == 2000
+
+    out = tmp_path / "eps-cosim run"
+    subprocess.run([sys.executable, "-m", "cosim", "run", "driving-vehicle", "--system", "--native", "--fmu-all",
+                    "--stop-time", repr(stop), "--out", str(out), "--quiet", "--no-plot"], check=True,
+                   capture_output=True, timeout=600)
+    with open(out / "result.csv") as file:
+        table = list(csv.DictReader(file))
+    assert [float(row["time"]) for row in table[1:]] == [float(row[0]) for row in rows]
+    assert [float(row["system.tau_s"]) for row in table[1:]] == [float(row[1]) for row in rows]
+    assert max(abs(float(row[1])) for row in rows) > 0.5  # the car steers: the torque is not trivially zero
 
 
 def test_c_host_loads_only_the_c_library_and_libm(host, native_fmu_paths, tmp_path):
