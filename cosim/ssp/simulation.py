@@ -118,6 +118,29 @@ class SspResult:
         return found
 
 
+def _step_warnings(system, wiring, params, step, algorithm):
+    """The step-limit warnings of an SSP of the separate controller and plant with a tire load.
+
+    As ``eps-cosim run`` gives them (:func:`cosim.sampled.step_warnings`),
+    from the SSP's parameter values (FMU start values, then its bindings,
+    then ``params``); none for EpsSystem, which closes its torque loop
+    inside, or for a Vehicle load, which the step-limit analysis does not model.
+    """
+    from ..core import SPECS
+    from ..sampled import step_warnings
+
+    if wiring is None or wiring.system or wiring.load != "tire":
+        return []
+    parameters = {}
+    for instance in ("plant", "controller", "tire", "driver"):
+        declared = {var.name for var in SPECS[instance].parameters}
+        values = {**system.values(instance), **(params or {}).get(instance, {})}
+        parameters[instance] = {name: value for name, value in values.items() if name in declared}
+    v_car = float(system.values("controller").get("v_car", 0.0))
+    parameters["tire"]["v_car"] = float(system.values("tire").get("v_car", v_car))
+    return step_warnings(parameters, step, algorithm, v_car)
+
+
 def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=None, out_dir=None,
             output_interval=None, quiet=True, progress=None):
     """Run an SSP with our master, every component as an FMU, and compute the metrics.
@@ -192,6 +215,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         watched = next((name for name in ("plant.tau_s", "system.tau_s") if name in outputs), None)
         limits = {watched: DIVERGENCE_LIMIT} if watched else {}
 
+        warnings = _step_warnings(system, wiring, params, step, algorithm)
         if progress is None and not quiet:
             progress = ProgressBar(f"{system.name} (SSP)")
         master = build_ssp_master(system, algorithm=algorithm, params=params)
@@ -207,6 +231,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     result = SspResult(ssp=Path(system.path), result=ScenarioResult(
         scenario=system.name, controller=label, sections=sections, run=run, vibration_index=index,
         max_abs_tau_s=max_abs, files=files, note=note, tau_s_vib=_tau_s_vib(run),
-        components=tuple(wiring.order if wiring is not None else GAUSS_SEIDEL_ORDER), vib_start=vib_start))
+        components=tuple(wiring.order if wiring is not None else GAUSS_SEIDEL_ORDER), vib_start=vib_start,
+        warnings=warnings))
     write_outputs(result, f"{system.name} (SSP), controller {label}")
     return result

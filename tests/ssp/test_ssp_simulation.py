@@ -14,7 +14,7 @@ from ssp_helpers import SSD, SSV, _edit
 from cosim.cli import main
 from cosim.master import ConfigurationError
 from cosim.paper import TABLE_IV
-from cosim.scenarios import run_scenario
+from cosim.scenarios import controller_parameters, run_scenario
 from cosim.ssp import NAMESPACES, read_ssp, run_ssp
 
 
@@ -159,3 +159,22 @@ def test_fmpy_simulate_ssp_reads_the_exported_parking_system_as_our_master_does(
     # step: the traces agree to 0.2 % of the peak, against 13 % with the speed misread.
     peak = np.max(np.abs(ours["plant.tau_s"]))
     assert np.max(np.abs(theirs["plant.tau_s"][:n] - ours["plant.tau_s"][:n])) < 2e-3 * peak
+
+
+def test_run_ssp_warns_beyond_the_step_limit_as_run_does(parking_ssp, tmp_path, capsys):
+    coarse = ["--step", "1e-3", "--stop-time", "0.05", "--json", "--quiet"]
+    assert main(["run", "--ssp", str(parking_ssp), *coarse, "--out", str(tmp_path / "ssp")]) == 0
+    ours, err = capsys.readouterr()
+    assert main(["run", "parking", "--controller", "4", *coarse, "--out", str(tmp_path / "scn")]) == 0
+    reference, reference_err = capsys.readouterr()
+    (warning,) = json.loads(ours)["warnings"]
+    assert warning == json.loads(reference)["warnings"][0] and "exceeds the step limit" in warning
+    assert f"eps-cosim: warning: {warning}" in err and err == reference_err
+    fine = run_ssp(parking_ssp, stop_time=0.01, out_dir=tmp_path / "fine", quiet=True)  # its own 1e-4 s
+    assert fine.summary()["warnings"] == []
+    # the SSP's bindings decide: controller 2's cascade makes a limit below the file's step
+    slow = run_ssp(parking_ssp, stop_time=0.01, step=3e-4, out_dir=tmp_path / "c2", quiet=True,
+                   params={"controller": controller_parameters(TABLE_IV[2])})
+    assert len(slow.summary()["warnings"]) == 1
+    assert run_ssp(parking_ssp, stop_time=0.01, step=3e-4, out_dir=tmp_path / "c4",
+                   quiet=True).summary()["warnings"] == []  # controller 4's limit is 5.8e-4 s
