@@ -639,13 +639,16 @@ static int Loop_core(Op *op, double *values, PyObject *const *times)
 
 static PyObject *Loop_advance(Loop *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    long long first, last;
-    if (nargs != 2 || (first = PyLong_AsLongLong(args[0])) == -1 && PyErr_Occurred()
-        || (last = PyLong_AsLongLong(args[1])) == -1 && PyErr_Occurred()) {
-        if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_TypeError, "advance(first, last)");
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "advance(first, last)");
         return NULL;
     }
+    long long first = PyLong_AsLongLong(args[0]);
+    if (first == -1 && PyErr_Occurred())
+        return NULL;
+    long long last = PyLong_AsLongLong(args[1]);
+    if (last == -1 && PyErr_Occurred())
+        return NULL;
     if (first < 0 || last > self->n_steps || last < first) {
         PyErr_SetString(PyExc_ValueError, "advance(first, last): steps out of the run");
         return NULL;
