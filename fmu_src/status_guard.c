@@ -54,6 +54,7 @@
 #include <dlfcn.h>
 #include <errno.h>
 #include <fcntl.h>
+#include <locale.h>
 #include <unistd.h>
 #include <math.h>
 #include <sys/stat.h>
@@ -586,6 +587,21 @@ static void push_time_locked(Instance *instance)
     py.Err_Clear();
 }
 
+/* x as "%.17g" writes it (every double exactly), with '.' whatever the host's locale says. */
+static const char *c_number(double x, char *buf, size_t n)
+{
+    const struct lconv *conventions = localeconv();
+    const char *point = conventions != NULL ? conventions->decimal_point : NULL;
+    char *at;
+    snprintf(buf, n, "%.17g", x);
+    if (point != NULL && point[0] != '\0' && strcmp(point, ".") != 0 && (at = strstr(buf, point)) != NULL) {
+        size_t m = strlen(point);
+        *at = '.';
+        memmove(at + 1, at + m, strlen(at + m) + 1);
+    }
+    return buf;
+}
+
 /* The start of every function on an instance `c`: a failed instance refuses the call. */
 #define ENTER(function)                                                                                    \
     Instance *instance = (Instance *)c;                                                                    \
@@ -879,9 +895,11 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
     if (instance->do_step == NULL) {
         double end = instance->end, tolerance = 1e-9 * (fabs(end) > 1.0 ? fabs(end) : 1.0);
         if (instance->initialized && t < end - tolerance) {
+            char at[40], size[40], last[40];
             report(&instance->host, instance->name,
-                   "fmi2DoStep(t = %.17g, h = %.17g): the communication point goes back from t = %.17g, where "
-                   "the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back", t, h, end);
+                   "fmi2DoStep(t = %s, h = %s): the communication point goes back from t = %s, where "
+                   "the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back",
+                   c_number(t, at, sizeof at), c_number(h, size, sizeof size), c_number(end, last, sizeof last));
             return fmi2Error;
         }
         fmi2Status status = model.fmi2DoStep(instance->inner, t, h, no_set_prior);
@@ -933,10 +951,12 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
     if (messages)
         model.fmi2SetReal(instance->inner, NULL, 0, NULL);
     if (taken < 0) {
+        char at[40], size[40];
         instance->failed_in = "fmi2DoStep";
         report(&instance->host, instance->name,
-               "fmi2DoStep(t = %.17g, h = %.17g) failed: %s; this instance cannot be used any more: "
-               "free it (fmi2FreeInstance) and instantiate a new one", t, h, problem);
+               "fmi2DoStep(t = %s, h = %s) failed: %s; this instance cannot be used any more: "
+               "free it (fmi2FreeInstance) and instantiate a new one", c_number(t, at, sizeof at),
+               c_number(h, size, sizeof size), problem);
         return fmi2Error;
     }
     if (taken)

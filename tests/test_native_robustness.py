@@ -465,3 +465,4 @@ def test_native_fmus_read_and_write_numbers_with_a_point_in_a_host_whose_locale_
     angle, message = done.stdout.strip().splitlines()
     assert float(angle) == pytest.approx(0.25 + 0.5 * 1e-4 / 1.0, rel=1e-6)  # the table read as written
     assert "20.5 rad" in message and "20,5" not in message  # and its numbers written back with a point
+    assert "beyond +-12.5664 rad" in message  # the bound too (printf's %g, then the point put back)

@@ -165,8 +165,9 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
             return 1;
         }
         if (fabs(angle) > MAX_ANGLE) {
-            snprintf(buf, n, "angle_table entry %ld: the angle %s rad is beyond +-%.6g rad (720 deg)", i, y,
-                     MAX_ANGLE);
+            char bound[40];
+            snprintf(buf, n, "angle_table entry %ld: the angle %s rad is beyond +-%s rad (720 deg)", i, y,
+                     eps_g(MAX_ANGLE, 6, bound, sizeof bound));
             return 1;
         }
         if (i > 1 && !(t > last_t)) {
@@ -174,8 +175,10 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
             return 1;
         }
         if (i > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t)) {
-            snprintf(buf, n, "angle_table entry %ld: the angle changes faster than %g rad/s since the entry "
-                     "before (%s rad at %s s, %s rad at %s s)", i, MAX_RATE, v, u, y, x);
+            char rate[40];
+            snprintf(buf, n, "angle_table entry %ld: the angle changes faster than %s rad/s since the entry "
+                     "before (%s rad at %s s, %s rad at %s s)", i, eps_g(MAX_RATE, 6, rate, sizeof rate), v, u,
+                     y, x);
             return 1;
         }
         if (times != NULL) {
@@ -214,12 +217,13 @@ int eps_driver_check(const EpsDriver *c, char *buf, unsigned long n)
             return 1;
     }
     if (kind == EPS_DRIVER_STEP && c->rise_time > 0.0 && fabs(c->amplitude) > MAX_RATE * c->rise_time) {
-        char amplitude[40], rise[40];
+        char amplitude[40], rise[40], rate[40], shortest[40];
         eps_repr(c->amplitude, amplitude, sizeof amplitude);
         eps_repr(c->rise_time, rise, sizeof rise);
-        snprintf(buf, n, "step steer: amplitude %s rad over rise_time %s s rises faster than %g rad/s; "
-                 "make rise_time >= %.3g s (or 0 for an ideal step)", amplitude, rise, MAX_RATE,
-                 fabs(c->amplitude) / MAX_RATE);
+        snprintf(buf, n, "step steer: amplitude %s rad over rise_time %s s rises faster than %s rad/s; "
+                 "make rise_time >= %s s (or 0 for an ideal step)", amplitude, rise,
+                 eps_g(MAX_RATE, 6, rate, sizeof rate),
+                 eps_g(fabs(c->amplitude) / MAX_RATE, 3, shortest, sizeof shortest));
         return 1;
     }
     if (kind == EPS_DRIVER_RAMP) {

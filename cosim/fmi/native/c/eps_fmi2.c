@@ -639,7 +639,7 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSetFMUStatePriorToCurrentPoint)
 {
     Instance *inst = (Instance *)c;
-    char a[40], b[40], d[40];
+    char a[40], b[40], d[40], count[40], size[40];
     double resolution, limit;
     int i;
     (void)noSetFMUStatePriorToCurrentPoint;
@@ -666,14 +666,14 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
         if (EPS_CORE_SAMPLED && h <= limit) {
             real_text(EPS_CORE_NEXT_SAMPLE(&inst->core), d, sizeof d);
             return LOG_ERROR(inst, "doStep(t = %s, h = %s): the next sample is due at t = %s, so this step would "
-                         "take %.3g samples of %g s, more than %.0f; the current time must continue from the "
+                         "take %s samples of %s s, more than %.0f; the current time must continue from the "
                          "previous step (or from a restored state)", a, b, d,
-                         (t + h - EPS_CORE_NEXT_SAMPLE(&inst->core)) / resolution, resolution,
-                         EPS_MAX_INTERNAL_STEPS);
+                         eps_g((t + h - EPS_CORE_NEXT_SAMPLE(&inst->core)) / resolution, 3, count, sizeof count),
+                         eps_g(resolution, 6, size, sizeof size), EPS_MAX_INTERNAL_STEPS);
         }
-        return LOG_ERROR(inst, "doStep(t = %s, h = %s): the step would take %.3g internal steps of %g s, more than "
-                     "%.0f; take shorter communication steps", a, b, h / resolution, resolution,
-                     EPS_MAX_INTERNAL_STEPS);
+        return LOG_ERROR(inst, "doStep(t = %s, h = %s): the step would take %s internal steps of %s s, more than "
+                     "%.0f; take shorter communication steps", a, b, eps_g(h / resolution, 3, count, sizeof count),
+                     eps_g(resolution, 6, size, sizeof size), EPS_MAX_INTERNAL_STEPS);
     }
     if (inst->have_last) {
         double expected = inst->last_t + inst->last_h;

@@ -26,6 +26,13 @@ static void c_point(char *buf)
     memmove(at + 1, at + m, strlen(at + m) + 1);
 }
 
+const char *eps_g(double x, int digits, char *buf, size_t n)
+{
+    snprintf(buf, n, "%.*g", digits, x);
+    c_point(buf);
+    return buf;
+}
+
 int eps_read_c_number(const char *text, double *out)
 {
     char local[160], *stop;

@@ -9,6 +9,9 @@
  * with '.' whatever the host's locale (LC_NUMERIC) says. */
 void eps_repr(double x, char *buf, size_t n);
 
+/* x as printf's "%.<digits>g" writes it, with '.' whatever the locale says; returns buf. */
+const char *eps_g(double x, int digits, char *buf, size_t n);
+
 /* The number that text writes with a '.' decimal point (what strtod reads in the C locale),
  * whatever the host's locale says; 0 when all of text is that number, else 1. */
 int eps_read_c_number(const char *text, double *out);

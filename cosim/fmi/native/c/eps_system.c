@@ -46,8 +46,10 @@ int eps_system_check(const EpsSystem *c, char *buf, unsigned long n)
         used = strlen(buf);
     if (!(BAND_HIGH < 0.5 / c->Ts) && used + 2 < n) {
         eps_repr(c->Ts, ts, sizeof ts);
-        snprintf(buf + used, n - used, "%sTs = %s is too long for tau_s_vib's %g-%g Hz band: it must be < %g s",
-                 used ? "; " : "", ts, BAND_LOW, BAND_HIGH, 0.5 / BAND_HIGH);
+        char low[40], high[40], longest[40];
+        snprintf(buf + used, n - used, "%sTs = %s is too long for tau_s_vib's %s-%s Hz band: it must be < %s s",
+                 used ? "; " : "", ts, eps_g(BAND_LOW, 6, low, sizeof low), eps_g(BAND_HIGH, 6, high, sizeof high),
+                 eps_g(0.5 / BAND_HIGH, 6, longest, sizeof longest));
     }
     return buf[0] != '\0';
 }

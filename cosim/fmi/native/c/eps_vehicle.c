@@ -8,10 +8,11 @@
 
 static int speed_problem(double v, char *buf, unsigned long n)
 {
-    char text[40];
+    char text[40], lowest[40];
     eps_repr(v, text, sizeof text);
-    snprintf(buf, n, "v_car = %s m/s is below %g m/s: the single-track Vehicle's slip angles are undefined at "
-             "standstill; use the tire load (TireLoad) for parking", text, EPS_VEHICLE_MIN_SPEED);
+    snprintf(buf, n, "v_car = %s m/s is below %s m/s: the single-track Vehicle's slip angles are undefined at "
+             "standstill; use the tire load (TireLoad) for parking", text,
+             eps_g(EPS_VEHICLE_MIN_SPEED, 6, lowest, sizeof lowest));
     return 1;
 }
 
