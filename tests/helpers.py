@@ -56,3 +56,26 @@ class Slave:
     def free(self):
         self.fmu.terminate()
         self.fmu.freeInstance()
+
+
+def comma_locale(folder):
+    """``LOCPATH`` for a de_DE.UTF-8 locale (its decimal point a comma) made in ``folder`` by localedef.
+
+    Skips the test where localedef or the de_DE locale source is missing.
+    """
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    import pytest
+
+    localedef = shutil.which("localedef")
+    if localedef is None or not Path("/usr/share/i18n/locales/de_DE").is_file():
+        pytest.skip("no localedef or no de_DE locale source here to make a comma-decimal locale")
+    folder = Path(folder)
+    folder.mkdir(exist_ok=True)
+    made = subprocess.run([localedef, "-i", "de_DE", "-f", "UTF-8", str(folder / "de_DE.UTF-8")],
+                          capture_output=True, text=True)
+    if not (folder / "de_DE.UTF-8").exists():
+        pytest.skip(f"localedef could not make de_DE.UTF-8: {made.stderr.strip()[:200]}")
+    return str(folder)

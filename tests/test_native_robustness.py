@@ -443,24 +443,15 @@ except ComponentError as error:
 
 def test_native_fmus_read_and_write_numbers_with_a_point_in_a_host_whose_locale_writes_a_comma(
         native_fmu_paths, tmp_path):
-    import shutil
+    import os
     import subprocess
     import sys
-    from pathlib import Path
 
-    localedef = shutil.which("localedef")
-    if localedef is None or not Path("/usr/share/i18n/locales/de_DE").is_file():
-        pytest.skip("no localedef or no de_DE locale source here to make a comma-decimal locale")
-    folder = tmp_path / "locales"
-    folder.mkdir()
-    made = subprocess.run([localedef, "-i", "de_DE", "-f", "UTF-8", str(folder / "de_DE.UTF-8")],
-                          capture_output=True, text=True)
-    if not (folder / "de_DE.UTF-8").exists():
-        pytest.skip(f"localedef could not make de_DE.UTF-8: {made.stderr.strip()[:200]}")
-    import os
+    from helpers import comma_locale
 
+    locales = comma_locale(tmp_path / "locales")
     done = subprocess.run([sys.executable, "-c", _LOCALE_HOST, str(native_fmu_paths["driver"])],
-                          capture_output=True, text=True, env={**os.environ, "LOCPATH": str(folder)})
+                          capture_output=True, text=True, env={**os.environ, "LOCPATH": locales})
     assert done.returncode == 0, done.stderr
     angle, message = done.stdout.strip().splitlines()
     assert float(angle) == pytest.approx(0.25 + 0.5 * 1e-4 / 1.0, rel=1e-6)  # the table read as written

@@ -498,16 +498,9 @@ def test_a_ctrl_c_while_the_writer_finishes_still_writes_every_row_then_goes_on(
 
 
 def test_the_c_row_formatter_writes_a_point_in_a_process_whose_locale_writes_a_comma(tmp_path):
-    import shutil
+    from helpers import comma_locale
 
-    localedef = shutil.which("localedef")
-    if localedef is None or not Path("/usr/share/i18n/locales/de_DE").is_file():
-        pytest.skip("no localedef or no de_DE locale source here to make a comma-decimal locale")
-    folder = tmp_path / "locales"
-    folder.mkdir()
-    subprocess.run([localedef, "-i", "de_DE", "-f", "UTF-8", str(folder / "de_DE.UTF-8")], capture_output=True)
-    if not (folder / "de_DE.UTF-8").exists():
-        pytest.skip("localedef could not make de_DE.UTF-8 here")
+    locales = comma_locale(tmp_path / "locales")
     code = ("import locale; from array import array; from cosim.fmi.fmi_stage import row_formatter\n"
             "fmt = row_formatter()\n"
             "locale.setlocale(locale.LC_ALL, 'de_DE.UTF-8')\n"
@@ -515,6 +508,6 @@ def test_the_c_row_formatter_writes_a_point_in_a_process_whose_locale_writes_a_c
             "values = array('d', [0.5, -1.25e-7, 3.0, float('nan')])\n"
             "print(fmt(values, 2).decode(), end='')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env={**os.environ, "LOCPATH": str(folder)})
+                          env={**os.environ, "LOCPATH": locales})
     assert done.returncode == 0, done.stderr
     assert done.stdout == "%.17g,%.17g\n%.17g,nan\n" % (0.5, -1.25e-7, 3.0)  # Python's text, with points
