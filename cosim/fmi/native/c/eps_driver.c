@@ -156,10 +156,14 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
         comma = strchr(b, ',');
         parse_number(b, comma, &t);
         parse_number(comma + 1, e, &angle);
-        eps_repr(t, x, sizeof x);
-        eps_repr(angle, y, sizeof y);
-        eps_repr(last_t, u, sizeof u);
-        eps_repr(last_angle, v, sizeof v);
+        if (t - t != 0.0 || angle - angle != 0.0 || fabs(angle) > MAX_ANGLE || (i > 1 && !(t > last_t))
+            || (i > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t))) {
+            /* the numbers of a message, written only when one is needed */
+            eps_repr(t, x, sizeof x);
+            eps_repr(angle, y, sizeof y);
+            eps_repr(last_t, u, sizeof u);
+            eps_repr(last_angle, v, sizeof v);
+        }
         if (t - t != 0.0 || angle - angle != 0.0) {
             snprintf(buf, n, "angle_table entry %ld (%s, %s) is not finite", i, x, y);
             return 1;

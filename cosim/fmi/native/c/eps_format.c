@@ -36,8 +36,15 @@ const char *eps_g(double x, int digits, char *buf, size_t n)
 int eps_read_c_number(const char *text, double *out)
 {
     char local[160], *stop;
-    const char *point = decimal_point(), *p;
-    size_t m = strlen(point), used = 0;
+    const char *point, *p;
+    size_t m, used = 0;
+    /* The C locale's reading, when the host's takes the whole text (it does unless the text has a
+     * '.' that the host's locale does not take for its point); localeconv only otherwise. */
+    *out = strtod(text, &stop);
+    if (text[0] != '\0' && *stop == '\0')
+        return 0;
+    point = decimal_point();
+    m = strlen(point);
     for (p = text; *p != '\0'; p++) {
         const char *piece = *p == '.' ? point : p;
         size_t k = *p == '.' ? m : 1;
