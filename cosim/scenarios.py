@@ -809,6 +809,7 @@ def write_outputs(result, title, plot=True, figures=None):
     files, run = result.files, result.run
     if not files:
         return
+    interrupted = False
     instance = next((i for i in ("plant", "system")
                      if run.preview is not None and f"{i}.tau_s" in run.preview.dtype.names), None)
     if plot and "plot" in files and instance is not None and len(run.preview) > 1 and _can_plot():
@@ -828,6 +829,9 @@ def write_outputs(result, title, plot=True, figures=None):
         except OSError as error:
             result.output_error = f"cannot write {_final(files, 'plot')}: {error.strerror or error}"
             files.pop("plot", None)
+        except KeyboardInterrupt:  # Ctrl-C while the figure is drawn: the results go into place without it
+            interrupted = True
+            _drop(files, "plot")
     else:
         files.pop("plot", None)
     try:
@@ -842,6 +846,18 @@ def write_outputs(result, title, plot=True, figures=None):
         files.commit()
         if run.csv_path is not None:
             run.csv_path = files["result"]  # where the rows are now, for run.data
+    if interrupted:
+        raise KeyboardInterrupt
+
+
+def _drop(files, key):
+    """Leave file ``key`` out of the results, and remove what was begun of it."""
+    path = files.pop(key, None)
+    if path is not None:
+        try:
+            Path(path).unlink()
+        except OSError:
+            pass
 
 
 def _final(files, key):

@@ -1,7 +1,9 @@
 """The figure process: the same figures as in-process, drawn here when the child cannot, no child left."""
 
+import json
 import os
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -126,3 +128,20 @@ def test_a_sweep_draws_its_plots_in_the_child_the_same_as_here(tmp_path, monkeyp
     for name in ("hist_pm", "hist_gm", "hist_hinf"):
         assert (tmp_path / "child" / f"{name}.png").read_bytes() == (tmp_path / "here" / f"{name}.png").read_bytes()
     assert "hist_pm.png" in capsys.readouterr().out
+
+
+def test_a_ctrl_c_while_the_figure_is_drawn_keeps_the_other_results_in_place(tmp_path, monkeypatch, capsys):
+    class Interrupted:
+        def draw(self, module, name, preview, path, *rest):
+            Path(path).write_bytes(b"\x89PNG begun")  # nothing of it may stay
+            raise KeyboardInterrupt
+
+        def discard(self):
+            pass
+
+    monkeypatch.setattr(figure_worker, "start", Interrupted)
+    out = tmp_path / "o"
+    assert main(["run", "parking", "--cores", "--stop-time", "0.05", "--quiet", "--out", str(out)]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]  # no half PNG, no .partial-*
+    assert json.loads((out / "summary.json").read_text())["plot"] is None
