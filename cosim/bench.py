@@ -205,28 +205,15 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
         master = build_master(scenario, parameters, fmu_paths=fmu_paths)
         master.run(stop_time, step)
 
-    def with_environment(variable, value, function):
-        def run():
-            previous = os.environ.get(variable)
-            os.environ[variable] = value
-            try:
-                return function()
-            finally:
-                if previous is None:
-                    del os.environ[variable]
-                else:
-                    os.environ[variable] = previous
-        return run
-
     from .fmi import fmi_stage
 
     results["fmu_calls_through"] = fmi_stage.status()
     cosim = timed(lambda: run_scenario("parking", controller=4, stop_time=stop_time, step=step, fmu_paths=fmu_paths))
     measurements = {
         "cosim": cosim,
-        "cosim_python_loop": with_environment("EPS_COSIM_C_LOOP", "0", cosim),
+        "cosim_python_loop": _with_environment("EPS_COSIM_C_LOOP", "0", cosim),
         "master_no_recording": timed(bare_master),
-        "master_ctypes": with_environment("EPS_COSIM_C_STAGE", "0", timed(bare_master)),
+        "master_ctypes": _with_environment("EPS_COSIM_C_STAGE", "0", timed(bare_master)),
         "direct_fmi": lambda: _direct_fmi_loop(fmu_paths, stop_time, step),
         "direct_fmi_ctypes": lambda: _direct_fmi_loop(fmu_paths, stop_time, step, through_c=False),
         "core_steps_tire_driver": lambda: _core_steps_only(stop_time, step),
@@ -244,6 +231,21 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
     if libcosim:
         results["libcosim"] = _libcosim_time(fmu_paths, stop_time, step, max(1, repeat // 2))
     return results
+
+
+def _with_environment(variable, value, function):
+    """``function`` made to run with the environment variable ``variable`` set to ``value``, then put back."""
+    def run():
+        previous = os.environ.get(variable)
+        os.environ[variable] = value
+        try:
+            return function()
+        finally:
+            if previous is None:
+                del os.environ[variable]
+            else:
+                os.environ[variable] = previous
+    return run
 
 
 def _native_measurements(fmu_paths, stop_time, step, timed):
@@ -265,18 +267,10 @@ def _native_measurements(fmu_paths, stop_time, step, timed):
     def co_simulation(paths, c_loop=True):
         def run():
             master = build_master(scenario, parameters, fmus=every, fmu_paths=paths)
-            previous = os.environ.get("EPS_COSIM_C_LOOP")
-            os.environ["EPS_COSIM_C_LOOP"] = "1" if c_loop else "0"
-            try:
-                start = time.perf_counter()
-                master.run(stop_time, step, record=DEFAULT_RECORD, limits={"plant.tau_s": DIVERGENCE_LIMIT})
-                return time.perf_counter() - start
-            finally:
-                if previous is None:
-                    del os.environ["EPS_COSIM_C_LOOP"]
-                else:
-                    os.environ["EPS_COSIM_C_LOOP"] = previous
-        return run
+            start = time.perf_counter()
+            master.run(stop_time, step, record=DEFAULT_RECORD, limits={"plant.tau_s": DIVERGENCE_LIMIT})
+            return time.perf_counter() - start
+        return _with_environment("EPS_COSIM_C_LOOP", "1" if c_loop else "0", run)
 
     co_simulation(native_paths)()  # warm: build, extraction, the C loop's library
     run_plain("parking", controller=4, stop_time=0.01, step=step)
@@ -300,13 +294,13 @@ def _libcosim_time(fmu_paths, stop_time, step, repeat):
     import tempfile
     from pathlib import Path
 
-    folder = Path(tempfile.mkdtemp(prefix="eps_bench_"))
-    path = folder / "parking.ssp"
-    try:
-        export(path, scenario="parking", controller=4)
-        return _median_time(lambda: run(path, step=step, stop_time=stop_time, record=["plant.tau_s"]), repeat)
-    except Exception as error:  # a missing libcosimpy is a gap in the report, not a crash
-        return f"unavailable: {type(error).__name__}: {error}"
+    with tempfile.TemporaryDirectory(prefix="eps_bench_") as folder:
+        path = Path(folder) / "parking.ssp"
+        try:
+            export(path, scenario="parking", controller=4)
+            return _median_time(lambda: run(path, step=step, stop_time=stop_time, record=["plant.tau_s"]), repeat)
+        except Exception as error:  # a missing libcosimpy is a gap in the report, not a crash
+            return f"unavailable: {type(error).__name__}: {error}"
 
 
 def report(results):

@@ -7,7 +7,11 @@ from cosim.cli import main
 
 
 def test_bench_measures_every_way_and_reports_the_targets():
+    import tempfile
+    from pathlib import Path
+
     results = measure(repeat=1, stop_time=0.02, libcosim=True)
+    assert not list(Path(tempfile.gettempdir()).glob("eps_bench_*"))  # the exported SSP's folder is gone
     for name in ("cosim", "cosim_python_loop", "master_no_recording", "master_ctypes", "direct_fmi",
                  "direct_fmi_ctypes", "core_steps_tire_driver", "monolithic"):
         assert results[name] > 0.0, name
