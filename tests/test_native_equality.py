@@ -105,6 +105,39 @@ def _set(fmu, refs, spec, name, value):
         fmu.setString([refs[name]], [value])
 
 
+def _through_a_restore(fmu, refs, core, spec, input_names, inputs, times, steps):
+    """The FMU and its core driven with the same inputs, step ``k`` from ``times[k]`` over ``steps[k]``.
+
+    The FMU's state is saved halfway; after the second half it is restored and
+    the second half run again.  Returns ``(fmu rows, core rows, rows again)``,
+    a row being every output.
+    """
+    in_refs = [refs[name] for name in input_names]
+    out_refs = [refs[v.name] for v in spec.outputs]
+
+    def run(first, last):
+        got = []
+        for k in range(first, last):
+            fmu.setReal(in_refs, list(inputs[k]))
+            fmu.doStep(times[k], steps[k])
+            got.append(list(fmu.getReal(out_refs)))
+        return got
+
+    expected = []
+    for k, row in enumerate(inputs):
+        for name, value in zip(input_names, row):
+            setattr(core, name, value)
+        core.step(times[k], steps[k])
+        expected.append([getattr(core, v.name) for v in spec.outputs])
+    half = len(inputs) // 2
+    first = run(0, half)
+    state = fmu.getFMUstate()
+    second = run(half, len(inputs))
+    fmu.setFMUstate(state)
+    fmu.freeFMUstate(state)
+    return first + second, expected, run(half, len(inputs))
+
+
 INPUT_RANGE = {"plant": 5.0, "controller": 6.0, "tire": 1.5, "driver": 1.0}
 
 
@@ -230,30 +263,12 @@ def test_native_driver_manoeuvres_equal_the_core_through_a_restore(native_fmu_pa
             _set(fmu, refs, spec, key, value)
         fmu.exitInitializationMode()
         assert list(fmu.getReal(outputs)) == [core.tau_h, core.theta_ref]
-
-        def run(first, last):
-            got = []
-            for k in range(first, last):
-                fmu.setReal([refs["theta_1"], refs["omega_1"]], list(inputs[k]))
-                fmu.doStep(k * h, h)
-                got.append(list(fmu.getReal(outputs)))
-            return got
-
-        expected = []
-        for k, (theta, omega) in enumerate(inputs):
-            core.theta_1, core.omega_1 = theta, omega
-            core.step(k * h, h)
-            expected.append([core.tau_h, core.theta_ref])
-        first = run(0, 250)
-        state = fmu.getFMUstate()
-        second = run(250, 500)
-        fmu.setFMUstate(state)
-        fmu.freeFMUstate(state)
-        again = run(250, 500)
+        got, expected, again = _through_a_restore(fmu, refs, core, spec, ("theta_1", "omega_1"), inputs,
+                                                  [k * h for k in range(len(inputs))], [h] * len(inputs))
     finally:
         fmu.terminate()
         fmu.freeInstance()
-    assert first + second == expected
+    assert got == expected
     assert again == expected[250:]
     assert len({row[1] for row in expected}) >= 2  # the command moves
 
@@ -276,39 +291,19 @@ def test_native_eps_system_with_irregular_steps_equals_the_core_through_a_restor
     rng = random.Random(11)
     steps = [rng.choice([5e-5, 1.3e-4, 2e-4, 7.7e-4, 1e-3]) for _ in range(300)]
     inputs = [(rng.uniform(-3, 3), rng.uniform(-5, 5), rng.uniform(0, 20)) for _ in steps]
-    outputs = [refs[v.name] for v in spec.outputs]
     try:
         fmu.setupExperiment(startTime=0.0)
         fmu.enterInitializationMode()
         for key, value in params.items():
             _set(fmu, refs, spec, key, value)
         fmu.exitInitializationMode()
-
-        def run(first, last):
-            got, t = [], sum(steps[:first])
-            for k in range(first, last):
-                fmu.setReal([refs["tau_h"], refs["tau_l"], refs["v_car"]], list(inputs[k]))
-                fmu.doStep(t, steps[k])
-                t += steps[k]
-                got.append(list(fmu.getReal(outputs)))
-            return got
-
-        expected, t = [], 0.0
-        for k, (tau_h, tau_l, v_car) in enumerate(inputs):
-            core.tau_h, core.tau_l, core.v_car = tau_h, tau_l, v_car
-            core.step(t, steps[k])
-            t += steps[k]
-            expected.append([getattr(core, v.name) for v in spec.outputs])
-        first = run(0, 150)
-        state = fmu.getFMUstate()
-        second = run(150, 300)
-        fmu.setFMUstate(state)
-        fmu.freeFMUstate(state)
-        again = run(150, 300)
+        times = [sum(steps[:k]) for k in range(len(steps))]  # the times a master adding up its steps takes
+        got, expected, again = _through_a_restore(fmu, refs, core, spec, ("tau_h", "tau_l", "v_car"), inputs,
+                                                  times, steps)
     finally:
         fmu.terminate()
         fmu.freeInstance()
-    assert first + second == expected
+    assert got == expected
     assert again == expected[150:]
     assert expected[-1][spec.outputs.index(spec["tau_s_vib"])] > 0.0
 
@@ -338,26 +333,8 @@ def test_native_vehicle_through_a_restore_and_refusing_standstill(native_fmu_pat
         fmu.setReal([refs["v_car"]], [12.0])
         fmu.exitInitializationMode()
         assert list(fmu.getReal(outputs)) == [getattr(core, v.name) for v in spec.outputs]
-
-        def run(first, last):
-            got = []
-            for k in range(first, last):
-                fmu.setReal([refs["theta_2"], refs["v_car"]], list(inputs[k]))
-                fmu.doStep(k * h, h)
-                got.append(list(fmu.getReal(outputs)))
-            return got
-
-        expected = []
-        for k, (theta, v) in enumerate(inputs):
-            core.theta_2, core.v_car = theta, v
-            core.step(k * h, h)
-            expected.append([getattr(core, v.name) for v in spec.outputs])
-        first = run(0, 100)
-        state = fmu.getFMUstate()
-        second = run(100, 200)
-        fmu.setFMUstate(state)
-        fmu.freeFMUstate(state)
-        again = run(100, 200)
+        got, expected, again = _through_a_restore(fmu, refs, core, spec, ("theta_2", "v_car"), inputs,
+                                                  [k * h for k in range(len(inputs))], [h] * len(inputs))
         fmu.setReal([refs["v_car"]], [0.5])
         status = fmu.dll.fmi2DoStep(fmu.component, 200 * h, h, 1)
         assert status == 3
@@ -365,5 +342,5 @@ def test_native_vehicle_through_a_restore_and_refusing_standstill(native_fmu_pat
     finally:
         fmu.terminate()
         fmu.freeInstance()
-    assert first + second == expected
+    assert got == expected
     assert again == expected[100:]
