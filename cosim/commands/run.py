@@ -95,18 +95,14 @@ def run(args):
 
 def _run(args):
     # The figure's process first: it imports matplotlib while this one loads the FMUs and runs.
-    figures = None if args.no_plot or args.ssp is not None else _start_figures()
+    from ..figure_worker import start
+
+    figures = None if args.no_plot or args.ssp is not None else start()
     try:
         return _checked_run(args, figures)
     finally:
         if figures is not None:
             figures.discard()
-
-
-def _start_figures():
-    from ..figure_worker import start
-
-    return start()
 
 
 def _checked_run(args, figures):
