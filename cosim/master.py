@@ -1109,7 +1109,7 @@ class Master:
         from .fmi import fmi_stage
 
         helper = fmi_stage.load()
-        if helper is None or not hasattr(helper, "Loop"):
+        if helper is None:
             return None
         loop = helper.Loop(values=values, ops=[code.c_op for code in codes], start_time=float(start_time),
                            stop_time=float(stop_time), step=float(step), n_steps=n_steps, every=every,

@@ -133,13 +133,10 @@ def row_formatter():
     if module is None:
         return None
     if module not in _formatter:
-        found = getattr(module, "format_rows", None)
-        if found is not None:
-            from array import array
+        from array import array
 
-            values = array("d", _CHECKED_VALUES)
-            expected = ",".join("%.17g" % x for x in _CHECKED_VALUES) + "\n"
-            if found(values, len(values)) != expected.encode():
-                found = None
-        _formatter[module] = found
+        values = array("d", _CHECKED_VALUES)
+        expected = ",".join("%.17g" % x for x in _CHECKED_VALUES) + "\n"
+        same = module.format_rows(values, len(values)) == expected.encode()
+        _formatter[module] = module.format_rows if same else None
     return _formatter[module]
