@@ -11,7 +11,7 @@ which it is.  The map mirrors the components step for step:
   ``tau_h, tau_a_ref, tau_l`` held: ``x' = Phi x + Gamma u`` with ``[[Phi,
   Gamma], [0, I]] = expm([[A, B], [0, 0]] h)`` (:func:`_expm`, equal to
   scipy.linalg.expm to rounding; numpy alone, so that a run's step check does
-  not import scipy.linalg, about 0.16 s of a 0.6 s process).  The
+  not import scipy.linalg, a large part of a run's start; see docs/performance.md).  The
   Coulomb friction ``F_c tanh(omega_2/omega_eps)`` is left out, as in the
   continuous analysis (:mod:`cosim.analysis`): its slope in sliding,
   ``|omega_2| >> omega_eps``, is zero (at ``omega_2 = 0`` it is a very large
@@ -206,10 +206,10 @@ def _expm(a):
     norm = float(np.max(np.abs(a).sum(axis=-2))) if a.size else 0.0
     if not math.isfinite(norm):
         raise ValueError("the plant matrix is not finite")
-    squarings = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    squarings = math.ceil(math.log2(norm / 0.5)) if norm > 0.5 else 0
     x = a / 2.0 ** squarings
     eye = np.broadcast_to(np.eye(a.shape[-1]), a.shape)
-    result = eye.copy()
+    result = eye
     for k in range(18, 0, -1):  # Horner: I + x/1 (I + x/2 (I + ... (I + x/18)))
         result = eye + (x @ result) / k
     for _ in range(squarings):
