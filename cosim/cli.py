@@ -16,7 +16,7 @@ import sys
 
 from .cliargs import UsageError
 
-__all__ = ["main", "COMMANDS"]
+__all__ = ["main", "entry", "COMMANDS"]
 
 #: Subcommand -> module under cosim.commands, in the order --help lists them.
 COMMANDS = {
@@ -85,5 +85,35 @@ def main(argv=None):
         return 1
 
 
+def entry():
+    """The ``eps-cosim`` program (and ``python -m cosim``): :func:`main`, then a quick exit.
+
+    When the command is done, its files are written and closed and its
+    messages printed; what is left of a normal interpreter exit is freeing
+    every object and module one by one, a noticeable part of a short run
+    (see docs/performance.md).  So the program flushes its output, runs the
+    ``atexit`` handlers (temporary folders, worker pools) and ends with
+    ``os._exit``, as mypy does.  A non-daemon thread still running keeps the
+    normal exit (which waits for it); ``main`` itself, called from Python, never exits.
+    """
+    _exit(main())
+
+
+def _exit(status):
+    import atexit
+    import threading
+
+    running = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
+    if running or not hasattr(atexit, "_run_exitfuncs"):
+        sys.exit(status)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed, or its reader went away: nothing more can be said
+            pass
+    os._exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

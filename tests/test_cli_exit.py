@@ -1,0 +1,58 @@
+"""The program's quick exit (cosim.cli.entry): all output and atexit work done, the status kept."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+from cosim.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# A process as the console script runs it, with an atexit handler and, on request, a late thread.
+_PROGRAM = r"""
+import atexit, sys, threading, time
+atexit.register(lambda: print("atexit handler ran", file=sys.stderr))
+if sys.argv[1] == "thread":
+    def late():
+        time.sleep(0.3)
+        print("thread finished", file=sys.stderr)
+    threading.Thread(target=late).start()
+sys.argv = ["eps-cosim"] + sys.argv[2:]
+from cosim.cli import entry
+entry()
+print("never printed")
+"""
+
+
+def _program(*argv):
+    return subprocess.run([sys.executable, "-c", _PROGRAM, *argv], capture_output=True, text=True, cwd=ROOT,
+                          timeout=120)
+
+
+def test_the_program_prints_everything_and_runs_atexit_handlers_before_its_quick_exit(capsys):
+    main(["scenarios"])
+    expected = capsys.readouterr().out
+    done = _program("-", "scenarios")
+    assert done.returncode == 0
+    assert done.stdout == expected  # every byte, through a pipe (block-buffered)
+    assert done.stderr == "atexit handler ran\n"
+
+
+def test_the_quick_exit_keeps_the_exit_status_and_the_error_line():
+    done = _program("-", "run", "no-such-scenario")
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.startswith("eps-cosim: error:") and "no-such-scenario" in done.stderr
+    assert done.stderr.endswith("atexit handler ran\n")
+
+
+def test_a_thread_still_running_is_waited_for_as_by_a_normal_exit():
+    done = _program("thread", "scenarios")
+    assert done.returncode == 0
+    assert "thread finished" in done.stderr and "atexit handler ran" in done.stderr
+    assert "never printed" not in done.stdout
+
+
+def test_python_m_cosim_exits_the_same_way():
+    done = subprocess.run([sys.executable, "-m", "cosim", "run", "no-such-scenario"], capture_output=True,
+                          text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 2 and done.stderr.startswith("eps-cosim: error:")
