@@ -3,10 +3,11 @@
 Importing matplotlib costs a command about a quarter of a second, and drawing
 its first figure another tenth; a 4 s parking run takes about half a second
 without its figure.  A :class:`FigureWorker` starts a child interpreter at
-once, which imports matplotlib and draws a small figure off-screen (fonts,
-text layout) on the machine's other core while this process loads the FMUs
-and runs; when the results are in, :meth:`FigureWorker.draw` hands it the
-data, and what is left on the way is the drawing itself.
+once, which imports matplotlib and makes the figure to come with stand-in
+data (axes, ticks, labels, fonts: :func:`cosim.plots.prepare_run`), or a
+small one, on the machine's other core while this process loads the FMUs and
+runs; when the results are in, :meth:`FigureWorker.draw` hands it the data,
+and what is left on the way is putting them in and writing the PNG.
 
 The figures are the same: the child calls the same plotting function
 (:func:`cosim.plots.plot_run`, ...) with the same arguments, pickled over a
@@ -19,6 +20,7 @@ outlives its parent's run.
 ``EPS_COSIM_FIGURE_PROCESS=0`` draws every figure in-process.
 """
 
+import json
 import os
 import pickle
 import struct
@@ -42,21 +44,27 @@ header = struct.Struct("<Q")
 source, sink = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")
 sys.stdout = sys.stderr  # nothing a library prints may enter the replies
 try:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    figure = Figure(figsize=(2, 1))
-    axis = figure.add_subplot()
-    axis.plot([0.0, 1.0], [0.0, 1.0], label="warm")
-    axis.set_title("warm")
-    axis.legend()
-    FigureCanvasAgg(figure).draw()
-    del figure, axis
+    if len(sys.argv) > 1:  # the figure to come, made ahead with stand-in data
+        import importlib, json
+        module, name, args = json.loads(sys.argv[1])
+        getattr(importlib.import_module(module), name)(*args)
+    else:  # some figure: fonts and text layout
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        figure = Figure(figsize=(2, 1))
+        axis = figure.add_subplot()
+        axis.plot([0.0, 1.0], [0.0, 1.0], label="warm")
+        axis.set_title("warm")
+        axis.legend()
+        FigureCanvasAgg(figure).draw()
+        del figure, axis
 except Exception:
     pass  # the first job reports the problem
 def read(n):
     data = source.read(n)
-    if len(data) < n:
-        sys.exit(0)
+    if len(data) < n:  # closed by the parent: done, with nothing of this process to tidy away
+        sink.close()
+        os._exit(0)
     return data
 while True:
     (size,) = header.unpack(read(header.size))
@@ -77,17 +85,22 @@ while True:
 class FigureWorker:
     """A child Python process that draws figures (see the module's description).
 
-    Use as a context manager, or call :meth:`close`.
+    ``prepare``, ``(module, name, args)`` of JSON values, is what the child
+    calls first, while this process goes on: e.g. ``("cosim.plots",
+    "prepare_run", ["plant"])`` makes the figure a run will draw ahead
+    (:func:`cosim.plots.prepare_run`).  Without it the child warms up on a
+    small figure of its own.  Use as a context manager, or call :meth:`close`.
     """
 
-    def __init__(self):
+    def __init__(self, prepare=None):
         package_root = str(Path(__file__).resolve().parent.parent)
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([package_root] + [p for p in [env.get("PYTHONPATH")] if p])
         # A session of its own: a Ctrl-C in the terminal reaches this process, which decides.
         detached = ({"creationflags": subprocess.CREATE_NEW_PROCESS_GROUP} if sys.platform == "win32"
                     else {"start_new_session": True})
-        self.process = subprocess.Popen([sys.executable, "-c", _CHILD], stdin=subprocess.PIPE,
+        argv = [sys.executable, "-c", _CHILD] + ([json.dumps(list(prepare))] if prepare else [])
+        self.process = subprocess.Popen(argv, stdin=subprocess.PIPE,
                                         stdout=subprocess.PIPE, env=env, close_fds=True, **detached)
         self.broken = False
 
@@ -159,8 +172,9 @@ class FigureWorker:
         return False
 
 
-def start():
-    """A :class:`FigureWorker`, or None: no matplotlib, ``EPS_COSIM_FIGURE_PROCESS=0``, or no child could start."""
+def start(prepare=None):
+    """A :class:`FigureWorker` (given ``prepare``), or None: no matplotlib,
+    ``EPS_COSIM_FIGURE_PROCESS=0``, or no child could start."""
     if os.environ.get("EPS_COSIM_FIGURE_PROCESS", "1").strip() == "0":
         return None
     import importlib.util
@@ -168,6 +182,6 @@ def start():
     if importlib.util.find_spec("matplotlib") is None:
         return None
     try:
-        return FigureWorker()
+        return FigureWorker(prepare)
     except OSError:
         return None

@@ -2,7 +2,10 @@
 
 import numpy as np
 
-__all__ = ["plot_run"]
+__all__ = ["plot_run", "prepare_run"]
+
+# Figures made ahead by prepare_run (in the figure process, while the run goes on), each used once.
+_PREPARED = {}
 
 
 def plot_run(data, path, title, instance="plant"):
@@ -13,29 +16,72 @@ def plot_run(data, path, title, instance="plant"):
     ``driver.theta_ref`` when recorded: a run's
     :attr:`~cosim.master.RunResult.preview` (its min/max envelope, as many
     points as the figure shows) or its rows.  Drawn with matplotlib's Agg
-    canvas directly (no pyplot, no GUI backend).
+    canvas directly (no pyplot, no GUI backend); with a figure of this shape
+    made ahead by :func:`prepare_run` when there is one, else from scratch
+    (the PNG is the same).
     """
+    names = data.dtype.names
+    shape = (instance, "driver.theta_ref" in names, f"{instance}.theta_1" in names)
+    figure, axes, lines = _PREPARED.pop(shape, None) or _run_figure(*shape)
+    _fill(axes, lines, data, title, instance)
+    figure.savefig(path, dpi=110)
+    return path
+
+
+def prepare_run(instance="plant"):
+    """Make and draw, with stand-in data, the figure :func:`plot_run` will draw for ``instance``.
+
+    What costs most in drawing a figure the first time is the same for any
+    data: its axes, ticks, labels and fonts.  The figure process calls this
+    while the run goes on, so that :func:`plot_run` has only the data to put in.
+    """
+    import numpy as np
+
+    shape = (instance, True, True)
+    figure, axes, lines = _run_figure(*shape)
+    stand_in = np.zeros(400, dtype=[("time", "f8"), (f"{instance}.tau_s", "f8"), (f"{instance}.theta_1", "f8"),
+                                    ("driver.theta_ref", "f8")])
+    stand_in["time"] = np.linspace(0.0, 4.0, len(stand_in))
+    stand_in[f"{instance}.tau_s"] = 5.0 * np.sin(np.pi * stand_in["time"])
+    stand_in[f"{instance}.theta_1"] = stand_in["driver.theta_ref"] = 2.1 * np.sin(np.pi * stand_in["time"])
+    _fill(axes, lines, stand_in, "stand-in", instance)
+    figure.canvas.draw()
+    _PREPARED[shape] = figure, axes, lines
+
+
+def _run_figure(instance, command, wheel):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    names = data.dtype.names
     figure = Figure(figsize=(8, 5.5))
     FigureCanvasAgg(figure)
     torque, angle = figure.subplots(2, 1, sharex=True)
-    torque.plot(data["time"], data[f"{instance}.tau_s"], lw=0.8, color="tab:blue")
+    lines = {"tau_s": torque.plot([], [], lw=0.8, color="tab:blue")[0]}
     torque.set_ylabel("torque sensor tau_s [N.m]")
     torque.grid(True, alpha=0.4)
-    torque.set_title(title)
-    if "driver.theta_ref" in names:
-        angle.plot(data["time"], np.degrees(data["driver.theta_ref"]), lw=0.8, ls="--", color="gray",
-                   label="command")
-    if f"{instance}.theta_1" in names:
-        angle.plot(data["time"], np.degrees(data[f"{instance}.theta_1"]), lw=0.9, color="tab:red",
-                   label="steering wheel")
+    if command:
+        lines["command"] = angle.plot([], [], lw=0.8, ls="--", color="gray", label="command")[0]
+    if wheel:
+        lines["wheel"] = angle.plot([], [], lw=0.9, color="tab:red", label="steering wheel")[0]
     angle.set_ylabel("steering angle [deg]")
     angle.set_xlabel("time [s]")
     angle.grid(True, alpha=0.4)
-    angle.legend(loc="upper right", fontsize="small")
+    if command or wheel:
+        angle.legend(loc="upper right", fontsize="small")
     figure.subplots_adjust(left=0.1, right=0.97, bottom=0.09, top=0.94, hspace=0.12)  # as tight_layout placed them, without measuring every label first
-    figure.savefig(path, dpi=110)
-    return path
+    return figure, (torque, angle), lines
+
+
+def _fill(axes, lines, data, title, instance):
+    import numpy as np
+
+    time = data["time"]
+    lines["tau_s"].set_data(time, data[f"{instance}.tau_s"])
+    if "command" in lines:
+        lines["command"].set_data(time, np.degrees(data["driver.theta_ref"]))
+    if "wheel" in lines:
+        lines["wheel"].set_data(time, np.degrees(data[f"{instance}.theta_1"]))
+    axes[0].set_title(title)
+    for axis in axes:
+        axis.relim()
+        axis.autoscale_view()

@@ -36,6 +36,46 @@ def test_the_figure_process_draws_the_same_png_as_this_process(tmp_path):
     assert there.read_bytes() == here.read_bytes()
 
 
+def _shaped(instance="plant", command=True, wheel=True, scale=1.0, n=500):
+    fields = [("time", "f8"), (f"{instance}.tau_s", "f8")]
+    fields += [(f"{instance}.theta_1", "f8")] if wheel else []
+    fields += [("driver.theta_ref", "f8")] if command else []
+    data = np.zeros(n, dtype=fields)
+    data["time"] = np.linspace(0.0, 1.0, n)
+    data[f"{instance}.tau_s"] = scale * np.sin(40.0 * data["time"])
+    if wheel:
+        data[f"{instance}.theta_1"] = 0.3 * scale * data["time"]
+    if command:
+        data["driver.theta_ref"] = 0.3 * data["time"]
+    return data
+
+
+@pytest.mark.parametrize("instance, data", [
+    ("plant", _shaped()), ("system", _shaped("system")), ("plant", _shaped(scale=1e7)),  # an offset text
+    ("plant", _shaped(scale=1e-6)), ("plant", _shaped(n=2)), ("plant", _shaped(command=False)),
+    ("plant", _shaped(wheel=False, command=False))], ids=["plant", "system", "huge", "tiny", "two-points",
+                                                          "no-command", "torque-only"])
+def test_a_figure_made_ahead_draws_the_same_png_as_one_made_from_scratch(tmp_path, instance, data):
+    import cosim.plots as plots
+
+    plot_run(data, tmp_path / "scratch.png", "a title", instance)
+    plots.prepare_run(instance)
+    plot_run(data, tmp_path / "ahead.png", "a title", instance)
+    shape = (instance, "driver.theta_ref" in data.dtype.names, f"{instance}.theta_1" in data.dtype.names)
+    assert ((instance, True, True) in plots._PREPARED) == (shape != (instance, True, True))  # used once, if it fits
+    plots._PREPARED.clear()
+    assert (tmp_path / "ahead.png").read_bytes() == (tmp_path / "scratch.png").read_bytes()
+
+
+def test_the_figure_process_makes_the_run_figure_ahead_and_draws_the_same_png(tmp_path):
+    here, there = tmp_path / "here.png", tmp_path / "there.png"
+    plot_run(_preview(), here, "a title")
+    with FigureWorker(("cosim.plots", "prepare_run", ["plant"])) as worker:
+        assert worker.draw("cosim.plots", "plot_run", _preview(), there, "a title") == there
+        assert not worker.broken
+    assert there.read_bytes() == here.read_bytes()
+
+
 def test_a_file_the_child_cannot_write_is_an_oserror_here(tmp_path):
     with FigureWorker() as worker:
         with pytest.raises(OSError) as raised:
@@ -75,8 +115,8 @@ def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(tmp_path, mon
     started = []
     original = figure_worker.start
 
-    def start():
-        worker = original()
+    def start(*prepare):
+        worker = original(*prepare)
         started.append(worker)
         return worker
 
@@ -103,7 +143,7 @@ def test_no_figure_process_for_a_run_without_a_figure_or_a_usage_error(monkeypat
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
     started = []
     original = figure_worker.start
-    monkeypatch.setattr(figure_worker, "start", lambda: started.append(original()) or started[-1])
+    monkeypatch.setattr(figure_worker, "start", lambda *prepare: started.append(original(*prepare)) or started[-1])
     assert main(["run", "parking", "--cores", "--stop-time", "0.1", "--no-plot", "--quiet",
                  "--out", str(tmp_path / "o")]) == 0
     assert started == []
@@ -132,6 +172,9 @@ def test_a_sweep_draws_its_plots_in_the_child_the_same_as_here(tmp_path, monkeyp
 
 def test_a_ctrl_c_while_the_figure_is_drawn_keeps_the_other_results_in_place(tmp_path, monkeypatch, capsys):
     class Interrupted:
+        def __init__(self, prepare=None):
+            pass
+
         def draw(self, module, name, preview, path, *rest):
             Path(path).write_bytes(b"\x89PNG begun")  # nothing of it may stay
             raise KeyboardInterrupt

@@ -94,10 +94,12 @@ def run(args):
 
 
 def _run(args):
-    # The figure's process first: it imports matplotlib while this one loads the FMUs and runs.
+    # The figure's process first: it imports matplotlib and makes the figure while this one loads
+    # the FMUs and runs (a figure of another shape than the one made ahead is made when drawn).
     from ..figure_worker import start
 
-    figures = None if args.no_plot or args.ssp is not None else start()
+    prepare = ("cosim.plots", "prepare_run", ["system" if args.system else "plant"])
+    figures = None if args.no_plot or args.ssp is not None else start(prepare)
     try:
         return _checked_run(args, figures)
     finally:
