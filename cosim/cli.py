@@ -95,7 +95,15 @@ def entry():
     ``atexit`` handlers (temporary folders, worker pools) and ends with
     ``os._exit``, as mypy does.  A non-daemon thread still running keeps the
     normal exit (which waits for it); ``main`` itself, called from Python, never exits.
+
+    Unless told otherwise (``OPENBLAS_NUM_THREADS``, ``GOTO_NUM_THREADS`` or
+    ``OMP_NUM_THREADS`` set), numpy's OpenBLAS runs on one thread here and in
+    the processes started from here: every matrix of eps-cosim is a few states
+    across, and a pool of BLAS threads only spins beside the work, taking the
+    machine's other core from the figure process or a second sweep worker.
     """
+    if not any(os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"  # read when numpy is first imported, which is later
     _exit(main())
 
 

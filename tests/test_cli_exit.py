@@ -1,8 +1,11 @@
 """The program's quick exit (cosim.cli.entry): all output and atexit work done, the status kept."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from cosim.cli import main
 
@@ -12,6 +15,9 @@ ROOT = Path(__file__).resolve().parent.parent
 _PROGRAM = r"""
 import atexit, sys, threading, time
 atexit.register(lambda: print("atexit handler ran", file=sys.stderr))
+if sys.argv[1] == "blas":
+    import os
+    atexit.register(lambda: print("OPENBLAS_NUM_THREADS", os.environ.get("OPENBLAS_NUM_THREADS"), file=sys.stderr))
 if sys.argv[1] == "thread":
     def late():
         time.sleep(0.3)
@@ -24,9 +30,9 @@ print("never printed")
 """
 
 
-def _program(*argv):
+def _program(*argv, env=None):
     return subprocess.run([sys.executable, "-c", _PROGRAM, *argv], capture_output=True, text=True, cwd=ROOT,
-                          timeout=120)
+                          timeout=120, env=env)
 
 
 def test_the_program_prints_everything_and_runs_atexit_handlers_before_its_quick_exit(capsys):
@@ -56,3 +62,12 @@ def test_python_m_cosim_exits_the_same_way():
     done = subprocess.run([sys.executable, "-m", "cosim", "run", "no-such-scenario"], capture_output=True,
                           text=True, cwd=ROOT, timeout=120)
     assert done.returncode == 2 and done.stderr.startswith("eps-cosim: error:")
+
+
+@pytest.mark.parametrize("given, expected", [({}, "1"), ({"OPENBLAS_NUM_THREADS": "4"}, "4"),
+                                             ({"OMP_NUM_THREADS": "3"}, "None")])
+def test_openblas_runs_on_one_thread_unless_the_user_says_otherwise(given, expected):
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS",
+                                                              "OMP_NUM_THREADS")}
+    done = _program("blas", "scenarios", env={**env, **given})
+    assert done.returncode == 0 and f"OPENBLAS_NUM_THREADS {expected}\n" in done.stderr
