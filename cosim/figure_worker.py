@@ -1,13 +1,15 @@
 """Figures drawn by a child Python process that imports matplotlib while the run goes on.
 
-Importing matplotlib costs a command about a quarter of a second, and drawing
-its first figure another tenth; a 4 s parking run takes about half a second
-without its figure.  A :class:`FigureWorker` starts a child interpreter at
-once, which imports matplotlib and makes the figure to come with stand-in
-data (axes, ticks, labels, fonts: :func:`cosim.plots.prepare_run`), or a
-small one, on the machine's other core while this process loads the FMUs and
-runs; when the results are in, :meth:`FigureWorker.draw` hands it the data,
-and what is left on the way is putting them in and writing the PNG.
+Importing matplotlib and drawing a first figure cost a short run about as
+much as the run itself (docs/performance.md).  A :class:`FigureWorker` starts
+a child interpreter at once, which imports matplotlib and makes the figure to
+come with stand-in data (axes, ticks, labels, fonts:
+:func:`cosim.plots.prepare_run`), or a small one, on the machine's other core
+while this process loads the FMUs and runs; when the results are in,
+:meth:`FigureWorker.draw` hands it the data, and what is left on the way is
+putting them in and writing the PNG.  :meth:`FigureWorker.draw_each` draws
+several figures (a sweep's plots) side by side: the child forks, where the
+system can, so that the machine's cores draw one each.
 
 The figures are the same: the child calls the same plotting function
 (:func:`cosim.plots.plot_run`, ...) with the same arguments, pickled over a
@@ -36,50 +38,8 @@ DRAW_TIMEOUT = 120.0
 
 _HEADER = struct.Struct("<Q")
 
-# The child: ignore Ctrl-C, import matplotlib and warm it up, then draw what it is sent.
-_CHILD = r"""
-import os, pickle, signal, struct, sys
-signal.signal(signal.SIGINT, signal.SIG_IGN)
-header = struct.Struct("<Q")
-source, sink = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")
-sys.stdout = sys.stderr  # nothing a library prints may enter the replies
-try:
-    if len(sys.argv) > 1:  # the figure to come, made ahead with stand-in data
-        import importlib, json
-        module, name, args = json.loads(sys.argv[1])
-        getattr(importlib.import_module(module), name)(*args)
-    else:  # some figure: fonts and text layout
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-        figure = Figure(figsize=(2, 1))
-        axis = figure.add_subplot()
-        axis.plot([0.0, 1.0], [0.0, 1.0], label="warm")
-        axis.set_title("warm")
-        axis.legend()
-        FigureCanvasAgg(figure).draw()
-        del figure, axis
-except Exception:
-    pass  # the first job reports the problem
-def read(n):
-    data = source.read(n)
-    if len(data) < n:  # closed by the parent: done, with nothing of this process to tidy away
-        sink.close()
-        os._exit(0)
-    return data
-while True:
-    (size,) = header.unpack(read(header.size))
-    module, name, args = pickle.loads(read(size))
-    try:
-        import importlib
-        reply = (True, getattr(importlib.import_module(module), name)(*args))
-    except OSError as error:
-        reply = (False, ("OSError", error.errno, error.strerror, str(error)))
-    except BaseException as error:
-        reply = (False, (type(error).__name__, None, None, str(error)))
-    data = pickle.dumps(reply)
-    sink.write(header.pack(len(data)) + data)
-    sink.flush()
-"""
+# The child's program: cosim.figure_worker._serve, with nothing else imported first.
+_CHILD = "from cosim.figure_worker import _serve; _serve()"
 
 
 class FigureWorker:
@@ -106,24 +66,39 @@ class FigureWorker:
 
     def draw(self, module, name, *args):
         """``module.name(*args)`` in the child; its return value (drawn here if the child cannot)."""
+        return self._call("one", module, name, args,
+                          lambda function: function(*args))
+
+    def draw_each(self, module, name, common, each):
+        """``[module.name(*common, item) for item in each]``, drawn side by side in the child.
+
+        The child draws the items on as many processes as the machine has
+        cores (forked from it, matplotlib already imported); the results, in
+        the order of ``each``, are the same as one by one.
+        """
+        common, each = tuple(common), list(each)
+        return self._call("each", module, name, (common, each),
+                          lambda function: [function(*common, item) for item in each])
+
+    def _call(self, kind, module, name, args, here):
         if not self.broken:
             try:
-                done, value = self._ask(module, name, args)
+                done, value = self._ask((kind, module, name, args))
             except (OSError, EOFError, pickle.PickleError, struct.error):
                 self.broken = True
             else:
                 if done:
                     return value
-                kind, errno, strerror, text = value
-                if kind == "OSError":
+                error_kind, errno, strerror, text = value
+                if error_kind == "OSError":
                     raise OSError(errno, strerror) if errno is not None else OSError(text)
                 self.broken = True  # anything else: draw here, where its error shows as it is
         import importlib
 
-        return getattr(importlib.import_module(module), name)(*args)
+        return here(getattr(importlib.import_module(module), name))
 
-    def _ask(self, module, name, args):
-        data = pickle.dumps((module, name, args), protocol=pickle.HIGHEST_PROTOCOL)
+    def _ask(self, job):
+        data = pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL)
         # A child that hangs is stopped (and the figure drawn here), never waited for forever.
         watchdog = threading.Timer(DRAW_TIMEOUT, self.process.kill)
         watchdog.daemon = True
@@ -185,3 +160,113 @@ def start(prepare=None):
         return FigureWorker(prepare)
     except OSError:
         return None
+
+
+# ----------------------------------------------------------------------------- the child
+
+
+def _serve():
+    """The child: ignore Ctrl-C, import matplotlib and warm up, then draw what it is sent."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    source, sink = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+    sys.stdout = sys.stderr  # nothing a library prints may enter the replies
+    try:
+        _warm(json.loads(sys.argv[1]) if len(sys.argv) > 1 else None)
+    except Exception:
+        pass  # the first job reports the problem
+
+    def read(n):
+        data = source.read(n)
+        if len(data) < n:  # closed by the parent: done, with nothing of this process to tidy away
+            sink.close()
+            os._exit(0)
+        return data
+
+    while True:
+        (size,) = _HEADER.unpack(read(_HEADER.size))
+        kind, module, name, args = pickle.loads(read(size))
+        reply = _reply(lambda: _run_job(kind, module, name, args))
+        data = pickle.dumps(reply)
+        sink.write(_HEADER.pack(len(data)) + data)
+        sink.flush()
+
+
+def _warm(prepare):
+    import importlib
+
+    if prepare is not None:  # the figure to come, made ahead with stand-in data
+        module, name, args = prepare
+        getattr(importlib.import_module(module), name)(*args)
+        return
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # some figure: fonts and text layout
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(2, 1))
+    axis = figure.add_subplot()
+    axis.plot([0.0, 1.0], [0.0, 1.0], label="warm")
+    axis.set_title("warm")
+    axis.legend()
+    FigureCanvasAgg(figure).draw()
+
+
+def _reply(job):
+    """``(True, job())``, or ``(False, (kind, errno, strerror, text))`` of what it raised."""
+    try:
+        return True, job()
+    except OSError as error:
+        return False, ("OSError", error.errno, error.strerror, str(error))
+    except BaseException as error:
+        return False, (type(error).__name__, None, None, str(error))
+
+
+def _run_job(kind, module, name, args):
+    import importlib
+
+    function = getattr(importlib.import_module(module), name)
+    if kind == "one":
+        return function(*args)
+    common, each = args
+
+    def draw(share, shares):
+        return [function(*common, item) for item in each[share::shares]]
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    shares = min(len(each), cores) if hasattr(os, "fork") else 1
+    if shares < 2:
+        return draw(0, 1)
+    # One share here, the others in processes forked from this one (matplotlib already imported):
+    # each sends its results back through a pipe of its own.
+    children = []
+    for share in range(1, shares):
+        read_end, write_end = os.pipe()
+        pid = os.fork()
+        if pid == 0:
+            os.close(read_end)
+            try:
+                data = pickle.dumps(_reply(lambda: draw(share, shares)))
+                with os.fdopen(write_end, "wb") as pipe:
+                    pipe.write(data)
+            finally:
+                os._exit(0)
+        os.close(write_end)
+        children.append((share, pid, read_end))
+    results = [None] * len(each)
+    replies = [_reply(lambda: draw(0, shares))]
+    for share, pid, read_end in children:  # every one read and reaped, whatever happened here
+        with os.fdopen(read_end, "rb") as pipe:
+            data = pipe.read()
+        os.waitpid(pid, 0)
+        try:
+            replies.append(pickle.loads(data))
+        except Exception:  # the forked process died: its share is drawn here
+            replies.append(_reply(lambda: draw(share, shares)))
+    for share, (done, value) in enumerate(replies):
+        if not done:
+            error_kind, errno, strerror, text = value
+            if error_kind == "OSError" and errno is not None:
+                raise OSError(errno, strerror)
+            raise RuntimeError(f"{error_kind}: {text}")  # the parent draws them all, where it shows as it is
+        results[share::shares] = value
+    return results

@@ -35,8 +35,6 @@ def prepare_run(instance="plant"):
     data: its axes, ticks, labels and fonts.  The figure process calls this
     while the run goes on, so that :func:`plot_run` has only the data to put in.
     """
-    import numpy as np
-
     shape = (instance, True, True)
     figure, axes, lines = _run_figure(*shape)
     stand_in = np.zeros(400, dtype=[("time", "f8"), (f"{instance}.tau_s", "f8"), (f"{instance}.theta_1", "f8"),
@@ -73,8 +71,6 @@ def _run_figure(instance, command, wheel):
 
 
 def _fill(axes, lines, data, title, instance):
-    import numpy as np
-
     time = data["time"]
     lines["tau_s"].set_data(time, data[f"{instance}.tau_s"])
     if "command" in lines:

@@ -188,3 +188,51 @@ def test_a_ctrl_c_while_the_figure_is_drawn_keeps_the_other_results_in_place(tmp
     assert "interrupted" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]  # no half PNG, no .partial-*
     assert json.loads((out / "summary.json").read_text())["plot"] is None
+
+
+_JOBS = '''
+import os, time
+def where(pause, item):
+    time.sleep(pause)
+    return item, os.getpid()
+def fail_on(bad, item):
+    if item == bad:
+        raise ValueError(f"bad item {item}")
+    return item
+def unwritable_on(bad, folder, item):
+    if item == bad:
+        open(os.path.join(folder, "missing", "x.png"), "wb")
+    return item
+'''
+
+
+@pytest.fixture()
+def jobs(tmp_path, monkeypatch):
+    (tmp_path / "figure_jobs.py").write_text(_JOBS)
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))  # the child finds it there
+    monkeypatch.syspath_prepend(str(tmp_path))  # and so does this process
+    return tmp_path
+
+
+def test_draw_each_gives_every_result_in_order_from_several_processes(jobs):
+    with FigureWorker() as worker:
+        found = worker.draw_each("figure_jobs", "where", (0.2,), list(range(7)))
+        assert not worker.broken
+        pids = {pid for _, pid in found}
+        assert [item for item, _ in found] == list(range(7))
+        assert worker.process.pid in pids
+        if len(os.sched_getaffinity(0)) >= 2:
+            assert len(pids) == 2  # one share here, one in a process forked from the child
+        assert worker.draw_each("figure_jobs", "where", (0.0,), []) == []
+    assert worker.process.returncode == 0
+
+
+def test_draw_each_raises_a_file_error_from_any_share_and_redraws_others_here(jobs):
+    with FigureWorker() as worker:
+        with pytest.raises(OSError) as raised:
+            worker.draw_each("figure_jobs", "unwritable_on", (5, str(jobs)), list(range(7)))
+        assert raised.value.errno is not None and not worker.broken
+        # another error, in a forked share: the child gives up, and this process shows the error as it is
+        with pytest.raises(ValueError, match="bad item 3"):
+            worker.draw_each("figure_jobs", "fail_on", (3,), list(range(7)))
+        assert worker.broken

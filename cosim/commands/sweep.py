@@ -188,7 +188,7 @@ def run(args):
     if not args.no_plot:
         from ..figure_worker import start
 
-        figures = start()
+        figures = start(("cosim.sweep.summary", "prepare_plots", []))
     try:
         return _run(args, figures)
     finally:

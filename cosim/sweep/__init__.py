@@ -20,25 +20,17 @@ summary
     ``summary.json`` and the plots.
 """
 
-from .evaluate import FmuBundle, evaluate_samples, worker_stats
-from .execution import SweepResult, add_plots, auto_batch_size, run_sweep
-from .spec import (
-                   ANALYSIS_COLUMNS,
-                   COSIM_COLUMNS,
-                   LINEAR_PARAMETERS,
-                   METHODS,
-                   SCENARIO,
-                   SPREADABLE,
-                   Sampler,
-                   Spread,
-                   SweepError,
-                   SweepSpec,
-                   code_fingerprint,
-                   generate_samples,
-                   parse_spread,
-)
-from .store import read_samples
-from .summary import plot_sweep, summarize
+# The names, each imported from its module on first use (PEP 562): the figure process that
+# draws a sweep's plots imports the summary module alone, not the pool, Dask or the FMU code.
+_EXPORTS = {
+    **dict.fromkeys(["FmuBundle", "evaluate_samples", "worker_stats"], "evaluate"),
+    **dict.fromkeys(["SweepResult", "add_plots", "auto_batch_size", "run_sweep"], "execution"),
+    **dict.fromkeys(["ANALYSIS_COLUMNS", "COSIM_COLUMNS", "LINEAR_PARAMETERS", "METHODS", "SCENARIO",
+                     "SPREADABLE", "Sampler", "Spread", "SweepError", "SweepSpec", "code_fingerprint",
+                     "generate_samples", "parse_spread"], "spec"),
+    "read_samples": "store",
+    **dict.fromkeys(["plot_sweep", "summarize"], "summary"),
+}
 
 __all__ = [
     "SPREADABLE",
@@ -65,3 +57,19 @@ __all__ = [
     "code_fingerprint",
     "worker_stats",
 ]
+
+
+def __getattr__(name):
+    try:
+        module = _EXPORTS[name]
+    except KeyError:
+        raise AttributeError(f"module 'cosim.sweep' has no attribute {name!r}") from None
+    import importlib
+
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value  # later look-ups do not come here again
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -38,7 +38,7 @@ from .store import (
     keep_results,
     write_table,
 )
-from .summary import _jsonable, plot_sweep, summarize
+from .summary import _jsonable, plot_sweep, summarize, sweep_plots
 
 
 def _run_batch(spec, indices, values, bundle, fingerprint, reuse):
@@ -515,8 +515,11 @@ def add_plots(result, figures=None):
     if not result.rows or result.status in ("interrupted", "timeout"):
         return {}
     arguments = (result.spec, result.rows, result.out_dir, result.summary)
-    drawn = (figures.draw("cosim.sweep.summary", "plot_sweep", *arguments) if figures is not None
-             else plot_sweep(*arguments))
+    if figures is not None:  # side by side, one a core
+        names = sweep_plots(result.spec)
+        drawn = dict(zip(names, figures.draw_each("cosim.sweep.summary", "plot_sweep_one", arguments, names)))
+    else:
+        drawn = plot_sweep(*arguments)
     files = {key: str(path) for key, path in drawn.items()}
     result.summary["files"].update(files)
     (result.out_dir / _SUMMARY_FILE).write_text(json.dumps(result.summary, indent=2) + "\n")

@@ -178,6 +178,30 @@ def summarize(spec, rows, worst=3):
     return summary
 
 
+def sweep_plots(spec):
+    """The names of a sweep's plots, in the order :func:`plot_sweep` draws them."""
+    return ["hist_pm", "hist_gm", "hist_hinf"] + (["vibration_vs_hinf"] if spec.cosim else [])
+
+
+def prepare_plots():
+    """What the figure process does first for a sweep: imports this module and matplotlib, and
+    draws a stand-in histogram off-screen with the plots' fonts and sizes, while the cars are
+    computed; :func:`plot_sweep_one` then finds them loaded."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(7, 4.2))
+    FigureCanvasAgg(figure)
+    axis = figure.add_subplot()
+    axis.hist([0.0, 1.0, 1.0, 2.0], bins=5, color="tab:blue", alpha=0.8)
+    axis.axvline(1.0, color="tab:red", lw=1.2, label="stand-in")
+    axis.set_xlabel("stand-in")
+    axis.set_title("stand-in\nstand-in", fontsize=8)
+    axis.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
+    axis.grid(True, alpha=0.3)
+    figure.canvas.draw()
+
+
 def plot_sweep(spec, rows, out_dir, summary=None):
     """Histograms of PM, GM and ``||T_zw||``; with ``cosim`` the vibration index against ``||T_zw||``.
 
@@ -185,6 +209,15 @@ def plot_sweep(spec, rows, out_dir, summary=None):
     -------
     dict
         ``{"hist_pm": path, "hist_gm": path, "hist_hinf": path[, "vibration_vs_hinf": path]}``.
+    """
+    summary = summary or summarize(spec, rows)
+    return {name: plot_sweep_one(spec, rows, out_dir, summary, name) for name in sweep_plots(spec)}
+
+
+def plot_sweep_one(spec, rows, out_dir, summary, name):
+    """The plot ``name`` (one of :func:`sweep_plots`) of :func:`plot_sweep`, written as PNG; its path.
+
+    Each plot stands alone, so that the figure process can draw them side by side.
     """
     # The Agg canvas directly: no pyplot (its import and global state cost a sweep a second)
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -198,12 +231,10 @@ def plot_sweep(spec, rows, out_dir, summary=None):
         FigureCanvasAgg(figure)
         return figure, figure.add_subplot()
 
-    summary = summary or summarize(spec, rows)
     out = Path(out_dir)
     ok = [r for r in rows if r.get("error") is None]
     label = f"controller {spec.controller}" if spec.controller != "custom" else "custom controller"
     spread_text = ", ".join(f"{s.target} ±{100 * s.fraction:g}%" for s in spec.spreads)
-    written = {}
 
     def histogram(key, file_key, xlabel, limit, limit_label, good_text):
         values = [r[key] for r in ok if r[key] is not None]
@@ -233,21 +264,24 @@ def plot_sweep(spec, rows, out_dir, summary=None):
         figure.subplots_adjust(left=0.09, right=0.97, top=0.88, bottom=0.24)  # drawn once, not twice
         path = out / f"{file_key}.png"
         figure.savefig(path, dpi=110)
-        written[file_key] = path
+        return path
 
     fr = summary["fractions"]
 
     def pct(x):
         return "n/a" if x is None else f"{100 * x:.1f}%"
 
-    histogram("pm_deg", "hist_pm", "phase margin of L (deg)", 0.0, "PM = 0 (Condition 1)",
-              f"Condition 1 (GM > 0 dB and PM > 0 deg) met by {pct(fr['condition_1'])}")
-    histogram("gm_db", "hist_gm", "gain margin of L (dB)", 0.0, "GM = 0 (Condition 1)",
-              f"Condition 1 (GM > 0 dB and PM > 0 deg) met by {pct(fr['condition_1'])}")
-    histogram("hinf_tzw", "hist_hinf", "||T_zw||", 1.0, "||T_zw|| = 1 (Condition 2)",
-              f"Condition 2 (||T_zw|| < 1) met by {pct(fr['condition_2'])}")
+    if name == "hist_pm":
+        return histogram("pm_deg", "hist_pm", "phase margin of L (deg)", 0.0, "PM = 0 (Condition 1)",
+                         f"Condition 1 (GM > 0 dB and PM > 0 deg) met by {pct(fr['condition_1'])}")
+    if name == "hist_gm":
+        return histogram("gm_db", "hist_gm", "gain margin of L (dB)", 0.0, "GM = 0 (Condition 1)",
+                         f"Condition 1 (GM > 0 dB and PM > 0 deg) met by {pct(fr['condition_1'])}")
+    if name == "hist_hinf":
+        return histogram("hinf_tzw", "hist_hinf", "||T_zw||", 1.0, "||T_zw|| = 1 (Condition 2)",
+                         f"Condition 2 (||T_zw|| < 1) met by {pct(fr['condition_2'])}")
 
-    if spec.cosim:
+    if name == "vibration_vs_hinf" and spec.cosim:
         completed = [r for r in ok if r.get("status") == "completed"]
         diverged = [r for r in ok if r.get("diverged")]
         figure, axis = new_figure((7, 5.2))
@@ -283,5 +317,5 @@ def plot_sweep(spec, rows, out_dir, summary=None):
         figure.subplots_adjust(left=0.11, right=0.97, top=0.9, bottom=0.24)
         path = out / "vibration_vs_hinf.png"
         figure.savefig(path, dpi=110)
-        written["vibration_vs_hinf"] = path
-    return written
+        return path
+    raise ValueError(f"no plot {name!r} for this sweep: it has {', '.join(sweep_plots(spec))}")
