@@ -72,9 +72,9 @@ class FigureWorker:
     def draw_each(self, module, name, common, each):
         """``[module.name(*common, item) for item in each]``, drawn side by side in the child.
 
-        The child draws the items on as many processes as the machine has
-        cores (forked from it, matplotlib already imported); the results, in
-        the order of ``each``, are the same as one by one.
+        The child draws the items on several processes when the machine has
+        more than one core (forked from it, matplotlib already imported); the
+        results, in the order of ``each``, are the same as one by one.
         """
         common, each = tuple(common), list(each)
         return self._call("each", module, name, (common, each),
@@ -233,11 +233,14 @@ def _run_job(kind, module, name, args):
         return [function(*common, item) for item in each[share::shares]]
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    shares = min(len(each), cores) if hasattr(os, "fork") else 1
+    if cores < 2 or not hasattr(os, "fork"):
+        return draw(0, 1)
+    # One share here, the others in processes forked from this one (matplotlib already imported),
+    # each sending its results back through a pipe of its own.  A figure a share, up to twice as
+    # many shares as cores: three figures on two cores take the time of one and a half, not two.
+    shares = min(len(each), 2 * cores)
     if shares < 2:
         return draw(0, 1)
-    # One share here, the others in processes forked from this one (matplotlib already imported):
-    # each sends its results back through a pipe of its own.
     children = []
     for share in range(1, shares):
         read_end, write_end = os.pipe()

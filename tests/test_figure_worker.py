@@ -221,8 +221,9 @@ def test_draw_each_gives_every_result_in_order_from_several_processes(jobs):
         pids = {pid for _, pid in found}
         assert [item for item, _ in found] == list(range(7))
         assert worker.process.pid in pids
-        if len(os.sched_getaffinity(0)) >= 2:
-            assert len(pids) == 2  # one share here, one in a process forked from the child
+        cores = len(os.sched_getaffinity(0))
+        # one share here, the others in processes forked from the child: up to two a core
+        assert len(pids) == (1 if cores < 2 else min(7, 2 * cores))
         assert worker.draw_each("figure_jobs", "where", (0.0,), []) == []
     assert worker.process.returncode == 0
 
