@@ -2,23 +2,25 @@
 
 Importing matplotlib and drawing a first figure cost a short run about as
 much as the run itself (docs/performance.md).  A :class:`FigureWorker` starts
-a child interpreter at once, which imports matplotlib and makes the figure to
+a child process at once, which imports matplotlib and makes the figure to
 come with stand-in data (axes, ticks, labels, fonts:
 :func:`cosim.plots.prepare_run`), or a small one, on the machine's other core
 while this process loads the FMUs and runs; when the results are in,
 :meth:`FigureWorker.draw` hands it the data, and what is left on the way is
 putting them in and writing the PNG.  :meth:`FigureWorker.draw_each` draws
 several figures (a sweep's plots) side by side: the child forks, where the
-system can, so that the machine's cores draw one each.
+system can, so that the machine's cores draw them together.
 
-The figures are the same: the child calls the same plotting function
-(:func:`cosim.plots.plot_run`, ...) with the same arguments, pickled over a
-pipe.  If the child cannot start, dies or fails for any reason other than
-writing the file, the figure is drawn in this process instead, so nothing is
-lost; an ``OSError`` writing the file (a full disk) is raised here as it
-would be in-process.  The child runs in a session of its own and ignores
-Ctrl-C (this process decides), and exits when its input closes, so it never
-outlives its parent's run.
+The child is forked from this process where it can be (Linux, no other
+thread running), so that it has numpy without importing it again; else it
+is a new interpreter.  The figures are the same: the child calls the same
+plotting function (:func:`cosim.plots.plot_run`, ...) with the same
+arguments, pickled over a pipe.  If the child cannot start, dies or fails
+for any reason other than writing the file, the figure is drawn in this
+process instead, so nothing is lost; an ``OSError`` writing the file (a full
+disk) is raised here as it would be in-process.  The child runs in a session
+of its own and ignores Ctrl-C (this process decides), and exits when its
+input closes, so it never outlives its parent's run.
 ``EPS_COSIM_FIGURE_PROCESS=0`` draws every figure in-process.
 """
 
@@ -38,7 +40,7 @@ DRAW_TIMEOUT = 120.0
 
 _HEADER = struct.Struct("<Q")
 
-# The child's program: cosim.figure_worker._serve, with nothing else imported first.
+# The spawned child's program: cosim.figure_worker._serve, with nothing else imported first.
 _CHILD = "from cosim.figure_worker import _serve; _serve()"
 
 
@@ -53,15 +55,7 @@ class FigureWorker:
     """
 
     def __init__(self, prepare=None):
-        package_root = str(Path(__file__).resolve().parent.parent)
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([package_root] + [p for p in [env.get("PYTHONPATH")] if p])
-        # A session of its own: a Ctrl-C in the terminal reaches this process, which decides.
-        detached = ({"creationflags": subprocess.CREATE_NEW_PROCESS_GROUP} if sys.platform == "win32"
-                    else {"start_new_session": True})
-        argv = [sys.executable, "-c", _CHILD] + ([json.dumps(list(prepare))] if prepare else [])
-        self.process = subprocess.Popen(argv, stdin=subprocess.PIPE,
-                                        stdout=subprocess.PIPE, env=env, close_fds=True, **detached)
+        self.process = _Forked(prepare) if _can_fork() else _spawn(prepare)
         self.broken = False
 
     def draw(self, module, name, *args):
@@ -147,6 +141,88 @@ class FigureWorker:
         return False
 
 
+def _can_fork():
+    """Whether the child can be forked from this process: Linux, and no other thread running."""
+    return sys.platform.startswith("linux") and threading.active_count() == 1
+
+
+def _spawn(prepare):
+    """The child as a new interpreter (``subprocess.Popen``)."""
+    package_root = str(Path(__file__).resolve().parent.parent)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([package_root] + [p for p in [env.get("PYTHONPATH")] if p])
+    # A session of its own: a Ctrl-C in the terminal reaches this process, which decides.
+    detached = ({"creationflags": subprocess.CREATE_NEW_PROCESS_GROUP} if sys.platform == "win32"
+                else {"start_new_session": True})
+    argv = [sys.executable, "-c", _CHILD] + ([json.dumps(list(prepare))] if prepare else [])
+    return subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True,
+                            **detached)
+
+
+class _Forked:
+    """The child forked from this process, with what :class:`FigureWorker` uses of a ``Popen``.
+
+    Forked, it starts with this process's modules (numpy among them) instead
+    of a new interpreter importing them again.  It runs in a session of its
+    own, serves as the spawned child does, and leaves by ``os._exit``, so
+    nothing of this process (its ``atexit`` handlers, its open files) runs
+    or is flushed twice.
+    """
+
+    def __init__(self, prepare):
+        import signal
+
+        to_child, from_parent = os.pipe()[::-1]
+        from_child, to_parent = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child
+            try:
+                os.setsid()
+                os.close(to_child)
+                os.close(from_child)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not this process's handler
+                sink = os.fdopen(to_parent, "wb")
+                sink.write(b"\0")  # in its own session now: no Ctrl-C of the terminal reaches it
+                sink.flush()
+                _serve(os.fdopen(from_parent, "rb"), sink, prepare)
+            finally:
+                os._exit(0)
+        os.close(from_parent)
+        os.close(to_parent)
+        self.pid, self.returncode = pid, None
+        self.stdin, self.stdout = os.fdopen(to_child, "wb"), os.fdopen(from_child, "rb")
+        if self.stdout.read(1) != b"\0":
+            self.kill()
+            self.wait()
+            raise OSError("the figure process did not start")
+
+    def poll(self):
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout=None):
+        import time
+
+        end = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if end is not None and time.monotonic() > end:
+                raise subprocess.TimeoutExpired("figure process", timeout)
+            time.sleep(0.002)
+        return self.returncode
+
+    def send_signal(self, signal_number):
+        if self.poll() is None:
+            os.kill(self.pid, signal_number)
+
+    def kill(self):
+        import signal
+
+        self.send_signal(signal.SIGKILL)
+
+
 def start(prepare=None):
     """A :class:`FigureWorker` (given ``prepare``), or None: no matplotlib,
     ``EPS_COSIM_FIGURE_PROCESS=0``, or no child could start."""
@@ -165,15 +241,22 @@ def start(prepare=None):
 # ----------------------------------------------------------------------------- the child
 
 
-def _serve():
-    """The child: ignore Ctrl-C, import matplotlib and warm up, then draw what it is sent."""
+def _serve(source=None, sink=None, prepare=None):
+    """The child: ignore Ctrl-C, import matplotlib and warm up, then draw what it is sent.
+
+    Spawned, it reads its jobs from its standard input and writes the replies
+    to its standard output, ``prepare`` in its first argument; forked, from
+    and to the pipes it is given.
+    """
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    source, sink = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+    if source is None:
+        source, sink = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+        prepare = json.loads(sys.argv[1]) if len(sys.argv) > 1 else None
     sys.stdout = sys.stderr  # nothing a library prints may enter the replies
     try:
-        _warm(json.loads(sys.argv[1]) if len(sys.argv) > 1 else None)
+        _warm(prepare)
     except Exception:
         pass  # the first job reports the problem
 

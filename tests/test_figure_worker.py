@@ -3,6 +3,7 @@
 import json
 import os
 import signal
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,17 @@ def _preview(n=500):
     return data
 
 
-def test_the_figure_process_draws_the_same_png_as_this_process(tmp_path):
+@pytest.fixture(params=["forked", "spawned"])
+def child(request, monkeypatch):
+    """The figure process forked from this one, or a new interpreter: each test runs with both."""
+    forked = request.param == "forked"
+    if forked and not sys.platform.startswith("linux"):
+        pytest.skip("the figure process is forked on Linux only")
+    monkeypatch.setattr(figure_worker, "_can_fork", lambda: forked)
+    return request.param
+
+
+def test_the_figure_process_draws_the_same_png_as_this_process(child, tmp_path):
     here, there = tmp_path / "here.png", tmp_path / "there.png"
     plot_run(_preview(), here, "a title")
     with FigureWorker() as worker:
@@ -67,7 +78,7 @@ def test_a_figure_made_ahead_draws_the_same_png_as_one_made_from_scratch(tmp_pat
     assert (tmp_path / "ahead.png").read_bytes() == (tmp_path / "scratch.png").read_bytes()
 
 
-def test_the_figure_process_makes_the_run_figure_ahead_and_draws_the_same_png(tmp_path):
+def test_the_figure_process_makes_the_run_figure_ahead_and_draws_the_same_png(child, tmp_path):
     here, there = tmp_path / "here.png", tmp_path / "there.png"
     plot_run(_preview(), here, "a title")
     with FigureWorker(("cosim.plots", "prepare_run", ["plant"])) as worker:
@@ -76,7 +87,7 @@ def test_the_figure_process_makes_the_run_figure_ahead_and_draws_the_same_png(tm
     assert there.read_bytes() == here.read_bytes()
 
 
-def test_a_file_the_child_cannot_write_is_an_oserror_here(tmp_path):
+def test_a_file_the_child_cannot_write_is_an_oserror_here(child, tmp_path):
     with FigureWorker() as worker:
         with pytest.raises(OSError) as raised:
             worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "missing" / "x.png", "t")
@@ -84,7 +95,7 @@ def test_a_file_the_child_cannot_write_is_an_oserror_here(tmp_path):
         assert not worker.broken
 
 
-def test_a_child_that_died_or_failed_leaves_the_figure_to_this_process(tmp_path):
+def test_a_child_that_died_or_failed_leaves_the_figure_to_this_process(child, tmp_path):
     worker = FigureWorker()
     worker.process.kill()
     worker.process.wait()
@@ -97,7 +108,7 @@ def test_a_child_that_died_or_failed_leaves_the_figure_to_this_process(tmp_path)
         assert worker.broken
 
 
-def test_the_child_ignores_ctrl_c_and_ends_when_its_parent_closes_it(tmp_path):
+def test_the_child_ignores_ctrl_c_and_ends_when_its_parent_closes_it(child, tmp_path):
     worker = FigureWorker()
     assert os.getsid(worker.process.pid) != os.getsid(0)  # a terminal's Ctrl-C does not reach it
     assert worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t")
@@ -110,7 +121,7 @@ def test_the_child_ignores_ctrl_c_and_ends_when_its_parent_closes_it(tmp_path):
     assert unused.process.returncode is not None
 
 
-def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(tmp_path, monkeypatch, capsys):
+def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(child, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
     started = []
     original = figure_worker.start
@@ -122,8 +133,12 @@ def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(tmp_path, mon
 
     monkeypatch.setattr(figure_worker, "start", start)
 
-    def not_here(*args):
-        raise AssertionError("the figure was drawn in this process")
+    here, original_plot = os.getpid(), plot_run
+
+    def not_here(*args):  # the child may be forked from this process, with this patch
+        if os.getpid() == here:
+            raise AssertionError("the figure was drawn in this process")
+        return original_plot(*args)
 
     with monkeypatch.context() as patched:
         patched.setattr("cosim.plots.plot_run", not_here)
@@ -152,7 +167,7 @@ def test_no_figure_process_for_a_run_without_a_figure_or_a_usage_error(monkeypat
     capsys.readouterr()
 
 
-def test_a_sweep_draws_its_plots_in_the_child_the_same_as_here(tmp_path, monkeypatch, capsys):
+def test_a_sweep_draws_its_plots_in_the_child_the_same_as_here(child, tmp_path, monkeypatch, capsys):
     arguments = ["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "6", "--seed", "1",
                  "--workers", "1", "--quiet"]
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
@@ -214,7 +229,7 @@ def jobs(tmp_path, monkeypatch):
     return tmp_path
 
 
-def test_draw_each_gives_every_result_in_order_from_several_processes(jobs):
+def test_draw_each_gives_every_result_in_order_from_several_processes(child, jobs):
     with FigureWorker() as worker:
         found = worker.draw_each("figure_jobs", "where", (0.2,), list(range(7)))
         assert not worker.broken
@@ -228,7 +243,7 @@ def test_draw_each_gives_every_result_in_order_from_several_processes(jobs):
     assert worker.process.returncode == 0
 
 
-def test_draw_each_raises_a_file_error_from_any_share_and_redraws_others_here(jobs):
+def test_draw_each_raises_a_file_error_from_any_share_and_redraws_others_here(child, jobs):
     with FigureWorker() as worker:
         with pytest.raises(OSError) as raised:
             worker.draw_each("figure_jobs", "unwritable_on", (5, str(jobs)), list(range(7)))
@@ -237,3 +252,28 @@ def test_draw_each_raises_a_file_error_from_any_share_and_redraws_others_here(jo
         with pytest.raises(ValueError, match="bad item 3"):
             worker.draw_each("figure_jobs", "fail_on", (3,), list(range(7)))
         assert worker.broken
+
+
+_FORKING_PROGRAM = r"""
+import atexit, sys
+atexit.register(lambda: print("atexit of the parent", flush=True))
+from cosim.figure_worker import FigureWorker
+with FigureWorker(("cosim.plots", "prepare_run", ["plant"])) as worker:
+    print(type(worker.process).__name__, flush=True)
+    import numpy as np
+    data = np.zeros(50, dtype=[("time", "f8"), ("plant.tau_s", "f8")])
+    data["time"] = np.linspace(0.0, 1.0, 50)
+    worker.draw("cosim.plots", "plot_run", data, sys.argv[1], "t")
+print("broken" if worker.broken else "drawn", worker.process.returncode, flush=True)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the figure process is forked on Linux only")
+def test_a_single_threaded_program_forks_its_figure_process_which_runs_none_of_its_exit_work(tmp_path):
+    import subprocess
+
+    done = subprocess.run([sys.executable, "-c", _FORKING_PROGRAM, str(tmp_path / "a.png")], capture_output=True,
+                          text=True, timeout=120, cwd=Path(__file__).resolve().parent.parent)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["_Forked", "drawn 0", "atexit of the parent"]  # once: not in the child
+    assert (tmp_path / "a.png").stat().st_size > 1000
