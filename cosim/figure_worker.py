@@ -4,7 +4,7 @@ Importing matplotlib and drawing a first figure cost a short run about as
 much as the run itself (docs/performance.md).  A :class:`FigureWorker` starts
 a child process at once, which imports matplotlib and makes the figure to
 come with stand-in data (axes, ticks, labels, fonts:
-:func:`cosim.plots.prepare_run`), or a small one, on the machine's other core
+:func:`cosim.plots.prepare_run`) or imports what they need, on the machine's other core
 while this process loads the FMUs and runs; when the results are in,
 :meth:`FigureWorker.draw` hands it the data, and what is left on the way is
 putting them in and writing the PNG.  :meth:`FigureWorker.draw_each` draws
@@ -50,8 +50,8 @@ class FigureWorker:
     ``prepare``, ``(module, name, args)`` of JSON values, is what the child
     calls first, while this process goes on: e.g. ``("cosim.plots",
     "prepare_run", ["plant"])`` makes the figure a run will draw ahead
-    (:func:`cosim.plots.prepare_run`).  Without it the child warms up on a
-    small figure of its own.  Use as a context manager, or call :meth:`close`.
+    (:func:`cosim.plots.prepare_run`).  Without it the child imports
+    matplotlib's Figure and Agg canvas.  Use as a context manager, or call :meth:`close`.
     """
 
     def __init__(self, prepare=None):
@@ -242,7 +242,7 @@ def start(prepare=None):
 
 
 def _serve(source=None, sink=None, prepare=None):
-    """The child: ignore Ctrl-C, import matplotlib and warm up, then draw what it is sent.
+    """The child: ignore Ctrl-C, import matplotlib and prepare, then draw what it is sent.
 
     Spawned, it reads its jobs from its standard input and writes the replies
     to its standard output, ``prepare`` in its first argument; forked, from
@@ -279,19 +279,12 @@ def _serve(source=None, sink=None, prepare=None):
 def _warm(prepare):
     import importlib
 
-    if prepare is not None:  # the figure to come, made ahead with stand-in data
+    if prepare is not None:  # what the figures to come need, e.g. one made ahead with stand-in data
         module, name, args = prepare
         getattr(importlib.import_module(module), name)(*args)
         return
-    from matplotlib.backends.backend_agg import FigureCanvasAgg  # some figure: fonts and text layout
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=(2, 1))
-    axis = figure.add_subplot()
-    axis.plot([0.0, 1.0], [0.0, 1.0], label="warm")
-    axis.set_title("warm")
-    axis.legend()
-    FigureCanvasAgg(figure).draw()
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401
 
 
 def _reply(job):

@@ -184,22 +184,12 @@ def sweep_plots(spec):
 
 
 def prepare_plots():
-    """What the figure process does first for a sweep: imports this module and matplotlib, and
-    draws a stand-in histogram off-screen with the plots' fonts and sizes, while the cars are
-    computed; :func:`plot_sweep_one` then finds them loaded."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=(7, 4.2))
-    FigureCanvasAgg(figure)
-    axis = figure.add_subplot()
-    axis.hist([0.0, 1.0, 1.0, 2.0], bins=5, color="tab:blue", alpha=0.8)
-    axis.axvline(1.0, color="tab:red", lw=1.2, label="stand-in")
-    axis.set_xlabel("stand-in")
-    axis.set_title("stand-in\nstand-in", fontsize=8)
-    axis.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
-    axis.grid(True, alpha=0.3)
-    figure.canvas.draw()
+    """What the figure process does first for a sweep, while the cars are computed: import this
+    module and what of matplotlib :func:`plot_sweep_one` uses.  (Drawing a stand-in figure too
+    would not make the first plot any quicker: only the imports are paid once.)"""
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401
+    import matplotlib.ticker  # noqa: F401
 
 
 def plot_sweep(spec, rows, out_dir, summary=None):
@@ -223,8 +213,6 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
-
-    from ..scenarios import VIBRATION_THRESHOLD
 
     def new_figure(size):
         figure = Figure(figsize=size)
@@ -282,6 +270,8 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
                          f"Condition 2 (||T_zw|| < 1) met by {pct(fr['condition_2'])}")
 
     if name == "vibration_vs_hinf" and spec.cosim:
+        from ..scenarios import VIBRATION_THRESHOLD  # (a heavy module: the histograms do without it)
+
         completed = [r for r in ok if r.get("status") == "completed"]
         diverged = [r for r in ok if r.get("diverged")]
         figure, axis = new_figure((7, 5.2))
