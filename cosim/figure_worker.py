@@ -181,6 +181,9 @@ class _Forked:
                 os.close(to_child)
                 os.close(from_child)
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not this process's handler
+                nothing = os.open(os.devnull, os.O_RDONLY)  # it reads nothing of this process's input
+                os.dup2(nothing, 0)
+                os.close(nothing)
                 sink = os.fdopen(to_parent, "wb")
                 sink.write(b"\0")  # in its own session now: no Ctrl-C of the terminal reaches it
                 sink.flush()
@@ -254,7 +257,10 @@ def _serve(source=None, sink=None, prepare=None):
     if source is None:
         source, sink = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")
         prepare = json.loads(sys.argv[1]) if len(sys.argv) > 1 else None
-    sys.stdout = sys.stderr  # nothing a library prints may enter the replies
+    # Nothing a library prints, in Python or in C, may enter the replies or the parent's output.
+    sys.stdout.flush()
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
     try:
         _warm(prepare)
     except Exception:

@@ -214,6 +214,10 @@ def fail_on(bad, item):
     if item == bad:
         raise ValueError(f"bad item {item}")
     return item
+def shout(item):
+    print("printed", item)
+    os.write(1, b"written to descriptor 1")
+    return item
 def unwritable_on(bad, folder, item):
     if item == bad:
         open(os.path.join(folder, "missing", "x.png"), "wb")
@@ -277,3 +281,13 @@ def test_a_single_threaded_program_forks_its_figure_process_which_runs_none_of_i
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["_Forked", "drawn 0", "atexit of the parent"]  # once: not in the child
     assert (tmp_path / "a.png").stat().st_size > 1000
+
+
+def test_what_the_child_prints_reaches_neither_the_replies_nor_this_process_output(child, jobs, capfd):
+    with FigureWorker() as worker:
+        assert worker.draw_each("figure_jobs", "shout", (), [1, 2, 3]) == [1, 2, 3]
+        assert worker.draw("figure_jobs", "shout", 4) == 4
+        assert not worker.broken
+    captured = capfd.readouterr()
+    assert "written to descriptor 1" not in captured.out and "printed" not in captured.out
+    assert "written to descriptor 1" in captured.err and "printed 4" in captured.err
