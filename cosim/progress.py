@@ -22,7 +22,11 @@ def bar(total, desc, unit="it", initial=0, quiet=False, delay=0.0, **options):
     """A ``tqdm`` bar on stderr (disabled off a terminal or when ``quiet``); use it as a context manager.
 
     ``delay`` seconds pass before it is first drawn (a short run shows nothing).
+    Disabled, it is a stand-in that does what a disabled tqdm bar does (nothing; ``n`` stays
+    ``initial``), so that a quiet command does not import tqdm.
     """
+    if not enabled(quiet):
+        return _Hidden(initial)
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit=unit, initial=initial, file=sys.stderr,
@@ -35,3 +39,22 @@ def note(text, quiet=False):
         from tqdm import tqdm
 
         tqdm.write(text, file=sys.stderr)
+
+
+class _Hidden:
+    """A disabled bar: what :func:`bar` gives off a terminal or when quiet."""
+
+    def __init__(self, initial=0):
+        self.n = initial
+
+    def update(self, n=1):
+        pass
+
+    def close(self):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False

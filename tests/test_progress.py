@@ -120,3 +120,12 @@ def test_reproduce_step_lines_go_through_tqdm_above_a_bar(monkeypatch):
     *before, shown_text = step[0].split("\r")
     assert shown_text.startswith("[") and " s] Table IV" in shown_text
     assert before[-1].strip() == ""  # the bar was wiped before the line was written, not left under it
+
+
+def test_a_quiet_command_does_not_import_tqdm():
+    import subprocess
+
+    program = ("import sys\nfrom cosim.progress import bar\nwith bar(10, 'x', initial=2, quiet=True) as shown:\n"
+               "    shown.update(3)\nprint('tqdm' in sys.modules, shown.n)\n")
+    done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=60)
+    assert done.stdout == "False 2\n", done.stderr  # n stays at initial, as a disabled tqdm bar's does
