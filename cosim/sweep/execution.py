@@ -26,7 +26,6 @@ from pathlib import Path
 
 from ..master import FORMATS
 from .evaluate import FmuBundle, evaluate_samples, warm_up
-from .pool import WorkerPool, _cars
 from .spec import Sampler, SweepError, SweepSpec, code_fingerprint
 from .store import (
     _SAMPLES_FILE,
@@ -328,6 +327,8 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
                 try:
                     found = future.result()
                 except Exception as error:
+                    from .pool import _cars
+
                     failures.append(f"cars {_cars(cars.pop(future.key, []))}: {type(error).__name__}: {error}")
                     found = None
                 finally:
@@ -454,6 +455,8 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
                 if place == "pool":
                     paths = _ensure_fmus(native) if spec.cosim else None
                     warm_up(spec)
+                    from .pool import WorkerPool  # (multiprocessing: imported only for a pool)
+
                     pool = WorkerPool(workers)  # before the file and the bar: the workers fork from one thread
                     stack.callback(pool.close)
                 appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
