@@ -97,7 +97,7 @@ def test_the_pool_gives_the_rows_of_this_process_bit_for_bit_and_reuses_each_wor
                                                                                             fmu_paths):
     spec = cosim_spec()
     here = run_sweep(spec, tmp_path / "here", in_process=True, plots=False, progress=False)
-    monkeypatch.setattr(ex, "WorkerPool", _Recorded)
+    monkeypatch.setattr("cosim.sweep.pool.WorkerPool", _Recorded)  # where the execution imports it from
     _Recorded.made.clear()
     pooled = run_sweep(spec, tmp_path / "pool", in_process=False, workers=2, batch_size=3, plots=False,
                        progress=False, timeout=WAIT)
