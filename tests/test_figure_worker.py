@@ -47,7 +47,7 @@ def test_the_figure_process_draws_the_same_png_as_this_process(child, tmp_path):
     assert there.read_bytes() == here.read_bytes()
 
 
-def _shaped(instance="plant", command=True, wheel=True, scale=1.0, n=500):
+def _shaped(instance="plant", command=True, wheel=True, scale=1.0, n=500, last=None):
     fields = [("time", "f8"), (f"{instance}.tau_s", "f8")]
     fields += [(f"{instance}.theta_1", "f8")] if wheel else []
     fields += [("driver.theta_ref", "f8")] if command else []
@@ -58,14 +58,17 @@ def _shaped(instance="plant", command=True, wheel=True, scale=1.0, n=500):
         data[f"{instance}.theta_1"] = 0.3 * scale * data["time"]
     if command:
         data["driver.theta_ref"] = 0.3 * data["time"]
+    if last is not None:  # a diverged run's last row
+        data[f"{instance}.tau_s"][-1] = last
     return data
 
 
 @pytest.mark.parametrize("instance, data", [
     ("plant", _shaped()), ("system", _shaped("system")), ("plant", _shaped(scale=1e7)),  # an offset text
     ("plant", _shaped(scale=1e-6)), ("plant", _shaped(n=2)), ("plant", _shaped(command=False)),
-    ("plant", _shaped(wheel=False, command=False))], ids=["plant", "system", "huge", "tiny", "two-points",
-                                                          "no-command", "torque-only"])
+    ("plant", _shaped(wheel=False, command=False)), ("plant", _shaped(last=float("nan"))),
+    ("plant", _shaped(last=float("-inf")))], ids=["plant", "system", "huge", "tiny", "two-points", "no-command",
+                                                  "torque-only", "nan", "infinite"])
 def test_a_figure_made_ahead_draws_the_same_png_as_one_made_from_scratch(tmp_path, instance, data):
     import cosim.plots as plots
 
