@@ -222,13 +222,29 @@ def _connect(scheduler, timeout, reason=None):
 
 
 def _start_client(scheduler, workers, timeout=None, total=None):
-    """A client (and the local cluster it owns, or None); ``timeout``: seconds left of ``total``."""
+    """A client and, for a local cluster it owns, the function that closes that cluster (else None);
+    ``timeout``: seconds left of ``total``."""
+    import shutil
+    import tempfile
+
+    import dask
     from dask.distributed import Client, LocalCluster
 
     if scheduler is not None:
         if timeout is not None and timeout < CONNECT_TIMEOUT:
             return _connect(scheduler, timeout, f"no answer before the --timeout of {total:g} s"), None
         return _connect(scheduler, CONNECT_TIMEOUT), None
+    # The cluster's scratch space (Dask leaves its lock files there) in a folder of its own,
+    # removed with the cluster, not dask-scratch-space in the temporary folder.
+    scratch = tempfile.mkdtemp(prefix="eps-cosim-dask-")
+
+    def close(cluster=None):
+        try:
+            if cluster is not None:
+                cluster.close()
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+
     # The worker processes inherit an ignored SIGINT, so that Ctrl-C in a terminal (sent to the
     # whole process group) interrupts only this client, which then shuts the cluster down.
     main = threading.current_thread() is threading.main_thread()
@@ -237,17 +253,21 @@ def _start_client(scheduler, workers, timeout=None, total=None):
         # The dashboard on a free port (":0"), not 8787 with a warning when that one is taken.
         # Workers' log lines stay quiet (a heartbeat that races the shutdown after Ctrl-C logs a
         # traceback at ERROR); a task's error comes back as its exception, a lost worker as KilledWorker.
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=":0", silence_logs=logging.CRITICAL)
+        with dask.config.set({"temporary-directory": scratch}):
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address=":0", silence_logs=logging.CRITICAL)
+    except BaseException:
+        close()
+        raise
     finally:
         if main:
             signal.signal(signal.SIGINT, previous)
     try:
         client = Client(cluster)
-    except Exception:
-        cluster.close()
+    except BaseException:
+        close(cluster)
         raise
-    return client, cluster
+    return client, lambda: close(cluster)
 
 
 def _ensure_fmus(native):
@@ -284,12 +304,12 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
     from dask.distributed import as_completed
 
     bundle = FmuBundle.from_paths(_ensure_fmus(native)) if spec.cosim else None
-    own_client = cluster = None
+    own_client = close_cluster = None
     futures, rows, cars = [], [], {}
     remaining = None if deadline is None else max(0.001, deadline - time.monotonic())
     try:
-        own_client, cluster = ((client, None) if client is not None
-                               else _start_client(scheduler, workers, remaining, timeout))
+        own_client, close_cluster = ((client, None) if client is not None
+                                     else _start_client(scheduler, workers, remaining, timeout))
         if client is None and scheduler is not None:
             wait = 60.0 if deadline is None else max(0.001, min(60.0, deadline - time.monotonic()))
             try:
@@ -349,8 +369,8 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
                 future.cancel()
         if client is None and own_client is not None:
             own_client.close()
-        if cluster is not None:
-            cluster.close()
+        if close_cluster is not None:
+            close_cluster()
     return rows, None
 
 

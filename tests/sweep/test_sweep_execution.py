@@ -17,9 +17,10 @@ from cosim.paper import TABLE_IV
 from cosim.sweep import SweepError, SweepSpec, evaluate_samples, generate_samples, run_sweep
 
 
-def test_ctrl_c_stops_the_sweep_and_keeps_the_finished_samples(interrupted_then_resumed):
+def test_ctrl_c_stops_the_sweep_keeps_the_finished_samples_and_leaves_no_temporary_files(interrupted_then_resumed):
     _, interrupted, _ = interrupted_then_resumed
     assert interrupted["status"] == 130, interrupted["stderr"]
+    assert interrupted["tmp_left"] == []  # no dask-scratch-space of the cluster, no FMU copies
     assert "run the same command again" in interrupted["stderr"] and "Traceback" not in interrupted["stderr"]
     assert 1 <= len(interrupted["rows"]) < SAMPLES
     assert interrupted["summary"]["status"] == "interrupted"
@@ -259,3 +260,18 @@ def test_a_limited_sweep_of_ten_million_samples_holds_no_list_of_them(tmp_path):
         tracemalloc.stop()
     assert result.status == "partial" and [row["sample"] for row in result.rows] == [0, 1]
     assert peak < 50e6, peak  # a list of the 10**7 sample numbers alone would take about 360 MB
+
+
+def test_a_local_cluster_keeps_its_scratch_space_in_a_folder_removed_with_it(tmp_path, monkeypatch):
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    client, close = sweep.execution._start_client(None, 1)
+    try:
+        assert client.submit(sum, [1, 2]).result(timeout=WAIT) == 3
+        (scratch,) = tmp_path.iterdir()
+        assert scratch.name.startswith("eps-cosim-dask-") and (scratch / "dask-scratch-space").is_dir()
+    finally:
+        client.close()
+        close()
+    assert list(tmp_path.iterdir()) == []
