@@ -45,7 +45,7 @@ def interface_markdown():
 
 def cli_markdown():
     """Every ``eps-cosim`` subcommand's ``--help`` text, as Markdown."""
-    from .cli import COMMANDS, _parser
+    from .cli import COMMANDS, ENVIRONMENT, _parser
 
     parser = _parser()
     # argparse wraps to the terminal's width: fix it so the page is the same everywhere.
@@ -66,6 +66,10 @@ def cli_markdown():
             if name not in subparsers:
                 continue
             lines += ["", f"## eps-cosim {name}", "", "```", subparsers[name].format_help().rstrip(), "```"]
+        lines += ["", "## Environment", "", "Exit status: 0 success, 2 a usage error (one line), 1 any other "
+                  "failure (one line), 130 interrupted. The environment variables eps-cosim reads:", "",
+                  "| variable | effect |", "|---|---|"]
+        lines += [f"| `{name}` | {effect} |" for name, effect in ENVIRONMENT.items()]
     finally:
         if previous is None:
             del os.environ["COLUMNS"]

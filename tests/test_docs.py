@@ -43,3 +43,18 @@ def test_every_relative_link_in_the_readme_and_docs_points_to_a_file():
             if not path.exists():
                 broken.append(f"{page.relative_to(ROOT)}: {target}")
     assert not broken, broken
+
+
+def test_the_cli_reference_lists_every_environment_variable_the_sources_read():
+    import re
+
+    from cosim.cli import ENVIRONMENT
+
+    named = set()
+    for folder in ("cosim", "fmu_src"):
+        for path in (ROOT / folder).rglob("*"):
+            if path.suffix in (".py", ".c", ".h"):
+                named |= set(re.findall(r"EPS_COSIM_[A-Z_]*[A-Z]", path.read_text()))
+    assert named == {name for name in ENVIRONMENT if name.startswith("EPS_COSIM_")}
+    cli_page = (ROOT / "docs" / "cli.md").read_text()
+    assert all(f"| `{name}` |" in cli_page for name in ENVIRONMENT)
