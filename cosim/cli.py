@@ -131,7 +131,8 @@ def _exit(status):
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:
-            stream.flush()
+            if stream is not None:  # None: the descriptor was closed when the program started
+                stream.flush()
         except (OSError, ValueError):  # closed, or its reader went away: nothing more can be said
             pass
     os._exit(status)

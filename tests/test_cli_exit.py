@@ -71,3 +71,13 @@ def test_openblas_runs_on_one_thread_unless_the_user_says_otherwise(given, expec
                                                               "OMP_NUM_THREADS")}
     done = _program("blas", "scenarios", env={**env, **given})
     assert done.returncode == 0 and f"OPENBLAS_NUM_THREADS {expected}\n" in done.stderr
+
+
+def test_the_quick_exit_with_standard_error_closed_still_succeeds(capsys):
+    main(["scenarios"])
+    expected = capsys.readouterr().out
+    # sys.stderr is None in a program started with descriptor 2 closed; its atexit print goes to stdout
+    done = subprocess.run(["sh", "-c", 'exec "$0" -c "$1" - scenarios 2>&-', sys.executable, _PROGRAM],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 0
+    assert done.stdout == expected + "atexit handler ran\n"
