@@ -257,9 +257,17 @@ def _serve(source=None, sink=None, prepare=None):
     if source is None:
         source, sink = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")
         prepare = json.loads(sys.argv[1]) if len(sys.argv) > 1 else None
-    # Nothing a library prints, in Python or in C, may enter the replies or the parent's output.
-    sys.stdout.flush()
-    os.dup2(2, 1)
+    # Nothing a library prints, in Python or in C, may enter the replies or the parent's output:
+    # descriptor 1 becomes standard error (unless a pipe of ours got it, its parent's 1 closed).
+    if sys.stdout is not None:
+        sys.stdout.flush()
+    if 1 not in (source.fileno(), sink.fileno()):
+        try:
+            os.dup2(2, 1)
+        except OSError:  # no standard error (closed): descriptor 1 goes nowhere
+            nothing = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(nothing, 1)
+            os.close(nothing)
     sys.stdout = sys.stderr
     try:
         _warm(prepare)

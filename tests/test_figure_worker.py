@@ -294,3 +294,30 @@ def test_what_the_child_prints_reaches_neither_the_replies_nor_this_process_outp
     captured = capfd.readouterr()
     assert "written to descriptor 1" not in captured.out and "printed" not in captured.out
     assert "written to descriptor 1" in captured.err and "printed 4" in captured.err
+
+
+_CLOSED_PROGRAM = r"""
+import os, sys
+from cosim.figure_worker import FigureWorker
+report = open(sys.argv[1], "w")
+with FigureWorker() as worker:
+    import numpy as np
+    data = np.zeros(50, dtype=[("time", "f8"), ("plant.tau_s", "f8")])
+    data["time"] = np.linspace(0.0, 1.0, 50)
+    path = worker.draw("cosim.plots", "plot_run", data, sys.argv[2], "t")
+    report.write(f"{type(worker.process).__name__} {'broken' if worker.broken else 'drawn'} {path}")
+report.close()
+"""
+
+
+@pytest.mark.parametrize("closed", ["1", "2"])
+def test_the_figure_process_works_when_the_command_started_with_stdout_or_stderr_closed(tmp_path, closed):
+    import subprocess
+
+    report, png = tmp_path / "report.txt", tmp_path / "a.png"
+    done = subprocess.run(["sh", "-c", f'exec "$0" -c "$1" "$2" "$3" {closed}>&-', sys.executable, _CLOSED_PROGRAM,
+                           str(report), str(png)], cwd=Path(__file__).resolve().parent.parent, timeout=120)
+    assert done.returncode == 0
+    kind, state, path = report.read_text().split()
+    assert state == "drawn" and Path(path) == png and png.stat().st_size > 1000
+    assert kind == ("_Forked" if sys.platform.startswith("linux") else "Popen")
