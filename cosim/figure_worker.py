@@ -55,7 +55,12 @@ class FigureWorker:
     """
 
     def __init__(self, prepare=None):
-        self.process = _Forked(prepare) if _can_fork() else _spawn(prepare)
+        try:
+            self.process = _Forked(prepare) if _can_fork() else None
+        except OSError:  # no fork now (too many processes): a new interpreter, or none at all
+            self.process = None
+        if self.process is None:
+            self.process = _spawn(prepare)
         self.broken = False
 
     def draw(self, module, name, *args):
@@ -174,16 +179,23 @@ class _Forked:
 
         to_child, from_parent = os.pipe()[::-1]
         from_child, to_parent = os.pipe()
-        pid = os.fork()
+        try:
+            pid = os.fork()
+        except OSError:
+            for end in (to_child, from_parent, from_child, to_parent):
+                os.close(end)
+            raise
         if pid == 0:  # the child
             try:
                 os.setsid()
                 os.close(to_child)
                 os.close(from_child)
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not this process's handler
-                nothing = os.open(os.devnull, os.O_RDONLY)  # it reads nothing of this process's input
-                os.dup2(nothing, 0)
-                os.close(nothing)
+                if 0 not in (from_parent, to_parent):  # it reads nothing of this process's input
+                    nothing = os.open(os.devnull, os.O_RDONLY)
+                    os.dup2(nothing, 0)
+                    if nothing != 0:
+                        os.close(nothing)
                 sink = os.fdopen(to_parent, "wb")
                 sink.write(b"\0")  # in its own session now: no Ctrl-C of the terminal reaches it
                 sink.flush()
@@ -197,6 +209,8 @@ class _Forked:
         if self.stdout.read(1) != b"\0":
             self.kill()
             self.wait()
+            self.stdin.close()
+            self.stdout.close()
             raise OSError("the figure process did not start")
 
     def poll(self):

@@ -310,8 +310,8 @@ report.close()
 """
 
 
-@pytest.mark.parametrize("closed", ["1", "2"])
-def test_the_figure_process_works_when_the_command_started_with_stdout_or_stderr_closed(tmp_path, closed):
+@pytest.mark.parametrize("closed", ["0", "1", "2"])
+def test_the_figure_process_works_when_the_command_started_with_a_standard_stream_closed(tmp_path, closed):
     import subprocess
 
     report, png = tmp_path / "report.txt", tmp_path / "a.png"
@@ -321,3 +321,19 @@ def test_the_figure_process_works_when_the_command_started_with_stdout_or_stderr
     kind, state, path = report.read_text().split()
     assert state == "drawn" and Path(path) == png and png.stat().st_size > 1000
     assert kind == ("_Forked" if sys.platform.startswith("linux") else "Popen")
+
+
+def test_a_fork_that_fails_gives_a_new_interpreter_and_leaves_no_descriptor_open(tmp_path, monkeypatch):
+    monkeypatch.setattr(figure_worker, "_can_fork", lambda: True)
+
+    def no_fork():
+        raise BlockingIOError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(os, "fork", no_fork)
+    before = len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else None
+    with FigureWorker() as worker:
+        assert type(worker.process).__name__ == "Popen"
+        assert worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t") == tmp_path / "a.png"
+        assert not worker.broken
+    if before is not None:
+        assert len(os.listdir("/proc/self/fd")) == before
