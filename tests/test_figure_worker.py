@@ -299,14 +299,13 @@ def test_what_the_child_prints_reaches_neither_the_replies_nor_this_process_outp
 _CLOSED_PROGRAM = r"""
 import os, sys
 from cosim.figure_worker import FigureWorker
-report = open(sys.argv[1], "w")
-with FigureWorker() as worker:
-    import numpy as np
-    data = np.zeros(50, dtype=[("time", "f8"), ("plant.tau_s", "f8")])
-    data["time"] = np.linspace(0.0, 1.0, 50)
+import numpy as np
+data = np.zeros(50, dtype=[("time", "f8"), ("plant.tau_s", "f8")])
+data["time"] = np.linspace(0.0, 1.0, 50)
+with FigureWorker() as worker:  # its pipes may get the closed descriptor
     path = worker.draw("cosim.plots", "plot_run", data, sys.argv[2], "t")
+with open(sys.argv[1], "w") as report:
     report.write(f"{type(worker.process).__name__} {'broken' if worker.broken else 'drawn'} {path}")
-report.close()
 """
 
 
