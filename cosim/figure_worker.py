@@ -27,6 +27,7 @@ input closes, so it never outlives its parent's run.
 import json
 import os
 import pickle
+import signal
 import struct
 import subprocess
 import sys
@@ -99,7 +100,7 @@ class FigureWorker:
     def _ask(self, job):
         data = pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL)
         # A child that hangs is stopped (and the figure drawn here), never waited for forever.
-        watchdog = threading.Timer(DRAW_TIMEOUT, self.process.kill)
+        watchdog = threading.Timer(DRAW_TIMEOUT, self._kill)
         watchdog.daemon = True
         watchdog.start()
         try:
@@ -133,10 +134,18 @@ class FigureWorker:
             process.wait()
 
     def discard(self):
-        """End the child at once, when no figure will be drawn."""
-        if self.process.returncode is None:
-            self.process.kill()
+        """End the child at once, when no figure will be drawn, and the processes it forked to draw."""
+        self._kill()
         self.close()
+
+    def _kill(self):
+        # The child leads a process group of its own (its session): the processes it forked for
+        # draw_each are in it, and go with it rather than write their figures after this one ends.
+        if self.process.poll() is None:
+            try:
+                os.killpg(self.process.pid, signal.SIGKILL) if hasattr(os, "killpg") else self.process.kill()
+            except OSError:
+                self.process.kill()
 
     def __enter__(self):
         return self
@@ -175,8 +184,6 @@ class _Forked:
     """
 
     def __init__(self, prepare):
-        import signal
-
         to_child, from_parent = os.pipe()[::-1]
         from_child, to_parent = os.pipe()
         try:
@@ -235,8 +242,6 @@ class _Forked:
             os.kill(self.pid, signal_number)
 
     def kill(self):
-        import signal
-
         self.send_signal(signal.SIGKILL)
 
 
@@ -265,8 +270,6 @@ def _serve(source=None, sink=None, prepare=None):
     to its standard output, ``prepare`` in its first argument; forked, from
     and to the pipes it is given.
     """
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if source is None:
         source, sink = sys.stdin.buffer, os.fdopen(os.dup(sys.stdout.fileno()), "wb")

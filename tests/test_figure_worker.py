@@ -213,6 +213,10 @@ import os, time
 def where(pause, item):
     time.sleep(pause)
     return item, os.getpid()
+def nap_unless_in(pid, pause, item):
+    if os.getpid() != pid:  # the drawing processes nap; the test's own process does not
+        time.sleep(pause)
+    return item
 def fail_on(bad, item):
     if item == bad:
         raise ValueError(f"bad item {item}")
@@ -336,3 +340,29 @@ def test_a_fork_that_fails_gives_a_new_interpreter_and_leaves_no_descriptor_open
         assert not worker.broken
     if before is not None:
         assert len(os.listdir("/proc/self/fd")) == before
+
+
+@pytest.mark.skipif(not hasattr(os, "killpg"), reason="process groups are POSIX")
+def test_discarding_the_child_mid_draw_ends_the_processes_it_forked_too(child, jobs):
+    import threading
+    import time
+
+    worker = FigureWorker()
+    group = worker.process.pid
+    # the shares nap for longer than the test waits; the child gone, this process draws the
+    # figures itself (as when a child dies), without a nap
+    drawing = threading.Thread(target=lambda: worker.draw_each("figure_jobs", "nap_unless_in",
+                                                               (os.getpid(), 60.0), [1, 2, 3]), daemon=True)
+    drawing.start()
+    time.sleep(1.0)  # the shares are forked and sleeping
+    deadline = time.monotonic() + 10.0
+    worker.discard()  # (it waited for the naps before: the shares held the reply pipe open)
+    assert time.monotonic() < deadline, "discarding the figure process waited for the processes it forked"
+    while True:
+        try:
+            os.killpg(group, 0)
+        except ProcessLookupError:
+            break  # no process of the child's group is left
+        assert time.monotonic() < deadline, "a process the figure process forked outlived it"
+        time.sleep(0.05)
+    drawing.join(timeout=30.0)
