@@ -130,7 +130,7 @@ class FigureWorker:
         try:
             process.wait(timeout=5.0)
         except subprocess.TimeoutExpired:
-            process.kill()
+            self._kill()
             process.wait()
 
     def discard(self):
@@ -141,11 +141,15 @@ class FigureWorker:
     def _kill(self):
         # The child leads a process group of its own (its session): the processes it forked for
         # draw_each are in it, and go with it rather than write their figures after this one ends.
-        if self.process.poll() is None:
+        if self.process.poll() is not None:
+            return
+        if hasattr(os, "killpg"):
             try:
-                os.killpg(self.process.pid, signal.SIGKILL) if hasattr(os, "killpg") else self.process.kill()
+                os.killpg(self.process.pid, signal.SIGKILL)
+                return
             except OSError:
-                self.process.kill()
+                pass
+        self.process.kill()
 
     def __enter__(self):
         return self
