@@ -120,6 +120,7 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
     long number = 0, i;
     double t, angle, last_t = 0.0, last_angle = 0.0;
     char x[40], y[40], u[40], v[40];
+    int problem;
     while (next_entry(&cursor, &b, &e))
         number++;
     if (number > MAX_TABLE_ENTRIES) {
@@ -156,33 +157,28 @@ static int parse_table(const char *text, double *times, double *angles, int *cou
         comma = strchr(b, ',');
         parse_number(b, comma, &t);
         parse_number(comma + 1, e, &angle);
-        if (t - t != 0.0 || angle - angle != 0.0 || fabs(angle) > MAX_ANGLE || (i > 1 && !(t > last_t))
-            || (i > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t))) {
-            /* the numbers of a message, written only when one is needed */
+        /* Which rule the entry breaks, if any: then its numbers are written, for the message. */
+        problem = t - t != 0.0 || angle - angle != 0.0 ? 1
+                  : fabs(angle) > MAX_ANGLE ? 2
+                  : i > 1 && !(t > last_t) ? 3
+                  : i > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t) ? 4 : 0;
+        if (problem != 0) {
+            char bound[40];
             eps_repr(t, x, sizeof x);
             eps_repr(angle, y, sizeof y);
             eps_repr(last_t, u, sizeof u);
             eps_repr(last_angle, v, sizeof v);
-        }
-        if (t - t != 0.0 || angle - angle != 0.0) {
-            snprintf(buf, n, "angle_table entry %ld (%s, %s) is not finite", i, x, y);
-            return 1;
-        }
-        if (fabs(angle) > MAX_ANGLE) {
-            char bound[40];
-            snprintf(buf, n, "angle_table entry %ld: the angle %s rad is beyond +-%s rad (720 deg)", i, y,
-                     eps_g(MAX_ANGLE, 6, bound, sizeof bound));
-            return 1;
-        }
-        if (i > 1 && !(t > last_t)) {
-            snprintf(buf, n, "angle_table times must increase: entry %ld has %s after %s", i, x, u);
-            return 1;
-        }
-        if (i > 1 && fabs(angle - last_angle) > MAX_RATE * (t - last_t)) {
-            char rate[40];
-            snprintf(buf, n, "angle_table entry %ld: the angle changes faster than %s rad/s since the entry "
-                     "before (%s rad at %s s, %s rad at %s s)", i, eps_g(MAX_RATE, 6, rate, sizeof rate), v, u,
-                     y, x);
+            if (problem == 1)
+                snprintf(buf, n, "angle_table entry %ld (%s, %s) is not finite", i, x, y);
+            else if (problem == 2)
+                snprintf(buf, n, "angle_table entry %ld: the angle %s rad is beyond +-%s rad (720 deg)", i, y,
+                         eps_g(MAX_ANGLE, 6, bound, sizeof bound));
+            else if (problem == 3)
+                snprintf(buf, n, "angle_table times must increase: entry %ld has %s after %s", i, x, u);
+            else
+                snprintf(buf, n, "angle_table entry %ld: the angle changes faster than %s rad/s since the entry "
+                         "before (%s rad at %s s, %s rad at %s s)", i, eps_g(MAX_RATE, 6, bound, sizeof bound),
+                         v, u, y, x);
             return 1;
         }
         if (times != NULL) {
