@@ -356,9 +356,7 @@ def make(core, refuse):
                 values = new_values
                 items = new_items
                 return new_values  # true: taken; the entry library reads the outputs from it
-        except KeyboardInterrupt as error:
-            return refuse(t, h, None if values is None else (values, items), error)
-        except Exception as error:
+        except (KeyboardInterrupt, Exception) as error:  # a Ctrl-C in the step refuses it too
             return refuse(t, h, None if values is None else (values, items), error)
         return refuse(t, h, None if values is None else (values, items), None)
 
