@@ -8,7 +8,7 @@ extra), and the ``to_pandas`` methods of the results need pandas.
 
 import importlib
 
-__all__ = ["MissingExtra", "require", "available"]
+__all__ = ["MissingExtra", "require", "available", "installed"]
 
 #: What to install for each optional module.
 INSTALL = {
@@ -59,3 +59,13 @@ def available(module):
     except MissingExtra:
         return False
     return True
+
+
+def installed(*modules):
+    """Whether every one of ``modules`` is installed: found, not imported (so it costs no import)."""
+    import importlib.util
+
+    try:
+        return all(importlib.util.find_spec(module) is not None for module in modules)
+    except (ImportError, ValueError):
+        return False

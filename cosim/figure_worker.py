@@ -254,9 +254,9 @@ def start(prepare=None):
     ``EPS_COSIM_FIGURE_PROCESS=0``, or no child could start."""
     if os.environ.get("EPS_COSIM_FIGURE_PROCESS", "1").strip() == "0":
         return None
-    import importlib.util
+    from .extras import installed
 
-    if importlib.util.find_spec("matplotlib") is None:
+    if not installed("matplotlib"):
         return None
     try:
         return FigureWorker(prepare)

@@ -95,3 +95,15 @@ def test_require_lets_a_missing_non_optional_module_through():
     with pytest.raises(ModuleNotFoundError) as caught:
         require("no_such_module_of_eps_cosim", "this")
     assert not isinstance(caught.value, MissingExtra)
+
+
+def test_installed_finds_modules_without_importing_them():
+    from cosim.extras import installed
+
+    assert installed("json") and installed("json", "csv")
+    assert not installed("no_such_module_eps_cosim") and not installed("json", "no_such_module_eps_cosim")
+    assert not installed("math.no_such")  # math is no package: find_spec raises, installed says False
+    done = subprocess.run([sys.executable, "-c", "import sys; from cosim.extras import installed; "
+                           "print(installed('wave'), 'wave' in sys.modules)"], capture_output=True, text=True,
+                          timeout=60)
+    assert done.stdout == "True False\n", done.stderr

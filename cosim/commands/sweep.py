@@ -172,16 +172,6 @@ def format_summary(summary):
     return "\n".join(lines)
 
 
-def _installed(module):
-    """Whether ``module`` is installed (found, not imported)."""
-    import importlib.util
-
-    try:
-        return importlib.util.find_spec(module) is not None
-    except (ImportError, ValueError):
-        return False
-
-
 def run(args):
     # The plots' process first: it imports matplotlib while the cars are computed.
     figures = None
@@ -201,12 +191,12 @@ def _run(args, figures):
     import sys
 
     from ..cliargs import UsageError
-    from ..extras import MissingExtra, require
+    from ..extras import MissingExtra, installed, require
     from ..sweep import SweepError, add_plots, run_sweep
 
     if args.native and not args.cosim:
         raise UsageError("--native applies to --cosim (it chooses the FMUs of the co-simulations)")
-    if not args.no_plot and not _installed("matplotlib"):  # imported when the plots are drawn
+    if not args.no_plot and not installed("matplotlib"):  # imported when the plots are drawn
         require("matplotlib", "sweep plots")  # names the extra in one line
     spec = _spec(args)
     try:

@@ -104,12 +104,9 @@ def estimated_seconds(spec, samples, native=False):
 
 def dask_installed():
     """Whether dask and distributed can be imported (found, not imported)."""
-    import importlib.util
+    from ..extras import installed
 
-    try:
-        return all(importlib.util.find_spec(name) is not None for name in ("dask", "distributed"))
-    except (ImportError, ValueError):
-        return False
+    return installed("dask", "distributed")
 
 
 def _require_dask(purpose):
