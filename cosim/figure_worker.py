@@ -24,6 +24,7 @@ input closes, so it never outlives its parent's run.
 ``EPS_COSIM_FIGURE_PROCESS=0`` draws every figure in-process.
 """
 
+import contextlib
 import json
 import os
 import pickle
@@ -34,7 +35,7 @@ import sys
 import threading
 from pathlib import Path
 
-__all__ = ["FigureWorker", "start"]
+__all__ = ["FigureWorker", "start", "started"]
 
 #: Seconds a figure may take in the child before it is stopped and drawn in-process instead.
 DRAW_TIMEOUT = 120.0
@@ -157,6 +158,21 @@ class FigureWorker:
     def __exit__(self, *exc):
         self.close()
         return False
+
+
+@contextlib.contextmanager
+def started(prepare=None):
+    """:func:`start` as a context: the child (if any) is discarded at the end.
+
+    For a command: its figures' process is started first, so that it imports
+    matplotlib while the command works, and ended however the command ends.
+    """
+    figures = start(prepare)
+    try:
+        yield figures
+    finally:
+        if figures is not None:
+            figures.discard()
 
 
 def _can_fork():

@@ -96,15 +96,12 @@ def run(args):
 def _run(args):
     # The figure's process first: it imports matplotlib and makes the figure while this one loads
     # the FMUs and runs (a figure of another shape than the one made ahead is made when drawn).
-    from ..figure_worker import start
+    if args.no_plot or args.ssp is not None:
+        return _checked_run(args, None)
+    from ..figure_worker import started
 
-    prepare = ("cosim.plots", "prepare_run", ["system" if args.system else "plant"])
-    figures = None if args.no_plot or args.ssp is not None else start(prepare)
-    try:
+    with started(("cosim.plots", "prepare_run", ["system" if args.system else "plant"])) as figures:
         return _checked_run(args, figures)
-    finally:
-        if figures is not None:
-            figures.discard()
 
 
 def _checked_run(args, figures):

@@ -174,16 +174,12 @@ def format_summary(summary):
 
 def run(args):
     # The plots' process first: it imports matplotlib while the cars are computed.
-    figures = None
-    if not args.no_plot:
-        from ..figure_worker import start
+    if args.no_plot:
+        return _run(args, None)
+    from ..figure_worker import started
 
-        figures = start(("cosim.sweep.summary", "prepare_plots", []))
-    try:
+    with started(("cosim.sweep.summary", "prepare_plots", [])) as figures:
         return _run(args, figures)
-    finally:
-        if figures is not None:
-            figures.discard()
 
 
 def _run(args, figures):
