@@ -1091,7 +1091,6 @@ class Master:
         # cycle that keeps the run's buffers alive until the garbage collector runs.
         return scope.pop("advance"), source
 
-
     def _c_loop(self, codes, values, start_time, stop_time, step, n_steps, every, record_slots, watched, rows,
                 traced, failed_at, traced_slots):
         """The loop that :meth:`_compile_loop` would write, taken in C, or None.

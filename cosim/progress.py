@@ -29,8 +29,8 @@ def bar(total, desc, unit="it", initial=0, quiet=False, delay=0.0, **options):
         return _Hidden(initial)
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, initial=initial, file=sys.stderr,
-                disable=not enabled(quiet), delay=delay, dynamic_ncols=True, leave=True, **options)
+    return tqdm(total=total, desc=desc, unit=unit, initial=initial, file=sys.stderr, delay=delay,
+                dynamic_ncols=True, leave=True, **options)
 
 
 def note(text, quiet=False):

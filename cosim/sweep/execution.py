@@ -526,16 +526,17 @@ def add_plots(result, figures=None):
     """Draw the plots of a finished :func:`run_sweep` made with ``plots=False``; record them in its summary.
 
     For a caller that shows the summary first (the command does): the plots
-    cost a second of rendering.  ``figures``: a
-    :class:`cosim.figure_worker.FigureWorker` to draw them (started with the
-    sweep, it has imported matplotlib meanwhile), else they are drawn here.
+    take longer than the summary.  ``figures``: a
+    :class:`cosim.figure_worker.FigureWorker` to draw them, side by side
+    (started with the sweep, it has imported matplotlib meanwhile), else they
+    are drawn here, one after the other.
     Returns ``{name: path}`` (empty when the sweep was interrupted, timed out
     or has no rows).
     """
     if not result.rows or result.status in ("interrupted", "timeout"):
         return {}
     arguments = (result.spec, result.rows, result.out_dir, result.summary)
-    if figures is not None:  # side by side, one a core
+    if figures is not None:
         names = sweep_plots(result.spec)
         drawn = dict(zip(names, figures.draw_each("cosim.sweep.summary", "plot_sweep_one", arguments, names)))
     else:
