@@ -360,7 +360,36 @@ def make(core, refuse):
             return refuse(t, h, None if values is None else (values, items), error)
         return refuse(t, h, None if values is None else (values, items), None)
 
-    return checked_step, retake
+    before = None  # the snapshot before the step entry_step took, until the entry library settles it
+
+    def entry_step(t, h):
+        # The entry library's: the step, its snapshot kept at once.  The library checks the
+        # numbers itself (the same sum, in C) and calls settle(t, h) when it cannot accept them.
+        nonlocal values, items, before
+        try:
+            core.step(t, h)
+        except (KeyboardInterrupt, Exception) as error:
+            return refuse(t, h, None if values is None else (values, items), error)
+        before = values, items
+        values = ({numbers},)
+        items = {items}
+        return {entry_result}
+
+    def settle(t, h):
+        # The entry library could not accept the step entry_step took: checked_step's check,
+        # and the state put back (the snapshot before it) unless it passes.
+        nonlocal values, items
+        try:
+            total = sum(values, 0.0){settle_items}
+            if total - total == 0.0:
+                return {entry_result}
+            error = None
+        except (KeyboardInterrupt, Exception) as raised:
+            error = raised
+        values, items = before
+        return refuse(t, h, None if values is None else (values, items), error)
+
+    return checked_step, retake, entry_step, settle
 """
 
 
@@ -374,14 +403,17 @@ def _step_source(core_class):
     else:  # the core's own list, which a step replaces (never changes in place)
         (items,) = lists
     return _STEP_SOURCE.format(numbers=", ".join(numbers), items=items,
-                               add_items=" + sum(new_items, 0.0)" if lists else "")
+                               add_items=" + sum(new_items, 0.0)" if lists else "",
+                               settle_items=" + sum(items, 0.0)" if lists else "",
+                               entry_result="(values, items)" if lists else "values")
 
 
 _STEP_FACTORIES = {}
 
 
 def _step_factory(core_class):
-    """``make(core, refuse) -> (checked_step, retake)`` for ``core_class``, made once per class."""
+    """``make(core, refuse) -> (checked_step, retake, entry_step, settle)`` for ``core_class``, made once
+    per class (:meth:`CoreSlave._checked_step`)."""
     factory = _STEP_FACTORIES.get(core_class)
     if factory is None:
         namespace = {}
@@ -575,8 +607,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
     def _checked_step(self):
         """The function ``_step(t, h)``: take the step; refuse it, with the state unchanged, if its
         result is not finite.  It returns False for a refused step, and for a step taken the
-        numbers of the snapshot (a tuple, true), outputs first (``_output_slots``), from which
-        the entry library's fmi2GetReal reads the outputs until the state changes otherwise.
+        numbers of the snapshot (a tuple, true), outputs first (``_output_slots``).
 
         The check is one sum over every output, step state and Real input of
         the core, taken after the step (the numbers of ``Core.snapshot``):
@@ -588,6 +619,15 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         cached attribute loads rather than through ``operator.attrgetter``
         (``core.step`` is looked up on each call, so that a core's step can be
         replaced, as the tests do).
+
+        It also sets the pair the entry library's short way calls instead, so
+        that the sum is made in C: ``_entry_step(t, h)`` takes the step and
+        keeps its snapshot at once, returning its numbers (with its list, as
+        ``(numbers, list)``, when ``_entry_pair``), from which fmi2GetReal
+        reads the outputs until the state changes otherwise;
+        ``_entry_settle(t, h)``, called when the library's sum is not finite or
+        it cannot make it (a number of another type), makes the check above
+        and puts the state back unless it passes.
         """
         core = self.core
         # Weakly: the instance holds the closure, which would otherwise hold the
@@ -597,21 +637,27 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         def refuse(t, h, saved, error):
             return refuse_step()(t, h, saved, error)
 
-        checked_step, retake = _step_factory(type(core))(core, refuse)
+        checked_step, retake, entry_step, settle = _step_factory(type(core))(core, refuse)
         self._retake = retake
+        self._entry_settle = settle
+        self._entry_pair = bool(_snapshot_paths(type(core))[1])  # the snapshot has a list
         refusal = getattr(core, "step_refusal", None)
         if refusal is None:
+            self._entry_step = entry_step
             return checked_step
         # A core that refuses some steps before taking them (the Vehicle below its lowest speed).
         log_refusal = weakref.WeakMethod(self._log_refusal)
 
-        def refusing_step(t, h):
-            problem = refusal(t, h)
-            if problem:
-                log_refusal()(problem)
-                return False
-            return checked_step(t, h)
-        return refusing_step
+        def refusing(step):
+            def refusing_step(t, h):
+                problem = refusal(t, h)
+                if problem:
+                    log_refusal()(problem)
+                    return False
+                return step(t, h)
+            return refusing_step
+        self._entry_step = refusing(entry_step)
+        return refusing(checked_step)
 
     def _log_refusal(self, problem):
         self.log(f"{problem}; the step was not taken and the state is unchanged", Fmi2Status.error)

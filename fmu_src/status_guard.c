@@ -24,9 +24,13 @@
  * _step, called with PyObject_Vectorcall, or PyObject_CallFunctionObjArgs
  * where the Python library has no such function, before 3.9), with names
  * looked up once, instead of through pythonfmu's C++ wrapper, which builds
- * Python lists and looks methods up on every call. For a step taken, _step
- * returns the numbers it read for its check (outputs first), and fmi2GetReal
- * reads the outputs from them until a call that changes the state otherwise
+ * Python lists and looks methods up on every call. The adapter's _entry_step
+ * takes the step and returns the numbers of its snapshot (outputs first), and
+ * this library makes the adapter's check of them, that their sum is finite, in
+ * C; what it cannot accept (a sum not finite, a number of another type) goes to
+ * the adapter's _entry_settle, which checks again and refuses the step, its
+ * state put back. fmi2GetReal reads the outputs from those numbers until a call
+ * that changes the state otherwise
  * (fmi2ExitInitializationMode, fmi2SetFMUstate, fmi2Reset). The
  * results are the same (tests/test_status_guard.py); anything unusual (an
  * unknown value reference, a Python error) takes pythonfmu's way, so errors
@@ -159,10 +163,18 @@ static struct {
     ptrdiff_t (*Tuple_Size)(PyObject *);
     PyObject *(*Tuple_GetItem)(PyObject *, ptrdiff_t);
     long (*Long_AsLong)(PyObject *);
+    double (*Long_AsDouble)(PyObject *);
+    PyObject *(*Tuple_Pack)(ptrdiff_t, ...);
+    int (*List_Append)(PyObject *, PyObject *);
+    void *Float_Type, *Long_Type, *Tuple_Type, *List_Type;
     const char *(*Unicode_AsUTF8AndSize)(PyObject *, ptrdiff_t *);
     PyObject *None, *True;
     int found;
 } py;
+
+#ifndef EPS_FLOAT_TYPE_SYMBOL
+#define EPS_FLOAT_TYPE_SYMBOL "PyFloat_Type" /* the tests name another type, for a layout not known */
+#endif
 
 #ifndef EPS_VECTORCALL_SYMBOL
 #define EPS_VECTORCALL_SYMBOL "PyObject_Vectorcall" /* the tests name a missing one, for the fallback */
@@ -189,7 +201,9 @@ typedef struct {
     size_t n_parameters;
     /* The short way (all NULL when it is closed): strong references. */
     PyObject *core, *do_step, *log_queue;
-    PyObject *slave, *step, *errors; /* the slave, its unchecked _step, its error sink (a list) */
+    PyObject *slave, *step, *errors; /* the slave, its _entry_step (or _step), its error sink (a list) */
+    PyObject *settle; /* its _entry_settle; NULL when step is _step, which checks its result itself */
+    int pair;         /* _entry_step returns (numbers, list), not the numbers alone */
     PyObject **real_names, **settable_names; /* by value reference; NULL where not Real / not settable */
     size_t n_names;
     /* The numbers of the snapshot the adapter's _step returned for the last step taken (its outputs
@@ -277,6 +291,13 @@ static void load_model(void)
     PY(Tuple_Size, "PyTuple_Size")
     PY(Tuple_GetItem, "PyTuple_GetItem")
     PY(Long_AsLong, "PyLong_AsLong")
+    PY(Long_AsDouble, "PyLong_AsDouble")
+    PY(Tuple_Pack, "PyTuple_Pack")
+    PY(List_Append, "PyList_Append")
+    PY(Float_Type, EPS_FLOAT_TYPE_SYMBOL)
+    PY(Long_Type, "PyLong_Type")
+    PY(Tuple_Type, "PyTuple_Type")
+    PY(List_Type, "PyList_Type")
     PY(Unicode_AsUTF8AndSize, "PyUnicode_AsUTF8AndSize")
     PY(None, "_Py_NoneStruct")
     PY(True, "_Py_TrueStruct")
@@ -425,7 +446,7 @@ static long *slots_of(PyObject *list, size_t n)
 static void close_short_way(Instance *instance)
 {
     PyObject **references[] = {&instance->core, &instance->do_step, &instance->log_queue,
-                               &instance->slave, &instance->step, &instance->errors};
+                               &instance->slave, &instance->step, &instance->errors, &instance->settle};
     for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i) {
         if (*references[i] != NULL)
             py.DecRef(*references[i]);
@@ -478,6 +499,136 @@ static PyObject **names_of(PyObject *list, size_t n)
     return names;
 }
 
+/* How CPython lays out the objects the step's check reads (the object header, a tuple's and a
+ * list's items, a float's value): the same in every CPython 3 build but the free-threaded one. The
+ * check reads them directly only after seeing, on objects made here, that this Python agrees. */
+typedef struct {
+    ptrdiff_t references;
+    void *type;
+} ObjectHead;
+typedef struct {
+    ObjectHead head;
+    ptrdiff_t size;
+    PyObject *items[1];
+} TupleView;
+typedef struct {
+    ObjectHead head;
+    ptrdiff_t size;
+    PyObject **items;
+} ListView;
+typedef struct {
+    ObjectHead head;
+    double value;
+} FloatView;
+#define TYPE_OF(object) (((const ObjectHead *)(object))->type)
+
+/* 1 when the layout above is this Python's, 0 when not, -1 before it is known; GIL held. */
+static int layout_known = -1;
+
+static int layout_is_known_locked(void)
+{
+    if (layout_known >= 0)
+        return layout_known;
+    layout_known = 0;
+    PyObject *number = py.Float_FromDouble(0.375), *tuple = NULL, *list = NULL;
+    if (number != NULL)
+        tuple = py.Tuple_Pack(2, number, py.None);
+    if (tuple != NULL)
+        list = py.List_New(0);
+    if (list != NULL && py.List_Append(list, number) == 0 && py.List_Append(list, tuple) == 0) {
+        const TupleView *t = (const TupleView *)tuple;
+        const ListView *l = (const ListView *)list;
+        layout_known = TYPE_OF(number) == py.Float_Type && ((const FloatView *)number)->value == 0.375
+                       && TYPE_OF(tuple) == py.Tuple_Type && t->size == 2 && t->items[0] == number
+                       && t->items[1] == py.None && TYPE_OF(list) == py.List_Type && l->size == 2
+                       && l->items[0] == number && l->items[1] == tuple
+                       && py.Tuple_GetItem(tuple, 1) == py.None && py.List_GetItem(list, 1) == tuple;
+    }
+    PyObject *made[] = {list, tuple, number};
+    for (size_t i = 0; i < sizeof made / sizeof made[0]; ++i)
+        if (made[i] != NULL)
+            py.DecRef(made[i]);
+    py.Err_Clear();
+    return layout_known;
+}
+
+/* The step the short way calls: the adapter's _entry_step, whose result this library checks
+ * (with _entry_settle for what it cannot accept), where the layout is known; else its _step. */
+static void open_entry_step(Instance *instance, PyObject *slave)
+{
+    if (layout_is_known_locked()) {
+        PyObject *pair = py.Object_GetAttrString(slave, "_entry_pair");
+        instance->step = py.Object_GetAttrString(slave, "_entry_step");
+        instance->settle = py.Object_GetAttrString(slave, "_entry_settle");
+        instance->pair = pair != NULL && py.Object_IsTrue(pair) == 1;
+        if (pair != NULL)
+            py.DecRef(pair);
+        if (pair != NULL && instance->step != NULL && instance->settle != NULL)
+            return;
+        PyObject **references[] = {&instance->step, &instance->settle};
+        for (size_t i = 0; i < 2; ++i) {
+            if (*references[i] != NULL)
+                py.DecRef(*references[i]);
+            *references[i] = NULL;
+        }
+        py.Err_Clear();
+    }
+    instance->pair = 0;
+    instance->step = py.Object_GetAttrString(slave, "_step");
+}
+
+/* Add n numbers to *total as Python's sum(numbers, 0.0) adds floats and ints (in order, in
+ * doubles); 0 when one is of another type or an int beyond the doubles: the adapter decides. */
+static int add_numbers(PyObject *const *numbers, ptrdiff_t n, double *total)
+{
+    double sum = 0.0;
+    for (ptrdiff_t i = 0; i < n; ++i) {
+        const void *type = TYPE_OF(numbers[i]);
+        if (type == py.Float_Type) {
+            sum += ((const FloatView *)numbers[i])->value;
+        } else if (type == py.Long_Type) {
+            double x = py.Long_AsDouble(numbers[i]);
+            if (x == -1.0 && py.Err_Occurred() != NULL) {
+                py.Err_Clear();
+                return 0;
+            }
+            sum += x;
+        } else {
+            return 0;
+        }
+    }
+    *total = sum;
+    return 1;
+}
+
+/* The numbers of a step _entry_step took (the tuple fmi2GetReal reads the outputs from) when
+ * they pass the adapter's check, the sum of every number (and of the list's) finite; else NULL,
+ * and the adapter's _entry_settle decides. The layout is known; GIL held. */
+static PyObject *accepted_numbers(const Instance *instance, PyObject *result)
+{
+    PyObject *numbers = result, *list = NULL;
+    if (instance->pair) {
+        const TupleView *both = (const TupleView *)result;
+        if (both->size != 2)
+            return NULL;
+        numbers = both->items[0];
+        list = both->items[1];
+        if (TYPE_OF(numbers) != py.Tuple_Type || TYPE_OF(list) != py.List_Type)
+            return NULL;
+    }
+    const TupleView *tuple = (const TupleView *)numbers;
+    double total, more = 0.0;
+    if (tuple->size == 0 || !add_numbers(tuple->items, tuple->size, &total))
+        return NULL;
+    if (list != NULL) {
+        const ListView *items = (const ListView *)list;
+        if (!add_numbers(items->items, items->size, &more))
+            return NULL;
+        total += more; /* sum(numbers, 0.0) + sum(list, 0.0) */
+    }
+    return total - total == 0.0 ? numbers : NULL;
+}
+
 /* Find the Python slave pythonfmu has just made for this instance (in this
  * thread: the adapter keeps the last one made per thread) and open the short
  * way to it. Whatever is missing leaves it closed. */
@@ -500,7 +651,7 @@ static void open_short_way(Instance *instance)
         real = py.Object_GetAttrString(slave, "_real_names");
         settable = py.Object_GetAttrString(slave, "_settable_real_names");
         slots = py.Object_GetAttrString(slave, "_output_slots");
-        instance->step = py.Object_GetAttrString(slave, "_step");
+        open_entry_step(instance, slave);
         instance->errors = py.List_New(0);
         if (instance->step != NULL && instance->errors != NULL
             && py.Object_SetAttrString(slave, "_error_sink", instance->errors) == 0) {
@@ -923,13 +1074,28 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
                        : py.Object_Vectorcall != NULL ? py.Object_Vectorcall(function, arguments, 2, NULL)
                        : py.Object_CallFunctionObjArgs(function, time, size, NULL);
     forget_last_numbers_locked(instance);
-    /* For a step taken the adapter's _step returns the numbers of its snapshot, a tuple. */
-    ptrdiff_t numbers = result != NULL && result != py.True && function == instance->step
+    /* For a step taken the adapter's step returns the numbers of its snapshot, a tuple (_entry_step:
+     * with its list when pair, unchecked until here); for a step refused, False. */
+    PyObject *snapshot = result;
+    if (result != NULL && function == instance->step && instance->settle != NULL && TYPE_OF(result) == py.Tuple_Type) {
+        snapshot = accepted_numbers(instance, result);
+        if (snapshot == NULL) {
+            /* Not finite, or not for this library to tell: the adapter checks and refuses it. */
+            py.DecRef(result);
+            result = py.Object_Vectorcall != NULL ? py.Object_Vectorcall(instance->settle, arguments, 2, NULL)
+                                                  : py.Object_CallFunctionObjArgs(instance->settle, time, size, NULL);
+            snapshot = result != NULL && instance->pair && TYPE_OF(result) == py.Tuple_Type
+                           ? py.Tuple_GetItem(result, 0) : result;
+            if (snapshot == NULL)
+                py.Err_Clear(); /* not a pair: the result says what happened */
+        }
+    }
+    ptrdiff_t numbers = snapshot != NULL && snapshot != py.True && function == instance->step
                                 && instance->output_slots != NULL
-                            ? py.Tuple_Size(result) : 0;
+                            ? py.Tuple_Size(snapshot) : 0;
     if (numbers > 0) {
-        py.IncRef(result);
-        instance->last_numbers = result;
+        py.IncRef(snapshot);
+        instance->last_numbers = snapshot;
         instance->n_last_numbers = numbers;
     } else if (numbers < 0) {
         py.Err_Clear(); /* not a tuple */
@@ -975,7 +1141,10 @@ EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], si
             long slot = instance->last_numbers != NULL && vr[i] < instance->n_names ? instance->output_slots[vr[i]] : -1;
             if (slot >= 0 && slot < instance->n_last_numbers) {
                 /* An output of the step just taken: what the core holds, as the adapter read it. */
-                double x = py.Float_AsDouble(py.Tuple_GetItem(instance->last_numbers, slot));
+                PyObject *number = layout_known == 1 ? ((const TupleView *)instance->last_numbers)->items[slot]
+                                                     : py.Tuple_GetItem(instance->last_numbers, slot);
+                double x = number != NULL && layout_known == 1 && TYPE_OF(number) == py.Float_Type
+                               ? ((const FloatView *)number)->value : py.Float_AsDouble(number);
                 if (x == -1.0 && py.Err_Occurred() != NULL)
                     break;
                 value[i] = x;

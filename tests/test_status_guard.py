@@ -252,6 +252,29 @@ _SHORT_WAY = textwrap.dedent(r'''
     report["unknown_vr"] = fast.dll.fmi2GetReal(fast.component, bogus, 1, value)
     report["unknown_vr_log"] = list(fast_log)
 
+    # The check of an accepted step is made in C: neither the adapter's checked step nor its
+    # settle runs, but for the step with the NaN input, which settle refuses.
+    calls = {"step": 0, "settle": 0}
+    made = adapter.CoreSlave._checked_step
+
+    def counting(self):
+        step, settle = made(self), self._entry_settle
+
+        def counted_settle(t, h):
+            calls["settle"] += 1
+            return settle(t, h)
+
+        def counted_step(t, h):
+            calls["step"] += 1
+            return step(t, h)
+        self._entry_settle = counted_settle
+        return counted_step
+    adapter.CoreSlave._checked_step = counting
+    counted, _ = instance(open_folder, "counted")
+    report["counted_rows"] = drive(counted, 300, bad_at=120)[0]
+    report["calls"] = calls
+    adapter.CoreSlave._checked_step = made
+
     # An exception that escapes do_step (not an Exception: those it reports itself).
     def escape(self, t, h):
         raise SystemExit("left the step")
@@ -260,6 +283,7 @@ _SHORT_WAY = textwrap.dedent(r'''
 
     def escaping_step(self):
         checked_step(self)
+        self._entry_step = lambda t, h: escape(self, t, h)  # the step the short way calls
         return lambda t, h: escape(self, t, h)
     adapter.CoreSlave._checked_step = escaping_step
     fresh, fresh_log = instance(open_folder, "fresh")
@@ -301,6 +325,9 @@ def test_the_short_way_gives_what_pythonfmus_way_gives(short_way):
 
 def test_the_short_way_is_taken(short_way):
     assert short_way["bypass"] == [0] * 9
+    # The check of each step is made by the entry library; the adapter's only for the NaN step.
+    assert short_way["calls"] == {"step": 0, "settle": 1}
+    assert short_way["counted_rows"] == short_way["open"][0]
     # pythonfmu's way runs the (here broken) get_real, and the failure is reported.
     assert short_way["unknown_vr"] == 3
     assert any("pythonfmu's way was taken" in m for _, m in short_way["unknown_vr_log"])
@@ -370,26 +397,37 @@ _FALLBACK = textwrap.dedent(r'''
 
     report = {name: run(name, 80, bad_at=40) for name in folders}
     # With the adapter's do_step (pythonfmu's way, and the short way's way to a message) broken,
-    # plain steps still go: both libraries call the adapter's _step directly.
+    # plain steps still go: both libraries call the adapter's step directly.
     adapter = next(m for name, m in sys.modules.items() if name.startswith("eps_fmu_"))
     def broken(self, *args):
         raise RuntimeError("the adapter's do_step was called")
     adapter.CoreSlave.do_step = broken
     report["bypass"] = {name: run(name, 3)[1] for name in folders}
+    # Which step each library calls: with the adapter's _entry_step broken, a library that
+    # calls it fails the step (3, and every call after it), one that calls _step does not.
+    made = adapter.CoreSlave._checked_step
+
+    def without_entry_step(self):
+        step = made(self)
+
+        def failing(t, h):
+            raise SystemExit("_entry_step was called")
+        self._entry_step = failing
+        return step
+    adapter.CoreSlave._checked_step = without_entry_step
+    report["entry_step_broken"] = {name: run(name, 1)[1] for name in folders}
     print(json.dumps(report))
 ''')
 
 
-def test_without_pyobject_vectorcall_the_short_way_calls_the_step_the_older_way(fmu_paths, tmp_path):
-    """Python < 3.9 exports no PyObject_Vectorcall: the short way's doStep then uses
-    PyObject_CallFunctionObjArgs, with the same results, refusals and messages."""
+def _variant(fmu_paths, tmp_path, define):
+    """The plant's entry library compiled with ``define``, run beside the one the build made."""
     from cosim.build import _ADAPTER, _FMU_SRC, sources_hash
     from cosim.fmi.compile import fmi_headers
 
     library = tmp_path / "EpsPlant.so"
     subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", f"-I{fmi_headers()}",
-                    f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{sources_hash()}"',
-                    '-DEPS_VECTORCALL_SYMBOL="PyObject_NoSuchVectorcall"', "-o", str(library),
+                    f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{sources_hash()}"', define, "-o", str(library),
                     str(_FMU_SRC / "status_guard.c"), "-ldl", "-pthread"], check=True, timeout=120)
     result = subprocess.run([sys.executable, "-c", _FALLBACK, str(fmu_paths["plant"]), str(library)],
                             capture_output=True, text=True, timeout=120)
@@ -400,6 +438,22 @@ def test_without_pyobject_vectorcall_the_short_way_calls_the_step_the_older_way(
     assert statuses.count(3) == 1 and statuses[40 * 3 + 1] == 3  # the NaN step, refused
     assert len(messages) == 1 and "input tau_l = nan at t = 0.04" in messages[0]
     assert report["bypass"] == {"vectorcall": [0] * 9, "fallback": [0] * 9}
+    return report
+
+
+def test_without_pyobject_vectorcall_the_short_way_calls_the_step_the_older_way(fmu_paths, tmp_path):
+    """Python < 3.9 exports no PyObject_Vectorcall: the short way's doStep then uses
+    PyObject_CallFunctionObjArgs, with the same results, refusals and messages."""
+    report = _variant(fmu_paths, tmp_path, '-DEPS_VECTORCALL_SYMBOL="PyObject_NoSuchVectorcall"')
+    assert report["entry_step_broken"] == {"vectorcall": [0, 3, 3], "fallback": [0, 3, 3]}
+
+
+def test_where_the_object_layout_is_not_known_the_short_way_calls_the_checked_step(fmu_paths, tmp_path):
+    """The library adds a step's numbers itself only where it has seen that it reads Python's
+    objects right (a float's type named wrongly here): elsewhere it calls the adapter's _step,
+    which checks them in Python, with the same results, refusals and messages."""
+    report = _variant(fmu_paths, tmp_path, '-DEPS_FLOAT_TYPE_SYMBOL="PyLong_Type"')
+    assert report["entry_step_broken"] == {"vectorcall": [0, 3, 3], "fallback": [0, 0, 0]}
 
 
 @pytest.mark.parametrize("instance", ["plant", "controller"])
