@@ -7,6 +7,10 @@ __all__ = ["plot_run", "prepare_run"]
 # Figures made ahead by prepare_run (in the figure process, while the run goes on), each used once.
 _PREPARED = {}
 
+# The run figure's resolution: made at the one it is written at, so that what prepare_run draws
+# ahead (text laid out and rendered at this resolution) is what plot_run draws again.
+_DPI = 110
+
 
 def plot_run(data, path, title, instance="plant"):
     """Torque-sensor torque and steering angle against time, written as PNG to ``path``.
@@ -24,7 +28,7 @@ def plot_run(data, path, title, instance="plant"):
     shape = (instance, "driver.theta_ref" in names, f"{instance}.theta_1" in names)
     figure, axes, lines = _PREPARED.pop(shape, None) or _run_figure(*shape)
     _fill(axes, lines, data, title, instance)
-    figure.savefig(path, dpi=110)
+    figure.savefig(path, dpi=_DPI)
     return path
 
 
@@ -51,7 +55,7 @@ def _run_figure(instance, command, wheel):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    figure = Figure(figsize=(8, 5.5))
+    figure = Figure(figsize=(8, 5.5), dpi=_DPI)
     FigureCanvasAgg(figure)
     torque, angle = figure.subplots(2, 1, sharex=True)
     lines = {"tau_s": torque.plot([], [], lw=0.8, color="tab:blue")[0]}
