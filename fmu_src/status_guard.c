@@ -408,6 +408,15 @@ static fmi2Status refuse(Instance *instance, const char *function)
 #define EPS_ADAPTER_MODULE NULL /* no short way: every call goes through pythonfmu */
 #endif
 
+/* Release the references among objects[0 .. n - 1] (NULL where none); GIL held. */
+static void release_all(PyObject *const *objects, size_t n)
+{
+    for (size_t i = 0; i < n; ++i)
+        if (objects[i] != NULL)
+            py.DecRef(objects[i]);
+}
+#define RELEASE_ALL(array) release_all(array, sizeof array / sizeof array[0])
+
 static void drop_names(PyObject **names, size_t n)
 {
     if (names == NULL)
@@ -545,9 +554,7 @@ static int layout_is_known_locked(void)
                        && py.Tuple_GetItem(tuple, 1) == py.None && py.List_GetItem(list, 1) == tuple;
     }
     PyObject *made[] = {list, tuple, number};
-    for (size_t i = 0; i < sizeof made / sizeof made[0]; ++i)
-        if (made[i] != NULL)
-            py.DecRef(made[i]);
+    RELEASE_ALL(made);
     py.Err_Clear();
     return layout_known;
 }
@@ -676,9 +683,7 @@ static void open_short_way(Instance *instance)
     if (instance->real_names == NULL || instance->settable_names == NULL || instance->slave == NULL)
         close_short_way(instance);
     PyObject *temporaries[] = {module, claim, slave, real, settable, parameters, slots};
-    for (size_t i = 0; i < sizeof temporaries / sizeof temporaries[0]; ++i)
-        if (temporaries[i] != NULL)
-            py.DecRef(temporaries[i]);
+    RELEASE_ALL(temporaries);
     py.Err_Clear();
     py.GILState_Release(gil);
 }
@@ -1015,9 +1020,7 @@ static void describe_exception(char *text, size_t size)
     const char *utf8 = string != NULL ? py.Unicode_AsUTF8AndSize(string, NULL) : NULL;
     snprintf(text, size, "%s", utf8 != NULL ? utf8 : "an exception without a message");
     PyObject *references[] = {type, value, traceback, string};
-    for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i)
-        if (references[i] != NULL)
-            py.DecRef(references[i]);
+    RELEASE_ALL(references);
     py.Err_Clear();
 }
 
@@ -1106,9 +1109,7 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
     if (taken < 0)
         describe_exception(problem, sizeof problem);
     PyObject *references[] = {time, size, result};
-    for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i)
-        if (references[i] != NULL)
-            py.DecRef(references[i]);
+    RELEASE_ALL(references);
     if (taken != 1)
         pass_on_errors_locked(instance);
     int messages = py.List_Size(instance->log_queue) > 0;
@@ -1285,9 +1286,7 @@ static int state_refused(Instance *instance, const char *method, PyObject *argum
     else
         snprintf(problem, size, "%s", text != NULL ? text : "the state is not one of this model");
     PyObject *references[] = {name, answer, argument};
-    for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i)
-        if (references[i] != NULL)
-            py.DecRef(references[i]);
+    RELEASE_ALL(references);
     py.Err_Clear();
     return refused;
 }

@@ -37,25 +37,25 @@ def _core(instance, k=0):
     return core
 
 
-def _stepper(adapter, core):
+def _steppers(adapter, core):
+    """``(checked_step, retake, entry_step, settle), refusals``: the adapter's functions for
+    ``core``, with a refusal that keeps what it is given."""
     refusals = []
 
     def refuse(t, h, saved, error):
         refusals.append((t, h, saved, error))
         return False
 
-    step, retake, entry_step, settle = adapter._step_factory(type(core))(core, refuse)
+    return adapter._step_factory(type(core))(core, refuse), refusals
+
+
+def _stepper(adapter, core):
+    (step, retake, _, _), refusals = _steppers(adapter, core)
     return step, retake, refusals
 
 
 def _entry_stepper(adapter, core):
-    refusals = []
-
-    def refuse(t, h, saved, error):
-        refusals.append((t, h, saved, error))
-        return False
-
-    _, retake, entry_step, settle = adapter._step_factory(type(core))(core, refuse)
+    (_, retake, entry_step, settle), refusals = _steppers(adapter, core)
     return entry_step, settle, retake, refusals
 
 
@@ -80,6 +80,12 @@ def test_the_checked_step_keeps_and_hands_back_what_core_snapshot_gives(adapter,
     for name, value in huge.items():
         setattr(core, name, value)
     assert step(BEFORE * H, H) is False
+    _check_put_back(core, refusals, numbers, items)
+
+
+def _check_put_back(core, refusals, numbers, items):
+    """The one refusal, of the step at BEFORE * H for its result, hands back the snapshot
+    ``(numbers, items)`` of the last step taken, which makes the core finite again."""
     ((t, h, saved, error),) = refusals
     assert (t, h, error) == (BEFORE * H, H, None)
     kept_numbers, kept_items = saved
@@ -139,14 +145,7 @@ def test_the_entry_step_keeps_what_core_snapshot_gives_and_settle_puts_back_the_
     assert not math.isfinite(core.snapshot_total(core.snapshot()))
     assert taken == _entry_result(core)
     assert settle(BEFORE * H, H) is False
-    ((t, h, saved, error),) = refusals
-    assert (t, h, error) == (BEFORE * H, H, None)
-    kept_numbers, kept_items = saved
-    assert len(kept_numbers) == len(numbers)
-    assert all(kept is held for kept, held in zip(kept_numbers, numbers))
-    assert kept_items == items
-    core.restore_step(saved)
-    assert math.isfinite(core.snapshot_total(core.snapshot()))
+    _check_put_back(core, refusals, numbers, items)
     # The refused step is forgotten: the next one refused again puts back the same snapshot.
     entry_step(BEFORE * H, H)
     assert settle(BEFORE * H, H) is False
