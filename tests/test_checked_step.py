@@ -183,3 +183,13 @@ def test_settle_refuses_a_step_whose_numbers_cannot_be_added_with_the_error(adap
     ((t, h, saved, error),) = refusals
     assert (t, h) == (H, H) and isinstance(error, TypeError)
     assert all(kept is held for kept, held in zip(saved[0], numbers))
+
+
+def test_settle_before_any_snapshot_has_nothing_to_put_back(adapter):
+    core = _core("plant")
+    entry_step, settle, _, refusals = _entry_stepper(adapter, core)
+    core.tau_h = math.inf
+    assert entry_step(0.0, H) == _entry_result(core)  # taken unchecked
+    assert settle(0.0, H) is False
+    ((_, _, saved, error),) = refusals
+    assert saved is None and error is None
