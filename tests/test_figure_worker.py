@@ -208,6 +208,36 @@ def test_a_ctrl_c_while_the_figure_is_drawn_keeps_the_other_results_in_place(tmp
     assert json.loads((out / "summary.json").read_text())["plot"] is None
 
 
+def test_a_ctrl_c_while_a_sweeps_plots_are_drawn_ends_the_drawing_and_leaves_no_part_of_a_png(tmp_path, monkeypatch,
+                                                                                             capsys):
+    from cosim.sweep.summary import part_path
+
+    discarded = []
+
+    class Interrupted:
+        def __init__(self, prepare=None):
+            pass
+
+        def draw_each(self, module, name, common, each):
+            out = Path(common[2])
+            (out / "hist_pm.png").write_bytes(b"\x89PNG whole")  # one plot done: it stays
+            part_path(out / "hist_gm.png").write_bytes(b"\x89PNG begun")  # one under way: it goes
+            raise KeyboardInterrupt
+
+        def discard(self):
+            discarded.append(True)
+
+    monkeypatch.setattr(figure_worker, "start", Interrupted)
+    out = tmp_path / "o"
+    assert main(["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "3", "--quiet",
+                 "--out", str(out)]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert discarded  # the drawing processes ended before the parts were removed
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".part")]
+    assert (out / "hist_pm.png").is_file() and not (out / "hist_gm.png").exists()
+    assert "hist_pm" not in json.loads((out / "summary.json").read_text())["files"]
+
+
 _JOBS = '''
 import os, time
 def where(pause, item):

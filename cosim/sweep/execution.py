@@ -17,6 +17,7 @@ must run the same eps-cosim code as the client (checked:
 import json
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -37,7 +38,7 @@ from .store import (
     keep_results,
     write_table,
 )
-from .summary import _jsonable, plot_sweep, summarize, sweep_plots
+from .summary import _jsonable, part_path, plot_sweep, summarize, sweep_plots
 
 
 def _run_batch(spec, indices, values, bundle, fingerprint, reuse):
@@ -536,11 +537,23 @@ def add_plots(result, figures=None):
     if not result.rows or result.status in ("interrupted", "timeout"):
         return {}
     arguments = (result.spec, result.rows, result.out_dir, result.summary)
-    if figures is not None:
-        names = sweep_plots(result.spec)
-        drawn = dict(zip(names, figures.draw_each("cosim.sweep.summary", "plot_sweep_one", arguments, names)))
-    else:
-        drawn = plot_sweep(*arguments)
+    names = sweep_plots(result.spec)
+    try:
+        if figures is not None:
+            drawn = dict(zip(names, figures.draw_each("cosim.sweep.summary", "plot_sweep_one", arguments, names)))
+        else:
+            drawn = plot_sweep(*arguments)
+    except BaseException:
+        # Interrupted (Ctrl-C) or failed: the processes drawing are ended first, then the parts
+        # of PNGs they were writing removed; the plots already whole stay.
+        if figures is not None:
+            figures.discard()
+        for name in names:
+            try:
+                os.unlink(part_path(result.out_dir / f"{name}.png"))
+            except OSError:
+                pass
+        raise
     files = {key: str(path) for key, path in drawn.items()}
     result.summary["files"].update(files)
     (result.out_dir / _SUMMARY_FILE).write_text(json.dumps(result.summary, indent=2) + "\n")

@@ -1,6 +1,7 @@
 """The summary of a sweep (``summary.json``) and its plots."""
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -204,6 +205,28 @@ def plot_sweep(spec, rows, out_dir, summary=None):
     return {name: plot_sweep_one(spec, rows, out_dir, summary, name) for name in sweep_plots(spec)}
 
 
+def part_path(path):
+    """Where :func:`plot_sweep_one` writes the PNG ``path`` until it is whole: a hidden name beside it."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.part")
+
+
+def _write_png(figure, path):
+    """``figure`` as PNG at ``path``, whole or not at all: written under :func:`part_path`, then renamed
+    (an interrupted sweep leaves neither a cut PNG nor the part behind; see :func:`add_plots`)."""
+    part = part_path(path)
+    try:
+        figure.savefig(part, dpi=110, format="png")
+        os.replace(part, path)
+    except BaseException:
+        try:
+            os.unlink(part)
+        except OSError:
+            pass
+        raise
+    return path
+
+
 def plot_sweep_one(spec, rows, out_dir, summary, name):
     """The plot ``name`` (one of :func:`sweep_plots`) of :func:`plot_sweep`, written as PNG; its path.
 
@@ -251,8 +274,7 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
         axis.grid(True, alpha=0.3)
         figure.subplots_adjust(left=0.09, right=0.97, top=0.88, bottom=0.24)  # drawn once, not twice
         path = out / f"{file_key}.png"
-        figure.savefig(path, dpi=110)
-        return path
+        return _write_png(figure, path)
 
     fr = summary["fractions"]
 
@@ -306,6 +328,5 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
         axis.grid(True, which="both", alpha=0.3)
         figure.subplots_adjust(left=0.11, right=0.97, top=0.9, bottom=0.24)
         path = out / "vibration_vs_hinf.png"
-        figure.savefig(path, dpi=110)
-        return path
+        return _write_png(figure, path)
     raise ValueError(f"no plot {name!r} for this sweep: it has {', '.join(sweep_plots(spec))}")

@@ -2,6 +2,8 @@
 
 import math
 
+import pytest
+
 from cosim import sweep
 from cosim.analysis import analyze
 from cosim.paper import TABLE_IV
@@ -69,3 +71,24 @@ def test_the_summary_comes_before_the_plots_and_no_plot_writes_none(tmp_path, ca
     assert out.index("results:") < out.index("plots: ") and (tmp_path / "a" / "hist_pm.png").is_file()
     assert main([*args, "--no-plot", "--out", str(tmp_path / "b")]) == 0
     assert "plots:" not in capsys.readouterr().out and not list((tmp_path / "b").glob("*.png"))
+
+
+def test_a_plot_interrupted_while_written_leaves_neither_a_cut_png_nor_its_part(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=3)
+    rows = _rows(spec, [55.6, 55.7, 55.8])
+    (tmp_path / "whole").mkdir()
+    whole = sweep.plot_sweep(spec, rows, tmp_path / "whole")  # written under another name, then renamed
+    assert sorted(p.name for p in (tmp_path / "whole").iterdir()) == ["hist_gm.png", "hist_hinf.png", "hist_pm.png"]
+
+    def interrupted(self, path, **kwargs):
+        with open(path, "wb") as file:
+            file.write(b"\x89PNG begun")
+        raise KeyboardInterrupt
+    monkeypatch.setattr(Figure, "savefig", interrupted)
+    (tmp_path / "cut").mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        sweep.plot_sweep(spec, rows, tmp_path / "cut")
+    assert list((tmp_path / "cut").iterdir()) == []
+    assert all(path.read_bytes().startswith(b"\x89PNG\r\n") for path in whole.values())
