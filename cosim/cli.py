@@ -118,7 +118,39 @@ def entry():
     """
     if not any(os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
         os.environ["OPENBLAS_NUM_THREADS"] = "1"  # read when numpy is first imported, which is later
-    _exit(main())
+    ahead = _figures_ahead(sys.argv[1:])
+    if ahead is not None:  # the command's figure process, before numpy is imported here
+        from . import figure_worker
+
+        figure_worker.start_ahead(*ahead)
+    try:
+        status = main()
+    finally:
+        if ahead is not None:
+            figure_worker.discard_ahead()
+    _exit(status)
+
+
+def _figures_ahead(argv):
+    """``(command, system)`` when the command line ``argv`` is a ``run`` or ``sweep`` that will
+    draw figures (no ``--no-plot``, ``--ssp`` or ``--help``), whose figure process
+    :func:`entry` starts at once (:func:`cosim.figure_worker.start_ahead`); else None.
+
+    Only whole option names are read, not argparse's abbreviations: a wrong
+    guess costs time, never a result (a figure process that no command takes
+    is ended when the command is done; a run's figure of another shape than
+    the one made ahead is made when it is drawn).
+    """
+    if not argv or argv[0] not in ("run", "sweep"):
+        return None
+    options = set()
+    for argument in argv[1:]:
+        if argument == "--":
+            break
+        options.add(argument.split("=", 1)[0])
+    if options & {"-h", "--help", "--no-plot", "--ssp"}:
+        return None
+    return argv[0], "--system" in options
 
 
 def _exit(status):

@@ -12,8 +12,10 @@ several figures (a sweep's plots) side by side: the child forks, where the
 system can, so that the machine's cores draw them together.
 
 The child is forked from this process where it can be (Linux, no other
-thread running), so that it has numpy without importing it again; else it
-is a new interpreter.  The figures are the same: the child calls the same
+thread running); else it is a new interpreter.  The ``eps-cosim`` program
+forks a run's or a sweep's before it imports anything else
+(:func:`start_ahead`, from :func:`cosim.cli.entry`), and the command takes
+that one (:func:`started`).  The figures are the same: the child calls the same
 plotting function (:func:`cosim.plots.plot_run`, ...) with the same
 arguments, pickled over a pipe.  If the child cannot start, dies or fails
 for any reason other than writing the file, the figure is drawn in this
@@ -35,7 +37,7 @@ import sys
 import threading
 from pathlib import Path
 
-__all__ = ["FigureWorker", "start", "started"]
+__all__ = ["SWEEP_PREPARE", "FigureWorker", "discard_ahead", "run_prepare", "start", "start_ahead", "started"]
 
 #: Seconds a figure may take in the child before it is stopped and drawn in-process instead.
 DRAW_TIMEOUT = 120.0
@@ -166,13 +168,63 @@ def started(prepare=None):
 
     For a command: its figures' process is started first, so that it imports
     matplotlib while the command works, and ended however the command ends.
+    A run's figure process that :func:`start_ahead` started is taken instead.
     """
-    figures = start(prepare)
+    figures = _claim_ahead(prepare) or start(prepare)
     try:
         yield figures
     finally:
         if figures is not None:
             figures.discard()
+
+
+# The figure process started by start_ahead before the command is known for sure, until the
+# command takes it (started) or it is discarded (discard_ahead): (prepare, FigureWorker).
+_AHEAD = None
+
+#: What the figure processes of ``run`` and ``sweep`` prepare (the commands pass the same to started).
+SWEEP_PREPARE = ("cosim.sweep.summary", "prepare_plots", [])
+
+
+def run_prepare(system):
+    """The ``prepare`` of a run's figure process: its figure made ahead for EpsSystem or the plant."""
+    return ("cosim.plots", "prepare_run", ["system" if system else "plant"])
+
+
+def start_ahead(command, system=False):
+    """For the ``eps-cosim`` program, before anything else is imported: the figure process of
+    the ``run`` (for EpsSystem when ``system``) or ``sweep`` about to start, which will draw
+    figures (:func:`cosim.cli.entry` decides).
+
+    Forked from a process that has imported next to nothing, it imports numpy
+    and matplotlib on the machine's other core while this one imports the
+    rest, and there are fewer pages to copy on write.  The command takes it
+    (:func:`started`); if none does, :func:`discard_ahead` ends it.
+    """
+    global _AHEAD
+    prepare = run_prepare(system) if command == "run" else SWEEP_PREPARE
+    if _AHEAD is None:
+        worker = start(prepare)
+        if worker is not None:
+            _AHEAD = prepare, worker
+
+
+def _claim_ahead(prepare):
+    """The figure process started ahead for the same kind of figures as ``prepare`` (a run's
+    of any shape), or None."""
+    global _AHEAD
+    if _AHEAD is None or prepare is None or tuple(_AHEAD[0][:2]) != tuple(prepare[:2]):
+        return None
+    (_, worker), _AHEAD = _AHEAD, None
+    return worker
+
+
+def discard_ahead():
+    """End the figure process started ahead if no command took it (none will)."""
+    global _AHEAD
+    if _AHEAD is not None:
+        (_, worker), _AHEAD = _AHEAD, None
+        worker.discard()
 
 
 def _can_fork():

@@ -188,6 +188,105 @@ def test_a_sweep_draws_its_plots_in_the_child_the_same_as_here(child, tmp_path, 
     assert "hist_pm.png" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("argv, ahead", [
+    (["run", "parking", "--controller", "4"], ("run", False)),
+    (["run", "parking", "--system", "--out=o"], ("run", True)),
+    (["sweep", "--samples", "3"], ("sweep", False)),
+    (["run", "parking", "--no-plot"], None),
+    (["run", "--ssp=x.ssp"], None),
+    (["sweep", "-h"], None),
+    (["run", "--help"], None),
+    (["analyze", "--controller", "4"], None),
+    ([], None),
+    (["run", "parking", "--", "--no-plot"], ("run", False)),
+])
+def test_the_program_starts_the_figure_process_ahead_only_for_a_run_or_sweep_with_figures(argv, ahead):
+    from cosim.cli import _figures_ahead
+
+    assert _figures_ahead(argv) == ahead
+
+
+def test_a_figure_process_started_ahead_is_the_one_the_run_takes_or_is_ended(child, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
+    started = []
+    original = figure_worker.start
+    monkeypatch.setattr(figure_worker, "start", lambda *prepare: started.append(original(*prepare)) or started[-1])
+    arguments = ["run", "parking", "--cores", "--stop-time", "0.2", "--quiet"]
+    figure_worker.start_ahead("run")
+    assert main([*arguments, "--out", str(tmp_path / "ahead")]) == 0
+    (worker,) = started  # the run started none of its own
+    assert worker.process.returncode is not None and figure_worker._AHEAD is None
+    # A figure of another shape than the one made ahead (EpsSystem's) is drawn by it all the same.
+    figure_worker.start_ahead("run", system=False)
+    assert main([*arguments, "--system", "--out", str(tmp_path / "system")]) == 0
+    assert len(started) == 2 and (tmp_path / "system" / "tau_s.png").is_file()
+    # A command that takes none leaves it to discard_ahead.
+    figure_worker.start_ahead("run")
+    assert main([*arguments, "--no-plot", "--out", str(tmp_path / "none")]) == 0
+    assert figure_worker._AHEAD is not None and started[2].process.returncode is None
+    figure_worker.discard_ahead()
+    assert figure_worker._AHEAD is None and started[2].process.returncode is not None
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
+    assert main([*arguments, "--out", str(tmp_path / "here")]) == 0
+    assert (tmp_path / "ahead" / "tau_s.png").read_bytes() == (tmp_path / "here" / "tau_s.png").read_bytes()
+    capsys.readouterr()
+
+
+_AHEAD_PROGRAM = r"""
+import os, sys
+import cosim.figure_worker as figure_worker
+from cosim.cli import entry
+
+original = figure_worker.start
+
+def start(prepare=None):
+    worker = original(prepare)
+    print("started", "numpy" in sys.modules, worker.process.pid, file=sys.stderr, flush=True)
+    return worker
+
+discard = figure_worker.FigureWorker.discard
+
+def discarded(self):
+    print("discarded", self.process.pid, file=sys.stderr, flush=True)
+    discard(self)
+
+figure_worker.start = start
+figure_worker.FigureWorker.discard = discarded
+sys.argv = ["eps-cosim", *sys.argv[1:]]
+entry()
+"""
+
+
+def test_the_program_forks_a_runs_figure_process_before_importing_numpy_and_ends_an_unused_one(tmp_path):
+    import subprocess
+    import time
+
+    env = {**os.environ, "EPS_COSIM_FIGURE_PROCESS": "1"}
+    out = tmp_path / "o"
+    done = subprocess.run([sys.executable, "-c", _AHEAD_PROGRAM, "run", "parking", "--cores", "--stop-time", "0.1",
+                           "--quiet", "--out", str(out)], capture_output=True, text=True, timeout=120, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    (line,) = [text for text in done.stderr.splitlines() if text.startswith("started")]
+    assert line.split()[1] == "False"  # forked before numpy was imported here: one process, taken by the run
+    assert (out / "tau_s.png").is_file()
+    # A usage error: the run never takes it, and the program ends it.
+    done = subprocess.run([sys.executable, "-c", _AHEAD_PROGRAM, "run", "parking", "--cores", "--step", "-1",
+                           "--out", str(tmp_path / "p")], capture_output=True, text=True, timeout=120, env=env)
+    assert done.returncode == 2, done.stderr[-2000:]
+    (line,) = [text for text in done.stderr.splitlines() if text.startswith("started")]
+    pid = int(line.split()[2])
+    assert f"discarded {pid}" in done.stderr  # ended by the program, not left to end by itself
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        raise AssertionError(f"the figure process {pid} outlived the program")
+
+
 def test_a_ctrl_c_while_the_figure_is_drawn_keeps_the_other_results_in_place(tmp_path, monkeypatch, capsys):
     class Interrupted:
         def __init__(self, prepare=None):

@@ -98,9 +98,9 @@ def _run(args):
     # the FMUs and runs (a figure of another shape than the one made ahead is made when drawn).
     if args.no_plot or args.ssp is not None:
         return _checked_run(args, None)
-    from ..figure_worker import started
+    from ..figure_worker import run_prepare, started
 
-    with started(("cosim.plots", "prepare_run", ["system" if args.system else "plant"])) as figures:
+    with started(run_prepare(args.system)) as figures:
         return _checked_run(args, figures)
 
 

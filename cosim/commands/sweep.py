@@ -176,9 +176,9 @@ def run(args):
     # The plots' process first: it imports matplotlib while the cars are computed.
     if args.no_plot:
         return _run(args, None)
-    from ..figure_worker import started
+    from ..figure_worker import SWEEP_PREPARE, started
 
-    with started(("cosim.sweep.summary", "prepare_plots", [])) as figures:
+    with started(SWEEP_PREPARE) as figures:
         return _run(args, figures)
 
 
