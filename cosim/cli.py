@@ -115,11 +115,17 @@ def entry():
     the processes started from here: every matrix of eps-cosim is a few states
     across, and a pool of BLAS threads only spins beside the work, taking the
     machine's other core from the figure process or a second sweep worker.
+
+    A ``run`` or ``sweep`` that will draw figures gets its figure process
+    here, forked once numpy is imported and before the command is
+    (:func:`_figures_ahead`, :func:`cosim.figure_worker.start_ahead`).
     """
     if not any(os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
         os.environ["OPENBLAS_NUM_THREADS"] = "1"  # read when numpy is first imported, which is later
     ahead = _figures_ahead(sys.argv[1:])
-    if ahead is not None:  # the command's figure process, before numpy is imported here
+    if ahead is not None:  # the command's figure process, with numpy, before the command is imported
+        import numpy  # noqa: F401  (the child inherits it; importing it there too costs more than it gains)
+
         from . import figure_worker
 
         figure_worker.start_ahead(*ahead)

@@ -13,9 +13,9 @@ system can, so that the machine's cores draw them together.
 
 The child is forked from this process where it can be (Linux, no other
 thread running); else it is a new interpreter.  The ``eps-cosim`` program
-forks a run's or a sweep's before it imports anything else
-(:func:`start_ahead`, from :func:`cosim.cli.entry`), and the command takes
-that one (:func:`started`).  The figures are the same: the child calls the same
+forks a run's or a sweep's as soon as it has imported numpy, before the
+command (:func:`start_ahead`, from :func:`cosim.cli.entry`), and the command
+takes that one (:func:`started`).  The figures are the same: the child calls the same
 plotting function (:func:`cosim.plots.plot_run`, ...) with the same
 arguments, pickled over a pipe.  If the child cannot start, dies or fails
 for any reason other than writing the file, the figure is drawn in this
@@ -192,14 +192,15 @@ def run_prepare(system):
 
 
 def start_ahead(command, system=False):
-    """For the ``eps-cosim`` program, before anything else is imported: the figure process of
+    """For the ``eps-cosim`` program, before the command is imported: the figure process of
     the ``run`` (for EpsSystem when ``system``) or ``sweep`` about to start, which will draw
     figures (:func:`cosim.cli.entry` decides).
 
-    Forked from a process that has imported next to nothing, it imports numpy
-    and matplotlib on the machine's other core while this one imports the
-    rest, and there are fewer pages to copy on write.  The command takes it
-    (:func:`started`); if none does, :func:`discard_ahead` ends it.
+    Forked from a process that has imported numpy and next to nothing else, it
+    imports matplotlib on the machine's other core while this one imports the
+    command, fmpy and the rest, and there are fewer pages to copy on write.
+    The command takes it (:func:`started`); if none does,
+    :func:`discard_ahead` ends it.
     """
     global _AHEAD
     prepare = run_prepare(system) if command == "run" else SWEEP_PREPARE

@@ -241,7 +241,8 @@ original = figure_worker.start
 
 def start(prepare=None):
     worker = original(prepare)
-    print("started", "numpy" in sys.modules, worker.process.pid, file=sys.stderr, flush=True)
+    print("started", "numpy" in sys.modules, "cosim.scenarios" in sys.modules or "fmpy" in sys.modules,
+          worker.process.pid, file=sys.stderr, flush=True)
     return worker
 
 discard = figure_worker.FigureWorker.discard
@@ -257,7 +258,7 @@ entry()
 """
 
 
-def test_the_program_forks_a_runs_figure_process_before_importing_numpy_and_ends_an_unused_one(tmp_path):
+def test_the_program_forks_a_runs_figure_process_before_importing_the_command_and_ends_an_unused_one(tmp_path):
     import subprocess
     import time
 
@@ -267,14 +268,15 @@ def test_the_program_forks_a_runs_figure_process_before_importing_numpy_and_ends
                            "--quiet", "--out", str(out)], capture_output=True, text=True, timeout=120, env=env)
     assert done.returncode == 0, done.stderr[-2000:]
     (line,) = [text for text in done.stderr.splitlines() if text.startswith("started")]
-    assert line.split()[1] == "False"  # forked before numpy was imported here: one process, taken by the run
+    # Forked with numpy, before the command and fmpy were imported here: one process, taken by the run.
+    assert line.split()[1:3] == ["True", "False"]
     assert (out / "tau_s.png").is_file()
     # A usage error: the run never takes it, and the program ends it.
     done = subprocess.run([sys.executable, "-c", _AHEAD_PROGRAM, "run", "parking", "--cores", "--step", "-1",
                            "--out", str(tmp_path / "p")], capture_output=True, text=True, timeout=120, env=env)
     assert done.returncode == 2, done.stderr[-2000:]
     (line,) = [text for text in done.stderr.splitlines() if text.startswith("started")]
-    pid = int(line.split()[2])
+    pid = int(line.split()[3])
     assert f"discarded {pid}" in done.stderr  # ended by the program, not left to end by itself
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
