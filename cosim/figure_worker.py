@@ -182,7 +182,7 @@ def started(prepare=None):
 # command takes it (started) or it is discarded (discard_ahead): (prepare, FigureWorker).
 _AHEAD = None
 
-#: What the figure processes of ``run`` and ``sweep`` prepare (the commands pass the same to started).
+#: What a sweep's figure process prepares (the command passes the same to started; a run's: run_prepare).
 SWEEP_PREPARE = ("cosim.sweep.summary", "prepare_plots", [])
 
 

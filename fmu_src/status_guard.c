@@ -206,7 +206,7 @@ typedef struct {
     int pair;         /* _entry_step returns (numbers, list), not the numbers alone */
     PyObject **real_names, **settable_names; /* by value reference; NULL where not Real / not settable */
     size_t n_names;
-    /* The numbers of the snapshot the adapter's _step returned for the last step taken (its outputs
+    /* The numbers of the snapshot the adapter's step returned for the last step taken (its outputs
      * first), while nothing else has changed the state: fmi2GetReal reads outputs from it. */
     PyObject *last_numbers;
     ptrdiff_t n_last_numbers;
@@ -417,6 +417,17 @@ static void release_all(PyObject *const *objects, size_t n)
 }
 #define RELEASE_ALL(array) release_all(array, sizeof array / sizeof array[0])
 
+/* Release the references *places[0 .. n - 1] hold and set them to NULL; GIL held. */
+static void clear_all(PyObject **const *places, size_t n)
+{
+    for (size_t i = 0; i < n; ++i) {
+        if (*places[i] != NULL)
+            py.DecRef(*places[i]);
+        *places[i] = NULL;
+    }
+}
+#define CLEAR_ALL(array) clear_all(array, sizeof array / sizeof array[0])
+
 static void drop_names(PyObject **names, size_t n)
 {
     if (names == NULL)
@@ -456,11 +467,7 @@ static void close_short_way(Instance *instance)
 {
     PyObject **references[] = {&instance->core, &instance->do_step, &instance->log_queue,
                                &instance->slave, &instance->step, &instance->errors, &instance->settle};
-    for (size_t i = 0; i < sizeof references / sizeof references[0]; ++i) {
-        if (*references[i] != NULL)
-            py.DecRef(*references[i]);
-        *references[i] = NULL;
-    }
+    CLEAR_ALL(references);
     forget_last_numbers_locked(instance);
     drop_names(instance->real_names, instance->n_names);
     drop_names(instance->settable_names, instance->n_names);
@@ -573,11 +580,7 @@ static void open_entry_step(Instance *instance, PyObject *slave)
         if (pair != NULL && instance->step != NULL && instance->settle != NULL)
             return;
         PyObject **references[] = {&instance->step, &instance->settle};
-        for (size_t i = 0; i < 2; ++i) {
-            if (*references[i] != NULL)
-                py.DecRef(*references[i]);
-            *references[i] = NULL;
-        }
+        CLEAR_ALL(references);
         py.Err_Clear();
     }
     instance->pair = 0;
@@ -1033,6 +1036,13 @@ static int refuses_after_terminate(Instance *instance, const char *function)
     return 1;
 }
 
+/* function(t, h), arguments being {t, h} as Python floats: a new reference, or NULL with an exception set. */
+static PyObject *call_step(PyObject *function, PyObject *const *arguments)
+{
+    return py.Object_Vectorcall != NULL ? py.Object_Vectorcall(function, arguments, 2, NULL)
+                                        : py.Object_CallFunctionObjArgs(function, arguments[0], arguments[1], NULL);
+}
+
 /* Whether the short way may take doStep(t, h) without the model's checks of the call. */
 static int step_is_plain(const Instance *instance, double t, double h)
 {
@@ -1073,9 +1083,7 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
     }
     PyObject *time = py.Float_FromDouble(t), *size = py.Float_FromDouble(h);
     PyObject *arguments[] = {time, size};
-    PyObject *result = time == NULL || size == NULL ? NULL
-                       : py.Object_Vectorcall != NULL ? py.Object_Vectorcall(function, arguments, 2, NULL)
-                       : py.Object_CallFunctionObjArgs(function, time, size, NULL);
+    PyObject *result = time == NULL || size == NULL ? NULL : call_step(function, arguments);
     forget_last_numbers_locked(instance);
     /* For a step taken the adapter's step returns the numbers of its snapshot, a tuple (_entry_step:
      * with its list when pair, unchecked until here); for a step refused, False. */
@@ -1085,8 +1093,7 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
         if (snapshot == NULL) {
             /* Not finite, or not for this library to tell: the adapter checks and refuses it. */
             py.DecRef(result);
-            result = py.Object_Vectorcall != NULL ? py.Object_Vectorcall(instance->settle, arguments, 2, NULL)
-                                                  : py.Object_CallFunctionObjArgs(instance->settle, time, size, NULL);
+            result = call_step(instance->settle, arguments);
             snapshot = result != NULL && instance->pair && TYPE_OF(result) == py.Tuple_Type
                            ? py.Tuple_GetItem(result, 0) : result;
             if (snapshot == NULL)

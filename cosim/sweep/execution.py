@@ -17,7 +17,6 @@ must run the same eps-cosim code as the client (checked:
 import json
 import logging
 import math
-import os
 import signal
 import threading
 import time
@@ -38,7 +37,7 @@ from .store import (
     keep_results,
     write_table,
 )
-from .summary import _jsonable, part_path, plot_sweep, summarize, sweep_plots
+from .summary import _jsonable, plot_sweep, remove_parts, summarize, sweep_plots
 
 
 def _run_batch(spec, indices, values, bundle, fingerprint, reuse):
@@ -548,11 +547,7 @@ def add_plots(result, figures=None):
         # of PNGs they were writing removed; the plots already whole stay.
         if figures is not None:
             figures.discard()
-        for name in names:
-            try:
-                os.unlink(part_path(result.out_dir / f"{name}.png"))
-            except OSError:
-                pass
+        remove_parts(result.spec, result.out_dir)
         raise
     files = {key: str(path) for key, path in drawn.items()}
     result.summary["files"].update(files)

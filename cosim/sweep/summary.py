@@ -205,10 +205,25 @@ def plot_sweep(spec, rows, out_dir, summary=None):
     return {name: plot_sweep_one(spec, rows, out_dir, summary, name) for name in sweep_plots(spec)}
 
 
+def plot_path(out_dir, name):
+    """The PNG of the plot ``name`` (one of :func:`sweep_plots`) in the sweep folder ``out_dir``."""
+    return Path(out_dir) / f"{name}.png"
+
+
 def part_path(path):
     """Where :func:`plot_sweep_one` writes the PNG ``path`` until it is whole: a hidden name beside it."""
     path = Path(path)
     return path.with_name(f".{path.name}.part")
+
+
+def remove_parts(spec, out_dir):
+    """Remove what is left of the sweep's plots being written (their :func:`part_path` files), as after
+    drawing was interrupted in processes that could not tidy up themselves."""
+    for name in sweep_plots(spec):
+        try:
+            os.unlink(part_path(plot_path(out_dir, name)))
+        except OSError:
+            pass
 
 
 def _write_png(figure, path):
@@ -242,7 +257,6 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
         FigureCanvasAgg(figure)
         return figure, figure.add_subplot()
 
-    out = Path(out_dir)
     ok = [r for r in rows if r.get("error") is None]
     label = f"controller {spec.controller}" if spec.controller != "custom" else "custom controller"
     spread_text = ", ".join(f"{s.target} ±{100 * s.fraction:g}%" for s in spec.spreads)
@@ -273,8 +287,7 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
         axis.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
         axis.grid(True, alpha=0.3)
         figure.subplots_adjust(left=0.09, right=0.97, top=0.88, bottom=0.24)  # drawn once, not twice
-        path = out / f"{file_key}.png"
-        return _write_png(figure, path)
+        return _write_png(figure, plot_path(out_dir, file_key))
 
     fr = summary["fractions"]
 
@@ -327,6 +340,5 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
         axis.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
         axis.grid(True, which="both", alpha=0.3)
         figure.subplots_adjust(left=0.11, right=0.97, top=0.9, bottom=0.24)
-        path = out / "vibration_vs_hinf.png"
-        return _write_png(figure, path)
+        return _write_png(figure, plot_path(out_dir, name))
     raise ValueError(f"no plot {name!r} for this sweep: it has {', '.join(sweep_plots(spec))}")
