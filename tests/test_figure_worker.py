@@ -124,18 +124,22 @@ def test_the_child_ignores_ctrl_c_and_ends_when_its_parent_closes_it(child, tmp_
     assert unused.process.returncode is not None
 
 
-def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(child, tmp_path, monkeypatch, capsys):
+@pytest.fixture()
+def started(monkeypatch):
+    """Figure processes on (EPS_COSIM_FIGURE_PROCESS=1); the list of what each figure_worker.start gave."""
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
-    started = []
+    workers = []
     original = figure_worker.start
 
     def start(*prepare):
-        worker = original(*prepare)
-        started.append(worker)
-        return worker
+        workers.append(original(*prepare))
+        return workers[-1]
 
     monkeypatch.setattr(figure_worker, "start", start)
+    return workers
 
+
+def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(child, started, tmp_path, monkeypatch, capsys):
     here, original_plot = os.getpid(), plot_run
 
     def not_here(*args):  # the child may be forked from this process, with this patch
@@ -157,11 +161,7 @@ def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(child, tmp_pa
     capsys.readouterr()
 
 
-def test_no_figure_process_for_a_run_without_a_figure_or_a_usage_error(monkeypatch, tmp_path, capsys):
-    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
-    started = []
-    original = figure_worker.start
-    monkeypatch.setattr(figure_worker, "start", lambda *prepare: started.append(original(*prepare)) or started[-1])
+def test_no_figure_process_for_a_run_without_a_figure_or_a_usage_error(started, tmp_path, capsys):
     assert main(["run", "parking", "--cores", "--stop-time", "0.1", "--no-plot", "--quiet",
                  "--out", str(tmp_path / "o")]) == 0
     assert started == []
@@ -206,11 +206,8 @@ def test_the_program_starts_the_figure_process_ahead_only_for_a_run_or_sweep_wit
     assert _figures_ahead(argv) == ahead
 
 
-def test_a_figure_process_started_ahead_is_the_one_the_run_takes_or_is_ended(child, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "1")
-    started = []
-    original = figure_worker.start
-    monkeypatch.setattr(figure_worker, "start", lambda *prepare: started.append(original(*prepare)) or started[-1])
+def test_a_figure_process_started_ahead_is_the_one_the_run_takes_or_is_ended(child, started, tmp_path, monkeypatch,
+                                                                              capsys):
     arguments = ["run", "parking", "--cores", "--stop-time", "0.2", "--quiet"]
     figure_worker.start_ahead("run")
     assert main([*arguments, "--out", str(tmp_path / "ahead")]) == 0
