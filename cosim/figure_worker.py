@@ -383,10 +383,40 @@ def _serve(source=None, sink=None, prepare=None):
 def _warm(prepare):
     import importlib
 
+    _import_matplotlib()
     if prepare is not None:  # what the figures to come need, e.g. one made ahead with stand-in data
         module, name, args = prepare
         getattr(importlib.import_module(module), name)(*args)
-        return
+
+
+def _no_property_list(artist):
+    return ""
+
+
+def _import_matplotlib():
+    """Import matplotlib's Figure and Agg canvas without writing its artists' property lists.
+
+    As it defines each artist class (``Line2D``, ``Text``, ...), matplotlib
+    writes the list of the class's properties into the docstrings of its
+    ``set`` method and of the functions that take them
+    (``matplotlib.artist.kwdoc``): a third of its import (docs/performance.md).
+    Nobody reads a docstring in the figure process, so while it imports, that
+    function returns an empty list; it is put back at once.  What is drawn
+    does not depend on docstrings: the tests compare this process's PNGs with
+    those of an untouched matplotlib, byte for byte.  Where matplotlib has no
+    such function (another version), or was imported already, the import is
+    the ordinary one.
+    """
+    if "matplotlib.figure" not in sys.modules:
+        import matplotlib.artist as artist
+
+        compose = getattr(artist, "kwdoc", None)
+        if callable(compose):
+            artist.kwdoc = _no_property_list
+            try:
+                import matplotlib.figure  # noqa: F401
+            finally:
+                artist.kwdoc = compose
     import matplotlib.backends.backend_agg  # noqa: F401
     import matplotlib.figure  # noqa: F401
 
