@@ -457,3 +457,17 @@ def test_native_fmus_read_and_write_numbers_with_a_point_in_a_host_whose_locale_
     assert float(angle) == pytest.approx(0.25 + 0.5 * 1e-4 / 1.0, rel=1e-6)  # the table read as written
     assert "20.5 rad" in message and "20,5" not in message  # and its numbers written back with a point
     assert "beyond +-12.5664 rad" in message  # the bound too (printf's %g, then the point put back)
+
+
+@pytest.mark.parametrize("instance", ["controller", "system"])
+def test_native_start_time_too_far_from_zero_for_the_sample_time_is_refused_as_the_core_does(fmus, instance):
+    core = CORES[instance]()
+    (expected,) = core._start_time_problem(1e300, core.Ts)
+    fmu = make(fmus, instance, logging_on=False)
+    assert fmu.init(start=1e300) == ERROR
+    assert fmu.errors() == [f"{core.SPEC.model_name}: {expected}"]
+    fmu.free()
+    fmu = make(fmus, instance)
+    assert fmu.init(start=1e12) == OK
+    assert fmu.step(1e12, H) == OK
+    fmu.free()

@@ -36,7 +36,8 @@ from helpers import usage_error as _usage_error
 
 import cosim.scenarios
 from cosim.cli import main
-from cosim.core import DriverCore
+from cosim.core import CORES, DriverCore
+from cosim.core.variables import ParameterError
 from cosim.fmi import fmi2_callbacks
 from cosim.master import ConfigurationError
 from cosim.scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
@@ -793,3 +794,23 @@ def test_a_run_without_a_vibration_index_still_writes_everything(capsys, tmp_pat
     assert summary["note"].startswith(note)
     assert json.loads((out / "summary.json").read_text())["note"] == summary["note"]
     assert (out / "result.csv").is_file() and (out / "tau_s.png").is_file()
+
+
+@pytest.mark.parametrize("instance", ["controller", "system"])
+def test_a_start_time_too_far_from_zero_for_the_sample_time_is_refused_not_a_hang(fmus, instance):
+    # At t = 1e300 the samples start + k*Ts are all the same double: a step would never reach
+    # the next one. Refused at exitInitializationMode, with the core's message.
+    core = CORES[instance]()
+    (expected,) = core._start_time_problem(1e300, core.Ts)
+    with pytest.raises(ParameterError, match="too far from zero"):
+        core.initialize(1e300)
+    fmu = make(fmus, instance, logging_on=False)
+    assert fmu.init(start=1e300) == ERROR
+    assert fmu.errors()[0] == f"{core.SPEC.model_name}: {expected}"
+    assert "1.49e+284 s apart" in expected and "Ts = " in expected
+    fmu.free()
+    # Far from zero but with room for the samples (doubles 1.2e-4 s apart at 1e12): it runs.
+    fmu = make(fmus, instance)
+    assert fmu.init(start=1e12) == OK
+    assert fmu.step(1e12, H) == OK
+    fmu.free()

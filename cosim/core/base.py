@@ -14,6 +14,7 @@ indirection.  Its life cycle mirrors FMI co-simulation, without FMI:
 internal memories included, as plain JSON-compatible data.
 """
 
+import math
 import operator
 
 from .variables import ParameterError
@@ -43,6 +44,9 @@ class Core:
     #: state and Real inputs (which this core's step sets) are part of its
     #: snapshot, after its own numbers, and their lists after its own list.
     _INNER_CORES = ()
+    #: The parameter that is this core's sample time, for a core that samples on a grid of
+    #: times from its start (``start + k * Ts``), else None.
+    _SAMPLE_TIME = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -161,11 +165,27 @@ class Core:
             non-finite input.
         """
         found = self.problems()
+        start = float(start_time)
+        if not found and self._SAMPLE_TIME is not None:
+            found = self._start_time_problem(start, getattr(self, self._SAMPLE_TIME))
         if found:
             raise ParameterError(f"{self.SPEC.model_name}: " + "; ".join(found))
-        self.start_time = float(start_time)
+        self.start_time = start
         self._setup()
         self.initialized = True
+
+    def _start_time_problem(self, start, sample):
+        """Why a core sampling every ``sample`` s cannot start at ``start``, as a list.
+
+        Far from zero, doubles are far apart: where they are more than half a
+        sample apart, the times of the samples (``start + k * sample``) can no
+        longer be told apart, and a step would never reach its next sample.
+        """
+        at = abs(start)
+        if start - start != 0.0 or (at + sample) - at >= 0.5 * sample:
+            return []
+        return [f"the start time {start!r} s is too far from zero for the sample time {self._SAMPLE_TIME} = "
+                f"{sample!r} s: doubles there are {math.ulp(at):.3g} s apart, so its samples cannot be told apart"]
 
     def _setup(self):
         raise NotImplementedError

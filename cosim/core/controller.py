@@ -120,6 +120,7 @@ class ControllerCore(Core):
     SPEC = CONTROLLER
     # A step replaces the section memories with a new list (never changes the
     # old one), so that saving the state before a step costs no copy.
+    _SAMPLE_TIME = "Ts"
     _STEP_STATE = ("_memory", "_sample_count", "_next_sample")
     _STEP_LISTS = ("_memory",)
 

@@ -175,6 +175,7 @@ class SystemCore(Core):
     SPEC = SYSTEM
     # What a step changes besides the outputs: the vibration filter (changed in
     # place: the snapshot's list is a copy) and sums, and the inner cores.
+    _SAMPLE_TIME = "Ts"
     _STEP_STATE = ("_vib_memory", "_vib_sum", "_vib_count")
     _STEP_LISTS = ("_vib_memory",)
     _INNER_CORES = (("_plant", PlantCore), ("_controller", ControllerCore))

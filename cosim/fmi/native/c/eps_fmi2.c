@@ -453,6 +453,22 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c)
         inst->phase = PHASE_FAILED;
         return LOG_ERROR(inst, "%s: %s", EPS_MODEL_NAME, found);
     }
+    {
+        /* Far from zero doubles are far apart: where they are more than half a sample apart, the
+         * times of the samples (start + k Ts) cannot be told apart and a step never reaches its next
+         * one (the Python core's Core._start_time_problem). */
+        double sample = EPS_CORE_SAMPLE_TIME(&inst->core), at = fabs(inst->start_time);
+        if (sample > 0.0 && (at + sample) - at < 0.5 * sample) {
+            char period[40], apart[40];
+            real_text(inst->start_time, value, sizeof value);
+            real_text(sample, period, sizeof period);
+            eps_g(nextafter(at, INFINITY) - at, 3, apart, sizeof apart);
+            inst->phase = PHASE_FAILED;
+            return LOG_ERROR(inst, "%s: the start time %s s is too far from zero for the sample time Ts = %s s: "
+                             "doubles there are %s s apart, so its samples cannot be told apart",
+                             EPS_MODEL_NAME, value, period, apart);
+        }
+    }
     memcpy(&inst->backup, &inst->core, sizeof inst->core);
     failed = EPS_CORE_SETUP(&inst->core, inst->start_time);
     if (failed == 1) {
