@@ -83,7 +83,11 @@
     X(fmi2GetFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                     \
     X(fmi2SetFMUstate, (fmi2Component c, fmi2FMUstate s), (inner, s))                                      \
     X(fmi2DeSerializeFMUstate, (fmi2Component c, const fmi2Byte bytes[], size_t size, fmi2FMUstate *s),    \
-      (inner, bytes, size, s))
+      (inner, bytes, size, s))                                                                             \
+    X(fmi2FreeFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                    \
+    X(fmi2SerializedFMUstateSize, (fmi2Component c, fmi2FMUstate s, size_t *size), (inner, s, size))       \
+    X(fmi2SerializeFMUstate, (fmi2Component c, fmi2FMUstate s, fmi2Byte bytes[], size_t size),             \
+      (inner, s, bytes, size))
 
 #define GUARDED_FUNCTIONS(X)                                                                               \
     X(fmi2EnterInitializationMode, (fmi2Component c), (inner))                                             \
@@ -92,10 +96,6 @@
     X(fmi2GetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetString, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[]), (inner, vr, n, v)) \
-    X(fmi2FreeFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                    \
-    X(fmi2SerializedFMUstateSize, (fmi2Component c, fmi2FMUstate s, size_t *size), (inner, s, size))       \
-    X(fmi2SerializeFMUstate, (fmi2Component c, fmi2FMUstate s, fmi2Byte bytes[], size_t size),             \
-      (inner, s, bytes, size))                                                                             \
     X(fmi2GetDirectionalDerivative, (fmi2Component c, const fmi2ValueReference u[], size_t nu,             \
                                      const fmi2ValueReference z[], size_t nz, const fmi2Real du[],         \
                                      fmi2Real dz[]), (inner, u, nu, z, nz, du, dz))                        \
@@ -960,10 +960,17 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
                                              instance->host.stepFinished, instance};
     memcpy(&instance->model, &inner_callbacks, sizeof inner_callbacks);
     instance->name = strdup(name != NULL ? name : "");
-    /* A plain path: pythonfmu takes what follows "file://" as it is (it decodes only %20). */
+    if (instance->name == NULL) {
+        free(folder);
+        free(instance);
+        return NULL;
+    }
+    /* A plain path: pythonfmu takes what follows "file://" as it is (it decodes only %20). It
+     * makes C++ strings of the name and GUID, which a NULL would abort: "" instead. */
     char alias[64];
-    instance->inner = model.fmi2Instantiate(name, type, guid, ascii_folder(folder, alias, sizeof alias),
-                                            &instance->model, visible, logging_on);
+    instance->inner = model.fmi2Instantiate(instance->name, type, guid != NULL ? guid : "",
+                                            ascii_folder(folder, alias, sizeof alias), &instance->model,
+                                            visible, logging_on);
     if (instance->inner == NULL && instance->relayed == 0) /* else pythonfmu's message says why */
         report(callbacks, name, "fmi2Instantiate: the model could not be started from %.600s "
                "(pythonfmu's messages, when loggingOn is fmi2True, say why)", folder);
@@ -1139,9 +1146,37 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
     return taken ? fmi2OK : fmi2Error;
 }
 
+/* A call that gives n > 0 values with no vector of references or of values: refused, nothing set. */
+static int refuses_null_arrays(Instance *instance, const char *function, const fmi2ValueReference vr[], size_t n,
+                               const void *values)
+{
+    if (n == 0 || (vr != NULL && values != NULL))
+        return 0;
+    report(&instance->host, instance->name, "%s: n = %zu but the %s is NULL; nothing was %s", function, n,
+           vr == NULL ? "vector of value references" : "vector of values",
+           strncmp(function, "fmi2Get", 7) == 0 ? "read" : "set");
+    return 1;
+}
+
+static int refuses_null_values(Instance *instance, const char *function, const fmi2ValueReference vr[], size_t n,
+                                  const void *values, const fmi2String *strings)
+{
+    if (refuses_null_arrays(instance, function, vr, n, values))
+        return 1;
+    for (size_t i = 0; strings != NULL && i < n; ++i)
+        if (strings[i] == NULL) {
+            report(&instance->host, instance->name, "%s: the value for value reference %u is NULL; nothing was set",
+                   function, (unsigned)vr[i]);
+            return 1;
+        }
+    return 0;
+}
+
 EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real value[])
 {
     ENTER("fmi2GetReal")
+    if (refuses_null_arrays(instance, "fmi2GetReal", vr, n, value))
+        return fmi2Error;
     if (instance->real_names != NULL) {
         int gil = py.GILState_Ensure();
         size_t i = 0;
@@ -1199,7 +1234,8 @@ static int refuses_parameter(Instance *instance, const char *function, const fmi
 EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real value[])
 {
     ENTER("fmi2SetReal")
-    if (refuses_after_terminate(instance, "fmi2SetReal") || refuses_parameter(instance, "fmi2SetReal", vr, n))
+    if (refuses_after_terminate(instance, "fmi2SetReal") || refuses_null_arrays(instance, "fmi2SetReal", vr, n, value)
+        || refuses_parameter(instance, "fmi2SetReal", vr, n))
         return fmi2Error;
     if (instance->settable_names != NULL) {
         int gil = py.GILState_Ensure();
@@ -1242,17 +1278,20 @@ EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c)
     return status;
 }
 
-#define DEFINE_SETTER(name, type)                                                                          \
+/* `strings`: the values when they are strings (each checked for NULL), else NULL. */
+#define DEFINE_SETTER(name, type, strings)                                                                 \
     EXPORT fmi2Status name(fmi2Component c, const fmi2ValueReference vr[], size_t n, const type value[])  \
     {                                                                                                      \
         ENTER(#name)                                                                                       \
-        if (refuses_after_terminate(instance, #name) || refuses_parameter(instance, #name, vr, n))         \
+        if (refuses_after_terminate(instance, #name)                                                      \
+            || refuses_null_values(instance, #name, vr, n, value, strings)                                 \
+            || refuses_parameter(instance, #name, vr, n))                                                  \
             return fmi2Error;                                                                              \
         return settle(instance, #name, model.name(instance->inner, vr, n, value));                         \
     }
-DEFINE_SETTER(fmi2SetInteger, fmi2Integer)
-DEFINE_SETTER(fmi2SetBoolean, fmi2Boolean)
-DEFINE_SETTER(fmi2SetString, fmi2String)
+DEFINE_SETTER(fmi2SetInteger, fmi2Integer, NULL)
+DEFINE_SETTER(fmi2SetBoolean, fmi2Boolean, NULL)
+DEFINE_SETTER(fmi2SetString, fmi2String, value)
 
 EXPORT fmi2Status fmi2Reset(fmi2Component c)
 {
@@ -1271,6 +1310,10 @@ EXPORT fmi2Status fmi2Reset(fmi2Component c)
 EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *state)
 {
     ENTER("fmi2GetFMUstate")
+    if (state == NULL) {
+        report(&instance->host, instance->name, "fmi2GetFMUstate: the state pointer is NULL; nothing was saved");
+        return fmi2Error;
+    }
     if (instance->slave != NULL) {
         int gil = py.GILState_Ensure();
         push_time_locked(instance);
@@ -1345,9 +1388,61 @@ EXPORT fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte bytes[
                   model.fmi2DeSerializeFMUstate(instance->inner, bytes, size, state));
 }
 
+/* FMI 2.0: a NULL state is ignored, and the state pointer is NULL afterwards. */
+EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *state)
+{
+    ENTER("fmi2FreeFMUstate")
+    if (state == NULL) {
+        report(&instance->host, instance->name, "fmi2FreeFMUstate: the state pointer is NULL; nothing was freed");
+        return fmi2Error;
+    }
+    if (*state == NULL)
+        return fmi2OK;
+    fmi2Status status = settle(instance, "fmi2FreeFMUstate", model.fmi2FreeFMUstate(instance->inner, state));
+    if (status <= fmi2Warning)
+        *state = NULL;
+    return status;
+}
+
+EXPORT fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate state, size_t *size)
+{
+    ENTER("fmi2SerializedFMUstateSize")
+    if (state == NULL || size == NULL) {
+        report(&instance->host, instance->name, "fmi2SerializedFMUstateSize: %s is NULL",
+               state == NULL ? "the state" : "the size pointer");
+        return fmi2Error;
+    }
+    return settle(instance, "fmi2SerializedFMUstateSize", model.fmi2SerializedFMUstateSize(instance->inner, state, size));
+}
+
+EXPORT fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate state, fmi2Byte bytes[], size_t size)
+{
+    ENTER("fmi2SerializeFMUstate")
+    if (state == NULL || bytes == NULL) {
+        report(&instance->host, instance->name, "fmi2SerializeFMUstate: %s is NULL; nothing was written",
+               state == NULL ? "the state" : "the byte vector");
+        return fmi2Error;
+    }
+    size_t needed = 0;
+    fmi2Status status = settle(instance, "fmi2SerializeFMUstate",
+                               model.fmi2SerializedFMUstateSize(instance->inner, state, &needed));
+    if (status > fmi2Warning)
+        return status;
+    if (size < needed) {
+        report(&instance->host, instance->name, "fmi2SerializeFMUstate: the buffer has %zu bytes; the state "
+               "needs %zu (fmi2SerializedFMUstateSize); nothing was written", size, needed);
+        return fmi2Error;
+    }
+    return settle(instance, "fmi2SerializeFMUstate", model.fmi2SerializeFMUstate(instance->inner, state, bytes, size));
+}
+
 EXPORT fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind kind, fmi2Real *value)
 {
     ENTER("fmi2GetRealStatus")
+    if (value == NULL) {
+        report(&instance->host, instance->name, "fmi2GetRealStatus: the value pointer is NULL");
+        return fmi2Error;
+    }
     if (kind == fmi2LastSuccessfulTime) {
         *value = instance->last_successful;
         return fmi2OK;
@@ -1358,6 +1453,10 @@ EXPORT fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind kind, 
 EXPORT fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind kind, fmi2Boolean *value)
 {
     ENTER("fmi2GetBooleanStatus")
+    if (value == NULL) {
+        report(&instance->host, instance->name, "fmi2GetBooleanStatus: the value pointer is NULL");
+        return fmi2Error;
+    }
     if (kind == fmi2Terminated) {
         *value = 0;
         return fmi2OK;

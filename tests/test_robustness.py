@@ -814,3 +814,73 @@ def test_a_start_time_too_far_from_zero_for_the_sample_time_is_refused_not_a_han
     assert fmu.init(start=1e12) == OK
     assert fmu.step(1e12, H) == OK
     fmu.free()
+
+
+def test_null_pointers_and_a_short_buffer_are_errors_with_a_message_not_a_crash(fmus):
+    from fmpy.fmi2 import fmi2FMUstate
+
+    fmu = make(fmus, "plant", logging_on=False)
+    assert fmu.init() == OK
+    dll, c = fmu.dll, fmu.c
+    assert dll.fmi2GetFMUstate(c, None) == ERROR
+    assert dll.fmi2FreeFMUstate(c, None) == ERROR
+    state, size = fmi2FMUstate(), ctypes.c_size_t()
+    assert dll.fmi2FreeFMUstate(c, ctypes.byref(state)) == OK  # a NULL state: nothing to free
+    assert dll.fmi2GetFMUstate(c, ctypes.byref(state)) == OK and state.value is not None
+    assert dll.fmi2SerializedFMUstateSize(c, None, ctypes.byref(size)) == ERROR
+    assert dll.fmi2SerializedFMUstateSize(c, state, None) == ERROR
+    assert dll.fmi2SerializedFMUstateSize(c, state, ctypes.byref(size)) == OK and size.value > 4
+    short, whole = ctypes.create_string_buffer(4), ctypes.create_string_buffer(size.value)
+    assert dll.fmi2SerializeFMUstate(c, state, short, 4) == ERROR
+    assert dll.fmi2SerializeFMUstate(c, state, None, size.value) == ERROR
+    assert dll.fmi2SerializeFMUstate(c, state, whole, size.value) == OK
+    assert dll.fmi2FreeFMUstate(c, ctypes.byref(state)) == OK
+    assert state.value is None  # FMI 2.0: NULL afterwards, so a second free is ignored
+    assert dll.fmi2FreeFMUstate(c, ctypes.byref(state)) == OK
+    values = (ctypes.c_double * 1)(1.0)
+    vrs = (ctypes.c_uint * 1)(fmu.x.vr["tau_h"])
+    assert dll.fmi2SetReal(c, None, 1, values) == ERROR
+    assert dll.fmi2GetReal(c, vrs, 1, None) == ERROR
+    assert dll.fmi2GetRealStatus(c, 2, None) == ERROR
+    assert fmu.errors() == [
+        "fmi2GetFMUstate: the state pointer is NULL; nothing was saved",
+        "fmi2FreeFMUstate: the state pointer is NULL; nothing was freed",
+        "fmi2SerializedFMUstateSize: the state is NULL",
+        "fmi2SerializedFMUstateSize: the size pointer is NULL",
+        f"fmi2SerializeFMUstate: the buffer has 4 bytes; the state needs {size.value} "
+        "(fmi2SerializedFMUstateSize); nothing was written",
+        "fmi2SerializeFMUstate: the byte vector is NULL; nothing was written",
+        "fmi2SetReal: n = 1 but the vector of value references is NULL; nothing was set",
+        "fmi2GetReal: n = 1 but the vector of values is NULL; nothing was read",
+        "fmi2GetRealStatus: the value pointer is NULL"]
+    assert fmu.step(0.0, H) == OK  # the instance is still usable
+    fmu.free()
+    driver = make(fmus, "driver", logging_on=False)
+    strings = (ctypes.c_char_p * 1)(None)
+    vr = (ctypes.c_uint * 1)(driver.x.vr["angle_table"])
+    assert driver.dll.fmi2SetString(driver.c, vr, 1, strings) == ERROR
+    assert driver.errors() == [f"fmi2SetString: the value for value reference {vr[0]} is NULL; nothing was set"]
+    assert driver.init() == OK
+    driver.free()
+
+
+def test_an_instance_name_or_guid_given_as_null_is_taken_as_empty_not_an_abort(fmu_paths, tmp_path):
+    folder = str(extract(str(fmu_paths["plant"]), unzipdir=str(tmp_path / "plant")))
+    program = textwrap.dedent(f"""
+        import ctypes
+        from fmpy import read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        from cosim.fmi import fmi2_callbacks
+        md = read_model_description({folder!r})
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory={folder!r}, modelIdentifier=md.coSimulation.modelIdentifier)
+        log = []
+        callbacks = fmi2_callbacks(log)
+        uri = ("file://" + {folder!r} + "/resources").encode()
+        for name, guid in ((None, md.guid.encode()), (b"x", None)):
+            c = fmu.dll.fmi2Instantiate(name, 1, guid, uri, ctypes.byref(callbacks), 0, 0)
+            assert c is not None
+            fmu.dll.fmi2FreeInstance(c)
+        print("ok")
+    """)
+    done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
