@@ -471,3 +471,65 @@ def test_native_start_time_too_far_from_zero_for_the_sample_time_is_refused_as_t
     assert fmu.init(start=1e12) == OK
     assert fmu.step(1e12, H) == OK
     fmu.free()
+
+
+_FUZZ = r'''
+import ctypes, math, struct, sys
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+from cosim.fmi import fmi2_callbacks
+path = sys.argv[1]
+md = read_model_description(path)
+outputs = [v.valueReference for v in md.modelVariables if v.causality == "output" and v.type == "Real"]
+log = []
+callbacks = fmi2_callbacks(log)
+fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier)
+fmu.instantiate(callbacks=callbacks)
+fmu.setupExperiment()
+fmu.enterInitializationMode()
+fmu.exitInitializationMode()
+for k in range(30):
+    fmu.doStep(k * 1e-3, 1e-3)
+good = bytes(fmu.serializeFMUstate(fmu.getFMUstate()))
+dll, c = fmu.dll, fmu.component
+
+
+def restore(data):
+    state = ctypes.c_void_p()
+    buffer = (ctypes.c_char * len(data)).from_buffer_copy(data)
+    if dll.fmi2DeSerializeFMUstate(c, buffer, len(data), ctypes.byref(state)) != 0:
+        return False
+    taken = dll.fmi2SetFMUstate(c, state) == 0
+    dll.fmi2FreeFMUstate(c, ctypes.byref(state))
+    return taken
+
+
+taken = tried = 0
+for at in range(128, len(good) - 7, 4):  # past the header: the core's bytes, each double's in turn
+    for value in (math.nan, 1e300, -1e300, -1.0, 0.0):
+        data = bytearray(good)
+        data[at:at + 8] = struct.pack("<d", value)
+        tried += 1
+        if restore(bytes(data)):
+            taken += 1
+            if dll.fmi2DoStep(c, 30e-3, 1e-3, 1) == 0:
+                assert all(math.isfinite(y) for y in fmu.getReal(outputs)), (at, value)
+        assert restore(good)
+print(taken, tried)
+'''
+
+
+@pytest.mark.parametrize("instance", ["plant", "controller", "tire", "driver", "system", "vehicle"])
+def test_a_damaged_native_state_is_refused_or_steps_safely_never_a_crash_hang_or_nan(native_fmu_paths, instance):
+    # Every double of a saved state's core, in turn, made NaN, +-1e300, -1 or 0 behind a valid
+    # header: fmi2SetFMUstate refuses it (a parameter out of range, a count that is not one, what
+    # the parameters derive not as they derive it), or the next step is taken with finite
+    # outputs or refused. Before, a section count of 10^6 crashed the host and Ts = 0 hung it.
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _FUZZ, str(native_fmu_paths[instance])], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    taken, tried = map(int, done.stdout.split())
+    assert 0 < taken < tried  # some are harmless (an output the step recomputes), some refused

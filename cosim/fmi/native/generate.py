@@ -69,6 +69,7 @@ def _hooks(**given):
         "sampled": "0",
         "next_sample": "0.0",
         "sample_time": "0.0",
+        "state_check": "0",
     }
     hooks.update(given)
     return hooks
@@ -82,7 +83,8 @@ MODELS = {
         CONTROLLER, ControllerCore, "EpsController", ("eps_controller.h", "eps_controller.c"),
         _hooks(setup="(eps_controller_setup(c, start), 0)", step="eps_controller_step(c, t, h)",
                check="eps_controller_check(c, buf, n)", resolution="(c)->Ts", sampled="1",
-               next_sample="(c)->next_sample", sample_time="(c)->Ts")),
+               next_sample="(c)->next_sample", sample_time="(c)->Ts",
+               state_check="eps_controller_state_check(c, buf, n)")),
     "TireLoad": NativeModel(
         TIRE, TireCore, "EpsTire", ("eps_tire.h", "eps_tire.c"),
         _hooks(setup="eps_tire_setup(c)", step="eps_tire_step(c)")),
@@ -95,7 +97,8 @@ MODELS = {
         SYSTEM, SystemCore, "EpsSystem",
         ("eps_system.h", "eps_system.c", "eps_plant.h", "eps_plant.c", "eps_controller.h", "eps_controller.c"),
         _hooks(setup="eps_system_setup(c, start)", step="eps_system_step(c, t, h)",
-               check="eps_system_check(c, buf, n)", resolution="(c)->h_max", sample_time="(c)->Ts")),
+               check="eps_system_check(c, buf, n)", resolution="(c)->h_max", sample_time="(c)->Ts",
+               state_check="eps_system_state_check(c, buf, n)")),
     "Vehicle": NativeModel(
         VEHICLE, VehicleCore, "EpsVehicle", ("eps_vehicle.h", "eps_vehicle.c"),
         _hooks(setup="eps_vehicle_setup(c)", step="eps_vehicle_step(c, h)", check="eps_vehicle_check(c, buf, n)",
@@ -273,6 +276,7 @@ def model_header(model, guid):
         f"#define EPS_CORE_SAMPLED {hooks['sampled']}",
         f"#define EPS_CORE_NEXT_SAMPLE(c) {hooks['next_sample']}",
         f"#define EPS_CORE_SAMPLE_TIME(c) {hooks['sample_time']}",
+        f"#define EPS_CORE_STATE_CHECK(c, buf, n) {hooks['state_check']}",
         "",
         "#endif",
         "",

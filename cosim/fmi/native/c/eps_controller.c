@@ -1,6 +1,7 @@
 /* The EPS controller: see eps_controller.h.  Required flags: -ffp-contract=off, no -ffast-math. */
 #include <math.h>
 #include <stdio.h>
+#include <string.h>
 
 #include "eps_controller.h"
 #include "eps_format.h"
@@ -143,5 +144,35 @@ int eps_controller_step(EpsController *c, double t, double h)
     c->K_v = kv;
     c->tau_a_map = u;
     c->tau_a_ref = y;
+    return 0;
+}
+
+/* A whole number from 0 to 2^53, as a sample count is. */
+static int whole_count(double k)
+{
+    return k >= 0.0 && k <= 9007199254740992.0 && floor(k) == k;
+}
+
+int eps_controller_state_check(const EpsController *c, char *buf, unsigned long n)
+{
+    EpsController fresh = *c;
+    int i;
+    eps_controller_setup(&fresh, c->start_time);
+    if (memcmp(fresh.coefficients, c->coefficients, sizeof c->coefficients) != 0
+        || memcmp(fresh.speeds, c->speeds, sizeof c->speeds) != 0
+        || memcmp(fresh.gains, c->gains, sizeof c->gains) != 0 || fresh.tolerance != c->tolerance) {
+        snprintf(buf, n, "its filter coefficients, K_v table or tolerance are not those its parameters give");
+        return 1;
+    }
+    for (i = 0; i < EPS_CONTROLLER_MAX_SECTIONS; i++)
+        if (c->memory[i] - c->memory[i] != 0.0 || (i >= c->n_sections && c->memory[i] != 0.0)) {
+            snprintf(buf, n, "its filter memory %d is not finite or not in use", i + 1);
+            return 1;
+        }
+    if (!whole_count(c->sample_count) || c->next_sample != c->start_time + c->sample_count * c->Ts) {
+        snprintf(buf, n, "its sample count is not a whole number from 0, or its next sample is not where "
+                 "that count puts it");
+        return 1;
+    }
     return 0;
 }

@@ -39,6 +39,11 @@ typedef struct EpsController {
 /* The first speed-table problem as a message into buf (size n); 0 if none. */
 int eps_controller_check(const EpsController *c, char *buf, unsigned long n);
 
+/* Whether a restored state is one this controller can have reached (into buf; 0 if it is): what
+ * setup derives from the parameters, as setup derives it; the memories finite; the sample count a
+ * whole number from 0 and the next sample where it puts it. */
+int eps_controller_state_check(const EpsController *c, char *buf, unsigned long n);
+
 void eps_controller_setup(EpsController *c, double start_time);
 
 /* Take every sample in [t, t + h).  Returns 0, or 1 if a result would be

@@ -912,9 +912,39 @@ static const char *state_problem(const unsigned char *bytes, size_t size)
     return at == size ? NULL : "it has bytes after its end";
 }
 
-/* Replace the instance's state with a checked serialised one; 1 if out of memory (state unchanged). */
-static int deserialise(Instance *inst, const unsigned char *bytes)
+/* Why a restored core (of a state in `phase`) is not one this FMU can have reached, into buf, or
+ * "": once initialised, every Real finite and every parameter in its range (as at
+ * fmi2ExitInitializationMode), and what the model derives from them as it derives it. */
+static void restored_problem(const EpsCore *core, int phase, char *buf, size_t n)
 {
+    Instance probe; /* problems() reads an instance; only its core is used (and set) */
+    char value[40];
+    int i;
+    buf[0] = '\0';
+    if (phase == PHASE_INSTANTIATED || phase == PHASE_INITIALIZATION)
+        return; /* checked at fmi2ExitInitializationMode */
+    memcpy(&probe.core, core, sizeof *core);
+    problems(&probe, buf, n);
+    for (i = 0; buf[0] == '\0' && i < EPS_N_VARIABLES; i++) {
+        const EpsVariable *var = &eps_variables[i];
+        double x;
+        if (var->type != EPS_REAL || var->causality != EPS_OUTPUT)
+            continue;
+        x = *REAL_AT(&probe, var);
+        if (x - x != 0.0) {
+            real_text(x, value, sizeof value);
+            snprintf(buf, n, "output %s = %s is not finite", var->name, value);
+        }
+    }
+    if (buf[0] == '\0')
+        (void)EPS_CORE_STATE_CHECK(core, buf, n);
+}
+
+/* Replace the instance's state with a checked serialised one; 1 if out of memory, 2 if what it
+ * holds is not a state this FMU can have reached (why in `why`); the state is unchanged then. */
+static int deserialise(Instance *inst, const unsigned char *bytes, char *why, size_t why_size)
+{
+    int phase;
     EpsCore core;
     char *strings[EPS_N_VARIABLES];
     const unsigned char *p = bytes + STATE_HEADER + sizeof(EpsCore);
@@ -944,6 +974,14 @@ static int deserialise(Instance *inst, const unsigned char *bytes)
         for (i = 0; i < EPS_N_VARIABLES; i++)
             free(strings[i]);
         return 1;
+    }
+    memcpy(&phase, bytes + 32 + EPS_GUID_SIZE, 4);
+    restored_problem(&core, phase, why, why_size);
+    if (why[0] != '\0') {
+        EPS_CORE_RELEASE(&core);
+        for (i = 0; i < EPS_N_VARIABLES; i++)
+            free(strings[i]);
+        return 2;
     }
     release_core(inst);
     memcpy(&inst->core, &core, sizeof core);
@@ -995,6 +1033,7 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate)
     Instance *inst = (Instance *)c;
     const SavedState *state = (const SavedState *)FMUstate;
     const char *why;
+    char found[EPS_MESSAGE_SIZE];
     if (inst == NULL)
         return fmi2Error;
     if (state == NULL)
@@ -1002,8 +1041,12 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate)
     why = state_problem(state->bytes, state->size);
     if (why != NULL)
         return LOG_ERROR(inst, "fmi2SetFMUstate: the FMU state cannot be used: %s", why);
-    if (deserialise(inst, state->bytes))
+    switch (deserialise(inst, state->bytes, found, sizeof found)) {
+    case 1:
         return LOG_ERROR(inst, "fmi2SetFMUstate: out of memory; the state is unchanged");
+    case 2:
+        return LOG_ERROR(inst, "fmi2SetFMUstate: the FMU state cannot be used: %s; the state is unchanged", found);
+    }
     return fmi2OK;
 }
 

@@ -1,5 +1,6 @@
 /* EpsSystem: see eps_system.h.  Required flags: -ffp-contract=off, no -ffast-math. */
 #include <math.h>
+#include <stddef.h>
 #include <stdio.h>
 #include <string.h>
 
@@ -211,4 +212,30 @@ int eps_system_step(EpsSystem *c, double t, double h)
 refused:
     memcpy(c, &saved, sizeof saved);
     return 1;
+}
+
+int eps_system_state_check(const EpsSystem *c, char *buf, unsigned long n)
+{
+    EpsSystem fresh = *c;
+    int i;
+    if (eps_system_setup(&fresh, c->controller.start_time) != 0
+        || memcmp(&fresh.plant, &c->plant, offsetof(EpsPlant, tau_h)) != 0
+        || memcmp(&fresh.controller, &c->controller, offsetof(EpsController, tau_s)) != 0
+        || memcmp(fresh.vib_coefficients, c->vib_coefficients, sizeof c->vib_coefficients) != 0
+        || fresh.tolerance != c->tolerance) {
+        snprintf(buf, n, "its inner cores' parameters, band-pass or tolerance are not those its parameters give");
+        return 1;
+    }
+    if (eps_controller_state_check(&c->controller, buf, n))
+        return 1;
+    for (i = 0; i < 2 * EPS_SYSTEM_VIB_SECTIONS; i++)
+        if (c->vib_memory[i] - c->vib_memory[i] != 0.0) {
+            snprintf(buf, n, "its vibration filter memory is not finite");
+            return 1;
+        }
+    if (c->vib_sum - c->vib_sum != 0.0 || c->vib_sum < 0.0 || !(c->vib_count >= 0.0 && floor(c->vib_count) == c->vib_count)) {
+        snprintf(buf, n, "its vibration sums are not a finite sum from 0 and a whole count");
+        return 1;
+    }
+    return 0;
 }

@@ -43,6 +43,11 @@ int eps_system_check(const EpsSystem *c, char *buf, unsigned long n);
 /* Set up the inner cores and the filter; 2 if the filter has no pole pairs (never, once checked). */
 int eps_system_setup(EpsSystem *c, double start_time);
 
+/* Whether a restored state is one this EpsSystem can have reached (into buf; 0 if it is): the inner
+ * cores' parameters and what setup derives as setup gives them, the controller's state as
+ * eps_controller_state_check wants it, the filter's memory finite and its sums sane. */
+int eps_system_state_check(const EpsSystem *c, char *buf, unsigned long n);
+
 /* Advance by h from t.  Returns 0, or 1 if a result would be non-finite (then nothing is changed). */
 int eps_system_step(EpsSystem *c, double t, double h);
 
