@@ -282,6 +282,64 @@ def _shape_problem(where, state, template):
     return None
 
 
+def _derived_keys(core_class):
+    """The keys of an initialised ``core_class`` core's state that its ``_setup`` derives from the
+    parameters and no step changes: not a variable, not step state, not an inner core."""
+    keys = _DERIVED.get(core_class)
+    if keys is None:
+        _, after = _state_templates(core_class)
+        kept = ({var.name for var in core_class.SPEC.variables} | set(core_class._STEP_STATE)
+                | {"initialized", "start_time"} | {attribute for attribute, _ in core_class._INNER_CORES})
+        keys = _DERIVED[core_class] = [key for key in after if key not in kept]
+    return keys
+
+
+_DERIVED = {}
+
+
+def _derived_values(core_class, parameters, start_time):
+    """What a ``core_class`` core started at ``start_time`` with ``parameters`` (in
+    ``SPEC.parameters`` order) derives (``_derived_keys``), or why it cannot start; the last
+    few kept, as a host restores the states of one instance again and again."""
+    key = (core_class, parameters, start_time)
+    made = _DERIVED_VALUES.get(key)
+    if made is None:
+        fresh = core_class(**{var.name: value for var, value in zip(_parameters(core_class), parameters)})
+        try:
+            fresh.initialize(start_time)
+        except Exception as error:  # noqa: BLE001 - any reason is the state's
+            made = str(error)
+        else:
+            state = fresh.get_state()
+            made = tuple(state[name] for name in _derived_keys(core_class))
+        if len(_DERIVED_VALUES) >= 16:
+            _DERIVED_VALUES.pop(next(iter(_DERIVED_VALUES)))
+        _DERIVED_VALUES[key] = made
+    return made
+
+
+_DERIVED_VALUES = {}
+
+
+def _derived_problem(where, core_class, core_state):
+    """Whether an initialised ``core_state`` holds what its parameters give, as the core derives
+    it (a core started afresh from them tells), and what it says of its step state holds
+    (``Core.restored_problem``); a message or None."""
+    keys = _derived_keys(core_class)
+    if keys:
+        # A tuple of the list, made at its size (a tuple made from a generator is resized into
+        # place, and each one freed would stay in the interpreter's free list of tuples).
+        parameters = tuple([core_state[var.name] for var in _parameters(core_class)])
+        made = _derived_values(core_class, parameters, core_state["start_time"])
+        if isinstance(made, str):
+            return f"{where}: its parameters and start time cannot start the model: {made}"
+        for key, value in zip(keys, made):
+            if value != core_state[key]:
+                return f"{where}: {key} is not what its parameters give"
+    problem = core_class.restored_problem(core_state)
+    return None if problem is None else f"{where}: {problem}"
+
+
 def _core_state_problem(where, core_class, core_state, initialized=None):
     """Why ``core_state`` is not a state of a ``core_class`` core, or None.
 
@@ -306,6 +364,9 @@ def _core_state_problem(where, core_class, core_state, initialized=None):
                  if problem is not None]
         if found:
             return f"{where}: " + "; ".join(found)
+        problem = _derived_problem(where, core_class, core_state)
+        if problem is not None:
+            return problem
         for attribute, kind in core_class._INNER_CORES:
             inner_where = f"{where}, inner {kind.SPEC.model_name} ({attribute})"
             inner = core_state[attribute]

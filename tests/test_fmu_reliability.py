@@ -112,6 +112,63 @@ def test_deserialising_an_invalid_state_is_an_error_and_keeps_the_instance(fmus)
     driver.free()
 
 
+def _edited(good, change):
+    state = json.loads(json.dumps(good))
+    change(state["core"])
+    return json.dumps(state).encode()
+
+
+DAMAGED_DERIVED = {
+    "controller": [
+        (lambda c: c.__setitem__("_tolerance", -1e-320), "_tolerance is not what its parameters give"),
+        (lambda c: c["_coefficients"].__setitem__(0, 2.0), "_coefficients is not what its parameters give"),
+        (lambda c: c.__setitem__("_sample_count", -5), "its sample count is not a whole number from 0"),
+        (lambda c: c.__setitem__("_next_sample", c["_next_sample"] + 1.0), "its next sample is not where"),
+        (lambda c: c.__setitem__("_memory", c["_memory"] + [0.0]), "one number per section"),
+        (lambda c: c.__setitem__("start_time", 1e300), "cannot start the model: EpsController: the start time"),
+    ],
+    "system": [
+        (lambda c: c.__setitem__("_tolerance", -1e-320), "_tolerance is not what its parameters give"),
+        (lambda c: c.__setitem__("_vib_sum", -1.0), "its vibration sums are not"),
+        (lambda c: c["_controller"].__setitem__("_tolerance", 0.0),
+         "inner EpsController (_controller): _tolerance is not what its parameters give"),
+    ],
+}
+
+
+@pytest.mark.parametrize("instance", sorted(DAMAGED_DERIVED))
+def test_a_state_whose_derived_values_or_sample_count_are_not_its_parameters_is_refused(fmus, instance):
+    # Values that setup derives from the parameters (a filter's coefficients, a tolerance) and
+    # the sample count are in a state too: made up, they could hang a step (a negative
+    # tolerance did, in EpsSystem). A state must hold them as its parameters give them.
+    fmu = make(fmus, instance)
+    assert fmu.init() == OK
+
+    def drive(k0, k1):
+        for k in range(k0, k1):
+            assert fmu.set_real({"tau_s" if instance == "controller" else "tau_h": 2.0 + 0.1 * k}) == OK
+            assert fmu.step(k * H, H) == OK
+        return fmu.reals()
+
+    drive(0, 25)
+    good = fmu.state_json()
+    expected = fmu.reals()
+    for change, reason in DAMAGED_DERIVED[instance]:
+        del fmu.log[:]
+        data = _edited(good, change)
+        handle = ctypes.c_void_p()
+        buffer = ctypes.create_string_buffer(data, len(data))
+        assert fmu.dll.fmi2DeSerializeFMUstate(fmu.c, buffer, len(data), ctypes.byref(handle)) == ERROR, reason
+        (message,) = fmu.errors()
+        assert reason in message, (reason, message)
+        assert fmu.reals().tobytes() == expected.tobytes()
+    handle = fmu.fmu.deSerializeFMUstate(json.dumps(good).encode())  # the state as taken is fine
+    assert fmu.dll.fmi2SetFMUstate(fmu.c, handle) == OK
+    fmu.fmu.freeFMUstate(handle)
+    assert np.all(np.isfinite(drive(25, 30)))
+    fmu.free()
+
+
 def test_a_state_handle_of_another_model_is_refused(fmus):
     plant, tire = make(fmus, "plant"), make(fmus, "tire")
     assert plant.init() == OK and tire.init() == OK

@@ -271,6 +271,12 @@ class Core:
             for key, value in self.__dict__.items()
         }
 
+    @classmethod
+    def restored_problem(cls, state):
+        """Why an initialised ``state`` (of :meth:`get_state`, checked for keys, types and
+        finiteness) is not one a step can have left, or None: for a core to say of its step state."""
+        return None
+
     def set_state(self, state):
         """Restore a state taken with :meth:`get_state` (possibly via JSON)."""
         for key, value in state.items():

@@ -151,6 +151,15 @@ class ControllerCore(Core):
         self.tau_a_map = 0.0
         self.tau_a_ref = 0.0
 
+    @classmethod
+    def restored_problem(cls, state):
+        count = state["_sample_count"]
+        if count < 0 or state["_next_sample"] != state["start_time"] + count * state["Ts"]:
+            return "its sample count is not a whole number from 0, or its next sample is not where that count puts it"
+        if len(state["_memory"]) != state["n_sections"]:
+            return "its filter memory does not have one number per section"
+        return None
+
     def _gain_at(self, v):
         speeds = self._speeds
         gains = self._gains

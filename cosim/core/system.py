@@ -202,6 +202,12 @@ class SystemCore(Core):
                          f"{VIBRATION_BAND_HZ[1]:g} Hz band: it must be < {0.5 / VIBRATION_BAND_HZ[1]:g} s")
         return found
 
+    @classmethod
+    def restored_problem(cls, state):
+        if state["_vib_sum"] < 0.0 or state["_vib_count"] < 0:
+            return "its vibration sums are not a sum of squares from 0 and a count from 0"
+        return None
+
     def _setup(self):
         plant, controller = self._inner_cores()
         plant.initialize(self.start_time)
