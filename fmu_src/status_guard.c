@@ -1172,6 +1172,30 @@ static int refuses_null_values(Instance *instance, const char *function, const f
     return 0;
 }
 
+/* A value reference of no Real variable (or, to set, of an output), named with a message before
+ * anything is read or set: pythonfmu would raise, which makes the instance unusable. 1 if so. */
+static int refuses_real_references(Instance *instance, const char *function, const fmi2ValueReference vr[],
+                                   size_t n, int setting)
+{
+    for (size_t i = 0; i < n; ++i) {
+        const char *verb = setting ? "set" : "read";
+        if (vr[i] >= instance->n_names || instance->real_names[vr[i]] == NULL) {
+            report(&instance->host, instance->name, "%s: no Real variable has value reference %u (this FMU's "
+                   "value references are 0 to %zu); nothing was %s", function, (unsigned)vr[i],
+                   instance->n_names - 1, verb);
+            return 1;
+        }
+        if (setting && instance->settable_names[vr[i]] == NULL) {
+            const char *name = py.Unicode_AsUTF8AndSize(instance->real_names[vr[i]], NULL);
+            report(&instance->host, instance->name, "%s: %s (value reference %u) is an output: it cannot be set; "
+                   "nothing was set", function, name != NULL ? name : "the variable", (unsigned)vr[i]);
+            py.Err_Clear();
+            return 1;
+        }
+    }
+    return 0;
+}
+
 EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real value[])
 {
     ENTER("fmi2GetReal")
@@ -1179,6 +1203,10 @@ EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], si
         return fmi2Error;
     if (instance->real_names != NULL) {
         int gil = py.GILState_Ensure();
+        if (refuses_real_references(instance, "fmi2GetReal", vr, n, 0)) {
+            py.GILState_Release(gil);
+            return fmi2Error;
+        }
         size_t i = 0;
         for (; i < n; ++i) {
             long slot = instance->last_numbers != NULL && vr[i] < instance->n_names ? instance->output_slots[vr[i]] : -1;
@@ -1239,6 +1267,10 @@ EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], si
         return fmi2Error;
     if (instance->settable_names != NULL) {
         int gil = py.GILState_Ensure();
+        if (refuses_real_references(instance, "fmi2SetReal", vr, n, 1)) {
+            py.GILState_Release(gil);
+            return fmi2Error;
+        }
         size_t i = 0;
         for (; i < n; ++i) {
             PyObject *name = vr[i] < instance->n_names ? instance->settable_names[vr[i]] : NULL;

@@ -884,3 +884,26 @@ def test_an_instance_name_or_guid_given_as_null_is_taken_as_empty_not_an_abort(f
     """)
     done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
+
+
+def test_an_unknown_value_reference_or_an_output_set_is_an_error_that_keeps_the_instance(fmus):
+    fmu = make(fmus, "plant", logging_on=False)
+    assert fmu.init() == OK
+    dll, c, vr = fmu.dll, fmu.c, fmu.x.vr
+    before = fmu.reals()
+    refs = (ctypes.c_uint * 2)(vr["tau_h"], 9999)
+    values = (ctypes.c_double * 2)(1.5, 2.0)
+    assert dll.fmi2SetReal(c, refs, 2, values) == ERROR
+    assert fmu.reals().tobytes() == before.tobytes()  # nothing set, tau_h neither
+    assert dll.fmi2GetReal(c, refs, 2, values) == ERROR
+    output = (ctypes.c_uint * 1)(vr["tau_s"])
+    assert dll.fmi2SetReal(c, output, 1, values) == ERROR
+    last = len(fmu.x.md.modelVariables) - 1
+    assert fmu.errors() == [
+        f"fmi2SetReal: no Real variable has value reference 9999 (this FMU's value references are 0 to {last}); "
+        "nothing was set",
+        f"fmi2GetReal: no Real variable has value reference 9999 (this FMU's value references are 0 to {last}); "
+        "nothing was read",
+        f"fmi2SetReal: tau_s (value reference {vr['tau_s']}) is an output: it cannot be set; nothing was set"]
+    assert fmu.set_real({"tau_h": 1.5}) == OK and fmu.step(0.0, H) == OK  # still usable
+    fmu.free()

@@ -245,7 +245,7 @@ _SHORT_WAY = textwrap.dedent(r'''
         raise RuntimeError("pythonfmu's way was taken")
     adapter.CoreSlave.get_real = adapter.CoreSlave.set_real = broken
     report["bypass"] = drive(fast, 3, start=300)[1]
-    # ... and an unknown value reference goes pythonfmu's way, which reports the problem.
+    # ... nor for an unknown value reference, which the entry library refuses itself.
     bogus = (ctypes.c_uint * 1)(9999)
     value = (ctypes.c_double * 1)()
     del fast_log[:]
@@ -328,9 +328,11 @@ def test_the_short_way_is_taken(short_way):
     # The check of each step is made by the entry library; the adapter's only for the NaN step.
     assert short_way["calls"] == {"step": 0, "settle": 1}
     assert short_way["counted_rows"] == short_way["open"][0]
-    # pythonfmu's way runs the (here broken) get_real, and the failure is reported.
+    # An unknown value reference is refused by the entry library, not by pythonfmu's (here broken) way.
     assert short_way["unknown_vr"] == 3
-    assert any("pythonfmu's way was taken" in m for _, m in short_way["unknown_vr_log"])
+    assert [m for _, m in short_way["unknown_vr_log"]] == [
+        "fmi2GetReal: no Real variable has value reference 9999 (this FMU's value references are 0 to 19); "
+        "nothing was read"]
 
 
 def test_an_exception_escaping_the_step_fails_only_that_instance(short_way):
