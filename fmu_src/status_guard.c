@@ -80,6 +80,7 @@
     X(fmi2SetDebugLogging, (fmi2Component c, fmi2Boolean on, size_t n, const fmi2String categories[]),     \
       (inner, on, n, categories))                                                                          \
     X(fmi2Terminate, (fmi2Component c), (inner))                                                           \
+    X(fmi2EnterInitializationMode, (fmi2Component c), (inner))                                             \
     X(fmi2GetFMUstate, (fmi2Component c, fmi2FMUstate *s), (inner, s))                                     \
     X(fmi2SetFMUstate, (fmi2Component c, fmi2FMUstate s), (inner, s))                                      \
     X(fmi2DeSerializeFMUstate, (fmi2Component c, const fmi2Byte bytes[], size_t size, fmi2FMUstate *s),    \
@@ -90,7 +91,6 @@
       (inner, s, bytes, size))
 
 #define GUARDED_FUNCTIONS(X)                                                                               \
-    X(fmi2EnterInitializationMode, (fmi2Component c), (inner))                                             \
     X(fmi2GetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Integer v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]),         \
@@ -195,6 +195,7 @@ typedef struct {
     double end;             /* where the last step ended: the next may not start before it */
     int initialized;        /* past fmi2ExitInitializationMode (until fmi2Reset), as the model's state says */
     int terminated;         /* after fmi2Terminate (until fmi2Reset) */
+    int entered;            /* in initialization mode: from fmi2EnterInitializationMode to its Exit */
     double span;            /* the longest step the model takes (its checks), 0 when not known */
     int sampled;            /* the model has samples: a step may not skip ahead by more than span */
     char **parameter_names; /* by value reference; NULL where not a parameter */
@@ -1012,9 +1013,25 @@ EXPORT fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean on, size_t n,
     return settle(instance, "fmi2SetDebugLogging", model.fmi2SetDebugLogging(instance->inner, on, n, categories));
 }
 
+/* A call out of the order FMI 2.0 gives them, refused with `why` (1), or 0: pythonfmu would take
+ * it, and start the model again mid-run or let the time go back. */
+static int out_of_order(Instance *instance, const char *function, int allowed, const char *why)
+{
+    if (allowed)
+        return 0;
+    report(&instance->host, instance->name, "%s: %s; nothing was done", function, why);
+    return 1;
+}
+
+#define NOT_AGAIN " (fmi2Reset starts it again)"
+
 EXPORT fmi2Status fmi2Terminate(fmi2Component c)
 {
     ENTER("fmi2Terminate")
+    if (out_of_order(instance, "fmi2Terminate", instance->initialized && !instance->terminated,
+                     instance->terminated ? "the instance is terminated already"
+                                          : "the instance is not initialised: call fmi2ExitInitializationMode first"))
+        return fmi2Error;
     fmi2Status status = settle(instance, "fmi2Terminate", model.fmi2Terminate(instance->inner));
     if (status <= fmi2Warning)
         instance->terminated = 1;
@@ -1294,15 +1311,35 @@ EXPORT fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolerance_def
                                       fmi2Real start, fmi2Boolean stop_defined, fmi2Real stop)
 {
     ENTER("fmi2SetupExperiment")
+    if (out_of_order(instance, "fmi2SetupExperiment", !instance->initialized && !instance->entered,
+                     "it must come before fmi2EnterInitializationMode" NOT_AGAIN))
+        return fmi2Error;
     instance->last_successful = instance->end = start;
     return settle(instance, "fmi2SetupExperiment",
                   model.fmi2SetupExperiment(instance->inner, tolerance_defined, tolerance, start, stop_defined,
                                             stop));
 }
 
+EXPORT fmi2Status fmi2EnterInitializationMode(fmi2Component c)
+{
+    ENTER("fmi2EnterInitializationMode")
+    if (out_of_order(instance, "fmi2EnterInitializationMode", !instance->initialized && !instance->entered,
+                     instance->entered ? "the instance is in initialization mode already"
+                                       : "the instance is initialised already" NOT_AGAIN))
+        return fmi2Error;
+    fmi2Status status = settle(instance, "fmi2EnterInitializationMode",
+                               model.fmi2EnterInitializationMode(instance->inner));
+    instance->entered = status <= fmi2Warning;
+    return status;
+}
+
 EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c)
 {
     ENTER("fmi2ExitInitializationMode")
+    if (out_of_order(instance, "fmi2ExitInitializationMode", instance->entered,
+                     "call fmi2EnterInitializationMode first"))
+        return fmi2Error;
+    instance->entered = 0;
     fmi2Status status = settle(instance, "fmi2ExitInitializationMode", model.fmi2ExitInitializationMode(instance->inner));
     instance->initialized = status <= fmi2Warning;
     if (instance->initialized)
@@ -1334,7 +1371,7 @@ EXPORT fmi2Status fmi2Reset(fmi2Component c)
     if (status == fmi2OK)
         open_short_way(instance);
     instance->last_successful = instance->end = 0.0;
-    instance->initialized = instance->terminated = 0;
+    instance->initialized = instance->terminated = instance->entered = 0;
     instance->span = 0.0;
     return status;
 }
@@ -1394,6 +1431,8 @@ EXPORT fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate state)
     fmi2Status status = settle(instance, "fmi2SetFMUstate", model.fmi2SetFMUstate(instance->inner, state));
     if (status <= fmi2Warning)
         mirror(instance);
+    if (instance->initialized)
+        instance->entered = 0;
     return status;
 }
 

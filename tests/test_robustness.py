@@ -907,3 +907,37 @@ def test_an_unknown_value_reference_or_an_output_set_is_an_error_that_keeps_the_
         f"fmi2SetReal: tau_s (value reference {vr['tau_s']}) is an output: it cannot be set; nothing was set"]
     assert fmu.set_real({"tau_h": 1.5}) == OK and fmu.step(0.0, H) == OK  # still usable
     fmu.free()
+
+
+def test_calls_out_of_order_are_errors_that_change_nothing(fmus):
+    # FMI 2.0's order: setup, enter, exit, steps, terminate. pythonfmu took any order: an enter and
+    # exit mid-run started the model again, a setup after initialisation let the time go back.
+    fmu = make(fmus, "plant", logging_on=False)
+    dll, c = fmu.dll, fmu.c
+    assert dll.fmi2ExitInitializationMode(c) == ERROR
+    assert dll.fmi2Terminate(c) == ERROR
+    assert fmu.init() == OK
+    assert fmu.set_real({"tau_h": 1.0}) == OK
+    for k in range(10):
+        assert fmu.step(k * 0.01, 0.01) == OK
+    running = fmu.reals()
+    assert dll.fmi2EnterInitializationMode(c) == ERROR
+    assert dll.fmi2ExitInitializationMode(c) == ERROR
+    assert dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == ERROR
+    assert fmu.reals().tobytes() == running.tobytes()  # not started again
+    assert fmu.step(0.0, 1e-3) == ERROR  # the time still cannot go back
+    assert fmu.step(0.1, 0.01) == OK
+    assert dll.fmi2Terminate(c) == OK
+    assert dll.fmi2Terminate(c) == ERROR
+    assert fmu.errors()[:5] == [
+        "fmi2ExitInitializationMode: call fmi2EnterInitializationMode first; nothing was done",
+        "fmi2Terminate: the instance is not initialised: call fmi2ExitInitializationMode first; nothing was done",
+        "fmi2EnterInitializationMode: the instance is initialised already (fmi2Reset starts it again); "
+        "nothing was done",
+        "fmi2ExitInitializationMode: call fmi2EnterInitializationMode first; nothing was done",
+        "fmi2SetupExperiment: it must come before fmi2EnterInitializationMode (fmi2Reset starts it again); "
+        "nothing was done"]
+    assert fmu.errors()[-1] == "fmi2Terminate: the instance is terminated already; nothing was done"
+    # fmi2Reset starts the order again.
+    assert dll.fmi2Reset(c) == OK and fmu.init() == OK and fmu.step(0.0, 1e-3) == OK
+    dll.fmi2FreeInstance(c)
