@@ -928,6 +928,32 @@ static const char *ascii_folder(const char *folder, char *alias, size_t size)
     return alias;
 }
 
+/* Why `guid` is not the GUID of the FMU whose resources are in `folder` (its modelDescription.xml,
+ * beside the folder, says), or 0; a description that cannot be read is no reason. */
+static int guid_problem(const char *folder, const char *guid, char *problem, size_t size)
+{
+    char path[4200], text[8192];
+    snprintf(path, sizeof path, "%s/../modelDescription.xml", folder);
+    FILE *file = fopen(path, "rb");
+    if (file == NULL)
+        return 0;
+    size_t n = fread(text, 1, sizeof text - 1, file);
+    fclose(file);
+    text[n] = '\0';
+    const char *root = strstr(text, "<fmiModelDescription");
+    const char *at = root != NULL ? strstr(root, " guid=\"") : NULL;
+    const char *end = at != NULL ? strchr(at + 7, '"') : NULL;
+    if (end == NULL)
+        return 0;
+    at += 7;
+    if (guid != NULL && strlen(guid) == (size_t)(end - at) && strncmp(guid, at, (size_t)(end - at)) == 0)
+        return 0;
+    snprintf(problem, size, "the GUID %.100s%s%s is not this FMU's, %.*s (from its modelDescription.xml): the "
+             "host read another FMU's description, or the FMU was rebuilt since", guid != NULL ? "\"" : "",
+             guid != NULL ? guid : "(NULL)", guid != NULL ? "\"" : "", (int)(end - at < 100 ? end - at : 100), at);
+    return 1;
+}
+
 EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String resources,
                                      const fmi2CallbackFunctions *callbacks, fmi2Boolean visible,
                                      fmi2Boolean logging_on)
@@ -944,7 +970,8 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
     }
     char problem[1200];
     char *folder = resource_folder(resources, problem, sizeof problem);
-    if (folder == NULL || resources_problem(folder, problem, sizeof problem)) {
+    if (folder == NULL || resources_problem(folder, problem, sizeof problem)
+        || guid_problem(folder, guid, problem, sizeof problem)) {
         report(callbacks, name, "fmi2Instantiate: %s", problem);
         free(folder);
         return NULL;

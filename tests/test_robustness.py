@@ -864,7 +864,7 @@ def test_null_pointers_and_a_short_buffer_are_errors_with_a_message_not_a_crash(
     driver.free()
 
 
-def test_an_instance_name_or_guid_given_as_null_is_taken_as_empty_not_an_abort(fmu_paths, tmp_path):
+def test_a_null_instance_name_is_taken_as_empty_and_a_wrong_or_null_guid_refused_not_an_abort(fmu_paths, tmp_path):
     folder = str(extract(str(fmu_paths["plant"]), unzipdir=str(tmp_path / "plant")))
     program = textwrap.dedent(f"""
         import ctypes
@@ -876,14 +876,21 @@ def test_an_instance_name_or_guid_given_as_null_is_taken_as_empty_not_an_abort(f
         log = []
         callbacks = fmi2_callbacks(log)
         uri = ("file://" + {folder!r} + "/resources").encode()
-        for name, guid in ((None, md.guid.encode()), (b"x", None)):
-            c = fmu.dll.fmi2Instantiate(name, 1, guid, uri, ctypes.byref(callbacks), 0, 0)
-            assert c is not None
-            fmu.dll.fmi2FreeInstance(c)
+        c = fmu.dll.fmi2Instantiate(None, 1, md.guid.encode(), uri, ctypes.byref(callbacks), 0, 0)
+        assert c is not None
+        fmu.dll.fmi2FreeInstance(c)
+        for guid in (None, b"{{bogus}}"):
+            assert fmu.dll.fmi2Instantiate(b"x", 1, guid, uri, ctypes.byref(callbacks), 0, 0) is None
         print("ok")
+        for status, message in log:
+            print(message)
     """)
     done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
+    assert done.returncode == 0 and done.stdout.startswith("ok\n"), done.stderr[-2000:]
+    guid = read_model_description(str(fmu_paths["plant"])).guid
+    assert done.stdout.splitlines()[1:] == [
+        f"fmi2Instantiate: the GUID {quoted} is not this FMU's, {guid} (from its modelDescription.xml): the host "
+        "read another FMU's description, or the FMU was rebuilt since" for quoted in ("(NULL)", '"{bogus}"')]
 
 
 def test_an_unknown_value_reference_or_an_output_set_is_an_error_that_keeps_the_instance(fmus):
