@@ -5,6 +5,7 @@ value and what would be valid; ``eps-cosim`` turns it into exit status 2.
 """
 
 import math
+import sys
 
 from .core import SPECS
 from .paper import TABLE_IV
@@ -18,6 +19,8 @@ __all__ = [
     "add_cascade_arguments",
     "cascades_from_args",
     "step_count_problem",
+    "print_summary",
+    "summary_lost",
 ]
 
 
@@ -133,3 +136,32 @@ def cascades_from_args(args, default=None):
     if not found:
         found = [(number, TABLE_IV[number]) for number in (default or [])]
     return found
+
+
+def print_summary(text):
+    """Print a command's summary on standard output: the OSError that stopped it, or None.
+
+    A reader that went away (``| head``) or a full disk must not lose the results that are
+    still to be written: the command goes on, and standard output is let go of (what is
+    buffered is dropped; the interpreter's exit does not try again).
+    """
+    try:
+        print(text, flush=True)
+    except OSError as error:
+        import os
+
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            sys.stdout = None
+        return error
+    return None
+
+
+def summary_lost(error, results):
+    """Whether :func:`print_summary`'s ``error`` is one to report (not a reader gone), which it does."""
+    if error is None or isinstance(error, BrokenPipeError):
+        return False
+    print(f"eps-cosim: error: cannot write the summary to standard output: {error.strerror or error} "
+          f"(the results are in {results})", file=sys.stderr)
+    return True

@@ -14,8 +14,13 @@ __all__ = ["enabled", "bar", "note"]
 
 
 def enabled(quiet=False):
-    """Whether progress is shown: not ``quiet`` and stderr is a terminal."""
-    return not quiet and sys.stderr.isatty()
+    """Whether progress is shown: not ``quiet`` and stderr is a terminal (not closed)."""
+    if quiet or sys.stderr is None:
+        return False
+    try:
+        return sys.stderr.isatty()
+    except (OSError, ValueError):  # a closed or broken stream
+        return False
 
 
 def bar(total, desc, unit="it", initial=0, quiet=False, delay=0.0, **options):

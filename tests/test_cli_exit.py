@@ -81,3 +81,30 @@ def test_the_quick_exit_with_standard_error_closed_still_succeeds(capsys):
                           capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert done.returncode == 0
     assert done.stdout == expected + "atexit handler ran\n"
+
+
+@pytest.mark.parametrize("command", [["run", "parking", "--stop-time", "0.3"],
+                                     ["sweep", "--controller", "4", "--samples", "4", "--spread", "plant.J1=10%"]],
+                         ids=["run", "sweep"])
+@pytest.mark.parametrize("how, status, message", [
+    ("| true", 0, ""),  # the reader went away: nothing to report, the results written all the same
+    (">/dev/full", 1, "eps-cosim: error: cannot write the summary to standard output: No space left on device"),
+    ("2>&-", 0, None),  # no standard error: no progress bar, no crash
+], ids=["reader-gone", "disk-full", "stderr-closed"])
+def test_the_results_are_written_whatever_became_of_standard_output_or_error(tmp_path, command, how, status,
+                                                                             message):
+    out = tmp_path / "out"
+    line = " ".join([f'"{sys.executable}"', "-m", "cosim", *command, "--out", f'"{out}"'])
+    # The status of the command itself, not of `true`: bash's PIPESTATUS.
+    script = f"{line} {how}; echo \"status ${{PIPESTATUS[0]}}\" 1>&2" if how != "2>&-" else f"{line} {how}"
+    done = subprocess.run(["bash", "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    if how == "2>&-":
+        assert done.returncode == status, done.stdout
+    else:
+        assert done.stderr.splitlines()[-1] == f"status {status}", done.stderr
+        if message:
+            assert message in done.stderr
+    names = sorted(path.name for path in out.iterdir())
+    expected = (["result.csv", "summary.json", "tau_s.png"] if command[0] == "run"
+                else ["hist_gm.png", "hist_hinf.png", "hist_pm.png", "samples.csv", "summary.json", "sweep.json"])
+    assert names == expected

@@ -33,7 +33,7 @@ and --fmu override.
 import json
 import sys
 
-from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
+from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params, print_summary, summary_lost
 
 HELP = "run a co-simulation scenario (parking, driving, driving-vehicle), a scenario file (--scenario-file) or an SSP file (--ssp)"
 
@@ -205,11 +205,9 @@ def _checked_run(args, figures):
     summary = result.summary()
     for warning in summary.get("warnings") or ():
         print(f"eps-cosim: warning: {warning}", file=sys.stderr)
-    # The summary first; then the plot, and the files moved into place.
-    if args.json:
-        print(json.dumps(summary), flush=True)
-    else:
-        print(_text(summary), flush=True)
+    # The summary first; then the plot, and the files moved into place, whether or not the summary
+    # could be printed (a reader that went away, a full disk): the results are not lost for that.
+    printed = print_summary(json.dumps(summary) if args.json else _text(summary))
     if finish is not None:
         write_outputs(finish, f"{finish.scenario}, {controller_title(finish.sections, finish.controller)}",
                       plot=not args.no_plot, figures=figures)
@@ -223,6 +221,8 @@ def _checked_run(args, figures):
     error = getattr(result, "output_error", None) or getattr(getattr(result, "result", None), "output_error", None)
     if error:
         print(f"eps-cosim: error: {error}", file=sys.stderr)
+        status = 1
+    if summary_lost(printed, summary.get("result_file") or summary["result_csv"]):
         status = 1
     return status
 

@@ -186,7 +186,7 @@ def _run(args, figures):
     import json
     import sys
 
-    from ..cliargs import UsageError
+    from ..cliargs import UsageError, print_summary, summary_lost
     from ..extras import MissingExtra, installed, require
     from ..sweep import SweepError, add_plots, run_sweep
 
@@ -215,13 +215,14 @@ def _run(args, figures):
     if args.json:
         if not args.no_plot:
             add_plots(result, figures)
-        print(json.dumps(summary))
+        printed = print_summary(json.dumps(summary))
     else:
-        print(format_summary(summary), flush=True)  # the summary first; the plots take a second
+        printed = print_summary(format_summary(summary))  # the summary first; the plots take a second
         if not args.no_plot:
             plots = add_plots(result, figures)
-            if plots:
-                print(f"  plots: {', '.join(plots.values())}")
+            if plots and printed is None:
+                printed = print_summary(f"  plots: {', '.join(plots.values())}")
+    lost = summary_lost(printed, summary["files"]["samples"])  # said on stderr; the cars are kept
     if result.status == "interrupted":
         print(f"eps-cosim: interrupted: {result.summary['finished']} of {spec.samples} cars are in "
               f"{summary['files']['samples']}; run the same command again to continue", file=sys.stderr)
@@ -246,4 +247,4 @@ def _run(args, figures):
     if result.status == "partial":
         print(f"eps-cosim: stopped at --limit {args.limit}: {summary['finished']} of {spec.samples} cars done; "
               "run the same command again to continue", file=sys.stderr)
-    return 0
+    return 1 if lost else 0
