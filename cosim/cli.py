@@ -72,7 +72,34 @@ def _parser(only=None):
 
 
 def main(argv=None):
-    """Run ``eps-cosim`` with ``argv`` (default ``sys.argv[1:]``); return the exit status."""
+    """Run ``eps-cosim`` with ``argv`` (default ``sys.argv[1:]``); return the exit status.
+
+    SIGTERM is taken as Ctrl-C while it runs (where SIGTERM has its default action): a command
+    that is told to stop ends as an interrupted one, its results kept and its processes ended.
+    """
+    previous = _sigterm_as_ctrl_c()
+    try:
+        return _main(argv)
+    finally:
+        if previous is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _sigterm_as_ctrl_c():
+    """SIGTERM raising KeyboardInterrupt, as Ctrl-C does (a run's master takes both over as a
+    request to stop between steps); the handler to put back, or None where it was not the default."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        return None
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    return signal.SIG_DFL
+
+
+def _main(argv):
     try:
         argv = sys.argv[1:] if argv is None else list(argv)
         # The first word that is a command is the command: options before it take no value.

@@ -220,6 +220,8 @@ def _cosim_row(spec, params, fmu_paths, reuse):
         "diverged_at": run.diverged_at,
         "max_abs_tau_s": max_abs if math.isfinite(max_abs) else None,
     }
+    if run.status == "interrupted":  # Ctrl-C or SIGTERM in this process: the sweep stops, this car untaken
+        raise KeyboardInterrupt
     if run.status == "failed":
         row["error"] = " ".join(str(run.reason).split())
     return row

@@ -70,9 +70,19 @@ def _die_with_parent():
         return
 
 
+def _end_now(signum, frame):
+    os._exit(128 + signum)
+
+
 def _init_worker(scratch, parent):
-    """A new worker: no SIGINT, its temporary files in ``scratch``, its own counters, FMUs freed at its end."""
+    """A new worker: no SIGINT, its temporary files in ``scratch``, its own counters, FMUs freed at its end.
+
+    SIGTERM (from the pool, or from the kernel when the parent dies) ends it at once: a handler of
+    its own, which a car's run leaves alone (it would take SIGTERM's default, or Python's
+    KeyboardInterrupt the parent may have set, as a request to stop that car, and the worker
+    would go on to the next)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _end_now)
     _die_with_parent()
     if parent is not None and os.getppid() != parent:  # the parent died before the line above
         os._exit(1)

@@ -116,6 +116,19 @@ evaluate._cosim_row = _slower
 """
 
 
+#: Preamble: every co-simulated car's run waits 0.1 s inside the master's run (its results
+#: unchanged), so that a signal lands where the master takes it over as a request to stop.
+SLOWER_RUN = """
+import time
+from cosim import master
+_take_steps = master.Master._take_steps
+def _slower(*args, **kwargs):
+    time.sleep(0.1)
+    return _take_steps(*args, **kwargs)
+master.Master._take_steps = _slower
+"""
+
+
 def start_child(preamble, argv, tmp):
     """``eps-cosim ARGV`` in a child process of its own session (group), its TMPDIR ``tmp``."""
     tmp.mkdir(parents=True, exist_ok=True)
@@ -133,8 +146,11 @@ def group_is_gone(process):
     return False
 
 
-def _interrupt_then_resume(out, preamble, args):
-    """Ctrl-C a ``sweep ... --cosim`` once two rows are in, then run the same command in this process."""
+def _interrupt_then_resume(out, preamble, args, signum=signal.SIGINT):
+    """Ctrl-C (or ``signum``) a ``sweep ... --cosim`` once two rows are in; what it left.
+
+    SIGINT goes to the whole process group, as Ctrl-C in a terminal does; another signal to the
+    command alone, as ``kill`` does."""
     process = start_child(preamble, ["sweep", *args, "--quiet"], out.parent / f"{out.name}_tmp")
     try:
         csv_path = out / "samples.csv"
@@ -143,7 +159,10 @@ def _interrupt_then_resume(out, preamble, args):
             assert process.poll() is None, process.communicate()
             assert time.monotonic() < deadline, "no samples arrived"
             time.sleep(0.02)
-        os.killpg(process.pid, signal.SIGINT)  # Ctrl-C in a terminal reaches the whole process group
+        if signum == signal.SIGINT:
+            os.killpg(process.pid, signal.SIGINT)  # Ctrl-C in a terminal reaches the whole process group
+        else:
+            process.send_signal(signum)
         _, err = process.communicate(timeout=WAIT)
         gone = group_is_gone(process)
     finally:
@@ -181,3 +200,19 @@ def interrupted_then_resumed_on_a_pool(tmp_path_factory, fmu_paths):
     interrupted = _interrupt_then_resume(out, SLOWER, args)
     status = main(["sweep", *args, "--json", "--timeout", str(WAIT)])
     return out, interrupted, status
+
+
+@pytest.fixture(scope="module")
+def terminated_on_a_pool(tmp_path_factory, fmu_paths):
+    """A sweep on a pool of two workers sent SIGTERM (to the command alone), as ``kill`` does."""
+    out = tmp_path_factory.mktemp("sweep_pool_term") / "out"
+    args = [*COSIM_ARGS, "--batch-size", "1", "--workers", "2", "--out", str(out)]
+    return _interrupt_then_resume(out, SLOWER, args, signum=signal.SIGTERM)
+
+
+@pytest.fixture(scope="module", params=[signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def interrupted_in_process(request, tmp_path_factory, fmu_paths):
+    """A ``--workers 1`` sweep (its cars co-simulated in the command's own process) interrupted."""
+    out = tmp_path_factory.mktemp("sweep_here") / "out"
+    args = [*COSIM_ARGS, "--workers", "1", "--out", str(out)]
+    return _interrupt_then_resume(out, SLOWER_RUN, args, signum=request.param)

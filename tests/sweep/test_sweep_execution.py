@@ -275,3 +275,15 @@ def test_a_local_cluster_keeps_its_scratch_space_in_a_folder_removed_with_it(tmp
         client.close()
         close()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sweep_in_this_process_stops_at_ctrl_c_or_sigterm_and_keeps_no_interrupted_car(interrupted_in_process):
+    # Before, each signal stopped only the car being run, which was kept as a finished row with
+    # no vibration index (and skipped on resume); the sweep went on.
+    interrupted = interrupted_in_process
+    assert interrupted["status"] == 130, interrupted["stderr"]
+    assert "run the same command again" in interrupted["stderr"]
+    assert 1 <= len(interrupted["rows"]) < SAMPLES
+    assert all(row["status"] == "completed" for row in interrupted["rows"])
+    assert interrupted["summary"]["finished"] == len(interrupted["rows"])
+    assert interrupted["tmp_left"] == []

@@ -263,3 +263,15 @@ def test_scheduler_without_dask_names_the_sweep_extra(tmp_path, monkeypatch, cap
     assert status == 1 and err.count("\n") == 1, err
     assert "need dask and distributed, which are not installed: pip install 'eps-cosim[sweep]'" in err
     assert not (tmp_path / "s").exists()
+
+
+def test_sigterm_stops_a_pool_as_ctrl_c_does_and_leaves_no_process_or_file(terminated_on_a_pool):
+    # Before, the command died at once (143) without a summary, and its workers and figure
+    # process lived on, each car's run taking the SIGTERM as a request to stop that car alone.
+    interrupted = terminated_on_a_pool
+    assert interrupted["status"] == 130, interrupted["stderr"]
+    assert "run the same command again" in interrupted["stderr"] and "Traceback" not in interrupted["stderr"]
+    assert 1 <= len(interrupted["rows"]) < SAMPLES
+    assert interrupted["summary"]["status"] == "interrupted"
+    assert interrupted["group_gone"], "a worker process outlived the command"
+    assert interrupted["tmp_left"] == []
