@@ -255,11 +255,19 @@ def _describe(value):
 
 def _read_bytes(path, what):
     """The bytes of the file ``path`` (``what``: "a scenario file"), at most MAX_FILE_BYTES, or ScenarioFileError."""
+    import stat
+
     try:
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise ScenarioFileError(f"{path}: {size} bytes; {what} is at most {MAX_FILE_BYTES} bytes")
-        return path.read_bytes()
+        status = path.stat()
+        if not stat.S_ISREG(status.st_mode):  # a device (/dev/zero) or a pipe would be read without end
+            raise ScenarioFileError(f"{path}: not a regular file (a device, a pipe or a folder); {what} must be one")
+        if status.st_size > MAX_FILE_BYTES:
+            raise ScenarioFileError(f"{path}: {status.st_size} bytes; {what} is at most {MAX_FILE_BYTES} bytes")
+        with open(path, "rb") as handle:
+            data = handle.read(MAX_FILE_BYTES + 1)  # a file that grows meanwhile is cut here too
+        if len(data) > MAX_FILE_BYTES:
+            raise ScenarioFileError(f"{path}: over {MAX_FILE_BYTES} bytes; {what} is at most {MAX_FILE_BYTES} bytes")
+        return data
     except OSError as error:
         raise ScenarioFileError(f"{path}: cannot be read: {error.strerror or error}") from None
 

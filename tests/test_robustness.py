@@ -21,6 +21,8 @@
 import ctypes
 import json
 import math
+import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -948,3 +950,28 @@ def test_calls_out_of_order_are_errors_that_change_nothing(fmus):
     # fmi2Reset starts the order again.
     assert dll.fmi2Reset(c) == OK and fmu.init() == OK and fmu.step(0.0, 1e-3) == OK
     dll.fmi2FreeInstance(c)
+
+
+@pytest.mark.parametrize("kind", ["device", "pipe"])
+def test_a_device_or_a_pipe_given_for_an_input_file_is_refused_before_it_is_read(capsys, tmp_path, kind):
+    # /dev/zero was read without end (6 GB in 10 s, until the kernel's OOM killer), a pipe with
+    # no writer hung forever.
+    if kind == "device":
+        special = Path("/dev/zero")
+    else:
+        special = tmp_path / "pipe.csv"
+        os.mkfifo(special)
+    root = Path(__file__).resolve().parent.parent
+    scenario = tmp_path / "lane.toml"
+    text = (root / "examples" / "scenarios" / "lane-change.toml").read_text()
+    scenario.write_text(re.sub(r'file = "[^"]*"', f'file = "{special}"', text))
+    out = tmp_path / "out"
+    cases = [
+        (["scenarios", "--check", scenario], "a table file must be one"),
+        (["run", "--scenario-file", special, "--out", out], "a scenario file must be one"),
+        (["run", "parking", "--fmu", f"plant={special}", "--out", out], "give the .fmu file"),
+        (["identify", "--frf", special], "give a CSV file"),
+    ]
+    for argv, remedy in cases:
+        line = _usage_error(capsys, argv)
+        assert f"{special}" in line and "not a regular file" in line and remedy in line, line

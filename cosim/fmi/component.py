@@ -102,6 +102,8 @@ def _checked_description(name, path):
         raise ComponentError(f"{name}: FMU file {path} does not exist")
     if path.is_dir():
         raise ComponentError(f"{name}: {path} is a folder; give the .fmu file")
+    if not path.is_file():  # a device (/dev/zero) or a pipe: read without end
+        raise ComponentError(f"{name}: {path} is not a regular file (a device or a pipe); give the .fmu file")
     if not zipfile.is_zipfile(path):
         raise ComponentError(f"{name}: {path} is not an FMU: not a zip archive")
     try:

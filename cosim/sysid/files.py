@@ -27,8 +27,12 @@ def _where(path, line):
 
 def _read_table(path, required, optional=(), hint=""):
     """Rows of a CSV file as ``(line number, {column: float})``, checked; UsageError on any problem."""
+    import stat
+
     path = Path(path)
     try:
+        if path.exists() and not stat.S_ISREG(path.stat().st_mode):  # /dev/zero or a pipe: read without end
+            raise UsageError(f"{path}: not a regular file (a device, a pipe or a folder); give a CSV file")
         handle = open(path, newline="")
     except OSError as error:
         raise UsageError(f"{path}: cannot read: {error.strerror or error}") from None
