@@ -59,6 +59,8 @@ def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=4):
     VibrationIndexUnavailable
         When the band reaches the Nyquist frequency of ``sample_time``.
     """
+    if not sample_time > 0.0:
+        raise VibrationIndexUnavailable(f"the sample time {sample_time!r} s is not > 0")
     nyquist = 0.5 / sample_time
     if band[1] >= nyquist:
         raise VibrationIndexUnavailable(
@@ -72,8 +74,16 @@ def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=4):
         else:
             from scipy.signal import butter, sosfilt_zi
 
-            sos = butter(order, band, btype="bandpass", fs=key[2], output="sos")
-            zi = sosfilt_zi(sos)
+            try:
+                sos = butter(order, band, btype="bandpass", fs=key[2], output="sos")
+                zi = sosfilt_zi(sos)
+            except (ValueError, np.linalg.LinAlgError, ZeroDivisionError, OverflowError) as error:
+                raise VibrationIndexUnavailable(  # a sample time so fine that the design breaks down
+                    f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass "
+                    f"({error})") from None
+            if not (np.all(np.isfinite(sos)) and np.all(np.isfinite(zi))):
+                raise VibrationIndexUnavailable(
+                    f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass")
         found = _designs[key] = (np.ascontiguousarray(sos, dtype=float), np.ascontiguousarray(zi, dtype=float))
     return found
 
@@ -230,8 +240,10 @@ class VibrationIndexStream:
         # vibration_index(times - start_time, tau_s, stop_time - start_time), with
         # times = start_time + k * step and the last one min(.., stop_time), as the master's.
         last = min(start_time + n_steps * step, stop_time) - start_time
-        if n < 2:
-            self.problem = f"{n} samples are too few for the vibration index: run longer"
+        needed = 3 * (2 * 4 + 1) + 1  # sosfiltfilt's padding of the order-4 band-pass (4 sections), and one
+        if n < 2 or n < needed:  # said before the design, which a very short run's sample time breaks
+            self.problem = (f"{n} samples are too few for the vibration index: run longer" if n < 2 else
+                            f"{n} samples are too few for the zero-phase band-pass (it needs {needed}): run longer")
             return
         try:
             self.sos, zi = butter_band_pass(last / n_steps)
@@ -240,11 +252,6 @@ class VibrationIndexStream:
             return
         self.zi = zi
         self.edge = _padding(self.sos)
-        needed = 3 * (2 * len(self.sos) + 1) + 1
-        if n < needed:
-            self.problem = (f"{n} samples are too few for the zero-phase band-pass (it needs {needed}): "
-                            "run longer")
-            return
         threshold = (stop_time - start_time) / 3.0
         k0 = int(threshold / step)
         k0 = max(0, min(k0 - 2, n - 1))

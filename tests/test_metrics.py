@@ -128,3 +128,14 @@ def test_computing_the_index_does_not_import_scipy_signal():
             "print('scipy.signal' in sys.modules)")
     found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert found.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("stop_time", [1e-10, 5e-324, 1e-300, 0.002])
+def test_a_run_too_short_for_the_vibration_index_says_so_instead_of_failing(tmp_path, capsys, stop_time):
+    # 1e-10 s: one step of 1e-10 s, whose band-pass design was a singular matrix (LinAlgError).
+    from cosim.cli import main
+
+    assert main(["run", "parking", "--stop-time", repr(stop_time), "--out", str(tmp_path / "out"), "--quiet",
+                 "--no-plot"]) == 0
+    out = capsys.readouterr().out
+    assert "no vibration index:" in out and "samples are too few" in out and "run longer" in out
