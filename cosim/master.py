@@ -825,14 +825,18 @@ class Master:
         # Ctrl-C and SIGTERM set a flag that the loop reads between blocks of
         # steps: a KeyboardInterrupt raised inside an FMU's Python code would
         # make pythonfmu report fmi2Fatal.
-        interrupted = []
-        previous_handlers = _catch_signals(interrupted)
+        interrupted, holding = [], []
+        previous_handlers = _catch_signals(interrupted, holding)
         taken = 0
         try:
             status, reason, diverged_at, taken = self._take_steps(
                 advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder, tracer,
                 progress, failed_at, interrupted)
+        except BaseException:
+            _restore_signals(previous_handlers)
+            raise
         finally:
+            holding.append(True)  # the steps are over: a Ctrl-C now must not cut the writing of their rows
             try:
                 for instance in self.order:
                     self.components[instance].terminate()
@@ -843,8 +847,18 @@ class Master:
                         pass
                 recorder.close()
                 tracer.flush(upto=taken + 1)
-            finally:
+            except BaseException:
                 _restore_signals(previous_handlers)
+                raise
+        try:
+            return self._run_result(status, reason, diverged_at, taken, recorder, tracer, progress, end,
+                                    start_time, stop_time, step, n_steps, wall_start)
+        finally:
+            _restore_signals(previous_handlers)  # a signal held until now is the caller's no more
+
+    def _run_result(self, status, reason, diverged_at, taken, recorder, tracer, progress, end, start_time,
+                    stop_time, step, n_steps, wall_start):
+        """The :class:`RunResult` of steps taken (signals are held meanwhile)."""
         if recorder.error is not None and status != "failed":
             written = recorder.error.strerror
             status, reason = "failed", f"{written}; the run reached t = {end(taken - 1) if taken else start_time:.6g} s"
@@ -1120,12 +1134,14 @@ class Master:
                               + ", ".join(self.order))
 
 
-def _catch_signals(flag):
+def _catch_signals(flag, holding=()):
     """Make SIGINT and SIGTERM append to ``flag`` instead of stopping the process; return what to restore.
 
     Only signals left to Python's defaults are taken (Ctrl-C raising
     KeyboardInterrupt, SIGTERM ending the process): somebody else's handler
-    is left alone.  A second signal raises KeyboardInterrupt at once.
+    is left alone.  A second signal raises KeyboardInterrupt at once, unless
+    ``holding`` is not empty (the steps are over and their rows being written:
+    two quick Ctrl-Cs lost them all).
     """
     import signal
     import threading
@@ -1135,7 +1151,7 @@ def _catch_signals(flag):
 
     def handler(signum, frame):
         flag.append(signum)
-        if len(flag) > 1:  # a second Ctrl-C: stop now
+        if len(flag) > 1 and not holding:  # a second Ctrl-C: stop now
             raise KeyboardInterrupt
 
     previous = {}
@@ -1146,6 +1162,24 @@ def _catch_signals(flag):
             previous[number] = current
             signal.signal(number, handler)
     return previous
+
+
+class signals_deferred:
+    """SIGINT and SIGTERM, where Python's defaults handle them, only noted while the block runs.
+
+    For work that must not be cut, e.g. a run's results put together after its steps (two quick
+    Ctrl-Cs lost them all). ``with signals_deferred() as noted:``; ``noted`` is not empty when one
+    came, for the caller to act on once the work is done.
+    """
+
+    def __enter__(self):
+        self.noted = []
+        self.previous = _catch_signals(self.noted, holding=(True,))
+        return self.noted
+
+    def __exit__(self, *exc):
+        _restore_signals(self.previous)
+        return False
 
 
 def _restore_signals(previous):

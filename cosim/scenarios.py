@@ -401,6 +401,8 @@ class ScenarioResult:
     max_abs_tau_s: float
     files: dict = field(default_factory=dict)
     note: str | None = None  # why a completed run has no vibration index
+    #: A Ctrl-C or SIGTERM came once the steps were over, while the results were put together.
+    interrupted_after: bool = False
     #: EpsSystem's own vibration measure at the end of the run (None without EpsSystem).
     tau_s_vib: float | None = None
     components: tuple = GAUSS_SEIDEL_ORDER
@@ -606,15 +608,21 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     finally:
         if own_progress and hasattr(progress, "close"):
             progress.close()  # its line ends, also when the run is interrupted
-    index, max_abs, note = tau_s_metrics(run, stop_time, stream=stream)
-    result = ScenarioResult(scenario=name, controller=label,
-                            sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
-                            run=run, vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
-                            tau_s_vib=_tau_s_vib(run) if system else None, components=wiring.order,
-                            warnings=warnings,
-                            vib_start=float(parameters["system"]["vib_start"]) if system else None)
+    from .master import signals_deferred
+
+    with signals_deferred() as late:  # a Ctrl-C now is kept for after the results are put together
+        index, max_abs, note = tau_s_metrics(run, stop_time, stream=stream)
+        result = ScenarioResult(scenario=name, controller=label,
+                                sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
+                                run=run, vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
+                                tau_s_vib=_tau_s_vib(run) if system else None, components=wiring.order,
+                                warnings=warnings,
+                                vib_start=float(parameters["system"]["vib_start"]) if system else None)
+    result.interrupted_after = bool(late)
     if finish:
         write_outputs(result, f"{name}, {controller_title(result.sections, label)}")
+        if late:
+            raise KeyboardInterrupt  # the results are in place
     return result
 
 

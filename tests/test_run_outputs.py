@@ -195,6 +195,25 @@ def test_sigterm_interrupts_a_run_as_ctrl_c_does(tmp_path):
     assert not list(out.glob(".partial-*"))
 
 
+@pytest.mark.parametrize("gap", [0.0, 0.005, 0.02, 0.05, 0.1])
+def test_two_quick_ctrl_cs_keep_the_results(tmp_path, gap):
+    # The second Ctrl-C came while the rows were being written (or the results put together)
+    # and raised there: everything was lost, although seconds had been simulated.
+    out = tmp_path / "o"
+    process = _cli("run", "parking", "--cores", "--stop-time", "200", "--out", str(out), "--quiet")
+    _wait_for_rows(out)
+    process.send_signal(signal.SIGINT)
+    time.sleep(gap)
+    process.send_signal(signal.SIGINT)
+    printed, err = process.communicate(timeout=60)
+    assert process.returncode in (1, 130), err
+    assert "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1 > 1
+    assert not list(out.glob(".partial-*"))
+
+
 def test_a_killed_run_leaves_the_earlier_results_and_the_next_run_clears_its_leftovers(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(cores_run(out)) == 0

@@ -202,18 +202,29 @@ def _checked_run(args, figures):
             finish = result
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
-    summary = result.summary()
-    for warning in summary.get("warnings") or ():
-        print(f"eps-cosim: warning: {warning}", file=sys.stderr)
-    # The summary first; then the plot, and the files moved into place, whether or not the summary
-    # could be printed (a reader that went away, a full disk): the results are not lost for that.
-    printed = print_summary(json.dumps(summary) if args.json else _text(summary))
+    from ..master import signals_deferred
+
+    with signals_deferred() as late:  # a Ctrl-C now waits until the results are in place
+        summary = result.summary()
+        for warning in summary.get("warnings") or ():
+            print(f"eps-cosim: warning: {warning}", file=sys.stderr)
+        # The summary first; then the plot, and the files moved into place, whether or not the summary
+        # could be printed (a reader that went away, a full disk): the results are not lost for that.
+        printed = print_summary(json.dumps(summary) if args.json else _text(summary))
+    drawing_cut = False
     if finish is not None:
-        write_outputs(finish, f"{finish.scenario}, {controller_title(finish.sections, finish.controller)}",
-                      plot=not args.no_plot, figures=figures)
+        try:
+            write_outputs(finish, f"{finish.scenario}, {controller_title(finish.sections, finish.controller)}",
+                          plot=not args.no_plot, figures=figures)
+        except KeyboardInterrupt:  # while the figure was drawn: the other results are in place
+            drawing_cut = True
     status = 0
     if result.run.status == "interrupted":
         status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
+    elif late or drawing_cut or getattr(result, "interrupted_after", False):
+        print(f"eps-cosim: interrupted once the run was over{' (no figure)' if drawing_cut else ''}; its results "
+              f"are in {summary.get('result_file') or summary['result_csv']}", file=sys.stderr)
+        status = 1
     if result.run.status == "failed":
         print(f"eps-cosim: error: {result.run.reason} (results so far in "
               f"{summary.get('result_file') or summary['result_csv']})", file=sys.stderr)
