@@ -211,20 +211,14 @@ def _checked_run(args, figures):
         # The summary first; then the plot, and the files moved into place, whether or not the summary
         # could be printed (a reader that went away, a full disk): the results are not lost for that.
         printed = print_summary(json.dumps(summary) if args.json else _text(summary))
-    drawing_cut = False
-    if finish is not None:
-        try:
-            write_outputs(finish, f"{finish.scenario}, {controller_title(finish.sections, finish.controller)}",
-                          plot=not args.no_plot, figures=figures)
-        except KeyboardInterrupt:  # while the figure was drawn: the other results are in place
-            drawing_cut = True
+    if finish is not None:  # a Ctrl-C while the figure is drawn ends the command (130), the other results in place
+        write_outputs(finish, f"{finish.scenario}, {controller_title(finish.sections, finish.controller)}",
+                      plot=not args.no_plot, figures=figures)
     status = 0
     if result.run.status == "interrupted":
         status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
-    elif late or drawing_cut or getattr(result, "interrupted_after", False):
-        print(f"eps-cosim: interrupted once the run was over{' (no figure)' if drawing_cut else ''}; its results "
-              f"are in {summary.get('result_file') or summary['result_csv']}", file=sys.stderr)
-        status = 1
+    elif late or getattr(result, "interrupted_after", False):
+        raise KeyboardInterrupt  # once the run was over: the command is interrupted (130), its results in place
     if result.run.status == "failed":
         print(f"eps-cosim: error: {result.run.reason} (results so far in "
               f"{summary.get('result_file') or summary['result_csv']})", file=sys.stderr)
