@@ -325,7 +325,13 @@ def cache_dir():
     """Where :func:`ensure_fmus` keeps built FMUs (``$EPS_COSIM_CACHE`` overrides)."""
     base = os.environ.get("EPS_COSIM_CACHE")
     if base:
-        return Path(base)
+        path = Path(base)
+        if path.exists() and not path.is_dir():
+            from .master import ConfigurationError
+
+            raise ConfigurationError(f"EPS_COSIM_CACHE={base}: not a folder; name a folder for the built FMUs "
+                                     "(or unset it for ~/.cache/eps-cosim)")
+        return path
     xdg = os.environ.get("XDG_CACHE_HOME")
     return (Path(xdg) if xdg else Path.home() / ".cache") / "eps-cosim"
 

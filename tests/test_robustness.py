@@ -975,3 +975,20 @@ def test_a_device_or_a_pipe_given_for_an_input_file_is_refused_before_it_is_read
     for argv, remedy in cases:
         line = _usage_error(capsys, argv)
         assert f"{special}" in line and "not a regular file" in line and remedy in line, line
+
+
+@pytest.mark.parametrize("argv, env, text", [
+    (["sweep", "--controller", "4", "--samples", "3", "--spread", "plant.J1=10%", "--workers", "100000"], None,
+     "--workers 100000 is more than"),  # it forked processes without end
+    (["reproduce", "--quick", "--seed", "-1"], None, "--seed -1 must be >= 0"),  # a ValueError of numpy's
+    (["analyze", "--controller", "4", "--step", "1e308"], None, "--step 1e308 is over 1 s"),  # an OverflowError
+    (["run", "parking", "--stop-time", "0.01"], {"EPS_COSIM_CACHE": "/dev/null"},
+     "EPS_COSIM_CACHE=/dev/null: not a folder"),  # a FileExistsError
+], ids=["workers", "seed", "analyze-step", "cache"])
+def test_out_of_range_options_are_usage_errors_naming_them(capsys, tmp_path, monkeypatch, argv, env, text):
+    for name, value in (env or {}).items():
+        monkeypatch.setenv(name, value)
+    line = _usage_error(capsys, argv + (["--out", tmp_path / "out"] if argv[0] in ("sweep", "reproduce", "run")
+                                       else []))
+    assert text in line, line
+    assert not (tmp_path / "out").exists()

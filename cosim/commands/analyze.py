@@ -171,6 +171,9 @@ def run(args):
     kv = parse_kv(args.kv)
     sampled = args.step is not None or args.max_step
     step = None if args.step is None else positive_number(args.step, "--step", "s")
+    if step is not None and step > 1.0:  # the longest sample time a controller may have; 1e308 overflowed
+        raise UsageError(f"--step {args.step} is over 1 s: the co-simulated loop is analysed for communication "
+                         "steps up to 1 s")
     plant, others = plant_overrides(args.param, sampled=True)
     if not sampled and others:
         instance = next(iter(others))

@@ -84,6 +84,10 @@ def _spec(args):
         value = getattr(args, option)
         if value is not None and value < (0 if option == "worst" else 1):
             raise UsageError(f"--{option.replace('_', '-')} {value} must be >= {0 if option == 'worst' else 1}")
+    most = max_workers()
+    if args.workers is not None and args.workers > most:  # each is a process: 100000 of them forked without end
+        raise UsageError(f"--workers {args.workers} is more than {most} (16 a core on this machine); a worker "
+                         "per core is what helps")
     if args.timeout is not None and not (0 < args.timeout < float("inf")):
         raise UsageError(f"--timeout {args.timeout!r} must be a finite number of seconds > 0")
     if args.seed < 0:
@@ -170,6 +174,14 @@ def format_summary(summary):
                                                         "hist_hinf", "vibration_vs_hinf")
                                if k in files))
     return "\n".join(lines)
+
+
+def max_workers():
+    """The most local worker processes a sweep may ask for: 16 a core."""
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return 16 * cores
 
 
 def run(args):
