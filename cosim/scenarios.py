@@ -718,20 +718,7 @@ def prepare_output(out_dir, master=None, output_format="csv"):
             out.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise ConfigurationError(f"cannot use the output folder {out}: {error.strerror}") from None
-        try:
-            import fcntl
-        except ImportError:  # not POSIX (Windows): no lock; the files are still replaced at the end
-            fcntl = None
-        if fcntl is not None:
-            try:
-                lock = os.open(out, os.O_RDONLY)
-            except OSError as error:
-                raise ConfigurationError(f"cannot use the output folder {out}: {error.strerror}") from None
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                raise ConfigurationError(f"output folder {out} is in use by another run; wait for it to end "
-                                         "or give another folder") from None
+        lock = lock_folder(out)
         # Private folders of runs that did not end (killed): nobody holds them any more.
         import shutil
 
@@ -803,6 +790,29 @@ def _can_plot():
 
 
 _PLOT_WARNED = False
+
+
+def lock_folder(out):
+    """Take the output folder ``out`` (which exists) for this process alone: the descriptor that
+    holds its ``flock`` (closing it lets go), or None where there is no flock (not POSIX).
+
+    Raises ConfigurationError when another run or sweep holds it.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX (Windows): no lock; the files are still replaced at the end
+        return None
+    try:
+        lock = os.open(out, os.O_RDONLY)
+    except OSError as error:
+        raise ConfigurationError(f"cannot use the output folder {out}: {error.strerror}") from None
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(lock)
+        raise ConfigurationError(f"output folder {out} is in use by another run or sweep; wait for it to end "
+                                 "or give another folder") from None
+    return lock
 
 
 def write_outputs(result, title, plot=True, figures=None):

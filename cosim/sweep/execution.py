@@ -17,6 +17,7 @@ must run the same eps-cosim code as the client (checked:
 import json
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -456,70 +457,91 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         raise SweepError(f"batch size {batch_size!r} must be >= 1")
     check_format(output_format)
     out = Path(out_dir)
-    finished = _prepare_folder(spec, out, fresh)
-    done = {row["sample"] for row in finished}
-    # A range while nothing is done: a sweep of 10**7 samples with --limit 5 holds no list of them.
-    todo = [i for i in range(spec.samples) if i not in done] if done else range(spec.samples)
-    wanted = len(todo) if limit is None else min(limit, len(todo))
-    new_rows, failures, status = [], [], "complete"
-    if todo:
-        place = where(spec, wanted, client, scheduler, workers, in_process, native)
-        sampler = Sampler(spec)
-        stopped = None
-        appender = None
-        with ExitStack() as stack:  # closed in reverse: the bar's line ended, the file, then the pool
-            try:
-                if place == "pool":
-                    paths = _ensure_fmus(native) if spec.cosim else None
-                    warm_up(spec)
-                    from .pool import WorkerPool  # (multiprocessing: imported only for a pool)
+    lock = _take_folder(out)  # one sweep or run at a time in a folder: two sweeps wrote every car twice
+    try:
+        finished = _prepare_folder(spec, out, fresh)
+        done = {row["sample"] for row in finished}
+        # A range while nothing is done: a sweep of 10**7 samples with --limit 5 holds no list of them.
+        todo = [i for i in range(spec.samples) if i not in done] if done else range(spec.samples)
+        wanted = len(todo) if limit is None else min(limit, len(todo))
+        new_rows, failures, status = [], [], "complete"
+        if todo:
+            place = where(spec, wanted, client, scheduler, workers, in_process, native)
+            sampler = Sampler(spec)
+            stopped = None
+            appender = None
+            with ExitStack() as stack:  # closed in reverse: the bar's line ended, the file, then the pool
+                try:
+                    if place == "pool":
+                        paths = _ensure_fmus(native) if spec.cosim else None
+                        warm_up(spec)
+                        from .pool import WorkerPool  # (multiprocessing: imported only for a pool)
 
-                    pool = WorkerPool(workers)  # before the file and the bar: the workers fork from one thread
-                    stack.callback(pool.close)
-                appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
-                stack.callback(appender.close)
-                bar = _progress(spec, len(done), progress)
-                stack.callback(bar.close)
-                if place == "here":
-                    new_rows, stopped = _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
-                                                  native)
-                elif place == "pool":
-                    size = batch_size or auto_batch_size(spec, workers, wanted, native)
-                    new_rows, stopped = pool.run(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
-                                                 size, paths, failures)
-                else:
-                    new_rows, stopped = _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
-                                                     client, scheduler, workers, batch_size, failures, timeout,
-                                                     native)
-            except KeyboardInterrupt:
-                stopped = "interrupted"
-                new_rows = appender.rows if appender is not None else []
-        if stopped is not None:
-            status = stopped
-        else:
-            if failures or any(row.get("error") is not None for row in new_rows):
-                status = "failed"
-            elif len(new_rows) < len(todo):
-                status = "partial"
-    rows = sorted(finished + new_rows, key=lambda row: row["sample"])
-    summary = summarize(spec, rows, worst=worst)
-    summary["status"] = status
-    summary["computed_now"] = len(new_rows)
-    summary["resumed"] = len(finished)
-    summary["failures"] = failures
-    files = {"spec": str(out / _SPEC_FILE), "samples": str(out / _SAMPLES_FILE), "summary": str(out / _SUMMARY_FILE)}
-    if output_format != "csv":
-        table = out / ("samples" + FORMATS[output_format])
-        files[f"samples_{output_format}"] = str(write_table(table, rows, spec.columns, output_format))
-    if plots and rows and status not in ("interrupted", "timeout"):
-        files.update({key: str(path) for key, path in plot_sweep(spec, rows, out, summary).items()})
-    summary["files"] = files
-    summary["wall_time_s"] = time.perf_counter() - start
-    summary = _jsonable(summary)
-    (out / _SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
-    return SweepResult(spec=spec, out_dir=out, rows=rows, summary=summary, status=status,
-                       computed=len(new_rows), resumed=len(finished), failures=failures,
-                       wall_time_s=summary["wall_time_s"])
+                        pool = WorkerPool(workers)  # before the file and the bar: the workers fork from one thread
+                        stack.callback(pool.close)
+                    appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
+                    stack.callback(appender.close)
+                    bar = _progress(spec, len(done), progress)
+                    stack.callback(bar.close)
+                    if place == "here":
+                        new_rows, stopped = _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                      native)
+                    elif place == "pool":
+                        size = batch_size or auto_batch_size(spec, workers, wanted, native)
+                        new_rows, stopped = pool.run(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                     size, paths, failures)
+                    else:
+                        new_rows, stopped = _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                         client, scheduler, workers, batch_size, failures, timeout,
+                                                         native)
+                except KeyboardInterrupt:
+                    stopped = "interrupted"
+                    new_rows = appender.rows if appender is not None else []
+            if stopped is not None:
+                status = stopped
+            else:
+                if failures or any(row.get("error") is not None for row in new_rows):
+                    status = "failed"
+                elif len(new_rows) < len(todo):
+                    status = "partial"
+        rows = sorted(finished + new_rows, key=lambda row: row["sample"])
+        summary = summarize(spec, rows, worst=worst)
+        summary["status"] = status
+        summary["computed_now"] = len(new_rows)
+        summary["resumed"] = len(finished)
+        summary["failures"] = failures
+        files = {"spec": str(out / _SPEC_FILE), "samples": str(out / _SAMPLES_FILE), "summary": str(out / _SUMMARY_FILE)}
+        if output_format != "csv":
+            table = out / ("samples" + FORMATS[output_format])
+            files[f"samples_{output_format}"] = str(write_table(table, rows, spec.columns, output_format))
+        if plots and rows and status not in ("interrupted", "timeout"):
+            files.update({key: str(path) for key, path in plot_sweep(spec, rows, out, summary).items()})
+        summary["files"] = files
+        summary["wall_time_s"] = time.perf_counter() - start
+        summary = _jsonable(summary)
+        (out / _SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+        return SweepResult(spec=spec, out_dir=out, rows=rows, summary=summary, status=status,
+                           computed=len(new_rows), resumed=len(finished), failures=failures,
+                           wall_time_s=summary["wall_time_s"])
+    finally:
+        if lock is not None:
+            os.close(lock)
+
+
+def _take_folder(out):
+    """The lock of the sweep's folder ``out`` (made if need be), held until the sweep ends; SweepError if
+    another sweep or a run holds it."""
+    from ..master import ConfigurationError
+    from ..scenarios import lock_folder
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise SweepError(f"cannot use the output folder {out}: {error.strerror or error}") from None
+    try:
+        return lock_folder(out)
+    except ConfigurationError as error:
+        raise SweepError(str(error)) from None
 
 
 def add_plots(result, figures=None):

@@ -71,7 +71,9 @@ def _die_with_parent():
 
 
 def _end_now(signum, frame):
-    os._exit(128 + signum)
+    # Ended by the signal itself (the pool tells a worker it stopped from one that broke it).
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
 
 
 def _init_worker(scratch, parent):

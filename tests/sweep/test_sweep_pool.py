@@ -275,3 +275,26 @@ def test_sigterm_stops_a_pool_as_ctrl_c_does_and_leaves_no_process_or_file(termi
     assert interrupted["summary"]["status"] == "interrupted"
     assert interrupted["group_gone"], "a worker process outlived the command"
     assert interrupted["tmp_left"] == []
+
+
+def test_a_folder_in_use_by_a_sweep_is_refused_to_another_sweep_and_to_a_run(tmp_path, capsys, fmu_paths):
+    # Two sweeps in one folder wrote each car twice (593 rows for 300 cars); a run overwrote its summary.
+    import time
+
+    from conftest import SLOWER
+    from helpers import usage_error
+
+    out = tmp_path / "out"
+    args = ["sweep", *COSIM_ARGS, "--batch-size", "1", "--workers", "2", "--out", str(out), "--quiet"]
+    process = start_child(SLOWER, args, tmp_path / "tmp")
+    try:
+        deadline = time.monotonic() + WAIT
+        while not ((out / "samples.csv").is_file() and (out / "samples.csv").read_text().count("\n") >= 2):
+            assert process.poll() is None, process.communicate()
+            assert time.monotonic() < deadline, "no samples arrived"
+            time.sleep(0.02)
+        for argv in (args, ["run", "parking", "--cores", "--stop-time", "0.05", "--out", str(out)]):
+            line = usage_error(capsys, argv)
+            assert f"output folder {out} is in use by another run or sweep" in line, line
+    finally:
+        _stop_group(process)
