@@ -328,6 +328,11 @@ def loads(text, label="<scenario>", base=None, name=None, path=None):
     description = reader.string(document.get("description", f"scenario file {label}"), "description")
     stop_time = reader.number(reader.required(document, "stop_time", ""), "stop_time", "s", low=0.0, strictly=True)
     step = reader.number(reader.required(document, "step", ""), "step", "s", low=0.0, strictly=True)
+    from .cliargs import step_count_problem
+
+    too_many = step_count_problem(stop_time, step)
+    if too_many is not None:  # as the run would say, but here (--check said "ok" before)
+        reader.fail("stop_time", f"{too_many}: give a larger step or a smaller stop_time")
     speed = reader.number(reader.required(document, "speed", ""), "speed", "m/s")
     algorithm = reader.string(document.get("algorithm", "gauss-seidel"), "algorithm", ALGORITHMS)
     load_kind = reader.string(document.get("load", "tire"), "load", tuple(LOAD_INSTANCES))

@@ -464,3 +464,15 @@ def test_every_example_runs(capsys, tmp_path, fmu_paths, source):
     assert summary["status"] == "completed"
     data = read_csv(str(tmp_path / "o" / "result.csv"))
     assert np.all(np.isfinite(data["time"])) and data["time"][-1] == pytest.approx(0.05)
+
+
+def test_a_file_whose_stop_time_and_step_make_too_many_steps_fails_its_check_naming_them(capsys, tmp_path):
+    # --check said "ok"; the run then blamed --stop-time, which nobody had given.
+    root = Path(__file__).resolve().parent.parent
+    path = tmp_path / "long.toml"
+    text = (root / "examples" / "scenarios" / "step-steer.toml").read_text()
+    path.write_text(re.sub(r"(?m)^stop_time = .*$", "stop_time = 1e300", text))
+    for argv in (["scenarios", "--check", str(path)], ["run", "--scenario-file", str(path), "--quiet"]):
+        line = usage_error(capsys, argv + (["--out", str(tmp_path / "o")] if argv[0] == "run" else []))
+        assert line == (f"eps-cosim: error: {path}: stop_time: 1e+300 s in steps of 0.0001 s would be 1e+304 "
+                        "steps; at most 1e+08 are allowed: give a larger step or a smaller stop_time")

@@ -178,8 +178,14 @@ def _checked_run(args, figures):
         step = default_step if args.step is None else args.step
         steps = stop_time / step
         if not steps <= MAX_STEPS:
-            option = "--step" if args.step is not None else "--stop-time"
-            raise UsageError(f"{option} {getattr(args, option[2:].replace('-', '_'))!r}: a stop time of "
+            if args.step is not None or args.stop_time is not None:
+                option = "--step" if args.step is not None else "--stop-time"
+                given = f"{option} {getattr(args, option[2:].replace('-', '_'))!r}"
+            elif args.scenario_file is not None:  # neither given: the scenario file's own values
+                given = f"{args.scenario_file}: stop_time and step"
+            else:
+                given = f"scenario {scenario_object.name}"
+            raise UsageError(f"{given}: a stop time of "
                              f"{stop_time:g} s in steps of {step:g} s makes {_count(steps)} steps; at most "
                              f"{MAX_STEPS:.0e} are allowed (give a larger --step or a smaller --stop-time)")
         if output_interval is not None and output_interval > stop_time:
