@@ -108,6 +108,9 @@ def _main(argv):
         if args.command is None:
             parser.print_help()
             return 2
+        out = getattr(args, "out", None)
+        if isinstance(out, str) and not out.strip():  # '' is the current folder to the file system
+            raise UsageError(f"--out {out!r} names no folder; give a folder")
         return int(args.handler(args) or 0)
     except UsageError as error:
         print(f"eps-cosim: error: {error}", file=sys.stderr)
@@ -150,12 +153,18 @@ def entry():
     if not any(os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
         os.environ["OPENBLAS_NUM_THREADS"] = "1"  # read when numpy is first imported, which is later
     ahead = _figures_ahead(sys.argv[1:])
-    if ahead is not None:  # the command's figure process, with numpy, before the command is imported
-        import numpy  # noqa: F401  (the child inherits it; importing it there too costs more than it gains)
+    try:
+        if ahead is not None:  # the command's figure process, with numpy, before the command is imported
+            import numpy  # noqa: F401  (the child inherits it; importing it there too costs more than it gains)
 
-        from . import figure_worker
+            from . import figure_worker
 
-        figure_worker.start_ahead(*ahead)
+            figure_worker.start_ahead(*ahead)
+    except KeyboardInterrupt:  # a Ctrl-C this early (numpy's import): nothing begun, no traceback
+        if ahead is not None and "cosim.figure_worker" in sys.modules:
+            sys.modules["cosim.figure_worker"].discard_ahead()
+        print("eps-cosim: interrupted", file=sys.stderr)
+        _exit(130)
     try:
         status = main()
     finally:

@@ -108,3 +108,29 @@ def test_the_results_are_written_whatever_became_of_standard_output_or_error(tmp
     expected = (["result.csv", "summary.json", "tau_s.png"] if command[0] == "run"
                 else ["hist_gm.png", "hist_hinf.png", "hist_pm.png", "samples.csv", "summary.json", "sweep.json"])
     assert names == expected
+
+
+def test_a_ctrl_c_while_the_program_imports_numpy_is_one_line_not_a_traceback():
+    # Ctrl-C 0.05 s after the start landed in the import of numpy made for the figure process.
+    program = r"""
+import sys
+class Interrupt:
+    def find_spec(self, name, path=None, target=None):
+        if name == "numpy":
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, Interrupt())
+sys.argv = ["eps-cosim", "run", "parking"]
+from cosim.cli import entry
+entry()
+"""
+    done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 130
+    assert done.stderr == "eps-cosim: interrupted\n"
+
+
+@pytest.mark.parametrize("command", [["run", "parking"], ["sweep", "--controller", "4", "--spread", "plant.J1=10%"],
+                                     ["reproduce", "--quick"], ["build"]], ids=["run", "sweep", "reproduce", "build"])
+def test_an_empty_out_is_a_usage_error_not_the_current_folder(capsys, command):
+    from helpers import usage_error
+
+    assert usage_error(capsys, command + ["--out", ""]) == "eps-cosim: error: --out '' names no folder; give a folder"

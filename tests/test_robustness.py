@@ -992,3 +992,8 @@ def test_out_of_range_options_are_usage_errors_naming_them(capsys, tmp_path, mon
                                        else []))
     assert text in line, line
     assert not (tmp_path / "out").exists()
+
+
+def test_design_refuses_a_kv_no_controller_can_have(capsys):
+    assert _usage_error(capsys, ["design", "--kv", "1e308"]) == (
+        "eps-cosim: error: --kv 1e308: K_v = 1e+308 is out of range: must be >= 0 and <= 1e+06")

@@ -99,8 +99,14 @@ def settings_from_args(args):
         structure = parse_structure(args.structure)
     except ValueError as error:
         raise UsageError(f"--structure {args.structure!r}: {error}") from None
+    kv = None if args.kv is None else _number(args.kv, "--kv", positive=True)
+    from ..core import CONTROLLER
+
+    problem = None if kv is None else CONTROLLER["kv_gain_1"].range_problem(kv)
+    if problem is not None:  # the gain a controller can have (1e308 gave numpy overflow warnings)
+        raise UsageError(f"--kv {args.kv}: {problem.replace('kv_gain_1 = ', 'K_v = ', 1)}")
     settings = {
-        "kv": None if args.kv is None else _number(args.kv, "--kv", positive=True),
+        "kv": kv,
         "structure": structure,
         "a": _number(args.a, "--a", nonnegative=True),
         "b": _number(args.b, "--b", nonnegative=True),
