@@ -70,7 +70,28 @@ def _compile(target):
             compile_c([_SOURCE], output, flags=["-O2", "-Wall", *darwin], include_dirs=[include, fmi_headers()])
         except CompileError as error:
             raise StageUnavailable(str(error)) from None
+        seal = Path(tmp) / (target.name + ".sha256")
+        seal.write_text(_sha256(output))
         os.replace(output, target)
+        os.replace(seal, _seal(target))
+
+
+def _sha256(path):
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _seal(path):
+    """Where the hash of the library ``path`` is kept, written when it was built."""
+    return path.with_name(path.name + ".sha256")
+
+
+def _whole(path):
+    """Whether the cached library is the one built (a cut file, a full disk or an edit would crash
+    the process when loaded: SIGBUS, not ImportError)."""
+    try:
+        return _seal(path).read_text().strip() == _sha256(path)
+    except OSError:
+        return False
 
 
 def _import(path):
@@ -91,7 +112,7 @@ def load():
     if not _state:
         try:
             path = _library_path()
-            if not path.is_file():
+            if not path.is_file() or not _whole(path):
                 _compile(path)
             try:
                 _state["module"] = _import(path)
