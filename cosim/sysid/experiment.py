@@ -268,6 +268,8 @@ class MasterSineRunner:
                         parameters={"plant": self.parameters}, order=["rig", "plant"])
         n = int(math.ceil(duration_s / step_s - 1e-9))
         result = master.run(n * step_s, step_s, record=["plant.tau_a", "plant.theta_2", "plant.tau_s"])
+        if result.status == "interrupted":  # Ctrl-C or SIGTERM: the identification stops (130), not fails
+            raise KeyboardInterrupt
         if not result.completed:
             raise RuntimeError(f"sine test at {frequency_hz:g} Hz stopped: {result.reason}")
         data = result.data

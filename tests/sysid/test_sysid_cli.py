@@ -1,6 +1,7 @@
 """``eps-cosim identify`` (cosim/commands/identify.py) on synthetic plants, files and the FMU."""
 
 import json
+import signal
 
 import numpy as np
 import pytest
@@ -80,3 +81,28 @@ def test_identify_cli_recovers_eq14_with_1_percent_noise(fmu_paths, capsys, runn
     assert result["input"]["runner"] == (runner or "master")
     for name, truth in (("J1", 0.044), ("C1", 0.25), ("J2", 0.11), ("C2", 1.35)):
         assert abs(result[name] / truth - 1) < 0.02, (name, result[name])
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_interrupted_identification_exits_130_not_as_a_failed_sine_test(signum, tmp_path):
+    # It said "error: RuntimeError: sine test at 7.17 Hz stopped: interrupted ..." with status 1.
+    import subprocess
+    import sys
+    import time
+
+    program = ("import sys, time\nfrom cosim import master\n_take = master.Master._take_steps\n"
+               "def slower(*a, **k):\n    time.sleep(0.2)\n    return _take(*a, **k)\n"
+               "master.Master._take_steps = slower\nfrom cosim.cli import main\n"
+               "sys.exit(main(['identify', '--synthetic']))\n")
+    process = subprocess.Popen([sys.executable, "-c", program], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, cwd=tmp_path)
+    try:
+        time.sleep(2.0)
+        process.send_signal(signum)
+        _, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "eps-cosim: interrupted"
