@@ -997,3 +997,12 @@ def test_out_of_range_options_are_usage_errors_naming_them(capsys, tmp_path, mon
 def test_design_refuses_a_kv_no_controller_can_have(capsys):
     assert _usage_error(capsys, ["design", "--kv", "1e308"]) == (
         "eps-cosim: error: --kv 1e308: K_v = 1e+308 is out of range: must be >= 0 and <= 1e+06")
+
+
+def test_an_output_path_that_cannot_be_written_is_named_as_given(capsys, tmp_path):
+    # export-ssp named its hidden temporary file (/proc/.x.ssp.0lwijhao); build --out FILE was a FileExistsError.
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert _usage_error(capsys, ["export-ssp", "/proc/x.ssp"]) == (
+        "eps-cosim: error: cannot write /proc/x.ssp: No such file or directory")
+    assert _usage_error(capsys, ["build", "--out", a_file]) == f"eps-cosim: error: --out {a_file}: is a file; give a folder"

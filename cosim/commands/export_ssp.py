@@ -64,6 +64,8 @@ def run(args):
                           fmu_paths=fmu_paths)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
+    except OSError as error:  # the SSP is written under a hidden name beside it: name the file asked for
+        raise UsageError(f"cannot write {args.out}: {error.strerror or error}") from None
     from ..build import ALL_FMU_MODELS
     from ..sampled import step_limit_statement
     from ..scenarios import SCENARIOS, layout, resolve_parameters
