@@ -302,7 +302,7 @@ def load(path):
         raise ScenarioFileError(f"{label}: cannot be read: {error.strerror or error}") from None
     data = _read_bytes(path, "a scenario file")
     try:
-        text = data.decode("utf-8")
+        text = data.decode("utf-8-sig")  # a byte-order mark (some editors write one) is no TOML
     except UnicodeDecodeError as error:
         raise ScenarioFileError(f"{label}: not a UTF-8 text file (byte {error.start} is not UTF-8); "
                                 "a scenario file is TOML text") from None

@@ -476,3 +476,12 @@ def test_a_file_whose_stop_time_and_step_make_too_many_steps_fails_its_check_nam
         line = usage_error(capsys, argv + (["--out", str(tmp_path / "o")] if argv[0] == "run" else []))
         assert line == (f"eps-cosim: error: {path}: stop_time: 1e+300 s in steps of 0.0001 s would be 1e+304 "
                         "steps; at most 1e+08 are allowed: give a larger step or a smaller stop_time")
+
+
+def test_a_scenario_file_with_a_byte_order_mark_reads_as_without(capsys, tmp_path):
+    # Some editors start a UTF-8 file with a BOM; it was "Invalid statement (line 1, column 1)".
+    root = Path(__file__).resolve().parent.parent
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + (root / "examples" / "scenarios" / "step-steer.toml").read_bytes())
+    assert main(["scenarios", "--check", str(path)]) == 0
+    assert "ok" in capsys.readouterr().out
