@@ -457,7 +457,9 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         raise SweepError(f"batch size {batch_size!r} must be >= 1")
     check_format(output_format)
     out = Path(out_dir)
+    made = not out.exists()
     lock = _take_folder(out)  # one sweep or run at a time in a folder: two sweeps wrote every car twice
+    new_sweep = fresh or not (out / _SPEC_FILE).exists()
     try:
         finished = _prepare_folder(spec, out, fresh)
         done = {row["sample"] for row in finished}
@@ -523,9 +525,34 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         return SweepResult(spec=spec, out_dir=out, rows=rows, summary=summary, status=status,
                            computed=len(new_rows), resumed=len(finished), failures=failures,
                            wall_time_s=summary["wall_time_s"])
+    except Exception:
+        if new_sweep:  # e.g. a scheduler that cannot be reached: a new sweep that computed no car leaves nothing
+            _forget_empty_sweep(out, made)
+        raise
     finally:
         if lock is not None:
             os.close(lock)
+
+
+def _forget_empty_sweep(out, made):
+    """Remove the files a new sweep began in ``out`` when it holds no car, and ``out`` if it made it."""
+    samples = out / _SAMPLES_FILE
+    try:
+        with open(samples, "rb") as file:
+            if sum(1 for _ in file) > 1:  # a car is in: kept, to be resumed
+                return
+    except OSError:
+        pass
+    for name in (_SAMPLES_FILE, _SPEC_FILE):
+        try:
+            (out / name).unlink()
+        except OSError:
+            pass
+    if made:
+        try:
+            out.rmdir()
+        except OSError:  # something else is in it
+            pass
 
 
 def _take_folder(out):

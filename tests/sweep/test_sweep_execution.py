@@ -287,3 +287,18 @@ def test_a_sweep_in_this_process_stops_at_ctrl_c_or_sigterm_and_keeps_no_interru
     assert all(row["status"] == "completed" for row in interrupted["rows"])
     assert interrupted["summary"]["finished"] == len(interrupted["rows"])
     assert interrupted["tmp_left"] == []
+
+
+def test_a_new_sweep_that_fails_before_its_first_car_leaves_no_folder(tmp_path, capsys):
+    # --scheduler foo was refused, but left sweep.json and an empty samples.csv behind.
+    from helpers import usage_error
+
+    out = tmp_path / "out"
+    line = usage_error(capsys, ["sweep", "--controller", "4", "--samples", "3", "--spread", "plant.J1=10%",
+                                "--scheduler", "foo", "--timeout", "5", "--out", str(out)])
+    assert "--scheduler foo: cannot connect" in line
+    assert not out.exists()
+    out.mkdir()  # a folder that was there stays, empty
+    usage_error(capsys, ["sweep", "--controller", "4", "--samples", "3", "--spread", "plant.J1=10%",
+                         "--scheduler", "foo", "--timeout", "5", "--out", str(out)])
+    assert out.is_dir() and not list(out.iterdir())
