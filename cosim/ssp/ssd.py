@@ -624,6 +624,8 @@ def _read_ssd(path, ssd_path, base, tmp, extract=None):
                     step = float(fixed.get("baseStepSize"))
                 except (TypeError, ValueError):
                     _fail(where, "osp:FixedStepAlgorithm has no numeric baseStepSize")
+        if not math.isfinite(start_time):
+            _fail(where, f"ssd:DefaultExperiment startTime {start_time!r} must be finite")
         if stop_time is not None and not (math.isfinite(stop_time) and stop_time > start_time):
             _fail(where, f"ssd:DefaultExperiment stopTime {stop_time!r} must be finite and after startTime")
         if step is not None and not (math.isfinite(step) and step > 0):

@@ -124,3 +124,13 @@ def test_an_ssp_whose_file_step_is_tiny_is_a_usage_error_naming_it(parking_ssp, 
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "baseStepSize in the file" in err and "at most 1e+08" in err, err
     assert not (tmp_path / "never").exists()
+
+
+def test_an_ssp_whose_start_time_is_not_finite_is_refused_naming_it(parking_ssp, tmp_path):
+    # startTime="nan" was blamed on stopTime ("stopTime 0.3 must be finite and after startTime").
+    from cosim.ssp import read_ssp
+
+    bad = _edit(parking_ssp, tmp_path / "nan.ssp", lambda text: text.replace('startTime="0.0"', 'startTime="nan"'))
+    assert 'startTime="nan"' in zipfile.ZipFile(bad).read("SystemStructure.ssd").decode()
+    with pytest.raises(ConfigurationError, match=r"ssd:DefaultExperiment startTime nan must be finite"):
+        read_ssp(bad)
