@@ -546,6 +546,8 @@ def _read_rows(rows, label, unit):
     names = [cell.strip().lower() for cell in header]
     time_columns = [i for i, n in enumerate(names) if n in ("time", "time_s")]
     angle_columns = {n: i for i, n in enumerate(names) if n in ("angle_deg", "angle_rad", "angle")}
+    if sum(n in ("angle_deg", "angle_rad", "angle") for n in names) > len(angle_columns):  # one name twice
+        angle_columns = {}
     if len(time_columns) != 1:
         raise ScenarioFileError(f"{label} line {rows.line_num}: the header needs one time column, 'time' or "
                                 f"'time_s' (s); it has: {', '.join(names)}")

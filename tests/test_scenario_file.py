@@ -485,3 +485,13 @@ def test_a_scenario_file_with_a_byte_order_mark_reads_as_without(capsys, tmp_pat
     path.write_bytes(b"\xef\xbb\xbf" + (root / "examples" / "scenarios" / "step-steer.toml").read_bytes())
     assert main(["scenarios", "--check", str(path)]) == 0
     assert "ok" in capsys.readouterr().out
+
+
+def test_a_table_with_its_angle_column_twice_is_refused(tmp_path):
+    # time,angle_deg,angle_deg was read, silently taking the last of the two columns.
+    from cosim.scenario_file import read_angle_csv
+
+    table = tmp_path / "twice.csv"
+    table.write_text("time,angle_deg,angle_deg\n0,0,0\n1,10,20\n")
+    with pytest.raises(ScenarioFileError, match="the header needs one angle column"):
+        read_angle_csv(table)
