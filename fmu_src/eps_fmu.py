@@ -855,7 +855,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         try:
             state = json.loads(bytes(data).decode("utf-8"))
         except (UnicodeDecodeError, ValueError) as error:
-            return f"fmi2DeSerializeFMUstate: the bytes are not a serialized FMU state ({error})"
+            return f"the bytes are not a serialized FMU state ({error})"
         return cls._state_problem(state)
 
     @classmethod

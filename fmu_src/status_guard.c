@@ -96,17 +96,26 @@
     X(fmi2GetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]),         \
       (inner, vr, n, v))                                                                                   \
     X(fmi2GetString, (fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[]), (inner, vr, n, v)) \
-    X(fmi2GetDirectionalDerivative, (fmi2Component c, const fmi2ValueReference u[], size_t nu,             \
-                                     const fmi2ValueReference z[], size_t nz, const fmi2Real du[],         \
-                                     fmi2Real dz[]), (inner, u, nu, z, nz, du, dz))                        \
-    X(fmi2SetRealInputDerivatives, (fmi2Component c, const fmi2ValueReference vr[], size_t n,              \
-                                    const fmi2Integer order[], const fmi2Real v[]), (inner, vr, n, order, v)) \
-    X(fmi2GetRealOutputDerivatives, (fmi2Component c, const fmi2ValueReference vr[], size_t n,             \
-                                     const fmi2Integer order[], fmi2Real v[]), (inner, vr, n, order, v))   \
-    X(fmi2CancelStep, (fmi2Component c), (inner))                                                          \
-    X(fmi2GetStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Status *v), (inner, s, v))              \
     X(fmi2GetIntegerStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Integer *v), (inner, s, v))      \
     X(fmi2GetStringStatus, (fmi2Component c, const fmi2StatusKind s, fmi2String *v), (inner, s, v))
+
+/* What these FMUs do not offer, as their modelDescription.xml says: refused with a message (pythonfmu
+ * refuses them with none). */
+#define UNSUPPORTED_FUNCTIONS(X)                                                                           \
+    X(fmi2GetDirectionalDerivative, (fmi2Component c, const fmi2ValueReference u[], size_t nu,             \
+                                     const fmi2ValueReference z[], size_t nz, const fmi2Real du[],         \
+                                     fmi2Real dz[]),                                                       \
+      "it gives no directional derivatives (providesDirectionalDerivative is false)")                      \
+    X(fmi2SetRealInputDerivatives, (fmi2Component c, const fmi2ValueReference vr[], size_t n,              \
+                                    const fmi2Integer order[], const fmi2Real v[]),                        \
+      "it takes no input derivatives (canInterpolateInputs is false)")                                     \
+    X(fmi2GetRealOutputDerivatives, (fmi2Component c, const fmi2ValueReference vr[], size_t n,             \
+                                     const fmi2Integer order[], fmi2Real v[]),                             \
+      "it gives no output derivatives (maxOutputDerivativeOrder is 0)")                                    \
+    X(fmi2CancelStep, (fmi2Component c),                                                                   \
+      "its steps are not asynchronous (canRunAsynchronuously is false): no step is pending")               \
+    X(fmi2GetStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Status *v),                             \
+      "its steps are not asynchronous (canRunAsynchronuously is false): no step is pending")
 
 /* The model's library, loaded once per process. */
 static struct {
@@ -778,6 +787,15 @@ static const char *c_number(double x, char *buf, size_t n)
         return settle(instance, #name, model.name args);                                                   \
     }
 GUARDED_FUNCTIONS(DEFINE_GUARDED)
+
+#define DEFINE_UNSUPPORTED(function, params, why)                                                          \
+    EXPORT fmi2Status function params                                                                      \
+    {                                                                                                      \
+        ENTER(#function)                                                                                   \
+        report(&instance->host, instance->name, "%s: this FMU does not offer it: %s", #function, why);     \
+        return fmi2Error;                                                                                  \
+    }
+UNSUPPORTED_FUNCTIONS(DEFINE_UNSUPPORTED)
 
 EXPORT const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
 

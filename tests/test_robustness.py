@@ -1006,3 +1006,25 @@ def test_an_output_path_that_cannot_be_written_is_named_as_given(capsys, tmp_pat
     assert _usage_error(capsys, ["export-ssp", "/proc/x.ssp"]) == (
         "eps-cosim: error: cannot write /proc/x.ssp: No such file or directory")
     assert _usage_error(capsys, ["build", "--out", a_file]) == f"eps-cosim: error: --out {a_file}: is a file; give a folder"
+
+
+def test_what_the_fmu_does_not_offer_is_refused_with_a_message_and_the_instance_goes_on(fmus):
+    # pythonfmu refused these with fmi2Error and no word, whatever loggingOn said.
+    fmu = make(fmus, "plant", logging_on=False)
+    assert fmu.init() == OK
+    dll, c = fmu.dll, fmu.c
+    vr = (ctypes.c_uint * 1)(fmu.x.vr["tau_s"])
+    value = (ctypes.c_double * 1)()
+    order = (ctypes.c_int * 1)(1)
+    status = ctypes.c_int()
+    assert dll.fmi2GetDirectionalDerivative(c, vr, 1, vr, 1, value, value) == ERROR
+    assert dll.fmi2SetRealInputDerivatives(c, vr, 1, order, value) == ERROR
+    assert dll.fmi2GetRealOutputDerivatives(c, vr, 1, order, value) == ERROR
+    assert dll.fmi2CancelStep(c) == ERROR
+    assert dll.fmi2GetStatus(c, 0, ctypes.byref(status)) == ERROR
+    assert [m.split(": this FMU does not offer it: ")[0] for m in fmu.errors()] == [
+        "fmi2GetDirectionalDerivative", "fmi2SetRealInputDerivatives", "fmi2GetRealOutputDerivatives",
+        "fmi2CancelStep", "fmi2GetStatus"]
+    assert "providesDirectionalDerivative is false" in fmu.errors()[0]
+    assert fmu.step(0.0, H) == OK
+    fmu.free()
