@@ -11,7 +11,7 @@ import shlex
 import subprocess
 from pathlib import Path
 
-__all__ = ["TIMEOUT_S", "CompileError", "compiler", "fmi_headers", "compile_c"]
+__all__ = ["TIMEOUT_S", "CompileError", "compiler", "fmi_headers", "compile_c", "install_sealed", "is_sealed"]
 
 #: Seconds a compilation may take before :func:`compile_c` gives up.
 TIMEOUT_S = 120
@@ -80,3 +80,30 @@ def compile_c(sources, output, flags=(), include_dirs=(), libraries=(), shared=T
     if result.returncode != 0:
         raise CompileError(f"compiling {names} failed: {result.stderr.strip()[-2000:]}")
     return Path(output)
+
+
+def _seal_of(path):
+    return Path(path).with_name(Path(path).name + ".sha256")
+
+
+def _sha256(path):
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def install_sealed(built, path):
+    """Move the library ``built`` to ``path`` (one rename), with its hash beside it (``NAME.sha256``)."""
+    seal = Path(str(built) + ".sha256")
+    seal.write_text(_sha256(built))
+    os.replace(built, path)
+    os.replace(seal, _seal_of(path))
+
+
+def is_sealed(path):
+    """Whether the cached library ``path`` is there and is the one built: a cut file (a full disk, a
+    crash, an edit) crashes the process that loads it with SIGBUS instead of failing to load."""
+    try:
+        return _seal_of(path).read_text().strip() == _sha256(path)
+    except OSError:
+        return False

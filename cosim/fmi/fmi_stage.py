@@ -31,7 +31,7 @@ import sysconfig
 import tempfile
 from pathlib import Path
 
-from .compile import CompileError, compile_c, fmi_headers
+from .compile import CompileError, compile_c, fmi_headers, install_sealed, is_sealed
 
 __all__ = ["load", "row_formatter", "status", "StageUnavailable"]
 
@@ -70,28 +70,7 @@ def _compile(target):
             compile_c([_SOURCE], output, flags=["-O2", "-Wall", *darwin], include_dirs=[include, fmi_headers()])
         except CompileError as error:
             raise StageUnavailable(str(error)) from None
-        seal = Path(tmp) / (target.name + ".sha256")
-        seal.write_text(_sha256(output))
-        os.replace(output, target)
-        os.replace(seal, _seal(target))
-
-
-def _sha256(path):
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _seal(path):
-    """Where the hash of the library ``path`` is kept, written when it was built."""
-    return path.with_name(path.name + ".sha256")
-
-
-def _whole(path):
-    """Whether the cached library is the one built (a cut file, a full disk or an edit would crash
-    the process when loaded: SIGBUS, not ImportError)."""
-    try:
-        return _seal(path).read_text().strip() == _sha256(path)
-    except OSError:
-        return False
+        install_sealed(output, target)
 
 
 def _import(path):
@@ -112,7 +91,7 @@ def load():
     if not _state:
         try:
             path = _library_path()
-            if not path.is_file() or not _whole(path):
+            if not is_sealed(path):
                 _compile(path)
             try:
                 _state["module"] = _import(path)

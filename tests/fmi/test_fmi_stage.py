@@ -261,22 +261,30 @@ def test_a_run_leaves_no_cycle_holding_its_buffers(helper, fmu_paths):
         gc.enable()
 
 
+_LIBRARIES = {
+    "c-helper": "from cosim.fmi import fmi_stage; fmi_stage.load(); p = fmi_stage._library_path(); "
+                "print(p, fmi_stage.status())",
+    "native-loop": "from cosim.fmi.native import loop; print(loop.load_library()._name, 'loaded')",
+    "plain-c": "from cosim.fmi.native import plain; print(plain.load_plain()._name, 'loaded')",
+}
+
+
 @pytest.mark.needs_cc
-def test_a_cut_library_in_the_cache_is_built_again_not_loaded(tmp_path):
+@pytest.mark.parametrize("library", sorted(_LIBRARIES))
+def test_a_cut_library_in_the_cache_is_built_again_not_loaded(tmp_path, library):
     # A truncated _fmi_stage_*.so crashed every run with SIGBUS when it was loaded.
     import os
     import subprocess
     import sys
 
-    program = ("from cosim.fmi import fmi_stage; fmi_stage.load(); p = fmi_stage._library_path(); "
-               "print(p, fmi_stage.status())")
+    program = _LIBRARIES[library]
     env = {**os.environ, "EPS_COSIM_CACHE": str(tmp_path / "cache")}
     first = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, env=env, timeout=300)
     path, _, said = first.stdout.strip().partition(" ")
-    assert first.returncode == 0 and said == "the C helper (cosim/fmi/fmi_stage.c)", first.stderr
+    assert first.returncode == 0 and said in ("the C helper (cosim/fmi/fmi_stage.c)", "loaded"), first.stderr
     with open(path, "r+b") as library:
         library.truncate(5000)
     again = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0, (again.returncode, again.stderr[-2000:])
-    assert again.stdout.strip().endswith("the C helper (cosim/fmi/fmi_stage.c)")
+    assert again.stdout.strip().endswith(said)
     assert os.path.getsize(path) > 5000

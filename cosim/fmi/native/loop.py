@@ -64,18 +64,19 @@ def load_library():
     if _library:
         return _library[0]
     from ...build import cache_dir
+    from ..compile import install_sealed, is_sealed
     from . import NativeBuildError, compile_library, fmi_include_dir
 
     source = _SOURCE.read_bytes()
     digest = hashlib.sha256(source + os.environ.get("CC", "cc").encode()).hexdigest()[:12]
     path = cache_dir() / f"eps_loop-{digest}.so"
-    if not path.is_file():
+    if not is_sealed(path):  # not built yet, or cut (which would crash this process when loaded)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, staged = tempfile.mkstemp(prefix="eps_loop_", suffix=".so", dir=path.parent)
         os.close(fd)
         try:
             compile_library([_SOURCE], Path(staged), include_dirs=(fmi_include_dir(),))
-            os.replace(staged, path)
+            install_sealed(staged, path)
         except NativeBuildError:
             _library.append(None)
             return None

@@ -25,6 +25,7 @@ _loaded = {}
 def load_plain():
     """The compiled plain-C loop as a ctypes library (NativeBuildError without a C compiler)."""
     from ...build import cache_dir
+    from ..compile import install_sealed, is_sealed
 
     header = tables_header(_MODELS)
     digest = hashlib.sha256(header.encode() + " ".join(C_FLAGS).encode() + os.environ.get("CC", "cc").encode())
@@ -34,13 +35,13 @@ def load_plain():
     if key in _loaded:
         return _loaded[key]
     path = cache_dir() / f"eps_plain-{key}.so"
-    if not path.is_file():
+    if not is_sealed(path):  # not built yet, or cut (which would crash this process when loaded)
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix="eps_plain_", dir=path.parent) as tmp:
             (Path(tmp) / "eps_tables.h").write_text(header)
             staged = Path(tmp) / "plain.so"
             compile_library([c_source_dir() / name for name in _SOURCES], staged, include_dirs=(tmp, c_source_dir()))
-            os.replace(staged, path)
+            install_sealed(staged, path)
     library = ctypes.CDLL(str(path))
     library.eps_plain_new.restype = ctypes.c_void_p
     library.eps_plain_free.argtypes = [ctypes.c_void_p]
