@@ -70,7 +70,7 @@ def add_arguments(parser):
                            help="also write the simulated time series as CSV (large: about 170 MB for the full sweep at the default step)")
 
 
-def _number(text, option, low=None, low_inclusive=False, integer=False):
+def _number(text, option, low=None, low_inclusive=False, integer=False, high=None, why=""):
     try:
         value = int(text) if integer else float(text)
     except ValueError:
@@ -78,7 +78,9 @@ def _number(text, option, low=None, low_inclusive=False, integer=False):
     if not integer and not math.isfinite(value):
         raise UsageError(f"{option} {text!r} is not finite")
     if low is not None and (value < low if low_inclusive else value <= low):
-        raise UsageError(f"{option} {text!r} must be {'>=' if low_inclusive else '>'} {low:g}")
+        raise UsageError(f"{option} {text!r} must be {'>=' if low_inclusive else '>'} {low:g}" + why)
+    if high is not None and value > high:
+        raise UsageError(f"{option} {text!r} must be <= {high:g}" + why)
     return value
 
 
@@ -114,7 +116,8 @@ def _options(args):
         "plant": plant,
         "K": plant.get("K", PLANT["K"].start),
         "K_m": _number(args.km, "--km", low=0.0) if args.km is not None else sysid.K_M,
-        "settle": (_number(args.settle, "--settle", low=0.0, low_inclusive=True)
+        "settle": (_number(args.settle, "--settle", low=0.0, low_inclusive=True, high=1000.0,
+                           why=" s: a sine settles within seconds")
                    if args.settle is not None else sysid.SweepSettings.settle_s),
     }
     if args.synthetic:
@@ -124,9 +127,11 @@ def _options(args):
         amplitudes = [part for part in args.amplitudes.split(",") if part.strip()]
         if not amplitudes:
             raise UsageError(f"--amplitudes {args.amplitudes!r} names no amplitude")
-        options["amplitudes"] = [_number(a, f"--amplitudes {args.amplitudes!r}: amplitude", low=0.0)
-                                 for a in amplitudes]
-        step = _number(args.step, "--step", low=0.0) if args.step is not None else sysid.SweepSettings.step_s
+        options["amplitudes"] = [_number(a, f"--amplitudes {args.amplitudes!r}: amplitude", low=0.0, high=1000.0,
+                                         why=" N.m: no column's assist comes near it") for a in amplitudes]
+        step = (_number(args.step, "--step", low=1e-6, low_inclusive=True,
+                        why=" s: a finer step makes each sine test tens of millions of steps")
+                if args.step is not None else sysid.SweepSettings.step_s)
         highest = float(sysid.table_ii_frequencies(options["count"])[-1])
         if step > 1.0 / (20.0 * highest):
             raise UsageError(f"--step {args.step}: too coarse for {highest:.3g} Hz; at least 20 samples "

@@ -106,3 +106,15 @@ def test_an_interrupted_identification_exits_130_not_as_a_failed_sine_test(signu
             process.communicate()
     assert process.returncode == 130, err
     assert err.strip().splitlines()[-1] == "eps-cosim: interrupted"
+
+
+@pytest.mark.parametrize("option, value, text", [
+    ("--settle", "1e308", "--settle '1e308' must be <= 1000 s"),  # an OverflowError
+    ("--step", "1e-300", "--step '1e-300' must be >= 1e-06 s"),  # "Maximum allowed size exceeded"
+    ("--amplitudes", "1e308", "amplitude '1e308' must be <= 1000 N.m"),  # "no response at 1 Hz (i_q nan A)"
+])
+def test_identify_options_beyond_any_sine_test_are_usage_errors(capsys, option, value, text):
+    from helpers import usage_error
+
+    line = usage_error(capsys, ["identify", "--synthetic", "--runner", "core", "--count", "5", option, value])
+    assert text in line, line
