@@ -630,8 +630,12 @@ def step_warnings(parameters, step, algorithm="gauss-seidel", v_car=0.0):
         sections, kv, plant, settings = loop_of_run(parameters, v_car)
         if kv <= 0.0 or step < settings.ts / MAX_PERIOD:
             return []
-        radius = spectral_radius(step, sections, kv, plant, settings, algorithm)
-        if radius < 1.0:
+        with np.errstate(over="ignore", invalid="ignore"):
+            try:
+                radius = spectral_radius(step, sections, kv, plant, settings, algorithm)
+            except np.linalg.LinAlgError:  # a huge step overflows the step map: unstable, its radius unknown
+                radius = math.nan
+        if radius < 1.0:  # (a NaN radius is not < 1)
             return []
         limit = max_step(sections, kv, plant, settings, algorithm)
     except (ValueError, KeyError, ArithmeticError, np.linalg.LinAlgError):
@@ -641,8 +645,9 @@ def step_warnings(parameters, step, algorithm="gauss-seidel", v_car=0.0):
     else:
         where = (f"the step {step:g} s exceeds the step limit {limit:.3g} s of this compensator, "
                  f"parameters and coupling ({algorithm})")
-    return [f"{where}: the linearised co-simulated loop is unstable at this step (spectral radius "
-            f"{radius:.4f} >= 1); expect vibration or divergence (eps-cosim analyze --max-step)"]
+    size = f"spectral radius {radius:.4f} >= 1" if math.isfinite(radius) else "its step map overflows"
+    return [f"{where}: the linearised co-simulated loop is unstable at this step ({size}); expect vibration "
+            "or divergence (eps-cosim analyze --max-step)"]
 
 
 def step_limits(parameters=None, v_car=0.0):

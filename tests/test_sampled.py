@@ -250,3 +250,13 @@ def test_a_runs_step_check_imports_no_scipy_linalg():
             "'scipy.linalg' in sys.modules)")
     found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert found.stdout.split() == ["1", "False"]  # controller 4 at 1 ms: past its limit, warned
+
+
+def test_a_step_so_long_that_the_step_map_overflows_is_warned_about_as_unstable(recwarn):
+    # At 1e100 s the step map overflowed: no warning, and numpy's overflow warnings printed instead.
+    from cosim.sampled import step_warnings
+    from cosim.scenarios import SCENARIOS, resolve_parameters
+
+    (warning,) = step_warnings(resolve_parameters(SCENARIOS["parking"]), 1e100)
+    assert "the step 1e+100 s exceeds the step limit" in warning and "its step map overflows" in warning
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
