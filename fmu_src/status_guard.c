@@ -1271,7 +1271,8 @@ EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], si
         }
         size_t i = 0;
         for (; i < n; ++i) {
-            long slot = instance->last_numbers != NULL && vr[i] < instance->n_names ? instance->output_slots[vr[i]] : -1;
+            /* Every vr[i] names a Real (refuses_real_references): no bounds to check again here. */
+            long slot = instance->last_numbers != NULL ? instance->output_slots[vr[i]] : -1;
             if (slot >= 0 && slot < instance->n_last_numbers) {
                 /* An output of the step just taken: what the core holds, as the adapter read it. */
                 PyObject *number = layout_known == 1 ? ((const TupleView *)instance->last_numbers)->items[slot]
@@ -1283,8 +1284,7 @@ EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], si
                 value[i] = x;
                 continue;
             }
-            PyObject *name = vr[i] < instance->n_names ? instance->real_names[vr[i]] : NULL;
-            PyObject *item = name != NULL ? py.Object_GetAttr(instance->core, name) : NULL;
+            PyObject *item = py.Object_GetAttr(instance->core, instance->real_names[vr[i]]);
             if (item == NULL)
                 break;
             double x = py.Float_AsDouble(item);
@@ -1335,9 +1335,9 @@ EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], si
         }
         size_t i = 0;
         for (; i < n; ++i) {
-            PyObject *name = vr[i] < instance->n_names ? instance->settable_names[vr[i]] : NULL;
-            PyObject *item = name != NULL ? py.Float_FromDouble(value[i]) : NULL;
-            int failed = item == NULL || py.Object_SetAttr(instance->core, name, item) != 0;
+            /* Every vr[i] names a settable Real (refuses_real_references). */
+            PyObject *item = py.Float_FromDouble(value[i]);
+            int failed = item == NULL || py.Object_SetAttr(instance->core, instance->settable_names[vr[i]], item) != 0;
             if (item != NULL)
                 py.DecRef(item);
             if (failed)
