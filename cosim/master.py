@@ -827,17 +827,14 @@ class Master:
         # make pythonfmu report fmi2Fatal.
         interrupted, holding = [], []
         previous_handlers = _catch_signals(interrupted, holding)
-        taken = 0
         try:
-            status, reason, diverged_at, taken = self._take_steps(
-                advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder, tracer,
-                progress, failed_at, interrupted)
-        except BaseException:
-            _restore_signals(previous_handlers)
-            raise
-        finally:
-            holding.append(True)  # the steps are over: a Ctrl-C now must not cut the writing of their rows
+            taken = 0
             try:
+                status, reason, diverged_at, taken = self._take_steps(
+                    advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder, tracer,
+                    progress, failed_at, interrupted)
+            finally:
+                holding.append(True)  # the steps are over: a Ctrl-C now must not cut the writing of their rows
                 for instance in self.order:
                     self.components[instance].terminate()
                 if recorder.error is None:
@@ -847,10 +844,6 @@ class Master:
                         pass
                 recorder.close()
                 tracer.flush(upto=taken + 1)
-            except BaseException:
-                _restore_signals(previous_handlers)
-                raise
-        try:
             return self._run_result(status, reason, diverged_at, taken, recorder, tracer, progress, end,
                                     start_time, stop_time, step, n_steps, wall_start)
         finally:
