@@ -223,8 +223,6 @@ def _checked_run(args, figures):
     status = 0
     if result.run.status == "interrupted":
         status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
-    elif late or getattr(result, "interrupted_after", False):
-        raise KeyboardInterrupt  # once the run was over: the command is interrupted (130), its results in place
     if result.run.status == "failed":
         print(f"eps-cosim: error: {result.run.reason} (results so far in "
               f"{summary.get('result_file') or summary['result_csv']})", file=sys.stderr)
@@ -235,6 +233,8 @@ def _checked_run(args, figures):
         status = 1
     if summary_lost(printed, summary.get("result_file") or summary["result_csv"]):
         status = 1
+    if result.run.status != "interrupted" and (late or getattr(result, "interrupted_after", False)):
+        raise KeyboardInterrupt  # once the run was over, after what went wrong is said: interrupted (130)
     return status
 
 
