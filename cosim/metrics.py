@@ -24,6 +24,9 @@ __all__ = ["VIBRATION_BAND_HZ", "VibrationIndexUnavailable", "vibration_index", 
 
 #: Pass band of the vibration index, Hz.
 VIBRATION_BAND_HZ = (15.0, 100.0)
+#: Order of its Butterworth band-pass (spec section 6): as many second-order sections. EpsSystem's
+#: core, which imports no numpy, has its own (``cosim.core.system._BAND_ORDER``), the same.
+BAND_ORDER = 4
 
 # scipy.signal.butter(4, (15.0, 100.0), btype="bandpass", fs=10000.0, output="sos")
 # and scipy.signal.sosfilt_zi of it, exactly (float.hex).  A test checks them against scipy.
@@ -49,7 +52,7 @@ class VibrationIndexUnavailable(ValueError):
     """A trace from which the vibration index cannot be computed (too coarse, too short)."""
 
 
-def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=4):
+def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
     """``(sos, zi)``: scipy.signal's Butterworth band-pass in second-order sections and ``sosfilt_zi``.
 
     Stored for the default step, designed by scipy.signal (imported then) for others.
@@ -86,6 +89,12 @@ def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=4):
                     f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass")
         found = _designs[key] = (np.ascontiguousarray(sos, dtype=float), np.ascontiguousarray(zi, dtype=float))
     return found
+
+
+def _samples_needed(sections):
+    """The fewest samples sosfiltfilt takes with a band-pass of ``sections`` second-order sections:
+    more than the 3 * (2 * sections + 1) it pads each side with."""
+    return 3 * (2 * sections + 1) + 1
 
 
 def _padding(sos):
@@ -162,7 +171,7 @@ def sosfiltfilt(sos, zi, x):
     return y[::-1][edge:-edge]
 
 
-def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=4):
+def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
     """Zero-phase Butterworth band-pass of ``signal`` sampled every ``sample_time`` s.
 
     ``scipy.signal.butter(order, band, "bandpass")`` run forwards and
@@ -170,8 +179,7 @@ def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=4):
     """
     sos, zi = butter_band_pass(sample_time, band, order)
     signal = np.asarray(signal, dtype=float)
-    # sosfiltfilt pads with 3 * (2 * sections + 1) samples each side and needs more than that.
-    needed = 3 * (2 * len(sos) + 1) + 1
+    needed = _samples_needed(len(sos))
     if len(signal) < needed:
         raise VibrationIndexUnavailable(f"{len(signal)} samples are too few for the zero-phase band-pass "
                                         f"(it needs {needed}): run longer")
@@ -240,7 +248,7 @@ class VibrationIndexStream:
         # vibration_index(times - start_time, tau_s, stop_time - start_time), with
         # times = start_time + k * step and the last one min(.., stop_time), as the master's.
         last = min(start_time + n_steps * step, stop_time) - start_time
-        needed = 3 * (2 * 4 + 1) + 1  # sosfiltfilt's padding of the order-4 band-pass (4 sections), and one
+        needed = _samples_needed(BAND_ORDER)  # a band-pass of order N has N sections
         if n < 2 or n < needed:  # said before the design, which a very short run's sample time breaks
             self.problem = (f"{n} samples are too few for the vibration index: run longer" if n < 2 else
                             f"{n} samples are too few for the zero-phase band-pass (it needs {needed}): run longer")

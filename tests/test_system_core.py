@@ -175,7 +175,10 @@ def test_system_reports_the_controller_s_table_problem_and_a_too_long_Ts():
 
 
 def test_butterworth_band_pass_is_scipy_s_design():
-    assert VIBRATION_BAND_HZ == METRICS_BAND
+    from cosim.core.system import _BAND_ORDER
+    from cosim.metrics import BAND_ORDER
+
+    assert VIBRATION_BAND_HZ == METRICS_BAND and _BAND_ORDER == BAND_ORDER
     for ts in (1e-4, 2e-4, 1e-3):
         reference = butter(4, VIBRATION_BAND_HZ, "bandpass", fs=1 / ts, output="sos")
         ours = np.array([[b0, b1, b2, 1.0, a1, a2] for b0, b1, b2, a1, a2 in
