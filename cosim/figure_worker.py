@@ -37,7 +37,8 @@ import sys
 import threading
 from pathlib import Path
 
-__all__ = ["SWEEP_PREPARE", "FigureWorker", "discard_ahead", "run_prepare", "start", "start_ahead", "started"]
+__all__ = ["SWEEP_PREPARE", "FigureWorker", "discard_ahead", "run_prepare", "start", "start_ahead", "started",
+           "usable_cores"]
 
 #: Seconds a figure may take in the child before it is stopped and drawn in-process instead.
 DRAW_TIMEOUT = 120.0
@@ -431,6 +432,11 @@ def _reply(job):
         return False, (type(error).__name__, None, None, str(error))
 
 
+def usable_cores():
+    """The cores this process may run on (its affinity, where the system tells it), at least 1."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _run_job(kind, module, name, args):
     import importlib
 
@@ -442,7 +448,7 @@ def _run_job(kind, module, name, args):
     def draw(share, shares):
         return [function(*common, item) for item in each[share::shares]]
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cores = usable_cores()
     if cores < 2 or not hasattr(os, "fork"):
         return draw(0, 1)
     # One share here, the others in processes forked from this one (matplotlib already imported),

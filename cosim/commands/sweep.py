@@ -178,10 +178,9 @@ def format_summary(summary):
 
 def max_workers():
     """The most local worker processes a sweep may ask for: 16 a core."""
-    import os
+    from ..figure_worker import usable_cores
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return 16 * cores
+    return 16 * usable_cores()
 
 
 def run(args):
