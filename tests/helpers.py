@@ -79,3 +79,11 @@ def comma_locale(folder):
     if not (folder / "de_DE.UTF-8").exists():
         pytest.skip(f"localedef could not make de_DE.UTF-8: {made.stderr.strip()[:200]}")
     return str(folder)
+
+
+def words_printed_by(program):
+    """The words a new interpreter prints running ``program`` (``python -c``), which must succeed."""
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, check=True).stdout.split()

@@ -82,7 +82,7 @@ def test_a_figure_made_ahead_draws_the_same_png_as_one_made_from_scratch(tmp_pat
 
 
 def test_the_figure_process_imports_matplotlib_without_its_property_lists_and_puts_kwdoc_back():
-    import subprocess
+    from helpers import words_printed_by
 
     # A new interpreter: in this one matplotlib is imported already. The spawned child's PNGs,
     # compared with this process's above, are those of this import.
@@ -90,10 +90,9 @@ def test_the_figure_process_imports_matplotlib_without_its_property_lists_and_pu
                "import matplotlib.artist as a, matplotlib.lines as l; "
                "print(a.kwdoc is w._no_property_list, 'antialiased' in l.Line2D.set.__doc__, "
                "'linewidth' in inspect.signature(l.Line2D.set).parameters, 'antialiased' in a.kwdoc(l.Line2D))")
-    done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, check=True)
     # kwdoc is matplotlib's again and works; the docstrings made during the import have no list;
     # the signatures of the set methods (which matplotlib makes at the same time) are whole.
-    assert done.stdout.split() == ["False", "False", "True", "True"]
+    assert words_printed_by(program) == ["False", "False", "True", "True"]
 
 
 def test_the_figure_process_makes_the_run_figure_ahead_and_draws_the_same_png(child, tmp_path):

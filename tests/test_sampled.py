@@ -241,15 +241,13 @@ def test_the_numpy_matrix_exponential_equals_scipys_to_rounding(scale):
 
 
 def test_a_runs_step_check_imports_no_scipy_linalg():
-    import subprocess
-    import sys
+    from helpers import words_printed_by
 
     code = ("import sys; from cosim.sampled import step_warnings; "
             "from cosim.scenarios import SCENARIOS, resolve_parameters; "
             "print(len(step_warnings(resolve_parameters(SCENARIOS['parking']), 1e-3)), "
             "'scipy.linalg' in sys.modules)")
-    found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert found.stdout.split() == ["1", "False"]  # controller 4 at 1 ms: past its limit, warned
+    assert words_printed_by(code) == ["1", "False"]  # controller 4 at 1 ms: past its limit, warned
 
 
 def test_a_step_so_long_that_the_step_map_overflows_is_warned_about_as_unstable(recwarn):
