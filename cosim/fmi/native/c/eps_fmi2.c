@@ -111,6 +111,8 @@ static fmi2Status LOG_ERROR(const Instance *inst, const char *fmt, ...)
 
 #define REAL_AT(inst, var) ((double *)((char *)&(inst)->core + (var)->offset))
 #define INT_AT(inst, var) ((int *)((char *)&(inst)->core + (var)->offset))
+#define CORE_REAL(core, var) (*(const double *)((const char *)(core) + (var)->offset))
+#define CORE_INT(core, var) (*(const int *)((const char *)(core) + (var)->offset))
 #define STRING_AT(inst, var) ((char **)((char *)&(inst)->core + (var)->offset))
 
 static char *copy_text(const char *text)
@@ -397,7 +399,7 @@ static void add_problem(char *buf, size_t n, const char *text)
 }
 
 /* Every parameter problem and non-finite input, as the Python core's Core.problems. */
-static void problems(Instance *inst, char *buf, size_t n)
+static void problems(const EpsCore *core, char *buf, size_t n)
 {
     char text[EPS_MESSAGE_SIZE], value[40];
     int i;
@@ -409,7 +411,7 @@ static void problems(Instance *inst, char *buf, size_t n)
                                         !(var->causality == EPS_INPUT && var->type == EPS_REAL)))
             continue;
         if (var->type == EPS_REAL) {
-            x = *REAL_AT(inst, var);
+            x = CORE_REAL(core, var);
             real_text(x, value, sizeof value);
             if (x - x != 0.0) {
                 snprintf(text, sizeof text, var->causality == EPS_INPUT ? "input %s = %s is not finite"
@@ -419,8 +421,8 @@ static void problems(Instance *inst, char *buf, size_t n)
                 continue;
             }
         } else {
-            x = (double)*INT_AT(inst, var);
-            snprintf(value, sizeof value, "%d", *INT_AT(inst, var));
+            x = (double)CORE_INT(core, var);
+            snprintf(value, sizeof value, "%d", CORE_INT(core, var));
         }
         if (var->causality != EPS_PARAMETER)
             continue;
@@ -430,7 +432,7 @@ static void problems(Instance *inst, char *buf, size_t n)
             add_problem(buf, n, text);
         }
     }
-    if (buf[0] == '\0' && EPS_CORE_CHECK(&inst->core, text, sizeof text))
+    if (buf[0] == '\0' && EPS_CORE_CHECK(core, text, sizeof text))
         add_problem(buf, n, text);
 }
 
@@ -448,7 +450,7 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c)
         inst->phase = PHASE_FAILED;
         return LOG_ERROR(inst, "start time %s (fmi2SetupExperiment) is not finite", value);
     }
-    problems(inst, found, sizeof found);
+    problems(&inst->core, found, sizeof found);
     if (found[0] != '\0') {
         inst->phase = PHASE_FAILED;
         return LOG_ERROR(inst, "%s: %s", EPS_MODEL_NAME, found);
@@ -917,20 +919,18 @@ static const char *state_problem(const unsigned char *bytes, size_t size)
  * fmi2ExitInitializationMode), and what the model derives from them as it derives it. */
 static void restored_problem(const EpsCore *core, int phase, char *buf, size_t n)
 {
-    Instance probe; /* problems() reads an instance; only its core is used (and set) */
     char value[40];
     int i;
     buf[0] = '\0';
     if (phase == PHASE_INSTANTIATED || phase == PHASE_INITIALIZATION)
         return; /* checked at fmi2ExitInitializationMode */
-    memcpy(&probe.core, core, sizeof *core);
-    problems(&probe, buf, n);
+    problems(core, buf, n);
     for (i = 0; buf[0] == '\0' && i < EPS_N_VARIABLES; i++) {
         const EpsVariable *var = &eps_variables[i];
         double x;
         if (var->type != EPS_REAL || var->causality != EPS_OUTPUT)
             continue;
-        x = *REAL_AT(&probe, var);
+        x = CORE_REAL(core, var);
         if (x - x != 0.0) {
             real_text(x, value, sizeof value);
             snprintf(buf, n, "output %s = %s is not finite", var->name, value);
