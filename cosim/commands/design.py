@@ -100,11 +100,14 @@ def settings_from_args(args):
     except ValueError as error:
         raise UsageError(f"--structure {args.structure!r}: {error}") from None
     kv = None if args.kv is None else _number(args.kv, "--kv", positive=True)
+    import dataclasses
+
     from ..core import CONTROLLER
 
-    problem = None if kv is None else CONTROLLER["kv_gain_1"].range_problem(kv)
-    if problem is not None:  # the gain a controller can have (1e308 gave numpy overflow warnings)
-        raise UsageError(f"--kv {args.kv}: {problem.replace('kv_gain_1 = ', 'K_v = ', 1)}")
+    # The range of the gain a controller can have (1e308 gave numpy overflow warnings), named K_v.
+    problem = None if kv is None else dataclasses.replace(CONTROLLER["kv_gain_1"], name="K_v").range_problem(kv)
+    if problem is not None:
+        raise UsageError(f"--kv {args.kv}: {problem}")
     settings = {
         "kv": kv,
         "structure": structure,
