@@ -264,12 +264,14 @@ def discarded(self):
 
 figure_worker.start = start
 figure_worker.FigureWorker.discard = discarded
+import atexit
+atexit.register(lambda: print("matplotlib here", "matplotlib" in sys.modules, file=sys.stderr, flush=True))
 sys.argv = ["eps-cosim", *sys.argv[1:]]
 entry()
 """
 
 
-def test_the_program_forks_a_runs_figure_process_before_importing_the_command_and_ends_an_unused_one(tmp_path):
+def test_the_program_forks_a_runs_figure_process_before_importing_the_command_leaves_matplotlib_to_it_and_ends_an_unused_one(tmp_path):
     import subprocess
     import time
 
@@ -282,6 +284,8 @@ def test_the_program_forks_a_runs_figure_process_before_importing_the_command_an
     # Forked with numpy, before the command and fmpy were imported here: one process, taken by the run.
     assert line.split()[1:3] == ["True", "False"]
     assert (out / "tau_s.png").is_file()
+    # The figure process imports matplotlib; this one only finds it (importing it too cost 0.1 s).
+    assert "matplotlib here False" in done.stderr.splitlines()
     # A usage error: the run never takes it, and the program ends it.
     done = subprocess.run([sys.executable, "-c", _AHEAD_PROGRAM, "run", "parking", "--cores", "--step", "-1",
                            "--out", str(tmp_path / "p")], capture_output=True, text=True, timeout=120, env=env)
