@@ -422,13 +422,21 @@ def test_a_long_streamed_run_keeps_neither_its_rows_nor_its_trace(tmp_path, monk
 # ----------------------------------------------------------------------------- the CSV text
 
 
-def test_the_c_row_formatter_prints_every_double_as_pythons_percent_17g():
+def test_the_c_row_formatter_prints_every_double_as_pythons_percent_17g_ties_and_near_ties_too():
     formatter = row_formatter()
     if formatter is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
     rng = np.random.default_rng(3)
     bits = rng.integers(0, 2**63, size=20000, dtype=np.int64).view(np.float64)  # every exponent, NaNs too
-    values = np.concatenate([bits, rng.normal(size=20000), -bits[:100], [0.0, -0.0, np.inf, -np.inf, -np.nan]])
+    # Exact ties at the 17th digit (dyadic values with more digits than that), which the fast path
+    # leaves to the C library, and the doubles nearest 18-digit decimals ending in 5 (the fast path's
+    # closest calls), at every exponent.
+    ties = rng.integers(1, 2**53, size=20000).astype(np.float64) * np.exp2(rng.integers(-60, 10, size=20000))
+    near = [float(f"{m}5e{k}") for m, k in zip(rng.integers(10**16, 10**17, size=20000).tolist(),
+                                              rng.integers(-340, 300, size=20000).tolist())]
+    powers = [2.0**k for k in range(-1074, 1024)] + [10.0**k for k in range(-323, 309)] + [5e-324, 1.7976931348623157e308]
+    values = np.concatenate([bits, rng.normal(size=20000), -bits[:100], ties, near, powers,
+                             [0.0, -0.0, np.inf, -np.inf, -np.nan]])
     values = values[: len(values) // 5 * 5]
     block = values.reshape(-1, 5)
     expected = "".join(",".join("%.17g" % x for x in row) + "\n" for row in block.tolist())
@@ -524,9 +532,10 @@ def test_the_c_row_formatter_writes_a_point_in_a_process_whose_locale_writes_a_c
             "fmt = row_formatter()\n"
             "locale.setlocale(locale.LC_ALL, 'de_DE.UTF-8')\n"
             "assert locale.localeconv()['decimal_point'] == ','\n"
-            "values = array('d', [0.5, -1.25e-7, 3.0, float('nan')])\n"
+            "values = array('d', [0.5, -1.25e-7, 3.0, float('nan'), 1125899906842624.25, 2.5e-300])\n"
             "print(fmt(values, 2).decode(), end='')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env={**os.environ, "LOCPATH": locales})
     assert done.returncode == 0, done.stderr
-    assert done.stdout == "%.17g,%.17g\n%.17g,nan\n" % (0.5, -1.25e-7, 3.0)  # Python's text, with points
+    # Python's text, with points: also for a tie at the 17th digit, which the C library prints
+    assert done.stdout == "%.17g,%.17g\n%.17g,nan\n%.17g,%.17g\n" % (0.5, -1.25e-7, 3.0, 1125899906842624.25, 2.5e-300)
