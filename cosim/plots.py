@@ -28,8 +28,28 @@ def plot_run(data, path, title, instance="plant"):
     shape = (instance, "driver.theta_ref" in names, f"{instance}.theta_1" in names)
     figure, axes, lines = _PREPARED.pop(shape, None) or _run_figure(*shape)
     _fill(axes, lines, data, title, instance)
-    figure.savefig(path, dpi=_DPI)
+    _write_png(figure, path)
     return path
+
+
+def _write_png(figure, path):
+    """Draw ``figure`` and write it to ``path`` as an RGB PNG, at zlib's fastest level.
+
+    What ``figure.savefig(path, dpi=_DPI)`` writes, pixel for pixel and with
+    its text chunk and resolution, without the alpha channel (the figure is
+    opaque) and compressed at level 1 instead of 6: 10 ms instead of 18 ms
+    for a run figure, the file about as large (docs/performance.md).
+    """
+    import matplotlib
+    from PIL import Image, PngImagePlugin
+
+    figure.canvas.draw()
+    renderer = figure.canvas.get_renderer()
+    size = int(renderer.width), int(renderer.height)
+    image = Image.frombuffer("RGBA", size, figure.canvas.buffer_rgba(), "raw", "RGBA", 0, 1).convert("RGB")
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
+    image.save(path, format="png", compress_level=1, pnginfo=info, dpi=(figure.dpi, figure.dpi))
 
 
 def prepare_run(instance="plant"):

@@ -81,6 +81,27 @@ def test_a_figure_made_ahead_draws_the_same_png_as_one_made_from_scratch(tmp_pat
     assert (tmp_path / "ahead.png").read_bytes() == (tmp_path / "scratch.png").read_bytes()
 
 
+@pytest.mark.parametrize("instance, data", [("plant", _shaped()), ("system", _shaped("system")),
+                                            ("plant", _shaped(wheel=False, command=False))],
+                         ids=["plant", "system", "torque-only"])
+def test_the_run_png_has_the_pixels_text_and_resolution_savefig_writes_without_its_opaque_alpha(tmp_path, instance,
+                                                                                                  data):
+    from PIL import Image
+
+    import cosim.plots as plots
+
+    plot_run(data, tmp_path / "run.png", "a title", instance)
+    names = data.dtype.names
+    figure, axes, lines = plots._run_figure(instance, "driver.theta_ref" in names, f"{instance}.theta_1" in names)
+    plots._fill(axes, lines, data, "a title", instance)
+    figure.savefig(tmp_path / "savefig.png", dpi=plots._DPI)
+    ours, theirs = Image.open(tmp_path / "run.png"), Image.open(tmp_path / "savefig.png")
+    assert ours.mode == "RGB" and theirs.mode == "RGBA" and ours.info == theirs.info
+    theirs = np.asarray(theirs)
+    assert (theirs[..., 3] == 255).all()
+    np.testing.assert_array_equal(np.asarray(ours), theirs[..., :3])
+
+
 def test_the_figure_process_imports_matplotlib_without_its_property_lists_and_puts_kwdoc_back():
     from helpers import words_printed_by
 
