@@ -93,8 +93,11 @@ def loopback_scheduler(tmp_path):
 
 
 # The command run in a child process, after a preamble (Python code) that sets it up.
+# A command still running after WAIT - 20 s prints every thread's stack on its stderr (which
+# _interrupt_then_resume shows), so that a hang says where it is.
 _CHILD = """
-import sys
+import faulthandler, sys
+faulthandler.dump_traceback_later({hang}, exit=False)
 {preamble}
 from cosim.cli import main
 sys.exit(main(sys.argv[1:]))
@@ -132,18 +135,33 @@ master.Master._take_steps = _slower
 def start_child(preamble, argv, tmp):
     """``eps-cosim ARGV`` in a child process of its own session (group), its TMPDIR ``tmp``."""
     tmp.mkdir(parents=True, exist_ok=True)
-    return subprocess.Popen([sys.executable, "-c", _CHILD.format(preamble=preamble), *argv], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-c", _CHILD.format(preamble=preamble, hang=WAIT - 20), *argv],
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env={**os.environ, "TMPDIR": str(tmp)})
 
 
-def group_is_gone(process):
-    """Whether no process is left in the (finished) child's process group."""
-    try:
-        os.killpg(process.pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
+def group_is_gone(process, grace=0.5):
+    """Whether no process is left in the (finished) child's process group, ``grace`` seconds on.
+
+    A process the command ended as it exited may still be a zombie at that moment, until init
+    (its new parent) reaps it; a process that goes on is still there after the grace.
+    """
+    deadline = time.monotonic() + grace
+    while True:
+        try:
+            os.killpg(process.pid, 0)
+        except ProcessLookupError:
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+
+
+def group_left(process):
+    """The ``ps`` lines of the processes left in the child's process group (for a failure's message)."""
+    listing = subprocess.run(["ps", "-eo", "pid,ppid,pgid,stat,etimes,args"], capture_output=True, text=True)
+    return [line for line in listing.stdout.splitlines()[1:] if line.split()[2:3] == [str(process.pid)]]
 
 
 def _interrupt_then_resume(out, preamble, args, signum=signal.SIGINT):
@@ -163,12 +181,18 @@ def _interrupt_then_resume(out, preamble, args, signum=signal.SIGINT):
             os.killpg(process.pid, signal.SIGINT)  # Ctrl-C in a terminal reaches the whole process group
         else:
             process.send_signal(signum)
-        _, err = process.communicate(timeout=WAIT)
-        gone = group_is_gone(process)
+        try:
+            _, err = process.communicate(timeout=WAIT)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            _, err = process.communicate()
+            raise AssertionError(f"the command did not end within {WAIT} s of the signal; its stderr: {err[-6000:]}")
+        left = [] if group_is_gone(process) else group_left(process)
     finally:
         _stop_group(process)
     interrupted = {"status": process.returncode, "stderr": err, "rows": read_rows(out / "samples.csv"),
-                   "summary": json.loads((out / "summary.json").read_text()), "group_gone": gone,
+                   "summary": json.loads((out / "summary.json").read_text()), "group_gone": not left,
+                   "group_left": left,
                    "tmp_left": sorted(p.name for p in (out.parent / f"{out.name}_tmp").iterdir())}
     return interrupted
 

@@ -10,7 +10,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import _stop_group, group_is_gone, start_child
+from conftest import _stop_group, group_is_gone, group_left, start_child
 from sweep_helpers import COSIM_ARGS, SAMPLES, WAIT, by_sample, cosim_spec, read_rows
 
 from cosim import sweep
@@ -139,7 +139,7 @@ def test_ctrl_c_stops_a_pool_keeps_the_rows_and_leaves_no_process_or_file(interr
     assert 1 <= len(interrupted["rows"]) < SAMPLES
     assert interrupted["summary"]["status"] == "interrupted"
     assert interrupted["summary"]["finished"] == len(interrupted["rows"])
-    assert interrupted["group_gone"], "a worker process outlived the command"
+    assert interrupted["group_gone"], f"a worker process outlived the command: {interrupted['group_left']}"
     assert interrupted["tmp_left"] == []
 
 
@@ -176,7 +176,7 @@ def test_a_worker_that_dies_fails_the_sweep_naming_the_cars_lost(tmp_path, death
                           tmp_path / "tmp")
     try:
         _, err = process.communicate(timeout=WAIT)
-        gone = group_is_gone(process)
+        left = [] if group_is_gone(process) else group_left(process)
     finally:
         _stop_group(process)
     assert process.returncode == 1, err
@@ -191,7 +191,7 @@ def test_a_worker_that_dies_fails_the_sweep_naming_the_cars_lost(tmp_path, death
     rows = read_rows(out / "samples.csv")
     assert lost and all(float(row["plant.J1"]) <= 0.0445 for row in rows)  # no car that died, no half row
     assert not lost & {int(row["sample"]) for row in rows}
-    assert gone, "a worker process outlived the command"
+    assert not left, f"a worker process outlived the command: {left}"
     assert list((tmp_path / "tmp").iterdir()) == []
     assert json.loads((out / "summary.json").read_text())["status"] == "failed"
 
@@ -273,7 +273,7 @@ def test_sigterm_stops_a_pool_as_ctrl_c_does_and_leaves_no_process_or_file(termi
     assert "run the same command again" in interrupted["stderr"] and "Traceback" not in interrupted["stderr"]
     assert 1 <= len(interrupted["rows"]) < SAMPLES
     assert interrupted["summary"]["status"] == "interrupted"
-    assert interrupted["group_gone"], "a worker process outlived the command"
+    assert interrupted["group_gone"], f"a worker process outlived the command: {interrupted['group_left']}"
     assert interrupted["tmp_left"] == []
 
 
