@@ -37,8 +37,8 @@ def _write_png(figure, path):
 
     What ``figure.savefig(path, dpi=_DPI)`` writes, pixel for pixel and with
     its text chunk and resolution, without the alpha channel (the figure is
-    opaque) and compressed at level 1 instead of 6: 10 ms instead of 18 ms
-    for a run figure, the file about as large (docs/performance.md).
+    opaque) and compressed at level 1 instead of 6: about half the time, the
+    file about as large (docs/performance.md).
     """
     import matplotlib
     from PIL import Image, PngImagePlugin

@@ -776,7 +776,7 @@ def _can_plot():
     """Whether matplotlib is installed; without it, say once on stderr that runs write no figure.
 
     Found, not imported: the figure process imports it, beside the run (importing it here too
-    cost a run with its figure 0.1 s before its loop, see docs/performance.md).
+    delayed the loop, see docs/performance.md).
     """
     global _PLOT_WARNED
     from .extras import MissingExtra, installed, require

@@ -883,7 +883,7 @@ static int format_17g(double x, char *out)
 /* format_rows(block, width): the text of recorded rows, as the Python way (master._CsvWriter) makes it.
  *
  * Each double is printed as "%.17g" prints it (17 significant digits, correctly rounded, ties to
- * even: the digits of Python's "%.17g" % x): by format_17g above where it can tell (a tenth of the
+ * even: the digits of Python's "%.17g" % x): by format_17g above where it can tell (in a fraction of the
  * C library's time), else by the C library; a NaN of either sign as "nan" as Python prints it, the
  * decimal point '.' whatever the locale says.  cosim/fmi/fmi_stage.py checks on load that this
  * gives Python's text, and keeps to Python's way where it does not.  The GIL is released while
