@@ -125,7 +125,12 @@ def _main(argv):
     except Exception as error:  # the last line of defence: one line, no traceback
         if os.environ.get("EPS_COSIM_DEBUG"):
             raise
-        print(f"eps-cosim: error: {type(error).__name__}: {error}", file=sys.stderr)
+        if isinstance(error, OSError):  # the file and what the system said of it
+            from .cliargs import os_error_text
+
+            print(f"eps-cosim: error: {os_error_text(error)}", file=sys.stderr)
+        else:
+            print(f"eps-cosim: error: {type(error).__name__}: {error}", file=sys.stderr)
         return 1
 
 

@@ -28,6 +28,45 @@ class UsageError(Exception):
     """A command-line value is malformed or out of range (exit status 2)."""
 
 
+def output_folder(path, option):
+    """Refuse, before any work, an output folder ``path`` (given as ``option``) that cannot be one.
+
+    A file there, or a file where one of the folders above it would be, is a
+    :class:`UsageError`; a folder that does not exist yet is fine (it is made).
+    """
+    from pathlib import Path
+
+    for folder in (Path(path), *Path(path).parents):
+        if folder.exists():
+            if not folder.is_dir():
+                where = "is a file" if folder == Path(path) else f"is inside {folder}, a file"
+                raise UsageError(f"{option} {path}: {where}; give a folder")
+            return
+
+
+def output_file(path, option):
+    """Refuse, before any work, an output file ``path`` (given as ``option``) that is a folder or
+    whose folder cannot be one (:func:`output_folder`)."""
+    from pathlib import Path
+
+    if Path(path).is_dir():
+        raise UsageError(f"{option} {path}: is a folder; give a file name")
+    parent = Path(path).parent
+    for folder in (parent, *parent.parents):
+        if folder.exists():
+            if not folder.is_dir():
+                raise UsageError(f"{option} {path}: is inside {folder}, a file; give a file name")
+            return
+
+
+def os_error_text(error):
+    """An OSError as one line naming the file: ``"PATH: No such file or directory"``."""
+    if error.filename is None:
+        return error.strerror or str(error)
+    names = f"{error.filename} -> {error.filename2}" if error.filename2 is not None else f"{error.filename}"
+    return f"{names}: {error.strerror or error}"
+
+
 def positive_number(text, what, unit=""):
     """``text`` as a finite float > 0, or :class:`UsageError` naming ``what``."""
     try:

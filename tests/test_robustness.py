@@ -1008,6 +1008,31 @@ def test_an_output_path_that_cannot_be_written_is_named_as_given(capsys, tmp_pat
     assert _usage_error(capsys, ["build", "--out", a_file]) == f"eps-cosim: error: --out {a_file}: is a file; give a folder"
 
 
+def test_output_paths_that_cannot_be_what_they_are_for_are_refused_before_any_work(capsys, tmp_path):
+    # They were an OSError's class and errno after the work (reproduce --out FILE, identify
+    # --write-frf DIR after its runs), or a NotADirectoryError.
+    a_file, a_folder = tmp_path / "a_file", tmp_path / "a_folder"
+    a_file.write_text("")
+    a_folder.mkdir()
+    for argv, line in [
+            (["reproduce", "--out", a_file], f"--out {a_file}: is a file; give a folder"),
+            (["analyze", "--controller", "4", "--plot", a_file / "x"], f"--plot {a_file / 'x'}: is inside {a_file}, "
+                                                                        "a file; give a folder"),
+            (["identify", "--synthetic", "--plot", a_file], f"--plot {a_file}: is a file; give a folder"),
+            (["identify", "--synthetic", "--write-frf", a_folder], f"--write-frf {a_folder}: is a folder; give a "
+                                                                   "file name"),
+            (["identify", "--synthetic", "--write-timeseries", a_file / "t.csv"],
+             f"--write-timeseries {a_file / 't.csv'}: is inside {a_file}, a file; give a file name")]:
+        assert _usage_error(capsys, argv) == f"eps-cosim: error: {line}", argv
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "a_folder"] and not list(a_folder.iterdir())
+
+
+def test_an_os_error_the_commands_do_not_foresee_is_one_line_naming_the_file(capsys, tmp_path):
+    long_name = tmp_path / ("a" * 300)
+    assert main(["run", "parking", "--cores", "--stop-time", "0.01", "--quiet", "--out", str(long_name)]) == 1
+    assert capsys.readouterr().err == f"eps-cosim: error: {long_name}: File name too long\n"
+
+
 def test_what_the_fmu_does_not_offer_is_refused_with_a_message_and_the_instance_goes_on(fmus):
     # pythonfmu refused these with fmi2Error and no word, whatever loggingOn said.
     fmu = make(fmus, "plant", logging_on=False)

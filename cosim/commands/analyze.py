@@ -164,9 +164,11 @@ def run(args):
     import sys
 
     from ..analysis import analyze, hinf_tzw_with_delay, plot_bode
-    from ..cliargs import UsageError, cascades_from_args, positive_number
+    from ..cliargs import UsageError, cascades_from_args, output_folder, positive_number
     from ..core import CONTROLLER
 
+    if args.plot:
+        output_folder(args.plot, "--plot")
     cascades = cascades_from_args(args, default=[1, 2, 3, 4])
     kv = parse_kv(args.kv)
     sampled = args.step is not None or args.max_step

@@ -89,6 +89,13 @@ def _options(args):
     from .. import sysid
     from ..core import PLANT
 
+    from ..cliargs import output_file, output_folder
+
+    if args.plot:
+        output_folder(args.plot, "--plot")
+    for option, path in (("--write-frf", args.write_frf), ("--write-timeseries", args.write_timeseries)):
+        if path:
+            output_file(path, option)
     params = parse_params(args.param)
     others = sorted(set(params) - {"plant"})
     if others:

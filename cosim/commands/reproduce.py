@@ -21,12 +21,13 @@ def add_arguments(parser):
 def run(args):
     import dataclasses
 
-    from ..cliargs import UsageError
+    from ..cliargs import UsageError, output_folder
     from ..extras import require
     from ..reproduce import QUICK, ReproductionSettings, print_progress, reproduce
 
     if not 0 <= args.seed < 2**32:  # numpy's seeds
         raise UsageError(f"--seed {args.seed} must be >= 0 and < 2**32")
+    output_folder(args.out, "--out")
     require("matplotlib", "the report's figures")  # before minutes of work, not after
     settings = dataclasses.replace(QUICK if args.quick else ReproductionSettings(), seed=args.seed)
     result = reproduce(args.out, settings, progress=None if args.quiet else print_progress)
