@@ -87,9 +87,8 @@ def _number(text, option, low=None, low_inclusive=False, integer=False, high=Non
 def _options(args):
     """Check every option before anything runs; return the parsed values."""
     from .. import sysid
-    from ..core import PLANT
-
     from ..cliargs import output_file, output_folder
+    from ..core import PLANT
 
     if args.plot:
         output_folder(args.plot, "--plot")
