@@ -1033,6 +1033,30 @@ def test_an_os_error_the_commands_do_not_foresee_is_one_line_naming_the_file(cap
     assert capsys.readouterr().err == f"eps-cosim: error: {long_name}: File name too long\n"
 
 
+def test_sizes_that_could_never_fit_in_memory_are_usage_errors_not_memory_errors(capsys, tmp_path):
+    # Each was "MemoryError: Unable to allocate ... TiB" (exit 1) after the work had begun.
+    out = tmp_path / "s"
+    line = _usage_error(capsys, ["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", str(10**12),
+                                 "--out", out])
+    assert "a Latin hypercube keeps a permutation of all its samples" in line and "at most 10,000,000" in line
+    assert not out.exists()
+    assert _usage_error(capsys, ["design", "--popsize", "1001"]).startswith(
+        "eps-cosim: error: --popsize '1001' must be <= 1000: ")
+    assert _usage_error(capsys, ["design", "--robust", "--spread", "plant.J1=10%", "--samples", str(10**9)]).startswith(
+        "eps-cosim: error: --samples '1000000000' must be <= 100000: ")
+
+
+def test_a_monte_carlo_sweep_of_a_trillion_cars_draws_only_the_ones_it_runs(tmp_path):
+    from cosim.paper import TABLE_IV
+    from cosim.sweep import SweepError, SweepSpec, run_sweep
+
+    with pytest.raises(SweepError, match="at most 10,000,000"):
+        SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=10**7 + 1)
+    spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=10**12, method="mc")
+    result = run_sweep(spec, tmp_path / "s", in_process=True, limit=3, plots=False, progress=False)
+    assert result.status == "partial" and [row["sample"] for row in result.rows] == [0, 1, 2]
+
+
 def test_what_the_fmu_does_not_offer_is_refused_with_a_message_and_the_instance_goes_on(fmus):
     # pythonfmu refused these with fmi2Error and no word, whatever loggingOn said.
     fmu = make(fmus, "plant", logging_on=False)

@@ -40,7 +40,7 @@ def add_arguments(parser):
     parser.add_argument("--maxiter", metavar="N", default=str(DEFAULT_MAXITER),
                         help=f"generations of the global search (default {DEFAULT_MAXITER})")
     parser.add_argument("--popsize", metavar="N", default=str(DEFAULT_POPSIZE),
-                        help=f"population per search dimension (default {DEFAULT_POPSIZE})")
+                        help=f"population per search dimension (default {DEFAULT_POPSIZE}, at most {MAX_POPSIZE})")
     parser.add_argument("--max-step", metavar="H",
                         help="also require the co-simulated parking loop to be stable at communication (or ECU) "
                              "step H, s (see analyze --max-step)")
@@ -52,7 +52,8 @@ def add_arguments(parser):
                         help="with --robust: uniform spread of a plant parameter of the linear model "
                              "(J1, C1, J2, C2, K, omega_m), e.g. plant.J1=10%%; repeatable")
     parser.add_argument("--samples", metavar="N", default=None,
-                        help="with --robust: cars drawn from the spread besides its corners (default 200)")
+                        help="with --robust: cars drawn from the spread besides its corners (default 200, at most "
+                             f"{MAX_ROBUST_SAMPLES})")
     parser.add_argument("--speeds", action="store_true",
                         help="with --robust: also over every speed point of the controller's K_v table")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -78,7 +79,7 @@ def _number(text, option, positive=False, nonnegative=False):
     return value
 
 
-def _integer(text, option, minimum):
+def _integer(text, option, minimum, maximum=None, why=""):
     from ..cliargs import UsageError
 
     try:
@@ -87,7 +88,18 @@ def _integer(text, option, minimum):
         raise UsageError(f"{option} {text!r} is not an integer") from None
     if value < minimum:
         raise UsageError(f"{option} {text!r} must be >= {minimum}")
+    if maximum is not None and value > maximum:
+        raise UsageError(f"{option} {text!r} must be <= {maximum}{why}")
     return value
+
+
+#: The largest --popsize: differential evolution keeps popsize x (the search's dimensions)
+#: candidates, each a controller analysed every generation.
+MAX_POPSIZE = 1000
+
+#: The most cars --robust draws (beside the nominal car and the corners): each is kept and
+#: checked for every candidate; a sweep (``eps-cosim sweep``) checks a design on more.
+MAX_ROBUST_SAMPLES = 100_000
 
 
 def settings_from_args(args):
@@ -118,7 +130,9 @@ def settings_from_args(args):
         "hinf_max": _number(args.hinf_max, "--hinf-max", positive=True),
         "seed": _integer(args.seed, "--seed", 0),
         "maxiter": _integer(args.maxiter, "--maxiter", 1),
-        "popsize": _integer(args.popsize, "--popsize", 1),
+        "popsize": _integer(args.popsize, "--popsize", 1, MAX_POPSIZE,
+                            ": differential evolution analyses popsize controllers per value searched in "
+                            "each generation"),
         "max_step": None if args.max_step is None else _number(args.max_step, "--max-step", positive=True),
         "algorithm": args.algorithm,
     }
@@ -172,7 +186,8 @@ def run_robust(args, settings):
         spreads = [parse_robust_spread(text) for text in args.spread]
     except ValueError as error:
         raise UsageError(str(error)) from None
-    samples = ROBUST_SAMPLES if args.samples is None else _integer(args.samples, "--samples", 0)
+    samples = ROBUST_SAMPLES if args.samples is None else _integer(
+        args.samples, "--samples", 0, MAX_ROBUST_SAMPLES, ": every candidate controller is checked on every car")
     try:
         result = robust_design(spreads, samples=samples, speeds=args.speeds, **settings)
     except ValueError as error:

@@ -23,6 +23,7 @@ HELP = "Monte Carlo / Latin hypercube robustness sweep over plant and tire param
 
 def add_arguments(parser):
     from ..cliargs import add_cascade_arguments
+    from ..sweep.spec import MAX_LHS_SAMPLES
 
     add_cascade_arguments(parser)
     parser.add_argument("--spread", action="append", default=[], metavar="INSTANCE.NAME=PCT%",
@@ -34,7 +35,8 @@ def add_arguments(parser):
     parser.add_argument("--samples", type=int, default=100, metavar="N", help="number of cars (default 100)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     parser.add_argument("--method", choices=("lhs", "mc"), default="lhs",
-                        help="lhs: Latin hypercube (default); mc: independent uniform draws (Monte Carlo)")
+                        help=f"lhs: Latin hypercube (default; at most {MAX_LHS_SAMPLES:,} samples); mc: independent uniform "
+                             "draws (Monte Carlo, any number)")
     parser.add_argument("--cosim", action="store_true",
                         help="also co-simulate parking for every car: vibration index and divergence")
     parser.add_argument("--native", action="store_true",

@@ -32,6 +32,10 @@ LINEAR_PARAMETERS = tuple(LINEAR_PLANT_PARAMETERS)
 #: Sampling methods: independent uniforms, or a Latin hypercube.
 METHODS = ("mc", "lhs")
 
+#: The most samples of a Latin hypercube (``method="lhs"``): its strata's permutations take 4
+#: bytes per sample and parameter (40 MB each at this size), kept while the sweep runs.
+MAX_LHS_SAMPLES = 10**7
+
 #: The co-simulated scenario.
 SCENARIO = "parking"
 
@@ -209,6 +213,10 @@ class SweepSpec:
             raise SweepError(f"samples {samples!r} must be an integer >= 1")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise SweepError(f"seed {seed!r} must be an integer >= 0")
+        if method == "lhs" and samples > MAX_LHS_SAMPLES:
+            raise SweepError(f"samples {samples}: a Latin hypercube keeps a permutation of all its samples per "
+                             f"parameter in memory, so it takes at most {MAX_LHS_SAMPLES:,}; the Monte Carlo "
+                             "method (mc) draws each sample alone and takes any number")
         if stop_time is not None:
             if not cosim:
                 raise SweepError("a stop time applies to the co-simulation: give cosim (--cosim) too")
