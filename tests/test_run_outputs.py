@@ -445,6 +445,24 @@ def test_the_c_row_formatter_prints_every_double_as_pythons_percent_17g_ties_and
         formatter(block, 3)
 
 
+def test_the_c_row_formatters_powers_of_ten_are_their_128_leading_bits_truncated():
+    import re
+    from fractions import Fraction
+
+    from cosim.fmi.fmi_stage import POW10_RANGE, pow10_header
+
+    entries = re.findall(r"\{0x([0-9a-f]{16})u, 0x([0-9a-f]{16})u, (-?\d+)\}, /\* 1e(-?\d+) \*/", pow10_header())
+    first, last = POW10_RANGE
+    assert [int(q) for *_, q in entries] == list(range(first, last + 1))
+    for hi, lo, e2, q in entries:
+        c, e2 = int(hi, 16) << 64 | int(lo, 16), int(e2)
+        assert 2**127 <= c < 2**128
+        scale = Fraction(2) ** e2
+        assert c * scale <= Fraction(10) ** int(q) < (c + 1) * scale, q
+    # every double's 17 digits are within the range: 5e-324 needs 10**340, 1.8e308 10**-292
+    assert (first, last) == (16 - 308, 16 + 324)
+
+
 def test_the_writer_thread_and_the_python_writer_write_the_same_bytes(tmp_path, monkeypatch):
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
