@@ -238,10 +238,9 @@ class _CsvWriter:
         self._thread = self._failure = None
         self._held = []  # chunks not handed over (an interrupted wait for room), written at close
         if self._format is not None:
-            import queue
             import threading
 
-            self._queue = queue.Queue(maxsize=self.pending)
+            self._queue = _hand_over_queue(self.pending)
             self._thread = threading.Thread(target=self._drain, name="eps-cosim-csv", daemon=True)
             self._thread.start()
 
@@ -262,8 +261,18 @@ class _CsvWriter:
         try:
             self._queue.put(block)
         except BaseException:  # Ctrl-C while waiting for room: the chunk is written at close
-            self._held.append(block)
+            if not self._handed(block):  # (a Ctrl-C just after the put must not write it twice)
+                self._held.append(block)
             raise
+
+    def _handed(self, block):
+        """Whether ``block`` went into the queue: it is there, or the thread took it last."""
+        queue = self._queue
+        mutex = getattr(queue, "mutex", None)
+        if mutex is None:
+            return False
+        with mutex:
+            return queue.last_taken is block or any(item is block for item in queue.queue)
 
     def _drain(self):
         """The thread: format and write the chunks handed over, until None; keep the first failure."""
@@ -318,6 +327,25 @@ class _CsvWriter:
                     raise self._failure
         finally:
             self.file.close()
+
+
+_HAND_OVER = []
+
+
+def _hand_over_queue(maxsize):
+    """A ``queue.Queue`` that keeps the last item taken from it (``last_taken``, under its mutex)."""
+    if not _HAND_OVER:
+        import queue
+
+        class HandOver(queue.Queue):
+            last_taken = None
+
+            def _get(self):
+                self.last_taken = super()._get()
+                return self.last_taken
+
+        _HAND_OVER.append(HandOver)
+    return _HAND_OVER[0](maxsize=maxsize)
 
 
 def _uninterrupted(call):
@@ -824,15 +852,17 @@ class Master:
         end = functools.partial(step_end, start_time, stop_time, step, n_steps)
         # Ctrl-C and SIGTERM set a flag that the loop reads between blocks of
         # steps: a KeyboardInterrupt raised inside an FMU's Python code would
-        # make pythonfmu report fmi2Fatal.
-        interrupted, holding = [], []
+        # make pythonfmu report fmi2Fatal.  A second one stops a block of steps
+        # at once (a step that hangs), and is only noted anywhere else: the
+        # rows handed to the file between blocks must not be cut.
+        interrupted, holding = [], [True]
         previous_handlers = _catch_signals(interrupted, holding)
         try:
             taken = 0
             try:
                 status, reason, diverged_at, taken = self._take_steps(
                     advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder, tracer,
-                    progress, failed_at, interrupted)
+                    progress, failed_at, interrupted, holding)
             finally:
                 holding.append(True)  # the steps are over: a Ctrl-C now must not cut the writing of their rows
                 for instance in self.order:
@@ -869,11 +899,13 @@ class Master:
                          csv_path=recorder.path, preview=recorder.preview, _data=recorder.data)
 
     def _take_steps(self, advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder,
-                    tracer, progress, failed_at, interrupted):
+                    tracer, progress, failed_at, interrupted, holding=None):
         """Run the compiled steps in blocks to the end or the first event; ``(status, reason, diverged_at, taken)``.
 
         Between blocks: Ctrl-C/SIGTERM (``interrupted``), and every 2000 steps the
-        recorder's and the tracer's flush and the progress callback.
+        recorder's and the tracer's flush and the progress callback.  ``holding``
+        (the signal handler's, see :func:`_catch_signals`) is empty while a block
+        of steps is taken, and only then does a second signal raise at once.
         """
         status, reason, diverged_at = "completed", None, None
         taken = 0
@@ -882,7 +914,13 @@ class Master:
         try:
             while taken < n_steps:
                 last = min(n_steps, taken + block)
-                event = advance(taken, last)
+                if holding is not None:
+                    holding.clear()
+                try:
+                    event = advance(taken, last)
+                finally:
+                    if holding is not None:
+                        holding.append(True)
                 if event is not None:
                     i, watch = event
                     taken = i + 1
@@ -1132,9 +1170,11 @@ def _catch_signals(flag, holding=()):
 
     Only signals left to Python's defaults are taken (Ctrl-C raising
     KeyboardInterrupt, SIGTERM ending the process): somebody else's handler
-    is left alone.  A second signal raises KeyboardInterrupt at once, unless
-    ``holding`` is not empty (the steps are over and their rows being written:
-    two quick Ctrl-Cs lost them all).
+    is left alone.  A second signal raises KeyboardInterrupt at once while
+    ``holding`` is empty (the master empties it while it takes a block of
+    steps, so that a step that hangs can be stopped), and is only noted while
+    it is not (rows being handed to the file between blocks, or after the
+    steps: two quick Ctrl-Cs cut a block of rows, or lost them all).
     """
     import signal
     import threading

@@ -858,19 +858,24 @@ def write_outputs(result, title, plot=True, figures=None):
             _drop(files, "plot")
     else:
         files.pop("plot", None)
-    try:
-        files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
-    except OSError as error:
-        result.output_error = f"cannot write {_final(files, 'summary')}: {error.strerror or error}"
+    from .master import signals_deferred
+
+    # A Ctrl-C (or SIGTERM) from here on waits until the files are in place: one in the summary's
+    # writing or in the moves lost them all.
+    with signals_deferred() as late:
         try:
-            files["summary"].unlink()
-        except OSError:
-            pass
-    if hasattr(files, "commit"):
-        files.commit()
-        if run.csv_path is not None:
-            run.csv_path = files["result"]  # where the rows are now, for run.data
-    if interrupted:
+            files["summary"].write_text(json.dumps(result.summary(), indent=2) + "\n")
+        except OSError as error:
+            result.output_error = f"cannot write {_final(files, 'summary')}: {error.strerror or error}"
+            try:
+                files["summary"].unlink()
+            except OSError:
+                pass
+        if hasattr(files, "commit"):
+            files.commit()
+            if run.csv_path is not None:
+                run.csv_path = files["result"]  # where the rows are now, for run.data
+    if interrupted or late:
         raise KeyboardInterrupt
 
 

@@ -214,6 +214,58 @@ def test_two_quick_ctrl_cs_keep_the_results(tmp_path, gap):
     assert not list(out.glob(".partial-*"))
 
 
+def _two_ctrl_cs():
+    """Ctrl-C twice, each taken by the handler (two signals before it runs would count as one)."""
+    os.kill(os.getpid(), signal.SIGINT)
+    taken = [0]  # a bytecode or two: the handler of the first runs here
+    taken[0] += 1
+    os.kill(os.getpid(), signal.SIGINT)
+    taken[0] += 1
+
+
+def test_two_ctrl_cs_as_rows_are_handed_to_the_file_cut_no_block(tmp_path, monkeypatch, capsys):
+    # The second Ctrl-C raised in the hand-over of a block of rows between steps: the block
+    # (2000 rows) was lost from the file, or written twice, while the summary counted the steps.
+    from cosim.master import _CsvWriter
+
+    if row_formatter() is None:
+        pytest.skip("no C helper here (no compiler): the Python writer takes no hand-over")
+    append, calls = _CsvWriter.append, []
+
+    def interrupted(self, block):
+        calls.append(len(block))
+        if len(calls) == 1:
+            _two_ctrl_cs()
+        return append(self, block)
+
+    monkeypatch.setattr(_CsvWriter, "append", interrupted)
+    out = tmp_path / "o"
+    assert main(["run", "parking", "--cores", "--stop-time", "2", "--no-plot", "--quiet", "--out", str(out)]) == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and 2000 <= summary["steps"] < 20000
+    assert len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
+    assert "interrupted" in capsys.readouterr().out.lower()
+
+
+def test_two_ctrl_cs_as_the_files_are_moved_into_place_lose_none_of_them(tmp_path, monkeypatch, capsys):
+    # The second Ctrl-C came as the summary was written or the files moved: all of them were lost.
+    from cosim.scenarios import OutputFiles
+
+    commit = OutputFiles.commit
+
+    def interrupted(self):
+        _two_ctrl_cs()
+        return commit(self)
+
+    monkeypatch.setattr(OutputFiles, "commit", interrupted)
+    out = tmp_path / "o"
+    assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
+    capsys.readouterr()
+
+
 def test_a_killed_run_leaves_the_earlier_results_and_the_next_run_clears_its_leftovers(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(cores_run(out)) == 0
@@ -510,6 +562,33 @@ def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
     data = read_csv(str(tmp_path / "r.csv"))
     np.testing.assert_array_equal(data["time"], np.concatenate(blocks)[:, 0])
     np.testing.assert_array_equal(data["x"], np.concatenate(blocks)[:, 1])
+
+
+def test_a_ctrl_c_just_after_a_block_is_handed_to_the_writer_thread_writes_it_once(tmp_path):
+    from cosim.master import _CsvWriter
+
+    if row_formatter() is None:
+        pytest.skip("no C helper here (no compiler): the Python writer is the only one")
+    writer = _CsvWriter(tmp_path / "r.csv", ["time", "x"])
+    blocks = [np.column_stack([np.arange(k * 10, k * 10 + 10) * 0.5, np.full(10, float(k))]) for k in range(6)]
+    put, calls = writer._queue.put, []
+
+    def put_then_interrupted(item):
+        calls.append(item)
+        put(item)
+        if len(calls) == 3:  # in the block's hand-over, after it went in
+            raise KeyboardInterrupt
+
+    writer._queue.put = put_then_interrupted
+    for k, block in enumerate(blocks):
+        if k == 2:
+            with pytest.raises(KeyboardInterrupt):
+                writer.append(block)
+        else:
+            writer.append(block)
+    writer.close()
+    data = read_csv(str(tmp_path / "r.csv"))
+    np.testing.assert_array_equal(data["x"], np.concatenate(blocks)[:, 1])  # each row once, in order
 
 
 def test_a_ctrl_c_while_the_writer_finishes_still_writes_every_row_then_goes_on(tmp_path, monkeypatch):

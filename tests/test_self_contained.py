@@ -185,7 +185,8 @@ def test_the_host_has_neither_the_project_nor_pythonfmu(bare_report):
     installed = set(bare_report["distributions"])
     assert installed == {"fmpy", "numpy", *_FMPY_RUNTIME}
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    assert not any(entry and os.path.abspath(entry).startswith(here) for entry in bare_report["sys_path"])
+    # inside the checkout (a folder beside it whose name begins with the checkout's is not)
+    assert not any(entry and Path(os.path.abspath(entry)).is_relative_to(here) for entry in bare_report["sys_path"])
 
 
 def test_the_fmus_did_not_import_a_cosim(bare_report):
