@@ -528,6 +528,18 @@ def test_the_writer_thread_and_the_python_writer_write_the_same_bytes(tmp_path, 
     assert files["1"] == files["0"] and files["1"].count(b"\n") == 5002
 
 
+def _hand_over_interrupted_at_the_third(writer, blocks):
+    """Append ``blocks`` to ``writer`` (whose third hand-over ends in Ctrl-C), close it: the rows read back."""
+    for k, block in enumerate(blocks):
+        if k == 2:
+            with pytest.raises(KeyboardInterrupt):
+                writer.append(block)
+        else:
+            writer.append(block)
+    writer.close()
+    return read_csv(str(writer.path))
+
+
 def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
     from cosim.master import _CsvWriter
 
@@ -552,14 +564,7 @@ def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
             return self.queue.get()
 
     writer._queue = Interrupted(writer._queue)
-    for k, block in enumerate(blocks):
-        if k == 2:
-            with pytest.raises(KeyboardInterrupt):
-                writer.append(block)
-        else:
-            writer.append(block)
-    writer.close()
-    data = read_csv(str(tmp_path / "r.csv"))
+    data = _hand_over_interrupted_at_the_third(writer, blocks)
     np.testing.assert_array_equal(data["time"], np.concatenate(blocks)[:, 0])
     np.testing.assert_array_equal(data["x"], np.concatenate(blocks)[:, 1])
 
@@ -580,14 +585,7 @@ def test_a_ctrl_c_just_after_a_block_is_handed_to_the_writer_thread_writes_it_on
             raise KeyboardInterrupt
 
     writer._queue.put = put_then_interrupted
-    for k, block in enumerate(blocks):
-        if k == 2:
-            with pytest.raises(KeyboardInterrupt):
-                writer.append(block)
-        else:
-            writer.append(block)
-    writer.close()
-    data = read_csv(str(tmp_path / "r.csv"))
+    data = _hand_over_interrupted_at_the_third(writer, blocks)
     np.testing.assert_array_equal(data["x"], np.concatenate(blocks)[:, 1])  # each row once, in order
 
 
