@@ -776,12 +776,13 @@ def _can_plot():
     """Whether matplotlib is installed; without it, say once on stderr that runs write no figure.
 
     Found, not imported: the figure process imports it, beside the run (importing it here too
-    delayed the loop, see docs/performance.md).
+    delayed the loop, see docs/performance.md); once found, it is not looked for again.
     """
-    global _PLOT_WARNED
+    global _PLOT_WARNED, _PLOT_FOUND
     from .extras import MissingExtra, installed, require
 
-    if installed("matplotlib"):
+    if _PLOT_FOUND or installed("matplotlib"):
+        _PLOT_FOUND = True
         return True
     try:
         require("matplotlib", "figures")
@@ -796,6 +797,7 @@ def _can_plot():
 
 
 _PLOT_WARNED = False
+_PLOT_FOUND = False
 
 
 def lock_folder(out):
