@@ -1054,7 +1054,9 @@ class Master:
         ``(i, None)`` when step ``i`` left a signal non-finite, or ``(i, k)``
         when it took ``watched[k]`` over its limit.  After each step the
         values of ``traced_slots`` are appended to ``traced``.  When a step raises, the
-        exception goes on, and ``failed_at[0]`` is the step's index.
+        exception goes on, ``failed_at[0]`` is the step's index and ``rows`` and
+        ``traced`` hold what the steps before it appended (an exception after a
+        step's trace or row went in, a second Ctrl-C there, takes them out again).
 
         Returns
         -------
@@ -1119,15 +1121,27 @@ class Master:
         else:
             row = [f"rows_extend((t + h, {''.join(f'values[{slot}], ' for slot in record_slots)}))"]
         loop += row if every == 1 else [f"if (i + 1) % {every} == 0 or i == {final}:"] + ["    " + line for line in row]
+        loop.append("done = i + 1")
+        width = 1 + (len(values) if record_slots is None else len(record_slots))
+
+        def cut(first, done, rows_before, traced_before):
+            # What the steps first .. done - 1 appended, and no more.
+            del traced[traced_before + (done - first) * len(traced_slots):]
+            recorded = sum(1 for k in range(first, done) if (k + 1) % every == 0 or k == final)
+            del rows[rows_before + recorded * width:]
+
+        namespace.update(cut=cut, rows_length=rows.__len__, traced_length=traced.__len__)
         parameters = ", ".join(f"{name}={name}" for name in namespace)
         source = "\n".join(
             [f"def advance(first, last, *, {parameters}):",
-             "    i = first",
+             "    i = done = first",
+             "    rows_before, traced_before = rows_length(), traced_length()",
              "    try:",
              "        for i in range(first, last):"]
             + ["            " + line for line in loop]
             + ["    except BaseException:",
-               "        failed_at[0] = i",
+               "        failed_at[0] = done",
+               "        cut(first, done, rows_before, traced_before)",
                "        raise",
                "    return None", ""])
         scope = dict(namespace)

@@ -106,6 +106,36 @@ def test_a_core_that_raises_fails_the_run_at_the_same_step_with_the_rows_before_
     assert result.steps == 123 and len(result.data) == 124  # the initial row and the 123 steps before
 
 
+@pytest.mark.parametrize("record, interval", [(None, None), (["plant.tau_s"], 5e-4)], ids=["every-step", "some"])
+def test_an_interruption_after_a_steps_row_went_in_leaves_the_rows_and_traces_of_the_steps_before(
+        monkeypatch, record, interval):
+    # In the Python loop a second Ctrl-C could land after a step appended its trace or its row: the
+    # run counted the steps before it but kept that step's row too (one row more than the steps).
+    import cosim.master
+
+    class Rows(array):
+        rows = 0
+
+        def extend(self, values):
+            super().extend(values)
+            Rows.rows += 1
+            if Rows.rows == 25:  # just after the 24th step's row went in (the first is the initial row)
+                raise KeyboardInterrupt
+
+    init = cosim.master.Recorder.__init__
+
+    def with_rows(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.rows = Rows("d")
+
+    monkeypatch.setattr(cosim.master.Recorder, "__init__", with_rows)
+    result = _run(monkeypatch, "python", fmus=(), stop_time=0.05, record=record, output_interval=interval)
+    every = 1 if interval is None else 5
+    assert result.status == "interrupted"
+    assert result.steps == 24 * every - 1 and len(result.data) == 24  # the initial row and the steps before
+    assert all(len(values) == result.steps + 1 for _, values in result.traces.values())
+
+
 def test_the_c_loop_takes_no_jacobi_run(monkeypatch, fmu_paths):
     monkeypatch.setenv("EPS_COSIM_C_LOOP", "1")
     preset = SCENARIOS["parking"]
