@@ -874,8 +874,11 @@ class Master:
                         pass
                 recorder.close()
                 tracer.flush(upto=taken + 1)
-            return self._run_result(status, reason, diverged_at, taken, recorder, tracer, progress, end,
-                                    start_time, stop_time, step, n_steps, wall_start)
+            result = self._run_result(status, reason, diverged_at, taken, recorder, tracer, progress, end,
+                                      start_time, stop_time, step, n_steps, wall_start)
+            if interrupted and result.status != "interrupted":  # it came after the last steps
+                _pass_on(interrupted, previous_handlers)
+            return result
         finally:
             _restore_signals(previous_handlers)  # a signal held until now is the caller's no more
 
@@ -1179,16 +1182,19 @@ class Master:
                               + ", ".join(self.order))
 
 
-def _catch_signals(flag, holding=()):
+def _catch_signals(flag, holding=(), at_once=False):
     """Make SIGINT and SIGTERM append to ``flag`` instead of stopping the process; return what to restore.
 
-    Only signals left to Python's defaults are taken (Ctrl-C raising
-    KeyboardInterrupt, SIGTERM ending the process): somebody else's handler
-    is left alone.  A second signal raises KeyboardInterrupt at once while
-    ``holding`` is empty (the master empties it while it takes a block of
-    steps, so that a step that hangs can be stopped), and is only noted while
-    it is not (rows being handed to the file between blocks, or after the
-    steps: two quick Ctrl-Cs cut a block of rows, or lost them all).
+    Only signals left to Python's defaults (Ctrl-C raising KeyboardInterrupt,
+    SIGTERM ending the process) or to another handler of this function are
+    taken: somebody else's handler is left alone.  A second signal raises
+    KeyboardInterrupt at once while ``holding`` is empty (the master empties
+    it while it takes a block of steps, so that a step that hangs can be
+    stopped), and is only noted while it is not (rows being handed to the
+    file between blocks, or after the steps: two quick Ctrl-Cs cut a block of
+    rows, or lost them all); with ``at_once`` every signal raises.  Signals
+    the handler taken over had noted move to ``flag``: a Ctrl-C held before
+    the steps stops them at once.
     """
     import signal
     import threading
@@ -1198,16 +1204,22 @@ def _catch_signals(flag, holding=()):
 
     def handler(signum, frame):
         flag.append(signum)
-        if len(flag) > 1 and not holding:  # a second Ctrl-C: stop now
+        if at_once or (len(flag) > 1 and not holding):  # a second Ctrl-C: stop now
             raise KeyboardInterrupt
 
-    previous = {}
+    handler.eps_cosim_noted = flag
+    previous, inherited = {}, []
     for number, defaults in ((signal.SIGINT, (signal.default_int_handler,)),
                              (signal.SIGTERM, (signal.SIG_DFL, signal.default_int_handler))):
         current = signal.getsignal(number)
-        if current in defaults:
+        noted = getattr(current, "eps_cosim_noted", None)
+        if current in defaults or noted is not None:
             previous[number] = current
             signal.signal(number, handler)
+            if noted and not any(noted is other for other in inherited):  # taken over: acted on here
+                inherited.append(noted)
+                flag.extend(noted)
+                del noted[:]
     return previous
 
 
@@ -1216,7 +1228,9 @@ class signals_deferred:
 
     For work that must not be cut, e.g. a run's results put together after its steps (two quick
     Ctrl-Cs lost them all). ``with signals_deferred() as noted:``; ``noted`` is not empty when one
-    came, for the caller to act on once the work is done.
+    came, for the caller to act on once the work is done.  A master's run inside the block takes
+    the signals over for its steps (a Ctrl-C noted before them stops them at once), and
+    :class:`signals_raising` for what may be cut.
     """
 
     def __enter__(self):
@@ -1227,6 +1241,34 @@ class signals_deferred:
     def __exit__(self, *exc):
         _restore_signals(self.previous)
         return False
+
+
+class signals_raising:
+    """Within the block, SIGINT and SIGTERM raise KeyboardInterrupt at once, also inside a
+    :class:`signals_deferred` block; one the deferral had noted already raises as the block begins.
+
+    For optional work inside a deferral that a Ctrl-C may cut, e.g. a run's figure.
+    """
+
+    def __enter__(self):
+        self.noted = []
+        self.previous = _catch_signals(self.noted, at_once=True)
+        if self.noted:  # noted before: the user has asked to stop
+            _restore_signals(self.previous)
+            raise KeyboardInterrupt
+        return self
+
+    def __exit__(self, *exc):
+        _restore_signals(self.previous)
+        return False
+
+
+def _pass_on(noted, previous):
+    """Signals ``noted`` that did not stop the steps, for the caller's deferral (if the handler
+    being put back is one) to act on."""
+    outer = next((getattr(handler, "eps_cosim_noted", None) for handler in previous.values()), None)
+    if outer is not None and outer is not noted:
+        outer.extend(noted)
 
 
 def _restore_signals(previous):

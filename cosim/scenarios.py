@@ -503,7 +503,7 @@ def controller_title(sections, label="custom"):
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
                  algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
                  output_interval=None, quiet=True, progress=None, system=False, output_format="csv", plot=True,
-                 finish=True, keep=None, native=False):
+                 finish=True, keep=None, native=False, report=None, figures=None):
     """Run a named scenario of the EPS loop.
 
     Parameters
@@ -552,10 +552,19 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         it when asked for (see :meth:`cosim.master.Master.run`).
     native : bool
         The FMUs are the native (C source-code) ones built from this checkout.
+    report : callable, optional
+        ``report(result)``, called once the result is put together and
+        before the outputs are written (the command line prints the summary
+        there), with Ctrl-C held as for the rest of that work.
+    figures : cosim.figure_worker.FigureWorker, optional
+        The process that draws the plot (see :func:`write_outputs`).
 
     Returns
     -------
     ScenarioResult
+        With ``finish``, a Ctrl-C or SIGTERM held while the results were put
+        together and written raises KeyboardInterrupt once they are in place;
+        without it, ``interrupted_after`` says that one came.
     """
     if isinstance(name, Scenario):  # e.g. from a scenario file (cosim.scenario_file)
         scenario, name = name, name.name
@@ -595,22 +604,24 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     if not plot or not _can_plot():  # without matplotlib: no figure, said once
         files.pop("plot", None)
     torque = f"{wiring.torque}.tau_s"
-    try:
-        stream = VibrationIndexStream(0.0, stop_time, step, n_steps)
-        run = master.run(stop_time, step, record=_record(wiring, scenario.record), output_interval=output_interval,
-                         limits={torque: DIVERGENCE_LIMIT}, csv_path=files.get("result"),
-                         progress=progress, trace_to={torque: stream}, output_format=output_format,
-                         keep=keep)
-    except BaseException:
-        if hasattr(files, "discard"):
-            files.discard()
-        raise
-    finally:
-        if own_progress and hasattr(progress, "close"):
-            progress.close()  # its line ends, also when the run is interrupted
     from .master import signals_deferred
 
-    with signals_deferred() as late:  # a Ctrl-C now is kept for after the results are put together
+    # From here until the files are in place a Ctrl-C (or SIGTERM) waits, but for the steps, which
+    # the master's run takes it over for, and the figure: one in between lost the results.
+    with signals_deferred() as late:
+        try:
+            stream = VibrationIndexStream(0.0, stop_time, step, n_steps)
+            run = master.run(stop_time, step, record=_record(wiring, scenario.record),
+                             output_interval=output_interval, limits={torque: DIVERGENCE_LIMIT},
+                             csv_path=files.get("result"), progress=progress, trace_to={torque: stream},
+                             output_format=output_format, keep=keep)
+        except BaseException:
+            if hasattr(files, "discard"):
+                files.discard()
+            raise
+        finally:
+            if own_progress and hasattr(progress, "close"):
+                progress.close()  # its line ends, also when the run is interrupted
         index, max_abs, note = tau_s_metrics(run, stop_time, stream=stream)
         result = ScenarioResult(scenario=name, controller=label,
                                 sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
@@ -618,11 +629,17 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
                                 tau_s_vib=_tau_s_vib(run) if system else None, components=wiring.order,
                                 warnings=warnings,
                                 vib_start=float(parameters["system"]["vib_start"]) if system else None)
+        if report is not None:
+            report(result)
+        if finish:
+            try:
+                write_outputs(result, f"{name}, {controller_title(result.sections, label)}", plot=plot,
+                              figures=figures)
+            except KeyboardInterrupt:  # while the figure was drawn: the other results are in place
+                late.append("figure")
     result.interrupted_after = bool(late)
-    if finish:
-        write_outputs(result, f"{name}, {controller_title(result.sections, label)}")
-        if late:
-            raise KeyboardInterrupt  # the results are in place
+    if finish and late:
+        raise KeyboardInterrupt  # the results are in place
     return result
 
 
@@ -847,11 +864,14 @@ def write_outputs(result, title, plot=True, figures=None):
             state = f" - diverged at {run.diverged_at:.3f} s"
         else:
             state = f" - {run.status}"
+        from .master import signals_raising
+
         try:
-            if figures is not None:
-                figures.draw("cosim.plots", "plot_run", run.preview, files["plot"], title + state, instance)
-            else:
-                plot_run(run.preview, files["plot"], title + state, instance)
+            with signals_raising():  # a Ctrl-C may cut the figure (inside a caller's deferral too)
+                if figures is not None:
+                    figures.draw("cosim.plots", "plot_run", run.preview, files["plot"], title + state, instance)
+                else:
+                    plot_run(run.preview, files["plot"], title + state, instance)
         except OSError as error:
             result.output_error = f"cannot write {_final(files, 'plot')}: {error.strerror or error}"
             files.pop("plot", None)

@@ -266,6 +266,85 @@ def test_two_ctrl_cs_as_the_files_are_moved_into_place_lose_none_of_them(tmp_pat
     capsys.readouterr()
 
 
+def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path, monkeypatch, capsys):
+    # Between the master's run putting the previous handler back and the deferral of the results,
+    # Python's own handler raised: run_scenario threw every file away.
+    restore, calls = cosim.master._restore_signals, []
+
+    def restored_then_interrupted(previous):
+        restore(previous)
+        calls.append(previous)
+        if len(calls) == 1:  # the master's run, at its end
+            _two_ctrl_cs()
+
+    monkeypatch.setattr(cosim.master, "_restore_signals", restored_then_interrupted)
+    out = tmp_path / "o"
+    assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
+    assert "vibration index" in capsys.readouterr().out  # the summary was printed too
+
+
+def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file_and_skip_the_figure(tmp_path, monkeypatch, capsys):
+    # The summary was printed, then a Ctrl-C before the files were moved lost them all.
+    import cosim.commands.run as command
+
+    printed = command.print_summary
+
+    def print_then_interrupted(text):
+        done = printed(text)
+        _two_ctrl_cs()
+        return done
+
+    monkeypatch.setattr(command, "print_summary", print_then_interrupted)
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
+    out = tmp_path / "o"
+    assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 130
+    # the user asked to stop: no figure, the rest in place
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert json.loads((out / "summary.json").read_text())["plot"] is None
+    capsys.readouterr()
+
+
+def test_a_ctrl_c_as_the_run_starts_stops_it_at_once_with_what_it_has(tmp_path, monkeypatch, capsys):
+    # It raised inside the master's set-up: every file was thrown away. Now it is held, and the
+    # steps stop at their first check.
+    from cosim.master import Master
+
+    initialize = Master._initialize
+
+    def interrupted(self, *args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)
+        return initialize(self, *args, **kwargs)
+
+    monkeypatch.setattr(Master, "_initialize", interrupted)
+    out = tmp_path / "o"
+    assert main(["run", "parking", "--cores", "--stop-time", "4", "--no-plot", "--quiet", "--out", str(out)]) == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and 0 < summary["steps"] <= 100
+    assert len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
+    assert "INTERRUPTED" in capsys.readouterr().out
+
+
+def test_a_ctrl_c_after_the_last_steps_is_not_lost(tmp_path, monkeypatch, capsys):
+    # The master noted it as the last rows were written, after its last check: nobody heard it.
+    from cosim.master import Recorder
+
+    close = Recorder.close
+
+    def interrupted(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        return close(self)
+
+    monkeypatch.setattr(Recorder, "close", interrupted)
+    out = tmp_path / "o"
+    assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    capsys.readouterr()
+
+
 def test_a_killed_run_leaves_the_earlier_results_and_the_next_run_clears_its_leftovers(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(cores_run(out)) == 0

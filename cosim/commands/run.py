@@ -106,7 +106,7 @@ def _run(args):
 
 def _checked_run(args, figures):
     from ..master import MAX_STEPS, ConfigurationError, check_format
-    from ..scenarios import SCENARIOS, controller_title, run_scenario, write_outputs
+    from ..scenarios import SCENARIOS, run_scenario
 
     if args.controller is not None and args.section:
         raise UsageError("give --controller or --section, not both")
@@ -191,35 +191,41 @@ def _checked_run(args, figures):
         if output_interval is not None and output_interval > stop_time:
             raise UsageError(f"--output-interval {output_interval!r} is longer than the run "
                              f"({stop_time:g} s)")
+    reported = {}
+
+    def report(result):
+        # The summary first (with Ctrl-C held); then the plot, and the files moved into place, whether or
+        # not the summary could be printed (a reader that went away, a full disk): the results are not
+        # lost for that.
+        summary = result.summary()
+        for warning in summary.get("warnings") or ():
+            print(f"eps-cosim: warning: {warning}", file=sys.stderr)
+        reported.update(result=result, summary=summary,
+                        printed=print_summary(json.dumps(summary) if args.json else _text(summary)))
+
+    late = False
     try:
         if args.ssp is not None:
             from ..ssp import run_ssp
 
             result = run_ssp(args.ssp, algorithm=algorithm, params=params, stop_time=args.stop_time,
                              step=args.step, out_dir=args.out, output_interval=args.output_interval,
-                             quiet=args.quiet)
-            finish = None
+                             quiet=args.quiet, report=report)
         else:
+            # A Ctrl-C while the figure is drawn ends the command (130), the other results in place.
             result = run_scenario(scenario, sections=sections, controller=args.controller, params=params,
                                   stop_time=args.stop_time, step=args.step, algorithm=algorithm, fmus=fmus,
                                   fmu_paths=fmu_paths or None, out_dir=args.out,
                                   output_interval=output_interval, quiet=args.quiet, system=args.system,
-                                  native=args.native, output_format=args.format, plot=not args.no_plot, finish=False)
-            finish = result
+                                  native=args.native, output_format=args.format, plot=not args.no_plot,
+                                  report=report, figures=figures)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None
-    from ..master import signals_deferred
-
-    with signals_deferred() as late:  # a Ctrl-C now waits until the results are in place
-        summary = result.summary()
-        for warning in summary.get("warnings") or ():
-            print(f"eps-cosim: warning: {warning}", file=sys.stderr)
-        # The summary first; then the plot, and the files moved into place, whether or not the summary
-        # could be printed (a reader that went away, a full disk): the results are not lost for that.
-        printed = print_summary(json.dumps(summary) if args.json else _text(summary))
-    if finish is not None:  # a Ctrl-C while the figure is drawn ends the command (130), the other results in place
-        write_outputs(finish, f"{finish.scenario}, {controller_title(finish.sections, finish.controller)}",
-                      plot=not args.no_plot, figures=figures)
+    except KeyboardInterrupt:
+        if "result" not in reported:
+            raise  # before the steps were over (or during them, in a step that hung)
+        result, late = reported["result"], True  # the results are in place: say what they are first
+    summary, printed = reported["summary"], reported["printed"]
     status = 0
     if result.run.status == "interrupted":
         status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
@@ -233,8 +239,8 @@ def _checked_run(args, figures):
         status = 1
     if summary_lost(printed, summary.get("result_file") or summary["result_csv"]):
         status = 1
-    if result.run.status != "interrupted" and (late or getattr(result, "interrupted_after", False)):
-        raise KeyboardInterrupt  # once the run was over, after what went wrong is said: interrupted (130)
+    if late:  # a Ctrl-C once the steps were over: interrupted (130), after what went wrong is said
+        raise KeyboardInterrupt
     return status
 
 

@@ -142,7 +142,7 @@ def _step_warnings(system, wiring, params, step, algorithm):
 
 
 def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=None, out_dir=None,
-            output_interval=None, quiet=True, progress=None):
+            output_interval=None, quiet=True, progress=None, report=None):
     """Run an SSP with our master, every component as an FMU, and compute the metrics.
 
     Parameters
@@ -154,8 +154,10 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         ``{instance: {name: value}}`` overriding the SSP's bindings.
     stop_time, step : float, optional
         Override the DefaultExperiment's stop time and OSP step.
-    out_dir, output_interval, quiet, progress
-        As for :func:`cosim.scenarios.run_scenario`.
+    out_dir, output_interval, quiet, progress, report
+        As for :func:`cosim.scenarios.run_scenario` (a Ctrl-C held while the
+        results are put together and written raises KeyboardInterrupt once
+        they are in place).
 
     Returns
     -------
@@ -171,6 +173,9 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         For a malformed SSP, missing FMU, unknown connector, bad binding, or
         no stop time or step (in the file or given).
     """
+    from contextlib import ExitStack
+
+    from ..master import signals_deferred
     from ..paper import TABLE_IV
     from ..scenarios import (
         DEFAULT_RECORD,
@@ -188,6 +193,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
 
     own_progress = progress is None and not quiet
     system = path if isinstance(path, SspSystem) else read_ssp(path)
+    held = ExitStack()  # from the steps until the files are in place, Ctrl-C waits (see run_scenario)
     try:
         stop_time = system.stop_time if stop_time is None else float(stop_time)
         step = system.step if step is None else float(step)
@@ -221,17 +227,29 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         master = build_ssp_master(system, algorithm=algorithm, params=params)
         files = prepare_output(out_dir, master)  # only once the system is wired and checked
         csv_path = files.get("csv")
+        late = held.enter_context(signals_deferred())
         run = master.run(stop_time, step, start_time=system.start_time, record=record,
                          output_interval=output_interval, limits=limits, csv_path=csv_path, progress=progress)
+    except BaseException:
+        held.close()
+        raise
     finally:
         if own_progress and hasattr(progress, "close"):
             progress.close()
         system.close()
-    index, max_abs, note = tau_s_metrics(run, stop_time, system.start_time)
-    result = SspResult(ssp=Path(system.path), result=ScenarioResult(
-        scenario=system.name, controller=label, sections=sections, run=run, vibration_index=index,
-        max_abs_tau_s=max_abs, files=files, note=note, tau_s_vib=_tau_s_vib(run),
-        components=tuple(wiring.order if wiring is not None else GAUSS_SEIDEL_ORDER), vib_start=vib_start,
-        warnings=warnings))
-    write_outputs(result, f"{system.name} (SSP), controller {label}")
+    with held:
+        index, max_abs, note = tau_s_metrics(run, stop_time, system.start_time)
+        result = SspResult(ssp=Path(system.path), result=ScenarioResult(
+            scenario=system.name, controller=label, sections=sections, run=run, vibration_index=index,
+            max_abs_tau_s=max_abs, files=files, note=note, tau_s_vib=_tau_s_vib(run),
+            components=tuple(wiring.order if wiring is not None else GAUSS_SEIDEL_ORDER), vib_start=vib_start,
+            warnings=warnings))
+        if report is not None:
+            report(result)
+        try:
+            write_outputs(result, f"{system.name} (SSP), controller {label}")
+        except KeyboardInterrupt:  # while the figure was drawn: the other results are in place
+            late.append("figure")
+    if late:
+        raise KeyboardInterrupt  # the results are in place
     return result
