@@ -269,10 +269,20 @@ def _start_client(scheduler, workers, timeout=None, total=None):
 
 
 def _ensure_fmus(native):
-    """The FMUs of this checkout's sources: the native ones, or the pythonfmu ones."""
+    """The FMUs of this checkout's sources: the native ones, or the pythonfmu ones.
+
+    The C libraries a co-simulation compiles on first use (the master's C helper, the native
+    loop) are made here too, in the sweep's own process: a worker ended while it compiled one
+    (a Ctrl-C) left the compiler running, its files in the cache, and its process unreaped.
+    """
+    from ..fmi import fmi_stage
+
+    fmi_stage.load()
     if native:
         from ..fmi.native import ensure_native_fmus
+        from ..fmi.native.loop import load_library
 
+        load_library()
         return ensure_native_fmus()
     from ..build import ensure_fmus
 

@@ -5,6 +5,7 @@ everything that waits has a timeout.
 """
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -115,6 +116,29 @@ def test_the_pool_gives_the_rows_of_this_process_bit_for_bit_and_reuses_each_wor
         # once and reset them after every run, across its batches
         assert s["fmus_instantiated"] == 2 and s["fmu_resets"] == 2 * s["cosim_runs"]
     assert not pool.scratch.exists()  # the workers' temporary files are gone
+
+
+def test_a_sweep_compiles_the_c_helper_before_its_workers_fork_so_no_worker_compiles(tmp_path, monkeypatch):
+    # A worker ended by a Ctrl-C while it compiled the helper (a fresh cache) left its compiler
+    # running, and then a zombie in the command's process group.
+    from cosim.fmi import fmi_stage
+
+    compiled = tmp_path / "compiled_by"
+    compile_helper = fmi_stage._compile
+
+    def recorded(target):
+        with open(compiled, "a") as log:
+            log.write(f"{os.getpid()}\n")
+        compile_helper(target)
+
+    monkeypatch.setattr(fmi_stage, "_library_path", lambda: tmp_path / "helper" / "_fmi_stage_fresh.so")
+    monkeypatch.setattr(fmi_stage, "_compile", recorded)
+    monkeypatch.setattr(fmi_stage, "_state", {})
+    monkeypatch.setattr(fmi_stage, "_formatter", {})
+    result = run_sweep(cosim_spec(), tmp_path / "s", in_process=False, workers=2, plots=False, progress=False,
+                       timeout=WAIT)
+    assert result.status == "complete"
+    assert compiled.read_text().split() == [str(os.getpid())]  # here, once, not in a worker
 
 
 def test_the_pool_stops_at_a_limit_and_at_a_timeout_and_resumes(tmp_path):
