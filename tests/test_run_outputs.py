@@ -208,6 +208,8 @@ def test_two_quick_ctrl_cs_keep_the_results(tmp_path, gap):
     printed, err = process.communicate(timeout=60)
     assert process.returncode in (1, 130), err
     assert "Traceback" not in err
+    left = sorted(p.name for p in out.iterdir())
+    assert "summary.json" in left, (process.returncode, left, printed[-1500:], err[-1500:])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted"
     assert len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1 > 1
