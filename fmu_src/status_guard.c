@@ -197,6 +197,8 @@ typedef struct {
     fmi2CallbackFunctions host;  /* the host's callbacks */
     fmi2CallbackFunctions model; /* the model's: the host's, but the logger is relay */
     char *name;
+    char *guid, *folder;    /* as the model was instantiated with them, for fmi2Reset after a failure */
+    fmi2Boolean visible, logging_on;
     const char *failed_in;  /* set when the instance failed */
     int model_released;     /* the model reported fmi2Fatal: it has released its side */
     unsigned long relayed;  /* messages of the model passed on */
@@ -398,8 +400,8 @@ static fmi2Status settle(Instance *instance, const char *function, fmi2Status st
         instance->failed_in = function;
         instance->model_released = 1;
         report(&instance->host, instance->name,
-               "%s failed (see the messages before); this instance cannot be used any more: "
-               "free it (fmi2FreeInstance) and instantiate a new one", function);
+               "%s failed (see the messages before); this instance cannot go on: "
+               "reset it (fmi2Reset) or free it (fmi2FreeInstance)", function);
         return fmi2Error;
     }
     return status;
@@ -408,7 +410,7 @@ static fmi2Status settle(Instance *instance, const char *function, fmi2Status st
 static fmi2Status refuse(Instance *instance, const char *function)
 {
     report(&instance->host, instance->name,
-           "%s refused: this instance failed in %s; only fmi2FreeInstance may follow", function,
+           "%s refused: this instance failed in %s; only fmi2Reset or fmi2FreeInstance may follow", function,
            instance->failed_in);
     return fmi2Error;
 }
@@ -1014,9 +1016,13 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
     /* A plain path: pythonfmu takes what follows "file://" as it is (it decodes only %20). It
      * makes C++ strings of the name and GUID, which a NULL would abort: "" instead. */
     char alias[64];
-    instance->inner = model.fmi2Instantiate(instance->name, type, guid != NULL ? guid : "",
-                                            ascii_folder(folder, alias, sizeof alias), &instance->model,
-                                            visible, logging_on);
+    instance->guid = strdup(guid != NULL ? guid : "");
+    instance->folder = strdup(ascii_folder(folder, alias, sizeof alias)); /* the alias is kept open */
+    instance->visible = visible;
+    instance->logging_on = logging_on;
+    if (instance->guid != NULL && instance->folder != NULL)
+        instance->inner = model.fmi2Instantiate(instance->name, type, instance->guid, instance->folder,
+                                                &instance->model, visible, logging_on);
     if (instance->inner == NULL && instance->relayed == 0) /* else pythonfmu's message says why */
         report(callbacks, name, "fmi2Instantiate: the model could not be started from %.600s "
                "(pythonfmu's messages, when loggingOn is fmi2True, say why)", folder);
@@ -1024,6 +1030,8 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
     if (instance->inner == NULL || instance->name == NULL) {
         if (instance->inner != NULL)
             model.fmi2FreeInstance(instance->inner);
+        free(instance->guid);
+        free(instance->folder);
         free(instance->name);
         free(instance);
         return NULL;
@@ -1040,8 +1048,10 @@ EXPORT void fmi2FreeInstance(fmi2Component c)
     release_short_way(instance);
     /* After fmi2Fatal the model has released its side already: a second
      * release would be a double free, so what is left is leaked instead. */
-    if (!instance->model_released)
+    if (!instance->model_released && instance->inner != NULL)
         model.fmi2FreeInstance(instance->inner);
+    free(instance->guid);
+    free(instance->folder);
     free(instance->name);
     free(instance);
 }
@@ -1197,8 +1207,8 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
         char at[40], size[40];
         instance->failed_in = "fmi2DoStep";
         report(&instance->host, instance->name,
-               "fmi2DoStep(t = %s, h = %s) failed: %s; this instance cannot be used any more: "
-               "free it (fmi2FreeInstance) and instantiate a new one", c_number(t, at, sizeof at),
+               "fmi2DoStep(t = %s, h = %s) failed: %s; this instance cannot go on: "
+               "reset it (fmi2Reset) or free it (fmi2FreeInstance)", c_number(t, at, sizeof at),
                c_number(h, size, sizeof size), problem);
         return fmi2Error;
     }
@@ -1407,9 +1417,42 @@ DEFINE_SETTER(fmi2SetInteger, fmi2Integer, NULL)
 DEFINE_SETTER(fmi2SetBoolean, fmi2Boolean, NULL)
 DEFINE_SETTER(fmi2SetString, fmi2String, value)
 
+/* fmi2Reset of an instance that failed (FMI 2.0.5 allows it after fmi2Error, as the native FMUs
+ * take it): the model's side, which pythonfmu may have released already, is started again, as
+ * fmi2Instantiate started it; what the host sees is an instance as it was instantiated. */
+static fmi2Status restart(Instance *instance)
+{
+    release_short_way(instance);
+    if (!instance->model_released && instance->inner != NULL)
+        model.fmi2FreeInstance(instance->inner);
+    instance->model_released = 1; /* nothing of the model's to free until it is started again */
+    instance->inner = model.fmi2Instantiate(instance->name, fmi2CoSimulation, instance->guid, instance->folder,
+                                            &instance->model, instance->visible, instance->logging_on);
+    if (instance->inner == NULL) {
+        report(&instance->host, instance->name, "fmi2Reset: the model could not be started again after it "
+               "failed in %s; only fmi2FreeInstance may follow", instance->failed_in);
+        return fmi2Error;
+    }
+    instance->model_released = 0;
+    instance->failed_in = NULL;
+    open_short_way(instance);
+    return fmi2OK;
+}
+
 EXPORT fmi2Status fmi2Reset(fmi2Component c)
 {
-    ENTER("fmi2Reset")
+    Instance *instance = (Instance *)c;
+    if (instance == NULL)
+        return fmi2Error;
+    if (instance->failed_in != NULL) {
+        fmi2Status status = restart(instance);
+        if (status == fmi2OK) {
+            instance->last_successful = instance->end = 0.0;
+            instance->initialized = instance->terminated = instance->entered = 0;
+            instance->span = 0.0;
+        }
+        return status;
+    }
     /* pythonfmu makes a new Python slave: the short way leads to it afterwards. */
     release_short_way(instance);
     fmi2Status status = settle(instance, "fmi2Reset", model.fmi2Reset(instance->inner));

@@ -461,9 +461,10 @@ def test_invalid_parameter_is_rejected_at_exit_initialization_mode(subprocess_re
     # Later calls are refused with a reason instead of touching the released instance.
     assert result["after"] == ERROR
     assert [m for s, m in result["after_log"] if s == ERROR] == [
-        "fmi2DoStep refused: this instance failed in fmi2ExitInitializationMode; only fmi2FreeInstance may follow",
-        "fmi2Terminate refused: this instance failed in fmi2ExitInitializationMode; only fmi2FreeInstance "
-        "may follow"]
+        "fmi2DoStep refused: this instance failed in fmi2ExitInitializationMode; only fmi2Reset or "
+        "fmi2FreeInstance may follow",
+        "fmi2Terminate refused: this instance failed in fmi2ExitInitializationMode; only fmi2Reset or "
+        "fmi2FreeInstance may follow"]
 
 
 def test_do_step_before_initialization_is_an_error_not_a_crash(subprocess_results):

@@ -75,8 +75,18 @@ _HOST = textwrap.dedent(r'''
     ref = (ctypes.c_uint * 1)(vr["theta_2"])
     report["bad_get"] = bad_dll.fmi2GetReal(b, ref, 1, value)
     report["bad_step"] = bad_dll.fmi2DoStep(b, 0.0, 1e-3, 1)
+    report["bad_log"] = list(bad_log)
+    # ... until fmi2Reset (FMI 2.0.5: allowed after fmi2Error) starts it again, as instantiated:
+    # the start values back, the parameter set again, and it runs as the good one does.
     report["bad_reset"] = bad_dll.fmi2Reset(b)
-    report["bad_log"] = bad_log
+    report["reset_J1"] = bad.getReal([vr["J1"]])[0]
+    bad.setReal([vr["J1"]], [0.05])
+    report["reset_init"] = start(bad_dll, b)
+    bad.setReal([vr["tau_a_ref"]], [5.0])
+    report["reset_steps"] = [bad_dll.fmi2DoStep(b, k * 1e-3, 1e-3, 1) for k in range(10)]
+    report["reset_theta_2"] = bad.getReal([vr["theta_2"]])[0]
+    report["reset_log"] = bad_log[len(report["bad_log"]):]
+    bad_dll.fmi2Terminate(b)
     bad_dll.fmi2FreeInstance(b)  # ... and is freed without a double free
     # The other instance is untouched by all this.
     good.setReal([vr["tau_a_ref"]], [5.0])
@@ -116,16 +126,28 @@ def guarded(fmu_paths, tmp_path_factory):
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
-def test_a_failed_instance_refuses_every_call_with_a_reason(guarded):
+def test_a_failed_instance_refuses_every_call_with_a_reason_until_it_is_reset(guarded):
     assert guarded["bad_init"] == 3
-    assert guarded["bad_get"] == guarded["bad_step"] == guarded["bad_reset"] == 3
+    assert guarded["bad_get"] == guarded["bad_step"] == 3
     statuses = {status for status, _ in guarded["bad_log"]}
     assert statuses == {3}  # pythonfmu's fatal line arrives as an error too
     messages = [message for _, message in guarded["bad_log"]]
     assert "J1 = -2.0 is out of range: must be >= 1e-06" in messages[0]
     refusals = [m for m in messages if " refused: " in m]
-    assert [m.split(" refused")[0] for m in refusals] == ["fmi2GetReal", "fmi2DoStep", "fmi2Reset"]
-    assert all("failed in fmi2ExitInitializationMode; only fmi2FreeInstance may follow" in m for m in refusals)
+    assert [m.split(" refused")[0] for m in refusals] == ["fmi2GetReal", "fmi2DoStep"]
+    assert all("failed in fmi2ExitInitializationMode; only fmi2Reset or fmi2FreeInstance may follow" in m
+               for m in refusals)
+
+
+def test_fmi2_reset_starts_a_failed_instance_again_as_instantiated(guarded):
+    # It was refused: a host that resets after fmi2Error (FMI 2.0.5 allows it, the native FMUs take
+    # it) had to free the instance and make another.
+    assert guarded["bad_reset"] == 0
+    assert guarded["reset_J1"] == 0.044  # the start value again, not the -2 that failed
+    assert guarded["reset_init"] == 0
+    assert guarded["reset_steps"] == guarded["good_steps"] == [0] * 10
+    assert guarded["reset_log"] == []
+    assert guarded["reset_theta_2"] > 0.0
 
 
 def test_one_failed_instance_leaves_the_others_alone(guarded):
@@ -338,8 +360,8 @@ def test_the_short_way_is_taken(short_way):
 def test_an_exception_escaping_the_step_fails_only_that_instance(short_way):
     assert short_way["escaped"] == short_way["after_escape"] == 3
     messages = [m for s, m in short_way["escape_log"] if s == 3]
-    assert messages[0] == ("fmi2DoStep(t = 0, h = 0.001) failed: left the step; this instance cannot be used "
-                           "any more: free it (fmi2FreeInstance) and instantiate a new one")
+    assert messages[0] == ("fmi2DoStep(t = 0, h = 0.001) failed: left the step; this instance cannot go on: "
+                           "reset it (fmi2Reset) or free it (fmi2FreeInstance)")
     assert messages[1].startswith("fmi2DoStep refused: this instance failed in fmi2DoStep")
 
 
