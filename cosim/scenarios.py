@@ -878,6 +878,10 @@ def write_outputs(result, title, plot=True, figures=None):
         except KeyboardInterrupt:  # Ctrl-C while the figure is drawn: the results go into place without it
             interrupted = True
             _drop(files, "plot")
+        except Exception as error:  # whatever became of the figure, the other results are not lost for it
+            result.output_error = (f"no {_final(files, 'plot').name}: drawing it failed: "
+                                   f"{type(error).__name__}: {error}")
+            _drop(files, "plot")
     else:
         files.pop("plot", None)
     from .master import signals_deferred

@@ -347,6 +347,24 @@ def test_a_ctrl_c_after_the_last_steps_is_not_lost(tmp_path, monkeypatch, capsys
     capsys.readouterr()
 
 
+def test_a_figure_that_fails_to_draw_loses_no_other_result(tmp_path, monkeypatch, capsys):
+    # An exception from matplotlib (or the figure process's fallback) went up through the run
+    # before the files were moved: all of them were lost.
+    import cosim.plots
+
+    def broken(*args):
+        raise RuntimeError("a broken font cache")
+
+    monkeypatch.setattr(cosim.plots, "plot_run", broken)
+    monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
+    out = tmp_path / "o"
+    assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 1
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert json.loads((out / "summary.json").read_text())["plot"] is None
+    assert capsys.readouterr().err == ("eps-cosim: error: no tau_s.png: drawing it failed: RuntimeError: "
+                                       "a broken font cache\n")
+
+
 def test_a_killed_run_leaves_the_earlier_results_and_the_next_run_clears_its_leftovers(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(cores_run(out)) == 0
