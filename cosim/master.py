@@ -329,23 +329,18 @@ class _CsvWriter:
             self.file.close()
 
 
-_HAND_OVER = []
-
-
 def _hand_over_queue(maxsize):
     """A ``queue.Queue`` that keeps the last item taken from it (``last_taken``, under its mutex)."""
-    if not _HAND_OVER:
-        import queue
+    import queue
 
-        class HandOver(queue.Queue):
-            last_taken = None
+    class HandOver(queue.Queue):
+        last_taken = None
 
-            def _get(self):
-                self.last_taken = super()._get()
-                return self.last_taken
+        def _get(self):
+            self.last_taken = super()._get()
+            return self.last_taken
 
-        _HAND_OVER.append(HandOver)
-    return _HAND_OVER[0](maxsize=maxsize)
+    return HandOver(maxsize=maxsize)
 
 
 def _uninterrupted(call):
@@ -902,7 +897,7 @@ class Master:
                          csv_path=recorder.path, preview=recorder.preview, _data=recorder.data)
 
     def _take_steps(self, advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder,
-                    tracer, progress, failed_at, interrupted, holding=None):
+                    tracer, progress, failed_at, interrupted, holding):
         """Run the compiled steps in blocks to the end or the first event; ``(status, reason, diverged_at, taken)``.
 
         Between blocks: Ctrl-C/SIGTERM (``interrupted``), and every 2000 steps the
@@ -917,13 +912,11 @@ class Master:
         try:
             while taken < n_steps:
                 last = min(n_steps, taken + block)
-                if holding is not None:
-                    holding.clear()
+                holding.clear()
                 try:
                     event = advance(taken, last)
                 finally:
-                    if holding is not None:
-                        holding.append(True)
+                    holding.append(True)
                 if event is not None:
                     i, watch = event
                     taken = i + 1

@@ -18,6 +18,7 @@ checkout (cached, rebuilt when their sources change) and the tire and the
 driver as plain-Python cores.
 """
 
+import functools
 import json
 import math
 import os
@@ -629,14 +630,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
                                 tau_s_vib=_tau_s_vib(run) if system else None, components=wiring.order,
                                 warnings=warnings,
                                 vib_start=float(parameters["system"]["vib_start"]) if system else None)
-        if report is not None:
-            report(result)
-        if finish:
-            try:
-                write_outputs(result, f"{name}, {controller_title(result.sections, label)}", plot=plot,
-                              figures=figures)
-            except KeyboardInterrupt:  # while the figure was drawn: the other results are in place
-                late.append("figure")
+        report_and_write(result, f"{name}, {controller_title(result.sections, label)}", late, report,
+                         write=finish, plot=plot, figures=figures)
     result.interrupted_after = bool(late)
     if finish and late:
         raise KeyboardInterrupt  # the results are in place
@@ -789,32 +784,25 @@ def _tau_s_vib(run):
     return float(run.data["system.tau_s_vib"][-1])
 
 
+@functools.lru_cache(maxsize=None)
 def _can_plot():
-    """Whether matplotlib is installed; without it, say once on stderr that runs write no figure.
+    """Whether matplotlib is installed; without it, say on stderr that runs write no figure.
 
     Found, not imported: the figure process imports it, beside the run (importing it here too
-    delayed the loop, see docs/performance.md); once found, it is not looked for again.
+    delayed the loop, see docs/performance.md); asked once per process, so said once.
     """
-    global _PLOT_WARNED, _PLOT_FOUND
     from .extras import MissingExtra, installed, require
 
-    if _PLOT_FOUND or installed("matplotlib"):
-        _PLOT_FOUND = True
+    if installed("matplotlib"):
         return True
     try:
         require("matplotlib", "figures")
     except MissingExtra as error:
-        if not _PLOT_WARNED:
-            import sys
+        import sys
 
-            print(f"eps-cosim: warning: no tau_s.png: {error}", file=sys.stderr)
-            _PLOT_WARNED = True
+        print(f"eps-cosim: warning: no tau_s.png: {error}", file=sys.stderr)
         return False
     return True
-
-
-_PLOT_WARNED = False
-_PLOT_FOUND = False
 
 
 def lock_folder(out):
@@ -838,6 +826,20 @@ def lock_folder(out):
         raise ConfigurationError(f"output folder {out} is in use by another run or sweep; wait for it to end "
                                  "or give another folder") from None
     return lock
+
+
+def report_and_write(result, title, late, report=None, write=True, **options):
+    """``report(result)`` (if given), then :func:`write_outputs` (with ``write``), inside the
+    caller's :class:`~cosim.master.signals_deferred` block, whose list ``late`` a Ctrl-C that
+    ended the writing joins: the figure cut, or one held while the files were moved (they are
+    in place either way)."""
+    if report is not None:
+        report(result)
+    if write:
+        try:
+            write_outputs(result, title, **options)
+        except KeyboardInterrupt:
+            late.append("outputs")
 
 
 def write_outputs(result, title, plot=True, figures=None):

@@ -187,8 +187,8 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         _tau_s_vib,
         known_layout,
         prepare_output,
+        report_and_write,
         tau_s_metrics,
-        write_outputs,
     )
 
     own_progress = progress is None and not quiet
@@ -244,12 +244,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
             max_abs_tau_s=max_abs, files=files, note=note, tau_s_vib=_tau_s_vib(run),
             components=tuple(wiring.order if wiring is not None else GAUSS_SEIDEL_ORDER), vib_start=vib_start,
             warnings=warnings))
-        if report is not None:
-            report(result)
-        try:
-            write_outputs(result, f"{system.name} (SSP), controller {label}")
-        except KeyboardInterrupt:  # while the figure was drawn: the other results are in place
-            late.append("figure")
+        report_and_write(result, f"{system.name} (SSP), controller {label}", late, report)
     if late:
         raise KeyboardInterrupt  # the results are in place
     return result
