@@ -28,6 +28,14 @@ class UsageError(Exception):
     """A command-line value is malformed or out of range (exit status 2)."""
 
 
+def _file_in_the_way(folder):
+    """The file that stands where ``folder`` (a Path) or a folder above it would be, or None."""
+    for each in (folder, *folder.parents):
+        if each.exists():
+            return None if each.is_dir() else each
+    return None
+
+
 def output_folder(path, option):
     """Refuse, before any work, an output folder ``path`` (given as ``option``) that cannot be one.
 
@@ -36,12 +44,10 @@ def output_folder(path, option):
     """
     from pathlib import Path
 
-    for folder in (Path(path), *Path(path).parents):
-        if folder.exists():
-            if not folder.is_dir():
-                where = "is a file" if folder == Path(path) else f"is inside {folder}, a file"
-                raise UsageError(f"{option} {path}: {where}; give a folder")
-            return
+    blocking = _file_in_the_way(Path(path))
+    if blocking is not None:
+        where = "is a file" if blocking == Path(path) else f"is inside {blocking}, a file"
+        raise UsageError(f"{option} {path}: {where}; give a folder")
 
 
 def output_file(path, option):
@@ -51,12 +57,9 @@ def output_file(path, option):
 
     if Path(path).is_dir():
         raise UsageError(f"{option} {path}: is a folder; give a file name")
-    parent = Path(path).parent
-    for folder in (parent, *parent.parents):
-        if folder.exists():
-            if not folder.is_dir():
-                raise UsageError(f"{option} {path}: is inside {folder}, a file; give a file name")
-            return
+    blocking = _file_in_the_way(Path(path).parent)
+    if blocking is not None:
+        raise UsageError(f"{option} {path}: is inside {blocking}, a file; give a file name")
 
 
 def os_error_text(error):

@@ -44,9 +44,7 @@ def _write_png(figure, path):
     from PIL import Image, PngImagePlugin
 
     figure.canvas.draw()
-    renderer = figure.canvas.get_renderer()
-    size = int(renderer.width), int(renderer.height)
-    image = Image.frombuffer("RGBA", size, figure.canvas.buffer_rgba(), "raw", "RGBA", 0, 1).convert("RGB")
+    image = Image.fromarray(np.asarray(figure.canvas.buffer_rgba())).convert("RGB")
     info = PngImagePlugin.PngInfo()
     info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
     image.save(path, format="png", compress_level=1, pnginfo=info, dpi=(figure.dpi, figure.dpi))

@@ -1417,6 +1417,14 @@ DEFINE_SETTER(fmi2SetInteger, fmi2Integer, NULL)
 DEFINE_SETTER(fmi2SetBoolean, fmi2Boolean, NULL)
 DEFINE_SETTER(fmi2SetString, fmi2String, value)
 
+/* After fmi2Reset: the instance as instantiated, not initialised, no step taken. */
+static void forget_the_run(Instance *instance)
+{
+    instance->last_successful = instance->end = 0.0;
+    instance->initialized = instance->terminated = instance->entered = 0;
+    instance->span = 0.0;
+}
+
 /* fmi2Reset of an instance that failed (FMI 2.0.5 allows it after fmi2Error, as the native FMUs
  * take it): the model's side, which pythonfmu may have released already, is started again, as
  * fmi2Instantiate started it; what the host sees is an instance as it was instantiated. */
@@ -1446,11 +1454,8 @@ EXPORT fmi2Status fmi2Reset(fmi2Component c)
         return fmi2Error;
     if (instance->failed_in != NULL) {
         fmi2Status status = restart(instance);
-        if (status == fmi2OK) {
-            instance->last_successful = instance->end = 0.0;
-            instance->initialized = instance->terminated = instance->entered = 0;
-            instance->span = 0.0;
-        }
+        if (status == fmi2OK)
+            forget_the_run(instance);
         return status;
     }
     /* pythonfmu makes a new Python slave: the short way leads to it afterwards. */
@@ -1458,9 +1463,7 @@ EXPORT fmi2Status fmi2Reset(fmi2Component c)
     fmi2Status status = settle(instance, "fmi2Reset", model.fmi2Reset(instance->inner));
     if (status == fmi2OK)
         open_short_way(instance);
-    instance->last_successful = instance->end = 0.0;
-    instance->initialized = instance->terminated = instance->entered = 0;
-    instance->span = 0.0;
+    forget_the_run(instance);
     return status;
 }
 

@@ -20,13 +20,12 @@ def run(args):
     from pathlib import Path
 
     from ..build import BuildError, NoCompilerWarning, build_all
-    from ..cliargs import UsageError
+    from ..cliargs import output_folder
     from ..fmi.native import NativeBuildError
     from ..fmi.native import build_all as build_native
 
     out = Path(args.out or ("dist/native" if args.native else "dist"))
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: is a file; give a folder")
+    output_folder(out, "--out")
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", NoCompilerWarning)

@@ -94,7 +94,7 @@ def _sha256(path):
 
 def install_sealed(built, path):
     """Move the library ``built`` to ``path`` (one rename), with its hash beside it (``NAME.sha256``)."""
-    seal = Path(str(built) + ".sha256")
+    seal = _seal_of(built)
     seal.write_text(_sha256(built))
     os.replace(built, path)
     os.replace(seal, _seal_of(path))
