@@ -912,9 +912,16 @@ class Master:
         try:
             while taken < n_steps:
                 last = min(n_steps, taken + block)
+                rows_before, traced_before = len(recorder.rows), len(tracer.buffer)
                 holding.clear()
                 try:
                     event = advance(taken, last)
+                except KeyboardInterrupt:
+                    # Raised by a second Ctrl-C as advance returned, not in a step: its rows are in.
+                    if failed_at[0] is None and (len(recorder.rows), len(tracer.buffer)) != (rows_before,
+                                                                                             traced_before):
+                        failed_at[0] = last
+                    raise
                 finally:
                     holding.append(True)
                 if event is not None:

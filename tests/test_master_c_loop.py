@@ -136,6 +136,33 @@ def test_an_interruption_after_a_steps_row_went_in_leaves_the_rows_and_traces_of
     assert all(len(values) == result.steps + 1 for _, values in result.traces.values())
 
 
+@pytest.mark.parametrize("way", ["c", "python"])
+def test_a_second_ctrl_c_as_a_block_of_steps_returns_counts_that_block(monkeypatch, way):
+    # The handler raised as advance returned, its rows handed over: the run counted one block
+    # of steps fewer than its rows (4801 rows for 4700 steps in a CI run).
+    from cosim.master import Master
+
+    compile_loop = Master._compile_loop
+
+    def interrupted_after_the_seventh(self, *args, **kwargs):
+        advance, source = compile_loop(self, *args, **kwargs)
+        calls = []
+
+        def returned_then_interrupted(first, last):
+            event = advance(first, last)
+            calls.append(last)
+            if len(calls) == 7:
+                raise KeyboardInterrupt
+            return event
+        return returned_then_interrupted, source
+
+    monkeypatch.setattr(Master, "_compile_loop", interrupted_after_the_seventh)
+    result = _run(monkeypatch, way, fmus=(), stop_time=0.2)
+    assert result.status == "interrupted"
+    assert result.steps == 700 and len(result.data) == 701
+    assert all(len(values) == 701 for _, values in result.traces.values())
+
+
 def test_the_c_loop_takes_no_jacobi_run(monkeypatch, fmu_paths):
     monkeypatch.setenv("EPS_COSIM_C_LOOP", "1")
     preset = SCENARIOS["parking"]
