@@ -421,17 +421,20 @@ def make(core, refuse):
             return refuse(t, h, None if values is None else (values, items), error)
         return refuse(t, h, None if values is None else (values, items), None)
 
-    before = None  # the snapshot before the step entry_step took, until the entry library settles it
+    # The snapshot before the step entry_step took, until the entry library settles it (two
+    # names, not a tuple: one allocation less a step).
+    values_before = items_before = None
 
     def entry_step(t, h):
         # The entry library's: the step, its snapshot kept at once.  The library checks the
         # numbers itself (the same sum, in C) and calls settle(t, h) when it cannot accept them.
-        nonlocal values, items, before
+        nonlocal values, items, values_before, items_before
         try:
             core.step(t, h)
         except (KeyboardInterrupt, Exception) as error:
             return refuse(t, h, None if values is None else (values, items), error)
-        before = values, items
+        values_before = values
+        items_before = items
         values = ({numbers},)
         items = {items}
         return {entry_result}
@@ -447,7 +450,8 @@ def make(core, refuse):
             error = None
         except (KeyboardInterrupt, Exception) as raised:
             error = raised
-        values, items = before
+        values = values_before
+        items = items_before
         return refuse(t, h, None if values is None else (values, items), error)
 
     return checked_step, retake, entry_step, settle
@@ -554,6 +558,9 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         self._real_names = [v.name if v.type == "Real" else None for v in spec.variables]
         self._settable_real_names = [v.name if v.type == "Real" and v.causality != "output" else None
                                      for v in spec.variables]
+        # Whether the core takes Python's generic attribute store (no __setattr__ of its own):
+        # then the entry library's fmi2SetReal calls PyObject_GenericSetAttr at once.
+        self._generic_store = type(self.core).__setattr__ is object.__setattr__
         # Where each Real output is in the numbers _step returns for a step taken (the
         # outputs come first in Core.snapshot), for the entry library's fmi2GetReal.
         self._output_slots = [self.core_class._RESTORED.index(v.name)

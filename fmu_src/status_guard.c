@@ -31,7 +31,10 @@
  * the adapter's _entry_settle, which checks again and refuses the step, its
  * state put back. fmi2GetReal reads the outputs from those numbers until a call
  * that changes the state otherwise
- * (fmi2ExitInitializationMode, fmi2SetFMUstate, fmi2Reset). The
+ * (fmi2ExitInitializationMode, fmi2SetFMUstate, fmi2Reset), without taking the
+ * GIL: the tuple and its floats never change. fmi2SetReal stores the inputs
+ * with PyObject_GenericSetAttr when the core's class has no __setattr__ of its
+ * own, and doStep passes one float for the steps of one size. The
  * results are the same (tests/test_status_guard.py); anything unusual (an
  * unknown value reference, a Python error) takes pythonfmu's way, so errors
  * are reported as before. Messages the model logs during a step are passed on
@@ -148,6 +151,8 @@ static struct {
     PyObject *(*Object_GetAttrString)(PyObject *, const char *);
     PyObject *(*Object_GetAttr)(PyObject *, PyObject *);
     int (*Object_SetAttr)(PyObject *, PyObject *, PyObject *);
+    int (*Object_GenericSetAttr)(PyObject *, PyObject *, PyObject *);
+    void (*Unicode_InternInPlace)(PyObject **);
     int (*Object_SetAttrString)(PyObject *, const char *, PyObject *);
     PyObject *(*Bytes_FromStringAndSize)(const char *, ptrdiff_t);
     PyObject *(*List_New)(ptrdiff_t);
@@ -213,6 +218,9 @@ typedef struct {
     size_t n_parameters;
     /* The short way (all NULL when it is closed): strong references. */
     PyObject *core, *do_step, *log_queue;
+    int generic_store; /* the core has no __setattr__ of its own: fmi2SetReal stores with PyObject_GenericSetAttr */
+    PyObject *size;    /* the last step size doStep passed, as a float (steps mostly have one size) */
+    double size_value; /* its value */
     PyObject *slave, *step, *errors; /* the slave, its _entry_step (or _step), its error sink (a list) */
     PyObject *settle; /* its _entry_settle; NULL when step is _step, which checks its result itself */
     int pair;         /* _entry_step returns (numbers, list), not the numbers alone */
@@ -281,6 +289,8 @@ static void load_model(void)
     PY(Object_GetAttrString, "PyObject_GetAttrString")
     PY(Object_GetAttr, "PyObject_GetAttr")
     PY(Object_SetAttr, "PyObject_SetAttr")
+    PY(Object_GenericSetAttr, "PyObject_GenericSetAttr")
+    PY(Unicode_InternInPlace, "PyUnicode_InternInPlace")
     PY(Object_SetAttrString, "PyObject_SetAttrString")
     PY(Bytes_FromStringAndSize, "PyBytes_FromStringAndSize")
     PY(List_New, "PyList_New")
@@ -477,9 +487,10 @@ static long *slots_of(PyObject *list, size_t n)
 /* Close the short way; the caller holds the GIL. */
 static void close_short_way(Instance *instance)
 {
-    PyObject **references[] = {&instance->core, &instance->do_step, &instance->log_queue,
-                               &instance->slave, &instance->step, &instance->errors, &instance->settle};
+    PyObject **references[] = {&instance->core, &instance->do_step, &instance->log_queue, &instance->slave,
+                               &instance->step, &instance->errors, &instance->settle, &instance->size};
     CLEAR_ALL(references);
+    instance->generic_store = 0;
     forget_last_numbers_locked(instance);
     drop_names(instance->real_names, instance->n_names);
     drop_names(instance->settable_names, instance->n_names);
@@ -521,6 +532,7 @@ static PyObject **names_of(PyObject *list, size_t n)
         PyObject *item = py.List_GetItem(list, (ptrdiff_t)i);
         if (item != NULL && item != py.None) {
             py.IncRef(item);
+            py.Unicode_InternInPlace(&item); /* as PyObject_SetAttr would on every call */
             names[i] = item;
         }
     }
@@ -601,23 +613,30 @@ static void open_entry_step(Instance *instance, PyObject *slave)
 
 /* Add n numbers to *total as Python's sum(numbers, 0.0) adds floats and ints (in order, in
  * doubles); 0 when one is of another type or an int beyond the doubles: the adapter decides. */
+static __attribute__((noinline)) int int_as_double(PyObject *number, double *x)
+{
+    if (TYPE_OF(number) != py.Long_Type)
+        return 0;
+    *x = py.Long_AsDouble(number);
+    if (*x == -1.0 && py.Err_Occurred() != NULL) {
+        py.Err_Clear();
+        return 0;
+    }
+    return 1;
+}
+
 static int add_numbers(PyObject *const *numbers, ptrdiff_t n, double *total)
 {
+    /* The float type read once, and the rare int added out of line: the sum stays in a register. */
+    const void *float_type = py.Float_Type;
     double sum = 0.0;
     for (ptrdiff_t i = 0; i < n; ++i) {
-        const void *type = TYPE_OF(numbers[i]);
-        if (type == py.Float_Type) {
-            sum += ((const FloatView *)numbers[i])->value;
-        } else if (type == py.Long_Type) {
-            double x = py.Long_AsDouble(numbers[i]);
-            if (x == -1.0 && py.Err_Occurred() != NULL) {
-                py.Err_Clear();
-                return 0;
-            }
-            sum += x;
-        } else {
+        double x;
+        if (TYPE_OF(numbers[i]) == float_type)
+            x = ((const FloatView *)numbers[i])->value;
+        else if (!int_as_double(numbers[i], &x))
             return 0;
-        }
+        sum += x;
     }
     *total = sum;
     return 1;
@@ -673,6 +692,12 @@ static void open_short_way(Instance *instance)
         real = py.Object_GetAttrString(slave, "_real_names");
         settable = py.Object_GetAttrString(slave, "_settable_real_names");
         slots = py.Object_GetAttrString(slave, "_output_slots");
+        PyObject *store = py.Object_GetAttrString(slave, "_generic_store");
+        instance->generic_store = store != NULL && store == py.True;
+        if (store != NULL)
+            py.DecRef(store);
+        else
+            py.Err_Clear(); /* an adapter without it: PyObject_SetAttr */
         open_entry_step(instance, slave);
         instance->errors = py.List_New(0);
         if (instance->step != NULL && instance->errors != NULL
@@ -1122,6 +1147,24 @@ static PyObject *call_step(PyObject *function, PyObject *const *arguments)
                                         : py.Object_CallFunctionObjArgs(function, arguments[0], arguments[1], NULL);
 }
 
+/* h as a new reference to a float: the one of the last call when h is that size (bit for bit: a
+ * step of -0.0 is told as such), as most steps are; NULL with an exception set. GIL held. */
+static PyObject *step_size_locked(Instance *instance, double h)
+{
+    PyObject *size = instance->size;
+    if (size == NULL || memcmp(&instance->size_value, &h, sizeof h) != 0) {
+        size = py.Float_FromDouble(h);
+        if (size == NULL)
+            return NULL;
+        if (instance->size != NULL)
+            py.DecRef(instance->size);
+        instance->size = size; /* floats are immutable: every step of this size may take it */
+        instance->size_value = h;
+    }
+    py.IncRef(size);
+    return size;
+}
+
 /* Whether the short way may take doStep(t, h) without the model's checks of the call. */
 static int step_is_plain(const Instance *instance, double t, double h)
 {
@@ -1160,7 +1203,7 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
         push_time_locked(instance);
         function = instance->do_step;
     }
-    PyObject *time = py.Float_FromDouble(t), *size = py.Float_FromDouble(h);
+    PyObject *time = py.Float_FromDouble(t), *size = step_size_locked(instance, h);
     PyObject *arguments[] = {time, size};
     PyObject *result = time == NULL || size == NULL ? NULL : call_step(function, arguments);
     forget_last_numbers_locked(instance);
@@ -1219,15 +1262,19 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolea
 }
 
 /* A call that gives n > 0 values with no vector of references or of values: refused, nothing set. */
-static int refuses_null_arrays(Instance *instance, const char *function, const fmi2ValueReference vr[], size_t n,
-                               const void *values)
+static int report_null_arrays(Instance *instance, const char *function, const fmi2ValueReference vr[], size_t n)
 {
-    if (n == 0 || (vr != NULL && values != NULL))
-        return 0;
     report(&instance->host, instance->name, "%s: n = %zu but the %s is NULL; nothing was %s", function, n,
            vr == NULL ? "vector of value references" : "vector of values",
            strncmp(function, "fmi2Get", 7) == 0 ? "read" : "set");
     return 1;
+}
+
+/* The check itself, inline in the calls of every step. */
+static inline int refuses_null_arrays(Instance *instance, const char *function, const fmi2ValueReference vr[],
+                                      size_t n, const void *values)
+{
+    return n != 0 && (vr == NULL || values == NULL) && report_null_arrays(instance, function, vr, n);
 }
 
 static int refuses_null_values(Instance *instance, const char *function, const fmi2ValueReference vr[], size_t n,
@@ -1249,6 +1296,14 @@ static int refuses_null_values(Instance *instance, const char *function, const f
 static int refuses_real_references(Instance *instance, const char *function, const fmi2ValueReference vr[],
                                    size_t n, int setting)
 {
+    /* First the plain check, with nothing in the loop that could change what it reads (every
+     * settable name is a Real's). */
+    PyObject *const *names = setting ? instance->settable_names : instance->real_names;
+    size_t known = instance->n_names, i = 0;
+    while (i < n && vr[i] < known && names[vr[i]] != NULL)
+        ++i;
+    if (i == n)
+        return 0;
     for (size_t i = 0; i < n; ++i) {
         const char *verb = setting ? "set" : "read";
         if (vr[i] >= instance->n_names || instance->real_names[vr[i]] == NULL) {
@@ -1268,12 +1323,40 @@ static int refuses_real_references(Instance *instance, const char *function, con
     return 0;
 }
 
+/* fmi2GetReal the way most calls go: every vr[i] an output of the step just taken, a float in its
+ * snapshot, where the layout is known. Read without the GIL: the tuple is this instance's (a strong
+ * reference, changed only by calls on this instance, which a host makes one at a time), and neither
+ * it nor its floats ever change. 1 when all n values are read, else 0 (the caller's way reads them
+ * all again, or reports what is wrong). */
+static int snapshot_outputs(const Instance *instance, const fmi2ValueReference vr[], size_t n, fmi2Real value[])
+{
+    if (layout_known != 1 || instance->last_numbers == NULL)
+        return 0;
+    const TupleView *numbers = (const TupleView *)instance->last_numbers;
+    const long *slots = instance->output_slots;
+    PyObject *const *names = instance->real_names;
+    size_t known = instance->n_names;
+    ptrdiff_t count = instance->n_last_numbers;
+    const void *float_type = py.Float_Type;
+    for (size_t i = 0; i < n; ++i) {
+        if (vr[i] >= known || names[vr[i]] == NULL)
+            return 0;
+        long slot = slots[vr[i]];
+        if (slot < 0 || slot >= count || TYPE_OF(numbers->items[slot]) != float_type)
+            return 0;
+        value[i] = ((const FloatView *)numbers->items[slot])->value;
+    }
+    return 1;
+}
+
 EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real value[])
 {
     ENTER("fmi2GetReal")
     if (refuses_null_arrays(instance, "fmi2GetReal", vr, n, value))
         return fmi2Error;
     if (instance->real_names != NULL) {
+        if (snapshot_outputs(instance, vr, n, value))
+            return fmi2OK;
         int gil = py.GILState_Ensure();
         if (refuses_real_references(instance, "fmi2GetReal", vr, n, 0)) {
             py.GILState_Release(gil);
@@ -1319,6 +1402,12 @@ static int refuses_parameter(Instance *instance, const char *function, const fmi
 {
     if (!instance->initialized || instance->parameter_names == NULL)
         return 0;
+    char *const *parameters = instance->parameter_names;
+    size_t count = instance->n_parameters, plain = 0;
+    while (plain < n && (vr[plain] >= count || parameters[vr[plain]] == NULL))
+        ++plain;
+    if (plain == n)
+        return 0;
     for (size_t i = 0; i < n; ++i) {
         const char *name = vr[i] < instance->n_parameters ? instance->parameter_names[vr[i]] : NULL;
         if (name != NULL) {
@@ -1344,10 +1433,15 @@ EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], si
             return fmi2Error;
         }
         size_t i = 0;
+        /* The names are interned str (names_of): a core without a __setattr__ of its own takes the
+         * generic store at once, as PyObject_SetAttr would after checking the name again. */
+        int (*store)(PyObject *, PyObject *, PyObject *) = instance->generic_store ? py.Object_GenericSetAttr
+                                                                                   : py.Object_SetAttr;
+        PyObject *core = instance->core, *const *names = instance->settable_names;
         for (; i < n; ++i) {
             /* Every vr[i] names a settable Real (refuses_real_references). */
             PyObject *item = py.Float_FromDouble(value[i]);
-            int failed = item == NULL || py.Object_SetAttr(instance->core, instance->settable_names[vr[i]], item) != 0;
+            int failed = item == NULL || store(core, names[vr[i]], item) != 0;
             if (item != NULL)
                 py.DecRef(item);
             if (failed)

@@ -297,6 +297,29 @@ _SHORT_WAY = textwrap.dedent(r'''
     report["calls"] = calls
     adapter.CoreSlave._checked_step = made
 
+    # A step size is passed on as it was given: -0.0 after 0.0 (equal, but another float) is told as such.
+    del fast_log[:]
+    report["zero_steps"] = [fast.dll.fmi2DoStep(fast.component, ctypes.c_double(0.303), ctypes.c_double(h), 1)
+                            for h in (0.0, -0.0, 1e-3, -0.0)]
+    report["zero_step_log"] = [message for _, message in fast_log]
+
+    # A core with a __setattr__ of its own: fmi2SetReal stores the inputs through it (the generic
+    # store, at once, is only for cores without one), with the same results.
+    stored = []
+    slave_classes = [c for c in adapter.CoreSlave.__subclasses__() if getattr(c, "core_class", None)]
+    plain = {c: c.core_class for c in slave_classes}
+    for c in slave_classes:
+        def watched_setattr(core, name, value, base=plain[c]):
+            stored.append(name)
+            base.__setattr__(core, name, value)
+        c.core_class = type("Watched" + plain[c].__name__, (plain[c],), {"__setattr__": watched_setattr})
+    watched, _ = instance(open_folder, "watched")
+    del stored[:]
+    report["watched_rows"] = drive(watched, 300, bad_at=120)[0]
+    report["watched_inputs"] = [stored.count(name) for name in ("tau_h", "tau_a_ref", "tau_l")]
+    for c in slave_classes:
+        c.core_class = plain[c]
+
     # An exception that escapes do_step (not an Exception: those it reports itself).
     def escape(self, t, h):
         raise SystemExit("left the step")
@@ -355,6 +378,22 @@ def test_the_short_way_is_taken(short_way):
     assert [m for _, m in short_way["unknown_vr_log"]] == [
         "fmi2GetReal: no Real variable has value reference 9999 (this FMU's value references are 0 to 19); "
         "nothing was read"]
+
+
+def test_a_step_size_reaches_the_model_as_it_was_given(short_way):
+    """doStep passes one float for steps of one size; a size equal to the last but another float
+    (-0.0 after 0.0) is passed as itself."""
+    assert short_way["zero_steps"] == [3, 3, 0, 3]
+    refused = [m for m in short_way["zero_step_log"] if "step size" in m]
+    assert [m.split(":")[0] for m in refused] == [
+        "doStep(t = 0.303, h = 0.0)", "doStep(t = 0.303, h = -0.0)", "doStep(t = 0.303, h = -0.0)"]
+
+
+def test_a_core_with_its_own_setattr_gets_its_inputs_through_it(short_way):
+    """fmi2SetReal stores straight into a core's attributes (PyObject_GenericSetAttr) only when
+    the core's class has no __setattr__ of its own; one that has gets every input through it."""
+    assert short_way["watched_inputs"] == [300, 300, 300]
+    assert short_way["watched_rows"] == short_way["open"][0]  # bit for bit, refused step included
 
 
 def test_an_exception_escaping_the_step_fails_only_that_instance(short_way):
