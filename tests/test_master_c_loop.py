@@ -90,6 +90,32 @@ def test_a_non_finite_core_output_and_the_fmus_refusal_are_the_same_in_c(monkeyp
     assert cores.diverged and cores.reason.startswith("driver.tau_h, plant.theta_1")
 
 
+def test_a_core_with_its_own_setattr_gets_its_inputs_through_it_in_c(monkeypatch):
+    """The C loop stores a core's inputs straight into it (PyObject_GenericSetAttr) only when the
+    core's class has no __setattr__ of its own: one that has gets every input through it, as in
+    the Python loop."""
+    seen = []
+
+    def watched_tire(master):
+        tire = master.components["tire"].core
+        base = type(tire)
+
+        def watched_setattr(core, name, value):
+            seen.append(name)
+            base.__setattr__(core, name, value)
+        tire.__class__ = type("WatchedTire", (base,), {"__setattr__": watched_setattr})
+
+    counts = []
+    for way in ("c", "python"):
+        del seen[:]
+        result = _run(monkeypatch, way, fmus=(), change=watched_tire, stop_time=0.05)
+        counts.append(seen.count("theta_2"))
+        assert result.completed
+    assert counts == [500, 500]
+    plain = _run(monkeypatch, "c", fmus=(), stop_time=0.05)
+    _same(_run(monkeypatch, "c", fmus=(), change=watched_tire, stop_time=0.05), plain)
+
+
 def test_a_core_that_raises_fails_the_run_at_the_same_step_with_the_rows_before_it_in_c(monkeypatch):
     def failing_tire(master):
         tire = master.components["tire"].core

@@ -332,6 +332,7 @@ typedef struct {
     int kind;
     PyObject *target;     /* the core, or the Stage */
     PyObject *step;       /* the core's bound step, or failed(status, t, h) */
+    PyObject *function;   /* a bound method's function (borrowed from step), called with its self */
     Py_ssize_t n_inputs, n_outputs, output_offset;
     PyObject **input_names, **output_names;
     Py_ssize_t *input_slots;
@@ -349,6 +350,7 @@ typedef struct {
     Py_ssize_t *record_slots, *watched_slots, *traced_slots;
     double *limits;
     PyObject *rows_frombytes, *traced_frombytes, *failed_at;
+    PyObject *step_object; /* step as a float, passed as h to every step but the last */
     double *row_buffer, *trace_buffer;
     size_t row_capacity, trace_capacity;
 } Loop;
@@ -380,6 +382,7 @@ static void Loop_dealloc(Loop *self)
     Py_XDECREF(self->rows_frombytes);
     Py_XDECREF(self->traced_frombytes);
     Py_XDECREF(self->failed_at);
+    Py_XDECREF(self->step_object);
     PyMem_Free(self->record_slots);
     PyMem_Free(self->watched_slots);
     PyMem_Free(self->traced_slots);
@@ -470,6 +473,9 @@ static int Loop_init(Loop *self, PyObject *args, PyObject *kwargs)
     self->start_time = start_time;
     self->stop_time = stop_time;
     self->step = step;
+    Py_XSETREF(self->step_object, PyFloat_FromDouble(step));
+    if (self->step_object == NULL)
+        return -1;
     self->n_steps = n_steps;
     self->every = every;
     self->whole = record_slots == Py_None;
@@ -542,6 +548,8 @@ static int Loop_init(Loop *self, PyObject *args, PyObject *kwargs)
         Py_INCREF(step_function);
         op->target = target;
         op->step = step_function;
+        if (op->kind == OP_CORE && PyMethod_Check(step_function))
+            op->function = PyMethod_GET_FUNCTION(step_function);
         if (op->kind == OP_STAGE) {
             if (((Stage *)target)->values.buf != self->values.buf) {
                 PyErr_SetString(PyExc_ValueError, "a Stage of another values array");
@@ -613,14 +621,23 @@ static int Loop_hand_over(Loop *self, double *row_end, double *trace_end)
 
 static int Loop_core(Op *op, double *values, PyObject *const *times)
 {
+    /* The names are interned str: a core without a __setattr__ of its own takes the generic store
+     * at once (PyObject_SetAttr would only check the name and intern it again). */
+    int generic = Py_TYPE(op->target)->tp_setattro == PyObject_GenericSetAttr;
     for (Py_ssize_t j = 0; j < op->n_inputs; ++j) {
         PyObject *value = PyFloat_FromDouble(values[op->input_slots[j]]);
-        int failed = value == NULL || PyObject_SetAttr(op->target, op->input_names[j], value) < 0;
+        int failed = value == NULL
+                     || (generic ? PyObject_GenericSetAttr(op->target, op->input_names[j], value)
+                                 : PyObject_SetAttr(op->target, op->input_names[j], value)) < 0;
         Py_XDECREF(value);
         if (failed)
             return -1;
     }
-    PyObject *result = PyObject_Vectorcall(op->step, times, 2, NULL);
+    /* A bound method is called as its function with its self: the same call, without the method's
+     * own vectorcall putting self in front of t and h. */
+    PyObject *arguments[3] = {op->function != NULL ? PyMethod_GET_SELF(op->step) : NULL, times[0], times[1]};
+    PyObject *result = op->function != NULL ? PyObject_Vectorcall(op->function, arguments, 3, NULL)
+                                            : PyObject_Vectorcall(op->step, times, 2, NULL);
     if (result == NULL)
         return -1;
     Py_DECREF(result);
@@ -666,7 +683,12 @@ static PyObject *Loop_advance(Loop *self, PyObject *const *args, Py_ssize_t narg
     for (; i < last; ++i) {
         double t = self->start_time + (double)i * self->step;
         double h = i < final ? self->step : self->stop_time - t;
-        PyObject *times[2] = {PyFloat_FromDouble(t), PyFloat_FromDouble(h)};
+        PyObject *size = self->step_object;
+        if (h == self->step) /* every step but the last: one float for them all (floats are immutable) */
+            Py_INCREF(size);
+        else
+            size = PyFloat_FromDouble(h);
+        PyObject *times[2] = {PyFloat_FromDouble(t), size};
         int failed = times[0] == NULL || times[1] == NULL || PyErr_CheckSignals() < 0;
         for (Py_ssize_t k = 0; !failed && k < self->n_ops; ++k) {
             Op *op = &self->ops[k];
@@ -674,6 +696,7 @@ static PyObject *Loop_advance(Loop *self, PyObject *const *args, Py_ssize_t narg
                 failed = Loop_core(op, values, times) < 0;
                 continue;
             }
+
             fmi2Status status = run((Stage *)op->target, 7, t, h);
             if (status) {
                 PyObject *result = PyObject_CallFunction(op->step, "idd", (int)status, t, h);
