@@ -161,8 +161,14 @@ class RunResult:
     reason: str | None = None
     traces: dict = field(default_factory=dict)
     csv_path: Path | None = None
-    preview: np.ndarray | None = None
+    _preview: object = field(default=None, repr=False)  # the preview, or a function that makes it
     _data: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def preview(self):
+        if callable(self._preview):
+            self._preview = self._preview()
+        return self._preview
 
     @property
     def data(self):
@@ -498,6 +504,9 @@ class Recorder:
         self._bucket = max(1, -(-capacity // PREVIEW_BUCKETS))
         buckets = -(-capacity // self._bucket)
         self._first = np.empty(buckets)
+        self._folded = 0  # the rows folded into the preview
+        self._all_columns = self.columns == list(range(width))
+        self._column_index = np.array(self.columns, dtype=np.intp)
         self._low = np.full((buckets, len(self.names) - 1), np.inf)
         self._high = np.full((buckets, len(self.names) - 1), -np.inf)
 
@@ -517,16 +526,17 @@ class Recorder:
         if not rows:
             return
         block = np.frombuffer(rows, dtype=float).reshape(-1, self.width)
-        if self.columns != list(range(self.width)):
-            block = block[:, self.columns]
-        else:
-            block = block.copy()
-        del rows[:]
         first = self.count
         self.count += len(block)
         if self._table is not None:
-            self._table[first:self.count] = block
-        self._preview(first, block)
+            # Straight into the kept table (one copy), which the file then takes its rows from.
+            kept = self._table[first:self.count]
+            kept[...] = block if self._all_columns else block[:, self._column_index]
+            block = kept
+        else:
+            block = block.copy() if self._all_columns else block[:, self._column_index]
+            self._fold(first, block)  # the rows are not kept: the preview is made as they go
+        del rows[:]
         if self.writer is not None and self.error is None:
             try:
                 self.writer.append(block)
@@ -534,27 +544,31 @@ class Recorder:
                 self.error = error
                 raise
 
-    def _preview(self, first, block):
-        """Fold the rows ``first ..`` of ``block`` into the min/max of their buckets."""
+    def _fold(self, first, block):
+        """Fold the rows ``first ..`` of ``block`` into the min/max of their buckets.
+
+        Each bucket takes its rows one after the other, in order, whichever
+        flushes they came in: the preview is the same bit for bit whether it
+        is made as the rows go or at the end from the kept table.
+        """
         k, n = self._bucket, len(block)
+        if not n:
+            return
         values = block[:, 1:]
-        head = min(n, (-first) % k)  # rows that complete a bucket begun by the previous block
-        if head:
-            bucket = first // k
-            np.minimum(self._low[bucket], values[:head].min(axis=0), out=self._low[bucket])
-            np.maximum(self._high[bucket], values[:head].max(axis=0), out=self._high[bucket])
-        full = (n - head) // k
-        start = (first + head) // k  # the first bucket that begins in this block
-        if full:
-            whole = values[head:head + full * k].reshape(full, k, -1)
-            self._low[start:start + full] = whole.min(axis=1)
-            self._high[start:start + full] = whole.max(axis=1)
-        rest = values[head + full * k:]
-        if len(rest):
-            self._low[start + full] = rest.min(axis=0)
-            self._high[start + full] = rest.max(axis=0)
+        last = first + n  # rows first .. last - 1
+        for j in range(k):  # the rows j places into their bucket, over all buckets at once
+            start = first + (j - first) % k  # the first such row of this block
+            if start >= last:
+                continue
+            taken = values[start - first::k]
+            buckets = slice(start // k, start // k + len(taken))
+            np.minimum(self._low[buckets], taken, out=self._low[buckets])
+            np.maximum(self._high[buckets], taken, out=self._high[buckets])
+        head = (-first) % k  # the first row of this block that begins a bucket
         begins = block[head::k, 0]
+        start = (first + head) // k
         self._first[start:start + len(begins)] = begins
+        self._folded = last
 
     def close(self):
         """Close the file; a MAT file is written now, from the kept rows."""
@@ -583,9 +597,16 @@ class Recorder:
             return None
         return self._table[:self.count].view([(name, "f8") for name in self.names]).reshape(-1)
 
+    def preview_source(self):
+        """The preview, or, when the rows are kept, a function that makes it from them when asked for
+        (:attr:`RunResult.preview`): most runs that are not drawn never need it."""
+        return self.preview if self._table is None else (lambda: self.preview)
+
     @property
     def preview(self):
         """See :attr:`RunResult.preview`."""
+        if self._table is not None and self._folded < self.count:
+            self._fold(self._folded, self._table[self._folded:self.count])
         dtype = [(name, "f8") for name in self.names]
         n = -(-self.count // self._bucket)
         if self._bucket == 1:
@@ -894,7 +915,7 @@ class Master:
         return RunResult(status=status, stop_time=stop_time, step=step, steps=taken,
                          wall_time_s=time.perf_counter() - wall_start, algorithm=self.algorithm,
                          diverged_at=diverged_at, reason=reason, traces=traces,
-                         csv_path=recorder.path, preview=recorder.preview, _data=recorder.data)
+                         csv_path=recorder.path, _preview=recorder.preview_source(), _data=recorder.data)
 
     def _take_steps(self, advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder,
                     tracer, progress, failed_at, interrupted, holding):

@@ -115,6 +115,46 @@ def test_the_plot_is_drawn_from_a_preview_of_a_few_thousand_points(tmp_path):
     assert (tmp_path / "tau_s.png").stat().st_size > 10_000
 
 
+def _recorded(recorder, rows, flushes):
+    """Hand ``rows`` to ``recorder`` in blocks of the sizes ``flushes`` (cycled), as a run's loop does."""
+    sizes, i, k = list(flushes), 0, 0
+    while i < len(rows):
+        n = sizes[k % len(sizes)]
+        recorder.rows.extend(rows[i:i + n].ravel())
+        recorder.flush()
+        i, k = i + n, k + 1
+    return recorder.preview
+
+
+@pytest.mark.parametrize("whole", [False, True])
+def test_the_preview_is_the_same_made_as_the_rows_go_or_from_the_kept_rows(tmp_path, whole):
+    """Kept rows give their preview when asked for, from the table; rows that are not kept fold in as
+    they are flushed.  Each bucket takes its rows in order either way: the same bytes, whatever the
+    flushes' sizes, also for signed zeros (min(0.0, -0.0) depends on the order) and NaN."""
+    rng = np.random.default_rng(3)
+    n = 10_007
+    values = rng.choice([0.0, -0.0, 1.5, -2.0, np.nan, np.inf, -np.inf], size=(n, 4), p=[.3, .3, .1, .1, .01, .09, .1])
+    rows = np.column_stack([np.arange(n) * 1e-3, values])  # the time and four values, as the loop appends them
+    # whole: the loop appends every value, and the recorded ones are picked out of them
+    columns = [0, 2, 1, 4] if whole else [0, 1, 2, 3, 4]
+    names = ["time"] + [f"v{j}" for j in columns[1:]]
+    found = {}
+    for label, keep, flushes in (("kept", True, [2000]), ("streamed", False, [2000]),
+                                 ("streamed in odd blocks", False, [1, 7, 333, 19, 2])):
+        recorder = cosim.master.Recorder(names, 5, columns, n, tmp_path / f"{label}.csv", keep=keep)
+        found[label] = _recorded(recorder, rows, flushes)
+    assert found["kept"].tobytes() == found["streamed"].tobytes() == found["streamed in odd blocks"].tobytes()
+    # and it is each bucket's min and max (NaN where the bucket has one), at the time of its first row
+    bucket = -(-n // cosim.master.PREVIEW_BUCKETS)
+    table = rows[:, columns]
+    padded = np.concatenate([table, np.repeat(table[-1:], -n % bucket, axis=0)]).reshape(-1, bucket, len(columns))
+    preview = found["kept"]
+    for j, name in enumerate(names[1:], start=1):
+        np.testing.assert_array_equal(preview[name][0::2], padded[:, :, j].min(axis=1))
+        np.testing.assert_array_equal(preview[name][1::2], padded[:, :, j].max(axis=1))
+    np.testing.assert_array_equal(preview["time"][0::2], table[::bucket, 0])
+
+
 # ----------------------------------------------------------------------------- the output folder
 
 
