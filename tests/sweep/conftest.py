@@ -12,6 +12,7 @@ import sys
 import time
 
 import pytest
+from sweep_children import ON_DASK, SLOWER, SLOWER_RUN, group_is_gone, group_left, start_child, stop_group
 from sweep_helpers import COSIM_ARGS, WAIT, read_rows
 
 from cosim.cli import main
@@ -33,24 +34,6 @@ def local_client():
             client.close()
         if cluster is not None:
             cluster.close()
-
-
-def _stop_group(process):
-    """Stop a subprocess started with ``start_new_session`` and everything it started."""
-    if process.poll() is None:
-        try:
-            os.killpg(process.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            pass
-    try:
-        os.killpg(process.pid, signal.SIGKILL)  # leftovers of the group, if any
-    except ProcessLookupError:
-        pass
-    process.wait(timeout=20)
 
 
 @pytest.fixture
@@ -87,81 +70,9 @@ def loopback_scheduler(tmp_path):
         yield address
     finally:
         for process in reversed(processes):
-            _stop_group(process)
+            stop_group(process)
         for log in logs:
             log.close()
-
-
-# The command run in a child process, after a preamble (Python code) that sets it up.
-# A command still running after WAIT - 20 s prints every thread's stack on its stderr (which
-# _interrupt_then_resume shows), so that a hang says where it is.
-_CHILD = """
-import faulthandler, sys
-faulthandler.dump_traceback_later({hang}, exit=False)
-{preamble}
-from cosim.cli import main
-sys.exit(main(sys.argv[1:]))
-"""
-
-#: Preamble: a local sweep on several workers goes to a Dask LocalCluster, whatever its size.
-ON_DASK = "from cosim.sweep import execution; execution.DASK_SECONDS = 0.0"
-
-#: Preamble: every co-simulated car takes 0.1 s longer (its results unchanged), so that a Ctrl-C
-#: lands in the middle of a sweep on a pool.  Forked workers inherit the patch.
-SLOWER = """
-import time
-from cosim.sweep import evaluate
-_row = evaluate._cosim_row
-def _slower(*args):
-    time.sleep(0.1)
-    return _row(*args)
-evaluate._cosim_row = _slower
-"""
-
-
-#: Preamble: every co-simulated car's run waits 0.1 s inside the master's run (its results
-#: unchanged), so that a signal lands where the master takes it over as a request to stop.
-SLOWER_RUN = """
-import time
-from cosim import master
-_take_steps = master.Master._take_steps
-def _slower(*args, **kwargs):
-    time.sleep(0.1)
-    return _take_steps(*args, **kwargs)
-master.Master._take_steps = _slower
-"""
-
-
-def start_child(preamble, argv, tmp):
-    """``eps-cosim ARGV`` in a child process of its own session (group), its TMPDIR ``tmp``."""
-    tmp.mkdir(parents=True, exist_ok=True)
-    return subprocess.Popen([sys.executable, "-c", _CHILD.format(preamble=preamble, hang=WAIT - 20), *argv],
-                            stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            env={**os.environ, "TMPDIR": str(tmp)})
-
-
-def group_is_gone(process, grace=0.5):
-    """Whether no process is left in the (finished) child's process group, ``grace`` seconds on.
-
-    A process the command ended as it exited may still be a zombie at that moment, until init
-    (its new parent) reaps it; a process that goes on is still there after the grace.
-    """
-    deadline = time.monotonic() + grace
-    while True:
-        try:
-            os.killpg(process.pid, 0)
-        except ProcessLookupError:
-            return True
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-
-
-def group_left(process):
-    """The ``ps`` lines of the processes left in the child's process group (for a failure's message)."""
-    listing = subprocess.run(["ps", "-eo", "pid,ppid,pgid,stat,etimes,args"], capture_output=True, text=True)
-    return [line for line in listing.stdout.splitlines()[1:] if line.split()[2:3] == [str(process.pid)]]
 
 
 def _interrupt_then_resume(out, preamble, args, signum=signal.SIGINT):
@@ -189,7 +100,7 @@ def _interrupt_then_resume(out, preamble, args, signum=signal.SIGINT):
             raise AssertionError(f"the command did not end within {WAIT} s of the signal; its stderr: {err[-6000:]}")
         left = [] if group_is_gone(process) else group_left(process)
     finally:
-        _stop_group(process)
+        stop_group(process)
     interrupted = {"status": process.returncode, "stderr": err, "rows": read_rows(out / "samples.csv"),
                    "summary": json.loads((out / "summary.json").read_text()), "group_gone": not left,
                    "group_left": left,

@@ -11,7 +11,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import _stop_group, group_is_gone, group_left, start_child
+from sweep_children import SLOWER, group_is_gone, group_left, start_child, stop_group
 from sweep_helpers import COSIM_ARGS, SAMPLES, WAIT, by_sample, cosim_spec, read_rows
 
 from cosim import sweep
@@ -202,7 +202,7 @@ def test_a_worker_that_dies_fails_the_sweep_naming_the_cars_lost(tmp_path, death
         _, err = process.communicate(timeout=WAIT)
         left = [] if group_is_gone(process) else group_left(process)
     finally:
-        _stop_group(process)
+        stop_group(process)
     assert process.returncode == 1, err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in err, err
@@ -305,7 +305,6 @@ def test_a_folder_in_use_by_a_sweep_is_refused_to_another_sweep_and_to_a_run(tmp
     # Two sweeps in one folder wrote each car twice (593 rows for 300 cars); a run overwrote its summary.
     import time
 
-    from conftest import SLOWER
     from helpers import usage_error
 
     out = tmp_path / "out"
@@ -321,4 +320,4 @@ def test_a_folder_in_use_by_a_sweep_is_refused_to_another_sweep_and_to_a_run(tmp
             line = usage_error(capsys, argv)
             assert f"output folder {out} is in use by another run or sweep" in line, line
     finally:
-        _stop_group(process)
+        stop_group(process)
