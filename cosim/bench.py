@@ -2,7 +2,9 @@
 
 Every figure is measured in the same process, the measurements taking
 turns (round robin, so that a machine whose speed drifts shifts them all
-alike), and reported as the median of several repetitions:
+alike), and reported as the median of several repetitions; the loop's ratio to
+the monolithic loop (its targets) is the median of the rounds' ratios, the two
+measured one right after the other in each round:
 
 * ``cosim``: the parking scenario through :func:`cosim.scenarios.run_scenario`
   (plant and controller FMUs, tire and driver cores, recording, metrics), the
@@ -210,14 +212,16 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
     results["fmu_calls_through"] = fmi_stage.status()
     cosim = timed(lambda: run_scenario("parking", controller=4, stop_time=stop_time, step=step, fmu_paths=fmu_paths))
     measurements = {
+        # The two the loop's target compares, one right after the other in each round: their
+        # ratio is taken round by round, so that it holds when the machine's speed drifts.
         "cosim": cosim,
+        "monolithic": timed(lambda: simulate_monolithic("parking", stop_time=stop_time, step=step)),
         "cosim_python_loop": _with_environment("EPS_COSIM_C_LOOP", "0", cosim),
         "master_no_recording": timed(bare_master),
         "master_ctypes": _with_environment("EPS_COSIM_C_STAGE", "0", timed(bare_master)),
         "direct_fmi": lambda: _direct_fmi_loop(fmu_paths, stop_time, step),
         "direct_fmi_ctypes": lambda: _direct_fmi_loop(fmu_paths, stop_time, step, through_c=False),
         "core_steps_tire_driver": lambda: _core_steps_only(stop_time, step),
-        "monolithic": timed(lambda: simulate_monolithic("parking", stop_time=stop_time, step=step)),
     }
     measurements.update(_native_measurements(fmu_paths, stop_time, step, timed))
     # Round robin, so that a machine that speeds up or slows down during the
@@ -227,10 +231,17 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
         for name, function in measurements.items():
             times[name].append(function())
     results.update({name: statistics.median(values) for name, values in times.items()})
+    results["cosim_x_monolithic"] = paired_ratio(times["cosim"], times["monolithic"])
     results["libcosim"] = None
     if libcosim:
         results["libcosim"] = _libcosim_time(fmu_paths, stop_time, step, max(1, repeat // 2))
     return results
+
+
+def paired_ratio(first, second):
+    """The median of ``first[i] / second[i]``: times taken in pairs, round by round, compared
+    pair by pair, so that the ratio holds when the machine's speed drifts between rounds."""
+    return statistics.median(a / b for a, b in zip(first, second, strict=True))
 
 
 def _with_environment(variable, value, function):
@@ -318,6 +329,7 @@ def report(results):
 
     cosim, bare, direct = results["cosim"], results["master_no_recording"], results["direct_fmi"]
     mono, cores = results["monolithic"], results["core_steps_tire_driver"]
+    ratio = results.get("cosim_x_monolithic", cosim / mono)
     lines = [f"parking, controller 4: {simulated:g} s simulated, {steps} steps of {results['step']:g} s; "
              f"medians of {results['repeat']} runs; FMU calls through {results['fmu_calls_through']}",
              line("co-simulation (eps-cosim run)", cosim),
@@ -341,13 +353,12 @@ def report(results):
               + ("  (below 0: the master's loop in C does less than the hand loop in Python)"
                  if bare < direct else ""),
               f"  recording, tracing, metrics, files {1e6 * (cosim - bare) / steps:7.2f} us",
-              "", "targets:",
+              "", f"targets (the loop against the monolithic loop: the median of the {results['repeat']} "
+              "rounds' ratios):",
               f"  wall time <= 1 s for 4 s simulated  {'met' if cosim <= simulated / 4 else 'NOT met'} "
               f"({cosim:.3f} s)",
-              f"  <= 3x the monolithic loop           {'met' if cosim <= 3 * mono else 'NOT met'} "
-              f"({cosim / mono:.2f}x)",
-              f"  <= 1.3x the monolithic loop         {'met' if cosim <= 1.3 * mono else 'NOT met'} "
-              f"({cosim / mono:.2f}x)"]
+              f"  <= 3x the monolithic loop           {'met' if ratio <= 3 else 'NOT met'} ({ratio:.2f}x)",
+              f"  <= 1.3x the monolithic loop         {'met' if ratio <= 1.3 else 'NOT met'} ({ratio:.2f}x)"]
     native, pythonfmu, plain = results["native_cosim"], results["pythonfmu_cosim"], results["plain_c"]
     lines += [f"  native >= 10x faster than pythonfmu  {'met' if 10 * native <= pythonfmu else 'NOT met'} "
               f"({pythonfmu / native:.1f}x)",

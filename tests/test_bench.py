@@ -1,6 +1,7 @@
 """`eps-cosim bench` runs every measurement and reports them (figures only: nothing here is timed)."""
 
 import json
+import statistics
 
 from cosim.bench import measure, report
 from cosim.cli import main
@@ -17,11 +18,23 @@ def test_bench_measures_every_way_and_reports_the_targets():
         assert results[name] > 0.0, name
     assert isinstance(results["libcosim"], float) and results["libcosim"] > 0.0, results["libcosim"]
     assert results["fmu_calls_through"].startswith("the C helper")
+    # the loop's ratio to the monolithic loop: the median of the rounds' ratios (one round here)
+    assert results["cosim_x_monolithic"] == results["cosim"] / results["monolithic"]
     text = report(results)
+    assert f"<= 1.3x the monolithic loop         {'met' if results['cosim_x_monolithic'] <= 1.3 else 'NOT met'} " \
+           f"({results['cosim_x_monolithic']:.2f}x)" in text
     for words in ("co-simulation (eps-cosim run)", "the same, FMU calls via ctypes", "master bookkeeping",
                   "<= 3x the monolithic loop", "<= 1.3x the monolithic loop", "the same, master's Python loop",
                   ">= 2x faster than libcosim"):
         assert words in text
+
+
+def test_the_loops_ratio_is_taken_round_by_round():
+    """Pairs measured as the machine slowed down: the ratio of the medians (1.5 / 1.25 = 1.2) mixes
+    rounds, the median of the rounds' ratios (1.1) does not."""
+    from cosim.bench import paired_ratio
+
+    assert paired_ratio([1.1, 1.5, 2.2], [1.0, 1.25, 2.0]) == statistics.median([1.1, 1.2, 1.1])
 
 
 def test_bench_command_prints_json(capsys):
