@@ -386,14 +386,34 @@ for row in generate_samples(spec):
 """
 
 
-def _process_time(argv):
+#: A timed process that takes longer than this is killed (and the benchmark fails).
+PROCESS_TIMEOUT_S = 1800
+
+
+def _process_time(argv, timeout=PROCESS_TIMEOUT_S):
+    """The wall time (s) of ``python ARGV``, to its exit.
+
+    Waited for without a timeout of the wait itself: ``subprocess`` waits with one by polling,
+    its sleeps growing to 50 ms, which made the times of processes of a few tenths of a second
+    come out in steps of about 50 ms. A timer kills a process that outlasts ``timeout``.
+    """
     import subprocess
     import sys
+    import threading
 
     start = time.perf_counter()
-    subprocess.run([sys.executable, *argv], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                   timeout=1800)
-    return time.perf_counter() - start
+    process = subprocess.Popen([sys.executable, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    killer = threading.Timer(timeout, process.kill)
+    killer.start()
+    try:
+        code = process.wait()
+    finally:
+        killer.cancel()
+    elapsed = time.perf_counter() - start
+    if code != 0:
+        raise RuntimeError(f"{' '.join(argv[:3])}... exited with {code}"
+                           + (f" (killed after {timeout:g} s)" if elapsed >= timeout else ""))
+    return elapsed
 
 
 #: The ``--cosim`` sweeps timed on 1 and 2 workers: (cars, simulated seconds each).  A small

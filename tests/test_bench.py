@@ -37,6 +37,18 @@ def test_the_loops_ratio_is_taken_round_by_round():
     assert paired_ratio([1.1, 1.5, 2.2], [1.0, 1.25, 2.0]) == statistics.median([1.1, 1.2, 1.1])
 
 
+def test_a_timed_process_that_outlasts_its_bound_is_killed_and_named():
+    import pytest
+
+    from cosim.bench import _process_time
+
+    with pytest.raises(RuntimeError, match=r"exited with -9 \(killed after 0.5 s\)"):
+        _process_time(["-c", "import time; time.sleep(60)"], timeout=0.5)
+    with pytest.raises(RuntimeError, match="exited with 3$"):
+        _process_time(["-c", "raise SystemExit(3)"])
+    assert _process_time(["-c", "pass"]) > 0.0
+
+
 def test_bench_command_prints_json(capsys):
     assert main(["bench", "--repeat", "1", "--stop-time", "0.01", "--no-libcosim", "--no-processes", "--json"]) == 0
     figures = json.loads(capsys.readouterr().out)
