@@ -431,7 +431,8 @@ def measure_sweeps(repeat=5, cars=20, cosim_sweeps=COSIM_SWEEPS):
     times.  ``cosim``: for each ``(cars, stop time)`` of ``cosim_sweeps``, a
     ``--cosim`` sweep on 1 and 2 worker processes, taking turns
     ``min(repeat, 3)`` times (the machine's load average is reported beside
-    them: a shared machine takes the second worker's core).
+    them: a shared machine takes the second worker's core).  The ratios (``sweep_x_plain``,
+    ``no_plot_x_plain``, each case's ``speedup``) are medians of the rounds' ratios.
     """
     import tempfile
     from pathlib import Path
@@ -448,7 +449,11 @@ def measure_sweeps(repeat=5, cars=20, cosim_sweeps=COSIM_SWEEPS):
             for name, argv in commands.items():
                 times[name].append(_process_time(argv))
         results = {name: statistics.median(values) for name, values in times.items()}
-        results.update({"cars": cars, "repeat": repeat, "load_before": os.getloadavg()[0], "cosim": []})
+        results.update({"cars": cars, "repeat": repeat, "load_before": os.getloadavg()[0], "cosim": [],
+                        # round by round, as the loop's
+                        "sweep_x_plain": paired_ratio(times["sweep_process"], times["plain_loop_process"]),
+                        "no_plot_x_plain": paired_ratio(times["sweep_no_plot_process"],
+                                                        times["plain_loop_process"])})
         for n_cars, stop_time in cosim_sweeps:
             taken = {1: [], 2: []}
             for _ in range(min(repeat, 3)):
@@ -459,7 +464,8 @@ def measure_sweeps(repeat=5, cars=20, cosim_sweeps=COSIM_SWEEPS):
                     taken[workers].append(_process_time(argv))
             results["cosim"].append({"cars": n_cars, "stop_time": stop_time, "runs": len(taken[1]),
                                      "workers_1": statistics.median(taken[1]),
-                                     "workers_2": statistics.median(taken[2])})
+                                     "workers_2": statistics.median(taken[2]),
+                                     "speedup": paired_ratio(taken[1], taken[2])})
         results["load_after"] = os.getloadavg()[0]
         return results
     finally:
@@ -470,11 +476,10 @@ def measure_sweeps(repeat=5, cars=20, cosim_sweeps=COSIM_SWEEPS):
 
 def report_sweeps(results):
     """The sweep figures of :func:`measure_sweeps` as text, with their targets."""
-    ratio = results["sweep_process"] / results["plain_loop_process"]
-    bare = results["sweep_no_plot_process"] / results["plain_loop_process"]
+    ratio, bare = results["sweep_x_plain"], results["no_plot_x_plain"]
     lines = [
         f"sweeps as whole processes ({results['cars']} cars, analysis only; medians of {results['repeat']} "
-        "runs taking turns):",
+        "runs taking turns, ratios the median of the rounds'):",
         f"  eps-cosim sweep (CSV, summary, plots) {results['sweep_process']:8.3f} s",
         f"  eps-cosim sweep --no-plot          {results['sweep_no_plot_process']:8.3f} s",
         f"  plain loop over the same cars      {results['plain_loop_process']:8.3f} s",
@@ -482,13 +487,13 @@ def report_sweeps(results):
         f"{results['load_after']:.1f} after; {os.cpu_count()} cores):"]
     for case in results["cosim"]:
         lines.append(f"  {case['cars']} cars of {case['stop_time']:g} s: 1 worker {case['workers_1']:.3f} s, "
-                     f"2 workers {case['workers_2']:.3f} s ({case['workers_1'] / case['workers_2']:.2f}x; "
+                     f"2 workers {case['workers_2']:.3f} s ({case['speedup']:.2f}x; "
                      f"medians of {case['runs']})")
     lines += ["targets:",
               f"  sweep <= 1.5x the plain loop        {'met' if ratio <= 1.5 else 'NOT met'} ({ratio:.2f}x; "
               f"{bare:.2f}x with --no-plot)"]
     for case in results["cosim"]:
-        speedup = case["workers_1"] / case["workers_2"]
+        speedup = case["speedup"]
         lines.append(f"  a second worker speeds --cosim up   {'met' if speedup > 1.0 else 'NOT met'} "
                      f"({speedup:.2f}x, {case['cars']} cars of {case['stop_time']:g} s)")
     return "\n".join(lines)
@@ -554,7 +559,7 @@ def measure_processes(repeat=5, stop_time=4.0):
     Returns ``{name: {"wall_s", "peak_mb"}}`` for ``run`` (``eps-cosim run
     parking --controller 4``, default outputs: CSV, plot, summary),
     ``run_no_plot`` and ``monolithic`` (a process running the monolithic
-    loop of the cores alone), and the ratios to ``monolithic``.
+    loop of the cores alone), and the ratios to ``monolithic`` (the median of the rounds' ratios).
     """
     import tempfile
 
@@ -575,9 +580,8 @@ def measure_processes(repeat=5, stop_time=4.0):
                 memory[name].append(peak)
     found = {name: {"wall_s": statistics.median(times[name]), "peak_mb": _median(memory[name])}
              for name in commands}
-    floor = found["monolithic"]["wall_s"]
-    for name in ("run", "run_figure_here", "run_no_plot"):
-        found[name]["x_monolithic"] = found[name]["wall_s"] / floor
+    for name in ("run", "run_figure_here", "run_no_plot"):  # round by round, as the loop's
+        found[name]["x_monolithic"] = paired_ratio(times[name], times["monolithic"])
     found.update(stop_time=stop_time, repeat=repeat)
     return found
 
@@ -585,7 +589,7 @@ def measure_processes(repeat=5, stop_time=4.0):
 def report_processes(found):
     """The whole-process figures as text."""
     lines = [f"whole processes, parking {found['stop_time']:g} s, controller 4; medians of {found['repeat']}, "
-             "taking turns:"]
+             "taking turns, ratios the median of the rounds':"]
     labels = {"run": "eps-cosim run (CSV, plot, summary)",
               "run_figure_here": "  the same, figure drawn in-process",
               "run_no_plot": "eps-cosim run --no-plot", "monolithic": "monolithic loop alone"}
