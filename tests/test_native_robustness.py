@@ -224,6 +224,32 @@ def test_native_call_order_errors_are_refused(fmus):
     dll.fmi2FreeInstance(c)
 
 
+def test_native_sets_are_all_or_nothing(fmus):
+    """A set with one value reference that may not be set sets none of the others (as the pythonfmu
+    FMUs' entry library does): before, the values ahead of it were set."""
+    fmu = make(fmus, "controller")
+    vr = fmus["controller"].vr
+    n_sections = (ctypes.c_uint * 1)(vr["n_sections"])
+    before = (ctypes.c_int * 1)()
+    assert fmu.dll.fmi2GetInteger(fmu.c, n_sections, 1, before) == OK
+    # before initialisation: an Integer parameter and a Real's value reference
+    both = (ctypes.c_uint * 2)(vr["n_sections"], vr["tau_s"])
+    assert fmu.dll.fmi2SetInteger(fmu.c, both, 2, (ctypes.c_int * 2)(before[0] - 1, 0)) == ERROR
+    assert "not a Integer" in fmu.errors()[-1]
+    after = (ctypes.c_int * 1)()
+    assert fmu.dll.fmi2GetInteger(fmu.c, n_sections, 1, after) == OK and after[0] == before[0]
+    assert fmu.init() == OK
+    fmu.drive(0, 3)
+    tau_s = list(fmu.fmu.getReal([vr["tau_s"]]))
+    # after initialisation: an input, then a parameter, then an output
+    for other in ("Ts", "tau_a_ref"):
+        assert fmu.set_real({"tau_s": tau_s[0] + 7.0, other: 1e-3}) == ERROR
+        assert list(fmu.fmu.getReal([vr["tau_s"]])) == tau_s, other
+    assert fmu.set_real({"tau_s": tau_s[0] + 7.0}) == OK  # alone it is set
+    assert list(fmu.fmu.getReal([vr["tau_s"]])) == [tau_s[0] + 7.0]
+    fmu.free()
+
+
 def _instantiate(extracted, log, guid=None, kind=1, uri=None, logging_on=True):
     callbacks = fmi2_callbacks(log)
     library = ctypes.CDLL(str(Path(extracted.dir) / "binaries" / "linux64" /

@@ -594,20 +594,28 @@ fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
     return fmi2OK;
 }
 
+/* The variable vr of `type` that may be set now, or NULL with the reason logged for `call`. */
+static const EpsVariable *settable_variable(Instance *inst, const char *call, fmi2ValueReference vr, int type)
+{
+    const EpsVariable *var = variable(inst, call, vr, type);
+    return var != NULL && settable(inst, call, var) ? var : NULL;
+}
+
+/* A set is all or nothing: every value reference is checked before anything is set, as the
+ * pythonfmu FMUs do ("nothing was set"). */
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[])
 {
     Instance *inst = (Instance *)c;
     size_t i;
     CHECK_ARRAYS(inst, "fmi2SetReal", nvr, vr, value);
-    for (i = 0; i < nvr; i++) {
-        const EpsVariable *var = vr[i] < EPS_N_VARIABLES && eps_variables[vr[i]].type == EPS_REAL &&
-                                         eps_variables[vr[i]].causality == EPS_INPUT
-                                     ? &eps_variables[vr[i]]
-                                     : variable(inst, "fmi2SetReal", vr[i], EPS_REAL);
-        if (var == NULL || !settable(inst, "fmi2SetReal", var))
+    for (i = 0; i < nvr; i++) /* an input, as on every step, passes at once */
+        if (!(vr[i] < EPS_N_VARIABLES && eps_variables[vr[i]].type == EPS_REAL &&
+              eps_variables[vr[i]].causality == EPS_INPUT && inst->phase != PHASE_FAILED &&
+              inst->phase != PHASE_TERMINATED) &&
+            settable_variable(inst, "fmi2SetReal", vr[i], EPS_REAL) == NULL)
             return fmi2Error;
-        *REAL_AT(inst, var) = value[i];
-    }
+    for (i = 0; i < nvr; i++)
+        *REAL_AT(inst, &eps_variables[vr[i]]) = value[i];
     return fmi2OK;
 }
 
@@ -616,12 +624,11 @@ fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
     Instance *inst = (Instance *)c;
     size_t i;
     CHECK_ARRAYS(inst, "fmi2SetInteger", nvr, vr, value);
-    for (i = 0; i < nvr; i++) {
-        const EpsVariable *var = variable(inst, "fmi2SetInteger", vr[i], EPS_INTEGER);
-        if (var == NULL || !settable(inst, "fmi2SetInteger", var))
+    for (i = 0; i < nvr; i++) /* all or nothing, as fmi2SetReal */
+        if (settable_variable(inst, "fmi2SetInteger", vr[i], EPS_INTEGER) == NULL)
             return fmi2Error;
-        *INT_AT(inst, var) = value[i];
-    }
+    for (i = 0; i < nvr; i++)
+        *INT_AT(inst, &eps_variables[vr[i]]) = value[i];
     return fmi2OK;
 }
 
@@ -636,19 +643,31 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 {
     Instance *inst = (Instance *)c;
     size_t i;
+    char **copies;
     CHECK_ARRAYS(inst, "fmi2SetString", nvr, vr, value);
-    for (i = 0; i < nvr; i++) {
-        const EpsVariable *var = variable(inst, "fmi2SetString", vr[i], EPS_STRING);
-        char *copy;
-        if (var == NULL || !settable(inst, "fmi2SetString", var))
+    for (i = 0; i < nvr; i++) { /* all or nothing, as fmi2SetReal: the copies made first too */
+        const EpsVariable *var = settable_variable(inst, "fmi2SetString", vr[i], EPS_STRING);
+        if (var == NULL)
             return fmi2Error;
         if (value[i] == NULL)
-            return LOG_ERROR(inst, "fmi2SetString: the value of %s is NULL", var->name);
-        if ((copy = copy_text(value[i])) == NULL)
-            return LOG_ERROR(inst, "fmi2SetString: out of memory");
-        free(*STRING_AT(inst, var));
-        *STRING_AT(inst, var) = copy;
+            return LOG_ERROR(inst, "fmi2SetString: the value of %s is NULL; nothing was set", var->name);
     }
+    if (nvr == 0)
+        return fmi2OK;
+    if ((copies = calloc(nvr, sizeof *copies)) == NULL)
+        return LOG_ERROR(inst, "fmi2SetString: out of memory; nothing was set");
+    for (i = 0; i < nvr; i++)
+        if ((copies[i] = copy_text(value[i])) == NULL) {
+            while (i > 0)
+                free(copies[--i]);
+            free(copies);
+            return LOG_ERROR(inst, "fmi2SetString: out of memory; nothing was set");
+        }
+    for (i = 0; i < nvr; i++) {
+        free(*STRING_AT(inst, &eps_variables[vr[i]]));
+        *STRING_AT(inst, &eps_variables[vr[i]]) = copies[i];
+    }
+    free(copies);
     return fmi2OK;
 }
 
