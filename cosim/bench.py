@@ -329,7 +329,7 @@ def report(results):
 
     cosim, bare, direct = results["cosim"], results["master_no_recording"], results["direct_fmi"]
     mono, cores = results["monolithic"], results["core_steps_tire_driver"]
-    ratio = results.get("cosim_x_monolithic", cosim / mono)
+    ratio = results["cosim_x_monolithic"]
     lines = [f"parking, controller 4: {simulated:g} s simulated, {steps} steps of {results['step']:g} s; "
              f"medians of {results['repeat']} runs; FMU calls through {results['fmu_calls_through']}",
              line("co-simulation (eps-cosim run)", cosim),

@@ -611,8 +611,7 @@ static void open_entry_step(Instance *instance, PyObject *slave)
     instance->step = py.Object_GetAttrString(slave, "_step");
 }
 
-/* Add n numbers to *total as Python's sum(numbers, 0.0) adds floats and ints (in order, in
- * doubles); 0 when one is of another type or an int beyond the doubles: the adapter decides. */
+/* An int as a double in *x: 1, or 0 when it is not an int or is beyond the doubles. */
 static __attribute__((noinline)) int int_as_double(PyObject *number, double *x)
 {
     if (TYPE_OF(number) != py.Long_Type)
@@ -625,6 +624,8 @@ static __attribute__((noinline)) int int_as_double(PyObject *number, double *x)
     return 1;
 }
 
+/* Add n numbers to *total as Python's sum(numbers, 0.0) adds floats and ints (in order, in
+ * doubles); 0 when one is of another type or an int beyond the doubles: the adapter decides. */
 static int add_numbers(PyObject *const *numbers, ptrdiff_t n, double *total)
 {
     /* The float type read once, and the rare int added out of line: the sum stays in a register. */
@@ -1402,6 +1403,7 @@ static int refuses_parameter(Instance *instance, const char *function, const fmi
 {
     if (!instance->initialized || instance->parameter_names == NULL)
         return 0;
+    /* A plain pass first, as in refuses_real_references. */
     char *const *parameters = instance->parameter_names;
     size_t count = instance->n_parameters, plain = 0;
     while (plain < n && (vr[plain] >= count || parameters[vr[plain]] == NULL))

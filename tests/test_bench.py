@@ -3,6 +3,8 @@
 import json
 import statistics
 
+import pytest
+
 from cosim.bench import measure, report
 from cosim.cli import main
 
@@ -38,8 +40,6 @@ def test_the_loops_ratio_is_taken_round_by_round():
 
 
 def test_a_timed_process_that_outlasts_its_bound_is_killed_and_named():
-    import pytest
-
     from cosim.bench import _process_time
 
     with pytest.raises(RuntimeError, match=r"exited with -9 \(killed after 0.5 s\)"):

@@ -105,15 +105,14 @@ def test_a_core_with_its_own_setattr_gets_its_inputs_through_it_in_c(monkeypatch
             base.__setattr__(core, name, value)
         tire.__class__ = type("WatchedTire", (base,), {"__setattr__": watched_setattr})
 
-    counts = []
+    counts, watched = [], {}
     for way in ("c", "python"):
         del seen[:]
-        result = _run(monkeypatch, way, fmus=(), change=watched_tire, stop_time=0.05)
+        watched[way] = _run(monkeypatch, way, fmus=(), change=watched_tire, stop_time=0.05)
         counts.append(seen.count("theta_2"))
-        assert result.completed
+        assert watched[way].completed
     assert counts == [500, 500]
-    plain = _run(monkeypatch, "c", fmus=(), stop_time=0.05)
-    _same(_run(monkeypatch, "c", fmus=(), change=watched_tire, stop_time=0.05), plain)
+    _same(watched["c"], _run(monkeypatch, "c", fmus=(), stop_time=0.05))
 
 
 def test_a_core_that_raises_fails_the_run_at_the_same_step_with_the_rows_before_it_in_c(monkeypatch):

@@ -696,7 +696,6 @@ static PyObject *Loop_advance(Loop *self, PyObject *const *args, Py_ssize_t narg
                 failed = Loop_core(op, values, times) < 0;
                 continue;
             }
-
             fmi2Status status = run((Stage *)op->target, 7, t, h);
             if (status) {
                 PyObject *result = PyObject_CallFunction(op->step, "idd", (int)status, t, h);
