@@ -1,26 +1,18 @@
 """Figures of merit of a steering run: the vibration index and its band-pass.
 
-The band-pass is ``scipy.signal.butter(4, (15, 100), "bandpass",
-output="sos")`` run forwards and backwards as ``scipy.signal.sosfiltfilt``
-does (odd extension of 3 * (2 * sections + 1) samples at each end, initial
-states from ``sosfilt_zi``).  Importing ``scipy.signal`` costs about 0.6 s
-(it imports scipy.stats, scipy.interpolate, ...), three times the
-co-simulation of the parking scenario, so this module repeats
-``sosfiltfilt``'s few steps itself, with the filter coefficients and initial
-states of the default 1e-4 s step stored below (designed by scipy.signal for
-other steps), and runs the per-sample recursion in scipy's own compiled
-kernel.  The results are those of ``scipy.signal.sosfiltfilt`` bit for bit
-(a test checks it on a co-simulated trace).
-
-:class:`VibrationIndexStream` computes the same index from a trace given in
-pieces as a run goes, keeping only the forward-filtered samples of the
-metric's window, so that a long run needs no full-rate trace in memory.
+The band-pass is ``scipy.signal.butter(4, (15, 100), "bandpass", output="sos")``
+run forwards and backwards (``scipy.signal.sosfiltfilt``).  ``scipy.signal`` is
+imported where an index is computed, not when this module is (it costs about
+0.6 s).  :class:`VibrationIndexStream` computes the same index, bit for bit,
+from a trace given in pieces as a run goes.  The filter's design goes through
+LAPACK, so its last bits depend on the CPU: compare indices across machines
+with a tolerance, never bit for bit.
 """
 
 import numpy as np
 
 __all__ = ["VIBRATION_BAND_HZ", "VibrationIndexUnavailable", "vibration_index", "band_pass",
-           "butter_band_pass", "sosfiltfilt", "VibrationIndexStream"]
+           "butter_band_pass", "VibrationIndexStream"]
 
 #: Pass band of the vibration index, Hz.
 VIBRATION_BAND_HZ = (15.0, 100.0)
@@ -28,23 +20,6 @@ VIBRATION_BAND_HZ = (15.0, 100.0)
 #: core, which imports no numpy, has its own (``cosim.core.system._BAND_ORDER``), the same.
 BAND_ORDER = 4
 
-# scipy.signal.butter(4, (15.0, 100.0), btype="bandpass", fs=10000.0, output="sos")
-# and scipy.signal.sosfilt_zi of it, exactly (float.hex).  A test checks them against scipy.
-_STORED = {
-    (4, VIBRATION_BAND_HZ, 10000.0): (
-        [["0x1.fda875b7d59a3p-22", "0x1.fda875b7d59a3p-21", "0x1.fda875b7d59a3p-22",
-          "0x1.0000000000000p+0", "-0x1.ec1bd1f462a8ep+0", "0x1.d9596f25227a4p-1"],
-         ["0x1.0000000000000p+0", "0x1.0000000000000p+1", "0x1.0000000000000p+0",
-          "0x1.0000000000000p+0", "-0x1.f62edf80b763ap+0", "0x1.ee401da862dbbp-1"],
-         ["0x1.0000000000000p+0", "-0x1.0000000000000p+1", "0x1.0000000000000p+0",
-          "0x1.0000000000000p+0", "-0x1.fad5e71bb12dfp+0", "0x1.f5bf9c5929d52p-1"],
-         ["0x1.0000000000000p+0", "-0x1.0000000000000p+1", "0x1.0000000000000p+0",
-          "0x1.0000000000000p+0", "-0x1.fe8d357eb98b6p+0", "0x1.fd26a73774d23p-1"]],
-        [["0x1.c1f9e5d9f3a9bp-11", "-0x1.9ffd274cccac4p-11"],
-         ["0x1.dd70ea5c470c7p-1", "-0x1.ccdfd4faf3f9ap-1"],
-         ["-0x1.dde178c30145fp-1", "0x1.dde178c30145bp-1"],
-         ["-0x0.0p+0", "0x0.0p+0"]]),
-}
 _designs = {}
 
 
@@ -55,7 +30,7 @@ class VibrationIndexUnavailable(ValueError):
 def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
     """``(sos, zi)``: scipy.signal's Butterworth band-pass in second-order sections and ``sosfilt_zi``.
 
-    Stored for the default step, designed by scipy.signal (imported then) for others.
+    Designed by scipy.signal once per sample time and process.
 
     Raises
     ------
@@ -72,21 +47,18 @@ def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
     key = (order, tuple(band), 1.0 / sample_time)
     found = _designs.get(key)
     if found is None:
-        if key in _STORED:
-            sos, zi = (np.array([[float.fromhex(v) for v in row] for row in table]) for table in _STORED[key])
-        else:
-            from scipy.signal import butter, sosfilt_zi
+        from scipy.signal import butter, sosfilt_zi
 
-            try:
-                sos = butter(order, band, btype="bandpass", fs=key[2], output="sos")
-                zi = sosfilt_zi(sos)
-            except (ValueError, np.linalg.LinAlgError, ZeroDivisionError, OverflowError) as error:
-                raise VibrationIndexUnavailable(  # a sample time so fine that the design breaks down
-                    f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass "
-                    f"({error})") from None
-            if not (np.all(np.isfinite(sos)) and np.all(np.isfinite(zi))):
-                raise VibrationIndexUnavailable(
-                    f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass")
+        try:
+            sos = butter(order, band, btype="bandpass", fs=key[2], output="sos")
+            zi = sosfilt_zi(sos)
+        except (ValueError, np.linalg.LinAlgError, ZeroDivisionError, OverflowError) as error:
+            raise VibrationIndexUnavailable(  # a sample time so fine that the design breaks down
+                f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass "
+                f"({error})") from None
+        if not (np.all(np.isfinite(sos)) and np.all(np.isfinite(zi))):
+            raise VibrationIndexUnavailable(
+                f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass")
         found = _designs[key] = (np.ascontiguousarray(sos, dtype=float), np.ascontiguousarray(zi, dtype=float))
     return found
 
@@ -103,72 +75,16 @@ def _padding(sos):
     return 3 * ntaps
 
 
-_kernel = []
-
-
-def _sosfilt_kernel():
-    """scipy's compiled second-order-section recursion ``f(sos, x, zi)`` (in place), or None.
-
-    It lives in ``scipy.signal._sosfilt``; loading that extension module by
-    its file avoids running ``scipy/signal/__init__.py``.  Anything unexpected
-    gives None, and :func:`_sosfilt` then calls ``scipy.signal.sosfilt``, the
-    same recursion.
-    """
-    if not _kernel:
-        kernel = None
-        try:
-            import importlib.machinery
-            import importlib.util
-            import os
-            import sys
-
-            import scipy
-
-            module = sys.modules.get("scipy.signal._sosfilt")
-            if module is None:
-                folder = os.path.join(os.path.dirname(scipy.__file__), "signal")
-                for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-                    path = os.path.join(folder, "_sosfilt" + suffix)
-                    if os.path.isfile(path):
-                        spec = importlib.util.spec_from_file_location("scipy.signal._sosfilt", path)
-                        module = importlib.util.module_from_spec(spec)
-                        spec.loader.exec_module(module)
-                        break
-            kernel = getattr(module, "_sosfilt", None)
-        except Exception:
-            kernel = None
-        _kernel.append(kernel)
-    return _kernel[0]
-
-
 def _sosfilt(sos, x, zi):
     """``scipy.signal.sosfilt(sos, x, zi=zi)`` for a 1-D float array; ``zi`` (sections x 2) is updated in place.
 
     Returns the filtered copy of ``x``.
     """
-    kernel = _sosfilt_kernel()
-    out = np.array(x, dtype=float, order="C", ndmin=2)
-    if kernel is not None:
-        state = zi.reshape(1, -1, 2)
-        kernel(sos, out, state)
-        return out[0]
     from scipy.signal import sosfilt
 
-    y, final = sosfilt(sos, out[0], zi=zi)
+    y, final = sosfilt(sos, np.asarray(x, dtype=float), zi=zi)
     zi[...] = final
     return y
-
-
-def sosfiltfilt(sos, zi, x):
-    """``scipy.signal.sosfiltfilt(sos, x)`` (default odd padding), given ``zi = sosfilt_zi(sos)``."""
-    x = np.asarray(x, dtype=float)
-    edge = _padding(sos)
-    if len(x) <= edge:
-        raise ValueError(f"The length of the input vector x must be greater than padlen, which is {edge}.")
-    ext = np.concatenate((2 * x[:1] - x[edge:0:-1], x, 2 * x[-1:] - x[-2:-(edge + 2):-1]))
-    y = _sosfilt(sos, ext, zi * ext[:1])
-    y = _sosfilt(sos, y[::-1], zi * y[-1:])
-    return y[::-1][edge:-edge]
 
 
 def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
@@ -183,7 +99,9 @@ def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
     if len(signal) < needed:
         raise VibrationIndexUnavailable(f"{len(signal)} samples are too few for the zero-phase band-pass "
                                         f"(it needs {needed}): run longer")
-    return sosfiltfilt(sos, zi, signal)
+    from scipy.signal import sosfiltfilt
+
+    return sosfiltfilt(sos, signal)
 
 
 def vibration_index(time, tau_s, stop_time):
