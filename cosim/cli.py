@@ -14,7 +14,7 @@ import importlib.util
 import os
 import sys
 
-from .cliargs import UsageError
+from .errors import UsageError
 
 __all__ = ["main", "entry", "COMMANDS", "ENVIRONMENT"]
 
@@ -155,21 +155,25 @@ def entry():
     here, forked once numpy is imported and before the command is
     (:func:`_figures_ahead`, :func:`cosim.figure_worker.start_ahead`).
     """
-    if not any(os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
-        os.environ["OPENBLAS_NUM_THREADS"] = "1"  # read when numpy is first imported, which is later
-    ahead = _figures_ahead(sys.argv[1:])
     try:
-        if ahead is not None:  # the command's figure process, with numpy, before the command is imported
-            import numpy  # noqa: F401  (the child inherits it; importing it there too costs more than it gains)
-
-            from . import figure_worker
-
-            figure_worker.start_ahead(*ahead)
-    except KeyboardInterrupt:  # a Ctrl-C this early (numpy's import): nothing begun, no traceback
-        if ahead is not None and "cosim.figure_worker" in sys.modules:
+        _entry()
+    except KeyboardInterrupt:  # a Ctrl-C before main() took it over, or after it: nothing half-done to report
+        if "cosim.figure_worker" in sys.modules:
             sys.modules["cosim.figure_worker"].discard_ahead()
         print("eps-cosim: interrupted", file=sys.stderr)
         _exit(130)
+
+
+def _entry():
+    if not any(os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"  # read when numpy is first imported, which is later
+    ahead = _figures_ahead(sys.argv[1:])
+    if ahead is not None:  # the command's figure process, with numpy, before the command is imported
+        import numpy  # noqa: F401  (the child inherits it; importing it there too costs more than it gains)
+
+        from . import figure_worker
+
+        figure_worker.start_ahead(*ahead)
     try:
         status = main()
     finally:

@@ -8,6 +8,7 @@ import math
 import sys
 
 from .core import SPECS
+from .errors import UsageError
 from .paper import TABLE_IV
 
 __all__ = [
@@ -22,10 +23,6 @@ __all__ = [
     "print_summary",
     "summary_lost",
 ]
-
-
-class UsageError(Exception):
-    """A command-line value is malformed or out of range (exit status 2)."""
 
 
 def _file_in_the_way(folder):

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -126,6 +127,28 @@ entry()
     done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert done.returncode == 130
     assert done.stderr == "eps-cosim: interrupted\n"
+
+
+@pytest.mark.parametrize("module", ["cosim.errors", "cosim.cli", "numpy", "cosim.commands.run", "fmpy", "scipy"])
+def test_a_ctrl_c_at_any_import_of_the_program_is_one_line_and_exit_130(module):
+    # As the console script starts: Ctrl-C in the first 0.3-2.7 s of a run landed in an import and
+    # printed a traceback; each import the program makes stands for a moment of that.
+    program = r"""
+import sys
+MODULE = sys.argv[1]
+class Interrupt:
+    def find_spec(self, name, path=None, target=None):
+        if name == MODULE:
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, Interrupt())
+sys.argv = ["eps-cosim", "run", "parking", "--no-plot", "--stop-time", "0.01", "--out", sys.argv[2]]
+from cosim.launch import entry
+entry()
+"""
+    with tempfile.TemporaryDirectory() as folder:
+        done = subprocess.run([sys.executable, "-c", program, module, os.path.join(folder, "out")],
+                              capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert (done.returncode, done.stderr) == (130, "eps-cosim: interrupted\n")
 
 
 @pytest.mark.parametrize("command", [["run", "parking"], ["sweep", "--controller", "4", "--spread", "plant.J1=10%"],
