@@ -333,6 +333,9 @@ def loads(text, label="<scenario>", base=None, name=None, path=None):
     too_many = step_count_problem(stop_time, step)
     if too_many is not None:  # as the run would say, but here (--check said "ok" before)
         reader.fail("stop_time", f"{too_many}: give a larger step or a smaller stop_time")
+    if step > stop_time:
+        reader.fail("step", f"{step!r} s is longer than the run (stop_time {stop_time!r} s): give a step of at "
+                            "most the stop time")
     speed = reader.number(reader.required(document, "speed", ""), "speed", "m/s")
     algorithm = reader.string(document.get("algorithm", "gauss-seidel"), "algorithm", ALGORITHMS)
     load_kind = reader.string(document.get("load", "tire"), "load", tuple(LOAD_INSTANCES))

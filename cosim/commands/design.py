@@ -136,6 +136,14 @@ def settings_from_args(args):
         "max_step": None if args.max_step is None else _number(args.max_step, "--max-step", positive=True),
         "algorithm": args.algorithm,
     }
+    if settings["max_step"] is not None:  # as analyze --step: checked before the optimiser runs
+        ts = CONTROLLER["Ts"].start
+        if settings["max_step"] > 1.0:
+            raise UsageError(f"--max-step {args.max_step} is over 1 s: the co-simulated loop is analysed for "
+                             "communication steps up to 1 s")
+        if settings["max_step"] < ts / 40:
+            raise UsageError(f"--max-step {args.max_step}: below Ts/40 = {ts / 40:g} s, too many steps per "
+                             "controller sample for the analysis")
     if settings["a"] == 0.0 and settings["b"] == 0.0:
         raise UsageError("--a and --b are both 0: nothing to maximise")
     if not (1e-3 <= settings["p_min"] and settings["p_max"] <= 1e6):  # the frequency grid spans p_min/100..p_max*1e3

@@ -121,20 +121,25 @@ def _options(args):
     options = {
         "plant": plant,
         "K": plant.get("K", PLANT["K"].start),
-        "K_m": _number(args.km, "--km", low=0.0) if args.km is not None else sysid.K_M,
+        "K_m": (_number(args.km, "--km", low=1e-3, low_inclusive=True, high=1e3,
+                        why=" N.m/A: Table II's motor has 0.876")
+                if args.km is not None else sysid.K_M),
         "settle": (_number(args.settle, "--settle", low=0.0, low_inclusive=True, high=1000.0,
                            why=" s: a sine settles within seconds")
                    if args.settle is not None else sysid.SweepSettings.settle_s),
     }
     if args.synthetic:
-        options["noise"] = _number(args.noise, "--noise", low=0.0, low_inclusive=True)
+        options["noise"] = _number(args.noise, "--noise", low=0.0, low_inclusive=True, high=1.0,
+                                   why=": the noise is relative to each signal's amplitude (1 is 100 %)")
         options["seed"] = _number(args.seed, "--seed", low=0, low_inclusive=True, integer=True)
         options["count"] = _number(args.count, "--count", low=5, low_inclusive=True, integer=True)
         amplitudes = [part for part in args.amplitudes.split(",") if part.strip()]
         if not amplitudes:
             raise UsageError(f"--amplitudes {args.amplitudes!r} names no amplitude")
-        options["amplitudes"] = [_number(a, f"--amplitudes {args.amplitudes!r}: amplitude", low=0.0, high=1000.0,
-                                         why=" N.m: no column's assist comes near it") for a in amplitudes]
+        options["amplitudes"] = [_number(a, f"--amplitudes {args.amplitudes!r}: amplitude", low=0.01,
+                                         low_inclusive=True, high=1000.0,
+                                         why=" N.m: from a sine a sensor resolves to more than any column's assist")
+                                 for a in amplitudes]
         step = (_number(args.step, "--step", low=1e-6, low_inclusive=True,
                         why=" s: a finer step makes each sine test tens of millions of steps")
                 if args.step is not None else sysid.SweepSettings.step_s)
