@@ -549,14 +549,16 @@ def _read_rows(rows, label, unit):
     names = [cell.strip().lower() for cell in header]
     time_columns = [i for i, n in enumerate(names) if n in ("time", "time_s")]
     angle_columns = {n: i for i, n in enumerate(names) if n in ("angle_deg", "angle_rad", "angle")}
-    if sum(n in ("angle_deg", "angle_rad", "angle") for n in names) > len(angle_columns):  # one name twice
+    angle_names = sum(n in ("angle_deg", "angle_rad", "angle") for n in names)
+    if angle_names > len(angle_columns):  # one name twice
         angle_columns = {}
     if len(time_columns) != 1:
         raise ScenarioFileError(f"{label} line {rows.line_num}: the header needs one time column, 'time' or "
-                                f"'time_s' (s); it has: {', '.join(names)}")
+                                f"'time_s' (s); it has {len(time_columns) or 'no'} such column")
     if len(angle_columns) != 1:
         raise ScenarioFileError(f"{label} line {rows.line_num}: the header needs one angle column, 'angle_deg', "
-                                f"'angle_rad', or 'angle' with angle_unit in [manoeuvre]; it has: {', '.join(names)}")
+                                "'angle_rad', or 'angle' with angle_unit in [manoeuvre]; it has "
+                                f"{'two or more' if angle_names else 'none'}")
     ((angle_name, angle_column),) = angle_columns.items()
     stated = {"angle_deg": "deg", "angle_rad": "rad"}.get(angle_name)
     if stated is None and unit is None:
@@ -581,7 +583,8 @@ def _read_rows(rows, label, unit):
             try:
                 values.append(float(row[column]))
             except ValueError:
-                raise ScenarioFileError(f"{label} line {line}: {what} {row[column].strip()!r} is not a number") from None
+                # The cell is not echoed: a file that is no angle table may hold anything (a password file).
+                raise ScenarioFileError(f"{label} line {line}: the {what} value (field {column + 1}) is not a number") from None
         times.append(values[0])
         angles.append(values[1])
         lines.append(line)

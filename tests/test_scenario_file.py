@@ -372,7 +372,7 @@ def test_missing_file_and_folder(capsys, tmp_path):
 
 
 @pytest.mark.parametrize("csv_bytes, expected", [
-    (b"time,angle_deg\n0,0\n1,x\n", "profile.csv line 3: angle_deg 'x' is not a number"),
+    (b"time,angle_deg\n0,0\n1,x\n", "profile.csv line 3: the angle_deg value (field 2) is not a number"),
     (b"time,steer\n0,0\n", "profile.csv line 1: the header needs one angle column"),
     (b"t,angle_deg\n0,0\n", "the header needs one time column, 'time' or 'time_s'"),
     (b"time,angle\n0,0\n", "the column 'angle' has no unit"),
@@ -391,6 +391,17 @@ def test_bad_table_csv_names_the_csv_line(capsys, tmp_path, csv_bytes, expected)
     path = write(tmp_path, text)
     line = usage_error(capsys, ["scenarios", "--check", str(path)])
     assert line.startswith(f"eps-cosim: error: {path}: manoeuvre.file: ") and expected in line, line
+
+
+@pytest.mark.parametrize("csv_bytes", [b"root:*:19000:0:99999:7:::\ndaemon:*:19000:0:99999:7:::\n",
+                                       b"time,angle_deg\n0,0\nsecret-token-1234,5\n"])
+def test_a_file_that_is_no_angle_table_is_named_never_quoted(capsys, tmp_path, csv_bytes):
+    # A scenario's manoeuvre.file may be any path (/etc/shadow): its error names the file and line only.
+    (tmp_path / "profile.csv").write_bytes(csv_bytes)
+    text = MINIMAL[:MINIMAL.index("[manoeuvre]")] + '[manoeuvre]\nkind = "table"\nfile = "profile.csv"\n'
+    line = usage_error(capsys, ["scenarios", "--check", str(write(tmp_path, text))])
+    assert "profile.csv line" in line
+    assert not any(part in line for part in ("root:*", "daemon", "secret-token", "99999")), line
 
 
 def test_csv_unit_must_agree_with_angle_unit(tmp_path):
