@@ -53,6 +53,10 @@ def _read_table(path, required, optional=(), hint=""):
                             f"{_where(path, line)}: missing column(s) {', '.join(missing)}; the header must "
                             f"name {', '.join(required)}" + (f" (optional: {', '.join(optional)})" if optional else "")
                             + f", found: {', '.join(header) or 'nothing'}" + hint)
+                    twice = sorted({c for c in header if c in (*required, *optional) and header.count(c) > 1})
+                    if twice:  # which of the two would be read is a guess: refuse it
+                        raise UsageError(f"{_where(path, line)}: the header names {', '.join(twice)} more than "
+                                         "once; give each column once")
                     columns = {c: header.index(c) for c in (*required, *optional) if c in header}
                     continue
                 if len(fields) != len(header):

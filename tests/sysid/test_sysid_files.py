@@ -113,6 +113,7 @@ GOOD_FRF = [(f, 0.01 / f ** 2, 0.3, 0.01 / f ** 2 / 0.3) for f in (1.0, 2.0, 3.0
     (sysid.FRF_COLUMNS, GOOD_FRF[:1] + [(2.0, 0.01, -0.3, 0.1)] + GOOD_FRF[2:], 3, "must be > 0"),
     (sysid.FRF_COLUMNS, GOOD_FRF[:4] + GOOD_FRF[:4], 2, "only 4 distinct frequencies"),
     (sysid.FRF_COLUMNS, [GOOD_FRF[0][:3]] + GOOD_FRF[1:], 2, "3 values for 4 columns"),
+    (("freq_hz", *sysid.FRF_COLUMNS), [(row[0], *row) for row in GOOD_FRF], 1, "names freq_hz more than once"),
 ])
 def test_bad_frf_files_exit_2_naming_file_line_and_problem(tmp_path, capsys, header, rows, line, problem):
     path = write_csv(tmp_path / "bad.csv", header, rows)
