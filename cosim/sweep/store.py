@@ -7,12 +7,14 @@ run with the same specification (``sweep.json``) computes only the others.
 Files in the output folder: ``sweep.json`` (the specification),
 ``samples.csv`` (columns ``sample``, the spread parameters,
 :data:`~cosim.sweep.spec.ANALYSIS_COLUMNS`, with ``cosim``
-:data:`~cosim.sweep.spec.COSIM_COLUMNS`, and ``error``), ``summary.json``
+:data:`~cosim.sweep.spec.COSIM_COLUMNS`, ``error``, and ``check``: a hash of the row's other
+fields, so that a resume computes again a row that was edited), ``summary.json``
 (:func:`~cosim.sweep.summary.summarize`) and the PNG plots
 (:func:`~cosim.sweep.summary.plot_sweep`).
 """
 
 import csv
+import hashlib
 import json
 import os
 import sys
@@ -58,6 +60,20 @@ def _parse(column, text):
     return float(text)
 
 
+#: The last column of ``samples.csv``: the row's check (not one of the sweep's columns).
+CHECK_COLUMN = "check"
+
+
+def _check(fields):
+    """The check of a row's text fields: the first 16 hex digits of their SHA-256."""
+    return hashlib.sha256("\x1f".join(fields).encode()).hexdigest()[:16]
+
+
+def _csv_row(row, columns):
+    fields = [_format(row.get(column)) for column in columns]
+    return fields + [_check(fields)]
+
+
 def _read_raw(path):
     try:
         with open(path, newline="", encoding="utf-8") as file:
@@ -67,16 +83,18 @@ def _read_raw(path):
                          "replace the sweep") from None
 
 
-def read_samples(path, columns=None):
-    """The valid rows of a ``samples.csv``, as dicts (file order).
+def read_samples(path, columns=None, edited=None):
+    """The valid rows of a ``samples.csv``, as dicts (file order), without their check.
 
-    Rows that do not parse (a line cut short by an interruption) are left out.
+    Rows that do not parse (a line cut short by an interruption) or whose
+    check does not match their fields (edited by hand) are left out; with
+    ``edited`` (a list), the sample numbers of the latter are appended to it.
 
     Parameters
     ----------
     path : path-like
     columns : sequence of str, optional
-        Expected header; a different header raises :class:`SweepError`.
+        Expected columns (before the check); a different header raises :class:`SweepError`.
 
     Returns
     -------
@@ -89,16 +107,22 @@ def read_samples(path, columns=None):
         return []
     reader = csv.reader(lines)
     header = next(reader)
-    if columns is not None and tuple(header) != tuple(columns):
+    if header[-1:] != [CHECK_COLUMN] or (columns is not None and tuple(header[:-1]) != tuple(columns)):
         raise SweepError(f"{path} has columns {', '.join(header)}, not those of this sweep")
+    header = header[:-1]
     rows = []
     for record in reader:
-        if len(record) != len(header):
+        if len(record) != len(header) + 1:
             continue
         try:
-            rows.append({column: _parse(column, value) for column, value in zip(header, record)})
+            row = {column: _parse(column, value) for column, value in zip(header, record)}
         except ValueError:
             continue
+        if record[-1] != _check(record[:-1]):
+            if edited is not None:
+                edited.append(row["sample"])
+            continue
+        rows.append(row)
     return rows
 
 
@@ -111,12 +135,12 @@ class _CsvAppender:
         self.file = open(self.path, "a", newline="")
         self.writer = csv.writer(self.file, lineterminator="\n")
         if new:
-            self.writer.writerow(self.columns)
+            self.writer.writerow([*self.columns, CHECK_COLUMN])
             self.file.flush()
 
     def write(self, rows):
         for row in rows:
-            self.writer.writerow([_format(row.get(column)) for column in self.columns])
+            self.writer.writerow(_csv_row(row, self.columns))
         self.file.flush()
         self.rows.extend(rows)
 
@@ -136,9 +160,9 @@ def _rewrite(path, columns, rows):
     partial = path.with_name(path.name + ".part")
     with open(partial, "w", newline="") as file:
         writer = csv.writer(file, lineterminator="\n")
-        writer.writerow(list(columns))
+        writer.writerow([*columns, CHECK_COLUMN])
         for row in rows:
-            writer.writerow([_format(row.get(column)) for column in columns])
+            writer.writerow(_csv_row(row, columns))
     os.replace(partial, path)
 
 
@@ -166,7 +190,12 @@ def _prepare_folder(spec, out, fresh):
             print(f"eps-cosim: warning: the samples in {csv_path} were computed by other eps-cosim sources "
                   f"({old.get('code_fingerprint')}, now {code_fingerprint()})", file=sys.stderr)
         if csv_path.exists():
-            rows = read_samples(csv_path, spec.columns)
+            edited = []
+            rows = read_samples(csv_path, spec.columns, edited)
+            if edited:
+                print(f"eps-cosim: warning: {len(edited)} row(s) of {csv_path} no longer match their check "
+                      f"(edited by hand?), sample(s) {', '.join(map(str, sorted(set(edited))[:10]))}"
+                      f"{' ...' if len(set(edited)) > 10 else ''}: computed again", file=sys.stderr)
             candidates = sorted({row['sample'] for row in rows if 0 <= row['sample'] < spec.samples})
             values = dict(zip(candidates, generate_samples(spec, candidates)))
             seen = set()
@@ -183,7 +212,7 @@ def _prepare_folder(spec, out, fresh):
                 finished.append(row)
             raw = _read_raw(csv_path)
             expected = 1 + len(rows)
-            if len(finished) != len(rows) or raw.count("\n") != expected or not raw.endswith("\n"):
+            if edited or len(finished) != len(rows) or raw.count("\n") != expected or not raw.endswith("\n"):
                 _rewrite(csv_path, spec.columns, finished)
     elif csv_path.exists():
         raise SweepError(f"{csv_path} exists without {spec_path}: give another --out, or --fresh to replace it")

@@ -79,3 +79,28 @@ def test_cosim_columns_keep_missing_values_missing(tmp_path):
     mat = loadmat(tmp_path / "t.mat")
     assert np.isnan(mat["vibration_index"][1, 0]) and mat["diverged"][0, 0] == 0.0
     assert str(mat["error"][1, 0][0]) == "RuntimeError: broken" and mat["error"][0, 0].size == 0
+
+
+def test_a_resume_computes_again_the_rows_edited_by_hand(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main([*ARGS, "--no-plot", "--out", str(out)]) == 0
+    path = out / "samples.csv"
+    original = path.read_text()
+    before = read_samples(path)
+    lines = original.splitlines()
+    header = lines[0].split(",")
+    assert header[-1] == store.CHECK_COLUMN
+    fields = lines[2].split(",")
+    fields[header.index("pm_deg")] = "-999.0"  # a hand edit of sample 1's phase margin
+    path.write_text("\n".join([*lines[:2], ",".join(fields), *lines[3:]]) + "\n")
+    capsys.readouterr()
+    assert main([*ARGS, "--no-plot", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "1 row(s) of" in err and "no longer match their check" in err and "sample(s) 1" in err
+    after = sorted(read_samples(path), key=lambda row: row["sample"])
+    assert all(row["pm_deg"] != -999.0 for row in after)
+    assert [row["pm_deg"] for row in after] == [row["pm_deg"] for row in sorted(before, key=lambda r: r["sample"])]
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["resumed"] == 5 and summary["computed_now"] == 1
