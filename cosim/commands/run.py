@@ -259,17 +259,20 @@ class _private_tmpdir:
     def __enter__(self):
         import tempfile
 
+        from ..scratch import make_folder
+
         self.previous = tempfile.tempdir
-        self.folder = tempfile.mkdtemp(prefix="eps-cosim-run-")
+        self.folder = make_folder("eps-cosim-run-")  # a killed run's folder is reclaimed by a later one
         tempfile.tempdir = self.folder
         return self
 
     def __exit__(self, *exc):
-        import shutil
         import tempfile
 
+        from ..scratch import release
+
         tempfile.tempdir = self.previous
-        shutil.rmtree(self.folder, ignore_errors=True)
+        release(self.folder)
         return False
 
 

@@ -18,7 +18,6 @@ killed.
 """
 
 import os
-import shutil
 import signal
 import sys
 import tempfile
@@ -28,6 +27,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
+from .. import scratch
 from . import evaluate
 from .store import keep_results
 
@@ -155,7 +155,7 @@ class WorkerPool:
         self.method = method or _start_method()
         self.stats = {}
         self.busy = False  # batches left running by the last run (a limit, a timeout, an interruption)
-        self._scratch = tempfile.mkdtemp(prefix="eps_sweep_pool_")
+        self._scratch = scratch.make_folder("eps_sweep_pool_")  # a killed sweep's folder is reclaimed by a later one
         context = multiprocessing.get_context(self.method)
         main = threading.current_thread() is threading.main_thread()
         # The processes start now, within this window: with SIGINT ignored (they inherit it), and
@@ -174,7 +174,7 @@ class WorkerPool:
             # one died (read only for that message).
             self._processes = list(getattr(self._executor, "_processes", {}).values())
         except BaseException:
-            shutil.rmtree(self._scratch, ignore_errors=True)
+            scratch.release(self._scratch)
             raise
         finally:
             for name, value in saved.items():
@@ -276,7 +276,7 @@ class WorkerPool:
                         process.terminate()
             self._executor.shutdown(wait=True, cancel_futures=True)
         finally:
-            shutil.rmtree(self._scratch, ignore_errors=True)
+            scratch.release(self._scratch)
             if main:
                 signal.signal(signal.SIGINT, previous)
 

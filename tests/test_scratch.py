@@ -1,0 +1,63 @@
+"""Temporary folders of killed processes are reclaimed by later ones, never those of live ones (cosim/scratch.py)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from cosim import scratch
+
+_HOLD = r"""
+import sys, time
+from cosim import scratch
+print(scratch.make_folder(sys.argv[1], sys.argv[2]), flush=True)
+time.sleep(60)
+"""
+
+
+def _child_folder(prefix, parent):
+    child = subprocess.Popen([sys.executable, "-c", _HOLD, prefix, str(parent)], stdout=subprocess.PIPE, text=True)
+    return child, child.stdout.readline().strip()
+
+
+def test_a_killed_processs_folder_is_reclaimed_and_a_live_ones_is_not(tmp_path):
+    dead, dead_folder = _child_folder("eps-cosim-run-", tmp_path)
+    live, live_folder = _child_folder("eps-cosim-run-", tmp_path)
+    try:
+        os.kill(dead.pid, signal.SIGKILL)
+        dead.wait()
+        assert os.path.isdir(dead_folder) and os.path.isdir(live_folder)
+        assert scratch.reclaim("eps-cosim-run-", str(tmp_path)) == []  # both younger than a minute
+        assert scratch.reclaim("eps-cosim-run-", str(tmp_path), min_age=0.0) == [dead_folder]
+        assert not os.path.exists(dead_folder) and os.path.isdir(live_folder)
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_a_folder_without_a_lock_and_other_prefixes_are_left_alone(tmp_path):
+    (tmp_path / "eps-cosim-run-foreign").mkdir()
+    mine = scratch.make_folder("eps_sweep_pool_", str(tmp_path))
+    assert scratch.reclaim("eps-cosim-run-", str(tmp_path), min_age=0.0) == []
+    assert scratch.reclaim("eps_sweep_pool_", str(tmp_path), min_age=0.0) == []  # this process holds it
+    scratch.release(mine)
+    assert not os.path.exists(mine) and (tmp_path / "eps-cosim-run-foreign").is_dir()
+
+
+def test_a_run_reclaims_the_folder_a_killed_run_left_in_tmpdir(tmp_path):
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    killed = subprocess.Popen([sys.executable, "-m", "cosim", "run", "parking", "--stop-time", "30", "--no-plot",
+                               "--quiet", "--out", str(tmp_path / "a")], env=env)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob("eps-cosim-run-*/*.fmu")) and not list(tmp_path.glob("eps-cosim-run-*/eps_*")):
+        assert time.monotonic() < deadline and killed.poll() is None
+        time.sleep(0.05)
+    killed.kill()
+    killed.wait()
+    (left,) = tmp_path.glob("eps-cosim-run-*")
+    os.utime(left, (time.time() - 120, time.time() - 120))
+    subprocess.run([sys.executable, "-m", "cosim", "run", "parking", "--stop-time", "0.01", "--no-plot", "--quiet",
+                    "--out", str(tmp_path / "b")], env=env, check=True, timeout=120)
+    assert not left.exists()
+    assert list(tmp_path.glob("eps-cosim-run-*")) == []
