@@ -1,29 +1,23 @@
 """Co-simulation components behind one interface: the interface, cores and signal sources.
 
-The master (:mod:`cosim.master`) sees every component as a
-:class:`Component`: named variables with a causality and a type, values
-set before :meth:`~Component.initialize`, then steps.  A component offers
-its step three ways, each built on the one below:
-
-* :meth:`Component.step_code`: its part of a communication step as lines
-  of Python, which the master compiles, with every component's, into one
-  loop over its flat array of signal values (no calls between components);
-* :meth:`Component.stage`: one closure that sets the inputs, steps and
-  reads the outputs, for loops that drive one component by hand;
-* :meth:`Component.bind_step`, with :meth:`Component.input_writer` and
-  :meth:`Component.output_reader`: the closures that the generic versions
-  of the two above call.
-
+The master (:mod:`cosim.master`) sees every component as a :class:`Component`: named variables
+with a causality and a type, values set before :meth:`~Component.initialize`, then steps:
+:meth:`Component.stage` gives one closure that sets the inputs, steps and reads the outputs.
 FMUs are components too: :class:`cosim.fmi.FmuComponent`.
 """
 
-import keyword
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-__all__ = ["VariableInfo", "StepCode", "Component", "CoreComponent", "SignalComponent", "ComponentError"]
+__all__ = ["VariableInfo", "Component", "CoreComponent", "SignalComponent", "ComponentError",
+           "ConfigurationError"]
+
 
 class ComponentError(RuntimeError):
     """A component failed: an FMU call returned an error, or a core raised."""
+
+
+class ConfigurationError(ValueError):
+    """The system is wired or parameterised wrongly; the message lists what would be valid."""
 
 
 @dataclass(frozen=True)
@@ -38,53 +32,8 @@ class VariableInfo:
     value_reference: int = -1
 
 
-@dataclass
-class StepCode:
-    """One component's part of a communication step, as Python source for the master's loop.
-
-    The lines run inside the master's loop with these local names:
-    ``values`` (the signal values, an ``array("d")``), ``t`` and
-    ``h`` (floats), ``t_c`` and ``h_c`` (the same as ``ctypes.c_double``,
-    when ``uses_ctypes_times``) and ``status`` (free to use).  Every other name they use is in
-    ``namespace``, prefixed by the component's prefix.
-
-    Attributes
-    ----------
-    set_inputs, step, get_outputs : list of str
-        Lines, each part complete on its own: a Gauss-Seidel master runs the
-        three parts of a component one after another, a Jacobi master all
-        components' ``set_inputs``, then all ``step``, then all ``get_outputs``.
-        A failed step raises :class:`ComponentError`.
-    whole : list of str or None
-        The three parts in one, when the component has a shorter way to do
-        them together (a Gauss-Seidel master then takes it).
-    namespace : dict
-        The objects the lines use, by name.
-    uses_ctypes_times : bool
-    c_op : tuple or None
-        The same work as an op of the master's loop in C (:mod:`cosim.fmi.fmi_stage`'s
-        ``Loop``): ``("core", core, step, input_names, input_slots, output_names, offset)``
-        for a core whose lines are just those, ``("stage", stage, failed)`` for an FMU
-        whose ``whole`` is its Stage's ``advance``; None when there is no such op.
-    """
-
-    set_inputs: list = field(default_factory=list)
-    step: list = field(default_factory=list)
-    get_outputs: list = field(default_factory=list)
-    whole: list | None = None
-    namespace: dict = field(default_factory=dict)
-    uses_ctypes_times: bool = False
-    c_op: tuple | None = None
-
-
-def _is_attribute_name(name):
-    # ASCII only: Python normalises other identifiers in source code (NFKC),
-    # so a name such as "\ufb01" would set another attribute.
-    return name.isascii() and name.isidentifier() and not keyword.iskeyword(name) and name != "__debug__"
-
-
 def _overrides_bind_step(component, cls):
-    """Whether ``component`` has its own ``bind_step`` (a wrapper), which its step code must call."""
+    """Whether ``component`` has its own ``bind_step`` (a wrapper), which its stage must call."""
     return "bind_step" in vars(component) or type(component).bind_step is not cls.bind_step
 
 
@@ -108,8 +57,7 @@ class Component:
     def output_reader(self, names, values, offset):
         """A closure that copies outputs ``names`` into ``values[offset:offset+len(names)]``.
 
-        ``values`` is a list or an ``array('d')``, as for :meth:`input_writer`
-        (:meth:`step_code` takes the master's ``array('d')`` only).
+        ``values`` is a list or an ``array('d')``, as for :meth:`input_writer`.
         """
         raise NotImplementedError
 
@@ -123,24 +71,21 @@ class Component:
         It uses the inputs last written and returns a status instead of
         raising for a refused step: 0 or None when the step went well, 1 for
         a warning, above 1 for a failure (FMI's fmi2Discard, fmi2Error,
-        fmi2Fatal); :meth:`step_failure` words it.  The generic
-        :meth:`stage` and :meth:`step_code` call it; a wrapper set on an
+        fmi2Fatal); :meth:`step_failure` words it.  A wrapper set on an
         instance (``component.bind_step = ...``) is called by the master.
         """
         raise NotImplementedError
 
-    def stage(self, input_names, slots, values, output_names, offset):
+    def stage(self, input_names, slots, values, output_names, offset, inputs=None):
         """``advance(t, h)``: set the inputs, step, read the outputs, as one closure.
 
-        For a loop that drives one component by hand (the identification
-        runner); the master compiles :meth:`step_code` instead.  The same as
-        :meth:`input_writer`, :meth:`bind_step`'s step and
-        :meth:`output_reader` one after another (subclasses fuse them into
-        one closure, which saves the calls in between).  ``advance`` returns
-        the step's status when it is above fmi2Warning (the outputs are then
-        not read), else 0.
+        The inputs ``input_names`` come from ``inputs[slot]`` (default: ``values``) for
+        ``slots``, the outputs go to ``values[offset:offset+len(output_names)]``.
+        ``advance`` returns 0 (or None), or the status of a refused step (above
+        fmi2Warning; the outputs are then not read), which
+        :meth:`raise_stage_failure` turns into a :class:`ComponentError`.
         """
-        write = self.input_writer(input_names, values, slots) if input_names else None
+        write = self.input_writer(input_names, values if inputs is None else inputs, slots) if input_names else None
         read = self.output_reader(output_names, values, offset) if output_names else None
         step = self.bind_step()
 
@@ -155,33 +100,10 @@ class Component:
             return 0
         return advance
 
-    def step_code(self, prefix, values, input_names, slots, output_names, offset):
-        """This component's part of a communication step for the master's compiled loop.
-
-        Inputs ``input_names`` come from ``values[slot]`` for ``slots``;
-        outputs ``output_names`` go to ``values[offset:offset+len(output_names)]``,
-        ``values`` being the master's ``array('d')`` of signals.
-        This generic version calls the closures :meth:`input_writer`,
-        :meth:`bind_step` and :meth:`output_reader`; subclasses write the
-        work itself into the lines.
-
-        Returns
-        -------
-        StepCode
-        """
-        code = StepCode()
-        code.namespace[prefix + "step"] = self.bind_step()
-        code.namespace[prefix + "step_failed"] = self.raise_step_failure
-        code.step = [f"status = {prefix}step(t, h)",
-                     "if status and status > 1:",
-                     f"    {prefix}step_failed(status, t, h)"]
-        if input_names:
-            code.namespace[prefix + "write"] = self.input_writer(input_names, values, slots)
-            code.set_inputs = [f"{prefix}write()"]
-        if output_names:
-            code.namespace[prefix + "read"] = self.output_reader(output_names, values, offset)
-            code.get_outputs = [f"{prefix}read()"]
-        return code
+    def raise_stage_failure(self, advance, status, t, h):
+        """Raise :class:`ComponentError` for ``advance`` (of :meth:`stage`) having returned ``status``."""
+        if status > 1:
+            self.raise_step_failure(status, t, h)
 
     def step_failure(self, status, t, h):
         """The message for a step that returned ``status`` (above fmi2Warning)."""
@@ -245,19 +167,21 @@ class CoreComponent(Component):
         """The core's bound ``step`` (it returns None, and raises when the core fails)."""
         return self.core.step
 
-    def step_code(self, prefix, values, input_names, slots, output_names, offset):
-        if _overrides_bind_step(self, CoreComponent) or not all(
-                _is_attribute_name(name) for name in (*input_names, *output_names)):
-            return super().step_code(prefix, values, input_names, slots, output_names, offset)
-        core = prefix + "core"
-        step = self.core.step
-        return StepCode(
-            set_inputs=[f"{core}.{name} = values[{slot}]" for name, slot in zip(input_names, slots)],
-            step=[f"{prefix}step(t, h)"],
-            get_outputs=[f"values[{offset + j}] = {core}.{name}" for j, name in enumerate(output_names)],
-            namespace={core: self.core, prefix + "step": step},
-            c_op=("core", self.core, step, list(input_names), list(slots), list(output_names), offset),
-        )
+    def stage(self, input_names, slots, values, output_names, offset, inputs=None):
+        if _overrides_bind_step(self, CoreComponent):
+            return super().stage(input_names, slots, values, output_names, offset, inputs)
+        core, step = self.core, self.core.step
+        source = values if inputs is None else inputs
+        taken = tuple(zip(input_names, slots))
+        given = tuple((offset + j, name) for j, name in enumerate(output_names))
+
+        def advance(t, h):
+            for name, slot in taken:
+                setattr(core, name, source[slot])
+            step(t, h)
+            for slot, name in given:
+                values[slot] = getattr(core, name)
+        return advance
 
 
 class SignalComponent(Component):

@@ -1,36 +1,23 @@
 """A fixed-step co-simulation master for FMUs and plain-Python cores.
 
-Components (:mod:`cosim.components`) are connected by name,
-``"instance.variable -> instance.variable"``; every connection and every
-unconnected input is checked before anything runs.  Each communication step
-of size ``h`` from ``t``:
+Components (:mod:`cosim.components`) are connected by name, ``"instance.variable ->
+instance.variable"``; every connection and every unconnected input is checked before anything
+runs.  Each communication step of size ``h`` from ``t``, as fmpy's ``simulateCS`` or libcosim's
+``fixed_step_algorithm::do_step``: every component sets its inputs, steps and reads its outputs;
+then the signals are checked (divergence) and the row is recorded.
 
-* **Gauss-Seidel** (default): the components step one after another in the
-  given order; each first takes its inputs from the outputs as they are at
-  that moment, so a component later in the order sees the new outputs of
-  those before it.  For the EPS loop the order is driver, tire, controller,
-  plant: the first three read the plant at ``t``, the plant then steps over
-  ``[t, t+h]`` with their new outputs, which keeps the torque loop free of an
-  extra step of delay.
-* **Jacobi**: every component takes its inputs from the outputs at ``t``,
-  then all step.
+* **Gauss-Seidel** (default): the components step one after another in the given order, each
+  taking its inputs from the outputs as they are at that moment (for the EPS loop driver, tire,
+  controller, plant: the plant steps with its neighbours' new outputs, no extra step of delay).
+* **Jacobi**: every component takes its inputs from the outputs at ``t``.
 
-The run stops at once when any signal turns non-finite or a watched signal
-exceeds its limit (divergence); whatever was recorded is kept, and written
-to the CSV file as the run goes.
-
-For speed, a run compiles its steps into one Python function: each
-component gives its part of a step as lines of code
-(:meth:`cosim.components.Component.step_code`), the master adds the checks
-and the recording (:attr:`Master.loop_source` is the result).  FMUs' calls
-go through a small C helper when it can be compiled (:mod:`cosim.fmi.fmi_stage`),
-else through ctypes, with the same results.
+Recording (:mod:`cosim.recording`) and Ctrl-C (:mod:`cosim.signals`) are kept apart from the
+steps.  When every component is a native FMU the same steps run in C
+(:mod:`cosim.fmi.native.loop`), with the same results bit for bit.
 """
 
-import ctypes
 import functools
 import math
-import os
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -38,7 +25,20 @@ from pathlib import Path
 
 import numpy as np
 
-from .components import ComponentError
+from .components import ComponentError, ConfigurationError
+from .recording import (  # noqa: F401  (re-exported: the run's file formats and errors)
+    FORMATS,
+    KEEP_VALUES,
+    PREVIEW_BUCKETS,
+    Recorder,
+    RecordingError,
+    Tracer,
+    _mat_name,
+    check_format,
+    read_result,
+    result_format,
+)
+from .signals import catch_signals, pass_on, restore_signals, signals_deferred, signals_raising  # noqa: F401
 
 __all__ = [
     "ConfigurationError",
@@ -57,9 +57,6 @@ __all__ = [
 
 ALGORITHMS = ("gauss-seidel", "jacobi")
 
-
-class ConfigurationError(ValueError):
-    """The system is wired or parameterised wrongly; the message lists what would be valid."""
 
 
 @dataclass(frozen=True)
@@ -99,20 +96,6 @@ def parse_connection(text):
 
 #: At most this many communication steps in one run (a step count is checked before anything runs).
 MAX_STEPS = 100_000_000
-
-#: Result file formats, by file suffix.
-FORMATS = {"csv": ".csv", "mat": ".mat", "parquet": ".parquet"}
-
-#: Recorded values (rows x columns) and traced samples kept in memory by default
-#: when they are also streamed to a file or consumed: 32 MB of doubles each.
-KEEP_VALUES = 4_000_000
-
-#: Buckets of the run's preview (the min/max envelope a plot draws): more than a figure's pixel columns.
-PREVIEW_BUCKETS = 2000
-
-
-class RecordingError(OSError):
-    """The result file could not be written (e.g. a full disk); the rows written before are complete."""
 
 
 def step_end(start_time, stop_time, step, n_steps, i):
@@ -185,485 +168,92 @@ class RunResult:
         return self.status == "completed"
 
 
-def read_result(path):
-    """A result file (CSV, MAT or Parquet, by its suffix) as a numpy structured array."""
-    path = Path(path)
-    if path.suffix == ".mat":
-        from scipy.io import loadmat
+@dataclass
+class StepPlan:
+    """A run's steps as the loops take them (the Python one here, the C one of native FMUs).
 
-        found = loadmat(str(path), squeeze_me=True, chars_as_strings=True)
-        names = ["time"] + [str(name) for name in np.atleast_1d(found["signal_names"])]
-        columns = [np.atleast_1d(found[_mat_name(name)]).astype(float) for name in names]
-    elif path.suffix == ".parquet":
-        import pyarrow.parquet
-
-        table = pyarrow.parquet.read_table(str(path))
-        names = table.column_names
-        columns = [table.column(name).to_numpy() for name in names]
-    else:
-        with open(path) as handle:
-            names = [name.strip().strip('"') for name in handle.readline().rstrip("\n").split(",")]
-            block = np.loadtxt(handle, delimiter=",", ndmin=2).reshape(-1, len(names))
-        columns = [block[:, j] for j in range(len(names))]
-    data = np.empty(len(columns[0]) if columns else 0, dtype=[(name, "f8") for name in names])
-    for name, column in zip(names, columns):
-        data[name] = column
-    return data
-
-
-def _mat_name(name):
-    """The MAT-file variable of a signal: ``plant.tau_s`` -> ``plant_tau_s`` (MATLAB names have no dots)."""
-    return name.replace(".", "_")
-
-
-class _CsvWriter:
-    """Streams rows to an fmpy-compatible CSV, a chunk of rows formatted at a time.
-
-    The text is that of ``np.savetxt(fmt="%.17g", delimiter=",")`` (Python's
-    ``%`` formatting of each double, 17 significant digits: every value reads
-    back exactly).  Where the master's C helper formats rows
-    (:func:`cosim.fmi.fmi_stage.row_formatter`, the same text, checked) a
-    thread of this writer formats and writes each chunk while the run goes
-    on, at most two chunks behind; otherwise the chunk is formatted here, in
-    Python.  A failed write (e.g. a full disk) cuts the file after the last
-    complete row and raises :class:`RecordingError`, from the thread at the
-    next chunk handed over or at :meth:`close`.
+    ``parts``: per component in stepping order, ``(instance, component, input_names,
+    input_slots, output_names, offset)``: its inputs come from ``values[slot]``, its outputs go
+    to ``values[offset:offset + len(output_names)]``.  After each step the ``traced_slots`` go
+    to ``traced``; the signals are checked (non-finite, ``watched``: ``(name, slot, limit)``);
+    every ``every`` steps and at the last a row, ``t + h`` and ``values[slot]`` for
+    ``record_slots`` (all of ``values`` when None), goes to ``rows``.
     """
 
-    pending = 2  # chunks handed to the thread and not yet written: memory stays bounded
+    parts: list
+    jacobi: bool
+    values: array
+    start_time: float
+    stop_time: float
+    step: float
+    n_steps: int
+    every: int
+    record_slots: list | None
+    watched: list
+    traced_slots: list
+    rows: array
+    traced: array
+    failed_at: list = field(default_factory=lambda: [None])
 
-    def __init__(self, path, names):
-        self.path = Path(path)
-        self.file = open(self.path, "wb", buffering=0)
-        self.size = 0
-        self.width = len(names)
-        self._write((",".join(f'"{name}"' for name in names) + "\n").encode())
-        from .fmi.fmi_stage import row_formatter
+    @property
+    def width(self):
+        return 1 + (len(self.values) if self.record_slots is None else len(self.record_slots))
 
-        self._format = row_formatter()
-        self._thread = self._failure = None
-        self._held = []  # chunks not handed over (an interrupted wait for room), written at close
-        if self._format is not None:
-            import threading
 
-            self._queue = _hand_over_queue(self.pending)
-            self._thread = threading.Thread(target=self._drain, name="eps-cosim-csv", daemon=True)
-            self._thread.start()
+def python_loop(plan):
+    """``advance(first, last)``: take steps ``first`` to ``last - 1`` of ``plan``.
 
-    def append(self, block):
-        """Write the rows of the 2-D float array ``block`` (not changed afterwards: the thread reads it)."""
-        if not len(block):
-            return
-        if self._thread is None:
-            line = ",".join(["%.17g"] * self.width) + "\n"
-            self._write(((line * len(block)) % tuple(block.ravel().tolist())).encode())
-            return
-        if self._failure is not None:
-            raise self._failure
-        block = np.ascontiguousarray(block)
-        if self._held:  # after an interrupted hand-over, the rest follows the held chunk
-            self._held.append(block)
-            return
+    Returns None, or ``(i, None)`` when step ``i`` left a signal non-finite, or ``(i, k)`` when
+    it took ``plan.watched[k]`` over its limit.  When a step raises, the exception goes on,
+    ``plan.failed_at[0]`` is the step's index and ``rows`` and ``traced`` hold what the steps
+    before it appended.
+    """
+    values, rows, traced, failed_at = plan.values, plan.rows, plan.traced, plan.failed_at
+    # Jacobi: every component reads its inputs from the signals as they were at t.
+    held = array("d", values) if plan.jacobi else None
+    stages = [(component.stage(names, slots, values, outputs, offset, inputs=held), component.raise_stage_failure)
+              for _, component, names, slots, outputs, offset in plan.parts]
+    start_time, stop_time, step, every = plan.start_time, plan.stop_time, plan.step, plan.every
+    final = plan.n_steps - 1
+    traced_slots, record_slots, watched = plan.traced_slots, plan.record_slots, plan.watched
+    limits = [(k, slot, limit) for k, (_, slot, limit) in enumerate(watched)]
+    rows_append, rows_extend, traced_append = rows.append, rows.extend, traced.append
+    width = plan.width
+
+    def advance(first, last):
+        done = first
+        rows_before, traced_before = len(rows), len(traced)
         try:
-            self._queue.put(block)
-        except BaseException:  # Ctrl-C while waiting for room: the chunk is written at close
-            if not self._handed(block):  # (a Ctrl-C just after the put must not write it twice)
-                self._held.append(block)
+            for i in range(first, last):
+                t = start_time + i * step
+                h = step if i < final else stop_time - t
+                if held is not None:
+                    held[:] = values
+                for stage, failed in stages:  # set inputs, step, read outputs
+                    status = stage(t, h)
+                    if status:
+                        failed(stage, status, t, h)
+                for slot in traced_slots:
+                    traced_append(values[slot])
+                total = sum(values)
+                if total - total != 0.0:  # NaN or inf somewhere; cheaper than isfinite per value
+                    return i, None
+                for k, slot, limit in limits:
+                    if abs(values[slot]) > limit:
+                        return i, k
+                if (i + 1) % every == 0 or i == final:
+                    rows_append(t + h)
+                    rows_extend(values if record_slots is None else [values[slot] for slot in record_slots])
+                done = i + 1
+        except BaseException:
+            failed_at[0] = done
+            # What the steps first .. done - 1 appended and no more (a second Ctrl-C may land anywhere).
+            del traced[traced_before + (done - first) * len(traced_slots):]
+            recorded = sum(1 for k in range(first, done) if (k + 1) % every == 0 or k == final)
+            del rows[rows_before + recorded * width:]
             raise
-
-    def _handed(self, block):
-        """Whether ``block`` went into the queue: it is there, or the thread took it last."""
-        queue = self._queue
-        mutex = getattr(queue, "mutex", None)
-        if mutex is None:
-            return False
-        with mutex:
-            return queue.last_taken is block or any(item is block for item in queue.queue)
-
-    def _drain(self):
-        """The thread: format and write the chunks handed over, until None; keep the first failure."""
-        while True:
-            block = self._queue.get()
-            if block is None:
-                return
-            if self._failure is None:
-                try:
-                    self._write(self._format(block, self.width))
-                except BaseException as error:  # raised in the run's thread (RecordingError, MemoryError)
-                    self._failure = error
-
-    def _write(self, data):
-        view = memoryview(data)
-        done = 0
-        try:
-            while done < len(view):
-                done += self.file.write(view[done:])
-        except OSError as error:
-            complete = data.rfind(b"\n", 0, done) + 1
-            try:
-                self.file.truncate(self.size + complete)
-            except OSError:
-                pass
-            self.size += complete
-            raise RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}") from None
-        self.size += len(data)
-
-    def _write_held(self):
-        held, self._held = self._held, []
-        for block in held:
-            if self._failure is None:
-                try:
-                    self._write(self._format(block, self.width))
-                except RecordingError as error:
-                    self._failure = error
-
-    def close(self):
-        """Write what is pending and close the file; raises the thread's failure, if any."""
-        try:
-            if self._thread is not None:
-                # A Ctrl-C here waits for the last rows (a few milliseconds), then goes on.
-                interrupted = _uninterrupted(lambda: self._queue.put(None))
-                interrupted |= _uninterrupted(self._thread.join)
-                self._thread = None
-                if interrupted:
-                    self._write_held()
-                    raise KeyboardInterrupt
-                self._write_held()
-                if self._failure is not None:
-                    raise self._failure
-        finally:
-            self.file.close()
-
-
-def _hand_over_queue(maxsize):
-    """A ``queue.Queue`` that keeps the last item taken from it (``last_taken``, under its mutex)."""
-    import queue
-
-    class HandOver(queue.Queue):
-        last_taken = None
-
-        def _get(self):
-            self.last_taken = super()._get()
-            return self.last_taken
-
-    return HandOver(maxsize=maxsize)
-
-
-def _uninterrupted(call):
-    """Call ``call()`` until it returns without a KeyboardInterrupt; whether one came."""
-    interrupted = False
-    while True:
-        try:
-            call()
-            return interrupted
-        except KeyboardInterrupt:
-            interrupted = True
-
-
-class _ParquetWriter:
-    """Streams rows to a Parquet file (pyarrow), a row group per 65536 rows."""
-
-    group = 65536
-
-    def __init__(self, path, names):
-        import pyarrow
-        import pyarrow.parquet
-
-        self.path, self.names, self.pyarrow = Path(path), list(names), pyarrow
-        schema = pyarrow.schema([(name, pyarrow.float64()) for name in self.names])
-        try:
-            self.writer = pyarrow.parquet.ParquetWriter(str(self.path), schema)
-        except OSError as error:
-            raise RecordingError(getattr(error, "errno", None) or 0, f"cannot write {self.path}: {error}") from None
-        self.pending = []
-        self.rows = 0
-
-    def append(self, block):
-        if len(block):
-            self.pending.append(block.copy())
-            self.rows += len(block)
-            if self.rows >= self.group:
-                self._flush()
-
-    def _flush(self):
-        if not self.pending:
-            return
-        block = np.concatenate(self.pending)
-        self.pending, self.rows = [], 0
-        table = self.pyarrow.table({name: block[:, j] for j, name in enumerate(self.names)})
-        try:
-            self.writer.write_table(table)
-        except OSError as error:
-            raise RecordingError(getattr(error, "errno", None) or 0, f"cannot write {self.path}: {error}") from None
-
-    def close(self):
-        try:
-            self._flush()
-        finally:
-            self.writer.close()
-
-
-class _MatWriter:
-    """Writes the kept rows as a MAT file (scipy.io.savemat, version 5) when the run ends.
-
-    One column vector per signal (``time``, ``plant_tau_s``, ...) and
-    ``signal_names``, a cell array of the signals' own names.
-    """
-
-    needs_rows = True
-
-    def __init__(self, path, names):
-        self.path, self.names = Path(path), list(names)
-        self.path.write_bytes(b"")  # fail now, not at the end, if the folder cannot be written
-
-    def append(self, block):
-        pass
-
-    def write(self, data):
-        from scipy.io import savemat
-
-        variables = {_mat_name(name): np.ascontiguousarray(data[name]) for name in self.names}
-        variables["signal_names"] = np.array(self.names[1:], dtype=object)
-        try:
-            savemat(str(self.path), variables, oned_as="column")
-        except OSError as error:
-            raise RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}") from None
-
-    def close(self):
-        pass
-
-
-_WRITERS = {"csv": _CsvWriter, "parquet": _ParquetWriter, "mat": _MatWriter}
-
-
-def result_format(path, output_format=None):
-    """The format of a result file: ``output_format``, else from the suffix (CSV by default)."""
-    if output_format is not None:
-        if output_format not in FORMATS:
-            raise ConfigurationError(f"format {output_format!r} is not one of {', '.join(FORMATS)}")
-        return output_format
-    suffix = Path(path).suffix
-    return next((name for name, ending in FORMATS.items() if ending == suffix), "csv")
-
-
-def check_format(output_format):
-    """Raise ConfigurationError when ``output_format`` cannot be written here (Parquet without pyarrow)."""
-    if output_format not in FORMATS:
-        raise ConfigurationError(f"format {output_format!r} is not one of {', '.join(FORMATS)}")
-    if output_format == "parquet":
-        import importlib.util
-
-        if importlib.util.find_spec("pyarrow") is None:
-            raise ConfigurationError("the parquet format needs pyarrow, which is not installed "
-                                     "(pip install pyarrow), or give --format csv or mat")
-
-
-class Recorder:
-    """The recorded rows of a run: a buffer the loop appends to, a file, a table, a preview.
-
-    The compiled loop appends each row to :attr:`rows`, a flat ``array('d')``
-    (a numpy row assignment would cost microseconds): the time, then the
-    recorded values, or all the run's values when the recorded ones are
-    most of them (one memcpy; ``columns`` then picks the recorded ones).
-    :meth:`flush` hands the rows since the last flush to the file, the kept
-    table and the preview, and empties the buffer, so the buffer holds at
-    most a flush's worth of rows.
-
-    Parameters
-    ----------
-    names : list of str
-        ``["time", recorded...]``.
-    width : int
-        Values per buffered row.
-    columns : list of int
-        The index in a buffered row of each of ``names``.
-    capacity : int
-        The most rows the run can record.
-    path : path-like, optional
-        Stream the rows to this file.
-    output_format : {"csv", "mat", "parquet"}, optional
-        Default: from the suffix of ``path``.
-    keep : bool or None
-        Keep the rows in memory (:attr:`data`); None: when there is no file,
-        or the format needs them (MAT), or they are at most :data:`KEEP_VALUES` values.
-    """
-
-    def __init__(self, names, width, columns, capacity, path=None, output_format=None, keep=None):
-        self.names, self.width, self.columns = list(names), width, list(columns)
-        self.capacity = capacity
-        self.path = Path(path) if path is not None else None
-        self.format = result_format(path, output_format) if path is not None else None
-        if keep is None:
-            keep = path is None or self.format == "mat" or capacity * len(self.names) <= KEEP_VALUES
-        self.keep = keep or self.format == "mat"
-        self.rows = array("d")
-        self.count = 0
-        self.writer = None
-        self.error = None
-        self._table = np.empty((capacity, len(self.names))) if self.keep else None
-        self._bucket = max(1, -(-capacity // PREVIEW_BUCKETS))
-        buckets = -(-capacity // self._bucket)
-        self._first = np.empty(buckets)
-        self._folded = 0  # the rows folded into the preview
-        self._all_columns = self.columns == list(range(width))
-        self._column_index = np.array(self.columns, dtype=np.intp)
-        self._low = np.full((buckets, len(self.names) - 1), np.inf)
-        self._high = np.full((buckets, len(self.names) - 1), -np.inf)
-
-    def open(self):
-        """Create the file (raises RecordingError when it cannot be written)."""
-        if self.path is not None:
-            try:
-                self.writer = _WRITERS[self.format](self.path, self.names)
-            except RecordingError:
-                raise
-            except OSError as error:
-                raise RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}") from None
-
-    def flush(self):
-        """Pass on the buffered rows; raises RecordingError when the file cannot take them."""
-        rows = self.rows
-        if not rows:
-            return
-        block = np.frombuffer(rows, dtype=float).reshape(-1, self.width)
-        first = self.count
-        self.count += len(block)
-        if self._table is not None:
-            # Straight into the kept table (one copy), which the file then takes its rows from.
-            kept = self._table[first:self.count]
-            kept[...] = block if self._all_columns else block[:, self._column_index]
-            block = kept
-        else:
-            block = block.copy() if self._all_columns else block[:, self._column_index]
-            self._fold(first, block)  # the rows are not kept: the preview is made as they go
-        del rows[:]
-        if self.writer is not None and self.error is None:
-            try:
-                self.writer.append(block)
-            except RecordingError as error:
-                self.error = error
-                raise
-
-    def _fold(self, first, block):
-        """Fold the rows ``first ..`` of ``block`` into the min/max of their buckets.
-
-        Each bucket takes its rows one after the other, in order, whichever
-        flushes they came in: the preview is the same bit for bit whether it
-        is made as the rows go or at the end from the kept table.
-        """
-        k, n = self._bucket, len(block)
-        if not n:
-            return
-        values = block[:, 1:]
-        last = first + n  # rows first .. last - 1
-        for j in range(k):  # the rows j places into their bucket, over all buckets at once
-            start = first + (j - first) % k  # the first such row of this block
-            if start >= last:
-                continue
-            taken = values[start - first::k]
-            buckets = slice(start // k, start // k + len(taken))
-            np.minimum(self._low[buckets], taken, out=self._low[buckets])
-            np.maximum(self._high[buckets], taken, out=self._high[buckets])
-        head = (-first) % k  # the first row of this block that begins a bucket
-        begins = block[head::k, 0]
-        start = (first + head) // k
-        self._first[start:start + len(begins)] = begins
-        self._folded = last
-
-    def close(self):
-        """Close the file; a MAT file is written now, from the kept rows."""
-        writer, self.writer = self.writer, None
-        if writer is None:
-            return
-        try:
-            if getattr(writer, "needs_rows", False) and self.error is None:
-                writer.write(self.data)
-        except RecordingError as error:
-            self.error = error
-        finally:
-            try:
-                writer.close()
-            except RecordingError as error:
-                if self.error is None:
-                    self.error = error
-            except OSError as error:
-                if self.error is None:
-                    self.error = RecordingError(error.errno, f"cannot write {self.path}: {error.strerror}")
-
-    @property
-    def data(self):
-        """The kept rows as a structured array (a view: no copy), or None."""
-        if self._table is None:
-            return None
-        return self._table[:self.count].view([(name, "f8") for name in self.names]).reshape(-1)
-
-    def preview_source(self):
-        """The preview, or, when the rows are kept, a function that makes it from them when asked for
-        (:attr:`RunResult.preview`): most runs that are not drawn never need it."""
-        return self.preview if self._table is None else (lambda: self.preview)
-
-    @property
-    def preview(self):
-        """See :attr:`RunResult.preview`."""
-        if self._table is not None and self._folded < self.count:
-            self._fold(self._folded, self._table[self._folded:self.count])
-        dtype = [(name, "f8") for name in self.names]
-        n = -(-self.count // self._bucket)
-        if self._bucket == 1:
-            found = np.empty(n, dtype=dtype)
-            found["time"] = self._first[:n]
-            for j, name in enumerate(self.names[1:]):
-                found[name] = self._low[:n, j]
-            return found
-        found = np.empty(2 * n, dtype=dtype)
-        found["time"] = np.repeat(self._first[:n], 2)
-        for j, name in enumerate(self.names[1:]):
-            found[name][0::2] = self._low[:n, j]
-            found[name][1::2] = self._high[:n, j]
-        return found
-
-
-class _Tracer:
-    """Full-rate traces of some signals: buffered as the loop appends them, kept and/or consumed.
-
-    ``consumers`` (``{"instance.output": object with feed(array)}``) get each
-    signal's samples in order as the run goes; a signal's trace is kept in
-    memory unless it has a consumer and is longer than :data:`KEEP_VALUES`
-    (``keep`` None), or ``keep`` says otherwise.
-    """
-
-    def __init__(self, names, consumers, n_steps, keep=None):
-        self.names = list(names)
-        self.consumers = [consumers.get(name) for name in self.names]
-        self.buffer = array("d")
-        self.count = 0
-        n = max(1, len(self.names))
-        if keep is None:
-            keep = (n_steps + 1) * n <= KEEP_VALUES
-        self.kept = [name for name, consumer in zip(self.names, self.consumers) if consumer is None or keep]
-        self._table = np.empty((n_steps + 2, n)) if self.kept else None
-
-    def flush(self, upto=None):
-        """Pass on the buffered samples (at most ``upto`` in all)."""
-        if not self.buffer or not self.names:
-            del self.buffer[:]
-            return
-        block = np.frombuffer(self.buffer, dtype=float).reshape(-1, len(self.names))
-        if upto is not None:
-            block = block[:max(0, upto - self.count)]
-        first = self.count
-        self.count += len(block)
-        if self._table is not None:
-            self._table[first:self.count] = block
-        for j, consumer in enumerate(self.consumers):
-            if consumer is not None:
-                consumer.feed(block[:, j].copy())
-        del block
-        del self.buffer[:]
-
-    def traces(self, times):
-        taken = len(times)
-        return {name: (times, self._table[:taken, self.names.index(name)].copy()) for name in self.kept}
+        return None
+    return advance
 
 
 class Master:
@@ -686,8 +276,8 @@ class Master:
 
     Attributes
     ----------
-    loop_source : str or None
-        The Python source of the last run's compiled steps, for reading.
+    loop : str or None
+        Which loop took the last run's steps: ``"python"``, or ``"c"`` (every component a native FMU).
 
     Raises
     ------
@@ -696,7 +286,7 @@ class Master:
         input, with what exists.
     """
 
-    loop_source = None
+    loop = None
 
     def __init__(self, components, connections, inputs=None, parameters=None, order=None,
                  algorithm="gauss-seidel"):
@@ -836,26 +426,30 @@ class Master:
         width = 1 + (n_values if whole else len(record_slots))
         columns = [0] + ([1 + slot for slot in record_slots] if whole else list(range(1, width)))
         recorder = Recorder(["time"] + record, width, columns, n_steps // every + 3, csv_path, output_format, keep)
-        tracer = _Tracer(traced_names, trace_to, n_steps, keep)
+        tracer = Tracer(traced_names, trace_to, n_steps, keep)
         watched = [(text, slots[text], float(limit)) for text, limit in limits.items()]
-        traced = [slots[text] for text in traced_names]
+        parts = []
+        for instance in self.order:
+            fed = [c for c in self.connections if c.target == instance]
+            outputs, offset = readers.get(instance, ((), 0))
+            parts.append((instance, self.components[instance], [c.input for c in fed],
+                          [slots[f"{c.source}.{c.output}"] for c in fed], list(outputs), offset))
+        plan = StepPlan(parts, self.algorithm == "jacobi", values, float(start_time), float(stop_time), float(step),
+                        n_steps, every, None if whole else record_slots, watched, [slots[text] for text in traced_names],
+                        recorder.rows, tracer.buffer)
 
         def store_row(t):
             recorder.rows.append(t)
             recorder.rows.extend(values if whole else [values[slot] for slot in record_slots])
 
-        failed_at = [None]
         try:
             for instance, (names_read, offset) in readers.items():
                 self.components[instance].output_reader(names_read, values, offset)()
-            loop_arguments = (values, slots, readers, start_time, stop_time, step, n_steps, every,
-                              None if whole else record_slots, watched, recorder.rows, tracer.buffer, failed_at,
-                              traced)
-            # Every component a native FMU: the same loop in C (cosim/fmi/native/loop.py).
-            from .fmi.native.loop import native_advance
+            from .fmi.native.loop import native_loop
 
-            compiled = native_advance(self, *loop_arguments) or self._compile_loop(*loop_arguments)
-            advance, self.loop_source = compiled
+            advance = native_loop(plan)
+            self.loop = "python" if advance is None else "c"
+            advance = advance or python_loop(plan)
             recorder.open()
         except Exception as error:  # e.g. an FMU output that is not Real, fmi2GetReal failing, no file
             for component in self.components.values():
@@ -864,21 +458,16 @@ class Master:
                                      else f"{type(error).__name__}: {error}") from None
 
         store_row(start_time)
-        tracer.buffer.extend(values[slot] for slot in traced)
+        tracer.buffer.extend(values[slot] for slot in plan.traced_slots)
         end = functools.partial(step_end, start_time, stop_time, step, n_steps)
-        # Ctrl-C and SIGTERM set a flag that the loop reads between blocks of
-        # steps: a KeyboardInterrupt raised inside an FMU's Python code would
-        # make pythonfmu report fmi2Fatal.  A second one stops a block of steps
-        # at once (a step that hangs), and is only noted anywhere else: the
-        # rows handed to the file between blocks must not be cut.
+        # Ctrl-C and SIGTERM set a flag that is read between blocks of steps (cosim.signals).
         interrupted, holding = [], [True]
-        previous_handlers = _catch_signals(interrupted, holding)
+        previous_handlers = catch_signals(interrupted, holding)
         try:
             taken = 0
             try:
                 status, reason, diverged_at, taken = self._take_steps(
-                    advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder, tracer,
-                    progress, failed_at, interrupted, holding)
+                    advance, plan, end, slots, store_row, recorder, tracer, progress, interrupted, holding)
             finally:
                 holding.append(True)  # the steps are over: a Ctrl-C now must not cut the writing of their rows
                 for instance in self.order:
@@ -893,10 +482,11 @@ class Master:
             result = self._run_result(status, reason, diverged_at, taken, recorder, tracer, progress, end,
                                       start_time, stop_time, step, n_steps, wall_start)
             if interrupted and result.status != "interrupted":  # it came after the last steps
-                _pass_on(interrupted, previous_handlers)
+                pass_on(interrupted, previous_handlers)
             return result
         finally:
-            _restore_signals(previous_handlers)  # a signal held until now is the caller's no more
+            restore_signals(previous_handlers)  # a signal held until now is the caller's no more
+
 
     def _run_result(self, status, reason, diverged_at, taken, recorder, tracer, progress, end, start_time,
                     stop_time, step, n_steps, wall_start):
@@ -917,15 +507,16 @@ class Master:
                          diverged_at=diverged_at, reason=reason, traces=traces,
                          csv_path=recorder.path, _preview=recorder.preview_source(), _data=recorder.data)
 
-    def _take_steps(self, advance, start_time, step, n_steps, end, slots, values, watched, store_row, recorder,
-                    tracer, progress, failed_at, interrupted, holding):
-        """Run the compiled steps in blocks to the end or the first event; ``(status, reason, diverged_at, taken)``.
+    def _take_steps(self, advance, plan, end, slots, store_row, recorder, tracer, progress, interrupted, holding):
+        """Run the steps in blocks to the end or the first event; ``(status, reason, diverged_at, taken)``.
 
         Between blocks: Ctrl-C/SIGTERM (``interrupted``), and every 2000 steps the
         recorder's and the tracer's flush and the progress callback.  ``holding``
-        (the signal handler's, see :func:`_catch_signals`) is empty while a block
+        (the signal handler's, see :func:`cosim.signals.catch_signals`) is empty while a block
         of steps is taken, and only then does a second signal raise at once.
         """
+        start_time, step, n_steps, values, watched = plan.start_time, plan.step, plan.n_steps, plan.values, plan.watched
+        failed_at = plan.failed_at
         status, reason, diverged_at = "completed", None, None
         taken = 0
         chunk, block = 2000, 100
@@ -1060,241 +651,3 @@ class Master:
                 message = str(error) if isinstance(error, ComponentError) else f"{instance}: {error}"
                 raise ConfigurationError(message) from None
 
-    def _compile_loop(self, values, slots, readers, start_time, stop_time, step, n_steps, every,
-                      record_slots, watched, rows, traced, failed_at, traced_slots):
-        """Compile the communication steps into one function, ``advance(first, last)``.
-
-        Each component gives its part of a step as lines of Python
-        (:meth:`cosim.components.Component.step_code`); they are put in the
-        algorithm's order into one loop with the checks and the recording,
-        every slot a constant index, every object a local name.  Calls between
-        components, per-step tuples and ctypes conversions of the closures this
-        replaces cost the master more than the FMU calls themselves.
-
-        A recorded row is the time and ``values[slot]`` for ``record_slots``,
-        or all of ``values`` when ``record_slots`` is None.
-
-        ``advance`` takes steps ``first`` to ``last - 1`` and returns None, or
-        ``(i, None)`` when step ``i`` left a signal non-finite, or ``(i, k)``
-        when it took ``watched[k]`` over its limit.  After each step the
-        values of ``traced_slots`` are appended to ``traced``.  When a step raises, the
-        exception goes on, ``failed_at[0]`` is the step's index and ``rows`` and
-        ``traced`` hold what the steps before it appended (an exception after a
-        step's trace or row went in, a second Ctrl-C there, takes them out again).
-
-        Returns
-        -------
-        (function, str)
-            ``advance`` and its source.
-        """
-        namespace = {
-            "values": values, "rows_append": rows.append, "rows_extend": rows.extend,
-            "traced_append": traced.append, "traced_extend": traced.extend, "failed_at": failed_at,
-            "start_time": float(start_time), "stop_time": float(stop_time), "step": float(step),
-            "c_double": ctypes.c_double, "step_c": ctypes.c_double(step), "sum": sum, "abs": abs,
-            "range": range,
-        }
-        codes = []
-        for k, instance in enumerate(self.order):
-            fed = [c for c in self.connections if c.target == instance]
-            outputs, offset = readers.get(instance, ((), 0))
-            code = self.components[instance].step_code(
-                f"c{k}_", values, [c.input for c in fed], [slots[f"{c.source}.{c.output}"] for c in fed],
-                list(outputs), offset)
-            foreign = [name for name in code.namespace if not name.startswith(f"c{k}_")]
-            if foreign:
-                raise TypeError(f"{instance}: step_code names {foreign} lack the prefix c{k}_")
-            namespace.update(code.namespace)
-            codes.append(code)
-        if self.algorithm == "gauss-seidel":
-            body = [line for code in codes
-                    for line in (code.whole if code.whole is not None
-                                 else code.set_inputs + code.step + code.get_outputs)]
-        else:
-            body = ([line for code in codes for line in code.set_inputs]
-                    + [line for code in codes for line in code.step]
-                    + [line for code in codes for line in code.get_outputs])
-        in_c = self._c_loop(codes, values, start_time, stop_time, step, n_steps, every, record_slots, watched,
-                            rows, traced, failed_at, traced_slots)
-        if in_c is not None:
-            return in_c
-        ctypes_times = any(code.uses_ctypes_times for code in codes)
-        final = n_steps - 1
-        loop = ["t = start_time + i * step",
-                f"if i < {final}:",
-                "    h = step"]
-        loop += ["    h_c = step_c"] if ctypes_times else []
-        loop += ["else:",
-                 "    h = stop_time - t"]
-        loop += ["    h_c = c_double(h)", "t_c = c_double(t)"] if ctypes_times else []
-        loop += body
-        if len(traced_slots) == 1:
-            loop.append(f"traced_append(values[{traced_slots[0]}])")
-        elif traced_slots:
-            loop.append(f"traced_extend(({', '.join(f'values[{slot}]' for slot in traced_slots)},))")
-        loop += ["total = sum(values)",
-                 "if total - total != 0.0:  # NaN or inf somewhere; cheaper than isfinite per value",
-                 "    return i, None"]
-        for k, (_, slot, limit) in enumerate(watched):
-            namespace[f"limit_{k}"] = limit
-            loop += [f"if abs(values[{slot}]) > limit_{k}:", f"    return i, {k}"]
-        if record_slots is None:
-            row = ["rows_append(t + h)", "rows_extend(values)"]
-        elif not record_slots:
-            row = ["rows_append(t + h)"]
-        else:
-            row = [f"rows_extend((t + h, {''.join(f'values[{slot}], ' for slot in record_slots)}))"]
-        loop += row if every == 1 else [f"if (i + 1) % {every} == 0 or i == {final}:"] + ["    " + line for line in row]
-        loop.append("done = i + 1")
-        width = 1 + (len(values) if record_slots is None else len(record_slots))
-
-        def cut(first, done, rows_before, traced_before):
-            # What the steps first .. done - 1 appended, and no more.
-            del traced[traced_before + (done - first) * len(traced_slots):]
-            recorded = sum(1 for k in range(first, done) if (k + 1) % every == 0 or k == final)
-            del rows[rows_before + recorded * width:]
-
-        namespace.update(cut=cut, rows_length=rows.__len__, traced_length=traced.__len__)
-        parameters = ", ".join(f"{name}={name}" for name in namespace)
-        source = "\n".join(
-            [f"def advance(first, last, *, {parameters}):",
-             "    i = done = first",
-             "    rows_before, traced_before = rows_length(), traced_length()",
-             "    try:",
-             "        for i in range(first, last):"]
-            + ["            " + line for line in loop]
-            + ["    except BaseException:",
-               "        failed_at[0] = done",
-               "        cut(first, done, rows_before, traced_before)",
-               "        raise",
-               "    return None", ""])
-        scope = dict(namespace)
-        exec(compile(source, "<cosim.master loop>", "exec"), scope)
-        # Taken out of its own globals: else the function and its scope form a
-        # cycle that keeps the run's buffers alive until the garbage collector runs.
-        return scope.pop("advance"), source
-
-    def _c_loop(self, codes, values, start_time, stop_time, step, n_steps, every, record_slots, watched, rows,
-                traced, failed_at, traced_slots):
-        """The loop that :meth:`_compile_loop` would write, taken in C, or None.
-
-        For a Gauss-Seidel run whose every component gives a ``c_op`` (plain
-        cores, FMUs with a Stage) when the C helper is built
-        (:mod:`cosim.fmi.fmi_stage`'s ``Loop``, which does step for step what
-        the Python source says; ``EPS_COSIM_C_LOOP=0`` keeps to the Python
-        loop; the tests compare the two bit for bit).
-        """
-        if self.algorithm != "gauss-seidel" or os.environ.get("EPS_COSIM_C_LOOP", "1").strip() == "0":
-            return None
-        if not codes or any(code.c_op is None for code in codes):
-            return None
-        from .fmi import fmi_stage
-
-        helper = fmi_stage.load()
-        if helper is None:
-            return None
-        loop = helper.Loop(values=values, ops=[code.c_op for code in codes], start_time=float(start_time),
-                           stop_time=float(stop_time), step=float(step), n_steps=n_steps, every=every,
-                           record_slots=None if record_slots is None else list(record_slots),
-                           watched_slots=[slot for _, slot, _ in watched],
-                           limits=[limit for _, _, limit in watched], traced_slots=list(traced_slots),
-                           rows=rows, traced=traced, failed_at=failed_at)
-        return loop.advance, ("advance(first, last) in C: cosim/fmi/fmi_stage.c's Loop over "
-                              + ", ".join(self.order))
-
-
-def _catch_signals(flag, holding=(), at_once=False):
-    """Make SIGINT and SIGTERM append to ``flag`` instead of stopping the process; return what to restore.
-
-    Only signals left to Python's defaults (Ctrl-C raising KeyboardInterrupt,
-    SIGTERM ending the process) or to another handler of this function are
-    taken: somebody else's handler is left alone.  A second signal raises
-    KeyboardInterrupt at once while ``holding`` is empty (the master empties
-    it while it takes a block of steps, so that a step that hangs can be
-    stopped), and is only noted while it is not (rows being handed to the
-    file between blocks, or after the steps: two quick Ctrl-Cs cut a block of
-    rows, or lost them all); with ``at_once`` every signal raises.  Signals
-    the handler taken over had noted move to ``flag``: a Ctrl-C held before
-    the steps stops them at once.
-    """
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-
-    def handler(signum, frame):
-        flag.append(signum)
-        if at_once or (len(flag) > 1 and not holding):  # a second Ctrl-C: stop now
-            raise KeyboardInterrupt
-
-    handler.eps_cosim_noted = flag
-    previous, inherited = {}, []
-    for number, defaults in ((signal.SIGINT, (signal.default_int_handler,)),
-                             (signal.SIGTERM, (signal.SIG_DFL, signal.default_int_handler))):
-        current = signal.getsignal(number)
-        noted = getattr(current, "eps_cosim_noted", None)
-        if current in defaults or noted is not None:
-            previous[number] = current
-            signal.signal(number, handler)
-            if noted and not any(noted is other for other in inherited):  # taken over: acted on here
-                inherited.append(noted)
-                flag.extend(noted)
-                del noted[:]
-    return previous
-
-
-class signals_deferred:
-    """SIGINT and SIGTERM, where Python's defaults handle them, only noted while the block runs.
-
-    For work that must not be cut, e.g. a run's results put together after its steps (two quick
-    Ctrl-Cs lost them all). ``with signals_deferred() as noted:``; ``noted`` is not empty when one
-    came, for the caller to act on once the work is done.  A master's run inside the block takes
-    the signals over for its steps (a Ctrl-C noted before them stops them at once), and
-    :class:`signals_raising` for what may be cut.
-    """
-
-    def __enter__(self):
-        self.noted = []
-        self.previous = _catch_signals(self.noted, holding=(True,))
-        return self.noted
-
-    def __exit__(self, *exc):
-        _restore_signals(self.previous)
-        return False
-
-
-class signals_raising:
-    """Within the block, SIGINT and SIGTERM raise KeyboardInterrupt at once, also inside a
-    :class:`signals_deferred` block; one the deferral had noted already raises as the block begins.
-
-    For optional work inside a deferral that a Ctrl-C may cut, e.g. a run's figure.
-    """
-
-    def __enter__(self):
-        self.noted = []
-        self.previous = _catch_signals(self.noted, at_once=True)
-        if self.noted:  # noted before: the user has asked to stop
-            _restore_signals(self.previous)
-            raise KeyboardInterrupt
-        return self
-
-    def __exit__(self, *exc):
-        _restore_signals(self.previous)
-        return False
-
-
-def _pass_on(noted, previous):
-    """Signals ``noted`` that did not stop the steps, for the caller's deferral (if the handler
-    being put back is one) to act on."""
-    outer = next((getattr(handler, "eps_cosim_noted", None) for handler in previous.values()), None)
-    if outer is not None and outer is not noted:
-        outer.extend(noted)
-
-
-def _restore_signals(previous):
-    if previous:
-        import signal
-
-        for number, handler in previous.items():
-            signal.signal(number, handler)

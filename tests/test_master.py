@@ -1,6 +1,7 @@
 """The co-simulation master: wiring checks, coupling algorithms, recording, divergence."""
 
 import math
+from array import array
 
 import numpy as np
 import pytest
@@ -223,17 +224,29 @@ def test_a_component_that_cannot_be_read_after_initialisation_is_a_clear_error()
     assert sorted(terminated) == sorted(GAUSS_SEIDEL_ORDER)
 
 
-def test_the_compiled_loop_is_readable_and_uses_constant_slots(monkeypatch):
-    monkeypatch.setenv("EPS_COSIM_C_LOOP", "0")  # the Python loop's source (the C loop does the same)
-    master = Master(core_components(), EPS_CONNECTIONS, inputs=SPEED, order=GAUSS_SEIDEL_ORDER)
-    result = master.run(0.001, 1e-4, record=["plant.tau_s"], limits={"plant.tau_s": 50.0})
-    assert result.completed
-    source = master.loop_source
-    assert source.startswith("def advance(first, last, *,")
-    # Gauss-Seidel: driver, tire, controller, plant, each inputs then step then outputs.
-    steps = [source.index(f"c{k}_step(t, h)") for k in range(4)]
-    assert steps == sorted(steps)
-    assert "c3_core.tau_h = values[" in source and "traced_append(values[" in source
+@pytest.mark.parametrize("algorithm", ["gauss-seidel", "jacobi"])
+def test_each_step_sets_inputs_steps_and_reads_outputs_in_the_algorithms_order(algorithm):
+    """Gauss-Seidel: driver, tire, controller, plant, the plant stepping with the controller's
+    output of the same step; Jacobi: with the one of the step before."""
+    calls = []
+    components = core_components()
+    for name, component in components.items():
+        core, original = component.core, component.core.step
+
+        def step(t, h, name=name, core=core, original=original):
+            calls.append((name, core.tau_a_ref if name == "plant" else None))
+            original(t, h)
+            if name == "controller":
+                calls.append(("controller output", core.tau_a_ref))
+        core.step = step
+    master = Master(components, EPS_CONNECTIONS, inputs=SPEED, order=GAUSS_SEIDEL_ORDER, algorithm=algorithm)
+    assert master.run(0.05, 1e-4, record=["plant.tau_s"]).completed and master.loop == "python"
+    names = [name for name, _ in calls if name != "controller output"]
+    assert names == list(GAUSS_SEIDEL_ORDER) * 500
+    given = [value for name, value in calls if name == "controller output"]
+    seen = [value for name, value in calls if name == "plant"]
+    assert any(given)
+    assert seen == (given if algorithm == "gauss-seidel" else [0.0] + given[:-1])
 
 
 def test_ctrl_c_between_steps_interrupts_cleanly(tmp_path):
@@ -273,26 +286,140 @@ def test_a_configuration_error_leaves_earlier_results_alone(tmp_path, capsys):
     assert "is a file" in capsys.readouterr().err
 
 
-def test_only_ascii_identifiers_are_written_into_the_compiled_loop():
-    """Python normalises other identifiers in source (NFKC): such names take the generic way."""
-    from cosim.components import _is_attribute_name
-
-    assert _is_attribute_name("tau_s") and _is_attribute_name("K_v")
-    for name in ("\ufb01", "\u00b5", "__debug__", "class", "a.b", "1x", "tau s"):
-        assert not _is_attribute_name(name), name
-
-
 @pytest.mark.parametrize("record, whole", [
     (["plant.tau_s"], False),
     (["plant.tau_s", "plant.theta_1", "plant.omega_1", "plant.theta_2", "controller.tau_a_ref",
       "tire.tau_l", "driver.tau_h"], True),
 ])
 def test_a_row_holds_the_recorded_signals_or_all_when_they_are_most(record, whole, monkeypatch):
-    monkeypatch.setenv("EPS_COSIM_C_LOOP", "0")  # the Python loop's source (the C loop does the same)
+    import cosim.master
+
+    plans = []
+    loop = cosim.master.python_loop
+    monkeypatch.setattr(cosim.master, "python_loop", lambda plan: plans.append(plan) or loop(plan))
     scenario = SCENARIOS["parking"]
     master = build_master(scenario, resolve_parameters(scenario), fmus=())
     result = master.run(0.01, 1e-4, record=record)
-    assert ("rows_extend(values)" in master.loop_source) == whole
+    assert (plans[0].record_slots is None) == whole
     expected = hand_loop(100, 1e-4, jacobi=False)
     np.testing.assert_array_equal(result.data["plant.tau_s"], expected)
     assert result.data.dtype.names == ("time", *record)
+
+
+# ----------------------------------------------------------------- a step's events and interruptions
+
+
+def _parking_run(fmu_paths=None, fmus=("plant", "controller"), stop_time=0.3, record=None, output_interval=None,
+                 change=None):
+    from cosim.scenarios import DEFAULT_RECORD
+
+    preset = SCENARIOS["parking"]
+    master = build_master(preset, resolve_parameters(preset), fmus=fmus, fmu_paths=fmu_paths)
+    if change is not None:
+        change(master)
+    return master.run(stop_time, 1e-4, record=DEFAULT_RECORD if record is None else record,
+                      limits={"plant.tau_s": 50.0}, output_interval=output_interval)
+
+
+def test_a_non_finite_core_output_and_the_fmus_refusal_of_it_are_divergence(fmu_paths):
+    def nan_driver(master):
+        driver = master.components["driver"].core
+
+        def step(t, h):
+            driver.tau_h = math.nan if t >= 4.5e-4 else 0.0
+        driver.step = step
+
+    result = _parking_run(fmu_paths=fmu_paths, change=nan_driver, stop_time=0.01)
+    assert result.diverged and "driver.tau_h" in result.reason and result.steps == 6
+    # a core alone: the master's check of the values finds it
+    cores = _parking_run(fmus=(), change=nan_driver, stop_time=0.01)
+    assert cores.diverged and cores.reason.startswith("driver.tau_h, plant.theta_1") and cores.steps == 6
+
+
+def test_a_core_with_its_own_setattr_gets_its_inputs_through_it():
+    seen = []
+
+    def watched_tire(master):
+        tire = master.components["tire"].core
+        base = type(tire)
+
+        def watched_setattr(core, name, value):
+            seen.append(name)
+            base.__setattr__(core, name, value)
+        tire.__class__ = type("WatchedTire", (base,), {"__setattr__": watched_setattr})
+
+    watched = _parking_run(fmus=(), change=watched_tire, stop_time=0.05)
+    assert watched.completed and seen.count("theta_2") == 500
+    assert watched.data.tobytes() == _parking_run(fmus=(), stop_time=0.05).data.tobytes()
+
+
+def test_a_core_that_raises_fails_the_run_at_its_step_with_the_rows_before_it():
+    def failing_tire(master):
+        tire = master.components["tire"].core
+        original = tire.step
+
+        def step(t, h):
+            if t >= 0.0123 - 1e-12:
+                raise ZeroDivisionError("a bad tire")
+            original(t, h)
+        tire.step = step
+
+    result = _parking_run(fmus=(), change=failing_tire, stop_time=0.05)
+    assert result.status == "failed" and "a bad tire" in result.reason, result.reason
+    assert result.steps == 123 and len(result.data) == 124  # the initial row and the 123 steps before
+
+
+@pytest.mark.parametrize("record, interval", [(None, None), (["plant.tau_s"], 5e-4)], ids=["every-step", "some"])
+def test_an_interruption_after_a_steps_row_went_in_leaves_the_rows_and_traces_of_the_steps_before(
+        monkeypatch, record, interval):
+    # A second Ctrl-C could land after a step appended its trace or its row: the
+    # run counted the steps before it but kept that step's row too (one row more than the steps).
+    import cosim.master
+
+    class Rows(array):
+        rows = 0
+
+        def extend(self, values):
+            super().extend(values)
+            Rows.rows += 1
+            if Rows.rows == 25:  # just after the 24th step's row went in (the first is the initial row)
+                raise KeyboardInterrupt
+
+    init = cosim.master.Recorder.__init__
+
+    def with_rows(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        self.rows = Rows("d")
+
+    monkeypatch.setattr(cosim.master.Recorder, "__init__", with_rows)
+    result = _parking_run(fmus=(), stop_time=0.05, record=record, output_interval=interval)
+    every = 1 if interval is None else 5
+    assert result.status == "interrupted"
+    assert result.steps == 24 * every - 1 and len(result.data) == 24  # the initial row and the steps before
+    assert all(len(values) == result.steps + 1 for _, values in result.traces.values())
+
+
+def test_a_second_ctrl_c_as_a_block_of_steps_returns_counts_that_block(monkeypatch):
+    # The handler raised as advance returned, its rows handed over: the run counted one block
+    # of steps fewer than its rows (4801 rows for 4700 steps in a CI run).
+    import cosim.master
+
+    python_loop = cosim.master.python_loop
+
+    def interrupted_after_the_seventh(plan):
+        advance = python_loop(plan)
+        calls = []
+
+        def returned_then_interrupted(first, last):
+            event = advance(first, last)
+            calls.append(last)
+            if len(calls) == 7:
+                raise KeyboardInterrupt
+            return event
+        return returned_then_interrupted
+
+    monkeypatch.setattr(cosim.master, "python_loop", interrupted_after_the_seventh)
+    result = _parking_run(fmus=(), stop_time=0.2)
+    assert result.status == "interrupted"
+    assert result.steps == 700 and len(result.data) == 701
+    assert all(len(values) == 701 for _, values in result.traces.values())

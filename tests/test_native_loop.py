@@ -1,4 +1,4 @@
-"""The master's C loop over native FMUs gives what its Python loop gives, event for event."""
+"""The master's C loop over native FMUs gives what its Python loop gives, bit for bit, event for event."""
 
 import numpy as np
 import pytest
@@ -9,9 +9,14 @@ ALL = ("plant", "controller", "tire", "driver")
 
 
 def _both(monkeypatch, run):
-    monkeypatch.setenv("EPS_COSIM_C_LOOP", "1")
+    """The run in C, then with the C loop unavailable (as without a compiler): the Python loop."""
+    import cosim.fmi.native.loop
+
+    native_loop, taken = cosim.fmi.native.loop.native_loop, []
+    monkeypatch.setattr(cosim.fmi.native.loop, "native_loop", lambda plan: taken.append(native_loop(plan)) or taken[-1])
     fast = run()
-    monkeypatch.setenv("EPS_COSIM_C_LOOP", "0")
+    assert taken and all(advance is not None for advance in taken)
+    monkeypatch.setattr(cosim.fmi.native.loop, "native_loop", lambda plan: None)
     slow = run()
     return fast, slow
 
@@ -34,10 +39,10 @@ def test_master_uses_the_c_loop_only_when_every_component_is_native(native_fmu_p
     parameters = resolve_parameters(scenario)
     master = build_master(scenario, parameters, fmus=ALL, fmu_paths=native_fmu_paths)
     master.run(0.01, 1e-4)
-    assert master.loop_source.startswith("advance(first, last) in C")
+    assert master.loop == "c"
     mixed = build_master(scenario, parameters, fmus=("plant",), fmu_paths=native_fmu_paths)
     mixed.run(0.01, 1e-4)
-    assert "eps_loop.c" not in mixed.loop_source  # the master's own loop (in Python, or fmi_stage.c's Loop)
+    assert mixed.loop == "python"
 
 
 @pytest.mark.parametrize("controller, algorithm, interval", [(4, "gauss-seidel", None), (2, "jacobi", None),

@@ -15,7 +15,7 @@ import weakref
 from array import array
 from pathlib import Path
 
-from ..components import Component, ComponentError, StepCode, VariableInfo, _overrides_bind_step
+from ..components import Component, ComponentError, VariableInfo, _overrides_bind_step
 from . import fmi_stage
 
 __all__ = ["FmuComponent", "extract_fmu", "fmi2_callbacks"]
@@ -327,83 +327,45 @@ class FmuComponent(Component):
                     fail("fmi2SetReal", status)
         return write
 
-    def stage(self, input_names, slots, values, output_names, offset):
-        if not input_names or not output_names:
-            return super().stage(input_names, slots, values, output_names, offset)
-        refs_in, n_in = self._references(input_names)
-        refs_out, n_out = self._references(output_names)
-        buffer_in, buffer_out = (ctypes.c_double * n_in)(), (ctypes.c_double * n_out)()
-        count_in, count_out = ctypes.c_size_t(n_in), ctypes.c_size_t(n_out)
-        get_real, set_real, do_step = (self._hot[name] for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"))
-        handle, c_double = self._handle, ctypes.c_double
-        end = offset + n_out
-        pick = operator.itemgetter(*slots)
-        single = n_in == 1
-
-        fail = self._raise_call_failure
+    def stage(self, input_names, slots, values, output_names, offset, inputs=None):
+        """The FMU's calls of a step (see :meth:`Component.stage`): through the C helper's Stage
+        when it is available here and ``values`` is an ``array('d')``, else through ctypes."""
+        if _overrides_bind_step(self, FmuComponent):
+            return super().stage(input_names, slots, values, output_names, offset, inputs)
+        if isinstance(values, array):
+            stage = self.c_stage(values, input_names, slots, output_names, offset, inputs)
+            if stage is not None:
+                return stage.advance
+        source = values if inputs is None else inputs
+        write = self.input_writer(input_names, source, slots) if input_names else None
+        refs_out = self._references(output_names)[0] if output_names else None
+        # The FMU writes into a scratch array (after a failed fmi2GetReal FMI leaves the outputs
+        # undefined), copied as a whole on success.
+        scratch = array("d", bytes(8 * len(output_names)))
+        buffer_out = (ctypes.c_double * len(output_names)).from_buffer(scratch) if output_names else None
+        count_out = ctypes.c_size_t(len(output_names))
+        get_real, do_step = self._hot["fmi2GetReal"], self._hot["fmi2DoStep"]
+        handle, c_double, fail, end = self._handle, ctypes.c_double, self._raise_call_failure, offset + len(output_names)
 
         def advance(t, h):
-            if single:
-                buffer_in[0] = pick(values)
-            else:
-                buffer_in[:] = pick(values)
-            status = set_real(handle, refs_in, count_in, buffer_in)
-            if status > 1:
-                fail("fmi2SetReal", status)
+            if write is not None:
+                write()
             status = do_step(handle, c_double(t), c_double(h), 1)
             if status > 1:
                 return status
-            status = get_real(handle, refs_out, count_out, buffer_out)
-            if status > 1:
-                fail("fmi2GetReal", status)
-            values[offset:end] = buffer_out
+            if output_names:
+                status = get_real(handle, refs_out, count_out, buffer_out)
+                if status > 1:
+                    fail("fmi2GetReal", status)
+                values[offset:end] = scratch
             return 0
         return advance
 
-    def step_code(self, prefix, values, input_names, slots, output_names, offset):
-        if _overrides_bind_step(self, FmuComponent):
-            return super().step_code(prefix, values, input_names, slots, output_names, offset)
-        stage = self.c_stage(values, input_names, slots, output_names, offset)
-        if stage is not None:
-            return self._c_stage_code(stage, prefix, input_names, output_names)
-        # The inputs element by element: filling a ctypes array by slice costs
-        # several times more.
-        p = prefix
-        code = StepCode(uses_ctypes_times=True)
-        ns = code.namespace
-        ns.update({p + "handle": self._handle, p + "call_failed": self._raise_call_failure,
-                   p + "do_step": self._hot["fmi2DoStep"], p + "step_failed": self.raise_step_failure})
-        if input_names:
-            refs, n = self._references(input_names)
-            ns.update({p + "set_real": self._hot["fmi2SetReal"], p + "input_refs": refs,
-                       p + "input_count": ctypes.c_size_t(n), p + "inputs": (ctypes.c_double * n)()})
-            code.set_inputs = [f"{p}inputs[{j}] = values[{slot}]" for j, slot in enumerate(slots)] + [
-                f"status = {p}set_real({p}handle, {p}input_refs, {p}input_count, {p}inputs)",
-                "if status > 1:",
-                f"    {p}call_failed('fmi2SetReal', status)"]
-        code.step = [f"status = {p}do_step({p}handle, t_c, h_c, 1)",
-                     "if status > 1:",
-                     f"    {p}step_failed(status, t, h)"]
-        if output_names:
-            refs, n = self._references(output_names)
-            # The FMU writes into a scratch array (after a failed fmi2GetReal FMI
-            # leaves the outputs undefined), copied as a whole on success.
-            scratch = array("d", bytes(8 * n))
-            ns.update({p + "get_real": self._hot["fmi2GetReal"], p + "output_refs": refs,
-                       p + "output_count": ctypes.c_size_t(n), p + "scratch": scratch,
-                       p + "outputs": (ctypes.c_double * n).from_buffer(scratch)})
-            code.get_outputs = [
-                f"status = {p}get_real({p}handle, {p}output_refs, {p}output_count, {p}outputs)",
-                "if status > 1:",
-                f"    {p}call_failed('fmi2GetReal', status)",
-                f"values[{offset}:{offset + n}] = {p}scratch"]
-        return code
-
-    def c_stage(self, values, input_names, slots, output_names, offset):
+    def c_stage(self, values, input_names, slots, output_names, offset, inputs=None):
         """A :mod:`cosim.fmi.fmi_stage` Stage making this FMU's calls of a step from C, or None.
 
-        None when the C helper is not available here.  ``values`` must be an
-        ``array('d')``; the arguments are as for :meth:`step_code`.
+        None when the C helper is not available here.  ``values`` (and ``inputs``, where the
+        inputs are read when given) must be an ``array('d')``; the arguments are as for :meth:`stage`.
         """
         helper = fmi_stage.load()
         if helper is None:
@@ -419,36 +381,18 @@ class FmuComponent(Component):
             set_real=address(self._hot["fmi2SetReal"]), do_step=address(self._hot["fmi2DoStep"]),
             get_real=address(self._hot["fmi2GetReal"]), component=self._handle.value, values=values,
             input_refs=list(input_refs), input_slots=list(slots), output_refs=list(output_refs),
-            output_offset=offset, release_gil=not self._keeps_gil)
+            output_offset=offset, release_gil=not self._keeps_gil, inputs=inputs)
         # terminate() closes it: a Stage kept beyond the instance refuses calls instead of crashing.
         self._stages.add(stage)
         return stage
 
     def raise_stage_failure(self, stage, status, t, h):
-        """Raise :class:`ComponentError` for ``stage.advance(t, h)`` having returned ``status``."""
-        if stage.failed_call == "fmi2DoStep":
+        """Raise :class:`ComponentError` for ``stage`` (a Stage or the ``advance`` of :meth:`stage`)
+        having returned ``status``."""
+        call = getattr(getattr(stage, "__self__", stage), "failed_call", "fmi2DoStep")
+        if call == "fmi2DoStep":
             self.raise_step_failure(status, t, h)
-        self._raise_call_failure(stage.failed_call, status)
-
-    def _c_stage_code(self, stage, p, input_names, output_names):
-        def failed(status, t, h):
-            self.raise_stage_failure(stage, status, t, h)
-
-        code = StepCode(namespace={p + "advance": stage.advance, p + "do_step": stage.do_step,
-                                   p + "failed": failed, p + "step_failed": self.raise_step_failure,
-                                   p + "call_failed": self._raise_call_failure})
-        code.whole = [f"status = {p}advance(t, h)", "if status:", f"    {p}failed(status, t, h)"]
-        code.c_op = ("stage", stage, failed)
-        code.step = [f"status = {p}do_step(t, h)", "if status:", f"    {p}step_failed(status, t, h)"]
-        if input_names:
-            code.namespace[p + "set_inputs"] = stage.set_inputs
-            code.set_inputs = [f"status = {p}set_inputs()", "if status:",
-                               f"    {p}call_failed('fmi2SetReal', status)"]
-        if output_names:
-            code.namespace[p + "get_outputs"] = stage.get_outputs
-            code.get_outputs = [f"status = {p}get_outputs()", "if status:",
-                                f"    {p}call_failed('fmi2GetReal', status)"]
-        return code
+        self._raise_call_failure(call, status)
 
     def _raise_call_failure(self, call, status):
         self._fatal = self._fatal or status == _FATAL  # then no more FMI calls

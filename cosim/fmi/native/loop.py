@@ -1,15 +1,10 @@
-"""The master's step loop in C (``c/eps_loop.c``) when every component is a native FMU.
+"""The master's steps in C (``c/eps_loop.c``) when every component is a native FMU.
 
-:func:`native_advance` gives the master an ``advance(first, last)`` with the
-contract of its compiled Python loop (``cosim/master.py``): the same FMI
-calls in the same order, the same rows and traces, the same events; only
-the loop itself runs in C, without Python between the calls.  It is used
-only when every component is a plain :class:`~cosim.components.FmuComponent`
-of a native FMU (whose calls need neither Python nor the GIL); set
-``EPS_COSIM_C_LOOP=0`` to keep the Python loop.
-
-The library is compiled on first use with the C compiler (as the master's
-C helper is) and cached; without a compiler the Python loop is used.
+:func:`native_loop` gives the master an ``advance(first, last)`` with the contract of its
+Python loop (:func:`cosim.master.python_loop`): the same FMI calls with the same arguments,
+the same rows, traces and events; only the loop runs in C, without Python between the calls
+(the native FMUs' calls need neither Python nor the GIL).  The library is compiled on first
+use and cached; without a C compiler the master keeps to its Python loop.
 """
 
 import ctypes
@@ -19,13 +14,13 @@ import tempfile
 from array import array
 from pathlib import Path
 
-__all__ = ["native_advance", "is_native", "load_library", "GENERATION_TOOL"]
+__all__ = ["native_loop", "is_native", "load_library", "GENERATION_TOOL"]
 
 #: ``generationTool`` of the native FMUs' modelDescription.
 GENERATION_TOOL = "eps-cosim native C"
 
 _SOURCE = Path(__file__).resolve().parent / "c" / "eps_loop.c"
-_EVENT_NONE, _EVENT_NONFINITE, _EVENT_LIMIT, _EVENT_FAILED = 0, 1, 2, 3
+_EVENT_NONE, _EVENT_NONFINITE, _EVENT_LIMIT = 0, 1, 2
 _CALLS = {1: "fmi2SetReal", 2: "fmi2DoStep", 3: "fmi2GetReal"}
 
 _c_long_p = ctypes.POINTER(ctypes.c_long)
@@ -100,21 +95,15 @@ def is_native(component):
             and description.generationTool == GENERATION_TOOL)
 
 
-def native_advance(master, values, slots, readers, start_time, stop_time, step, n_steps, every, record_slots,
-                   watched, rows, traced, failed_at, traced_slots=()):
-    """The C ``advance(first, last)`` for ``master``'s run, or None when it does not apply.
-
-    The arguments are those of ``Master._compile_loop``.
-    """
-    if os.environ.get("EPS_COSIM_C_LOOP", "1") == "0":
-        return None
-    components = [master.components[instance] for instance in master.order]
+def native_loop(plan):
+    """The C ``advance(first, last)`` of ``plan`` (a :class:`cosim.master.StepPlan`), or None
+    when a component is not a native FMU or the loop cannot be compiled here."""
+    components = [part[1] for part in plan.parts]
     if not components or not all(is_native(component) for component in components):
         return None
     library = load_library()
     if library is None:
         return None
-
     keep = []  # every ctypes array the C side points at
 
     def longs(items):
@@ -122,95 +111,61 @@ def native_advance(master, values, slots, readers, start_time, stop_time, step, 
         keep.append(block)
         return ctypes.cast(block, _c_long_p)
 
-    def doubles(n):
-        block = (ctypes.c_double * max(1, n))()
+    def doubles(n, items=()):
+        block = (ctypes.c_double * max(1, n))(*items)
         keep.append(block)
         return ctypes.cast(block, _c_double_p)
+
+    def refs(component, names):
+        block = component._references(names)[0]
+        keep.append(block)
+        return ctypes.cast(block, _c_uint_p)
 
     def address(function):
         return ctypes.cast(function, ctypes.c_void_p).value
 
     parts = (_Component * len(components))()
-    for k, instance in enumerate(master.order):
-        component = master.components[instance]
-        fed = [c for c in master.connections if c.target == instance]
-        outputs, offset = readers.get(instance, ((), 0))
-        part = parts[k]
-        part.set_real = address(component._hot["fmi2SetReal"])
-        part.do_step = address(component._hot["fmi2DoStep"])
-        part.get_real = address(component._hot["fmi2GetReal"])
+    for part, (_, component, input_names, slots, output_names, offset) in zip(parts, plan.parts):
+        part.set_real, part.do_step, part.get_real = (address(component._hot[name]) for name in
+                                                      ("fmi2SetReal", "fmi2DoStep", "fmi2GetReal"))
         part.component = component._handle.value
-        if fed:
-            refs, n = component._references([c.input for c in fed])
-            keep.append(refs)
-            part.n_inputs = n
-            part.input_refs = ctypes.cast(refs, _c_uint_p)
-            part.input_slots = longs([slots[f"{c.source}.{c.output}"] for c in fed])
-            part.inputs = doubles(n)
-        if outputs:
-            refs, n = component._references(list(outputs))
-            keep.append(refs)
-            part.n_outputs = n
-            part.output_refs = ctypes.cast(refs, _c_uint_p)
-            part.output_offset = offset
-            part.outputs = doubles(n)
-
-    values_address, n_values = values.buffer_info()
-    loop = _Loop()
-    loop.n_components = len(components)
-    loop.components = parts
-    loop.jacobi = int(master.algorithm == "jacobi")
-    loop.values = ctypes.cast(values_address, _c_double_p)
-    loop.n_values = n_values
-    loop.start_time, loop.stop_time, loop.step = float(start_time), float(stop_time), float(step)
-    loop.n_steps, loop.every = n_steps, every
-    loop.whole = int(record_slots is None)
-    loop.n_record = 0 if record_slots is None else len(record_slots)
-    loop.record_slots = longs(record_slots or [])
-    loop.n_watched = len(watched)
-    loop.watched_slots = longs([slot for _, slot, _ in watched])
-    limits = (ctypes.c_double * max(1, len(watched)))(*[limit for _, _, limit in watched])
-    keep.append(limits)
-    loop.limits = ctypes.cast(limits, _c_double_p)
-    loop.n_traced = len(traced_slots)
-    loop.traced_slots = longs(list(traced_slots))
-    width = 1 + (n_values if record_slots is None else len(record_slots))
-    result = _Result()
-    buffers = {}
-    run = library.eps_loop_advance
-    pointer = ctypes.byref(loop)
-    result_pointer = ctypes.byref(result)
-
-    def scratch(n_rows):
-        if buffers.get("rows") is None or len(buffers["rows"]) < n_rows * width:
-            buffers["rows"] = array("d", bytes(8 * max(1, n_rows * width)))
-            buffers["traced"] = array("d", bytes(8 * max(1, n_rows * len(traced_slots))))
-        return buffers["rows"], buffers["traced"]
+        if input_names:
+            part.n_inputs, part.input_refs = len(input_names), refs(component, input_names)
+            part.input_slots, part.inputs = longs(slots), doubles(len(input_names))
+        if output_names:
+            part.n_outputs, part.output_refs = len(output_names), refs(component, output_names)
+            part.output_offset, part.outputs = offset, doubles(len(output_names))
+    values_address, n_values = plan.values.buffer_info()
+    loop = _Loop(n_components=len(components), components=parts, jacobi=int(plan.jacobi),
+                 values=ctypes.cast(values_address, _c_double_p), n_values=n_values,
+                 start_time=plan.start_time, stop_time=plan.stop_time, step=plan.step, n_steps=plan.n_steps,
+                 every=plan.every, n_record=len(plan.record_slots or ()), record_slots=longs(plan.record_slots or []),
+                 whole=int(plan.record_slots is None), n_watched=len(plan.watched),
+                 watched_slots=longs([slot for _, slot, _ in plan.watched]),
+                 limits=doubles(len(plan.watched), [limit for _, _, limit in plan.watched]),
+                 n_traced=len(plan.traced_slots), traced_slots=longs(plan.traced_slots))
+    result, width, n_traced = _Result(), plan.width, len(plan.traced_slots)
+    buffers = {"rows": array("d"), "traced": array("d")}
 
     def advance(first, last):
-        row_buffer, trace_buffer = scratch(last - first)
-        event = run(pointer, first, last, ctypes.cast(row_buffer.buffer_info()[0], _c_double_p),
-                    ctypes.cast(trace_buffer.buffer_info()[0], _c_double_p), result_pointer)
+        if len(buffers["rows"]) < (last - first) * width:
+            buffers["rows"] = array("d", bytes(8 * (last - first) * width))
+            buffers["traced"] = array("d", bytes(8 * max(1, (last - first) * n_traced)))
+        rows, traced = buffers["rows"], buffers["traced"]
+        event = library.eps_loop_advance(ctypes.byref(loop), first, last,
+                                         ctypes.cast(rows.buffer_info()[0], _c_double_p),
+                                         ctypes.cast(traced.buffer_info()[0], _c_double_p), ctypes.byref(result))
         _ = keep  # held as long as advance is
-        if result.n_rows:
-            rows.frombytes(memoryview(row_buffer)[:result.n_rows * width].tobytes())
-        if result.n_traced:
-            traced.frombytes(memoryview(trace_buffer)[:result.n_traced].tobytes())
+        plan.rows.frombytes(memoryview(rows).cast("B")[:8 * result.n_rows * width])
+        plan.traced.frombytes(memoryview(traced).cast("B")[:8 * result.n_traced])
         if event == _EVENT_NONE:
             return None
-        if event == _EVENT_NONFINITE:
-            return result.step, None
-        if event == _EVENT_LIMIT:
-            return result.step, result.watch
-        i = result.step
-        failed_at[0] = i
-        component = components[result.component]
-        call = _CALLS[result.call]
+        if event in (_EVENT_NONFINITE, _EVENT_LIMIT):
+            return result.step, (None if event == _EVENT_NONFINITE else result.watch)
+        i = plan.failed_at[0] = result.step
+        component, call = components[result.component], _CALLS[result.call]
         if call == "fmi2DoStep":
-            t = start_time + i * step
-            h = step if i < n_steps - 1 else stop_time - t
-            component.raise_step_failure(result.status, t, h)
+            t = plan.start_time + i * plan.step
+            component.raise_step_failure(result.status, t, plan.step if i < plan.n_steps - 1 else plan.stop_time - t)
         component._raise_call_failure(call, result.status)
-
-    source = "advance(first, last) in C: cosim/fmi/native/c/eps_loop.c over " + ", ".join(master.order)
-    return advance, source
+    return advance
