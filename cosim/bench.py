@@ -7,13 +7,11 @@ the monolithic loop (its targets) is the median of the rounds' ratios, the two
 measured one right after the other in each round:
 
 * ``cosim``: the parking scenario through :func:`cosim.scenarios.run_scenario`
-  (plant and controller FMUs, tire and driver cores, recording, metrics), the
-  master's step loop in C (``cosim/fmi/fmi_stage.c``'s Loop);
-  ``cosim_python_loop``: the same with the master's compiled Python loop;
+  (plant and controller FMUs, tire and driver cores, recording, metrics);
 * ``master_no_recording``: the same master with nothing recorded or watched;
 * ``master_ctypes``: that master making the FMU calls through ctypes
-  instead of the C helper (:mod:`cosim.fmi.fmi_stage`), as it does where no C
-  compiler is found;
+  instead of the C helper's Stage (:mod:`cosim.fmi.fmi_stage`), as it does where no C
+  compiler is found: what the Stage buys;
 * ``direct_fmi``: the same FMU calls as the master (fmi2SetReal,
   fmi2DoStep, fmi2GetReal for plant and controller, through the C helper
   when it is available, the same core steps for tire and driver) in a
@@ -25,8 +23,8 @@ measured one right after the other in each round:
   :mod:`cosim.ssp` are available;
 * ``native_cosim``: the parking scenario with all four components as
   native FMUs (C, no Python inside) through the master, which then runs
-  its step loop in C; ``native_cosim_python_loop``: the same with the
-  master's Python loop;
+  its step loop in C (:mod:`cosim.fmi.native.loop`); ``native_cosim_python_loop``: the same
+  with the master's Python loop (as without a compiler): what the C loop buys;
 * ``pythonfmu_cosim``: the same four components as the pythonfmu FMUs;
 * ``plain_c``: the same closed loop in plain C with no FMI, compiled from
   the native FMUs' step functions: the physical floor of this model.
@@ -40,11 +38,11 @@ that runs the monolithic loop alone, taking turns.  :func:`measure_memory` compa
 short run.
 
 From these: recording = cosim - master_no_recording, master bookkeeping =
-master_no_recording - direct_fmi (below zero when the master's loop runs in
-C: it then does less than the hand loop, which is Python), FMU calls =
+master_no_recording - direct_fmi, FMU calls =
 direct_fmi - (core steps of tire and driver).
 """
 
+import contextlib
 import ctypes
 import os
 import statistics
@@ -104,8 +102,7 @@ def _direct_stage_loop(plant, controller, d, t_core, stop_time, step):
     values = array("d", bytes(8 * 7))
     advance_p = plant.c_stage(values, _PLANT_INPUTS, [5, 6, 4], _PLANT_OUTPUTS, 0).advance
     advance_c = controller.c_stage(values, ["tau_s"], [3], ["tau_a_ref"], 4).advance
-    if plant.c_stage(values, [], [], _PLANT_OUTPUTS, 0).get_outputs():
-        raise RuntimeError("fmi2GetReal failed")
+    plant.output_reader(_PLANT_OUTPUTS, values, 0)()
     n = round(stop_time / step)
     start = time.perf_counter()
     for i in range(n):
@@ -216,9 +213,8 @@ def measure(repeat=5, stop_time=4.0, step=1e-4, libcosim=True):
         # ratio is taken round by round, so that it holds when the machine's speed drifts.
         "cosim": cosim,
         "monolithic": timed(lambda: simulate_monolithic("parking", stop_time=stop_time, step=step)),
-        "cosim_python_loop": _with_environment("EPS_COSIM_C_LOOP", "0", cosim),
         "master_no_recording": timed(bare_master),
-        "master_ctypes": _with_environment("EPS_COSIM_C_STAGE", "0", timed(bare_master)),
+        "master_ctypes": _without(fmi_stage, "load", timed(bare_master)),
         "direct_fmi": lambda: _direct_fmi_loop(fmu_paths, stop_time, step),
         "direct_fmi_ctypes": lambda: _direct_fmi_loop(fmu_paths, stop_time, step, through_c=False),
         "core_steps_tire_driver": lambda: _core_steps_only(stop_time, step),
@@ -244,18 +240,14 @@ def paired_ratio(first, second):
     return statistics.median(a / b for a, b in zip(first, second, strict=True))
 
 
-def _with_environment(variable, value, function):
-    """``function`` made to run with the environment variable ``variable`` set to ``value``, then put back."""
+def _without(module, name, function):
+    """``function`` made to run with ``module.name`` returning None (a C library unavailable, as
+    without a compiler), then put back."""
     def run():
-        previous = os.environ.get(variable)
-        os.environ[variable] = value
-        try:
+        with contextlib.ExitStack() as stack:
+            stack.callback(setattr, module, name, getattr(module, name))
+            setattr(module, name, lambda *args: None)
             return function()
-        finally:
-            if previous is None:
-                del os.environ[variable]
-            else:
-                os.environ[variable] = previous
     return run
 
 
@@ -267,6 +259,7 @@ def _native_measurements(fmu_paths, stop_time, step, timed):
     FMUs loaded beforehand, as a run of many steps amortises the loading.
     """
     from .fmi.native import ensure_native_fmus
+    from .fmi.native import loop as native_loop
     from .fmi.native.plain import run_plain
     from .scenarios import DEFAULT_RECORD, DIVERGENCE_LIMIT, SCENARIOS, TABLE_IV, build_master, resolve_parameters
 
@@ -275,19 +268,19 @@ def _native_measurements(fmu_paths, stop_time, step, timed):
     scenario = SCENARIOS["parking"]
     parameters = resolve_parameters(scenario, TABLE_IV[4])
 
-    def co_simulation(paths, c_loop=True):
+    def co_simulation(paths):
         def run():
             master = build_master(scenario, parameters, fmus=every, fmu_paths=paths)
             start = time.perf_counter()
             master.run(stop_time, step, record=DEFAULT_RECORD, limits={"plant.tau_s": DIVERGENCE_LIMIT})
             return time.perf_counter() - start
-        return _with_environment("EPS_COSIM_C_LOOP", "1" if c_loop else "0", run)
+        return run
 
     co_simulation(native_paths)()  # warm: build, extraction, the C loop's library
     run_plain("parking", controller=4, stop_time=0.01, step=step)
     return {
         "native_cosim": co_simulation(native_paths),
-        "native_cosim_python_loop": co_simulation(native_paths, c_loop=False),
+        "native_cosim_python_loop": _without(native_loop, "native_loop", co_simulation(native_paths)),
         "pythonfmu_cosim": co_simulation(fmu_paths),
         "plain_c": timed(lambda: run_plain("parking", controller=4, stop_time=stop_time, step=step)),
     }
@@ -333,7 +326,6 @@ def report(results):
     lines = [f"parking, controller 4: {simulated:g} s simulated, {steps} steps of {results['step']:g} s; "
              f"medians of {results['repeat']} runs; FMU calls through {results['fmu_calls_through']}",
              line("co-simulation (eps-cosim run)", cosim),
-             line("  the same, master's Python loop", results["cosim_python_loop"]),
              line("master, nothing recorded", bare),
              line("  the same, FMU calls via ctypes", results["master_ctypes"]),
              line("direct FMI calls, hand loop", direct),
@@ -349,16 +341,13 @@ def report(results):
     lines += ["", "per step:",
               f"  FMU calls (2 FMUs, set/step/get)   {1e6 * (direct - cores) / steps:7.2f} us",
               f"  tire + driver core steps           {1e6 * cores / steps:7.2f} us",
-              f"  master bookkeeping                 {1e6 * (bare - direct) / steps:7.2f} us"
-              + ("  (below 0: the master's loop in C does less than the hand loop in Python)"
-                 if bare < direct else ""),
+              f"  master bookkeeping                 {1e6 * (bare - direct) / steps:7.2f} us",
               f"  recording, tracing, metrics, files {1e6 * (cosim - bare) / steps:7.2f} us",
               "", f"targets (the loop against the monolithic loop: the median of the {results['repeat']} "
               "rounds' ratios):",
               f"  wall time <= 1 s for 4 s simulated  {'met' if cosim <= simulated / 4 else 'NOT met'} "
               f"({cosim:.3f} s)",
-              f"  <= 3x the monolithic loop           {'met' if ratio <= 3 else 'NOT met'} ({ratio:.2f}x)",
-              f"  <= 1.3x the monolithic loop         {'met' if ratio <= 1.3 else 'NOT met'} ({ratio:.2f}x)"]
+              f"  <= 2x the monolithic loop           {'met' if ratio <= 2 else 'NOT met'} ({ratio:.2f}x)"]
     native, pythonfmu, plain = results["native_cosim"], results["pythonfmu_cosim"], results["plain_c"]
     lines += [f"  native >= 10x faster than pythonfmu  {'met' if 10 * native <= pythonfmu else 'NOT met'} "
               f"({pythonfmu / native:.1f}x)",

@@ -40,8 +40,6 @@ ENVIRONMENT = {
     "EPS_COSIM_CACHE": "the folder for the built FMUs and the compiled C helper (default "
                        "`$XDG_CACHE_HOME/eps-cosim`, else `~/.cache/eps-cosim`)",
     "EPS_COSIM_FIGURE_PROCESS": "`0`: figures are drawn in the command's own process, not in a child process",
-    "EPS_COSIM_C_LOOP": "`0`: the master takes its steps in its Python loop, not in C (the same results)",
-    "EPS_COSIM_C_STAGE": "`0`: the master makes its FMU calls through ctypes, not the C helper (the same results)",
     "OPENBLAS_NUM_THREADS": "the `eps-cosim` program sets it to `1` (numpy's OpenBLAS on one thread, for it and "
                             "the processes it starts) unless it, `GOTO_NUM_THREADS` or `OMP_NUM_THREADS` is set",
 }

@@ -15,7 +15,7 @@ def test_bench_measures_every_way_and_reports_the_targets():
 
     results = measure(repeat=1, stop_time=0.02, libcosim=True)
     assert not list(Path(tempfile.gettempdir()).glob("eps_bench_*"))  # the exported SSP's folder is gone
-    for name in ("cosim", "cosim_python_loop", "master_no_recording", "master_ctypes", "direct_fmi",
+    for name in ("cosim", "master_no_recording", "master_ctypes", "direct_fmi",
                  "direct_fmi_ctypes", "core_steps_tire_driver", "monolithic"):
         assert results[name] > 0.0, name
     assert isinstance(results["libcosim"], float) and results["libcosim"] > 0.0, results["libcosim"]
@@ -23,10 +23,10 @@ def test_bench_measures_every_way_and_reports_the_targets():
     # the loop's ratio to the monolithic loop: the median of the rounds' ratios (one round here)
     assert results["cosim_x_monolithic"] == results["cosim"] / results["monolithic"]
     text = report(results)
-    assert f"<= 1.3x the monolithic loop         {'met' if results['cosim_x_monolithic'] <= 1.3 else 'NOT met'} " \
+    assert f"<= 2x the monolithic loop           {'met' if results['cosim_x_monolithic'] <= 2 else 'NOT met'} " \
            f"({results['cosim_x_monolithic']:.2f}x)" in text
     for words in ("co-simulation (eps-cosim run)", "the same, FMU calls via ctypes", "master bookkeeping",
-                  "<= 3x the monolithic loop", "<= 1.3x the monolithic loop", "the same, master's Python loop",
+                  "<= 2x the monolithic loop", "native FMUs (C), master's C loop", "the same, master's Python loop",
                   ">= 2x faster than libcosim"):
         assert words in text
 

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 from fmpy.util import read_csv
 
+import cosim.fmi.fmi_stage
 import cosim.master
+import cosim.recording
 from cosim.cli import main
 from cosim.fmi.fmi_stage import row_formatter
 from cosim.master import ConfigurationError, read_result
@@ -268,7 +270,7 @@ def _two_ctrl_cs():
 def test_two_ctrl_cs_as_rows_are_handed_to_the_file_cut_no_block(tmp_path, monkeypatch, capsys):
     # The second Ctrl-C raised in the hand-over of a block of rows between steps: the block
     # (2000 rows) was lost from the file, or written twice, while the summary counted the steps.
-    from cosim.master import _CsvWriter
+    from cosim.recording import _CsvWriter
 
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer takes no hand-over")
@@ -311,7 +313,7 @@ def test_two_ctrl_cs_as_the_files_are_moved_into_place_lose_none_of_them(tmp_pat
 def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path, monkeypatch, capsys):
     # Between the master's run putting the previous handler back and the deferral of the results,
     # Python's own handler raised: run_scenario threw every file away.
-    restore, calls = cosim.master._restore_signals, []
+    restore, calls = cosim.master.restore_signals, []
 
     def restored_then_interrupted(previous):
         restore(previous)
@@ -319,7 +321,7 @@ def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path,
         if len(calls) == 1:  # the master's run, at its end
             _two_ctrl_cs()
 
-    monkeypatch.setattr(cosim.master, "_restore_signals", restored_then_interrupted)
+    monkeypatch.setattr(cosim.master, "restore_signals", restored_then_interrupted)
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
     assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
@@ -442,14 +444,15 @@ class _DiskThatFills:
 
 @pytest.mark.parametrize("c_helper", ["1", "0"], ids=["writer-thread", "python-writer"])
 def test_a_full_disk_fails_the_run_and_keeps_the_complete_rows(tmp_path, capsys, monkeypatch, c_helper):
-    monkeypatch.setenv("EPS_COSIM_C_STAGE", c_helper)
-    original = cosim.master._CsvWriter.__init__
+    if c_helper == "0":  # as without a compiler
+        monkeypatch.setattr(cosim.fmi.fmi_stage, "load", lambda: None)
+    original = cosim.recording._CsvWriter.__init__
 
     def small_disk(self, path, names):
         original(self, path, names)
         self.file = _DiskThatFills(self.file, 300_000)
 
-    monkeypatch.setattr(cosim.master._CsvWriter, "__init__", small_disk)
+    monkeypatch.setattr(cosim.recording._CsvWriter, "__init__", small_disk)
     out = tmp_path / "o"
     status = main(["run", "parking", "--cores", "--stop-time", "1", "--out", str(out), "--quiet"])
     printed, err = capsys.readouterr()
@@ -599,7 +602,7 @@ def test_a_second_ctrl_c_inside_a_hanging_step_gives_a_clear_reason(tmp_path):
 def test_a_long_streamed_run_keeps_neither_its_rows_nor_its_trace(tmp_path, monkeypatch):
     """Over KEEP_VALUES, rows are only in the file and tau_s only in the streamed index."""
     kept = run_scenario("parking", fmus=(), stop_time=0.6, out_dir=tmp_path / "kept")
-    monkeypatch.setattr(cosim.master, "KEEP_VALUES", 1000)
+    monkeypatch.setattr(cosim.recording, "KEEP_VALUES", 1000)
     streamed = run_scenario("parking", fmus=(), stop_time=0.6, out_dir=tmp_path / "streamed")
     assert streamed.run._data is None and "plant.tau_s" not in streamed.run.traces
     assert kept.run._data is not None and "plant.tau_s" in kept.run.traces
@@ -619,9 +622,8 @@ def test_the_c_row_formatter_prints_every_double_as_pythons_percent_17g_ties_and
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
     rng = np.random.default_rng(3)
     bits = rng.integers(0, 2**63, size=20000, dtype=np.int64).view(np.float64)  # every exponent, NaNs too
-    # Exact ties at the 17th digit (dyadic values with more digits than that), which the fast path
-    # leaves to the C library, and the doubles nearest 18-digit decimals ending in 5 (the fast path's
-    # closest calls), at every exponent.
+    # Exact ties at the 17th digit (dyadic values with more digits than that) and the doubles
+    # nearest 18-digit decimals ending in 5, at every exponent.
     ties = rng.integers(1, 2**53, size=20000).astype(np.float64) * np.exp2(rng.integers(-60, 10, size=20000))
     near = [float(f"{m}5e{k}") for m, k in zip(rng.integers(10**16, 10**17, size=20000).tolist(),
                                               rng.integers(-340, 300, size=20000).tolist())]
@@ -636,30 +638,13 @@ def test_the_c_row_formatter_prints_every_double_as_pythons_percent_17g_ties_and
         formatter(block, 3)
 
 
-def test_the_c_row_formatters_powers_of_ten_are_their_128_leading_bits_truncated():
-    import re
-    from fractions import Fraction
-
-    from cosim.fmi.fmi_stage import POW10_RANGE, pow10_header
-
-    entries = re.findall(r"\{0x([0-9a-f]{16})u, 0x([0-9a-f]{16})u, (-?\d+)\}, /\* 1e(-?\d+) \*/", pow10_header())
-    first, last = POW10_RANGE
-    assert [int(q) for *_, q in entries] == list(range(first, last + 1))
-    for hi, lo, e2, q in entries:
-        c, e2 = int(hi, 16) << 64 | int(lo, 16), int(e2)
-        assert 2**127 <= c < 2**128
-        scale = Fraction(2) ** e2
-        assert c * scale <= Fraction(10) ** int(q) < (c + 1) * scale, q
-    # every double's 17 digits are within the range: 5e-324 needs 10**340, 1.8e308 10**-292
-    assert (first, last) == (16 - 308, 16 + 324)
-
-
 def test_the_writer_thread_and_the_python_writer_write_the_same_bytes(tmp_path, monkeypatch):
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
     files = {}
     for helper in ("1", "0"):
-        monkeypatch.setenv("EPS_COSIM_C_STAGE", helper)
+        if helper == "0":  # as without a compiler
+            monkeypatch.setattr(cosim.fmi.fmi_stage, "load", lambda: None)
         out = tmp_path / helper
         assert main(["run", "parking", "--cores", "--stop-time", "0.5", "--no-plot", "--quiet",
                      "--out", str(out)]) == 0
@@ -680,7 +665,7 @@ def _hand_over_interrupted_at_the_third(writer, blocks):
 
 
 def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
-    from cosim.master import _CsvWriter
+    from cosim.recording import _CsvWriter
 
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
@@ -709,7 +694,7 @@ def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
 
 
 def test_a_ctrl_c_just_after_a_block_is_handed_to_the_writer_thread_writes_it_once(tmp_path):
-    from cosim.master import _CsvWriter
+    from cosim.recording import _CsvWriter
 
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
@@ -729,7 +714,7 @@ def test_a_ctrl_c_just_after_a_block_is_handed_to_the_writer_thread_writes_it_on
 
 
 def test_a_ctrl_c_while_the_writer_finishes_still_writes_every_row_then_goes_on(tmp_path, monkeypatch):
-    from cosim.master import _CsvWriter
+    from cosim.recording import _CsvWriter
 
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
@@ -771,5 +756,5 @@ def test_the_c_row_formatter_writes_a_point_in_a_process_whose_locale_writes_a_c
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env={**os.environ, "LOCPATH": locales})
     assert done.returncode == 0, done.stderr
-    # Python's text, with points: also for a tie at the 17th digit, which the C library prints
+    # Python's text, with points: also for a tie at the 17th digit
     assert done.stdout == "%.17g,%.17g\n%.17g,nan\n%.17g,%.17g\n" % (0.5, -1.25e-7, 3.0, 1125899906842624.25, 2.5e-300)

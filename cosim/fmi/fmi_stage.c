@@ -211,34 +211,33 @@ static int two_times(Stage *self, PyObject *const *args, Py_ssize_t nargs, doubl
     return *h == -1.0 && PyErr_Occurred() ? -1 : 0;
 }
 
-/* The calls themselves; `part` selects them: 1 set, 2 step, 4 get. Returns 0 or the failing status. */
-static fmi2Status run(Stage *self, int part, double t, double h)
+/* The three calls; 0 or the status of the one that failed (the calls after it are not made). */
+static fmi2Status run(Stage *self, double t, double h)
 {
     const double *values = self->source.buf;
     fmi2Status status = fmi2OK;
     self->failed_call = CALL_NONE;
-    if ((part & 1) && self->n_inputs > 0)
-        for (size_t i = 0; i < self->n_inputs; ++i)
-            self->inputs[i] = values[self->input_slots[i]];
+    for (size_t i = 0; i < self->n_inputs; ++i)
+        self->inputs[i] = values[self->input_slots[i]];
     PyThreadState *saved = self->release_gil ? PyEval_SaveThread() : NULL;
-    if ((part & 1) && self->n_inputs > 0) {
+    if (self->n_inputs > 0) {
         status = self->set_real(self->component, self->input_refs, self->n_inputs, self->inputs);
         if (status > 1)
             self->failed_call = CALL_SET_REAL;
     }
-    if ((part & 2) && self->failed_call == CALL_NONE) {
+    if (self->failed_call == CALL_NONE) {
         status = self->do_step(self->component, t, h, fmi2True);
         if (status > 1)
             self->failed_call = CALL_DO_STEP;
     }
-    if ((part & 4) && self->failed_call == CALL_NONE && self->n_outputs > 0) {
+    if (self->failed_call == CALL_NONE && self->n_outputs > 0) {
         status = self->get_real(self->component, self->output_refs, self->n_outputs, self->outputs);
         if (status > 1)
             self->failed_call = CALL_GET_REAL;
     }
     if (saved != NULL)
         PyEval_RestoreThread(saved);
-    if ((part & 4) && self->failed_call == CALL_NONE && self->n_outputs > 0)
+    if (self->failed_call == CALL_NONE && self->n_outputs > 0)
         memcpy((double *)self->values.buf + self->output_offset, self->outputs,
                self->n_outputs * sizeof *self->outputs);
     return self->failed_call == CALL_NONE ? fmi2OK : status;
@@ -249,25 +248,7 @@ static PyObject *Stage_advance(Stage *self, PyObject *const *args, Py_ssize_t na
     double t, h;
     if (two_times(self, args, nargs, &t, &h) < 0)
         return NULL;
-    return PyLong_FromLong(run(self, 7, t, h));
-}
-
-static PyObject *Stage_do_step(Stage *self, PyObject *const *args, Py_ssize_t nargs)
-{
-    double t, h;
-    if (two_times(self, args, nargs, &t, &h) < 0)
-        return NULL;
-    return PyLong_FromLong(run(self, 2, t, h));
-}
-
-static PyObject *Stage_set_inputs(Stage *self, PyObject *unused)
-{
-    return usable(self) ? PyLong_FromLong(run(self, 1, 0.0, 0.0)) : NULL;
-}
-
-static PyObject *Stage_get_outputs(Stage *self, PyObject *unused)
-{
-    return usable(self) ? PyLong_FromLong(run(self, 4, 0.0, 0.0)) : NULL;
+    return PyLong_FromLong(run(self, t, h));
 }
 
 static PyObject *Stage_close(Stage *self, PyObject *unused)
@@ -286,9 +267,6 @@ static PyMethodDef Stage_methods[] = {
      "advance(t, h): fmi2SetReal of the inputs, fmi2DoStep(t, h, fmi2True), fmi2GetReal of the outputs; "
      "0, or the status of the call that returned more than fmi2Warning (then failed_call names it and "
      "the calls after it are not made)."},
-    {"do_step", (PyCFunction)(void (*)(void))Stage_do_step, METH_FASTCALL, "do_step(t, h): fmi2DoStep only."},
-    {"set_inputs", (PyCFunction)Stage_set_inputs, METH_NOARGS, "set_inputs(): fmi2SetReal of the inputs only."},
-    {"get_outputs", (PyCFunction)Stage_get_outputs, METH_NOARGS, "get_outputs(): fmi2GetReal of the outputs only."},
     {"close", (PyCFunction)Stage_close, METH_NOARGS,
      "close(): make no more calls (the instance is about to be freed); later calls raise RuntimeError."},
     {NULL, NULL, 0, NULL},
@@ -303,9 +281,9 @@ static PyTypeObject StageType = {
     PyVarObject_HEAD_INIT(NULL, 0)
     .tp_name = "cosim.fmi._fmi_stage.Stage",
     .tp_doc = "Stage(set_real, do_step, get_real, component, values, input_refs, input_slots, output_refs, "
-              "output_offset, release_gil): one FMU's FMI calls of a communication step. The first four "
-              "are addresses; values is the master's array('d'), input_slots index it, and the outputs "
-              "go to values[output_offset:output_offset + len(output_refs)].",
+              "output_offset, release_gil, inputs=None): one FMU's FMI calls of a communication step. The "
+              "first four are addresses; values is the master's array('d'); input_slots index inputs "
+              "(default: values), the outputs go to values[output_offset:output_offset + len(output_refs)].",
     .tp_basicsize = sizeof(Stage),
     .tp_weaklistoffset = offsetof(Stage, weak_references),
     .tp_flags = Py_TPFLAGS_DEFAULT,

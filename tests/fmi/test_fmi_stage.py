@@ -1,4 +1,4 @@
-"""The C helper that makes an FMU's calls of a step (cosim/fmi/fmi_stage.c), and the master's two ways.
+"""The C helper that makes an FMU's calls of a step (cosim/fmi/fmi_stage.c), and the ctypes way without it.
 
 The master makes FMU calls through the helper when it can be compiled, else
 through ctypes; both must give the same results bit for bit, fail alike, and
@@ -26,8 +26,16 @@ def helper():
 
 @pytest.fixture
 def ctypes_way(monkeypatch):
+    """``use_ctypes()`` makes the helper unavailable, as without a compiler; ``made`` lists the
+    Stages the runs made (None: the ctypes way)."""
+    made = []
+    c_stage = FmuComponent.c_stage
+    monkeypatch.setattr(FmuComponent, "c_stage", lambda *args, **kwargs: made.append(c_stage(*args, **kwargs))
+                        or made[-1])
+
     def use_ctypes():
-        monkeypatch.setenv("EPS_COSIM_C_STAGE", "0")
+        monkeypatch.setattr(fmi_stage, "load", lambda: None)
+    use_ctypes.made = made
     return use_ctypes
 
 
@@ -62,10 +70,8 @@ def test_the_helper_and_ctypes_give_the_same_run(helper, ctypes_way, fmu_paths, 
     ctypes_way()
     slow_master, slow = _parking(fmu_paths, algorithm)
     # The two runs took different ways, or this test would compare a way with itself.
-    assert ("_advance(t, h)" in fast_master.loop_source or "_do_step(t, h)" in fast_master.loop_source
-            or "fmi_stage.c's Loop" in fast_master.loop_source)  # the Stages, from the Python loop or the C one
-    assert "set_real(" not in fast_master.loop_source
-    assert "set_real(" in slow_master.loop_source and "_advance(" not in slow_master.loop_source
+    made = ctypes_way.made
+    assert len(made) == 4 and all(stage is not None for stage in made[:2]) and made[2:] == [None, None]
     assert fast.completed
     _same(fast, slow)
 
@@ -149,6 +155,8 @@ def _stage_arguments(plant, values, **changes):
     (dict(values=b"\0" * 40), BufferError, ""),
     (dict(do_step=0), ValueError, "must not be NULL"),
     (dict(input_refs=[0, 1, 2 ** 40]), ValueError, "input_refs[2]"),
+    (dict(inputs=array("d", [0.0] * 4)), TypeError, "inputs must be a buffer of doubles as long as values"),
+    (dict(inputs=array("f", [0.0] * 10)), TypeError, "inputs must be a buffer of doubles"),
 ])
 def test_the_helper_refuses_arguments_out_of_bounds(helper, fmu_paths, changes, error, words):
     plant = _plant(fmu_paths)
@@ -167,8 +175,11 @@ def test_without_a_compiler_the_master_keeps_to_ctypes(monkeypatch, tmp_path, fm
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     assert fmi_stage.load() is None
     assert "no C compiler" in fmi_stage.status() and "ctypes" in fmi_stage.status()
+    made = []
+    c_stage = FmuComponent.c_stage
+    monkeypatch.setattr(FmuComponent, "c_stage", lambda *args: made.append(c_stage(*args)) or made[-1])
     master, result = _parking(fmu_paths, stop_time=0.05)
-    assert result.completed and "set_real(" in master.loop_source
+    assert result.completed and made == [None, None]
     assert np.all(np.isfinite(result.data["plant.tau_s"]))
 
 
@@ -178,10 +189,8 @@ def test_a_stage_kept_after_terminate_refuses_calls_instead_of_crashing(helper, 
     stage = plant.c_stage(values, ["tau_h", "tau_l", "tau_a_ref"], [0, 1, 2], ["tau_s"], 4)
     assert stage.advance(0.0, 1e-4) == 0
     plant.terminate()
-    for call in (lambda: stage.advance(1e-4, 1e-4), lambda: stage.do_step(1e-4, 1e-4), stage.set_inputs,
-                 stage.get_outputs):
-        with pytest.raises(RuntimeError, match="closed: its FMU instance was freed"):
-            call()
+    with pytest.raises(RuntimeError, match="closed: its FMU instance was freed"):
+        stage.advance(1e-4, 1e-4)
     with pytest.raises(Exception, match="was freed"):
         plant.c_stage(values, [], [], ["tau_s"], 4)
 
@@ -236,7 +245,7 @@ def test_a_failed_get_real_leaves_the_signals_as_they_were(way, ctypes_way, fmu_
     assert result.status == "failed" and result.reason.startswith("plant: fmi2GetReal failed")
     assert result.steps == 6 and len(result.data) == 7
     assert np.all(np.isfinite(result.data.view((float, 3))))
-    assert ("_advance(" in master.loop_source) == (way == "helper")
+    assert [stage is not None for stage in ctypes_way.made] == [way == "helper"]
 
 
 def test_a_master_runs_once_and_says_so(fmu_paths):

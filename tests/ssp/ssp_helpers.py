@@ -29,7 +29,7 @@ def _jacobi(parking_ssp, time_grid_ns=None, record=RECORD, step_size=STEP):
                     t0, t1 = k * time_grid_ns / 1e9, (k + 1) * time_grid_ns / 1e9
                     return step(t0, t1 - t0)
                 return on_grid
-            component.bind_step = bind  # the master then calls it (Component.step_code)
+            component.bind_step = bind  # the master then calls it (Component.stage)
     return master.run(system.stop_time, system.step, record=record)
 
 

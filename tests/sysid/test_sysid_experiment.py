@@ -108,8 +108,11 @@ def test_fmu_experiment_agrees_with_the_core(fmu_paths):
 
 def test_fmu_runner_gives_the_same_record_through_the_c_helper_and_ctypes(fmu_paths, monkeypatch):
     records = {}
+    from cosim.fmi import fmi_stage
+
     for way in ("1", "0"):
-        monkeypatch.setenv("EPS_COSIM_C_STAGE", way)
+        if way == "0":  # as without a compiler
+            monkeypatch.setattr(fmi_stage, "load", lambda: None)
         with sysid.FmuSineRunner(fmu_paths["plant"], {"J2": 0.13}) as runner:
             assert (runner._stage is not None) == (way == "1")
             records[way] = runner(3.0, 5.0, 0.2, 2e-4)
