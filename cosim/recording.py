@@ -307,7 +307,7 @@ def check_format(output_format):
 class Recorder:
     """The recorded rows of a run: a buffer the loop appends to, a file, a table, a preview.
 
-    The compiled loop appends each row to :attr:`rows`, a flat ``array('d')``
+    The master's loop appends each row to :attr:`rows`, a flat ``array('d')``
     (a numpy row assignment would cost microseconds): the time, then the
     recorded values, or all the run's values when the recorded ones are
     most of them (one memcpy; ``columns`` then picks the recorded ones).
