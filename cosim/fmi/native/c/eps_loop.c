@@ -2,12 +2,13 @@
  * The co-simulation master's step loop in C, for runs in which every
  * component is an FMU whose calls need no Python (the native FMUs).
  *
- * It does what the master's compiled Python loop (cosim/master.py) does, in
+ * It does what the master's Python loop (cosim/master.py, python_loop) does, in
  * the same order with the same arguments: per step i, t = start + i*step,
  * h = step (the last: stop - t); per component, in Gauss-Seidel order
  * fmi2SetReal of its inputs from the signal array, fmi2DoStep(t, h),
  * fmi2GetReal of its outputs into the array (Jacobi: all sets, all steps,
- * all gets); the traced signals appended; a plain sum of the signals tested
+ * all gets, the inputs the Python loop takes from its copy of the signals
+ * at t); the traced signals appended; a plain sum of the signals tested
  * for NaN/inf and the watched ones against their limits; the recorded row
  * appended.  So its results are those of the Python loop bit for bit.
  *
