@@ -199,8 +199,7 @@ def _guard_library(digest):
     with tempfile.TemporaryDirectory(prefix="eps_guard_") as tmp:
         output = Path(tmp) / "guard.so"
         try:
-            compile_c([source], output, flags=["-std=c99", "-O2", "-Wall", "-fvisibility=hidden",
-                                               f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{digest}"'],
+            compile_c([source], output, flags=["-std=c99", "-O2", "-Wall", "-fvisibility=hidden"],
                       include_dirs=[fmi_headers()], libraries=["-ldl", "-pthread"])
         except CompileError as error:
             raise BuildError(f"building the FMUs' Linux library: {error}") from None

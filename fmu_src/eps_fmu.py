@@ -15,9 +15,8 @@ up each other's modules from ``sys.modules``.
 import json
 import math
 import operator
+import os
 import sys
-import threading
-import weakref
 from itertools import repeat
 from xml.etree.ElementTree import Element, SubElement
 
@@ -28,7 +27,7 @@ from pythonfmu.variables import Integer, Real, String
 
 from cosim.core.variables import UNITS, ParameterError
 
-__all__ = ["CoreSlave", "claim_latest_slave"]
+__all__ = ["CoreSlave"]
 
 _CAUSALITY = {
     "parameter": Fmi2Causality.parameter,
@@ -109,18 +108,6 @@ class _ReusedClass(type(Fmi2Slave)):
         return cls
 
 
-# The slave made last in each thread: the FMU's entry library (status_guard.c)
-# claims it right after pythonfmu has made it, to reach its core directly.
-_made = threading.local()
-
-
-def claim_latest_slave():
-    """The CoreSlave made last in this thread, once (None if there is none)."""
-    slave = getattr(_made, "slave", None)
-    _made.slave = None
-    return slave
-
-
 def _fmi_variable(var, core):
     """The pythonfmu variable for declaration ``var``, bound to ``core``."""
     extra = {}
@@ -147,15 +134,7 @@ def _fmi_variable(var, core):
         # parameters and start inputs (theta_1 = theta_1_start, K_v = K_v(v_car)),
         # so a start value in the XML would be a promise the FMU cannot keep.
         kwargs["initial"] = Fmi2Initial.calculated
-    elif var.causality == "parameter":
-        convert = var.convert
-
-        def set_parameter(value):
-            if core.initialized:
-                _refuse_parameter(name)
-            setattr(core, name, convert(value))
-        kwargs["setter"] = set_parameter
-    else:
+    else:  # a parameter is refused once initialised (CoreSlave._set_problem)
         convert = var.convert
         kwargs["setter"] = lambda value: setattr(core, name, convert(value))
     return _CLASSES[var.type](name, extra, **kwargs)
@@ -380,163 +359,34 @@ def _core_state_problem(where, core_class, core_state, initialized=None):
     return None
 
 
-def _snapshot_paths(core_class):
-    """The attributes of a ``core_class`` core that ``Core.snapshot`` reads, in its order, as
-    Python expressions on ``core``: ``(numbers, lists)``.
-
-    Its own outputs, step state and Real inputs, then those of each inner
-    core; its own list, then each inner core's (tests/test_checked_step.py checks
-    them against ``Core.snapshot``).
-    """
-    numbers = [f"core.{name}" for name in core_class._RESTORED + core_class._REAL_INPUTS]
-    lists = [f"core.{name}" for name in core_class._STEP_LISTS]
-    for attribute, kind in core_class._INNER_CORES:
-        numbers += [f"core.{attribute}.{name}" for name in kind._RESTORED + kind._REAL_INPUTS]
-        lists += [f"core.{attribute}.{name}" for name in kind._STEP_LISTS]
-    return numbers, lists
-
-
-_STEP_SOURCE = """\
-def make(core, refuse):
-    values = items = None  # the snapshot of the last step taken (Core.snapshot): its numbers, its list
-
-    def retake():
-        # The state changed otherwise (initialisation, a restored state): snapshot it.
-        nonlocal values, items
-        values, items = core.snapshot()
-
-    def checked_step(t, h):
-        nonlocal values, items
-        try:
-            core.step(t, h)
-            new_values = ({numbers},)
-            new_items = {items}
-            # A float start takes sum's loop over floats at once.
-            total = sum(new_values, 0.0){add_items}
-            if total - total == 0.0:
-                values = new_values
-                items = new_items
-                return new_values  # true: taken; the entry library reads the outputs from it
-        except (KeyboardInterrupt, Exception) as error:  # a Ctrl-C in the step refuses it too
-            return refuse(t, h, None if values is None else (values, items), error)
-        return refuse(t, h, None if values is None else (values, items), None)
-
-    # The snapshot before the step entry_step took, until the entry library settles it (two
-    # names, not a tuple: one allocation less a step).
-    values_before = items_before = None
-
-    def entry_step(t, h):
-        # The entry library's: the step, its snapshot kept at once.  The library checks the
-        # numbers itself (the same sum, in C) and calls settle(t, h) when it cannot accept them.
-        nonlocal values, items, values_before, items_before
-        try:
-            core.step(t, h)
-        except (KeyboardInterrupt, Exception) as error:
-            return refuse(t, h, None if values is None else (values, items), error)
-        values_before = values
-        items_before = items
-        values = ({numbers},)
-        items = {items}
-        return {entry_result}
-
-    def settle(t, h):
-        # The entry library could not accept the step entry_step took: checked_step's check,
-        # and the state put back (the snapshot before it) unless it passes.
-        nonlocal values, items
-        try:
-            total = sum(values, 0.0){settle_items}
-            if total - total == 0.0:
-                return {entry_result}
-            error = None
-        except (KeyboardInterrupt, Exception) as raised:
-            error = raised
-        values = values_before
-        items = items_before
-        return refuse(t, h, None if values is None else (values, items), error)
-
-    return checked_step, retake, entry_step, settle
-"""
-
-
-def _step_source(core_class):
-    """The source of the factory of the adapter's checked step for a ``core_class`` core."""
-    numbers, lists = _snapshot_paths(core_class)
-    if not lists:
-        items = "None"
-    elif core_class._INNER_CORES:  # a new list (the concatenation), so that a step may change the lists in place
-        items = "[" + ", ".join(f"*{path}" for path in lists) + "]"
-    else:  # the core's own list, which a step replaces (never changes in place)
-        (items,) = lists
-    return _STEP_SOURCE.format(numbers=", ".join(numbers), items=items,
-                               add_items=" + sum(new_items, 0.0)" if lists else "",
-                               settle_items=" + sum(items, 0.0)" if lists else "",
-                               entry_result="(values, items)" if lists else "values")
-
-
-_STEP_FACTORIES = {}
-
-
-def _step_factory(core_class):
-    """``make(core, refuse) -> (checked_step, retake, entry_step, settle)`` for ``core_class``, made once
-    per class (:meth:`CoreSlave._checked_step`)."""
-    factory = _STEP_FACTORIES.get(core_class)
-    if factory is None:
-        namespace = {}
-        exec(compile(_step_source(core_class), f"<checked step of {core_class.__name__}>", "exec"),
-             {"__builtins__": __builtins__}, namespace)
-        factory = _STEP_FACTORIES[core_class] = namespace["make"]
-    return factory
-
-
-def _refuse_parameter(name):
-    # pythonfmu turns the exception into fmi2Fatal (the entry library: fmi2Error);
-    # the entry library's short way refuses such a set itself and keeps the instance.
-    raise ValueError(f"{name} is a parameter (variability fixed): it cannot change after "
-                     "fmi2ExitInitializationMode")
-
-
 class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
     """An FMI 2.0 co-simulation slave over one core.
 
     Subclasses set ``core_class``; everything else comes from its ``SPEC``.
     Instantiation never fails for a healthy host: parameter problems are
-    reported at exitInitializationMode.
+    reported at exitInitializationMode.  A subclass may override any method
+    (``do_step``, ``get_real``, ``set_real``, ...) and call ``super()``.
 
-    **Statuses.**  pythonfmu 0.7.0 (``src/pythonfmu/fmi2.cpp``,
-    ``PySlaveInstance.cpp``) lets Python code produce only three statuses:
-
-    * ``do_step`` returning a true value gives fmi2OK, a false value
-      fmi2Discard;
-    * a Python exception in *any* callback gives fmi2Fatal, and pythonfmu
-      has then already released the Python instance (``cleanPyObject``), so
-      that fmi2FreeInstance would release it again;
-    * fmi2Error comes only from a C++ exception other than pythonfmu's
-      ``fatal_error``, which Python code cannot raise; the return value of
-      every callback but ``do_step`` is ignored.
-
-    So a step that cannot be taken (a non-finite input or result, a
-    non-finite time, a step size that is not finite and > 0 or that would
-    need more than :data:`MAX_INTERNAL_STEPS` internal steps, a time before
-    the end of the last step, doStep before exitInitializationMode or after
-    fmi2Terminate, an exception inside the core, a Ctrl-C) returns False with
-    an error-level message in the FMI log, and the instance stays usable
-    with its state unchanged, so a master may retry, or restore a saved
-    state (fmi2SetFMUstate) and retry.  Invalid parameters (or a non-finite
-    start time) make exitInitializationMode raise, after an error-level
-    message naming each parameter and its allowed range.  On Linux the FMU's
-    entry library (``status_guard.c``) turns these into the statuses FMI 2.0
-    means: the refused step into **fmi2Error**, the raise into **fmi2Error**
-    with every later call on that instance refused but fmi2FreeInstance; it
-    also passes the error-level messages to the host's logger whatever
-    loggingOn says (through ``_error_sink``).  Without it, pythonfmu passes
-    messages only with loggingOn = fmi2True.  Nothing is printed.  See
-    docs/faults.md.
+    pythonfmu lets Python code produce three statuses only: fmi2OK, fmi2Discard
+    (``do_step`` returns false) and fmi2Fatal (any exception, after which
+    pythonfmu has released the instance).  So a step that cannot be taken
+    returns False with an error-level message and the state unchanged; a call
+    that must be refused (out of order, an unknown value reference, a parameter
+    set after initialisation, a state not of this model) logs an error-level
+    message and changes nothing; the FMU's entry library (``status_guard.c``,
+    Linux) makes both fmi2Error.  Without that library (``_refusals_logged``
+    false) such a call raises after its message, which pythonfmu makes
+    fmi2Fatal.  Invalid parameters at exitInitializationMode always raise.
+    See docs/pythonfmu-fmus.md and docs/faults.md.
     """
 
     core_class = None
     author = "eps-cosim"
     license = "MIT"
     default_experiment = DefaultExperiment(start_time=0.0, stop_time=4.0, step_size=1e-4)
+    #: Whether the entry library is in front (it turns an error-level message into fmi2Error):
+    #: refused calls then log and return instead of raising (set per instance from its files).
+    _refusals_logged = False
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -552,61 +402,61 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         self._start_time = 0.0
         for var in spec.variables:
             self.register_variable(_fmi_variable(var, self.core))
-        # Value reference = declaration index.  get_real/set_real run on every
-        # communication step: they look names up here instead of going through
-        # pythonfmu's per-variable isinstance checks and closures.
+        # Value reference = declaration index.
+        self._last_vr = len(spec.variables) - 1
         self._real_names = [v.name if v.type == "Real" else None for v in spec.variables]
-        self._settable_real_names = [v.name if v.type == "Real" and v.causality != "output" else None
-                                     for v in spec.variables]
-        # Whether the core takes Python's generic attribute store (no __setattr__ of its own):
-        # then the entry library's fmi2SetReal calls PyObject_GenericSetAttr at once.
-        self._generic_store = type(self.core).__setattr__ is object.__setattr__
-        # Where each Real output is in the numbers _step returns for a step taken (the
-        # outputs come first in Core.snapshot), for the entry library's fmi2GetReal.
-        self._output_slots = [self.core_class._RESTORED.index(v.name)
-                              if v.type == "Real" and v.causality == "output" else None
-                              for v in spec.variables]
-        # The variables that are fixed once initialised (all types), for the entry library.
-        self._parameter_names = [v.name if v.causality == "parameter" else None for v in spec.variables]
+        self._settable = {vr: v.name for vr, v in enumerate(spec.variables)
+                          if v.type == "Real" and v.causality != "output"}
+        self._inputs = {vr: name for vr, name in self._settable.items()
+                        if spec.variables[vr].causality == "input"}
         self._real_getters = {}
-        core_class = self.core_class
-        self._step = self._checked_step()
-        # The end of the last step taken: a step must not start before it.  On
-        # its short way the entry library keeps the time itself and sets this
-        # before each call that reads it (fmi2GetFMUstate, a refused step).
-        self._time = 0.0
-        self._terminated = False
-        # The entry library's list for error-level messages, which it passes to
-        # the host's logger whatever loggingOn says (pythonfmu would drop them
-        # when logging is off); None without it: pythonfmu's log queue.
-        self._error_sink = None
+        self._snapshot = None  # the core's snapshot after the last step taken (Core.snapshot)
+        self._time = 0.0  # the end of the last step taken: a step must not start before it
+        self._entered = self._terminated = False
+        resources = kwargs.get("resources")
+        # The entry library ships pythonfmu's library beside it as <model>.pythonfmu.so.
+        binaries = os.path.join(resources or "", os.pardir, "binaries", "linux64")
+        self._refusals_logged = bool(resources) and sys.platform.startswith("linux") and any(
+            name.endswith(".pythonfmu.so") for name in (os.listdir(binaries) if os.path.isdir(binaries) else ()))
+        type(self)._refusals_logged = self._refusals_logged  # for _fmu_state_from_bytes, a class method
         # Another FMU whose shipped modules have these names but other content
         # (an edited copy): Python would run whichever was loaded first.
         # Refused at exitInitializationMode (a failed instantiation crashes some hosts).
-        self._load_problem = _module_collision(kwargs.get("resources"), core_class.__module__.split(".")[0])
-        _made.slave = self
+        self._load_problem = _module_collision(resources, self.core_class.__module__.split(".")[0])
 
-    def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
-        sink = self._error_sink
-        if sink is not None and status >= Fmi2Status.error:
-            sink.append(str(msg))
-            return
-        super().log(msg, status, category)
+    def _refuse(self, message):
+        """Refuse the current call: an error-level message, then a raise without the entry library."""
+        self.log(message, Fmi2Status.error)
+        if not self._refusals_logged:
+            raise ValueError(message)
+
+    def _out_of_order(self, function, allowed, why):
+        if not allowed:
+            self._refuse(f"{function}: {why}; nothing was done")
+        return not allowed
 
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
-        self._start_time = float(start_time)
-        self._time = self._start_time
+        if not self._out_of_order("fmi2SetupExperiment", not (self.core.initialized or self._entered),
+                                  "it must come before fmi2EnterInitializationMode (fmi2Reset starts it again)"):
+            self._start_time = float(start_time)
+            self._time = self._start_time
+
+    def enter_initialization_mode(self):
+        if not self._out_of_order("fmi2EnterInitializationMode", not (self.core.initialized or self._entered),
+                                  "the instance is in initialization mode already" if self._entered
+                                  else "the instance is initialised already (fmi2Reset starts it again)"):
+            self._entered = True
 
     def terminate(self):
-        self._terminated = True
-
-    def _entry_view(self):
-        """What the entry library mirrors of this instance, after a call that may change it."""
-        if self.core.initialized and self._span_limit is None:
-            self._set_limits()
-        return [self.core.initialized, self._time, self._span_limit or 0.0, self._sampled, self._terminated]
+        if not self._out_of_order("fmi2Terminate", self.core.initialized and not self._terminated,
+                                  "the instance is terminated already" if self._terminated
+                                  else "the instance is not initialised: call fmi2ExitInitializationMode first"):
+            self._terminated = True
 
     def exit_initialization_mode(self):
+        if self._out_of_order("fmi2ExitInitializationMode", self._entered, "call fmi2EnterInitializationMode first"):
+            return
+        self._entered = False
         if self._load_problem is not None:
             self.log(self._load_problem, Fmi2Status.error)
             raise RuntimeError(self._load_problem)
@@ -624,7 +474,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
             self.log(text, Fmi2Status.error)
             raise
         self._set_limits()
-        self._retake()
+        self._snapshot = core.snapshot()
 
     # Set from the parameters at exitInitializationMode (or at the first step
     # of an instance that was given a state instead).
@@ -638,12 +488,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         self._sampled = hasattr(core, "_next_sample")
 
     def do_step(self, current_time, step_size):
-        """pythonfmu's doStep: every check of the call, then :meth:`_step`.
-
-        The entry library's short way makes the checks of the call itself, in
-        C, and calls :meth:`_step` directly; it comes here only when one of
-        them fails, for the message.
-        """
+        """pythonfmu's doStep: every check of the call, then :meth:`_step`."""
         problem = self._call_problem(current_time, step_size)
         if problem is not None:
             self.log(problem, Fmi2Status.error)
@@ -660,7 +505,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
             return ("doStep called before exitInitializationMode: call fmi2SetupExperiment, "
                     "fmi2EnterInitializationMode and fmi2ExitInitializationMode first")
         if self._terminated:
-            return f"doStep(t = {t!r}, h = {h!r}) after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow"
+            return "fmi2DoStep after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow"
         if self._span_limit is None:
             self._set_limits()
         if not 0.0 < h <= self._span_limit or t - t != 0.0 \
@@ -670,65 +515,31 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         if t < end - backward_tolerance(end):
             return (f"doStep(t = {t!r}, h = {h!r}): the communication point goes back from t = {end!r}, "
                     "where the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back")
-        return None
+        refusal = getattr(core, "step_refusal", None)  # a core that refuses some steps (the Vehicle below its lowest speed)
+        problem = refusal(t, h) if refusal is not None else None
+        return f"{problem}; the step was not taken and the state is unchanged" if problem else None
 
-    def _checked_step(self):
-        """The function ``_step(t, h)``: take the step; refuse it, with the state unchanged, if its
-        result is not finite.  It returns False for a refused step, and for a step taken the
-        numbers of the snapshot (a tuple, true), outputs first (``_output_slots``).
+    def _step(self, t, h):
+        """Take the step; refuse it, with the state unchanged, if its result is not finite.
 
-        The check is one sum over every output, step state and Real input of
-        the core, taken after the step (the numbers of ``Core.snapshot``):
-        finite exactly when they all are.  That tuple is also what a refused
-        step puts back, so an accepted step costs reading those attributes and
-        one sum.  A closure made from source for each core class
-        (:func:`_step_source`), since the entry library calls it on every
-        communication step: it reads the attributes with the interpreter's
-        cached attribute loads rather than through ``operator.attrgetter``
-        (``core.step`` is looked up on each call, so that a core's step can be
-        replaced, as the tests do).
-
-        It also sets the pair the entry library's short way calls instead, so
-        that the sum is made in C: ``_entry_step(t, h)`` takes the step and
-        keeps its snapshot at once, returning its numbers (with its list, as
-        ``(numbers, list)``, when ``_entry_pair``), from which fmi2GetReal
-        reads the outputs until the state changes otherwise;
-        ``_entry_settle(t, h)``, called when the library's sum is not finite or
-        it cannot make it (a number of another type), makes the check above
-        and puts the state back unless it passes.
+        The check is one sum over the numbers of ``Core.snapshot`` after the step
+        (every output, step state and Real input): finite exactly when they all
+        are.  The snapshot before the step is what a refused step puts back.
         """
         core = self.core
-        # Weakly: the instance holds the closure, which would otherwise hold the
-        # instance in a reference cycle (freed only by the garbage collector).
-        refuse_step = weakref.WeakMethod(self._refuse_step)
-
-        def refuse(t, h, saved, error):
-            return refuse_step()(t, h, saved, error)
-
-        checked_step, retake, entry_step, settle = _step_factory(type(core))(core, refuse)
-        self._retake = retake
-        self._entry_settle = settle
-        self._entry_pair = bool(_snapshot_paths(type(core))[1])  # the snapshot has a list
-        refusal = getattr(core, "step_refusal", None)
-        if refusal is None:
-            self._entry_step = entry_step
-            return checked_step
-        # A core that refuses some steps before taking them (the Vehicle below its lowest speed).
-        log_refusal = weakref.WeakMethod(self._log_refusal)
-
-        def refusing(step):
-            def refusing_step(t, h):
-                problem = refusal(t, h)
-                if problem:
-                    log_refusal()(problem)
-                    return False
-                return step(t, h)
-            return refusing_step
-        self._entry_step = refusing(entry_step)
-        return refusing(checked_step)
-
-    def _log_refusal(self, problem):
-        self.log(f"{problem}; the step was not taken and the state is unchanged", Fmi2Status.error)
+        saved = self._snapshot
+        try:
+            core.step(t, h)
+            snapshot = core.snapshot()
+            numbers, items = snapshot
+            total = sum(numbers, 0.0) + sum(items, 0.0) if items is not None else sum(numbers, 0.0)
+            if total - total == 0.0:
+                self._snapshot = snapshot
+                return True
+            error = None
+        except (KeyboardInterrupt, Exception) as raised:  # a Ctrl-C in the step refuses it too
+            error = raised
+        return self._refuse_step(t, h, saved, error)
 
     def _refuse_step(self, t, h, saved, error):
         """Put the state back after a step that failed (``error``) or whose result is not finite."""
@@ -786,75 +597,113 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         return (f"doStep(t = {t!r}, h = {h!r}): the step would take {h / resolution:.3g} internal steps of "
                 f"{resolution:g} s, more than {MAX_INTERNAL_STEPS}; take shorter communication steps")
 
+
     def get_real(self, vrs):
         key = tuple(vrs)
         getter = self._real_getters.get(key)
         if getter is None:
             getter = self._real_getter(key)
+            if getter is None:
+                return [math.nan] * len(key)
         return getter()
 
     def _real_getter(self, key):
-        names = []
+        names = self._real_names
         for vr in key:
-            name = self._real_names[vr] if 0 <= vr < len(self._real_names) else None
-            if name is None:
-                raise TypeError(f"Variable with valueReference={vr} is not of type Real!")
-            names.append(name)
+            if not 0 <= vr < len(names) or names[vr] is None:
+                self._refuse(f"fmi2GetReal: {self._unknown('Real', vr)}; nothing was read")
+                return None
         core = self.core
-        if len(names) == 1:
-            (name,) = names
+        if len(key) == 1:
+            name = names[key[0]]
 
             def getter():
                 return [getattr(core, name)]
         else:
-            many = operator.attrgetter(*names)
+            many = operator.attrgetter(*(names[vr] for vr in key))
 
             def getter():
                 return list(many(core))
         self._real_getters[key] = getter
         return getter
 
-    def set_real(self, vrs, values):
-        core = self.core
+    def _unknown(self, kind, vr):
+        return (f"no {kind} variable has value reference {vr} (this FMU's value references are 0 to "
+                f"{self._last_vr})")
+
+    def _set_problem(self, function, kind, vrs):
+        """Why fmi2Set<kind>(vrs) is refused before anything is set, or None."""
         if self._terminated:
-            self.log("fmi2SetReal after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow",
-                     Fmi2Status.error)
-            raise ValueError("fmi2SetReal after fmi2Terminate")
-        names = self._settable_real_names
-        fixed = self._parameter_names if core.initialized else ()
-        for vr, value in zip(vrs, values):
-            name = names[vr] if 0 <= vr < len(names) else None
-            if name is None:
-                raise TypeError(f"Variable with valueReference={vr} is not a settable Real")
-            if fixed and fixed[vr] is not None:
-                self.log(f"fmi2SetReal: {name} is a parameter (variability fixed): it cannot change after "
-                         "fmi2ExitInitializationMode", Fmi2Status.error)
-                _refuse_parameter(name)
+            return f"{function} after fmi2Terminate: only fmi2Reset or fmi2FreeInstance may follow"
+        for vr in vrs:
+            var = self.vars.get(vr)
+            if var is None or type(var).__name__.lstrip("_") != kind:
+                return f"{function}: {self._unknown(kind, vr)}; nothing was set"
+            if var.causality == Fmi2Causality.output:
+                return f"{function}: {var.name} (value reference {vr}) is an output: it cannot be set; nothing was set"
+            if var.causality == Fmi2Causality.parameter and self.core.initialized:
+                return (f"{function}: {var.name} is a parameter (variability fixed): it cannot change after "
+                        "fmi2ExitInitializationMode; nothing was set")
+        return None
+
+    def set_real(self, vrs, values):
+        names = self._inputs if self.core.initialized else self._settable
+        try:
+            names = [names[vr] for vr in vrs]
+        except KeyError:
+            names = None
+        if names is None or self._terminated:
+            self._refuse(self._set_problem("fmi2SetReal", "Real", vrs))
+            return
+        core = self.core
+        for name, value in zip(names, values):
             setattr(core, name, value)
+
+    def _set(self, function, kind, vrs, values):
+        problem = self._set_problem(function, kind, vrs)
+        if problem is not None:
+            self._refuse(problem)
+            return
+        for vr, value in zip(vrs, values):
+            self.vars[vr].setter(value)
+
+    def set_integer(self, vrs, values):
+        self._set("fmi2SetInteger", "Integer", vrs, values)
+
+    def set_boolean(self, vrs, values):
+        self._set("fmi2SetBoolean", "Boolean", vrs, values)
+
+    def set_string(self, vrs, values):
+        self._set("fmi2SetString", "String", vrs, values)
 
     def _get_fmu_state(self):
         return {"model": self.core_class.SPEC.model_name, "core": self.core.get_state(),
                 "start_time": self._start_time, "time": self._time, "terminated": self._terminated}
 
     def _set_fmu_state(self, state):
-        problem = self._state_problem(state)
+        problem = state if isinstance(state, str) else self._state_problem(state)
         if problem is not None:
-            self.log(problem, Fmi2Status.error)
-            raise ValueError(problem)
+            self._refuse(f"fmi2SetFMUstate: {problem}; nothing was changed")
+            return
         self.core.set_state(state["core"])
         self._start_time = state["start_time"]
         self._time = state["time"]
         self._terminated = state["terminated"]
         self._span_limit = None  # from the restored parameters, at the next step
         if self.core.initialized:
-            self._retake()
+            self._entered = False
+            self._snapshot = self.core.snapshot()
 
     @classmethod
     def _fmu_state_from_bytes(cls, data):
+        """The state in ``data``; bytes that are no state of this model give the reason, a str,
+        which the entry library refuses (without it: raised)."""
         problem = cls._serialized_state_problem(data)
-        if problem is not None:
-            raise ValueError(problem)
-        return json.loads(data.decode("utf-8"))
+        if problem is None:
+            return json.loads(data.decode("utf-8"))
+        if cls._refusals_logged:
+            return problem
+        raise ValueError(problem)
 
     @classmethod
     def _serialized_state_problem(cls, data):
