@@ -105,6 +105,10 @@ class _ReusedClass(type(Fmi2Slave)):
             module = sys.modules.get(module_name)
             if module is not None:
                 _PINNED_MODULE_DICTS.append(vars(module))
+            # A method calling super() made this execution's class cell, which must name the class
+            # given (Python raises otherwise, and pythonfmu crashed at fmi2Instantiate).
+            if "__classcell__" in namespace:
+                namespace["__classcell__"].cell_contents = cls
         return cls
 
 

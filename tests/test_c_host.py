@@ -157,6 +157,9 @@ def test_c_host_with_ld_preload_matches_the_core(host, controller, blocker):
     result = _run(_command(host, controller), _env(blocker, LD_PRELOAD=str(_libpython())))
     expected = _expected()
     assert _printed(result) == expected
+    # One Python thread state kept for the host's thread, not one made and freed on every call
+    # (pythonfmu runs Python in a thread of its own; OMSimulator's CLI paid a munmap per doStep).
+    assert "fmu_host: one thread state: 1" in result.stderr.splitlines()
     # Not a trivial trace: the assist torque follows the sensor torque through the map.
     assert max(abs(y) for _, y in expected) > 10.0
 

@@ -8,6 +8,7 @@ as a format).
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -211,197 +212,89 @@ def test_the_fmu_library_can_be_unloaded_and_loaded_again(fmu_paths):
     assert again == [first, first]
 
 
-_SHORT_WAY = textwrap.dedent(r'''
-    import ctypes, json, sys
+_SUBCLASS_SCRIPT = """\
+from eps_fmu import CoreSlave
+
+from cosim.core.plant import PlantCore
+
+
+class EpsPlantOverridden(CoreSlave):
+    core_class = PlantCore
+
+    def do_step(self, current_time, step_size):
+        return super().do_step(current_time, step_size)
+
+    def get_real(self, vrs):
+        return super().get_real(vrs)
+
+    def set_real(self, vrs, values):
+        super().set_real(vrs, values)
+"""
+
+
+def test_a_slave_class_that_overrides_the_step_calls_runs_the_same(fmu_paths, tmp_path, monkeypatch):
+    """A slave class overriding do_step, get_real and set_real (calling super()) runs as the plant
+    FMU does, bit for bit: it crashed at fmi2Instantiate while the entry library reached into the
+    adapter's private methods. Run by the CLI in a process of its own (a crash is an exit status)."""
+    import cosim.build as build
+
+    sources = tmp_path / "fmu_src"
+    shutil.copytree(build._FMU_SRC, sources)
+    (sources / "EpsPlantOverridden.py").write_text(_SUBCLASS_SCRIPT)
+    monkeypatch.setattr(build, "_FMU_SRC", sources)
+    overridden = build.build_fmu("EpsPlantOverridden", tmp_path / "built")
+    outputs = {}
+    for name, path in (("plain", fmu_paths["plant"]), ("overridden", overridden)):
+        out = tmp_path / name
+        result = subprocess.run([sys.executable, "-m", "cosim", "run", "parking", "--stop-time", "0.5",
+                                 "--fmu", f"plant={path}", "--no-plot", "--quiet", "--out", str(out)],
+                                capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, (name, result.returncode, result.stderr[-3000:])
+        outputs[name] = (out / "result.csv").read_bytes()
+    assert outputs["overridden"] == outputs["plain"]  # bit for bit
+    assert outputs["plain"].count(b"\n") > 100
+
+
+_ESCAPE = textwrap.dedent(r"""
+    import json, sys
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
     from cosim.fmi import fmi2_callbacks
 
-    path, closed_library = sys.argv[1], sys.argv[2]
+    path = sys.argv[1]
     md = read_model_description(path)
-    vr = {v.name: v.valueReference for v in md.modelVariables}
-    open_folder = extract(path)
-    closed_folder = extract(path)
-    # The same FMU with the entry library compiled without the short way.
-    import shutil
-    shutil.copy(closed_library, f"{closed_folder}/binaries/linux64/EpsPlant.so")
-    report, keep = {}, []
-
-    def instance(folder, name):
-        log = []
-        callbacks = fmi2_callbacks(log)
-        keep.append(callbacks)
-        fmu = FMU2Slave(guid=md.guid, unzipDirectory=folder, modelIdentifier="EpsPlant", instanceName=name)
-        fmu.instantiate(callbacks=callbacks, loggingOn=True)
-        fmu.setupExperiment(startTime=0.0)
-        fmu.enterInitializationMode()
-        fmu.exitInitializationMode()
-        return fmu, log
-
-    outputs = [vr[n] for n in ("theta_1", "omega_1", "theta_2", "omega_2", "tau_s", "tau_a")]
-    inputs = (ctypes.c_uint * 3)(vr["tau_h"], vr["tau_a_ref"], vr["tau_l"])
-    out = (ctypes.c_uint * 6)(*outputs)
-
-    def drive(fmu, steps, bad_at=None, start=0):
-        rows, statuses = [], []
-        values = (ctypes.c_double * 6)()
-        for k in range(steps):
-            u = (ctypes.c_double * 3)(2.0, 30.0 * ((k // 50) % 2) - 10.0, float("nan") if k == bad_at else -1.0)
-            statuses.append(fmu.dll.fmi2SetReal(fmu.component, inputs, 3, u))
-            statuses.append(fmu.dll.fmi2DoStep(fmu.component, (start + k) * 1e-3, 1e-3, 1))
-            statuses.append(fmu.dll.fmi2GetReal(fmu.component, out, 6, values))
-            rows.append(list(values))
-        last = ctypes.c_double()
-        fmu.dll.fmi2GetRealStatus(fmu.component, 2, ctypes.byref(last))
-        return rows, statuses, last.value
-
-    fast, fast_log = instance(open_folder, "open")
-    slow, slow_log = instance(closed_folder, "closed")
-    report["open"] = drive(fast, 300, bad_at=120)
-    report["closed"] = drive(slow, 300, bad_at=120)
-    report["open_log"], report["closed_log"] = list(fast_log), list(slow_log)
-
-    # The short way does not go through the adapter's get_real/set_real at all ...
+    folder = extract(path)
+    log = []
+    callbacks = fmi2_callbacks(log)
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=folder, modelIdentifier="EpsPlant", instanceName="fresh")
+    fmu.instantiate(callbacks=callbacks, loggingOn=True)
+    fmu.setupExperiment(startTime=0.0)
+    fmu.enterInitializationMode()
+    fmu.exitInitializationMode()
     adapter = next(m for name, m in sys.modules.items() if name.startswith("eps_fmu_"))
-    def broken(self, *args):
-        raise RuntimeError("pythonfmu's way was taken")
-    adapter.CoreSlave.get_real = adapter.CoreSlave.set_real = broken
-    report["bypass"] = drive(fast, 3, start=300)[1]
-    # ... nor for an unknown value reference, which the entry library refuses itself.
-    bogus = (ctypes.c_uint * 1)(9999)
-    value = (ctypes.c_double * 1)()
-    del fast_log[:]
-    report["unknown_vr"] = fast.dll.fmi2GetReal(fast.component, bogus, 1, value)
-    report["unknown_vr_log"] = list(fast_log)
 
-    # The check of an accepted step is made in C: neither the adapter's checked step nor its
-    # settle runs, but for the step with the NaN input, which settle refuses.
-    calls = {"step": 0, "settle": 0}
-    made = adapter.CoreSlave._checked_step
-
-    def counting(self):
-        step, settle = made(self), self._entry_settle
-
-        def counted_settle(t, h):
-            calls["settle"] += 1
-            return settle(t, h)
-
-        def counted_step(t, h):
-            calls["step"] += 1
-            return step(t, h)
-        self._entry_settle = counted_settle
-        return counted_step
-    adapter.CoreSlave._checked_step = counting
-    counted, _ = instance(open_folder, "counted")
-    report["counted_rows"] = drive(counted, 300, bad_at=120)[0]
-    report["calls"] = calls
-    adapter.CoreSlave._checked_step = made
-
-    # A step size is passed on as it was given: -0.0 after 0.0 (equal, but another float) is told as such.
-    del fast_log[:]
-    report["zero_steps"] = [fast.dll.fmi2DoStep(fast.component, ctypes.c_double(0.303), ctypes.c_double(h), 1)
-                            for h in (0.0, -0.0, 1e-3, -0.0)]
-    report["zero_step_log"] = [message for _, message in fast_log]
-
-    # A core with a __setattr__ of its own: fmi2SetReal stores the inputs through it (the generic
-    # store, at once, is only for cores without one), with the same results.
-    stored = []
-    slave_classes = [c for c in adapter.CoreSlave.__subclasses__() if getattr(c, "core_class", None)]
-    plain = {c: c.core_class for c in slave_classes}
-    for c in slave_classes:
-        def watched_setattr(core, name, value, base=plain[c]):
-            stored.append(name)
-            base.__setattr__(core, name, value)
-        c.core_class = type("Watched" + plain[c].__name__, (plain[c],), {"__setattr__": watched_setattr})
-    watched, _ = instance(open_folder, "watched")
-    del stored[:]
-    report["watched_rows"] = drive(watched, 300, bad_at=120)[0]
-    report["watched_inputs"] = [stored.count(name) for name in ("tau_h", "tau_a_ref", "tau_l")]
-    for c in slave_classes:
-        c.core_class = plain[c]
-
-    # An exception that escapes do_step (not an Exception: those it reports itself).
-    def escape(self, t, h):
+    def escape(self, t, h):  # not an Exception: those the adapter reports itself
         raise SystemExit("left the step")
     adapter.CoreSlave.do_step = escape
-    checked_step = adapter.CoreSlave._checked_step
-
-    def escaping_step(self):
-        checked_step(self)
-        self._entry_step = lambda t, h: escape(self, t, h)  # the step the short way calls
-        return lambda t, h: escape(self, t, h)
-    adapter.CoreSlave._checked_step = escaping_step
-    fresh, fresh_log = instance(open_folder, "fresh")
-    report["escaped"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)
-    report["after_escape"] = fresh.dll.fmi2DoStep(fresh.component, 0.0, 1e-3, 1)
-    report["escape_log"] = fresh_log
-    fresh.dll.fmi2FreeInstance(fresh.component)
+    report = {"escaped": fmu.dll.fmi2DoStep(fmu.component, 0.0, 1e-3, 1),
+              "after_escape": fmu.dll.fmi2DoStep(fmu.component, 0.0, 1e-3, 1),
+              "reset": fmu.dll.fmi2Reset(fmu.component), "log": log}
+    fmu.dll.fmi2FreeInstance(fmu.component)
     print(json.dumps(report))
-''')
+""")
 
 
-@pytest.fixture(scope="module")
-def short_way(fmu_paths, tmp_path_factory):
-    from cosim.build import _FMU_SRC
-    from cosim.fmi.compile import fmi_headers
-
-    closed = tmp_path_factory.mktemp("closed") / "EpsPlant.so"
-    subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", f"-I{fmi_headers()}",
-                    "-o", str(closed),
-                    str(_FMU_SRC / "status_guard.c"), "-ldl", "-pthread"], check=True, timeout=120)
-    result = subprocess.run([sys.executable, "-c", _SHORT_WAY, str(fmu_paths["plant"]), str(closed)],
+def test_an_exception_escaping_the_step_fails_only_that_instance(fmu_paths):
+    result = subprocess.run([sys.executable, "-c", _ESCAPE, str(fmu_paths["plant"])],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
-    return json.loads(result.stdout.strip().splitlines()[-1])
-
-
-def test_the_short_way_gives_what_pythonfmus_way_gives(short_way):
-    open_rows, open_statuses, open_last = short_way["open"]
-    closed_rows, closed_statuses, closed_last = short_way["closed"]
-    assert open_rows == closed_rows  # bit for bit, refused step included
-    assert open_statuses == closed_statuses
-    assert open_statuses.count(3) == 1 and open_statuses[120 * 3 + 1] == 3  # the NaN step, refused
-    assert open_last == closed_last == pytest.approx(0.3)
-    # The refusal's message reached the logger at once, the same on both ways.
-    assert short_way["open_log"] == short_way["closed_log"]
-    ((status, message),) = short_way["open_log"]
-    assert status == 3 and "input tau_l = nan at t = 0.12" in message
-
-
-def test_the_short_way_is_taken(short_way):
-    assert short_way["bypass"] == [0] * 9
-    # The check of each step is made by the entry library; the adapter's only for the NaN step.
-    assert short_way["calls"] == {"step": 0, "settle": 1}
-    assert short_way["counted_rows"] == short_way["open"][0]
-    # An unknown value reference is refused by the entry library, not by pythonfmu's (here broken) way.
-    assert short_way["unknown_vr"] == 3
-    assert [m for _, m in short_way["unknown_vr_log"]] == [
-        "fmi2GetReal: no Real variable has value reference 9999 (this FMU's value references are 0 to 19); "
-        "nothing was read"]
-
-
-def test_a_step_size_reaches_the_model_as_it_was_given(short_way):
-    """doStep passes one float for steps of one size; a size equal to the last but another float
-    (-0.0 after 0.0) is passed as itself."""
-    assert short_way["zero_steps"] == [3, 3, 0, 3]
-    refused = [m for m in short_way["zero_step_log"] if "step size" in m]
-    assert [m.split(":")[0] for m in refused] == [
-        "doStep(t = 0.303, h = 0.0)", "doStep(t = 0.303, h = -0.0)", "doStep(t = 0.303, h = -0.0)"]
-
-
-def test_a_core_with_its_own_setattr_gets_its_inputs_through_it(short_way):
-    """fmi2SetReal stores straight into a core's attributes (PyObject_GenericSetAttr) only when
-    the core's class has no __setattr__ of its own; one that has gets every input through it."""
-    assert short_way["watched_inputs"] == [300, 300, 300]
-    assert short_way["watched_rows"] == short_way["open"][0]  # bit for bit, refused step included
-
-
-def test_an_exception_escaping_the_step_fails_only_that_instance(short_way):
-    assert short_way["escaped"] == short_way["after_escape"] == 3
-    messages = [m for s, m in short_way["escape_log"] if s == 3]
-    assert messages[0] == ("fmi2DoStep(t = 0, h = 0.001) failed: left the step; this instance cannot go on: "
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["escaped"] == report["after_escape"] == 3 and report["reset"] == 0
+    messages = [m for s, m in report["log"] if s == 3]
+    assert "left the step" in messages[0]  # pythonfmu's own message, fmi2Fatal told as fmi2Error
+    assert messages[1] == ("fmi2DoStep failed (see the messages before); this instance cannot go on: "
                            "reset it (fmi2Reset) or free it (fmi2FreeInstance)")
-    assert messages[1].startswith("fmi2DoStep refused: this instance failed in fmi2DoStep")
+    assert messages[2].startswith("fmi2DoStep refused: this instance failed in fmi2DoStep")
 
 
 def test_an_fmu_without_the_entry_library_runs_the_same(fmu_paths, tmp_path):
@@ -422,101 +315,6 @@ def test_an_fmu_without_the_entry_library_runs_the_same(fmu_paths, tmp_path):
     theirs = run_scenario("parking", stop_time=0.3, fmu_paths={**fmu_paths, "plant": plain})
     assert theirs.run.completed
     np.testing.assert_array_equal(theirs.run.data["plant.tau_s"], ours.run.data["plant.tau_s"])
-
-
-_FALLBACK = textwrap.dedent(r'''
-    import ctypes, json, shutil, sys
-    from fmpy import extract, read_model_description
-    from fmpy.fmi2 import FMU2Slave
-    from cosim.fmi import fmi2_callbacks
-
-    path, fallback_library = sys.argv[1], sys.argv[2]
-    md = read_model_description(path)
-    vr = {v.name: v.valueReference for v in md.modelVariables}
-    folders = {"vectorcall": extract(path), "fallback": extract(path)}
-    shutil.copy(fallback_library, f"{folders['fallback']}/binaries/linux64/EpsPlant.so")
-    inputs = (ctypes.c_uint * 3)(vr["tau_h"], vr["tau_a_ref"], vr["tau_l"])
-    out = (ctypes.c_uint * 2)(vr["theta_1"], vr["tau_s"])
-    keep = []
-
-    def run(name, steps, bad_at=None):
-        log = []
-        callbacks = fmi2_callbacks(log)
-        keep.append(callbacks)
-        fmu = FMU2Slave(guid=md.guid, unzipDirectory=folders[name], modelIdentifier="EpsPlant", instanceName=name)
-        fmu.instantiate(callbacks=callbacks, loggingOn=False)
-        fmu.setupExperiment(startTime=0.0)
-        fmu.enterInitializationMode()
-        fmu.exitInitializationMode()
-        rows, statuses, values = [], [], (ctypes.c_double * 2)()
-        for k in range(steps):
-            u = (ctypes.c_double * 3)(2.0, 20.0 * ((k // 20) % 2) - 5.0, float("nan") if k == bad_at else -1.0)
-            statuses.append(fmu.dll.fmi2SetReal(fmu.component, inputs, 3, u))
-            statuses.append(fmu.dll.fmi2DoStep(fmu.component, k * 1e-3, 1e-3, 1))
-            statuses.append(fmu.dll.fmi2GetReal(fmu.component, out, 2, values))
-            rows.append(list(values))
-        fmu.dll.fmi2FreeInstance(fmu.component)
-        return rows, statuses, [message for _, message in log]
-
-    report = {name: run(name, 80, bad_at=40) for name in folders}
-    # With the adapter's do_step (pythonfmu's way, and the short way's way to a message) broken,
-    # plain steps still go: both libraries call the adapter's step directly.
-    adapter = next(m for name, m in sys.modules.items() if name.startswith("eps_fmu_"))
-    def broken(self, *args):
-        raise RuntimeError("the adapter's do_step was called")
-    adapter.CoreSlave.do_step = broken
-    report["bypass"] = {name: run(name, 3)[1] for name in folders}
-    # Which step each library calls: with the adapter's _entry_step broken, a library that
-    # calls it fails the step (3, and every call after it), one that calls _step does not.
-    made = adapter.CoreSlave._checked_step
-
-    def without_entry_step(self):
-        step = made(self)
-
-        def failing(t, h):
-            raise SystemExit("_entry_step was called")
-        self._entry_step = failing
-        return step
-    adapter.CoreSlave._checked_step = without_entry_step
-    report["entry_step_broken"] = {name: run(name, 1)[1] for name in folders}
-    print(json.dumps(report))
-''')
-
-
-def _variant(fmu_paths, tmp_path, define):
-    """The plant's entry library compiled with ``define``, run beside the one the build made."""
-    from cosim.build import _ADAPTER, _FMU_SRC, sources_hash
-    from cosim.fmi.compile import fmi_headers
-
-    library = tmp_path / "EpsPlant.so"
-    subprocess.run(["cc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", f"-I{fmi_headers()}",
-                    f'-DEPS_ADAPTER_MODULE="{_ADAPTER}_{sources_hash()}"', define, "-o", str(library),
-                    str(_FMU_SRC / "status_guard.c"), "-ldl", "-pthread"], check=True, timeout=120)
-    result = subprocess.run([sys.executable, "-c", _FALLBACK, str(fmu_paths["plant"]), str(library)],
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr[-3000:]
-    report = json.loads(result.stdout.strip().splitlines()[-1])
-    rows, statuses, messages = report["fallback"]
-    assert [rows, statuses, messages] == report["vectorcall"]  # bit for bit
-    assert statuses.count(3) == 1 and statuses[40 * 3 + 1] == 3  # the NaN step, refused
-    assert len(messages) == 1 and "input tau_l = nan at t = 0.04" in messages[0]
-    assert report["bypass"] == {"vectorcall": [0] * 9, "fallback": [0] * 9}
-    return report
-
-
-def test_without_pyobject_vectorcall_the_short_way_calls_the_step_the_older_way(fmu_paths, tmp_path):
-    """Python < 3.9 exports no PyObject_Vectorcall: the short way's doStep then uses
-    PyObject_CallFunctionObjArgs, with the same results, refusals and messages."""
-    report = _variant(fmu_paths, tmp_path, '-DEPS_VECTORCALL_SYMBOL="PyObject_NoSuchVectorcall"')
-    assert report["entry_step_broken"] == {"vectorcall": [0, 3, 3], "fallback": [0, 3, 3]}
-
-
-def test_where_the_object_layout_is_not_known_the_short_way_calls_the_checked_step(fmu_paths, tmp_path):
-    """The library adds a step's numbers itself only where it has seen that it reads Python's
-    objects right (a float's type named wrongly here): elsewhere it calls the adapter's _step,
-    which checks them in Python, with the same results, refusals and messages."""
-    report = _variant(fmu_paths, tmp_path, '-DEPS_FLOAT_TYPE_SYMBOL="PyLong_Type"')
-    assert report["entry_step_broken"] == {"vectorcall": [0, 3, 3], "fallback": [0, 0, 0]}
 
 
 @pytest.mark.parametrize("instance", ["plant", "controller"])

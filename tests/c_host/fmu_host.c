@@ -20,6 +20,8 @@
  *                   constant inputs, e.g. the controller's v_car).
  *
  * Exit status 0 on success; otherwise a message on stderr naming the failed call.
+ * On stderr it also says whether this thread kept one Python thread state through
+ * every step ("fmu_host: one thread state: 1"), as the FMU should keep it.
  *
  * The FMI 2.0 types and function types come from the standard's headers, as fmpy
  * ships them: compile with -I <fmpy>/c-code.
@@ -166,6 +168,10 @@ int main(int argc, char **argv)
         check(set_real(c, param_vr, n_params, param_value), "fmi2SetReal (parameters)");
     check(exit_initialization(c), "fmi2ExitInitializationMode");
 
+    /* The thread state of this thread after each step (Python's public API, found in the process). */
+    void *(*this_thread_state)(void) = (void *(*)(void))dlsym(RTLD_DEFAULT, "PyGILState_GetThisThreadState");
+    void *first_state = NULL;
+    int one_state = this_thread_state != NULL;
     for (int k = 0; first_input + k < argc; k++) {
         fmi2Real input, output;
         if (!parse_real(argv[first_input + k], &input)) {
@@ -176,9 +182,14 @@ int main(int argc, char **argv)
         check(set_real(c, &vr_in, 1, &input), "fmi2SetReal");
         check(do_step(c, t, step, fmi2True), "fmi2DoStep");
         check(get_real(c, &vr_out, 1, &output), "fmi2GetReal");
+        void *state = this_thread_state != NULL ? this_thread_state() : NULL;
+        if (k == 0)
+            first_state = state;
+        one_state &= state != NULL && state == first_state;
         printf("%.17g %.17g\n", t + step, output);
     }
 
+    fprintf(stderr, "fmu_host: one thread state: %d\n", one_state);
     check(terminate(c), "fmi2Terminate");
     free_instance(c);
     fflush(stdout);
