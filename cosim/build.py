@@ -68,9 +68,9 @@ class NoCompilerWarning(UserWarning):
 #: What an FMU loses without its entry library (``fmu_src/status_guard.c``), in one line.
 NO_COMPILER_LOSS = (
     "the FMUs are built with pythonfmu's own library as their entry point: a refused step is "
-    "fmi2Discard and a Python failure fmi2Fatal (not fmi2Error, with the instance kept), errors reach the "
-    "logger only with loggingOn, resource URIs and call arguments are not checked before pythonfmu, "
-    "and FMU calls are slower")
+    "fmi2Discard, a refused call and a Python failure fmi2Fatal (not fmi2Error, with the instance kept), "
+    "errors reach the logger only with loggingOn, and resource URIs and call arguments are not checked "
+    "before pythonfmu")
 
 
 def _source_files():

@@ -414,6 +414,7 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         self._inputs = {vr: name for vr, name in self._settable.items()
                         if spec.variables[vr].causality == "input"}
         self._real_getters = {}
+        self._step_refusal = getattr(self.core, "step_refusal", None)
         self._snapshot = None  # the core's snapshot after the last step taken (Core.snapshot)
         self._time = 0.0  # the end of the last step taken: a step must not start before it
         self._entered = self._terminated = False
@@ -516,10 +517,10 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
                 or (self._sampled and t + h - core._next_sample > self._span_limit):
             return self._step_problem(t, h)
         end = self._time
-        if t < end - backward_tolerance(end):
+        if t < end - 1e-9 * (abs(end) if abs(end) > 1.0 else 1.0):  # backward_tolerance, inline
             return (f"doStep(t = {t!r}, h = {h!r}): the communication point goes back from t = {end!r}, "
                     "where the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back")
-        refusal = getattr(core, "step_refusal", None)  # a core that refuses some steps (the Vehicle below its lowest speed)
+        refusal = self._step_refusal  # a core that refuses some steps (the Vehicle below its lowest speed)
         problem = refusal(t, h) if refusal is not None else None
         return f"{problem}; the step was not taken and the state is unchanged" if problem else None
 
