@@ -135,21 +135,25 @@ class ControllerCore(Core):
         return found
 
     def _setup(self):
-        n = self.n_sections
-        ts = self.Ts
-        self._coefficients = []
-        for i in range(1, n + 1):
-            self._coefficients.extend(tustin_section(getattr(self, f"p_{i}"), getattr(self, f"z_{i}"), ts))
+        self._tables()
         # Transposed direct form II: one memory per section.
-        self._memory = [0.0] * n
-        self._speeds = [getattr(self, f"kv_speed_{i}") for i in range(1, self.kv_points + 1)]
-        self._gains = [getattr(self, f"kv_gain_{i}") for i in range(1, self.kv_points + 1)]
+        self._memory = [0.0] * self.n_sections
         self._sample_count = 0
         self._next_sample = self.start_time
-        self._tolerance = 1e-6 * ts
+        self._tolerance = 1e-6 * self.Ts
         self.K_v = self._gain_at(abs(self.v_car))
         self.tau_a_map = 0.0
         self.tau_a_ref = 0.0
+
+    def _tables(self):
+        """The sections' Tustin coefficients and the K_v table in use, as lists, from the parameters
+        by name (no equation: the native FMU's C gathers them by hand, ``eps_controller_checks.c``)."""
+        ts = self.Ts
+        self._coefficients = []
+        for i in range(1, self.n_sections + 1):
+            self._coefficients.extend(tustin_section(getattr(self, f"p_{i}"), getattr(self, f"z_{i}"), ts))
+        self._speeds = [getattr(self, f"kv_speed_{i}") for i in range(1, self.kv_points + 1)]
+        self._gains = [getattr(self, f"kv_gain_{i}") for i in range(1, self.kv_points + 1)]
 
     @classmethod
     def restored_problem(cls, state):

@@ -2,11 +2,11 @@
 
 Each FMU carries its C99 sources under ``sources/`` (listed in
 ``<SourceFiles>``) and a binary for the build machine compiled from them at
-build time.  The physics is hand-written C that performs the same
-floating-point operations, in the same order, as the Python cores in
-``cosim/core``, so both give equal results bit for bit (the tests compare
-them with ``==``); the modelDescription and the C variable table are
-generated from the cores' declarations (:mod:`.generate`).
+build time.  The physics is C translated at build time from the Python cores
+in ``cosim/core`` (:mod:`.translate`), the same floating-point operations in
+the same order, so both give equal results bit for bit (the tests compare
+them with ``==``); the modelDescription, the C variable table and the core
+structs are generated from the cores' declarations (:mod:`.generate`).
 
     from cosim.fmi.native import build_all
     build_all("dist/native")          # EpsPlant.fmu, EpsController.fmu, ...
@@ -19,7 +19,7 @@ import tempfile
 import zipfile
 from pathlib import Path
 
-from .generate import C_FLAGS, MODELS, SHARED_SOURCES, model_description, model_header
+from .generate import C_FLAGS, MODELS, SHARED_SOURCES, core_sources, model_description, model_header
 
 __all__ = [
     "NATIVE_MODELS",
@@ -28,6 +28,7 @@ __all__ = [
     "c_source_dir",
     "fmi_include_dir",
     "sources_hash",
+    "source_files",
     "build_fmu",
     "build_all",
     "ensure_native_fmus",
@@ -45,7 +46,7 @@ class NativeBuildError(RuntimeError):
 
 
 def c_source_dir():
-    """The folder of the hand-written C sources."""
+    """The folder of the hand-written C sources (the FMI layer, what is no equation)."""
     return _C_DIR
 
 
@@ -64,7 +65,18 @@ def platform_folder():
 
 
 def _source_names(model):
-    return (*MODELS[model].sources, *SHARED_SOURCES)
+    return tuple(dict.fromkeys((*MODELS[model].sources, *SHARED_SOURCES)))
+
+
+def source_files(model):
+    """``{name: text}`` of every C source of ``model``'s FMU but ``eps_model.h``: its core and the
+    inner cores generated from the Python cores (:func:`.generate.core_sources`), the rest from
+    ``c/``."""
+    generated = {}
+    for name in (model, *MODELS[model].inner):
+        generated.update(core_sources(name))
+    return {name: generated[name] if name in generated else (_C_DIR / name).read_text()
+            for name in _source_names(model)}
 
 
 def sources_hash():
@@ -82,11 +94,11 @@ def sources_hash():
     return digest.hexdigest()[:12]
 
 
-def _c_digest(model):
+def _c_digest(files):
     digest = hashlib.sha256()
-    for name in _source_names(model):
+    for name, text in files.items():
         digest.update(name.encode())
-        digest.update((_C_DIR / name).read_bytes())
+        digest.update(text.encode())
     return digest.hexdigest()
 
 
@@ -121,24 +133,27 @@ def build_fmu(model, out_dir):
         raise NativeBuildError(f"no native FMU {model!r}; they are: {', '.join(MODELS)}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    names = _source_names(model)
-    xml, guid = model_description(model, names, _c_digest(model))
+    files = source_files(model)
+    names = tuple(files)
+    xml, guid = model_description(model, names, _c_digest(files))
     header = model_header(model, guid)
     folder, suffix = platform_folder()
     with tempfile.TemporaryDirectory(prefix="eps_native_") as tmp:
         tmp = Path(tmp)
         (tmp / "eps_model.h").write_text(header)
+        for name, text in files.items():
+            (tmp / name).write_text(text)
         library = tmp / f"{model}{suffix}"
-        compile_library([_C_DIR / name for name in names if name.endswith(".c")], library,
-                        include_dirs=(tmp, _C_DIR, fmi_include_dir()))
+        compile_library([tmp / name for name in names if name.endswith(".c")], library,
+                        include_dirs=(tmp, fmi_include_dir()))
         target = out_dir / f"{model}.fmu"
         staged = out_dir / f".{model}.fmu.part"
         try:
             with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
                 archive.writestr("modelDescription.xml", xml)
                 archive.writestr("sources/eps_model.h", header)
-                for name in names:
-                    archive.write(_C_DIR / name, f"sources/{name}")
+                for name, text in files.items():
+                    archive.writestr(f"sources/{name}", text)
                 archive.write(library, f"binaries/{folder}/{model}{suffix}")
             os.replace(staged, target)
         finally:

@@ -15,12 +15,13 @@ from dataclasses import dataclass
 from xml.etree import ElementTree as ET
 
 from ...core import CONTROLLER, DRIVER, PLANT, TIRE
-from ...core.controller import ControllerCore
+from ...core.controller import KV_TABLE_SIZE, MAX_SECTIONS, ControllerCore
 from ...core.driver import DriverCore
 from ...core.plant import PlantCore
 from ...core.system import SYSTEM, SystemCore
 from ...core.tire import TireCore
-from ...core.vehicle import VEHICLE, VehicleCore
+from ...core.vehicle import MIN_SPEED, VEHICLE, VehicleCore
+from .translate import Field, c_name, translate
 
 __all__ = ["NativeModel", "MODELS", "model_description", "model_header", "guid_of", "C_FLAGS", "SHARED_SOURCES"]
 
@@ -45,20 +46,42 @@ _OPTIONS = {
 
 @dataclass(frozen=True)
 class NativeModel:
-    """How one component's C core plugs into the shared FMI layer.
+    """How one component's C core is generated and plugs into the shared FMI layer.
 
-    ``hooks`` are C expressions over ``c`` (a pointer to the core struct),
-    ``t``, ``h``, ``start``, ``buf`` and ``n``.
+    The struct holds the declared variables, ``start_time`` and ``state`` (attribute ->
+    :class:`Field`); ``entries`` are the core's methods translated (name -> parameter names)
+    besides ``_setup`` and ``step``; ``hand`` the hand-written C sources of what is no
+    equation (messages, parsing, state checks).  ``hooks`` are C expressions over ``c``
+    (a pointer to the core struct), ``t``, ``h``, ``start``, ``buf`` and ``n``.
     """
 
     spec: object
     core_class: type
     core_type: str
-    sources: tuple
+    prefix: str
+    state: dict
+    hand: tuple
     hooks: dict
+    inner: tuple = ()
+    functions: tuple = ()
+    external: tuple = ()
+
+    @property
+    def sources(self):
+        """The C sources of the core: its generated header and source, then the hand-written ones."""
+        inner = tuple(name for model in self.inner for name in MODELS[model].sources)
+        return (f"{self.prefix}.h", f"{self.prefix}.c", *self.hand, *inner)
+
+    def fields(self):
+        """Every struct field of the core by Python attribute name."""
+        ctype = {"Real": "double", "Integer": "int", "String": "char *"}
+        found = {var.name: Field(ctype[var.type]) for var in self.spec.variables}
+        found["start_time"] = Field("double")
+        found.update(self.state)
+        return found
 
 
-def _hooks(**given):
+def _hooks(prefix, **given):
     hooks = {
         "check": "0",
         "release": "(void)0",
@@ -72,38 +95,125 @@ def _hooks(**given):
         "state_check": "0",
     }
     hooks.update(given)
+    hooks.setdefault("setup", f"{prefix}_setup(c, start)")
+    hooks.setdefault("step", f"{prefix}_step(c, t, h)")
     return hooks
 
 
+_MEMORY = Field("double", length="self->n_sections", capacity="EPS_CONTROLLER_MAX_SECTIONS")
+_TABLE = {"length": "self->kv_points", "capacity": "EPS_CONTROLLER_KV_TABLE_SIZE"}
+
 MODELS = {
     "EpsPlant": NativeModel(
-        PLANT, PlantCore, "EpsPlant", ("eps_plant.h", "eps_plant.c"),
-        _hooks(setup="(eps_plant_setup(c), 0)", step="eps_plant_step(c, h)", resolution="(c)->h_max")),
+        PLANT, PlantCore, "EpsPlant", "eps_plant", {}, (), _hooks("eps_plant", resolution="(c)->h_max")),
     "EpsController": NativeModel(
-        CONTROLLER, ControllerCore, "EpsController", ("eps_controller.h", "eps_controller.c"),
-        _hooks(setup="(eps_controller_setup(c, start), 0)", step="eps_controller_step(c, t, h)",
-               check="eps_controller_check(c, buf, n)", resolution="(c)->Ts", sampled="1",
+        CONTROLLER, ControllerCore, "EpsController", "eps_controller",
+        {"_coefficients": Field("double", "3 * self->n_sections", "3 * EPS_CONTROLLER_MAX_SECTIONS"),
+         "_memory": _MEMORY, "_speeds": Field("double", **_TABLE), "_gains": Field("double", **_TABLE),
+         "_sample_count": Field("double"), "_next_sample": Field("double"), "_tolerance": Field("double")},
+        ("eps_controller_checks.c", "eps_format.h"),
+        _hooks("eps_controller", check="eps_controller_check(c, buf, n)", resolution="(c)->Ts", sampled="1",
                next_sample="(c)->next_sample", sample_time="(c)->Ts",
-               state_check="eps_controller_state_check(c, buf, n)")),
-    "TireLoad": NativeModel(
-        TIRE, TireCore, "EpsTire", ("eps_tire.h", "eps_tire.c"),
-        _hooks(setup="eps_tire_setup(c)", step="eps_tire_step(c)")),
+               state_check="eps_controller_state_check(c, buf, n)"),
+        functions=("tustin_section",), external=("_tables",)),
+    "TireLoad": NativeModel(TIRE, TireCore, "EpsTire", "eps_tire", {}, (), _hooks("eps_tire")),
     "Driver": NativeModel(
-        DRIVER, DriverCore, "EpsDriver", ("eps_driver.h", "eps_driver.c"),
-        _hooks(setup="eps_driver_setup(c, start)", step="eps_driver_step(c, t, h)", check="eps_driver_check(c, buf, n)",
-               release="eps_driver_release(c)", rederive="eps_driver_rederive(c)",
-               scrub="((c)->times = (c)->angles = NULL)")),
+        DRIVER, DriverCore, "EpsDriver", "eps_driver", None, ("eps_driver.h", "eps_driver.c", "eps_format.h"),
+        _hooks("eps_driver", check="eps_driver_check(c, buf, n)", release="eps_driver_release(c)",
+               rederive="eps_driver_rederive(c)", scrub="((c)->times = (c)->angles = NULL)")),
     "EpsSystem": NativeModel(
-        SYSTEM, SystemCore, "EpsSystem",
-        ("eps_system.h", "eps_system.c", "eps_plant.h", "eps_plant.c", "eps_controller.h", "eps_controller.c"),
-        _hooks(setup="eps_system_setup(c, start)", step="eps_system_step(c, t, h)",
-               check="eps_system_check(c, buf, n)", resolution="(c)->h_max", sample_time="(c)->Ts",
-               state_check="eps_system_state_check(c, buf, n)")),
+        SYSTEM, SystemCore, "EpsSystem", "eps_system", None, ("eps_system.h", "eps_system.c", "eps_format.h"),
+        _hooks("eps_system", check="eps_system_check(c, buf, n)", resolution="(c)->h_max", sample_time="(c)->Ts",
+               state_check="eps_system_state_check(c, buf, n)"),
+        inner=("EpsPlant", "EpsController")),
     "Vehicle": NativeModel(
-        VEHICLE, VehicleCore, "EpsVehicle", ("eps_vehicle.h", "eps_vehicle.c"),
-        _hooks(setup="eps_vehicle_setup(c)", step="eps_vehicle_step(c, h)", check="eps_vehicle_check(c, buf, n)",
-               refusal="eps_vehicle_refusal(c, t, buf, n)", resolution="(c)->h_max")),
+        VEHICLE, VehicleCore, "EpsVehicle", "eps_vehicle", {"_v_y": Field("double")},
+        ("eps_vehicle_checks.c", "eps_format.h"),
+        _hooks("eps_vehicle", check="eps_vehicle_check(c, buf, n)", refusal="eps_vehicle_refusal(c, t, buf, n)",
+               resolution="(c)->h_max")),
 }
+
+#: What a generated header declares of the hand-written C: (before the struct, after it).
+_HEADER_EXTRA = {
+    "EpsController": (
+        [f"#define EPS_CONTROLLER_MAX_SECTIONS {MAX_SECTIONS}", f"#define EPS_CONTROLLER_KV_TABLE_SIZE {KV_TABLE_SIZE}"],
+        ["/* The first speed-table problem as a message into buf (size n); 0 if none. */",
+         "int eps_controller_check(const EpsController *c, char *buf, unsigned long n);",
+         "/* Whether a restored state is one this controller can have reached (why into buf; 0 if it is). */",
+         "int eps_controller_state_check(const EpsController *c, char *buf, unsigned long n);"]),
+    "Vehicle": (
+        [f"#define EPS_VEHICLE_MIN_SPEED {MIN_SPEED!r}"],
+        ["/* The speed problem at initialisation, into buf; 0 if none. */",
+         "int eps_vehicle_check(const EpsVehicle *c, char *buf, unsigned long n);",
+         "/* Why a step at t cannot be taken (the speed), into buf; 0 if it can. */",
+         "int eps_vehicle_refusal(const EpsVehicle *c, double t, char *buf, unsigned long n);"]),
+}
+
+
+def _struct_line(name, field):
+    if field.capacity is not None:
+        return f"    {field.ctype} {c_name(name)}[{field.capacity}];"
+    star = "" if field.ctype.endswith("*") else " "
+    return f"    {field.ctype}{star}{c_name(name)};"
+
+
+def core_sources(model, sources=None):
+    """``{name: text}`` of the generated C core of ``model``: its header (the struct, from the
+    declarations) and its source, the core's ``_setup`` and ``step`` translated from Python
+    (:mod:`.translate`; ``sources`` may replace a method's source text)."""
+    native = MODELS[model]
+    if native.state is None:
+        return {}
+    prefix, struct = native.prefix, native.core_type
+    fields = native.fields()
+    guard = prefix.upper() + "_H"
+    before, after = _HEADER_EXTRA.get(model, ([], []))
+    entries = {"_setup": (), "step": ("t", "h")}
+    text, names, public = translate(native.core_class, struct, prefix, fields, entries, sources=sources,
+                                    external=native.external, functions=native.functions)
+    header = [
+        f"/* {model}: generated by eps-cosim from cosim/core ({native.core_class.__name__}); do not edit. */",
+        f"#ifndef {guard}", f"#define {guard}", "", *before, "",
+        f"typedef struct {struct} {{",
+        *[_struct_line(name, field) for name, field in fields.items()],
+        f"}} {struct};", "",
+        "/* Check the parameters first; the outputs from them and the start inputs: 0, or 2 if one would be",
+        " * non-finite. */",
+        f"int {prefix}_setup({struct} *c, double start_time);",
+        "/* Advance from t by h with the inputs held: 0, or 1 if an output or a step state would be",
+        " * non-finite (then nothing is changed). */",
+        f"int {prefix}_step({struct} *c, double t, double h);",
+        f"int {names['_setup']}({struct} *self);",
+        f"int {names['step']}({struct} *self, double t, double h);",
+        *[f"void {prefix}_{name.lstrip('_')}({struct} *self); /* hand-written */" for name in native.external],
+        *public, *after, "", "#endif", ""]
+    checked = []
+    core = native.core_class
+    for name in tuple(v.name for v in core.SPEC.outputs) + tuple(core._STEP_STATE):
+        field = fields[name]
+        if field.ctype != "double":
+            continue
+        if field.length is not None:
+            length = field.length.replace("self->", "c->")
+            checked.append(f"    for (i = 0; i < {length}; i++)")
+            checked.append(f"        check += c->{c_name(name)}[i] - c->{c_name(name)}[i];")
+        else:
+            checked.append(f"    check += c->{c_name(name)} - c->{c_name(name)};")
+    source = [
+        f"/* {model}: generated by eps-cosim from cosim/core ({native.core_class.__name__}); do not edit.",
+        " * Compile with -ffp-contract=off and without -ffast-math. */",
+        "#include <math.h>", "#include <string.h>", "", f'#include "{prefix}.h"', "",
+        text, "",
+        "/* The outputs and step state finite (what the pythonfmu FMU's checked step sums). */",
+        f"static int all_finite(const {struct} *c)", "{", "    double check = 0.0;",
+        *(["    long long i;"] if any("for (i" in line for line in checked) else []),
+        *checked, "    return check == 0.0;", "}", "",
+        f"int {prefix}_setup({struct} *c, double start_time)", "{", "    c->start_time = start_time;",
+        f"    if ({names['_setup']}(c) || !all_finite(c))", "        return 2;", "    return 0;", "}", "",
+        f"int {prefix}_step({struct} *c, double t, double h)", "{", f"    {struct} saved = *c;",
+        f"    if ({names['step']}(c, t, h) || !all_finite(c)) {{", "        *c = saved;", "        return 1;",
+        "    }", "    return 0;", "}", ""]
+    return {f"{prefix}.h": "\n".join(header), f"{prefix}.c": "\n".join(source)}
 
 
 def _adapter():

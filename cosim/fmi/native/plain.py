@@ -12,13 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import C_FLAGS, NativeBuildError, c_source_dir, compile_library
+from . import C_FLAGS, NativeBuildError, c_source_dir, compile_library, source_files
 from .generate import tables_header
 
 __all__ = ["load_plain", "run_plain"]
 
 _MODELS = ("EpsPlant", "EpsController", "TireLoad", "Driver")
-_SOURCES = ("eps_plain.c", "eps_plant.c", "eps_controller.c", "eps_tire.c", "eps_driver.c", "eps_format.c")
 _loaded = {}
 
 
@@ -28,9 +27,12 @@ def load_plain():
     from ..compile import install_sealed, is_sealed
 
     header = tables_header(_MODELS)
-    digest = hashlib.sha256(header.encode() + " ".join(C_FLAGS).encode() + os.environ.get("CC", "cc").encode())
-    for name in sorted(p.name for p in c_source_dir().glob("*.[ch]")):
-        digest.update((c_source_dir() / name).read_bytes())
+    files = {"eps_plain.c": (c_source_dir() / "eps_plain.c").read_text(), "eps_tables.h": header}
+    for model in _MODELS:
+        files.update({name: text for name, text in source_files(model).items() if not name.startswith("eps_fmi2")})
+    digest = hashlib.sha256(" ".join(C_FLAGS).encode() + os.environ.get("CC", "cc").encode())
+    for name, text in sorted(files.items()):
+        digest.update(name.encode() + text.encode())
     key = digest.hexdigest()[:12]
     if key in _loaded:
         return _loaded[key]
@@ -38,9 +40,10 @@ def load_plain():
     if not is_sealed(path):  # not built yet, or cut (which would crash this process when loaded)
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix="eps_plain_", dir=path.parent) as tmp:
-            (Path(tmp) / "eps_tables.h").write_text(header)
+            for name, text in files.items():
+                (Path(tmp) / name).write_text(text)
             staged = Path(tmp) / "plain.so"
-            compile_library([c_source_dir() / name for name in _SOURCES], staged, include_dirs=(tmp, c_source_dir()))
+            compile_library([Path(tmp) / name for name in files if name.endswith(".c")], staged, include_dirs=(tmp,))
             install_sealed(staged, path)
     library = ctypes.CDLL(str(path))
     library.eps_plain_new.restype = ctypes.c_void_p

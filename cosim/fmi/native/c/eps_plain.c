@@ -4,7 +4,8 @@
  * controller, plant; each reading the plant's latest outputs, the plant the
  * others'), with the master's time grid.  It is the physical floor of this
  * model for the benchmark, and, being compiled from the same step functions
- * as the native FMUs, gives the cores' tau_s bit for bit.
+ * as the native FMUs (translated from the Python cores), gives the cores'
+ * tau_s bit for bit.
  *
  * Parameters are set by name through the generated variable tables
  * (eps_tables.h).  Compile with -ffp-contract=off.
@@ -113,10 +114,9 @@ EPS_PLAIN_EXPORT long eps_plain_run(EpsPlain *p, double start, double stop, doub
         n_steps = 1;
     if (p->driver.angle_table == NULL && eps_plain_set(p, "driver", "angle_table", 0.0, ""))
         return -1;
-    if (eps_driver_setup(driver, start) || eps_tire_setup(tire))
+    if (eps_driver_setup(driver, start) || eps_tire_setup(tire, start) || eps_controller_setup(controller, start)
+        || eps_plant_setup(plant, start))
         return -1;
-    eps_controller_setup(controller, start);
-    eps_plant_setup(plant);
     for (i = 0; i < n_steps; i++) {
         double t = start + (double)i * step;
         double h = i < n_steps - 1 ? step : stop - t;
@@ -125,7 +125,7 @@ EPS_PLAIN_EXPORT long eps_plain_run(EpsPlain *p, double start, double stop, doub
         if (eps_driver_step(driver, t, h))
             return i;
         tire->theta_2 = plant->theta_2;
-        if (eps_tire_step(tire))
+        if (eps_tire_step(tire, t, h))
             return i;
         controller->tau_s = plant->tau_s;
         if (eps_controller_step(controller, t, h))
@@ -133,7 +133,7 @@ EPS_PLAIN_EXPORT long eps_plain_run(EpsPlain *p, double start, double stop, doub
         plant->tau_h = driver->tau_h;
         plant->tau_l = tire->tau_l;
         plant->tau_a_ref = controller->tau_a_ref;
-        if (eps_plant_step(plant, h))
+        if (eps_plant_step(plant, t, h))
             return i;
         tau_s[i] = plant->tau_s;
     }

@@ -123,7 +123,7 @@ int eps_system_setup(EpsSystem *c, double start_time)
     double b0[BAND_ORDER], a1[BAND_ORDER], a2[BAND_ORDER];
     int i, j;
     inner_cores(c, &c->plant, &c->controller);
-    eps_plant_setup(&c->plant);
+    eps_plant_setup(&c->plant, start_time);
     eps_controller_setup(&c->controller, start_time);
     c->tolerance = c->controller.tolerance;
     if (band_pass(c->Ts, b0, a1, a2))
@@ -189,7 +189,7 @@ int eps_system_step(EpsSystem *c, double t, double h)
         } else if (-tol <= piece - ts && piece - ts <= tol) {
             piece = ts;
         }
-        if (eps_plant_step(plant, piece))
+        if (eps_plant_step(plant, now, piece))
             goto refused;
         if (last)
             break;
