@@ -209,21 +209,26 @@ class SystemCore(Core):
         return None
 
     def _setup(self):
-        plant, controller = self._inner_cores()
-        plant.initialize(self.start_time)
-        controller.initialize(self.start_time)
-        self._plant = plant
-        self._controller = controller
-        self._tolerance = controller._tolerance
-        sections = butterworth_band_pass(_BAND_ORDER, VIBRATION_BAND_HZ, self.Ts)
-        # Twice the band-pass: eight sections, (b0, a1, a2) each (b1 = 0, b2 = -b0).
-        self._vib_coefficients = [c for section in sections + sections
-                                  for c in (section[0], section[3], section[4])]
+        self._inner_setup()
+        self._tolerance = self._controller._tolerance
         self._vib_memory = [0.0] * (2 * len(self._vib_coefficients) // 3)
         self._vib_sum = 0.0
         self._vib_count = 0
         self._outputs_from_inner()
         self.tau_s_vib = 0.0
+
+    def _inner_setup(self):
+        """The inner cores from the parameters, set up, and the band-pass's coefficients (in the
+        native FMU's C by hand, ``eps_system_checks.c``: it sets struct fields by name)."""
+        plant, controller = self._inner_cores()
+        plant.initialize(self.start_time)
+        controller.initialize(self.start_time)
+        self._plant = plant
+        self._controller = controller
+        sections = butterworth_band_pass(_BAND_ORDER, VIBRATION_BAND_HZ, self.Ts)
+        # Twice the band-pass: eight sections, (b0, a1, a2) each (b1 = 0, b2 = -b0).
+        self._vib_coefficients = [c for section in sections + sections
+                                  for c in (section[0], section[3], section[4])]
 
     def _outputs_from_inner(self):
         plant = self._plant

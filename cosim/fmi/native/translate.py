@@ -113,6 +113,10 @@ class _Function:
         kind = self.locals.get(getattr(node, "id", None), (None,))[0]
         if isinstance(kind, tuple) and kind[0] == "core":
             return node.id, kind[1].core
+        if isinstance(node, ast.Attribute):
+            text, kind = self.expr(node)
+            if isinstance(kind, tuple) and kind[0] == "core":
+                return text, kind[1].core
         self.fail(node, "attributes only of self or of an inner core")
 
     def _field(self, node, fields, attribute):
@@ -194,7 +198,7 @@ class _Function:
             base, fields = self._object(func.value)
             if base == "self" and func.attr in self.unit.external:
                 return f"{self.unit.prefix}_{func.attr.lstrip('_')}({', '.join(['self'] + [a for a, _ in args])})", \
-                    "void"
+                    "external"
             if base == "self":
                 target = self.unit.function(func.attr, "self", node)
                 return self._call(node, target, "self", args)
@@ -244,7 +248,11 @@ class _Function:
     def _s_Expr(self, node, depth):
         if isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
             return []  # a docstring
-        text, _ = self.expr(node.value)
+        text, kind = self.expr(node.value)
+        if kind == "external":  # hand-written C: nonzero if it failed
+            if not self.entry:
+                self.fail(node, "hand-written methods are called only from setup or step")
+            return [f"if ({text})", "    return 1;"]
         return [text + ";"]
 
     def _s_Assign(self, node, depth):

@@ -40,7 +40,7 @@ int eps_controller_check(const EpsController *c, char *buf, unsigned long n)
 
 /* The lists of ControllerCore._tables: the sections' Tustin coefficients (tustin_section, translated
  * from the core) and the K_v table, gathered from the parameters by name; what is not in use is 0. */
-void eps_controller_tables(EpsController *c)
+int eps_controller_tables(EpsController *c)
 {
     const double poles[EPS_CONTROLLER_MAX_SECTIONS] = {c->p_1, c->p_2, c->p_3, c->p_4};
     const double zeros[EPS_CONTROLLER_MAX_SECTIONS] = {c->z_1, c->z_2, c->z_3, c->z_4};
@@ -55,6 +55,7 @@ void eps_controller_tables(EpsController *c)
         c->speeds[i] = *speed_field(c, i);
         c->gains[i] = *gain_field(c, i);
     }
+    return 0;
 }
 
 /* A whole number from 0 to 2^53, as a sample count is. */

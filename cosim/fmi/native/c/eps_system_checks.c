@@ -1,4 +1,7 @@
-/* EpsSystem: see eps_system.h.  Required flags: -ffp-contract=off, no -ffast-math. */
+/* EpsSystem's C that is no step (generated: eps_system.c): the parameter messages, the inner cores
+ * set up from the parameters by name, the band-pass design (butterworth_band_pass of
+ * cosim/core/system.py, by hand: it is written with Python lists), the check of a restored state.
+ * Required flags: -ffp-contract=off, no -ffast-math. */
 #include <math.h>
 #include <stddef.h>
 #include <stdio.h>
@@ -107,118 +110,29 @@ static int band_pass(double sample_time, double *b0, double *a1, double *a2)
     return 0;
 }
 
-static void outputs_from_inner(EpsSystem *c)
-{
-    c->theta_1 = c->plant.theta_1;
-    c->omega_1 = c->plant.omega_1;
-    c->theta_2 = c->plant.theta_2;
-    c->omega_2 = c->plant.omega_2;
-    c->tau_s = c->plant.tau_s;
-    c->tau_a = c->plant.tau_a;
-    c->tau_a_ref = c->controller.tau_a_ref;
-}
-
-int eps_system_setup(EpsSystem *c, double start_time)
+/* SystemCore._inner_setup: the inner cores from the parameters, set up, and the band-pass twice
+ * (eight sections); 1 if the band-pass has no pole pairs (never, once checked). */
+int eps_system_inner_setup(EpsSystem *c)
 {
     double b0[BAND_ORDER], a1[BAND_ORDER], a2[BAND_ORDER];
     int i, j;
     inner_cores(c, &c->plant, &c->controller);
-    eps_plant_setup(&c->plant, start_time);
-    eps_controller_setup(&c->controller, start_time);
-    c->tolerance = c->controller.tolerance;
-    if (band_pass(c->Ts, b0, a1, a2))
-        return 2;
-    for (j = 0; j < 2; j++) /* the band-pass twice: eight sections */
+    if (eps_plant_setup(&c->plant, c->start_time) || eps_controller_setup(&c->controller, c->start_time)
+        || band_pass(c->Ts, b0, a1, a2))
+        return 1;
+    for (j = 0; j < 2; j++)
         for (i = 0; i < BAND_ORDER; i++) {
             double *s = c->vib_coefficients + 3 * (j * BAND_ORDER + i);
             s[0] = b0[i], s[1] = a1[i], s[2] = a2[i];
         }
-    for (i = 0; i < 2 * EPS_SYSTEM_VIB_SECTIONS; i++)
-        c->vib_memory[i] = 0.0;
-    c->vib_sum = 0.0;
-    c->vib_count = 0.0;
-    outputs_from_inner(c);
-    c->tau_s_vib = 0.0;
     return 0;
-}
-
-int eps_system_step(EpsSystem *c, double t, double h)
-{
-    EpsSystem saved;
-    EpsPlant *plant = &c->plant;
-    EpsController *controller = &c->controller;
-    double ts = c->Ts, tol = c->tolerance, vib_start = c->vib_start - tol;
-    const double *coefficients = c->vib_coefficients;
-    double *memory = c->vib_memory;
-    double vib_sum = c->vib_sum, vib_count = c->vib_count, done = 0.0;
-    memcpy(&saved, c, sizeof saved);
-    plant->tau_h = c->tau_h;
-    plant->tau_l = c->tau_l;
-    controller->v_car = c->v_car;
-    for (;;) {
-        double now = t + done, sample = controller->next_sample, remaining, piece;
-        int last;
-        if (sample <= now + tol) {
-            double tau_s = plant->tau_s, y = tau_s;
-            int j = 0, m = 0, k;
-            controller->tau_s = tau_s;
-            if (eps_controller_step(controller, sample, now - sample + 2.0 * tol))
-                goto refused;
-            plant->tau_a_ref = controller->tau_a_ref;
-            for (k = 0; k < EPS_SYSTEM_VIB_SECTIONS; k++) {
-                double b0 = coefficients[j], a1 = coefficients[j + 1], a2 = coefficients[j + 2];
-                double out = b0 * y + memory[m];
-                memory[m] = memory[m + 1] - a1 * out;
-                memory[m + 1] = -b0 * y - a2 * out;
-                y = out;
-                j += 3;
-                m += 2;
-            }
-            if (sample >= vib_start) {
-                vib_sum += y * y;
-                vib_count += 1.0;
-            }
-        }
-        remaining = h - done;
-        piece = controller->next_sample - now;
-        last = piece >= remaining - tol;
-        if (last) {
-            piece = remaining;
-            if (done > 0.0 && -tol <= piece - ts && piece - ts <= tol)
-                piece = ts;
-        } else if (-tol <= piece - ts && piece - ts <= tol) {
-            piece = ts;
-        }
-        if (eps_plant_step(plant, now, piece))
-            goto refused;
-        if (last)
-            break;
-        done += piece;
-    }
-    {
-        double check = vib_sum - vib_sum;
-        int i;
-        for (i = 0; i < 2 * EPS_SYSTEM_VIB_SECTIONS; i++)
-            check += memory[i] - memory[i];
-        if (check != 0.0)
-            goto refused;
-    }
-    c->vib_sum = vib_sum;
-    c->vib_count = vib_count;
-    outputs_from_inner(c);
-    if (vib_count != 0.0)
-        c->tau_s_vib = sqrt(vib_sum / vib_count);
-    return 0;
-refused:
-    memcpy(c, &saved, sizeof saved);
-    return 1;
 }
 
 int eps_system_state_check(const EpsSystem *c, char *buf, unsigned long n)
 {
     EpsSystem fresh = *c;
     int i;
-    if (eps_system_setup(&fresh, c->controller.start_time) != 0
+    if (eps_system_setup(&fresh, c->start_time) != 0
         || memcmp(&fresh.plant, &c->plant, offsetof(EpsPlant, tau_h)) != 0
         || memcmp(&fresh.controller, &c->controller, offsetof(EpsController, tau_s)) != 0
         || memcmp(fresh.vib_coefficients, c->vib_coefficients, sizeof c->vib_coefficients) != 0
