@@ -71,7 +71,6 @@ slope) at most :data:`MAX_RATE`; a table has at most
 """
 
 import math
-from bisect import bisect_left
 
 from .base import Core
 from .variables import ComponentSpec, Variable
@@ -240,22 +239,28 @@ class DriverCore(Core):
         return MANOEUVRE_TABLE if self.angle_table.strip() else MANOEUVRE_SINE
 
     def _setup(self):
-        self._kind = self._chosen()
-        if self._kind == MANOEUVRE_TABLE:
-            self._times, self._angles = parse_angle_table(self.angle_table)
-        else:
-            self._times, self._angles = [], []
+        self._load()
         self._k = 1
         self._omega = 2.0 * math.pi * self.frequency
         ref, rate = self.command(self.start_time)
         self.theta_ref = ref
         self.tau_h = self.Kp * (ref - self.theta_1) + self.Kd * (rate - self.omega_1)
 
+    def _load(self):
+        """The manoeuvre that runs and its table, parsed from ``angle_table`` (in the native FMU's
+        C by hand, ``eps_driver.c``: it parses text)."""
+        self._kind = self._chosen()
+        if self._kind == MANOEUVRE_TABLE:
+            self._times, self._angles = parse_angle_table(self.angle_table)
+        else:
+            self._times, self._angles = [], []
+
     def command(self, t):
         """The angle command and its time derivative at ``t``."""
         kind = self._kind
         if kind == MANOEUVRE_TABLE:
-            return self._table(t)
+            ref, rate = self._table(t)
+            return ref, rate
         s = t - self.t_start
         if s < 0.0:
             return self.offset, 0.0
@@ -301,8 +306,16 @@ class DriverCore(Core):
         if not (times[k - 1] < t <= times[k]):
             if k < last and times[k] < t <= times[k + 1]:
                 k += 1
-            else:
-                k = bisect_left(times, t, 1, last)
+            else:  # bisect_left(times, t, 1, last)
+                lo = 1
+                hi = last
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if times[mid] < t:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                k = lo
             self._k = k
         slope = (angles[k] - angles[k - 1]) / (times[k] - times[k - 1])
         return angles[k - 1] + slope * (t - times[k - 1]), slope
@@ -310,4 +323,5 @@ class DriverCore(Core):
     def step(self, t, h):
         ref, rate = self.command(t)
         self.tau_h = self.Kp * (ref - self.theta_1) + self.Kd * (rate - self.omega_1)
-        self.theta_ref = self.command(t + h)[0]
+        ref, rate = self.command(t + h)
+        self.theta_ref = ref

@@ -16,7 +16,15 @@ from xml.etree import ElementTree as ET
 
 from ...core import CONTROLLER, DRIVER, PLANT, TIRE
 from ...core.controller import KV_TABLE_SIZE, MAX_SECTIONS, ControllerCore
-from ...core.driver import DriverCore
+from ...core.driver import (
+    MANOEUVRE_AUTO,
+    MANOEUVRE_RAMP,
+    MANOEUVRE_SINE,
+    MANOEUVRE_SINE_DWELL,
+    MANOEUVRE_STEP,
+    MANOEUVRE_TABLE,
+    DriverCore,
+)
 from ...core.plant import PlantCore
 from ...core.system import SYSTEM, SystemCore
 from ...core.tire import TireCore
@@ -118,9 +126,14 @@ MODELS = {
         functions=("tustin_section",), external=("_tables",)),
     "TireLoad": NativeModel(TIRE, TireCore, "EpsTire", "eps_tire", {}, (), _hooks("eps_tire")),
     "Driver": NativeModel(
-        DRIVER, DriverCore, "EpsDriver", "eps_driver", None, ("eps_format.h",),
+        DRIVER, DriverCore, "EpsDriver", "eps_driver",
+        {"_kind": Field("int"), "_k": Field("int"), "_omega": Field("double"),
+         "_times": Field("double *", length="self->n_points"), "_angles": Field("double *", length="self->n_points"),
+         "n_points": Field("int"), "ready": Field("int")},
+        ("eps_driver_checks.c", "eps_format.h"),
         _hooks("eps_driver", check="eps_driver_check(c, buf, n)", release="eps_driver_release(c)",
-               rederive="eps_driver_rederive(c)", scrub="((c)->times = (c)->angles = NULL)")),
+               rederive="eps_driver_rederive(c)", scrub="((c)->times = (c)->angles = NULL)"),
+        external=("_load",)),
     "EpsSystem": NativeModel(
         SYSTEM, SystemCore, "EpsSystem", "eps_system",
         {"_plant": Field("EpsPlant", core=PlantCore, prefix="eps_plant"),
@@ -148,6 +161,16 @@ _HEADER_EXTRA = {
          "int eps_controller_check(const EpsController *c, char *buf, unsigned long n);",
          "/* Whether a restored state is one this controller can have reached (why into buf; 0 if it is). */",
          "int eps_controller_state_check(const EpsController *c, char *buf, unsigned long n);"]),
+    "Driver": (
+        [f"#define EPS_DRIVER_{name.upper()} {value}" for name, value in
+         (("auto", MANOEUVRE_AUTO), ("sine", MANOEUVRE_SINE), ("step", MANOEUVRE_STEP), ("ramp", MANOEUVRE_RAMP),
+          ("sine_dwell", MANOEUVRE_SINE_DWELL), ("table", MANOEUVRE_TABLE))],
+        ["/* Why the parameters cannot make a command (as the core's _extra_problems), into buf; 0 if they can. */",
+         "int eps_driver_check(const EpsDriver *c, char *buf, unsigned long n);",
+         "/* Free what setup allocated (not angle_table). */",
+         "void eps_driver_release(EpsDriver *c);",
+         "/* After the fields were copied from a saved state: allocate the table again; 1 if out of memory. */",
+         "int eps_driver_rederive(EpsDriver *c);"]),
     "EpsSystem": (
         ['#include "eps_controller.h"', '#include "eps_plant.h"', "", "#define EPS_SYSTEM_VIB_SECTIONS 8"],
         ["/* The first problem spanning several parameters, into buf; 0 if none. */",

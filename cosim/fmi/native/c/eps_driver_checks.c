@@ -1,4 +1,5 @@
-/* The driver: see eps_driver.h.  Required flags: -ffp-contract=off, no -ffast-math. */
+/* The driver's C that is no equation (generated: eps_driver.c): the angle table parsed as Python's
+ * parse_angle_table parses it, the parameter messages, the table's memory. */
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -247,124 +248,6 @@ int eps_driver_check(const EpsDriver *c, char *buf, unsigned long n)
     return 0;
 }
 
-/* The table value and slope at t; *k is the interval kept between lookups. */
-static void table(const EpsDriver *c, double t, int *kp, double *ref, double *rate)
-{
-    const double *times = c->times, *angles = c->angles;
-    int last = c->n_points - 1, k;
-    double slope;
-    if (t <= times[0]) {
-        *ref = angles[0];
-        *rate = 0.0;
-        return;
-    }
-    if (t >= times[last]) {
-        *ref = angles[last];
-        *rate = 0.0;
-        return;
-    }
-    k = *kp;
-    if (!(times[k - 1] < t && t <= times[k])) {
-        if (k < last && times[k] < t && t <= times[k + 1]) {
-            k += 1;
-        } else {
-            int lo = 1, hi = last;
-            while (lo < hi) {
-                int mid = (lo + hi) / 2;
-                if (times[mid] < t)
-                    lo = mid + 1;
-                else
-                    hi = mid;
-            }
-            k = lo;
-        }
-        *kp = k;
-    }
-    slope = (angles[k] - angles[k - 1]) / (times[k] - times[k - 1]);
-    *ref = angles[k - 1] + slope * (t - times[k - 1]);
-    *rate = slope;
-}
-
-/* The command and its derivative at t. */
-static void command(const EpsDriver *c, double t, int *k, double *ref, double *rate)
-{
-    double s, phase;
-    int kind = c->kind;
-    if (kind == EPS_DRIVER_TABLE) {
-        table(c, t, k, ref, rate);
-        return;
-    }
-    s = t - c->t_start;
-    if (s < 0.0) {
-        *ref = c->offset;
-        *rate = 0.0;
-        return;
-    }
-    if (kind == EPS_DRIVER_SINE) {
-        phase = c->omega * s;
-        *ref = c->offset + c->amplitude * sin(phase);
-        *rate = c->amplitude * c->omega * cos(phase);
-        return;
-    }
-    if (kind == EPS_DRIVER_STEP) {
-        double rise = c->rise_time, slope;
-        if (s >= rise) {
-            *ref = c->offset + c->amplitude;
-            *rate = 0.0;
-            return;
-        }
-        slope = c->amplitude / rise;
-        *ref = c->offset + slope * s;
-        *rate = slope;
-        return;
-    }
-    if (kind == EPS_DRIVER_RAMP) {
-        double r = c->rate;
-        if (c->amplitude != 0.0 && s >= c->amplitude / r) {
-            *ref = c->offset + c->amplitude;
-            *rate = 0.0;
-            return;
-        }
-        *ref = c->offset + r * s;
-        *rate = r;
-        return;
-    }
-    /* sine with dwell */
-    {
-        double frequency = c->frequency, dwell = c->dwell_time, q = 0.75 / frequency;
-        if (s < q) {
-            phase = c->omega * s;
-        } else if (s < q + dwell) {
-            *ref = c->offset - c->amplitude;
-            *rate = 0.0;
-            return;
-        } else if (s < 1.0 / frequency + dwell) {
-            phase = c->omega * (s - dwell);
-        } else {
-            *ref = c->offset;
-            *rate = 0.0;
-            return;
-        }
-        *ref = c->offset + c->amplitude * sin(phase);
-        *rate = c->amplitude * c->omega * cos(phase);
-    }
-}
-
-int eps_driver_step(EpsDriver *c, double t, double h)
-{
-    double ref, rate, tau_h, next, unused;
-    int k = c->k;
-    command(c, t, &k, &ref, &rate);
-    tau_h = c->Kp * (ref - c->theta_1) + c->Kd * (rate - c->omega_1);
-    command(c, t + h, &k, &next, &unused);
-    if ((next - next) + (tau_h - tau_h) != 0.0)
-        return 1;
-    c->k = k;
-    c->tau_h = tau_h;
-    c->theta_ref = next;
-    return 0;
-}
-
 static int load_table(EpsDriver *c)
 {
     char message[256];
@@ -386,21 +269,14 @@ static int load_table(EpsDriver *c)
     return 0;
 }
 
-int eps_driver_setup(EpsDriver *c, double start_time)
+/* DriverCore._load: the manoeuvre that runs and its table parsed from angle_table; 1 if out of memory. */
+int eps_driver_load(EpsDriver *c)
 {
-    double ref, rate, tau_h;
-    c->start_time = start_time;
     c->kind = chosen(c);
     if (load_table(c))
         return 1;
-    c->k = 1;
-    c->omega = 2.0 * EPS_PI * c->frequency;
     c->ready = 1;
-    command(c, start_time, &c->k, &ref, &rate);
-    tau_h = c->Kp * (ref - c->theta_1) + c->Kd * (rate - c->omega_1);
-    c->theta_ref = ref;
-    c->tau_h = tau_h;
-    return (ref - ref) + (tau_h - tau_h) != 0.0 ? 2 : 0;
+    return 0;
 }
 
 void eps_driver_release(EpsDriver *c)
