@@ -64,7 +64,7 @@ from .controller import CONTROLLER, ControllerCore
 from .plant import PLANT, PlantCore
 from .variables import ComponentSpec, Variable
 
-__all__ = ["SYSTEM", "SystemCore", "VIBRATION_BAND_HZ", "butterworth_band_pass"]
+__all__ = ["SYSTEM", "SystemCore", "VIBRATION_BAND_HZ", "butterworth_band_pass", "band_pass_design"]
 
 #: Pass band of the vibration index (Hz); ``cosim.metrics.VIBRATION_BAND_HZ`` is the same.
 VIBRATION_BAND_HZ = (15.0, 100.0)
@@ -115,22 +115,35 @@ def butterworth_band_pass(order, band, sample_time):
     """Second-order sections of the digital Butterworth band-pass, stdlib only.
 
     The same filter as ``scipy.signal.butter(order, band, "bandpass",
-    fs=1/sample_time)``: the analog prototype's poles, the low-pass to
-    band-pass transform at the pre-warped band edges, then the bilinear
-    transform.  Each section is ``(b0, b1, b2, a1, a2)`` of
+    fs=1/sample_time)``.  Each section is ``(b0, b1, b2, a1, a2)`` of
     ``(b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2)``; there are
-    ``order`` of them, each with one zero at ``z = 1`` and one at ``z = -1``.
+    ``order`` of them, each with one zero at ``z = 1`` and one at ``z = -1``
+    (designed by :func:`band_pass_design`).
+    """
+    b0 = [0.0] * order
+    a1 = [0.0] * order
+    a2 = [0.0] * order
+    if band_pass_design(order, band[0], band[1], sample_time, b0, a1, a2) != order:
+        raise ValueError(f"band {band} Hz at {sample_time:g} s gives real poles; it has no {order} pole pairs")
+    return [(b0[i], 0.0, -b0[i], a1[i], a2[i]) for i in range(order)]
 
-    Written in real arithmetic (complex numbers as pairs) with only the
-    libm functions sin, cos, tan, sqrt and pow, in a fixed order, so that a
-    C port computes the same coefficients bit for bit.
+
+def band_pass_design(order: int, low_hz: float, high_hz: float, sample_time: float, b0: list, a1: list,
+                     a2: list) -> int:
+    """The Butterworth band-pass's ``b0``, ``a1``, ``a2`` of each section into the lists given
+    (``order`` long); returns the number of pole pairs (``order`` unless the band is past Nyquist).
+
+    The analog prototype's poles, the low-pass to band-pass transform at the
+    pre-warped band edges, then the bilinear transform, in real arithmetic
+    (complex numbers as pairs) with only sin, cos, tan, sqrt and pow: the
+    native FMU's C is translated from it.
     """
     fs2 = 2.0 / sample_time
-    low = fs2 * math.tan(math.pi * band[0] * sample_time)
-    high = fs2 * math.tan(math.pi * band[1] * sample_time)
+    low = fs2 * math.tan(math.pi * low_hz * sample_time)
+    high = fs2 * math.tan(math.pi * high_hz * sample_time)
     width = high - low
     centre2 = low * high
-    poles = []  # (a1, a2) of each pole pair in the upper half plane
+    found = 0  # pole pairs in the upper half plane
     den_re = 1.0  # the product of (fs2 - p) over every pole p
     den_im = 0.0
     for m in range(-order + 1, order, 2):
@@ -146,27 +159,33 @@ def butterworth_band_pass(order, band, sample_time):
         root_im = math.sqrt((modulus - arg_re) / 2.0)
         if arg_im < 0.0:
             root_im = -root_im
-        for x, y in ((half_re + root_re, half_im + root_im), (half_re - root_re, half_im - root_im)):
+        for k in range(2):  # the poles half + root and half - root
+            if k == 0:
+                x = half_re + root_re
+                y = half_im + root_im
+            else:
+                x = half_re - root_re
+                y = half_im - root_im
             d_re = fs2 - x
             product_re = den_re * d_re + den_im * y
             den_im = den_im * d_re - den_re * y
             den_re = product_re
             if y > 0.0:
-                # z = (fs2 + p)/(fs2 - p); the section's denominator is 1 - 2 Re(z) z^-1 + |z|^2 z^-2
-                q = d_re * d_re + y * y
-                z_re = ((fs2 + x) * d_re - y * y) / q
-                z_abs2 = ((fs2 + x) * (fs2 + x) + y * y) / q
-                poles.append((-2.0 * z_re, z_abs2))
-    if len(poles) != order:
-        raise ValueError(f"band {band} Hz at {sample_time:g} s gives real poles; it has no {order} pole pairs")
+                if found < order:
+                    # z = (fs2 + p)/(fs2 - p); the section's denominator is 1 - 2 Re(z) z^-1 + |z|^2 z^-2
+                    q = d_re * d_re + y * y
+                    z_re = ((fs2 + x) * d_re - y * y) / q
+                    a1[found] = -2.0 * z_re
+                    a2[found] = ((fs2 + x) * (fs2 + x) + y * y) / q
+                found += 1
+    if found != order:
+        return found
     # scipy's bilinear gain: k * prod(fs2 - zeros) / prod(fs2 - poles), order zeros at s = 0.
     gain = math.pow(width * fs2, order) / den_re
     scale = math.pow(abs(gain), 1.0 / order)
-    sections = []
-    for i, (a1, a2) in enumerate(poles):
-        g = scale if i or gain > 0.0 else -scale
-        sections.append((g, 0.0, -g, a1, a2))
-    return sections
+    for i in range(order):
+        b0[i] = scale if i or gain > 0.0 else -scale
+    return found
 
 
 class SystemCore(Core):

@@ -26,7 +26,8 @@ from ...core.driver import (
     DriverCore,
 )
 from ...core.plant import PlantCore
-from ...core.system import SYSTEM, SystemCore
+from ...core.system import _BAND_ORDER as BAND_ORDER
+from ...core.system import SYSTEM, VIBRATION_BAND_HZ, SystemCore
 from ...core.tire import TireCore
 from ...core.vehicle import MIN_SPEED, VEHICLE, VehicleCore
 from .translate import Field, c_name, translate
@@ -145,7 +146,7 @@ MODELS = {
         ("eps_system_checks.c", "eps_format.h"),
         _hooks("eps_system", check="eps_system_check(c, buf, n)", resolution="(c)->h_max", sample_time="(c)->Ts",
                state_check="eps_system_state_check(c, buf, n)"),
-        inner=("EpsPlant", "EpsController"), external=("_inner_setup",)),
+        inner=("EpsPlant", "EpsController"), external=("_inner_setup",), functions=("band_pass_design",)),
     "Vehicle": NativeModel(
         VEHICLE, VehicleCore, "EpsVehicle", "eps_vehicle", {"_v_y": Field("double")},
         ("eps_vehicle_checks.c", "eps_format.h"),
@@ -172,7 +173,9 @@ _HEADER_EXTRA = {
          "/* After the fields were copied from a saved state: allocate the table again; 1 if out of memory. */",
          "int eps_driver_rederive(EpsDriver *c);"]),
     "EpsSystem": (
-        ['#include "eps_controller.h"', '#include "eps_plant.h"', "", "#define EPS_SYSTEM_VIB_SECTIONS 8"],
+        ['#include "eps_controller.h"', '#include "eps_plant.h"', "", f"#define EPS_SYSTEM_BAND_ORDER {BAND_ORDER}",
+         f"#define EPS_SYSTEM_BAND_LOW {VIBRATION_BAND_HZ[0]!r}", f"#define EPS_SYSTEM_BAND_HIGH {VIBRATION_BAND_HZ[1]!r}",
+         f"#define EPS_SYSTEM_VIB_SECTIONS {2 * BAND_ORDER}"],
         ["/* The first problem spanning several parameters, into buf; 0 if none. */",
          "int eps_system_check(const EpsSystem *c, char *buf, unsigned long n);",
          "/* Whether a restored state is one this EpsSystem can have reached (why into buf; 0 if it is). */",

@@ -20,6 +20,10 @@ _BINARY = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.FloorDiv
 _COMPARE = {ast.Lt: "<", ast.LtE: "<=", ast.Gt: ">", ast.GtE: ">=", ast.Eq: "==", ast.NotEq: "!="}
 
 
+_C_PARAM = {"double": "double", "int": "int", "list": "double *"}
+_ANNOTATION = {"float": "double", "int": "int", "list": ("array", None)}
+
+
 class TranslationError(ValueError):
     """Python source outside the subset the translator knows."""
 
@@ -350,20 +354,26 @@ class _Function:
     def _s_For(self, node, depth):
         call = node.iter
         if node.orelse or not (isinstance(call, ast.Call) and isinstance(call.func, ast.Name)
-                               and call.func.id == "range" and 1 <= len(call.args) <= 2):
-            self.fail(node, "for only over range(n) or range(a, b)")
+                               and call.func.id == "range" and 1 <= len(call.args) <= 3):
+            self.fail(node, "for only over range(n), range(a, b) or range(a, b, step)")
         if not isinstance(node.target, ast.Name):
             self.fail(node, "for with one loop variable")
         bounds = [self.expr(arg) for arg in call.args]
         if any(kind != "int" for _, kind in bounds):
             self.fail(node, "range of ints")
         low, high = ("0", bounds[0][0]) if len(bounds) == 1 else (bounds[0][0], bounds[1][0])
+        step = "++"
+        if len(call.args) == 3:
+            if not (isinstance(call.args[2], ast.Constant) and isinstance(call.args[2].value, int)
+                    and call.args[2].value > 0):
+                self.fail(node, "a range's step must be a positive int constant")
+            step = f" += {call.args[2].value}"
         name = node.target.id
         if name == "_":
             self.loop += 1
             name = f"_i{self.loop}"
         self._declare(node, name, "int")
-        return [f"for ({name} = {low}; {name} < {high}; {name}++) {{", *self.block(node.body, 1), "}"]
+        return [f"for ({name} = {low}; {name} < {high}; {name}{step}) {{", *self.block(node.body, 1), "}"]
 
     def _s_While(self, node, depth):
         if node.orelse:
@@ -429,7 +439,7 @@ class _Function:
 
     def prototype(self):
         params = [f"{self.unit.struct} *self"] if self.method else []
-        params += [f"{'double' if kind == 'double' else 'int'} {name}" for name, kind in self.params.items()]
+        params += [f"{_C_PARAM[kind if isinstance(kind, str) else 'list']} {name}" for name, kind in self.params.items()]
         if isinstance(self.returns, tuple):
             params += [f"double *r{i}" for i in range(len(self.returns))]
             result = "void"
@@ -495,11 +505,11 @@ class _Unit:
         return self.from_node(tree.body[0], name, owner, entry, params)
 
     def from_node(self, node, name, owner, entry=False, params=None):
-        names = [arg.arg for arg in node.args.args]
-        if owner == "self":
-            names = names[1:]
+        args = node.args.args[1:] if owner == "self" else node.args.args
         if params is None:
-            params = {n: "double" for n in names}
+            params = {arg.arg: _ANNOTATION.get(getattr(arg.annotation, "id", "float")) for arg in args}
+            if None in params.values():
+                raise TranslationError(f"{self.where}: {name}: parameters are float, int or list")
         function = _Function(self, name, node, entry, params, owner == "self")
         self.done[(owner, name)] = function
         function.translate()

@@ -1,6 +1,6 @@
 /* EpsSystem's C that is no step (generated: eps_system.c): the parameter messages, the inner cores
- * set up from the parameters by name, the band-pass design (butterworth_band_pass of
- * cosim/core/system.py, by hand: it is written with Python lists), the check of a restored state.
+ * set up from the parameters by name, the band-pass's sections (its design, band_pass_design,
+ * is translated), the check of a restored state.
  * Required flags: -ffp-contract=off, no -ffast-math. */
 #include <math.h>
 #include <stddef.h>
@@ -10,10 +10,9 @@
 #include "eps_format.h"
 #include "eps_system.h"
 
-#define EPS_PI 3.141592653589793
-#define BAND_LOW 15.0
-#define BAND_HIGH 100.0
-#define BAND_ORDER 4
+#define BAND_LOW EPS_SYSTEM_BAND_LOW
+#define BAND_HIGH EPS_SYSTEM_BAND_HIGH
+#define BAND_ORDER EPS_SYSTEM_BAND_ORDER
 
 static void inner_cores(const EpsSystem *c, EpsPlant *plant, EpsController *controller)
 {
@@ -58,58 +57,6 @@ int eps_system_check(const EpsSystem *c, char *buf, unsigned long n)
     return buf[0] != '\0';
 }
 
-/* butterworth_band_pass(4, (15, 100), Ts) of cosim/core/system.py, (b0, a1, a2) per section; 0 if it has
- * the 4 pole pairs. */
-static int band_pass(double sample_time, double *b0, double *a1, double *a2)
-{
-    double fs2 = 2.0 / sample_time;
-    double low = fs2 * tan(EPS_PI * BAND_LOW * sample_time);
-    double high = fs2 * tan(EPS_PI * BAND_HIGH * sample_time);
-    double width = high - low;
-    double centre2 = low * high;
-    double den_re = 1.0, den_im = 0.0, gain, scale;
-    int m, found = 0, i, k;
-    for (m = -BAND_ORDER + 1; m < BAND_ORDER; m += 2) {
-        double angle = EPS_PI * (double)m / (double)(2 * BAND_ORDER);
-        double half_re = -cos(angle) * width / 2.0;
-        double half_im = -sin(angle) * width / 2.0;
-        double arg_re = half_re * half_re - half_im * half_im - centre2;
-        double arg_im = 2.0 * half_re * half_im;
-        double modulus = sqrt(arg_re * arg_re + arg_im * arg_im);
-        double root_re = sqrt((modulus + arg_re) / 2.0);
-        double root_im = sqrt((modulus - arg_re) / 2.0);
-        double xs[2], ys[2];
-        if (arg_im < 0.0)
-            root_im = -root_im;
-        xs[0] = half_re + root_re, ys[0] = half_im + root_im;
-        xs[1] = half_re - root_re, ys[1] = half_im - root_im;
-        for (k = 0; k < 2; k++) {
-            double x = xs[k], y = ys[k];
-            double d_re = fs2 - x;
-            double product_re = den_re * d_re + den_im * y;
-            den_im = den_im * d_re - den_re * y;
-            den_re = product_re;
-            if (y > 0.0) {
-                double q = d_re * d_re + y * y;
-                double z_re = ((fs2 + x) * d_re - y * y) / q;
-                double z_abs2 = ((fs2 + x) * (fs2 + x) + y * y) / q;
-                if (found == BAND_ORDER)
-                    return 1;
-                a1[found] = -2.0 * z_re;
-                a2[found] = z_abs2;
-                found++;
-            }
-        }
-    }
-    if (found != BAND_ORDER)
-        return 1;
-    gain = pow(width * fs2, (double)BAND_ORDER) / den_re;
-    scale = pow(fabs(gain), 1.0 / (double)BAND_ORDER);
-    for (i = 0; i < BAND_ORDER; i++)
-        b0[i] = (i || gain > 0.0) ? scale : -scale;
-    return 0;
-}
-
 /* SystemCore._inner_setup: the inner cores from the parameters, set up, and the band-pass twice
  * (eight sections); 1 if the band-pass has no pole pairs (never, once checked). */
 int eps_system_inner_setup(EpsSystem *c)
@@ -118,7 +65,7 @@ int eps_system_inner_setup(EpsSystem *c)
     int i, j;
     inner_cores(c, &c->plant, &c->controller);
     if (eps_plant_setup(&c->plant, c->start_time) || eps_controller_setup(&c->controller, c->start_time)
-        || band_pass(c->Ts, b0, a1, a2))
+        || eps_system_fn_band_pass_design(BAND_ORDER, BAND_LOW, BAND_HIGH, c->Ts, b0, a1, a2) != BAND_ORDER)
         return 1;
     for (j = 0; j < 2; j++)
         for (i = 0; i < BAND_ORDER; i++) {
