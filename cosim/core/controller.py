@@ -146,14 +146,19 @@ class ControllerCore(Core):
         self.tau_a_ref = 0.0
 
     def _tables(self):
-        """The sections' Tustin coefficients and the K_v table in use, as lists, from the parameters
-        by name (no equation: the native FMU's C gathers them by hand, ``eps_controller_checks.c``)."""
+        """The sections' Tustin coefficients and the K_v table in use, as lists."""
         ts = self.Ts
-        self._coefficients = []
-        for i in range(1, self.n_sections + 1):
-            self._coefficients.extend(tustin_section(getattr(self, f"p_{i}"), getattr(self, f"z_{i}"), ts))
-        self._speeds = [getattr(self, f"kv_speed_{i}") for i in range(1, self.kv_points + 1)]
-        self._gains = [getattr(self, f"kv_gain_{i}") for i in range(1, self.kv_points + 1)]
+        self._coefficients = [0.0] * (3 * self.n_sections)
+        for i in range(self.n_sections):
+            b0, b1, a1 = tustin_section(getattr(self, f"p_{i + 1}"), getattr(self, f"z_{i + 1}"), ts)
+            self._coefficients[3 * i] = b0
+            self._coefficients[3 * i + 1] = b1
+            self._coefficients[3 * i + 2] = a1
+        self._speeds = [0.0] * self.kv_points
+        self._gains = [0.0] * self.kv_points
+        for i in range(self.kv_points):
+            self._speeds[i] = getattr(self, f"kv_speed_{i + 1}")
+            self._gains[i] = getattr(self, f"kv_gain_{i + 1}")
 
     @classmethod
     def restored_problem(cls, state):

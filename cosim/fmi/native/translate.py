@@ -184,6 +184,8 @@ class _Function:
         func = node.func
         if node.keywords:
             self.fail(node, "keyword arguments")
+        if isinstance(func, ast.Name) and func.id == "getattr":
+            return self._numbered(node)
         args = [self.expr(arg) for arg in node.args]
         if isinstance(func, ast.Attribute) and isinstance(func.value, ast.Name) and func.value.id == "math":
             return self._math(node, func.attr, args)
@@ -194,6 +196,8 @@ class _Function:
                 return (f"fabs({args[0][0]})", "double") if args[0][1] == "double" else self.fail(node, "abs of int")
             if func.id == "float" and len(args) == 1:
                 return f"((double){args[0][0]})", "double"
+            if func.id == "getattr":
+                return self._numbered(node)
             if func.id == "len" and len(args) == 1 and isinstance(args[0][1], tuple):
                 return f"({args[0][1][1]})", "int"
             target = self.unit.function(func.id, None, node)
@@ -211,6 +215,26 @@ class _Function:
                 self.fail(node, "of an inner core only its step is called")
             return f"{field.prefix}_py_step({', '.join([base] + [a for a, _ in args])})", "void"
         self.fail(node, "this call")
+
+    def _numbered(self, node):
+        """``getattr(self, f"name_{i}")``, one of the numbered fields ``name_1``, ``name_2``, ...: an
+        element of the array of them (``i`` in range, as the parameters' ranges make it)."""
+        args = node.args
+        if not (len(args) == 2 and isinstance(args[0], ast.Name) and args[0].id == "self"
+                and isinstance(args[1], ast.JoinedStr) and len(args[1].values) == 2
+                and isinstance(args[1].values[0], ast.Constant) and isinstance(args[1].values[1], ast.FormattedValue)):
+            self.fail(node, 'getattr only as getattr(self, f"name_{i}")')
+        stem = args[1].values[0].value
+        numbers = sorted(int(name[len(stem):]) for name in self.unit.fields
+                         if name.startswith(stem) and name[len(stem):].isdigit())
+        if not numbers or numbers != list(range(1, len(numbers) + 1)):
+            self.fail(node, f"no fields {stem}1, {stem}2, ...")
+        index, kind = self.expr(args[1].values[1].value)
+        if kind != "int":
+            self.fail(node, "the number of a field must be an int")
+        ctype = self.unit.fields[f"{stem}1"].ctype
+        elements = ", ".join(["0"] + [f"self->{stem}{n}" for n in numbers])
+        return f"(({ctype}[]){{{elements}}})[{index}]", self._scalar(ctype)
 
     def _math(self, node, name, args):
         if name == "ceil" and len(args) == 1:

@@ -1,5 +1,5 @@
-/* The EPS controller's C that is no equation (generated: eps_controller.c): the speed-table message,
- * the tables gathered by parameter name, the check of a restored state. */
+/* The EPS controller's C that is no equation (generated: eps_controller.c): the speed-table message
+ * and the check of a restored state. */
 #include <math.h>
 #include <stdio.h>
 #include <string.h>
@@ -12,13 +12,6 @@ static const double *speed_field(const EpsController *c, int i)
     const double *speeds[EPS_CONTROLLER_KV_TABLE_SIZE] = {
         &c->kv_speed_1, &c->kv_speed_2, &c->kv_speed_3, &c->kv_speed_4, &c->kv_speed_5, &c->kv_speed_6};
     return speeds[i];
-}
-
-static const double *gain_field(const EpsController *c, int i)
-{
-    const double *gains[EPS_CONTROLLER_KV_TABLE_SIZE] = {
-        &c->kv_gain_1, &c->kv_gain_2, &c->kv_gain_3, &c->kv_gain_4, &c->kv_gain_5, &c->kv_gain_6};
-    return gains[i];
 }
 
 int eps_controller_check(const EpsController *c, char *buf, unsigned long n)
@@ -34,26 +27,6 @@ int eps_controller_check(const EpsController *c, char *buf, unsigned long n)
                      "the K_v speed table must increase strictly", i + 1, at, i, before);
             return 1;
         }
-    }
-    return 0;
-}
-
-/* The lists of ControllerCore._tables: the sections' Tustin coefficients (tustin_section, translated
- * from the core) and the K_v table, gathered from the parameters by name; what is not in use is 0. */
-int eps_controller_tables(EpsController *c)
-{
-    const double poles[EPS_CONTROLLER_MAX_SECTIONS] = {c->p_1, c->p_2, c->p_3, c->p_4};
-    const double zeros[EPS_CONTROLLER_MAX_SECTIONS] = {c->z_1, c->z_2, c->z_3, c->z_4};
-    int i;
-    for (i = 0; i < EPS_CONTROLLER_MAX_SECTIONS; i++) {
-        double *s = c->coefficients + 3 * i;
-        s[0] = s[1] = s[2] = 0.0;
-        if (i < c->n_sections)
-            eps_controller_fn_tustin_section(poles[i], zeros[i], c->Ts, s, s + 1, s + 2);
-    }
-    for (i = 0; i < EPS_CONTROLLER_KV_TABLE_SIZE; i++) {
-        c->speeds[i] = *speed_field(c, i);
-        c->gains[i] = *gain_field(c, i);
     }
     return 0;
 }

@@ -1,6 +1,6 @@
-/* EpsSystem's C that is no step (generated: eps_system.c): the parameter messages, the inner cores
- * set up from the parameters by name, the band-pass's sections (its design, band_pass_design,
- * is translated), the check of a restored state.
+/* EpsSystem's C that is no equation (generated: eps_system.c): the parameter messages, the inner
+ * cores set up (eps_system_inner_cores, generated, gives them their parameters), the band-pass's
+ * sections (its design band_pass_design is translated), the check of a restored state.
  * Required flags: -ffp-contract=off, no -ffast-math. */
 #include <math.h>
 #include <stddef.h>
@@ -14,36 +14,13 @@
 #define BAND_HIGH EPS_SYSTEM_BAND_HIGH
 #define BAND_ORDER EPS_SYSTEM_BAND_ORDER
 
-static void inner_cores(const EpsSystem *c, EpsPlant *plant, EpsController *controller)
-{
-    memset(plant, 0, sizeof *plant);
-    memset(controller, 0, sizeof *controller);
-    plant->J1 = c->J1, plant->C1 = c->C1, plant->J2 = c->J2, plant->C2 = c->C2, plant->K = c->K;
-    plant->omega_m = c->omega_m, plant->F_c = c->F_c, plant->omega_eps = c->omega_eps, plant->h_max = c->h_max;
-    plant->theta_1_start = c->theta_1_start, plant->theta_2_start = c->theta_2_start;
-    controller->tau_s0 = c->tau_s0, controller->n_sections = c->n_sections;
-    controller->p_1 = c->p_1, controller->z_1 = c->z_1, controller->p_2 = c->p_2, controller->z_2 = c->z_2;
-    controller->p_3 = c->p_3, controller->z_3 = c->z_3, controller->p_4 = c->p_4, controller->z_4 = c->z_4;
-    controller->kv_points = c->kv_points;
-    controller->kv_speed_1 = c->kv_speed_1, controller->kv_gain_1 = c->kv_gain_1;
-    controller->kv_speed_2 = c->kv_speed_2, controller->kv_gain_2 = c->kv_gain_2;
-    controller->kv_speed_3 = c->kv_speed_3, controller->kv_gain_3 = c->kv_gain_3;
-    controller->kv_speed_4 = c->kv_speed_4, controller->kv_gain_4 = c->kv_gain_4;
-    controller->kv_speed_5 = c->kv_speed_5, controller->kv_gain_5 = c->kv_gain_5;
-    controller->kv_speed_6 = c->kv_speed_6, controller->kv_gain_6 = c->kv_gain_6;
-    controller->Ts = c->Ts, controller->tau_a_max = c->tau_a_max;
-    plant->tau_h = c->tau_h;
-    plant->tau_l = c->tau_l;
-    controller->v_car = c->v_car;
-}
-
 int eps_system_check(const EpsSystem *c, char *buf, unsigned long n)
 {
     EpsPlant plant;
     EpsController controller;
     char ts[40];
     size_t used = 0;
-    inner_cores(c, &plant, &controller);
+    eps_system_inner_cores(c, &plant, &controller);
     buf[0] = '\0';
     if (eps_controller_check(&controller, buf, n))
         used = strlen(buf);
@@ -63,7 +40,7 @@ int eps_system_inner_setup(EpsSystem *c)
 {
     double b0[BAND_ORDER], a1[BAND_ORDER], a2[BAND_ORDER];
     int i, j;
-    inner_cores(c, &c->plant, &c->controller);
+    eps_system_inner_cores(c, &c->plant, &c->controller);
     if (eps_plant_setup(&c->plant, c->start_time) || eps_controller_setup(&c->controller, c->start_time)
         || eps_system_fn_band_pass_design(BAND_ORDER, BAND_LOW, BAND_HIGH, c->Ts, b0, a1, a2) != BAND_ORDER)
         return 1;
