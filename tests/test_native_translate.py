@@ -63,3 +63,22 @@ def test_c_division_and_order_follow_python():
     # left to right, fully parenthesised; int / int is a float division as in Python
     assert "self->tau_l = ((((self->theta_2 - self->v_car) - 1.0) + ((double)n / (double)2)) + " \
            "(self->mode ? 1 : 0));" in text
+
+
+def test_and_or_stand_only_in_conditions():
+    class Valued(TireCore):
+        def _update(self):
+            self.tau_l = self.theta_2 or self.v_car  # Python gives an operand, C would give 0 or 1
+
+    with pytest.raises(TranslationError, match="and/or only in a condition"):
+        translate(Valued, "EpsTire", "eps_tire", MODELS["TireLoad"].fields(), {"step": ("t", "h")})
+
+
+def test_no_core_has_hand_written_c_equations():
+    # Every core's C source is generated; what c/ holds for a core is named *_checks.c (no equation).
+    from cosim.fmi.native import c_source_dir
+
+    for model in MODELS.values():
+        assert not (c_source_dir() / f"{model.prefix}.c").exists()
+        assert not (c_source_dir() / f"{model.prefix}.h").exists()
+        assert f"{model.prefix}.c" in core_sources(next(k for k, v in MODELS.items() if v is model))

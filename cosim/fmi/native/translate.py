@@ -58,6 +58,7 @@ class _Function:
     def __init__(self, unit, name, node, entry, params, method):
         self.unit, self.name, self.node, self.entry, self.method = unit, name, node, entry, method
         self.public = False
+        self.in_test = 0
         self.params = params  # name -> type
         self.locals = {}  # name -> (kind, C declaration or None)
         self.returns = None  # None, a type, or a tuple of types
@@ -144,11 +145,11 @@ class _Function:
         return f"({left} {op} {right})", "int" if lt == rt == "int" else "double"
 
     def _e_UnaryOp(self, node):
+        if isinstance(node.op, ast.Not):
+            return f"(!{self.test(node.operand)})", "int"
         operand, kind = self.expr(node.operand)
         if isinstance(node.op, ast.USub):
             return f"(-{operand})", kind
-        if isinstance(node.op, ast.Not):
-            return f"(!{operand})", "int"
         self.fail(node, f"unary {type(node.op).__name__}")
 
     def _e_Compare(self, node):
@@ -162,14 +163,24 @@ class _Function:
             left = right
         return (parts[0] if len(parts) == 1 else "(" + " && ".join(parts) + ")"), "int"
 
+    def test(self, node):
+        """A condition: where ``and``/``or`` may stand (C's 0 or 1 is their truth, not their value)."""
+        self.in_test += 1
+        try:
+            return self.expr(node)[0]
+        finally:
+            self.in_test -= 1
+
     def _e_BoolOp(self, node):
+        if not self.in_test:
+            self.fail(node, "and/or only in a condition (C gives 0 or 1, Python an operand)")
         op = " && " if isinstance(node.op, ast.And) else " || "
         return "(" + op.join(self.expr(value)[0] for value in node.values) + ")", "int"
 
     def _e_IfExp(self, node):
         body, bt = self.expr(node.body)
         other, ot = self.expr(node.orelse)
-        return f"({self.expr(node.test)[0]} ? {body} : {other})", "int" if bt == ot == "int" else "double"
+        return f"({self.test(node.test)} ? {body} : {other})", "int" if bt == ot == "int" else "double"
 
     def _e_Subscript(self, node):
         base, kind = self.expr(node.value)
@@ -317,22 +328,20 @@ class _Function:
         self.fail(node, "this assignment")
 
     def _assign_attribute(self, node, target, value, computed=None):
-        if True:
-            left, lt = self.expr(target)
-            if isinstance(lt, tuple) and isinstance(value, ast.BinOp) and isinstance(value.op, ast.Mult) \
-                    and isinstance(value.left, ast.List) and len(value.left.elts) == 1:
-                # [x] * n: the whole array x (what lies beyond the length stays x too)
-                fill = self.expr(value.left.elts[0])[0]
-                self.loop += 1
-                name = f"_i{self.loop}"
-                self._declare(node, name, "int")
-                return [f"for ({name} = 0; {name} < (long long)(sizeof {left} / sizeof {left}[0]); {name}++)",
-                        f"    {left}[{name}] = {fill};"]
-            text, kind = computed or self.expr(value)
-            if isinstance(lt, tuple):
-                # a list field replaced by a local array: copy it in
-                return [f"memcpy({left}, {text}, sizeof {left});"]
-            return [f"{left} = {text};"]
+        left, lt = self.expr(target)
+        if isinstance(lt, tuple) and isinstance(value, ast.BinOp) and isinstance(value.op, ast.Mult) \
+                and isinstance(value.left, ast.List) and len(value.left.elts) == 1:
+            # [x] * n: the whole array x (what lies beyond the length stays x too)
+            fill = self.expr(value.left.elts[0])[0]
+            self.loop += 1
+            name = f"_i{self.loop}"
+            self._declare(node, name, "int")
+            return [f"for ({name} = 0; {name} < (long long)(sizeof {left} / sizeof {left}[0]); {name}++)",
+                    f"    {left}[{name}] = {fill};"]
+        text, kind = computed or self.expr(value)
+        if isinstance(lt, tuple):  # a list field replaced by a local array: copy it in
+            return [f"memcpy({left}, {text}, sizeof {left});"]
+        return [f"{left} = {text};"]
 
     def _unpack(self, node, target, value):
         if not (isinstance(value, ast.Call)):
@@ -366,10 +375,10 @@ class _Function:
         return self._s_Assign(ast.copy_location(ast.Assign(targets=[node.target], value=binary), node), depth)
 
     def _s_If(self, node, depth):
-        lines = [f"if ({self.expr(node.test)[0]}) {{", *self.block(node.body, 1)]
+        lines = [f"if ({self.test(node.test)}) {{", *self.block(node.body, 1)]
         orelse = node.orelse
         while len(orelse) == 1 and isinstance(orelse[0], ast.If):
-            lines += [f"}} else if ({self.expr(orelse[0].test)[0]}) {{", *self.block(orelse[0].body, 1)]
+            lines += [f"}} else if ({self.test(orelse[0].test)}) {{", *self.block(orelse[0].body, 1)]
             orelse = orelse[0].orelse
         if orelse:
             lines += ["} else {", *self.block(orelse, 1)]
@@ -404,7 +413,7 @@ class _Function:
             self.fail(node, "while ... else")
         test = node.test
         head = "for (;;) {" if isinstance(test, ast.Constant) and test.value is True else \
-            f"while ({self.expr(test)[0]}) {{"
+            f"while ({self.test(test)}) {{"
         return [head, *self.block(node.body, 1), "}"]
 
     def _s_Break(self, node, depth):
