@@ -40,28 +40,10 @@ its instant; it has direct feedthrough from ``theta_1`` and ``omega_1``).
 ``theta_ref`` depends on no input, so after ``step(t, h)`` it is the
 command at ``t + h``.
 
-**Floating-point order** (for a bit-exact port): ``w = 2.0*pi*f`` once at
-initialisation; ``s = t - t_start``; sine ``phase = w*s``, value ``offset +
-A*sin(phase)``, rate ``(A*w)*cos(phase)``, i.e. ``A*w*cos(phase)`` left to
-right; step ``slope = A/rise_time``, value ``offset + slope*s``; ramp hold
-test ``s >= A/rate``, value ``offset + rate*s``; sine with dwell ``q =
-0.75/f``, tests ``s < q``, ``s < q + dwell_time``, ``s < 1.0/f +
-dwell_time``, second phase ``w*(s - dwell_time)``; the law ``Kp*(ref -
-theta_1) + Kd*(rate - omega_1)``.  ``step(t, h)`` evaluates the command at
-``t`` (for ``tau_h``) and then at ``t + h`` (for ``theta_ref``).
-
-**Table search** (mirrored exactly by the C port).  For ``t <= times[0]``
-the value is ``angles[0]``, for ``t >= times[last]`` ``angles[last]``, rate
-0 both; in between, the interval used by
-the last lookup, ``k`` (``1 <= k <= last``, ``last = len(times) - 1``,
-meaning ``times[k-1] < t <= times[k]``; 1 at initialisation), is kept.  For ``times[0] < t <
-times[last]``: keep ``k`` if ``times[k-1] < t <= times[k]``; else take
-``k + 1`` if ``k < last`` and ``times[k] < t <= times[k+1]``; else bisect:
-``lo, hi = 1, last; while lo < hi: mid = (lo + hi) // 2; if times[mid] <
-t: lo = mid + 1 else: hi = mid``; ``k = lo`` (Python's
-``bisect_left(times, t, 1, last)``).  The value is then ``angles[k-1] +
-slope*(t - times[k-1])`` with ``slope = (angles[k] - angles[k-1]) /
-(times[k] - times[k-1])``.
+**Table search.**  Beyond the table's ends the value is held (rate 0); in
+between, the interval ``k`` of the last lookup (``times[k-1] < t <=
+times[k]``) is kept, or the next one taken, else found by bisection, so a
+run costs no search per step.
 
 **Bounds.**  Angles (amplitude, offset, table angles) are at most
 :data:`MAX_ANGLE` (720 deg, two turns either way, beyond any steering
@@ -248,7 +230,7 @@ class DriverCore(Core):
 
     def _load(self):
         """The manoeuvre that runs and its table, parsed from ``angle_table`` (in the native FMU's
-        C by hand, ``eps_driver.c``: it parses text)."""
+        C by hand, ``eps_driver_checks.c``: it parses text)."""
         self._kind = self._chosen()
         if self._kind == MANOEUVRE_TABLE:
             self._times, self._angles = parse_angle_table(self.angle_table)

@@ -8,6 +8,7 @@ native FMU differs (no execution tool, source files, GUID); the C table
 (declaration index), types, causalities, start values and ranges.
 """
 
+import functools
 import hashlib
 import importlib.util
 import sys
@@ -200,6 +201,18 @@ def core_sources(model, sources=None):
     """``{name: text}`` of the generated C core of ``model``: its header (the struct, from the
     declarations) and its source, the core's ``_setup`` and ``step`` translated from Python
     (:mod:`.translate`; ``sources`` may replace a method's source text)."""
+    if sources is None:
+        return dict(_translated(model))
+    return _core_sources(model, sources)
+
+
+@functools.lru_cache(maxsize=None)
+def _translated(model):
+    """The cores' C, translated once a process (the cores' source does not change while it runs)."""
+    return tuple(_core_sources(model, None).items())
+
+
+def _core_sources(model, sources):
     native = MODELS[model]
     if native.state is None:
         return {}

@@ -1,7 +1,7 @@
-"""The EPS loop in plain C with no FMI (``c/eps_plain.c``), from the native FMUs' step functions.
+"""The EPS loop in plain C with no FMI (``c/eps_plain.c``), on the native FMUs' generated cores.
 
-It is the benchmark's physical floor, and a third implementation the tests
-hold equal to the cores bit for bit.  Compiled on first use and cached.
+It is the benchmark's physical floor; the tests hold it equal to the cores
+bit for bit.  Compiled on first use and cached.
 """
 
 import ctypes
