@@ -1,6 +1,7 @@
 """The native FMUs' C equations are generated from the Python cores: a changed equation changes the C."""
 
 import inspect
+import math
 import zipfile
 
 import pytest
@@ -82,3 +83,58 @@ def test_no_core_has_hand_written_c_equations():
         assert not (c_source_dir() / f"{model.prefix}.c").exists()
         assert not (c_source_dir() / f"{model.prefix}.h").exists()
         assert f"{model.prefix}.c" in core_sources(next(k for k, v in MODELS.items() if v is model))
+
+
+class _HardTire(TireCore):
+    """Another parking law: the load grows with the square of the deflection."""
+
+    def _update(self):
+        th2 = self.theta_2
+        tht = self.theta_t
+        width = self.theta_max
+        if th2 - tht > width:
+            tht = th2 - width
+        elif th2 - tht < -width:
+            tht = th2 + width
+        self.theta_t = tht
+        self.tau_l = self.K_tire_park * (th2 - tht) * abs(th2 - tht)
+
+
+def test_a_changed_equation_compiles_to_c_that_equals_the_changed_core_bit_for_bit(tmp_path):
+    import ctypes
+
+    from cosim.fmi.compile import compile_c
+    from cosim.fmi.native import C_FLAGS
+
+    files = core_sources("TireLoad", sources={"_update": inspect.getsource(_HardTire._update)})
+    assert "fabs((th2 - tht))" in files["eps_tire.c"]
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    library_path = tmp_path / "tire.so"
+    compile_c([tmp_path / "eps_tire.c"], library_path, flags=C_FLAGS, include_dirs=(tmp_path,), libraries=("-lm",))
+    library = ctypes.CDLL(str(library_path))
+    types = {"double": ctypes.c_double, "int": ctypes.c_int}
+    fields = MODELS["TireLoad"].fields()
+    layout = type("EpsTire", (ctypes.Structure,),
+                  {"_fields_": [(name.lstrip("_"), types[field.ctype]) for name, field in fields.items()]})
+    c = layout()
+    core = _HardTire(mode=1)
+    for var in core.SPEC.variables:
+        setattr(c, var.name, getattr(core, var.name))
+    core.initialize(0.0)
+    assert library.eps_tire_setup(ctypes.byref(c), ctypes.c_double(0.0)) == 0
+    for k in range(200):
+        t = k * 1e-3
+        core.theta_2 = c.theta_2 = 0.9 * math.sin(7.0 * t)
+        core.step(t, 1e-3)
+        assert library.eps_tire_step(ctypes.byref(c), ctypes.c_double(t), ctypes.c_double(1e-3)) == 0
+        assert (c.tau_l, c.theta_t) == (core.tau_l, core.theta_t)
+    plain = TireCore(mode=1)
+    plain.initialize(0.0)
+    plain.theta_2 = 0.9
+    plain.step(0.0, 1e-3)
+    hard = _HardTire(mode=1)
+    hard.initialize(0.0)
+    hard.theta_2 = 0.9
+    hard.step(0.0, 1e-3)
+    assert hard.tau_l != plain.tau_l  # the law really changed

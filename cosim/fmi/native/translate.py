@@ -402,11 +402,16 @@ class _Function:
                 self.fail(node, "a range's step must be a positive int constant")
             step = f" += {call.args[2].value}"
         name = node.target.id
+        self.loop += 1
         if name == "_":
-            self.loop += 1
             name = f"_i{self.loop}"
         self._declare(node, name, "int")
-        return [f"for ({name} = {low}; {name} < {high}; {name}{step}) {{", *self.block(node.body, 1), "}"]
+        setup = []
+        if not high.lstrip("-").isdigit():  # Python evaluates the bound once
+            end = f"_end{self.loop}"
+            self._declare(node, end, "int")
+            setup, high = [f"{end} = {high};"], end
+        return [*setup, f"for ({name} = {low}; {name} < {high}; {name}{step}) {{", *self.block(node.body, 1), "}"]
 
     def _s_While(self, node, depth):
         if node.orelse:
@@ -501,9 +506,9 @@ class _Function:
 class _Unit:
     """The translation of one core class: its methods, and the module functions they call."""
 
-    def __init__(self, core_class, struct, prefix, fields, inner_fields, external):
+    def __init__(self, core_class, struct, prefix, fields, inner_fields, external, sources):
         self.core_class, self.struct, self.prefix, self.fields = core_class, struct, prefix, fields
-        self.external = set(external)
+        self.external, self.sources = set(external), sources or {}
         self.inner_fields = inner_fields
         module = inspect.getmodule(core_class)
         self.globals = vars(module)
@@ -526,6 +531,8 @@ class _Unit:
         key = (owner, name)
         if key in self.done:
             return self.done[key]
+        if owner == "self" and name in self.sources:
+            return self.from_node(_source_node(self.sources[name], name), name, owner, entry, params)
         if owner == "self":
             if name not in self.methods:
                 raise TranslationError(f"{self.where}: no method {name}")
@@ -564,20 +571,15 @@ def translate(core_class, struct, prefix, fields, entries, inner_fields=None, so
     of ``core_class`` and of everything they call, as static functions ``<prefix>_<method>``.
 
     ``fields`` maps each attribute the methods use to its :class:`Field`.  ``sources`` may give
-    a method's source text instead of the class's own (to translate a changed equation);
+    methods' source texts instead of the class's own (to translate a changed equation);
     ``external`` methods are hand-written C (``<prefix>_<name>(self)``); ``functions`` are module
     functions translated as public C functions too (their prototypes in the result's third item).
     Returns ``(c_text, {entry: c_function_name}, [prototypes])``.
     """
-    unit = _Unit(core_class, struct, prefix, fields, inner_fields or {}, external)
+    unit = _Unit(core_class, struct, prefix, fields, inner_fields or {}, external, sources)
     names = {}
     for entry, params in entries.items():
-        if sources and entry in sources:
-            function = unit.from_node(_source_node(sources[entry], entry), entry, "self", True,
-                                      {p: "double" for p in params})
-        else:
-            function = unit.function(entry, "self", None, True, {p: "double" for p in params})
-        names[entry] = function.c_name
+        names[entry] = unit.function(entry, "self", None, True, {p: "double" for p in params}).c_name
     public = []
     for name in functions:
         function = unit.function(name, None, None)
