@@ -1,11 +1,11 @@
-"""The modelDescription and the C variable table of a native FMU, from one declaration.
+"""The modelDescription, the C variable table and the C core of a native FMU, from the Python core.
 
-Both come from the component's :class:`~cosim.core.variables.ComponentSpec`:
-the modelDescription through the same code that writes the pythonfmu FMUs'
-(``fmu_src/eps_fmu.py``'s ``CoreSlave.to_xml``), changed only where a
+The modelDescription comes through the same code that writes the pythonfmu
+FMUs' (``fmu_src/eps_fmu.py``'s ``CoreSlave.to_xml``), changed only where a
 native FMU differs (no execution tool, source files, GUID); the C table
-(``eps_model.h``) lists the same variables with the same value references
-(declaration index), types, causalities, start values and ranges.
+(``eps_model.h``) lists the same variables with the same value references;
+the core's struct comes from its declarations and its C functions are
+translated from its Python (:mod:`.translate`).
 """
 
 import functools
@@ -33,7 +33,8 @@ from ...core.tire import TireCore
 from ...core.vehicle import MIN_SPEED, VEHICLE, VehicleCore
 from .translate import Field, c_name, translate
 
-__all__ = ["NativeModel", "MODELS", "model_description", "model_header", "guid_of", "C_FLAGS", "SHARED_SOURCES"]
+__all__ = ["NativeModel", "MODELS", "model_description", "model_header", "core_sources", "guid_of", "C_FLAGS",
+           "SHARED_SOURCES"]
 
 #: Flags the sources need (besides the FMI 2.0 headers on the include path and
 #: linking libm): C99, and no fused multiply-add or fast-math, so that the
@@ -59,10 +60,11 @@ class NativeModel:
     """How one component's C core is generated and plugs into the shared FMI layer.
 
     The struct holds the declared variables, ``start_time`` and ``state`` (attribute ->
-    :class:`Field`); ``entries`` are the core's methods translated (name -> parameter names)
-    besides ``_setup`` and ``step``; ``hand`` the hand-written C sources of what is no
-    equation (messages, parsing, state checks).  ``hooks`` are C expressions over ``c``
-    (a pointer to the core struct), ``t``, ``h``, ``start``, ``buf`` and ``n``.
+    :class:`Field`); the core's ``_setup`` and ``step`` are translated with what they call,
+    and ``functions`` (module functions the hand-written C calls) too; ``external`` are the
+    core's methods written by hand in C, and ``hand`` the C sources of what is no equation
+    (messages, parsing, state checks).  ``hooks`` are C expressions over ``c`` (a pointer to
+    the core struct), ``t``, ``h``, ``start``, ``buf`` and ``n``.
     """
 
     spec: object
@@ -214,8 +216,6 @@ def _translated(model):
 
 def _core_sources(model, sources):
     native = MODELS[model]
-    if native.state is None:
-        return {}
     prefix, struct = native.prefix, native.core_type
     fields = native.fields()
     guard = prefix.upper() + "_H"
