@@ -40,28 +40,10 @@ its instant; it has direct feedthrough from ``theta_1`` and ``omega_1``).
 ``theta_ref`` depends on no input, so after ``step(t, h)`` it is the
 command at ``t + h``.
 
-**Floating-point order** (for a bit-exact port): ``w = 2.0*pi*f`` once at
-initialisation; ``s = t - t_start``; sine ``phase = w*s``, value ``offset +
-A*sin(phase)``, rate ``(A*w)*cos(phase)``, i.e. ``A*w*cos(phase)`` left to
-right; step ``slope = A/rise_time``, value ``offset + slope*s``; ramp hold
-test ``s >= A/rate``, value ``offset + rate*s``; sine with dwell ``q =
-0.75/f``, tests ``s < q``, ``s < q + dwell_time``, ``s < 1.0/f +
-dwell_time``, second phase ``w*(s - dwell_time)``; the law ``Kp*(ref -
-theta_1) + Kd*(rate - omega_1)``.  ``step(t, h)`` evaluates the command at
-``t`` (for ``tau_h``) and then at ``t + h`` (for ``theta_ref``).
-
-**Table search** (mirrored exactly by the C port).  For ``t <= times[0]``
-the value is ``angles[0]``, for ``t >= times[last]`` ``angles[last]``, rate
-0 both; in between, the interval used by
-the last lookup, ``k`` (``1 <= k <= last``, ``last = len(times) - 1``,
-meaning ``times[k-1] < t <= times[k]``; 1 at initialisation), is kept.  For ``times[0] < t <
-times[last]``: keep ``k`` if ``times[k-1] < t <= times[k]``; else take
-``k + 1`` if ``k < last`` and ``times[k] < t <= times[k+1]``; else bisect:
-``lo, hi = 1, last; while lo < hi: mid = (lo + hi) // 2; if times[mid] <
-t: lo = mid + 1 else: hi = mid``; ``k = lo`` (Python's
-``bisect_left(times, t, 1, last)``).  The value is then ``angles[k-1] +
-slope*(t - times[k-1])`` with ``slope = (angles[k] - angles[k-1]) /
-(times[k] - times[k-1])``.
+**Table search.**  Beyond the table's ends the value is held (rate 0); in
+between, the interval ``k`` of the last lookup (``times[k-1] < t <=
+times[k]``) is kept, or the next one taken, else found by bisection, so a
+run costs no search per step.
 
 **Bounds.**  Angles (amplitude, offset, table angles) are at most
 :data:`MAX_ANGLE` (720 deg, two turns either way, beyond any steering
@@ -71,7 +53,6 @@ slope) at most :data:`MAX_RATE`; a table has at most
 """
 
 import math
-from bisect import bisect_left
 
 from .base import Core
 from .variables import ComponentSpec, Variable
@@ -240,22 +221,28 @@ class DriverCore(Core):
         return MANOEUVRE_TABLE if self.angle_table.strip() else MANOEUVRE_SINE
 
     def _setup(self):
-        self._kind = self._chosen()
-        if self._kind == MANOEUVRE_TABLE:
-            self._times, self._angles = parse_angle_table(self.angle_table)
-        else:
-            self._times, self._angles = [], []
+        self._load()
         self._k = 1
         self._omega = 2.0 * math.pi * self.frequency
         ref, rate = self.command(self.start_time)
         self.theta_ref = ref
         self.tau_h = self.Kp * (ref - self.theta_1) + self.Kd * (rate - self.omega_1)
 
+    def _load(self):
+        """The manoeuvre that runs and its table, parsed from ``angle_table`` (in the native FMU's
+        C by hand, ``eps_driver_checks.c``: it parses text)."""
+        self._kind = self._chosen()
+        if self._kind == MANOEUVRE_TABLE:
+            self._times, self._angles = parse_angle_table(self.angle_table)
+        else:
+            self._times, self._angles = [], []
+
     def command(self, t):
         """The angle command and its time derivative at ``t``."""
         kind = self._kind
         if kind == MANOEUVRE_TABLE:
-            return self._table(t)
+            ref, rate = self._table(t)
+            return ref, rate
         s = t - self.t_start
         if s < 0.0:
             return self.offset, 0.0
@@ -301,8 +288,16 @@ class DriverCore(Core):
         if not (times[k - 1] < t <= times[k]):
             if k < last and times[k] < t <= times[k + 1]:
                 k += 1
-            else:
-                k = bisect_left(times, t, 1, last)
+            else:  # bisect_left(times, t, 1, last)
+                lo = 1
+                hi = last
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if times[mid] < t:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                k = lo
             self._k = k
         slope = (angles[k] - angles[k - 1]) / (times[k] - times[k - 1])
         return angles[k - 1] + slope * (t - times[k - 1]), slope
@@ -310,4 +305,5 @@ class DriverCore(Core):
     def step(self, t, h):
         ref, rate = self.command(t)
         self.tau_h = self.Kp * (ref - self.theta_1) + self.Kd * (rate - self.omega_1)
-        self.theta_ref = self.command(t + h)[0]
+        ref, rate = self.command(t + h)
+        self.theta_ref = ref
