@@ -7,7 +7,6 @@ from helpers import usage_error
 @pytest.mark.parametrize("argv, named", [
     (["run", "parking", "--stop-time", "0.01", "--step", "1e308"], "--step 1e+308"),
     (["run", "parking", "--step", "4", "--stop-time", "1"], "--step 4.0"),
-    (["run", "parking", "--system", "--stop-time", "0.0005"], "scenario parking"),
     (["design", "--max-step", "1e308"], "--max-step 1e308"),
     (["design", "--max-step", "1e-9"], "--max-step 1e-9"),
     (["identify", "--synthetic", "--km", "1e-308"], "--km '1e-308'"),

@@ -426,7 +426,7 @@ def test_without_a_c_compiler_the_fmus_fall_back_to_pythonfmus_library(tmp_path,
     printed, err = capsys.readouterr()
     (warning,) = err.strip().splitlines()  # one warning for the four FMUs
     assert warning.startswith("eps-cosim: warning: no C compiler ('/nonexistent/cc' was not found")
-    assert "a refused step is fmi2Discard and a Python failure fmi2Fatal (not fmi2Error" in warning
+    assert "a refused step is fmi2Discard, a refused call and a Python failure fmi2Fatal (not fmi2Error" in warning
     assert printed.count("No problems found") == len(ALL_FMU_MODELS)
     plant = tmp_path / "EpsPlant.fmu"
     with zipfile.ZipFile(plant) as archive:

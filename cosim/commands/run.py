@@ -188,11 +188,10 @@ def _checked_run(args, figures):
             raise UsageError(f"{given}: a stop time of "
                              f"{stop_time:g} s in steps of {step:g} s makes {_count(steps)} steps; at most "
                              f"{MAX_STEPS:.0e} are allowed (give a larger --step or a smaller --stop-time)")
-        if step > stop_time:  # one step past the end: the run would report a step that never ran as asked
-            given = (f"--step {args.step!r}" if args.step is not None else
-                     f"{args.scenario_file}: step" if args.scenario_file is not None else f"scenario {scenario_object.name}")
-            raise UsageError(f"{given}: a step of {step:g} s is longer than the run ({stop_time:g} s); give a --step "
-                             "of at most the --stop-time")
+        if args.step is not None and step > stop_time:  # a step that never runs as asked (the default step
+            # of a scenario shortened by --stop-time is one short step: a run too short to say much, said so)
+            raise UsageError(f"--step {args.step!r}: a step of {step:g} s is longer than the run ({stop_time:g} s); "
+                             "give a --step of at most the --stop-time")
         if output_interval is not None and output_interval > stop_time:
             raise UsageError(f"--output-interval {output_interval!r} is longer than the run "
                              f"({stop_time:g} s)")
