@@ -117,7 +117,9 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
         bindings[instance] = values
     from ..sampled import step_limit_statement
 
-    description = preset.description
+    # The scenario's description names its own step; the SSP's real one is stated after it.
+    description = (f"{preset.description} As exported: {stop_time:g} s in communication steps of {step:g} s"
+                   + (" (EpsSystem: the torque loop stepped inside at the controller's Ts)." if system else "."))
     if not system and wiring.load == "tire":  # EpsSystem closes its torque loop inside, at Ts
         description += " " + step_limit_statement(resolved, preset.v_car)
     text = write_ssd(components, wiring.connections, bindings, name=scenario, stop_time=stop_time, step=step,

@@ -26,7 +26,10 @@ NAMESPACES = {
     "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
     "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
     "osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
+    "oms": "https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd",
 }
+#: Annotation type under which OMSimulator reads its master algorithm and step.
+OMS_ANNOTATION_TYPE = "org.openmodelica"
 
 #: MIME type of an FMU component in SSP 1.0.
 FMU_TYPE = "application/x-fmu-sharedlibrary"
@@ -40,7 +43,7 @@ SSD_NAME = "SystemStructure.ssd"
 #: At most this many bytes are extracted from an SSP archive (its .ssd, FMUs and parameter sets).
 MAX_EXTRACTED_BYTES = 512 * 1024 * 1024
 
-_SSD, _SSC, _SSV, _OSP = (NAMESPACES[p] for p in ("ssd", "ssc", "ssv", "osp"))
+_SSD, _SSC, _SSV, _OSP, _OMS = (NAMESPACES[p] for p in ("ssd", "ssc", "ssv", "osp", "oms"))
 _TYPES = ("Real", "Integer", "Boolean", "String")
 
 
@@ -156,6 +159,10 @@ def write_ssd(components, connections, bindings, name, stop_time, step, start_ti
             parameters = ET.SubElement(parameter_set, _q(_SSV, "Parameters"))
             for pname, value in values.items():
                 var = by_name[pname]
+                if var.type == "String" and value == (var.start or ""):
+                    # The FMU's own start value: a binding would say nothing, and OMSimulator's Python API
+                    # fails on an empty String binding (ctypes.ArgumentError in setString).
+                    continue
                 try:
                     text = _format_value(var.type, value)
                 except (ConfigurationError, TypeError, ValueError) as error:
@@ -171,6 +178,11 @@ def write_ssd(components, connections, bindings, name, stop_time, step, start_ti
         ET.SubElement(links, _q(_SSD, "Connection"),
                       {"startElement": c.source, "startConnector": c.output,
                        "endElement": c.target, "endConnector": c.input})
+    # OMSimulator reads its step from its own annotation of the system (and ignores the OSP one).
+    system_annotations = ET.SubElement(system, _q(_SSD, "Annotations"))
+    oms = ET.SubElement(system_annotations, _q(_SSC, "Annotation"), {"type": OMS_ANNOTATION_TYPE})
+    information = ET.SubElement(ET.SubElement(oms, _q(_OMS, "Annotations")), _q(_OMS, "SimulationInformation"))
+    ET.SubElement(information, _q(_OMS, "FixedStepMaster"), {"description": "oms-ma", "stepSize": repr(float(step))})
     if used_units:
         units = ET.SubElement(root, _q(_SSD, "Units"))
         for unit_name in sorted(used_units):
@@ -183,6 +195,9 @@ def write_ssd(components, connections, bindings, name, stop_time, step, start_ti
     annotation = ET.SubElement(annotations, _q(_SSC, "Annotation"), {"type": OSP_ANNOTATION_TYPE})
     algorithm = ET.SubElement(annotation, _q(_OSP, "Algorithm"))
     ET.SubElement(algorithm, _q(_OSP, "FixedStepAlgorithm"), {"baseStepSize": repr(float(step))})
+    oms = ET.SubElement(annotations, _q(_SSC, "Annotation"), {"type": OMS_ANNOTATION_TYPE})
+    ET.SubElement(ET.SubElement(oms, _q(_OMS, "Annotations")), _q(_OMS, "SimulationInformation"),
+                  {"resultFile": f"{name}_res.mat", "loggingInterval": "0.0", "bufferSize": "10"})
     ET.indent(root, space="  ")
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 

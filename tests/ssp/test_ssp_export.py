@@ -54,13 +54,23 @@ def test_export_writes_an_ssp_1_0_archive(parking_ssp, fmu_paths):
     assert float(experiment.get("startTime")) == 0.0 and float(experiment.get("stopTime")) == STOP
     fixed = experiment.find(f"{SSD}Annotations/{SSC}Annotation/{OSP}Algorithm/{OSP}FixedStepAlgorithm")
     assert float(fixed.get("baseStepSize")) == SCENARIOS["parking"].step
+    # OMSimulator's own annotations: its master's step on the system, its simulation information on the experiment
+    oms = NAMESPACES["oms"]
+    (master,) = root.findall(f"{SSD}System/{SSD}Annotations/{SSC}Annotation[@type='org.openmodelica']/"
+                             f"{{{oms}}}Annotations/{{{oms}}}SimulationInformation/{{{oms}}}FixedStepMaster")
+    assert float(master.get("stepSize")) == SCENARIOS["parking"].step and master.get("description") == "oms-ma"
+    assert experiment.find(f"{SSD}Annotations/{SSC}Annotation[@type='org.openmodelica']/{{{oms}}}Annotations/"
+                           f"{{{oms}}}SimulationInformation") is not None
+    assert "angle_table" not in text  # no String binding at the FMU's own (empty) start value
 
     system = read_ssp(parking_ssp)
     assert system.name == "parking" and system.stop_time == STOP and system.step == STEP
     assert system.inputs == {"controller.v_car": 0.0, "tire.v_car": 0.0}
-    # every parameter is bound, at exactly the value the run uses (scenario values, else the declared default)
+    # every parameter is bound, at exactly the value the run uses (scenario values, else the declared default),
+    # but a String at the FMU's own start value (the driver's empty angle_table: OMSimulator refuses it)
     for instance, spec in ((name, SPECS[name]) for name in GAUSS_SEIDEL_ORDER):
         expected = {**spec.defaults(), **SCENARIOS["parking"].parameters.get(instance, {})}
+        expected = {k: v for k, v in expected.items() if not (spec[k].type == "String" and v == spec[k].start)}
         assert system.parameters[instance] == expected
         assert all(type(system.parameters[instance][k]) is type(v) for k, v in expected.items())
 

@@ -99,3 +99,11 @@ def test_export_ssp_cli_with_system(fmu_paths, tmp_path, capsys):
         assert system.inputs == {"system.v_car": 16.6667, "vehicle.v_car": 16.6667}
     finally:
         system.close()
+    import zipfile
+    from xml.etree import ElementTree as ET
+
+    with zipfile.ZipFile(out) as archive:
+        root = ET.fromstring(archive.read("SystemStructure.ssd"))
+    # The description states the step the SSP really takes (it said the separate loop's 1e-4 s only).
+    description = root.find("{http://ssp-standard.org/SSP1/SystemStructureDescription}System").get("description")
+    assert "As exported: 5 s in communication steps of 0.001 s (EpsSystem" in description, description
