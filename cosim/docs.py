@@ -40,6 +40,20 @@ def interface_markdown():
                            if var.depends_on else " Depends on the state only.")
             lines.append(f"| `{var.name}` | {var.causality} | {var.type} | {var.unit or '-'} | {_start(var)} | "
                          f"{var.range_text().replace('must be ', '') or '-'} | {var.description}.{depends} |")
+    lines += ["", "## Communication points and saved states", "",
+              "Both kinds of FMU (pythonfmu and native) refuse a `fmi2DoStep` whose communication point is not "
+              "where the last step ended (the start time before the first step), within 1e-9 relative "
+              "(absolute below 1 s), with fmi2Error and one message; after `fmi2SetFMUstate` the next step "
+              "continues from the restored state's time.",
+              "",
+              "A serialised FMU state ends with a checksum over every byte before it, checked before its "
+              "content is read: in a native FMU the last 8 bytes are the FNV-1a 64 hash (native byte "
+              "order) of the header, the core's bytes and the texts; in a pythonfmu FMU the state's JSON is "
+              "followed by `\\ncrc32 ` and the zlib CRC-32 of the JSON in 8 hexadecimal digits. A state "
+              "damaged in storage or transit (one bit flipped) is refused by `fmi2DeSerializeFMUstate` with "
+              "fmi2Error and a message naming the checksum; the checks of the state's content (model, sizes, "
+              "ranges, finiteness) come after it. The checksum detects damage, not tampering: a state edited "
+              "and sealed again is checked by those content checks only."]
     return "\n".join(lines) + "\n"
 
 

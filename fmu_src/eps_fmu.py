@@ -17,6 +17,7 @@ import math
 import operator
 import os
 import sys
+import zlib
 from itertools import repeat
 from xml.etree.ElementTree import Element, SubElement
 
@@ -204,8 +205,9 @@ def _module_collision(resources, core_package):
     return problem
 
 
-def backward_tolerance(end):
-    """How far a communication point may fall before ``end`` (rounding) and still continue from it."""
+def time_tolerance(end):
+    """How far a communication point may be from ``end``, where the last step ended (rounding):
+    the native FMUs' EPS_TIME_TOLERANCE."""
     return 1e-9 * (abs(end) if abs(end) > 1.0 else 1.0)
 
 
@@ -517,9 +519,9 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
                 or (self._sampled and t + h - core._next_sample > self._span_limit):
             return self._step_problem(t, h)
         end = self._time
-        if t < end - 1e-9 * (abs(end) if abs(end) > 1.0 else 1.0):  # backward_tolerance, inline
-            return (f"doStep(t = {t!r}, h = {h!r}): the communication point goes back from t = {end!r}, "
-                    "where the last step ended; restore a saved FMU state (fmi2SetFMUstate) to go back")
+        if abs(t - end) > 1e-9 * (abs(end) if abs(end) > 1.0 else 1.0):  # time_tolerance, inline
+            return (f"doStep(t = {t!r}, h = {h!r}): the communication point must be where the last step ended, "
+                    f"t = {end!r} (within 1e-09 relative); restore a saved FMU state to go elsewhere")
         refusal = self._step_refusal  # a core that refuses some steps (the Vehicle below its lowest speed)
         problem = refusal(t, h) if refusal is not None else None
         return f"{problem}; the step was not taken and the state is unchanged" if problem else None
@@ -699,13 +701,19 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
             self._entered = False
             self._snapshot = self.core.snapshot()
 
+    @staticmethod
+    def _fmu_state_to_bytes(state):
+        """The state's JSON, then its CRC-32 (zlib's): ``<json>\ncrc32 <8 hex digits>``."""
+        data = json.dumps(state).encode("utf-8")
+        return b"%s\ncrc32 %08x" % (data, zlib.crc32(data))
+
     @classmethod
     def _fmu_state_from_bytes(cls, data):
         """The state in ``data``; bytes that are no state of this model give the reason, a str,
         which the entry library refuses (without it: raised)."""
         problem = cls._serialized_state_problem(data)
         if problem is None:
-            return json.loads(data.decode("utf-8"))
+            return json.loads(bytes(data).rpartition(b"\ncrc32 ")[0].decode("utf-8"))
         if cls._refusals_logged:
             return problem
         raise ValueError(problem)
@@ -713,8 +721,13 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
     @classmethod
     def _serialized_state_problem(cls, data):
         """Why serialized state bytes cannot be restored into this model, or None."""
+        text, mark, crc = bytes(data).rpartition(b"\ncrc32 ")
+        if not mark:
+            return "the bytes are not a serialized FMU state (no CRC-32 at their end)"
+        if crc != b"%08x" % zlib.crc32(text):
+            return "the serialized FMU state's CRC-32 does not match its bytes: the state was damaged"
         try:
-            state = json.loads(bytes(data).decode("utf-8"))
+            state = json.loads(text.decode("utf-8"))
         except (UnicodeDecodeError, ValueError) as error:
             return f"the bytes are not a serialized FMU state ({error})"
         return cls._state_problem(state)

@@ -129,6 +129,54 @@ typedef struct {
     double last_successful;     /* fmi2LastSuccessfulTime */
 } Instance;
 
+/* Every instance fmi2Instantiate returned and fmi2FreeInstance has not freed: a call on any other
+ * pointer (freed, freed twice) is fmi2Error, quietly (a freed instance has no logger). */
+static pthread_mutex_t live_lock = PTHREAD_MUTEX_INITIALIZER;
+static Instance **live_instances;
+static size_t n_live, live_capacity;
+
+static Instance *live(fmi2Component c)
+{
+    Instance *found = NULL;
+    if (c == NULL)
+        return NULL;
+    pthread_mutex_lock(&live_lock);
+    for (size_t i = n_live; i-- > 0;)
+        if (live_instances[i] == (Instance *)c) {
+            found = live_instances[i];
+            break;
+        }
+    pthread_mutex_unlock(&live_lock);
+    return found;
+}
+
+/* Add (add = 1) or remove `instance`: 0 if done, 1 if out of memory (adding) or not live (removing). */
+static int register_instance(Instance *instance, int add)
+{
+    int failed = 1;
+    pthread_mutex_lock(&live_lock);
+    if (add && n_live == live_capacity) {
+        size_t capacity = live_capacity ? 2 * live_capacity : 16;
+        Instance **grown = realloc(live_instances, capacity * sizeof *grown);
+        if (grown != NULL) {
+            live_instances = grown;
+            live_capacity = capacity;
+        }
+    }
+    if (add && n_live < live_capacity) {
+        live_instances[n_live++] = instance;
+        failed = 0;
+    }
+    for (size_t i = 0; !add && i < n_live; ++i)
+        if (live_instances[i] == instance) {
+            live_instances[i] = live_instances[--n_live];
+            failed = 0;
+            break;
+        }
+    pthread_mutex_unlock(&live_lock);
+    return failed;
+}
+
 static void load_model(void)
 {
     Dl_info self;
@@ -251,7 +299,7 @@ static fmi2Status settle(Instance *instance, const char *function, fmi2Status st
 
 /* The start of every function on an instance `c`: a failed instance refuses the call. */
 #define ENTER(function)                                                                                    \
-    Instance *instance = (Instance *)c;                                                                    \
+    Instance *instance = live(c);                                                                          \
     if (instance == NULL)                                                                                  \
         return fmi2Error;                                                                                  \
     keep_thread_state();                                                                                   \
@@ -536,14 +584,20 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
         return NULL;
     }
     free(folder);
+    if (register_instance(instance, 1)) {
+        report(callbacks, name, "fmi2Instantiate: out of memory");
+        model.fmi2FreeInstance(instance->inner);
+        free_instance(instance);
+        return NULL;
+    }
     return instance;
 }
 
 EXPORT void fmi2FreeInstance(fmi2Component c)
 {
     Instance *instance = (Instance *)c;
-    if (instance == NULL)
-        return;
+    if (instance == NULL || register_instance(instance, 0))
+        return; /* NULL, or freed already */
     keep_thread_state();
     /* After fmi2Fatal the model has released its side already: freeing it again would be a double
      * free, so what is left is leaked instead. */
@@ -554,7 +608,7 @@ EXPORT void fmi2FreeInstance(fmi2Component c)
 
 EXPORT fmi2Status fmi2Reset(fmi2Component c)
 {
-    Instance *instance = (Instance *)c;
+    Instance *instance = live(c);
     if (instance == NULL)
         return fmi2Error;
     keep_thread_state();

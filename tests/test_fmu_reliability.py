@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fmpy import extract
-from test_robustness import ERROR, OK, Extracted, H, make
+from test_robustness import ERROR, OK, Extracted, H, make, seal
 
 from cosim.fmi import fmi2_callbacks
 
@@ -64,24 +64,32 @@ def test_a_step_whose_result_is_not_finite_is_refused_with_the_state_unchanged(f
 
 # --- FMU state deserialisation ----------------------------------------------------------------
 
+def _flipped(data):
+    """data with one bit of its payload flipped (a 0.0 made 2.0: still valid JSON and a valid state)."""
+    at = data.index(b"0.0")
+    return data[:at] + b"2" + data[at + 1:]
+
+
 def _bad_states(good, driver_state):
     def edited(change):
         state = json.loads(json.dumps(good))
         change(state)
-        return json.dumps(state).encode()
+        return seal(json.dumps(state).encode())
 
     return {
         "a string for a Real": (edited(lambda s: s["core"].__setitem__("theta_1", "1.0")),
                                 "theta_1 is a str"),
         "NaN": (edited(lambda s: s["core"].__setitem__("omega_2", math.nan)), "omega_2 = nan is not finite"),
-        "a Driver state": (json.dumps(driver_state).encode(), "a state of 'Driver', not of EpsPlant"),
+        "a Driver state": (seal(json.dumps(driver_state).encode()), "a state of 'Driver', not of EpsPlant"),
         "a missing key": (edited(lambda s: s["core"].pop("tau_a")), "missing tau_a"),
         "an unknown key": (edited(lambda s: s["core"].__setitem__("evil", 1.0)), "unknown evil"),
         "a bool for a Real": (edited(lambda s: s["core"].__setitem__("J1", True)), "J1 is a bool"),
         "an invalid parameter": (edited(lambda s: s["core"].__setitem__("J1", 0.0)), "J1 = 0.0 is out of range"),
         "a list for a Real": (edited(lambda s: s.__setitem__("time", [1.0])), "time is a list"),
-        "not JSON": (b"\xff{not json", "not a serialized FMU state"),
-        "a JSON list": (b"[1, 2]", "not a dict"),
+        "not JSON": (seal(b"\xff{not json"), "not a serialized FMU state"),
+        "a JSON list": (seal(b"[1, 2]"), "not a dict"),
+        "no CRC-32": (json.dumps(good).encode(), "no CRC-32 at their end"),
+        "one bit flipped": (_flipped(seal(json.dumps(good).encode())), "CRC-32 does not match"),
     }
 
 
@@ -103,7 +111,7 @@ def test_deserialising_an_invalid_state_is_an_error_and_keeps_the_instance(fmus)
         # Nothing changed and nothing is pending: the instance answers as before.
         assert plant.reals().tobytes() == expected.tobytes(), case
     # A good state still loads, and the instance steps on.
-    data = json.dumps(good).encode()
+    data = seal(json.dumps(good).encode())
     handle = plant.fmu.deSerializeFMUstate(data)
     assert plant.dll.fmi2SetFMUstate(plant.c, handle) == OK
     plant.fmu.freeFMUstate(handle)
@@ -115,7 +123,7 @@ def test_deserialising_an_invalid_state_is_an_error_and_keeps_the_instance(fmus)
 def _edited(good, change):
     state = json.loads(json.dumps(good))
     change(state["core"])
-    return json.dumps(state).encode()
+    return seal(json.dumps(state).encode())
 
 
 DAMAGED_DERIVED = {
@@ -162,7 +170,7 @@ def test_a_state_whose_derived_values_or_sample_count_are_not_its_parameters_is_
         (message,) = fmu.errors()
         assert reason in message, (reason, message)
         assert fmu.reals().tobytes() == expected.tobytes()
-    handle = fmu.fmu.deSerializeFMUstate(json.dumps(good).encode())  # the state as taken is fine
+    handle = fmu.fmu.deSerializeFMUstate(seal(json.dumps(good).encode()))  # the state as taken is fine
     assert fmu.dll.fmi2SetFMUstate(fmu.c, handle) == OK
     fmu.fmu.freeFMUstate(handle)
     assert np.all(np.isfinite(drive(25, 30)))
@@ -228,7 +236,9 @@ def test_a_communication_point_that_goes_back_is_refused(fmus):
         fmu.drive(0, 10)
         before = fmu.reals()
         assert fmu.step(5 * H, H) == ERROR
-        assert "goes back from t = 0.01" in fmu.errors()[-1]
+        assert fmu.errors()[-1].startswith("doStep(t = 0.005, h = 0.001): the communication point must be where "
+                                           "the last step ended, t = 0.01")  # (0.010000000000000002: a sum)
+        assert fmu.errors()[-1].endswith(" (within 1e-09 relative); restore a saved FMU state to go elsewhere")
         assert fmu.reals().tobytes() == before.tobytes()
         # Rounding is not going back: t = 10*H computed another way continues.
         assert fmu.step(sum([H] * 10), H) == OK

@@ -34,6 +34,7 @@ import numpy as np
 import pytest
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
+from test_robustness import unseal
 
 from cosim.core import CORES
 
@@ -201,7 +202,7 @@ def test_serialized_state_is_complete_json(extracted, instance):
     fmu = fmu_file.instance("json", PARAMS[instance])
     fmu_file.run(fmu, instance, 0, 20)
     state = fmu.getFMUstate()
-    data = json.loads(fmu.serializeFMUstate(state))
+    data = json.loads(unseal(fmu.serializeFMUstate(state)))
     fmu.freeFMUstate(state)
     _close(fmu)
     core = data["core"]

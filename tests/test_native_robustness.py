@@ -218,7 +218,7 @@ def test_native_call_order_errors_are_refused(fmus):
     vr[0] = fmus["controller"].vr["n_sections"]
     assert dll.fmi2GetReal(c, vr, 1, value) == ERROR and "n_sections, a Integer, not a Real" in fmu.errors()[-1]
     # A communication point that goes backwards.
-    assert fmu.step(0.001, H) == ERROR and "goes backwards" in fmu.errors()[-1]
+    assert fmu.step(0.001, H) == ERROR and "must be where the last step ended, t = 0.005" in fmu.errors()[-1]
     assert dll.fmi2Terminate(c) == OK
     assert fmu.step(5 * H, H) == ERROR and "terminated" in fmu.errors()[-1]
     dll.fmi2FreeInstance(c)
@@ -520,7 +520,15 @@ good = bytes(fmu.serializeFMUstate(fmu.getFMUstate()))
 dll, c = fmu.dll, fmu.component
 
 
+def fnv1a(data):
+    h = 14695981039346656037
+    for byte in data:
+        h = ((h ^ byte) * 1099511628211) & 0xFFFFFFFFFFFFFFFF
+    return h
+
+
 def restore(data):
+    data = data[:-8] + struct.pack("=Q", fnv1a(data[:-8]))  # sealed again: the checks behind the checksum
     state = ctypes.c_void_p()
     buffer = (ctypes.c_char * len(data)).from_buffer_copy(data)
     if dll.fmi2DeSerializeFMUstate(c, buffer, len(data), ctypes.byref(state)) != 0:
@@ -531,7 +539,7 @@ def restore(data):
 
 
 taken = tried = 0
-for at in range(128, len(good) - 7, 4):  # past the header: the core's bytes, each double's in turn
+for at in range(128, len(good) - 15, 4):  # past the header: the core's bytes, each double's in turn
     for value in (math.nan, 1e300, -1e300, -1.0, 0.0):
         data = bytearray(good)
         data[at:at + 8] = struct.pack("<d", value)

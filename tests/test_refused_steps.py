@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 import pytest
-from test_robustness import ERROR, OK, Extracted, make
+from test_robustness import ERROR, OK, Extracted, make, seal
 
 from cosim.core import (
     ControllerCore,
@@ -134,7 +134,7 @@ def _snapshot_total(core):
 def _edited(good, change):
     state = json.loads(json.dumps(good))
     change(state)
-    return json.dumps(state).encode()
+    return seal(json.dumps(state).encode())
 
 
 def _inner_cases(good):
@@ -179,7 +179,7 @@ def test_deserialising_an_eps_system_state_validates_its_inner_cores(fmus):
         assert fmu.reals().tobytes() == expected.tobytes(), case
     # The instance is still usable: it steps on, and a good state still loads.
     _drive(fmu, inputs, BEFORE, BEFORE + 3)
-    data = json.dumps(good).encode()
+    data = seal(json.dumps(good).encode())
     handle = fmu.fmu.deSerializeFMUstate(data)
     assert fmu.dll.fmi2SetFMUstate(fmu.c, handle) == OK
     fmu.fmu.freeFMUstate(handle)

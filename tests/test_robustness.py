@@ -27,6 +27,7 @@ import subprocess
 import sys
 import textwrap
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +74,18 @@ class Extracted:
         self.types = {v.name: v.type for v in self.md.modelVariables}
         self.reals = [v.name for v in self.md.modelVariables if v.type == "Real"]
         self.inputs = [v.name for v in self.md.modelVariables if v.causality == "input"]
+
+
+def seal(data):
+    """A pythonfmu FMU's serialised state of JSON bytes ``data``: the JSON, then its CRC-32."""
+    return b"%s\ncrc32 %08x" % (data, zlib.crc32(data))
+
+
+def unseal(data):
+    """The JSON of a pythonfmu FMU's serialised state (its CRC-32 checked)."""
+    text, mark, crc = bytes(data).rpartition(b"\ncrc32 ")
+    assert mark and crc == b"%08x" % zlib.crc32(text), data[-40:]
+    return text
 
 
 class Raw:
@@ -126,7 +139,7 @@ class Raw:
 
     def state_json(self):
         state = self.fmu.getFMUstate()
-        data = json.loads(self.fmu.serializeFMUstate(state))
+        data = json.loads(unseal(self.fmu.serializeFMUstate(state)))
         self.fmu.freeFMUstate(state)
         return data
 

@@ -14,8 +14,9 @@
  * with FMA, and ignores #pragma STDC FP_CONTRACT), and -ffast-math must not be
  * used: the results are meant to equal the Python cores' bit for bit.
  *
- * Only standard C is used: no operating-system calls, no global state; every
- * instance is independent, so instances may run in different threads.
+ * Only standard C is used: no operating-system calls; the one global is the registry of live
+ * instances (a call on a freed one is refused), under a spin lock: instances may run in
+ * different threads.
  */
 #include <float.h>
 #include <math.h>
@@ -35,6 +36,10 @@
 #define EPS_MAX_INTERNAL_STEPS 10000000.0
 
 #define EPS_MESSAGE_SIZE 2048
+
+/* How far (relative, absolute below 1 s) a communication point may be from where the last step
+ * ended: rounding (the master's start + i*step against this FMU's t + h). */
+#define EPS_TIME_TOLERANCE 1e-9
 
 enum { PHASE_INSTANTIATED = 1, PHASE_INITIALIZATION, PHASE_STEP, PHASE_TERMINATED, PHASE_FAILED };
 
@@ -61,6 +66,76 @@ typedef struct Instance {
     EpsCore core;
     EpsCore backup;
 } Instance;
+
+/* ---- live instances ------------------------------------------------------------ */
+
+/* Every instance fmi2Instantiate returned and fmi2FreeInstance has not freed: a call on any other
+ * pointer (a freed instance, freed twice) is fmi2Error, quietly (it has no logger). */
+static Instance **live_instances;
+static size_t n_live, live_capacity;
+/* A spin lock from the compiler's atomic built-ins (C99 has none); a compiler with neither must not
+ * instantiate or free instances in several threads at once. */
+#if defined(__GNUC__) || defined(__clang__)
+static volatile int live_lock;
+#define LIVE_LOCK() while (__sync_lock_test_and_set(&live_lock, 1)) {}
+#define LIVE_UNLOCK() __sync_lock_release(&live_lock)
+#elif defined(_MSC_VER)
+long _InterlockedExchange(long volatile *target, long value);
+#pragma intrinsic(_InterlockedExchange)
+static volatile long live_lock;
+#define LIVE_LOCK() while (_InterlockedExchange(&live_lock, 1)) {}
+#define LIVE_UNLOCK() _InterlockedExchange(&live_lock, 0)
+#else
+#define LIVE_LOCK()
+#define LIVE_UNLOCK()
+#endif
+
+static Instance *live(fmi2Component c)
+{
+    size_t i;
+    Instance *found = NULL;
+    if (c == NULL)
+        return NULL;
+    LIVE_LOCK();
+    for (i = n_live; i-- > 0;)
+        if (live_instances[i] == (Instance *)c) {
+            found = live_instances[i];
+            break;
+        }
+    LIVE_UNLOCK();
+    return found;
+}
+
+/* Add (1) or remove (0) inst; 0 if done (1 on adding: out of memory; on removing: not live). */
+static int register_instance(Instance *inst, int add)
+{
+    size_t i;
+    int failed = 1;
+    LIVE_LOCK();
+    if (add) {
+        if (n_live == live_capacity) {
+            size_t capacity = live_capacity ? 2 * live_capacity : 16;
+            Instance **grown = (Instance **)realloc(live_instances, capacity * sizeof *grown);
+            if (grown != NULL) {
+                live_instances = grown;
+                live_capacity = capacity;
+            }
+        }
+        if (n_live < live_capacity) {
+            live_instances[n_live++] = inst;
+            failed = 0;
+        }
+    } else {
+        for (i = 0; i < n_live; i++)
+            if (live_instances[i] == inst) {
+                live_instances[i] = live_instances[--n_live];
+                failed = 0;
+                break;
+            }
+    }
+    LIVE_UNLOCK();
+    return failed;
+}
 
 /* ---- messages ---------------------------------------------------------------- */
 
@@ -315,14 +390,22 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         LOG_ERROR(&probe, "fmi2Instantiate: out of memory");
         return NULL;
     }
+    if (register_instance(inst, 1)) {
+        release_core(inst);
+        free(inst->resource_path);
+        free(inst->instance_name);
+        free(inst);
+        LOG_ERROR(&probe, "fmi2Instantiate: out of memory");
+        return NULL;
+    }
     return inst;
 }
 
 void fmi2FreeInstance(fmi2Component c)
 {
     Instance *inst = (Instance *)c;
-    if (inst == NULL)
-        return;
+    if (inst == NULL || register_instance(inst, 0))
+        return; /* NULL, or freed already: nothing to free */
     release_core(inst);
     free(inst->resource_path);
     free(inst->instance_name);
@@ -332,7 +415,7 @@ void fmi2FreeInstance(fmi2Component c)
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     unsigned chosen = 0;
     size_t i;
     int j;
@@ -365,7 +448,7 @@ static fmi2Status wrong_phase(Instance *inst, const char *call, const char *need
 fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
                                fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     (void)toleranceDefined, (void)tolerance, (void)stopTimeDefined, (void)stopTime;
     if (inst == NULL)
         return fmi2Error;
@@ -377,7 +460,7 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     if (inst == NULL)
         return fmi2Error;
     if (inst->phase != PHASE_INSTANTIATED)
@@ -438,7 +521,7 @@ static void problems(const EpsCore *core, char *buf, size_t n)
 
 fmi2Status fmi2ExitInitializationMode(fmi2Component c)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     char found[EPS_MESSAGE_SIZE], value[40];
     int i, failed;
     if (inst == NULL)
@@ -508,7 +591,7 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c)
 
 fmi2Status fmi2Terminate(fmi2Component c)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     if (inst == NULL)
         return fmi2Error;
     if (inst->phase != PHASE_STEP && inst->phase != PHASE_INITIALIZATION)
@@ -519,7 +602,7 @@ fmi2Status fmi2Terminate(fmi2Component c)
 
 fmi2Status fmi2Reset(fmi2Component c)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     if (inst == NULL)
         return fmi2Error;
     release_core(inst);
@@ -545,7 +628,7 @@ fmi2Status fmi2Reset(fmi2Component c)
 
 fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     size_t i;
     CHECK_ARRAYS(inst, "fmi2GetReal", nvr, vr, value);
     for (i = 0; i < nvr; i++) {
@@ -561,7 +644,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 
 fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     size_t i;
     CHECK_ARRAYS(inst, "fmi2GetInteger", nvr, vr, value);
     for (i = 0; i < nvr; i++) {
@@ -575,14 +658,14 @@ fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
 
 fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     CHECK_ARRAYS(inst, "fmi2GetBoolean", nvr, vr, value);
     return nvr == 0 || variable(inst, "fmi2GetBoolean", vr[0], EPS_BOOLEAN) != NULL ? fmi2OK : fmi2Error;
 }
 
 fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     size_t i;
     CHECK_ARRAYS(inst, "fmi2GetString", nvr, vr, value);
     for (i = 0; i < nvr; i++) {
@@ -605,7 +688,7 @@ static const EpsVariable *settable_variable(Instance *inst, const char *call, fm
  * pythonfmu FMUs do ("nothing was set"). */
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     size_t i;
     CHECK_ARRAYS(inst, "fmi2SetReal", nvr, vr, value);
     for (i = 0; i < nvr; i++) /* an input, as on every step, passes at once */
@@ -621,7 +704,7 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 
 fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     size_t i;
     CHECK_ARRAYS(inst, "fmi2SetInteger", nvr, vr, value);
     for (i = 0; i < nvr; i++) /* all or nothing, as fmi2SetReal */
@@ -634,14 +717,14 @@ fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
 
 fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     CHECK_ARRAYS(inst, "fmi2SetBoolean", nvr, vr, value);
     return nvr == 0 || variable(inst, "fmi2SetBoolean", vr[0], EPS_BOOLEAN) != NULL ? fmi2OK : fmi2Error;
 }
 
 fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[])
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     size_t i;
     char **copies;
     CHECK_ARRAYS(inst, "fmi2SetString", nvr, vr, value);
@@ -675,7 +758,7 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSetFMUStatePriorToCurrentPoint)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     char a[40], b[40], d[40], count[40], size[40];
     double resolution, limit;
     int i;
@@ -712,13 +795,17 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
                      "%.0f; take shorter communication steps", a, b, eps_g(h / resolution, 3, count, sizeof count),
                      eps_g(resolution, 6, size, sizeof size), EPS_MAX_INTERNAL_STEPS);
     }
-    if (inst->have_last) {
-        double expected = inst->last_t + inst->last_h;
-        if (t < expected - 1e-6 * inst->last_h - 4.0 * DBL_EPSILON * fabs(expected)) {
+    {
+        /* The communication point is where the last step ended (the start time before the first),
+         * within EPS_TIME_TOLERANCE relative (absolute below 1 s): the Python adapter's check. */
+        double expected = inst->have_last ? inst->last_t + inst->last_h : inst->start_time;
+        if (fabs(t - expected) > EPS_TIME_TOLERANCE * (fabs(expected) > 1.0 ? fabs(expected) : 1.0)) {
             real_text(t, a, sizeof a);
-            real_text(expected, b, sizeof b);
-            return LOG_ERROR(inst, "doStep(t = %s): the communication point goes backwards: the previous step "
-                         "ended at t = %s (restore a saved FMU state to go back)", a, b);
+            real_text(h, b, sizeof b);
+            real_text(expected, d, sizeof d);
+            return LOG_ERROR(inst, "doStep(t = %s, h = %s): the communication point must be where the last step "
+                         "ended, t = %s (within 1e-09 relative); restore a saved FMU state to go elsewhere",
+                         a, b, d);
         }
     }
     for (i = 0; i < EPS_N_REAL_INPUTS; i++) {
@@ -751,21 +838,21 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
 
 fmi2Status fmi2CancelStep(fmi2Component c)
 {
-    return LOG_ERROR((Instance *)c, "fmi2CancelStep: this FMU does not step asynchronously");
+    return LOG_ERROR(live(c), "fmi2CancelStep: this FMU does not step asynchronously");
 }
 
 fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                        const fmi2Integer order[], const fmi2Real value[])
 {
     (void)vr, (void)nvr, (void)order, (void)value;
-    return LOG_ERROR((Instance *)c, "fmi2SetRealInputDerivatives: not supported (canInterpolateInputs=\"false\")");
+    return LOG_ERROR(live(c), "fmi2SetRealInputDerivatives: not supported (canInterpolateInputs=\"false\")");
 }
 
 fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                         const fmi2Integer order[], fmi2Real value[])
 {
     (void)vr, (void)nvr, (void)order, (void)value;
-    return LOG_ERROR((Instance *)c, "fmi2GetRealOutputDerivatives: not supported (maxOutputDerivativeOrder=0)");
+    return LOG_ERROR(live(c), "fmi2GetRealOutputDerivatives: not supported (maxOutputDerivativeOrder=0)");
 }
 
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
@@ -773,13 +860,13 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
                                         const fmi2Real dvKnown[], fmi2Real dvUnknown[])
 {
     (void)vUnknown_ref, (void)nUnknown, (void)vKnown_ref, (void)nKnown, (void)dvKnown, (void)dvUnknown;
-    return LOG_ERROR((Instance *)c, "fmi2GetDirectionalDerivative: not supported "
+    return LOG_ERROR(live(c), "fmi2GetDirectionalDerivative: not supported "
                  "(providesDirectionalDerivative=\"false\")");
 }
 
 static fmi2Status no_status(fmi2Component c, const char *call)
 {
-    return LOG_ERROR((Instance *)c, "%s: this FMU steps synchronously: there is no pending status to ask for", call);
+    return LOG_ERROR(live(c), "%s: this FMU steps synchronously: there is no pending status to ask for", call);
 }
 
 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value)
@@ -790,7 +877,7 @@ fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *va
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     if (inst != NULL && s == fmi2LastSuccessfulTime && value != NULL) {
         *value = inst->have_last ? inst->last_t + inst->last_h : inst->start_time;
         return fmi2OK;
@@ -806,7 +893,7 @@ fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Int
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value)
 {
-    if (c != NULL && s == fmi2Terminated && value != NULL) {
+    if (live(c) != NULL && s == fmi2Terminated && value != NULL) {
         *value = fmi2False; /* the FMU never asks to end the simulation */
         return fmi2OK;
     }
@@ -825,9 +912,11 @@ fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2Stri
  *   magic "EPSNFMU" + NUL (8) | version (uint32) | model-name length (uint32) | total size (uint64)
  *   | GUID (EPS_GUID_SIZE bytes, NUL padded) | core size (uint64) | phase, have_last (int32 each)
  *   | start_time, last_t, last_h (double each) | core bytes | per String variable: length (uint64), bytes
+ *   | checksum (uint64): FNV-1a 64 of every byte before it, so that a damaged state is refused
  */
 #define STATE_MAGIC "EPSNFMU"
-#define STATE_VERSION 1u
+#define STATE_VERSION 2u
+#define STATE_CHECKSUM 8
 #define EPS_GUID_SIZE 64
 #define STATE_HEADER (8 + 4 + 4 + 8 + EPS_GUID_SIZE + 8 + 4 + 4 + 3 * 8)
 
@@ -838,7 +927,7 @@ typedef struct SavedState {
 
 static size_t state_size(const Instance *inst)
 {
-    size_t n = STATE_HEADER + sizeof(EpsCore);
+    size_t n = STATE_HEADER + sizeof(EpsCore) + STATE_CHECKSUM;
     int i;
     for (i = 0; i < EPS_N_VARIABLES; i++)
         if (eps_variables[i].type == EPS_STRING)
@@ -852,8 +941,19 @@ static void put(unsigned char **p, const void *data, size_t n)
     *p += n;
 }
 
+/* FNV-1a, 64 bits, of n bytes. */
+static unsigned long long fnv1a(const unsigned char *bytes, size_t n)
+{
+    unsigned long long hash = 14695981039346656037ull;
+    size_t i;
+    for (i = 0; i < n; i++)
+        hash = (hash ^ bytes[i]) * 1099511628211ull;
+    return hash;
+}
+
 static void serialise(const Instance *inst, unsigned char *bytes, size_t size)
 {
+    unsigned long long checksum;
     EpsCore core;
     unsigned char *p = bytes;
     char guid[EPS_GUID_SIZE];
@@ -888,6 +988,8 @@ static void serialise(const Instance *inst, unsigned char *bytes, size_t size)
             put(&p, &n, 8);
             put(&p, text, (size_t)n);
         }
+    checksum = fnv1a(bytes, size - STATE_CHECKSUM);
+    put(&p, &checksum, STATE_CHECKSUM);
 }
 
 /* Check a serialised state; NULL if it is usable, else why not. */
@@ -895,9 +997,9 @@ static const char *state_problem(const unsigned char *bytes, size_t size)
 {
     char guid[EPS_GUID_SIZE];
     unsigned int version;
-    unsigned long long total, core_size, n;
+    unsigned long long total, core_size, n, checksum;
     int phase, i;
-    size_t at = STATE_HEADER + sizeof(EpsCore);
+    size_t at = STATE_HEADER + sizeof(EpsCore), end;
     if (bytes == NULL)
         return "it is NULL";
     if (size < STATE_HEADER)
@@ -918,19 +1020,25 @@ static const char *state_problem(const unsigned char *bytes, size_t size)
     memcpy(&phase, bytes + 32 + EPS_GUID_SIZE, 4);
     if (core_size != sizeof(EpsCore))
         return "it was saved on another platform (the state layout differs)";
+    if (size < STATE_HEADER + sizeof(EpsCore) + STATE_CHECKSUM)
+        return "it is too short to be an FMU state of this FMU";
+    end = size - STATE_CHECKSUM;
+    memcpy(&checksum, bytes + end, STATE_CHECKSUM);
+    if (checksum != fnv1a(bytes, end))
+        return "its checksum (FNV-1a 64 over every byte before it) does not match: the state was damaged";
     if (phase < PHASE_INSTANTIATED || phase > PHASE_TERMINATED)
         return "its life-cycle phase is not valid";
     for (i = 0; i < EPS_N_VARIABLES; i++)
         if (eps_variables[i].type == EPS_STRING) {
-            if (size - at < 8)
+            if (end - at < 8)
                 return "it is truncated";
             memcpy(&n, bytes + at, 8);
             at += 8;
-            if (n > size - at || memchr(bytes + at, '\0', (size_t)n) != NULL)
+            if (n > end - at || memchr(bytes + at, '\0', (size_t)n) != NULL)
                 return "a text value in it is damaged";
             at += (size_t)n;
         }
-    return at == size ? NULL : "it has bytes after its end";
+    return at == end ? NULL : "it has bytes after its end";
 }
 
 /* Why a restored core (of a state in `phase`) is not one this FMU can have reached, into buf, or
@@ -1034,7 +1142,7 @@ static SavedState *save(Instance *inst, SavedState *reuse)
 
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     SavedState *state;
     if (inst == NULL)
         return fmi2Error;
@@ -1049,7 +1157,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate)
 
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     const SavedState *state = (const SavedState *)FMUstate;
     const char *why;
     char found[EPS_MESSAGE_SIZE];
@@ -1084,7 +1192,7 @@ fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate)
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     if (inst == NULL)
         return fmi2Error;
     if (FMUstate == NULL || size == NULL)
@@ -1095,7 +1203,7 @@ fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, si
 
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     const SavedState *state = (const SavedState *)FMUstate;
     if (inst == NULL)
         return fmi2Error;
@@ -1111,7 +1219,7 @@ fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byt
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
                                    fmi2FMUstate *FMUstate)
 {
-    Instance *inst = (Instance *)c;
+    Instance *inst = live(c);
     SavedState *state;
     unsigned char *bytes;
     const char *why;
