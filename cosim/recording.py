@@ -13,7 +13,7 @@ import numpy as np
 
 from .components import ConfigurationError
 
-__all__ = ["FORMATS", "KEEP_VALUES", "PREVIEW_BUCKETS", "RecordingError", "Recorder", "Tracer", "read_result",
+__all__ = ["FORMATS", "KEEP_VALUES", "PREVIEW_BUCKETS", "RecordingError", "Recorder", "Tracer", "last_time", "read_result",
            "result_format", "check_format"]
 
 #: Result file formats, by file suffix.
@@ -55,6 +55,21 @@ def read_result(path):
     for name, column in zip(names, columns):
         data[name] = column
     return data
+
+
+def last_time(path):
+    """The last time in a result file, or None when it holds no row or cannot be read (cut short)."""
+    path = Path(path)
+    try:
+        if path.suffix == ".csv":  # its last line (the writer cuts a failed write after a whole row)
+            with open(path, "rb") as handle:
+                handle.seek(max(0, handle.seek(0, 2) - 65536))
+                lines = handle.read().splitlines()
+            return float(lines[-1].split(b",")[0])  # the header alone: no float, None
+        times = read_result(path)["time"]
+        return float(times[-1]) if len(times) else None
+    except Exception:  # a file cut short: scipy, pyarrow and float() each fail their own way
+        return None
 
 
 def _mat_name(name):

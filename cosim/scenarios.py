@@ -678,6 +678,8 @@ class OutputFiles(dict):
         if self.committed:
             return
         try:
+            for partial in self.out.glob("result.partial.*"):  # of an earlier run that could not finish
+                partial.unlink()
             produced = {path.name for path in self.values() if path.exists()}
             for key in ("result", "plot", "summary"):  # the summary last: it describes the others
                 path = self.get(key)
@@ -696,6 +698,33 @@ class OutputFiles(dict):
     def discard(self):
         """Leave the output folder as it was (remove this run's files)."""
         self._finalizer()
+
+    def set_aside(self, problem):
+        """A file could not be written (``problem``, e.g. a full disk): the earlier results stay as they
+        are, and this run's result file goes beside them as ``result.partial.<ext>`` if it reads back
+        (else nothing is kept); the one-line account of it, naming how far that file goes."""
+        from .recording import last_time
+
+        path = self["result"]
+        last = last_time(path) if path.exists() else None
+        partial = self.out / f"result.partial{path.suffix}"
+        try:
+            for old in self.out.glob("result.partial.*"):
+                old.unlink()
+            if last is not None:
+                os.replace(path, partial)  # a rename in one folder: it needs no room
+        except OSError:
+            last = None
+        finally:
+            self._finalizer()
+        self.clear()
+        if last is not None:
+            self.update({"result": partial, **({"csv": partial} if self.format == "csv" else {})})
+        kept = "the earlier results there are kept" if any(
+            (self.out / name).exists() for name in OUTPUT_NAMES.values()) else "no earlier results were there"
+        return (f"{problem}; the run's files were not put in {self.out} ({kept}); "
+                + (f"its partial result {partial} holds the rows up to t = {last!r} s" if last is not None
+                   else "nothing of its result was kept (what was written could not be read back)"))
 
 
 def _release_output(staging, lock):
@@ -829,17 +858,17 @@ def lock_folder(out):
 
 
 def report_and_write(result, title, late, report=None, write=True, **options):
-    """``report(result)`` (if given), then :func:`write_outputs` (with ``write``), inside the
-    caller's :class:`~cosim.master.signals_deferred` block, whose list ``late`` a Ctrl-C that
-    ended the writing joins: the figure cut, or one held while the files were moved (they are
-    in place either way)."""
-    if report is not None:
-        report(result)
+    """:func:`write_outputs` (with ``write``), then ``report(result)`` (if given), so that what it
+    lists was written; inside the caller's :class:`~cosim.master.signals_deferred` block, whose list
+    ``late`` a Ctrl-C that ended the writing joins: the figure cut, or one held while the files
+    were moved (they are in place either way)."""
     if write:
         try:
             write_outputs(result, title, **options)
         except KeyboardInterrupt:
             late.append("outputs")
+    if report is not None:
+        report(result)
 
 
 def write_outputs(result, title, plot=True, figures=None):
@@ -853,6 +882,13 @@ def write_outputs(result, title, plot=True, figures=None):
     """
     files, run = result.files, result.run
     if not files:
+        return
+    if hasattr(files, "set_aside") and run.status == "failed" and \
+            (run.reason or "").startswith(f"cannot write {files['result']}: "):
+        # The result file could not be written whole (a full disk): no figure, no summary.
+        why = run.reason[len(f"cannot write {files['result']}: "):].split("; ")[0]
+        run.reason = files.set_aside(f"cannot write {files.final('result')}: {why}")
+        run.csv_path = files.get("result")
         return
     interrupted = False
     instance = next((i for i in ("plant", "system")
@@ -876,7 +912,7 @@ def write_outputs(result, title, plot=True, figures=None):
                     plot_run(run.preview, files["plot"], title + state, instance)
         except OSError as error:
             result.output_error = f"cannot write {_final(files, 'plot')}: {error.strerror or error}"
-            files.pop("plot", None)
+            _drop(files, "plot")
         except KeyboardInterrupt:  # Ctrl-C while the figure is drawn: the results go into place without it
             interrupted = True
             _drop(files, "plot")
@@ -899,7 +935,11 @@ def write_outputs(result, title, plot=True, figures=None):
                 files["summary"].unlink()
             except OSError:
                 pass
-        if hasattr(files, "commit"):
+        if hasattr(files, "set_aside") and result.output_error is not None \
+                and result.output_error.startswith("cannot write "):  # a file not written: none go in place
+            result.output_error = files.set_aside(result.output_error)
+            run.csv_path = files.get("result") if run.csv_path is not None else None
+        elif hasattr(files, "commit"):
             files.commit()
             if run.csv_path is not None:
                 run.csv_path = files["result"]  # where the rows are now, for run.data

@@ -3,7 +3,6 @@ after SIGTERM or a second Ctrl-C, in TMPDIR; and the limits on its size and memo
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -330,8 +329,9 @@ def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path,
     assert "vibration index" in capsys.readouterr().out  # the summary was printed too
 
 
-def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file_and_skip_the_figure(tmp_path, monkeypatch, capsys):
-    # The summary was printed, then a Ctrl-C before the files were moved lost them all.
+def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file(tmp_path, monkeypatch, capsys):
+    # The summary was printed, then a Ctrl-C before the files were moved lost them all. The summary
+    # is printed once the files are in place now (so that it lists only files that were written).
     import cosim.commands.run as command
 
     printed = command.print_summary
@@ -345,9 +345,8 @@ def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file_and_skip_the_figure(
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 130
-    # the user asked to stop: no figure, the rest in place
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
-    assert json.loads((out / "summary.json").read_text())["plot"] is None
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json", "tau_s.png"]
+    assert json.loads((out / "summary.json").read_text())["plot"] == str(out / "tau_s.png")
     capsys.readouterr()
 
 
@@ -458,22 +457,16 @@ def test_a_full_disk_fails_the_run_and_keeps_the_complete_rows(tmp_path, capsys,
     printed, err = capsys.readouterr()
     assert status == 1 and "Traceback" not in printed + err
     (line,) = err.strip().splitlines()
-    # The rows fill the room within the first 2000-step chunk (t = 0.2 s); the run stops when
-    # that write fails, or, when a thread writes the file, at a later chunk handed over (or at
-    # the end, when the thread is slow).
-    stopped = re.search(r"(stopped at|the run reached) t = ([0-9.]+) s", line)
-    assert "No space left on device" in line and stopped
-    if row_formatter() is None:
-        assert stopped.group(0) == "stopped at t = 0.2 s"
-    else:
-        assert 0.2 <= float(stopped.group(2)) <= 1.0
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "failed"
-    assert "No space left on device" in summary["reason"] and stopped.group(0) in summary["reason"]
-    text = (out / "result.csv").read_text()
+    # The rows fill the room within the first 2000-step chunk (t = 0.2 s); what the file holds is said
+    # as it is, whichever chunk the run stopped at (a thread that writes the file is behind the run).
+    assert "No space left on device" in line
+    assert not (out / "summary.json").exists() and not (out / "result.csv").exists()  # nothing went in place
+    text = (out / "result.partial.csv").read_text()
     header = text.index("\n") + 1
     assert text.endswith("\n") and len(text) <= header + 300_000
-    data = read_csv(str(out / "result.csv"))
+    last = float(text.splitlines()[-1].split(",")[0])
+    assert f"holds the rows up to t = {last!r} s" in line
+    data = read_csv(str(out / "result.partial.csv"))
     rows = len(text.splitlines()) - 1
     assert len(data) == rows > 100
     # the rows kept are exactly the first ones of the run
@@ -502,9 +495,9 @@ def test_a_real_full_disk_fails_the_run_cleanly(tmp_path, capsys):
         assert status == 1 and "Traceback" not in printed + err
         assert "No space left on device" in err
         assert "FAILED" in printed and "No space left on device" in printed
-        text = (out / "result.csv").read_text()
+        text = (out / "result.partial.csv").read_text()
         assert text.endswith("\n")
-        assert len(read_csv(str(out / "result.csv"))) == len(text.splitlines()) - 1 > 100
+        assert len(read_csv(str(out / "result.partial.csv"))) == len(text.splitlines()) - 1 > 100
         assert not list(out.glob(".partial-*"))
     finally:
         subprocess.run(["umount", str(small)], check=False)

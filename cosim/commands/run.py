@@ -235,8 +235,10 @@ def _checked_run(args, figures):
     if result.run.status == "interrupted":
         status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
     if result.run.status == "failed":
-        print(f"eps-cosim: error: {result.run.reason} (results so far in "
-              f"{summary.get('result_file') or summary['result_csv']})", file=sys.stderr)
+        where = summary.get("result_file") or summary["result_csv"]
+        print(f"eps-cosim: error: {result.run.reason}"
+              + (f" (results so far in {where})" if where and where not in result.run.reason else ""),
+              file=sys.stderr)
         status = 1
     error = getattr(result, "output_error", None) or getattr(getattr(result, "result", None), "output_error", None)
     if error:
@@ -313,6 +315,6 @@ def _text(summary):
                      f"t >= {summary['stop_time'] / 3:.3g} s)")
     lines.append(f"  max |tau_s| {summary['max_abs_tau_s']:.3f} N.m; {summary['steps']} steps of "
                  f"{summary['step']:g} s ({summary['algorithm']}) in {summary['wall_time_s']:.2f} s")
-    lines.append(f"  results: {summary.get('result_file') or summary['result_csv']}"
+    lines.append(f"  results: {summary.get('result_file') or summary['result_csv'] or 'none kept'}"
                  + (f", {summary['plot']}" if summary["plot"] else ""))
     return "\n".join(lines)
