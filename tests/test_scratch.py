@@ -61,3 +61,56 @@ def test_a_run_reclaims_the_folder_a_killed_run_left_in_tmpdir(tmp_path):
                     "--out", str(tmp_path / "b")], env=env, check=True, timeout=120)
     assert not left.exists()
     assert list(tmp_path.glob("eps-cosim-run-*")) == []
+
+
+_EXTRACT = r"""
+import sys, time
+from cosim.fmi.component import extract_fmu
+print(extract_fmu(sys.argv[1]), flush=True)
+time.sleep(60)
+"""
+
+
+def test_an_fmu_extraction_folder_of_a_killed_process_is_reclaimed(tmp_path, fmu_paths):
+    # cosim/fmi/component.py's extract_fmu: its eps_<model>_* folders go through cosim.scratch.
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    killed = subprocess.Popen([sys.executable, "-c", _EXTRACT, str(fmu_paths["plant"])], stdout=subprocess.PIPE,
+                              text=True, env=env)
+    left = killed.stdout.readline().strip()
+    killed.kill()
+    killed.wait()
+    assert os.path.basename(left).startswith("eps_EpsPlant_") and os.path.isdir(left)
+    os.utime(left, (time.time() - 120, time.time() - 120))
+    again = subprocess.run([sys.executable, "-c", _EXTRACT.replace("time.sleep(60)", ""), str(fmu_paths["plant"])],
+                           capture_output=True, text=True, env=env, timeout=120, check=True)
+    assert not os.path.exists(left)
+    assert not os.path.exists(again.stdout.strip())  # removed at its exit, as before
+
+
+_DASK = r"""
+import sys, time
+from cosim import scratch
+from cosim.sweep.execution import _start_client
+client, close = _start_client(None, 1)
+(folder,) = [f for f in scratch._held if "eps-cosim-dask-" in f]
+print(folder, flush=True)
+time.sleep(120)
+"""
+
+
+def test_a_dask_scratch_folder_of_a_killed_sweep_is_reclaimed(tmp_path):
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    killed = subprocess.Popen([sys.executable, "-c", _DASK], stdout=subprocess.PIPE, text=True, env=env,
+                              start_new_session=True)
+    try:
+        left = killed.stdout.readline().strip()
+        assert os.path.basename(left).startswith("eps-cosim-dask-") and os.path.isdir(left)
+    finally:
+        os.killpg(killed.pid, signal.SIGKILL)  # the sweep and its workers, as a killed terminal would
+        killed.wait()
+    os.utime(left, (time.time() - 120, time.time() - 120))
+    deadline = time.monotonic() + 30
+    while os.path.exists(left) and time.monotonic() < deadline:  # the workers' ends release the lock
+        scratch.release(scratch.make_folder("eps-cosim-dask-", str(tmp_path)))
+        time.sleep(0.5)
+    assert not os.path.exists(left)

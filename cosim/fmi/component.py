@@ -9,8 +9,6 @@ import atexit
 import ctypes
 import operator
 import os
-import shutil
-import tempfile
 import weakref
 from array import array
 from pathlib import Path
@@ -32,15 +30,18 @@ def extract_fmu(path):
     """Unzip an FMU once per process (keyed by path and modification time).
 
     The folders are removed when the process exits (the FMUs' libraries and
-    modules stay loaded until then, so not earlier).
+    modules stay loaded until then, so not earlier); those of a killed process are
+    reclaimed by a later one (:mod:`cosim.scratch`).
     """
     import fmpy
+
+    from ..scratch import make_folder
 
     path = Path(path).resolve()
     key = (str(path), path.stat().st_mtime_ns)
     folder = _extracted.get(key)
     if folder is None or not Path(folder).is_dir():
-        folder = fmpy.extract(str(path), unzipdir=tempfile.mkdtemp(prefix=f"eps_{path.stem}_"))
+        folder = fmpy.extract(str(path), unzipdir=make_folder(f"eps_{path.stem}_"))
         _extracted[key] = folder
         _extracted_by[folder] = os.getpid()
     return folder
@@ -48,9 +49,11 @@ def extract_fmu(path):
 
 @atexit.register
 def _remove_extracted():
+    from ..scratch import release
+
     for folder, pid in _extracted_by.items():
         if pid == os.getpid():
-            shutil.rmtree(folder, ignore_errors=True)
+            release(folder)
 
 
 def missing_slave_script(path):

@@ -222,26 +222,26 @@ def _connect(scheduler, timeout, reason=None):
 def _start_client(scheduler, workers, timeout=None, total=None):
     """A client and, for a local cluster it owns, the function that closes that cluster (else None);
     ``timeout``: seconds left of ``total``."""
-    import shutil
-    import tempfile
-
     import dask
     from dask.distributed import Client, LocalCluster
+
+    from ..scratch import make_folder, release
 
     if scheduler is not None:
         if timeout is not None and timeout < CONNECT_TIMEOUT:
             return _connect(scheduler, timeout, f"no answer before the --timeout of {total:g} s"), None
         return _connect(scheduler, CONNECT_TIMEOUT), None
     # The cluster's scratch space (Dask leaves its lock files there) in a folder of its own,
-    # removed with the cluster, not dask-scratch-space in the temporary folder.
-    scratch = tempfile.mkdtemp(prefix="eps-cosim-dask-")
+    # removed with the cluster (or, the process killed, by a later one: cosim.scratch), not
+    # dask-scratch-space in the temporary folder.
+    scratch = make_folder("eps-cosim-dask-")
 
     def close(cluster=None):
         try:
             if cluster is not None:
                 cluster.close()
         finally:
-            shutil.rmtree(scratch, ignore_errors=True)
+            release(scratch)
 
     # The worker processes inherit an ignored SIGINT, so that Ctrl-C in a terminal (sent to the
     # whole process group) interrupts only this client, which then shuts the cluster down.
