@@ -13,8 +13,8 @@ import numpy as np
 
 from .components import ConfigurationError
 
-__all__ = ["FORMATS", "KEEP_VALUES", "PREVIEW_BUCKETS", "RecordingError", "Recorder", "Tracer", "last_time", "read_result",
-           "result_format", "check_format"]
+__all__ = ["FORMATS", "KEEP_VALUES", "PREVIEW_BUCKETS", "RecordingError", "Recorder", "Tracer", "last_time",
+           "read_result", "units_of", "units_path", "result_format", "check_format"]
 
 #: Result file formats, by file suffix.
 FORMATS = {"csv": ".csv", "mat": ".mat", "parquet": ".parquet"}
@@ -55,6 +55,36 @@ def read_result(path):
     for name, column in zip(names, columns):
         data[name] = column
     return data
+
+
+def units_of(names):
+    """The unit of each signal ``instance.variable`` (``time``: s) from the component declarations
+    (:data:`cosim.core.SPECS`, by instance name); "" for a signal none declares."""
+    from .core import SPECS
+
+    declared = {f"{instance}.{var.name}": var.unit for instance, spec in SPECS.items() for var in spec.variables}
+    return ["s" if name == "time" else declared.get(name, "") for name in names]
+
+
+def separate_names(names):
+    """For each signal of a combined component (``system.tau_s``: EpsSystem, ``vehicle.tau_l``), the
+    signal it stands for in the separate plant/controller/tire layout (``plant.tau_s``), else ""."""
+    from .core import SPECS
+
+    outputs = {instance: {var.name for var in SPECS[instance].variables if var.causality == "output"}
+               for instance in ("plant", "controller", "tire")}
+    found = []
+    for name in names:
+        instance, _, variable = name.partition(".")
+        found.append(next((f"{other}.{variable}" for other in outputs if variable in outputs[other]), "")
+                     if instance in ("system", "vehicle") else "")
+    return found
+
+
+def units_path(path):
+    """The companion of a CSV result file that gives each column's unit: ``result.units.csv``."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.units.csv")
 
 
 def last_time(path):
@@ -231,7 +261,8 @@ class _ParquetWriter:
         import pyarrow.parquet
 
         self.path, self.names, self.pyarrow = Path(path), list(names), pyarrow
-        schema = pyarrow.schema([(name, pyarrow.float64()) for name in self.names])
+        schema = pyarrow.schema([pyarrow.field(name, pyarrow.float64(), metadata={"unit": unit})
+                                 for name, unit in zip(self.names, units_of(self.names))])
         try:
             self.writer = pyarrow.parquet.ParquetWriter(str(self.path), schema)
         except OSError as error:
@@ -251,7 +282,8 @@ class _ParquetWriter:
             return
         block = np.concatenate(self.pending)
         self.pending, self.rows = [], 0
-        table = self.pyarrow.table({name: block[:, j] for j, name in enumerate(self.names)})
+        table = self.pyarrow.table({name: block[:, j] for j, name in enumerate(self.names)},
+                                   schema=self.writer.schema)
         try:
             self.writer.write_table(table)
         except OSError as error:
@@ -267,8 +299,9 @@ class _ParquetWriter:
 class _MatWriter:
     """Writes the kept rows as a MAT file (scipy.io.savemat, version 5) when the run ends.
 
-    One column vector per signal (``time``, ``plant_tau_s``, ...) and
-    ``signal_names``, a cell array of the signals' own names.
+    One column vector per signal (``time``, ``plant_tau_s``, ...),
+    ``signal_names``, a cell array of the signals' own names, and ``units``, a
+    struct of each column's unit (``units.plant_tau_s = 'N.m'``).
     """
 
     needs_rows = True
@@ -285,6 +318,7 @@ class _MatWriter:
 
         variables = {_mat_name(name): np.ascontiguousarray(data[name]) for name in self.names}
         variables["signal_names"] = np.array(self.names[1:], dtype=object)
+        variables["units"] = {_mat_name(name): unit for name, unit in zip(self.names, units_of(self.names))}
         try:
             savemat(str(self.path), variables, oned_as="column")
         except OSError as error:
@@ -375,6 +409,11 @@ class Recorder:
         """Create the file (raises RecordingError when it cannot be written)."""
         if self.path is not None:
             try:
+                if self.format == "csv":  # the units beside: a units row would break fmpy's read_csv
+                    units_path(self.path).write_text("".join(
+                        f'"{name}","{unit}","{same}"\n' for name, unit, same in zip(
+                            ["name", *self.names], ["unit", *units_of(self.names)],
+                            ["separate_name", *separate_names(self.names)])))
                 self.writer = _WRITERS[self.format](self.path, self.names)
             except RecordingError:
                 raise

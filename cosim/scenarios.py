@@ -640,7 +640,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
 
 #: The files of a run in its output folder, by key.
 OUTPUT_NAMES = {"csv": "result.csv", "mat": "result.mat", "parquet": "result.parquet",
-                "plot": "tau_s.png", "summary": "summary.json"}
+                "units": "result.units.csv", "plot": "tau_s.png", "summary": "summary.json"}
 
 
 class OutputFiles(dict):
@@ -658,7 +658,8 @@ class OutputFiles(dict):
     def __init__(self, out, staging, lock, output_format):
         self.out, self.staging, self.format = Path(out), Path(staging), output_format
         result = self.staging / OUTPUT_NAMES[output_format]
-        super().__init__({"result": result, **({"csv": result} if output_format == "csv" else {}),
+        super().__init__({"result": result, **({"csv": result, "units": self.staging / OUTPUT_NAMES["units"]}
+                                               if output_format == "csv" else {}),
                           "plot": self.staging / OUTPUT_NAMES["plot"],
                           "summary": self.staging / OUTPUT_NAMES["summary"]})
         import weakref
@@ -681,7 +682,7 @@ class OutputFiles(dict):
             for partial in self.out.glob("result.partial.*"):  # of an earlier run that could not finish
                 partial.unlink()
             produced = {path.name for path in self.values() if path.exists()}
-            for key in ("result", "plot", "summary"):  # the summary last: it describes the others
+            for key in ("result", "units", "plot", "summary"):  # the summary last: it describes the others
                 path = self.get(key)
                 if path is not None and path.exists():
                     os.replace(path, self.out / path.name)
@@ -713,6 +714,8 @@ class OutputFiles(dict):
                 old.unlink()
             if last is not None:
                 os.replace(path, partial)  # a rename in one folder: it needs no room
+                if self.get("units") is not None and self["units"].exists():
+                    os.replace(self["units"], self.out / "result.partial.units.csv")
         except OSError:
             last = None
         finally:

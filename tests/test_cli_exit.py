@@ -106,7 +106,7 @@ def test_the_results_are_written_whatever_became_of_standard_output_or_error(tmp
         if message:
             assert message in done.stderr
     names = sorted(path.name for path in out.iterdir())
-    expected = (["result.csv", "summary.json", "tau_s.png"] if command[0] == "run"
+    expected = (["result.csv", "result.units.csv", "summary.json", "tau_s.png"] if command[0] == "run"
                 else ["hist_gm.png", "hist_hinf.png", "hist_pm.png", "samples.csv", "summary.json", "sweep.json"])
     assert names == expected
 

@@ -341,7 +341,7 @@ def test_a_ctrl_c_while_the_figure_is_drawn_keeps_the_other_results_in_place(tmp
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.05", "--quiet", "--out", str(out)]) == 130
     assert "interrupted" in capsys.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]  # no half PNG, no .partial-*
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]  # no half PNG, no .partial-*
     assert json.loads((out / "summary.json").read_text())["plot"] is None
 
 

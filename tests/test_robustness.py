@@ -791,7 +791,7 @@ def test_rerun_into_the_same_folder_leaves_nothing_of_the_earlier_run(tmp_path, 
     assert not (tmp_path / "tau_s.png").exists()
     summary, data = _check_files(tmp_path, "failed", 1)
     assert summary["plot"] is None and summary["steps"] == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
 
 
 @pytest.mark.parametrize("extra, note", [

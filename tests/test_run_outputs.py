@@ -95,7 +95,7 @@ def test_no_plot_makes_no_figure_and_says_so(tmp_path, capsys):
     assert main(cores_run(tmp_path, "--no-plot", "--json")) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["plot"] is None and not (tmp_path / "tau_s.png").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
 
 
 def test_the_plot_is_drawn_from_a_preview_of_a_few_thousand_points(tmp_path):
@@ -303,7 +303,7 @@ def test_two_ctrl_cs_as_the_files_are_moved_into_place_lose_none_of_them(tmp_pat
     monkeypatch.setattr(OutputFiles, "commit", interrupted)
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
     capsys.readouterr()
@@ -323,7 +323,7 @@ def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path,
     monkeypatch.setattr(cosim.master, "restore_signals", restored_then_interrupted)
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
     assert "vibration index" in capsys.readouterr().out  # the summary was printed too
@@ -345,7 +345,7 @@ def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file(tmp_path, monkeypatc
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 130
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json", "tau_s.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json", "tau_s.png"]
     assert json.loads((out / "summary.json").read_text())["plot"] == str(out / "tau_s.png")
     capsys.readouterr()
 
@@ -384,7 +384,7 @@ def test_a_ctrl_c_after_the_last_steps_is_not_lost(tmp_path, monkeypatch, capsys
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
     assert json.loads((out / "summary.json").read_text())["status"] == "completed"
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
     capsys.readouterr()
 
 
@@ -400,7 +400,7 @@ def test_a_figure_that_fails_to_draw_loses_no_other_result(tmp_path, monkeypatch
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 1
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
     assert json.loads((out / "summary.json").read_text())["plot"] is None
     assert capsys.readouterr().err == ("eps-cosim: error: no tau_s.png: drawing it failed: RuntimeError: "
                                        "a broken font cache\n")
