@@ -147,3 +147,37 @@ def test_calls_on_a_freed_instance_are_errors_not_crashes(fmu_paths, native_fmu_
     statuses, messages = done.stdout.split("]")
     assert all(int(s) == ERROR for s in statuses.strip("[ ").split(",") if s.strip()), statuses
     assert int(messages) == 0  # quietly: a freed instance has no logger
+
+
+_MANY = r'''
+import ctypes, random, sys
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+from cosim.fmi import fmi2_callbacks
+path = sys.argv[1]
+md = read_model_description(path)
+callbacks = fmi2_callbacks([])
+host = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier)
+host.instantiate(callbacks=callbacks)
+dll, guid = host.dll, md.guid.encode()
+made = [dll.fmi2Instantiate(b"x", 1, guid, b"file:///tmp", ctypes.byref(callbacks), 0, 0) for _ in range(200)]
+random.seed(1)
+freed = random.sample(made, 150)
+for c in freed:
+    dll.fmi2FreeInstance(c)
+for c in made:  # a freed one refused (unless its memory went to a new instance: none made since)
+    assert dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == (3 if c in freed else 0)
+again = [dll.fmi2Instantiate(b"y", 1, guid, b"file:///tmp", ctypes.byref(callbacks), 0, 0) for _ in range(100)]
+for c in again + [c for c in made if c not in freed]:
+    assert dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == 0
+    dll.fmi2FreeInstance(c)
+    dll.fmi2FreeInstance(c)
+print("ok")
+'''
+
+
+def test_the_native_registry_holds_many_instances_freed_in_any_order(native_fmu_paths):
+    # More live instances than a block of the registry's slots, freed in a shuffled order.
+    done = subprocess.run([sys.executable, "-c", _MANY, str(native_fmu_paths["plant"])], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]

@@ -69,12 +69,19 @@ typedef struct Instance {
 
 /* ---- live instances ------------------------------------------------------------ */
 
-/* Every instance fmi2Instantiate returned and fmi2FreeInstance has not freed: a call on any other
- * pointer (a freed instance, freed twice) is fmi2Error, quietly (it has no logger). */
-static Instance **live_instances;
-static size_t n_live, live_capacity;
-/* A spin lock from the compiler's atomic built-ins (C99 has none); a compiler with neither must not
- * instantiate or free instances in several threads at once. */
+/* Every instance fmi2Instantiate returned and fmi2FreeInstance has not freed, in blocks of slots
+ * that are never moved or freed: a call on any other pointer (a freed instance, freed twice) is
+ * fmi2Error, quietly (it has no logger).  Looking up takes no lock (a live instance's slot does
+ * not change while it lives); adding and removing take a spin lock made of the compiler's atomic
+ * built-ins (C99 has none: a compiler with neither must not instantiate or free in several
+ * threads at once). */
+#define LIVE_BLOCK 64
+typedef struct LiveBlock {
+    Instance *volatile slot[LIVE_BLOCK];
+    struct LiveBlock *volatile next;
+} LiveBlock;
+static LiveBlock live_first;
+static volatile size_t live_top; /* slots ever used: a lookup looks at these */
 #if defined(__GNUC__) || defined(__clang__)
 static volatile int live_lock;
 #define LIVE_LOCK() while (__sync_lock_test_and_set(&live_lock, 1)) {}
@@ -92,46 +99,47 @@ static volatile long live_lock;
 
 static Instance *live(fmi2Component c)
 {
-    size_t i;
-    Instance *found = NULL;
+    const LiveBlock *block = &live_first;
+    size_t i, top = live_top;
     if (c == NULL)
         return NULL;
-    LIVE_LOCK();
-    for (i = n_live; i-- > 0;)
-        if (live_instances[i] == (Instance *)c) {
-            found = live_instances[i];
-            break;
-        }
-    LIVE_UNLOCK();
-    return found;
+    for (i = 0; i < top; i++) {
+        if (i > 0 && i % LIVE_BLOCK == 0 && (block = block->next) == NULL)
+            return NULL;
+        if (block->slot[i % LIVE_BLOCK] == (Instance *)c)
+            return (Instance *)c;
+    }
+    return NULL;
 }
 
-/* Add (1) or remove (0) inst; 0 if done (1 on adding: out of memory; on removing: not live). */
+/* Add (add = 1: the slot of `from`, NULL, takes inst) or remove (the slot of inst becomes NULL):
+ * 0 if done, 1 if not (adding: out of memory; removing: inst is not live). */
 static int register_instance(Instance *inst, int add)
 {
+    LiveBlock *block = &live_first;
+    Instance *from = add ? NULL : inst;
     size_t i;
     int failed = 1;
     LIVE_LOCK();
-    if (add) {
-        if (n_live == live_capacity) {
-            size_t capacity = live_capacity ? 2 * live_capacity : 16;
-            Instance **grown = (Instance **)realloc(live_instances, capacity * sizeof *grown);
-            if (grown != NULL) {
-                live_instances = grown;
-                live_capacity = capacity;
-            }
+    for (i = 0; i < live_top; i++) {
+        if (i > 0 && i % LIVE_BLOCK == 0)
+            block = block->next;
+        if (block->slot[i % LIVE_BLOCK] == from)
+            break;
+    }
+    if (i < live_top) {
+        block->slot[i % LIVE_BLOCK] = add ? inst : NULL;
+        failed = 0;
+    } else if (add) {
+        if (i > 0 && i % LIVE_BLOCK == 0) {
+            block->next = (LiveBlock *)calloc(1, sizeof(LiveBlock));
+            block = block->next;
         }
-        if (n_live < live_capacity) {
-            live_instances[n_live++] = inst;
+        if (block != NULL) {
+            block->slot[i % LIVE_BLOCK] = inst;
+            live_top = i + 1;
             failed = 0;
         }
-    } else {
-        for (i = 0; i < n_live; i++)
-            if (live_instances[i] == inst) {
-                live_instances[i] = live_instances[--n_live];
-                failed = 0;
-                break;
-            }
     }
     LIVE_UNLOCK();
     return failed;
