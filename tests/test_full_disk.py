@@ -60,7 +60,8 @@ def _check_failed_run(done, out, earlier):
     now = _files(out)
     for name, data in earlier.items():  # the earlier result and its summary, byte for byte
         assert now[name] == data, name
-    partial = [name for name in now if name.startswith("result.partial.")]
+    partial = [name for name in now if name.startswith("result.partial.") and not name.endswith(".units.csv")]
+    assert ("result.partial.units.csv" in now) == (partial == ["result.partial.csv"])  # its units beside it
     if partial:
         (name,) = partial
         rows = read_result(out / name)
