@@ -3,7 +3,6 @@ after SIGTERM or a second Ctrl-C, in TMPDIR; and the limits on its size and memo
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -96,7 +95,7 @@ def test_no_plot_makes_no_figure_and_says_so(tmp_path, capsys):
     assert main(cores_run(tmp_path, "--no-plot", "--json")) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["plot"] is None and not (tmp_path / "tau_s.png").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
 
 
 def test_the_plot_is_drawn_from_a_preview_of_a_few_thousand_points(tmp_path):
@@ -304,7 +303,7 @@ def test_two_ctrl_cs_as_the_files_are_moved_into_place_lose_none_of_them(tmp_pat
     monkeypatch.setattr(OutputFiles, "commit", interrupted)
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
     capsys.readouterr()
@@ -324,14 +323,15 @@ def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path,
     monkeypatch.setattr(cosim.master, "restore_signals", restored_then_interrupted)
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
     assert "vibration index" in capsys.readouterr().out  # the summary was printed too
 
 
-def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file_and_skip_the_figure(tmp_path, monkeypatch, capsys):
-    # The summary was printed, then a Ctrl-C before the files were moved lost them all.
+def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file(tmp_path, monkeypatch, capsys):
+    # The summary was printed, then a Ctrl-C before the files were moved lost them all. The summary
+    # is printed once the files are in place now (so that it lists only files that were written).
     import cosim.commands.run as command
 
     printed = command.print_summary
@@ -345,9 +345,8 @@ def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file_and_skip_the_figure(
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 130
-    # the user asked to stop: no figure, the rest in place
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
-    assert json.loads((out / "summary.json").read_text())["plot"] is None
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json", "tau_s.png"]
+    assert json.loads((out / "summary.json").read_text())["plot"] == str(out / "tau_s.png")
     capsys.readouterr()
 
 
@@ -385,7 +384,7 @@ def test_a_ctrl_c_after_the_last_steps_is_not_lost(tmp_path, monkeypatch, capsys
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
     assert json.loads((out / "summary.json").read_text())["status"] == "completed"
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
     capsys.readouterr()
 
 
@@ -401,7 +400,7 @@ def test_a_figure_that_fails_to_draw_loses_no_other_result(tmp_path, monkeypatch
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 1
-    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
     assert json.loads((out / "summary.json").read_text())["plot"] is None
     assert capsys.readouterr().err == ("eps-cosim: error: no tau_s.png: drawing it failed: RuntimeError: "
                                        "a broken font cache\n")
@@ -458,22 +457,16 @@ def test_a_full_disk_fails_the_run_and_keeps_the_complete_rows(tmp_path, capsys,
     printed, err = capsys.readouterr()
     assert status == 1 and "Traceback" not in printed + err
     (line,) = err.strip().splitlines()
-    # The rows fill the room within the first 2000-step chunk (t = 0.2 s); the run stops when
-    # that write fails, or, when a thread writes the file, at a later chunk handed over (or at
-    # the end, when the thread is slow).
-    stopped = re.search(r"(stopped at|the run reached) t = ([0-9.]+) s", line)
-    assert "No space left on device" in line and stopped
-    if row_formatter() is None:
-        assert stopped.group(0) == "stopped at t = 0.2 s"
-    else:
-        assert 0.2 <= float(stopped.group(2)) <= 1.0
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "failed"
-    assert "No space left on device" in summary["reason"] and stopped.group(0) in summary["reason"]
-    text = (out / "result.csv").read_text()
+    # The rows fill the room within the first 2000-step chunk (t = 0.2 s); what the file holds is said
+    # as it is, whichever chunk the run stopped at (a thread that writes the file is behind the run).
+    assert "No space left on device" in line
+    assert not (out / "summary.json").exists() and not (out / "result.csv").exists()  # nothing went in place
+    text = (out / "result.partial.csv").read_text()
     header = text.index("\n") + 1
     assert text.endswith("\n") and len(text) <= header + 300_000
-    data = read_csv(str(out / "result.csv"))
+    last = float(text.splitlines()[-1].split(",")[0])
+    assert f"holds the rows up to t = {last!r} s" in line
+    data = read_csv(str(out / "result.partial.csv"))
     rows = len(text.splitlines()) - 1
     assert len(data) == rows > 100
     # the rows kept are exactly the first ones of the run
@@ -502,9 +495,9 @@ def test_a_real_full_disk_fails_the_run_cleanly(tmp_path, capsys):
         assert status == 1 and "Traceback" not in printed + err
         assert "No space left on device" in err
         assert "FAILED" in printed and "No space left on device" in printed
-        text = (out / "result.csv").read_text()
+        text = (out / "result.partial.csv").read_text()
         assert text.endswith("\n")
-        assert len(read_csv(str(out / "result.csv"))) == len(text.splitlines()) - 1 > 100
+        assert len(read_csv(str(out / "result.partial.csv"))) == len(text.splitlines()) - 1 > 100
         assert not list(out.glob(".partial-*"))
     finally:
         subprocess.run(["umount", str(small)], check=False)
