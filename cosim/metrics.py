@@ -1,15 +1,17 @@
 """Figures of merit of a steering run: the vibration index and its band-pass.
 
-The band-pass is ``scipy.signal.butter(4, (15, 100), "bandpass", output="sos")``
-run forwards and backwards (``scipy.signal.sosfiltfilt``).  ``scipy.signal`` is
-imported where an index is computed, not when this module is (it costs about
-0.6 s).  :class:`VibrationIndexStream` computes the same index, bit for bit,
-from a trace given in pieces as a run goes.  The filter's design goes through
-LAPACK, so its last bits depend on the CPU: compare indices across machines
-with a tolerance, never bit for bit.
+The band-pass is the spec's 4th-order Butterworth 15-100 Hz, run forwards and backwards as
+``scipy.signal.sosfiltfilt`` runs it (odd padding, ``sosfilt_zi``'s steady state).  Its design is
+the plain-Python one of EpsSystem's core (:func:`cosim.core.system.butterworth_band_pass`), its
+recursion the C helper's ``sosfilt`` (:mod:`cosim.fmi.fmi_stage`) or, without a compiler,
+``scipy.signal.sosfilt``: a run imports no ``scipy.signal``.  :class:`VibrationIndexStream`
+computes the same index, bit for bit, from a trace given in pieces as a run goes.  It equals
+scipy's ``sosfiltfilt(butter(...))`` to rounding (the sections are paired and scaled otherwise).
 """
 
 import numpy as np
+
+from .core.system import butterworth_band_pass
 
 __all__ = ["VIBRATION_BAND_HZ", "VibrationIndexUnavailable", "vibration_index", "band_pass",
            "butter_band_pass", "VibrationIndexStream"]
@@ -20,6 +22,10 @@ VIBRATION_BAND_HZ = (15.0, 100.0)
 #: core, which imports no numpy, has its own (``cosim.core.system._BAND_ORDER``), the same.
 BAND_ORDER = 4
 
+#: Set by :mod:`cosim.fmi.fmi_stage` when it is imported: a function giving the compiled
+#: ``sosfilt(sos, x, zi, y)``, or None where there is none.
+compiled_recursion = None
+_recursion = []  # the recursion this process uses, chosen at its first use (then never another)
 _designs = {}
 
 
@@ -28,14 +34,13 @@ class VibrationIndexUnavailable(ValueError):
 
 
 def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
-    """``(sos, zi)``: scipy.signal's Butterworth band-pass in second-order sections and ``sosfilt_zi``.
-
-    Designed by scipy.signal once per sample time and process.
+    """``(sos, zi)``: the Butterworth band-pass in second-order sections (rows ``b0 b1 b2 1 a1 a2``)
+    and ``sosfilt_zi``'s steady state of a unit step (closed form per section); once per sample time.
 
     Raises
     ------
     VibrationIndexUnavailable
-        When the band reaches the Nyquist frequency of ``sample_time``.
+        When the band reaches the Nyquist frequency of ``sample_time``, or the design breaks down.
     """
     if not sample_time > 0.0:
         raise VibrationIndexUnavailable(f"the sample time {sample_time!r} s is not > 0")
@@ -44,22 +49,27 @@ def butter_band_pass(sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
         raise VibrationIndexUnavailable(
             f"the sample time {sample_time:g} s is too coarse for the {band[0]:g}-{band[1]:g} Hz band "
             f"(it needs a step below {0.5 / band[1]:g} s)")
-    key = (order, tuple(band), 1.0 / sample_time)
+    key = (order, tuple(band), sample_time)
     found = _designs.get(key)
     if found is None:
-        from scipy.signal import butter, sosfilt_zi
-
+        too_fine = (f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz "
+                    "band-pass")
         try:
-            sos = butter(order, band, btype="bandpass", fs=key[2], output="sos")
-            zi = sosfilt_zi(sos)
-        except (ValueError, np.linalg.LinAlgError, ZeroDivisionError, OverflowError) as error:
-            raise VibrationIndexUnavailable(  # a sample time so fine that the design breaks down
-                f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass "
-                f"({error})") from None
+            sections = butterworth_band_pass(order, band, sample_time)
+        except (ValueError, ZeroDivisionError, OverflowError) as error:
+            raise VibrationIndexUnavailable(f"{too_fine} ({error})") from None
+        sos = np.array([(b0, b1, b2, 1.0, a1, a2) for b0, b1, b2, a1, a2 in sections])
+        zi = np.empty((order, 2))
+        scale = 1.0
+        with np.errstate(all="ignore"):
+            for row, (b0, b1, b2, _, a1, a2) in zip(zi, sos):
+                # scipy.signal.lfilter_zi of one section, solved by hand, times the gain before it
+                first = (b1 + b2 - b0 * (a1 + a2)) / (1.0 + a1 + a2)
+                row[:] = scale * first, scale * (b2 - a2 * b0 - a2 * first)
+                scale *= (b0 + b1 + b2) / (1.0 + a1 + a2)
         if not (np.all(np.isfinite(sos)) and np.all(np.isfinite(zi))):
-            raise VibrationIndexUnavailable(
-                f"the sample time {sample_time:g} s is too fine for a {band[0]:g}-{band[1]:g} Hz band-pass")
-        found = _designs[key] = (np.ascontiguousarray(sos, dtype=float), np.ascontiguousarray(zi, dtype=float))
+            raise VibrationIndexUnavailable(too_fine)
+        found = _designs[key] = (sos, zi)
     return found
 
 
@@ -78,20 +88,38 @@ def _padding(sos):
 def _sosfilt(sos, x, zi):
     """``scipy.signal.sosfilt(sos, x, zi=zi)`` for a 1-D float array; ``zi`` (sections x 2) is updated in place.
 
-    Returns the filtered copy of ``x``.
+    Returns the filtered copy of ``x``.  By the C helper's recursion where it is available (the
+    same for the whole process, so that a streamed index and a whole trace's agree bit for bit).
     """
-    from scipy.signal import sosfilt
+    if not _recursion:
+        _recursion.append(compiled_recursion() if compiled_recursion is not None else None)
+    x = np.ascontiguousarray(x, dtype=float)
+    recursion = _recursion[0]
+    if recursion is None:
+        from scipy.signal import sosfilt  # no C compiler here
 
-    y, final = sosfilt(sos, np.asarray(x, dtype=float), zi=zi)
-    zi[...] = final
+        y, final = sosfilt(sos, x, zi=zi)
+        zi[...] = final
+        return y
+    y = np.empty_like(x)
+    recursion(sos, x, zi, y)
     return y
+
+
+def _filtfilt(sos, zi, signal):
+    """``scipy.signal.sosfiltfilt(sos, signal)`` (odd padding) by :func:`_sosfilt`."""
+    edge = _padding(sos)
+    padded = np.concatenate((2 * signal[:1] - signal[edge:0:-1], signal, 2 * signal[-1:] - signal[-2:-(edge + 2):-1]))
+    forward = _sosfilt(sos, padded, zi * padded[:1])
+    backward = _sosfilt(sos, forward[::-1], zi * forward[-1:])[::-1]
+    return backward[edge:-edge]
 
 
 def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
     """Zero-phase Butterworth band-pass of ``signal`` sampled every ``sample_time`` s.
 
-    ``scipy.signal.butter(order, band, "bandpass")`` run forwards and
-    backwards (``sosfiltfilt``), so the filtered signal has no phase lag.
+    The band-pass run forwards and backwards as ``scipy.signal.sosfiltfilt`` runs it, so the
+    filtered signal has no phase lag.
     """
     sos, zi = butter_band_pass(sample_time, band, order)
     signal = np.asarray(signal, dtype=float)
@@ -99,9 +127,7 @@ def band_pass(signal, sample_time, band=VIBRATION_BAND_HZ, order=BAND_ORDER):
     if len(signal) < needed:
         raise VibrationIndexUnavailable(f"{len(signal)} samples are too few for the zero-phase band-pass "
                                         f"(it needs {needed}): run longer")
-    from scipy.signal import sosfiltfilt
-
-    return sosfiltfilt(sos, signal)
+    return _filtfilt(sos, zi, signal)
 
 
 def vibration_index(time, tau_s, stop_time):

@@ -1,4 +1,4 @@
-"""The vibration index's band-pass: scipy.signal's definition, and the streamed index equal to it."""
+"""The vibration index's band-pass: scipy.signal's definition to rounding, and the streamed index equal to it."""
 
 import subprocess
 import sys
@@ -27,26 +27,48 @@ def reference_index(time, tau_s, stop_time, sample_time):
 
 
 def test_the_filter_is_scipys_butterworth_design():
+    """The same filter as scipy's butter and sosfilt_zi (other sections, so compared by what they do)."""
     sos, zi = metrics.butter_band_pass(1e-4)
     expected = scipy.signal.butter(4, (15.0, 100.0), btype="bandpass", fs=10000.0, output="sos")
-    assert sos.tobytes() == expected.tobytes()  # designed in this process: the same LAPACK, the same bits
-    assert zi.tobytes() == scipy.signal.sosfilt_zi(expected).tobytes()
+    w, ours = scipy.signal.sosfreqz(sos, worN=512, fs=10000.0)
+    _, theirs = scipy.signal.sosfreqz(expected, worN=512, fs=10000.0)
+    assert np.max(np.abs(ours - theirs)) < 1e-10  # |H| <= 1: rounding of a 16-digit design
+    # the steady state of a unit step: both cascades then give their DC gain (0) at once
+    step = np.ones(50)
+    assert np.max(np.abs(metrics._sosfilt(sos, step, zi.copy()))) < 1e-12
+    assert np.max(np.abs(scipy.signal.sosfilt(expected, step, zi=scipy.signal.sosfilt_zi(expected))[0])) < 1e-12
 
 
 @pytest.mark.parametrize("sample_time", [1e-4, 2.5e-4])
-def test_band_pass_equals_scipy_sosfiltfilt_bit_for_bit_on_a_cosimulated_trace(vibrating_trace, sample_time):
+def test_band_pass_equals_scipy_sosfiltfilt_on_a_cosimulated_trace(vibrating_trace, sample_time):
     time, tau_s = vibrating_trace
     expected, _ = reference_index(time, tau_s, 4.0, sample_time)
-    assert band_pass(tau_s, sample_time).tobytes() == expected.tobytes()
+    found = band_pass(tau_s, sample_time)
+    assert np.max(np.abs(found - expected)) <= 1e-9 * np.max(np.abs(expected))
 
 
-def test_vibration_index_equals_the_scipy_definition_bit_for_bit(vibrating_trace):
+def test_vibration_index_equals_the_scipy_definition(vibrating_trace):
     time, tau_s = vibrating_trace
     _, expected = reference_index(time, tau_s, 4.0, 1e-4)
-    assert vibration_index(time, tau_s, 4.0) == expected
-    # The design's last bits depend on the CPU's LAPACK kernels (AVX2 and AVX-512 differ in the
-    # 13th digit here): the value across machines, to a tolerance well above that.
-    assert expected == pytest.approx(0.196816952351, rel=1e-9)
+    assert vibration_index(time, tau_s, 4.0) == pytest.approx(expected, rel=1e-9)
+    assert vibration_index(time, tau_s, 4.0) == pytest.approx(0.196816952351, rel=1e-9)
+
+
+def test_the_compiled_recursion_is_scipys_sosfilt():
+    from cosim.fmi import fmi_stage
+
+    module = fmi_stage.load()
+    if module is None:
+        pytest.skip(f"no C helper here: {fmi_stage.status()}")
+    sos, zi = metrics.butter_band_pass(1e-4)
+    x = np.random.default_rng(3).standard_normal(5000)
+    state = zi * 0.7
+    y = np.empty_like(x)
+    module.sosfilt(sos, x, state, y)
+    expected, final = scipy.signal.sosfilt(sos, x, zi=zi * 0.7)
+    assert np.max(np.abs(y - expected)) < 1e-12 and np.max(np.abs(state - final)) < 1e-12
+    with pytest.raises(ValueError, match="sosfilt"):
+        module.sosfilt(sos, x, zi[:2].copy(), y)
 
 
 @pytest.mark.parametrize("piece", [1, 13, 2000, 50_000])
@@ -120,6 +142,20 @@ def test_importing_the_metrics_does_not_import_scipy_signal():
     code = "import sys; import cosim.metrics; print('scipy.signal' in sys.modules)"
     found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert found.stdout.strip() == "False"
+
+
+def test_a_whole_run_does_not_import_scipy_signal(tmp_path):
+    """``eps-cosim run parking --no-plot`` with its vibration index: the C helper's recursion."""
+    from cosim.fmi import fmi_stage
+
+    if fmi_stage.load() is None:
+        pytest.skip(f"no C helper here (a run then imports scipy.signal): {fmi_stage.status()}")
+    code = ("import sys, json; from cosim.cli import main; code = main(['run', 'parking', '--out', sys.argv[1], "
+            "'--quiet', '--no-plot']); print(json.dumps([code, 'scipy.signal' in sys.modules]))")
+    found = subprocess.run([sys.executable, "-c", code, str(tmp_path / "out")], capture_output=True, text=True,
+                           check=True, timeout=300)
+    assert found.stdout.strip().splitlines()[-1] == "[0, false]"
+    assert (tmp_path / "out" / "summary.json").is_file()
 
 
 @pytest.mark.parametrize("stop_time", [1e-10, 5e-324, 1e-300, 0.002])

@@ -1,4 +1,5 @@
-/* cosim.fmi._fmi_stage: one FMU's part of a communication step in one call, and the CSV text of rows.
+/* cosim.fmi._fmi_stage: one FMU's part of a communication step in one call, the CSV text of rows, and
+ * the vibration index's band-pass recursion (sosfilt).
  *
  * The master's loop (cosim/master.py) makes, per FMU and step, fmi2SetReal, fmi2DoStep and
  * fmi2GetReal.  Through ctypes each call costs its argument conversion (docs/performance.md);
@@ -370,7 +371,50 @@ static PyObject *format_rows(PyObject *unused, PyObject *args)
     return result;
 }
 
+/* sosfilt(sos, x, zi, y): the cascade of second-order sections sos (n rows b0 b1 b2 a0 a1 a2, a0 = 1)
+ * run over the doubles x into y (as many), from the state zi (n rows of 2), which it leaves at the end:
+ * scipy.signal.sosfilt's transposed direct form II, sample by sample, for the vibration index
+ * (cosim/metrics.py).  The GIL is released while it runs. */
+static PyObject *sosfilt(PyObject *unused, PyObject *args)
+{
+    Py_buffer sos, x, zi, y;
+    if (!PyArg_ParseTuple(args, "y*y*w*w*:sosfilt", &sos, &x, &zi, &y))
+        return NULL;
+    size_t n = (size_t)sos.len / (6 * sizeof(double)), m = (size_t)x.len / sizeof(double);
+    PyObject *result = NULL;
+    if (n == 0 || (size_t)sos.len != n * 6 * sizeof(double) || (size_t)zi.len != n * 2 * sizeof(double)
+        || (size_t)x.len != m * sizeof(double) || y.len != x.len) {
+        PyErr_SetString(PyExc_ValueError, "sosfilt: sos must be n x 6 doubles, zi n x 2, x and y as many doubles");
+        goto done;
+    }
+    const double *c = sos.buf, *in = x.buf;
+    double *z = zi.buf, *out = y.buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (size_t i = 0; i < m; ++i) {
+        double value = in[i];
+        for (size_t s = 0; s < n; ++s) {
+            const double *k = c + 6 * s;
+            double next = k[0] * value + z[2 * s];
+            z[2 * s] = k[1] * value - k[4] * next + z[2 * s + 1];
+            z[2 * s + 1] = k[2] * value - k[5] * next;
+            value = next;
+        }
+        out[i] = value;
+    }
+    Py_END_ALLOW_THREADS
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyBuffer_Release(&sos);
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&zi);
+    PyBuffer_Release(&y);
+    return result;
+}
+
 static PyMethodDef module_functions[] = {
+    {"sosfilt", sosfilt, METH_VARARGS,
+     "sosfilt(sos, x, zi, y): scipy.signal.sosfilt(sos, x, zi=zi) into y, zi left at the final state."},
     {"format_rows", format_rows, METH_VARARGS,
      "format_rows(block, width): the rows of the doubles in block (width a row) as CSV text: "
      "'%.17g' of each, ',' between, a newline after each row."},
@@ -379,7 +423,8 @@ static PyMethodDef module_functions[] = {
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_fmi_stage",
-    "The master's C helper: one FMU's FMI calls of a communication step, and the text of recorded rows.", -1,
+    "The master's C helper: one FMU's FMI calls of a communication step, the text of recorded rows, "
+    "and the band-pass recursion of the vibration index.", -1,
     module_functions,
 };
 
