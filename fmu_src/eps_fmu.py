@@ -65,6 +65,10 @@ class _String(_Attributes, String):
 
 _CLASSES = {"Real": _Real, "Integer": _Integer, "String": _String}
 
+#: How many lists of value references an instance keeps the getters and names of (a host asks
+#: for a few; more are served as well, looked up on every call).
+_KEPT_REFERENCE_LISTS = 64
+
 #: A doStep that would need more internal steps than this (plant RK4
 #: sub-steps of h_max, controller samples of Ts) is refused instead of
 #: running for hours: 1000 s of simulated time at the default 1e-4 s.
@@ -413,7 +417,8 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
                           if v.type == "Real" and v.causality != "output"}
         self._inputs = {vr: name for vr, name in self._settable.items()
                         if spec.variables[vr].causality == "input"}
-        self._real_getters = {}
+        self._real_getters = {}  # tuple of value references -> getter(core), for fmi2GetReal
+        self._input_names = {}  # tuple of input value references -> their names, for fmi2SetReal once stepping
         self._step_refusal = getattr(self.core, "step_refusal", None)
         self._snapshot = None  # the core's snapshot after the last step taken (Core.snapshot)
         self._time = 0.0  # the end of the last step taken: a step must not start before it
@@ -604,32 +609,31 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
 
 
     def get_real(self, vrs):
-        key = tuple(vrs)
-        getter = self._real_getters.get(key)
-        if getter is None:
-            getter = self._real_getter(key)
-            if getter is None:
-                return [math.nan] * len(key)
-        return getter()
+        getter = self._real_getters.get(tuple(vrs))
+        if getter is not None:
+            return getter(self.core)
+        getter = self._real_getter(vrs)
+        return [math.nan] * len(vrs) if getter is None else getter(self.core)
 
-    def _real_getter(self, key):
+    def _real_getter(self, vrs):
+        """``getter(core) -> list`` of the Reals ``vrs`` (kept for the next call), or None after a refusal."""
         names = self._real_names
-        for vr in key:
+        for vr in vrs:
             if not 0 <= vr < len(names) or names[vr] is None:
                 self._refuse(f"fmi2GetReal: {self._unknown('Real', vr)}; nothing was read")
                 return None
-        core = self.core
-        if len(key) == 1:
-            name = names[key[0]]
+        if len(vrs) == 1:
+            name = names[vrs[0]]
 
-            def getter():
+            def getter(core):
                 return [getattr(core, name)]
         else:
-            many = operator.attrgetter(*(names[vr] for vr in key))
+            many = operator.attrgetter(*(names[vr] for vr in vrs))
 
-            def getter():
+            def getter(core):
                 return list(many(core))
-        self._real_getters[key] = getter
+        if len(self._real_getters) < _KEPT_REFERENCE_LISTS:
+            self._real_getters[tuple(vrs)] = getter
         return getter
 
     def _unknown(self, kind, vr):
@@ -652,15 +656,19 @@ class CoreSlave(Fmi2Slave, metaclass=_ReusedClass):
         return None
 
     def set_real(self, vrs, values):
-        names = self._inputs if self.core.initialized else self._settable
-        try:
-            names = [names[vr] for vr in vrs]
-        except KeyError:
-            names = None
-        if names is None or self._terminated:
+        names = self._input_names.get(tuple(vrs))
+        core = self.core
+        if names is not None and core.initialized and not self._terminated:  # the ordinary call of a step
+            for name, value in zip(names, values):
+                setattr(core, name, value)
+            return
+        table = self._inputs if core.initialized else self._settable
+        if self._terminated or not all(vr in table for vr in vrs):
             self._refuse(self._set_problem("fmi2SetReal", "Real", vrs))
             return
-        core = self.core
+        names = tuple([table[vr] for vr in vrs])
+        if core.initialized and len(self._input_names) < _KEPT_REFERENCE_LISTS:
+            self._input_names[tuple(vrs)] = names
         for name, value in zip(names, values):
             setattr(core, name, value)
 
