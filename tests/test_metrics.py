@@ -167,3 +167,14 @@ def test_a_run_too_short_for_the_vibration_index_says_so_instead_of_failing(tmp_
                  "--no-plot"]) == 0
     out = capsys.readouterr().out
     assert "no vibration index:" in out and "samples are too few" in out and "run longer" in out
+
+
+def test_without_the_c_helper_scipys_sosfilt_gives_the_same_index(vibrating_trace, monkeypatch):
+    """Where there is no compiler: scipy.signal.sosfilt, the streamed index still the whole trace's."""
+    time, tau_s = vibrating_trace
+    with_helper = vibration_index(time, tau_s, 4.0)
+    monkeypatch.setattr(metrics, "_recursion", [None])
+    stream = VibrationIndexStream(0.0, 4.0, 1e-4, len(tau_s) - 1)
+    for start in range(0, len(tau_s), 2000):
+        stream.feed(tau_s[start:start + 2000])
+    assert stream.result()[0] == vibration_index(time, tau_s, 4.0) == pytest.approx(with_helper, rel=1e-12)
