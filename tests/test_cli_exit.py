@@ -129,7 +129,7 @@ entry()
     assert done.stderr == "eps-cosim: interrupted\n"
 
 
-@pytest.mark.parametrize("module", ["cosim.errors", "cosim.cli", "numpy", "cosim.commands.run", "fmpy", "scipy"])
+@pytest.mark.parametrize("module", ["cosim.errors", "cosim.cli", "numpy", "cosim.commands.run", "fmpy", "cosim.fmi.fmi_stage"])
 def test_a_ctrl_c_at_any_import_of_the_program_is_one_line_and_exit_130(module):
     # As the console script starts: Ctrl-C in the first 0.3-2.7 s of a run landed in an import and
     # printed a traceback; each import the program makes stands for a moment of that.
