@@ -163,8 +163,9 @@ def test_a_run_too_short_for_the_vibration_index_says_so_instead_of_failing(tmp_
     # 1e-10 s: one step of 1e-10 s, whose band-pass design was a singular matrix (LinAlgError).
     from cosim.cli import main
 
-    assert main(["run", "parking", "--stop-time", repr(stop_time), "--out", str(tmp_path / "out"), "--quiet",
-                 "--no-plot"]) == 0
+    # (a step longer than the run is refused, so the shortest runs take one step of their length)
+    assert main(["run", "parking", "--stop-time", repr(stop_time), "--step", repr(min(stop_time, 1e-4)),
+                 "--out", str(tmp_path / "out"), "--quiet", "--no-plot"]) == 0
     out = capsys.readouterr().out
     assert "no vibration index:" in out and "samples are too few" in out and "run longer" in out
 
