@@ -102,7 +102,10 @@ def _main(argv):
         argv = sys.argv[1:] if argv is None else list(argv)
         # The first word that is a command is the command: options before it take no value.
         parser = _parser(next((word for word in argv if word in COMMANDS), None))
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # named with the subcommand, whose options they are not
+            where = f"eps-cosim {args.command}" if args.command else "eps-cosim"
+            raise UsageError(f"{where}: unrecognized arguments: {' '.join(extra)} (see {where} --help)")
         if args.command is None:
             parser.print_help()
             return 2

@@ -67,6 +67,11 @@ def os_error_text(error):
     return f"{names}: {error.strerror or error}"
 
 
+def deprecated(old, new):
+    """Say on stderr that the spelling ``old`` (which still works) is now ``new``."""
+    print(f"eps-cosim: note: {old} is deprecated and will be removed; use {new}", file=sys.stderr)
+
+
 def positive_number(text, what, unit=""):
     """``text`` as a finite float > 0, or :class:`UsageError` naming ``what``."""
     try:

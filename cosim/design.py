@@ -16,8 +16,9 @@ the poles and zeros of a cascade of lag and lead sections, subject to
 * with ``max_step = H``: the loop as co-simulated at communication step ``H``
   (:mod:`cosim.sampled`: the controller's Tustin sections on the held input,
   the plant over ``H``, the parking driver and tire, the coupling
-  ``algorithm``) stable, spectral radius below 1 (a design for an ECU or a
-  master stepping at ``H``);
+  ``algorithm``) stable with a margin, spectral radius at most
+  :data:`STEP_RADIUS_MAX` (a design for an ECU or a master stepping at ``H``;
+  at a radius just below 1 a run still vibrates);
 * the ordering of the paper's eq. 30, ``p_min <= p_lag < z_lag < z_lead,i < p_lead,i
   <= p_max``, with every strict ``<`` meaning "at least a factor ``1 + SEPARATION``
   apart" so that no section degenerates into the identity.
@@ -95,6 +96,10 @@ P_MAX = 1000.0
 HINF_MAX = 0.998
 #: Strict ordering means at least this relative gap between ordered poles/zeros.
 SEPARATION = 1e-3
+
+#: The largest spectral radius a ``max_step`` design may have at its step: a margin below 1,
+#: the edge of stability, where a co-simulated run still rings for seconds.
+STEP_RADIUS_MAX = 0.99
 #: Default budget of the global search (generations; population per dimension).
 DEFAULT_MAXITER = 100
 DEFAULT_POPSIZE = 15
@@ -497,7 +502,7 @@ class Evaluator:
             todo = np.nonzero(violation == 0.0)[0]
             if todo.size:
                 radius = self.step_radius(poles[todo], zeros[todo], car[todo])
-                violation[todo] += np.where(radius < 1.0, 0.0, 1.0 + (radius - 1.0))
+                violation[todo] += np.where(radius <= STEP_RADIUS_MAX, 0.0, 1.0 + (radius - STEP_RADIUS_MAX))
         todo = np.nonzero(violation == 0.0)[0]
         if todo.size:
             rows = car[todo]
@@ -656,9 +661,17 @@ class DesignResult:
         }
 
 
+def _generations(progress):
+    """A differential_evolution callback that calls ``progress.update(1)`` (a
+    :func:`cosim.progress.bar`) each generation, or None; it returns nothing, so the search is as without it."""
+    if progress is None:
+        return None
+    return lambda *_args, **_kwargs: progress.update(1)
+
+
 def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN, p_max=P_MAX,
            seed=0, hinf_max=HINF_MAX, plant=None, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
-           polish=True, max_step=None, algorithm="gauss-seidel"):
+           polish=True, max_step=None, algorithm="gauss-seidel", progress=None):
     """Maximise ``J = a GM_dB + b PM_deg`` under Conditions 1 and 2 and the ordering.
 
     Parameters
@@ -742,7 +755,7 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
     result = differential_evolution(
         objective, [(0.0, 1.0)] * dim, rng=int(seed), maxiter=int(maxiter), popsize=int(popsize), tol=1e-8,
         mutation=(0.5, 1.0), recombination=0.9, init="latinhypercube", polish=False, workers=1,
-        updating="deferred", vectorized=True)
+        updating="deferred", vectorized=True, callback=_generations(progress))
     best_u = np.clip(np.array(result.x), 0.0, 1.0)
     best = float(objective(best_u[:, None])[0])
     if best >= 100.0:
@@ -769,7 +782,7 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
     radius = None if max_step is None else spectral_radius(max_step, sections, evaluator.kv, plant, settings,
                                                            algorithm)
     feasible = bool(check.condition_1 and check.condition_2 and check.tzw_stable
-                    and check.hinf_tzw <= hinf_max and (radius is None or radius < 1.0)
+                    and check.hinf_tzw <= hinf_max and (radius is None or radius <= STEP_RADIUS_MAX)
                     and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
     return DesignResult(
         sections=sections,
@@ -818,7 +831,7 @@ def _polish(evaluator, objective, structure, p_min, p_max, u0, f0):
             poles, zeros = decode_batch(np.asarray(u)[None, :], structure, p_min, p_max)
             return float(evaluator.step_radius(poles, zeros)[0])
 
-        constraints.append({"type": "ineq", "fun": lambda u: (1.0 - 1e-7) - radius(u)})
+        constraints.append({"type": "ineq", "fun": lambda u: STEP_RADIUS_MAX * (1.0 - 1e-7) - radius(u)})
     try:
         res = minimize(lambda u: -analyse(u)[0], u0, method="SLSQP", bounds=[(0.0, 1.0)] * len(u0),
                        constraints=constraints,
@@ -1042,7 +1055,7 @@ def car_margins(sections, rows, hinf_level=1.0, max_step=None, algorithm="gauss-
 def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_step=None, algorithm="gauss-seidel",
                   kv=None, plant=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN,
                   p_max=P_MAX, hinf_max=HINF_MAX, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
-                  rounds=ROBUST_ROUNDS, carry_corners=True):
+                  rounds=ROBUST_ROUNDS, carry_corners=True, progress=None):
     """Maximise the worst-case J over a spread of cars subject to both conditions on every car.
 
     The cars are the nominal one, the ``2^d`` corners of the parameter box and
@@ -1118,7 +1131,8 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
         result = differential_evolution(
             objective, [(0.0, 1.0)] * dim, rng=int(seed) + done_rounds, maxiter=int(maxiter), popsize=int(popsize),
             tol=1e-8, mutation=(0.5, 1.0), recombination=0.9, init="latinhypercube", polish=False, workers=1,
-            updating="deferred", vectorized=True, x0=best_u)
+            updating="deferred", vectorized=True, x0=best_u,
+            callback=_generations(progress))
         best_u = np.clip(np.array(result.x), 0.0, 1.0)
         if float(objective(best_u[:, None])[0]) >= 100.0:
             raise RuntimeError("no cascade meets Conditions 1 and 2"

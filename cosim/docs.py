@@ -62,6 +62,20 @@ def cli_markdown():
         ]
         lines += [f"- [`{name}`](#eps-cosim-{name}): {subparsers[name].description.strip().splitlines()[0]}"
                   for name in COMMANDS if name in subparsers]
+        lines += ["", "## Conventions", "",
+                  "- What a command runs is its first argument (`run parking`, `export-ssp parking`); where it "
+                  "writes is `--out`: a folder (`DIR`) or, for `export-ssp`, a file (`FILE.ssp`).",
+                  "- An option of the same name takes the same kind of value in every command: `--step H` and "
+                  "`--max-step H` a communication step in s, `--stop-time` a time in s, `--param` "
+                  "`INSTANCE.NAME=VALUE`, `--controller` a Table IV number. A flag says what it does "
+                  "(`analyze --step-limit` reports the largest stable step).",
+                  "- Figures a command makes by default (`run`, `sweep`: into `--out`) are turned off with "
+                  "`--no-plot`; figures it makes only when asked (`analyze`, `identify`) go to `--plot DIR`.",
+                  "- `--json` prints the summary as JSON on standard output; `--quiet` silences the progress "
+                  "on standard error (a bar on a terminal, else a line every few seconds).",
+                  "- Old spellings still work and say on standard error what replaces them: "
+                  "`analyze --max-step` (now `--step-limit`), `export-ssp OUT.ssp --scenario NAME` "
+                  "(now `export-ssp NAME --out OUT.ssp`)."]
         for name in COMMANDS:
             if name not in subparsers:
                 continue

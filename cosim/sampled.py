@@ -640,14 +640,13 @@ def step_warnings(parameters, step, algorithm="gauss-seidel", v_car=0.0):
         limit = max_step(sections, kv, plant, settings, algorithm)
     except (ValueError, KeyError, ArithmeticError, np.linalg.LinAlgError):
         return []
-    if limit is None:
-        where = "the linearised loop of this compensator is unstable at every communication step"
-    else:
-        where = (f"the step {step:g} s exceeds the step limit {limit:.3g} s of this compensator, "
-                 f"parameters and coupling ({algorithm})")
     size = f"spectral radius {radius:.4f} >= 1" if math.isfinite(radius) else "its step map overflows"
-    return [f"{where}: the linearised co-simulated loop is unstable at this step ({size}); expect vibration "
-            "or divergence (eps-cosim analyze --max-step)"]
+    if limit is None:
+        where = f"the linearised co-simulated loop of this compensator is unstable at every communication step ({size})"
+    else:
+        where = (f"the step {step:g} s exceeds the step limit {limit:.3g} s of this compensator, parameters and "
+                 f"coupling ({algorithm}): the linearised co-simulated loop is unstable at this step ({size})")
+    return [f"{where}; expect vibration or divergence (eps-cosim analyze --step-limit)"]
 
 
 def step_limits(parameters=None, v_car=0.0):

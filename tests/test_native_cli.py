@@ -67,9 +67,9 @@ def test_run_native_with_cores_or_ssp_is_a_usage_error(tmp_path, capsys):
 def test_export_ssp_native_carries_the_native_fmus_and_runs_as_the_pythonfmu_one(tmp_path, capsys):
     native, python = tmp_path / "native.ssp", tmp_path / "python.ssp"
     common = ["--stop-time", "0.2", "--controller", "3"]
-    assert main(["export-ssp", str(native), "--native", *common]) == 0
+    assert main(["export-ssp", "--out", str(native), "--native", *common]) == 0
     assert "native FMUs" in capsys.readouterr().out
-    assert main(["export-ssp", str(python), *common]) == 0
+    assert main(["export-ssp", "--out", str(python), *common]) == 0
     with zipfile.ZipFile(native) as archive:
         fmus = [name for name in archive.namelist() if name.endswith(".fmu")]
         assert len(fmus) == 4

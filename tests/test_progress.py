@@ -80,16 +80,46 @@ def test_an_interrupted_run_leaves_its_bar_line_ended(tmp_path, monkeypatch):
     _check_clean(text)
 
 
-def test_progress_is_off_when_stderr_is_not_a_terminal_or_quiet(monkeypatch):
+def test_off_a_terminal_progress_is_a_line_every_few_seconds_and_quiet_silences_it(monkeypatch):
     monkeypatch.setattr(sys, "stderr", io.StringIO())
-    with progress_module.bar(10, "x") as shown:
-        shown.update(5)
-    progress_module.note("hidden")
-    assert sys.stderr.getvalue() == ""
-    monkeypatch.setattr(sys, "stderr", _Terminal())
-    with progress_module.bar(10, "x", quiet=True) as shown:
+    with progress_module.bar(10, "x") as shown:  # quicker than PERIOD: no line
         shown.update(5)
     assert sys.stderr.getvalue() == ""
+    progress_module.note("stage one")  # a stage's start is said at once
+    assert sys.stderr.getvalue() == "stage one\n"
+    monkeypatch.setattr(progress_module, "PERIOD", 0.0)
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    with progress_module.bar(10, "x", unit="cars") as shown:
+        shown.update(5)
+        shown.update(5)
+    assert sys.stderr.getvalue() == "eps-cosim: x: 5/10 cars\neps-cosim: x: 10/10 cars\n"
+    for stream in (io.StringIO(), _Terminal()):
+        monkeypatch.setattr(sys, "stderr", stream)
+        with progress_module.bar(10, "x", quiet=True) as shown:
+            shown.update(5)
+        progress_module.note("hidden", quiet=True)
+        assert sys.stderr.getvalue() == ""
+
+
+_PIPED = "from cosim import progress; progress.PERIOD = 0.0\nfrom cosim.cli import main\nimport sys\nsys.exit(main(sys.argv[1:]))"
+
+
+@pytest.mark.parametrize("command", [["design", "--maxiter", "15", "--popsize", "8"],
+                                     ["identify", "--synthetic", "--runner", "core", "--count", "5"]],
+                         ids=["design", "identify"])
+def test_long_commands_say_how_far_they_are_on_a_pipe_and_nothing_with_quiet(command):
+    import subprocess
+
+    said = subprocess.run([sys.executable, "-c", _PIPED, *command], capture_output=True, text=True, timeout=300)
+    assert said.returncode == 0, said.stderr
+    lines = said.stderr.splitlines()
+    unit = "generations" if command[0] == "design" else "sines"
+    assert lines and all(line.startswith(f"eps-cosim: {command[0]}") and line.endswith(unit) for line in lines), lines
+    if command[0] == "identify":  # every sine counted (design's search may converge before its last generation)
+        assert lines[-1] == "eps-cosim: identify --synthetic: 15/15 sines"
+    quiet = subprocess.run([sys.executable, "-c", _PIPED, *command, "--quiet"], capture_output=True, text=True,
+                           timeout=300)
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
 
 
 def test_identify_s_sine_counter_ends_its_line_when_closed_early(monkeypatch):

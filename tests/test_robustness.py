@@ -1004,7 +1004,7 @@ def test_an_output_path_that_cannot_be_written_is_named_as_given(capsys, tmp_pat
     # export-ssp named its hidden temporary file (/proc/.x.ssp.0lwijhao); build --out FILE was a FileExistsError.
     a_file = tmp_path / "a_file"
     a_file.write_text("")
-    assert _usage_error(capsys, ["export-ssp", "/proc/x.ssp"]) == (
+    assert _usage_error(capsys, ["export-ssp", "--out", "/proc/x.ssp"]) == (
         "eps-cosim: error: cannot write /proc/x.ssp: No such file or directory")
     assert _usage_error(capsys, ["build", "--out", a_file]) == f"eps-cosim: error: --out {a_file}: is a file; give a folder"
 

@@ -111,7 +111,7 @@ def test_parking_run_is_clean_15_percent_below_the_predicted_limit_and_not_15_pe
 def test_analyze_json_rows_keep_their_keys_and_add_the_sampled_loop(capsys):
     assert main(["analyze", "--controller", "4", "--json"]) == 0
     plain = json.loads(capsys.readouterr().out)[0]
-    assert main(["analyze", "--controller", "4", "--step", "6e-4", "--algorithm", "jacobi", "--max-step",
+    assert main(["analyze", "--controller", "4", "--step", "6e-4", "--algorithm", "jacobi", "--step-limit",
                  "--json"]) == 0
     row = json.loads(capsys.readouterr().out)[0]
     assert {k: row[k] for k in plain} == plain
@@ -121,7 +121,7 @@ def test_analyze_json_rows_keep_their_keys_and_add_the_sampled_loop(capsys):
 
 
 def test_analyze_text_names_the_limit_and_the_parameters_of_the_sampled_loop_change_it(capsys):
-    assert main(["analyze", "--controller", "4", "--step", "5e-4", "--max-step"]) == 0
+    assert main(["analyze", "--controller", "4", "--step", "5e-4", "--step-limit"]) == 0
     out = capsys.readouterr().out
     assert "radius 0.99" in out and "stable" in out and "limit 0.000582 s" in out
     assert main(["analyze", "--controller", "4", "--max-step", "--json", "--param", "driver.Kd=0"]) == 0
@@ -197,7 +197,7 @@ def test_export_ssp_states_the_step_limit_of_its_compensator(tmp_path, capsys):
     import zipfile
 
     path = tmp_path / "c3.ssp"
-    assert main(["export-ssp", str(path), "--controller", "3"]) == 0
+    assert main(["export-ssp", "--out", str(path), "--controller", "3"]) == 0
     printed = capsys.readouterr().out
     with zipfile.ZipFile(path) as archive:
         ssd = archive.read("SystemStructure.ssd").decode()

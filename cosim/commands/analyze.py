@@ -7,8 +7,9 @@ L = P_eq H G_m (Condition 1: GM > 0 dB and PM > 0 deg) and the peak gain
 
 --step H adds the loop as co-simulated at communication step H
 (cosim.sampled): the spectral radius of one step of the linearised
-sampled loop and whether it is below 1; --max-step adds the step limit, the
-largest stable communication step, for the coupling --algorithm.
+sampled loop and whether it is below 1; --step-limit adds the step limit, the
+largest stable communication step, for the coupling --algorithm (--max-step,
+its old name, still works).
 
 --speeds reports every speed point of the controller's K_v table (each with
 its own K_v and, for the co-simulated loop, its own tire law) instead of one
@@ -26,17 +27,19 @@ def add_arguments(parser):
                         help="torque-map gain K_v (default: the controller's K_v at standstill, 35)")
     parser.add_argument("--param", action="append", default=[], metavar="plant.NAME=VALUE",
                         help="override a plant parameter of the linear model "
-                             "(J1, C1, J2, C2, K, omega_m); with --step/--max-step also controller.Ts, "
+                             "(J1, C1, J2, C2, K, omega_m); with --step/--step-limit also controller.Ts, "
                              "driver.Kp, driver.Kd, tire.mode, tire.K_tire_park, tire.K_tire_drive; repeatable")
     parser.add_argument("--step", metavar="H",
                         help="also analyse the loop as co-simulated at communication step H (s): "
                              "spectral radius of one step and stability (< 1)")
     parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
-                        help="coupling of the co-simulated loop for --step/--max-step (default gauss-seidel)")
+                        help="coupling of the co-simulated loop for --step/--step-limit (default gauss-seidel)")
     parser.add_argument("--speeds", action="store_true",
                         help="one row per speed point of the controller's K_v table, each with its K_v")
-    parser.add_argument("--max-step", action="store_true",
+    parser.add_argument("--step-limit", action="store_true", dest="max_step",
                         help="also report max_step_s, the largest stable communication step (the step limit)")
+    parser.add_argument("--max-step", nargs="?", const=True, default=None, metavar="", dest="old_max_step",
+                        help="deprecated name of --step-limit (takes no value)")
     parser.add_argument("--json", action="store_true", help="print a JSON list, one object per controller")
     parser.add_argument("--plot", metavar="DIR",
                         help="write Bode plots of L and T_zw (PNG) into DIR, like the paper's Figs. 15-16")
@@ -75,7 +78,7 @@ def plant_overrides(texts, sampled=False):
                      "the analysis uses plant parameters and " + ", ".join(
                          f"{i}.{n}" for i, names in SAMPLED_PARAMETERS.items() for n in names))
             raise UsageError(f"--param: {where}, not {instance}.{bad[0]}"
-                             + ("" if sampled else " (that needs --step or --max-step)"
+                             + ("" if sampled else " (that needs --step or --step-limit)"
                                 if bad[0] in SAMPLED_PARAMETERS.get(instance, ()) else ""))
         others[instance] = dict(values)
     overrides = params.get("plant", {})
@@ -167,6 +170,15 @@ def run(args):
     from ..cliargs import UsageError, cascades_from_args, output_folder, positive_number
     from ..core import CONTROLLER
 
+    if args.old_max_step is not None:
+        if args.old_max_step is not True:
+            raise UsageError(f"analyze --max-step {args.old_max_step}: analyze's --max-step takes no value (it "
+                             "reports the step limit, now --step-limit); to analyse the loop at a step H give "
+                             "--step H (design --max-step H designs for a step)")
+        from ..cliargs import deprecated
+
+        deprecated("analyze --max-step", "analyze --step-limit")
+        args.max_step = True
     if args.plot:
         output_folder(args.plot, "--plot")
     cascades = cascades_from_args(args, default=[1, 2, 3, 4])
@@ -181,7 +193,7 @@ def run(args):
         instance = next(iter(others))
         name = f"{instance}.{next(iter(others[instance]))}"
         raise UsageError(f"--param {name}: only plant parameters enter the continuous analysis; {name} enters "
-                         "the analysis of the co-simulated loop, with --step H or --max-step")
+                         "the analysis of the co-simulated loop, with --step H or --step-limit")
     ts = float(others.get("controller", {}).get("Ts", CONTROLLER["Ts"].start))
     if step is not None and step < ts / 40:
         raise UsageError(f"--step {args.step}: below Ts/40 = {ts / 40:g} s, too many steps per controller "

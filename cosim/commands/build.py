@@ -9,7 +9,7 @@ HELP = "build and validate the six FMUs (--native: as C source-code FMUs that ne
 
 
 def add_arguments(parser):
-    parser.add_argument("--out", help="output folder (default: dist, with --native dist/native)")
+    parser.add_argument("--out", metavar="DIR", help="output folder (default: dist, with --native dist/native)")
     parser.add_argument("--native", action="store_true",
                         help="build the native FMUs: C99 sources and a compiled binary, no Python inside")
 

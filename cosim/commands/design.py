@@ -57,6 +57,7 @@ def add_arguments(parser):
     parser.add_argument("--speeds", action="store_true",
                         help="with --robust: also over every speed point of the controller's K_v table")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--verify", action="store_true",
                         help="also run the parking co-simulation with the design and with controller 4")
 
@@ -186,7 +187,7 @@ def run_robust(args, settings):
     import json
 
     from ..cliargs import UsageError
-    from ..design import ROBUST_SAMPLES, parse_robust_spread, robust_design, verify_robust
+    from ..design import ROBUST_ROUNDS, ROBUST_SAMPLES, parse_robust_spread, robust_design, verify_robust
 
     if not args.spread:
         raise UsageError("--robust needs at least one --spread plant.NAME=PCT%, e.g. --spread plant.J1=10%")
@@ -197,7 +198,8 @@ def run_robust(args, settings):
     samples = ROBUST_SAMPLES if args.samples is None else _integer(
         args.samples, "--samples", 0, MAX_ROBUST_SAMPLES, ": every candidate controller is checked on every car")
     try:
-        result = robust_design(spreads, samples=samples, speeds=args.speeds, **settings)
+        with _progress(args, settings["maxiter"] * ROBUST_ROUNDS) as bar:
+            result = robust_design(spreads, samples=samples, speeds=args.speeds, progress=bar, **settings)
     except ValueError as error:
         raise UsageError(str(error)) from None
     out = result.to_dict()
@@ -252,6 +254,13 @@ def print_robust(result, out):
         print("verify: " + ("passed" if v["passed"] else "FAILED"))
 
 
+def _progress(args, generations):
+    """The search's generations (at most ``generations``; it may converge sooner) on stderr."""
+    from ..progress import bar
+
+    return bar(generations, "design", unit="generations", quiet=args.quiet, delay=1.0)
+
+
 def run(args):
     import json
 
@@ -266,7 +275,8 @@ def run(args):
         if given:
             raise UsageError(f"{option} needs --robust")
     try:
-        result = design(**settings)
+        with _progress(args, settings["maxiter"]) as bar:
+            result = design(progress=bar, **settings)
     except ValueError as error:
         raise UsageError(str(error)) from None
     out = result.to_dict()

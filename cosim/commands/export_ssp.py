@@ -7,7 +7,7 @@ with their inputs and outputs, the connections of the EPS loop, the run's
 parameter values and the constant vehicle speed as parameter bindings, and
 a DefaultExperiment with the stop time and, as the Open Simulation
 Platform annotation libcosim reads, the communication step.  Run it with
-'eps-cosim run --ssp FILE', or with libcosim (see the README).
+'eps-cosim run --ssp FILE', or with libcosim or fmpy (see docs/interop.md).
 """
 
 from ..cliargs import UsageError, add_cascade_arguments, cascades_from_args, parse_params
@@ -19,9 +19,12 @@ HELP = "export a scenario as an SSP 1.0 file (FMUs, connections, parameters)"
 def add_arguments(parser):
     from ..scenarios import SCENARIOS
 
-    parser.add_argument("out", metavar="OUT.ssp", help="the SSP file to write (replaced if it exists)")
-    parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="parking",
-                        help="the scenario (default: parking)")
+    parser.add_argument("scenario", nargs="?", metavar="SCENARIO",
+                        help=f"the scenario, as for run: {', '.join(sorted(SCENARIOS))} (default: parking)")
+    parser.add_argument("--out", metavar="FILE.ssp",
+                        help="the SSP file to write, replaced if it exists (default: SCENARIO.ssp)")
+    parser.add_argument("--scenario", choices=sorted(SCENARIOS), dest="old_scenario",
+                        help="deprecated: give the scenario as the first argument, as for run")
     add_cascade_arguments(parser)
     parser.add_argument("--param", action="append", default=[], metavar="INSTANCE.NAME=VALUE",
                         help="override a parameter or input value, e.g. plant.J1=0.05 (repeatable)")
@@ -37,9 +40,33 @@ def add_arguments(parser):
                              "the pythonfmu ones")
 
 
+def _scenario_and_out(args):
+    """The scenario and the file, from ``export-ssp [SCENARIO] [--out FILE.ssp]`` or the old
+    ``export-ssp OUT.ssp [--scenario NAME]`` (which still works, with a note)."""
+    from ..cliargs import deprecated
+    from ..scenarios import SCENARIOS
+
+    scenario, out = args.scenario, args.out
+    if scenario is not None and scenario not in SCENARIOS:
+        if out is not None or not scenario.lower().endswith(".ssp"):
+            raise UsageError(f"export-ssp {scenario}: not a scenario; choose from {', '.join(sorted(SCENARIOS))} "
+                             "(the file goes in --out FILE.ssp)")
+        deprecated(f"export-ssp {scenario}", f"export-ssp SCENARIO --out {scenario}")
+        scenario, out = None, scenario
+    if args.old_scenario is not None:
+        if scenario is not None:
+            raise UsageError(f"export-ssp: scenario given twice ({scenario} and --scenario {args.old_scenario})")
+        deprecated("export-ssp --scenario NAME", "export-ssp NAME")
+        scenario = args.old_scenario
+    scenario = scenario or "parking"
+    return scenario, out if out is not None else f"{scenario}.ssp"
+
+
 def run(args):
     from ..master import ConfigurationError
     from ..ssp import export_ssp
+
+    args.scenario, args.out = _scenario_and_out(args)
 
     if args.controller is not None and args.section:
         raise UsageError("give --controller or --section, not both")

@@ -41,6 +41,7 @@ def add_arguments(parser):
     parser.add_argument("--km", type=str, default=None, metavar="KM",
                         help="motor torque constant K_m in N.m/A (default 0.8764, Table II)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--plot", metavar="DIR", help="write the paper's Figs. 3-4 (and eq. 11's fit) as PNG")
     parser.add_argument("--settle", type=str, default=None, metavar="S",
                         help="seconds discarded at the start of each sine (--synthetic, --timeseries; "
@@ -160,12 +161,12 @@ def _options(args):
 
 def _synthetic(args, options):
     from .. import sysid
-    from ..progress import enabled
+    from ..progress import shown
 
     settings = sysid.SweepSettings(step_s=options["step"], settle_s=options["settle"])
     frequencies = sysid.table_ii_frequencies(options["count"])
     keep = bool(args.write_timeseries)
-    progress = _Progress() if enabled() else None
+    progress = _Progress(args.quiet) if shown(args.quiet) else None
     started = time.perf_counter()
     try:
         if args.runner == "core":
@@ -215,16 +216,17 @@ def _synthetic(args, options):
 
 
 class _Progress:
-    """The sines done, as a tqdm bar on stderr; closed when the last is done or the command ends."""
+    """The sines done on stderr (:func:`cosim.progress.bar`); closed when the last is done or the command ends."""
 
-    def __init__(self):
+    def __init__(self, quiet=False):
         self.bar = None
+        self.quiet = quiet
 
     def __call__(self, done, total):
         from ..progress import bar
 
         if self.bar is None:
-            self.bar = bar(total, "sine", unit="sine")
+            self.bar = bar(total, "identify --synthetic", unit="sines", quiet=self.quiet)
         self.bar.update(done - self.bar.n)
         if done >= total:
             self.close()

@@ -295,8 +295,10 @@ def _parse_fmu_options(texts):
 
 
 def _text(summary):
-    lines = [f"scenario {summary['scenario']}, controller {summary['controller']}, "
-             f"sections {summary['sections']}"]
+    from ..scenarios import controller_title
+
+    label = controller_title(summary["sections"], str(summary["controller"]))  # the figure's title says the same
+    lines = [f"scenario {summary['scenario']}, {label}, sections {summary['sections']}"]
     if summary["diverged"]:
         lines.append(f"  DIVERGED at t = {summary['diverged_at']:.4f} s: {summary['reason']}")
     elif summary["status"] != "completed":
@@ -307,12 +309,19 @@ def _text(summary):
             since = summary.get("vib_start")
             since = f"t >= {since:.3g} s" if since is not None else "from vib_start on"
             lines.append(f"  EpsSystem's own measure from its Ts samples: tau_s_vib {summary['tau_s_vib']:.4f} N.m "
-                         f"(RMS of tau_s, 15-100 Hz, {since})")
+                         f"(RMS of tau_s, 15-100 Hz, {since}): {_verdict(summary['vibrates'])}")
     else:
         lines.append(f"  vibration index {summary['vibration_index']:.4f} N.m (RMS of tau_s, 15-100 Hz, "
-                     f"t >= {summary['stop_time'] / 3:.3g} s)")
+                     f"t >= {summary['stop_time'] / 3:.3g} s): {_verdict(summary['vibrates'])}")
     lines.append(f"  max |tau_s| {summary['max_abs_tau_s']:.3f} N.m; {summary['steps']} steps of "
                  f"{summary['step']:g} s ({summary['algorithm']}) in {summary['wall_time_s']:.2f} s")
     lines.append(f"  results: {summary.get('result_file') or summary['result_csv']}"
                  + (f", {summary['plot']}" if summary["plot"] else ""))
     return "\n".join(lines)
+
+
+def _verdict(vibrates):
+    from ..scenarios import VIBRATION_THRESHOLD
+
+    return (f"{'VIBRATES' if vibrates else 'no vibration'} (the threshold is {VIBRATION_THRESHOLD:g} N.m)"
+            if vibrates is not None else "vibration not judged")

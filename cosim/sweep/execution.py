@@ -91,6 +91,49 @@ DASK_SECONDS = 600.0
 #: Seconds allowed for connecting to a scheduler (``--scheduler``), unless ``timeout`` is shorter.
 CONNECT_TIMEOUT = 20.0
 
+#: Seconds a Dask client, and then its local cluster, may take to close: past it the close is
+#: abandoned and the cluster's worker processes are killed (a close could wait for ever).
+CLOSE_TIMEOUT = 30.0
+
+
+def close_dask(client=None, cluster=None, timeout=CLOSE_TIMEOUT):
+    """Close ``client``, then ``cluster`` (a LocalCluster), each within ``timeout`` seconds.
+
+    Each close runs in a daemon thread that is abandoned if it is not done in time (distributed's
+    own ``timeout`` does not bound every wait of a close); the cluster's worker processes are then
+    killed, so that none is left.  Returns whether everything closed in time.
+    """
+    pids = []
+    for nanny in (getattr(cluster, "workers", None) or {}).values():
+        try:
+            pids.append(nanny.process.process.pid)
+        except AttributeError:  # not started, or already gone
+            pass
+    closed = True
+    for each in (client, cluster):
+        if each is None:
+            continue
+        done = threading.Event()
+
+        def close(each=each, done=done):
+            try:
+                each.close(timeout=timeout)
+            except Exception:  # a timeout, or a loop already gone: the processes are ended below
+                return
+            done.set()
+
+        thread = threading.Thread(target=close, name="eps-cosim-dask-close", daemon=True)
+        thread.start()
+        thread.join(timeout + 2.0)
+        closed = closed and done.is_set()
+    if not closed:
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:  # already ended
+                pass
+    return closed
+
 
 def _progress(spec, done, enabled):
     from ..progress import bar
@@ -239,7 +282,7 @@ def _start_client(scheduler, workers, timeout=None, total=None):
     def close(cluster=None):
         try:
             if cluster is not None:
-                cluster.close()
+                close_dask(cluster=cluster)
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
 
@@ -376,7 +419,7 @@ def _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline, cl
             if not future.done():
                 future.cancel()
         if client is None and own_client is not None:
-            own_client.close()
+            close_dask(own_client)
         if close_cluster is not None:
             close_cluster()
     return rows, None

@@ -67,7 +67,7 @@ def test_export_writes_an_ssp_1_0_archive(parking_ssp, fmu_paths):
 
 def test_export_cli_binds_the_cascade_the_overrides_and_the_speed(fmu_paths, tmp_path, capsys):
     out = tmp_path / "driving.ssp"
-    assert main(["export-ssp", str(out), "--scenario", "driving", "--controller", "3",
+    assert main(["export-ssp", "driving", "--out", str(out), "--controller", "3",
                  "--param", "plant.J1=0.05", "--param", "driver.angle_table=0,0; 1,0.5",
                  "--stop-time", "2.5", "--step", "2e-4"]) == 0
     assert str(out) in capsys.readouterr().out
@@ -89,11 +89,24 @@ def test_export_cli_binds_the_cascade_the_overrides_and_the_speed(fmu_paths, tmp
     for name in reference.data.dtype.names:
         np.testing.assert_array_equal(short.data[name], reference.data[name])
 
-    assert main(["export-ssp", str(tmp_path / "x.ssp"), "--controller", "2", "--section", "300:100"]) == 2
-    assert main(["export-ssp", str(tmp_path / "x.ssp"), "--param", "plant.J1=-1"]) == 2
-    assert main(["export-ssp", str(tmp_path / "x.ssp"), "--param", "controller.p_9=1"]) == 2
-    assert main(["export-ssp", str(tmp_path / "x.zip")]) == 2
+    assert main(["export-ssp", "--out", str(tmp_path / "x.ssp"), "--controller", "2", "--section", "300:100"]) == 2
+    assert main(["export-ssp", "--out", str(tmp_path / "x.ssp"), "--param", "plant.J1=-1"]) == 2
+    assert main(["export-ssp", "--out", str(tmp_path / "x.ssp"), "--param", "controller.p_9=1"]) == 2
+    assert main(["export-ssp", "--out", str(tmp_path / "x.zip")]) == 2
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 4 and all(line.startswith("eps-cosim: error: ") for line in errors)
     assert "J1" in errors[1] and "p_9" in errors[2] and ".ssp" in errors[3]
     assert not (tmp_path / "x.ssp").exists()
+
+
+def test_the_old_spelling_of_export_ssp_still_works_and_says_what_replaces_it(fmu_paths, tmp_path, capsys):
+    new, old = tmp_path / "new.ssp", tmp_path / "old.ssp"
+    assert main(["export-ssp", "driving", "--out", str(new), "--controller", "3"]) == 0
+    assert capsys.readouterr().err == ""
+    assert main(["export-ssp", str(old), "--scenario", "driving", "--controller", "3"]) == 0
+    err = capsys.readouterr().err
+    assert f"eps-cosim: note: export-ssp {old} is deprecated and will be removed; use export-ssp SCENARIO --out {old}" in err
+    assert "export-ssp --scenario NAME is deprecated and will be removed; use export-ssp NAME" in err
+    assert read_ssp(new).parameters == read_ssp(old).parameters and read_ssp(old).name == "driving"
+    assert main(["export-ssp", "nowhere"]) == 2
+    assert capsys.readouterr().err.startswith("eps-cosim: error: export-ssp nowhere: not a scenario; choose from ")

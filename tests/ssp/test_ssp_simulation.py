@@ -154,9 +154,11 @@ def test_fmpy_simulate_ssp_reads_the_exported_parking_system_as_our_master_does(
     ours = run_ssp(parking_ssp, stop_time=stop, step=step, algorithm="jacobi", quiet=True).result.run.data
     assert np.all(theirs["controller.K_v"] == 35.0)  # the parking gain at 0 m/s, throughout
     assert "controller.v_car" not in theirs.dtype.names and "tire.v_car" not in theirs.dtype.names
-    n = min(len(theirs), len(ours))
-    # fmpy counts time by adding the step (one row more) and labels a row with the time before its
-    # step: the traces agree to 0.2 % of the peak, against 13 % with the speed misread.
+    assert len(theirs) == len(ours)
+    n = len(theirs)
+    # fmpy counts time by adding the step (so its count of rows depends on the rounding: the same as
+    # ours here, one fewer over 4 s; docs/interop.md) and labels a row with the time before its step:
+    # the traces agree to 0.2 % of the peak, against 13 % with the speed misread.
     peak = np.max(np.abs(ours["plant.tau_s"]))
     assert np.max(np.abs(theirs["plant.tau_s"][:n] - ours["plant.tau_s"][:n])) < 2e-3 * peak
 

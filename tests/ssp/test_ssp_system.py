@@ -91,7 +91,7 @@ def test_libcosim_equals_our_jacobi_master_on_the_system_ssp_bit_for_bit_on_its_
 
 def test_export_ssp_cli_with_system(fmu_paths, tmp_path, capsys):
     out = tmp_path / "sys.ssp"
-    assert main(["export-ssp", str(out), "--system", "--scenario", "driving-vehicle"]) == 0
+    assert main(["export-ssp", "driving-vehicle", "--out", str(out), "--system"]) == 0
     assert "(driver, system, vehicle)" in capsys.readouterr().out
     system = read_ssp(out)
     try:

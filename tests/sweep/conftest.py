@@ -16,6 +16,7 @@ from sweep_children import ON_DASK, SLOWER, SLOWER_RUN, group_is_gone, group_lef
 from sweep_helpers import COSIM_ARGS, WAIT, read_rows
 
 from cosim.cli import main
+from cosim.sweep.execution import close_dask
 
 
 @pytest.fixture(scope="module")
@@ -30,10 +31,9 @@ def local_client():
         client = Client(cluster, timeout=WAIT)
         yield client
     finally:
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+        # each close bounded (a Client.close() once waited in distributed's LoopRunner.stop for
+        # more than 13 minutes), the workers killed if it does not end in time
+        assert close_dask(client, cluster, timeout=WAIT / 4), "the Dask client or cluster did not close in time"
 
 
 @pytest.fixture

@@ -43,19 +43,20 @@ from cosim.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 
-#: Preamble: a local sweep on several workers goes to a Dask LocalCluster, whatever its size.
-ON_DASK = "from cosim.sweep import execution; execution.DASK_SECONDS = 0.0"
-
 #: Preamble: every co-simulated car takes 0.1 s longer (its results unchanged), so that a Ctrl-C
-#: lands in the middle of a sweep on a pool.  Forked workers inherit the patch.
-SLOWER = """
-import time
-from cosim.sweep import evaluate
-_row = evaluate._cosim_row
-def _slower(*args):
-    time.sleep(0.1)
-    return _row(*args)
-evaluate._cosim_row = _slower
+#: lands in the middle of a sweep on a pool, however slow the machine.  Forked workers inherit
+#: the patch; Dask's (spawned) workers run the same file as a preload.
+SLOWER_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "slower_cars.py")
+with open(SLOWER_FILE) as _file:
+    SLOWER = _file.read()
+
+#: Preamble: a local sweep on several workers goes to a Dask LocalCluster, whatever its size,
+#: whose workers take 0.1 s longer for each car (as SLOWER): 32 cars of 0.05 s on two workers
+#: were over before a loaded test machine had sent its Ctrl-C.
+ON_DASK = f"""
+import dask
+dask.config.set({{"distributed.worker.preload": [{SLOWER_FILE!r}]}})
+from cosim.sweep import execution; execution.DASK_SECONDS = 0.0
 """
 
 

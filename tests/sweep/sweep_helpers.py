@@ -5,7 +5,7 @@ import csv
 from cosim.paper import TABLE_IV
 from cosim.sweep import SweepSpec
 
-WAIT = 120  # s: the longest any single wait here may take before the test fails
+WAIT = 240  # s: the longest any single wait here may take before the test fails (a loaded 2-core machine)
 
 # The cosim sweep that the interrupted and resumed local-cluster runs, the remote-cluster run
 # and the in-process evaluation must all agree on, sample by sample.

@@ -302,3 +302,31 @@ def test_a_new_sweep_that_fails_before_its_first_car_leaves_no_folder(tmp_path, 
     usage_error(capsys, ["sweep", "--controller", "4", "--samples", "3", "--spread", "plant.J1=10%",
                          "--scheduler", "foo", "--timeout", "5", "--out", str(out)])
     assert out.is_dir() and not list(out.iterdir())
+
+
+def test_a_dask_close_that_never_ends_is_abandoned_in_time_and_its_workers_killed():
+    """A Client.close() once waited in distributed's LoopRunner.stop for more than 13 minutes."""
+    import subprocess
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from cosim.sweep.execution import close_dask
+
+    forever = threading.Event()
+    worker = subprocess.Popen(["sleep", "600"])
+    try:
+        client = SimpleNamespace(close=lambda timeout: forever.wait())  # ignores its timeout, as that wait did
+        cluster = SimpleNamespace(close=lambda timeout: forever.wait(),
+                                  workers={"w": SimpleNamespace(process=SimpleNamespace(process=worker))})
+        start = time.monotonic()
+        assert close_dask(client, cluster, timeout=0.5) is False
+        assert time.monotonic() - start < 15.0
+        assert worker.wait(timeout=10) == -9  # killed, not left behind
+    finally:
+        forever.set()
+        worker.kill()
+        worker.wait()
+    closed = []
+    assert close_dask(SimpleNamespace(close=lambda timeout: closed.append(timeout)), None, timeout=3.0) is True
+    assert closed == [3.0]
