@@ -17,7 +17,8 @@ def plot_run(data, path, title, instance="plant"):
 
     ``data`` is a structured array with ``time`` and ``INSTANCE.tau_s``
     (``plant``, or ``system`` for EpsSystem), and ``INSTANCE.theta_1`` /
-    ``driver.theta_ref`` when recorded: a run's
+    ``driver.theta_ref`` when recorded (and ``vehicle.yaw_rate``, in a
+    third panel, with the Vehicle as load): a run's
     :attr:`~cosim.master.RunResult.preview` (its min/max envelope, as many
     points as the figure shows) or its rows.  Drawn with matplotlib's Agg
     canvas directly (no pyplot, no GUI backend); with a figure of this shape
@@ -25,7 +26,8 @@ def plot_run(data, path, title, instance="plant"):
     (the PNG is the same).
     """
     names = data.dtype.names
-    shape = (instance, "driver.theta_ref" in names, f"{instance}.theta_1" in names)
+    shape = (instance, "driver.theta_ref" in names, f"{instance}.theta_1" in names) + (
+        ("vehicle",) if "vehicle.yaw_rate" in names else ())
     figure, axes, lines = _PREPARED.pop(shape, None) or _run_figure(*shape)
     _fill(axes, lines, data, title, instance)
     _write_png(figure, path)
@@ -69,13 +71,13 @@ def prepare_run(instance="plant"):
     _PREPARED[shape] = figure, axes, lines
 
 
-def _run_figure(instance, command, wheel):
+def _run_figure(instance, command, wheel, vehicle=None):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    figure = Figure(figsize=(8, 5.5), dpi=_DPI)
+    figure = Figure(figsize=(8, 7.5 if vehicle else 5.5), dpi=_DPI)
     FigureCanvasAgg(figure)
-    torque, angle = figure.subplots(2, 1, sharex=True)
+    torque, angle, *rest = figure.subplots(3 if vehicle else 2, 1, sharex=True)
     lines = {"tau_s": torque.plot([], [], lw=0.8, color="tab:blue")[0]}
     torque.set_ylabel("torque sensor tau_s [N.m]")
     torque.grid(True, alpha=0.4)
@@ -84,22 +86,62 @@ def _run_figure(instance, command, wheel):
     if wheel:
         lines["wheel"] = angle.plot([], [], lw=0.9, color="tab:red", label="steering wheel")[0]
     angle.set_ylabel("steering angle [deg]")
-    angle.set_xlabel("time [s]")
     angle.grid(True, alpha=0.4)
-    if command or wheel:
-        angle.legend(loc="upper right", fontsize="small")
-    figure.subplots_adjust(left=0.1, right=0.97, bottom=0.09, top=0.94, hspace=0.12)  # as tight_layout placed them, without measuring every label first
-    return figure, (torque, angle), lines
+    if command or wheel:  # where it covers the least of the traces
+        angle.legend(loc="best", fontsize="small")
+    if vehicle:
+        (yaw,) = rest
+        lines["yaw_rate"] = yaw.plot([], [], lw=0.9, color="tab:green")[0]
+        yaw.set_ylabel("vehicle yaw rate [deg/s]")
+        yaw.grid(True, alpha=0.4)
+    (rest or [angle])[-1].set_xlabel("time [s]")
+    # as tight_layout placed them, without measuring every label first
+    figure.subplots_adjust(left=0.1, right=0.97, bottom=0.07 if vehicle else 0.09, top=0.95 if vehicle else 0.94,
+                           hspace=0.12)
+    return figure, (torque, angle, *rest), lines
 
 
 def _fill(axes, lines, data, title, instance):
-    time = data["time"]
-    lines["tau_s"].set_data(time, data[f"{instance}.tau_s"])
+    time, path = _envelope_path(data)
+    lines["tau_s"].set_data(time, path(f"{instance}.tau_s"))
     if "command" in lines:
-        lines["command"].set_data(time, np.degrees(data["driver.theta_ref"]))
+        lines["command"].set_data(time, np.degrees(path("driver.theta_ref")))
     if "wheel" in lines:
-        lines["wheel"].set_data(time, np.degrees(data[f"{instance}.theta_1"]))
+        lines["wheel"].set_data(time, np.degrees(path(f"{instance}.theta_1")))
+    if "yaw_rate" in lines:
+        lines["yaw_rate"].set_data(time, np.degrees(path("vehicle.yaw_rate")))
     axes[0].set_title(title)
     for axis in axes:
         axis.relim()
         axis.autoscale_view()
+
+
+def _envelope_path(data):
+    """The times to draw ``data`` at and a function of a column's name giving its values in drawing order.
+
+    A preview of a run (:attr:`cosim.master.RunResult.preview`) is a min/max envelope: two rows per
+    bucket of steps, both at the bucket's first time.  Drawn as they come, a trace whose buckets are
+    wide on the figure (a run that ended early, so few of the buckets planned for its stop time were
+    filled) is a staircase.  Here the second row of a bucket is drawn half-way to the next one, and
+    a falling bucket's maximum before its minimum, so that the line follows the trace.  Other
+    data (rows of a run) are drawn as they are.
+    """
+    time = data["time"]
+    n = len(time)
+    if n < 4 or n % 2 or not np.array_equal(time[0::2], time[1::2]):
+        return time, lambda name: data[name]
+    starts = time[0::2]
+    ends = np.append(starts[1:], starts[-1] + (starts[-1] - starts[-2]))
+    drawn = np.empty(n)
+    drawn[0::2], drawn[1::2] = starts, starts + 0.5 * (ends - starts)
+
+    def path(name):
+        low, high = data[name][0::2], data[name][1::2]
+        middle = 0.5 * (low + high)
+        falling = middle[1:] < middle[:-1]
+        falling = np.append(falling, falling[-1])  # the last bucket goes on as the one before
+        values = np.empty(n)
+        values[0::2] = np.where(falling, high, low)
+        values[1::2] = np.where(falling, low, high)
+        return values
+    return drawn, path

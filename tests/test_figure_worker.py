@@ -533,3 +533,36 @@ def test_discarding_the_child_mid_draw_ends_the_processes_it_forked_too(child, j
         assert time.monotonic() < deadline, "a process the figure process forked outlived it"
         time.sleep(0.05)
     drawing.join(timeout=30.0)
+
+
+def test_a_preview_s_envelope_is_drawn_along_the_trace_not_as_a_staircase():
+    """Controller 1 diverged at 0.444 s of 4 s: its few wide buckets were drawn as a staircase."""
+    import cosim.plots as plots
+
+    starts = np.linspace(0.0, 0.44, 50)
+    preview = np.zeros(100, dtype=[("time", "f8"), ("plant.tau_s", "f8")])
+    preview["time"] = np.repeat(starts, 2)
+    falling = -10.0 * np.append(starts, 0.45)  # a bucket's max and min: its first row and the next bucket's
+    preview["plant.tau_s"][0::2], preview["plant.tau_s"][1::2] = falling[1:], falling[:-1]
+    figure, axes, lines = plots._run_figure("plant", False, False)
+    plots._fill(axes, lines, preview, "t", "plant")
+    time, values = lines["tau_s"].get_data()
+    assert np.all(np.diff(time) > 0)  # no vertical step at a bucket's start
+    assert np.all(np.diff(values) <= 0)  # a falling trace drawn falling
+    assert sorted(values) == sorted(preview["plant.tau_s"])  # the envelope itself, every min and max
+
+
+def test_a_run_with_the_vehicle_shows_its_yaw_rate_in_a_third_panel(tmp_path):
+    import cosim.plots as plots
+
+    data = _shaped()
+    names = [(name, "f8") for name in data.dtype.names] + [("vehicle.yaw_rate", "f8")]
+    with_vehicle = np.zeros(len(data), dtype=names)
+    for name in data.dtype.names:
+        with_vehicle[name] = data[name]
+    with_vehicle["vehicle.yaw_rate"] = 0.1 * np.sin(data["time"])
+    figure, axes, lines = plots._run_figure("plant", True, True, "vehicle")
+    plots._fill(axes, lines, with_vehicle, "t", "plant")
+    assert len(axes) == 3 and axes[2].get_ylabel() == "vehicle yaw rate [deg/s]"
+    np.testing.assert_allclose(lines["yaw_rate"].get_data()[1], np.degrees(with_vehicle["vehicle.yaw_rate"]))
+    assert plot_run(with_vehicle, tmp_path / "v.png", "t").is_file()

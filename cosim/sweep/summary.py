@@ -318,9 +318,11 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
         if diverged:
             axis.scatter([r["hinf_tzw"] for r in diverged], [top] * len(diverged), marker="x", color="tab:red",
                          label="diverged (drawn at the top)")
-        axis.axhline(VIBRATION_THRESHOLD, color="tab:orange", lw=1.0, ls="--",
-                     label=f"vibration threshold {VIBRATION_THRESHOLD:g} N.m")
-        axis.axvline(1.0, color="tab:red", lw=1.0, label="||T_zw|| = 1")
+        xs = [r["hinf_tzw"] for r in completed + diverged if r["hinf_tzw"] is not None and math.isfinite(r["hinf_tzw"])]
+        # the axes fit the cars: a reference line far from them is named in the legend, not drawn
+        _reference_line(axis, "y", VIBRATION_THRESHOLD, ys + ([top] if diverged else []), log=bool(ys),
+                        color="tab:orange", lw=1.0, ls="--", label=f"vibration threshold {VIBRATION_THRESHOLD:g} N.m")
+        _reference_line(axis, "x", 1.0, xs, color="tab:red", lw=1.0, label="||T_zw|| = 1")
         if ys:
             axis.set_yscale("log")
             # decades labelled 10^k, and 2 and 5 between them when the range is short
@@ -328,7 +330,7 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
             axis.yaxis.set_minor_locator(LogLocator(base=10.0, subs=(2.0, 5.0), numticks=12))
             plain = FuncFormatter(lambda value, _: f"{value:g}")  # 0.01, 0.02, 0.05: read at a glance
             axis.yaxis.set_major_formatter(plain)
-            short = max(ys + [VIBRATION_THRESHOLD, top]) / min(ys + [VIBRATION_THRESHOLD]) < 1e3
+            short = max(ys + [top]) / min(ys) < 1e3
             axis.yaxis.set_minor_formatter(plain if short else NullFormatter())
         axis.set_xlabel("||T_zw||")
         axis.set_ylabel("vibration index (N.m), RMS of tau_s 15-100 Hz")
@@ -342,3 +344,22 @@ def plot_sweep_one(spec, rows, out_dir, summary, name):
         figure.subplots_adjust(left=0.11, right=0.97, top=0.9, bottom=0.24)
         return _write_png(figure, plot_path(out_dir, name))
     raise ValueError(f"no plot {name!r} for this sweep: it has {', '.join(sweep_plots(spec))}")
+
+
+def _reference_line(axis, which, value, data, log=False, **style):
+    """A line at ``value`` across the axes when it is near ``data`` (within their span on either side,
+    in decades when ``log``); else only its legend entry, saying on which side it is."""
+    near = not data
+    if data:
+        low, high = min(data), max(data)
+        if log:
+            low, high, value_ = math.log10(low), math.log10(high), math.log10(value)
+        else:
+            value_ = value
+        span = max(high - low, 0.5 if log else 0.05 * abs(high), 1e-12)
+        near = low - span <= value_ <= high + span
+    if near:
+        (axis.axvline if which == "x" else axis.axhline)(value, **style)
+        return
+    side = ("left" if which == "x" else "below") if value < min(data) else ("right" if which == "x" else "above")
+    axis.plot([], [], **{**style, "label": f"{style.get('label', '')}: off the axes, {side}"})

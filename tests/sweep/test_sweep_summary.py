@@ -92,3 +92,20 @@ def test_a_plot_interrupted_while_written_leaves_neither_a_cut_png_nor_its_part(
         sweep.plot_sweep(spec, rows, tmp_path / "cut")
     assert list((tmp_path / "cut").iterdir()) == []
     assert all(path.read_bytes().startswith(b"\x89PNG\r\n") for path in whole.values())
+
+
+def test_the_vibration_figure_s_axes_fit_the_cars_not_a_reference_line_far_from_them():
+    """||T_zw|| of 3.4-3.55 drawn with the line at 1 squeezed every car into a sliver at the right."""
+    from matplotlib.figure import Figure
+
+    from cosim.sweep.summary import _reference_line
+
+    axis = Figure().add_subplot()
+    axis.scatter([3.42, 3.55], [0.07, 0.09])
+    _reference_line(axis, "x", 1.0, [3.42, 3.55], color="tab:red", label="||T_zw|| = 1")
+    _reference_line(axis, "y", 0.05, [0.07, 0.09], log=True, color="tab:orange", label="threshold")
+    axis.set_yscale("log")
+    assert axis.get_xlim()[0] > 3.3  # no line at 1
+    labels = [line.get_label() for line in axis.get_lines()]
+    assert labels == ["||T_zw|| = 1: off the axes, left", "threshold"]  # the threshold is near: drawn
+    assert axis.get_ylim()[0] < 0.05
