@@ -58,3 +58,30 @@ def test_the_cli_reference_lists_every_environment_variable_the_sources_read():
     assert named == {name for name in ENVIRONMENT if name.startswith("EPS_COSIM_")}
     cli_page = (ROOT / "docs" / "cli.md").read_text()
     assert all(f"| `{name}` |" in cli_page for name in ENVIRONMENT)
+
+
+def test_analysis_md_quotes_what_design_max_step_gives():
+    """docs/analysis.md once called a 1 ms run clean that the run itself reported as vibrating."""
+    import re
+
+    from cosim.design import design
+    from cosim.paper import TABLE_IV
+    from cosim.sampled import run_is_clean
+    from cosim.scenarios import VIBRATION_THRESHOLD, run_scenario
+
+    text = " ".join((ROOT / "docs" / "analysis.md").read_text().split())
+    quoted = re.search(r"stable only up to (\S+) s \(J = (\S+)\); with `--max-step 1e-3` it gives J = (\S+) "
+                       r"\(PM (\S+) deg, GM (\S+) dB, \|\|T_zw\|\| (\S+), spectral radius (\S+) at 1 ms, step limit "
+                       r"(\S+) s\), and its parking run at 1 ms does not vibrate \(vibration index (\S+) N.m, below "
+                       r"the 0.05 N.m threshold\).*?controller 4 \((\S+) against (\S+) N.m\)", text)
+    assert quoted, "the paragraph of design --max-step in docs/analysis.md"
+    nominal, at = design(), design(max_step=1e-3)
+    assert float(quoted[1]) == float(f"{nominal.max_step_s:.2g}") and f"{nominal.cost:.1f}" == quoted[2]
+    assert [f"{at.cost:.1f}", f"{at.pm_deg:.1f}", f"{at.gm_db:.1f}", f"{at.hinf_tzw:.3f}",
+            f"{at.step_radius:.3f}"] == list(quoted.groups()[2:7])
+    assert float(quoted[8]) == float(f"{at.max_step_s:.3g}")
+    clean, record = run_is_clean(1e-3, at.sections)
+    assert clean and record["vibration_index"] < VIBRATION_THRESHOLD and f"{record['vibration_index']:.3f}" == quoted[9]
+    designed = run_scenario("parking", sections=at.sections, fmus=()).vibration_index
+    four = run_scenario("parking", sections=TABLE_IV[4], fmus=()).vibration_index
+    assert [f"{designed:.3f}", f"{four:.3f}"] == [quoted[10], quoted[11]]

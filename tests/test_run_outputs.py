@@ -758,3 +758,34 @@ def test_the_c_row_formatter_writes_a_point_in_a_process_whose_locale_writes_a_c
     assert done.returncode == 0, done.stderr
     # Python's text, with points: also for a tie at the 17th digit
     assert done.stdout == "%.17g,%.17g\n%.17g,nan\n%.17g,%.17g\n" % (0.5, -1.25e-7, 3.0, 1125899906842624.25, 2.5e-300)
+
+
+def test_run_s_printed_summary_says_whether_it_vibrates_names_controller_4_and_warns_once(tmp_path, capsys):
+    from cosim.cli import main
+
+    assert main(["run", "parking", "--stop-time", "0.3", "--quiet", "--no-plot", "--out", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("scenario parking, controller 4, sections")  # as the figure's title, not "default"
+    assert "no vibration (the threshold is 0.05 N.m)" in out
+    assert main(["run", "parking", "--controller", "1", "--stop-time", "0.3", "--quiet", "--no-plot",
+                 "--out", str(tmp_path / "b")]) == 0
+    out, err = capsys.readouterr()
+    assert "VIBRATES (the threshold is 0.05 N.m)" in out
+    (warning,) = err.splitlines()
+    assert warning.count("unstable") == 1 and "unstable at every communication step" in warning
+
+
+def test_an_option_value_a_subcommand_does_not_take_is_a_usage_error_naming_it(capsys):
+    from cosim.cli import main
+
+    assert main(["analyze", "--max-step", "1e-3"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("eps-cosim: error: analyze --max-step 1e-3: analyze's --max-step takes no value")
+    assert "--step H" in err
+    assert main(["analyze", "--controller", "4", "--kv", "35", "stray"]) == 2
+    assert capsys.readouterr().err == ("eps-cosim: error: eps-cosim analyze: unrecognized arguments: stray "
+                                       "(see eps-cosim analyze --help)\n")
+    assert main(["analyze", "--controller", "4", "--max-step", "--json"]) == 0  # the old flag still works
+    out, err = capsys.readouterr()
+    assert "max_step_s" in out and err == ("eps-cosim: note: analyze --max-step is deprecated and will be removed; "
+                                           "use analyze --step-limit\n")
