@@ -85,3 +85,39 @@ def test_analysis_md_quotes_what_design_max_step_gives():
     designed = run_scenario("parking", sections=at.sections, fmus=()).vibration_index
     four = run_scenario("parking", sections=TABLE_IV[4], fmus=()).vibration_index
     assert [f"{designed:.3f}", f"{four:.3f}"] == [quoted[10], quoted[11]]
+
+
+def test_the_usage_errors_docs_faults_md_shows_are_what_the_commands_print(tmp_path, capsys, monkeypatch):
+    """docs/faults.md showed an instance list of before EpsSystem and the Vehicle."""
+    import re
+    import shlex
+
+    from cosim.cli import main
+
+    shown = re.findall(r"^    \$ eps-cosim (.+)\n    (eps-cosim: error: .+)$", (ROOT / "docs" / "faults.md").read_text(),
+                       re.MULTILINE)
+    assert len(shown) >= 3
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "dist").mkdir()
+    from cosim.build import ensure_fmus
+
+    (tmp_path / "dist" / "Driver.fmu").write_bytes(ensure_fmus()["driver"].read_bytes())
+    for command, error in shown:
+        assert main(shlex.split(command) + ["--no-plot", "--quiet"]) == 2
+        printed = capsys.readouterr().err.strip()
+        assert printed.startswith(error[:-3]) if error.endswith("...") else printed == error, (command, printed)
+
+
+def test_the_scripts_of_docs_api_md_print_what_it_shows():
+    """docs/api.md showed numbers and a Dask notice its sweep script no longer printed."""
+    import re
+    import subprocess
+    import sys
+
+    scripts = re.findall(r"```python\n(.*?)```\n\nprints\n\n```text\n(.*?)```", (ROOT / "docs" / "api.md").read_text(),
+                         re.DOTALL)
+    assert len(scripts) == 2
+    for code, shown in scripts:
+        ran = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=600)
+        assert ran.returncode == 0, ran.stderr
+        assert ran.stdout == shown and ran.stderr == ""
