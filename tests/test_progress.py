@@ -105,18 +105,24 @@ _PIPED = "from cosim import progress; progress.PERIOD = 0.0\nfrom cosim.cli impo
 
 
 @pytest.mark.parametrize("command", [["design", "--maxiter", "15", "--popsize", "8"],
-                                     ["identify", "--synthetic", "--runner", "core", "--count", "5"]],
-                         ids=["design", "identify"])
-def test_long_commands_say_how_far_they_are_on_a_pipe_and_nothing_with_quiet(command):
+                                     ["identify", "--synthetic", "--runner", "core", "--count", "5"],
+                                     ["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "3",
+                                      "--cosim", "--stop-time", "0.02", "--workers", "1", "--fresh"]],
+                         ids=["design", "identify", "sweep"])
+def test_long_commands_say_how_far_they_are_on_a_pipe_and_nothing_with_quiet(command, tmp_path):
     import subprocess
 
+    if command[0] == "sweep":
+        command = [*command, "--out", str(tmp_path / "sweep"), "--no-plot"]
     said = subprocess.run([sys.executable, "-c", _PIPED, *command], capture_output=True, text=True, timeout=300)
     assert said.returncode == 0, said.stderr
     lines = said.stderr.splitlines()
-    unit = "generations" if command[0] == "design" else "sines"
+    unit = {"design": "generations", "identify": "sines", "sweep": "car"}[command[0]]
     assert lines and all(line.startswith(f"eps-cosim: {command[0]}") and line.endswith(unit) for line in lines), lines
     if command[0] == "identify":  # every sine counted (design's search may converge before its last generation)
         assert lines[-1] == "eps-cosim: identify --synthetic: 15/15 sines"
+    if command[0] == "sweep":
+        assert lines == [f"eps-cosim: sweep: {n}/3 car" for n in (1, 2, 3)]
     quiet = subprocess.run([sys.executable, "-c", _PIPED, *command, "--quiet"], capture_output=True, text=True,
                            timeout=300)
     assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr

@@ -4,7 +4,8 @@ System identification (Figs. 3-4), Table IV computed beside the paper's
 values, the parking co-simulations of controllers 1-4 (Figs. 11-14), the
 Bode plots of controller 4 (Figs. 15-16) and the optimised compensator with
 its co-simulation.  Writes DIR/report.md, DIR/report.html, DIR/results.json
-and the figures.  About half a minute on a 2-core machine (--quick: about 10 s).
+and the figures.  One to two minutes on a 2-core machine (--quick: 20-50 s),
+with progress on stderr (--quiet: none).
 """
 
 HELP = "reproduce the paper: identification, Table IV, Figs. 11-16, design; writes a report"

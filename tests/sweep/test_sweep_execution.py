@@ -330,3 +330,10 @@ def test_a_dask_close_that_never_ends_is_abandoned_in_time_and_its_workers_kille
     closed = []
     assert close_dask(SimpleNamespace(close=lambda timeout: closed.append(timeout)), None, timeout=3.0) is True
     assert closed == [3.0]
+
+
+def test_every_test_has_a_time_limit_so_that_a_hang_fails_one_test_not_the_run(request):
+    """A hung Dask close stopped the whole suite for good (pytest-timeout, pyproject.toml)."""
+    assert request.config.pluginmanager.hasplugin("timeout")
+    assert float(request.config.getini("timeout")) == 600.0
+    assert request.config.getini("timeout_method") == "signal"  # the test fails, the run goes on
