@@ -20,6 +20,8 @@ HELP = "gain/phase margins and ||T_zw|| (Conditions 1 and 2) of Table IV or a cu
 
 
 def add_arguments(parser):
+    import argparse
+
     from ..cliargs import add_cascade_arguments
 
     add_cascade_arguments(parser, many_controllers=True)
@@ -38,8 +40,8 @@ def add_arguments(parser):
                         help="one row per speed point of the controller's K_v table, each with its K_v")
     parser.add_argument("--step-limit", action="store_true", dest="max_step",
                         help="also report max_step_s, the largest stable communication step (the step limit)")
-    parser.add_argument("--max-step", nargs="?", const=True, default=None, metavar="", dest="old_max_step",
-                        help="deprecated name of --step-limit (takes no value)")
+    # the old name of --step-limit, kept working (with a note) and out of --help
+    parser.add_argument("--max-step", nargs="?", const=True, default=None, dest="old_max_step", help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print a JSON list, one object per controller")
     parser.add_argument("--plot", metavar="DIR",
                         help="write Bode plots of L and T_zw (PNG) into DIR, like the paper's Figs. 15-16")
