@@ -187,7 +187,7 @@ def run_robust(args, settings):
     import json
 
     from ..cliargs import UsageError
-    from ..design import ROBUST_ROUNDS, ROBUST_SAMPLES, parse_robust_spread, robust_design, verify_robust
+    from ..design import ROBUST_SAMPLES, parse_robust_spread, robust_design, verify_robust
 
     if not args.spread:
         raise UsageError("--robust needs at least one --spread plant.NAME=PCT%, e.g. --spread plant.J1=10%")
@@ -198,7 +198,7 @@ def run_robust(args, settings):
     samples = ROBUST_SAMPLES if args.samples is None else _integer(
         args.samples, "--samples", 0, MAX_ROBUST_SAMPLES, ": every candidate controller is checked on every car")
     try:
-        with _progress(args, settings["maxiter"] * ROBUST_ROUNDS) as bar:
+        with _progress(args, None) as bar:  # as many rounds of the search as the cars need
             result = robust_design(spreads, samples=samples, speeds=args.speeds, progress=bar, **settings)
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -255,7 +255,7 @@ def print_robust(result, out):
 
 
 def _progress(args, generations):
-    """The search's generations (at most ``generations``; it may converge sooner) on stderr."""
+    """The search's generations (at most ``generations``, None: unknown; it may converge sooner) on stderr."""
     from ..progress import bar
 
     return bar(generations, "design", unit="generations", quiet=args.quiet, delay=1.0)
