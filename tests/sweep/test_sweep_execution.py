@@ -23,6 +23,7 @@ def test_ctrl_c_stops_the_sweep_keeps_the_finished_samples_and_leaves_no_tempora
     assert interrupted["tmp_left"] == []  # no dask-scratch-space of the cluster, no FMU copies
     assert "run the same command again" in interrupted["stderr"] and "Traceback" not in interrupted["stderr"]
     assert 1 <= len(interrupted["rows"]) < SAMPLES
+    assert all(row["status"] == "completed" for row in interrupted["rows"]), interrupted["rows"]
     assert interrupted["summary"]["status"] == "interrupted"
     assert interrupted["summary"]["finished"] == len(interrupted["rows"])
 
