@@ -101,5 +101,8 @@ class _Lines(_Hidden):
         now = time.monotonic()
         if now >= self._next:
             self._next = now + PERIOD
-            total = f"/{self.total}" if self.total else ""
-            _write(f"eps-cosim: {self.desc}: {self.n:g}{total} {self.unit}")
+            if self.total and self.unit == "it":  # a fraction of the work (a run's steps): a percentage
+                done = f"{100.0 * self.n / self.total:.0f} %"
+            else:
+                done = f"{self.n:g}" + (f"/{self.total}" if self.total else "") + f" {self.unit}"
+            _write(f"eps-cosim: {self.desc}: {done}")

@@ -93,6 +93,10 @@ def test_off_a_terminal_progress_is_a_line_every_few_seconds_and_quiet_silences_
         shown.update(5)
         shown.update(5)
     assert sys.stderr.getvalue() == "eps-cosim: x: 5/10 cars\neps-cosim: x: 10/10 cars\n"
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    with progress_module.bar(1000, "parking 4") as shown:  # a run's bar: a fraction of its steps
+        shown.update(250)
+    assert sys.stderr.getvalue() == "eps-cosim: parking 4: 25 %\n"
     for stream in (io.StringIO(), _Terminal()):
         monkeypatch.setattr(sys, "stderr", stream)
         with progress_module.bar(10, "x", quiet=True) as shown:
