@@ -16,9 +16,10 @@ the poles and zeros of a cascade of lag and lead sections, subject to
 * with ``max_step = H``: the loop as co-simulated at communication step ``H``
   (:mod:`cosim.sampled`: the controller's Tustin sections on the held input,
   the plant over ``H``, the parking driver and tire, the coupling
-  ``algorithm``) stable with a margin, spectral radius at most
-  :data:`STEP_RADIUS_MAX` (a design for an ECU or a master stepping at ``H``;
-  at a radius just below 1 a run still vibrates);
+  ``algorithm``) stable with a margin: stable still at ``STEP_MARGIN * H``, so
+  that its step limit is at least 20 % above ``H`` (a design for an ECU or a
+  master stepping at ``H``; at the edge, spectral radius 0.9999999 at ``H``, a
+  run still vibrates);
 * the ordering of the paper's eq. 30, ``p_min <= p_lag < z_lag < z_lead,i < p_lead,i
   <= p_max``, with every strict ``<`` meaning "at least a factor ``1 + SEPARATION``
   apart" so that no section degenerates into the identity.
@@ -97,9 +98,10 @@ HINF_MAX = 0.998
 #: Strict ordering means at least this relative gap between ordered poles/zeros.
 SEPARATION = 1e-3
 
-#: The largest spectral radius a ``max_step`` design may have at its step: a margin below 1,
-#: the edge of stability, where a co-simulated run still rings for seconds.
-STEP_RADIUS_MAX = 0.99
+#: A ``max_step = H`` design must be stable at this times H too: a margin below the edge of
+#: stability, where a co-simulated run still rings.  (A margin on the spectral radius at H would
+#: not do: the loop's slow modes keep it near 1 at any short step, e.g. 0.997 at 0.3 ms.)
+STEP_MARGIN = 1.2
 #: Default budget of the global search (generations; population per dimension).
 DEFAULT_MAXITER = 100
 DEFAULT_POPSIZE = 15
@@ -502,7 +504,7 @@ class Evaluator:
             todo = np.nonzero(violation == 0.0)[0]
             if todo.size:
                 radius = self.step_radius(poles[todo], zeros[todo], car[todo])
-                violation[todo] += np.where(radius <= STEP_RADIUS_MAX, 0.0, 1.0 + (radius - STEP_RADIUS_MAX))
+                violation[todo] += np.where(radius < 1.0, 0.0, 1.0 + (radius - 1.0))
         todo = np.nonzero(violation == 0.0)[0]
         if todo.size:
             rows = car[todo]
@@ -526,13 +528,13 @@ class Evaluator:
                 "feasible": violation == 0.0, "violation": violation}
 
     def step_radius(self, poles, zeros, car=None):
-        """Spectral radius of the co-simulated loop at ``max_step`` for cascades (m, n) on cars ``car``."""
+        """Spectral radius of the co-simulated loop at ``STEP_MARGIN * max_step`` for cascades (m, n) on cars ``car``."""
         from .sampled import plant_map, spectral_radius_batch
 
         car = np.zeros(poles.shape[0], dtype=int) if car is None else np.asarray(car)
         if self._plant_maps is None:
             # the plant over the step depends on the car only: once per car
-            self._plant_maps = plant_map(self.car_plants, self.max_step, self.loop_settings.ts)
+            self._plant_maps = plant_map(self.car_plants, STEP_MARGIN * self.max_step, self.loop_settings.ts)
         radius = np.empty(poles.shape[0])
         group = self._setting_of_car[car]
         for k, settings in enumerate(self._settings):
@@ -540,7 +542,7 @@ class Evaluator:
             if rows.size:
                 phi, gam = self._plant_maps
                 radius[rows] = spectral_radius_batch(
-                    self.max_step, {n: v[car[rows]] for n, v in self.car_plants.items()}, poles[rows],
+                    STEP_MARGIN * self.max_step, {n: v[car[rows]] for n, v in self.car_plants.items()}, poles[rows],
                     zeros[rows], self.car_kv[car[rows]], settings, self.algorithm,
                     plant_map=(phi[car[rows]], gam[car[rows]]))
         return radius
@@ -769,7 +771,7 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
                 "so its margin is infinite; design at a K_v where L crosses 0 dB and -180 deg "
                 "(the paper's 35)")
         raise RuntimeError("no cascade satisfies Conditions 1 and 2"
-                           + ("" if max_step is None else f" and is stable at a {max_step:g} s step")
+                           + ("" if max_step is None else f" and is stable at a {max_step:g} s step (and at {STEP_MARGIN:g} times it)")
                            + " within the bounds "
                            f"(closest: {closest}); "
                            "try other bounds, another structure or a larger budget")
@@ -782,7 +784,9 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
     radius = None if max_step is None else spectral_radius(max_step, sections, evaluator.kv, plant, settings,
                                                            algorithm)
     feasible = bool(check.condition_1 and check.condition_2 and check.tzw_stable
-                    and check.hinf_tzw <= hinf_max and (radius is None or radius <= STEP_RADIUS_MAX)
+                    and check.hinf_tzw <= hinf_max and (radius is None or radius < 1.0)
+                    and (max_step is None or spectral_radius(STEP_MARGIN * max_step, sections, evaluator.kv, plant,
+                                                             settings, algorithm) < 1.0)
                     and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
     return DesignResult(
         sections=sections,
@@ -831,7 +835,7 @@ def _polish(evaluator, objective, structure, p_min, p_max, u0, f0):
             poles, zeros = decode_batch(np.asarray(u)[None, :], structure, p_min, p_max)
             return float(evaluator.step_radius(poles, zeros)[0])
 
-        constraints.append({"type": "ineq", "fun": lambda u: STEP_RADIUS_MAX * (1.0 - 1e-7) - radius(u)})
+        constraints.append({"type": "ineq", "fun": lambda u: (1.0 - 1e-7) - radius(u)})
     try:
         res = minimize(lambda u: -analyse(u)[0], u0, method="SLSQP", bounds=[(0.0, 1.0)] * len(u0),
                        constraints=constraints,
@@ -1136,7 +1140,7 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
         best_u = np.clip(np.array(result.x), 0.0, 1.0)
         if float(objective(best_u[:, None])[0]) >= 100.0:
             raise RuntimeError("no cascade meets Conditions 1 and 2"
-                               + ("" if max_step is None else f" and is stable at a {max_step:g} s step")
+                               + ("" if max_step is None else f" and is stable at a {max_step:g} s step (and at {STEP_MARGIN:g} times it)")
                                + f" on the {len(carried)} cars carried (nominal, corners"
                                + (", worst samples" if done_rounds > 1 else "") + "); try a smaller spread")
         sections = decode(best_u, structure, p_min, p_max)

@@ -164,14 +164,15 @@ def test_run_warning_uses_the_runs_parameters():
 
 
 def test_design_with_max_step_is_stable_there_and_its_parking_run_is_clean_where_controller_4_diverges():
-    from cosim.design import STEP_RADIUS_MAX, design
+    from cosim.design import STEP_MARGIN, design
     from cosim.scenarios import VIBRATION_THRESHOLD
 
     nominal = design(maxiter=30)
     assert nominal.max_step_s < 5e-4  # today's nominal optimum is limited to ~4.3e-4 s
     robust = design(max_step=1e-3, maxiter=30)
     # a margin below the edge of stability: at a radius of 0.9999999 the 1 ms run vibrated (0.073 N.m)
-    assert robust.feasible and robust.step_radius <= STEP_RADIUS_MAX == 0.99 and robust.max_step_s > 1e-3
+    assert robust.feasible and robust.step_radius < 1.0 and robust.max_step_s >= STEP_MARGIN * 1e-3 * (1 - 1e-6)
+    assert STEP_MARGIN == 1.2
     assert robust.cost < nominal.cost  # the constraint is active and costs J
     clean, record = run_is_clean(1e-3, robust.sections)
     assert clean, record
@@ -180,9 +181,9 @@ def test_design_with_max_step_is_stable_there_and_its_parking_run_is_clean_where
 
 
 def test_design_cli_max_step_reports_the_limit(capsys):
-    assert main(["design", "--max-step", "1e-3", "--maxiter", "20", "--json"]) == 0
+    assert main(["design", "--max-step", "1e-3", "--maxiter", "30", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["max_step"] == 1e-3 and out["step_radius"] <= 0.99 and out["max_step_s"] > 1e-3
+    assert out["max_step"] == 1e-3 and out["step_radius"] < 1.0 and out["max_step_s"] >= 1.2e-3 * (1 - 1e-6)
     assert main(["design", "--max-step", "-1"]) == 2
     assert main(["design", "--max-step", "1e-9"]) == 2
 
@@ -209,7 +210,7 @@ def test_export_ssp_states_the_step_limit_of_its_compensator(tmp_path, capsys):
 
 
 def test_design_verify_with_max_step_co_simulates_at_that_step(capsys):
-    main(["design", "--max-step", "1e-3", "--maxiter", "20", "--verify", "--json"])
+    main(["design", "--max-step", "1e-3", "--maxiter", "30", "--verify", "--json"])
     out = json.loads(capsys.readouterr().out)
     at = out["verify"]["at_max_step"]
     assert at["step"] == 1e-3 and at["clean"] and not at["diverged"]

@@ -42,8 +42,8 @@ def add_arguments(parser):
     parser.add_argument("--popsize", metavar="N", default=str(DEFAULT_POPSIZE),
                         help=f"population per search dimension (default {DEFAULT_POPSIZE}, at most {MAX_POPSIZE})")
     parser.add_argument("--max-step", metavar="H",
-                        help="also require the co-simulated parking loop to be stable with a margin (spectral "
-                             "radius <= 0.99) at communication (or ECU) step H, s (see analyze --step-limit)")
+                        help="also require the co-simulated parking loop to be stable with a margin (stable "
+                             "still at 1.2 H) at communication (or ECU) step H, s (see analyze --step-limit)")
     parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
                         help="coupling for --max-step and the reported step limit (default gauss-seidel)")
     parser.add_argument("--robust", action="store_true",
