@@ -110,6 +110,7 @@ def test_the_usage_errors_docs_faults_md_shows_are_what_the_commands_print(tmp_p
 
 def test_the_scripts_of_docs_api_md_print_what_it_shows():
     """docs/api.md showed numbers and a Dask notice its sweep script no longer printed."""
+    import os
     import re
     import subprocess
     import sys
@@ -118,6 +119,8 @@ def test_the_scripts_of_docs_api_md_print_what_it_shows():
                          re.DOTALL)
     assert len(scripts) == 2
     for code, shown in scripts:
-        ran = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=600)
+        # one BLAS thread, as docs/api.md says (on two the design's last digits differ)
+        ran = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=600,
+                             env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
         assert ran.returncode == 0, ran.stderr
         assert ran.stdout == shown and ran.stderr == ""
