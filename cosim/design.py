@@ -16,8 +16,10 @@ the poles and zeros of a cascade of lag and lead sections, subject to
 * with ``max_step = H``: the loop as co-simulated at communication step ``H``
   (:mod:`cosim.sampled`: the controller's Tustin sections on the held input,
   the plant over ``H``, the parking driver and tire, the coupling
-  ``algorithm``) stable, spectral radius below 1 (a design for an ECU or a
-  master stepping at ``H``);
+  ``algorithm``) stable with a margin: stable still at ``STEP_MARGIN * H``, so
+  that its step limit is at least 20 % above ``H`` (a design for an ECU or a
+  master stepping at ``H``; at the edge, spectral radius 0.9999999 at ``H``, a
+  run still vibrates);
 * the ordering of the paper's eq. 30, ``p_min <= p_lag < z_lag < z_lead,i < p_lead,i
   <= p_max``, with every strict ``<`` meaning "at least a factor ``1 + SEPARATION``
   apart" so that no section degenerates into the identity.
@@ -95,6 +97,11 @@ P_MAX = 1000.0
 HINF_MAX = 0.998
 #: Strict ordering means at least this relative gap between ordered poles/zeros.
 SEPARATION = 1e-3
+
+#: A ``max_step = H`` design must be stable at this times H too: a margin below the edge of
+#: stability, where a co-simulated run still rings.  (A margin on the spectral radius at H would
+#: not do: the loop's slow modes keep it near 1 at any short step, e.g. 0.997 at 0.3 ms.)
+STEP_MARGIN = 1.2
 #: Default budget of the global search (generations; population per dimension).
 DEFAULT_MAXITER = 100
 DEFAULT_POPSIZE = 15
@@ -521,13 +528,13 @@ class Evaluator:
                 "feasible": violation == 0.0, "violation": violation}
 
     def step_radius(self, poles, zeros, car=None):
-        """Spectral radius of the co-simulated loop at ``max_step`` for cascades (m, n) on cars ``car``."""
+        """Spectral radius of the co-simulated loop at ``STEP_MARGIN * max_step`` for cascades (m, n) on cars ``car``."""
         from .sampled import plant_map, spectral_radius_batch
 
         car = np.zeros(poles.shape[0], dtype=int) if car is None else np.asarray(car)
         if self._plant_maps is None:
             # the plant over the step depends on the car only: once per car
-            self._plant_maps = plant_map(self.car_plants, self.max_step, self.loop_settings.ts)
+            self._plant_maps = plant_map(self.car_plants, STEP_MARGIN * self.max_step, self.loop_settings.ts)
         radius = np.empty(poles.shape[0])
         group = self._setting_of_car[car]
         for k, settings in enumerate(self._settings):
@@ -535,7 +542,7 @@ class Evaluator:
             if rows.size:
                 phi, gam = self._plant_maps
                 radius[rows] = spectral_radius_batch(
-                    self.max_step, {n: v[car[rows]] for n, v in self.car_plants.items()}, poles[rows],
+                    STEP_MARGIN * self.max_step, {n: v[car[rows]] for n, v in self.car_plants.items()}, poles[rows],
                     zeros[rows], self.car_kv[car[rows]], settings, self.algorithm,
                     plant_map=(phi[car[rows]], gam[car[rows]]))
         return radius
@@ -656,9 +663,17 @@ class DesignResult:
         }
 
 
+def _generations(progress):
+    """A differential_evolution callback that calls ``progress.update(1)`` (a
+    :func:`cosim.progress.bar`) each generation, or None; it returns nothing, so the search is as without it."""
+    if progress is None:
+        return None
+    return lambda *_args, **_kwargs: progress.update(1)
+
+
 def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN, p_max=P_MAX,
            seed=0, hinf_max=HINF_MAX, plant=None, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
-           polish=True, max_step=None, algorithm="gauss-seidel"):
+           polish=True, max_step=None, algorithm="gauss-seidel", progress=None):
     """Maximise ``J = a GM_dB + b PM_deg`` under Conditions 1 and 2 and the ordering.
 
     Parameters
@@ -742,7 +757,7 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
     result = differential_evolution(
         objective, [(0.0, 1.0)] * dim, rng=int(seed), maxiter=int(maxiter), popsize=int(popsize), tol=1e-8,
         mutation=(0.5, 1.0), recombination=0.9, init="latinhypercube", polish=False, workers=1,
-        updating="deferred", vectorized=True)
+        updating="deferred", vectorized=True, callback=_generations(progress))
     best_u = np.clip(np.array(result.x), 0.0, 1.0)
     best = float(objective(best_u[:, None])[0])
     if best >= 100.0:
@@ -756,7 +771,7 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
                 "so its margin is infinite; design at a K_v where L crosses 0 dB and -180 deg "
                 "(the paper's 35)")
         raise RuntimeError("no cascade satisfies Conditions 1 and 2"
-                           + ("" if max_step is None else f" and is stable at a {max_step:g} s step")
+                           + ("" if max_step is None else f" and is stable at a {max_step:g} s step (and at {STEP_MARGIN:g} times it)")
                            + " within the bounds "
                            f"(closest: {closest}); "
                            "try other bounds, another structure or a larger budget")
@@ -770,6 +785,8 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
                                                            algorithm)
     feasible = bool(check.condition_1 and check.condition_2 and check.tzw_stable
                     and check.hinf_tzw <= hinf_max and (radius is None or radius < 1.0)
+                    and (max_step is None or spectral_radius(STEP_MARGIN * max_step, sections, evaluator.kv, plant,
+                                                             settings, algorithm) < 1.0)
                     and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
     return DesignResult(
         sections=sections,
@@ -1042,7 +1059,7 @@ def car_margins(sections, rows, hinf_level=1.0, max_step=None, algorithm="gauss-
 def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_step=None, algorithm="gauss-seidel",
                   kv=None, plant=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN,
                   p_max=P_MAX, hinf_max=HINF_MAX, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
-                  rounds=ROBUST_ROUNDS, carry_corners=True):
+                  rounds=ROBUST_ROUNDS, carry_corners=True, progress=None):
     """Maximise the worst-case J over a spread of cars subject to both conditions on every car.
 
     The cars are the nominal one, the ``2^d`` corners of the parameter box and
@@ -1118,11 +1135,12 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
         result = differential_evolution(
             objective, [(0.0, 1.0)] * dim, rng=int(seed) + done_rounds, maxiter=int(maxiter), popsize=int(popsize),
             tol=1e-8, mutation=(0.5, 1.0), recombination=0.9, init="latinhypercube", polish=False, workers=1,
-            updating="deferred", vectorized=True, x0=best_u)
+            updating="deferred", vectorized=True, x0=best_u,
+            callback=_generations(progress))
         best_u = np.clip(np.array(result.x), 0.0, 1.0)
         if float(objective(best_u[:, None])[0]) >= 100.0:
             raise RuntimeError("no cascade meets Conditions 1 and 2"
-                               + ("" if max_step is None else f" and is stable at a {max_step:g} s step")
+                               + ("" if max_step is None else f" and is stable at a {max_step:g} s step (and at {STEP_MARGIN:g} times it)")
                                + f" on the {len(carried)} cars carried (nominal, corners"
                                + (", worst samples" if done_rounds > 1 else "") + "); try a smaller spread")
         sections = decode(best_u, structure, p_min, p_max)

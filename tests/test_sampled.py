@@ -111,7 +111,7 @@ def test_parking_run_is_clean_15_percent_below_the_predicted_limit_and_not_15_pe
 def test_analyze_json_rows_keep_their_keys_and_add_the_sampled_loop(capsys):
     assert main(["analyze", "--controller", "4", "--json"]) == 0
     plain = json.loads(capsys.readouterr().out)[0]
-    assert main(["analyze", "--controller", "4", "--step", "6e-4", "--algorithm", "jacobi", "--max-step",
+    assert main(["analyze", "--controller", "4", "--step", "6e-4", "--algorithm", "jacobi", "--step-limit",
                  "--json"]) == 0
     row = json.loads(capsys.readouterr().out)[0]
     assert {k: row[k] for k in plain} == plain
@@ -121,7 +121,7 @@ def test_analyze_json_rows_keep_their_keys_and_add_the_sampled_loop(capsys):
 
 
 def test_analyze_text_names_the_limit_and_the_parameters_of_the_sampled_loop_change_it(capsys):
-    assert main(["analyze", "--controller", "4", "--step", "5e-4", "--max-step"]) == 0
+    assert main(["analyze", "--controller", "4", "--step", "5e-4", "--step-limit"]) == 0
     out = capsys.readouterr().out
     assert "radius 0.99" in out and "stable" in out and "limit 0.000582 s" in out
     assert main(["analyze", "--controller", "4", "--max-step", "--json", "--param", "driver.Kd=0"]) == 0
@@ -164,22 +164,26 @@ def test_run_warning_uses_the_runs_parameters():
 
 
 def test_design_with_max_step_is_stable_there_and_its_parking_run_is_clean_where_controller_4_diverges():
-    from cosim.design import design
+    from cosim.design import STEP_MARGIN, design
+    from cosim.scenarios import VIBRATION_THRESHOLD
 
     nominal = design(maxiter=30)
     assert nominal.max_step_s < 5e-4  # today's nominal optimum is limited to ~4.3e-4 s
     robust = design(max_step=1e-3, maxiter=30)
-    assert robust.feasible and robust.step_radius < 1.0 and robust.max_step_s >= 1e-3 * (1 - 1e-6)
+    # a margin below the edge of stability: at a radius of 0.9999999 the 1 ms run vibrated (0.073 N.m)
+    assert robust.feasible and robust.step_radius < 1.0 and robust.max_step_s >= STEP_MARGIN * 1e-3 * (1 - 1e-6)
+    assert STEP_MARGIN == 1.2
     assert robust.cost < nominal.cost  # the constraint is active and costs J
     clean, record = run_is_clean(1e-3, robust.sections)
     assert clean, record
+    assert record["vibration_index"] < VIBRATION_THRESHOLD  # not only clean: it does not vibrate
     assert run_scenario("parking", controller=4, step=1e-3, fmus=()).diverged
 
 
 def test_design_cli_max_step_reports_the_limit(capsys):
-    assert main(["design", "--max-step", "1e-3", "--maxiter", "20", "--json"]) == 0
+    assert main(["design", "--max-step", "1e-3", "--maxiter", "30", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["max_step"] == 1e-3 and out["step_radius"] < 1.0 and out["max_step_s"] >= 0.999e-3
+    assert out["max_step"] == 1e-3 and out["step_radius"] < 1.0 and out["max_step_s"] >= 1.2e-3 * (1 - 1e-6)
     assert main(["design", "--max-step", "-1"]) == 2
     assert main(["design", "--max-step", "1e-9"]) == 2
 
@@ -197,7 +201,7 @@ def test_export_ssp_states_the_step_limit_of_its_compensator(tmp_path, capsys):
     import zipfile
 
     path = tmp_path / "c3.ssp"
-    assert main(["export-ssp", str(path), "--controller", "3"]) == 0
+    assert main(["export-ssp", "--out", str(path), "--controller", "3"]) == 0
     printed = capsys.readouterr().out
     with zipfile.ZipFile(path) as archive:
         ssd = archive.read("SystemStructure.ssd").decode()
@@ -206,7 +210,7 @@ def test_export_ssp_states_the_step_limit_of_its_compensator(tmp_path, capsys):
 
 
 def test_design_verify_with_max_step_co_simulates_at_that_step(capsys):
-    main(["design", "--max-step", "1e-3", "--maxiter", "20", "--verify", "--json"])
+    main(["design", "--max-step", "1e-3", "--maxiter", "30", "--verify", "--json"])
     out = json.loads(capsys.readouterr().out)
     at = out["verify"]["at_max_step"]
     assert at["step"] == 1e-3 and at["clean"] and not at["diverged"]

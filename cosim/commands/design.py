@@ -42,8 +42,8 @@ def add_arguments(parser):
     parser.add_argument("--popsize", metavar="N", default=str(DEFAULT_POPSIZE),
                         help=f"population per search dimension (default {DEFAULT_POPSIZE}, at most {MAX_POPSIZE})")
     parser.add_argument("--max-step", metavar="H",
-                        help="also require the co-simulated parking loop to be stable at communication (or ECU) "
-                             "step H, s (see analyze --max-step)")
+                        help="also require the co-simulated parking loop to be stable with a margin (stable "
+                             "still at 1.2 H) at communication (or ECU) step H, s (see analyze --step-limit)")
     parser.add_argument("--algorithm", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
                         help="coupling for --max-step and the reported step limit (default gauss-seidel)")
     parser.add_argument("--robust", action="store_true",
@@ -57,6 +57,7 @@ def add_arguments(parser):
     parser.add_argument("--speeds", action="store_true",
                         help="with --robust: also over every speed point of the controller's K_v table")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--verify", action="store_true",
                         help="also run the parking co-simulation with the design and with controller 4")
 
@@ -197,7 +198,8 @@ def run_robust(args, settings):
     samples = ROBUST_SAMPLES if args.samples is None else _integer(
         args.samples, "--samples", 0, MAX_ROBUST_SAMPLES, ": every candidate controller is checked on every car")
     try:
-        result = robust_design(spreads, samples=samples, speeds=args.speeds, **settings)
+        with _progress(args, None) as bar:  # as many rounds of the search as the cars need
+            result = robust_design(spreads, samples=samples, speeds=args.speeds, progress=bar, **settings)
     except ValueError as error:
         raise UsageError(str(error)) from None
     out = result.to_dict()
@@ -252,6 +254,13 @@ def print_robust(result, out):
         print("verify: " + ("passed" if v["passed"] else "FAILED"))
 
 
+def _progress(args, generations):
+    """The search's generations (at most ``generations``, None: unknown; it may converge sooner) on stderr."""
+    from ..progress import bar
+
+    return bar(generations, "design", unit="generations", quiet=args.quiet, delay=1.0)
+
+
 def run(args):
     import json
 
@@ -266,7 +275,8 @@ def run(args):
         if given:
             raise UsageError(f"{option} needs --robust")
     try:
-        result = design(**settings)
+        with _progress(args, settings["maxiter"]) as bar:
+            result = design(progress=bar, **settings)
     except ValueError as error:
         raise UsageError(str(error)) from None
     out = result.to_dict()
