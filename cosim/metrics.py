@@ -22,9 +22,6 @@ VIBRATION_BAND_HZ = (15.0, 100.0)
 #: core, which imports no numpy, has its own (``cosim.core.system._BAND_ORDER``), the same.
 BAND_ORDER = 4
 
-#: Set by :mod:`cosim.fmi.fmi_stage` when it is imported: a function giving the compiled
-#: ``sosfilt(sos, x, zi, y)``, or None where there is none.
-compiled_recursion = None
 _recursion = []  # the recursion this process uses, chosen at its first use (then never another)
 _designs = {}
 
@@ -92,7 +89,10 @@ def _sosfilt(sos, x, zi):
     same for the whole process, so that a streamed index and a whole trace's agree bit for bit).
     """
     if not _recursion:
-        _recursion.append(compiled_recursion() if compiled_recursion is not None else None)
+        from .fmi import fmi_stage  # the project's C helper, compiled on first use
+
+        module = fmi_stage.load()
+        _recursion.append(None if module is None else module.sosfilt)
     x = np.ascontiguousarray(x, dtype=float)
     recursion = _recursion[0]
     if recursion is None:

@@ -1,6 +1,6 @@
 """One FMU's FMI calls of a communication step made from C (``fmi_stage.c``'s ``Stage``), the
 CSV text of recorded rows made without the GIL (:func:`row_formatter`), and the vibration
-index's band-pass recursion (``sosfilt``, given to :mod:`cosim.metrics` on import).
+index's band-pass recursion (``sosfilt``, which :mod:`cosim.metrics` takes).
 
 Through ctypes each of the three FMI calls an FMU gets per step costs its argument conversion
 before the FMU does anything (measured in ``docs/performance.md``).  The extension is compiled
@@ -18,7 +18,6 @@ import sysconfig
 import tempfile
 from pathlib import Path
 
-from .. import metrics
 from .compile import CompileError, compile_c, fmi_headers, install_sealed, is_sealed
 
 __all__ = ["load", "row_formatter", "status", "StageUnavailable"]
@@ -126,10 +125,3 @@ def row_formatter():
         _formatter[module] = module.format_rows if same else None
     return _formatter[module]
 
-
-def _recursion():
-    module = load()
-    return None if module is None else module.sosfilt
-
-
-metrics.compiled_recursion = _recursion
