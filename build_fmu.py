@@ -9,7 +9,7 @@ Same as ``eps-cosim build``.  Exits non-zero with a message on any problem.
 
 import sys
 
-from cosim.cli import main
+from cosim.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["build", *sys.argv[1:]]))

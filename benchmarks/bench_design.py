@@ -3,7 +3,7 @@
 
     python benchmarks/bench_design.py [--seeds N] [--json]
 
-Runs :func:`cosim.design.design` with its defaults (one lag and two leads,
+Runs :func:`cosim.studies.design.design` with its defaults (one lag and two leads,
 a = 0.1, b = 1, poles and zeros in [6, 1000] rad/s, K_v = 35, the default
 budget) for seeds 0 .. N-1 and prints, per seed, the cascade, J, the margins,
 ||T_zw|| and the wall time, then the time including the imports.  Exit
@@ -24,7 +24,7 @@ def main(argv=None):
     parser.add_argument("--json", action="store_true", help="print one JSON object per seed")
     args = parser.parse_args(argv)
 
-    from cosim.design import design
+    from cosim.studies.design import design
 
     imported = time.perf_counter() - START
     ok = True

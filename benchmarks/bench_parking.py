@@ -6,7 +6,7 @@
 
 import sys
 
-from cosim.cli import main
+from cosim.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["bench", *sys.argv[1:]]))

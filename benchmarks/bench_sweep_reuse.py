@@ -14,9 +14,9 @@ import argparse
 import statistics
 import time
 
-from cosim import sweep
-from cosim.build import ensure_fmus
-from cosim.paper import TABLE_IV
+from cosim.base.paper import TABLE_IV
+from cosim.building.pythonfmu import ensure_fmus
+from cosim.studies import sweep
 
 
 def per_car(spec, values, paths, reuse):

@@ -25,10 +25,10 @@ def main(argv=None):
 
     import numpy as np
 
-    from cosim import design as D
-    from cosim.analysis import analyze
-    from cosim.paper import TABLE_IV
-    from cosim.sampled import max_step
+    from cosim.base.paper import TABLE_IV
+    from cosim.control.analysis import analyze
+    from cosim.control.sampled import max_step
+    from cosim.studies import design as D
 
     spreads = [D.parse_robust_spread(t) for t in (args.spread or ["plant.J1=10%", "plant.J2=10%", "plant.C2=10%"])]
     nominal, corners, drawn = D.spread_plants(spreads, args.samples, seed=0)

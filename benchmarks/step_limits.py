@@ -5,9 +5,9 @@
 
 For the paper's controllers 2-4 and N compensators and plants drawn at random
 around them (Condition 1 met, ||T_zw|| <= 4 like the paper's controllers 2 and
-3), with both couplings: the step limit of :func:`cosim.sampled.max_step`, and
+3), with both couplings: the step limit of :func:`cosim.control.sampled.max_step`, and
 the band of communication steps in which ``eps-cosim run parking`` turns from
-clean to vibrating strongly or diverging (:func:`cosim.sampled.measured_boundary`,
+clean to vibrating strongly or diverging (:func:`cosim.studies.boundary.measured_boundary`,
 bisected K times), and whether the prediction lies within 15 % of that band.
 The components run as cores (the same arithmetic as the FMUs, faster) unless
 --fmus.  Exit status 1 if a prediction misses its band by more than 15 %.
@@ -22,8 +22,8 @@ import numpy as np
 
 def random_loops(count, seed):
     """``count`` (label, sections, plant) drawn around Table IV controllers 2-4."""
-    from cosim.analysis import analyze
-    from cosim.paper import TABLE_IV
+    from cosim.base.paper import TABLE_IV
+    from cosim.control.analysis import analyze
 
     rng = np.random.default_rng(seed)
     found = []
@@ -47,8 +47,9 @@ def main(argv=None):
     parser.add_argument("--fmus", action="store_true", help="run the controller and the plant as FMUs")
     args = parser.parse_args(argv)
 
-    from cosim.paper import TABLE_IV
-    from cosim.sampled import ALGORITHMS, max_step, measured_boundary
+    from cosim.base.paper import TABLE_IV
+    from cosim.control.sampled import ALGORITHMS, max_step
+    from cosim.studies.boundary import measured_boundary
 
     loops = [(f"controller {n}", TABLE_IV[n], None) for n in (2, 3, 4)] + random_loops(args.random, args.seed)
     fmus = ("plant", "controller") if args.fmus else ()

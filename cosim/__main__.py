@@ -1,3 +1,3 @@
-from .launch import entry
+from cosim.cli.launch import entry
 
 entry()

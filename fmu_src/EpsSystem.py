@@ -1,13 +1,13 @@
 """FMI 2.0 co-simulation FMU of the EPS controller and plant in one, for coarse communication steps.
 
-A thin adapter: the physics is `cosim.core.system.SystemCore` (which steps the plant's and the
+A thin adapter: the physics is `cosim.models.system.SystemCore` (which steps the plant's and the
 controller's cores at the controller's sample time), the interface its `SPEC`.
 """
 
 from eps_fmu import CoreSlave
 from pythonfmu.default_experiment import DefaultExperiment
 
-from cosim.core.system import SystemCore
+from cosim.models.system import SystemCore
 
 
 class EpsSystem(CoreSlave):

@@ -1,11 +1,11 @@
 """FMI 2.0 co-simulation FMU of the tire/road load torque.
 
-A thin adapter: the physics is `cosim.core.tire.TireCore`, the interface its `SPEC`.
+A thin adapter: the physics is `cosim.models.tire.TireCore`, the interface its `SPEC`.
 """
 
 from eps_fmu import CoreSlave
 
-from cosim.core.tire import TireCore
+from cosim.models.tire import TireCore
 
 
 class TireLoad(CoreSlave):

@@ -1,12 +1,12 @@
 """FMI 2.0 co-simulation FMU of the linear single-track vehicle that gives the steering load.
 
-A thin adapter: the physics is `cosim.core.vehicle.VehicleCore`, the interface its `SPEC`.
+A thin adapter: the physics is `cosim.models.vehicle.VehicleCore`, the interface its `SPEC`.
 """
 
 from eps_fmu import CoreSlave
 from pythonfmu.default_experiment import DefaultExperiment
 
-from cosim.core.vehicle import VehicleCore
+from cosim.models.vehicle import VehicleCore
 
 
 class Vehicle(CoreSlave):

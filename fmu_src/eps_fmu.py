@@ -1,6 +1,6 @@
 """The thin FMI adapter shared by the four EPS FMUs.
 
-:class:`CoreSlave` turns a time-domain core (``cosim.core``) into a pythonfmu
+:class:`CoreSlave` turns a time-domain core (``cosim.models``) into a pythonfmu
 ``Fmi2Slave``: it registers the core's declared variables with their units
 and descriptions, checks parameters at exitInitializationMode, guards
 doStep, saves the core's complete state for fmi2GetFMUstate, and writes the
@@ -26,7 +26,7 @@ from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variability
 from pythonfmu.variables import Integer, Real, String
 
-from cosim.core.variables import UNITS, ParameterError
+from cosim.models.variables import UNITS, ParameterError
 
 __all__ = ["CoreSlave"]
 

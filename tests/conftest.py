@@ -35,7 +35,7 @@ if os.environ.get("CI"):
 
 def _tool_missing():
     """``{marker: reason}`` for the markers whose tool is missing here."""
-    from cosim.fmi.compile import compiler
+    from cosim.building.compile import compiler
 
     missing = {}
     if shutil.which(compiler()[0]) is None:
@@ -65,7 +65,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def fmu_paths():
     """Path of each built and validated FMU, by instance name (plant, controller, tire, driver)."""
-    from cosim.build import ensure_fmus
+    from cosim.building.pythonfmu import ensure_fmus
 
     return ensure_fmus()
 
@@ -73,6 +73,6 @@ def fmu_paths():
 @pytest.fixture(scope="session")
 def native_fmu_paths():
     """Path of each built and validated native (C source-code) FMU, by instance name."""
-    from cosim.fmi.native import ensure_native_fmus
+    from cosim.building.native import ensure_native_fmus
 
     return ensure_native_fmus()

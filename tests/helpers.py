@@ -4,7 +4,7 @@ the path)."""
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
-from cosim.cli import main
+from cosim.cli.main import main
 
 
 def usage_error(capsys, argv):

@@ -21,8 +21,8 @@ def test_an_absurd_value_is_refused_naming_its_option(capsys, tmp_path, argv, na
 
 
 def test_a_scenario_file_whose_step_is_longer_than_its_run_is_refused(capsys, tmp_path):
-    from cosim.scenario_file import ScenarioFileError, dumps, from_scenario, load
-    from cosim.scenarios import SCENARIOS
+    from cosim.scenarios.runner import SCENARIOS
+    from cosim.scenarios.scenario_file import ScenarioFileError, dumps, from_scenario, load
 
     text = dumps(from_scenario(SCENARIOS["parking"])).replace("stop_time = 4.0", "stop_time = 0.5").replace("step = 0.0001", "step = 1.0")
     assert "step = 1.0" in text and "stop_time = 0.5" in text

@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 from helpers import usage_error
 
-from cosim import analysis
-from cosim.cli import main
-from cosim.core import CONTROLLER, PLANT, ControllerCore, PlantCore
-from cosim.paper import PM_WITHOUT_COMPENSATOR_DEG, TABLE_III, TABLE_IV, TABLE_IV_MARGINS
+from cosim.base.paper import PM_WITHOUT_COMPENSATOR_DEG, TABLE_III, TABLE_IV, TABLE_IV_MARGINS
+from cosim.cli.main import main
+from cosim.control import analysis
+from cosim.models import CONTROLLER, PLANT, ControllerCore, PlantCore
 
 #: Table IV poles and zeros as printed (p, z per section); the p = z = 1 padding is left out.
 PRINTED = {
@@ -368,7 +368,7 @@ def test_plant_core_sine_response_is_g1_gm(w):
 
 def test_a_change_of_j1_reaches_the_plant_fmu_and_the_analysis_alike(fmu_paths):
     """--param plant.J1: the FMU's measured tau_a_ref -> tau_s response is the analysis' -P_eq G_m."""
-    from cosim.fmi import FmuComponent
+    from cosim.hosting.fmu import FmuComponent
 
     w, h, changed = 67.3, 1e-4, {"J1": 0.08, "F_c": 0.0}
     plant = FmuComponent("plant", fmu_paths["plant"])

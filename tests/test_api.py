@@ -8,7 +8,7 @@ import textwrap
 import pytest
 
 import cosim
-from cosim.core import CONTROLLER
+from cosim.models import CONTROLLER
 
 pd = pytest.importorskip("pandas")
 
@@ -119,7 +119,7 @@ def test_to_pandas_without_pandas_names_pip_install_pandas():
 def test_analysis_table_equals_the_analyze_command_s_json(capsys):
     import json
 
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     assert main(["analyze", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)

@@ -26,7 +26,7 @@ def test_the_architecture_page_names_every_module_and_no_missing_one():
     modules = {str(p.relative_to(ROOT)) for folder in ("cosim", "fmu_src")
                for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".c") and "__pycache__" not in p.parts}
     covered = {m for m in modules if m in named or any(m.startswith(f"{n}/") for n in named)}
-    unlisted = {m for m in modules - covered if not m.endswith("/__init__.py") or m == "cosim/core/__init__.py"}
+    unlisted = {m for m in modules - covered if not m.endswith("/__init__.py") or m == "cosim/models/__init__.py"}
     assert not unlisted, f"add to docs/architecture.md: {sorted(unlisted)}"
     missing = {n for n in named if not (ROOT / n).exists()}
     assert not missing, f"docs/architecture.md names paths that do not exist: {sorted(missing)}"

@@ -5,8 +5,8 @@ import statistics
 
 import pytest
 
-from cosim.bench import measure, report
-from cosim.cli import main
+from cosim.cli.main import main
+from cosim.studies.bench import measure, report
 
 
 def test_bench_measures_every_way_and_reports_the_targets():
@@ -34,13 +34,13 @@ def test_bench_measures_every_way_and_reports_the_targets():
 def test_the_loops_ratio_is_taken_round_by_round():
     """Pairs measured as the machine slowed down: the ratio of the medians (1.5 / 1.25 = 1.2) mixes
     rounds, the median of the rounds' ratios (1.1) does not."""
-    from cosim.bench import paired_ratio
+    from cosim.studies.bench import paired_ratio
 
     assert paired_ratio([1.1, 1.5, 2.2], [1.0, 1.25, 2.0]) == statistics.median([1.1, 1.2, 1.1])
 
 
 def test_a_timed_process_that_outlasts_its_bound_is_killed_and_named():
-    from cosim.bench import _process_time
+    from cosim.studies.bench import _process_time
 
     with pytest.raises(RuntimeError, match=r"exited with -9 \(killed after 0.5 s\)"):
         _process_time(["-c", "import time; time.sleep(60)"], timeout=0.5)
@@ -61,7 +61,7 @@ def test_bench_refuses_bad_arguments(capsys):
 
 
 def test_bench_sweeps_runs_every_process_and_reports_the_sweep_targets():
-    from cosim.bench import measure_sweeps, report_sweeps
+    from cosim.studies.bench import measure_sweeps, report_sweeps
 
     results = measure_sweeps(repeat=1, cars=2, cosim_sweeps=((1, 0.05),))
     for name in ("sweep_process", "sweep_no_plot_process", "plain_loop_process"):
@@ -73,7 +73,7 @@ def test_bench_sweeps_runs_every_process_and_reports_the_sweep_targets():
 
 
 def test_bench_times_whole_processes_taking_turns_and_reports_the_ratio():
-    from cosim.bench import measure_processes, report_processes
+    from cosim.studies.bench import measure_processes, report_processes
 
     found = measure_processes(repeat=1, stop_time=0.02)
     import os
@@ -92,7 +92,7 @@ def test_bench_times_whole_processes_taking_turns_and_reports_the_ratio():
 
 
 def test_bench_memory_compares_a_long_and_a_short_run():
-    from cosim.bench import measure_memory, report_memory
+    from cosim.studies.bench import measure_memory, report_memory
 
     found = measure_memory(long_stop_time=0.4, short_stop_time=0.04)
     assert found["long"]["stop_time"] == 0.4 and found["short"]["stop_time"] == 0.04

@@ -1,4 +1,4 @@
-"""The build mends pythonfmu 0.7.0's double release at exit (cosim.binary_patch)."""
+"""The build mends pythonfmu 0.7.0's double release at exit (cosim.building.binary_patch)."""
 
 import shutil
 import subprocess
@@ -10,7 +10,13 @@ from pathlib import Path
 import pytest
 import pythonfmu
 
-from cosim.binary_patch import UNLOAD_SYMBOL, BinaryPatchError, _symbol_file_offset, is_mended, mend_exit_double_release
+from cosim.building.binary_patch import (
+    UNLOAD_SYMBOL,
+    BinaryPatchError,
+    _symbol_file_offset,
+    is_mended,
+    mend_exit_double_release,
+)
 
 PYTHONFMU_LINUX_LIBRARY = (Path(pythonfmu.__file__).parent / "resources" / "binaries" / "linux64"
                            / "libpythonfmu-export.so")

@@ -32,8 +32,8 @@ from pathlib import Path
 
 import pytest
 
-from cosim.core import ControllerCore
-from cosim.fmi.compile import compile_c, compiler, fmi_headers
+from cosim.building.compile import compile_c, compiler, fmi_headers
+from cosim.models import ControllerCore
 
 HOST_SOURCE = Path(__file__).parent / "c_host" / "fmu_host.c"
 COMPILER = shutil.which(compiler()[0])

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import pytest
 from test_refused_steps import BEFORE, CASES, CORES, H
 
-from cosim.build import _FMU_SRC
+from cosim.building.pythonfmu import _FMU_SRC
 
 
 @pytest.fixture(scope="module")

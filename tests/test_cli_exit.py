@@ -1,4 +1,4 @@
-"""The program's quick exit (cosim.cli.entry): all output and atexit work done, the status kept."""
+"""The program's quick exit (cosim.cli.main.entry): all output and atexit work done, the status kept."""
 
 import os
 import subprocess
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from cosim.cli import main
+from cosim.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -25,7 +25,7 @@ if sys.argv[1] == "thread":
         print("thread finished", file=sys.stderr)
     threading.Thread(target=late).start()
 sys.argv = ["eps-cosim"] + sys.argv[2:]
-from cosim.cli import entry
+from cosim.cli.main import entry
 entry()
 print("never printed")
 """
@@ -121,7 +121,7 @@ class Interrupt:
             raise KeyboardInterrupt
 sys.meta_path.insert(0, Interrupt())
 sys.argv = ["eps-cosim", "run", "parking"]
-from cosim.cli import entry
+from cosim.cli.main import entry
 entry()
 """
     done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, cwd=ROOT, timeout=120)
@@ -129,7 +129,7 @@ entry()
     assert done.stderr == "eps-cosim: interrupted\n"
 
 
-@pytest.mark.parametrize("module", ["cosim.errors", "cosim.cli", "numpy", "cosim.commands.run", "fmpy", "cosim.fmi.fmi_stage"])
+@pytest.mark.parametrize("module", ["cosim.base.errors", "cosim.cli.main", "numpy", "cosim.cli.commands.run", "fmpy", "cosim.hosting.fmi_stage"])
 def test_a_ctrl_c_at_any_import_of_the_program_is_one_line_and_exit_130(module):
     # As the console script starts: Ctrl-C in the first 0.3-2.7 s of a run landed in an import and
     # printed a traceback; each import the program makes stands for a moment of that.
@@ -142,7 +142,7 @@ class Interrupt:
             raise KeyboardInterrupt
 sys.meta_path.insert(0, Interrupt())
 sys.argv = ["eps-cosim", "run", "parking", "--no-plot", "--stop-time", "0.01", "--out", sys.argv[2]]
-from cosim.launch import entry
+from cosim.cli.launch import entry
 entry()
 """
     with tempfile.TemporaryDirectory() as folder:

@@ -17,14 +17,14 @@ import pytest
 import scipy.signal as signal
 from scipy.optimize import brentq
 
-from cosim.core import (
+from cosim.models import (
     ControllerCore,
     DriverCore,
     ParameterError,
     PlantCore,
     TireCore,
 )
-from cosim.core.controller import DEFAULT_SECTIONS
+from cosim.models.controller import DEFAULT_SECTIONS
 
 # Paper eq. 14 and Table III, restated here (not read from the declarations)
 # so that a changed default is noticed.

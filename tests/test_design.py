@@ -15,10 +15,11 @@ from helpers import usage_error
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cosim import analysis, design
-from cosim.cli import main
-from cosim.core import ControllerCore
-from cosim.paper import TABLE_III, TABLE_IV, TABLE_IV_MARGINS
+from cosim.base.paper import TABLE_III, TABLE_IV, TABLE_IV_MARGINS
+from cosim.cli.main import main
+from cosim.control import analysis
+from cosim.models import ControllerCore
+from cosim.studies import design
 
 #: A reduced budget that still runs the whole pipeline.
 SMALL = {"maxiter": 25, "popsize": 8}

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from cosim.docs import PAGES
+from cosim.cli.docs import PAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize("page", sorted(PAGES))
 def test_generated_reference_page_is_current(page):
     committed = (ROOT / "docs" / page).read_text()
-    assert committed == PAGES[page](), "run: python -m cosim.docs"
+    assert committed == PAGES[page](), "run: python -m cosim.cli.docs"
 
 
 def test_readme_names_every_contract_variable():
@@ -48,7 +48,7 @@ def test_every_relative_link_in_the_readme_and_docs_points_to_a_file():
 def test_the_cli_reference_lists_every_environment_variable_the_sources_read():
     import re
 
-    from cosim.cli import ENVIRONMENT
+    from cosim.cli.main import ENVIRONMENT
 
     named = set()
     for folder in ("cosim", "fmu_src"):
@@ -64,10 +64,10 @@ def test_analysis_md_quotes_what_design_max_step_gives():
     """docs/analysis.md once called a 1 ms run clean that the run itself reported as vibrating."""
     import re
 
-    from cosim.design import design
-    from cosim.paper import TABLE_IV
-    from cosim.sampled import run_is_clean
-    from cosim.scenarios import VIBRATION_THRESHOLD, run_scenario
+    from cosim.base.paper import TABLE_IV
+    from cosim.scenarios.runner import VIBRATION_THRESHOLD, run_scenario
+    from cosim.studies.boundary import run_is_clean
+    from cosim.studies.design import design
 
     text = " ".join((ROOT / "docs" / "analysis.md").read_text().split())
     quoted = re.search(r"stable only up to (\S+) s \(J = (\S+)\); with `--max-step 1e-3` it gives J = (\S+) "
@@ -92,14 +92,14 @@ def test_the_usage_errors_docs_faults_md_shows_are_what_the_commands_print(tmp_p
     import re
     import shlex
 
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     shown = re.findall(r"^    \$ eps-cosim (.+)\n    (eps-cosim: error: .+)$", (ROOT / "docs" / "faults.md").read_text(),
                        re.MULTILINE)
     assert len(shown) >= 3
     monkeypatch.chdir(tmp_path)
     (tmp_path / "dist").mkdir()
-    from cosim.build import ensure_fmus
+    from cosim.building.pythonfmu import ensure_fmus
 
     (tmp_path / "dist" / "Driver.fmu").write_bytes(ensure_fmus()["driver"].read_bytes())
     for command, error in shown:

@@ -1,7 +1,7 @@
 """The Driver: its manoeuvres, the timing of its outputs, its bounds and its table search.
 
 Expected values are written out from the manoeuvres' definitions (the module
-docstring of ``cosim.core.driver``), not computed by the core's own code.
+docstring of ``cosim.models.driver``), not computed by the core's own code.
 """
 
 import math
@@ -12,8 +12,8 @@ import pytest
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
-from cosim.core import DriverCore, ParameterError
-from cosim.core.driver import (
+from cosim.models import DriverCore, ParameterError
+from cosim.models.driver import (
     MANOEUVRE_RAMP,
     MANOEUVRE_SINE,
     MANOEUVRE_SINE_DWELL,

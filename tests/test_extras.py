@@ -6,7 +6,7 @@ import textwrap
 
 import pytest
 
-from cosim.extras import MissingExtra, require
+from cosim.base.extras import MissingExtra, require
 
 # Run the CLI in a child whose imports of the given packages fail, as if they were not installed.
 _BLOCKED_CLI = textwrap.dedent("""
@@ -20,7 +20,7 @@ _BLOCKED_CLI = textwrap.dedent("""
 
     BLOCKED = set(sys.argv[1].split(","))
     sys.meta_path.insert(0, Blocker())
-    from cosim.cli import main
+    from cosim.cli.main import main
     status = main(sys.argv[2:])
     print("loaded:", ",".join(sorted(m for m in BLOCKED if m in sys.modules)))
     sys.exit(status)
@@ -98,12 +98,12 @@ def test_require_lets_a_missing_non_optional_module_through():
 
 
 def test_installed_finds_modules_without_importing_them():
-    from cosim.extras import installed
+    from cosim.base.extras import installed
 
     assert installed("json") and installed("json", "csv")
     assert not installed("no_such_module_eps_cosim") and not installed("json", "no_such_module_eps_cosim")
     assert not installed("math.no_such")  # math is no package: find_spec raises, installed says False
-    done = subprocess.run([sys.executable, "-c", "import sys; from cosim.extras import installed; "
+    done = subprocess.run([sys.executable, "-c", "import sys; from cosim.base.extras import installed; "
                            "print(installed('wave'), 'wave' in sys.modules)"], capture_output=True, text=True,
                           timeout=60)
     assert done.stdout == "True False\n", done.stderr

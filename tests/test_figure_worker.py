@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cosim.figure_worker as figure_worker
-from cosim.cli import main
-from cosim.figure_worker import FigureWorker
-from cosim.plots import plot_run
+import cosim.scenarios.figure_worker as figure_worker
+from cosim.cli.main import main
+from cosim.scenarios.figure_worker import FigureWorker
+from cosim.scenarios.plots import plot_run
 
 pytest.importorskip("matplotlib")
 
@@ -40,9 +40,9 @@ def test_the_figure_process_draws_the_same_png_as_this_process(child, tmp_path):
     here, there = tmp_path / "here.png", tmp_path / "there.png"
     plot_run(_preview(), here, "a title")
     with FigureWorker() as worker:
-        assert worker.draw("cosim.plots", "plot_run", _preview(), there, "a title") == there
+        assert worker.draw("cosim.scenarios.plots", "plot_run", _preview(), there, "a title") == there
         assert not worker.broken
-        assert worker.draw("cosim.plots", "plot_run", _preview(), there, "a title") == there  # and again
+        assert worker.draw("cosim.scenarios.plots", "plot_run", _preview(), there, "a title") == there  # and again
     assert worker.process.returncode == 0
     assert there.read_bytes() == here.read_bytes()
 
@@ -70,7 +70,7 @@ def _shaped(instance="plant", command=True, wheel=True, scale=1.0, n=500, last=N
     ("plant", _shaped(last=float("-inf")))], ids=["plant", "system", "huge", "tiny", "two-points", "no-command",
                                                   "torque-only", "nan", "infinite"])
 def test_a_figure_made_ahead_draws_the_same_png_as_one_made_from_scratch(tmp_path, instance, data):
-    import cosim.plots as plots
+    import cosim.scenarios.plots as plots
 
     plot_run(data, tmp_path / "scratch.png", "a title", instance)
     plots.prepare_run(instance)
@@ -88,7 +88,7 @@ def test_the_run_png_has_the_pixels_text_and_resolution_savefig_writes_without_i
                                                                                                   data):
     from PIL import Image
 
-    import cosim.plots as plots
+    import cosim.scenarios.plots as plots
 
     plot_run(data, tmp_path / "run.png", "a title", instance)
     names = data.dtype.names
@@ -107,7 +107,7 @@ def test_the_figure_process_imports_matplotlib_without_its_property_lists_and_pu
 
     # A new interpreter: in this one matplotlib is imported already. The spawned child's PNGs,
     # compared with this process's above, are those of this import.
-    program = ("import inspect, cosim.figure_worker as w; w._import_matplotlib(); "
+    program = ("import inspect, cosim.scenarios.figure_worker as w; w._import_matplotlib(); "
                "import matplotlib.artist as a, matplotlib.lines as l; "
                "print(a.kwdoc is w._no_property_list, 'antialiased' in l.Line2D.set.__doc__, "
                "'linewidth' in inspect.signature(l.Line2D.set).parameters, 'antialiased' in a.kwdoc(l.Line2D))")
@@ -119,8 +119,8 @@ def test_the_figure_process_imports_matplotlib_without_its_property_lists_and_pu
 def test_the_figure_process_makes_the_run_figure_ahead_and_draws_the_same_png(child, tmp_path):
     here, there = tmp_path / "here.png", tmp_path / "there.png"
     plot_run(_preview(), here, "a title")
-    with FigureWorker(("cosim.plots", "prepare_run", ["plant"])) as worker:
-        assert worker.draw("cosim.plots", "plot_run", _preview(), there, "a title") == there
+    with FigureWorker(("cosim.scenarios.plots", "prepare_run", ["plant"])) as worker:
+        assert worker.draw("cosim.scenarios.plots", "plot_run", _preview(), there, "a title") == there
         assert not worker.broken
     assert there.read_bytes() == here.read_bytes()
 
@@ -128,7 +128,7 @@ def test_the_figure_process_makes_the_run_figure_ahead_and_draws_the_same_png(ch
 def test_a_file_the_child_cannot_write_is_an_oserror_here(child, tmp_path):
     with FigureWorker() as worker:
         with pytest.raises(OSError) as raised:
-            worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "missing" / "x.png", "t")
+            worker.draw("cosim.scenarios.plots", "plot_run", _preview(), tmp_path / "missing" / "x.png", "t")
         assert raised.value.errno is not None and "No such file" in str(raised.value)
         assert not worker.broken
 
@@ -137,21 +137,21 @@ def test_a_child_that_died_or_failed_leaves_the_figure_to_this_process(child, tm
     worker = FigureWorker()
     worker.process.kill()
     worker.process.wait()
-    path = worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t")
+    path = worker.draw("cosim.scenarios.plots", "plot_run", _preview(), tmp_path / "a.png", "t")
     assert worker.broken and path.stat().st_size > 1000
     worker.close()
     with FigureWorker() as worker:  # an error that is not about the file: drawn here, where it shows as it is
         with pytest.raises(ValueError, match="no field"):
-            worker.draw("cosim.plots", "plot_run", np.zeros(3, dtype=[("time", "f8")]), tmp_path / "b.png", "t")
+            worker.draw("cosim.scenarios.plots", "plot_run", np.zeros(3, dtype=[("time", "f8")]), tmp_path / "b.png", "t")
         assert worker.broken
 
 
 def test_the_child_ignores_ctrl_c_and_ends_when_its_parent_closes_it(child, tmp_path):
     worker = FigureWorker()
     assert os.getsid(worker.process.pid) != os.getsid(0)  # a terminal's Ctrl-C does not reach it
-    assert worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t")
+    assert worker.draw("cosim.scenarios.plots", "plot_run", _preview(), tmp_path / "a.png", "t")
     worker.process.send_signal(signal.SIGINT)  # nor does one sent to it
-    assert worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t") and not worker.broken
+    assert worker.draw("cosim.scenarios.plots", "plot_run", _preview(), tmp_path / "a.png", "t") and not worker.broken
     worker.close()
     assert worker.process.returncode == 0
     unused = FigureWorker()
@@ -183,7 +183,7 @@ def test_a_run_draws_its_figure_in_the_child_and_leaves_no_process(child, starte
         return original_plot(*args)
 
     with monkeypatch.context() as patched:
-        patched.setattr("cosim.plots.plot_run", not_here)
+        patched.setattr("cosim.scenarios.plots.plot_run", not_here)
         out = tmp_path / "child"
         assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 0
     (worker,) = started
@@ -214,7 +214,7 @@ def test_a_sweep_draws_its_plots_in_the_child_the_same_as_here(child, tmp_path, 
         raise AssertionError("the plots were drawn in this process")
 
     with monkeypatch.context() as patched:
-        patched.setattr("cosim.sweep.execution.plot_sweep", not_here)
+        patched.setattr("cosim.studies.sweep.execution.plot_sweep", not_here)
         assert main(arguments + ["--out", str(tmp_path / "child")]) == 0
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
     assert main(arguments + ["--out", str(tmp_path / "here")]) == 0
@@ -236,7 +236,7 @@ def test_a_sweep_draws_its_plots_in_the_child_the_same_as_here(child, tmp_path, 
     (["run", "parking", "--", "--no-plot"], ("run", False)),
 ])
 def test_the_program_starts_the_figure_process_ahead_only_for_a_run_or_sweep_with_figures(argv, ahead):
-    from cosim.cli import _figures_ahead
+    from cosim.cli.main import _figures_ahead
 
     assert _figures_ahead(argv) == ahead
 
@@ -266,14 +266,14 @@ def test_a_figure_process_started_ahead_is_the_one_the_run_takes_or_is_ended(chi
 
 _AHEAD_PROGRAM = r"""
 import os, sys
-import cosim.figure_worker as figure_worker
-from cosim.cli import entry
+import cosim.scenarios.figure_worker as figure_worker
+from cosim.cli.main import entry
 
 original = figure_worker.start
 
 def start(prepare=None):
     worker = original(prepare)
-    print("started", "numpy" in sys.modules, "cosim.scenarios" in sys.modules or "fmpy" in sys.modules,
+    print("started", "numpy" in sys.modules, "cosim.scenarios.runner" in sys.modules or "fmpy" in sys.modules,
           worker.process.pid, file=sys.stderr, flush=True)
     return worker
 
@@ -347,7 +347,7 @@ def test_a_ctrl_c_while_the_figure_is_drawn_keeps_the_other_results_in_place(tmp
 
 def test_a_ctrl_c_while_a_sweeps_plots_are_drawn_ends_the_drawing_and_leaves_no_part_of_a_png(tmp_path, monkeypatch,
                                                                                              capsys):
-    from cosim.sweep.summary import part_path
+    from cosim.studies.sweep.summary import part_path
 
     discarded = []
 
@@ -435,13 +435,13 @@ def test_draw_each_raises_a_file_error_from_any_share_and_redraws_others_here(ch
 _FORKING_PROGRAM = r"""
 import atexit, sys
 atexit.register(lambda: print("atexit of the parent", flush=True))
-from cosim.figure_worker import FigureWorker
-with FigureWorker(("cosim.plots", "prepare_run", ["plant"])) as worker:
+from cosim.scenarios.figure_worker import FigureWorker
+with FigureWorker(("cosim.scenarios.plots", "prepare_run", ["plant"])) as worker:
     print(type(worker.process).__name__, flush=True)
     import numpy as np
     data = np.zeros(50, dtype=[("time", "f8"), ("plant.tau_s", "f8")])
     data["time"] = np.linspace(0.0, 1.0, 50)
-    worker.draw("cosim.plots", "plot_run", data, sys.argv[1], "t")
+    worker.draw("cosim.scenarios.plots", "plot_run", data, sys.argv[1], "t")
 print("broken" if worker.broken else "drawn", worker.process.returncode, flush=True)
 """
 
@@ -469,12 +469,12 @@ def test_what_the_child_prints_reaches_neither_the_replies_nor_this_process_outp
 
 _CLOSED_PROGRAM = r"""
 import os, sys
-from cosim.figure_worker import FigureWorker
+from cosim.scenarios.figure_worker import FigureWorker
 import numpy as np
 data = np.zeros(50, dtype=[("time", "f8"), ("plant.tau_s", "f8")])
 data["time"] = np.linspace(0.0, 1.0, 50)
 with FigureWorker() as worker:  # its pipes may get the closed descriptor
-    path = worker.draw("cosim.plots", "plot_run", data, sys.argv[2], "t")
+    path = worker.draw("cosim.scenarios.plots", "plot_run", data, sys.argv[2], "t")
 with open(sys.argv[1], "w") as report:
     report.write(f"{type(worker.process).__name__} {'broken' if worker.broken else 'drawn'} {path}")
 """
@@ -503,7 +503,7 @@ def test_a_fork_that_fails_gives_a_new_interpreter_and_leaves_no_descriptor_open
     before = len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else None
     with FigureWorker() as worker:
         assert type(worker.process).__name__ == "Popen"
-        assert worker.draw("cosim.plots", "plot_run", _preview(), tmp_path / "a.png", "t") == tmp_path / "a.png"
+        assert worker.draw("cosim.scenarios.plots", "plot_run", _preview(), tmp_path / "a.png", "t") == tmp_path / "a.png"
         assert not worker.broken
     if before is not None:
         assert len(os.listdir("/proc/self/fd")) == before
@@ -537,7 +537,7 @@ def test_discarding_the_child_mid_draw_ends_the_processes_it_forked_too(child, j
 
 def test_a_preview_s_envelope_is_drawn_along_the_trace_not_as_a_staircase():
     """Controller 1 diverged at 0.444 s of 4 s: its few wide buckets were drawn as a staircase."""
-    import cosim.plots as plots
+    import cosim.scenarios.plots as plots
 
     starts = np.linspace(0.0, 0.44, 50)
     preview = np.zeros(100, dtype=[("time", "f8"), ("plant.tau_s", "f8")])
@@ -553,7 +553,7 @@ def test_a_preview_s_envelope_is_drawn_along_the_trace_not_as_a_staircase():
 
 
 def test_a_run_with_the_vehicle_shows_its_yaw_rate_in_a_third_panel(tmp_path):
-    import cosim.plots as plots
+    import cosim.scenarios.plots as plots
 
     data = _shaped()
     names = [(name, "f8") for name in data.dtype.names] + [("vehicle.yaw_rate", "f8")]

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from cosim import analysis
-from cosim.paper import TABLE_IV
-from cosim.scenarios import controller_title
+from cosim.base.paper import TABLE_IV
+from cosim.control import analysis
+from cosim.scenarios.runner import controller_title
 
 
 @pytest.fixture
@@ -48,8 +48,8 @@ def test_bode_phase_ticks_are_multiples_of_45_degrees(bode_axes):
 
 
 def test_identification_footer_gives_units_errors_and_six_digits():
-    from cosim.sysid.plots import _footer
-    from cosim.sysid.synthetic import identify_synthetic
+    from cosim.studies.sysid.plots import _footer
+    from cosim.studies.sysid.synthetic import identify_synthetic
 
     fit, _, _ = identify_synthetic(count=7, amplitudes_nm=(5.0,), noise=0.01, seed=0)
     stage1, stage2, known = _footer(fit).splitlines()

@@ -21,7 +21,7 @@ import pytest
 from fmpy import extract
 from test_robustness import ERROR, OK, Extracted, H, make, seal
 
-from cosim.fmi import fmi2_callbacks
+from cosim.hosting.fmu import fmi2_callbacks
 
 
 @pytest.fixture(scope="module")
@@ -309,7 +309,7 @@ _C_LOCALE_HOST = textwrap.dedent('''
     import ctypes, json, os, sys
     from fmpy import read_model_description
     from fmpy.fmi2 import FMU2Slave
-    from cosim.fmi import fmi2_callbacks
+    from cosim.hosting.fmu import fmi2_callbacks
     fmu_path, folder = sys.argv[1], sys.argv[2]
     md = read_model_description(fmu_path)
     log = []
@@ -359,7 +359,7 @@ def test_fmpy_simulate_with_logging_off_prints_the_reason(fmu_paths):
 
 _COLLISION_HOST = textwrap.dedent('''
     import json, sys
-    from cosim.fmi import fmi2_callbacks
+    from cosim.hosting.fmu import fmi2_callbacks
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
     report = {}
@@ -425,13 +425,13 @@ _UNGUARDED_RUN = textwrap.dedent('''
 
 
 def test_without_a_c_compiler_the_fmus_fall_back_to_pythonfmus_library(tmp_path, monkeypatch, capsys):
-    from cosim.binary_patch import is_mended
-    from cosim.build import ALL_FMU_MODELS, validate
-    from cosim.cli import main
+    from cosim.building.binary_patch import is_mended
+    from cosim.building.pythonfmu import ALL_FMU_MODELS, validate
+    from cosim.cli.main import main
 
     monkeypatch.setenv("CC", "/nonexistent/cc")
-    monkeypatch.setattr("cosim.build._warned_no_compiler", [])
-    monkeypatch.setattr("cosim.build._guard_libraries", {})
+    monkeypatch.setattr("cosim.building.pythonfmu._warned_no_compiler", [])
+    monkeypatch.setattr("cosim.building.pythonfmu._guard_libraries", {})
     assert main(["build", "--out", str(tmp_path)]) == 0
     printed, err = capsys.readouterr()
     (warning,) = err.strip().splitlines()  # one warning for the four FMUs

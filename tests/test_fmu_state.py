@@ -36,7 +36,7 @@ from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 from test_robustness import unseal
 
-from cosim.core import CORES
+from cosim.models import CORES
 
 H = 1e-3  # communication step
 N1 = 150  # steps before the state is saved, t1 = N1*H

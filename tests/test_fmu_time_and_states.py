@@ -106,7 +106,7 @@ _AFTER_FREE = r'''
 import ctypes, sys
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
-from cosim.fmi import fmi2_callbacks
+from cosim.hosting.fmu import fmi2_callbacks
 path, probe = sys.argv[1], sys.argv[2]
 md = read_model_description(path)
 log = []
@@ -153,7 +153,7 @@ _MANY = r'''
 import ctypes, random, sys
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
-from cosim.fmi import fmi2_callbacks
+from cosim.hosting.fmu import fmi2_callbacks
 path = sys.argv[1]
 md = read_model_description(path)
 callbacks = fmi2_callbacks([])

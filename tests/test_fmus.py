@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from helpers import Slave, extract_each
 
-from cosim.build import validate
-from cosim.core import CORES
+from cosim.building.pythonfmu import validate
+from cosim.models import CORES
 
 INSTANCES = ("plant", "controller", "tire", "driver")
 
@@ -249,7 +249,7 @@ _MULTI = textwrap.dedent('''
     import json, sys
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
-    from cosim.core import CORES
+    from cosim.models import CORES
 
     paths, free_at_end = json.loads(sys.argv[1]), sys.argv[2] == "free"
     report = {}
@@ -456,7 +456,7 @@ def record(self, data, path, *args, **kwargs):
     compiled.append(path)
     return original(self, data, path, *args, **kwargs)
 external.SourceLoader.source_to_code = record
-from cosim.fmi import FmuComponent
+from cosim.hosting.fmu import FmuComponent
 component = FmuComponent("plant", {str(fmu_paths["plant"])!r})
 component.initialize(0.0, 1.0)
 component.terminate()

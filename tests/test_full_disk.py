@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-from cosim.recording import read_result
+from cosim.master.recording import read_result
 
 
 @pytest.fixture

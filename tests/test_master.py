@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from fmpy.util import read_csv
 
-from cosim.components import CoreComponent
-from cosim.core import CORES, ControllerCore, DriverCore, PlantCore, TireCore
-from cosim.master import ConfigurationError, Master, parse_connection
-from cosim.scenarios import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS, build_master, resolve_parameters
+from cosim.base.errors import ConfigurationError
+from cosim.hosting.components import CoreComponent
+from cosim.master.fixed_step import Master, parse_connection
+from cosim.models import CORES, ControllerCore, DriverCore, PlantCore, TireCore
+from cosim.scenarios.runner import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS, build_master, resolve_parameters
 
 
 def core_components():
@@ -175,7 +176,7 @@ def test_nonfinite_signal_is_divergence(fmus, fmu_paths):
 
 
 def test_a_given_speed_replaces_the_scenarios_constant_input():
-    from cosim.scenarios import run_scenario
+    from cosim.scenarios.runner import run_scenario
 
     result = run_scenario("parking", params={"controller": {"v_car": 16.6667}}, fmus=(), stop_time=0.3)
     data = result.data
@@ -203,7 +204,7 @@ def test_a_core_that_raises_fails_the_run_and_keeps_its_record(tmp_path):
 
 def test_a_component_that_cannot_be_read_after_initialisation_is_a_clear_error():
     """Reading the start outputs and compiling the loop come after initialisation: all are freed."""
-    from cosim.components import ComponentError
+    from cosim.hosting.components import ComponentError
 
     terminated = []
 
@@ -271,7 +272,7 @@ def test_ctrl_c_between_steps_interrupts_cleanly(tmp_path):
 
 
 def test_a_configuration_error_leaves_earlier_results_alone(tmp_path, capsys):
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     out = tmp_path / "run"
     assert main(["run", "parking", "--cores", "--stop-time", "0.05", "--out", str(out), "--quiet"]) == 0
@@ -292,11 +293,11 @@ def test_a_configuration_error_leaves_earlier_results_alone(tmp_path, capsys):
       "tire.tau_l", "driver.tau_h"], True),
 ])
 def test_a_row_holds_the_recorded_signals_or_all_when_they_are_most(record, whole, monkeypatch):
-    import cosim.master
+    import cosim.master.fixed_step
 
     plans = []
-    loop = cosim.master.python_loop
-    monkeypatch.setattr(cosim.master, "python_loop", lambda plan: plans.append(plan) or loop(plan))
+    loop = cosim.master.fixed_step.python_loop
+    monkeypatch.setattr(cosim.master.fixed_step, "python_loop", lambda plan: plans.append(plan) or loop(plan))
     scenario = SCENARIOS["parking"]
     master = build_master(scenario, resolve_parameters(scenario), fmus=())
     result = master.run(0.01, 1e-4, record=record)
@@ -311,7 +312,7 @@ def test_a_row_holds_the_recorded_signals_or_all_when_they_are_most(record, whol
 
 def _parking_run(fmu_paths=None, fmus=("plant", "controller"), stop_time=0.3, record=None, output_interval=None,
                  change=None):
-    from cosim.scenarios import DEFAULT_RECORD
+    from cosim.scenarios.runner import DEFAULT_RECORD
 
     preset = SCENARIOS["parking"]
     master = build_master(preset, resolve_parameters(preset), fmus=fmus, fmu_paths=fmu_paths)
@@ -374,7 +375,7 @@ def test_an_interruption_after_a_steps_row_went_in_leaves_the_rows_and_traces_of
         monkeypatch, record, interval):
     # A second Ctrl-C could land after a step appended its trace or its row: the
     # run counted the steps before it but kept that step's row too (one row more than the steps).
-    import cosim.master
+    import cosim.master.fixed_step
 
     class Rows(array):
         rows = 0
@@ -385,13 +386,13 @@ def test_an_interruption_after_a_steps_row_went_in_leaves_the_rows_and_traces_of
             if Rows.rows == 25:  # just after the 24th step's row went in (the first is the initial row)
                 raise KeyboardInterrupt
 
-    init = cosim.master.Recorder.__init__
+    init = cosim.master.fixed_step.Recorder.__init__
 
     def with_rows(self, *args, **kwargs):
         init(self, *args, **kwargs)
         self.rows = Rows("d")
 
-    monkeypatch.setattr(cosim.master.Recorder, "__init__", with_rows)
+    monkeypatch.setattr(cosim.master.fixed_step.Recorder, "__init__", with_rows)
     result = _parking_run(fmus=(), stop_time=0.05, record=record, output_interval=interval)
     every = 1 if interval is None else 5
     assert result.status == "interrupted"
@@ -402,9 +403,9 @@ def test_an_interruption_after_a_steps_row_went_in_leaves_the_rows_and_traces_of
 def test_a_second_ctrl_c_as_a_block_of_steps_returns_counts_that_block(monkeypatch):
     # The handler raised as advance returned, its rows handed over: the run counted one block
     # of steps fewer than its rows (4801 rows for 4700 steps in a CI run).
-    import cosim.master
+    import cosim.master.fixed_step
 
-    python_loop = cosim.master.python_loop
+    python_loop = cosim.master.fixed_step.python_loop
 
     def interrupted_after_the_seventh(plan):
         advance = python_loop(plan)
@@ -418,7 +419,7 @@ def test_a_second_ctrl_c_as_a_block_of_steps_returns_counts_that_block(monkeypat
             return event
         return returned_then_interrupted
 
-    monkeypatch.setattr(cosim.master, "python_loop", interrupted_after_the_seventh)
+    monkeypatch.setattr(cosim.master.fixed_step, "python_loop", interrupted_after_the_seventh)
     result = _parking_run(fmus=(), stop_time=0.2)
     assert result.status == "interrupted"
     assert result.steps == 700 and len(result.data) == 701

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from cosim import metrics
-from cosim.metrics import VibrationIndexStream, VibrationIndexUnavailable, band_pass, vibration_index
-from cosim.monolithic import simulate_monolithic
-from cosim.paper import TABLE_IV
+from cosim.base.paper import TABLE_IV
+from cosim.scenarios import metrics
+from cosim.scenarios.metrics import VibrationIndexStream, VibrationIndexUnavailable, band_pass, vibration_index
+from cosim.scenarios.monolithic import simulate_monolithic
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ def test_vibration_index_equals_the_scipy_definition(vibrating_trace):
 
 
 def test_the_compiled_recursion_is_scipys_sosfilt():
-    from cosim.fmi import fmi_stage
+    from cosim.hosting import fmi_stage
 
     module = fmi_stage.load()
     if module is None:
@@ -139,18 +139,18 @@ def test_streamed_index_says_why_there_is_none():
 
 
 def test_importing_the_metrics_does_not_import_scipy_signal():
-    code = "import sys; import cosim.metrics; print('scipy.signal' in sys.modules)"
+    code = "import sys; import cosim.scenarios.metrics; print('scipy.signal' in sys.modules)"
     found = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert found.stdout.strip() == "False"
 
 
 def test_a_whole_run_does_not_import_scipy_signal(tmp_path):
     """``eps-cosim run parking --no-plot`` with its vibration index: the C helper's recursion."""
-    from cosim.fmi import fmi_stage
+    from cosim.hosting import fmi_stage
 
     if fmi_stage.load() is None:
         pytest.skip(f"no C helper here (a run then imports scipy.signal): {fmi_stage.status()}")
-    code = ("import sys, json; from cosim.cli import main; code = main(['run', 'parking', '--out', sys.argv[1], "
+    code = ("import sys, json; from cosim.cli.main import main; code = main(['run', 'parking', '--out', sys.argv[1], "
             "'--quiet', '--no-plot']); print(json.dumps([code, 'scipy.signal' in sys.modules]))")
     found = subprocess.run([sys.executable, "-c", code, str(tmp_path / "out")], capture_output=True, text=True,
                            check=True, timeout=300)
@@ -161,7 +161,7 @@ def test_a_whole_run_does_not_import_scipy_signal(tmp_path):
 @pytest.mark.parametrize("stop_time", [1e-10, 5e-324, 1e-300, 0.002])
 def test_a_run_too_short_for_the_vibration_index_says_so_instead_of_failing(tmp_path, capsys, stop_time):
     # 1e-10 s: one step of 1e-10 s, whose band-pass design was a singular matrix (LinAlgError).
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     # (a step longer than the run is refused, so the shortest runs take one step of their length)
     assert main(["run", "parking", "--stop-time", repr(stop_time), "--step", repr(min(stop_time, 1e-4)),

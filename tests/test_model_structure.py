@@ -30,7 +30,7 @@ import pytest
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
-from cosim.core import SPECS
+from cosim.models import SPECS
 
 INSTANCES = ["plant", "controller", "tire", "driver", "system", "vehicle"]
 

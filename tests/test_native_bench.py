@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from cosim.bench import measure, report
-from cosim.fmi.native.plain import run_plain
-from cosim.scenarios import run_scenario
+from cosim.scenarios.plain import run_plain
+from cosim.scenarios.runner import run_scenario
+from cosim.studies.bench import measure, report
 
 
 def test_bench_measures_native_pythonfmu_and_plain_c_and_reports_the_ratios():

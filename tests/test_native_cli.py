@@ -5,7 +5,7 @@ import zipfile
 
 from fmpy import read_model_description
 
-from cosim.cli import main
+from cosim.cli.main import main
 
 
 def _tau_s(folder):
@@ -32,16 +32,16 @@ def test_run_native_fmu_all_equals_the_cores_run(tmp_path, capsys):
 
 
 def test_run_native_uses_the_native_fmus_for_the_fmu_instances(tmp_path, capsys, monkeypatch):
-    import cosim.scenarios
+    import cosim.scenarios.runner
 
     seen = []
-    original = cosim.scenarios.FmuComponent
+    original = cosim.scenarios.runner.FmuComponent
 
     def spy(name, path):
         seen.append((name, path))
         return original(name, path)
 
-    monkeypatch.setattr(cosim.scenarios, "FmuComponent", spy)
+    monkeypatch.setattr(cosim.scenarios.runner, "FmuComponent", spy)
     assert main(["run", "driving", "--stop-time", "0.05", "--quiet", "--native", "--out", str(tmp_path)]) == 0
     assert sorted(name for name, _ in seen) == ["controller", "plant"]
     for _, path in seen:

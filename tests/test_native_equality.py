@@ -12,8 +12,8 @@ import pytest
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
-from cosim.core import CORES, SPECS
-from cosim.scenarios import run_scenario
+from cosim.models import CORES, SPECS
+from cosim.scenarios.runner import run_scenario
 
 ALL = ("plant", "controller", "tire", "driver")
 

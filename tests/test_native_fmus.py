@@ -8,8 +8,8 @@ from xml.etree import ElementTree as ET
 import pytest
 from fmpy import read_model_description
 
-from cosim.build import validate
-from cosim.fmi.native import NATIVE_MODELS, build_fmu
+from cosim.building.native import NATIVE_MODELS, build_fmu
+from cosim.building.pythonfmu import validate
 
 ALL = tuple(NATIVE_MODELS)
 
@@ -110,7 +110,7 @@ def test_native_sources_are_strict_c99_with_only_standard_headers(native_fmu_pat
     """No operating-system call or header: the sources compile for any platform with a C99 compiler."""
     import re
 
-    from cosim.fmi.native import fmi_include_dir
+    from cosim.building.native import fmi_include_dir
 
     with zipfile.ZipFile(native_fmu_paths[instance]) as archive:
         names = [n for n in archive.namelist() if n.startswith("sources/")]

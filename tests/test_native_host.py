@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 from fmpy import read_model_description
 
-from cosim.fmi.native import fmi_include_dir
-from cosim.scenarios import SCENARIOS, layout, resolve_parameters
+from cosim.building.native import fmi_include_dir
+from cosim.scenarios.runner import SCENARIOS, layout, resolve_parameters
 
 HOST_SOURCE = Path(__file__).parent / "c_host" / "native_host.c"
 COMPILER = shutil.which("cc") or shutil.which("gcc")

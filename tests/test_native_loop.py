@@ -3,20 +3,20 @@
 import numpy as np
 import pytest
 
-from cosim.scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
+from cosim.scenarios.runner import SCENARIOS, build_master, resolve_parameters, run_scenario
 
 ALL = ("plant", "controller", "tire", "driver")
 
 
 def _both(monkeypatch, run):
     """The run in C, then with the C loop unavailable (as without a compiler): the Python loop."""
-    import cosim.fmi.native.loop
+    import cosim.hosting.native_loop
 
-    native_loop, taken = cosim.fmi.native.loop.native_loop, []
-    monkeypatch.setattr(cosim.fmi.native.loop, "native_loop", lambda plan: taken.append(native_loop(plan)) or taken[-1])
+    native_loop, taken = cosim.hosting.native_loop.native_loop, []
+    monkeypatch.setattr(cosim.hosting.native_loop, "native_loop", lambda plan: taken.append(native_loop(plan)) or taken[-1])
     fast = run()
     assert taken and all(advance is not None for advance in taken)
-    monkeypatch.setattr(cosim.fmi.native.loop, "native_loop", lambda plan: None)
+    monkeypatch.setattr(cosim.hosting.native_loop, "native_loop", lambda plan: None)
     slow = run()
     return fast, slow
 

@@ -12,7 +12,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from cosim.scenarios import run_scenario
+from cosim.scenarios.runner import run_scenario
 
 pytestmark = pytest.mark.skipif(shutil.which("cmake") is None, reason="fmpy's source-code build needs cmake")
 

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from test_robustness import INSTANCES, Extracted, Raw, inputs_at
 
-from cosim.core import CORES
-from cosim.fmi import fmi2_callbacks
+from cosim.hosting.fmu import fmi2_callbacks
+from cosim.models import CORES
 
 OK, ERROR = 0, 3
 H = 1e-3
@@ -442,8 +442,8 @@ _LOCALE_HOST = r"""
 import locale, sys
 locale.setlocale(locale.LC_ALL, "de_DE.UTF-8")  # as a German host application may
 assert locale.localeconv()["decimal_point"] == ","
-from cosim.components import ComponentError
-from cosim.fmi import FmuComponent
+from cosim.hosting.components import ComponentError
+from cosim.hosting.fmu import FmuComponent
 
 def driver(table):
     fmu = FmuComponent("driver", sys.argv[1])
@@ -503,7 +503,7 @@ _FUZZ = r'''
 import ctypes, math, struct, sys
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
-from cosim.fmi import fmi2_callbacks
+from cosim.hosting.fmu import fmi2_callbacks
 path = sys.argv[1]
 md = read_model_description(path)
 outputs = [v.valueReference for v in md.modelVariables if v.causality == "output" and v.type == "Real"]

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from fmpy.util import read_csv
 
-from cosim.cli import main
-from cosim.core.controller import tustin_section
-from cosim.metrics import vibration_index
-from cosim.monolithic import simulate_monolithic
-from cosim.paper import TABLE_IV
-from cosim.scenarios import VIBRATION_THRESHOLD, run_scenario
+from cosim.base.paper import TABLE_IV
+from cosim.cli.main import main
+from cosim.models.controller import tustin_section
+from cosim.scenarios.metrics import vibration_index
+from cosim.scenarios.monolithic import simulate_monolithic
+from cosim.scenarios.runner import VIBRATION_THRESHOLD, run_scenario
 
 
 @pytest.fixture(scope="module")

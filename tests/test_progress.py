@@ -1,14 +1,14 @@
-"""Progress displays (cosim/progress.py and its users): tqdm on stderr, a clean line after an interruption."""
+"""Progress displays (cosim/base/progress.py and its users): tqdm on stderr, a clean line after an interruption."""
 
 import io
 import sys
 
 import pytest
 
-from cosim import progress as progress_module
-from cosim import sweep
-from cosim.paper import TABLE_IV
-from cosim.sweep import SweepSpec, run_sweep
+from cosim.base import progress as progress_module
+from cosim.base.paper import TABLE_IV
+from cosim.studies import sweep
+from cosim.studies.sweep import SweepSpec, run_sweep
 
 
 class _Terminal(io.StringIO):
@@ -62,7 +62,7 @@ def test_an_interrupted_sweep_leaves_its_bar_line_ended(tmp_path, monkeypatch):
 
 def test_an_interrupted_run_leaves_its_bar_line_ended(tmp_path, monkeypatch):
     terminal = _terminal(monkeypatch)
-    from cosim import scenarios
+    from cosim.scenarios import runner as scenarios
 
     real_call = scenarios.ProgressBar.__call__
 
@@ -105,7 +105,7 @@ def test_off_a_terminal_progress_is_a_line_every_few_seconds_and_quiet_silences_
         assert sys.stderr.getvalue() == ""
 
 
-_PIPED = "from cosim import progress; progress.PERIOD = 0.0\nfrom cosim.cli import main\nimport sys\nsys.exit(main(sys.argv[1:]))"
+_PIPED = "from cosim.base import progress; progress.PERIOD = 0.0\nfrom cosim.cli.main import main\nimport sys\nsys.exit(main(sys.argv[1:]))"
 
 
 @pytest.mark.parametrize("command", [["design", "--maxiter", "15", "--popsize", "8"],
@@ -133,7 +133,7 @@ def test_long_commands_say_how_far_they_are_on_a_pipe_and_nothing_with_quiet(com
 
 
 def test_identify_s_sine_counter_ends_its_line_when_closed_early(monkeypatch):
-    from cosim.commands.identify import _Progress
+    from cosim.cli.commands.identify import _Progress
 
     terminal = _terminal(monkeypatch)
     shown = _Progress()
@@ -147,7 +147,7 @@ def test_identify_s_sine_counter_ends_its_line_when_closed_early(monkeypatch):
 
 
 def test_reproduce_step_lines_go_through_tqdm_above_a_bar(monkeypatch):
-    from cosim.reproduce import print_progress
+    from cosim.studies.reproduce import print_progress
 
     terminal = _terminal(monkeypatch)
     with progress_module.bar(4, "parking 4") as shown:
@@ -165,7 +165,7 @@ def test_reproduce_step_lines_go_through_tqdm_above_a_bar(monkeypatch):
 def test_a_quiet_command_does_not_import_tqdm():
     import subprocess
 
-    program = ("import sys\nfrom cosim.progress import bar\nwith bar(10, 'x', initial=2, quiet=True) as shown:\n"
+    program = ("import sys\nfrom cosim.base.progress import bar\nwith bar(10, 'x', initial=2, quiet=True) as shown:\n"
                "    shown.update(3)\nprint('tqdm' in sys.modules, shown.n)\n")
     done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=60)
     assert done.stdout == "False 2\n", done.stderr  # n stays at initial, as a disabled tqdm bar's does

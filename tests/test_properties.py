@@ -37,8 +37,8 @@ from fmpy.fmi2 import FMU2Slave
 from hypothesis import HealthCheck, Phase, assume, given, settings
 from hypothesis import strategies as st
 
-from cosim.core import ControllerCore, DriverCore, PlantCore, TireCore
-from cosim.core.controller import KV_TABLE_SIZE, MAX_SECTIONS
+from cosim.models import ControllerCore, DriverCore, PlantCore, TireCore
+from cosim.models.controller import KV_TABLE_SIZE, MAX_SECTIONS
 
 CHEAP = settings(max_examples=60, deadline=None, database=None)
 # The plant's examples cost up to 0.3 s: no shrinking, so that a failure is reported in

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from test_robustness import ERROR, OK, Extracted, make, seal
 
-from cosim.core import (
+from cosim.models import (
     ControllerCore,
     DriverCore,
     PlantCore,

@@ -5,11 +5,11 @@ import re
 
 import pytest
 
-from cosim.analysis import analyze
-from cosim.cli import main
-from cosim.paper import TABLE_IV, TABLE_IV_MARGINS
-from cosim.reproduce import QUICK
-from cosim.scenarios import run_scenario
+from cosim.base.paper import TABLE_IV, TABLE_IV_MARGINS
+from cosim.cli.main import main
+from cosim.control.analysis import analyze
+from cosim.scenarios.runner import run_scenario
+from cosim.studies.reproduce import QUICK
 
 
 class Report:
@@ -84,9 +84,9 @@ def test_parking_rows_are_what_runs_give(quick_report, fmu_paths):
 
 
 def test_identification_is_what_the_library_identifies(quick_report):
-    from cosim.core import PLANT
-    from cosim.paper import TABLE_II
-    from cosim.sysid import CoreSineRunner, identify, run_experiment, table_ii_frequencies
+    from cosim.base.paper import TABLE_II
+    from cosim.models import PLANT
+    from cosim.studies.sysid import CoreSineRunner, identify, run_experiment, table_ii_frequencies
 
     frf = run_experiment(CoreSineRunner(), frequencies_hz=table_ii_frequencies(count=QUICK.sysid_frequencies),
                          amplitudes_nm=QUICK.sysid_amplitudes, noise=QUICK.sysid_noise, seed=QUICK.seed)
@@ -99,7 +99,7 @@ def test_identification_is_what_the_library_identifies(quick_report):
 
 
 def test_design_is_what_the_library_designs(quick_report, fmu_paths):
-    from cosim.design import design
+    from cosim.studies.design import design
 
     options = {key: value for key, value in (("maxiter", QUICK.design_maxiter), ("popsize", QUICK.design_popsize))
                if value is not None}
@@ -122,7 +122,7 @@ def test_cli_rejects_bad_options(capsys):
 
 def test_a_rerun_removes_the_earlier_report_first(tmp_path, monkeypatch):
     """An interrupted rerun leaves nothing of the earlier report that could pass for its own."""
-    from cosim import reproduce as module
+    from cosim.studies import reproduce as module
 
     (tmp_path / "report.md").write_text("an earlier report")
     (tmp_path / "parking_3").mkdir()

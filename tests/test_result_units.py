@@ -10,8 +10,8 @@ import csv
 import pytest
 from fmpy.util import read_csv
 
-from cosim.core import SPECS
-from cosim.scenarios import run_scenario
+from cosim.models import SPECS
+from cosim.scenarios.runner import run_scenario
 
 
 def _declared(name):

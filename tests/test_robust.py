@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from cosim import design as D
-from cosim.analysis import analyze
-from cosim.cli import main
-from cosim.paper import TABLE_IV
-from cosim.sampled import loop_settings, spectral_radius
+from cosim.base.paper import TABLE_IV
+from cosim.cli.main import main
+from cosim.control.analysis import analyze
+from cosim.control.sampled import loop_settings, spectral_radius
+from cosim.studies import design as D
 
 SPREADS = [("J1", 0.1), ("C2", 0.1)]
 

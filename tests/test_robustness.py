@@ -10,7 +10,7 @@
    points, ``fmu_src/status_guard.c``, in front of pythonfmu 0.7.0, which
    itself could only say fmi2Discard or fmi2Fatal).  The cases that leave
    an instance failed, or that might crash, run in a subprocess.
-2. The CLI, end to end through ``cosim.cli.main``: every bad name, value or
+2. The CLI, end to end through ``cosim.cli.main.main``: every bad name, value or
    FMU file is exit status 2 with one line that names the problem and what
    would be valid, never a traceback.
 3. Results are never lost: a run that fails or is interrupted mid-way keeps
@@ -37,13 +37,13 @@ from fmpy.fmi2 import FMU2Slave
 from fmpy.util import read_csv
 from helpers import usage_error as _usage_error
 
-import cosim.scenarios
-from cosim.cli import main
-from cosim.core import CORES, DriverCore
-from cosim.core.variables import ParameterError
-from cosim.fmi import fmi2_callbacks
-from cosim.master import ConfigurationError
-from cosim.scenarios import SCENARIOS, build_master, resolve_parameters, run_scenario
+import cosim.scenarios.runner
+from cosim.base.errors import ConfigurationError
+from cosim.cli.main import main
+from cosim.hosting.fmu import fmi2_callbacks
+from cosim.models import CORES, DriverCore
+from cosim.models.variables import ParameterError
+from cosim.scenarios.runner import SCENARIOS, build_master, resolve_parameters, run_scenario
 
 OK, DISCARD, ERROR, FATAL = 0, 2, 3, 4
 H = 1e-3
@@ -92,7 +92,7 @@ class Raw:
     """One FMU instance driven by raw FMI calls; statuses are returned, not raised.
 
     The FMI log goes to ``self.log`` as ``(status, message)``, like
-    ``cosim.fmi.FmuComponent`` collects it.
+    ``cosim.hosting.fmu.FmuComponent`` collects it.
     """
 
     def __init__(self, extracted, name="raw", logging_on=True):
@@ -768,7 +768,7 @@ def test_ctrl_c_keeps_the_csv_and_says_interrupted(capsys, tmp_path, monkeypatch
                 Interrupting.hits += 1
                 raise KeyboardInterrupt
 
-    monkeypatch.setattr(cosim.scenarios, "ProgressBar", Interrupting)
+    monkeypatch.setattr(cosim.scenarios.runner, "ProgressBar", Interrupting)
     out = tmp_path / "o"
     status = main(["run", "parking", "--stop-time", "0.5", "--out", str(out)] + built(fmu_paths, "plant", "controller"))
     printed, err = capsys.readouterr()
@@ -886,7 +886,7 @@ def test_a_null_instance_name_is_taken_as_empty_and_a_wrong_or_null_guid_refused
         import ctypes
         from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave
-        from cosim.fmi import fmi2_callbacks
+        from cosim.hosting.fmu import fmi2_callbacks
         md = read_model_description({folder!r})
         fmu = FMU2Slave(guid=md.guid, unzipDirectory={folder!r}, modelIdentifier=md.coSimulation.modelIdentifier)
         log = []
@@ -1061,8 +1061,8 @@ def test_sizes_that_could_never_fit_in_memory_are_usage_errors_not_memory_errors
 
 
 def test_a_monte_carlo_sweep_of_a_trillion_cars_draws_only_the_ones_it_runs(tmp_path):
-    from cosim.paper import TABLE_IV
-    from cosim.sweep import SweepError, SweepSpec, run_sweep
+    from cosim.base.paper import TABLE_IV
+    from cosim.studies.sweep import SweepError, SweepSpec, run_sweep
 
     with pytest.raises(SweepError, match="at most 10,000,000"):
         SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=10**7 + 1)

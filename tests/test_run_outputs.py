@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 from fmpy.util import read_csv
 
-import cosim.fmi.fmi_stage
-import cosim.master
-import cosim.recording
-from cosim.cli import main
-from cosim.fmi.fmi_stage import row_formatter
-from cosim.master import ConfigurationError, read_result
-from cosim.scenarios import SCENARIOS, build_master, prepare_output, resolve_parameters, run_scenario
+import cosim.hosting.fmi_stage
+import cosim.master.fixed_step
+import cosim.master.recording
+from cosim.base.errors import ConfigurationError
+from cosim.cli.main import main
+from cosim.hosting.fmi_stage import row_formatter
+from cosim.master.fixed_step import read_result
+from cosim.scenarios.runner import SCENARIOS, build_master, prepare_output, resolve_parameters, run_scenario
 
 
 def one_line_error(capsys, argv, status=2):
@@ -101,9 +102,9 @@ def test_no_plot_makes_no_figure_and_says_so(tmp_path, capsys):
 def test_the_plot_is_drawn_from_a_preview_of_a_few_thousand_points(tmp_path):
     result = run_scenario("parking", fmus=(), stop_time=1.0, out_dir=tmp_path)
     preview, data = result.run.preview, result.data
-    assert len(data) == 10001 and len(preview) <= 2 * cosim.master.PREVIEW_BUCKETS
+    assert len(data) == 10001 and len(preview) <= 2 * cosim.master.fixed_step.PREVIEW_BUCKETS
     # each pair of rows is the min and max of a bucket of consecutive rows
-    bucket = -(-len(data) // cosim.master.PREVIEW_BUCKETS)
+    bucket = -(-len(data) // cosim.master.fixed_step.PREVIEW_BUCKETS)
     n = -(-len(data) // bucket)
     assert len(preview) == 2 * n
     for name in data.dtype.names[1:]:
@@ -142,11 +143,11 @@ def test_the_preview_is_the_same_made_as_the_rows_go_or_from_the_kept_rows(tmp_p
     found = {}
     for label, keep, flushes in (("kept", True, [2000]), ("streamed", False, [2000]),
                                  ("streamed in odd blocks", False, [1, 7, 333, 19, 2])):
-        recorder = cosim.master.Recorder(names, 5, columns, n, tmp_path / f"{label}.csv", keep=keep)
+        recorder = cosim.master.fixed_step.Recorder(names, 5, columns, n, tmp_path / f"{label}.csv", keep=keep)
         found[label] = _recorded(recorder, rows, flushes)
     assert found["kept"].tobytes() == found["streamed"].tobytes() == found["streamed in odd blocks"].tobytes()
     # and it is each bucket's min and max (NaN where the bucket has one), at the time of its first row
-    bucket = -(-n // cosim.master.PREVIEW_BUCKETS)
+    bucket = -(-n // cosim.master.fixed_step.PREVIEW_BUCKETS)
     table = rows[:, columns]
     padded = np.concatenate([table, np.repeat(table[-1:], -n % bucket, axis=0)]).reshape(-1, bucket, len(columns))
     preview = found["kept"]
@@ -200,7 +201,7 @@ def test_a_run_that_raises_leaves_the_folder_as_it_was(tmp_path, monkeypatch):
     def refuse(*args, **kwargs):
         raise ConfigurationError("plant: bad parameter at initialisation")
 
-    monkeypatch.setattr(cosim.master.Master, "run", refuse)
+    monkeypatch.setattr(cosim.master.fixed_step.Master, "run", refuse)
     with pytest.raises(ConfigurationError):
         run_scenario("parking", fmus=(), stop_time=0.02, out_dir=tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == before
@@ -269,7 +270,7 @@ def _two_ctrl_cs():
 def test_two_ctrl_cs_as_rows_are_handed_to_the_file_cut_no_block(tmp_path, monkeypatch, capsys):
     # The second Ctrl-C raised in the hand-over of a block of rows between steps: the block
     # (2000 rows) was lost from the file, or written twice, while the summary counted the steps.
-    from cosim.recording import _CsvWriter
+    from cosim.master.recording import _CsvWriter
 
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer takes no hand-over")
@@ -292,7 +293,7 @@ def test_two_ctrl_cs_as_rows_are_handed_to_the_file_cut_no_block(tmp_path, monke
 
 def test_two_ctrl_cs_as_the_files_are_moved_into_place_lose_none_of_them(tmp_path, monkeypatch, capsys):
     # The second Ctrl-C came as the summary was written or the files moved: all of them were lost.
-    from cosim.scenarios import OutputFiles
+    from cosim.scenarios.runner import OutputFiles
 
     commit = OutputFiles.commit
 
@@ -312,7 +313,7 @@ def test_two_ctrl_cs_as_the_files_are_moved_into_place_lose_none_of_them(tmp_pat
 def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path, monkeypatch, capsys):
     # Between the master's run putting the previous handler back and the deferral of the results,
     # Python's own handler raised: run_scenario threw every file away.
-    restore, calls = cosim.master.restore_signals, []
+    restore, calls = cosim.master.fixed_step.restore_signals, []
 
     def restored_then_interrupted(previous):
         restore(previous)
@@ -320,7 +321,7 @@ def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path,
         if len(calls) == 1:  # the master's run, at its end
             _two_ctrl_cs()
 
-    monkeypatch.setattr(cosim.master, "restore_signals", restored_then_interrupted)
+    monkeypatch.setattr(cosim.master.fixed_step, "restore_signals", restored_then_interrupted)
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--no-plot", "--quiet", "--out", str(out)]) == 130
     assert sorted(p.name for p in out.iterdir()) == ["result.csv", "result.units.csv", "summary.json"]
@@ -332,7 +333,7 @@ def test_two_ctrl_cs_as_the_master_hands_the_signals_back_lose_no_file(tmp_path,
 def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file(tmp_path, monkeypatch, capsys):
     # The summary was printed, then a Ctrl-C before the files were moved lost them all. The summary
     # is printed once the files are in place now (so that it lists only files that were written).
-    import cosim.commands.run as command
+    import cosim.cli.commands.run as command
 
     printed = command.print_summary
 
@@ -353,7 +354,7 @@ def test_two_ctrl_cs_as_the_summary_is_printed_lose_no_file(tmp_path, monkeypatc
 def test_a_ctrl_c_as_the_run_starts_stops_it_at_once_with_what_it_has(tmp_path, monkeypatch, capsys):
     # It raised inside the master's set-up: every file was thrown away. Now it is held, and the
     # steps stop at their first check.
-    from cosim.master import Master
+    from cosim.master.fixed_step import Master
 
     initialize = Master._initialize
 
@@ -372,7 +373,7 @@ def test_a_ctrl_c_as_the_run_starts_stops_it_at_once_with_what_it_has(tmp_path, 
 
 def test_a_ctrl_c_after_the_last_steps_is_not_lost(tmp_path, monkeypatch, capsys):
     # The master noted it as the last rows were written, after its last check: nobody heard it.
-    from cosim.master import Recorder
+    from cosim.master.fixed_step import Recorder
 
     close = Recorder.close
 
@@ -391,12 +392,12 @@ def test_a_ctrl_c_after_the_last_steps_is_not_lost(tmp_path, monkeypatch, capsys
 def test_a_figure_that_fails_to_draw_loses_no_other_result(tmp_path, monkeypatch, capsys):
     # An exception from matplotlib (or the figure process's fallback) went up through the run
     # before the files were moved: all of them were lost.
-    import cosim.plots
+    import cosim.scenarios.plots
 
     def broken(*args):
         raise RuntimeError("a broken font cache")
 
-    monkeypatch.setattr(cosim.plots, "plot_run", broken)
+    monkeypatch.setattr(cosim.scenarios.plots, "plot_run", broken)
     monkeypatch.setenv("EPS_COSIM_FIGURE_PROCESS", "0")
     out = tmp_path / "o"
     assert main(["run", "parking", "--cores", "--stop-time", "0.3", "--quiet", "--out", str(out)]) == 1
@@ -444,14 +445,14 @@ class _DiskThatFills:
 @pytest.mark.parametrize("c_helper", ["1", "0"], ids=["writer-thread", "python-writer"])
 def test_a_full_disk_fails_the_run_and_keeps_the_complete_rows(tmp_path, capsys, monkeypatch, c_helper):
     if c_helper == "0":  # as without a compiler
-        monkeypatch.setattr(cosim.fmi.fmi_stage, "load", lambda: None)
-    original = cosim.recording._CsvWriter.__init__
+        monkeypatch.setattr(cosim.hosting.fmi_stage, "load", lambda: None)
+    original = cosim.master.recording._CsvWriter.__init__
 
     def small_disk(self, path, names):
         original(self, path, names)
         self.file = _DiskThatFills(self.file, 300_000)
 
-    monkeypatch.setattr(cosim.recording._CsvWriter, "__init__", small_disk)
+    monkeypatch.setattr(cosim.master.recording._CsvWriter, "__init__", small_disk)
     out = tmp_path / "o"
     status = main(["run", "parking", "--cores", "--stop-time", "1", "--out", str(out), "--quiet"])
     printed, err = capsys.readouterr()
@@ -564,7 +565,7 @@ def test_the_master_bounds_the_step_count_and_takes_any_output_interval():
 def test_a_second_ctrl_c_inside_a_hanging_step_gives_a_clear_reason(tmp_path):
     """The second Ctrl-C lands inside a component's step, which reports its own failure (an FMU
     says little more than "failed: ;"): the run is interrupted, and says so."""
-    from cosim.components import ComponentError
+    from cosim.hosting.components import ComponentError
 
     scenario = SCENARIOS["parking"]
     master = build_master(scenario, resolve_parameters(scenario), fmus=())
@@ -595,7 +596,7 @@ def test_a_second_ctrl_c_inside_a_hanging_step_gives_a_clear_reason(tmp_path):
 def test_a_long_streamed_run_keeps_neither_its_rows_nor_its_trace(tmp_path, monkeypatch):
     """Over KEEP_VALUES, rows are only in the file and tau_s only in the streamed index."""
     kept = run_scenario("parking", fmus=(), stop_time=0.6, out_dir=tmp_path / "kept")
-    monkeypatch.setattr(cosim.recording, "KEEP_VALUES", 1000)
+    monkeypatch.setattr(cosim.master.recording, "KEEP_VALUES", 1000)
     streamed = run_scenario("parking", fmus=(), stop_time=0.6, out_dir=tmp_path / "streamed")
     assert streamed.run._data is None and "plant.tau_s" not in streamed.run.traces
     assert kept.run._data is not None and "plant.tau_s" in kept.run.traces
@@ -637,7 +638,7 @@ def test_the_writer_thread_and_the_python_writer_write_the_same_bytes(tmp_path, 
     files = {}
     for helper in ("1", "0"):
         if helper == "0":  # as without a compiler
-            monkeypatch.setattr(cosim.fmi.fmi_stage, "load", lambda: None)
+            monkeypatch.setattr(cosim.hosting.fmi_stage, "load", lambda: None)
         out = tmp_path / helper
         assert main(["run", "parking", "--cores", "--stop-time", "0.5", "--no-plot", "--quiet",
                      "--out", str(out)]) == 0
@@ -658,7 +659,7 @@ def _hand_over_interrupted_at_the_third(writer, blocks):
 
 
 def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
-    from cosim.recording import _CsvWriter
+    from cosim.master.recording import _CsvWriter
 
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
@@ -687,7 +688,7 @@ def test_a_ctrl_c_while_the_writer_thread_is_behind_loses_no_row(tmp_path):
 
 
 def test_a_ctrl_c_just_after_a_block_is_handed_to_the_writer_thread_writes_it_once(tmp_path):
-    from cosim.recording import _CsvWriter
+    from cosim.master.recording import _CsvWriter
 
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
@@ -707,7 +708,7 @@ def test_a_ctrl_c_just_after_a_block_is_handed_to_the_writer_thread_writes_it_on
 
 
 def test_a_ctrl_c_while_the_writer_finishes_still_writes_every_row_then_goes_on(tmp_path, monkeypatch):
-    from cosim.recording import _CsvWriter
+    from cosim.master.recording import _CsvWriter
 
     if row_formatter() is None:
         pytest.skip("no C helper here (no compiler): the Python writer is the only one")
@@ -740,7 +741,7 @@ def test_the_c_row_formatter_writes_a_point_in_a_process_whose_locale_writes_a_c
     from helpers import comma_locale
 
     locales = comma_locale(tmp_path / "locales")
-    code = ("import locale; from array import array; from cosim.fmi.fmi_stage import row_formatter\n"
+    code = ("import locale; from array import array; from cosim.hosting.fmi_stage import row_formatter\n"
             "fmt = row_formatter()\n"
             "locale.setlocale(locale.LC_ALL, 'de_DE.UTF-8')\n"
             "assert locale.localeconv()['decimal_point'] == ','\n"
@@ -754,7 +755,7 @@ def test_the_c_row_formatter_writes_a_point_in_a_process_whose_locale_writes_a_c
 
 
 def test_run_s_printed_summary_says_whether_it_vibrates_names_controller_4_and_warns_once(tmp_path, capsys):
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     assert main(["run", "parking", "--stop-time", "0.3", "--quiet", "--no-plot", "--out", str(tmp_path / "a")]) == 0
     out = capsys.readouterr().out
@@ -769,7 +770,7 @@ def test_run_s_printed_summary_says_whether_it_vibrates_names_controller_4_and_w
 
 
 def test_an_option_value_a_subcommand_does_not_take_is_a_usage_error_naming_it(capsys):
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     assert main(["analyze", "--max-step", "1e-3"]) == 2
     err = capsys.readouterr().err

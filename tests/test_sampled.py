@@ -8,11 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from cosim.cli import main
-from cosim.core import ControllerCore
-from cosim.paper import TABLE_IV
-from cosim.sampled import LoopSettings, loop_settings, max_step, run_is_clean, sample_counts, spectral_radius
-from cosim.scenarios import run_scenario
+from cosim.base.paper import TABLE_IV
+from cosim.cli.main import main
+from cosim.control.sampled import LoopSettings, loop_settings, max_step, sample_counts, spectral_radius
+from cosim.models import ControllerCore
+from cosim.scenarios.runner import run_scenario
+from cosim.studies.boundary import run_is_clean
 
 #: The parking loop made linear: no deadband, no friction, an elastic tire, no command.
 LINEAR_PARKING = {"controller": {"tau_s0": 0.0}, "plant": {"F_c": 0.0, "theta_1_start": 0.01},
@@ -164,8 +165,8 @@ def test_run_warning_uses_the_runs_parameters():
 
 
 def test_design_with_max_step_is_stable_there_and_its_parking_run_is_clean_where_controller_4_diverges():
-    from cosim.design import STEP_MARGIN, design
-    from cosim.scenarios import VIBRATION_THRESHOLD
+    from cosim.scenarios.runner import VIBRATION_THRESHOLD
+    from cosim.studies.design import STEP_MARGIN, design
 
     nominal = design(maxiter=30)
     assert nominal.max_step_s < 5e-4  # today's nominal optimum is limited to ~4.3e-4 s
@@ -217,7 +218,7 @@ def test_design_verify_with_max_step_co_simulates_at_that_step(capsys):
 
 
 def test_max_step_takes_the_first_loss_of_stability_when_the_radius_is_not_monotone(monkeypatch):
-    import cosim.sampled as sampled
+    import cosim.control.sampled as sampled
 
     def radius(h, plant, poles, zeros, kv, settings, algorithm="gauss-seidel", plant_map=None):
         # unstable only in a window: a bisection over the whole range could land beyond it
@@ -237,7 +238,7 @@ def test_no_step_limit_warning_for_eps_system_which_closes_its_torque_loop_insid
 def test_the_numpy_matrix_exponential_equals_scipys_to_rounding(scale):
     from scipy.linalg import expm
 
-    from cosim.sampled import _expm
+    from cosim.control.sampled import _expm
 
     a = np.random.default_rng(1).normal(size=(20, 8, 8)) * scale
     assert np.allclose(_expm(a), expm(a), rtol=1e-12, atol=1e-12 * np.abs(expm(a)).max())
@@ -247,8 +248,8 @@ def test_the_numpy_matrix_exponential_equals_scipys_to_rounding(scale):
 def test_a_runs_step_check_imports_no_scipy_linalg():
     from helpers import words_printed_by
 
-    code = ("import sys; from cosim.sampled import step_warnings; "
-            "from cosim.scenarios import SCENARIOS, resolve_parameters; "
+    code = ("import sys; from cosim.control.sampled import step_warnings; "
+            "from cosim.scenarios.runner import SCENARIOS, resolve_parameters; "
             "print(len(step_warnings(resolve_parameters(SCENARIOS['parking']), 1e-3)), "
             "'scipy.linalg' in sys.modules)")
     assert words_printed_by(code) == ["1", "False"]  # controller 4 at 1 ms: past its limit, warned
@@ -256,8 +257,8 @@ def test_a_runs_step_check_imports_no_scipy_linalg():
 
 def test_a_step_so_long_that_the_step_map_overflows_is_warned_about_as_unstable(recwarn):
     # At 1e100 s the step map overflowed: no warning, and numpy's overflow warnings printed instead.
-    from cosim.sampled import step_warnings
-    from cosim.scenarios import SCENARIOS, resolve_parameters
+    from cosim.control.sampled import step_warnings
+    from cosim.scenarios.runner import SCENARIOS, resolve_parameters
 
     (warning,) = step_warnings(resolve_parameters(SCENARIOS["parking"]), 1e100)
     assert "the step 1e+100 s exceeds the step limit" in warning and "its step map overflows" in warning

@@ -16,10 +16,10 @@ import pytest
 from fmpy import read_csv
 from helpers import usage_error
 
-from cosim.cli import main
-from cosim.core.driver import MANOEUVRE_RAMP, MANOEUVRE_SINE, MANOEUVRE_SINE_DWELL, MANOEUVRE_STEP, MANOEUVRE_TABLE
-from cosim.scenario_file import DEFAULT_KINDS, LOAD_INSTANCES, ScenarioFileError, dumps, load, loads
-from cosim.scenarios import DEFAULT_RECORD, SCENARIOS
+from cosim.cli.main import main
+from cosim.models.driver import MANOEUVRE_RAMP, MANOEUVRE_SINE, MANOEUVRE_SINE_DWELL, MANOEUVRE_STEP, MANOEUVRE_TABLE
+from cosim.scenarios.runner import DEFAULT_RECORD, SCENARIOS
+from cosim.scenarios.scenario_file import DEFAULT_KINDS, LOAD_INSTANCES, ScenarioFileError, dumps, load, loads
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples" / "scenarios"
@@ -500,7 +500,7 @@ def test_a_scenario_file_with_a_byte_order_mark_reads_as_without(capsys, tmp_pat
 
 def test_a_table_with_its_angle_column_twice_is_refused(tmp_path):
     # time,angle_deg,angle_deg was read, silently taking the last of the two columns.
-    from cosim.scenario_file import read_angle_csv
+    from cosim.scenarios.scenario_file import read_angle_csv
 
     table = tmp_path / "twice.csv"
     table.write_text("time,angle_deg,angle_deg\n0,0,0\n1,10,20\n")

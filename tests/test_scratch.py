@@ -1,4 +1,4 @@
-"""Temporary folders of killed processes are reclaimed by later ones, never those of live ones (cosim/scratch.py)."""
+"""Temporary folders of killed processes are reclaimed by later ones, never those of live ones (cosim/base/scratch.py)."""
 
 import os
 import signal
@@ -6,11 +6,11 @@ import subprocess
 import sys
 import time
 
-from cosim import scratch
+from cosim.base import scratch
 
 _HOLD = r"""
 import sys, time
-from cosim import scratch
+from cosim.base import scratch
 print(scratch.make_folder(sys.argv[1], sys.argv[2]), flush=True)
 time.sleep(60)
 """
@@ -65,14 +65,14 @@ def test_a_run_reclaims_the_folder_a_killed_run_left_in_tmpdir(tmp_path):
 
 _EXTRACT = r"""
 import sys, time
-from cosim.fmi.component import extract_fmu
+from cosim.hosting.fmu import extract_fmu
 print(extract_fmu(sys.argv[1]), flush=True)
 time.sleep(60)
 """
 
 
 def test_an_fmu_extraction_folder_of_a_killed_process_is_reclaimed(tmp_path, fmu_paths):
-    # cosim/fmi/component.py's extract_fmu: its eps_<model>_* folders go through cosim.scratch.
+    # cosim/hosting/fmu.py's extract_fmu: its eps_<model>_* folders go through cosim.base.scratch.
     env = {**os.environ, "TMPDIR": str(tmp_path)}
     killed = subprocess.Popen([sys.executable, "-c", _EXTRACT, str(fmu_paths["plant"])], stdout=subprocess.PIPE,
                               text=True, env=env)
@@ -89,8 +89,8 @@ def test_an_fmu_extraction_folder_of_a_killed_process_is_reclaimed(tmp_path, fmu
 
 _DASK = r"""
 import sys, time
-from cosim import scratch
-from cosim.sweep.execution import _start_client
+from cosim.base import scratch
+from cosim.studies.sweep.execution import _start_client
 client, close = _start_client(None, 1)
 (folder,) = [f for f in scratch._held if "eps-cosim-dask-" in f]
 print(folder, flush=True)

@@ -243,13 +243,13 @@ def test_driver_runs_and_is_plausible(bare_report):
 
 _HOST_WITH_BROKEN_COSIM = textwrap.dedent('''
     import json, sys
-    import cosim.core.plant, cosim.core.controller
+    import cosim.models.plant, cosim.models.controller
 
     def broken(self, t, h):
         raise RuntimeError("the host's cosim was used")
 
-    cosim.core.plant.PlantCore.step = broken
-    cosim.core.controller.ControllerCore.step = broken
+    cosim.models.plant.PlantCore.step = broken
+    cosim.models.controller.ControllerCore.step = broken
 
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave

@@ -17,8 +17,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from cosim.master import ConfigurationError
-from cosim.scenarios import SCENARIOS, build_master, resolve_parameters
+from cosim.base.errors import ConfigurationError
+from cosim.scenarios.runner import SCENARIOS, build_master, resolve_parameters
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the guard is built on Linux only")
 
@@ -44,7 +44,7 @@ _HOST = textwrap.dedent(r'''
     import json, shutil, sys
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
-    from cosim.fmi import fmi2_callbacks
+    from cosim.hosting.fmu import fmi2_callbacks
 
     path, lonely = sys.argv[1], sys.argv[2]
     md = read_model_description(path)
@@ -215,7 +215,7 @@ def test_the_fmu_library_can_be_unloaded_and_loaded_again(fmu_paths):
 _SUBCLASS_SCRIPT = """\
 from eps_fmu import CoreSlave
 
-from cosim.core.plant import PlantCore
+from cosim.models.plant import PlantCore
 
 
 class EpsPlantOverridden(CoreSlave):
@@ -236,7 +236,7 @@ def test_a_slave_class_that_overrides_the_step_calls_runs_the_same(fmu_paths, tm
     """A slave class overriding do_step, get_real and set_real (calling super()) runs as the plant
     FMU does, bit for bit: it crashed at fmi2Instantiate while the entry library reached into the
     adapter's private methods. Run by the CLI in a process of its own (a crash is an exit status)."""
-    import cosim.build as build
+    import cosim.building.pythonfmu as build
 
     sources = tmp_path / "fmu_src"
     shutil.copytree(build._FMU_SRC, sources)
@@ -259,7 +259,7 @@ _ESCAPE = textwrap.dedent(r"""
     import json, sys
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
-    from cosim.fmi import fmi2_callbacks
+    from cosim.hosting.fmu import fmi2_callbacks
 
     path = sys.argv[1]
     md = read_model_description(path)
@@ -299,8 +299,8 @@ def test_an_exception_escaping_the_step_fails_only_that_instance(fmu_paths):
 
 def test_an_fmu_without_the_entry_library_runs_the_same(fmu_paths, tmp_path):
     """A plain pythonfmu FMU (another vendor's, say) takes the master's other calling way."""
-    from cosim.binary_patch import mend_exit_double_release
-    from cosim.scenarios import run_scenario
+    from cosim.building.binary_patch import mend_exit_double_release
+    from cosim.scenarios.runner import run_scenario
 
     plain = tmp_path / "EpsPlant.fmu"
     with zipfile.ZipFile(fmu_paths["plant"]) as source, zipfile.ZipFile(plain, "w") as target:

@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 from scipy.signal import butter, sosfilt, sosfreqz
 
-from cosim.core import CONTROLLER, PLANT, SPECS, SYSTEM, ParameterError
-from cosim.core.controller import ControllerCore
-from cosim.core.driver import DriverCore
-from cosim.core.plant import PlantCore
-from cosim.core.system import VIBRATION_BAND_HZ, SystemCore, butterworth_band_pass
-from cosim.core.tire import TireCore
-from cosim.metrics import VIBRATION_BAND_HZ as METRICS_BAND
-from cosim.paper import TABLE_IV
-from cosim.scenarios import controller_parameters
+from cosim.base.paper import TABLE_IV
+from cosim.models import CONTROLLER, PLANT, SPECS, SYSTEM, ParameterError
+from cosim.models.controller import ControllerCore
+from cosim.models.driver import DriverCore
+from cosim.models.plant import PlantCore
+from cosim.models.system import VIBRATION_BAND_HZ, SystemCore, butterworth_band_pass
+from cosim.models.tire import TireCore
+from cosim.scenarios.metrics import VIBRATION_BAND_HZ as METRICS_BAND
+from cosim.scenarios.runner import controller_parameters
 
 
 def _separate(steps, h, sections, record_every=1):
@@ -175,8 +175,8 @@ def test_system_reports_the_controller_s_table_problem_and_a_too_long_Ts():
 
 
 def test_butterworth_band_pass_is_scipy_s_design():
-    from cosim.core.system import _BAND_ORDER
-    from cosim.metrics import BAND_ORDER
+    from cosim.models.system import _BAND_ORDER
+    from cosim.scenarios.metrics import BAND_ORDER
 
     assert VIBRATION_BAND_HZ == METRICS_BAND and _BAND_ORDER == BAND_ORDER
     for ts in (1e-4, 2e-4, 1e-3):

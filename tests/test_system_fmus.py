@@ -17,8 +17,8 @@ import zipfile
 import pytest
 from helpers import Slave, extract_each
 
-from cosim.build import validate
-from cosim.core import CONTROLLER, PLANT, SystemCore, VehicleCore
+from cosim.building.pythonfmu import validate
+from cosim.models import CONTROLLER, PLANT, SystemCore, VehicleCore
 
 INSTANCES = ("system", "vehicle")
 CORE = {"system": SystemCore, "vehicle": VehicleCore}

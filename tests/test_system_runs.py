@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from cosim.cli import main
-from cosim.scenarios import SCENARIOS, run_scenario
+from cosim.cli.main import main
+from cosim.scenarios.runner import SCENARIOS, run_scenario
 
 STOP = SCENARIOS["parking"].stop_time
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from cosim.core import SPECS, VEHICLE, ParameterError, VehicleCore
-from cosim.core.vehicle import VehicleSpeedError
+from cosim.models import SPECS, VEHICLE, ParameterError, VehicleCore
+from cosim.models.vehicle import VehicleSpeedError
 
 
 def _closed_form_yaw_gain(v, m=1300.0, a=1.05, b=1.60, C_f=90000.0, C_r=110000.0, i_s=16.0, **_):

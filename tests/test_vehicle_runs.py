@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from cosim.scenarios import SCENARIOS, run_scenario
+from cosim.scenarios.runner import SCENARIOS, run_scenario
 
 SCENARIO = SCENARIOS["driving-vehicle"]
 SIGNALS = [("plant.tau_s", "system.tau_s"), ("plant.theta_2", "system.theta_2"),
@@ -81,7 +81,7 @@ def test_coupled_steady_state_yaw_gain_is_the_single_track_closed_form(fmu_paths
 
 
 def test_vehicle_refuses_a_run_at_standstill(fmu_paths):
-    from cosim.master import ConfigurationError
+    from cosim.base.errors import ConfigurationError
 
     with pytest.raises(ConfigurationError, match=r"v_car = 0.0 m/s is below 1 m/s"):
         run_scenario("driving-vehicle", system=True, stop_time=0.1, fmu_paths=fmu_paths,

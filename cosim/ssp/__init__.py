@@ -11,10 +11,19 @@ libcosim
     Running an SSP with libcosim, in a child process by default.
 """
 
-from .export import export_ssp
-from .libcosim import LibcosimError, run_ssp_with_libcosim
-from .simulation import SspResult, build_ssp_master, run_ssp
-from .ssd import FMU_TYPE, NAMESPACES, OSP_ANNOTATION_TYPE, SSD_NAME, SspComponent, SspSystem, read_ssp, write_ssd
+from cosim.ssp.export import export_ssp
+from cosim.ssp.libcosim import LibcosimError, run_ssp_with_libcosim
+from cosim.ssp.simulation import SspResult, build_ssp_master, run_ssp
+from cosim.ssp.ssd import (
+    FMU_TYPE,
+    NAMESPACES,
+    OSP_ANNOTATION_TYPE,
+    SSD_NAME,
+    SspComponent,
+    SspSystem,
+    read_ssp,
+    write_ssd,
+)
 
 __all__ = [
     "NAMESPACES",

@@ -2,6 +2,6 @@
 
 import sys
 
-from .libcosim import _main
+from cosim.ssp.libcosim import _main
 
 sys.exit(_main())

@@ -3,8 +3,8 @@
 The archive holds the run's FMUs under ``resources/`` (plant, controller,
 tire or vehicle, driver; or with ``system=True`` EpsSystem in place of the
 controller and the plant), their connected inputs and their outputs as
-connectors, the connections of the run's :func:`cosim.scenarios.layout`
-(those of :data:`cosim.scenarios.EPS_CONNECTIONS`, renamed), one inline
+connectors, the connections of the run's :func:`cosim.scenarios.runner.layout`
+(those of :data:`cosim.scenarios.runner.EPS_CONNECTIONS`, renamed), one inline
 parameter binding per component (every parameter at its value for the run,
 and the unconnected inputs, the speeds ``v_car``, at their constant value),
 and a ``ssd:DefaultExperiment`` with the communication step as the Open
@@ -23,8 +23,8 @@ import tempfile
 import zipfile
 from pathlib import Path
 
-from ..master import ConfigurationError
-from .ssd import SSD_NAME, _model_variables, _start_value, write_ssd
+from cosim.base.errors import ConfigurationError
+from cosim.ssp.ssd import SSD_NAME, _model_variables, _start_value, write_ssd
 
 
 def export_ssp(path, scenario="parking", sections=None, controller=None, params=None, stop_time=None,
@@ -36,7 +36,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
     path : path-like
         The ``.ssp`` file to write (replaced if it exists).
     scenario : str
-        A key of :data:`cosim.scenarios.SCENARIOS`.
+        A key of :data:`cosim.scenarios.runner.SCENARIOS`.
     sections : list of (p, z), optional
         The lead-lag cascade (rad/s); exclusive with ``controller``.
     controller : int, optional
@@ -48,7 +48,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
     stop_time, step : float, optional
         Override the scenario's, for the DefaultExperiment.
     fmu_paths : dict, optional
-        FMU by instance; default: :func:`cosim.build.ensure_fmus`.
+        FMU by instance; default: :func:`cosim.building.pythonfmu.ensure_fmus`.
     system : bool
         EpsSystem (instance ``system``) in place of the controller and the
         plant, as ``eps-cosim run --system``: the default step is then the
@@ -64,10 +64,10 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
     ConfigurationError
         For an unknown scenario or controller, or invalid parameters.
     """
-    from ..build import ALL_FMU_MODELS
-    from ..core import SPECS
-    from ..paper import TABLE_IV
-    from ..scenarios import SCENARIOS, check_parameters, layout, resolve_parameters
+    from cosim.base.paper import TABLE_IV
+    from cosim.building.pythonfmu import ALL_FMU_MODELS
+    from cosim.models import SPECS
+    from cosim.scenarios.runner import SCENARIOS, check_parameters, layout, resolve_parameters
 
     if scenario not in SCENARIOS:
         raise ConfigurationError(f"unknown scenario {scenario!r}; scenarios: {', '.join(SCENARIOS)}")
@@ -90,7 +90,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
     check_parameters(resolved)
     wiring = layout(preset, system)
     if fmu_paths is None:
-        from ..build import ensure_fmus
+        from cosim.building.pythonfmu import ensure_fmus
 
         fmu_paths = ensure_fmus()
 
@@ -115,7 +115,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
                 values[var.name] = overrides.get(var.name, default)
                 unconnected.add((instance, var.name))
         bindings[instance] = values
-    from ..sampled import step_limit_statement
+    from cosim.control.sampled import step_limit_statement
 
     # The scenario's description names its own step; the SSP's real one is stated after it.
     description = (f"{preset.description} As exported: {stop_time:g} s in communication steps of {step:g} s"
@@ -142,7 +142,7 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
 
 
 def _targets(connections):
-    from ..master import parse_connection
+    from cosim.master.fixed_step import parse_connection
 
     for text in connections:
         c = parse_connection(text)

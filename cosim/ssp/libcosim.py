@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..master import ConfigurationError
-from .ssd import read_ssp
+from cosim.base.errors import ConfigurationError
+from cosim.ssp.ssd import read_ssp
 
 
 class LibcosimError(RuntimeError):

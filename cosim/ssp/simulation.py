@@ -1,16 +1,17 @@
-"""Run an SSP with our master (:class:`cosim.master.Master`), every component an FMU."""
+"""Run an SSP with our master (:class:`cosim.master.fixed_step.Master`), every component an FMU."""
 
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..master import ConfigurationError, Master
-from .ssd import SspSystem, read_ssp
+from cosim.base.errors import ConfigurationError
+from cosim.master.fixed_step import Master
+from cosim.ssp.ssd import SspSystem, read_ssp
 
 
 def _check_core_parameters(system, params):
     """Range checks of the cores for components that are our FMUs under their default names."""
-    from ..build import ALL_FMU_MODELS
-    from ..scenarios import check_parameters
+    from cosim.building.pythonfmu import ALL_FMU_MODELS
+    from cosim.scenarios.runner import check_parameters
 
     values = {}
     for instance, component in system.components.items():
@@ -42,7 +43,7 @@ def _split_overrides(system, params):
 
 
 def build_ssp_master(system, algorithm="gauss-seidel", params=None):
-    """A :class:`~cosim.master.Master` of an SSP, every component an FMU from the SSP.
+    """A :class:`~cosim.master.fixed_step.Master` of an SSP, every component an FMU from the SSP.
 
     Parameters
     ----------
@@ -50,7 +51,7 @@ def build_ssp_master(system, algorithm="gauss-seidel", params=None):
         As from :func:`read_ssp`.
     algorithm : {"gauss-seidel", "jacobi"}
         Gauss-Seidel steps the EPS instances in the order of their
-        :func:`cosim.scenarios.known_layout` (driver, load, controller, plant;
+        :func:`cosim.scenarios.runner.known_layout` (driver, load, controller, plant;
         or driver, load, system); a system with other instance names in
         document order.
     params : dict, optional
@@ -61,9 +62,9 @@ def build_ssp_master(system, algorithm="gauss-seidel", params=None):
     ConfigurationError
         Naming every wiring problem (e.g. an input neither connected nor bound).
     """
-    from ..components import ComponentError
-    from ..fmi import FmuComponent
-    from ..scenarios import known_layout
+    from cosim.hosting.components import ComponentError
+    from cosim.hosting.fmu import FmuComponent
+    from cosim.scenarios.runner import known_layout
 
     if not isinstance(system, SspSystem):
         system = read_ssp(system)
@@ -89,7 +90,7 @@ def build_ssp_master(system, algorithm="gauss-seidel", params=None):
 
 
 def _sections(system, params):
-    from ..scenarios import controller_sections
+    from cosim.scenarios.runner import controller_sections
 
     instance = next((i for i in ("controller", "system") if i in system.components), None)
     if instance is None:
@@ -101,7 +102,7 @@ def _sections(system, params):
 
 @dataclass
 class SspResult:
-    """A run of an SSP with our master: like :class:`cosim.scenarios.ScenarioResult`, plus the file."""
+    """A run of an SSP with our master: like :class:`cosim.scenarios.runner.ScenarioResult`, plus the file."""
 
     ssp: Path
     result: object
@@ -121,13 +122,13 @@ class SspResult:
 def _step_warnings(system, wiring, params, step, algorithm):
     """The step-limit warnings of an SSP of the separate controller and plant with a tire load.
 
-    As ``eps-cosim run`` gives them (:func:`cosim.sampled.step_warnings`),
+    As ``eps-cosim run`` gives them (:func:`cosim.control.sampled.step_warnings`),
     from the SSP's parameter values (FMU start values, then its bindings,
     then ``params``); none for EpsSystem, which closes its torque loop
     inside, or for a Vehicle load, which the step-limit analysis does not model.
     """
-    from ..core import SPECS
-    from ..sampled import step_warnings
+    from cosim.control.sampled import step_warnings
+    from cosim.models import SPECS
 
     if wiring is None or wiring.system or wiring.load != "tire":
         return []
@@ -155,7 +156,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     stop_time, step : float, optional
         Override the DefaultExperiment's stop time and OSP step.
     out_dir, output_interval, quiet, progress, report
-        As for :func:`cosim.scenarios.run_scenario` (a Ctrl-C held while the
+        As for :func:`cosim.scenarios.runner.run_scenario` (a Ctrl-C held while the
         results are put together and written raises KeyboardInterrupt once
         they are in place).
 
@@ -175,9 +176,9 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     """
     from contextlib import ExitStack
 
-    from ..master import signals_deferred
-    from ..paper import TABLE_IV
-    from ..scenarios import (
+    from cosim.base.paper import TABLE_IV
+    from cosim.master.fixed_step import signals_deferred
+    from cosim.scenarios.runner import (
         DEFAULT_RECORD,
         DIVERGENCE_LIMIT,
         GAUSS_SEIDEL_ORDER,
@@ -202,7 +203,7 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
         if step is None:
             raise ConfigurationError(f"{system.path}: no step (osp:FixedStepAlgorithm baseStepSize in "
                                      "ssd:DefaultExperiment); give a step")
-        from ..cliargs import step_count_problem
+        from cosim.master.fixed_step import step_count_problem
 
         problem = step_count_problem(stop_time, step, system.start_time or 0.0)
         if problem:

@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-from ..master import ConfigurationError, Connection
+from cosim.base.errors import ConfigurationError
+from cosim.master.fixed_step import Connection
 
 #: The SSP 1.0 namespaces, and the OSP annotations', by the prefix libcosim expects.
 NAMESPACES = {
@@ -117,8 +118,8 @@ def write_ssd(components, connections, bindings, name, stop_time, step, start_ti
     str
         The XML document.
     """
-    from ..core.variables import UNITS
-    from ..master import parse_connection
+    from cosim.master.fixed_step import parse_connection
+    from cosim.models.variables import UNITS
 
     for prefix, uri in NAMESPACES.items():
         ET.register_namespace(prefix, uri)
@@ -673,7 +674,7 @@ def _model_variables_for(fmu, where, instance, source):
         _fail(where, f"component {instance!r}: {source} is not a readable FMU")
     if model.coSimulation is None:
         _fail(where, f"component {instance!r}: {source} has no co-simulation interface")
-    from ..fmi import missing_slave_script
+    from cosim.hosting.fmu import missing_slave_script
 
     # pythonfmu 0.7.0's fmi2Instantiate crashes the process (in any importer) when the
     # slave script it names is missing from the FMU: say so instead.

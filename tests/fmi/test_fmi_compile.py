@@ -1,11 +1,11 @@
-"""The one routine that compiles the project's C sources (cosim/fmi/compile.py)."""
+"""The one routine that compiles the project's C sources (cosim/building/compile.py)."""
 
 import stat
 import sys
 
 import pytest
 
-from cosim.fmi.compile import CompileError, compile_c, compiler, fmi_headers
+from cosim.building.compile import CompileError, compile_c, compiler, fmi_headers
 
 needs_cc = pytest.mark.needs_cc
 

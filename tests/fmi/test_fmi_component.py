@@ -1,9 +1,9 @@
-"""FmuComponent (cosim/fmi/component.py): reusing an instance with reset()."""
+"""FmuComponent (cosim/hosting/fmu.py): reusing an instance with reset()."""
 
 import pytest
 
-from cosim.components import ComponentError
-from cosim.fmi import FmuComponent
+from cosim.hosting.components import ComponentError
+from cosim.hosting.fmu import FmuComponent
 
 STEP = 1e-4
 
@@ -75,7 +75,7 @@ def test_a_process_that_ran_fmus_in_python_leaves_no_extracted_fmu_in_tmpdir(fmu
 
     tmpdir = tmp_path / "tmp"
     tmpdir.mkdir()
-    script = ("from cosim.scenarios import run_scenario\n"
+    script = ("from cosim.scenarios.runner import run_scenario\n"
               "r = run_scenario('parking', stop_time=0.01, fmus=('plant', 'controller', 'tire', 'driver'),\n"
               f"                 fmu_paths={ {k: str(v) for k, v in fmu_paths.items()}!r})\n"
               "import os, sys; sys.stdout.write(str(sorted(os.listdir(os.environ['TMPDIR']))))\n")
@@ -90,7 +90,7 @@ def test_a_model_description_is_read_once_per_file_version(fmu_paths, tmp_path):
     import os
     import shutil
 
-    from cosim.fmi import component as component_module
+    from cosim.hosting import fmu as component_module
 
     copy = tmp_path / "EpsPlant.fmu"
     shutil.copy(fmu_paths["plant"], copy)

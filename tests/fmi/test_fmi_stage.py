@@ -1,4 +1,4 @@
-"""The C helper that makes an FMU's calls of a step (cosim/fmi/fmi_stage.c), and the ctypes way without it.
+"""The C helper that makes an FMU's calls of a step (cosim/hosting/fmi_stage.c), and the ctypes way without it.
 
 The master makes FMU calls through the helper when it can be compiled, else
 through ctypes; both must give the same results bit for bit, fail alike, and
@@ -12,8 +12,9 @@ from array import array
 import numpy as np
 import pytest
 
-from cosim.fmi import FmuComponent, fmi_stage
-from cosim.scenarios import SCENARIOS, build_master, resolve_parameters
+from cosim.hosting import fmi_stage
+from cosim.hosting.fmu import FmuComponent
+from cosim.scenarios.runner import SCENARIOS, build_master, resolve_parameters
 
 
 @pytest.fixture
@@ -226,8 +227,8 @@ def test_a_failed_get_real_leaves_the_signals_as_they_were(way, ctypes_way, fmu_
     import ctypes
     import subprocess
 
-    from cosim.components import SignalComponent
-    from cosim.master import Master
+    from cosim.hosting.components import SignalComponent
+    from cosim.master.fixed_step import Master
 
     source, library = tmp_path / "fake.c", tmp_path / "libfake.so"
     source.write_text(_FAILING_GET_REAL)
@@ -249,7 +250,7 @@ def test_a_failed_get_real_leaves_the_signals_as_they_were(way, ctypes_way, fmu_
 
 
 def test_a_master_runs_once_and_says_so(fmu_paths):
-    from cosim.master import ConfigurationError
+    from cosim.base.errors import ConfigurationError
 
     master, first = _parking(fmu_paths, stop_time=0.01)
     assert first.completed
@@ -271,10 +272,10 @@ def test_a_run_leaves_no_cycle_holding_its_buffers(helper, fmu_paths):
 
 
 _LIBRARIES = {
-    "c-helper": "from cosim.fmi import fmi_stage; fmi_stage.load(); p = fmi_stage._library_path(); "
+    "c-helper": "from cosim.hosting import fmi_stage; fmi_stage.load(); p = fmi_stage._library_path(); "
                 "print(p, fmi_stage.status())",
-    "native-loop": "from cosim.fmi.native import loop; print(loop.load_library()._name, 'loaded')",
-    "plain-c": "from cosim.fmi.native import plain; print(plain.load_plain()._name, 'loaded')",
+    "native-loop": "from cosim.hosting import native_loop as loop; print(loop.load_library()._name, 'loaded')",
+    "plain-c": "from cosim.scenarios import plain; print(plain.load_plain()._name, 'loaded')",
 }
 
 
@@ -290,7 +291,7 @@ def test_a_cut_library_in_the_cache_is_built_again_not_loaded(tmp_path, library)
     env = {**os.environ, "EPS_COSIM_CACHE": str(tmp_path / "cache")}
     first = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, env=env, timeout=300)
     path, _, said = first.stdout.strip().partition(" ")
-    assert first.returncode == 0 and said in ("the C helper (cosim/fmi/fmi_stage.c)", "loaded"), first.stderr
+    assert first.returncode == 0 and said in ("the C helper (cosim/hosting/fmi_stage.c)", "loaded"), first.stderr
     with open(path, "r+b") as library:
         library.truncate(5000)
     again = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, env=env, timeout=300)

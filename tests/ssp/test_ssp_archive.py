@@ -7,7 +7,7 @@ import zipfile
 import pytest
 from ssp_helpers import _edit
 
-from cosim.master import ConfigurationError
+from cosim.base.errors import ConfigurationError
 from cosim.ssp import read_ssp, run_ssp
 from cosim.ssp import ssd as ssd_module
 
@@ -115,7 +115,7 @@ def test_an_ssp_step_beyond_the_step_limit_is_refused_before_it_runs(parking_ssp
 
 
 def test_an_ssp_whose_file_step_is_tiny_is_a_usage_error_naming_it(parking_ssp, tmp_path, capsys):
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     tiny = _edit(parking_ssp, tmp_path / "tiny.ssp",
                  lambda text: text.replace('baseStepSize="0.0001"', 'baseStepSize="1e-300"'))

@@ -8,11 +8,11 @@ import numpy as np
 from fmpy import read_model_description
 from ssp_helpers import OSP, SSC, SSD, STEP, STOP
 
-from cosim.cli import main
-from cosim.core import SPECS
-from cosim.master import parse_connection
-from cosim.paper import TABLE_IV
-from cosim.scenarios import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS, run_scenario
+from cosim.base.paper import TABLE_IV
+from cosim.cli.main import main
+from cosim.master.fixed_step import parse_connection
+from cosim.models import SPECS
+from cosim.scenarios.runner import EPS_CONNECTIONS, GAUSS_SEIDEL_ORDER, SCENARIOS, run_scenario
 from cosim.ssp import NAMESPACES, read_ssp, run_ssp
 
 

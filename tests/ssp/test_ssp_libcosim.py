@@ -18,8 +18,8 @@ import pytest
 from ssp_helpers import RECORD, STEP, STOP, _edit, _jacobi
 
 import cosim.ssp.libcosim
-from cosim.master import ConfigurationError
-from cosim.metrics import vibration_index
+from cosim.base.errors import ConfigurationError
+from cosim.scenarios.metrics import vibration_index
 from cosim.ssp import LibcosimError, build_ssp_master, read_ssp, run_ssp_with_libcosim
 
 

@@ -11,10 +11,10 @@ from fmpy.util import read_csv
 from helpers import usage_error
 from ssp_helpers import SSD, SSV, _edit
 
-from cosim.cli import main
-from cosim.master import ConfigurationError
-from cosim.paper import TABLE_IV
-from cosim.scenarios import controller_parameters, run_scenario
+from cosim.base.errors import ConfigurationError
+from cosim.base.paper import TABLE_IV
+from cosim.cli.main import main
+from cosim.scenarios.runner import controller_parameters, run_scenario
 from cosim.ssp import NAMESPACES, read_ssp, run_ssp
 
 
@@ -131,8 +131,8 @@ def test_run_ssp_cli_errors(parking_ssp, tmp_path, capsys):
 
 def test_controller_sections_read_from_parameter_values():
     """The cascade a run reports, from an SSP's (possibly hand-edited) controller values."""
-    from cosim.paper import TABLE_IV
-    from cosim.scenarios import controller_sections
+    from cosim.base.paper import TABLE_IV
+    from cosim.scenarios.runner import controller_sections
 
     assert controller_sections({}) == [tuple(map(float, s)) for s in TABLE_IV[4]]  # the defaults
     assert controller_sections({"n_sections": 1, "p_1": "5", "z_1": 2}) == [(5.0, 2.0)]

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import ssp_helpers
 
-from cosim.cli import main
-from cosim.core import SYSTEM
-from cosim.metrics import vibration_index
-from cosim.scenarios import SCENARIOS, layout, run_scenario
+from cosim.cli.main import main
+from cosim.models import SYSTEM
+from cosim.scenarios.metrics import vibration_index
+from cosim.scenarios.runner import SCENARIOS, layout, run_scenario
 from cosim.ssp import export_ssp, read_ssp, run_ssp, run_ssp_with_libcosim
 
 STOP = 4.0

@@ -15,8 +15,8 @@ import pytest
 from sweep_children import ON_DASK, SLOWER, SLOWER_RUN, group_is_gone, group_left, start_child, stop_group
 from sweep_helpers import COSIM_ARGS, WAIT, read_rows
 
-from cosim.cli import main
-from cosim.sweep.execution import close_dask
+from cosim.cli.main import main
+from cosim.studies.sweep.execution import close_dask
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +114,7 @@ def interrupted_then_resumed(tmp_path_factory, fmu_paths):
 
     Both runs start their own LocalCluster of two worker processes, as for a user of a large sweep.
     """
-    from cosim.sweep import execution
+    from cosim.studies.sweep import execution
 
     out = tmp_path_factory.mktemp("sweep_local") / "out"
     args = [*COSIM_ARGS, "--batch-size", "1", "--workers", "2", "--out", str(out)]  # a cluster, not in-process

@@ -5,7 +5,7 @@ Patched once per process (a preload may run twice in one: the patch of the patch
 
 import time
 
-from cosim.sweep import evaluate
+from cosim.studies.sweep import evaluate
 
 if not hasattr(evaluate, "_unslowed_cosim_row"):
     evaluate._unslowed_cosim_row = evaluate._cosim_row

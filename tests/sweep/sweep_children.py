@@ -39,7 +39,7 @@ _CHILD = """
 import faulthandler, sys
 faulthandler.dump_traceback_later({hang}, exit=False)
 {preamble}
-from cosim.cli import main
+from cosim.cli.main import main
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -56,7 +56,7 @@ with open(SLOWER_FILE) as _file:
 ON_DASK = f"""
 import dask
 dask.config.set({{"distributed.worker.preload": [{SLOWER_FILE!r}]}})
-from cosim.sweep import execution; execution.DASK_SECONDS = 0.0
+from cosim.studies.sweep import execution; execution.DASK_SECONDS = 0.0
 """
 
 
@@ -64,7 +64,7 @@ from cosim.sweep import execution; execution.DASK_SECONDS = 0.0
 #: unchanged), so that a signal lands where the master takes it over as a request to stop.
 SLOWER_RUN = """
 import time
-from cosim import master
+from cosim.master import fixed_step as master
 _take_steps = master.Master._take_steps
 def _slower(*args, **kwargs):
     time.sleep(0.1)

@@ -2,8 +2,8 @@
 
 import csv
 
-from cosim.paper import TABLE_IV
-from cosim.sweep import SweepSpec
+from cosim.base.paper import TABLE_IV
+from cosim.studies.sweep import SweepSpec
 
 WAIT = 240  # s: the longest any single wait here may take before the test fails (a loaded 2-core machine)
 

@@ -1,14 +1,14 @@
-"""Evaluating cars in one process, with FMUs shipped as bytes (cosim/sweep/evaluate.py)."""
+"""Evaluating cars in one process, with FMUs shipped as bytes (cosim/studies/sweep/evaluate.py)."""
 
 from pathlib import Path
 
 from sweep_helpers import cosim_spec
 
-from cosim import sweep
-from cosim.analysis import analyze
-from cosim.paper import TABLE_IV
-from cosim.scenarios import VIBRATION_THRESHOLD, run_scenario
-from cosim.sweep import FmuBundle, evaluate_samples, generate_samples
+from cosim.base.paper import TABLE_IV
+from cosim.control.analysis import analyze
+from cosim.scenarios.runner import VIBRATION_THRESHOLD, run_scenario
+from cosim.studies import sweep
+from cosim.studies.sweep import FmuBundle, evaluate_samples, generate_samples
 
 
 def test_a_sample_is_the_analysis_and_the_parking_run_of_that_car(fmu_paths):

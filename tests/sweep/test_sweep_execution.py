@@ -1,4 +1,4 @@
-"""Sweeps on Dask clusters: resume, determinism whatever the batching, failures (cosim/sweep/execution.py).
+"""Sweeps on Dask clusters: resume, determinism whatever the batching, failures (cosim/studies/sweep/execution.py).
 
 Every cluster and subprocess started here is shut down in a ``finally``, and
 everything that waits has a timeout.
@@ -11,10 +11,10 @@ import pytest
 from scipy.stats import spearmanr
 from sweep_helpers import COSIM_ARGS, SAMPLES, WAIT, by_sample, cosim_spec, read_rows
 
-from cosim import sweep
-from cosim.cli import main
-from cosim.paper import TABLE_IV
-from cosim.sweep import SweepError, SweepSpec, evaluate_samples, generate_samples, run_sweep
+from cosim.base.paper import TABLE_IV
+from cosim.cli.main import main
+from cosim.studies import sweep
+from cosim.studies.sweep import SweepError, SweepSpec, evaluate_samples, generate_samples, run_sweep
 
 
 def test_ctrl_c_stops_the_sweep_keeps_the_finished_samples_and_leaves_no_temporary_files(interrupted_then_resumed):
@@ -312,7 +312,7 @@ def test_a_dask_close_that_never_ends_is_abandoned_in_time_and_its_workers_kille
     import time
     from types import SimpleNamespace
 
-    from cosim.sweep.execution import close_dask
+    from cosim.studies.sweep.execution import close_dask
 
     forever = threading.Event()
     worker = subprocess.Popen(["sleep", "600"])

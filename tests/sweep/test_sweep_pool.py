@@ -1,4 +1,4 @@
-"""Sweeps on the local pool of worker processes, and what a sweep imports (cosim/sweep/pool.py, execution.py).
+"""Sweeps on the local pool of worker processes, and what a sweep imports (cosim/studies/sweep/pool.py, execution.py).
 
 Every subprocess started here is shut down in a ``finally`` (conftest), and
 everything that waits has a timeout.
@@ -14,12 +14,12 @@ import pytest
 from sweep_children import SLOWER, group_is_gone, group_left, start_child, stop_group
 from sweep_helpers import COSIM_ARGS, SAMPLES, WAIT, by_sample, cosim_spec, read_rows
 
-from cosim import sweep
-from cosim.cli import main
-from cosim.paper import TABLE_IV
-from cosim.sweep import SweepSpec, evaluate_samples, generate_samples, run_sweep
-from cosim.sweep import execution as ex
-from cosim.sweep.pool import WorkerPool, _cars
+from cosim.base.paper import TABLE_IV
+from cosim.cli.main import main
+from cosim.studies import sweep
+from cosim.studies.sweep import SweepSpec, evaluate_samples, generate_samples, run_sweep
+from cosim.studies.sweep import execution as ex
+from cosim.studies.sweep.pool import WorkerPool, _cars
 
 ANALYSIS_ARGS = ["--controller", "4", "--spread", "plant.J1=10%", "--spread", "plant.C2=20%", "--seed", "0"]
 
@@ -27,14 +27,14 @@ ANALYSIS_ARGS = ["--controller", "4", "--spread", "plant.J1=10%", "--spread", "p
 # pools started their workers.
 _REPORTING_CHILD = """
 import json, sys
-from cosim.sweep import pool
+from cosim.studies.sweep import pool
 methods = []
 _init = pool.WorkerPool.__init__
 def _recording(self, *args, **kwargs):
     _init(self, *args, **kwargs)
     methods.append(self.method)
 pool.WorkerPool.__init__ = _recording
-from cosim.cli import main
+from cosim.cli.main import main
 status = main(sys.argv[1:])
 print(json.dumps({"loaded": sorted(m for m in ("dask", "distributed") if m in sys.modules), "methods": methods}))
 sys.exit(status)
@@ -98,7 +98,7 @@ def test_the_pool_gives_the_rows_of_this_process_bit_for_bit_and_reuses_each_wor
                                                                                             fmu_paths):
     spec = cosim_spec()
     here = run_sweep(spec, tmp_path / "here", in_process=True, plots=False, progress=False)
-    monkeypatch.setattr("cosim.sweep.pool.WorkerPool", _Recorded)  # where the execution imports it from
+    monkeypatch.setattr("cosim.studies.sweep.pool.WorkerPool", _Recorded)  # where the execution imports it from
     _Recorded.made.clear()
     pooled = run_sweep(spec, tmp_path / "pool", in_process=False, workers=2, batch_size=3, plots=False,
                        progress=False, timeout=WAIT)
@@ -121,7 +121,7 @@ def test_the_pool_gives_the_rows_of_this_process_bit_for_bit_and_reuses_each_wor
 def test_a_sweep_compiles_the_c_helper_before_its_workers_fork_so_no_worker_compiles(tmp_path, monkeypatch):
     # A worker ended by a Ctrl-C while it compiled the helper (a fresh cache) left its compiler
     # running, and then a zombie in the command's process group.
-    from cosim.fmi import fmi_stage
+    from cosim.hosting import fmi_stage
 
     compiled = tmp_path / "compiled_by"
     compile_helper = fmi_stage._compile
@@ -181,7 +181,7 @@ def test_the_same_command_resumes_on_a_pool(interrupted_then_resumed_on_a_pool, 
 # A preamble that makes the analysis of every car with J1 above the nominal 0.044 end its process.
 _DYING = """
 import os, signal
-from cosim.sweep import evaluate
+from cosim.studies.sweep import evaluate
 _row = evaluate._analysis_row
 def _dying(spec, plant):
     if plant["J1"] > 0.0445:
@@ -227,8 +227,8 @@ def test_a_dead_worker_on_the_api_is_a_failure_not_an_exception(tmp_path):
     try:
         (hello,) = pool._hello
         pid = hello.result(timeout=WAIT)
-        from cosim.sweep.spec import Sampler
-        from cosim.sweep.store import _CsvAppender
+        from cosim.studies.sweep.spec import Sampler
+        from cosim.studies.sweep.store import _CsvAppender
 
         appender = _CsvAppender(tmp_path / "samples.csv", spec.columns)
         failures = []
@@ -256,7 +256,7 @@ def test_workers_fork_only_from_a_process_without_fmus_or_threads(fmu_paths):
     """Forking copies an FMU's state and other threads' locks: then the workers start afresh."""
     code = f"""
 import threading
-from cosim.sweep.pool import fork_is_safe, _start_method
+from cosim.studies.sweep.pool import fork_is_safe, _start_method
 print(fork_is_safe(), _start_method())
 stop = threading.Event()
 thread = threading.Thread(target=stop.wait)
@@ -264,7 +264,7 @@ thread.start()
 print(fork_is_safe())
 stop.set()
 thread.join()
-from cosim.fmi import FmuComponent
+from cosim.hosting.fmu import FmuComponent
 fmu = FmuComponent("plant", {str(fmu_paths["plant"])!r})
 print(fork_is_safe(), _start_method())
 fmu.terminate()

@@ -1,12 +1,12 @@
-"""The specification of a sweep and the sampling of its cars (cosim/sweep/spec.py)."""
+"""The specification of a sweep and the sampling of its cars (cosim/studies/sweep/spec.py)."""
 
 
 import numpy as np
 import pytest
 
-from cosim.cli import main
-from cosim.paper import TABLE_IV
-from cosim.sweep import SweepSpec, generate_samples
+from cosim.base.paper import TABLE_IV
+from cosim.cli.main import main
+from cosim.studies.sweep import SweepSpec, generate_samples
 
 
 @pytest.mark.parametrize("args, message", [

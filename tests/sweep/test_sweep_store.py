@@ -1,12 +1,12 @@
-"""The sweep's result table as MAT and Parquet files (cosim/sweep/store.py), round-tripped."""
+"""The sweep's result table as MAT and Parquet files (cosim/studies/sweep/store.py), round-tripped."""
 
 import math
 
 import numpy as np
 import pytest
 
-from cosim.cli import main
-from cosim.sweep import read_samples, store
+from cosim.cli.main import main
+from cosim.studies.sweep import read_samples, store
 
 ARGS = ["sweep", "--controller", "2", "--spread", "plant.J1=20%", "--spread", "plant.C2=30%", "--samples", "6",
         "--quiet"]

@@ -1,13 +1,13 @@
-"""The summary of a sweep (cosim/sweep/summary.py)."""
+"""The summary of a sweep (cosim/studies/sweep/summary.py)."""
 
 import math
 
 import pytest
 
-from cosim import sweep
-from cosim.analysis import analyze
-from cosim.paper import TABLE_IV
-from cosim.sweep import SweepSpec
+from cosim.base.paper import TABLE_IV
+from cosim.control.analysis import analyze
+from cosim.studies import sweep
+from cosim.studies.sweep import SweepSpec
 
 
 def test_summary_counts_samples_that_fail():
@@ -54,7 +54,7 @@ def test_the_sensitivity_rho_is_scipy_s_spearman_ties_included():
     import numpy as np
     from scipy.stats import spearmanr
 
-    from cosim.sweep.summary import _spearman_rho
+    from cosim.studies.sweep.summary import _spearman_rho
 
     x = np.array([1.0, 2.0, 2.0, 3.0, 5.0, 5.0, 5.0, 0.5])
     y = np.array([0.3, 0.1, 0.4, 0.4, 0.9, 0.2, 0.7, 0.0])
@@ -63,7 +63,7 @@ def test_the_sensitivity_rho_is_scipy_s_spearman_ties_included():
 
 
 def test_the_summary_comes_before_the_plots_and_no_plot_writes_none(tmp_path, capsys):
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     args = ["sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "3", "--quiet"]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
@@ -98,7 +98,7 @@ def test_the_vibration_figure_s_axes_fit_the_cars_not_a_reference_line_far_from_
     """||T_zw|| of 3.4-3.55 drawn with the line at 1 squeezed every car into a sliver at the right."""
     from matplotlib.figure import Figure
 
-    from cosim.sweep.summary import _reference_line
+    from cosim.studies.sweep.summary import _reference_line
 
     axis = Figure().add_subplot()
     axis.scatter([3.42, 3.55], [0.07, 0.09])

@@ -3,7 +3,7 @@
 
 import numpy as np
 
-from cosim import cli
+from cosim.cli import main as cli
 
 FITTED = ("J1", "C1", "J2", "C2")
 

@@ -1,4 +1,4 @@
-"""``eps-cosim identify`` (cosim/commands/identify.py) on synthetic plants, files and the FMU."""
+"""``eps-cosim identify`` (cosim/cli/commands/identify.py) on synthetic plants, files and the FMU."""
 
 import json
 import signal
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from sysid_helpers import relative_errors, run_cli, write_csv
 
-from cosim import sysid
-from cosim.cliargs import UsageError
-from cosim.paper import EQ14
+from cosim.base.errors import UsageError
+from cosim.base.paper import EQ14
+from cosim.studies import sysid
 
 
 def test_cli_synthetic_plant_that_differs_and_plots(tmp_path, capsys):
@@ -60,7 +60,7 @@ def test_usage_error_is_what_readers_raise(tmp_path):
 
 def test_the_master_sysid_scenario_equals_the_core_runner(fmu_paths):
     """The sysid experiment as a co-simulation (signal source 'rig' -> plant FMU) gives the core's series."""
-    from cosim.sysid import CoreSineRunner, MasterSineRunner
+    from cosim.studies.sysid import CoreSineRunner, MasterSineRunner
 
     reference = CoreSineRunner()(4.0, 7.0, 1.0, 2e-4)
     for runner in (MasterSineRunner(), MasterSineRunner(fmu_paths["plant"])):
@@ -73,7 +73,7 @@ def test_the_master_sysid_scenario_equals_the_core_runner(fmu_paths):
 @pytest.mark.parametrize("runner", [None, "fmu", "core"])
 def test_identify_cli_recovers_eq14_with_1_percent_noise(fmu_paths, capsys, runner):
     """By default the master's sysid scenario on the plant FMU, with 1 % noise (6.4)."""
-    from cosim.cli import main
+    from cosim.cli.main import main
 
     extra = [] if runner is None else ["--runner", runner]
     assert main(["identify", "--synthetic", "--count", "8", "--noise", "0.01", "--json", *extra]) == 0
@@ -90,9 +90,9 @@ def test_an_interrupted_identification_exits_130_not_as_a_failed_sine_test(signu
     import sys
     import time
 
-    program = ("import sys, time\nfrom cosim import master\n_take = master.Master._take_steps\n"
+    program = ("import sys, time\nfrom cosim.master import fixed_step as master\n_take = master.Master._take_steps\n"
                "def slower(*a, **k):\n    time.sleep(0.2)\n    return _take(*a, **k)\n"
-               "master.Master._take_steps = slower\nfrom cosim.cli import main\n"
+               "master.Master._take_steps = slower\nfrom cosim.cli.main import main\n"
                "sys.exit(main(['identify', '--synthetic']))\n")
     process = subprocess.Popen([sys.executable, "-c", program], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, cwd=tmp_path)

@@ -1,4 +1,4 @@
-"""The sine-test experiment and its runners on the core, the FMU and the master (cosim/sysid/experiment.py).
+"""The sine-test experiment and its runners on the core, the FMU and the master (cosim/studies/sysid/experiment.py).
 
 The friction test checks what physics says friction must (and must not) change.
 """
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from sysid_helpers import relative_errors, state_space_frf
 
-from cosim import sysid
-from cosim.paper import EQ14, TABLE_II
+from cosim.base.paper import EQ14, TABLE_II
+from cosim.studies import sysid
 
 
 def test_table_ii_grid():
@@ -108,7 +108,7 @@ def test_fmu_experiment_agrees_with_the_core(fmu_paths):
 
 def test_fmu_runner_gives_the_same_record_through_the_c_helper_and_ctypes(fmu_paths, monkeypatch):
     records = {}
-    from cosim.fmi import fmi_stage
+    from cosim.hosting import fmi_stage
 
     for way in ("1", "0"):
         if way == "0":  # as without a compiler

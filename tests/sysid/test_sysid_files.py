@@ -1,4 +1,4 @@
-"""FRF and time-series files, good and bad (cosim/sysid/files.py)."""
+"""FRF and time-series files, good and bad (cosim/studies/sysid/files.py)."""
 
 import json
 import math
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from sysid_helpers import relative_errors, run_cli, state_space_frf, write_csv
 
-from cosim import sysid
-from cosim.paper import EQ14, TABLE_II
+from cosim.base.paper import EQ14, TABLE_II
+from cosim.studies import sysid
 
 
 def test_timeseries_file_gives_the_same_fit_as_the_records(tmp_path, capsys):

@@ -1,4 +1,4 @@
-"""The two-stage fit (cosim/sysid/fit.py).
+"""The two-stage fit (cosim/studies/sysid/fit.py).
 
 Expectations are independent of the code under test: the frequency responses
 come from a state-space model written here from the plant's equations, and
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from sysid_helpers import FITTED, relative_errors, run_cli, state_space_frf, write_csv
 
-from cosim import sysid
-from cosim.paper import EQ14, TABLE_II
+from cosim.base.paper import EQ14, TABLE_II
+from cosim.studies import sysid
 
 
 def random_plant(rng):

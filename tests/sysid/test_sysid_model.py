@@ -1,4 +1,4 @@
-"""The identification's model, eqs. 11-13 (cosim/sysid/model.py).
+"""The identification's model, eqs. 11-13 (cosim/studies/sysid/model.py).
 
 Expectations are independent of the code under test: the frequency responses
 come from a state-space model written here from the plant's equations, and
@@ -9,7 +9,7 @@ the true parameters are the ones the data were made with.
 import numpy as np
 from sysid_helpers import state_space_frf
 
-from cosim import sysid
+from cosim.studies import sysid
 
 
 def test_eqs_11_to_13_match_the_plant_equations():

@@ -1,0 +1,1 @@
+"""Errors, the paper's numbers, optional dependencies, scratch folders, progress displays."""

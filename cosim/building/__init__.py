@@ -1,0 +1,1 @@
+"""Building FMUs: pythonfmu and native (generated and translated C), compiling C."""

@@ -1,0 +1,1 @@
+"""The ``eps-cosim`` command: parsers, one module per subcommand, the generated reference pages."""

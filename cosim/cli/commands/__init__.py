@@ -1,0 +1,1 @@
+"""One module per ``eps-cosim`` subcommand (see :mod:`cosim.cli.main`)."""

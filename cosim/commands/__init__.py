@@ -1,1 +1,0 @@
-"""One module per ``eps-cosim`` subcommand (see :mod:`cosim.cli`)."""

@@ -1,0 +1,1 @@
+"""The linear analysis and the sampled-data step limits."""

@@ -1,0 +1,1 @@
+"""The fixed-step master, its recording, the signals during a run."""

@@ -1,0 +1,1 @@
+"""Named scenarios and scenario files, the vibration index, the one-loop references, figures."""

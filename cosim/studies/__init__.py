@@ -1,0 +1,1 @@
+"""What uses the whole: design, identification, sweeps, the reproduction, the benchmark."""
