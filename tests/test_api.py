@@ -9,6 +9,7 @@ import pytest
 
 import cosim
 from cosim.models import CONTROLLER
+from cosim.studies.sweep.execution import collection_paused
 
 pd = pytest.importorskip("pandas")
 
@@ -94,7 +95,9 @@ def test_sweep_result_to_pandas_is_indexed_by_sample(tmp_path):
     from dask.distributed import Client
 
     spec = cosim.SweepSpec.create(cosim.TABLE_IV[4], {"plant.J1": 0.1}, samples=4, seed=0)
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
+    with collection_paused():  # see docs/faults.md: a collection as a client starts
+        client = Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0")
+    with client:
         sweep = cosim.run_sweep(spec, tmp_path, client=client, progress=False, plots=False)
     frame = sweep.to_pandas()
     assert sweep.status == "complete"

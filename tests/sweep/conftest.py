@@ -16,7 +16,7 @@ from sweep_children import ON_DASK, SLOWER, SLOWER_RUN, group_is_gone, group_lef
 from sweep_helpers import COSIM_ARGS, WAIT, read_rows
 
 from cosim.cli.main import main
-from cosim.studies.sweep.execution import close_dask
+from cosim.studies.sweep.execution import close_dask, collection_paused
 
 
 @pytest.fixture(scope="module")
@@ -26,9 +26,11 @@ def local_client():
 
     cluster = client = None
     try:
-        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=":0", silence_logs=40)
-        client = Client(cluster, timeout=WAIT)
+        with collection_paused():
+            cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address=":0", silence_logs=40)
+        with collection_paused():
+            client = Client(cluster, timeout=WAIT)
         yield client
     finally:
         # each close bounded (a Client.close() once waited in distributed's LoopRunner.stop for
@@ -65,7 +67,9 @@ def loopback_scheduler(tmp_path):
                                  "--local-directory", str(tmp_path / f"w{k}")])
         from dask.distributed import Client
 
-        with Client(address, timeout=WAIT) as client:
+        with collection_paused():  # see docs/faults.md: a collection as a client starts
+            client = Client(address, timeout=WAIT)
+        with client:
             client.wait_for_workers(2, timeout=WAIT)
         yield address
     finally:

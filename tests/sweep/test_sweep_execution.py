@@ -15,6 +15,7 @@ from cosim.base.paper import TABLE_IV
 from cosim.cli.main import main
 from cosim.studies import sweep
 from cosim.studies.sweep import SweepError, SweepSpec, evaluate_samples, generate_samples, run_sweep
+from cosim.studies.sweep.execution import collection_paused
 
 
 def test_ctrl_c_stops_the_sweep_keeps_the_finished_samples_and_leaves_no_temporary_files(interrupted_then_resumed):
@@ -76,7 +77,9 @@ def test_sweep_on_a_scheduler_on_loopback(loopback_scheduler, interrupted_then_r
     # the same samples and results as on the local cluster
     local, _, _ = interrupted_then_resumed
     assert by_sample(read_rows(out / "samples.csv")) == by_sample(read_rows(local / "samples.csv"))
-    with Client(loopback_scheduler, timeout=WAIT) as client:
+    with collection_paused():  # see docs/faults.md: a collection as a client starts
+        client = Client(loopback_scheduler, timeout=WAIT)
+    with client:
         stats = client.run(sweep.worker_stats)
     assert len(stats) == 2
     assert sum(s["cosim_runs"] for s in stats.values()) == SAMPLES
@@ -162,7 +165,9 @@ def test_cars_that_fail_to_evaluate_fail_the_sweep_and_are_retried(tmp_path, mon
     monkeypatch.setattr(sweep.evaluate, "_analysis_row", flaky)
     out = tmp_path / "flaky"
     spec = SweepSpec.create(TABLE_IV[4], {"plant.J1": 0.1}, samples=6, seed=1)
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
+    with collection_paused():  # see docs/faults.md: a collection as a client starts
+        client = Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0")
+    with client:
         first = run_sweep(spec, out, client=client, plots=False, timeout=WAIT)
         failed = [row for row in first.rows if row["error"] is not None]
         assert first.status == "failed" and 0 < len(failed) < 6
@@ -186,7 +191,9 @@ def test_the_cli_exits_1_when_cars_fail(tmp_path, monkeypatch, capsys):
             raise RuntimeError("the rig was unplugged")
         return real_row(spec, plant)
 
-    with Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as client:
+    with collection_paused():  # see docs/faults.md: a collection as a client starts
+        client = Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0")
+    with client:
         monkeypatch.setattr(sweep.evaluate, "_analysis_row", flaky)
         # The command's own cluster would run in other processes, out of the patch's reach.
         monkeypatch.setattr(sweep, "run_sweep", lambda spec, out, **kwargs: real_sweep(

@@ -14,6 +14,7 @@ must run the same eps-cosim code as the client (checked:
 :func:`~cosim.studies.sweep.spec.code_fingerprint`).
 """
 
+import gc
 import json
 import logging
 import math
@@ -21,7 +22,7 @@ import os
 import signal
 import threading
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -117,7 +118,8 @@ def close_dask(client=None, cluster=None, timeout=CLOSE_TIMEOUT):
 
         def close(each=each, done=done):
             try:
-                each.close(timeout=timeout)
+                with collection_paused():  # the close takes LoopRunner's lock too
+                    each.close(timeout=timeout)
             except Exception:  # a timeout, or a loop already gone: the processes are ended below
                 return
             done.set()
@@ -232,6 +234,23 @@ class SweepResult:
         return self.summary.get("files", {})
 
 
+@contextmanager
+def collection_paused():
+    """No garbage collection while a Dask client or cluster starts (``docs/faults.md``).
+
+    distributed holds ``LoopRunner``'s lock, which is not reentrant, while a client starts its
+    loop; a collection there can run an unclosed client's ``__del__``, whose ``close`` takes the
+    same lock, and the thread deadlocks, and with it every later client of the process.
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def _connect(scheduler, timeout, reason=None):
     """A client of the scheduler at ``scheduler``, or SweepError within ``timeout`` seconds.
 
@@ -242,18 +261,28 @@ def _connect(scheduler, timeout, reason=None):
     from dask.distributed import Client
 
     found = {}
+    lock = threading.Lock()
 
     def connect():
         try:
-            found["client"] = Client(scheduler, timeout=f"{timeout}s")
+            with collection_paused():
+                client = Client(scheduler, timeout=f"{timeout}s")
         except BaseException as error:  # reported by the caller
             found["error"] = error
+            return
+        with lock:
+            late = found.setdefault("abandoned", False)
+            found["client"] = client
+        if late:  # the caller gave up on it: closed here, not left to the garbage collector
+            client.close(timeout=CONNECT_TIMEOUT)
 
     thread = threading.Thread(target=connect, name="eps-cosim-connect", daemon=True)
     thread.start()
     thread.join(timeout)
-    if "client" in found:
-        return found["client"]
+    with lock:
+        if "client" in found:
+            return found["client"]
+        found["abandoned"] = True
     if "error" in found:
         error = found["error"]
         raise SweepError(f"--scheduler {scheduler}: cannot connect to the Dask scheduler at {scheduler}: "
@@ -294,7 +323,7 @@ def _start_client(scheduler, workers, timeout=None, total=None):
         # The dashboard on a free port (":0"), not 8787 with a warning when that one is taken.
         # Workers' log lines stay quiet (a heartbeat that races the shutdown after Ctrl-C logs a
         # traceback at ERROR); a task's error comes back as its exception, a lost worker as KilledWorker.
-        with dask.config.set({"temporary-directory": scratch}):
+        with dask.config.set({"temporary-directory": scratch}), collection_paused():
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                    dashboard_address=":0", silence_logs=logging.CRITICAL)
     except BaseException:
@@ -304,7 +333,8 @@ def _start_client(scheduler, workers, timeout=None, total=None):
         if main:
             signal.signal(signal.SIGINT, previous)
     try:
-        client = Client(cluster)
+        with collection_paused():
+            client = Client(cluster)
     except BaseException:
         close(cluster)
         raise
