@@ -193,6 +193,7 @@ def _analysis_row(spec, plant):
 
 
 def _cosim_row(spec, params, fmu_paths, reuse):
+    from cosim.master.signals import signals_deferred
     from cosim.scenarios.runner import (
         DIVERGENCE_LIMIT,
         SCENARIOS,
@@ -207,9 +208,15 @@ def _cosim_row(spec, params, fmu_paths, reuse):
     parameters = resolve_parameters(scenario, spec.sections, params)
     check_parameters(parameters)
     stop_time = spec.effective_stop_time
-    with _fmu_instances(fmu_paths, reuse) as fmus:
-        master = build_master(scenario, parameters, fmus=(), components=fmus)
-        run = master.run(stop_time, scenario.step, limits={"plant.tau_s": DIVERGENCE_LIMIT})
+    # A Ctrl-C or SIGTERM while the FMUs are set up is noted, not raised inside an FMU's Python (a
+    # pythonfmu FMU then failed the car: "Fatal py exception"); the master's run takes it over for
+    # its steps, and stops at once for one noted before them.
+    with signals_deferred() as noted:
+        with _fmu_instances(fmu_paths, reuse) as fmus:
+            master = build_master(scenario, parameters, fmus=(), components=fmus)
+            run = master.run(stop_time, scenario.step, limits={"plant.tau_s": DIVERGENCE_LIMIT})
+    if noted and run.status != "interrupted":  # after the steps: the sweep stops before the next car
+        raise KeyboardInterrupt
     _STATS["cosim_runs"] += 1
     index, max_abs, _ = tau_s_metrics(run, stop_time)
     row = {
