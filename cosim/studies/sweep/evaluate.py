@@ -215,7 +215,7 @@ def _cosim_row(spec, params, fmu_paths, reuse):
         with _fmu_instances(fmu_paths, reuse) as fmus:
             master = build_master(scenario, parameters, fmus=(), components=fmus)
             run = master.run(stop_time, scenario.step, limits={"plant.tau_s": DIVERGENCE_LIMIT})
-    if noted and run.status != "interrupted":  # after the steps: the sweep stops before the next car
+    if noted or run.status == "interrupted":  # Ctrl-C or SIGTERM in this process: the sweep stops, this car untaken
         raise KeyboardInterrupt
     _STATS["cosim_runs"] += 1
     index, max_abs, _ = tau_s_metrics(run, stop_time)
@@ -227,8 +227,6 @@ def _cosim_row(spec, params, fmu_paths, reuse):
         "diverged_at": run.diverged_at,
         "max_abs_tau_s": max_abs if math.isfinite(max_abs) else None,
     }
-    if run.status == "interrupted":  # Ctrl-C or SIGTERM in this process: the sweep stops, this car untaken
-        raise KeyboardInterrupt
     if run.status == "failed":
         row["error"] = " ".join(str(run.reason).split())
     return row
