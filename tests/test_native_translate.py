@@ -7,7 +7,7 @@ import zipfile
 import pytest
 
 from cosim.building.native import MODELS, build_fmu, source_files
-from cosim.building.native.generate import core_sources
+from cosim.building.native.generate import core_sources, prefix_header
 from cosim.building.native.translate import TranslationError, translate
 from cosim.models.plant import PlantCore
 from cosim.models.tire import TireCore
@@ -108,6 +108,7 @@ def test_a_changed_equation_compiles_to_c_that_equals_the_changed_core_bit_for_b
 
     files = core_sources("TireLoad", sources={"_update": inspect.getsource(_HardTire._update)})
     assert "fabs((th2 - tht))" in files["eps_tire.c"]
+    files["eps_prefix.h"] = prefix_header("")  # the core's names as they are
     for name, text in files.items():
         (tmp_path / name).write_text(text)
     library_path = tmp_path / "tire.so"

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.building.native import C_FLAGS, NativeBuildError, c_source_dir, compile_library, source_files
-from cosim.building.native.generate import tables_header
+from cosim.building.native.generate import ENTRY_SOURCES, prefix_header, tables_header
 
 __all__ = ["load_plain", "run_plain"]
 
@@ -28,8 +28,10 @@ def load_plain():
 
     header = tables_header(_MODELS)
     files = {"eps_plain.c": (c_source_dir() / "eps_plain.c").read_text(), "eps_tables.h": header}
-    for model in _MODELS:
-        files.update({name: text for name, text in source_files(model).items() if not name.startswith("eps_fmi2")})
+    for model in _MODELS:  # the cores and eps_format, not the FMI layer
+        files.update({name: text for name, text in source_files(model).items()
+                      if name not in (*ENTRY_SOURCES.values(), "eps_instance.h", "eps_instance.c")})
+    files["eps_prefix.h"] = prefix_header("eps_plain_")
     digest = hashlib.sha256(" ".join(C_FLAGS).encode() + os.environ.get("CC", "cc").encode())
     for name, text in sorted(files.items()):
         digest.update(name.encode() + text.encode())

@@ -1,4 +1,4 @@
-"""Native FMUs: FMI 2.0 co-simulation source-code FMUs that need no Python.
+"""Native FMUs: FMI 2.0 or FMI 3.0 co-simulation source-code FMUs that need no Python.
 
 Each FMU carries its C99 sources under ``sources/`` (listed in
 ``<SourceFiles>``) and a binary for the build machine compiled from them at
@@ -10,6 +10,11 @@ structs are generated from the cores' declarations (:mod:`.generate`).
 
     from cosim.building.native import build_all
     build_all("dist/native")          # EpsPlant.fmu, EpsController.fmu, ...
+    build_all("dist/native3", fmi_version=3)   # the same as FMI 3.0 FMUs
+
+Both versions are built from the same sources: the FMI-independent ``c/eps_instance.c`` under a
+thin entry file per version (``c/eps_fmi2.c``, ``c/eps_fmi3.c``), and the FMI 3.0
+modelDescription is the FMI 2.0 one in FMI 3.0's terms.
 """
 
 import hashlib
@@ -21,16 +26,21 @@ from pathlib import Path
 
 from cosim.building.native.generate import (
     C_FLAGS,
+    ENTRY_SOURCES,
+    FMI_VERSIONS,
     MODELS,
     SHARED_SOURCES,
+    build_description,
     core_sources,
     model_description,
     model_header,
+    prefix_header,
 )
 
 __all__ = [
     "NATIVE_MODELS",
     "C_FLAGS",
+    "FMI_VERSIONS",
     "NativeBuildError",
     "c_source_dir",
     "fmi_include_dir",
@@ -58,32 +68,41 @@ def c_source_dir():
 
 
 def fmi_include_dir():
-    """The official FMI 2.0 headers, as fmpy ships them (``fmpy/c-code``)."""
+    """The official FMI 2.0 and FMI 3.0 headers, as fmpy ships them (``fmpy/c-code``)."""
     from cosim.building.compile import fmi_headers
 
     return fmi_headers()
 
 
-def platform_folder():
-    """``(folder, suffix)`` of this machine's binaries in an FMU, e.g. ``("linux64", ".so")``."""
+def platform_folder(fmi_version=2):
+    """``(folder, suffix)`` of this machine's binaries in an FMU, e.g. ``("linux64", ".so")``
+    (FMI 3.0: ``("x86_64-linux", ".so")``)."""
     import fmpy
 
-    return fmpy.platform, fmpy.sharedLibraryExtension
+    return fmpy.platform if fmi_version == 2 else fmpy.platform_tuple, fmpy.sharedLibraryExtension
 
 
-def _source_names(model):
-    return tuple(dict.fromkeys((*MODELS[model].sources, *SHARED_SOURCES)))
+def _check_version(fmi_version):
+    if fmi_version not in FMI_VERSIONS:
+        raise NativeBuildError(f"FMI version {fmi_version!r}: the native FMUs are built for FMI 2 or 3")
 
 
-def source_files(model):
+def _source_names(model, fmi_version):
+    return tuple(dict.fromkeys(("eps_prefix.h", *MODELS[model].sources, *SHARED_SOURCES,
+                                ENTRY_SOURCES[fmi_version])))
+
+
+def source_files(model, fmi_version=2):
     """``{name: text}`` of every C source of ``model``'s FMU but ``eps_model.h``: its core and the
-    inner cores generated from the Python cores (:func:`.generate.core_sources`), the rest from
-    ``c/``."""
-    generated = {}
+    inner cores generated from the Python cores (:func:`.generate.core_sources`), ``eps_prefix.h``
+    (the model's name as the prefix of every C name but the FMI functions), the rest from ``c/``:
+    the FMI-independent layer and the entry file of ``fmi_version``."""
+    _check_version(fmi_version)
+    generated = {"eps_prefix.h": prefix_header(f"{model}_")}
     for name in (model, *MODELS[model].inner):
         generated.update(core_sources(name))
     return {name: generated[name] if name in generated else (_C_DIR / name).read_text()
-            for name in _source_names(model)}
+            for name in _source_names(model, fmi_version)}
 
 
 def sources_hash():
@@ -134,17 +153,21 @@ def compile_library(sources, output, include_dirs=()):
         raise NativeBuildError(f"building the native FMUs: {error}") from None
 
 
-def build_fmu(model, out_dir):
-    """Build the native FMU of ``model`` (e.g. ``"EpsPlant"``) into ``out_dir``; return its path."""
+def build_fmu(model, out_dir, fmi_version=2):
+    """Build the native FMU of ``model`` (e.g. ``"EpsPlant"``) for FMI ``fmi_version`` (2 or 3)
+    into ``out_dir``; return its path."""
     if model not in MODELS:
         raise NativeBuildError(f"no native FMU {model!r}; they are: {', '.join(MODELS)}")
+    _check_version(fmi_version)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    files = source_files(model)
+    files = source_files(model, fmi_version)
     names = tuple(files)
-    xml, guid = model_description(model, names, _c_digest(files))
+    xml, guid = model_description(model, names, _c_digest(files), fmi_version)
     header = model_header(model, guid)
-    folder, suffix = platform_folder()
+    if fmi_version == 3:
+        files["buildDescription.xml"] = build_description(model, names)
+    folder, suffix = platform_folder(fmi_version)
     with tempfile.TemporaryDirectory(prefix="eps_native_") as tmp:
         tmp = Path(tmp)
         (tmp / "eps_model.h").write_text(header)
@@ -169,8 +192,9 @@ def build_fmu(model, out_dir):
     return target
 
 
-def build_all(out_dir="dist/native", check=True, models=None):
-    """Build the native FMUs into ``out_dir``; with ``check``, validate each with fmpy.
+def build_all(out_dir="dist/native", check=True, models=None, fmi_version=2):
+    """Build the native FMUs for FMI ``fmi_version`` into ``out_dir``; with ``check``, validate each
+    with fmpy.
 
     Returns
     -------
@@ -183,7 +207,7 @@ def build_all(out_dir="dist/native", check=True, models=None):
     for instance, model in NATIVE_MODELS.items():
         if models is not None and model not in models:
             continue
-        path = build_fmu(model, out_dir)
+        path = build_fmu(model, out_dir, fmi_version=fmi_version)
         if check:
             problems = validate(path)
             if problems:
@@ -192,8 +216,8 @@ def build_all(out_dir="dist/native", check=True, models=None):
     return built
 
 
-def ensure_native_fmus():
-    """Native FMUs built from the current sources, from the cache or built now.
+def ensure_native_fmus(fmi_version=2):
+    """Native FMUs for FMI ``fmi_version`` built from the current sources, from the cache or built now.
 
     Returns
     -------
@@ -202,5 +226,7 @@ def ensure_native_fmus():
     """
     from cosim.building.pythonfmu import cache_dir, cached_build
 
-    return cached_build(cache_dir() / f"native-{sources_hash()}", NATIVE_MODELS,
-                        lambda folder: build_all(folder, check=True))
+    _check_version(fmi_version)
+    folder = f"native-{sources_hash()}" if fmi_version == 2 else f"native{fmi_version}-{sources_hash()}"
+    return cached_build(cache_dir() / folder, NATIVE_MODELS,
+                        lambda folder: build_all(folder, check=True, fmi_version=fmi_version))

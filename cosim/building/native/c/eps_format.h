@@ -5,6 +5,12 @@
 
 #include <stddef.h>
 
+#include "eps_prefix.h"
+
+#define eps_repr EPS_NAME(eps_repr)
+#define eps_g EPS_NAME(eps_g)
+#define eps_read_c_number EPS_NAME(eps_read_c_number)
+
 /* The shortest text of x that reads back as x; ".0" on an integer; inf, -inf, nan. Written
  * with '.' whatever the host's locale (LC_NUMERIC) says. */
 void eps_repr(double x, char *buf, size_t n);
