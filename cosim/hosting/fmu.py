@@ -1,8 +1,11 @@
-"""An FMI 2.0 co-simulation FMU as a component of the master, through fmpy.
+"""An FMI 2.0 or FMI 3.0 co-simulation FMU as a component of the master, through fmpy.
 
-:class:`FmuComponent` calls the FMI 2.0 functions of the FMU's shared
+:class:`FmuComponent` calls the FMI functions of the FMU's shared
 library directly, with value-reference arrays prepared once: fmpy's
-convenience wrappers cost microseconds per call.
+convenience wrappers cost microseconds per call.  An FMI 3.0 FMU goes through
+fmpy's ``FMU3Slave`` and FMI 3.0's calls; the C helper's Stage and the C loop
+call FMI 2.0 functions, so its steps go through ctypes and the Python loop
+(with the same results).
 """
 
 import atexit
@@ -122,9 +125,9 @@ def _checked_description(name, path):
     except Exception as error:
         text = " ".join(str(error).split())
         raise ComponentError(f"{name}: {path} has an unreadable modelDescription.xml: {text}") from None
-    if version != "2.0":
+    if version not in ("2.0", "3.0"):
         raise ComponentError(f"{name}: {path} is an FMI {version or '(no fmiVersion)'} FMU; "
-                             "only FMI 2.0 co-simulation FMUs are supported")
+                             "only FMI 2.0 and FMI 3.0 co-simulation FMUs are supported")
     try:
         description = read_model_description(str(path), validate=False)
     except Exception as error:
@@ -163,8 +166,23 @@ def fmi2_callbacks(log):
     return callbacks
 
 
+#: FMI 3.0's names of the variable types, as FMI 2.0 names them (what the components speak).
+_FMI3_TYPES = {"Float64": "Real", "Int32": "Integer", "Boolean": "Boolean", "String": "String"}
+
+
+#: The FMI functions of a step by FMI version, as the messages name them: get, set, step.
+_CALL_NAMES = {"2.0": ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep"),
+               "3.0": ("fmi3GetFloat64", "fmi3SetFloat64", "fmi3DoStep")}
+
+
 class FmuComponent(Component):
-    """An FMI 2.0 co-simulation FMU as a component, driven through fmpy.
+    """An FMI 2.0 or FMI 3.0 co-simulation FMU as a component, driven through fmpy.
+
+    An FMI 3.0 FMU is instantiated with ``eventModeUsed`` and
+    ``earlyReturnAllowed`` false, gets its start time at
+    ``fmi3EnterInitializationMode``, and its variables' types are named as
+    FMI 2.0 names them (``Real`` for ``Float64``, ``Integer`` for ``Int32``);
+    ``time``, its independent variable, is not among them.
 
     A master's :meth:`terminate` frees the instance at the end of a run;
     :meth:`reset` instead makes it ready for another run (the sweep's
@@ -174,38 +192,32 @@ class FmuComponent(Component):
     kind = "fmu"
 
     def __init__(self, name, path):
-        from fmpy.fmi2 import FMU2Slave
-
         self.name = name
         self.path = Path(path)
         description = _read_description(name, self.path)
-        if description.fmiVersion != "2.0":
-            raise ComponentError(f"{name}: {self.path} is an FMI {description.fmiVersion} FMU; "
-                                 "only FMI 2.0 co-simulation FMUs are supported")
+        #: "2.0" or "3.0"
+        self.fmi_version = description.fmiVersion
+        self._CALL_NAMES = _CALL_NAMES[self.fmi_version]
+        self._PREFIX = "fmi2" if self.fmi_version == "2.0" else "fmi3"
         if description.coSimulation is None:
             raise ComponentError(f"{name}: {self.path} has no co-simulation interface "
-                                 "(model exchange only); an FMI 2.0 co-simulation FMU is needed")
+                                 f"(model exchange only); an FMI {self.fmi_version} co-simulation FMU is needed")
         self.description = description
         self.model_name = description.modelName
         self.variables = {
-            v.name: VariableInfo(v.name, v.causality, v.type, v.unit or "", v.description or "",
-                                 v.valueReference)
-            for v in description.modelVariables
+            v.name: VariableInfo(v.name, v.causality, _FMI3_TYPES.get(v.type, v.type), v.unit or "",
+                                 v.description or "", v.valueReference)
+            for v in description.modelVariables if v.causality != "independent"
         }
         self.log = []
-        callbacks = fmi2_callbacks(self.log)
-        self._callbacks = callbacks  # the FMU keeps the pointer: keep the object alive
-
         try:
             folder = extract_fmu(self.path)
-            self.fmu = FMU2Slave(guid=description.guid, unzipDirectory=folder,
-                                 modelIdentifier=description.coSimulation.modelIdentifier,
-                                 instanceName=name)
+            self.fmu = self._slave(description, folder)
         except Exception as error:
             raise ComponentError(f"{name}: could not load {self.path} (a corrupt archive, or no binary "
                                  f"for this platform?): {error}") from None
         try:
-            self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
+            self._instantiate()
         except Exception as error:
             raise ComponentError(f"{name}: could not instantiate {self.path}: {error}{self._log_text()}") from None
         self._pending = []
@@ -223,13 +235,58 @@ class FmuComponent(Component):
         ours = library.with_name(library.stem + ".pythonfmu.so").is_file()
         self._keeps_gil = ours
         hot = (ctypes.PyDLL if ours else ctypes.CDLL)(str(library))
-        self._hot = {name: getattr(hot, name) for name in ("fmi2GetReal", "fmi2SetReal", "fmi2DoStep")}
+        self._hot = {name: getattr(hot, name) for name in self._CALL_NAMES}
         self._handle = ctypes.c_void_p(self._component)
+        self._get_real, self._set_real, self._do_step = self._step_calls()
         self._initialized = False
         self._started = False  # initialize() has made FMI calls since instantiation or reset()
         self._freed = False
         self._fatal = False
         self._stages = weakref.WeakSet()
+
+    def _slave(self, description, folder):
+        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi3 import FMU3Slave
+
+        slave = FMU2Slave if self.fmi_version == "2.0" else FMU3Slave
+        return slave(guid=description.guid, unzipDirectory=folder,
+                     modelIdentifier=description.coSimulation.modelIdentifier, instanceName=self.name)
+
+    def _instantiate(self):
+        if self.fmi_version == "2.0":
+            self._callbacks = fmi2_callbacks(self.log)  # the FMU keeps the pointer: keep the object alive
+            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
+            return
+        log = self.log
+
+        def log_message(environment, status, category, message):
+            log.append((status, message.decode("utf-8", "replace")))
+
+        # fmpy keeps the ctypes callback made of log_message alive with the FMU3Slave.
+        self.fmu.instantiate(loggingOn=True, eventModeUsed=False, earlyReturnAllowed=False, logMessage=log_message)
+
+    def _step_calls(self):
+        """``(get_real, set_real, do_step)`` of a step, called as FMI 2.0's ``(handle, refs, n, buffer)``
+        and ``(handle, c_double t, c_double h, no_set)``: an FMI 3.0 FMU's functions through wrappers
+        that add ``nValues`` and ``fmi3DoStep``'s out-arguments."""
+        calls = tuple(self._hot[name] for name in self._CALL_NAMES)
+        if self.fmi_version == "2.0":
+            return calls
+        get, set_, step = calls
+        # The FMU never asks for event handling, an end or an early return.
+        self._step_outs = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double())
+        pointers = tuple(ctypes.byref(out) for out in self._step_outs)
+        no_set = ctypes.c_bool(True)
+
+        def get_real(handle, refs, count, buffer):
+            return get(handle, refs, count, buffer, count)
+
+        def set_real(handle, refs, count, buffer):
+            return set_(handle, refs, count, buffer, count)
+
+        def do_step(handle, t, h, _no_set):
+            return step(handle, t, h, no_set, *pointers)
+        return get_real, set_real, do_step
 
     def _log_text(self):
         # One line: pythonfmu's fatal messages contain newlines.
@@ -257,8 +314,7 @@ class FmuComponent(Component):
     def set(self, name, value):
         self._check_not_freed()
         var = self.variables[name]
-        setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger,
-                  "Boolean": self.fmu.setBoolean, "String": self.fmu.setString}[var.type]
+        setter = self._setters()[var.type]
         if var.type == "Real":
             value = float(value)
         elif var.type == "Integer":
@@ -270,16 +326,28 @@ class FmuComponent(Component):
         else:
             self._pending.append((name, setter, var.value_reference, value))
 
+    def _setters(self):
+        fmu = self.fmu
+        if self.fmi_version == "3.0":
+            return {"Real": fmu.setFloat64, "Integer": fmu.setInt32, "Boolean": fmu.setBoolean,
+                    "String": fmu.setString}
+        return {"Real": fmu.setReal, "Integer": fmu.setInteger, "Boolean": fmu.setBoolean, "String": fmu.setString}
+
+    def _enter_initialization(self, start_time, stop_time):
+        if self.fmi_version == "3.0":
+            self._call("fmi3EnterInitializationMode", self.fmu.enterInitializationMode, None, start_time, stop_time)
+            return
+        self._call("fmi2SetupExperiment", self.fmu.setupExperiment, None, start_time, stop_time)
+        self._call("fmi2EnterInitializationMode", self.fmu.enterInitializationMode)
+
     def initialize(self, start_time, stop_time):
         self._check_not_freed()
         self._started = True
-        fmu = self.fmu
-        self._call("fmi2SetupExperiment", fmu.setupExperiment, None, start_time, stop_time)
-        self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+        self._enter_initialization(start_time, stop_time)
         for name, setter, vr, value in self._pending:
             self._call(f"setting {name} = {value!r}", setter, [vr], [value])
         self._pending = []
-        self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
+        self._call(f"{self._PREFIX}ExitInitializationMode", self.fmu.exitInitializationMode)
         self._initialized = True
 
     def _references(self, names):
@@ -293,14 +361,14 @@ class FmuComponent(Component):
     def output_reader(self, names, values, offset):
         refs, n = self._references(names)
         buffer = (ctypes.c_double * n)()
-        get_real = self._hot["fmi2GetReal"]
+        get_real, call = self._get_real, self._CALL_NAMES[0]
         handle, count = self._handle, ctypes.c_size_t(n)
         pairs = tuple((offset + j, j) for j in range(n))
 
         def read():
             status = get_real(handle, refs, count, buffer)
             if status > 1:
-                self._raise_call_failure("fmi2GetReal", status)
+                self._raise_call_failure(call, status)
             for slot, j in pairs:
                 values[slot] = buffer[j]
         return read
@@ -308,7 +376,7 @@ class FmuComponent(Component):
     def input_writer(self, names, values, slots):
         refs, n = self._references(names)
         buffer = (ctypes.c_double * n)()
-        set_real = self._hot["fmi2SetReal"]
+        set_real, call = self._set_real, self._CALL_NAMES[1]
         handle, count = self._handle, ctypes.c_size_t(n)
         fail = self._raise_call_failure
 
@@ -319,7 +387,7 @@ class FmuComponent(Component):
                 buffer[0] = values[slot]
                 status = set_real(handle, refs, count, buffer)
                 if status > 1:
-                    fail("fmi2SetReal", status)
+                    fail(call, status)
         else:
             pick = operator.itemgetter(*slots)
 
@@ -327,7 +395,7 @@ class FmuComponent(Component):
                 buffer[:] = pick(values)
                 status = set_real(handle, refs, count, buffer)
                 if status > 1:
-                    fail("fmi2SetReal", status)
+                    fail(call, status)
         return write
 
     def stage(self, input_names, slots, values, output_names, offset, inputs=None):
@@ -347,7 +415,7 @@ class FmuComponent(Component):
         scratch = array("d", bytes(8 * len(output_names)))
         buffer_out = (ctypes.c_double * len(output_names)).from_buffer(scratch) if output_names else None
         count_out = ctypes.c_size_t(len(output_names))
-        get_real, do_step = self._hot["fmi2GetReal"], self._hot["fmi2DoStep"]
+        get_real, do_step, get_call = self._get_real, self._do_step, self._CALL_NAMES[0]
         handle, c_double, fail, end = self._handle, ctypes.c_double, self._raise_call_failure, offset + len(output_names)
 
         def advance(t, h):
@@ -359,7 +427,7 @@ class FmuComponent(Component):
             if output_names:
                 status = get_real(handle, refs_out, count_out, buffer_out)
                 if status > 1:
-                    fail("fmi2GetReal", status)
+                    fail(get_call, status)
                 values[offset:end] = scratch
             return 0
         return advance
@@ -367,10 +435,11 @@ class FmuComponent(Component):
     def c_stage(self, values, input_names, slots, output_names, offset, inputs=None):
         """A :mod:`cosim.hosting.fmi_stage` Stage making this FMU's calls of a step from C, or None.
 
-        None when the C helper is not available here.  ``values`` (and ``inputs``, where the
-        inputs are read when given) must be an ``array('d')``; the arguments are as for :meth:`stage`.
+        None when the C helper is not available here or the FMU is an FMI 3.0 one (the helper calls
+        FMI 2.0 functions).  ``values`` (and ``inputs``, where the inputs are read when given) must be
+        an ``array('d')``; the arguments are as for :meth:`stage`.
         """
-        helper = fmi_stage.load()
+        helper = fmi_stage.load() if self.fmi_version == "2.0" else None
         if helper is None:
             return None
 
@@ -392,8 +461,8 @@ class FmuComponent(Component):
     def raise_stage_failure(self, stage, status, t, h):
         """Raise :class:`ComponentError` for ``stage`` (a Stage or the ``advance`` of :meth:`stage`)
         having returned ``status``."""
-        call = getattr(getattr(stage, "__self__", stage), "failed_call", "fmi2DoStep")
-        if call == "fmi2DoStep":
+        call = getattr(getattr(stage, "__self__", stage), "failed_call", self._CALL_NAMES[2])
+        if call == self._CALL_NAMES[2]:
             self.raise_step_failure(status, t, h)
         self._raise_call_failure(call, status)
 
@@ -410,11 +479,12 @@ class FmuComponent(Component):
             # the run was interrupted, it did not fail.
             raise KeyboardInterrupt
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
-        return f"{self.name}: fmi2DoStep(t={t:.6g}, h={h:.6g}) returned fmi2{label}{self._log_text()}"
+        return (f"{self.name}: {self._CALL_NAMES[2]}(t={t:.6g}, h={h:.6g}) returned {self._PREFIX}{label}"
+                f"{self._log_text()}")
 
     def bind_step(self):
         """A ``step(t, h)`` that returns the FMI status instead of raising, for the master's loop."""
-        do_step = self._hot["fmi2DoStep"]
+        do_step = self._do_step
         handle = self._handle
         c_double = ctypes.c_double
 
@@ -453,9 +523,9 @@ class FmuComponent(Component):
         if self._fatal:
             raise ComponentError(f"{self.name}: the FMU reported fmi2Fatal; the instance cannot be reset")
         if self._initialized:
-            self._call("fmi2Terminate", self.fmu.terminate)
+            self._call(f"{self._PREFIX}Terminate", self.fmu.terminate)
             self._initialized = False
-        self._call("fmi2Reset", self.fmu.reset)
+        self._call(f"{self._PREFIX}Reset", self.fmu.reset)
         self._started = False
         self.log.clear()
         return True
@@ -478,6 +548,7 @@ class FmuComponent(Component):
         try:
             # Free the instance but keep the library loaded: other instances of
             # the same FMU may still use it.
-            self.fmu.fmi2FreeInstance(self._component)
+            getattr(self.fmu, f"{self._PREFIX}FreeInstance")(self._component)
         except Exception:
             pass
+

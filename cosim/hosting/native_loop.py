@@ -87,12 +87,13 @@ def load_library():
 
 
 def is_native(component):
-    """Whether ``component`` is a plain FmuComponent of a native FMU."""
+    """Whether ``component`` is a plain FmuComponent of an FMI 2.0 native FMU (the C loop calls
+    FMI 2.0 functions: an FMI 3.0 one runs in the Python loop)."""
     from cosim.hosting.fmu import FmuComponent
 
     description = getattr(component, "description", None)
     return (type(component) is FmuComponent and description is not None
-            and description.generationTool == GENERATION_TOOL)
+            and description.generationTool == GENERATION_TOOL and description.fmiVersion == "2.0")
 
 
 def native_loop(plan):

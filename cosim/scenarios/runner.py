@@ -286,7 +286,7 @@ def check_parameters(parameters):
 
 
 def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=None, algorithm="gauss-seidel",
-                 inputs=None, components=None, system=False, native=False):
+                 inputs=None, components=None, system=False, native=False, fmi_version=2):
     """The :class:`~cosim.master.fixed_step.Master` of the EPS loop for one run.
 
     Parameters
@@ -308,7 +308,11 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
         plant; then ``plant`` or ``controller`` in ``fmus`` means ``system``.
     native : bool
         The FMUs not given a path are the native (C source-code) ones, not the pythonfmu ones.
+    fmi_version : {2, 3}
+        The FMI version of the native FMUs built for the instances not given a path (FMI 3.0:
+        ``native`` only; the pythonfmu FMUs are FMI 2.0).
     """
+    check_fmi_version(fmi_version, native)
     wiring = layout(scenario, system)
     given = dict(components or {})
     # "tire" stands for the run's load (--fmu-all names the four default instances).
@@ -324,7 +328,8 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
             from cosim.building.pythonfmu import ensure_fmus
 
         # The FMUs built from this checkout, for the instances not given a path.
-        fmu_paths = {**ensure_fmus(), **(fmu_paths or {})}
+        built_paths = ensure_fmus(fmi_version) if native else ensure_fmus()
+        fmu_paths = {**built_paths, **(fmu_paths or {})}
         missing = sorted(fmus - set(fmu_paths))
         if native and missing:
             raise ConfigurationError(f"no native FMU of {', '.join(missing)}: the native FMUs are "
@@ -363,6 +368,14 @@ def build_master(scenario, parameters, fmus=("plant", "controller"), fmu_paths=N
         for component in built.values():
             component.terminate()
         raise
+
+
+def check_fmi_version(fmi_version, native):
+    """A ConfigurationError unless ``fmi_version`` is 2, or 3 with ``native``."""
+    if fmi_version not in (2, 3):
+        raise ConfigurationError(f"FMI version {fmi_version!r}: it is 2 or 3")
+    if fmi_version == 3 and not native:
+        raise ConfigurationError("FMI 3.0 is for the native FMUs (--native): the pythonfmu FMUs are FMI 2.0 only")
 
 
 def _check_interface(instance, component, parameters):
@@ -505,7 +518,7 @@ def controller_title(sections, label="custom"):
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
                  algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
                  output_interval=None, quiet=True, progress=None, system=False, output_format="csv", plot=True,
-                 finish=True, keep=None, native=False, report=None, figures=None):
+                 finish=True, keep=None, native=False, report=None, figures=None, fmi_version=2):
     """Run a named scenario of the EPS loop.
 
     Parameters
@@ -554,6 +567,8 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         it when asked for (see :meth:`cosim.master.fixed_step.Master.run`).
     native : bool
         The FMUs are the native (C source-code) ones built from this checkout.
+    fmi_version : {2, 3}
+        With ``native``, the FMI version of the native FMUs (3: FMI 3.0, the same results).
     report : callable, optional
         ``report(result)``, called once the result is put together and
         before the outputs are written (the command line prints the summary
@@ -576,6 +591,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         scenario = SCENARIOS[name]
     if sections is not None and controller is not None:
         raise ConfigurationError("give a Table IV controller or sections, not both")
+    check_fmi_version(fmi_version, native)
     if controller is not None:
         if controller not in TABLE_IV:
             raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
@@ -600,7 +616,7 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
     if progress is None and not quiet:
         progress = ProgressBar(f"{name} {label}")
     master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm,
-                          system=system, native=native)
+                          system=system, native=native, fmi_version=fmi_version)
     # Only now, with the system wired and checked, is the output folder taken.
     files = prepare_output(out_dir, master, output_format)
     if not plot or not _can_plot():  # without matplotlib: no figure, said once
