@@ -130,6 +130,22 @@ def parse_params(texts, specs=SPECS):
     return found
 
 
+def add_fmi_argument(parser, what="the native FMUs"):
+    """``--fmi 2|3``: the FMI version of ``what`` (FMI 3.0 is for the native FMUs only)."""
+    parser.add_argument("--fmi", type=int, choices=(2, 3), metavar="{2,3}",
+                        help=f"FMI version of {what}: 2 (default) or 3 (FMI 3.0; native FMUs only, "
+                             "the same results)")
+
+
+def native_fmi_version(args, option="--native"):
+    """The FMI version ``--fmi`` asks for (2 if not given); a UsageError for 3 without ``option``."""
+    version = getattr(args, "fmi", None) or 2
+    if version == 3 and not getattr(args, option.lstrip("-").replace("-", "_")):
+        raise UsageError(f"--fmi 3 needs {option}: FMI 3.0 is for the native FMUs; the pythonfmu FMUs are "
+                         "FMI 2.0 only")
+    return version
+
+
 def add_cascade_arguments(parser, many_controllers=False):
     """Add ``--controller N`` (Table IV) and repeatable ``--section P:Z``."""
     parser.add_argument(

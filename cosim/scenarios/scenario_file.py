@@ -13,6 +13,7 @@ example for each manoeuvre; in short::
     step = 1e-4                       # s, the communication step
     speed = 0.0                       # m/s, held on controller.v_car and tire.v_car
     algorithm = "gauss-seidel"        # optional: or "jacobi"
+    fmi = 2                           # optional: 3 makes the instances of kind "native" FMI 3.0 FMUs
 
     [manoeuvre]                       # the driver's steering-wheel angle command
     kind = "sine"                     # sine, step, ramp, sine-with-dwell, table
@@ -21,7 +22,7 @@ example for each manoeuvre; in short::
     frequency = 0.5                   # Hz
 
     [instances.tire]                  # plant, controller, tire, driver: each optional
-    kind = "core"                     # core, pythonfmu, or fmu (then path = "X.fmu")
+    kind = "core"                     # core, pythonfmu, native, or fmu (then path = "X.fmu")
     parameters = { mode = 1 }
 
     [outputs]                         # optional
@@ -109,7 +110,7 @@ _MANOEUVRE_PARAMETERS = {
 MANOEUVRE_PARAMETERS = ("manoeuvre", "angle_table") + tuple(p for p, _ in _MANOEUVRE_PARAMETERS.values())
 
 _ANGLE_UNITS = ("deg", "rad")
-_TOP_KEYS = ("name", "description", "stop_time", "step", "speed", "algorithm", "load", "manoeuvre", "instances",
+_TOP_KEYS = ("name", "description", "stop_time", "step", "speed", "algorithm", "fmi", "load", "manoeuvre", "instances",
              "outputs")
 _INSTANCE_KEYS = ("kind", "path", "parameters")
 _OUTPUT_KEYS = ("record", "interval")
@@ -138,6 +139,8 @@ class ScenarioFile:
         ``{instance: Path}`` for the instances of kind ``fmu``.
     output_interval : float or None
     path : Path or None
+    fmi_version : int
+        2, or 3: the instances of kind ``native`` run as the FMI 3.0 native FMUs.
     """
 
     scenario: Scenario
@@ -146,6 +149,13 @@ class ScenarioFile:
     fmu_paths: dict = field(default_factory=dict)
     output_interval: float | None = None
     path: Path | None = None
+    fmi_version: int = 2
+
+    def with_fmi_version(self, version):
+        """This file with ``fmi = version`` (``--fmi`` over the file's)."""
+        import dataclasses
+
+        return dataclasses.replace(self, fmi_version=version)
 
     @property
     def fmus(self):
@@ -157,10 +167,16 @@ class ScenarioFile:
         """``{instance: path}`` of every FMU given by path: the file's kind ``fmu``, the native
         FMUs (built on demand) for kind ``native``, then ``overrides`` (``--fmu INSTANCE=PATH``)."""
         paths = dict(self.fmu_paths)
+        if self.fmi_version == 3:
+            python = [instance for instance, kind in self.kinds.items() if kind == "pythonfmu"]
+            if python:
+                raise ScenarioFileError(f"{self.path or '<scenario>'}: fmi = 3: FMI 3.0 is for the native FMUs, "
+                                        f"and instances.{python[0]}.kind is 'pythonfmu' (FMI 2.0 only): make it "
+                                        "'native'")
         if any(kind == "native" for kind in self.kinds.values()):
             from cosim.building.native import ensure_native_fmus
 
-            native = ensure_native_fmus()
+            native = ensure_native_fmus(self.fmi_version)
             paths.update({instance: native[instance] for instance, kind in self.kinds.items() if kind == "native"})
         return {**paths, **(overrides or {})}
 
@@ -338,6 +354,10 @@ def loads(text, label="<scenario>", base=None, name=None, path=None):
                             "most the stop time")
     speed = reader.number(reader.required(document, "speed", ""), "speed", "m/s")
     algorithm = reader.string(document.get("algorithm", "gauss-seidel"), "algorithm", ALGORITHMS)
+    fmi_version = document.get("fmi", 2)
+    if type(fmi_version) is not int or fmi_version not in (2, 3):
+        reader.fail("fmi", f"is {_describe(fmi_version)}; it is 2 or 3 (the FMI version of the instances of kind "
+                           "'native')")
     load_kind = reader.string(document.get("load", "tire"), "load", tuple(LOAD_INSTANCES))
     allowed = LOAD_INSTANCES[load_kind]
 
@@ -379,8 +399,14 @@ def loads(text, label="<scenario>", base=None, name=None, path=None):
     _check_together(reader, parameters)
     scenario = Scenario(name=name, description=description, stop_time=stop_time, step=step, v_car=speed,
                         parameters=parameters, record=record, load=load_kind)
+    if fmi_version == 3:
+        python = [instance for instance, kind in kinds.items() if kind == "pythonfmu"]
+        if python:
+            reader.fail("fmi", f"is 3, but instances.{python[0]}.kind is 'pythonfmu': FMI 3.0 is for the native "
+                               "FMUs (kind 'native'); the pythonfmu FMUs are FMI 2.0 only")
     return ScenarioFile(scenario=scenario, algorithm=algorithm, kinds=kinds, fmu_paths=fmu_paths,
-                        output_interval=interval, path=Path(path) if path is not None else None)
+                        output_interval=interval, path=Path(path) if path is not None else None,
+                        fmi_version=fmi_version)
 
 
 def _parameters(reader, instance, table, key):
@@ -692,6 +718,8 @@ def dumps(source):
     document = {"name": scenario.name, "description": scenario.description,
                 "stop_time": float(scenario.stop_time), "step": float(scenario.step),
                 "speed": float(scenario.v_car), "algorithm": source.algorithm}
+    if source.fmi_version != 2:
+        document["fmi"] = source.fmi_version
     if scenario.load != "tire":  # the default, left out so that the common files stay short
         document["load"] = scenario.load
     driver = dict(scenario.parameters.get("driver", {}))

@@ -65,6 +65,10 @@ def _format_value(type_, value):
     return str(value)
 
 
+#: FMI 3.0's variable types by the SSP 1.0 (FMI 2.0) name of each.
+_FMI3_TYPES = {"Float64": "Real", "Int32": "Integer"}
+
+
 def _model_variables(path):
     from fmpy import read_model_description
 
@@ -72,6 +76,8 @@ def _model_variables(path):
         description = read_model_description(str(path), validate=False)
     except Exception as error:
         raise ConfigurationError(f"{path} is not a readable FMU: {error}") from None
+    for variable in description.modelVariables:  # an FMI 3.0 FMU's types as SSP 1.0 names them
+        variable.type = _FMI3_TYPES.get(variable.type, variable.type)
     return description
 
 
@@ -665,9 +671,9 @@ def _fmi_version(fmu):
 
 def _model_variables_for(fmu, where, instance, source):
     version = _fmi_version(fmu)
-    if version is not None and not version.startswith("2."):
-        _fail(where, f"component {instance!r}: {source} is an FMI {version} FMU; only FMI 2.0 co-simulation "
-                     "FMUs are supported")
+    if version is not None and version not in ("2.0", "3.0"):
+        _fail(where, f"component {instance!r}: {source} is an FMI {version} FMU; only FMI 2.0 and FMI 3.0 "
+                     "co-simulation FMUs are supported")
     try:
         model = _model_variables(fmu)
     except ConfigurationError:

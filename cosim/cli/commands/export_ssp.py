@@ -12,7 +12,7 @@ Platform annotation libcosim reads, the communication step.  Run it with
 
 from cosim.base.errors import UsageError
 from cosim.base.paper import TABLE_IV
-from cosim.cli.args import add_cascade_arguments, cascades_from_args, parse_params
+from cosim.cli.args import add_cascade_arguments, cascades_from_args, native_fmi_version, parse_params
 
 HELP = "export a scenario as an SSP 1.0 file (FMUs, connections, parameters)"
 
@@ -39,6 +39,9 @@ def add_arguments(parser):
     parser.add_argument("--native", action="store_true",
                         help="put the native FMUs (C source-code FMUs, no Python inside) in the SSP instead of "
                              "the pythonfmu ones")
+    from cosim.cli.args import add_fmi_argument
+
+    add_fmi_argument(parser, "the native FMUs the SSP holds (--native)")
 
 
 def _scenario_and_out(args):
@@ -81,12 +84,13 @@ def run(args):
     if args.section:
         ((_, sections),) = cascades_from_args(args)
     params = parse_params(args.param)
+    version = native_fmi_version(args)
     try:
         fmu_paths = None
         if args.native:
             from cosim.building.native import ensure_native_fmus
 
-            fmu_paths = ensure_native_fmus()
+            fmu_paths = ensure_native_fmus(version)
         path = export_ssp(args.out, scenario=args.scenario, sections=sections, controller=args.controller,
                           params=params, stop_time=args.stop_time, step=args.step, system=args.system,
                           fmu_paths=fmu_paths)
@@ -101,7 +105,8 @@ def run(args):
     preset = SCENARIOS[args.scenario]
     wiring = layout(preset, args.system)
     instances = ", ".join(instance for instance in ALL_FMU_MODELS if instance in wiring.order)
-    print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances})" + (", native FMUs" if args.native else ""))
+    kind = (", native FMUs" + (" (FMI 3.0)" if version == 3 else "")) if args.native else ""
+    print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances}){kind}")
     if not args.system and wiring.load == "tire":
         cascade = sections or (TABLE_IV[args.controller] if args.controller else None)
         print(step_limit_statement(resolve_parameters(preset, cascade, params), preset.v_car))

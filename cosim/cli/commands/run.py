@@ -34,7 +34,15 @@ import json
 import sys
 
 from cosim.base.errors import UsageError
-from cosim.cli.args import add_cascade_arguments, cascades_from_args, parse_params, print_summary, summary_lost
+from cosim.cli.args import (
+    add_cascade_arguments,
+    add_fmi_argument,
+    cascades_from_args,
+    native_fmi_version,
+    parse_params,
+    print_summary,
+    summary_lost,
+)
 
 HELP = "run a co-simulation scenario (parking, driving, driving-vehicle), a scenario file (--scenario-file) or an SSP file (--ssp)"
 
@@ -68,6 +76,7 @@ def add_arguments(parser):
     parser.add_argument("--native", action="store_true",
                         help="run the FMUs from the native set (C source-code FMUs, no Python inside) instead "
                              "of the pythonfmu ones")
+    add_fmi_argument(parser, "the native FMUs (--native, or a scenario file's kind native)")
     parser.add_argument("--cores", action="store_true",
                         help="run every component as a plain-Python core (no FMI), for comparison")
     parser.add_argument("--fmu", action="append", default=[], metavar="INSTANCE=PATH",
@@ -128,7 +137,7 @@ def _checked_run(args, figures):
     if args.ssp is not None:
         for given, option in ((args.controller is not None or args.section, "--controller/--section"),
                               (args.fmu_all, "--fmu-all"), (args.cores, "--cores"), (args.system, "--system"),
-                              (args.native, "--native")):
+                              (args.native, "--native"), (args.fmi is not None, "--fmi")):
             if given:
                 raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
                                  "(override parameters with --param)")
@@ -138,6 +147,8 @@ def _checked_run(args, figures):
         raise UsageError("give --fmu-all or --cores, not both")
     if args.native and args.cores:
         raise UsageError("give --native or --cores, not both")
+    if args.fmi == 3 and not args.native and args.scenario_file is None:
+        native_fmi_version(args)  # the error: FMI 3.0 is for the native FMUs
     fmu_paths = _parse_fmu_options(args.fmu)
     if fmu_paths and (args.ssp is not None or args.cores):
         raise UsageError("--fmu does not apply to " + ("--ssp (the SSP names its FMUs)" if args.ssp is not None
@@ -169,7 +180,12 @@ def _checked_run(args, figures):
         except ScenarioFileError as error:
             raise UsageError(str(error)) from None
         scenario, fmus = found.scenario, found.fmus
-        fmu_paths = found.all_fmu_paths(fmu_paths)
+        if args.fmi is not None:
+            found = found.with_fmi_version(args.fmi)
+        try:
+            fmu_paths = found.all_fmu_paths(fmu_paths)
+        except ScenarioFileError as error:
+            raise UsageError(str(error)) from None
         algorithm = args.algorithm or found.algorithm
         output_interval = output_interval if output_interval is not None else found.output_interval
     fmus = fmus + tuple(instance for instance in fmu_paths if instance not in fmus)
@@ -224,6 +240,7 @@ def _checked_run(args, figures):
                                   fmu_paths=fmu_paths or None, out_dir=args.out,
                                   output_interval=output_interval, quiet=args.quiet, system=args.system,
                                   native=args.native, output_format=args.format, plot=not args.no_plot,
+                                  fmi_version=args.fmi if args.native and args.fmi else 2,
                                   report=report, figures=figures)
     except ConfigurationError as error:
         raise UsageError(str(error)) from None

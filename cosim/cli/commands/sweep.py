@@ -42,6 +42,9 @@ def add_arguments(parser):
     parser.add_argument("--native", action="store_true",
                         help="with --cosim: co-simulate with the native FMUs (C, no Python inside) instead of "
                              "the pythonfmu ones (the same results)")
+    from cosim.cli.args import add_fmi_argument
+
+    add_fmi_argument(parser, "the native FMUs of --cosim --native")
     parser.add_argument("--stop-time", type=float, metavar="T",
                         help="co-simulation stop time, s (default: the parking scenario's 4 s)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
@@ -202,11 +205,14 @@ def _run(args, figures):
 
     from cosim.base.errors import UsageError
     from cosim.base.extras import MissingExtra, installed, require
-    from cosim.cli.args import print_summary, summary_lost
+    from cosim.cli.args import native_fmi_version, print_summary, summary_lost
     from cosim.studies.sweep import SweepError, add_plots, run_sweep
 
     if args.native and not args.cosim:
         raise UsageError("--native applies to --cosim (it chooses the FMUs of the co-simulations)")
+    if args.fmi == 3 and not args.cosim:
+        raise UsageError("--fmi applies to --cosim --native (it chooses the FMUs of the co-simulations)")
+    fmi_version = native_fmi_version(args)
     if not args.no_plot and not installed("matplotlib"):  # imported when the plots are drawn
         require("matplotlib", "sweep plots")  # names the extra in one line
     spec = _spec(args)
@@ -220,7 +226,7 @@ def _run(args, figures):
                            in_process=None if args.workers is None or args.scheduler else args.workers == 1,
                            batch_size=args.batch_size, fresh=args.fresh, limit=args.limit,
                            progress=not args.quiet, worst=args.worst, timeout=args.timeout, native=args.native,
-                           output_format=args.format, plots=False)
+                           output_format=args.format, plots=False, fmi_version=fmi_version)
     except SweepError as error:
         raise UsageError(str(error)) from None
     except MissingExtra as error:  # Dask, for --scheduler

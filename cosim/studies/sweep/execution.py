@@ -342,7 +342,8 @@ def _start_client(scheduler, workers, timeout=None, total=None):
 
 
 def _ensure_fmus(native):
-    """The FMUs of this checkout's sources: the native ones, or the pythonfmu ones.
+    """The FMUs of this checkout's sources: the native ones (``native`` true; 3: the FMI 3.0 ones),
+    or the pythonfmu ones.
 
     The C libraries a co-simulation compiles on first use (the master's C helper, the native
     loop) are made here too, in the sweep's own process: a worker ended while it compiled one
@@ -356,7 +357,7 @@ def _ensure_fmus(native):
         from cosim.hosting.native_loop import load_library
 
         load_library()
-        return ensure_native_fmus()
+        return ensure_native_fmus(3 if native == 3 else 2)
     from cosim.building.pythonfmu import ensure_fmus
 
     return ensure_fmus()
@@ -472,7 +473,7 @@ def _next(pending, timeout):
 
 def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=None, fresh=False,
               limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None, in_process=None,
-              output_format="csv", native=False):
+              output_format="csv", native=False, fmi_version=2):
     """Run (or resume) a sweep, streaming the samples to ``out_dir/samples.csv``.
 
     The cars are computed where :func:`where` says: in this process, on a
@@ -525,6 +526,8 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     native : bool
         Co-simulate with the native FMUs (C, no Python inside) instead of the
         pythonfmu ones; the results are the same bit for bit.
+    fmi_version : {2, 3}
+        With ``native``, the FMI version of the native FMUs (3: FMI 3.0, the same results).
 
     Returns
     -------
@@ -538,6 +541,13 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         raise SweepError(f"limit {limit!r} must be >= 1")
     if batch_size is not None and (isinstance(batch_size, bool) or batch_size < 1):
         raise SweepError(f"batch size {batch_size!r} must be >= 1")
+    if fmi_version not in (2, 3):
+        raise SweepError(f"FMI version {fmi_version!r}: it is 2 or 3")
+    if fmi_version == 3:
+        if not (native and spec.cosim):
+            raise SweepError("FMI 3.0 is for the native FMUs of the co-simulations (native and cosim): the "
+                             "pythonfmu FMUs are FMI 2.0 only")
+        native = 3  # what _ensure_fmus builds
     check_format(output_format)
     out = Path(out_dir)
     made = not out.exists()
