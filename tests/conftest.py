@@ -76,3 +76,11 @@ def native_fmu_paths():
     from cosim.building.native import ensure_native_fmus
 
     return ensure_native_fmus()
+
+
+@pytest.fixture(scope="session")
+def native3_fmu_paths():
+    """Path of each built and validated FMI 3.0 native FMU, by instance name."""
+    from cosim.building.native import ensure_native_fmus
+
+    return ensure_native_fmus(3)

@@ -1,4 +1,5 @@
-"""Issue 31, items 2, 3 and 8 (part), on both kinds of FMU (pythonfmu and native).
+"""Issue 31, items 2, 3 and 8 (part), on both kinds of FMU (pythonfmu and native, the native ones as
+FMI 2.0 and as FMI 3.0 FMUs: ``native3``, through tests/fmi3_view.py).
 
 A communication point other than where the last step ended (forward too) is refused with one
 message; a saved state with one bit flipped is refused by its checksum; fmi2FreeInstance twice
@@ -8,21 +9,29 @@ and calls after it are fmi2Error, not a crash (each probe in a process of its ow
 import ctypes
 import subprocess
 import sys
+from pathlib import Path
 
+import fmi3_view
 import pytest
-from test_robustness import ERROR, OK, Extracted, H, Raw
+from test_native_robustness import Native
+from test_robustness import ERROR, OK, Extracted, H
 
-KINDS = ["pythonfmu", "native"]
+KINDS = ["pythonfmu", "native", "native3"]
 
 
 @pytest.fixture(scope="module")
-def plants(fmu_paths, native_fmu_paths, tmp_path_factory):
+def plants(fmu_paths, native_fmu_paths, native3_fmu_paths, tmp_path_factory):
     return {"pythonfmu": Extracted(fmu_paths["plant"], tmp_path_factory.mktemp("py")),
-            "native": Extracted(native_fmu_paths["plant"], tmp_path_factory.mktemp("native"))}
+            "native": Extracted(native_fmu_paths["plant"], tmp_path_factory.mktemp("native")),
+            "native3": fmi3_view.Extracted3(native3_fmu_paths["plant"], tmp_path_factory.mktemp("native3"))}
+
+
+def _paths(kind, fmu_paths, native_fmu_paths, native3_fmu_paths):
+    return {"pythonfmu": fmu_paths, "native": native_fmu_paths, "native3": native3_fmu_paths}[kind]
 
 
 def _plant(plants, kind):
-    fmu = Raw(plants[kind], kind)
+    fmu = Native(plants[kind], kind)
     fmu.instance = "plant"
     assert fmu.init() == OK
     return fmu
@@ -45,7 +54,7 @@ def test_a_time_jump_forward_is_refused_with_one_message_in_both_kinds(plants, k
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_the_first_step_starts_at_the_start_time(plants, kind):
-    fmu = Raw(plants[kind], kind)
+    fmu = Native(plants[kind], kind)
     assert fmu.init(start=0.5) == OK
     assert fmu.step(0.0, H) == ERROR and "where the last step ended, t = 0.5 " in fmu.errors()[-1]
     assert fmu.step(0.5, H) == OK
@@ -103,23 +112,29 @@ def test_a_serialised_state_with_one_bit_flipped_is_refused(plants, kind):
 
 
 _AFTER_FREE = r'''
-import ctypes, sys
+import ctypes, sys, tempfile
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 from cosim.hosting.fmu import fmi2_callbacks
 path, probe = sys.argv[1], sys.argv[2]
 md = read_model_description(path)
 log = []
-callbacks = fmi2_callbacks(log)
-fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier)
-fmu.instantiate(callbacks=callbacks)
-other = FMU2Slave(guid=md.guid, unzipDirectory=fmu.unzipDirectory, modelIdentifier=md.coSimulation.modelIdentifier)
-other.instantiate(callbacks=callbacks)  # a live one beside: it goes on
-dll, c = fmu.dll, fmu.component
-for f in (fmu, other):
-    f.setupExperiment(startTime=0.0)
-    f.enterInitializationMode()
-    f.exitInitializationMode()
+if md.fmiVersion == "3.0":  # FMI 2.0's calls made as FMI 3.0's (tests/fmi3_view.py)
+    sys.path.insert(0, sys.argv[3])
+    import fmi3_view
+    extracted = fmi3_view.Extracted3(path, tempfile.mkdtemp())
+    (_, c, dll), (_, d, _) = (fmi3_view.instance(extracted, name, False, log) for name in ("x", "other"))
+else:
+    callbacks = fmi2_callbacks(log)
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier)
+    fmu.instantiate(callbacks=callbacks)
+    other = FMU2Slave(guid=md.guid, unzipDirectory=fmu.unzipDirectory, modelIdentifier=md.coSimulation.modelIdentifier)
+    other.instantiate(callbacks=callbacks)  # a live one beside: it goes on
+    dll, c, d = fmu.dll, fmu.component, other.component
+for handle in (c, d):
+    assert dll.fmi2SetupExperiment(handle, 0, 0.0, 0.0, 0, 0.0) == 0
+    assert dll.fmi2EnterInitializationMode(handle) == 0
+    assert dll.fmi2ExitInitializationMode(handle) == 0
 dll.fmi2FreeInstance(c)
 if probe == "free twice":
     dll.fmi2FreeInstance(c)
@@ -130,19 +145,20 @@ else:
     vr, value = (ctypes.c_uint * 1)(0), (ctypes.c_double * 1)()
     statuses = [dll.fmi2GetReal(c, vr, 1, value), dll.fmi2SetReal(c, vr, 1, value), dll.fmi2Reset(c),
                 dll.fmi2Terminate(c)]
-other.doStep(0.0, 1e-3)
-other.terminate()
-other.freeInstance()
+assert dll.fmi2DoStep(d, 0.0, 1e-3, 1) == 0
+assert dll.fmi2Terminate(d) == 0
+dll.fmi2FreeInstance(d)
 print(statuses, len(log))
 '''
 
 
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("probe", ["free twice", "doStep", "others"])
-def test_calls_on_a_freed_instance_are_errors_not_crashes(fmu_paths, native_fmu_paths, kind, probe):
-    path = (fmu_paths if kind == "pythonfmu" else native_fmu_paths)["plant"]
-    done = subprocess.run([sys.executable, "-c", _AFTER_FREE, str(path), probe], capture_output=True, text=True,
-                          timeout=120)
+def test_calls_on_a_freed_instance_are_errors_not_crashes(fmu_paths, native_fmu_paths, native3_fmu_paths, kind,
+                                                         probe):
+    path = _paths(kind, fmu_paths, native_fmu_paths, native3_fmu_paths)["plant"]
+    done = subprocess.run([sys.executable, "-c", _AFTER_FREE, str(path), probe, str(Path(__file__).parent)],
+                          capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
     statuses, messages = done.stdout.split("]")
     assert all(int(s) == ERROR for s in statuses.strip("[ ").split(",") if s.strip()), statuses

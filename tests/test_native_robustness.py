@@ -1,6 +1,8 @@
 """Bad input on the native FMUs: as the pythonfmu FMUs do it (tests/test_robustness.py), and better.
 
-Raw FMI 2.0 calls through ctypes, so that every status is seen: a refused
+Over both FMI versions of the native FMUs (the ``fmus`` fixture; FMI 3.0 through
+``fmi3_view``, which makes each FMI 2.0 call as the FMI 3.0 one that does the same).
+Raw FMI calls through ctypes, so that every status is seen: a refused
 step is fmi2Error with the state unchanged; bad parameters are refused at
 exitInitializationMode with the core's own message; finite values that
 would give a non-finite result are refused; every error reaches the logger
@@ -14,6 +16,7 @@ import math
 import threading
 from pathlib import Path
 
+import fmi3_view
 import numpy as np
 import pytest
 from test_robustness import INSTANCES, Extracted, Raw, inputs_at
@@ -25,13 +28,36 @@ OK, ERROR = 0, 3
 H = 1e-3
 
 
+class Extracted2(Extracted):
+    version = 2
+
+
+@pytest.fixture(scope="module", params=[2, 3], ids=["fmi2", "fmi3"])
+def fmus(request, native_fmu_paths, native3_fmu_paths, tmp_path_factory):
+    """The native FMUs, extracted: FMI 2.0, then FMI 3.0."""
+    paths, kind = (native_fmu_paths, Extracted2) if request.param == 2 else (native3_fmu_paths, fmi3_view.Extracted3)
+    return {name: kind(path, tmp_path_factory.mktemp(name)) for name, path in paths.items()}
+
+
 @pytest.fixture(scope="module")
-def fmus(native_fmu_paths, tmp_path_factory):
-    return {name: Extracted(path, tmp_path_factory.mktemp(name)) for name, path in native_fmu_paths.items()}
+def fmus2(native_fmu_paths, tmp_path_factory):
+    """The FMI 2.0 native FMUs, for what is FMI 2.0's own (fmi2Instantiate's GUID, fmuType and resource URI;
+    FMI 3.0's instantiation: tests/test_native_fmi3.py)."""
+    return {name: Extracted2(path, tmp_path_factory.mktemp(name)) for name, path in native_fmu_paths.items()}
 
 
 class Native(Raw):
-    """A raw instance of a native FMU; its state compared as serialised bytes."""
+    """A raw instance of a native FMU; its state compared as serialised bytes.  An FMI 3.0 FMU's
+    instance is made through :mod:`fmi3_view`."""
+
+    def __init__(self, extracted, name="raw", logging_on=True):
+        if getattr(extracted, "version", 2) == 2:
+            super().__init__(extracted, name, logging_on)
+            return
+        self.x = extracted
+        self.log = []
+        self.fmu, self.c, self.dll = fmi3_view.instance(extracted, name, logging_on, self.log)
+        self._callbacks = ctypes.c_void_p()  # what fmi2Instantiate is given: the view logs through its own
 
     def state_bytes(self):
         state = self.fmu.getFMUstate()
@@ -266,14 +292,14 @@ def _instantiate(extracted, log, guid=None, kind=1, uri=None, logging_on=True):
     return handle
 
 
-def test_native_guid_and_interface_type_are_checked_at_instantiate(fmus):
+def test_native_guid_and_interface_type_are_checked_at_instantiate(fmus2):
     log = []
-    assert not _instantiate(fmus["tire"], log, guid="{00000000-0000-0000-0000-000000000000}")
+    assert not _instantiate(fmus2["tire"], log, guid="{00000000-0000-0000-0000-000000000000}")
     assert "does not match this FMU's" in log[-1][1]
-    assert not _instantiate(fmus["tire"], log, guid=fmus["plant"].md.guid)
-    assert not _instantiate(fmus["tire"], log, kind=0)
+    assert not _instantiate(fmus2["tire"], log, guid=fmus2["plant"].md.guid)
+    assert not _instantiate(fmus2["tire"], log, kind=0)
     assert "co-simulation FMU only" in log[-1][1]
-    assert _instantiate(fmus["tire"], log)
+    assert _instantiate(fmus2["tire"], log)
 
 
 @pytest.mark.parametrize("uri, path", [
@@ -283,9 +309,9 @@ def test_native_guid_and_interface_type_are_checked_at_instantiate(fmus):
     ("file:///C:/models/r%C3%A9s", "C:/models/rés"),
     ("file:///tmp/caf\u00e9", "/tmp/caf\u00e9"),
 ])
-def test_native_resource_uris_are_decoded(fmus, uri, path):
+def test_native_resource_uris_are_decoded(fmus2, uri, path):
     log = []
-    assert _instantiate(fmus["plant"], log, uri=uri)
+    assert _instantiate(fmus2["plant"], log, uri=uri)
     assert any(f"resources at '{path}'" in message for _, message in log), log
 
 
@@ -297,9 +323,9 @@ def test_native_resource_uris_are_decoded(fmus, uri, path):
     ("file:///tmp/a%zz", "not followed by two hexadecimal digits"),
     ("file:///tmp/a%00b", "NUL"),
 ])
-def test_native_malformed_resource_uri_gives_null_with_a_message(fmus, uri, why):
+def test_native_malformed_resource_uri_gives_null_with_a_message(fmus2, uri, why):
     log = []
-    assert not _instantiate(fmus["plant"], log, uri=uri, logging_on=False)
+    assert not _instantiate(fmus2["plant"], log, uri=uri, logging_on=False)
     assert why in log[-1][1] and uri in log[-1][1]
 
 
