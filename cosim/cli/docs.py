@@ -53,7 +53,22 @@ def interface_markdown():
               "damaged in storage or transit (one bit flipped) is refused by `fmi2DeSerializeFMUstate` with "
               "fmi2Error and a message naming the checksum; the checks of the state's content (model, sizes, "
               "ranges, finiteness) come after it. The checksum detects damage, not tampering: a state edited "
-              "and sealed again is checked by those content checks only."]
+              "and sealed again is checked by those content checks only.",
+              "",
+              "## FMI 3.0 (native FMUs)",
+              "",
+              "The FMI 3.0 native FMUs (`eps-cosim build --native --fmi 3`) have the variables above, with "
+              "FMI 3.0's type names (`Float64` for Real, `Int32` for Integer) and `time`, the independent "
+              "variable, after them (the next value reference; `fmi3GetFloat64` reads the current "
+              "communication point). Their statuses are the FMI 2.0 ones: the same calls are refused with "
+              "fmi3Error and the same message but for the names (`fmi3DoStep`, `a Int32, not a Float64`), "
+              "the same time-jump refusal (1e-9 relative) and the same state layout and FNV-1a checksum. "
+              "FMI 3.0 adds refusals of its own, each fmi3Error (NULL at instantiation) with a message: "
+              "`eventModeUsed` or required intermediate variables at `fmi3InstantiateCoSimulation`, an "
+              "instantiation token of another build, `nValues` other than the number of value references, "
+              "a type the FMU has no variable of (`Float32`, `Boolean`, `Binary`, `Clock`, ...), setting "
+              "`time`, a NULL out-argument of `fmi3DoStep`, and the functions of model exchange, event mode, "
+              "clocks and configuration mode ([native-fmus.md](native-fmus.md#fmi-30))."]
     return "\n".join(lines) + "\n"
 
 
