@@ -593,8 +593,9 @@ BAD_FMUS = [
     ("plant", "badxml.fmu", ["badxml.fmu has an unreadable modelDescription.xml"]),
     ("tire", "truncated.fmu", ["truncated.fmu is not an FMU"]),
     ("plant", ".", ["is a folder; give the .fmu file"]),
-    ("plant", "fmi3.fmu", ["fmi3.fmu is an FMI 3.0 FMU; only FMI 2.0 co-simulation FMUs are supported"]),
-    ("controller", "fmi1.fmu", ["fmi1.fmu is an FMI 1.0 FMU; only FMI 2.0 co-simulation FMUs are supported"]),
+    ("plant", "fmi3.fmu", ["fmi3.fmu has no co-simulation interface", "an FMI 3.0 co-simulation FMU is needed"]),
+    ("controller", "fmi1.fmu", ["fmi1.fmu is an FMI 1.0 FMU; only FMI 2.0 and FMI 3.0 co-simulation FMUs are "
+                                "supported"]),
 ]
 
 

@@ -97,14 +97,18 @@ def test_a_symbolic_link_member_is_refused(parking_ssp, tmp_path):
         read_ssp(out)
 
 
-def test_an_fmi_3_fmu_is_named_as_such(parking_ssp, tmp_path):
-    def fmi3(name, data, module):
+@pytest.mark.parametrize("version, expected", [
+    ("1.0", r"resources/Driver.fmu is an FMI 1.0 FMU; only FMI 2.0 and FMI 3.0 co-simulation FMUs are supported"),
+    ("3.0", r"resources/Driver.fmu is not a readable FMU"),  # an FMI 2.0 description that says 3.0
+])
+def test_an_fmu_of_another_fmi_version_is_named_as_such(parking_ssp, tmp_path, version, expected):
+    def relabel(name, data, module):
         if name == "modelDescription.xml":
-            return data.replace(b'fmiVersion="2.0"', b'fmiVersion="3.0"')
+            return data.replace(b'fmiVersion="2.0"', f'fmiVersion="{version}"'.encode())
         return data
 
-    out = _edit(parking_ssp, tmp_path / "fmi3.ssp", fmu_edit=fmi3)
-    with pytest.raises(ConfigurationError, match=r"resources/Driver.fmu is an FMI 3.0 FMU; only FMI 2.0"):
+    out = _edit(parking_ssp, tmp_path / "other.ssp", fmu_edit=relabel)
+    with pytest.raises(ConfigurationError, match=expected):
         read_ssp(out)
 
 
