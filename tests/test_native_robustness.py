@@ -493,8 +493,9 @@ except ComponentError as error:
 """
 
 
+@pytest.mark.parametrize("version", [2, 3])
 def test_native_fmus_read_and_write_numbers_with_a_point_in_a_host_whose_locale_writes_a_comma(
-        native_fmu_paths, tmp_path):
+        native_fmu_paths, native3_fmu_paths, tmp_path, version):
     import os
     import subprocess
     import sys
@@ -502,7 +503,8 @@ def test_native_fmus_read_and_write_numbers_with_a_point_in_a_host_whose_locale_
     from helpers import comma_locale
 
     locales = comma_locale(tmp_path / "locales")
-    done = subprocess.run([sys.executable, "-c", _LOCALE_HOST, str(native_fmu_paths["driver"])],
+    path = (native_fmu_paths if version == 2 else native3_fmu_paths)["driver"]
+    done = subprocess.run([sys.executable, "-c", _LOCALE_HOST, str(path)],
                           capture_output=True, text=True, env={**os.environ, "LOCPATH": locales})
     assert done.returncode == 0, done.stderr
     angle, message = done.stdout.strip().splitlines()
@@ -532,18 +534,24 @@ from fmpy.fmi2 import FMU2Slave
 from cosim.hosting.fmu import fmi2_callbacks
 path = sys.argv[1]
 md = read_model_description(path)
-outputs = [v.valueReference for v in md.modelVariables if v.causality == "output" and v.type == "Real"]
+outputs = [v.valueReference for v in md.modelVariables if v.causality == "output" and v.type in ("Real", "Float64")]
 log = []
-callbacks = fmi2_callbacks(log)
-fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier)
-fmu.instantiate(callbacks=callbacks)
-fmu.setupExperiment()
-fmu.enterInitializationMode()
-fmu.exitInitializationMode()
+if md.fmiVersion == "3.0":  # FMI 2.0's calls made as FMI 3.0's (tests/fmi3_view.py)
+    import tempfile
+    sys.path.insert(0, sys.argv[2])
+    import fmi3_view
+    fmu, c, dll = fmi3_view.instance(fmi3_view.Extracted3(path, tempfile.mkdtemp()), "fuzz", False, log)
+else:
+    callbacks = fmi2_callbacks(log)
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier=md.coSimulation.modelIdentifier)
+    fmu.instantiate(callbacks=callbacks)
+    dll, c = fmu.dll, fmu.component
+assert dll.fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) == 0
+assert dll.fmi2EnterInitializationMode(c) == 0
+assert dll.fmi2ExitInitializationMode(c) == 0
 for k in range(30):
-    fmu.doStep(k * 1e-3, 1e-3)
+    assert dll.fmi2DoStep(c, k * 1e-3, 1e-3, 1) == 0
 good = bytes(fmu.serializeFMUstate(fmu.getFMUstate()))
-dll, c = fmu.dll, fmu.component
 
 
 def fnv1a(data):
@@ -579,8 +587,11 @@ print(taken, tried)
 '''
 
 
+@pytest.mark.parametrize("version", [2, 3])
 @pytest.mark.parametrize("instance", ["plant", "controller", "tire", "driver", "system", "vehicle"])
-def test_a_damaged_native_state_is_refused_or_steps_safely_never_a_crash_hang_or_nan(native_fmu_paths, instance):
+def test_a_damaged_native_state_is_refused_or_steps_safely_never_a_crash_hang_or_nan(native_fmu_paths,
+                                                                                    native3_fmu_paths, instance,
+                                                                                    version):
     # Every double of a saved state's core, in turn, made NaN, +-1e300, -1 or 0 behind a valid
     # header: fmi2SetFMUstate refuses it (a parameter out of range, a count that is not one, what
     # the parameters derive not as they derive it), or the next step is taken with finite
@@ -588,7 +599,8 @@ def test_a_damaged_native_state_is_refused_or_steps_safely_never_a_crash_hang_or
     import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, "-c", _FUZZ, str(native_fmu_paths[instance])], capture_output=True,
+    path = (native_fmu_paths if version == 2 else native3_fmu_paths)[instance]
+    done = subprocess.run([sys.executable, "-c", _FUZZ, str(path), str(Path(__file__).parent)], capture_output=True,
                           text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     taken, tried = map(int, done.stdout.split())
