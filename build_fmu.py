@@ -3,6 +3,7 @@
 
     python build_fmu.py [--out DIR]            (default DIR: dist/)
     python build_fmu.py --native [--out DIR]   (C source-code FMUs that need no Python)
+    python build_fmu.py --native --fmi 3       (the same as FMI 3.0 FMUs, default DIR: dist/native3/)
 
 Same as ``eps-cosim build``.  Exits non-zero with a message on any problem.
 """

@@ -237,7 +237,6 @@ class FmuComponent(Component):
         hot = (ctypes.PyDLL if ours else ctypes.CDLL)(str(library))
         self._hot = {name: getattr(hot, name) for name in self._CALL_NAMES}
         self._handle = ctypes.c_void_p(self._component)
-        self._get_real, self._set_real, self._do_step = self._step_calls()
         self._initialized = False
         self._started = False  # initialize() has made FMI calls since instantiation or reset()
         self._freed = False
@@ -266,16 +265,16 @@ class FmuComponent(Component):
         self.fmu.instantiate(loggingOn=True, eventModeUsed=False, earlyReturnAllowed=False, logMessage=log_message)
 
     def _step_calls(self):
-        """``(get_real, set_real, do_step)`` of a step, called as FMI 2.0's ``(handle, refs, n, buffer)``
-        and ``(handle, c_double t, c_double h, no_set)``: an FMI 3.0 FMU's functions through wrappers
-        that add ``nValues`` and ``fmi3DoStep``'s out-arguments."""
+        """``(get_real, set_real, do_step)`` of a step (from ``_hot``), called as FMI 2.0's
+        ``(handle, refs, n, buffer)`` and ``(handle, c_double t, c_double h, no_set)``: an FMI 3.0
+        FMU's functions through wrappers that add ``nValues`` and ``fmi3DoStep``'s out-arguments."""
         calls = tuple(self._hot[name] for name in self._CALL_NAMES)
         if self.fmi_version == "2.0":
             return calls
         get, set_, step = calls
         # The FMU never asks for event handling, an end or an early return.
-        self._step_outs = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double())
-        pointers = tuple(ctypes.byref(out) for out in self._step_outs)
+        outs = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double())
+        pointers = tuple(ctypes.byref(out) for out in outs)
         no_set = ctypes.c_bool(True)
 
         def get_real(handle, refs, count, buffer):
@@ -284,7 +283,7 @@ class FmuComponent(Component):
         def set_real(handle, refs, count, buffer):
             return set_(handle, refs, count, buffer, count)
 
-        def do_step(handle, t, h, _no_set):
+        def do_step(handle, t, h, _no_set, outs=outs):  # outs: kept alive with the function
             return step(handle, t, h, no_set, *pointers)
         return get_real, set_real, do_step
 
@@ -361,7 +360,7 @@ class FmuComponent(Component):
     def output_reader(self, names, values, offset):
         refs, n = self._references(names)
         buffer = (ctypes.c_double * n)()
-        get_real, call = self._get_real, self._CALL_NAMES[0]
+        get_real, call = self._step_calls()[0], self._CALL_NAMES[0]
         handle, count = self._handle, ctypes.c_size_t(n)
         pairs = tuple((offset + j, j) for j in range(n))
 
@@ -376,7 +375,7 @@ class FmuComponent(Component):
     def input_writer(self, names, values, slots):
         refs, n = self._references(names)
         buffer = (ctypes.c_double * n)()
-        set_real, call = self._set_real, self._CALL_NAMES[1]
+        set_real, call = self._step_calls()[1], self._CALL_NAMES[1]
         handle, count = self._handle, ctypes.c_size_t(n)
         fail = self._raise_call_failure
 
@@ -415,7 +414,8 @@ class FmuComponent(Component):
         scratch = array("d", bytes(8 * len(output_names)))
         buffer_out = (ctypes.c_double * len(output_names)).from_buffer(scratch) if output_names else None
         count_out = ctypes.c_size_t(len(output_names))
-        get_real, do_step, get_call = self._get_real, self._do_step, self._CALL_NAMES[0]
+        get_real, _, do_step = self._step_calls()
+        get_call = self._CALL_NAMES[0]
         handle, c_double, fail, end = self._handle, ctypes.c_double, self._raise_call_failure, offset + len(output_names)
 
         def advance(t, h):
@@ -484,7 +484,7 @@ class FmuComponent(Component):
 
     def bind_step(self):
         """A ``step(t, h)`` that returns the FMI status instead of raising, for the master's loop."""
-        do_step = self._do_step
+        do_step = self._step_calls()[2]
         handle = self._handle
         c_double = ctypes.c_double
 
