@@ -671,6 +671,67 @@ def _generations(progress):
     return lambda *_args, **_kwargs: progress.update(1)
 
 
+def _checked_settings(structure, a, b, p_min, p_max, hinf_max, maxiter, popsize, max_step, algorithm, settings):
+    """:func:`design`'s settings checked before any work; returns ``max_step`` as a float (or None)."""
+    from cosim.control.sampled import ALGORITHMS, MAX_PERIOD
+
+    for name, value in (("a", a), ("b", b)):
+        if not math.isfinite(value) or value < 0.0:
+            raise ValueError(f"{name} = {value!r} must be a finite number >= 0")
+    if a == 0.0 and b == 0.0:
+        raise ValueError("a and b are both 0: nothing to maximise")
+    if not (math.isfinite(p_min) and math.isfinite(p_max) and 0.0 < p_min):
+        raise ValueError(f"p_min = {p_min!r} and p_max = {p_max!r} must be finite and > 0")
+    if not p_max > p_min * (1.0 + SEPARATION) ** (2 * len(structure) + 1):
+        raise ValueError(f"p_max = {p_max!r} must be above p_min = {p_min!r} "
+                         f"with room for {len(structure)} ordered sections")
+    if not 0.0 < hinf_max <= 1.0:
+        raise ValueError(f"hinf_max = {hinf_max!r} must be in (0, 1]")
+    if int(maxiter) < 1 or int(popsize) < 1:
+        raise ValueError("maxiter and popsize must be >= 1")
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+    if max_step is None:
+        return None
+    max_step = float(max_step)
+    if not (math.isfinite(max_step) and max_step >= settings.ts / MAX_PERIOD):
+        raise ValueError(f"max_step = {max_step!r} must be a finite step >= Ts/{MAX_PERIOD} = "
+                         f"{settings.ts / MAX_PERIOD:g} s")
+    return max_step
+
+
+def _infeasible(evaluator, best_u, structure, p_min, p_max, max_step):
+    """The error of a search that found no cascade satisfying the conditions (best cost >= 100)."""
+    closest = decode(best_u, structure, p_min, p_max)
+    gm, pm, _ = evaluator.margins(*decode_batch(best_u[None, :], structure, p_min, p_max))
+    if not (math.isfinite(gm[0]) and math.isfinite(pm[0])):
+        # Conditions 1 and 2 may hold (an infinite margin is no violation), but J is not defined.
+        return RuntimeError(
+            f"J = a GM + b PM is not defined here: at K_v = {evaluator.kv:g} the loop L of the closest "
+            f"cascade found ({closest}) has no {'phase' if not math.isfinite(gm[0]) else 'gain'} crossover, "
+            "so its margin is infinite; design at a K_v where L crosses 0 dB and -180 deg "
+            "(the paper's 35)")
+    return RuntimeError("no cascade satisfies Conditions 1 and 2"
+                        + ("" if max_step is None
+                           else f" and is stable at a {max_step:g} s step (and at {STEP_MARGIN:g} times it)")
+                        + " within the bounds "
+                        f"(closest: {closest}); "
+                        "try other bounds, another structure or a larger budget")
+
+
+def _is_feasible(check, sections, structure, p_min, p_max, hinf_max, radius, max_step, kv, plant, settings,
+                 algorithm):
+    """Whether a designed cascade meets everything asked: Conditions 1 and 2, a stable ``T_zw`` within
+    ``hinf_max``, a loop stable at ``max_step`` and at :data:`STEP_MARGIN` times it, and the ordering."""
+    from cosim.control.sampled import spectral_radius
+
+    return bool(check.condition_1 and check.condition_2 and check.tzw_stable
+                and check.hinf_tzw <= hinf_max and (radius is None or radius < 1.0)
+                and (max_step is None or spectral_radius(STEP_MARGIN * max_step, sections, kv, plant,
+                                                         settings, algorithm) < 1.0)
+                and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
+
+
 def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN, p_max=P_MAX,
            seed=0, hinf_max=HINF_MAX, plant=None, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
            polish=True, max_step=None, algorithm="gauss-seidel", progress=None):
@@ -716,34 +777,15 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
     """
     from scipy.optimize import differential_evolution
 
+    from cosim.control.sampled import loop_settings
+    from cosim.control.sampled import max_step as step_limit
+
     start = time.perf_counter()
     structure = check_structure(structure)
     a, b, p_min, p_max, hinf_max = (float(x) for x in (a, b, p_min, p_max, hinf_max))
-    for name, value in (("a", a), ("b", b)):
-        if not math.isfinite(value) or value < 0.0:
-            raise ValueError(f"{name} = {value!r} must be a finite number >= 0")
-    if a == 0.0 and b == 0.0:
-        raise ValueError("a and b are both 0: nothing to maximise")
-    if not (math.isfinite(p_min) and math.isfinite(p_max) and 0.0 < p_min):
-        raise ValueError(f"p_min = {p_min!r} and p_max = {p_max!r} must be finite and > 0")
-    if not p_max > p_min * (1.0 + SEPARATION) ** (2 * len(structure) + 1):
-        raise ValueError(f"p_max = {p_max!r} must be above p_min = {p_min!r} "
-                         f"with room for {len(structure)} ordered sections")
-    if not 0.0 < hinf_max <= 1.0:
-        raise ValueError(f"hinf_max = {hinf_max!r} must be in (0, 1]")
-    if int(maxiter) < 1 or int(popsize) < 1:
-        raise ValueError("maxiter and popsize must be >= 1")
-    from cosim.control.sampled import ALGORITHMS, MAX_PERIOD, loop_settings
-    from cosim.control.sampled import max_step as step_limit
-
     settings = loop_settings()
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"algorithm {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
-    if max_step is not None:
-        max_step = float(max_step)
-        if not (math.isfinite(max_step) and max_step >= settings.ts / MAX_PERIOD):
-            raise ValueError(f"max_step = {max_step!r} must be a finite step >= Ts/{MAX_PERIOD} = "
-                             f"{settings.ts / MAX_PERIOD:g} s")
+    max_step = _checked_settings(structure, a, b, p_min, p_max, hinf_max, maxiter, popsize, max_step, algorithm,
+                                 settings)
     evaluator = Evaluator(kv=kv, plant=plant, hinf_max=hinf_max, a=a, b=b,
                           w_lo=min(1e-2, p_min / 100.0), w_hi=max(1e6, p_max * 1e3), max_step=max_step,
                           algorithm=algorithm, loop_settings=settings)
@@ -761,20 +803,7 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
     best_u = np.clip(np.array(result.x), 0.0, 1.0)
     best = float(objective(best_u[:, None])[0])
     if best >= 100.0:
-        closest = decode(best_u, structure, p_min, p_max)
-        gm, pm, _ = evaluator.margins(*decode_batch(best_u[None, :], structure, p_min, p_max))
-        if not (math.isfinite(gm[0]) and math.isfinite(pm[0])):
-            # Conditions 1 and 2 may hold (an infinite margin is no violation), but J is not defined.
-            raise RuntimeError(
-                f"J = a GM + b PM is not defined here: at K_v = {evaluator.kv:g} the loop L of the closest "
-                f"cascade found ({closest}) has no {'phase' if not math.isfinite(gm[0]) else 'gain'} crossover, "
-                "so its margin is infinite; design at a K_v where L crosses 0 dB and -180 deg "
-                "(the paper's 35)")
-        raise RuntimeError("no cascade satisfies Conditions 1 and 2"
-                           + ("" if max_step is None else f" and is stable at a {max_step:g} s step (and at {STEP_MARGIN:g} times it)")
-                           + " within the bounds "
-                           f"(closest: {closest}); "
-                           "try other bounds, another structure or a larger budget")
+        raise _infeasible(evaluator, best_u, structure, p_min, p_max, max_step)
     if polish:
         best_u, best = _polish(evaluator, objective, structure, p_min, p_max, best_u, best)
     sections = decode(best_u, structure, p_min, p_max)
@@ -783,11 +812,8 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
 
     radius = None if max_step is None else spectral_radius(max_step, sections, evaluator.kv, plant, settings,
                                                            algorithm)
-    feasible = bool(check.condition_1 and check.condition_2 and check.tzw_stable
-                    and check.hinf_tzw <= hinf_max and (radius is None or radius < 1.0)
-                    and (max_step is None or spectral_radius(STEP_MARGIN * max_step, sections, evaluator.kv, plant,
-                                                             settings, algorithm) < 1.0)
-                    and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
+    feasible = _is_feasible(check, sections, structure, p_min, p_max, hinf_max, radius, max_step, evaluator.kv,
+                            plant, settings, algorithm)
     return DesignResult(
         sections=sections,
         structure=structure,
@@ -1056,6 +1082,24 @@ def car_margins(sections, rows, hinf_level=1.0, max_step=None, algorithm="gauss-
             "violation": r["violation"], "peak_tzw": np.max(np.abs(half / (1.0 + half)), axis=1)}
 
 
+def _worst_case_objective(evaluator, structure, p_min, p_max, active):
+    """The robust search's objective over the cars ``active``: minus the worst J where every car is
+    feasible, else 100 plus the summed violation (5 more where a J is not defined)."""
+    active = np.asarray(active)
+
+    def objective(u):
+        u = np.atleast_2d(np.asarray(u).T)
+        poles, zeros = decode_batch(u, structure, p_min, p_max)
+        m, c = poles.shape[0], active.size
+        r = evaluator.evaluate(np.repeat(poles, c, axis=0), np.repeat(zeros, c, axis=0), np.tile(active, m))
+        cost_ = r["cost"].reshape(m, c)
+        worst = np.min(cost_, axis=1)
+        feasible = np.all(r["feasible"].reshape(m, c), axis=1) & np.isfinite(worst)
+        violation = r["violation"].reshape(m, c).sum(axis=1) + np.where(np.isfinite(worst), 0.0, 5.0)
+        return np.where(feasible, -worst, 100.0 + violation)
+    return objective
+
+
 def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_step=None, algorithm="gauss-seidel",
                   kv=None, plant=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN,
                   p_max=P_MAX, hinf_max=HINF_MAX, maxiter=DEFAULT_MAXITER, popsize=DEFAULT_POPSIZE,
@@ -1085,23 +1129,17 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
     """
     from scipy.optimize import differential_evolution
 
-    from cosim.control.sampled import ALGORITHMS, MAX_PERIOD, loop_settings
+    from cosim.control.sampled import loop_settings
     from cosim.control.sampled import max_step as step_limit
 
     start = time.perf_counter()
     structure = check_structure(structure)
     kv = default_kv() if kv is None else float(kv)
-    if int(samples) < 0 or int(rounds) < 1 or int(maxiter) < 1 or int(popsize) < 1:
-        raise ValueError("samples must be >= 0 and rounds, maxiter, popsize >= 1")
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"algorithm {algorithm!r} is not one of {', '.join(ALGORITHMS)}")
-    if max_step is not None:
-        max_step = float(max_step)
-        ts = loop_settings().ts
-        if not (math.isfinite(max_step) and max_step >= ts / MAX_PERIOD):
-            raise ValueError(f"max_step = {max_step!r} must be a finite step >= Ts/{MAX_PERIOD} = {ts / MAX_PERIOD:g} s")
-    if not p_max > p_min * (1.0 + SEPARATION) ** (2 * len(structure) + 1):
-        raise ValueError(f"p_max = {p_max!r} must be above p_min = {p_min!r} with room for the sections")
+    if int(samples) < 0 or int(rounds) < 1:
+        raise ValueError("samples must be >= 0 and rounds >= 1")
+    a, b, p_min, p_max, hinf_max = (float(x) for x in (a, b, p_min, p_max, hinf_max))
+    max_step = _checked_settings(structure, a, b, p_min, p_max, hinf_max, maxiter, popsize, max_step, algorithm,
+                                 loop_settings())
     nominal, corners, drawn = spread_plants(spreads, samples, seed, plant)
     rows = _with_speeds(nominal + corners + drawn, speeds, kv)
     per_plant = len(speed_points()) if speeds else 1
@@ -1113,25 +1151,10 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
                           w_lo=min(1e-2, p_min / 100.0), w_hi=max(1e6, p_max * 1e3))
     dim = 2 * len(structure)
 
-    def objective_for(active):
-        active = np.asarray(active)
-
-        def objective(u):
-            u = np.atleast_2d(np.asarray(u).T)
-            poles, zeros = decode_batch(u, structure, p_min, p_max)
-            m, c = poles.shape[0], active.size
-            r = evaluator.evaluate(np.repeat(poles, c, axis=0), np.repeat(zeros, c, axis=0), np.tile(active, m))
-            cost_ = r["cost"].reshape(m, c)
-            worst = np.min(cost_, axis=1)
-            feasible = np.all(r["feasible"].reshape(m, c), axis=1) & np.isfinite(worst)
-            violation = r["violation"].reshape(m, c).sum(axis=1) + np.where(np.isfinite(worst), 0.0, 5.0)
-            return np.where(feasible, -worst, 100.0 + violation)
-        return objective
-
     best_u = None
     done_rounds = 0
     for done_rounds in range(1, int(rounds) + 1):
-        objective = objective_for(carried)
+        objective = _worst_case_objective(evaluator, structure, p_min, p_max, carried)
         result = differential_evolution(
             objective, [(0.0, 1.0)] * dim, rng=int(seed) + done_rounds, maxiter=int(maxiter), popsize=int(popsize),
             tol=1e-8, mutation=(0.5, 1.0), recombination=0.9, init="latinhypercube", polish=False, workers=1,
