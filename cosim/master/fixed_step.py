@@ -404,16 +404,10 @@ class Master:
             up to the last complete one kept in the file.
         """
         n_steps, every = self._timing(stop_time, step, start_time, output_interval)
-        spent = [name for name, component in self.components.items() if component.freed]
-        if spent:
-            raise ConfigurationError(f"{', '.join(spent)}: freed when an earlier run ended; a master runs "
-                                     "once: make a new one (e.g. cosim.scenarios.runner.build_master) for each run")
         limits = dict(limits or {})
         trace_to = dict(trace_to or {})
         record = list(record)
-        for text in record + list(limits) + list(trace_to):
-            instance, name = _split_name(text, "recorded variable")
-            self._variable(instance, name, ("output",), f"recorded variable {text!r}")
+        self._check_run(record + list(limits) + list(trace_to))
         traced_names = list(limits) + [name for name in trace_to if name not in limits]
         slots, readers, n_values = self._slot_layout(record + traced_names)
         # A flat array of doubles: FMUs write their outputs straight into it,
@@ -430,15 +424,9 @@ class Master:
         recorder = Recorder(["time"] + record, width, columns, n_steps // every + 3, csv_path, output_format, keep)
         tracer = Tracer(traced_names, trace_to, n_steps, keep)
         watched = [(text, slots[text], float(limit)) for text, limit in limits.items()]
-        parts = []
-        for instance in self.order:
-            fed = [c for c in self.connections if c.target == instance]
-            outputs, offset = readers.get(instance, ((), 0))
-            parts.append((instance, self.components[instance], [c.input for c in fed],
-                          [slots[f"{c.source}.{c.output}"] for c in fed], list(outputs), offset))
-        plan = StepPlan(parts, self.algorithm == "jacobi", values, float(start_time), float(stop_time), float(step),
-                        n_steps, every, None if whole else record_slots, watched, [slots[text] for text in traced_names],
-                        recorder.rows, tracer.buffer)
+        plan = StepPlan(self._parts(slots, readers), self.algorithm == "jacobi", values, float(start_time),
+                        float(stop_time), float(step), n_steps, every, None if whole else record_slots, watched,
+                        [slots[text] for text in traced_names], recorder.rows, tracer.buffer)
 
         def store_row(t):
             recorder.rows.append(t)
@@ -489,6 +477,28 @@ class Master:
         finally:
             restore_signals(previous_handlers)  # a signal held until now is the caller's no more
 
+
+    def _check_run(self, names):
+        """Refuse a second run of the same components, and any recorded, watched or traced name that is
+        not an output."""
+        spent = [name for name, component in self.components.items() if component.freed]
+        if spent:
+            raise ConfigurationError(f"{', '.join(spent)}: freed when an earlier run ended; a master runs "
+                                     "once: make a new one (e.g. cosim.scenarios.runner.build_master) for each run")
+        for text in names:
+            instance, name = _split_name(text, "recorded variable")
+            self._variable(instance, name, ("output",), f"recorded variable {text!r}")
+
+    def _parts(self, slots, readers):
+        """Per instance in stepping order: ``(name, component, inputs fed, their slots, outputs read,
+        their first slot)``, what :class:`StepPlan` steps."""
+        parts = []
+        for instance in self.order:
+            fed = [c for c in self.connections if c.target == instance]
+            outputs, offset = readers.get(instance, ((), 0))
+            parts.append((instance, self.components[instance], [c.input for c in fed],
+                          [slots[f"{c.source}.{c.output}"] for c in fed], list(outputs), offset))
+        return parts
 
     def _run_result(self, status, reason, diverged_at, taken, recorder, tracer, progress, end, start_time,
                     stop_time, step, n_steps, wall_start):
