@@ -142,6 +142,36 @@ def _step_warnings(system, wiring, params, step, algorithm):
     return step_warnings(parameters, step, algorithm, v_car)
 
 
+def _timing(system, stop_time, step):
+    """The run's stop time and step: given, else the file's; checked."""
+    from cosim.master.fixed_step import step_count_problem
+
+    stop_time = system.stop_time if stop_time is None else float(stop_time)
+    step = system.step if step is None else float(step)
+    if stop_time is None:
+        raise ConfigurationError(f"{system.path}: no stopTime in ssd:DefaultExperiment; give a stop time")
+    if step is None:
+        raise ConfigurationError(f"{system.path}: no step (osp:FixedStepAlgorithm baseStepSize in "
+                                 "ssd:DefaultExperiment); give a step")
+    problem = step_count_problem(stop_time, step, system.start_time or 0.0)
+    if problem:
+        raise ConfigurationError(f"{system.path}: the stop time and step (baseStepSize in the file, or "
+                                 f"--stop-time and --step): {problem}")
+    return stop_time, step
+
+
+def _recorded(system, wiring):
+    """The outputs recorded (as a scenario of the same wiring records them, those the SSP has) and the
+    divergence limit on the steering torque."""
+    from cosim.scenarios.runner import DEFAULT_RECORD, DIVERGENCE_LIMIT, _record
+
+    outputs = {f"{i}.{n}" for i, c in system.components.items() for n, v in c.variables.items()
+               if v.causality == "output" and v.type == "Real"}
+    record = [name for name in (DEFAULT_RECORD if wiring is None else _record(wiring)) if name in outputs]
+    watched = next((name for name in ("plant.tau_s", "system.tau_s") if name in outputs), None)
+    return record, ({watched: DIVERGENCE_LIMIT} if watched else {})
+
+
 def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=None, out_dir=None,
             output_interval=None, quiet=True, progress=None, report=None):
     """Run an SSP with our master, every component as an FMU, and compute the metrics.
@@ -179,12 +209,9 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     from cosim.base.paper import TABLE_IV
     from cosim.master.fixed_step import signals_deferred
     from cosim.scenarios.runner import (
-        DEFAULT_RECORD,
-        DIVERGENCE_LIMIT,
         GAUSS_SEIDEL_ORDER,
         ProgressBar,
         ScenarioResult,
-        _record,
         _tau_s_vib,
         known_layout,
         prepare_output,
@@ -196,31 +223,15 @@ def run_ssp(path, algorithm="gauss-seidel", params=None, stop_time=None, step=No
     system = path if isinstance(path, SspSystem) else read_ssp(path)
     held = ExitStack()  # from the steps until the files are in place, Ctrl-C waits (see run_scenario)
     try:
-        stop_time = system.stop_time if stop_time is None else float(stop_time)
-        step = system.step if step is None else float(step)
-        if stop_time is None:
-            raise ConfigurationError(f"{system.path}: no stopTime in ssd:DefaultExperiment; give a stop time")
-        if step is None:
-            raise ConfigurationError(f"{system.path}: no step (osp:FixedStepAlgorithm baseStepSize in "
-                                     "ssd:DefaultExperiment); give a step")
-        from cosim.master.fixed_step import step_count_problem
-
-        problem = step_count_problem(stop_time, step, system.start_time or 0.0)
-        if problem:
-            raise ConfigurationError(f"{system.path}: the stop time and step (baseStepSize in the file, or "
-                                     f"--stop-time and --step): {problem}")
+        stop_time, step = _timing(system, stop_time, step)
         sections = _sections(system, params)
         vib_start = None
         if "system" in system.components and "vib_start" in system.components["system"].variables:
             vib_start = float({**system.values("system"), **(params or {}).get("system", {})}["vib_start"])
         label = next((number for number, cascade in TABLE_IV.items()
                       if [tuple(map(float, s)) for s in cascade] == sections), "custom")
-        outputs = {f"{i}.{n}" for i, c in system.components.items() for n, v in c.variables.items()
-                   if v.causality == "output" and v.type == "Real"}
         wiring = known_layout(system.components)
-        record = [name for name in (DEFAULT_RECORD if wiring is None else _record(wiring)) if name in outputs]
-        watched = next((name for name in ("plant.tau_s", "system.tau_s") if name in outputs), None)
-        limits = {watched: DIVERGENCE_LIMIT} if watched else {}
+        record, limits = _recorded(system, wiring)
 
         warnings = _step_warnings(system, wiring, params, step, algorithm)
         if progress is None and not quiet:
