@@ -493,20 +493,8 @@ def _present(base, relative, extract):
     return (base / relative).is_file()
 
 
-def _read_ssd(path, ssd_path, base, tmp, extract=None):
-    where = f"{path}: {SSD_NAME}" if ssd_path.name == SSD_NAME and path != ssd_path else str(ssd_path)
-    root = _parse_xml(ssd_path, where)
-    if root.tag != _q(_SSD, "SystemStructureDescription"):
-        _fail(where, f"the root element is {root.tag!r}, not ssd:SystemStructureDescription in the SSP 1.0 "
-                     f"namespace {_SSD}")
-    name = root.get("name") or path.stem
-    system = root.find(_q(_SSD, "System"))
-    if system is None:
-        _fail(where, "no ssd:System element")
-    elements = system.find(_q(_SSD, "Elements"))
-    if elements is None or len(elements) == 0:
-        _fail(where, "the ssd:System has no ssd:Elements")
-
+def _read_components(elements, where, base, extract):
+    """The ssd:Components, each an FMU in the SSP with its connectors checked against its variables."""
     components = {}
     for element in elements:
         local = element.tag.split("}")[-1]
@@ -556,7 +544,11 @@ def _read_ssd(path, ssd_path, base, tmp, extract=None):
                              f"but {source} has it as {var.type}")
             component.connectors[cname] = (ckind, var.type)
         components[instance] = component
+    return components
 
+
+def _read_connections(system, components, where):
+    """The ssd:Connections, output to input, each input fed once; and ``{(instance, input): connection}``."""
     connections, fed = [], {}
     links = system.find(_q(_SSD, "Connections"))
     for link in (links if links is not None else []):
@@ -585,7 +577,11 @@ def _read_ssd(path, ssd_path, base, tmp, extract=None):
         connection = Connection(*ends)
         fed[(ends[2], ends[3])] = connection
         connections.append(connection)
+    return connections, fed
 
+
+def _read_bindings(elements, components, fed, where, path, ssd_path, base, extract):
+    """The parameter bindings (inline or from an .ssv): parameters, and values of inputs that no connection feeds."""
     parameters, inputs = {}, {}
     for element in elements:
         instance = element.get("name")
@@ -623,7 +619,11 @@ def _read_ssd(path, ssd_path, base, tmp, extract=None):
                     inputs[f"{instance}.{pname}"] = value
                 else:
                     parameters.setdefault(instance, {})[pname] = value
+    return parameters, inputs
 
+
+def _read_experiment(root, where):
+    """The ssd:DefaultExperiment's start and stop time and its OSP base step (None where absent)."""
     start_time, stop_time, step = 0.0, None, None
     experiment = root.find(_q(_SSD, "DefaultExperiment"))
     if experiment is not None:
@@ -646,6 +646,27 @@ def _read_ssd(path, ssd_path, base, tmp, extract=None):
             _fail(where, f"ssd:DefaultExperiment stopTime {stop_time!r} must be finite and after startTime")
         if step is not None and not (math.isfinite(step) and step > 0):
             _fail(where, f"osp:FixedStepAlgorithm baseStepSize {step!r} must be a finite number > 0")
+    return start_time, stop_time, step
+
+
+def _read_ssd(path, ssd_path, base, tmp, extract=None):
+    where = f"{path}: {SSD_NAME}" if ssd_path.name == SSD_NAME and path != ssd_path else str(ssd_path)
+    root = _parse_xml(ssd_path, where)
+    if root.tag != _q(_SSD, "SystemStructureDescription"):
+        _fail(where, f"the root element is {root.tag!r}, not ssd:SystemStructureDescription in the SSP 1.0 "
+                     f"namespace {_SSD}")
+    name = root.get("name") or path.stem
+    system = root.find(_q(_SSD, "System"))
+    if system is None:
+        _fail(where, "no ssd:System element")
+    elements = system.find(_q(_SSD, "Elements"))
+    if elements is None or len(elements) == 0:
+        _fail(where, "the ssd:System has no ssd:Elements")
+
+    components = _read_components(elements, where, base, extract)
+    connections, fed = _read_connections(system, components, where)
+    parameters, inputs = _read_bindings(elements, components, fed, where, path, ssd_path, base, extract)
+    start_time, stop_time, step = _read_experiment(root, where)
     return SspSystem(path=path, name=name, components=components, connections=connections,
                      parameters=parameters, inputs=inputs, start_time=start_time, stop_time=stop_time,
                      step=step, _tmp=tmp)
