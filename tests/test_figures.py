@@ -59,6 +59,6 @@ def test_identification_footer_gives_units_errors_and_six_digits():
 
 
 def test_title_names_table_iv_controller_4_for_the_default_cascade():
-    assert controller_title(TABLE_IV[4], "default") == "controller 4"
+    assert controller_title(TABLE_IV[4], "custom") == "controller 4"
     assert controller_title([list(s) for s in TABLE_IV[2]], 2) == "controller 2"
     assert controller_title([(100.0, 10.0)], "custom") == "custom controller"

@@ -134,5 +134,5 @@ def test_console_script_runs(fmu_paths, tmp_path):
         capture_output=True, text=True, timeout=120)
     assert completed.returncode == 0, completed.stderr
     summary = json.loads(completed.stdout)
-    assert summary["scenario"] == "driving" and summary["controller"] == "default"
+    assert summary["scenario"] == "driving" and summary["controller"] == 4  # the default cascade is Table IV's controller 4
     assert summary["vibration_index"] is not None

@@ -488,18 +488,19 @@ def controller_sections(values):
         return []
 
 
-def controller_title(sections, label="custom"):
-    """``"controller 4"`` when ``sections`` is a Table IV cascade (the default is controller 4's), else from ``label``.
-
-    For figure titles: a run with neither a controller nor sections given is
-    labelled ``"default"`` in its summary, but its cascade is Table IV's
-    controller 4, and the title says so.
-    """
+def table_iv_label(sections):
+    """The Table IV number of the cascade ``sections`` (the default cascade is controller 4's), else
+    ``"custom"``: what a run's summary calls its controller."""
     cascade = [(float(p), float(z)) for p, z in sections]
-    number = next((n for n, table in TABLE_IV.items() if [tuple(map(float, s)) for s in table] == cascade), None)
-    if number is not None:
+    return next((n for n, table in TABLE_IV.items() if [tuple(map(float, s)) for s in table] == cascade), "custom")
+
+
+def controller_title(sections, label="custom"):
+    """``"controller 4"`` when ``sections`` is a Table IV cascade, else from ``label``: for titles."""
+    number = table_iv_label(sections)
+    if number != "custom":
         return f"controller {number}"
-    return "custom controller" if label in ("custom", "default") else f"controller {label}"
+    return "custom controller" if label == "custom" else f"controller {label}"
 
 
 def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
@@ -580,8 +581,9 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         if controller not in TABLE_IV:
             raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
         sections = TABLE_IV[controller]
-    label = controller if controller is not None else ("custom" if sections is not None else "default")
     parameters = resolve_parameters(scenario, sections, params, system=system)
+    label = controller if controller is not None else table_iv_label(
+        controller_sections(parameters.get("system" if system else "controller", {})))
     check_parameters(parameters)
     stop_time = scenario.stop_time if stop_time is None else float(stop_time)
     step = (scenario.system_step if system else scenario.step) if step is None else float(step)
