@@ -104,8 +104,9 @@ def test_the_plot_is_drawn_from_a_preview_of_a_few_thousand_points(tmp_path):
     preview, data = result.run.preview, result.data
     assert len(data) == 10001 and len(preview) <= 2 * cosim.master.fixed_step.PREVIEW_BUCKETS
     # each pair of rows is the min and max of a bucket of consecutive rows
-    bucket = -(-len(data) // cosim.master.fixed_step.PREVIEW_BUCKETS)
+    bucket = _bucket(len(data))
     n = -(-len(data) // bucket)
+    assert n > cosim.master.fixed_step.PREVIEW_BUCKETS // 2
     assert len(preview) == 2 * n
     for name in data.dtype.names[1:]:
         padded = np.full(n * bucket, np.nan)
@@ -115,6 +116,28 @@ def test_the_plot_is_drawn_from_a_preview_of_a_few_thousand_points(tmp_path):
         np.testing.assert_array_equal(preview[name][1::2], np.nanmax(rows, axis=1))
     np.testing.assert_array_equal(preview["time"][0::2], data["time"][::bucket])
     assert (tmp_path / "tau_s.png").stat().st_size > 10_000
+
+
+def _bucket(rows):
+    """The preview's bucket size for ``rows`` rows: the least power of two that fits them in
+    PREVIEW_BUCKETS buckets."""
+    bucket = 1
+    while bucket * cosim.master.fixed_step.PREVIEW_BUCKETS < rows:
+        bucket *= 2
+    return bucket
+
+
+def test_a_run_that_stops_early_is_previewed_at_its_own_resolution():
+    """The buckets follow the rows recorded, not the planned run: a run planned for 10^6 rows that
+    stops after 3,000 is previewed in buckets of 2 rows, as a run planned for 3,000 is."""
+    rng = np.random.default_rng(5)
+    rows = np.column_stack([np.arange(3000) * 1e-3, rng.normal(size=3000)])
+    short = cosim.master.fixed_step.Recorder(["time", "v"], 2, [0, 1], 3000, keep=True)
+    planned_long = cosim.master.fixed_step.Recorder(["time", "v"], 2, [0, 1], 1_000_000, keep=False)
+    previews = [_recorded(recorder, rows, [700]) for recorder in (short, planned_long)]
+    assert previews[0].tobytes() == previews[1].tobytes()
+    assert len(previews[0]) == 2 * 1500
+    np.testing.assert_array_equal(previews[0]["v"][0::2], np.minimum(rows[0::2, 1], rows[1::2, 1]))
 
 
 def _recorded(recorder, rows, flushes):
@@ -147,7 +170,7 @@ def test_the_preview_is_the_same_made_as_the_rows_go_or_from_the_kept_rows(tmp_p
         found[label] = _recorded(recorder, rows, flushes)
     assert found["kept"].tobytes() == found["streamed"].tobytes() == found["streamed in odd blocks"].tobytes()
     # and it is each bucket's min and max (NaN where the bucket has one), at the time of its first row
-    bucket = -(-n // cosim.master.fixed_step.PREVIEW_BUCKETS)
+    bucket = _bucket(n)
     table = rows[:, columns]
     padded = np.concatenate([table, np.repeat(table[-1:], -n % bucket, axis=0)]).reshape(-1, bucket, len(columns))
     preview = found["kept"]

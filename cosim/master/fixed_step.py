@@ -131,7 +131,9 @@ class RunResult:
         The recorded columns decimated to at most ``2 * PREVIEW_BUCKETS`` rows
         for a figure: the minimum and the maximum of each column over each
         bucket of rows, at the time of the bucket's first row (the rows
-        themselves when they are few).
+        themselves when they are few).  The buckets are a power of two rows,
+        as few as fit the rows recorded (not those planned) in
+        ``PREVIEW_BUCKETS`` buckets.
     csv_path : Path or None
         The result file (of any format) the rows were streamed to.
     """

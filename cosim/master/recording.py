@@ -23,7 +23,8 @@ FORMATS = {"csv": ".csv", "mat": ".mat", "parquet": ".parquet"}
 #: when they are also streamed to a file or consumed: 32 MB of doubles each.
 KEEP_VALUES = 4_000_000
 
-#: Buckets of the run's preview (the min/max envelope a plot draws): more than a figure's pixel columns.
+#: Buckets of the run's preview (the min/max envelope a plot draws) at most; a run of more rows than
+#: this has at least half as many, more than a figure's pixel columns, whatever its planned length.
 PREVIEW_BUCKETS = 2000
 
 
@@ -396,8 +397,11 @@ class Recorder:
         self.writer = None
         self.error = None
         self._table = np.empty((capacity, len(self.names))) if self.keep else None
-        self._bucket = max(1, -(-capacity // PREVIEW_BUCKETS))
-        buckets = -(-capacity // self._bucket)
+        # The bucket's size doubles (pairs of buckets merged) as the rows outgrow the buckets: it
+        # follows the rows recorded, not the planned run, so that a run that stops early (diverged,
+        # failed) is drawn at a resolution for its own length.
+        self._bucket = 1
+        buckets = PREVIEW_BUCKETS
         self._first = np.empty(buckets)
         self._folded = 0  # the rows folded into the preview
         self._all_columns = self.columns == list(range(width))
@@ -448,9 +452,29 @@ class Recorder:
         """Fold the rows ``first ..`` of ``block`` into the min/max of their buckets.
 
         Each bucket takes its rows one after the other, in order, whichever
-        flushes they came in: the preview is the same bit for bit whether it
-        is made as the rows go or at the end from the kept table.
+        flushes they came in, and the buckets double at the same rows: the
+        preview is the same bit for bit whether it is made as the rows go or
+        at the end from the kept table.
         """
+        while len(block):
+            room = self._bucket * PREVIEW_BUCKETS - first
+            if room <= 0:
+                self._double()
+                continue
+            self._fold_within(first, block[:room])
+            first, block = first + min(room, len(block)), block[room:]
+
+    def _double(self):
+        """Merge each pair of buckets into one of twice the size."""
+        half = PREVIEW_BUCKETS // 2
+        for bound, merge, empty in ((self._low, np.minimum, np.inf), (self._high, np.maximum, -np.inf)):
+            bound[:half] = merge(bound[0:2 * half:2], bound[1:2 * half:2])
+            bound[half:] = empty
+        self._first[:half] = self._first[0:2 * half:2]
+        self._bucket *= 2
+
+    def _fold_within(self, first, block):
+        """:meth:`_fold` for rows that all fall into the buckets there are."""
         k, n = self._bucket, len(block)
         if not n:
             return

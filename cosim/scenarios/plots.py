@@ -120,9 +120,9 @@ def _envelope_path(data):
     """The times to draw ``data`` at and a function of a column's name giving its values in drawing order.
 
     A preview of a run (:attr:`cosim.master.fixed_step.RunResult.preview`) is a min/max envelope: two rows per
-    bucket of steps, both at the bucket's first time.  Drawn as they come, a trace whose buckets are
-    wide on the figure (a run that ended early, so few of the buckets planned for its stop time were
-    filled) is a staircase.  Here the second row of a bucket is drawn half-way to the next one, and
+    bucket of steps, both at the bucket's first time (at least 1,000 buckets for a run of more rows than
+    that, whatever its planned stop time).  Drawn as they come, a trace whose buckets are wide on the
+    figure would be a staircase.  Here the second row of a bucket is drawn half-way to the next one, and
     a falling bucket's maximum before its minimum, so that the line follows the trace.  Other
     data (rows of a run) are drawn as they are.
     """
