@@ -772,7 +772,8 @@ def test_ctrl_c_keeps_the_csv_and_says_interrupted(capsys, tmp_path, monkeypatch
     out = tmp_path / "o"
     status = main(["run", "parking", "--stop-time", "0.5", "--out", str(out)] + built(fmu_paths, "plant", "controller"))
     printed, err = capsys.readouterr()
-    assert status == 1 and "INTERRUPTED: interrupted at t = 0.2 s" in printed
+    assert status == 130 and "INTERRUPTED: interrupted at t = 0.2 s" in printed
+    assert err.endswith("eps-cosim: interrupted\n"), err
     # The progress update comes every 2000 steps, after the rows so far were written.
     summary, data = _check_files(out, "interrupted", 2001)
     assert data["time"][-1] == pytest.approx(0.2) and summary["steps"] == 2000

@@ -252,7 +252,7 @@ def test_sigterm_interrupts_a_run_as_ctrl_c_does(tmp_path):
     _wait_for_rows(out)
     process.send_signal(signal.SIGTERM)
     printed, err = process.communicate(timeout=60)
-    assert process.returncode == 1, err
+    assert process.returncode == 130 and err.endswith("eps-cosim: interrupted\n"), err
     assert "INTERRUPTED: interrupted at t =" in printed and "Traceback" not in err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted"
@@ -307,7 +307,7 @@ def test_two_ctrl_cs_as_rows_are_handed_to_the_file_cut_no_block(tmp_path, monke
 
     monkeypatch.setattr(_CsvWriter, "append", interrupted)
     out = tmp_path / "o"
-    assert main(["run", "parking", "--cores", "--stop-time", "2", "--no-plot", "--quiet", "--out", str(out)]) == 1
+    assert main(["run", "parking", "--cores", "--stop-time", "2", "--no-plot", "--quiet", "--out", str(out)]) == 130
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted" and 2000 <= summary["steps"] < 20000
     assert len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
@@ -387,7 +387,7 @@ def test_a_ctrl_c_as_the_run_starts_stops_it_at_once_with_what_it_has(tmp_path, 
 
     monkeypatch.setattr(Master, "_initialize", interrupted)
     out = tmp_path / "o"
-    assert main(["run", "parking", "--cores", "--stop-time", "4", "--no-plot", "--quiet", "--out", str(out)]) == 1
+    assert main(["run", "parking", "--cores", "--stop-time", "4", "--no-plot", "--quiet", "--out", str(out)]) == 130
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted" and 0 < summary["steps"] <= 100
     assert len(read_csv(str(out / "result.csv"))) == summary["steps"] + 1
@@ -554,7 +554,7 @@ def test_extracted_fmus_are_removed_from_tmpdir_when_the_run_ends(tmp_path, fmu_
         _wait_for_rows(out)
         process.send_signal(signal.SIGINT)
     printed, err = process.communicate(timeout=120)
-    assert process.returncode == {"completed": 0, "failed": 2, "interrupted": 1}[case], err
+    assert process.returncode == {"completed": 0, "failed": 2, "interrupted": 130}[case], err
     assert _count(tmpdir) == []
 
 

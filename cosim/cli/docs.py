@@ -95,8 +95,8 @@ def cli_markdown():
                 continue
             lines += ["", f"## eps-cosim {name}", "", "```", subparsers[name].format_help().rstrip(), "```"]
         lines += ["", "## Environment", "", "Exit status: 0 success, 2 a usage error (one line), 1 any other "
-                  "failure (one line), 130 interrupted (Ctrl-C, or SIGTERM, which every command takes as Ctrl-C), "
-                  "but for `run`, whose interrupted run is 1 with what it had kept. "
+                  "failure (one line), 130 interrupted (Ctrl-C, or SIGTERM, which every command takes as Ctrl-C; "
+                  "an interrupted `run` first writes and reports what it had). "
                   "The environment variables eps-cosim reads:", "",
                   "| variable | effect |", "|---|---|"]
         lines += [f"| `{name}` | {effect} |" for name, effect in ENVIRONMENT.items()]

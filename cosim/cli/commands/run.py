@@ -8,8 +8,9 @@ DIR/result.csv (fmpy CSV, written as the run goes; or result.mat or
 result.parquet with --format), DIR/tau_s.png and DIR/summary.json; they
 replace the earlier ones in DIR when the run ends, and a second run into a
 DIR in use is refused.  Exit status 0 for a completed or diverged run, 1 for
-a run that failed or was interrupted (Ctrl-C or SIGTERM; what it had is
-kept), 2 for a usage error.
+a run that failed, 2 for a usage error, 130 for a run interrupted (Ctrl-C or
+SIGTERM; what it had is written and reported first, then
+``eps-cosim: interrupted``), as for every command.
 
 ``--system`` runs EpsSystem (the controller and the plant in one FMU, their
 torque loop stepped inside at the controller's sample time) in place of the
@@ -233,8 +234,7 @@ def _checked_run(args, figures):
         result, late = reported["result"], True  # the results are in place: say what they are first
     summary, printed = reported["summary"], reported["printed"]
     status = 0
-    if result.run.status == "interrupted":
-        status = 1  # run's contract: 0 completed or diverged, 2 usage, 1 anything else
+    late = late or result.run.status == "interrupted"  # 130 as for any command, once the results are told
     if result.run.status == "failed":
         where = summary.get("result_file") or summary["result_csv"]
         print(f"eps-cosim: error: {result.run.reason}"
@@ -247,7 +247,7 @@ def _checked_run(args, figures):
         status = 1
     if summary_lost(printed, summary.get("result_file") or summary["result_csv"]):
         status = 1
-    if late:  # a Ctrl-C once the steps were over: interrupted (130), after what went wrong is said
+    if late:  # interrupted (130), after the results and what went wrong are said
         raise KeyboardInterrupt
     return status
 
