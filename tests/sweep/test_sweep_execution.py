@@ -312,6 +312,19 @@ def test_a_new_sweep_that_fails_before_its_first_car_leaves_no_folder(tmp_path, 
     assert out.is_dir() and not list(out.iterdir())
 
 
+def test_the_workers_to_kill_are_found_by_the_nannies_public_pid(local_client):
+    """close_dask finds a LocalCluster's worker processes by Nanny.pid: each is a live child of this
+    process and runs the worker that the scheduler knows (distributed's own view of the pid)."""
+    import multiprocessing
+    import os
+
+    cluster = local_client.cluster
+    pids = sorted(nanny.pid for nanny in cluster.workers.values())
+    assert len(pids) == 2 and all(pids)
+    assert pids == sorted(local_client.run(os.getpid).values())
+    assert set(pids) <= {child.pid for child in multiprocessing.active_children()}
+
+
 def test_a_dask_close_that_never_ends_is_abandoned_in_time_and_its_workers_killed():
     """A Client.close() once waited in distributed's LoopRunner.stop for more than 13 minutes."""
     import subprocess
@@ -326,7 +339,7 @@ def test_a_dask_close_that_never_ends_is_abandoned_in_time_and_its_workers_kille
     try:
         client = SimpleNamespace(close=lambda timeout: forever.wait())  # ignores its timeout, as that wait did
         cluster = SimpleNamespace(close=lambda timeout: forever.wait(),
-                                  workers={"w": SimpleNamespace(process=SimpleNamespace(process=worker))})
+                                  workers={"w": SimpleNamespace(pid=worker.pid)})
         start = time.monotonic()
         assert close_dask(client, cluster, timeout=0.5) is False
         assert time.monotonic() - start < 15.0

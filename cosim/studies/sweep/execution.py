@@ -104,12 +104,10 @@ def close_dask(client=None, cluster=None, timeout=CLOSE_TIMEOUT):
     own ``timeout`` does not bound every wait of a close); the cluster's worker processes are then
     killed, so that none is left.  Returns whether everything closed in time.
     """
-    pids = []
-    for nanny in (getattr(cluster, "workers", None) or {}).values():
-        try:
-            pids.append(nanny.process.process.pid)
-        except AttributeError:  # not started, or already gone
-            pass
+    # a LocalCluster's workers are Nannies, whose public ``pid`` is their worker process's (None when
+    # it is not running)
+    pids = [pid for nanny in (getattr(cluster, "workers", None) or {}).values()
+            if (pid := getattr(nanny, "pid", None))]
     closed = True
     for each in (client, cluster):
         if each is None:
