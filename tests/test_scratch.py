@@ -110,7 +110,20 @@ def test_a_dask_scratch_folder_of_a_killed_sweep_is_reclaimed(tmp_path):
         killed.wait()
     os.utime(left, (time.time() - 120, time.time() - 120))
     deadline = time.monotonic() + 30
-    while os.path.exists(left) and time.monotonic() < deadline:  # the workers' ends release the lock
-        scratch.release(scratch.make_folder("eps-cosim-dask-", str(tmp_path)))
+    # this process's first Dask folder reclaims it (a later sweep's); the workers' ends may release
+    # the lock a little later, so reclaim is tried again until then
+    scratch.release(scratch.make_folder("eps-cosim-dask-", str(tmp_path)))
+    while os.path.exists(left) and time.monotonic() < deadline:
         time.sleep(0.5)
+        scratch.reclaim("eps-cosim-dask-", str(tmp_path))
     assert not os.path.exists(left)
+
+
+def test_a_process_reclaims_once_per_prefix_and_folder(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(scratch, "_reclaimed", set())
+    monkeypatch.setattr(scratch, "reclaim", lambda prefix, parent=None, min_age=0: calls.append((prefix, parent)))
+    made = [scratch.make_folder(prefix, str(tmp_path)) for prefix in ("a-", "a-", "b-", "a-")]
+    for folder in made:
+        scratch.release(folder)
+    assert calls == [("a-", str(tmp_path)), ("b-", str(tmp_path))]

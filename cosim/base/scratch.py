@@ -1,9 +1,10 @@
 """Temporary folders that a later process reclaims when the one that made them was killed.
 
 Each folder holds a lock file that its process keeps locked (``flock``) while it lives; the
-kernel releases the lock when the process dies, however it dies (SIGKILL included).  Making
-a folder first removes the folders of the same prefix whose lock is free and that are older
-than a minute (the age keeps a folder that another process has just made, not yet locked).
+kernel releases the lock when the process dies, however it dies (SIGKILL included).  A
+process's first folder of a prefix first removes the folders of that prefix whose lock is free
+and that are older than a minute (the age keeps a folder that another process has just made,
+not yet locked); its later ones do not list the folder again.
 Where ``fcntl`` is missing (Windows) the folders are plain temporary folders.
 """
 
@@ -23,6 +24,7 @@ _LOCK = ".eps-cosim-owner"
 #: How old, s, a folder must be before it may be reclaimed.
 MIN_AGE = 60.0
 _held = {}  # folder -> its open lock file, for the process's life or until release
+_reclaimed = set()  # (prefix, parent) reclaimed once by this process
 
 
 def reclaim(prefix, parent=None, min_age=MIN_AGE):
@@ -63,8 +65,12 @@ def reclaim(prefix, parent=None, min_age=MIN_AGE):
 
 
 def make_folder(prefix, parent=None):
-    """A new temporary folder ``prefix*``, locked by this process; stale ones are reclaimed first."""
-    reclaim(prefix, parent)
+    """A new temporary folder ``prefix*``, locked by this process; stale ones are reclaimed first, at
+    the process's first folder of ``prefix`` in ``parent``."""
+    key = (prefix, parent or tempfile.gettempdir())
+    if key not in _reclaimed:
+        _reclaimed.add(key)
+        reclaim(prefix, parent)
     folder = tempfile.mkdtemp(prefix=prefix, dir=parent)
     if fcntl is not None:
         descriptor = os.open(os.path.join(folder, _LOCK), os.O_WRONLY | os.O_CREAT, 0o600)
