@@ -1,42 +1,6 @@
 """Linear stability analysis of the EPS torque loop (paper Sec. III, Appendix).
 
-The torque map is replaced by its largest slope ``K_v`` and the loop is cut at
-the controller input::
-
-    P_eq(s) = G1(s) = K (J1 s + C1) / dom'(s)          tau_a -> -tau_s
-    G2(s)           = K (J2 s + C2) / dom'(s)          tau_h ->  tau_s
-    G_m(s)          = omega_m / (s + omega_m)          motor torque lag
-    H(s)            = K_v * prod_i (s/z_i + 1)/(s/p_i + 1)
-    L(s)            = P_eq(s) H(s) G_m(s)              open loop
-    T_zw(s)         = (L/2) / (1 + L/2)                small-gain loop of the deadband map
-
-with ``dom'(s) = dom(s)/s = J1 J2 s^3 + (J1 C2 + J2 C1) s^2 + (C1 C2 + (J1 + J2) K) s
-+ (C1 + C2) K``: the paper's ``dom`` has a root at ``s = 0`` (the free rotation of
-the whole column) which the numerators ``K (J1 s^2 + C1 s)`` and ``K (J2 s^2 + C2 s)``
-cancel exactly; it is left out, so every transfer function here is minimal.
-
-The plant parameters come from :data:`cosim.models.PLANT` (the same declarations the
-FMUs are built from) and ``K_v`` and the default cascade from
-:data:`cosim.models.CONTROLLER`, so a changed default changes the FMUs and the
-analysis alike.
-
-Conventions (those of the paper's Table IV, of MATLAB's ``margin`` and of
-python-control's ``stability_margins``):
-
-* phase margin at a gain crossing ``|L(jw)| = 1``: ``PM = 180 + angle L(jw)``,
-  wrapped into ``[-180, 180)`` degrees; negative when the Nyquist curve passes
-  the wrong side of -1 (Table IV, controller 1: -9.74 deg);
-* gain margin at a phase crossing ``L(jw) < 0``: ``GM = -20 log10 |L(jw)|`` dB;
-  negative when ``|L| > 1`` there (controller 1: -7.09 dB);
-* every crossing is found (:func:`margins` lists them all); the critical margin
-  reported is the one of smallest magnitude.
-
-``||T_zw||`` is the peak gain ``sup_w |T_zw(jw)|`` (the L-infinity norm; equal
-to the H-infinity norm when T_zw is stable, which :class:`Analysis` reports
-separately as ``tzw_stable``).  It is computed by the quadratically convergent
-Hamiltonian iteration of Bruinsma and Steinbuch (1990), not by a frequency
-sweep, so a sharp resonance cannot be missed: the result ``g`` satisfies
-``g <= ||T_zw|| <= g * (1 + 2 rtol)`` with ``rtol = 1e-10`` by default.
+The details: ``docs/analysis.md``, "Transfer functions and margin conventions".
 """
 
 import math

@@ -1,49 +1,7 @@
 """The EPS loop as co-simulated: a sampled-data system, and its step limit.
 
-At a communication step ``h`` the master holds every input over ``[t, t+h]``.
-One communication step of the linearised loop is an exact linear map
-``z_{k+1} = T z_k``; the loop is stable when the spectral radius of that map
-is below 1, and the **step limit** of a compensator is the largest ``h`` at
-which it is.  The map mirrors the components step for step:
-
-* **plant and motor lag** (:mod:`cosim.models.plant`), states ``theta_1,
-  omega_1, theta_2, omega_2, tau_a``, over ``h`` with the three inputs
-  ``tau_h, tau_a_ref, tau_l`` held: ``x' = Phi x + Gamma u`` with ``[[Phi,
-  Gamma], [0, I]] = expm([[A, B], [0, 0]] h)`` (:func:`_expm`, equal to
-  scipy.linalg.expm to rounding; numpy alone, so that a run's step check does
-  not import scipy.linalg, a large part of a run's start; see docs/performance.md).  The
-  Coulomb friction ``F_c tanh(omega_2/omega_eps)`` is left out, as in the
-  continuous analysis (:mod:`cosim.control.analysis`): its slope in sliding,
-  ``|omega_2| >> omega_eps``, is zero (at ``omega_2 = 0`` it is a very large
-  damping that only stabilises);
-* **controller** (:mod:`cosim.models.controller`): the torque map by its slope
-  ``K_v`` (the deadband left out, as in the continuous analysis), then the
-  Tustin sections in transposed direct form II at ``Ts``.  In ``step(t, h)`` it
-  takes every sample ``k Ts`` in ``[t, t+h)`` on the one input ``tau_s(t)``
-  and holds the last sample's output over the step; a step with no sample
-  keeps the output it had.  When ``h/Ts`` is not an integer the number of
-  samples per step varies periodically (``h = 5.5 Ts``: 6, 5, 6, 5, ...); the
-  map is then the product over one period of ``q`` steps and the radius its
-  ``q``-th root.  ``h/Ts`` is taken as the nearest fraction ``p/q`` with
-  ``q <= MAX_PERIOD`` and the whole loop analysed at ``h = p Ts / q`` (a
-  relative change below ``1/(q MAX_PERIOD h/Ts)``, none for a step that is a
-  multiple of ``Ts/q``);
-* **driver**: ``tau_h = -Kp theta_1 - Kd omega_1`` (the command is an
-  exogenous input and drops out);
-* **tire**: driving, ``tau_l = K_tire_drive theta_2``.  Parking, the hysteresis
-  is linearised per branch: elastic (``tau_l = K_tire_park (theta_2 -
-  theta_t)`` with ``theta_t`` held, slope ``K_tire_park``) and sliding
-  (``theta_t`` follows ``theta_2`` at the saturation, slope 0).  The run
-  passes through both, so parking is stable only when both branch maps are,
-  and the radius reported is the larger of the two;
-* **coupling**: Gauss-Seidel, the driver, tire and controller read the plant's
-  outputs at ``t`` and step, then the plant steps with their new outputs (no
-  extra delay); Jacobi, every component reads the outputs at ``t``, so the
-  plant steps with the outputs the others computed one step earlier.
-
-:func:`max_step` finds the step limit: the radius is not monotone in ``h`` in
-general, so it scans a log grid for the first ``h`` where the loop is
-unstable and bisects between it and the grid point below.
+The map mirrors the components step for step; the details: ``docs/analysis.md``, "The loop as
+co-simulated".
 """
 
 import functools

@@ -1,55 +1,9 @@
 """An angle-driven driver: PD tracking of a steering-wheel angle command.
 
-``tau_h = Kp*(theta_ref - theta_1) + Kd*(theta_ref' - omega_1)``
-The angle command ``theta_ref(t)`` is one of five
-manoeuvres, chosen by the Integer parameter ``manoeuvre``.  With
-``s = t - t_start``, ``A = amplitude``, ``f = frequency``, ``w = 2*pi*f``,
-every analytic manoeuvre is ``offset`` (rate 0) for ``s < 0``, and for
-``s >= 0``:
+``tau_h = Kp*(theta_ref - theta_1) + Kd*(theta_ref' - omega_1)``, the command ``theta_ref(t)``
+one of five manoeuvres (sine, step steer, ramp, sine with dwell, table) chosen by ``manoeuvre``.
 
-1. **sine**: ``offset + A*sin(w*s)``, rate ``A*w*cos(w*s)``.
-2. **step steer**: a linear rise from ``offset`` to ``offset + A`` over
-   ``rise_time``: ``offset + (A/rise_time)*s`` (rate ``A/rise_time``) while
-   ``s < rise_time``, then ``offset + A`` (rate 0).  ``rise_time = 0`` is
-   an ideal step (``offset + A`` from ``s = 0`` on, rate 0).
-3. **ramp**: ``offset + rate*s`` (rate ``rate``); when ``A`` is not 0 the
-   ramp stops at ``offset + A`` and holds it (rate 0) from
-   ``s >= A/rate`` on; ``A`` and ``rate`` must then have the same sign.
-   ``A = 0``: no hold, the ramp goes on.
-4. **sine with dwell** (the FMVSS 126 / ESC test shape, usually
-   ``f = 0.7`` Hz and ``dwell_time = 0.5`` s): with ``q = 0.75/f`` and
-   ``e = 1/f + dwell_time``: the sine ``offset + A*sin(w*s)`` while
-   ``s < q`` (up to its second peak, ``offset - A``); then ``offset - A``
-   (rate 0) while ``s < q + dwell_time``; then the last quarter period,
-   ``offset + A*sin(w*(s - dwell_time))`` (rate ``A*w*cos(w*(s -
-   dwell_time))``) while ``s < e``; then ``offset`` (rate 0).  A negative
-   ``A`` mirrors it (first peak to the other side).
-5. **table**: linear interpolation in ``angle_table``, ``time,angle``
-   pairs separated by ``;`` (s, rad), times strictly increasing, held
-   beyond its ends (rate 0 there), e.g. ``"0,0; 1,0.5; 3,0.5; 4,0"``;
-   ``offset`` and ``t_start`` do not apply.
-
-``manoeuvre = 0`` (the default) chooses the table when ``angle_table`` is
-given, else the sine; with the default parameters the command is the
-parking scenario's ``120 deg * sin(2 pi 0.5 t)``.
-
-**Timing.**  ``step(t, h)`` evaluates the PD law at ``t`` with the inputs
-set for ``t``: that ``tau_h`` is the torque applied over ``[t, t + h]``
-(as the tire's load and the controller's assist, it answers the inputs of
-its instant; it has direct feedthrough from ``theta_1`` and ``omega_1``).
-``theta_ref`` depends on no input, so after ``step(t, h)`` it is the
-command at ``t + h``.
-
-**Table search.**  Beyond the table's ends the value is held (rate 0); in
-between, the interval ``k`` of the last lookup (``times[k-1] < t <=
-times[k]``) is kept, or the next one taken, else found by bisection, so a
-run costs no search per step.
-
-**Bounds.**  Angles (amplitude, offset, table angles) are at most
-:data:`MAX_ANGLE` (720 deg, two turns either way, beyond any steering
-lock) in magnitude; every rate of the command (ramp, step rise, table
-slope) at most :data:`MAX_RATE`; a table has at most
-:data:`MAX_TABLE_ENTRIES` entries.
+The details: ``docs/models.md``, "Driver: manoeuvres, timing, bounds".
 """
 
 import math

@@ -1,59 +1,9 @@
 """EpsSystem: the controller and the plant in one component, for coarse masters.
 
-A vehicle master couples at 1 ms or coarser, where the separate controller
-and plant (their torque loop closed through the master, one sample per
-communication step) lose stability.  Here the torque loop is closed inside:
-the controller of :mod:`cosim.models.controller` and the plant of
-:mod:`cosim.models.plant` (one :class:`ControllerCore` and one
-:class:`PlantCore`, so the physics is theirs) are stepped at the
-controller's sample time ``Ts`` whatever the communication step ``h``.
+The torque loop is closed inside, the controller sampling at its own ``Ts`` whatever the
+communication step, so a vehicle master can couple at 1 ms or coarser.
 
-Timing.  The controller samples at ``start_time + k*Ts``, as an ECU with its
-own clock does.  ``step(t, h)`` holds the inputs (``tau_h``, ``tau_l``,
-``v_car``) over ``[t, t + h]`` and walks through it from event to event:
-
-* at each sample instant ``t_k`` in ``[t, t + h)`` the controller samples the
-  plant's ``tau_s`` at ``t_k`` (and the held ``v_car``), and its new
-  ``tau_a_ref`` is applied to the plant from ``t_k`` on (sample, then hold);
-* between events (samples and the end of the step) the plant integrates
-  with its inputs held, with its own RK4 sub-steps (at most ``h_max``).
-
-A sample due at ``t + h`` itself (within ``1e-6*Ts``) is taken by the next
-step, with that step's inputs, as the separate controller takes it.  (A
-master that skips time, against FMI's rule that each step starts where the
-last ended, gets the overdue samples at the start of the step, on one
-``tau_s``, as the separate controller would take them; the plant never
-integrates backwards.)  So
-when ``h`` is a multiple of ``Ts`` (and ``t`` on the sample grid), every
-plant interval is exactly ``Ts`` long, and at ``h = Ts`` a step is exactly
-one step of the separate controller and plant coupled Gauss-Seidel
-(controller first, then the plant with its new output): bit for bit the
-same numbers.  When ``h`` is not a multiple of ``Ts``, nothing is rounded:
-samples stay on their own grid, the plant integrates the pieces between a
-sample and a communication point, and the result is the sampled-data ECU
-with the driver's and the load's torques held over each communication
-step.  ``h < Ts`` is allowed too (some steps then contain no sample).
-
-Outputs after ``step(t, h)`` are the plant's states at ``t + h`` and the
-assist-torque reference in force at ``t + h`` (from the last sample before
-it).  The plant's outputs reach the inputs only through states; the
-reference depends on the held ``v_car`` directly (its ``K_v`` at the first
-sample of the step, as the separate controller's does), not on ``tau_h`` or
-``tau_l``.
-
-``tau_s_vib``, the vibration seen inside.  A master at 10 ms cannot compute
-the vibration index (its 15-100 Hz band is above the 50 Hz Nyquist
-frequency of the communication points), so EpsSystem measures it from the
-``tau_s`` samples its controller takes (every ``Ts``): each sample passes
-through the 4th-order Butterworth band-pass of the vibration index (15-100
-Hz, designed by the bilinear transform at ``1/Ts``, four second-order
-sections) twice, causally.  Two passes give the power response ``|H|^2``
-of the zero-phase (forward-backward) filter of the vibration index, so
-the RMS of a steady vibration is the same; only the phase (a delay of a
-few tens of ms) and the start-up transient differ.  ``tau_s_vib`` is the
-RMS of the filtered samples taken at ``t_k >= vib_start``, ``0`` before the
-first of them.  With ``vib_start = stop_time/3`` its value at the stop time
-stands for the vibration index.
+The details: ``docs/models.md``, "EpsSystem: timing and tau_s_vib".
 """
 
 import dataclasses

@@ -1,31 +1,9 @@
 """A linear single-track (bicycle) vehicle giving the steering load.
 
-For driving with a vehicle instead of the linear tire spring.  Constant
-forward speed ``v = v_car`` (m/s); lateral velocity ``v_y`` and yaw rate
-``r`` are the states::
+Constant forward speed, lateral velocity and yaw rate as states, the aligning torque at the
+column as the load the plant takes; for driving with a vehicle instead of the tire spring.
 
-    delta   = theta_2 / i_s                              road-wheel angle
-    alpha_f = delta - (v_y + a*r)/v,   alpha_r = -(v_y - b*r)/v
-    F_yf = C_f*alpha_f,   F_yr = C_r*alpha_r              axle lateral forces
-    m*(v_y' + v*r) = F_yf + F_yr
-    I_z*r'         = a*F_yf - b*F_yr
-    tau_l = trail*F_yf/i_s                                aligning torque at the column
-    a_y = v_y' + v*r,   beta = atan(v_y/v)
-
-Steady state: ``r/theta_2 = v/(i_s*(L + K_us*v^2))`` with ``L = a + b`` and
-``K_us = (m/L)*(b/C_f - a/C_r)``.
-
-``step(t, h)`` holds ``theta_2`` and ``v_car`` over ``[t, t + h]`` and
-integrates with classical RK4 in ``ceil(h/h_max)`` equal sub-steps.  The
-outputs are then those at ``t + h``: the states, and ``delta``, ``tau_l``
-and ``a_y`` from the states and the held column angle, the load the plant
-takes over the next step.  ``tau_l``, ``a_y`` and ``delta`` depend on
-``theta_2`` without delay (as the tire's load does); ``yaw_rate`` and
-``beta`` are states.
-
-Below ``v = 1 m/s`` the slip angles are undefined (they divide by the
-speed): a speed below it is refused at initialisation and at every step,
-naming the value; parking uses the tire load instead.
+The details: ``docs/models.md``, "Vehicle: the single-track load".
 """
 
 import math

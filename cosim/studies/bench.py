@@ -1,45 +1,6 @@
 """Benchmark of the parking co-simulation: where a step's time goes.
 
-Every figure is measured in the same process, the measurements taking
-turns (round robin, so that a machine whose speed drifts shifts them all
-alike), and reported as the median of several repetitions; the loop's ratio to
-the monolithic loop (its targets) is the median of the rounds' ratios, the two
-measured one right after the other in each round:
-
-* ``cosim``: the parking scenario through :func:`cosim.scenarios.runner.run_scenario`
-  (plant and controller FMUs, tire and driver cores, recording, metrics);
-* ``master_no_recording``: the same master with nothing recorded or watched;
-* ``master_ctypes``: that master making the FMU calls through ctypes
-  instead of the C helper's Stage (:mod:`cosim.hosting.fmi_stage`), as it does where no C
-  compiler is found: what the Stage buys;
-* ``direct_fmi``: the same FMU calls as the master (fmi2SetReal,
-  fmi2DoStep, fmi2GetReal for plant and controller, through the C helper
-  when it is available, the same core steps for tire and driver) in a
-  hand-written loop: the cost of the FMU calls themselves;
-* ``direct_fmi_ctypes``: that loop with the FMU calls through ctypes;
-* ``monolithic``: the four cores in one loop, no FMI: the floor for this
-  Python model;
-* ``libcosim``: the exported SSP run by libcosim, when libcosimpy and
-  :mod:`cosim.ssp` are available;
-* ``native_cosim``: the parking scenario with all four components as
-  native FMUs (C, no Python inside) through the master, which then runs
-  its step loop in C (:mod:`cosim.hosting.native_loop`); ``native_cosim_python_loop``: the same
-  with the master's Python loop (as without a compiler): what the C loop buys;
-* ``pythonfmu_cosim``: the same four components as the pythonfmu FMUs;
-* ``plain_c``: the same closed loop in plain C with no FMI, compiled from
-  the native FMUs' step functions: the physical floor of this model.
-
-:func:`measure_processes` times whole processes, as a user waits for them
-(interpreter start, imports, FMU loading, the loop, the files): ``eps-cosim
-run parking --controller 4`` with its default outputs (its figure drawn by
-the child process it starts, :mod:`cosim.scenarios.figure_worker`), the same with the
-figure drawn in its own process, the same with ``--no-plot``, and a process
-that runs the monolithic loop alone, taking turns.  :func:`measure_memory` compares the peak memory of a long and a
-short run.
-
-From these: recording = cosim - master_no_recording, master bookkeeping =
-master_no_recording - direct_fmi, FMU calls =
-direct_fmi - (core steps of tire and driver).
+The details: ``docs/performance.md``, "What the bench measures".
 """
 
 import contextlib

@@ -1,40 +1,6 @@
 """Lead-lag compensator design by optimisation (paper eqs. 29-30).
 
-Maximise ``J = a * GM_dB + b * PM_deg`` of the open loop ``L = P_eq H G_m`` over
-the poles and zeros of a cascade of lag and lead sections, subject to
-
-* Condition 2 with a safety margin: ``T_zw`` stable and ``||T_zw|| <= hinf_max``,
-  default :data:`HINF_MAX` = 0.998, 0.2 % below the small-gain limit 1.  The
-  norm itself is exact to 2e-10, so the margin is not for numerics: it is
-  for the ECU.  The controller samples at Ts = 1e-4 s and holds its output,
-  which acts like a delay of Ts/2 in the loop and raises ||T_zw|| of the
-  optimum by about 0.09 % (:func:`cosim.control.analysis.hinf_tzw_with_delay`,
-  reported as ``hinf_tzw_with_hold``); 0.2 % covers that, and even a full extra
-  sample of delay.  The cost pays for it: the optimum J falls steeply with the
-  bound (J = 73.4 at 1.0, 72.1 at 0.998, 70.0 at 0.995, 66.1 at 0.99);
-* Condition 1: ``GM > 0 dB`` and ``PM > 0 deg``;
-* with ``max_step = H``: the loop as co-simulated at communication step ``H``
-  (:mod:`cosim.control.sampled`: the controller's Tustin sections on the held input,
-  the plant over ``H``, the parking driver and tire, the coupling
-  ``algorithm``) stable with a margin: stable still at ``STEP_MARGIN * H``, so
-  that its step limit is at least 20 % above ``H`` (a design for an ECU or a
-  master stepping at ``H``; at the edge, spectral radius 0.9999999 at ``H``, a
-  run still vibrates);
-* the ordering of the paper's eq. 30, ``p_min <= p_lag < z_lag < z_lead,i < p_lead,i
-  <= p_max``, with every strict ``<`` meaning "at least a factor ``1 + SEPARATION``
-  apart" so that no section degenerates into the identity.
-
-:func:`robust_design` maximises the worst-case J over a spread of cars (and the
-speed points of the K_v table), with both conditions on every car; see its
-docstring and ``docs/analysis.md``.
-
-The ordering is built into the search variables: a point of the unit cube maps
-onto an ordered set of log-frequencies (:func:`decode`), so every candidate
-respects it and the optimiser handles only the nonlinear constraints.  The
-global search is :func:`scipy.optimize.differential_evolution` (seeded,
-``workers=1``, hence deterministic), the local polish SLSQP from the best point
-with the exact norm as an inequality constraint.  The result is re-analysed
-with :func:`cosim.control.analysis.analyze` before it is returned.
+The details: ``docs/analysis.md``, "The design problem, precisely".
 """
 
 import math

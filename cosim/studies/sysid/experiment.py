@@ -7,46 +7,7 @@ runs it on :class:`cosim.models.PlantCore`, :class:`FmuSineRunner` on the plant
 FMU in a loop of its own, :class:`MasterSineRunner` as a run of the
 co-simulation master.  Every runner applies the command :func:`sine_command`.
 
-The car is lifted (``tau_l = 0``) and the handle is free (``tau_h = 0``).  The
-motor is driven with sines of motor current ``i_q`` at the Table II
-amplitudes (5, 7, 9 N.m as assist torque, i.e. ``A / K_m`` in A) and
-frequencies ``f_i = a0 * r**(i-1)``, ``i = 1..51`` (1 to 19.8 Hz).  The
-column angle ``theta_2``, the torque-sensor torque ``tau_s`` and the motor
-current are recorded.
-
-*What "i_q" is.*  The plant's motor lag ``G_m = omega_m/(s + omega_m)`` sits
-between the commanded ``tau_a_ref`` and the delivered ``tau_a``.  A rig
-measures the actual phase current, so the recorded ``i_q`` is
-``tau_a / K_m``, read from the plant's ``tau_a`` output, and every frequency
-response here is relative to that measured ``i_q``.  Eqs. 11-13 then hold
-exactly, without ``G_m`` (relative to the commanded current they would carry
-an extra ``G_m``, 2 % and 11 deg at 20 Hz for ``omega_m`` = 100 Hz, which
-a fit would wrongly put into ``J2`` and ``C2``).
-
-*Friction.*  The paper's linear model (eqs. 11-13) has no friction, so the
-synthetic experiment uses ``F_c = 0`` unless the caller sets ``F_c``
-explicitly.  With Coulomb friction on the column the response depends on the
-amplitude: to first order (describing function) friction acts as an extra
-column damping ``4 F_c / (pi * omega * |theta_2|)`` that grows as the motion
-shrinks, so the fitted ``C2`` and ``J2`` are biased upward (measured in
-``docs/identification.md``), and the column fit's residual shows it.
-``theta_2/tau_s`` (eq. 13) involves only the steering wheel, on which no
-friction acts, so ``J1`` and ``C1`` stay unbiased with friction (within 0.1 %).
-
-*Drift.*  With ``tau_h = tau_l = 0`` nothing holds the steering: the system
-has a free rigid-body rotation (an integrator) and the column settles at an
-arbitrary offset, or creeps with friction.  Each channel is therefore fitted
-with ``a*cos(w t) + b*sin(w t) + offset + slope*t`` (plus harmonics, see
-:func:`fit_sine`) by linear least squares over a whole number of periods
-after the transient.
-
-*Timing.*  The slowest decaying mode of eq. 14's plant is the torsional
-resonance at 10.7 Hz with a decay rate of 3.8 1/s (time constant 0.27 s).
-Each sine starts from rest, settles for ``settle_s`` (default 2 s, 7.5 time
-constants: the magnitudes are then within 2e-4 of eqs. 11-13) and is measured
-over ``max(min_periods, ceil(measure_s * f))`` whole periods.  Samples are taken
-at the communication step ``step_s`` (default 2e-4 s), with the command
-held over each step.
+The details: ``docs/identification.md``, "The sine-test experiment, precisely".
 """
 
 import math
