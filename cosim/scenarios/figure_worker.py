@@ -1,29 +1,10 @@
 """Figures drawn by a child Python process that imports matplotlib while the run goes on.
 
-Importing matplotlib and drawing a first figure cost a short run about as
-much as the run itself (docs/performance.md).  A :class:`FigureWorker` starts
-a child process at once, which imports matplotlib and makes the figure to
-come with stand-in data (axes, ticks, labels, fonts:
-:func:`cosim.scenarios.plots.prepare_run`) or imports what they need, on the machine's other core
-while this process loads the FMUs and runs; when the results are in,
-:meth:`FigureWorker.draw` hands it the data, and what is left on the way is
-putting them in and writing the PNG.  :meth:`FigureWorker.draw_each` draws
-several figures (a sweep's plots) side by side: the child forks, where the
-system can, so that the machine's cores draw them together.
-
-The child is forked from this process where it can be (Linux, no other
-thread running); else it is a new interpreter.  The ``eps-cosim`` program
-forks a run's or a sweep's as soon as it has imported numpy, before the
-command (:func:`start_ahead`, from :func:`cosim.cli.main.entry`), and the command
-takes that one (:func:`started`).  The figures are the same: the child calls the same
-plotting function (:func:`cosim.scenarios.plots.plot_run`, ...) with the same
-arguments, pickled over a pipe.  If the child cannot start, dies or fails
-for any reason other than writing the file, the figure is drawn in this
-process instead, so nothing is lost; an ``OSError`` writing the file (a full
-disk) is raised here as it would be in-process.  The child runs in a session
-of its own and ignores Ctrl-C (this process decides), and exits when its
-input closes, so it never outlives its parent's run.
-``EPS_COSIM_FIGURE_PROCESS=0`` draws every figure in-process.
+The child is forked where it can be, else a new interpreter; it draws with the same plotting
+functions and arguments, and if it cannot, the figure is drawn in this process, so nothing is
+lost.  It ignores Ctrl-C and exits when its input closes.  Why and how fast:
+``docs/performance.md``, "The figure in a child process"; ``EPS_COSIM_FIGURE_PROCESS=0`` draws
+every figure in-process.
 """
 
 import contextlib

@@ -1,20 +1,9 @@
 """Running a sweep on a local pool of worker processes (the standard library's, not Dask's).
 
-A :class:`WorkerPool` is a :class:`concurrent.futures.ProcessPoolExecutor`
-of ``workers`` processes, one batch of cars at a time each.  Its processes
-are *forked* on Linux when that is safe: no FMU is loaded in this process
-yet and no other thread runs here (a forked child gets a copy of the locks
-of every thread, and of an FMU's state); otherwise they start fresh
-(``forkserver``, or ``spawn`` off Linux), which costs each one its imports.
-The pool is started before the sweep opens its CSV file and its progress bar
-(tqdm's monitor thread), so that a command's pool forks.
-
-Each worker keeps its FMU instances from one batch to the next
-(:mod:`cosim.studies.sweep.evaluate`), ignores SIGINT (Ctrl-C in a terminal reaches
-the whole process group; the parent stops the pool), dies with its parent
-(Linux), and writes its temporary files (the unzipped FMUs) into a folder
-of the pool's that is removed when the pool stops, also after a worker was
-killed.
+A :class:`WorkerPool` is a :class:`concurrent.futures.ProcessPoolExecutor`, forked on Linux when
+that is safe (no FMU loaded, no other thread), else ``forkserver`` or ``spawn``; each worker keeps
+its FMU instances between batches, ignores SIGINT, dies with its parent and keeps its temporary
+files in a folder of the pool's.  The details: ``docs/sweeps.md`` (where a sweep runs).
 """
 
 import os
