@@ -299,3 +299,21 @@ def test_export_ssp_fmi3_holds_fmi3_fmus_and_runs_as_the_fmi2_ssp(native_fmu_pat
                     cwd=tmp_path)
         assert done.returncode == 0, done.stderr
     assert (tmp_path / "s2" / "result.csv").read_bytes() == (tmp_path / "s3" / "result.csv").read_bytes()
+
+
+def test_sweep_cosim_native_fmi3_gives_the_fmi2_samples(native_fmu_paths, native3_fmu_paths, tmp_path):
+    for version in ("2", "3"):
+        done = _cli("sweep", "--controller", "4", "--spread", "plant.J1=10%", "--samples", "2", "--cosim", "--native",
+                    "--fmi", version, "--stop-time", "0.2", "--workers", "1", "--no-plot", "--quiet", "--out",
+                    f"sweep{version}", cwd=tmp_path)
+        assert done.returncode == 0, done.stderr
+    two, three = ((tmp_path / f"sweep{v}" / "samples.csv").read_text() for v in ("2", "3"))
+    assert two == three and "vibration" in two.splitlines()[0]
+    done = _cli("sweep", "--controller", "4", "--spread", "plant.J1=10%", "--cosim", "--fmi", "3", "--out", "x",
+                cwd=tmp_path)
+    assert done.returncode == 2 and "FMI 3.0 is for the native FMUs" in done.stderr
+
+
+def test_fmi_does_not_apply_to_an_ssp_run(tmp_path):
+    done = _cli("run", "--ssp", "x.ssp", "--fmi", "3", cwd=tmp_path)
+    assert done.returncode == 2 and "--fmi does not apply to --ssp" in done.stderr
