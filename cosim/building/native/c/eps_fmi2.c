@@ -23,7 +23,8 @@
 static const EpsApi api = {
     "fmi2", {"Real", "Integer", "Boolean", "String"}, "fmi2Instantiate", "fmi2SetupExperiment",
     "fmi2SetupExperiment, fmi2EnterInitializationMode and fmi2ExitInitializationMode", "fmi2SerializedFMUstateSize",
-    "FMUstate", 0};
+    "FMUstate", 0,
+    "failed (exitInitializationMode refused the parameters; fmi2Reset or fmi2FreeInstance)"};
 
 /* The FMI 2.0 logger takes the message as a printf format: '%' is escaped. */
 static void log_fmi2(const EpsInstance *inst, int status, const char *category, const char *text)

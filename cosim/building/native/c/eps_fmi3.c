@@ -22,7 +22,8 @@
 static const EpsApi api = {
     "fmi3", {"Float64", "Int32", "Boolean", "String"}, "fmi3InstantiateCoSimulation",
     "fmi3EnterInitializationMode", "fmi3EnterInitializationMode and fmi3ExitInitializationMode",
-    "fmi3SerializedFMUStateSize", "FMUState", 1};
+    "fmi3SerializedFMUStateSize", "FMUState", 1,
+    "failed (exitInitializationMode refused the parameters; fmi3Reset or fmi3FreeInstance)"};
 
 static void log_fmi3(const EpsInstance *inst, int status, const char *category, const char *text)
 {

@@ -42,12 +42,7 @@ static const char *const category_names[] = {
 /* The instance's phase in words (the failed one says what may follow). */
 static const char *phase_name(const Instance *inst)
 {
-    static const char *const failed[] = {
-        "failed (exitInitializationMode refused the parameters; fmi2Reset or fmi2FreeInstance)",
-        "failed (exitInitializationMode refused the parameters; fmi3Reset or fmi3FreeInstance)"};
-    if (inst->phase == EPS_PHASE_FAILED)
-        return failed[strcmp(inst->api->prefix, "fmi2") != 0];
-    return phase_names[inst->phase];
+    return inst->phase == EPS_PHASE_FAILED ? inst->api->failed : phase_names[inst->phase];
 }
 
 /* ---- live instances ------------------------------------------------------------ */

@@ -34,6 +34,7 @@ typedef struct EpsApi {
     const char *state_size;     /* the call that tells a serialised state's size */
     const char *state_name;     /* "FMUstate" (FMI 2.0), "FMUState" (FMI 3.0) */
     int has_time;               /* value reference EPS_N_VARIABLES is time, the independent variable */
+    const char *failed;         /* the failed phase in words, with what may follow */
 } EpsApi;
 
 typedef struct EpsInstance EpsInstance;
