@@ -44,11 +44,30 @@ def _tool_missing():
         missing["needs_valgrind"] = "valgrind is not installed (.ci/run installs it)"
     if importlib.util.find_spec("libcosimpy") is None:
         missing["needs_libcosim"] = "libcosimpy is not installed (it is in the test extra)"
+    missing.update(_cross_tools_missing())
+    return missing
+
+
+def _cross_tools_missing():
+    """``{marker: reason}`` for the cross-platform markers whose compiler or runner is missing."""
+    from cosim.building.compile import target_problem
+
+    missing = {}
+    windows, aarch64 = target_problem("x86_64-windows"), target_problem("aarch64-linux")
+    if windows:
+        missing["needs_mingw"] = f"cannot compile for x86_64-windows: {windows} (.ci/run installs it)"
+    if windows or shutil.which("wine") is None:
+        missing["needs_wine"] = (f"cannot compile for x86_64-windows: {windows}" if windows
+                                 else "wine is not installed") + " (.ci/run installs it)"
+    if aarch64 or shutil.which("qemu-aarch64") is None:
+        missing["needs_qemu_aarch64"] = (f"cannot compile for aarch64-linux: {aarch64}" if aarch64
+                                         else "qemu-aarch64 is not installed (qemu-user)") + " (.ci/run installs it)"
     return missing
 
 
 def pytest_collection_modifyitems(config, items):
-    """Skip a test marked ``needs_cc``, ``needs_valgrind`` or ``needs_libcosim`` without its tool, except in CI.
+    """Skip a test marked ``needs_cc``, ``needs_valgrind``, ``needs_libcosim``, ``needs_mingw``, ``needs_wine``
+    or ``needs_qemu_aarch64`` without its tool, except in CI.
 
     CI (``$CI`` set) installs every tool, so there a missing one fails the test instead of skipping it.
     """

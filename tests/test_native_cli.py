@@ -16,6 +16,8 @@ def _tau_s(folder):
 def test_build_native_writes_six_valid_source_code_fmus(tmp_path, capsys):
     assert main(["build", "--native", "--out", str(tmp_path)]) == 0
     lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("binaries for x86_64-linux (binaries/linux64)")
+    lines = lines[1:]
     assert len(lines) == 6 and all(line.endswith("No problems found") for line in lines)
     for model in ("EpsPlant", "EpsController", "TireLoad", "Driver", "EpsSystem", "Vehicle"):
         path = tmp_path / f"{model}.fmu"
