@@ -1,6 +1,8 @@
 """Assertions and FMU drivers several test files share (``from helpers import ...``: pytest puts this folder on
 the path)."""
 
+import zipfile
+
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
@@ -87,3 +89,52 @@ def words_printed_by(program):
     import sys
 
     return subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, check=True).stdout.split()
+
+
+def unpack(path, folder, binaries="linux64", windows=False):
+    """``(library, resource URI, GUID, {name: value reference}, {name: type})`` of an FMU unzipped into
+    ``folder``, its library that of ``binaries/<binaries>/``; with ``windows``, the library's path and the URI
+    as a Windows program under wine sees them (drive Z: is /)."""
+    with zipfile.ZipFile(path) as archive:
+        archive.extractall(folder)
+    description = read_model_description(str(path))
+    suffix = ".dll" if binaries in ("win64", "x86_64-windows") else ".so"
+    library = folder / "binaries" / binaries / f"{description.coSimulation.modelIdentifier}{suffix}"
+    uri = (folder / "resources").as_uri()
+    if windows:
+        library, uri = "Z:" + str(library).replace("/", "\\"), "file:///Z:" + uri[len("file://"):]
+    refs = {v.name: v.valueReference for v in description.modelVariables}
+    types = {v.name: v.type for v in description.modelVariables}
+    return library, uri, description.guid, refs, types
+
+
+def host_arguments(paths, folder, stop, step, record=("plant", "tau_s"), scenario="parking", system=False,
+                   binaries="linux64", windows=False):
+    """A scenario of the eps-cosim master (its instances, order, parameters, inputs, connections), as
+    arguments of tests/c_host/native_host.c, over the libraries in ``binaries/<binaries>/`` (:func:`unpack`)."""
+    from cosim.scenarios.runner import SCENARIOS, layout, resolve_parameters
+
+    scenario = SCENARIOS[scenario]
+    wiring = layout(scenario, system)
+    parameters = resolve_parameters(scenario, system=system)
+    if system:
+        parameters.setdefault("system", {}).setdefault("vib_start", stop / 3.0)  # as run_scenario sets it
+    inputs = {f"{instance}.v_car": scenario.v_car for instance in wiring.speed_inputs}
+    args, refs, types = [], {}, {}
+    for instance in wiring.order:
+        library, uri, guid, refs[instance], types[instance] = unpack(paths[instance], folder / f"{instance} ü",
+                                                                     binaries, windows)
+        args += ["--fmu", instance, str(library), uri, guid]
+    for instance, values in parameters.items():
+        for name, value in values.items():
+            kind = "--real" if types[instance][name] == "Real" else "--integer"
+            args += [kind, instance, str(refs[instance][name]), repr(value)]
+    for text, value in inputs.items():
+        instance, name = text.split(".")
+        args += ["--real", instance, str(refs[instance][name]), repr(value)]
+    for connection in wiring.connections:
+        left, right = (part.strip() for part in connection.split("->"))
+        (source, output), (target, input_) = left.split("."), right.split(".")
+        args += ["--connect", source, str(refs[source][output]), target, str(refs[target][input_])]
+    args += ["--record", record[0], str(refs[record[0]][record[1]]), "--stop", repr(stop), "--step", repr(step)]
+    return args

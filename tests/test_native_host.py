@@ -11,14 +11,12 @@ import csv
 import shutil
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
 
 import pytest
-from fmpy import read_model_description
+from helpers import host_arguments, unpack
 
 from cosim.building.native import fmi_include_dir
-from cosim.scenarios.runner import SCENARIOS, layout, resolve_parameters
 
 HOST_SOURCE = Path(__file__).parent / "c_host" / "native_host.c"
 COMPILER = shutil.which("cc") or shutil.which("gcc")
@@ -33,45 +31,6 @@ def host(tmp_path_factory):
     subprocess.run([COMPILER, "-std=c99", "-O2", "-Wall", "-Werror", f"-I{fmi_include_dir()}", "-o", str(output),
                     str(HOST_SOURCE), "-ldl", "-lm"], check=True)
     return output
-
-
-def unpack(path, folder):
-    """``(library, resource URI, GUID, {name: value reference})`` of an FMU unzipped into ``folder``."""
-    with zipfile.ZipFile(path) as archive:
-        archive.extractall(folder)
-    description = read_model_description(str(path))
-    library = folder / "binaries" / "linux64" / f"{description.coSimulation.modelIdentifier}.so"
-    refs = {v.name: v.valueReference for v in description.modelVariables}
-    types = {v.name: v.type for v in description.modelVariables}
-    return library, (folder / "resources").as_uri(), description.guid, refs, types
-
-
-def host_arguments(paths, folder, stop, step, record=("plant", "tau_s"), scenario="parking", system=False):
-    """A scenario of the eps-cosim master (its instances, order, parameters, inputs, connections), as
-    native_host arguments."""
-    scenario = SCENARIOS[scenario]
-    wiring = layout(scenario, system)
-    parameters = resolve_parameters(scenario, system=system)
-    if system:
-        parameters.setdefault("system", {}).setdefault("vib_start", stop / 3.0)  # as run_scenario sets it
-    inputs = {f"{instance}.v_car": scenario.v_car for instance in wiring.speed_inputs}
-    args, refs, types = [], {}, {}
-    for instance in wiring.order:
-        library, uri, guid, refs[instance], types[instance] = unpack(paths[instance], folder / f"{instance} ü")
-        args += ["--fmu", instance, str(library), uri, guid]
-    for instance, values in parameters.items():
-        for name, value in values.items():
-            kind = "--real" if types[instance][name] == "Real" else "--integer"
-            args += [kind, instance, str(refs[instance][name]), repr(value)]
-    for text, value in inputs.items():
-        instance, name = text.split(".")
-        args += ["--real", instance, str(refs[instance][name]), repr(value)]
-    for connection in wiring.connections:
-        left, right = (part.strip() for part in connection.split("->"))
-        (source, output), (target, input_) = left.split("."), right.split(".")
-        args += ["--connect", source, str(refs[source][output]), target, str(refs[target][input_])]
-    args += ["--record", record[0], str(refs[record[0]][record[1]]), "--stop", repr(stop), "--step", repr(step)]
-    return args
 
 
 def test_c_host_runs_the_native_fmus_without_python_and_equals_the_pythonfmu_run(host, native_fmu_paths,

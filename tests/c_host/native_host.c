@@ -2,7 +2,7 @@
  * An FMI 2.0 co-simulation master in C for FMUs that need no Python: it runs
  * several FMUs in one Gauss-Seidel loop, as a vehicle tool would.
  *
- * Each FMU is given by its shared library (binaries/<platform>/<id>.so of an
+ * Each FMU is given by its shared library (binaries/<platform>/<id>.so or .dll of an
  * unzipped FMU), resource URI and GUID.  The host instantiates every FMU,
  * sets the given parameters and constant inputs in initialization mode,
  * reads every connected output, then takes the steps: per step, in the
@@ -20,14 +20,26 @@
  *                                                   then print the resident memory in kB)
  *
  * --connect FROM VR_OUT TO VR_IN: the output VR_OUT of FROM feeds the input VR_IN of TO.
- * On stderr it says whether any Python C-API symbol is reachable in the process.
+ * On stderr it says whether any Python C-API symbol is reachable in the process (not on Windows:
+ * "python symbols: not checked").
  * Exit status 0 on success; otherwise a message on stderr naming the failed call.
  *
+ * One source for every platform: POSIX dlopen/dlsym, on Windows (_WIN32) LoadLibraryA and
+ * GetProcAddress. Built with cc, with mingw-w64 (run under wine) and with aarch64-linux-gnu-gcc
+ * (run under qemu-aarch64):
+ *     cc -std=c99 -O2 -I<fmi2 headers> -o native_host native_host.c -ldl -lm
+ *     x86_64-w64-mingw32-gcc -std=c99 -O2 -static-libgcc -I<fmi2 headers> -o native_host.exe native_host.c
  * Only the official FMI 2.0 headers (fmi2FunctionTypes.h) are used for the types.
  */
+#ifndef _WIN32
 #define _GNU_SOURCE /* dlopen, dlsym, RTLD_DEFAULT */
+#endif
 
+#ifdef _WIN32
+#include <windows.h>
+#else
 #include <dlfcn.h>
+#endif
 #include <math.h>
 #include <stdarg.h>
 #include <stdio.h>
@@ -80,6 +92,30 @@ static void die(const char *fmt, ...)
     exit(1);
 }
 
+#ifdef _WIN32
+static void *symbol(void *library, const char *name)
+{
+    FARPROC found = GetProcAddress((HMODULE)library, name);
+    void *address;
+    if (found == NULL)
+        die("GetProcAddress(%s): Windows error %lu", name, (unsigned long)GetLastError());
+    memcpy(&address, &found, sizeof address);
+    return address;
+}
+
+static void *open_library(const char *path)
+{
+    void *library = (void *)LoadLibraryA(path);
+    if (library == NULL)
+        die("LoadLibraryA(%s): Windows error %lu", path, (unsigned long)GetLastError());
+    return library;
+}
+
+static const char *python_symbols(void)
+{
+    return "not checked";
+}
+#else
 static void *symbol(void *library, const char *name)
 {
     void *address = dlsym(library, name);
@@ -88,11 +124,23 @@ static void *symbol(void *library, const char *name)
     return address;
 }
 
+static void *open_library(const char *path)
+{
+    void *library = dlopen(path, RTLD_NOW | RTLD_LOCAL);
+    if (library == NULL)
+        die("dlopen(%s): %s", path, dlerror());
+    return library;
+}
+
+static const char *python_symbols(void)
+{
+    return dlsym(RTLD_DEFAULT, "Py_IsInitialized") ? "present" : "absent";
+}
+#endif
+
 static void load(Fmu *fmu, const char *path)
 {
-    fmu->library = dlopen(path, RTLD_NOW | RTLD_LOCAL);
-    if (fmu->library == NULL)
-        die("dlopen(%s): %s", path, dlerror());
+    fmu->library = open_library(path);
     *(void **)&fmu->instantiate = symbol(fmu->library, "fmi2Instantiate");
     *(void **)&fmu->free_instance = symbol(fmu->library, "fmi2FreeInstance");
     *(void **)&fmu->setup = symbol(fmu->library, "fmi2SetupExperiment");
@@ -111,6 +159,7 @@ static void check(fmi2Status status, const char *call, const char *name)
         die("%s(%s) returned %d", call, name, (int)status);
 }
 
+/* The resident memory in kB (Linux's /proc; -1 elsewhere). */
 static long resident_kb(void)
 {
     long pages = 0, resident = 0;
@@ -166,7 +215,7 @@ int main(int argc, char **argv)
     long n_steps, i;
     memset(fmus, 0, sizeof fmus);
 
-    fprintf(stderr, "python symbols: %s\n", dlsym(RTLD_DEFAULT, "Py_IsInitialized") ? "present" : "absent");
+    fprintf(stderr, "python symbols: %s\n", python_symbols());
     if (argc >= 2 && strcmp(argv[1], "--cycles") == 0) {
         if (argc != 6)
             die("usage: native_host --cycles N LIBRARY URI GUID");
@@ -269,7 +318,6 @@ int main(int argc, char **argv)
         check(fmus[k].terminate(fmus[k].c), "fmi2Terminate", fmus[k].name);
         fmus[k].free_instance(fmus[k].c);
     }
-    fprintf(stderr, "python symbols after the run: %s\n",
-            dlsym(RTLD_DEFAULT, "Py_IsInitialized") ? "present" : "absent");
+    fprintf(stderr, "python symbols after the run: %s\n", python_symbols());
     return 0;
 }
