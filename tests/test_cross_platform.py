@@ -6,6 +6,10 @@ qemu-aarch64, over the FMUs' sources compiled for aarch64-linux, as an FMI 2.0 h
 FMI 2.0 names no folder for them). Each prints tau_s after every step as %.17g; the three runs
 print the same values. The sources are compiled without FP contraction (C_FLAGS has
 -ffp-contract=off), which aarch64's fused multiply-add would otherwise change.
+
+Two loops: parking (the four FMUs at 0.1 ms: the plant's tanh, the driver's sin and cos), and
+EpsSystem, the Vehicle and the Driver at 1 ms (driving-vehicle: EpsSystem's filter design with
+tan, sqrt and pow, the vehicle's atan), so that every libm function the cores call is run.
 """
 
 import os
@@ -17,12 +21,13 @@ from pathlib import Path
 import pytest
 from helpers import host_arguments
 
-from cosim.building.compile import compile_c, fmi_headers, host_target, target_compiler
-from cosim.building.native import NATIVE_MODELS, build_all, compile_library
+from cosim.building.compile import compile_c, fmi_headers, host_target, target_compiler, target_problem
+from cosim.building.native import build_all, compile_library
 
 HOST_SOURCE = Path(__file__).parent / "c_host" / "native_host.c"
-PARKING = ("plant", "controller", "tire", "driver")
-STOP, STEP = 0.5, 1e-4
+#: The loops run: (scenario, EpsSystem in place of the controller and plant, recorded output, stop, step).
+LOOPS = {"parking": ("parking", False, ("plant", "tau_s"), 0.5, 1e-4),
+         "driving-vehicle-system": ("driving-vehicle", True, ("system", "tau_s"), 2.0, 1e-3)}
 
 pytestmark = pytest.mark.skipif(host_target() != "x86_64-linux", reason="compares with x86_64 Linux binaries")
 
@@ -38,29 +43,41 @@ def _host(tmp_path_factory, platform, name):
 
 @pytest.fixture(scope="module")
 def fmus(tmp_path_factory):
-    """The four FMUs of the parking loop, with linux64 and, when mingw-w64 is here, win64 binaries."""
-    models = [NATIVE_MODELS[instance] for instance in PARKING]
+    """The six native FMUs, with linux64 and, when mingw-w64 is here, win64 binaries."""
     platforms = ["x86_64-linux"] + (["x86_64-windows"] if shutil.which("x86_64-w64-mingw32-gcc") else [])
-    return build_all(tmp_path_factory.mktemp("fmus"), check=False, models=models, platforms=platforms)
+    return build_all(tmp_path_factory.mktemp("fmus"), check=False, platforms=platforms)
 
 
-def _tau_s(result):
+def _arguments(loop, fmus, folder, **options):
+    scenario, system, record, stop, step = LOOPS[loop]
+    return host_arguments(fmus, folder, stop, step, record=record, scenario=scenario, system=system, **options)
+
+
+def _libraries(arguments):
+    """The libraries named by the --fmu arguments."""
+    return [arguments[k + 2] for k, argument in enumerate(arguments) if argument == "--fmu"]
+
+
+def _tau_s(result, loop):
     assert result.returncode == 0, result.stderr[-3000:]
     rows = [line.split() for line in result.stdout.splitlines()]
-    assert len(rows) == round(STOP / STEP)
+    _, _, _, stop, step = LOOPS[loop]
+    assert len(rows) == round(stop / step)
     return [(float(time), float(value)) for time, value in rows]
 
 
 @pytest.fixture(scope="module")
 def linux_tau_s(fmus, tmp_path_factory):
-    """``[(time, tau_s)]`` of the parking loop in the Linux host over the linux64 binaries."""
+    """``{loop: [(time, tau_s)]}`` of each loop in the Linux host over the linux64 binaries."""
     host = _host(tmp_path_factory, "x86_64-linux", "native_host")
-    folder = tmp_path_factory.mktemp("linux")
-    result = subprocess.run(["env", "-i", str(host), *host_arguments(fmus, folder, STOP, STEP)],
-                            capture_output=True, text=True, timeout=300)
-    found = _tau_s(result)
-    assert "python symbols: absent" in result.stderr
-    assert max(abs(value) for _, value in found) > 1.0  # the wheel turns against the tire: not trivially zero
+    found = {}
+    for loop in LOOPS:
+        folder = tmp_path_factory.mktemp(f"linux-{loop}")
+        result = subprocess.run(["env", "-i", str(host), *_arguments(loop, fmus, folder)],
+                                capture_output=True, text=True, timeout=300)
+        found[loop] = _tau_s(result, loop)
+        assert "python symbols: absent" in result.stderr
+        assert max(abs(value) for _, value in found[loop]) > 0.5  # the wheel is steered: not trivially zero
     return found
 
 
@@ -74,15 +91,21 @@ def wine(tmp_path_factory):
     subprocess.run(["wineserver", "-k"], env=environment, capture_output=True, timeout=60)
 
 
+@pytest.fixture(scope="module")
+def windows_host(tmp_path_factory):
+    return _host(tmp_path_factory, "x86_64-windows", "native_host.exe")
+
+
 @pytest.mark.needs_wine
+@pytest.mark.parametrize("loop", LOOPS)
 def test_the_windows_build_of_the_host_runs_the_win64_dlls_under_wine_bit_for_bit_as_linux(
-        fmus, linux_tau_s, wine, tmp_path, tmp_path_factory):
-    host = _host(tmp_path_factory, "x86_64-windows", "native_host.exe")
-    arguments = host_arguments(fmus, tmp_path, STOP, STEP, binaries="win64", windows=True)
-    assert all(library.endswith(".dll") for library in arguments[2::5][:len(PARKING)])
-    result = subprocess.run(["wine", str(host), *arguments], capture_output=True, text=True, timeout=600, env=wine)
+        fmus, linux_tau_s, wine, windows_host, tmp_path, loop):
+    arguments = _arguments(loop, fmus, tmp_path, binaries="win64", windows=True)
+    assert all(library.startswith("Z:\\") and library.endswith(".dll") for library in _libraries(arguments))
+    result = subprocess.run(["wine", str(windows_host), *arguments], capture_output=True, text=True, timeout=600,
+                            env=wine)
     assert "python symbols: not checked" in result.stderr
-    assert _tau_s(result) == linux_tau_s
+    assert _tau_s(result, loop) == linux_tau_s[loop]
 
 
 def _with_aarch64_binaries(path, folder):
@@ -110,20 +133,30 @@ def _elf_machine(path):
     return next(line.split(":", 1)[1].strip() for line in header.splitlines() if "Machine:" in line)
 
 
+@pytest.fixture(scope="module")
+def aarch64(fmus, tmp_path_factory):
+    """``(host, {instance: FMU})``: the host built for aarch64-linux, and copies of the FMUs with
+    aarch64-linux binaries compiled from their sources."""
+    if target_problem("aarch64-linux"):
+        pytest.skip(f"cannot compile for aarch64-linux: {target_problem('aarch64-linux')}")
+    host = _host(tmp_path_factory, "aarch64-linux", "native_host")
+    return host, {instance: _with_aarch64_binaries(path, tmp_path_factory.mktemp(f"aarch64-{instance}"))
+                  for instance, path in fmus.items()}
+
+
 @pytest.mark.needs_qemu_aarch64
 @pytest.mark.skipif(shutil.which("readelf") is None, reason="needs binutils")
+@pytest.mark.parametrize("loop", LOOPS)
 def test_the_aarch64_build_of_the_host_runs_aarch64_binaries_under_qemu_bit_for_bit_as_x86_64(
-        fmus, linux_tau_s, tmp_path, tmp_path_factory):
-    host = _host(tmp_path_factory, "aarch64-linux", "native_host")
-    aarch64 = {instance: _with_aarch64_binaries(fmus[instance], tmp_path_factory.mktemp(instance))
-               for instance in PARKING}
-    arguments = host_arguments(aarch64, tmp_path, STOP, STEP, binaries="aarch64-linux")
-    assert {_elf_machine(library) for library in [host, *arguments[2::5][:len(PARKING)]]} == {"AArch64"}
+        aarch64, linux_tau_s, tmp_path, loop):
+    host, fmus = aarch64
+    arguments = _arguments(loop, fmus, tmp_path, binaries="aarch64-linux")
+    assert {_elf_machine(library) for library in [host, *_libraries(arguments)]} == {"AArch64"}
     sysroot = Path("/usr/aarch64-linux-gnu")
     result = subprocess.run(["env", "-i", "qemu-aarch64", "-L", str(sysroot), str(host), *arguments],
                             capture_output=True, text=True, timeout=600)
     assert "python symbols: absent" in result.stderr
-    assert _tau_s(result) == linux_tau_s
+    assert _tau_s(result, loop) == linux_tau_s[loop]
 
 
 def test_the_cross_compilers_are_the_debian_ones():
