@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 from helpers import host_arguments
 
-from cosim.building.compile import compile_c, fmi_headers, host_target, target_compiler, target_problem
+from cosim.building.compile import compile_c, fmi_headers, host_target, target_compiler
 from cosim.building.native import build_all, compile_library
 
 HOST_SOURCE = Path(__file__).parent / "c_host" / "native_host.c"
@@ -29,7 +29,8 @@ HOST_SOURCE = Path(__file__).parent / "c_host" / "native_host.c"
 LOOPS = {"parking": ("parking", False, ("plant", "tau_s"), 0.5, 1e-4),
          "driving-vehicle-system": ("driving-vehicle", True, ("system", "tau_s"), 2.0, 1e-3)}
 
-pytestmark = pytest.mark.skipif(host_target() != "x86_64-linux", reason="compares with x86_64 Linux binaries")
+pytestmark = [pytest.mark.skipif(host_target() != "x86_64-linux", reason="compares with x86_64 Linux binaries"),
+              pytest.mark.needs_cc]
 
 
 def _host(tmp_path_factory, platform, name):
@@ -136,9 +137,7 @@ def _elf_machine(path):
 @pytest.fixture(scope="module")
 def aarch64(fmus, tmp_path_factory):
     """``(host, {instance: FMU})``: the host built for aarch64-linux, and copies of the FMUs with
-    aarch64-linux binaries compiled from their sources."""
-    if target_problem("aarch64-linux"):
-        pytest.skip(f"cannot compile for aarch64-linux: {target_problem('aarch64-linux')}")
+    aarch64-linux binaries compiled from their sources (the tests are marked needs_qemu_aarch64)."""
     host = _host(tmp_path_factory, "aarch64-linux", "native_host")
     return host, {instance: _with_aarch64_binaries(path, tmp_path_factory.mktemp(f"aarch64-{instance}"))
                   for instance, path in fmus.items()}

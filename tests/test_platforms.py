@@ -142,6 +142,7 @@ def test_build_with_bad_platforms_is_a_usage_error(tmp_path, capsys, argv, expec
 
 
 @needs_x86_64_linux
+@pytest.mark.needs_cc
 def test_build_names_a_platform_it_cannot_make_and_why(tmp_path, capsys, monkeypatch):
     _without(monkeypatch, "x86_64-w64-mingw32-gcc")
     assert main(["build", "--native", "--out", str(tmp_path)]) == 0
@@ -157,6 +158,7 @@ def test_build_names_a_platform_it_cannot_make_and_why(tmp_path, capsys, monkeyp
 
 
 @needs_x86_64_linux
+@pytest.mark.needs_cc
 def test_build_platforms_linux64_makes_the_linux_binaries_only(tmp_path, capsys):
     path = build_fmu("Driver", tmp_path, platforms=["linux64"])
     assert [name for name in zipfile.ZipFile(path).namelist() if name.startswith("binaries/")] == [
@@ -165,12 +167,13 @@ def test_build_platforms_linux64_makes_the_linux_binaries_only(tmp_path, capsys)
 
 @pytest.fixture(scope="module")
 def windows_fmus(tmp_path_factory):
-    """The six native FMUs with linux64 and win64 binaries, unvalidated."""
-    if target_problem("x86_64-windows") or HOST != "x86_64-linux":
-        pytest.skip("needs mingw-w64 on x86_64 Linux")
+    """The six native FMUs with linux64 and win64 binaries, unvalidated (the tests are marked needs_mingw)."""
+    if HOST != "x86_64-linux":
+        pytest.skip("the build machine here is not x86_64 Linux")
     return build_all(tmp_path_factory.mktemp("windows"), check=False, platforms=["x86_64-linux", "x86_64-windows"])
 
 
+@pytest.mark.needs_cc
 @pytest.mark.needs_mingw
 @pytest.mark.parametrize("instance", NATIVE_MODELS)
 def test_fmus_with_windows_binaries_pass_fmpy_validation(windows_fmus, instance):
@@ -192,6 +195,7 @@ def _objdump(library):
     return exported, imported
 
 
+@pytest.mark.needs_cc
 @pytest.mark.needs_mingw
 @pytest.mark.skipif(shutil.which("nm") is None, reason="needs binutils")
 @pytest.mark.parametrize("instance", NATIVE_MODELS)
