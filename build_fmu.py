@@ -3,6 +3,7 @@
 
     python build_fmu.py [--out DIR]            (default DIR: dist/)
     python build_fmu.py --native [--out DIR]   (C source-code FMUs that need no Python)
+    python build_fmu.py --native --platforms x86_64-linux,x86_64-windows   (the binaries to compile)
 
 Same as ``eps-cosim build``.  Exits non-zero with a message on any problem.
 """

@@ -211,3 +211,17 @@ def test_each_dll_exports_the_fmi2_functions_of_the_linux_library_and_imports_on
     assert sorted(exported) == linux_exported
     assert len(exported) == 34 and all(name.startswith("fmi2") for name in exported)  # FMI 2.0's co-simulation set
     assert sorted(imported) == ["KERNEL32.dll", "msvcrt.dll"]
+
+
+def test_on_an_aarch64_machine_fmi2_linux64_holds_its_own_binaries_as_fmpy_there_expects(monkeypatch):
+    """fmpy on aarch64 Linux loads FMI 2.0 binaries from linux64: the machine's own go there, and the
+    x86_64 ones, which would need the same folder, are left out with the reason."""
+    monkeypatch.setattr(compile_module, "host_target", lambda: "aarch64-linux")
+    monkeypatch.setattr("cosim.building.native.platform_folder", lambda: ("linux64", ".so"))
+    assert target_compiler("aarch64-linux") == compile_module.compiler()
+    assert binaries_folder("aarch64-linux") == "linux64"
+    chosen, missing = choose_platforms()
+    assert chosen[0] == "aarch64-linux"
+    assert missing["x86_64-linux"] == "its FMI 2.0 folder linux64 holds the aarch64-linux binaries"
+    with pytest.raises(NativeBuildError, match="cannot build for platform x86_64-linux: its FMI 2.0 folder linux64"):
+        choose_platforms(["aarch64-linux", "linux64"])
