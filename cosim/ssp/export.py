@@ -19,6 +19,7 @@ default, 0 m/s, the parking scenario's speed).
 
 import math
 import os
+import re
 import tempfile
 import zipfile
 from pathlib import Path
@@ -117,12 +118,17 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
         bindings[instance] = values
     from cosim.control.sampled import step_limit_statement
 
-    # The scenario's description names its own step; the SSP's real one is stated after it.
-    description = (f"{preset.description} As exported: {stop_time:g} s in communication steps of {step:g} s"
+    # The step the SSP really takes comes first; the scenario's own description, which names the step
+    # of 'eps-cosim run SCENARIO' (1e-4 s, not EpsSystem's 1 ms), is quoted after it as such.
+    description = (f"As exported: {stop_time:g} s in communication steps of {step:g} s"
                    + (" (EpsSystem: the torque loop stepped inside at the controller's Ts)." if system else "."))
     if not system and wiring.load == "tire":  # EpsSystem closes its torque loop inside, at Ts
         description += " " + step_limit_statement(resolved, preset.v_car)
-    text = write_ssd(components, wiring.connections, bindings, name=scenario, stop_time=stop_time, step=step,
+    description += f" The scenario, as 'eps-cosim run {scenario}' runs it: {preset.description}"
+    # OMSimulator takes the SSD's name for its model's, which must be an identifier ([a-zA-Z][a-zA-Z0-9_]*):
+    # driving-vehicle is named driving_vehicle.
+    name = re.sub(r"[^A-Za-z0-9_]", "_", scenario)
+    text = write_ssd(components, wiring.connections, bindings, name=name, stop_time=stop_time, step=step,
                      description=description, unconnected=unconnected)
 
     path = Path(path)

@@ -193,12 +193,13 @@ def write_ssd(components, connections, bindings, name, stop_time, step, start_ti
     experiment = ET.SubElement(root, _q(_SSD, "DefaultExperiment"),
                                {"startTime": repr(float(start_time)), "stopTime": repr(float(stop_time))})
     annotations = ET.SubElement(experiment, _q(_SSD, "Annotations"))
-    annotation = ET.SubElement(annotations, _q(_SSC, "Annotation"), {"type": OSP_ANNOTATION_TYPE})
-    algorithm = ET.SubElement(annotation, _q(_OSP, "Algorithm"))
-    ET.SubElement(algorithm, _q(_OSP, "FixedStepAlgorithm"), {"baseStepSize": repr(float(step))})
+    # OMSimulator's first: it reads only the first ssc:Annotation of an ssd:Annotations (libcosim reads them all).
     oms = ET.SubElement(annotations, _q(_SSC, "Annotation"), {"type": OMS_ANNOTATION_TYPE})
     ET.SubElement(ET.SubElement(oms, _q(_OMS, "Annotations")), _q(_OMS, "SimulationInformation"),
                   {"resultFile": f"{name}_res.mat", "loggingInterval": "0.0", "bufferSize": "10"})
+    annotation = ET.SubElement(annotations, _q(_SSC, "Annotation"), {"type": OSP_ANNOTATION_TYPE})
+    algorithm = ET.SubElement(annotation, _q(_OSP, "Algorithm"))
+    ET.SubElement(algorithm, _q(_OSP, "FixedStepAlgorithm"), {"baseStepSize": repr(float(step))})
     ET.indent(root, space="  ")
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 

@@ -61,6 +61,9 @@ def test_export_writes_an_ssp_1_0_archive(parking_ssp, fmu_paths):
     assert float(master.get("stepSize")) == SCENARIOS["parking"].step and master.get("description") == "oms-ma"
     assert experiment.find(f"{SSD}Annotations/{SSC}Annotation[@type='org.openmodelica']/{{{oms}}}Annotations/"
                            f"{{{oms}}}SimulationInformation") is not None
+    # OMSimulator reads only the first ssc:Annotation of an ssd:Annotations; libcosim reads every one
+    assert [a.get("type") for a in experiment.find(SSD + "Annotations")] == ["org.openmodelica",
+                                                                            "com.opensimulationplatform"]
     assert "angle_table" not in text  # no String binding at the FMU's own (empty) start value
 
     system = read_ssp(parking_ssp)

@@ -104,6 +104,10 @@ def test_export_ssp_cli_with_system(fmu_paths, tmp_path, capsys):
 
     with zipfile.ZipFile(out) as archive:
         root = ET.fromstring(archive.read("SystemStructure.ssd"))
-    # The description states the step the SSP really takes (it said the separate loop's 1e-4 s only).
+    # The description states the step the SSP really takes first (it said the separate loop's 1e-4 s only),
+    # then quotes the scenario's, which names the step of 'eps-cosim run driving-vehicle'.
     description = root.find("{http://ssp-standard.org/SSP1/SystemStructureDescription}System").get("description")
-    assert "As exported: 5 s in communication steps of 0.001 s (EpsSystem" in description, description
+    assert description.startswith("As exported: 5 s in communication steps of 0.001 s (EpsSystem"), description
+    assert "The scenario, as 'eps-cosim run driving-vehicle' runs it: Driving at 60 km/h" in description
+    # OMSimulator takes the SSD's name for its model's, an identifier: no '-'
+    assert root.get("name") == "driving_vehicle"
