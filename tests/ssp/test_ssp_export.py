@@ -83,7 +83,11 @@ def test_export_cli_binds_the_cascade_the_overrides_and_the_speed(fmu_paths, tmp
     assert main(["export-ssp", "driving", "--out", str(out), "--controller", "3",
                  "--param", "plant.J1=0.05", "--param", "driver.angle_table=0,0; 1,0.5",
                  "--stop-time", "2.5", "--step", "2e-4"]) == 0
-    assert str(out) in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert str(out) in captured.out
+    # a String binding is valid SSP, but OMSimulator applies none: said once, on stderr
+    assert captured.err.count("eps-cosim: note: driver.angle_table bound as String; OMSimulator 3.0 does not "
+                              "apply String bindings") == 1
     system = read_ssp(out)
     assert system.name == "driving" and system.stop_time == 2.5 and system.step == 2e-4
     driving = SCENARIOS["driving"]

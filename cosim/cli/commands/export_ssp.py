@@ -102,7 +102,22 @@ def run(args):
     wiring = layout(preset, args.system)
     instances = ", ".join(instance for instance in ALL_FMU_MODELS if instance in wiring.order)
     print(f"{path}: SSP 1.0 of scenario {args.scenario} ({instances})" + (", native FMUs" if args.native else ""))
+    _note_string_bindings(params)
     if not args.system and wiring.load == "tire":
         cascade = sections or (TABLE_IV[args.controller] if args.controller else None)
         print(step_limit_statement(resolve_parameters(preset, cascade, params), preset.v_car))
     return 0
+
+
+def _note_string_bindings(params):
+    """Say on stderr which String values the file binds: OMSimulator 3.0 applies none (docs/interop.md)."""
+    import sys
+
+    from cosim.models import SPECS
+
+    bound = [f"{instance}.{name}" for instance, values in params.items() for name, value in values.items()
+             if SPECS[instance][name].type == "String" and value != (SPECS[instance][name].start or "")]
+    if bound:
+        print(f"eps-cosim: note: {', '.join(bound)} bound as String; OMSimulator 3.0 does not apply String "
+              "bindings (its command line logs an error and runs with the FMU's own value; see docs/interop.md)",
+              file=sys.stderr)
