@@ -8,7 +8,10 @@ connectors, the connections of the run's :func:`cosim.scenarios.runner.layout`
 parameter binding per component (every parameter at its value for the run,
 and the unconnected inputs, the speeds ``v_car``, at their constant value),
 and a ``ssd:DefaultExperiment`` with the communication step as the Open
-Simulation Platform annotation that libcosim reads.
+Simulation Platform annotation that libcosim reads, beside OMSimulator's own
+annotations (its master's step on the system, its simulation information on
+the experiment; see :func:`cosim.ssp.ssd.write_ssd`).  The SSD's name is the
+scenario's as an identifier, which OMSimulator requires (``driving_vehicle``).
 
 The unconnected inputs are bound but not declared as connectors: fmpy's
 ``simulate_ssp`` reads no binding and feeds an input connector that has no
