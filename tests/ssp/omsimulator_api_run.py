@@ -25,7 +25,8 @@ def file_step(path):
 def main(path, result):
     from OMSimulator import SSP
 
-    model = SSP(path).instantiate()
+    ssp = SSP(path)  # kept while the model runs: its folder holds the extracted FMUs until it is deleted
+    model = ssp.instantiate()
     model.setFixedStepSize(file_step(path))
     model.setResultFile(result)
     model.initialize()

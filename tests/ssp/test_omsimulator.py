@@ -117,6 +117,7 @@ def run_api(omsimulator, ssp, workdir):
     result = workdir / "api_res.mat"
     env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "PYTHONHOME")}
     env["PYTHONPATH"] = str(package)
+    env["TMPDIR"] = str(workdir)  # OMSimulator's Python API leaves an empty folder of tempfile.mkdtemp behind
     done = subprocess.run([sys.executable, str(HERE / "omsimulator_api_run.py"), str(ssp), str(result)],
                           cwd=workdir, capture_output=True, text=True, timeout=900, env=env)
     assert done.returncode == 0 and result.is_file(), done.stdout + done.stderr
