@@ -8,7 +8,10 @@ connectors, the connections of the run's :func:`cosim.scenarios.runner.layout`
 parameter binding per component (every parameter at its value for the run,
 and the unconnected inputs, the speeds ``v_car``, at their constant value),
 and a ``ssd:DefaultExperiment`` with the communication step as the Open
-Simulation Platform annotation that libcosim reads.
+Simulation Platform annotation that libcosim reads, beside OMSimulator's own
+annotations (its master's step on the system, its simulation information on
+the experiment; see :func:`cosim.ssp.ssd.write_ssd`).  The SSD's name is the
+scenario's as an identifier, which OMSimulator requires (``driving_vehicle``).
 
 The unconnected inputs are bound but not declared as connectors: fmpy's
 ``simulate_ssp`` reads no binding and feeds an input connector that has no
@@ -19,6 +22,7 @@ default, 0 m/s, the parking scenario's speed).
 
 import math
 import os
+import re
 import tempfile
 import zipfile
 from pathlib import Path
@@ -117,12 +121,17 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
         bindings[instance] = values
     from cosim.control.sampled import step_limit_statement
 
-    # The scenario's description names its own step; the SSP's real one is stated after it.
-    description = (f"{preset.description} As exported: {stop_time:g} s in communication steps of {step:g} s"
+    # The step the SSP really takes comes first; the scenario's own description, which names the step
+    # of 'eps-cosim run SCENARIO' (1e-4 s, not EpsSystem's 1 ms), is quoted after it as such.
+    description = (f"As exported: {stop_time:g} s in communication steps of {step:g} s"
                    + (" (EpsSystem: the torque loop stepped inside at the controller's Ts)." if system else "."))
     if not system and wiring.load == "tire":  # EpsSystem closes its torque loop inside, at Ts
         description += " " + step_limit_statement(resolved, preset.v_car)
-    text = write_ssd(components, wiring.connections, bindings, name=scenario, stop_time=stop_time, step=step,
+    description += f" The scenario, as 'eps-cosim run {scenario}' runs it: {preset.description}"
+    # OMSimulator takes the SSD's name for its model's, which must be an identifier ([a-zA-Z][a-zA-Z0-9_]*):
+    # driving-vehicle is named driving_vehicle.
+    name = re.sub(r"[^A-Za-z0-9_]", "_", scenario)
+    text = write_ssd(components, wiring.connections, bindings, name=name, stop_time=stop_time, step=step,
                      description=description, unconnected=unconnected)
 
     path = Path(path)
