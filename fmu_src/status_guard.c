@@ -113,9 +113,6 @@ static struct {
     void (*ClearError)(void);
 } py;
 
-static pthread_once_t model_loaded = PTHREAD_ONCE_INIT;
-static char load_problem[1536];
-
 typedef struct {
     fmi2Component inner;
     fmi2CallbackFunctions host;  /* the host's callbacks */
@@ -177,44 +174,154 @@ static int register_instance(Instance *instance, int add)
     return failed;
 }
 
-static void load_model(void)
+/* Instances the host freed, kept with their model for a later fmi2Instantiate of the same GUID, folder
+ * and visibility (under any name), which then resets the model (fmi2Reset: the state after
+ * fmi2Instantiate, FMI 2.0 says) instead of instantiating pythonfmu's side again. (pythonfmu keeps the
+ * name it was instantiated with, for its logger and the slave object's unused instance_name: relay
+ * gives the host's logger the instance's current name instead.) pythonfmu 0.7.0 leaks about 2.7 kB at
+ * each instantiation of its own (its findClass, docs/faults.md), nothing at a reset. At most
+ * MAX_IDLE are kept, the newest: the oldest beyond is freed. This library stays loaded once loaded
+ * (linked with -z nodelete, as pythonfmu's library stays), so they stay reachable. Under live_lock. */
+#define MAX_IDLE 8
+static Instance *idle_instances[MAX_IDLE];
+static size_t n_idle;
+
+/* Keep the freed `instance` (its model healthy) idle: the instance it pushes out, to free, or NULL. */
+static Instance *keep_idle(Instance *instance)
 {
-    Dl_info self;
-    if (dladdr((void *)&load_model, &self) == 0 || self.dli_fname == NULL) {
-        snprintf(load_problem, sizeof load_problem, "cannot find the path of the FMU's own library");
-        return;
+    /* An idle model logs nothing the host should see (a freed instance has no logger). */
+    memset(&instance->host, 0, sizeof instance->host);
+    Instance *out = NULL;
+    pthread_mutex_lock(&live_lock);
+    if (n_idle == MAX_IDLE) {
+        out = idle_instances[0];
+        memmove(idle_instances, idle_instances + 1, (MAX_IDLE - 1) * sizeof *idle_instances);
+        --n_idle;
     }
-    char path[1024];
-    size_t length = strlen(self.dli_fname);
-    if (length < 3 || strcmp(self.dli_fname + length - 3, ".so") != 0 || length + 16 > sizeof path) {
-        snprintf(load_problem, sizeof load_problem, "unexpected library path %s", self.dli_fname);
-        return;
+    idle_instances[n_idle++] = instance;
+    pthread_mutex_unlock(&live_lock);
+    return out;
+}
+
+/* The newest idle instance made with these arguments (taken out of the idle ones), or NULL. */
+static Instance *take_idle(const char *guid, const char *folder, fmi2Boolean visible)
+{
+    Instance *found = NULL;
+    pthread_mutex_lock(&live_lock);
+    for (size_t i = n_idle; i-- > 0;) {
+        Instance *idle = idle_instances[i];
+        if (idle->visible == visible && strcmp(idle->guid, guid) == 0 && strcmp(idle->folder, folder) == 0) {
+            found = idle;
+            memmove(idle_instances + i, idle_instances + i + 1, (n_idle - i - 1) * sizeof *idle_instances);
+            --n_idle;
+            break;
+        }
     }
-    snprintf(path, sizeof path, "%.*s.pythonfmu.so", (int)(length - 3), self.dli_fname);
-    void *library = dlopen(path, RTLD_NOW | RTLD_LOCAL); /* kept loaded: the host may load us again */
-    if (library == NULL) {
-        snprintf(load_problem, sizeof load_problem, "cannot load the model library: %s", dlerror());
-        return;
-    }
-#define RESOLVE(name, ...)                                                                                 \
-    if ((*(void **)&model.name = dlsym(library, #name)) == NULL && load_problem[0] == '\0')                \
-        snprintf(load_problem, sizeof load_problem, "%s has no function %s", path, #name);
-    PASSED_FUNCTIONS(RESOLVE)
-    CALLED_FUNCTIONS(RESOLVE)
-    RESOLVE(fmi2Instantiate)
-    RESOLVE(fmi2FreeInstance)
-#undef RESOLVE
+    pthread_mutex_unlock(&live_lock);
+    return found;
+}
+
+/* What the build's Python was (cosim/building/pythonfmu.py defines them): named when the process
+ * has no Python, or too old a one. */
+#ifndef EPS_PYTHON_MINIMUM
+#define EPS_PYTHON_MINIMUM "3.10"
+#endif
+#ifndef EPS_PYTHON_BUILT
+#define EPS_PYTHON_BUILT EPS_PYTHON_MINIMUM
+#endif
+#ifndef EPS_PYTHON_LIBRARY
+#define EPS_PYTHON_LIBRARY "libpython" EPS_PYTHON_BUILT ".so.1.0"
+#endif
+#ifndef EPS_PYTHON_PATH /* the library on the build machine, or "" */
+#define EPS_PYTHON_PATH ""
+#endif
+
+static pthread_mutex_t load_lock = PTHREAD_MUTEX_INITIALIZER;
+static int model_loaded; /* under load_lock */
+
+/* What a host without a suitable Python must do, after `what` (the process's Python, or none). */
+static void python_problem(char *problem, size_t size, const char *what)
+{
+    snprintf(problem, size, "%s; this FMU runs its model in Python %s or later (it was built with Python %s, "
+             "whose library is %s): load that library with its symbols global before the FMU's, e.g. start the "
+             "host with LD_PRELOAD=%s, or dlopen it with RTLD_GLOBAL, and set PYTHONHOME to that Python's "
+             "installation (numpy and pythonfmu are not needed, the FMU brings its modules); the native FMUs "
+             "(eps-cosim build --native) need no Python", what, EPS_PYTHON_MINIMUM, EPS_PYTHON_BUILT,
+             EPS_PYTHON_LIBRARY, EPS_PYTHON_PATH[0] != '\0' ? EPS_PYTHON_PATH : EPS_PYTHON_LIBRARY);
+}
+
+/* Find the Python C API in the process, then load pythonfmu's library (it needs that API: without it
+ * dlopen would fail on an undefined Py... symbol): 1 when loaded, else 0 with the reason in `problem`. */
+static int try_load_model(char *problem, size_t size)
+{
     /* pythonfmu's library finds the Python C API in the process: so does this one. */
+    const char *(*version)(void) = (const char *(*)(void))dlsym(RTLD_DEFAULT, "Py_GetVersion");
     *(void **)&py.IsInitialized = dlsym(RTLD_DEFAULT, "Py_IsInitialized");
+    if (version == NULL || py.IsInitialized == NULL) {
+        python_problem(problem, size, "there is no Python in this process (no Py_IsInitialized among its global "
+                       "symbols)");
+        return 0;
+    }
+    int major = 0, minor = 0, needed_major = 0, needed_minor = 0;
+    sscanf(EPS_PYTHON_MINIMUM, "%d.%d", &needed_major, &needed_minor);
+    if (sscanf(version(), "%d.%d", &major, &minor) == 2
+        && (major != needed_major || minor < needed_minor)) {
+        char what[128];
+        snprintf(what, sizeof what, "the Python in this process is %d.%d", major, minor);
+        python_problem(problem, size, what);
+        return 0;
+    }
     *(void **)&py.GetThisThreadState = dlsym(RTLD_DEFAULT, "PyGILState_GetThisThreadState");
     *(void **)&py.Ensure = dlsym(RTLD_DEFAULT, "PyGILState_Ensure");
     *(void **)&py.Release = dlsym(RTLD_DEFAULT, "PyGILState_Release");
     *(void **)&py.SaveThread = dlsym(RTLD_DEFAULT, "PyEval_SaveThread");
     *(void **)&py.AsUTF8 = dlsym(RTLD_DEFAULT, "PyUnicode_AsUTF8AndSize");
     *(void **)&py.ClearError = dlsym(RTLD_DEFAULT, "PyErr_Clear");
-    if (!py.IsInitialized || !py.GetThisThreadState || !py.Ensure || !py.Release || !py.SaveThread
-        || !py.AsUTF8 || !py.ClearError)
-        snprintf(load_problem, sizeof load_problem, "the Python C API is not in the process");
+    if (!py.GetThisThreadState || !py.Ensure || !py.Release || !py.SaveThread || !py.AsUTF8 || !py.ClearError) {
+        snprintf(problem, size, "the Python in this process lacks a function of its C API that this FMU needs");
+        return 0;
+    }
+    Dl_info self;
+    if (dladdr((void *)&try_load_model, &self) == 0 || self.dli_fname == NULL) {
+        snprintf(problem, size, "cannot find the path of the FMU's own library");
+        return 0;
+    }
+    char path[1024];
+    size_t length = strlen(self.dli_fname);
+    if (length < 3 || strcmp(self.dli_fname + length - 3, ".so") != 0 || length + 16 > sizeof path) {
+        snprintf(problem, size, "unexpected library path %s", self.dli_fname);
+        return 0;
+    }
+    snprintf(path, sizeof path, "%.*s.pythonfmu.so", (int)(length - 3), self.dli_fname);
+    void *library = dlopen(path, RTLD_NOW | RTLD_LOCAL); /* kept loaded: the host may load us again */
+    if (library == NULL) {
+        snprintf(problem, size, "cannot load the model library: %s", dlerror());
+        return 0;
+    }
+    int found = 1;
+#define RESOLVE(name, ...)                                                                                 \
+    if ((*(void **)&model.name = dlsym(library, #name)) == NULL && found) {                                \
+        snprintf(problem, size, "%s has no function %s", path, #name);                                     \
+        found = 0;                                                                                         \
+    }
+    PASSED_FUNCTIONS(RESOLVE)
+    CALLED_FUNCTIONS(RESOLVE)
+    RESOLVE(fmi2Instantiate)
+    RESOLVE(fmi2FreeInstance)
+#undef RESOLVE
+    return found;
+}
+
+/* 1 when the model's library is loaded (now or before), else 0 with the reason in `problem`. A failure
+ * is not kept: a host told to load Python may do so and instantiate again. */
+static int load_model(char *problem, size_t size)
+{
+    pthread_mutex_lock(&load_lock);
+    if (!model_loaded)
+        model_loaded = try_load_model(problem, size);
+    int loaded = model_loaded;
+    pthread_mutex_unlock(&load_lock);
+    return loaded;
 }
 
 /* pythonfmu initialises Python in a thread of its own, so a host thread has no Python thread
@@ -272,8 +379,9 @@ static void relay(fmi2ComponentEnvironment environment, fmi2String name, fmi2Sta
         return;
     instance->relayed += 1;
     instance->errors += status >= fmi2Error;
+    (void)name; /* pythonfmu's: the name of the instantiation that made the model (see idle_instances) */
     if (instance->host.logger != NULL && (status >= fmi2Error || instance->logging_on))
-        pass_on(&instance->host, name, status == fmi2Fatal ? fmi2Error : status,
+        pass_on(&instance->host, instance->name, status == fmi2Fatal ? fmi2Error : status,
                 category != NULL ? category : "", message);
 }
 
@@ -527,6 +635,23 @@ static int start_model(Instance *instance)
     return instance->inner != NULL;
 }
 
+/* Start the model of an idle instance again, for a new fmi2Instantiate like the one that made it:
+ * reset (pythonfmu makes its slave object anew, as at its instantiation), or if that fails,
+ * instantiated anew. 1 if it started. */
+static int restart_model(Instance *instance)
+{
+    keep_thread_state();
+    fmi2Status status = model.fmi2Reset(instance->inner);
+    if (status <= fmi2Warning) {
+        instance->failed_in = NULL;
+        instance->last_successful = 0.0;
+        return 1;
+    }
+    if (status != fmi2Fatal) /* after fmi2Fatal pythonfmu has released its side */
+        model.fmi2FreeInstance(instance->inner);
+    return start_model(instance);
+}
+
 static void free_instance(Instance *instance)
 {
     free(instance->guid);
@@ -539,9 +664,9 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
                                      const fmi2CallbackFunctions *callbacks, fmi2Boolean visible,
                                      fmi2Boolean logging_on)
 {
-    pthread_once(&model_loaded, load_model);
-    if (load_problem[0] != '\0') {
-        report(callbacks, name, "fmi2Instantiate: %s", load_problem);
+    char problem[1536];
+    if (!load_model(problem, sizeof problem)) {
+        report(callbacks, name, "fmi2Instantiate: %s", problem);
         return NULL;
     }
     if (type != fmi2CoSimulation) {
@@ -549,7 +674,6 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
                "it has no model-exchange interface");
         return NULL;
     }
-    char problem[1200];
     char *folder = resource_folder(resources, problem, sizeof problem);
     if (folder == NULL || resources_problem(folder, problem, sizeof problem)
         || guid_problem(folder, guid, problem, sizeof problem)) {
@@ -557,10 +681,35 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
         free(folder);
         return NULL;
     }
-    Instance *instance = calloc(1, sizeof *instance);
-    if (instance == NULL) {
-        free(folder);
-        return NULL;
+    /* pythonfmu makes C++ strings of the name and GUID, which a NULL would abort: "" instead. It takes
+     * what follows "file://" as a path as it is (it decodes only %20): a plain path. */
+    char alias[64];
+    const char *seen = ascii_folder(folder, alias, sizeof alias); /* the alias is kept open */
+    Instance *instance = take_idle(guid != NULL ? guid : "", seen, visible);
+    int reused = instance != NULL;
+    if (reused && strcmp(instance->name, name != NULL ? name : "") != 0) {
+        char *renamed = strdup(name != NULL ? name : "");
+        if (renamed == NULL) {
+            report(callbacks, name, "fmi2Instantiate: out of memory");
+            keep_thread_state();
+            model.fmi2FreeInstance(instance->inner);
+            free_instance(instance);
+            free(folder);
+            return NULL;
+        }
+        free(instance->name);
+        instance->name = renamed;
+    }
+    if (!reused) {
+        instance = calloc(1, sizeof *instance);
+        if (instance == NULL) {
+            free(folder);
+            return NULL;
+        }
+        instance->name = strdup(name != NULL ? name : "");
+        instance->guid = strdup(guid != NULL ? guid : "");
+        instance->folder = strdup(seen);
+        instance->visible = visible;
     }
     if (callbacks != NULL)
         memcpy(&instance->host, callbacks, sizeof *callbacks);
@@ -568,15 +717,12 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String 
     fmi2CallbackFunctions inner_callbacks = {relay, instance->host.allocateMemory, instance->host.freeMemory,
                                              instance->host.stepFinished, instance};
     memcpy(&instance->model, &inner_callbacks, sizeof inner_callbacks);
-    /* pythonfmu makes C++ strings of the name and GUID, which a NULL would abort: "" instead. It takes
-     * what follows "file://" as a path as it is (it decodes only %20): a plain path. */
-    char alias[64];
-    instance->name = strdup(name != NULL ? name : "");
-    instance->guid = strdup(guid != NULL ? guid : "");
-    instance->folder = strdup(ascii_folder(folder, alias, sizeof alias)); /* the alias is kept open */
-    instance->visible = visible;
     instance->logging_on = logging_on;
-    if (instance->name == NULL || instance->guid == NULL || instance->folder == NULL || !start_model(instance)) {
+    instance->relayed = instance->errors = 0;
+    int started = reused ? restart_model(instance)
+                         : instance->name != NULL && instance->guid != NULL && instance->folder != NULL
+                               && start_model(instance);
+    if (!started) {
         if (instance->relayed == 0) /* else pythonfmu's message says why */
             report(callbacks, name, "fmi2Instantiate: the model could not be started from %.600s", folder);
         free(folder);
@@ -598,12 +744,18 @@ EXPORT void fmi2FreeInstance(fmi2Component c)
     Instance *instance = (Instance *)c;
     if (instance == NULL || register_instance(instance, 0))
         return; /* NULL, or freed already */
-    keep_thread_state();
-    /* After fmi2Fatal the model has released its side already: freeing it again would be a double
-     * free, so what is left is leaked instead. */
-    if (instance->failed_in == NULL)
-        model.fmi2FreeInstance(instance->inner);
-    free_instance(instance);
+    if (instance->failed_in != NULL) {
+        /* After fmi2Fatal the model has released its side already: freeing it again would be a double
+         * free, so what is left is leaked instead. */
+        free_instance(instance);
+        return;
+    }
+    Instance *out = keep_idle(instance); /* for a later fmi2Instantiate like it */
+    if (out != NULL) {
+        keep_thread_state();
+        model.fmi2FreeInstance(out->inner);
+        free_instance(out);
+    }
 }
 
 EXPORT fmi2Status fmi2Reset(fmi2Component c)

@@ -6,10 +6,12 @@ FMU (into a folder whose name has a space, so the resource URI carries a
 host in a process that has no Python of its own.  What the host needs, and
 what these tests show:
 
-* libpython in the process with global symbols: the FMU's library leaves the
-  Python C API undefined (no DT_NEEDED, no dlopen of its own), so without it
-  dlopen fails on an undefined ``Py...`` symbol; ``LD_PRELOAD`` or the host's
-  own ``dlopen(libpython, RTLD_GLOBAL)`` both work;
+* libpython in the process with global symbols: pythonfmu's library leaves the
+  Python C API undefined (no DT_NEEDED, no dlopen of its own); the FMU's entry
+  library, which the host loads, needs none of it at load time, so without it
+  fmi2Instantiate returns NULL with a message on the logger naming the Python
+  the FMU needs and how to load it; ``LD_PRELOAD`` or the host's own
+  ``dlopen(libpython, RTLD_GLOBAL)`` (also after that message) both work;
 * ``PYTHONHOME`` naming that libpython's installation (sys.prefix is otherwise
   guessed from the first ``python3`` on ``PATH``);
 * neither numpy nor an installed pythonfmu: both are blocked on the host's
@@ -36,6 +38,7 @@ from cosim.building.compile import compile_c, compiler, fmi_headers
 from cosim.models import ControllerCore
 
 HOST_SOURCE = Path(__file__).parent / "c_host" / "fmu_host.c"
+OLD_PYTHON_SOURCE = Path(__file__).parent / "c_host" / "old_python.c"
 COMPILER = shutil.which(compiler()[0])
 
 pytestmark = [
@@ -144,13 +147,47 @@ def test_blocker_blocks(blocker):
         assert result.returncode != 0 and f"{name} is blocked" in result.stderr
 
 
-def test_without_libpython_instantiation_fails_with_the_reason(host, controller, blocker):
-    """The FMU's entry library loads; it cannot load the model's, and fmi2Instantiate says why."""
+def _logged_error(result):
+    """The one error-level line the host's logger printed."""
+    (logged,) = [line for line in result.stderr.splitlines() if line.startswith("[c_host] status 3")]
+    return logged
+
+
+def test_without_libpython_instantiation_says_what_the_fmu_needs(host, controller, blocker):
+    """The FMU's entry library loads; fmi2Instantiate names the Python needed and how to load it."""
     result = _run(_command(host, controller), _env(blocker))
     assert result.returncode == 4, result.stderr  # the host's code for "fmi2Instantiate failed"
-    (logged,) = [line for line in result.stderr.splitlines() if line.startswith("[c_host] status 3")]
-    assert "fmi2Instantiate: cannot load the model library" in logged and "EpsController.pythonfmu.so" in logged
-    assert "undefined symbol: " in logged and "Py" in logged.split("undefined symbol: ")[1]
+    logged = _logged_error(result)
+    assert "fmi2Instantiate: there is no Python in this process" in logged
+    version = f"{sys.version_info.major}.{sys.version_info.minor}"
+    assert "Python 3.10 or later" in logged and f"built with Python {version}" in logged
+    assert f"libpython{version}.so" in logged and "LD_PRELOAD=" in logged and "RTLD_GLOBAL" in logged
+    assert "PYTHONHOME" in logged
+    assert "the native FMUs (eps-cosim build --native) need no Python" in logged
+    assert "undefined symbol" not in result.stderr  # pythonfmu's library was not even tried
+
+
+def test_the_message_names_the_library_of_the_building_python(host, controller, blocker):
+    """On the machine that built the FMU, the LD_PRELOAD it suggests is the one that works."""
+    logged = _logged_error(_run(_command(host, controller), _env(blocker)))
+    assert f"LD_PRELOAD={_libpython()}" in logged
+
+
+def test_too_old_a_python_is_refused_by_name(host, controller, blocker, tmp_path):
+    old = tmp_path / "libpython3.9.so.1.0"
+    compile_c([OLD_PYTHON_SOURCE], old, flags=["-std=c99", "-Wall"])
+    result = _run(_command(host, controller), _env(blocker, LD_PRELOAD=str(old)))
+    assert result.returncode == 4, result.stderr
+    logged = _logged_error(result)
+    assert "fmi2Instantiate: the Python in this process is 3.9; this FMU runs its model in Python 3.10 or later" \
+        in logged
+
+
+def test_a_host_that_loads_python_after_the_message_runs_the_fmu(host, controller, blocker):
+    """A failed load is not kept: the second fmi2Instantiate, with libpython loaded, works."""
+    result = _run(_command(host, controller, "--libpython-on-failure", str(_libpython())), _env(blocker))
+    assert "there is no Python in this process" in _logged_error(result)
+    assert _printed(result) == _expected()
 
 
 def test_c_host_with_ld_preload_matches_the_core(host, controller, blocker):
@@ -193,3 +230,15 @@ def test_python_home_decides_where_the_standard_library_is(host, controller, blo
     assert "Fatal Python error" in lost.stderr and str(decoy) in lost.stderr
 
     assert _printed(_run(command, _env(blocker, PATH=path))) == _expected()
+
+
+def test_instantiate_free_cycles_in_a_c_host_keep_memory_bounded(host, controller, blocker):
+    """3000 cycles (after 200 to warm up) grow the host by less than 1 MB (pythonfmu alone: 7.8 MB).
+
+    The run after them is the last reused instance's, and matches the core bit for bit.
+    """
+    result = _run(_command(host, controller, "--cycles", "3000"), _env(blocker, LD_PRELOAD=str(_libpython())))
+    assert _printed(result) == _expected()
+    (line,) = [line for line in result.stderr.splitlines() if " cycles grew the resident size by " in line]
+    grown = int(line.split(" by ")[1].split()[0])
+    assert grown < 1 << 20, line

@@ -82,11 +82,38 @@ def _source_files():
     return files + [_PACKAGE / "building" / "binary_patch.py", _PACKAGE / "control" / "sampled.py", _PACKAGE / "building" / "pythonfmu.py"]
 
 
+#: The oldest CPython the FMUs run in (docs/pythonfmu-fmus.md: tested 3.10 to 3.13 with one FMU);
+#: pythonfmu's library uses the stable ABI, so any later 3.x will do.
+PYTHON_MINIMUM = (3, 10)
+
+
+def _python_facts():
+    """What the entry library says of the Python the FMUs need, as C macro definitions.
+
+    The minimum is :data:`PYTHON_MINIMUM`; the version built with, its shared library's name
+    and, when it is installed, its path come from the interpreter building.
+    """
+    import sysconfig
+
+    built = f"{sys.version_info.major}.{sys.version_info.minor}"
+    minimum = ".".join(map(str, PYTHON_MINIMUM))
+    name = sysconfig.get_config_var("INSTSONAME") or ""
+    if ".so" not in name:  # a static build names its archive: the usual shared name instead
+        name = f"libpython{built}.so.1.0"
+    folder = sysconfig.get_config_var("LIBDIR") or ""
+    path = str(Path(folder) / name) if folder and (Path(folder) / name).is_file() else ""
+    return {"EPS_PYTHON_MINIMUM": minimum, "EPS_PYTHON_BUILT": built, "EPS_PYTHON_LIBRARY": name,
+            "EPS_PYTHON_PATH": path}
+
+
 def sources_hash():
-    """A short hash of every source that goes into the FMUs, and of pythonfmu's version."""
+    """A short hash of every source that goes into the FMUs, of pythonfmu's version and of the Python building."""
     import pythonfmu
 
     digest = hashlib.sha256(pythonfmu.__version__.encode())
+    # The entry library names the building Python (_python_facts) and the bytecode is its own.
+    digest.update(repr(sorted(_python_facts().items())).encode())
+    digest.update(str(sys.implementation.cache_tag).encode())
     for path in _source_files():
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
@@ -150,6 +177,10 @@ def build_fmu(model, out_dir):
         stage_dir = Path(tmp)
         script, project_files, modules = _stage(model, stage_dir, digest)
         saved_path = list(sys.path)
+        # Modules of these names loaded before (by FMUs of the same sources running in this
+        # process) stay: their instances, and the freed ones the entry library keeps for reuse,
+        # run them, and a fresh instance must run the same module objects.
+        loaded = {name for name in sys.modules if name.split(".")[0] in modules}
         try:
             path = FmuBuilder.build_FMU(script, dest=out_dir / f"{model}.fmu",
                                         project_files=project_files, **_CAPABILITIES)
@@ -161,7 +192,7 @@ def build_fmu(model, out_dir):
             # pythonfmu imports the staged modules into this process; forget them.
             sys.path[:] = saved_path
             for name in list(sys.modules):
-                if name.split(".")[0] in modules:
+                if name.split(".")[0] in modules and name not in loaded:
                     del sys.modules[name]
     path = Path(path)
     _finish_archive(path, digest)
@@ -199,13 +230,22 @@ def _guard_library(digest):
     with tempfile.TemporaryDirectory(prefix="eps_guard_") as tmp:
         output = Path(tmp) / "guard.so"
         try:
-            compile_c([source], output, flags=["-std=c99", "-O2", "-Wall", "-fvisibility=hidden"],
-                      include_dirs=[fmi_headers()], libraries=["-ldl", "-pthread"])
+            defines = [f"-D{name}={_c_string(value)}" for name, value in _python_facts().items()]
+            # -z nodelete: the library stays loaded after a host's dlclose, as pythonfmu's (which it
+            # loads) does, so that the freed instances it keeps for reuse stay reachable.
+            compile_c([source], output, flags=["-std=c99", "-O2", "-Wall", "-fvisibility=hidden", *defines],
+                      include_dirs=[fmi_headers()], libraries=["-ldl", "-pthread", "-Wl,-z,nodelete"])
         except CompileError as error:
             raise BuildError(f"building the FMUs' Linux library: {error}") from None
         data = output.read_bytes()
     _guard_libraries[digest] = data
     return data
+
+
+def _c_string(text):
+    """``text`` as a C string literal (for a ``-D`` definition: no shell is involved)."""
+    return '"' + "".join(c if c.isprintable() and c not in '"\\' else f"\\{ord(c):03o}"
+                         for c in text) + '"'
 
 
 def _finish_archive(fmu_path, digest):

@@ -10,12 +10,18 @@
  *     <time after the step> <output>        (both %.17g: a double prints exactly)
  *
  * Usage:
- *     fmu_host [--libpython LIB] [--real VR=VALUE]... LIBRARY RESOURCE_URI GUID
- *              VR_IN VR_OUT STEP IN_1 [IN_2 ...]
+ *     fmu_host [--libpython LIB] [--libpython-on-failure LIB] [--cycles N] [--real VR=VALUE]...
+ *              LIBRARY RESOURCE_URI GUID VR_IN VR_OUT STEP IN_1 [IN_2 ...]
  *
  * --libpython LIB   dlopen LIB with RTLD_GLOBAL before the FMU: pythonfmu's
  *                   library needs the Python C API but does not link libpython
  *                   (the alternative is LD_PRELOAD=LIB).
+ * --libpython-on-failure LIB
+ *                   when fmi2Instantiate fails, dlopen LIB with RTLD_GLOBAL and
+ *                   instantiate once more (a host that follows the FMU's message).
+ * --cycles N        before the run, 200 fmi2Instantiate/fmi2FreeInstance cycles to
+ *                   warm up, then N more; prints "fmu_host: N cycles grew the
+ *                   resident size by B bytes" (VmRSS, /proc/self/status).
  * --real VR=VALUE   fmi2SetReal(VR, VALUE) in initialization mode (parameters and
  *                   constant inputs, e.g. the controller's v_car).
  *
@@ -59,6 +65,20 @@ static void *resolve(void *library, const char *name)
     return symbol;
 }
 
+/* The resident size of this process in bytes (VmRSS), or -1. */
+static long resident(void)
+{
+    FILE *status = fopen("/proc/self/status", "r");
+    char line[256];
+    long kib = -1;
+    while (status != NULL && fgets(line, sizeof line, status) != NULL)
+        if (strncmp(line, "VmRSS:", 6) == 0)
+            kib = strtol(line + 6, NULL, 10);
+    if (status != NULL)
+        fclose(status);
+    return kib < 0 ? -1 : kib * 1024;
+}
+
 static void check(fmi2Status status, const char *call)
 {
     if (status != fmi2OK) {
@@ -91,6 +111,8 @@ int main(int argc, char **argv)
     fmi2ValueReference param_vr[MAX_PARAMS];
     fmi2Real param_value[MAX_PARAMS];
     size_t n_params = 0;
+    const char *libpython_on_failure = NULL;
+    long cycles = 0;
     int i = 1;
 
     for (; i < argc && strncmp(argv[i], "--", 2) == 0; i++) {
@@ -99,6 +121,15 @@ int main(int argc, char **argv)
             if (dlopen(argv[++i], RTLD_NOW | RTLD_GLOBAL) == NULL) {
                 fprintf(stderr, "fmu_host: cannot load %s: %s\n", argv[i], dlerror());
                 return 2;
+            }
+        } else if (strcmp(argv[i], "--libpython-on-failure") == 0 && i + 1 < argc) {
+            libpython_on_failure = argv[++i];
+        } else if (strcmp(argv[i], "--cycles") == 0 && i + 1 < argc) {
+            char *end;
+            cycles = strtol(argv[++i], &end, 10);
+            if (end == argv[i] || *end != '\0' || cycles < 0) {
+                fprintf(stderr, "fmu_host: bad --cycles %s\n", argv[i]);
+                return 1;
             }
         } else if (strcmp(argv[i], "--real") == 0 && i + 1 < argc && n_params < MAX_PARAMS) {
             char *assignment = argv[++i];
@@ -121,8 +152,8 @@ int main(int argc, char **argv)
     }
     if (argc - i < 7) {
         fprintf(stderr,
-                "usage: fmu_host [--libpython LIB] [--real VR=VALUE]... LIBRARY RESOURCE_URI GUID "
-                "VR_IN VR_OUT STEP IN_1 [IN_2 ...]\n");
+                "usage: fmu_host [--libpython LIB] [--libpython-on-failure LIB] [--cycles N] "
+                "[--real VR=VALUE]... LIBRARY RESOURCE_URI GUID VR_IN VR_OUT STEP IN_1 [IN_2 ...]\n");
         return 1;
     }
     const char *library_path = argv[i];
@@ -158,9 +189,31 @@ int main(int argc, char **argv)
     fmi2CallbackFunctions callbacks = {logger, calloc, free, NULL, NULL};
     fmi2Component c = instantiate("c_host", fmi2CoSimulation, guid, resource_uri, &callbacks,
                                   fmi2False, fmi2True);
+    if (c == NULL && libpython_on_failure != NULL) {
+        fprintf(stderr, "fmu_host: fmi2Instantiate failed; loading %s and trying again\n", libpython_on_failure);
+        if (dlopen(libpython_on_failure, RTLD_NOW | RTLD_GLOBAL) == NULL) {
+            fprintf(stderr, "fmu_host: cannot load %s: %s\n", libpython_on_failure, dlerror());
+            return 2;
+        }
+        c = instantiate("c_host", fmi2CoSimulation, guid, resource_uri, &callbacks, fmi2False, fmi2True);
+    }
     if (c == NULL) {
         fprintf(stderr, "fmu_host: fmi2Instantiate failed\n");
         return 4;
+    }
+    if (cycles > 0) {
+        long before = 0;
+        for (long k = -200; k < cycles; k++) {
+            if (k == 0)
+                before = resident();
+            free_instance(c);
+            c = instantiate("c_host", fmi2CoSimulation, guid, resource_uri, &callbacks, fmi2False, fmi2True);
+            if (c == NULL) {
+                fprintf(stderr, "fmu_host: fmi2Instantiate failed in cycle %ld\n", k);
+                return 4;
+            }
+        }
+        fprintf(stderr, "fmu_host: %ld cycles grew the resident size by %ld bytes\n", cycles, resident() - before);
     }
     check(setup_experiment(c, fmi2False, 0.0, 0.0, fmi2False, 0.0), "fmi2SetupExperiment");
     check(enter_initialization(c), "fmi2EnterInitializationMode");
