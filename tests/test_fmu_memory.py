@@ -99,6 +99,24 @@ except Exception:
 print(json.dumps({"refused": refused, "old": old_log, "new": new_log}))
 """
 
+AFTER_FAILURE = PRELUDE + r"""
+fmu.setupExperiment(startTime=0.0)
+fmu.enterInitializationMode()
+fmu.setReal([vr["J1"]], [-2.0])
+try:
+    fmu.exitInitializationMode()  # refused: the adapter raises, pythonfmu released its side
+    failed = False
+except Exception:
+    failed = True
+cycle()  # that instance is freed for good, not kept: a new one
+fmu.setupExperiment(startTime=0.0)
+fmu.enterInitializationMode()
+start = fmu.getReal([vr["J1"]])[0]
+fmu.exitInitializationMode()
+fmu.doStep(0.0, 1e-3)
+print(json.dumps({"failed": failed, "start": start}))
+"""
+
 BOUNDED = PRELUDE + r"""
 fmu.fmi2FreeInstance(fmu.component)
 components = []
@@ -155,6 +173,10 @@ def test_a_reused_instance_logs_to_its_new_host_only(fmu_paths):
     ((name, status, message),) = found["new"]
     assert name == "renamed" and status == 3  # the host's name now, not the first instantiation's
     assert "doStep called before exitInitializationMode" in message
+
+
+def test_an_instance_that_failed_is_not_kept(fmu_paths):
+    assert _probe(AFTER_FAILURE, fmu_paths["plant"]) == {"failed": True, "start": 0.044}
 
 
 def test_the_freed_instances_kept_are_few(fmu_paths):
