@@ -15,7 +15,12 @@
  *     says (pythonfmu drops every message when it is off);
  *   - keeps one Python thread state per host thread (PyGILState_Ensure, then
  *     PyEval_SaveThread, once), so that pythonfmu's Ensure/Release pairs do not
- *     make and free one on every call in a host with no Python of its own.
+ *     make and free one on every call in a host with no Python of its own;
+ *   - keeps freed instances with their model and resets one for a later
+ *     fmi2Instantiate of the same FMU (pythonfmu leaks at each instantiation of
+ *     its own, not at a reset: docs/faults.md);
+ *   - tells a host without a suitable Python which one to load and how, before
+ *     pythonfmu's library (which needs it) is loaded.
  * It uses only the public Python C API, found in the process at run time as
  * pythonfmu's library finds it. FMI types come from the standard's headers.
  */
