@@ -454,9 +454,9 @@ def test_without_a_c_compiler_the_fmus_fall_back_to_pythonfmus_library(tmp_path,
 # --- memory per instantiate/free cycle --------------------------------------------------------
 
 def test_an_instantiate_free_cycle_no_longer_leaves_a_slave_class_behind(fmus):
-    """pythonfmu 0.7.0 executes the script again per instance and pins each new class (about
-    2.5 kB); the adapter hands back the class made first.  What pythonfmu's C++ still leaks per
-    cycle (about 2.3 kB of Python objects, docs/faults.md) stays below the bound."""
+    """pythonfmu 0.7.0 executes the script again per instance and leaks about 2.3 kB of Python
+    objects each time (docs/faults.md); the entry library keeps a freed instance and resets it for
+    the next instantiation, so a cycle reaches pythonfmu's findClass no more."""
     import tracemalloc
 
     holder = make(fmus, "plant", "holder")  # keeps the library loaded
@@ -481,5 +481,5 @@ def test_an_instantiate_free_cycle_no_longer_leaves_a_slave_class_behind(fmus):
         growth = (tracemalloc.get_traced_memory()[0] - before) / n
     finally:
         tracemalloc.stop()
-    assert growth < 3500, f"{growth:.0f} bytes per cycle"
+    assert growth < 200, f"{growth:.0f} bytes per cycle"
     holder.free()
