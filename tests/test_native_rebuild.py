@@ -1,9 +1,9 @@
 """The native FMUs' sources compile elsewhere: fmpy's compiler rebuilds each binary from ``sources/`` alone.
 
 fmpy.build.build_platform_binary (cmake and the system C compiler, the
-official FMI 2.0 headers of fmpy) compiles the files the modelDescription
-lists under <SourceFiles>; the rebuilt FMUs must give the cores' results
-bit for bit.
+official FMI headers of fmpy) compiles the files the modelDescription
+lists under <SourceFiles> (FMI 3.0: sources/buildDescription.xml); the rebuilt
+FMUs must give the cores' results bit for bit.
 """
 
 import shutil
@@ -59,3 +59,14 @@ def test_fmpy_rebuilds_the_loops_native_fmus_from_their_sources_with_the_same_re
     got = run_scenario("driving-vehicle", fmus=tuple(system), fmu_paths=system, **kw)
     for name in expected.data.dtype.names:
         assert np.array_equal(expected.data[name], got.data[name]), name
+
+
+def test_fmpy_rebuilds_the_fmi3_fmus_from_their_sources_and_build_description_with_the_same_results(
+        native3_fmu_paths, tmp_path):
+    """An FMI 3.0 source FMU lists its sources in sources/buildDescription.xml, which fmpy compiles."""
+    loop = ("plant", "controller", "tire", "driver")
+    rebuilt = {instance: rebuild(native3_fmu_paths[instance], tmp_path) for instance in loop}
+    cores = run_scenario("parking", controller=3, fmus=(), stop_time=0.3)
+    again = run_scenario("parking", controller=3, fmus=loop, fmu_paths=rebuilt, stop_time=0.3)
+    for name in cores.data.dtype.names:
+        assert np.array_equal(cores.data[name], again.data[name]), name
