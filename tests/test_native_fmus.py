@@ -105,20 +105,22 @@ def test_native_binary_needs_no_python(native_fmu_paths, instance, tmp_path):
 STANDARD_HEADERS = {"float.h", "locale.h", "math.h", "stdarg.h", "stddef.h", "stdio.h", "stdlib.h", "string.h"}
 
 
+@pytest.mark.parametrize("version", [2, 3])
 @pytest.mark.parametrize("instance", ALL)
-def test_native_sources_are_strict_c99_with_only_standard_headers(native_fmu_paths, instance, tmp_path):
+def test_native_sources_are_strict_c99_with_only_standard_headers(native_fmu_paths, native3_fmu_paths, instance,
+                                                                  version, tmp_path):
     """No operating-system call or header: the sources compile for any platform with a C99 compiler."""
     import re
 
     from cosim.building.native import fmi_include_dir
 
-    with zipfile.ZipFile(native_fmu_paths[instance]) as archive:
+    with zipfile.ZipFile((native_fmu_paths if version == 2 else native3_fmu_paths)[instance]) as archive:
         names = [n for n in archive.namelist() if n.startswith("sources/")]
         archive.extractall(tmp_path, names)
     sources = tmp_path / "sources"
     for path in sources.iterdir():
         for header in re.findall(r'#include\s*[<"]([^>"]+)[>"]', path.read_text()):
-            assert header in STANDARD_HEADERS or header == "fmi2Functions.h" or \
+            assert header in STANDARD_HEADERS or header == f"fmi{version}Functions.h" or \
                 (header.startswith("eps_") and (sources / header).is_file()), (path.name, header)
     compiler = shutil.which("cc") or shutil.which("gcc")
     if compiler is None:
