@@ -45,6 +45,25 @@ def test_master_uses_the_c_loop_only_when_every_component_is_native(native_fmu_p
     assert mixed.loop == "python"
 
 
+def test_a_wrapped_step_of_a_native_fmu_is_called_in_the_python_loop(native_fmu_paths):
+    """A wrapper set on a component (Component.bind_step's contract) is called at every step: the
+    C loop, which calls the FMUs' functions itself, is not taken then."""
+    scenario = SCENARIOS["parking"]
+    master = build_master(scenario, resolve_parameters(scenario), fmus=ALL, fmu_paths=native_fmu_paths)
+    plant, calls = master.components["plant"], []
+    bound = plant.bind_step()
+
+    def counted():
+        def step(t, h):
+            calls.append(t)
+            return bound(t, h)
+        return step
+
+    plant.bind_step = counted
+    result = master.run(0.01, 1e-4)
+    assert master.loop == "python" and result.status == "completed" and len(calls) == 100
+
+
 @pytest.mark.parametrize("controller, algorithm, interval", [(4, "gauss-seidel", None), (2, "jacobi", None),
                                                              (3, "gauss-seidel", 7e-4)])
 def test_c_loop_equals_the_python_loop(native_fmu_paths, monkeypatch, controller, algorithm, interval):

@@ -86,14 +86,21 @@ def load_library():
     return library
 
 
+#: Methods a wrapper may replace on a component instance (``component.bind_step = ...``): the master
+#: calls the wrapper, which the C loop, calling the FMU's functions itself, would not.
+WRAPPABLE = ("bind_step", "stage", "input_writer", "output_reader")
+
+
 def is_native(component):
     """Whether ``component`` is a plain FmuComponent of an FMI 2.0 native FMU (the C loop calls
-    FMI 2.0 functions: an FMI 3.0 one runs in the Python loop)."""
+    FMI 2.0 functions: an FMI 3.0 one runs in the Python loop), with none of its :data:`WRAPPABLE`
+    methods replaced on the instance."""
     from cosim.hosting.fmu import FmuComponent
 
     description = getattr(component, "description", None)
     return (type(component) is FmuComponent and description is not None
-            and description.generationTool == GENERATION_TOOL and description.fmiVersion == "2.0")
+            and description.generationTool == GENERATION_TOOL and description.fmiVersion == "2.0"
+            and not any(name in vars(component) for name in WRAPPABLE))
 
 
 def native_loop(plan):
