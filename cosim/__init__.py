@@ -34,6 +34,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     # scenarios and co-simulation
     "run_scenario": ("cosim.scenarios.runner", "run_scenario"),
+    "RunOptions": ("cosim.scenarios.runner", "RunOptions"),
     "ScenarioResult": ("cosim.scenarios.runner", "ScenarioResult"),
     "SCENARIOS": ("cosim.scenarios.runner", "SCENARIOS"),
     "load_scenario_file": ("cosim.scenarios.scenario_file", "load"),

@@ -50,6 +50,19 @@ def test_run_scenario_to_pandas_is_indexed_by_time_with_the_recorded_signals():
     assert result.to_dataframe().equals(frame)
 
 
+def test_run_scenario_takes_its_options_as_an_object_or_as_keywords_over_it():
+    options = cosim.RunOptions(stop_time=0.05, fmus=(), algorithm="jacobi")
+    by_object = cosim.run_scenario("parking", controller=2, options=options)
+    by_keywords = cosim.run_scenario("parking", controller=2, stop_time=0.05, fmus=(), algorithm="jacobi")
+    over = cosim.run_scenario("parking", controller=2, options=options.replace(stop_time=0.01), stop_time=0.02)
+    assert by_object.data.tobytes() == by_keywords.data.tobytes()
+    assert over.data["time"][-1] == pytest.approx(0.02)
+    with pytest.raises(TypeError, match="no run option 'stoptime'; RunOptions has algorithm, "):
+        cosim.run_scenario("parking", stoptime=1.0)
+    with pytest.raises(TypeError, match="no run option 'nonsense'"):
+        options.replace(nonsense=1)
+
+
 def test_run_scenario_file_runs_the_file_with_its_kinds_and_overrides():
     found = cosim.load_scenario_file("examples/scenarios/step-steer.toml")
     result = cosim.run_scenario_file(found, stop_time=0.02)

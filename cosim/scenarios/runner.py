@@ -18,6 +18,7 @@ checkout (cached, rebuilt when their sources change) and the tire and the
 driver as plain-Python cores.
 """
 
+import dataclasses
 import functools
 import json
 import math
@@ -57,6 +58,7 @@ __all__ = [
     "tau_s_metrics",
     "write_outputs",
     "build_master",
+    "RunOptions",
     "run_scenario",
     "ProgressBar",
 ]
@@ -516,10 +518,91 @@ def controller_title(sections, label="custom"):
     return "custom controller" if label == "custom" else f"controller {label}"
 
 
-def run_scenario(name, sections=None, controller=None, params=None, stop_time=None, step=None,
-                 algorithm="gauss-seidel", fmus=("plant", "controller"), fmu_paths=None, out_dir=None,
-                 output_interval=None, quiet=True, progress=None, system=False, output_format="csv", plot=True,
-                 finish=True, keep=None, native=False, report=None, figures=None, fmi_version=2):
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """How :func:`run_scenario` runs a scenario: everything but what runs (the scenario, the
+    controller, the parameters).  ``run_scenario(name, options=RunOptions(...))``, or its fields as
+    keywords: ``run_scenario("parking", stop_time=0.5, out_dir="out")``.
+
+    Attributes
+    ----------
+    stop_time, step : float, optional
+        Override the scenario's (with ``system``, its ``system_step``).
+    algorithm : {"gauss-seidel", "jacobi"}
+    output_interval : float, optional
+        Recording interval (default: every step).
+    fmus : iterable of str
+        Instances that run as FMUs (default plant and controller).
+    fmu_paths : dict, optional
+        ``{instance: path}`` of FMUs to run instead of those built from this checkout.
+    native : bool
+        The FMUs are the native (C source-code) ones built from this checkout.
+    fmi_version : {2, 3}
+        With ``native``, the FMI version of the native FMUs (3: FMI 3.0, the same results).
+    system : bool
+        Run EpsSystem (instance ``system``, the controller and the plant in
+        one) in place of the separate controller and plant; its
+        ``vib_start`` is ``stop_time/3`` unless given, so that its
+        ``tau_s_vib`` at the end stands for the vibration index.
+    out_dir : path-like, optional
+        If given: ``result.csv`` (or ``result.mat``, ``result.parquet``;
+        written as the run goes), ``tau_s.png`` and ``summary.json`` go
+        there, replacing earlier results when the run ends (see
+        :func:`prepare_output`).
+    output_format : {"csv", "mat", "parquet"}
+        The result file's format.
+    plot : bool
+        Make ``tau_s.png``.
+    keep : bool, optional
+        Keep the recorded rows in memory (``result.data``) even for a long
+        run; by default a long run streamed to a file reads them back from
+        it when asked for (see :meth:`cosim.master.fixed_step.Master.run`).
+    quiet : bool
+        No progress bar.
+    progress : callable, optional
+        ``progress(fraction)``, overrides the default progress bar.
+    report : callable, optional
+        ``report(result)``, called once the result is put together and
+        before the outputs are written (the command line prints the summary
+        there), with Ctrl-C held as for the rest of that work.
+    figures : cosim.scenarios.figure_worker.FigureWorker, optional
+        The process that draws the plot (see :func:`write_outputs`).
+    finish : bool
+        Write the plot and the summary and move the files into ``out_dir``
+        before returning; with False the caller does it with
+        :func:`write_outputs` (e.g. after printing the summary).
+    """
+
+    stop_time: float | None = None
+    step: float | None = None
+    algorithm: str = "gauss-seidel"
+    output_interval: float | None = None
+    fmus: tuple = ("plant", "controller")
+    fmu_paths: dict | None = None
+    native: bool = False
+    fmi_version: int = 2
+    system: bool = False
+    out_dir: object = None
+    output_format: str = "csv"
+    plot: bool = True
+    keep: bool | None = None
+    quiet: bool = True
+    progress: object = None
+    report: object = None
+    figures: object = None
+    finish: bool = True
+
+    def replace(self, **changes):
+        """These options with ``changes``; an unknown name is a TypeError naming it and the fields."""
+        fields = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - fields)
+        if unknown:
+            raise TypeError(f"no run option {', '.join(map(repr, unknown))}; RunOptions has "
+                            f"{', '.join(sorted(fields))}")
+        return dataclasses.replace(self, **changes) if changes else self
+
+
+def run_scenario(name, sections=None, controller=None, params=None, options=None, **changes):
     """Run a named scenario of the EPS loop.
 
     Parameters
@@ -533,57 +616,18 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         (Table IV controller 4) are used.
     params : dict, optional
         ``{instance: {name: value}}`` overrides, applied last.
-    stop_time, step : float, optional
-        Override the scenario's (with ``system``, its ``system_step``).
-    algorithm : {"gauss-seidel", "jacobi"}
-    fmus : iterable of str
-        Instances that run as FMUs (default plant and controller).
-    out_dir : path-like, optional
-        If given: ``result.csv`` (or ``result.mat``, ``result.parquet``;
-        written as the run goes), ``tau_s.png`` and ``summary.json`` go
-        there, replacing earlier results when the run ends (see
-        :func:`prepare_output`).
-    output_interval : float, optional
-        Recording interval (default: every step).
-    quiet : bool
-        No progress bar.
-    progress : callable, optional
-        ``progress(fraction)``, overrides the default progress bar.
-    system : bool
-        Run EpsSystem (instance ``system``, the controller and the plant in
-        one) in place of the separate controller and plant; its
-        ``vib_start`` is ``stop_time/3`` unless given, so that its
-        ``tau_s_vib`` at the end stands for the vibration index.
-    output_format : {"csv", "mat", "parquet"}
-        The result file's format.
-    plot : bool
-        Make ``tau_s.png``.
-    finish : bool
-        Write the plot and the summary and move the files into ``out_dir``
-        before returning; with False the caller does it with
-        :func:`write_outputs` (e.g. after printing the summary).
-    keep : bool, optional
-        Keep the recorded rows in memory (``result.data``) even for a long
-        run; by default a long run streamed to a file reads them back from
-        it when asked for (see :meth:`cosim.master.fixed_step.Master.run`).
-    native : bool
-        The FMUs are the native (C source-code) ones built from this checkout.
-    fmi_version : {2, 3}
-        With ``native``, the FMI version of the native FMUs (3: FMI 3.0, the same results).
-    report : callable, optional
-        ``report(result)``, called once the result is put together and
-        before the outputs are written (the command line prints the summary
-        there), with Ctrl-C held as for the rest of that work.
-    figures : cosim.scenarios.figure_worker.FigureWorker, optional
-        The process that draws the plot (see :func:`write_outputs`).
+    options : RunOptions, optional
+        How it runs (stop time, step, FMUs, output folder, ...); ``changes``
+        (its fields as keywords) are applied over it.
 
     Returns
     -------
     ScenarioResult
-        With ``finish``, a Ctrl-C or SIGTERM held while the results were put
+        With ``options.finish``, a Ctrl-C or SIGTERM held while the results were put
         together and written raises KeyboardInterrupt once they are in place;
         without it, ``interrupted_after`` says that one came.
     """
+    o = (options or RunOptions()).replace(**changes)
     if isinstance(name, Scenario):  # e.g. from a scenario file (cosim.scenarios.scenario_file)
         scenario, name = name, name.name
     elif name not in SCENARIOS:
@@ -592,36 +636,38 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         scenario = SCENARIOS[name]
     if sections is not None and controller is not None:
         raise ConfigurationError("give a Table IV controller or sections, not both")
-    check_fmi_version(fmi_version, native)
+    check_fmi_version(o.fmi_version, o.native)
     if controller is not None:
         if controller not in TABLE_IV:
             raise ConfigurationError(f"controller {controller!r} is not in Table IV ({', '.join(map(str, TABLE_IV))})")
         sections = TABLE_IV[controller]
-    parameters = resolve_parameters(scenario, sections, params, system=system)
+    parameters = resolve_parameters(scenario, sections, params, system=o.system)
     label = controller if controller is not None else table_iv_label(
-        controller_sections(parameters.get("system" if system else "controller", {})))
+        controller_sections(parameters.get("system" if o.system else "controller", {})))
     check_parameters(parameters)
-    stop_time = scenario.stop_time if stop_time is None else float(stop_time)
-    step = (scenario.system_step if system else scenario.step) if step is None else float(step)
-    check_format(output_format)
+    stop_time = scenario.stop_time if o.stop_time is None else float(o.stop_time)
+    step = (scenario.system_step if o.system else scenario.step) if o.step is None else float(o.step)
+    check_format(o.output_format)
     n_steps = Master.count_steps(stop_time, step)
-    wiring = layout(scenario, system)
-    if system:
+    wiring = layout(scenario, o.system)
+    if o.system:
         parameters.setdefault("system", {}).setdefault("vib_start", stop_time / 3.0)
 
     from cosim.control.sampled import step_warnings
 
     # the step limit is that of the controller and the plant coupled through the master with a tire
     # load; EpsSystem closes its torque loop inside at Ts, and a vehicle load is not in the analysis
-    warnings = [] if system or wiring.load != "tire" else step_warnings(parameters, step, algorithm, scenario.v_car)
-    own_progress = progress is None and not quiet
-    if progress is None and not quiet:
+    warnings = [] if o.system or wiring.load != "tire" else step_warnings(parameters, step, o.algorithm,
+                                                                             scenario.v_car)
+    progress = o.progress
+    own_progress = progress is None and not o.quiet
+    if own_progress:
         progress = ProgressBar(f"{name} {label}")
-    master = build_master(scenario, parameters, fmus=fmus, fmu_paths=fmu_paths, algorithm=algorithm,
-                          system=system, native=native, fmi_version=fmi_version)
+    master = build_master(scenario, parameters, fmus=o.fmus, fmu_paths=o.fmu_paths, algorithm=o.algorithm,
+                          system=o.system, native=o.native, fmi_version=o.fmi_version)
     # Only now, with the system wired and checked, is the output folder taken.
-    files = prepare_output(out_dir, master, output_format)
-    if not plot or not _can_plot():  # without matplotlib: no figure, said once
+    files = prepare_output(o.out_dir, master, o.output_format)
+    if not o.plot or not _can_plot():  # without matplotlib: no figure, said once
         files.pop("plot", None)
     torque = f"{wiring.torque}.tau_s"
     from cosim.master.fixed_step import signals_deferred
@@ -632,9 +678,9 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         try:
             stream = VibrationIndexStream(0.0, stop_time, step, n_steps)
             run = master.run(stop_time, step, record=_record(wiring, scenario.record),
-                             output_interval=output_interval, limits={torque: DIVERGENCE_LIMIT},
+                             output_interval=o.output_interval, limits={torque: DIVERGENCE_LIMIT},
                              csv_path=files.get("result"), progress=progress, trace_to={torque: stream},
-                             output_format=output_format, keep=keep)
+                             output_format=o.output_format, keep=o.keep)
         except BaseException:
             if hasattr(files, "discard"):
                 files.discard()
@@ -646,13 +692,13 @@ def run_scenario(name, sections=None, controller=None, params=None, stop_time=No
         result = ScenarioResult(scenario=name, controller=label,
                                 sections=controller_sections(parameters.get(wiring.instance("controller"), {})),
                                 run=run, vibration_index=index, max_abs_tau_s=max_abs, files=files, note=note,
-                                tau_s_vib=_tau_s_vib(run) if system else None, components=wiring.order,
+                                tau_s_vib=_tau_s_vib(run) if o.system else None, components=wiring.order,
                                 warnings=warnings,
-                                vib_start=float(parameters["system"]["vib_start"]) if system else None)
-        report_and_write(result, f"{name}, {controller_title(result.sections, label)}", late, report,
-                         write=finish, plot=plot, figures=figures)
+                                vib_start=float(parameters["system"]["vib_start"]) if o.system else None)
+        report_and_write(result, f"{name}, {controller_title(result.sections, label)}", late, o.report,
+                         write=o.finish, plot=o.plot, figures=o.figures)
     result.interrupted_after = bool(late)
-    if finish and late:
+    if o.finish and late:
         raise KeyboardInterrupt  # the results are in place
     return result
 
