@@ -117,56 +117,14 @@ def _run(args):
 
 def _checked_run(args, figures):
     from cosim.base.errors import ConfigurationError
-    from cosim.master.fixed_step import MAX_STEPS, check_format
-    from cosim.scenarios.runner import SCENARIOS, run_scenario
+    from cosim.scenarios.runner import run_scenario
 
-    if args.controller is not None and args.section:
-        raise UsageError("give --controller or --section, not both")
-    given = [text for text, value in ((f"scenario {args.scenario}", args.scenario),
-                                      ("--scenario-file", args.scenario_file), ("--ssp", args.ssp))
-             if value is not None]
-    if len(given) > 1:
-        raise UsageError(f"{' and '.join(given)} given: give one of a scenario, --scenario-file FILE or --ssp FILE, "
-                         + ("not both" if len(given) == 2 else "not all three"))
-    if not given:
-        raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + "), --scenario-file FILE or --ssp FILE")
-    if args.scenario_file is not None:
-        for flag, option in ((args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
-            if flag:
-                raise UsageError(f"{option} does not apply to --scenario-file: the file sets each instance's "
-                                 "kind ([instances.NAME] kind = ...; override one with --fmu INSTANCE=PATH)")
-    if args.ssp is not None:
-        for given, option in ((args.controller is not None or args.section, "--controller/--section"),
-                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores"), (args.system, "--system"),
-                              (args.native, "--native"), (args.fmi is not None, "--fmi")):
-            if given:
-                raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
-                                 "(override parameters with --param)")
-        if args.format != "csv":
-            raise UsageError(f"--format {args.format} is not available with --ssp: an SSP run writes CSV")
-    if args.fmu_all and args.cores:
-        raise UsageError("give --fmu-all or --cores, not both")
-    if args.native and args.cores:
-        raise UsageError("give --native or --cores, not both")
-    if args.fmi == 3 and not args.native and args.scenario_file is None:
-        native_fmi_version(args)  # the error: FMI 3.0 is for the native FMUs
+    _check_combinations(args)
     fmu_paths = _parse_fmu_options(args.fmu)
     if fmu_paths and (args.ssp is not None or args.cores):
         raise UsageError("--fmu does not apply to " + ("--ssp (the SSP names its FMUs)" if args.ssp is not None
                                                        else "--cores (every component a core)"))
-    wrong = [i for i in fmu_paths if i in (("plant", "controller") if args.system else ("system",))]
-    if wrong:
-        raise UsageError(f"--fmu {wrong[0]}=...: " + ("with --system, EpsSystem (instance system) takes the place "
-                                                      "of the plant and the controller" if args.system else
-                                                      "the system instance (EpsSystem) runs only with --system"))
-    for option in ("stop_time", "step", "output_interval"):
-        value = getattr(args, option)
-        if value is not None and not (value > 0 and value < float("inf")):
-            raise UsageError(f"--{option.replace('_', '-')} {value!r} must be a finite number > 0")
-    try:
-        check_format(args.format)
-    except ConfigurationError as error:
-        raise UsageError(f"--format {args.format}: {error}") from None
+    _check_fmus_and_numbers(args, fmu_paths)
     sections = None
     if args.section:
         ((_, sections),) = cascades_from_args(args)
@@ -191,29 +149,7 @@ def _checked_run(args, figures):
         output_interval = output_interval if output_interval is not None else found.output_interval
     fmus = fmus + tuple(instance for instance in fmu_paths if instance not in fmus)
     if args.ssp is None:
-        scenario_object = scenario if not isinstance(scenario, str) else SCENARIOS[scenario]
-        default_step = scenario_object.system_step if args.system else scenario_object.step
-        stop_time = scenario_object.stop_time if args.stop_time is None else args.stop_time
-        step = default_step if args.step is None else args.step
-        steps = stop_time / step
-        if not steps <= MAX_STEPS:
-            if args.step is not None or args.stop_time is not None:
-                option = "--step" if args.step is not None else "--stop-time"
-                given = f"{option} {getattr(args, option[2:].replace('-', '_'))!r}"
-            elif args.scenario_file is not None:  # neither given: the scenario file's own values
-                given = f"{args.scenario_file}: stop_time and step"
-            else:
-                given = f"scenario {scenario_object.name}"
-            raise UsageError(f"{given}: a stop time of "
-                             f"{stop_time:g} s in steps of {step:g} s makes {_count(steps)} steps; at most "
-                             f"{MAX_STEPS:.0e} are allowed (give a larger --step or a smaller --stop-time)")
-        if args.step is not None and step > stop_time:  # a step that never runs as asked (the default step
-            # of a scenario shortened by --stop-time is one short step: a run too short to say much, said so)
-            raise UsageError(f"--step {args.step!r}: a step of {step:g} s is longer than the run ({stop_time:g} s); "
-                             "give a --step of at most the --stop-time")
-        if output_interval is not None and output_interval > stop_time:
-            raise UsageError(f"--output-interval {output_interval!r} is longer than the run "
-                             f"({stop_time:g} s)")
+        _check_timing(args, scenario, output_interval)
     reported = {}
 
     def report(result):
@@ -249,6 +185,98 @@ def _checked_run(args, figures):
         if "result" not in reported:
             raise  # before the steps were over (or during them, in a step that hung)
         result, late = reported["result"], True  # the results are in place: say what they are first
+    return _exit_status(result, reported, late)
+
+
+def _check_combinations(args):
+    """Usage errors of the options together: what to run given once, options that do not apply to it."""
+    from cosim.scenarios.runner import SCENARIOS
+
+    if args.controller is not None and args.section:
+        raise UsageError("give --controller or --section, not both")
+    given = [text for text, value in ((f"scenario {args.scenario}", args.scenario),
+                                      ("--scenario-file", args.scenario_file), ("--ssp", args.ssp))
+             if value is not None]
+    if len(given) > 1:
+        raise UsageError(f"{' and '.join(given)} given: give one of a scenario, --scenario-file FILE or --ssp FILE, "
+                         + ("not both" if len(given) == 2 else "not all three"))
+    if not given:
+        raise UsageError("give a scenario (" + ", ".join(sorted(SCENARIOS)) + "), --scenario-file FILE or --ssp FILE")
+    if args.scenario_file is not None:
+        for flag, option in ((args.fmu_all, "--fmu-all"), (args.cores, "--cores")):
+            if flag:
+                raise UsageError(f"{option} does not apply to --scenario-file: the file sets each instance's "
+                                 "kind ([instances.NAME] kind = ...; override one with --fmu INSTANCE=PATH)")
+    if args.ssp is not None:
+        for given, option in ((args.controller is not None or args.section, "--controller/--section"),
+                              (args.fmu_all, "--fmu-all"), (args.cores, "--cores"), (args.system, "--system"),
+                              (args.native, "--native"), (args.fmi is not None, "--fmi")):
+            if given:
+                raise UsageError(f"{option} does not apply to --ssp: the SSP's FMUs and bindings run "
+                                 "(override parameters with --param)")
+        if args.format != "csv":
+            raise UsageError(f"--format {args.format} is not available with --ssp: an SSP run writes CSV")
+    if args.fmu_all and args.cores:
+        raise UsageError("give --fmu-all or --cores, not both")
+    if args.native and args.cores:
+        raise UsageError("give --native or --cores, not both")
+    if args.fmi == 3 and not args.native and args.scenario_file is None:
+        native_fmi_version(args)  # the error: FMI 3.0 is for the native FMUs
+
+
+def _check_fmus_and_numbers(args, fmu_paths):
+    """Usage errors of ``--fmu`` for the instances run, and of the numbers and the format."""
+    from cosim.base.errors import ConfigurationError
+    from cosim.master.fixed_step import check_format
+
+    wrong = [i for i in fmu_paths if i in (("plant", "controller") if args.system else ("system",))]
+    if wrong:
+        raise UsageError(f"--fmu {wrong[0]}=...: " + ("with --system, EpsSystem (instance system) takes the place "
+                                                      "of the plant and the controller" if args.system else
+                                                      "the system instance (EpsSystem) runs only with --system"))
+    for option in ("stop_time", "step", "output_interval"):
+        value = getattr(args, option)
+        if value is not None and not (value > 0 and value < float("inf")):
+            raise UsageError(f"--{option.replace('_', '-')} {value!r} must be a finite number > 0")
+    try:
+        check_format(args.format)
+    except ConfigurationError as error:
+        raise UsageError(f"--format {args.format}: {error}") from None
+
+
+def _check_timing(args, scenario, output_interval):
+    """Usage errors of the run's stop time, step and output interval (given, or the scenario's)."""
+    from cosim.master.fixed_step import MAX_STEPS
+    from cosim.scenarios.runner import SCENARIOS
+
+    scenario_object = scenario if not isinstance(scenario, str) else SCENARIOS[scenario]
+    default_step = scenario_object.system_step if args.system else scenario_object.step
+    stop_time = scenario_object.stop_time if args.stop_time is None else args.stop_time
+    step = default_step if args.step is None else args.step
+    steps = stop_time / step
+    if not steps <= MAX_STEPS:
+        if args.step is not None or args.stop_time is not None:
+            option = "--step" if args.step is not None else "--stop-time"
+            given = f"{option} {getattr(args, option[2:].replace('-', '_'))!r}"
+        elif args.scenario_file is not None:  # neither given: the scenario file's own values
+            given = f"{args.scenario_file}: stop_time and step"
+        else:
+            given = f"scenario {scenario_object.name}"
+        raise UsageError(f"{given}: a stop time of "
+                         f"{stop_time:g} s in steps of {step:g} s makes {_count(steps)} steps; at most "
+                         f"{MAX_STEPS:.0e} are allowed (give a larger --step or a smaller --stop-time)")
+    if args.step is not None and step > stop_time:  # a step that never runs as asked (the default step
+        # of a scenario shortened by --stop-time is one short step: a run too short to say much, said so)
+        raise UsageError(f"--step {args.step!r}: a step of {step:g} s is longer than the run ({stop_time:g} s); "
+                         "give a --step of at most the --stop-time")
+    if output_interval is not None and output_interval > stop_time:
+        raise UsageError(f"--output-interval {output_interval!r} is longer than the run "
+                         f"({stop_time:g} s)")
+
+
+def _exit_status(result, reported, late):
+    """Say what went wrong (after the summary was printed) and give the exit status; 130 by
+    KeyboardInterrupt for an interrupted run."""
     summary, printed = reported["summary"], reported["printed"]
     status = 0
     late = late or result.run.status == "interrupted"  # 130 as for any command, once the results are told
