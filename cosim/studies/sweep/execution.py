@@ -469,6 +469,92 @@ def _next(pending, timeout):
         time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
 
 
+def _checked_settings(spec, client, scheduler, limit, batch_size, native, fmi_version):
+    """:func:`run_sweep`'s settings checked before any work; returns ``native`` (3 for FMI 3.0's)."""
+    if scheduler is not None and client is None:
+        _require_dask("sweeps on a Dask cluster (--scheduler)")
+    if limit is not None and (isinstance(limit, bool) or limit < 1):
+        raise SweepError(f"limit {limit!r} must be >= 1")
+    if batch_size is not None and (isinstance(batch_size, bool) or batch_size < 1):
+        raise SweepError(f"batch size {batch_size!r} must be >= 1")
+    if fmi_version not in (2, 3):
+        raise SweepError(f"FMI version {fmi_version!r}: it is 2 or 3")
+    if fmi_version == 3:
+        if not (native and spec.cosim):
+            raise SweepError("FMI 3.0 is for the native FMUs of the co-simulations (native and cosim): the "
+                             "pythonfmu FMUs are FMI 2.0 only")
+        native = 3  # what _ensure_fmus builds
+    return native
+
+
+def _compute(spec, todo, wanted, done, appender_path, client, scheduler, workers, batch_size, reuse, progress,
+             deadline, timeout, in_process, native):
+    """Compute the cars ``todo`` where :func:`where` says, appending each to ``appender_path`` as it
+    comes; returns ``(new rows, failures, status)``."""
+    new_rows, failures, status = [], [], "complete"
+    if todo:
+        place = where(spec, wanted, client, scheduler, workers, in_process, native)
+        sampler = Sampler(spec)
+        stopped = None
+        appender = None
+        with ExitStack() as stack:  # closed in reverse: the bar's line ended, the file, then the pool
+            try:
+                if place == "pool":
+                    paths = _ensure_fmus(native) if spec.cosim else None
+                    warm_up(spec)
+                    from cosim.studies.sweep.pool import WorkerPool  # (multiprocessing: imported only for a pool)
+
+                    pool = WorkerPool(workers)  # before the file and the bar: the workers fork from one thread
+                    stack.callback(pool.close)
+                appender = _CsvAppender(appender_path, spec.columns)
+                stack.callback(appender.close)
+                bar = _progress(spec, len(done), progress)
+                stack.callback(bar.close)
+                if place == "here":
+                    new_rows, stopped = _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                  native)
+                elif place == "pool":
+                    size = batch_size or auto_batch_size(spec, workers, wanted, native)
+                    new_rows, stopped = pool.run(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                 size, paths, failures)
+                else:
+                    new_rows, stopped = _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
+                                                     client, scheduler, workers, batch_size, failures, timeout,
+                                                     native)
+            except KeyboardInterrupt:
+                stopped = "interrupted"
+                new_rows = appender.rows if appender is not None else []
+        if stopped is not None:
+            status = stopped
+        else:
+            if failures or any(row.get("error") is not None for row in new_rows):
+                status = "failed"
+            elif len(new_rows) < len(todo):
+                status = "partial"
+    return new_rows, failures, status
+
+
+def _write_summary(spec, out, rows, new_rows, finished, failures, status, worst, output_format, plots, start):
+    """Summarise the sweep's rows, write the table in ``output_format``, the plots and ``summary.json``;
+    returns the summary."""
+    summary = summarize(spec, rows, worst=worst)
+    summary["status"] = status
+    summary["computed_now"] = len(new_rows)
+    summary["resumed"] = len(finished)
+    summary["failures"] = failures
+    files = {"spec": str(out / _SPEC_FILE), "samples": str(out / _SAMPLES_FILE), "summary": str(out / _SUMMARY_FILE)}
+    if output_format != "csv":
+        table = out / ("samples" + FORMATS[output_format])
+        files[f"samples_{output_format}"] = str(write_table(table, rows, spec.columns, output_format))
+    if plots and rows and status not in ("interrupted", "timeout"):
+        files.update({key: str(path) for key, path in plot_sweep(spec, rows, out, summary).items()})
+    summary["files"] = files
+    summary["wall_time_s"] = time.perf_counter() - start
+    summary = _jsonable(summary)
+    (out / _SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
 def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=None, fresh=False,
               limit=None, reuse=True, progress=True, plots=True, worst=3, timeout=None, in_process=None,
               output_format="csv", native=False, fmi_version=2):
@@ -533,19 +619,7 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
     """
     start = time.perf_counter()
     deadline = None if timeout is None else time.monotonic() + timeout
-    if scheduler is not None and client is None:
-        _require_dask("sweeps on a Dask cluster (--scheduler)")
-    if limit is not None and (isinstance(limit, bool) or limit < 1):
-        raise SweepError(f"limit {limit!r} must be >= 1")
-    if batch_size is not None and (isinstance(batch_size, bool) or batch_size < 1):
-        raise SweepError(f"batch size {batch_size!r} must be >= 1")
-    if fmi_version not in (2, 3):
-        raise SweepError(f"FMI version {fmi_version!r}: it is 2 or 3")
-    if fmi_version == 3:
-        if not (native and spec.cosim):
-            raise SweepError("FMI 3.0 is for the native FMUs of the co-simulations (native and cosim): the "
-                             "pythonfmu FMUs are FMI 2.0 only")
-        native = 3  # what _ensure_fmus builds
+    native = _checked_settings(spec, client, scheduler, limit, batch_size, native, fmi_version)
     check_format(output_format)
     out = Path(out_dir)
     made = not out.exists()
@@ -557,62 +631,14 @@ def run_sweep(spec, out_dir, client=None, scheduler=None, workers=2, batch_size=
         # A range while nothing is done: a sweep of 10**7 samples with --limit 5 holds no list of them.
         todo = [i for i in range(spec.samples) if i not in done] if done else range(spec.samples)
         wanted = len(todo) if limit is None else min(limit, len(todo))
-        new_rows, failures, status = [], [], "complete"
-        if todo:
-            place = where(spec, wanted, client, scheduler, workers, in_process, native)
-            sampler = Sampler(spec)
-            stopped = None
-            appender = None
-            with ExitStack() as stack:  # closed in reverse: the bar's line ended, the file, then the pool
-                try:
-                    if place == "pool":
-                        paths = _ensure_fmus(native) if spec.cosim else None
-                        warm_up(spec)
-                        from cosim.studies.sweep.pool import WorkerPool  # (multiprocessing: imported only for a pool)
-
-                        pool = WorkerPool(workers)  # before the file and the bar: the workers fork from one thread
-                        stack.callback(pool.close)
-                    appender = _CsvAppender(out / _SAMPLES_FILE, spec.columns)
-                    stack.callback(appender.close)
-                    bar = _progress(spec, len(done), progress)
-                    stack.callback(bar.close)
-                    if place == "here":
-                        new_rows, stopped = _run_here(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
-                                                      native)
-                    elif place == "pool":
-                        size = batch_size or auto_batch_size(spec, workers, wanted, native)
-                        new_rows, stopped = pool.run(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
-                                                     size, paths, failures)
-                    else:
-                        new_rows, stopped = _run_on_dask(spec, todo, wanted, sampler, appender, bar, reuse, deadline,
-                                                         client, scheduler, workers, batch_size, failures, timeout,
-                                                         native)
-                except KeyboardInterrupt:
-                    stopped = "interrupted"
-                    new_rows = appender.rows if appender is not None else []
-            if stopped is not None:
-                status = stopped
-            else:
-                if failures or any(row.get("error") is not None for row in new_rows):
-                    status = "failed"
-                elif len(new_rows) < len(todo):
-                    status = "partial"
+        new_rows, failures, status = _compute(spec, todo, wanted, done, appender_path=out / _SAMPLES_FILE,
+                                              client=client, scheduler=scheduler, workers=workers,
+                                              batch_size=batch_size, reuse=reuse, progress=progress,
+                                              deadline=deadline, timeout=timeout, in_process=in_process,
+                                              native=native)
         rows = sorted(finished + new_rows, key=lambda row: row["sample"])
-        summary = summarize(spec, rows, worst=worst)
-        summary["status"] = status
-        summary["computed_now"] = len(new_rows)
-        summary["resumed"] = len(finished)
-        summary["failures"] = failures
-        files = {"spec": str(out / _SPEC_FILE), "samples": str(out / _SAMPLES_FILE), "summary": str(out / _SUMMARY_FILE)}
-        if output_format != "csv":
-            table = out / ("samples" + FORMATS[output_format])
-            files[f"samples_{output_format}"] = str(write_table(table, rows, spec.columns, output_format))
-        if plots and rows and status not in ("interrupted", "timeout"):
-            files.update({key: str(path) for key, path in plot_sweep(spec, rows, out, summary).items()})
-        summary["files"] = files
-        summary["wall_time_s"] = time.perf_counter() - start
-        summary = _jsonable(summary)
-        (out / _SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+        summary = _write_summary(spec, out, rows, new_rows, finished, failures, status, worst, output_format,
+                                 plots, start)
         return SweepResult(spec=spec, out_dir=out, rows=rows, summary=summary, status=status,
                            computed=len(new_rows), resumed=len(finished), failures=failures,
                            wall_time_s=summary["wall_time_s"])
