@@ -128,6 +128,84 @@ def parse_spread(text):
     return instance, name, percent / 100.0
 
 
+def _checked_stop_time(stop_time, cosim):
+    """A sweep's co-simulation stop time checked (None: the scenario's)."""
+    from cosim.master.fixed_step import step_count_problem
+    from cosim.scenarios.runner import SCENARIOS
+
+    if stop_time is not None:
+        if not cosim:
+            raise SweepError("a stop time applies to the co-simulation: give cosim (--cosim) too")
+        stop_time = float(stop_time)
+        if not (math.isfinite(stop_time) and stop_time > 0.0):
+            raise SweepError(f"stop time {stop_time!r} must be a finite number > 0 (s)")
+        problem = step_count_problem(stop_time, SCENARIOS[SCENARIO].step)
+        if problem:
+            raise SweepError(f"--stop-time {stop_time:g}: {problem} (give a smaller --stop-time)")
+        if stop_time < 100 * SCENARIOS[SCENARIO].step:
+            raise SweepError(f"stop time {stop_time:g} s is too short for the vibration index "
+                             f"(at least {100 * SCENARIOS[SCENARIO].step:g} s)")
+    return stop_time
+
+
+def _fixed_parameters(params, cosim):
+    """``params`` (``{instance: {name: value}}``) checked and converted: the nominal values of the sweep."""
+    fixed = {}
+    for instance, values in (params or {}).items():
+        if instance not in SPREADABLE:
+            raise SweepError(f"--param: only plant and tire parameters can be set for a sweep, not {instance}")
+        spec = SPECS[instance]
+        for name, value in values.items():
+            if name not in spec or spec[name].causality != "parameter":
+                names = ", ".join(v.name for v in spec.parameters)
+                raise SweepError(f"--param {instance}.{name}: {instance} has no parameter {name!r}; it has: {names}")
+            var = spec[name]
+            try:
+                value = var.convert(value)
+            except (TypeError, ValueError):
+                raise SweepError(f"--param {instance}.{name}={value!r} is not a valid {var.type}") from None
+            problem = var.range_problem(value)
+            if problem:
+                raise SweepError(f"--param {instance}.{problem}")
+            if not cosim and not (instance == "plant" and name in LINEAR_PARAMETERS):
+                raise SweepError(f"--param {instance}.{name} does not enter the linear analysis; "
+                                 "it matters only in the co-simulation: add --cosim")
+            fixed.setdefault(instance, {})[name] = value
+    return fixed
+
+
+def _spreads(spreads, fixed, cosim):
+    """The spreads (``{"plant.J1": 0.1}`` or ``[("plant", "J1", 0.1)]``) checked, as ``{(instance, name): Spread}``."""
+    items = spreads.items() if isinstance(spreads, dict) else [((i, n), f) for i, n, f in spreads]
+    found = {}
+    for key, fraction in items:
+        instance, name = key.split(".", 1) if isinstance(key, str) else key
+        if instance not in SPREADABLE or name not in SPREADABLE[instance]:
+            raise SweepError(f"{instance}.{name} cannot be spread; spreadable: "
+                             + ", ".join(f"{i}.{n}" for i, names in SPREADABLE.items() for n in names))
+        fraction = float(fraction)
+        if not (math.isfinite(fraction) and 0.0 < fraction <= 1.0):
+            raise SweepError(f"spread of {instance}.{name} = {fraction!r} must be > 0 and <= 1 (100%)")
+        if (instance, name) in found:
+            raise SweepError(f"{instance}.{name} is spread twice")
+        if not cosim and not (instance == "plant" and name in LINEAR_PARAMETERS):
+            raise SweepError(f"--spread {instance}.{name}: it does not enter the linear analysis "
+                             f"({', '.join('plant.' + n for n in LINEAR_PARAMETERS)} do); "
+                             "it matters only in the co-simulation: add --cosim")
+        var = SPECS[instance][name]
+        nominal = float(fixed.get(instance, {}).get(name, var.start))
+        if nominal == 0.0:
+            raise SweepError(f"{instance}.{name} is 0: a relative spread around 0 is no spread")
+        spread = Spread(instance, name, fraction, nominal)
+        for end in (spread.low, spread.high):
+            problem = var.range_problem(end)
+            if problem:
+                raise SweepError(f"--spread {instance}.{name}={100 * fraction:g}% reaches outside the "
+                                 f"declared range: {instance}.{problem}")
+        found[(instance, name)] = spread
+    return found
+
+
 @dataclass(frozen=True)
 class SweepSpec:
     """What a sweep computes; build it with :meth:`create`, which checks everything.
@@ -197,7 +275,6 @@ class SweepSpec:
             Naming the problem.
         """
         from cosim.control.analysis import check_sections, default_kv
-        from cosim.master.fixed_step import step_count_problem
         from cosim.models.controller import MAX_SECTIONS
         from cosim.scenarios.runner import SCENARIOS
 
@@ -217,68 +294,10 @@ class SweepSpec:
             raise SweepError(f"samples {samples}: a Latin hypercube keeps a permutation of all its samples per "
                              f"parameter in memory, so it takes at most {MAX_LHS_SAMPLES:,}; the Monte Carlo "
                              "method (mc) draws each sample alone and takes any number")
-        if stop_time is not None:
-            if not cosim:
-                raise SweepError("a stop time applies to the co-simulation: give cosim (--cosim) too")
-            stop_time = float(stop_time)
-            if not (math.isfinite(stop_time) and stop_time > 0.0):
-                raise SweepError(f"stop time {stop_time!r} must be a finite number > 0 (s)")
-            problem = step_count_problem(stop_time, SCENARIOS[SCENARIO].step)
-            if problem:
-                raise SweepError(f"--stop-time {stop_time:g}: {problem} (give a smaller --stop-time)")
-            if stop_time < 100 * SCENARIOS[SCENARIO].step:
-                raise SweepError(f"stop time {stop_time:g} s is too short for the vibration index "
-                                 f"(at least {100 * SCENARIOS[SCENARIO].step:g} s)")
+        stop_time = _checked_stop_time(stop_time, cosim)
 
-        fixed = {}
-        for instance, values in (params or {}).items():
-            if instance not in SPREADABLE:
-                raise SweepError(f"--param: only plant and tire parameters can be set for a sweep, not {instance}")
-            spec = SPECS[instance]
-            for name, value in values.items():
-                if name not in spec or spec[name].causality != "parameter":
-                    names = ", ".join(v.name for v in spec.parameters)
-                    raise SweepError(f"--param {instance}.{name}: {instance} has no parameter {name!r}; it has: {names}")
-                var = spec[name]
-                try:
-                    value = var.convert(value)
-                except (TypeError, ValueError):
-                    raise SweepError(f"--param {instance}.{name}={value!r} is not a valid {var.type}") from None
-                problem = var.range_problem(value)
-                if problem:
-                    raise SweepError(f"--param {instance}.{problem}")
-                if not cosim and not (instance == "plant" and name in LINEAR_PARAMETERS):
-                    raise SweepError(f"--param {instance}.{name} does not enter the linear analysis; "
-                                     "it matters only in the co-simulation: add --cosim")
-                fixed.setdefault(instance, {})[name] = value
-
-        items = spreads.items() if isinstance(spreads, dict) else [((i, n), f) for i, n, f in spreads]
-        found = {}
-        for key, fraction in items:
-            instance, name = key.split(".", 1) if isinstance(key, str) else key
-            if instance not in SPREADABLE or name not in SPREADABLE[instance]:
-                raise SweepError(f"{instance}.{name} cannot be spread; spreadable: "
-                                 + ", ".join(f"{i}.{n}" for i, names in SPREADABLE.items() for n in names))
-            fraction = float(fraction)
-            if not (math.isfinite(fraction) and 0.0 < fraction <= 1.0):
-                raise SweepError(f"spread of {instance}.{name} = {fraction!r} must be > 0 and <= 1 (100%)")
-            if (instance, name) in found:
-                raise SweepError(f"{instance}.{name} is spread twice")
-            if not cosim and not (instance == "plant" and name in LINEAR_PARAMETERS):
-                raise SweepError(f"--spread {instance}.{name}: it does not enter the linear analysis "
-                                 f"({', '.join('plant.' + n for n in LINEAR_PARAMETERS)} do); "
-                                 "it matters only in the co-simulation: add --cosim")
-            var = SPECS[instance][name]
-            nominal = float(fixed.get(instance, {}).get(name, var.start))
-            if nominal == 0.0:
-                raise SweepError(f"{instance}.{name} is 0: a relative spread around 0 is no spread")
-            spread = Spread(instance, name, fraction, nominal)
-            for end in (spread.low, spread.high):
-                problem = var.range_problem(end)
-                if problem:
-                    raise SweepError(f"--spread {instance}.{name}={100 * fraction:g}% reaches outside the "
-                                     f"declared range: {instance}.{problem}")
-            found[(instance, name)] = spread
+        fixed = _fixed_parameters(params, cosim)
+        found = _spreads(spreads, fixed, cosim)
         if not found:
             raise SweepError("give at least one spread, e.g. --spread plant.J1=10%")
         order = {(i, n): k for k, (i, n) in enumerate((i, v.name) for i in SPREADABLE for v in SPECS[i].variables)}
