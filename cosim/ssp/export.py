@@ -69,8 +69,6 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
         For an unknown scenario or controller, or invalid parameters.
     """
     from cosim.base.paper import TABLE_IV
-    from cosim.building.pythonfmu import ALL_FMU_MODELS
-    from cosim.models import SPECS
     from cosim.scenarios.runner import SCENARIOS, check_parameters, layout, resolve_parameters
 
     if scenario not in SCENARIOS:
@@ -98,6 +96,33 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
 
         fmu_paths = ensure_fmus()
 
+    components, bindings, unconnected = _components_and_bindings(wiring, preset, resolved, fmu_paths)
+    from cosim.control.sampled import step_limit_statement
+
+    # The step the SSP really takes comes first; the scenario's own description, which names the step
+    # of 'eps-cosim run SCENARIO' (1e-4 s, not EpsSystem's 1 ms), is quoted after it as such.
+    description = (f"As exported: {stop_time:g} s in communication steps of {step:g} s"
+                   + (" (EpsSystem: the torque loop stepped inside at the controller's Ts)." if system else "."))
+    if not system and wiring.load == "tire":  # EpsSystem closes its torque loop inside, at Ts
+        description += " " + step_limit_statement(resolved, preset.v_car)
+    description += f" The scenario, as 'eps-cosim run {scenario}' runs it: {preset.description}"
+    # OMSimulator takes the SSD's name for its model's, which must be an identifier ([a-zA-Z][a-zA-Z0-9_]*):
+    # driving-vehicle is named driving_vehicle.
+    name = re.sub(r"[^A-Za-z0-9_]", "_", scenario)
+    text = write_ssd(components, wiring.connections, bindings, name=name, stop_time=stop_time, step=step,
+                     description=description, unconnected=unconnected)
+
+    path = Path(path)
+    _write_archive(path, text, components, fmu_paths)
+    return path
+
+
+def _components_and_bindings(wiring, preset, resolved, fmu_paths):
+    """The SSD's components (``{instance: (source, model description)}``), every parameter's and
+    unconnected input's value to bind, and the unconnected inputs."""
+    from cosim.building.pythonfmu import ALL_FMU_MODELS
+    from cosim.models import SPECS
+
     connected = set(_targets(wiring.connections))
     components, bindings, unconnected = {}, {}, set()
     for instance, model_name in ALL_FMU_MODELS.items():
@@ -119,22 +144,11 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
                 values[var.name] = overrides.get(var.name, default)
                 unconnected.add((instance, var.name))
         bindings[instance] = values
-    from cosim.control.sampled import step_limit_statement
+    return components, bindings, unconnected
 
-    # The step the SSP really takes comes first; the scenario's own description, which names the step
-    # of 'eps-cosim run SCENARIO' (1e-4 s, not EpsSystem's 1 ms), is quoted after it as such.
-    description = (f"As exported: {stop_time:g} s in communication steps of {step:g} s"
-                   + (" (EpsSystem: the torque loop stepped inside at the controller's Ts)." if system else "."))
-    if not system and wiring.load == "tire":  # EpsSystem closes its torque loop inside, at Ts
-        description += " " + step_limit_statement(resolved, preset.v_car)
-    description += f" The scenario, as 'eps-cosim run {scenario}' runs it: {preset.description}"
-    # OMSimulator takes the SSD's name for its model's, which must be an identifier ([a-zA-Z][a-zA-Z0-9_]*):
-    # driving-vehicle is named driving_vehicle.
-    name = re.sub(r"[^A-Za-z0-9_]", "_", scenario)
-    text = write_ssd(components, wiring.connections, bindings, name=name, stop_time=stop_time, step=step,
-                     description=description, unconnected=unconnected)
 
-    path = Path(path)
+def _write_archive(path, text, components, fmu_paths):
+    """The SSP zip at ``path``: the SSD ``text`` and the FMUs, written beside and moved into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     os.close(handle)
@@ -147,7 +161,6 @@ def export_ssp(path, scenario="parking", sections=None, controller=None, params=
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path
 
 
 def _targets(connections):
