@@ -94,6 +94,52 @@ def _start_value(variable):
     return str(start)
 
 
+def _component_element(elements, instance, source, model, values, name, unconnected, used_units):
+    """The ssd:Component of one FMU instance: its connectors and its parameter bindings; the units it
+    uses go into ``used_units``."""
+    element = ET.SubElement(elements, _q(_SSD, "Component"),
+                            {"name": instance, "type": FMU_TYPE, "source": source,
+                             "implementation": "CoSimulation"})
+    connectors = ET.SubElement(element, _q(_SSD, "Connectors"))
+    by_name = {v.name: v for v in model.modelVariables}
+    for var in model.modelVariables:
+        if var.causality not in ("input", "output") or (instance, var.name) in unconnected:
+            continue
+        connector = ET.SubElement(connectors, _q(_SSD, "Connector"),
+                                  {"name": var.name, "kind": var.causality})
+        if var.description:
+            connector.set("description", var.description)
+        typed = ET.SubElement(connector, _q(_SSC, var.type if var.type in _TYPES else "Real"))
+        if var.type == "Real" and var.unit:
+            typed.set("unit", var.unit)
+            used_units.add(var.unit)
+    if values:
+        unknown = [n for n in values if n not in by_name or by_name[n].causality not in ("parameter", "input")]
+        if unknown:
+            raise ConfigurationError(f"{instance} ({model.modelName}) has no parameter or input "
+                                     f"{', '.join(map(repr, unknown))}")
+        parameter_bindings = ET.SubElement(element, _q(_SSD, "ParameterBindings"))
+        binding = ET.SubElement(parameter_bindings, _q(_SSD, "ParameterBinding"))
+        holder = ET.SubElement(binding, _q(_SSD, "ParameterValues"))
+        parameter_set = ET.SubElement(holder, _q(_SSV, "ParameterSet"), {"version": "1.0", "name": name})
+        parameters = ET.SubElement(parameter_set, _q(_SSV, "Parameters"))
+        for pname, value in values.items():
+            var = by_name[pname]
+            if var.type == "String" and value == (var.start or ""):
+                # The FMU's own start value: a binding would say nothing, and OMSimulator's Python API
+                # fails on an empty String binding (ctypes.ArgumentError in setString).
+                continue
+            try:
+                text = _format_value(var.type, value)
+            except (ConfigurationError, TypeError, ValueError) as error:
+                raise ConfigurationError(f"{instance}.{pname}: {error}") from None
+            parameter = ET.SubElement(parameters, _q(_SSV, "Parameter"), {"name": pname})
+            typed = ET.SubElement(parameter, _q(_SSV, var.type), {"value": text})
+            if var.type == "Real" and var.unit:
+                typed.set("unit", var.unit)
+                used_units.add(var.unit)
+
+
 def write_ssd(components, connections, bindings, name, stop_time, step, start_time=0.0, description="",
               unconnected=()):
     """The ``SystemStructure.ssd`` text of a system of FMU components.
@@ -137,48 +183,8 @@ def write_ssd(components, connections, bindings, name, stop_time, step, start_ti
     elements = ET.SubElement(system, _q(_SSD, "Elements"))
     used_units = set()
     for instance, (source, model) in components.items():
-        element = ET.SubElement(elements, _q(_SSD, "Component"),
-                                {"name": instance, "type": FMU_TYPE, "source": source,
-                                 "implementation": "CoSimulation"})
-        connectors = ET.SubElement(element, _q(_SSD, "Connectors"))
-        by_name = {v.name: v for v in model.modelVariables}
-        for var in model.modelVariables:
-            if var.causality not in ("input", "output") or (instance, var.name) in unconnected:
-                continue
-            connector = ET.SubElement(connectors, _q(_SSD, "Connector"),
-                                      {"name": var.name, "kind": var.causality})
-            if var.description:
-                connector.set("description", var.description)
-            typed = ET.SubElement(connector, _q(_SSC, var.type if var.type in _TYPES else "Real"))
-            if var.type == "Real" and var.unit:
-                typed.set("unit", var.unit)
-                used_units.add(var.unit)
-        values = bindings.get(instance, {})
-        if values:
-            unknown = [n for n in values if n not in by_name or by_name[n].causality not in ("parameter", "input")]
-            if unknown:
-                raise ConfigurationError(f"{instance} ({model.modelName}) has no parameter or input "
-                                         f"{', '.join(map(repr, unknown))}")
-            parameter_bindings = ET.SubElement(element, _q(_SSD, "ParameterBindings"))
-            binding = ET.SubElement(parameter_bindings, _q(_SSD, "ParameterBinding"))
-            holder = ET.SubElement(binding, _q(_SSD, "ParameterValues"))
-            parameter_set = ET.SubElement(holder, _q(_SSV, "ParameterSet"), {"version": "1.0", "name": name})
-            parameters = ET.SubElement(parameter_set, _q(_SSV, "Parameters"))
-            for pname, value in values.items():
-                var = by_name[pname]
-                if var.type == "String" and value == (var.start or ""):
-                    # The FMU's own start value: a binding would say nothing, and OMSimulator's Python API
-                    # fails on an empty String binding (ctypes.ArgumentError in setString).
-                    continue
-                try:
-                    text = _format_value(var.type, value)
-                except (ConfigurationError, TypeError, ValueError) as error:
-                    raise ConfigurationError(f"{instance}.{pname}: {error}") from None
-                parameter = ET.SubElement(parameters, _q(_SSV, "Parameter"), {"name": pname})
-                typed = ET.SubElement(parameter, _q(_SSV, var.type), {"value": text})
-                if var.type == "Real" and var.unit:
-                    typed.set("unit", var.unit)
-                    used_units.add(var.unit)
+        _component_element(elements, instance, source, model, bindings.get(instance, {}), name, unconnected,
+                           used_units)
     links = ET.SubElement(system, _q(_SSD, "Connections"))
     for text in connections:
         c = parse_connection(text)
