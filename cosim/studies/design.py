@@ -685,17 +685,19 @@ def _infeasible(evaluator, best_u, structure, p_min, p_max, max_step):
                         "try other bounds, another structure or a larger budget")
 
 
-def _is_feasible(check, sections, structure, p_min, p_max, hinf_max, radius, max_step, kv, plant, settings,
-                 algorithm):
+def _is_feasible(check, sections, structure, p_min, p_max, hinf_max, max_step, kv, plant, settings, algorithm):
     """Whether a designed cascade meets everything asked: Conditions 1 and 2, a stable ``T_zw`` within
-    ``hinf_max``, a loop stable at ``max_step`` and at :data:`STEP_MARGIN` times it, and the ordering."""
+    ``hinf_max``, a loop stable at ``max_step`` and at :data:`STEP_MARGIN` times it, and the ordering;
+    and the loop's spectral radius at ``max_step`` (None without it)."""
     from cosim.control.sampled import spectral_radius
 
-    return bool(check.condition_1 and check.condition_2 and check.tzw_stable
-                and check.hinf_tzw <= hinf_max and (radius is None or radius < 1.0)
-                and (max_step is None or spectral_radius(STEP_MARGIN * max_step, sections, kv, plant,
-                                                         settings, algorithm) < 1.0)
-                and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
+    radius = None if max_step is None else spectral_radius(max_step, sections, kv, plant, settings, algorithm)
+    feasible = bool(check.condition_1 and check.condition_2 and check.tzw_stable
+                    and check.hinf_tzw <= hinf_max and (radius is None or radius < 1.0)
+                    and (max_step is None or spectral_radius(STEP_MARGIN * max_step, sections, kv, plant,
+                                                             settings, algorithm) < 1.0)
+                    and not ordering_problems(sections, structure, p_min, p_max, SEPARATION * 0.999))
+    return feasible, radius
 
 
 def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P_MIN, p_max=P_MAX,
@@ -774,12 +776,8 @@ def design(kv=None, structure=DEFAULT_STRUCTURE, a=A_WEIGHT, b=B_WEIGHT, p_min=P
         best_u, best = _polish(evaluator, objective, structure, p_min, p_max, best_u, best)
     sections = decode(best_u, structure, p_min, p_max)
     check = analyze(sections, kv=evaluator.kv, plant=plant)
-    from cosim.control.sampled import spectral_radius
-
-    radius = None if max_step is None else spectral_radius(max_step, sections, evaluator.kv, plant, settings,
-                                                           algorithm)
-    feasible = _is_feasible(check, sections, structure, p_min, p_max, hinf_max, radius, max_step, evaluator.kv,
-                            plant, settings, algorithm)
+    feasible, radius = _is_feasible(check, sections, structure, p_min, p_max, hinf_max, max_step, evaluator.kv,
+                                    plant, settings, algorithm)
     return DesignResult(
         sections=sections,
         structure=structure,
