@@ -434,6 +434,33 @@ class Master:
             recorder.rows.append(t)
             recorder.rows.extend(values if whole else [values[slot] for slot in record_slots])
 
+        advance = self._start(plan, readers, values, recorder)
+        store_row(start_time)
+        tracer.buffer.extend(values[slot] for slot in plan.traced_slots)
+        end = functools.partial(step_end, start_time, stop_time, step, n_steps)
+        # Ctrl-C and SIGTERM set a flag that is read between blocks of steps (cosim.master.signals).
+        interrupted, holding = [], [True]
+        previous_handlers = catch_signals(interrupted, holding)
+        try:
+            taken = 0
+            try:
+                status, reason, diverged_at, taken = self._take_steps(
+                    advance, plan, end, slots, store_row, recorder, tracer, progress, interrupted, holding)
+            finally:
+                holding.append(True)  # the steps are over: a Ctrl-C now must not cut the writing of their rows
+                self._end(recorder, tracer, taken)
+            result = self._run_result(status, reason, diverged_at, taken, recorder, tracer, progress, end,
+                                      start_time, stop_time, step, n_steps, wall_start)
+            if interrupted and result.status != "interrupted":  # it came after the last steps
+                pass_on(interrupted, previous_handlers)
+            return result
+        finally:
+            restore_signals(previous_handlers)  # a signal held until now is the caller's no more
+
+
+    def _start(self, plan, readers, values, recorder):
+        """Read the first outputs, choose the loop (the C one when every component is a native FMU) and
+        open the result file; returns the loop's ``advance``.  A failure ends the components."""
         try:
             for instance, (names_read, offset) in readers.items():
                 self.components[instance].output_reader(names_read, values, offset)()
@@ -448,37 +475,20 @@ class Master:
                 component.terminate()
             raise ConfigurationError(str(error) if isinstance(error, (ComponentError, RecordingError))
                                      else f"{type(error).__name__}: {error}") from None
+        return advance
 
-        store_row(start_time)
-        tracer.buffer.extend(values[slot] for slot in plan.traced_slots)
-        end = functools.partial(step_end, start_time, stop_time, step, n_steps)
-        # Ctrl-C and SIGTERM set a flag that is read between blocks of steps (cosim.master.signals).
-        interrupted, holding = [], [True]
-        previous_handlers = catch_signals(interrupted, holding)
-        try:
-            taken = 0
+    def _end(self, recorder, tracer, taken):
+        """After the steps: end the components, write the last rows (a file that cannot take them has
+        its error kept), close the file, pass on the traces of the ``taken`` steps."""
+        for instance in self.order:
+            self.components[instance].terminate()
+        if recorder.error is None:
             try:
-                status, reason, diverged_at, taken = self._take_steps(
-                    advance, plan, end, slots, store_row, recorder, tracer, progress, interrupted, holding)
-            finally:
-                holding.append(True)  # the steps are over: a Ctrl-C now must not cut the writing of their rows
-                for instance in self.order:
-                    self.components[instance].terminate()
-                if recorder.error is None:
-                    try:
-                        recorder.flush()
-                    except RecordingError:
-                        pass
-                recorder.close()
-                tracer.flush(upto=taken + 1)
-            result = self._run_result(status, reason, diverged_at, taken, recorder, tracer, progress, end,
-                                      start_time, stop_time, step, n_steps, wall_start)
-            if interrupted and result.status != "interrupted":  # it came after the last steps
-                pass_on(interrupted, previous_handlers)
-            return result
-        finally:
-            restore_signals(previous_handlers)  # a signal held until now is the caller's no more
-
+                recorder.flush()
+            except RecordingError:
+                pass
+        recorder.close()
+        tracer.flush(upto=taken + 1)
 
     def _check_run(self, names):
         """Refuse a second run of the same components, and any recorded, watched or traced name that is
