@@ -83,3 +83,17 @@ def test_libcosimpy_missing_is_a_clear_error(parking_ssp, monkeypatch):
     monkeypatch.setitem(sys.modules, "libcosimpy.CosimExecution", None)
     with pytest.raises(LibcosimError, match="pip install libcosimpy"):
         run_ssp_with_libcosim(parking_ssp)
+
+
+@pytest.mark.needs_libcosim
+def test_libcosim_runs_the_native_ssp_as_our_jacobi_master_bit_for_bit_on_its_time_grid(native_fmu_paths, tmp_path):
+    """The native FMUs in libcosim: no Python in the FMUs, no LD_PRELOAD; the same doubles as our
+    Jacobi master fed libcosim's clock (the wrapped steps run in the master's Python loop)."""
+    from cosim.ssp import export_ssp
+
+    ssp = export_ssp(tmp_path / "native.ssp", "parking", stop_time=0.3, fmu_paths=native_fmu_paths)
+    lib = run_ssp_with_libcosim(ssp, record=RECORD, timeout=600)
+    run = _jacobi(ssp, time_grid_ns=100000)
+    assert run.completed and len(lib) == len(run.data) == 3001
+    for name in RECORD:
+        np.testing.assert_array_equal(run.data[name], lib[name])
