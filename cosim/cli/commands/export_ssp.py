@@ -6,8 +6,11 @@ driver, or with --system driver, tire (or vehicle) and EpsSystem as system,
 with their inputs and outputs, the connections of the EPS loop, the run's
 parameter values and the constant vehicle speed as parameter bindings, and
 a DefaultExperiment with the stop time and, as the Open Simulation
-Platform annotation libcosim reads, the communication step.  Run it with
-'eps-cosim run --ssp FILE', or with libcosim or fmpy (see docs/interop.md).
+Platform annotation libcosim reads and OMSimulator's own annotations, the
+communication step.  Run it with 'eps-cosim run --ssp FILE', or with
+libcosim, OMSimulator or fmpy (see docs/interop.md: OMSimulator's command
+line takes the stop time from --stopTime, its Python API the step from
+setFixedStepSize).
 """
 
 from cosim.base.errors import UsageError
