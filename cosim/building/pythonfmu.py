@@ -26,6 +26,7 @@ __all__ = [
     "sources_hash",
     "build_fmu",
     "build_all",
+    "build_each",
     "validate",
     "ensure_fmus",
     "cache_dir",
@@ -349,13 +350,19 @@ def build_all(out_dir="dist", check=True):
     BuildError
         Naming the FMU and every validation problem.
     """
+    return build_each(ALL_FMU_MODELS, lambda model: build_fmu(model, out_dir), check, BuildError)
+
+
+def build_each(models, build, check, error):
+    """``build(model)`` for each of ``models`` (``{instance: model}``), each validated with fmpy when
+    ``check`` (a problem raises ``error`` naming the FMU and every problem); the paths by instance."""
     built = {}
-    for instance, model in ALL_FMU_MODELS.items():
-        path = build_fmu(model, out_dir)
+    for instance, model in models.items():
+        path = build(model)
         if check:
             problems = validate(path)
             if problems:
-                raise BuildError(f"{path} failed validation:\n  " + "\n  ".join(problems))
+                raise error(f"{path} failed validation:\n  " + "\n  ".join(problems))
         built[instance] = path
     return built
 

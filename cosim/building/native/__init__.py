@@ -310,20 +310,12 @@ def build_all(out_dir="dist/native", check=True, models=None, platforms=None, fm
     dict
         Path of each FMU by instance name (``"plant"``, ...).
     """
-    from cosim.building.pythonfmu import validate
+    from cosim.building.pythonfmu import build_each
 
     platforms, _ = choose_platforms(platforms, fmi_version)
-    built = {}
-    for instance, model in NATIVE_MODELS.items():
-        if models is not None and model not in models:
-            continue
-        path = build_fmu(model, out_dir, fmi_version=fmi_version, platforms=platforms)
-        if check:
-            problems = validate(path)
-            if problems:
-                raise NativeBuildError(f"{path} failed validation:\n  " + "\n  ".join(problems))
-        built[instance] = path
-    return built
+    chosen = {instance: model for instance, model in NATIVE_MODELS.items() if models is None or model in models}
+    return build_each(chosen, lambda model: build_fmu(model, out_dir, fmi_version=fmi_version, platforms=platforms),
+                      check, NativeBuildError)
 
 
 def ensure_native_fmus(fmi_version=2):
