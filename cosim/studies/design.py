@@ -1102,8 +1102,9 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
     if int(samples) < 0 or int(rounds) < 1:
         raise ValueError("samples must be >= 0 and rounds >= 1")
     a, b, p_min, p_max, hinf_max = (float(x) for x in (a, b, p_min, p_max, hinf_max))
+    settings = loop_settings()
     max_step = _checked_settings(structure, a, b, p_min, p_max, hinf_max, maxiter, popsize, max_step, algorithm,
-                                 loop_settings())
+                                 settings)
     nominal, corners, drawn = spread_plants(spreads, samples, seed, plant)
     rows = _with_speeds(nominal + corners + drawn, speeds, kv)
     per_plant = len(speed_points()) if speeds else 1
@@ -1111,7 +1112,7 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
     # (parking, the largest K_v); the refinement adds any other car that violates
     carried = list(range(per_plant)) + ([per_plant * (1 + i) for i in range(len(corners))] if carry_corners else [])
     evaluator = Evaluator(kv=kv, plant=plant, hinf_max=hinf_max, a=a, b=b, cars=_evaluator_cars(rows),
-                          infinite_ok=True, max_step=max_step, algorithm=algorithm,
+                          infinite_ok=True, max_step=max_step, algorithm=algorithm, loop_settings=settings,
                           w_lo=min(1e-2, p_min / 100.0), w_hi=max(1e6, p_max * 1e3))
     dim = 2 * len(structure)
 
@@ -1143,7 +1144,7 @@ def robust_design(spreads, samples=ROBUST_SAMPLES, seed=0, speeds=False, max_ste
     return RobustResult(
         sections=sections, structure=structure, nominal=summary["nominal"], worst=summary["worst"],
         cars=len(rows), active=len(carried), rounds=done_rounds, all_feasible=bool(np.all(check["ok"])),
-        max_step_s=step_limit(sections, kv, plant, loop_settings(), algorithm),
+        max_step_s=step_limit(sections, kv, plant, settings, algorithm),
         wall_time_s=time.perf_counter() - start,
         settings={"spreads": {f"plant.{n}": f for n, f in spreads}, "samples": int(samples), "seed": int(seed),
                   "speeds": bool(speeds), "max_step": max_step, "algorithm": algorithm, "kv": kv, "a": a, "b": b,
