@@ -27,9 +27,11 @@ class VariableInfo:
     value_reference: int = -1
 
 
-def _overrides_bind_step(component, cls):
-    """Whether ``component`` has its own ``bind_step`` (a wrapper), which its stage must call."""
-    return "bind_step" in vars(component) or type(component).bind_step is not cls.bind_step
+def _overrides(component, cls, names=("bind_step",)):
+    """Whether ``component`` has its own version of any of the methods ``names`` of ``cls`` (a wrapper set
+    on the instance, or a subclass's), which a faster path that would go past them must leave to them."""
+    return any(name in vars(component) or getattr(type(component), name) is not getattr(cls, name)
+               for name in names)
 
 
 class Component:
@@ -163,7 +165,7 @@ class CoreComponent(Component):
         return self.core.step
 
     def stage(self, input_names, slots, values, output_names, offset, inputs=None):
-        if _overrides_bind_step(self, CoreComponent):
+        if _overrides(self, CoreComponent):
             return super().stage(input_names, slots, values, output_names, offset, inputs)
         core, step = self.core, self.core.step
         source = values if inputs is None else inputs

@@ -17,7 +17,7 @@ from array import array
 from pathlib import Path
 
 from cosim.hosting import fmi_stage
-from cosim.hosting.components import Component, ComponentError, VariableInfo, _overrides_bind_step
+from cosim.hosting.components import Component, ComponentError, VariableInfo, _overrides
 
 __all__ = ["FmuComponent", "extract_fmu", "fmi2_callbacks"]
 
@@ -400,7 +400,7 @@ class FmuComponent(Component):
     def stage(self, input_names, slots, values, output_names, offset, inputs=None):
         """The FMU's calls of a step (see :meth:`Component.stage`): through the C helper's Stage
         when it is available here and ``values`` is an ``array('d')``, else through ctypes."""
-        if _overrides_bind_step(self, FmuComponent):
+        if _overrides(self, FmuComponent):
             return super().stage(input_names, slots, values, output_names, offset, inputs)
         if isinstance(values, array):
             stage = self.c_stage(values, input_names, slots, output_names, offset, inputs)

@@ -95,12 +95,13 @@ def is_native(component):
     """Whether ``component`` is a plain FmuComponent of an FMI 2.0 native FMU (the C loop calls
     FMI 2.0 functions: an FMI 3.0 one runs in the Python loop), with none of its :data:`WRAPPABLE`
     methods replaced on the instance."""
+    from cosim.hosting.components import _overrides
     from cosim.hosting.fmu import FmuComponent
 
     description = getattr(component, "description", None)
     return (type(component) is FmuComponent and description is not None
             and description.generationTool == GENERATION_TOOL and description.fmiVersion == "2.0"
-            and not any(name in vars(component) for name in WRAPPABLE))
+            and not _overrides(component, FmuComponent, WRAPPABLE))
 
 
 def native_loop(plan):
